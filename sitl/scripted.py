@@ -93,7 +93,7 @@ class Static:
 def from_spec(spec: Mapping[str, Any]) -> ObstacleMotion:
     """Build a motion from a config table: {"motion": "constant_velocity"|"circle"|"waypoints"|"static", ...}.
 
-    Keys: constant_velocity: p0_enu_m, v_enu_mps; circle: center_enu_m, radius_m, omega_radps, theta0_rad;
+    Keys: constant_velocity: p0_enu_m, v_enu_mps; circle: center_enu_m, path_radius_m, omega_radps, theta0_rad;
     waypoints: points_enu_m, speed_mps, loop; static: p_enu_m. Config validation happens in mission.config;
     this raises ValueError naming the key if something is missing.
     """
@@ -102,7 +102,7 @@ def from_spec(spec: Mapping[str, Any]) -> ObstacleMotion:
         if kind == "constant_velocity":
             return ConstantVelocity(tuple(spec["p0_enu_m"]), tuple(spec["v_enu_mps"]))
         if kind == "circle":
-            return Circle(tuple(spec["center_enu_m"]), float(spec["radius_m"]), float(spec["omega_radps"]),
+            return Circle(tuple(spec["center_enu_m"]), float(spec["path_radius_m"]), float(spec["omega_radps"]),
                           float(spec.get("theta0_rad", 0.0)))
         if kind == "waypoints":
             return Waypoints(tuple(tuple(p) for p in spec["points_enu_m"]), float(spec["speed_mps"]),
