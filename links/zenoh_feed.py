@@ -1,0 +1,509 @@
+"""Zenoh transport: session opening, the mocap pose feed, and the app's publishers.
+
+Contract (DESIGN.md, "Zenoh contract"):
+
+* subscribe ``coneguard/mocap/*/pose`` (JSON) and, for ROS 2 mocaps behind zenoh-bridge-ros2dds,
+  the bare topic names such as ``mocap/*/pose`` (CDR ``geometry_msgs/msg/PoseStamped``); both
+  formats are accepted on any key (:func:`links.pose_codec.decode_pose` tells them apart);
+* publish estimated tracks on ``coneguard/tracks/<body>`` and vehicle states on
+  ``coneguard/vehicles/<name>/state`` (JSON).
+
+Sessions are opened with explicit endpoints (default: connect ``tcp/127.0.0.1:7447``, listen on
+nothing) and multicast scouting OFF; multicast scouting is opt-in (``multicast_scouting=True``).
+
+Threading: Zenoh calls subscriber callbacks on its own threads. :class:`PoseFeed` decodes there
+(cheap, a few µs), stores the sample in a per-body keep-latest slot under a short lock, and wakes
+the asyncio loop with ``loop.call_soon_threadsafe`` at most once per drain, so a burst of N samples
+costs one loop callback and memory bounded by the number of bodies. The Zenoh thread never
+waits on the loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import threading
+import time
+from collections import Counter
+from typing import Any, Callable, Iterable, Sequence
+
+import zenoh
+
+from links.errors import LinkClosed, LinkConfigError, LinkTimeout, PayloadError
+from links.pose_codec import (
+    REASON_BAD_KEY,
+    PoseSample,
+    decode_pose,
+    decode_state_json,
+    encode_pose_cdr,
+    encode_pose_json,
+    encode_track_json,
+    encode_vehicle_state_json,
+)
+
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "DEFAULT_POSE_KEY",
+    "ROS_BRIDGE_POSE_KEY",
+    "PoseFeed",
+    "PosePublisher",
+    "StatePublisher",
+    "StateFeed",
+    "body_from_key",
+    "encode_pose_cdr",
+    "encode_pose_json",
+    "make_config",
+    "open_session",
+]
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_POSE_KEY = "coneguard/mocap/*/pose"
+ROS_BRIDGE_POSE_KEY = "mocap/*/pose"
+TRACK_KEY_PREFIX = "coneguard/tracks"
+VEHICLE_KEY_PREFIX = "coneguard/vehicles"
+
+# Bounds memory when a misconfigured mocap publishes thousands of distinct bodies.
+MAX_BODIES = 256
+# Default wait for the next sample of a body (a 120 Hz mocap sends one every 8 ms).
+NEXT_SAMPLE_TIMEOUT_S = 1.0
+
+_VALID_SCHEMES = ("tcp/", "udp/", "tls/", "quic/", "unixsock-stream/", "ws/")
+
+
+def _check_endpoints(name: str, endpoints: Iterable[str]) -> list[str]:
+    out: list[str] = []
+    for e in endpoints:
+        if not isinstance(e, str) or not e.startswith(_VALID_SCHEMES) or len(e.split("/", 1)[1]) == 0:
+            raise LinkConfigError(f"zenoh {name} endpoint {e!r} is invalid; expected e.g. 'tcp/127.0.0.1:7447'")
+        out.append(e)
+    return out
+
+
+def make_config(
+    connect: Sequence[str] | None = None,
+    listen: Sequence[str] | None = None,
+    *,
+    mode: str = "peer",
+    multicast_scouting: bool = False,
+    extra_json5: dict[str, Any] | None = None,
+) -> zenoh.Config:
+    """Build a Zenoh config with explicit endpoints and multicast scouting off by default.
+
+    ``connect``/``listen`` None means: connect to :data:`DEFAULT_ENDPOINT` and listen nowhere
+    (Zenoh's own default would listen on ``tcp/[::]:0``, every interface). Pass ``listen`` to
+    accept connections (the emulator's mocap does). ``extra_json5`` maps config paths to values
+    for anything else (e.g. ``{"transport/shared_memory/enabled": False}``).
+    """
+    if mode not in ("peer", "client", "router"):
+        raise LinkConfigError(f"zenoh mode {mode!r} is invalid; allowed: peer, client, router")
+    if connect is None and listen is None:
+        connect = [DEFAULT_ENDPOINT]
+    conn = _check_endpoints("connect", connect or [])
+    lis = _check_endpoints("listen", listen or [])
+    if mode == "client" and not conn:
+        raise LinkConfigError("zenoh mode 'client' needs at least one connect endpoint")
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("connect/endpoints", json.dumps(conn))
+    cfg.insert_json5("listen/endpoints", json.dumps(lis))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    for key, value in (extra_json5 or {}).items():
+        cfg.insert_json5(key, json.dumps(value))
+    return cfg
+
+
+def open_session(
+    connect: Sequence[str] | None = None,
+    listen: Sequence[str] | None = None,
+    *,
+    mode: str = "peer",
+    multicast_scouting: bool = False,
+    extra_json5: dict[str, Any] | None = None,
+) -> zenoh.Session:
+    """Open a Zenoh session (see :func:`make_config`). The caller closes it (``with`` or ``.close()``).
+
+    Opening is synchronous and may take up to ~0.5 s when a connect endpoint is not up yet
+    (Zenoh keeps retrying in the background); call it via ``asyncio.to_thread`` from a running loop
+    if that matters.
+    """
+    cfg = make_config(connect, listen, mode=mode, multicast_scouting=multicast_scouting, extra_json5=extra_json5)
+    try:
+        return zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        raise LinkConfigError(f"cannot open zenoh session (connect={connect}, listen={listen}): {exc}") from exc
+
+
+def body_from_key(key: str, key_expr: str) -> str | None:
+    """Body name of a sample key: the segments matched by ``*`` in ``key_expr`` (joined by '/').
+
+    ``body_from_key("coneguard/mocap/obst1/pose", "coneguard/mocap/*/pose") == "obst1"``.
+    With ``**`` in the expression, the part of the key between the literal prefix and suffix.
+    Returns None when the key does not fit the expression or no wildcard exists (then the caller
+    uses the whole key).
+    """
+    kp, ep = key.split("/"), key_expr.split("/")
+    if "**" in ep:
+        i = ep.index("**")
+        pre, post = ep[:i], ep[i + 1 :]
+        if len(kp) < len(pre) + len(post) + 1:
+            return None
+        mid = kp[len(pre) : len(kp) - len(post)]
+        return "/".join(mid) or None
+    if len(kp) != len(ep):
+        return None
+    parts = [k for k, e in zip(kp, ep) if e == "*" or ("*" in e and e != k)]
+    return "/".join(parts) or None
+
+
+class PoseFeed:
+    """Keep-latest mocap poses per body, fed from Zenoh threads into asyncio.
+
+    Use inside a running loop::
+
+        async with PoseFeed(session, ["coneguard/mocap/*/pose", "mocap/*/pose"]) as feed:
+            s = await feed.wait_next("obst1", timeout_s=1.0)
+            latest = feed.latest("obst1")
+
+    Every accepted sample carries ``t_sender_s`` (sender clock) and ``t_recv_mono_s``
+    (``clock()`` on the Zenoh thread at arrival). Malformed payloads are counted in
+    :attr:`drops` by reason and dropped.
+
+    Attributes:
+        counters: ``received`` (callbacks), ``accepted`` (decoded), ``delivered`` (reached the loop),
+            ``superseded`` (overwritten by a newer sample of the same body before the loop ran).
+        drops: reason → count (see the REASON_* constants of :mod:`links.pose_codec`).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_exprs: Sequence[str] | str = (DEFAULT_POSE_KEY,),
+        *,
+        bodies: Iterable[str] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        on_sample: Callable[[PoseSample], None] | None = None,
+    ) -> None:
+        self._session = session
+        self.key_exprs: tuple[str, ...] = (key_exprs,) if isinstance(key_exprs, str) else tuple(key_exprs)
+        if not self.key_exprs:
+            raise LinkConfigError("PoseFeed needs at least one key expression")
+        self._bodies = frozenset(bodies) if bodies is not None else None
+        self._clock = clock
+        self._on_sample = on_sample
+        self._lock = threading.Lock()
+        self._pending: dict[str, PoseSample] = {}
+        self._wake_scheduled = False
+        self._latest: dict[str, PoseSample] = {}
+        self._waiters: dict[str | None, list[asyncio.Future[PoseSample]]] = {}
+        self._subs: list[Any] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._closed = False
+        self.counters: Counter[str] = Counter()
+        self.drops: Counter[str] = Counter()
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        """Declare the subscribers; must be called from the running loop that will consume samples."""
+        if self._subs:
+            return
+        self._loop = asyncio.get_running_loop()
+        for ke in self.key_exprs:
+            try:
+                self._subs.append(self._session.declare_subscriber(ke, self._make_callback(ke)))
+            except zenoh.ZError as exc:
+                self.close()
+                raise LinkConfigError(f"cannot subscribe to zenoh key expression {ke!r}: {exc}") from exc
+
+    def close(self) -> None:
+        """Undeclare the subscribers and fail pending waits with LinkClosed. Idempotent."""
+        self._closed = True
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except zenoh.ZError:
+                pass  # session already closed: nothing left to undeclare
+        self._subs.clear()
+        for futs in self._waiters.values():
+            for f in futs:
+                if not f.done():
+                    f.set_exception(LinkClosed("pose feed closed"))
+        self._waiters.clear()
+
+    async def __aenter__(self) -> "PoseFeed":
+        self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- Zenoh thread ------------------------------------------------------------------------
+    def _make_callback(self, key_expr: str) -> Callable[[Any], None]:
+        def callback(sample: Any) -> None:
+            # Runs on a Zenoh thread: no awaiting, no blocking, never raise into Zenoh.
+            try:
+                self._ingest(key_expr, str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:  # noqa: BLE001 - a bug here must not kill Zenoh's thread
+                with self._lock:
+                    self.drops["internal_error"] += 1
+
+        return callback
+
+    def _ingest(self, key_expr: str, key: str, payload: bytes) -> None:
+        """Decode one payload and put it into the keep-latest slot (thread-safe; also used by tests)."""
+        t_recv = self._clock()
+        if self._closed:
+            return
+        body = body_from_key(key, key_expr) or key
+        try:
+            if self._bodies is not None and body not in self._bodies:
+                raise PayloadError(REASON_BAD_KEY, f"body {body!r} of key {key!r} is not configured")
+            s = decode_pose(payload, body)
+        except PayloadError as exc:
+            with self._lock:
+                self.counters["received"] += 1
+                self.drops[exc.reason] += 1
+            return
+        s = PoseSample(s.body, s.t_sender_s, s.p_enu_m, s.q_wxyz, s.radius_m, t_recv, s.fmt)
+        with self._lock:
+            self.counters["received"] += 1
+            if body not in self._latest and body not in self._pending and len(self._latest) + len(self._pending) >= MAX_BODIES:
+                self.drops["too_many_bodies"] += 1
+                return
+            self.counters["accepted"] += 1
+            if body in self._pending:
+                self.counters["superseded"] += 1
+            self._pending[body] = s
+            schedule = not self._wake_scheduled
+            self._wake_scheduled = True
+        if schedule and self._loop is not None:
+            try:
+                self._loop.call_soon_threadsafe(self._drain)
+            except RuntimeError:
+                pass  # loop closed during shutdown; the sample is simply not delivered
+
+    # -- loop thread -------------------------------------------------------------------------
+    def _drain(self) -> None:
+        with self._lock:
+            pending, self._pending = self._pending, {}
+            self._wake_scheduled = False
+        for body, s in pending.items():
+            self._latest[body] = s
+            self.counters["delivered"] += 1
+            for key in (body, None):
+                futs = self._waiters.pop(key, None)
+                if futs:
+                    for f in futs:
+                        if not f.done():
+                            f.set_result(s)
+            if self._on_sample is not None:
+                self._on_sample(s)
+
+    # -- queries -----------------------------------------------------------------------------
+    def latest(self, body: str) -> PoseSample | None:
+        """Most recent sample of ``body`` delivered to the loop, or None."""
+        return self._latest.get(body)
+
+    def snapshot(self) -> dict[str, PoseSample]:
+        """Copy of the latest sample of every body seen."""
+        return dict(self._latest)
+
+    def age_s(self, body: str, now: float | None = None) -> float:
+        """Seconds since the latest sample of ``body`` arrived (inf if none)."""
+        s = self._latest.get(body)
+        if s is None:
+            return math.inf
+        return (self._clock() if now is None else now) - s.t_recv_mono_s
+
+    async def wait_next(self, body: str | None = None, timeout_s: float = NEXT_SAMPLE_TIMEOUT_S) -> PoseSample:
+        """The next sample delivered after this call (of ``body``, or of any body if None)."""
+        if self._closed:
+            raise LinkClosed("pose feed closed")
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[PoseSample] = loop.create_future()
+        self._waiters.setdefault(body, []).append(fut)
+        try:
+            return await asyncio.wait_for(fut, timeout_s)
+        except TimeoutError:
+            raise LinkTimeout(
+                f"no pose sample for {body or 'any body'} on {list(self.key_exprs)} within {timeout_s} s; "
+                f"check the mocap publisher and the zenoh endpoints (drops so far: {dict(self.drops)})"
+            ) from None
+        finally:
+            futs = self._waiters.get(body)
+            if futs and fut in futs:
+                futs.remove(fut)
+
+
+class StateFeed:
+    """Keep-latest JSON states (tracks or fleet vehicle states) by key; same threading as PoseFeed.
+
+    ``latest(name)`` returns ``(dict, t_recv_mono_s)`` where name is what ``*`` matched.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str = f"{VEHICLE_KEY_PREFIX}/*/state",
+        *,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._session = session
+        self.key_expr = key_expr
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._latest: dict[str, tuple[dict[str, Any], float]] = {}
+        self._sub: Any = None
+        self.drops: Counter[str] = Counter()
+        self.counters: Counter[str] = Counter()
+
+    def start(self) -> None:
+        if self._sub is None:
+            self._sub = self._session.declare_subscriber(self.key_expr, self._callback)
+
+    def close(self) -> None:
+        if self._sub is not None:
+            try:
+                self._sub.undeclare()
+            except zenoh.ZError:
+                pass
+            self._sub = None
+
+    async def __aenter__(self) -> "StateFeed":
+        self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.close()
+
+    def _callback(self, sample: Any) -> None:
+        t = self._clock()
+        try:
+            key = str(sample.key_expr)
+            obj = decode_state_json(sample.payload.to_bytes())
+        except PayloadError as exc:
+            with self._lock:
+                self.drops[exc.reason] += 1
+            return
+        except Exception:  # noqa: BLE001 - never raise into Zenoh's thread
+            with self._lock:
+                self.drops["internal_error"] += 1
+            return
+        name = body_from_key(key, self.key_expr) or key
+        with self._lock:
+            # A dict assignment under a lock: readers on the loop thread see a consistent pair.
+            if name in self._latest or len(self._latest) < MAX_BODIES:
+                self._latest[name] = (obj, t)
+                self.counters["accepted"] += 1
+            else:
+                self.drops["too_many_bodies"] += 1
+
+    def latest(self, name: str) -> tuple[dict[str, Any], float] | None:
+        with self._lock:
+            return self._latest.get(name)
+
+    def snapshot(self) -> dict[str, tuple[dict[str, Any], float]]:
+        with self._lock:
+            return dict(self._latest)
+
+
+class PosePublisher:
+    """Publishes mocap poses (the emulator's mocap and tests use it).
+
+    ``fmt="json"`` puts on ``{prefix}/<body>/pose`` with prefix ``coneguard/mocap``;
+    ``fmt="cdr"`` imitates zenoh-bridge-ros2dds: PoseStamped CDR on ``mocap/<body>/pose``.
+    """
+
+    def __init__(self, session: zenoh.Session, fmt: str = "json", key_prefix: str | None = None) -> None:
+        if fmt not in ("json", "cdr"):
+            raise LinkConfigError(f"pose format {fmt!r} is invalid; allowed: json, cdr")
+        self._session = session
+        self.fmt = fmt
+        self.key_prefix = key_prefix if key_prefix is not None else ("coneguard/mocap" if fmt == "json" else "mocap")
+        self._pubs: dict[str, Any] = {}
+        self.sent = 0
+
+    def key_for(self, body: str) -> str:
+        return f"{self.key_prefix}/{body}/pose"
+
+    def publish(
+        self,
+        body: str,
+        t_s: float,
+        p_enu_m: Sequence[float],
+        q_wxyz: Sequence[float] | None = None,
+        radius_m: float | None = None,
+    ) -> None:
+        """Encode and put one pose (``radius_m`` is carried by the JSON format only)."""
+        if self.fmt == "json":
+            payload = encode_pose_json(t_s, p_enu_m, q_wxyz, radius_m)
+        else:
+            payload = encode_pose_cdr(t_s, p_enu_m, q_wxyz)
+        self.put_raw(body, payload)
+
+    def put_raw(self, body: str, payload: bytes) -> None:
+        """Put an already encoded (or, in tests, deliberately malformed) payload for ``body``."""
+        pub = self._pubs.get(body)
+        if pub is None:
+            pub = self._pubs[body] = self._session.declare_publisher(self.key_for(body))
+        pub.put(payload)
+        self.sent += 1
+
+    def close(self) -> None:
+        for pub in self._pubs.values():
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                pass
+        self._pubs.clear()
+
+
+class StatePublisher:
+    """Publishes the app's estimated tracks and own vehicle states (JSON)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._session = session
+        self._pubs: dict[str, Any] = {}
+
+    def _put(self, key: str, payload: bytes) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self._session.declare_publisher(key)
+        pub.put(payload)
+
+    def publish_track(
+        self,
+        body: str,
+        t_s: float,
+        p_enu_m: Sequence[float],
+        v_enu_mps: Sequence[float],
+        radius_m: float,
+        a_enu_mps2: Sequence[float] | None = None,
+        model: str = "cv",
+        extra: dict[str, Any] | None = None,
+    ) -> None:
+        """Put on ``coneguard/tracks/<body>``."""
+        self._put(f"{TRACK_KEY_PREFIX}/{body}", encode_track_json(t_s, p_enu_m, v_enu_mps, radius_m, a_enu_mps2, model, extra))
+
+    def publish_vehicle_state(
+        self,
+        name: str,
+        t_s: float,
+        p_enu_m: Sequence[float],
+        v_enu_mps: Sequence[float],
+        yaw_enu_rad: float,
+        **fields: Any,
+    ) -> None:
+        """Put on ``coneguard/vehicles/<name>/state`` (fields: radius_m, kind, mode, armed, extra)."""
+        self._put(
+            f"{VEHICLE_KEY_PREFIX}/{name}/state",
+            encode_vehicle_state_json(t_s, p_enu_m, v_enu_mps, yaw_enu_rad, **fields),
+        )
+
+    def close(self) -> None:
+        for pub in self._pubs.values():
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                pass
+        self._pubs.clear()
