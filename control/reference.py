@@ -1,0 +1,326 @@
+"""Reference trajectories p_ref in C^2 (Problem 1 of the paper): p, p_dot, p_ddot at time t (ENU, SI).
+
+* `CircleRef`      p = c + R [cos(w t + phi), sin(w t + phi)] (the F1Tenth and drone case studies).
+* `LissajousRef`   p_i = c_i + A_i sin(w_i t + phi_i) (the TurtleBot case: phase (0, pi/2) gives the
+                   paper's [2.2 + 1.8 sin(0.23 pi t), 1.5 + 0.95 cos(0.15 pi t)]).
+* `SplineRef`      C^2 cubic spline through waypoints (periodic when looped), traversed at a constant
+                   target speed by arc-length reparametrisation.
+* `TimeScaled`     uniform time scaling t -> t / time_scale (> 1 slows the reference down).
+* `NonUniformTimeScaled` a smooth time warp sigma(t) with 0 < sigma_dot <= 1, slowing the reference only
+                   where a limit needs it (see `speed_limited_warp`); needed because no uniform scale makes
+                   the paper's TurtleBot Lissajous feasible (see control.feasibility).
+
+Every reference is callable with a float or an array of times; the sample's arrays then have shape
+(..., 2). ``period_s`` is the period when the reference is periodic (None otherwise).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import Any, Mapping, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RefSample:
+    """p_ref, p_ref_dot, p_ref_ddot (ENU; m, m/s, m/s^2); shape (2,) or (N, 2) for an array of times."""
+
+    p: Array
+    v: Array
+    a: Array
+
+
+@runtime_checkable
+class Reference(Protocol):
+    period_s: float | None
+
+    def __call__(self, t_s: float | ArrayLike) -> RefSample: ...
+
+
+def _t(t_s: float | ArrayLike) -> Array:
+    return np.asarray(t_s, float)[..., None]  # (..., 1) so the (2,) parameters broadcast per axis
+
+
+def _vec2(name: str, value: Any) -> Array:
+    arr = np.asarray(value, float).reshape(-1)
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be two finite numbers, got {value!r}")
+    return arr
+
+
+# --------------------------------------------------------------------------------------------------
+# analytic references
+# --------------------------------------------------------------------------------------------------
+
+
+class CircleRef:
+    """p = c + R [cos(w t + phi), sin(w t + phi)]; speed |w| R, counter-clockwise for w > 0.
+
+    The F1Tenth case: c = (1.58, 1.78), R = 1, w = 0.2 pi (speed 0.628 m/s).
+    """
+
+    def __init__(self, center_enu_m: ArrayLike, radius_m: float, omega_radps: float, phase_rad: float = 0.0) -> None:
+        self.center = _vec2("center_enu_m", center_enu_m)
+        if not (radius_m > 0 and math.isfinite(radius_m)):
+            raise ValueError(f"radius_m must be > 0, got {radius_m}")
+        if not (math.isfinite(omega_radps) and omega_radps != 0.0):
+            raise ValueError(f"omega_radps must be finite and non-zero, got {omega_radps}")
+        self.radius_m, self.omega_radps, self.phase_rad = float(radius_m), float(omega_radps), float(phase_rad)
+        self.period_s: float | None = 2.0 * math.pi / abs(self.omega_radps)
+
+    def __call__(self, t_s: float | ArrayLike) -> RefSample:
+        th = self.omega_radps * np.asarray(t_s, float) + self.phase_rad
+        e = np.stack([np.cos(th), np.sin(th)], -1)
+        de = np.stack([-np.sin(th), np.cos(th)], -1)
+        w, r = self.omega_radps, self.radius_m
+        return RefSample(self.center + r * e, r * w * de, -r * w * w * e)
+
+
+def _common_period(omegas: Sequence[float], max_den: int = 1000, rtol: float = 1e-9) -> float | None:
+    """Smallest T with w_i T / 2pi integer for all i, if the frequency ratio is rational (small denominator)."""
+    w0 = abs(omegas[0])
+    ratio = Fraction(abs(omegas[1]) / w0).limit_denominator(max_den)
+    if ratio == 0 or abs(float(ratio) * w0 - abs(omegas[1])) > rtol * abs(omegas[1]):
+        return None
+    # w1 / w0 = a / b (lowest terms): T = 2 pi b / w0 = 2 pi a / w1
+    return 2.0 * math.pi * ratio.denominator / w0
+
+
+class LissajousRef:
+    """p_i = c_i + A_i sin(w_i t + phi_i) per axis.
+
+    The TurtleBot case: c = (2.2, 1.5), A = (1.8, 0.95), w = (0.23 pi, 0.15 pi), phi = (0, pi/2); its period
+    is 200 s and its peak speed 1.3755 m/s.
+    """
+
+    def __init__(self, center_enu_m: ArrayLike, amplitude_m: ArrayLike, omega_radps: ArrayLike,
+                 phase_rad: ArrayLike = (0.0, 0.0)) -> None:
+        self.center = _vec2("center_enu_m", center_enu_m)
+        self.amplitude = _vec2("amplitude_m", amplitude_m)
+        self.omega = _vec2("omega_radps", omega_radps)
+        self.phase = _vec2("phase_rad", phase_rad)
+        if np.any(self.omega == 0.0):
+            raise ValueError(f"omega_radps must be non-zero, got {omega_radps!r}")
+        self.period_s = _common_period(tuple(self.omega))
+
+    def __call__(self, t_s: float | ArrayLike) -> RefSample:
+        th = self.omega * _t(t_s) + self.phase
+        a, w = self.amplitude, self.omega
+        return RefSample(self.center + a * np.sin(th), a * w * np.cos(th), -a * w * w * np.sin(th))
+
+
+# --------------------------------------------------------------------------------------------------
+# waypoint spline
+# --------------------------------------------------------------------------------------------------
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
+
+
+class _CubicSpline2D:
+    """Interpolating C^2 cubic spline P(u) in R^2 on knots u_0 < ... < u_n (natural or periodic)."""
+
+    def __init__(self, u: Array, y: Array, periodic: bool) -> None:
+        self.u, self.y, self.periodic = u, y, periodic
+        h = np.diff(u)
+        n = len(u) - 1
+        d = np.diff(y, axis=0) / h[:, None]  # slopes per interval (n, 2)
+        if periodic:
+            # unknowns M_0..M_{n-1}, M_n = M_0; equation k uses h_{k-1} (wrapping) and h_k
+            A = np.zeros((n, n))
+            rhs = np.zeros((n, 2))
+            for k in range(n):
+                hp, hk = h[k - 1], h[k]
+                A[k, (k - 1) % n] += hp
+                A[k, k] += 2.0 * (hp + hk)
+                A[k, (k + 1) % n] += hk
+                rhs[k] = 6.0 * (d[k] - d[k - 1])
+            M = np.linalg.solve(A, rhs)
+            self.M = np.vstack([M, M[:1]])
+        else:
+            M = np.zeros((n + 1, 2))
+            if n >= 2:
+                A = np.zeros((n - 1, n - 1))
+                rhs = np.zeros((n - 1, 2))
+                for k in range(1, n):
+                    i = k - 1
+                    A[i, i] = 2.0 * (h[k - 1] + h[k])
+                    if i > 0:
+                        A[i, i - 1] = h[k - 1]
+                    if i < n - 2:
+                        A[i, i + 1] = h[k]
+                    rhs[i] = 6.0 * (d[k] - d[k - 1])
+                M[1:n] = np.linalg.solve(A, rhs)
+            self.M = M
+        self.h = h
+
+    def eval(self, u: Array, k: Array) -> tuple[Array, Array, Array]:
+        """P, P', P'' at parameters u (N,) lying in intervals k (N,)."""
+        h = self.h[k][:, None]
+        a = (self.u[k + 1][:, None] - u[:, None])  # distance to the right knot
+        b = (u[:, None] - self.u[k][:, None])
+        M0, M1, y0, y1 = self.M[k], self.M[k + 1], self.y[k], self.y[k + 1]
+        P = (M0 * a**3 + M1 * b**3) / (6.0 * h) + (y0 / h - M0 * h / 6.0) * a + (y1 / h - M1 * h / 6.0) * b
+        dP = (-M0 * a**2 + M1 * b**2) / (2.0 * h) - (y0 / h - M0 * h / 6.0) + (y1 / h - M1 * h / 6.0)
+        ddP = (M0 * a + M1 * b) / h
+        return P, dP, ddP
+
+
+class SplineRef:
+    """C^2 cubic spline through waypoints, traversed at constant speed ``speed_mps``.
+
+    Knots are placed at cumulative chord length; the curve is then re-parametrised by arc length
+    u(s) (solved by Newton on Gauss-Legendre arc lengths), s = speed t. With u_dot = v / |P'| one has
+    p_dot = P' u_dot (|p_dot| = v exactly) and p_ddot = P'' u_dot^2 + P' u_ddot, u_ddot = -v^2 (P'.P'') / |P'|^4,
+    continuous because P is C^2. ``loop=True``: periodic spline through the points and back to the first
+    (period = length / speed). ``loop=False``: natural spline; before t = 0 and after the end the reference
+    holds the end point with zero velocity (a velocity step: keep it out of a rover's mission, which
+    needs v >= v_min).
+    """
+
+    _SUB = 8  # sub-intervals per knot interval for the cumulative arc-length table
+
+    def __init__(self, waypoints_enu_m: ArrayLike, speed_mps: float, loop: bool = True) -> None:
+        pts = np.asarray(waypoints_enu_m, float)
+        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2 or not np.all(np.isfinite(pts)):
+            raise ValueError("waypoints_enu_m must be a list of at least two finite [x, y] points")
+        if loop and len(pts) < 3:
+            raise ValueError("a looped spline needs at least three waypoints")
+        if not (speed_mps > 0 and math.isfinite(speed_mps)):
+            raise ValueError(f"speed_mps must be > 0, got {speed_mps}")
+        if loop and np.linalg.norm(pts[0] - pts[-1]) < 1e-9:
+            pts = pts[:-1]  # the closing point is implied
+        y = np.vstack([pts, pts[:1]]) if loop else pts
+        chord = np.linalg.norm(np.diff(y, axis=0), axis=1)
+        if np.any(chord < 1e-9):
+            raise ValueError("waypoints_enu_m has two consecutive identical points")
+        u = np.concatenate([[0.0], np.cumsum(chord)])
+        self.spline = _CubicSpline2D(u, y, periodic=loop)
+        self.loop, self.speed_mps = bool(loop), float(speed_mps)
+        # cumulative arc length at sub-knots
+        m = self._SUB
+        n = len(u) - 1
+        sub = (u[:-1, None] + np.diff(u)[:, None] * np.arange(m + 1)[None, :] / m)  # (n, m+1)
+        self._sub_u = np.concatenate([sub[:, :-1].reshape(-1), [u[-1]]])  # (n m + 1,)
+        k = np.repeat(np.arange(n), m)
+        seg = self._arc(self._sub_u[:-1], self._sub_u[1:], k)
+        self._sub_s = np.concatenate([[0.0], np.cumsum(seg)])
+        self._sub_k = np.concatenate([k, [n - 1]])
+        self.length_m = float(self._sub_s[-1])
+        self.period_s: float | None = self.length_m / self.speed_mps if loop else None
+        self.duration_s = self.length_m / self.speed_mps
+
+    def _arc(self, u0: Array, u1: Array, k: Array) -> Array:
+        """Arc length between u0 and u1 inside knot interval k (8-point Gauss-Legendre)."""
+        half = 0.5 * (u1 - u0)
+        nodes = (0.5 * (u0 + u1))[:, None] + half[:, None] * _GL_X[None, :]
+        kk = np.repeat(k, len(_GL_X))
+        _, dP, _ = self.spline.eval(nodes.reshape(-1), kk)
+        speed = np.linalg.norm(dP, axis=1).reshape(nodes.shape)
+        return half * (speed @ _GL_W)
+
+    def _u_of_s(self, s: Array) -> tuple[Array, Array]:
+        """Knot parameter u and interval k at arc lengths s (N,) in [0, L]."""
+        j = np.clip(np.searchsorted(self._sub_s, s, side="right") - 1, 0, len(self._sub_s) - 2)
+        k = self._sub_k[j]
+        s0, s1 = self._sub_s[j], self._sub_s[j + 1]
+        u0, u1 = self._sub_u[j], self._sub_u[j + 1]
+        u = u0 + (u1 - u0) * np.where(s1 > s0, (s - s0) / np.where(s1 > s0, s1 - s0, 1.0), 0.0)
+        for _ in range(6):
+            _, dP, _ = self.spline.eval(u, k)
+            f = s0 + self._arc(u0, u, k) - s
+            u = np.clip(u - f / np.linalg.norm(dP, axis=1), u0, u1)
+        return u, k
+
+    def __call__(self, t_s: float | ArrayLike) -> RefSample:
+        t = np.asarray(t_s, float)
+        shape = t.shape
+        s = self.speed_mps * t.reshape(-1)
+        if self.loop:
+            s = np.mod(s, self.length_m)
+            moving = np.ones_like(s, bool)
+        else:
+            moving = (s >= 0.0) & (s <= self.length_m)
+            s = np.clip(s, 0.0, self.length_m)
+        u, k = self._u_of_s(s)
+        P, dP, ddP = self.spline.eval(u, k)
+        nrm = np.linalg.norm(dP, axis=1)
+        v = self.speed_mps
+        u_dot = v / nrm
+        u_ddot = -v * v * np.einsum("ij,ij->i", dP, ddP) / nrm**4
+        pd = dP * u_dot[:, None]
+        pdd = ddP * (u_dot**2)[:, None] + dP * u_ddot[:, None]
+        pd = np.where(moving[:, None], pd, 0.0)
+        pdd = np.where(moving[:, None], pdd, 0.0)
+        return RefSample(P.reshape(shape + (2,)), pd.reshape(shape + (2,)), pdd.reshape(shape + (2,)))
+
+
+# --------------------------------------------------------------------------------------------------
+# time scaling
+# --------------------------------------------------------------------------------------------------
+
+
+class TimeScaled:
+    """Uniform time scaling: p(t) = ref(t / T), p_dot = ref_dot / T, p_ddot = ref_ddot / T^2 (T > 1 slows).
+
+    Speeds and turn rates scale by 1/T, accelerations by 1/T^2; the path (hence its curvature and the
+    Ackermann steering angle it needs) is unchanged.
+    """
+
+    def __init__(self, ref: Reference, time_scale: float) -> None:
+        if not (time_scale > 0 and math.isfinite(time_scale)):
+            raise ValueError(f"time_scale must be > 0, got {time_scale}")
+        self.ref, self.time_scale = ref, float(time_scale)
+        self.period_s = None if ref.period_s is None else ref.period_s * self.time_scale
+
+    def __call__(self, t_s: float | ArrayLike) -> RefSample:
+        T = self.time_scale
+        r = self.ref(np.asarray(t_s, float) / T)
+        return RefSample(r.p, r.v / T, r.a / (T * T))
+
+
+# --------------------------------------------------------------------------------------------------
+# config
+# --------------------------------------------------------------------------------------------------
+
+
+def _get(spec: Any, key: str, default: Any = ...) -> Any:
+    if isinstance(spec, Mapping):
+        if key in spec:
+            return spec[key]
+    elif hasattr(spec, key):
+        return getattr(spec, key)
+    if default is ...:
+        raise ValueError(f"reference: missing key {key!r}")
+    return default
+
+
+def reference_from_spec(spec: Mapping[str, Any] | Any) -> Reference:
+    """Build the reference of a ``[vehicles.reference]`` table (a mapping or a config dataclass).
+
+    type = "circle": center_enu_m, radius_m, omega_radps, phase_rad (0);
+    type = "lissajous": center_enu_m, amplitude_m, omega_radps, phase_rad ([0, 0]);
+    type = "spline": waypoints_enu_m, speed_mps, loop (true);
+    all: time_scale (1.0, uniform t -> t / time_scale).
+    Raises ValueError naming the key.
+    """
+    kind = _get(spec, "type")
+    if kind == "circle":
+        ref: Reference = CircleRef(_get(spec, "center_enu_m"), float(_get(spec, "radius_m")),
+                                   float(_get(spec, "omega_radps")), float(_get(spec, "phase_rad", 0.0)))
+    elif kind == "lissajous":
+        ref = LissajousRef(_get(spec, "center_enu_m"), _get(spec, "amplitude_m"), _get(spec, "omega_radps"),
+                           _get(spec, "phase_rad", (0.0, 0.0)))
+    elif kind == "spline":
+        ref = SplineRef(_get(spec, "waypoints_enu_m"), float(_get(spec, "speed_mps")), bool(_get(spec, "loop", True)))
+    else:
+        raise ValueError(f"reference.type must be 'circle', 'lissajous' or 'spline', got {kind!r}")
+    scale = float(_get(spec, "time_scale", 1.0))
+    if scale != 1.0:
+        ref = TimeScaled(ref, scale)
+    return ref
