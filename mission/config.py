@@ -1,0 +1,911 @@
+"""The one strict TOML schema of coneguard: case files (`coneguard simulate`), missions (`run`, `check`)
+and the embedded demo (see notes/CONFIG.md for an annotated example).
+
+The schema IS the set of frozen dataclasses below. Every key is one line::
+
+    duration_s: float = param(30.0, unit="s", range="(0, 3600]", doc="length of the run")
+
+``param`` stores the default, unit, allowed range (interval notation, applied per element for
+vectors), the allowed choices and the doc string in the dataclass field's metadata; the parser
+(:func:`parse_config`) and the README reference (``python -m mission.config --markdown``) both read
+that one table. Rules:
+
+- unknown keys, wrong types, out-of-range values and missing required keys raise :class:`ConfigError`
+  whose message names the file, the dotted key (``vehicles[0].limits.v_max_mps``) and what is allowed;
+- integers are accepted where a float is expected (TOML ``1`` for ``1.0``), booleans never are;
+- a section with a discriminator key (``[vehicles.reference] type``, ``[vehicles.controller] surface``,
+  ``[[obstacles]] motion``) picks a variant class; keys of other variants are errors;
+- cross-field rules live in each class's ``_check`` method and name the key they are about.
+
+Extending (mission engineer): add a key = add one ``name: type = param(...)`` line to the right class;
+add a section = a new ``@section`` class plus one field ``foo: FooConfig = param(FooConfig(), doc=...)``
+in its parent. Nothing else has to change (parser, markdown and defaults follow the field).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import re
+import sys
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, ClassVar, Iterator, Mapping
+
+import numpy as np
+
+__all__ = [
+    "ConfigError", "MissionConfig", "RunConfig", "SafetyConfig", "MocapConfig", "VehicleConfig",
+    "InitialState", "GeometryConfig", "LimitsConfig", "ControllerConfig", "LinearControllerConfig",
+    "TerminalControllerConfig", "ReferenceConfig", "CircleReferenceConfig", "LissajousReferenceConfig",
+    "SplineReferenceConfig", "DisturbanceConfig", "ObstacleConfig", "load_config", "parse_config",
+    "schema_markdown",
+]
+
+VEHICLE_KINDS = ("quadrotor", "ackermann", "diffdrive")
+ROVER_KINDS = ("ackermann", "diffdrive")
+
+
+class ConfigError(ValueError):
+    """A configuration file is invalid. ``key`` is the dotted key, ``source`` the file (or a name)."""
+
+    def __init__(self, source: str, key: str, message: str) -> None:
+        self.source = source
+        self.key = key
+        self.detail = message
+        where = f"{source}: {key}: " if key else f"{source}: "
+        super().__init__(where + message)
+
+
+# --------------------------------------------------------------------------------------------------
+# The declarative field table
+# --------------------------------------------------------------------------------------------------
+
+class _Required:
+    def __repr__(self) -> str:
+        return "REQUIRED"
+
+
+REQUIRED: Any = _Required()
+
+_RANGE_RE = re.compile(r"^\s*([\[(])\s*([^,]+?)\s*,\s*([^,\])]+?)\s*([\])])\s*$")
+
+
+@dataclass(frozen=True)
+class Interval:
+    """An allowed range in interval notation, e.g. ``(0, 3600]``, ``[0, inf)``."""
+
+    lo: float
+    hi: float
+    lo_closed: bool
+    hi_closed: bool
+    text: str
+
+    @classmethod
+    def parse(cls, text: str) -> "Interval":
+        m = _RANGE_RE.match(text)
+        if not m:
+            raise ValueError(f"bad range {text!r}")
+        lo, hi = float(m.group(2)), float(m.group(3))
+        return cls(lo, hi, m.group(1) == "[", m.group(4) == "]", text)
+
+    def __contains__(self, x: float) -> bool:
+        lo_ok = x >= self.lo if self.lo_closed else x > self.lo
+        hi_ok = x <= self.hi if self.hi_closed else x < self.hi
+        return lo_ok and hi_ok
+
+
+@dataclass(frozen=True)
+class Spec:
+    """What the schema knows about one key (kept in ``dataclasses.Field.metadata['spec']``)."""
+
+    unit: str = ""
+    range: Interval | None = None
+    choices: tuple[str, ...] | None = None
+    doc: str = ""
+    length: int | None = None       # exact length of a numeric vector
+    min_length: int = 0             # minimal length of a list
+
+
+def param(default: Any = REQUIRED, *, unit: str = "", range: str | None = None,
+          choices: tuple[str, ...] | None = None, doc: str = "", length: int | None = None,
+          min_length: int = 0) -> Any:
+    """Declare one config key (one line of the schema table). ``default=REQUIRED`` makes it mandatory."""
+    spec = Spec(unit, Interval.parse(range) if range else None, choices, doc, length, min_length)
+    meta = {"spec": spec}
+    if default is REQUIRED:
+        return field(default=REQUIRED, metadata=meta)
+    if isinstance(default, (list, dict, set)):
+        raise TypeError("use tuples / frozen sections as defaults")
+    return field(default=default, metadata=meta)
+
+
+def section(cls: type | None = None, *, doc: str = "") -> Any:
+    """Make a frozen, keyword-only dataclass that is a schema section."""
+
+    def wrap(c: type) -> type:
+        c = dataclass(frozen=True, kw_only=True)(c)
+        c.__section_doc__ = doc or (c.__doc__ or "").strip().splitlines()[0]
+        return c
+
+    return wrap(cls) if cls is not None else wrap
+
+
+def variant(base: type, value: str) -> Callable[[type], type]:
+    """Register a variant class of a discriminated section (``base.DISCRIMINATOR`` == value)."""
+
+    def wrap(c: type) -> type:
+        c = section(c)
+        base.__dict__["VARIANTS"][value] = c
+        c.VARIANT = value
+        return c
+
+    return wrap
+
+
+def _spec(f: dataclasses.Field) -> Spec:
+    return f.metadata.get("spec", Spec())
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls, globalns=globals())
+
+
+def _is_section(tp: Any) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(tp)) == 2:
+            return args[0], True
+    return tp, False
+
+
+def _type_name(tp: Any) -> str:
+    tp, optional = _unwrap_optional(tp)
+    if tp is float:
+        name = "float"
+    elif tp is int:
+        name = "int"
+    elif tp is str:
+        name = "string"
+    elif tp is bool:
+        name = "bool"
+    elif _is_section(tp):
+        name = "table"
+    elif typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            inner = args[0]
+            if _is_section(inner):
+                name = "array of tables"
+            elif typing.get_origin(inner) is tuple:
+                name = f"array of [{', '.join('float' for _ in typing.get_args(inner))}]"
+            else:
+                name = f"array of {_type_name(inner)}"
+        else:
+            name = f"[{', '.join(_type_name(a) for a in args)}]"
+    else:
+        name = str(tp)
+    return name
+
+
+class _Ctx:
+    """Where a value sits: file and dotted key, for error messages."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def error(self, key: str, message: str) -> ConfigError:
+        return ConfigError(self.source, key, message)
+
+
+def _join(prefix: str, name: str) -> str:
+    return f"{prefix}.{name}" if prefix else name
+
+
+def _describe(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _toml_type(value: Any) -> str:
+    if isinstance(value, bool):
+        return "bool"
+    if isinstance(value, int):
+        return "int"
+    if isinstance(value, float):
+        return "float"
+    if isinstance(value, str):
+        return "string"
+    if isinstance(value, list):
+        return "array"
+    if isinstance(value, dict):
+        return "table"
+    return type(value).__name__
+
+
+def _allowed(spec: Spec) -> str:
+    if spec.choices:
+        return "one of " + ", ".join(repr(c) for c in spec.choices)
+    if spec.range:
+        return spec.range.text
+    return ""
+
+
+def _convert(ctx: _Ctx, key: str, tp: Any, spec: Spec, value: Any, defaults: Any) -> Any:
+    """Check and convert one TOML value to the schema type ``tp``."""
+    tp, optional = _unwrap_optional(tp)
+    if value is None and optional:
+        return None
+    unit = f" {spec.unit}" if spec.unit else ""
+    in_unit = f" (in {spec.unit})" if spec.unit else ""
+    if tp is float or tp is int:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (tp is int and isinstance(value, float)):
+            want = "an integer" if tp is int else "a number"
+            raise ctx.error(key, f"expected {want}{in_unit} in {_allowed(spec) or 'any'}, got {_toml_type(value)} "
+                                 f"{_describe(value)}")
+        out = tp(value)
+        if tp is float and not math.isfinite(out):
+            raise ctx.error(key, f"expected a finite number{unit}, got {value}")
+        if spec.range is not None and out not in spec.range:
+            raise ctx.error(key, f"{value}{unit} is out of range: allowed {spec.range.text}")
+        return out
+    if tp is str:
+        if not isinstance(value, str):
+            raise ctx.error(key, f"expected a string{' (' + _allowed(spec) + ')' if spec.choices else ''}, "
+                                 f"got {_toml_type(value)} {_describe(value)}")
+        if spec.choices and value not in spec.choices:
+            raise ctx.error(key, f"{value!r} is not allowed: expected {_allowed(spec)}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ctx.error(key, f"expected true or false, got {_toml_type(value)} {_describe(value)}")
+        return value
+    if _is_section(tp):
+        if not isinstance(value, dict):
+            raise ctx.error(key, f"expected a table, got {_toml_type(value)} {_describe(value)}")
+        return _parse_section(ctx, tp, value, key, defaults)
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ctx.error(key, f"expected an array ({_type_name(tp)}){in_unit}, got {_toml_type(value)} "
+                                 f"{_describe(value)}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            inner = args[0]
+            if len(value) < spec.min_length:
+                raise ctx.error(key, f"expected at least {spec.min_length} element(s), got {len(value)}")
+            if spec.length is not None and len(value) != spec.length:
+                raise ctx.error(key, f"expected exactly {spec.length} element(s), got {len(value)}")
+            elem_spec = dataclasses.replace(spec, length=None, min_length=0)
+            return tuple(_convert(ctx, f"{key}[{i}]", inner, elem_spec, v, None) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ctx.error(key, f"expected {len(args)} numbers ({_type_name(tp)}){in_unit}, got {len(value)} "
+                                 f"element(s)")
+        return tuple(_convert(ctx, f"{key}[{i}]", a, spec, v, None) for i, (a, v) in enumerate(zip(args, value)))
+    raise TypeError(f"unsupported schema type {tp!r} for {key}")  # a bug in the schema, not the file
+
+
+def _parse_section(ctx: _Ctx, cls: type, table: Mapping[str, Any], prefix: str, defaults: Any = None) -> Any:
+    """Validate a TOML table against a section class; ``defaults`` (an instance) overrides field defaults."""
+    variants = getattr(cls, "VARIANTS", None)
+    if variants is not None and not hasattr(cls, "VARIANT"):
+        disc = cls.DISCRIMINATOR
+        fallback = getattr(defaults, disc, None) if defaults is not None else None
+        if fallback is None:
+            fallback = cls.DEFAULT_VARIANT
+        value = table.get(disc, fallback)
+        if value is REQUIRED or value is None:
+            raise ctx.error(_join(prefix, disc), f"required key missing: expected one of "
+                                                 f"{', '.join(repr(v) for v in variants)}")
+        if not isinstance(value, str) or value not in variants:
+            raise ctx.error(_join(prefix, disc), f"{_describe(value)} is not allowed: expected one of "
+                                                 f"{', '.join(repr(v) for v in variants)}")
+        cls = variants[value]
+        if defaults is not None and type(defaults) is not cls:
+            defaults = None
+    hints = _hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = [k for k in table if k not in fields]
+    if unknown:
+        k = unknown[0]
+        what = f" for {cls.DISCRIMINATOR} = {cls.VARIANT!r}" if hasattr(cls, "VARIANT") else ""
+        raise ctx.error(_join(prefix, k), f"unknown key{what} (allowed keys: {', '.join(fields)})")
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        key = _join(prefix, name)
+        sub_default = getattr(defaults, name) if defaults is not None else None
+        if name in table:
+            if hasattr(cls, "VARIANT") and name == cls.DISCRIMINATOR:
+                kwargs[name] = table[name]
+                continue
+            kwargs[name] = _convert(ctx, key, hints[name], _spec(f), table[name],
+                                    sub_default if _is_section(_unwrap_optional(hints[name])[0]) else None)
+        elif defaults is not None:
+            kwargs[name] = sub_default
+        elif f.default is REQUIRED:
+            spec = _spec(f)
+            hint = f" ({_type_name(hints[name])}{', ' + spec.unit if spec.unit else ''}"
+            hint += f", {_allowed(spec)})" if _allowed(spec) else ")"
+            raise ctx.error(key, f"required key missing{hint}: {spec.doc}")
+        elif hasattr(cls, "VARIANT") and name == cls.DISCRIMINATOR:
+            kwargs[name] = cls.VARIANT
+        elif _is_section(_unwrap_optional(hints[name])[0]) and f.default is not None:
+            # A missing sub-table is an empty one: its own defaults and its REQUIRED keys apply.
+            kwargs[name] = _convert(ctx, key, hints[name], _spec(f), {}, None)
+        else:
+            kwargs[name] = f.default
+    obj = cls(**kwargs)
+    for rel_key, message in obj._check() if hasattr(obj, "_check") else ():
+        raise ctx.error(_join(prefix, rel_key), message)
+    return obj
+
+
+# --------------------------------------------------------------------------------------------------
+# The schema
+# --------------------------------------------------------------------------------------------------
+
+Vec2 = tuple[float, float]
+
+
+@section(doc="Timing and bookkeeping of one run.")
+class RunConfig:
+    duration_s: float = param(30.0, unit="s", range="(0, 3600]", doc="length of the run (simulate, demo, mission)")
+    control_rate_hz: float = param(50.0, unit="Hz", range="[1, 1000]",
+                                   doc="control tick rate; the input is held between ticks (zero-order hold)")
+    physics_rate_hz: float = param(1000.0, unit="Hz", range="[10, 100000]",
+                                   doc="RK4 rate of the true dynamics (simulate: >= 1 kHz recommended; emulator: >= 200)")
+    seed: int = param(1, range="[0, 4294967295]", doc="seed of the disturbance and noise generators")
+    log_dir: str = param("runs", doc="folder for run directories (relative to the working directory)")
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        if self.physics_rate_hz < self.control_rate_hz:
+            yield "physics_rate_hz", (f"{self.physics_rate_hz} Hz is below run.control_rate_hz = "
+                                      f"{self.control_rate_hz} Hz: the physics must run at least as fast")
+
+
+@section(doc="The C3BF-QP safety filter (Eq. eq:main_qp_tv); a vehicle may override it in [vehicles.safety].")
+class SafetyConfig:
+    gamma: float = param(1.0, unit="1/s", range="(0, 1000]", doc="class-K function alpha(h) = gamma h")
+    rho: float = param(1000.0, range="(0, 1e12]", doc="weight of the squared slacks of the soft barriers")
+    d_bar: float = param(0.2, unit="input units", range="[0, 100]",
+                         doc="matched disturbance bound ||d||_inf <= d_bar used in the robust margin ||L_g h||_1 d_bar")
+    max_obstacles: int = param(20, range="[1, 200]", doc="obstacle rows reserved in the QP (built once)")
+    activation: str = param("approaching", choices=("always", "approaching", "distance"),
+                            doc="when an obstacle row is on: always, while approaching (inside the sensing radius "
+                                "and closing), or inside the sensing radius")
+    sensing_radius_m: float = param(5.0, unit="m", range="(0, 1000]", doc="obstacles farther than this are ignored")
+    recovery: str = param("distance_barrier", choices=("distance_barrier", "brake"),
+                          doc="what a row that switches on already violated (h < 0) does")
+    qp_max_iter: int = param(200, range="[1, 100000]", doc="ProxSuite iteration bound per solve")
+    qp_eps_abs: float = param(1e-9, range="(0, 1e-2]", doc="ProxSuite absolute tolerance")
+
+
+@section(doc="Motion capture of the obstacles (the simulator's estimator input and the emulator's Zenoh mocap).")
+class MocapConfig:
+    rate_hz: float = param(120.0, unit="Hz", range="(0, 2000]", doc="pose sample rate")
+    position_noise_std_m: float = param(0.0, unit="m", range="[0, 1]", doc="Gaussian noise on each sampled position")
+    dropout: float = param(0.0, range="[0, 1)", doc="probability that a sample is lost")
+
+
+@section(doc="Initial pose of a vehicle (inline table); omitted: start on the reference at t = 0.")
+class InitialState:
+    p_enu_m: Vec2 = param(REQUIRED, unit="m", doc="position, ENU")
+    yaw_rad: float = param(0.0, unit="rad", range="[-7, 7]", doc="heading (Ackermann: body heading delta1), ENU")
+    speed_mps: float = param(0.0, unit="m/s", range="[-100, 100]", doc="speed along the heading")
+    steer_rad: float = param(0.0, unit="rad", range="[-1.5, 1.5]", doc="Ackermann steering angle delta3")
+
+
+@section(doc="Ackermann geometry (Eq. eqn: ackermann drive); ignored by the other kinds.")
+class GeometryConfig:
+    l_f_m: float = param(0.17145, unit="m", range="(0, 10]", doc="centre of mass to front axle")
+    l_r_m: float = param(0.15875, unit="m", range="(0, 10]", doc="centre of mass to rear axle")
+
+
+@section(doc="Actuator and operating limits: the input box U and the soft barriers (Eq. eq:constraint_generic).")
+class LimitsConfig:
+    v_min_mps: float = param(0.0, unit="m/s", range="[0, 100]",
+                             doc="forward-motion floor, must be > 0 for rovers (Assumption ass:forward_motion)")
+    v_max_mps: float = param(1.0, unit="m/s", range="(0, 100]", doc="speed ceiling")
+    accel_max_mps2: float = param(2.0, unit="m/s^2", range="(0, 100]", doc="|u1| (and quadrotor |u2|) box")
+    steer_max_rad: float = param(0.4, unit="rad", range="(0, 1.5]", doc="Ackermann |delta3|")
+    steer_rate_max_radps: float = param(3.0, unit="rad/s", range="(0, 100]", doc="Ackermann |u2| box")
+    yaw_rate_max_radps: float = param(2.0, unit="rad/s", range="(0, 100]", doc="differential drive |u2| box")
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        if self.v_min_mps >= self.v_max_mps:
+            yield "v_min_mps", f"{self.v_min_mps} m/s must be below v_max_mps = {self.v_max_mps} m/s"
+
+
+@section(doc="Sliding-mode tracking controller (Eq. eqn:control_law_simplified).")
+class ControllerConfig:
+    DISCRIMINATOR: ClassVar[str] = "surface"
+    DEFAULT_VARIANT: ClassVar[str] = "linear"
+    VARIANTS: ClassVar[dict[str, type]] = {}
+
+    surface: str = param("linear", choices=("linear", "terminal"),
+                         doc="sliding surface: linear s = c e1, or nonsingular terminal (Feng et al. 2013)")
+    c: Vec2 = param((1.5, 1.5), unit="1/s", range="(0, 1000]", doc="per-axis slope of s(e1)")
+    K: float = param(1.0, range="(0, 1000]", doc="switching gain (eqn: bounded_k)")
+    lambda_: float = param(0.05, range="(0, 100]", doc="boundary layer of sat(S / lambda)")
+    eta: float = param(0.05, range="(0, 100]", doc="reaching margin in the gain check K > sqrt(2) sigma_max d_bar + eta")
+
+
+@variant(ControllerConfig, "linear")
+class LinearControllerConfig(ControllerConfig):
+    """S = c e1 + e2."""
+
+
+@variant(ControllerConfig, "terminal")
+class TerminalControllerConfig(ControllerConfig):
+    """Nonsingular terminal surface with exponent p/q."""
+
+    beta: float = param(1.0, range="(0, 1000]", doc="terminal surface gain")
+    p: int = param(5, range="[1, 99]", doc="odd numerator of the exponent p/q, 1 < p/q < 2")
+    q: int = param(3, range="[1, 99]", doc="odd denominator of the exponent p/q")
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        if self.p % 2 == 0:
+            yield "p", f"{self.p} must be odd"
+        elif self.q % 2 == 0:
+            yield "q", f"{self.q} must be odd"
+        elif not 1.0 < self.p / self.q < 2.0:
+            yield "p", f"p/q = {self.p}/{self.q} must lie in (1, 2)"
+
+
+@section(doc="Reference trajectory p_ref(t) (control.reference).")
+class ReferenceConfig:
+    DISCRIMINATOR: ClassVar[str] = "type"
+    DEFAULT_VARIANT: ClassVar[Any] = REQUIRED
+    VARIANTS: ClassVar[dict[str, type]] = {}
+
+    type: str = param(REQUIRED, choices=("circle", "lissajous", "spline"), doc="trajectory family")
+    time_scale: float = param(1.0, range="(0, 1000]", doc="t -> t / time_scale (> 1 slows the reference down)")
+
+    def spec(self) -> dict[str, Any]:
+        """The table as a plain dict for ``control.reference.reference_from_spec``."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+@variant(ReferenceConfig, "circle")
+class CircleReferenceConfig(ReferenceConfig):
+    """p_ref = c + R [cos(omega t + phase), sin(omega t + phase)]."""
+
+    center_enu_m: Vec2 = param(REQUIRED, unit="m", doc="circle centre")
+    radius_m: float = param(REQUIRED, unit="m", range="(0, 10000]", doc="circle radius")
+    omega_radps: float = param(REQUIRED, unit="rad/s", range="[-100, 100]", doc="angular rate (sign = direction)")
+    phase_rad: float = param(0.0, unit="rad", range="[-7, 7]", doc="angle at t = 0")
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        if self.omega_radps == 0.0:
+            yield "omega_radps", "must be non-zero (a circle reference must move)"
+
+
+@variant(ReferenceConfig, "lissajous")
+class LissajousReferenceConfig(ReferenceConfig):
+    """p_ref,i = c_i + A_i sin(omega_i t + phase_i) (phase pi/2 gives the paper's cos)."""
+
+    center_enu_m: Vec2 = param(REQUIRED, unit="m", doc="centre")
+    amplitude_m: Vec2 = param(REQUIRED, unit="m", range="[0, 10000]", doc="per-axis amplitude")
+    omega_radps: Vec2 = param(REQUIRED, unit="rad/s", range="[-100, 100]", doc="per-axis angular rate")
+    phase_rad: Vec2 = param((0.0, 0.0), unit="rad", range="[-7, 7]", doc="per-axis phase")
+
+
+@variant(ReferenceConfig, "spline")
+class SplineReferenceConfig(ReferenceConfig):
+    """C2 cubic spline through waypoints, travelled at constant speed (periodic if loop)."""
+
+    waypoints_enu_m: tuple[Vec2, ...] = param(REQUIRED, unit="m", min_length=2, doc="waypoints [[x, y], ...]")
+    speed_mps: float = param(REQUIRED, unit="m/s", range="(0, 100]", doc="nominal path speed")
+    loop: bool = param(True, doc="closed periodic spline")
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        if self.loop and len(self.waypoints_enu_m) < 3:
+            yield "waypoints_enu_m", f"a loop needs at least 3 waypoints, got {len(self.waypoints_enu_m)}"
+
+
+@section(doc="Truth disturbance and sensor noise of the simulator and the emulator.")
+class DisturbanceConfig:
+    d_bar: float | None = param(None, unit="input units", range="[0, 100]",
+                                doc="bound of the matched disturbance d(t) (default: the vehicle's safety.d_bar)")
+    position_noise_std_m: float = param(0.0, unit="m", range="[0, 1]", doc="Gaussian noise on the measured position")
+    velocity_noise_std_mps: float = param(0.0, unit="m/s", range="[0, 10]", doc="Gaussian noise on the measured velocity")
+
+
+@section(doc="One vehicle.")
+class VehicleConfig:
+    name: str = param(REQUIRED, doc="unique name (also its mocap body and log folder)")
+    kind: str = param(REQUIRED, choices=VEHICLE_KINDS, doc="model: double integrator, kinematic bicycle, unicycle")
+    link: str = param("sim", doc="'sim' (coneguard simulate), 'sitl' (in-process emulator) or a MAVLink URL")
+    autopilot: str = param("px4", choices=("px4", "ardupilot"), doc="autopilot flavour (ignored for sim)")
+    radius_m: float = param(0.2, unit="m", range="[0, 100]", doc="robot radius; C3BF r = obstacle + robot radius")
+    altitude_m: float = param(2.0, unit="m", range="[0, 1000]", doc="quadrotor only: held altitude (ENU up)")
+    initial: InitialState | None = param(None, doc="initial pose (inline table); omitted: on the reference at t = 0")
+    geometry: GeometryConfig = param(GeometryConfig(), doc="Ackermann geometry")
+    limits: LimitsConfig = param(LimitsConfig(), doc="limits")
+    controller: ControllerConfig = param(LinearControllerConfig(), doc="SMC")
+    reference: ReferenceConfig = param(REQUIRED, doc="reference trajectory")
+    disturbance: DisturbanceConfig = param(DisturbanceConfig(), doc="truth disturbance and noise")
+    safety: SafetyConfig | None = param(None, doc="per-vehicle override of [safety] (keys not given inherit it)")
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        lim = self.limits
+        if self.kind in ROVER_KINDS:
+            if lim.v_min_mps <= 0.0:
+                yield "limits.v_min_mps", (f"must be > 0 for a {self.kind} (h_v is singular at v = 0, "
+                                           "Assumption ass:forward_motion)")
+            if self.initial is not None and not lim.v_min_mps <= self.initial.speed_mps <= lim.v_max_mps:
+                yield "initial.speed_mps", (f"{self.initial.speed_mps} m/s must lie in [limits.v_min_mps, "
+                                            f"limits.v_max_mps] = [{lim.v_min_mps}, {lim.v_max_mps}] for a rover")
+        if self.kind == "ackermann" and self.initial is not None and abs(self.initial.steer_rad) > lim.steer_max_rad:
+            yield "initial.steer_rad", (f"|{self.initial.steer_rad}| rad exceeds limits.steer_max_rad = "
+                                        f"{lim.steer_max_rad} rad")
+        if self.kind != "ackermann" and self.initial is not None and self.initial.steer_rad != 0.0:
+            yield "initial.steer_rad", f"only an ackermann has a steering angle (kind = {self.kind!r})"
+        if self.kind == "quadrotor" and self.initial is not None and self.initial.speed_mps < 0:
+            yield "initial.speed_mps", "use yaw_rad to point the initial velocity; speed must be >= 0"
+
+    # converters to the control/ objects ------------------------------------------------------------
+    def make_model(self) -> Any:
+        """The control.models model of this vehicle."""
+        from control.models import make_model
+
+        return make_model(self.kind, self.geometry.l_f_m, self.geometry.l_r_m)  # type: ignore[arg-type]
+
+    def vehicle_limits(self) -> Any:
+        """``control.limits.VehicleLimits`` of this vehicle."""
+        from control.limits import VehicleLimits
+
+        return VehicleLimits(**dataclasses.asdict(self.limits))
+
+    def smc_params(self) -> Any:
+        """``control.smc.SMCParams`` of this vehicle's controller."""
+        from control.smc import SMCParams
+
+        return _build(SMCParams, _controller_fields(self.controller))
+
+    def safety_params(self) -> Any:
+        """``control.safety.SafetyParams`` from the effective safety section (global merged with the override)."""
+        from control.safety import SafetyParams
+
+        assert self.safety is not None  # resolved by parse_config
+        return _build(SafetyParams, dataclasses.asdict(self.safety))
+
+    def reference_spec(self) -> dict[str, Any]:
+        return self.reference.spec()
+
+    def make_reference(self) -> Any:
+        """The control.reference Reference of this vehicle."""
+        from control.reference import reference_from_spec
+
+        return reference_from_spec(self.reference_spec())
+
+    def initial_state(self, model: Any = None, reference: Any = None) -> np.ndarray:
+        """Native initial state; without ``initial`` it starts on the reference at t = 0 with its velocity."""
+        model = model if model is not None else self.make_model()
+        if self.initial is not None:
+            i = self.initial
+            return model.state_from_pose(np.array(i.p_enu_m), i.yaw_rad, i.speed_mps, i.steer_rad)
+        ref = reference if reference is not None else self.make_reference()
+        r0 = ref(0.0)
+        v = np.asarray(r0.v, float)
+        speed = float(np.hypot(*v))
+        yaw = float(np.arctan2(v[1], v[0])) if speed > 0 else 0.0
+        if self.kind in ROVER_KINDS:
+            speed = min(max(speed, self.limits.v_min_mps), self.limits.v_max_mps)
+        steer = 0.0
+        if self.kind == "ackermann":
+            # Steering that matches the reference curvature, so the course psi = delta1 + delta2 equals yaw.
+            a = np.asarray(r0.a, float)
+            speed_ref = max(float(np.hypot(*v)), 1e-9)
+            curvature = float(v[0] * a[1] - v[1] * a[0]) / speed_ref ** 3
+            geo = self.geometry
+            # kinematic bicycle: curvature = sin(delta2) / l_r with delta2 = atan(kappa tan delta3)
+            delta2 = float(np.arcsin(np.clip(curvature * geo.l_r_m, -1.0, 1.0)))
+            kappa = geo.l_r_m / (geo.l_r_m + geo.l_f_m)
+            steer = float(np.clip(np.arctan(np.tan(delta2) / kappa), -self.limits.steer_max_rad,
+                                  self.limits.steer_max_rad))
+            delta2 = float(np.arctan(kappa * np.tan(steer)))
+            yaw -= delta2
+        return model.state_from_pose(np.asarray(r0.p, float), yaw, speed, steer)
+
+
+def _controller_fields(c: ControllerConfig) -> dict[str, Any]:
+    out = {f.name: getattr(c, f.name) for f in dataclasses.fields(c)}
+    out.pop("eta", None)  # used by `check` only
+    return out
+
+
+def _build(cls: type, values: Mapping[str, Any]) -> Any:
+    """Construct a control/ dataclass from config values; the keys it does not know are left out, and the
+    keys it has but the config lacks keep their defaults (the control/ side may grow independently)."""
+    names = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set(values)
+    return cls(**{k: v for k, v in values.items() if k in names})
+
+
+@section(doc="One obstacle: scripted motion (simulate, emulator mocap) or a Zenoh mocap track.")
+class ObstacleConfig:
+    DISCRIMINATOR: ClassVar[str] = "motion"
+    DEFAULT_VARIANT: ClassVar[str] = "none"
+    VARIANTS: ClassVar[dict[str, type]] = {}
+
+    name: str = param(REQUIRED, doc="unique body name (mocap key coneguard/mocap/<name>/pose)")
+    radius_m: float = param(REQUIRED, unit="m", range="(0, 100]", doc="obstacle disk radius")
+    source: str = param("scripted", choices=("scripted", "zenoh"), doc="scripted motion, or a track from Zenoh")
+    key: str = param("", doc="Zenoh key of the pose samples (default coneguard/mocap/<name>/pose)")
+    motion: str = param("none", choices=("constant_velocity", "circle", "waypoints", "static", "none"),
+                        doc="scripted motion (sitl.scripted.from_spec); 'none' only with source = 'zenoh'")
+    estimator: str = param("auto", choices=("auto", "constant_velocity", "circle", "truth"),
+                           doc="obstacle motion model of the tracker; truth (simulate only) bypasses the estimator")
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        if self.source == "scripted" and self.motion == "none":
+            yield "motion", "a scripted obstacle needs a motion: constant_velocity, circle, waypoints or static"
+        if self.estimator == "truth" and self.source == "zenoh":
+            yield "estimator", "'truth' needs a scripted obstacle (there is no ground truth for a Zenoh track)"
+
+    @property
+    def zenoh_key(self) -> str:
+        return self.key or f"coneguard/mocap/{self.name}/pose"
+
+    def motion_spec(self) -> dict[str, Any]:
+        """The table for ``sitl.scripted.from_spec``."""
+        common = {f.name for f in dataclasses.fields(ObstacleConfig)} - {"motion"}
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in common}
+
+    def make_motion(self) -> Any:
+        from sitl.scripted import from_spec
+
+        return from_spec(self.motion_spec())
+
+
+@variant(ObstacleConfig, "none")
+class ZenohOnlyObstacleConfig(ObstacleConfig):
+    """No scripted motion: the track comes from Zenoh."""
+
+
+@variant(ObstacleConfig, "constant_velocity")
+class ConstantVelocityObstacleConfig(ObstacleConfig):
+    """p(t) = p0 + v t."""
+
+    p0_enu_m: Vec2 = param(REQUIRED, unit="m", doc="position at t = 0")
+    v_enu_mps: Vec2 = param(REQUIRED, unit="m/s", range="[-100, 100]", doc="velocity")
+
+
+@variant(ObstacleConfig, "circle")
+class CircleObstacleConfig(ObstacleConfig):
+    """p(t) = c + R [cos(omega t + theta0), sin(omega t + theta0)]."""
+
+    center_enu_m: Vec2 = param(REQUIRED, unit="m", doc="centre of the circular path")
+    path_radius_m: float = param(REQUIRED, unit="m", range="[0, 10000]", doc="path radius (radius_m is the body)")
+    omega_radps: float = param(REQUIRED, unit="rad/s", range="[-100, 100]", doc="angular rate")
+    theta0_rad: float = param(0.0, unit="rad", range="[-7, 7]", doc="angle at t = 0")
+
+
+@variant(ObstacleConfig, "waypoints")
+class WaypointsObstacleConfig(ObstacleConfig):
+    """Piecewise-linear motion at constant speed."""
+
+    points_enu_m: tuple[Vec2, ...] = param(REQUIRED, unit="m", min_length=1, doc="waypoints [[x, y], ...]")
+    speed_mps: float = param(REQUIRED, unit="m/s", range="[0, 100]", doc="speed along the segments")
+    loop: bool = param(True, doc="return to the first waypoint and repeat")
+
+
+@variant(ObstacleConfig, "static")
+class StaticObstacleConfig(ObstacleConfig):
+    """A fixed obstacle."""
+
+    p_enu_m: Vec2 = param(REQUIRED, unit="m", doc="position")
+
+
+@section(doc="A mission or case file (top level).")
+class MissionConfig:
+    version: int = param(REQUIRED, range="[1, 1]", doc="schema version, must be 1")
+    name: str = param("", doc="free text")
+    run: RunConfig = param(RunConfig(), doc="timing")
+    safety: SafetyConfig = param(SafetyConfig(), doc="safety filter, shared by all vehicles")
+    mocap: MocapConfig = param(MocapConfig(), doc="motion capture of the obstacles")
+    vehicles: tuple[VehicleConfig, ...] = param(REQUIRED, min_length=1, doc="[[vehicles]] array of tables")
+    obstacles: tuple[ObstacleConfig, ...] = param((), doc="[[obstacles]] array of tables")
+    source: str = field(default="<config>", compare=False, metadata={"internal": True})
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        seen: dict[str, str] = {}
+        for i, v in enumerate(self.vehicles):
+            if v.name in seen:
+                yield f"vehicles[{i}].name", f"{v.name!r} is already used by {seen[v.name]}"
+            seen[v.name] = f"vehicles[{[w.name for w in self.vehicles].index(v.name)}]"
+        for j, o in enumerate(self.obstacles):
+            if o.name in seen:
+                yield f"obstacles[{j}].name", f"{o.name!r} is already used by {seen[o.name]}"
+            seen[o.name] = f"obstacles[{j}]"
+        for i, v in enumerate(self.vehicles):
+            assert v.safety is not None
+            if len(self.obstacles) > v.safety.max_obstacles:
+                yield (f"vehicles[{i}].safety.max_obstacles" if v.safety != self.safety else "safety.max_obstacles",
+                       f"{v.safety.max_obstacles} is fewer than the {len(self.obstacles)} obstacles of the file")
+
+    def vehicle(self, name: str) -> VehicleConfig:
+        for v in self.vehicles:
+            if v.name == name:
+                return v
+        raise KeyError(f"no vehicle named {name!r} in {self.source} (have: {', '.join(v.name for v in self.vehicles)})")
+
+
+# --------------------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------------------
+
+def parse_config(data: Mapping[str, Any], source: str = "<config>") -> MissionConfig:
+    """Validate a parsed TOML document (a dict) into a :class:`MissionConfig`; raises :class:`ConfigError`."""
+    ctx = _Ctx(source)
+    if not isinstance(data, Mapping):
+        raise ctx.error("", f"expected a table at the top level, got {_toml_type(data)}")
+    data = dict(data)
+    top_fields = [f.name for f in dataclasses.fields(MissionConfig) if not f.metadata.get("internal")]
+    unknown = [k for k in data if k not in top_fields]
+    if unknown:
+        raise ctx.error(unknown[0], f"unknown key (allowed keys: {', '.join(top_fields)})")
+    safety = _convert(ctx, "safety", SafetyConfig, Spec(), data.get("safety", {}), None)
+    raw_vehicles = data.get("vehicles", REQUIRED)
+    if raw_vehicles is REQUIRED:
+        raise ctx.error("vehicles", "required: at least one [[vehicles]] table")
+    if not isinstance(raw_vehicles, list) or not all(isinstance(v, dict) for v in raw_vehicles):
+        raise ctx.error("vehicles", f"expected an array of tables ([[vehicles]]), got {_toml_type(raw_vehicles)}")
+    vehicles = []
+    for i, raw in enumerate(raw_vehicles):
+        raw = dict(raw)
+        override = raw.pop("safety", None)
+        veh = _parse_section(ctx, VehicleConfig, raw, f"vehicles[{i}]")
+        if override is None:
+            eff = safety
+        elif not isinstance(override, dict):
+            raise ctx.error(f"vehicles[{i}].safety", f"expected a table, got {_toml_type(override)}")
+        else:
+            eff = _parse_section(ctx, SafetyConfig, override, f"vehicles[{i}].safety", defaults=safety)
+        dist = veh.disturbance
+        if dist.d_bar is None:
+            dist = dataclasses.replace(dist, d_bar=eff.d_bar)
+        vehicles.append(dataclasses.replace(veh, safety=eff, disturbance=dist))
+    hints = _hints(MissionConfig)
+    kwargs: dict[str, Any] = {"safety": safety, "vehicles": tuple(vehicles)}
+    for f in dataclasses.fields(MissionConfig):
+        if f.name in kwargs or f.metadata.get("internal"):
+            continue
+        if f.name in data:
+            kwargs[f.name] = _convert(ctx, f.name, hints[f.name], _spec(f), data[f.name], None)
+        elif f.default is REQUIRED:
+            raise ctx.error(f.name, f"required key missing ({_type_name(hints[f.name])}, "
+                                    f"{_allowed(_spec(f)) or 'any'}): {_spec(f).doc}")
+        elif _is_section(hints[f.name]):
+            kwargs[f.name] = _convert(ctx, f.name, hints[f.name], _spec(f), {}, None)
+        else:
+            kwargs[f.name] = f.default
+    cfg = MissionConfig(**kwargs, source=source)
+    for key, message in cfg._check():
+        raise ctx.error(key, message)
+    return cfg
+
+
+def load_config(path: str | Path) -> MissionConfig:
+    """Read and validate a TOML mission/case file; every error names the file and the dotted key."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(str(path), "", f"cannot read the file: {exc.strerror or exc}") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), "", f"not UTF-8 text (byte {exc.start})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), "", f"TOML syntax error: {exc}") from None
+    return parse_config(data, source=str(path))
+
+
+# --------------------------------------------------------------------------------------------------
+# Reference documentation
+# --------------------------------------------------------------------------------------------------
+
+def _fmt_default(value: Any) -> str:
+    if value is REQUIRED:
+        return "**required**"
+    if value is None:
+        return "—"
+    if dataclasses.is_dataclass(value):
+        return "(table)"
+    if isinstance(value, str):
+        return f'`"{value}"`'
+    if isinstance(value, bool):
+        return f"`{str(value).lower()}`"
+    if isinstance(value, tuple):
+        return "`[" + ", ".join(str(v) for v in value) + "]`"
+    return f"`{value}`"
+
+
+def _md_escape(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def _section_rows(cls: type, skip: set[str] = frozenset()) -> list[str]:
+    hints = _hints(cls)
+    rows = []
+    for f in dataclasses.fields(cls):
+        if f.name in skip or f.metadata.get("internal"):
+            continue
+        tp = _unwrap_optional(hints[f.name])[0]
+        if _is_section(tp) or (typing.get_origin(tp) is tuple and typing.get_args(tp)
+                               and _is_section(typing.get_args(tp)[0])):
+            continue  # sub-sections get their own heading
+        s = _spec(f)
+        rows.append(f"| `{f.name}` | {_type_name(hints[f.name])} | {_fmt_default(f.default)} | {s.unit} | "
+                    f"{_allowed(s)} | {_md_escape(s.doc)} |")
+    return rows
+
+
+def schema_markdown() -> str:
+    """The configuration reference as Markdown tables, generated from the schema."""
+    head = "| key | type | default | unit | allowed | description |\n| --- | --- | --- | --- | --- | --- |"
+    out: list[str] = []
+
+    def emit(title: str, cls: type, skip: set[str] = frozenset()) -> None:
+        rows = _section_rows(cls, skip)
+        out.append(f"### `{title}`\n\n{cls.__section_doc__}\n")
+        if rows:
+            out.append(head + "\n" + "\n".join(rows) + "\n")
+
+    def walk(title: str, cls: type, array: bool = False) -> None:
+        variants = getattr(cls, "VARIANTS", None)
+        emit(f"[[{title}]]" if array else (f"[{title}]" if title else "top level"), cls)
+        if variants:
+            for value, var in variants.items():
+                own = {f.name for f in dataclasses.fields(cls)}
+                rows = _section_rows(var, own)
+                if rows:
+                    doc = (var.__doc__ or "").strip().splitlines()[0] if var.__doc__ else ""
+                    out.append(f"#### `{title}` with `{cls.DISCRIMINATOR} = \"{value}\"`\n\n{doc}\n\n"
+                               + head + "\n" + "\n".join(rows) + "\n")
+        hints = _hints(cls)
+        for f in dataclasses.fields(cls):
+            tp = _unwrap_optional(hints[f.name])[0]
+            sub = _join(title, f.name)
+            if _is_section(tp):
+                walk(sub, tp)
+            elif typing.get_origin(tp) is tuple and typing.get_args(tp) and _is_section(typing.get_args(tp)[0]):
+                walk(sub, typing.get_args(tp)[0], array=True)
+
+    walk("", MissionConfig)
+    out.append("Integers are accepted for floats; unknown keys, wrong types and out-of-range values are errors "
+               "that name the file and the dotted key. `[vehicles.safety]` takes the keys of `[safety]`; keys it "
+               "omits inherit `[safety]`.\n")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mission.config", description=__doc__.splitlines()[0])
+    parser.add_argument("--markdown", action="store_true", help="print the configuration reference (Markdown)")
+    parser.add_argument("files", nargs="*", help="validate these TOML files")
+    args = parser.parse_args(argv)
+    if args.markdown:
+        sys.stdout.write(schema_markdown())
+    status = 0
+    for name in args.files:
+        try:
+            cfg = load_config(name)
+            print(f"{name}: ok ({len(cfg.vehicles)} vehicle(s), {len(cfg.obstacles)} obstacle(s))")
+        except ConfigError as exc:
+            print(exc, file=sys.stderr)
+            status = 2
+    if not args.markdown and not args.files:
+        parser.print_help()
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
