@@ -1,0 +1,136 @@
+"""Autopilot inner loops of the emulator: pure functions from a target and the true state to the
+inputs of the paper's models (Eq. ``eqn: sys``), with the limits a real autopilot applies.
+
+Nothing here keeps state or reads a clock; :mod:`sitl.vehicle` calls these once per physics
+sub-step (zero-order hold over the sub-step) and integrates the result with RK4.
+
+- Multicopter: a cascaded P (position) -> P (velocity) -> acceleration demand, limited in norm by
+  the tilt limit (tan(tilt) = |a_xy| / g) and the acceleration limit; a vertical P-P altitude loop.
+- Ackermann: the steering angle delta3 that yields a commanded yaw rate, from the kinematic
+  bicycle of Eq. ``eqn: ackermann drive`` (delta1_dot = v sin(delta2) / l_r,
+  delta2 = atan(kappa tan delta3)), inverted for delta3; a slew-limited steering servo.
+- Differential drive: wheel-speed limits |v +- omega track/2| <= wheel_speed_max.
+- Rovers: a first-order speed loop with an acceleration limit (u1 = v_dot of the models).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+G_MPS2 = 9.80665
+
+
+def wrap_pi(angle_rad: float) -> float:
+    """Wrap to (-pi, pi] (local copy: this is not a frame conversion, just angle arithmetic)."""
+    return math.atan2(math.sin(angle_rad), math.cos(angle_rad))
+
+
+def clip_norm(v: Array, max_norm: float) -> Array:
+    """Scale v down to norm max_norm if it is longer, keeping its direction."""
+    n = float(np.hypot(v[0], v[1])) if v.shape[-1] == 2 else float(np.linalg.norm(v))
+    if n > max_norm > 0.0:
+        return v * (max_norm / n)
+    if max_norm <= 0.0:
+        return np.zeros_like(v)
+    return v
+
+
+def horizontal_accel_limit(accel_max_mps2: float, tilt_max_rad: float) -> float:
+    """Largest horizontal acceleration a multicopter can command: min(a_max, g tan(tilt_max))."""
+    return min(accel_max_mps2, G_MPS2 * math.tan(tilt_max_rad))
+
+
+def velocity_to_accel(v_target: Array, v: Array, k_v_per_s: float, a_max: float) -> Array:
+    """Velocity P loop: a = k_v (v_target - v), limited in norm to a_max (the tilt/accel limit)."""
+    return clip_norm(k_v_per_s * (np.asarray(v_target, float) - v), a_max)
+
+
+def position_to_velocity(p_target: Array, p: Array, k_p_per_s: float, v_max: float) -> Array:
+    """Position P loop: v = k_p (p_target - p), limited in norm to the cruise speed v_max."""
+    return clip_norm(k_p_per_s * (np.asarray(p_target, float) - p), v_max)
+
+
+def tilt_from_accel(a_enu_xy: Array, yaw_enu_rad: float) -> tuple[float, float]:
+    """(roll, pitch) of a multicopter producing horizontal acceleration a, FLU body in ENU.
+
+    The thrust vector is (a_fwd, a_left, g) in the yawed frame, so tan(tilt) = |a| / g. FLU signs:
+    pitch > 0 is nose down (accelerates forward), roll > 0 is right side down (accelerates right).
+    NED/FRD (MAVLink ATTITUDE) uses roll_frd = roll_flu and pitch_frd = -pitch_flu.
+    """
+    c, s = math.cos(yaw_enu_rad), math.sin(yaw_enu_rad)
+    a_fwd = c * float(a_enu_xy[0]) + s * float(a_enu_xy[1])
+    a_left = -s * float(a_enu_xy[0]) + c * float(a_enu_xy[1])
+    pitch = math.atan2(a_fwd, G_MPS2)
+    roll = math.atan2(-a_left, math.hypot(a_fwd, G_MPS2))
+    return roll, pitch
+
+
+def altitude_to_vz(z_target_m: float, z_m: float, k_z_per_s: float, vz_up_max: float, vz_down_max: float) -> float:
+    """Altitude P loop: vz = k_z (z_target - z), within [-vz_down_max, vz_up_max]."""
+    return min(vz_up_max, max(-vz_down_max, k_z_per_s * (z_target_m - z_m)))
+
+
+def vz_to_az(vz_target: float, vz: float, k_vz_per_s: float, az_max: float) -> float:
+    """Vertical velocity P loop: az = k_vz (vz_target - vz) within +-az_max."""
+    return min(az_max, max(-az_max, k_vz_per_s * (vz_target - vz)))
+
+
+def speed_loop(v_target_mps: float, v_mps: float, tau_s: float, accel_max_mps2: float) -> float:
+    """Rover speed loop, u1 = v_dot: first-order lag (v_target - v) / tau, limited to +-accel_max."""
+    return min(accel_max_mps2, max(-accel_max_mps2, (v_target_mps - v_mps) / tau_s))
+
+
+def heading_to_yaw_rate(heading_target_rad: float, heading_rad: float, k_per_s: float, yaw_rate_max: float) -> float:
+    """Heading P loop: r = k wrap(psi_target - psi), within +-yaw_rate_max."""
+    return min(yaw_rate_max, max(-yaw_rate_max, k_per_s * wrap_pi(heading_target_rad - heading_rad)))
+
+
+def ackermann_steer_for_yaw_rate(yaw_rate_radps: float, v_mps: float, l_f_m: float, l_r_m: float, steer_max_rad: float) -> float:
+    """Steering angle delta3 giving body yaw rate r at speed v (inverse of Eq. ``eqn: ackermann drive``).
+
+    delta1_dot = v sin(delta2) / l_r  =>  delta2 = asin(r l_r / v),  delta3 = atan(tan(delta2) / kappa),
+    kappa = l_r / (l_r + l_f); clipped to +-steer_max. At |v| ~ 0 no steering angle gives a yaw rate:
+    the wheels point straight.
+    """
+    if abs(v_mps) < 1e-3:
+        return 0.0
+    kappa = l_r_m / (l_r_m + l_f_m)
+    # sin(delta2) beyond the largest reachable slip angle is clipped first (no asin domain error)
+    s2_max = math.sin(math.atan(kappa * math.tan(steer_max_rad)))
+    s2 = max(-s2_max, min(s2_max, yaw_rate_radps * l_r_m / v_mps))
+    delta3 = math.atan(math.tan(math.asin(s2)) / kappa)
+    return max(-steer_max_rad, min(steer_max_rad, delta3))
+
+
+def ackermann_yaw_rate(v_mps: float, delta3_rad: float, l_f_m: float, l_r_m: float) -> float:
+    """Body yaw rate delta1_dot = v sin(atan(kappa tan delta3)) / l_r (Eq. ``eqn: ackermann drive``)."""
+    kappa = l_r_m / (l_r_m + l_f_m)
+    return v_mps * math.sin(math.atan(kappa * math.tan(delta3_rad))) / l_r_m
+
+
+def steering_servo(delta3_target_rad: float, delta3_rad: float, tau_s: float, rate_max_radps: float) -> float:
+    """Steering servo, u2 = delta3_dot: (target - delta3) / tau within the slew limit +-rate_max."""
+    return min(rate_max_radps, max(-rate_max_radps, (delta3_target_rad - delta3_rad) / tau_s))
+
+
+def diffdrive_wheel_limit(v_mps: float, omega_radps: float, track_m: float, wheel_speed_max_mps: float) -> tuple[float, float]:
+    """Scale (v, omega) so both wheel speeds v +- omega track/2 stay within +-wheel_speed_max.
+
+    Both are scaled by the same factor, so the path curvature omega / v is kept (what a
+    differential-drive controller such as PX4's does when a wheel saturates).
+    """
+    half = 0.5 * track_m
+    peak = abs(v_mps) + abs(omega_radps) * half
+    if peak <= wheel_speed_max_mps or peak == 0.0:
+        return v_mps, omega_radps
+    k = wheel_speed_max_mps / peak
+    return v_mps * k, omega_radps * k
+
+
+def diffdrive_yaw_rate_limit(v_mps: float, track_m: float, wheel_speed_max_mps: float) -> float:
+    """Largest |omega| the wheels allow at the current speed v: (wheel_max - |v|) / (track/2), >= 0."""
+    return max(0.0, (wheel_speed_max_mps - abs(v_mps)) / (0.5 * track_m))

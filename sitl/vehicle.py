@@ -1,0 +1,597 @@
+"""The emulated vehicle: the paper's true native models with autopilot inner loops, a matched
+disturbance and sensor noise. Everything here is ENU, SI units, radians; no MAVLink, no clock.
+
+Models (``control.models``), integrated with :func:`sitl.physics.rk4_step` at ``physics_rate_hz``:
+
+- quadrotor in altitude hold: ``DoubleIntegrator`` in xy (Eq. ``eqn: sys`` with f_v = 0, h_v = I)
+  driven by the *achieved* acceleration a_act plus the matched disturbance d, where a_act follows
+  the commanded acceleration with a first-order lag (tau = ``accel_tau_s``); a vertical channel
+  z_ddot = az_act (lagged, no disturbance) added by the emulator; yaw integrates the yaw-rate demand.
+- Ackermann: ``Ackermann.native_dynamics`` (Eq. ``eqn: ackermann drive``), w = u + d with
+  u = [v_dot, delta3_dot] from the speed loop and the steering servo.
+- differential drive: ``Unicycle.native_dynamics`` (Eq. ``eqn: converted unicycle model``),
+  w = u + d with u = [v_dot, theta_dot].
+
+The disturbance is :class:`sitl.physics.MatchedDisturbance` (||d||_inf <= d_bar, seeded) on the two
+u channels. Physical actuator limits (steering rate and angle stop, wheel speeds) saturate the
+*total* input u + d: a servo cannot slew faster because of a model error.
+
+Target semantics follow PX4/ArduPilot: each ``set_*`` replaces the active target, which persists until
+replaced; timeouts are the protocol layer's job (``sitl.emulator``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from control.models import Ackermann, DoubleIntegrator, Unicycle
+from sitl import inner_loops as il
+from sitl.physics import GaussianNoise, MatchedDisturbance, rk4_step
+
+Array = NDArray[np.float64]
+VehicleKind = Literal["quadrotor", "ackermann", "diffdrive"]
+LandedState = Literal["on_ground", "takeoff", "in_air", "landing"]
+TargetKind = Literal["idle", "accel", "velocity", "body_velocity", "position", "hold", "takeoff", "land"]
+
+_KINDS = ("quadrotor", "ackermann", "diffdrive")
+# Per-kind defaults of the limits that differ between airframes (None in SimVehicleParams = use these).
+# Quadrotor: PX4 MPC_XY_CRUISE-like 5 m/s; F1Tenth 3 m/s (the paper's case study); TurtleBot3 Burger 0.22 m/s.
+_KIND_DEFAULTS: dict[str, dict[str, float]] = {
+    "quadrotor": {"v_max_mps": 5.0, "accel_max_mps2": 4.0, "yaw_rate_max_radps": 1.5},
+    "ackermann": {"v_max_mps": 3.0, "accel_max_mps2": 3.0, "yaw_rate_max_radps": 4.0},
+    "diffdrive": {"v_max_mps": 0.26, "accel_max_mps2": 1.0, "yaw_rate_max_radps": 2.84},
+}
+_HOLD_CAPTURE_SPEED_MPS = 0.1  # "hold": brake until slower than this, then hold the position reached
+_TAKEOFF_DONE_M = 0.05  # takeoff ends (IN_AIR) within this of the target altitude
+_AIRBORNE_M = 0.02  # above this height a quad counts as airborne (landed-state detector)
+
+
+@dataclass(frozen=True)
+class SimVehicleParams:
+    """Parameters of one emulated vehicle (ENU, SI, radians).
+
+    ``None`` limits take the airframe default of ``kind`` (quadrotor 5 m/s, 4 m/s^2; F1Tenth 3 m/s,
+    3 m/s^2; TurtleBot3 0.26 m/s wheels, 1 m/s^2). Every value is checked; a bad one raises
+    ValueError naming the field.
+    """
+
+    kind: VehicleKind
+    physics_rate_hz: float = 200.0
+    # geometry
+    l_f_m: float = 0.17145  # Ackermann front axle to CoG (F1Tenth)
+    l_r_m: float = 0.15875  # Ackermann rear axle to CoG
+    track_m: float = 0.16  # diff-drive wheel separation (TurtleBot3 Burger)
+    # limits
+    v_max_mps: float | None = None
+    accel_max_mps2: float | None = None
+    yaw_rate_max_radps: float | None = None
+    tilt_max_rad: float = 0.6  # quad: ~35 deg, caps |a_xy| at g tan(tilt)
+    vz_up_max_mps: float = 2.0
+    vz_down_max_mps: float = 1.5
+    az_max_mps2: float = 4.0
+    takeoff_climb_mps: float = 1.0
+    land_descent_mps: float = 0.7
+    steer_max_rad: float = 0.4  # Ackermann |delta3| stop
+    steer_rate_max_radps: float = 3.0  # Ackermann |delta3_dot| servo slew
+    wheel_speed_max_mps: float = 0.26  # diff-drive |v +- omega track/2|
+    # inner loops
+    accel_tau_s: float = 0.08  # quad horizontal acceleration lag
+    az_tau_s: float = 0.08  # quad vertical acceleration lag
+    speed_tau_s: float = 0.25  # rover speed loop time constant
+    steer_tau_s: float = 0.05  # Ackermann servo time constant (before the slew limit)
+    k_pos_per_s: float = 1.0  # position -> velocity gain
+    k_vel_per_s: float = 3.0  # velocity -> acceleration gain
+    k_z_per_s: float = 1.5  # altitude -> vertical speed gain
+    k_vz_per_s: float = 4.0  # vertical speed -> vertical acceleration gain
+    k_heading_per_s: float = 2.0  # heading -> yaw-rate gain
+    position_accept_m: float = 0.1  # rover position target reached within this distance
+    # disturbance and noise
+    d_bar: float = 0.0  # matched disturbance bound, ||d||_inf <= d_bar (units of u)
+    noise_p_std_m: float = 0.0
+    noise_v_std_mps: float = 0.0
+    noise_yaw_std_rad: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in _KINDS:
+            raise ValueError(f"kind {self.kind!r} is invalid: expected one of {', '.join(_KINDS)}")
+        for name, value in _KIND_DEFAULTS[self.kind].items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
+        for f in fields(self):
+            if f.name in ("kind", "seed"):
+                continue
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"{f.name} must be a finite number, got {v!r}")
+            object.__setattr__(self, f.name, float(v))
+            if f.name in ("d_bar",) or f.name.startswith("noise_"):
+                if v < 0:
+                    raise ValueError(f"{f.name} must be >= 0, got {v}")
+            elif v <= 0:
+                raise ValueError(f"{f.name} must be > 0, got {v}")
+        if not 200.0 <= self.physics_rate_hz <= 5000.0:
+            raise ValueError(f"physics_rate_hz must be within [200, 5000], got {self.physics_rate_hz}")
+        if not self.steer_max_rad < math.pi / 2:
+            raise ValueError(f"steer_max_rad must be < pi/2, got {self.steer_max_rad}")
+        if not self.tilt_max_rad < math.pi / 2:
+            raise ValueError(f"tilt_max_rad must be < pi/2, got {self.tilt_max_rad}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+
+
+@dataclass(frozen=True)
+class TelemetrySample:
+    """What the vehicle reports (truth + configured noise on position, velocity and yaw)."""
+
+    t_s: float
+    p_enu_m: Array
+    v_enu_mps: Array
+    a_enu_mps2: Array
+    yaw_enu_rad: float
+    yaw_rate_enu_radps: float
+    roll_rad: float
+    pitch_rad: float
+    speed_mps: float
+    steer_rad: float
+    on_ground: bool
+    landed_state: LandedState
+    armed: bool
+
+
+@dataclass
+class _Target:
+    kind: TargetKind = "idle"
+    a_xy: Array | None = None
+    v_xyz: Array | None = None  # world-frame velocity (or body FLU for body_velocity)
+    p_xyz: Array | None = None
+    z_m: float | None = None
+    az_mps2: float | None = None
+    yaw_rad: float | None = None
+    yaw_rate_radps: float | None = None
+    captured: bool = False  # hold: the braking phase is over and p_xyz holds the stop point
+
+
+def _vec(name: str, value: ArrayLike, sizes: tuple[int, ...]) -> Array:
+    a = np.asarray(value, dtype=float).reshape(-1)
+    if a.size not in sizes:
+        raise ValueError(f"{name} must have {' or '.join(map(str, sizes))} components, got {a.size}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite, got {a.tolist()}")
+    return a
+
+
+def _opt_scalar(name: str, value: float | None) -> float | None:
+    if value is None:
+        return None
+    f = float(value)
+    if not math.isfinite(f):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return f
+
+
+class SimVehicle:
+    """One emulated vehicle (see the module docstring for the models and sitl/SITL_INTERFACE for the contract)."""
+
+    def __init__(self, params: SimVehicleParams, p_enu_m: ArrayLike = (0.0, 0.0, 0.0), yaw_enu_rad: float = 0.0) -> None:
+        self.params = params
+        p0 = _vec("p_enu_m", p_enu_m, (2, 3))
+        p0 = np.append(p0, 0.0) if p0.size == 2 else p0
+        yaw0 = _opt_scalar("yaw_enu_rad", yaw_enu_rad)
+        assert yaw0 is not None
+        if params.kind != "quadrotor":
+            p0[2] = 0.0  # rovers are planar
+        if p0[2] < 0:
+            raise ValueError(f"p_enu_m z must be >= 0 (the ground is z = 0), got {p0[2]}")
+        self.kind: VehicleKind = params.kind
+        self.home_p_enu_m = p0.copy()
+        self.armed = False
+        self.t_s = 0.0
+        self.physics_steps = 0
+        self._h_s = 1.0 / params.physics_rate_hz
+        self._a_lim = il.horizontal_accel_limit(params.accel_max_mps2, params.tilt_max_rad)
+        s = params.seed
+        self.disturbance = MatchedDisturbance(params.d_bar, dim=2, seed=s)
+        self._noise_p = GaussianNoise(params.noise_p_std_m, seed=s + 1)
+        self._noise_v = GaussianNoise(params.noise_v_std_mps, seed=s + 2)
+        self._noise_yaw = GaussianNoise(params.noise_yaw_std_rad, seed=s + 3)
+        self.last_disturbance = np.zeros(2)
+        self.last_input = np.zeros(2)  # u of the model (before d): accel demand / [v_dot, delta3_dot | theta_dot]
+        self._target = _Target()
+        self._a_enu = np.zeros(3)
+        self._yaw_rate = 0.0
+        if self.kind == "quadrotor":
+            self._di = DoubleIntegrator()
+            # X = [px, py, vx, vy, ax_act, ay_act, z, vz, az_act, yaw]
+            self._x = np.array([p0[0], p0[1], 0.0, 0.0, 0.0, 0.0, p0[2], 0.0, 0.0, yaw0])
+            self._landed: LandedState = "on_ground" if p0[2] <= 0.0 else "in_air"
+            if p0[2] > 0.0:
+                self._target = _Target("hold")
+        elif self.kind == "ackermann":
+            self._ack = Ackermann(l_f_m=params.l_f_m, l_r_m=params.l_r_m)
+            self._x = self._ack.state_from_pose(p0, yaw0, 0.0, 0.0)
+            self._landed = "on_ground"
+        else:
+            self._uni = Unicycle()
+            self._x = self._uni.state_from_pose(p0, yaw0, 0.0)
+            self._landed = "on_ground"
+
+    # ------------------------------------------------------------------ motors
+    def arm(self) -> None:
+        """Motors on. A quad on the ground idles there until a takeoff or a climbing setpoint."""
+        self.armed = True
+        if self.kind == "quadrotor" and self.on_ground:
+            self._target = _Target("idle")
+
+    def disarm(self) -> None:
+        """Motors off: a quad loses thrust (falls to the ground or stays there), a rover coasts to a stop."""
+        self.armed = False
+        self._target = _Target("idle")
+
+    # ------------------------------------------------------------------ setpoints
+    def set_accel_target(self, a_enu_mps2_xy: ArrayLike, z_enu_m: float | None = None, az_enu_mps2: float | None = None) -> None:
+        """Horizontal acceleration target (the paper's quad input u = a); z either held at ``z_enu_m``
+        (PX4 accel x,y + position z), driven by ``az_enu_mps2`` (ArduCopter accel-only), or, with
+        neither, held at the current altitude. Rovers: the component along the heading drives v_dot,
+        the lateral one turns (yaw rate = a_lat / v)."""
+        a = _vec("a_enu_mps2_xy", a_enu_mps2_xy, (2, 3))[:2]
+        z = _opt_scalar("z_enu_m", z_enu_m)
+        az = _opt_scalar("az_enu_mps2", az_enu_mps2)
+        if z is not None and az is not None:
+            raise ValueError("set_accel_target: give z_enu_m or az_enu_mps2, not both")
+        if z is None and az is None:
+            z = float(self._x[6]) if self.kind == "quadrotor" else 0.0
+        self._target = _Target("accel", a_xy=a, z_m=z, az_mps2=az)
+
+    def set_velocity_target(self, v_enu_mps_xyz: ArrayLike, yaw_enu_rad: float | None = None,
+                            yaw_rate_enu_radps: float | None = None) -> None:
+        """World-frame velocity target. Rovers: speed = ||v_xy|| toward the direction of v (PX4), or
+        toward ``yaw_enu_rad`` when given (ArduRover vel + yaw), or turning at ``yaw_rate_enu_radps``."""
+        v = _vec("v_enu_mps_xyz", v_enu_mps_xyz, (2, 3))
+        v = np.append(v, 0.0) if v.size == 2 else v
+        self._target = _Target("velocity", v_xyz=v, yaw_rad=_opt_scalar("yaw_enu_rad", yaw_enu_rad),
+                               yaw_rate_radps=_opt_scalar("yaw_rate_enu_radps", yaw_rate_enu_radps))
+
+    def set_body_velocity_target(self, forward_mps: float, left_mps: float, up_mps: float,
+                                 yaw_rate_enu_radps: float | None) -> None:
+        """Body-frame (FLU) velocity target, rotated by the current yaw every step; rovers use
+        forward as speed and ignore left/up."""
+        v = _vec("forward/left/up", (forward_mps, left_mps, up_mps), (3,))
+        self._target = _Target("body_velocity", v_xyz=v, yaw_rate_radps=_opt_scalar("yaw_rate_enu_radps", yaw_rate_enu_radps))
+
+    def set_position_target(self, p_enu_m_xyz: ArrayLike, yaw_enu_rad: float | None = None) -> None:
+        """Go to a point (quad: xy and z; rovers: xy, drive toward it and stop within ``position_accept_m``)."""
+        p = _vec("p_enu_m_xyz", p_enu_m_xyz, (2, 3))
+        if p.size == 2:
+            p = np.append(p, self._x[6] if self.kind == "quadrotor" else 0.0)
+        self._target = _Target("position", p_xyz=p, yaw_rad=_opt_scalar("yaw_enu_rad", yaw_enu_rad))
+
+    def hold(self) -> None:
+        """Brake to zero velocity, then hold the position reached (quad: and the current altitude)."""
+        z = float(self._x[6]) if self.kind == "quadrotor" else 0.0
+        self._target = _Target("hold", z_m=z, yaw_rad=self.yaw_enu_rad)
+
+    def takeoff(self, altitude_m: float) -> None:
+        """Quad: climb at ``takeoff_climb_mps`` to ``altitude_m`` above home, then hold there."""
+        if self.kind != "quadrotor":
+            raise ValueError(f"takeoff is a quadrotor behaviour, this vehicle is a {self.kind}")
+        alt = _opt_scalar("altitude_m", altitude_m)
+        if alt is None or alt <= 0:
+            raise ValueError(f"altitude_m must be > 0, got {altitude_m!r}")
+        if not self.armed:
+            raise RuntimeError("takeoff while disarmed (the protocol layer refuses it first)")
+        p = np.array([self._x[0], self._x[1], self.home_p_enu_m[2] + alt])
+        self._target = _Target("takeoff", p_xyz=p, yaw_rad=self.yaw_enu_rad)
+        if self.on_ground or self._landed == "landing":
+            self._landed = "takeoff"
+
+    def land(self) -> None:
+        """Quad: hold xy and descend at ``land_descent_mps`` to the ground (then idle, armed)."""
+        if self.kind != "quadrotor":
+            raise ValueError(f"land is a quadrotor behaviour, this vehicle is a {self.kind}")
+        p = np.array([self._x[0], self._x[1], 0.0])
+        self._target = _Target("land", p_xyz=p, yaw_rad=self.yaw_enu_rad)
+        if not self.on_ground:
+            self._landed = "landing"
+
+    @property
+    def target_kind(self) -> TargetKind:
+        """The active target type (idle, accel, velocity, body_velocity, position, hold, takeoff, land)."""
+        return self._target.kind
+
+    # ------------------------------------------------------------------ physics
+    def step(self, dt_s: float) -> None:
+        """Advance by dt_s with RK4 sub-steps of at most 1/physics_rate_hz (inputs held per sub-step)."""
+        if not dt_s > 0.0 or not math.isfinite(dt_s):
+            raise ValueError(f"dt_s must be a positive finite number, got {dt_s!r}")
+        n = max(1, math.ceil(dt_s / self._h_s - 1e-9))
+        h = dt_s / n
+        for _ in range(n):
+            self._substep(h)
+
+    def _substep(self, h: float) -> None:
+        d = self.disturbance(self.t_s)
+        self.last_disturbance = d
+        if self.kind == "quadrotor":
+            v_old = np.array([self._x[2], self._x[3], self._x[7]])
+            w = self._quad_inputs(d)
+            self._x = rk4_step(self._quad_dynamics, self._x, w, h)
+            self._quad_ground_and_state()
+            v_new = np.array([self._x[2], self._x[3], self._x[7]])
+        else:
+            v_old = self._planar_velocity()
+            w = self._rover_inputs(d)
+            model = self._ack if self.kind == "ackermann" else self._uni
+            self._x = rk4_step(model.native_dynamics, self._x, w, h)
+            self._rover_limits()
+            v_new = self._planar_velocity()
+        self._a_enu = (v_new - v_old) / h
+        self.t_s += h
+        self.physics_steps += 1
+
+    # quadrotor ---------------------------------------------------------
+    def _quad_dynamics(self, x: Array, w: Array) -> Array:
+        """X_dot: DoubleIntegrator(xy; w = a_act + d), first-order accel lags, vertical double integrator, yaw."""
+        p = self.params
+        xy_dot = self._di.native_dynamics(x[0:4], x[4:6] + w[2:4])
+        return np.concatenate([
+            xy_dot,
+            (w[0:2] - x[4:6]) / p.accel_tau_s,
+            [x[7], x[8], (w[4] - x[8]) / p.az_tau_s, w[5]],
+        ])
+
+    def _quad_inputs(self, d: Array) -> Array:
+        """W = [ax_cmd, ay_cmd, dx, dy, az_cmd, yaw_rate_cmd] from the active target."""
+        p, x, t = self.params, self._x, self._target
+        pos, vel, z, vz = x[0:2], x[2:4], float(x[6]), float(x[7])
+        a_cmd = np.zeros(2)
+        r_cmd = 0.0
+        if not self.armed:
+            az_cmd = -il.G_MPS2  # no thrust
+        else:
+            vz_des: float | None = None
+            az_cmd = -il.G_MPS2  # idle: motors spinning below hover thrust, the quad sits on the ground
+            k = t.kind
+            if k == "accel":
+                assert t.a_xy is not None
+                a_cmd = il.clip_norm(t.a_xy, self._a_lim)
+                if t.az_mps2 is not None:
+                    az_cmd = max(-p.az_max_mps2, min(p.az_max_mps2, t.az_mps2))
+                else:
+                    vz_des = il.altitude_to_vz(float(t.z_m), z, p.k_z_per_s, p.vz_up_max_mps, p.vz_down_max_mps)
+            elif k in ("velocity", "body_velocity"):
+                assert t.v_xyz is not None
+                v_t = t.v_xyz if k == "velocity" else self._body_to_world(t.v_xyz)
+                a_cmd = il.velocity_to_accel(il.clip_norm(v_t[:2], p.v_max_mps), vel, p.k_vel_per_s, self._a_lim)
+                vz_des = max(-p.vz_down_max_mps, min(p.vz_up_max_mps, float(v_t[2])))
+            elif k == "hold" and not t.captured:
+                a_cmd = il.velocity_to_accel(np.zeros(2), vel, p.k_vel_per_s, self._a_lim)
+                vz_des = il.altitude_to_vz(float(t.z_m), z, p.k_z_per_s, p.vz_up_max_mps, p.vz_down_max_mps)
+                if math.hypot(vel[0], vel[1]) < _HOLD_CAPTURE_SPEED_MPS:
+                    t.captured = True
+                    t.p_xyz = np.array([pos[0], pos[1], float(t.z_m)])
+            elif k in ("position", "hold", "takeoff", "land"):
+                assert t.p_xyz is not None
+                v_des = il.position_to_velocity(t.p_xyz[:2], pos, p.k_pos_per_s, p.v_max_mps)
+                a_cmd = il.velocity_to_accel(v_des, vel, p.k_vel_per_s, self._a_lim)
+                if k == "land":
+                    vz_des = -p.land_descent_mps
+                else:
+                    up = p.takeoff_climb_mps if k == "takeoff" else p.vz_up_max_mps
+                    vz_des = il.altitude_to_vz(float(t.p_xyz[2]), z, p.k_z_per_s, up, p.vz_down_max_mps)
+            if vz_des is not None:
+                az_cmd = il.vz_to_az(vz_des, vz, p.k_vz_per_s, p.az_max_mps2)
+            if t.yaw_rad is not None:
+                r_cmd = il.heading_to_yaw_rate(t.yaw_rad, float(x[9]), p.k_heading_per_s, p.yaw_rate_max_radps)
+            elif t.yaw_rate_radps is not None:
+                r_cmd = max(-p.yaw_rate_max_radps, min(p.yaw_rate_max_radps, t.yaw_rate_radps))
+        if self.on_ground:
+            # on the ground: no horizontal motion, no yawing, and lift-off only with thrust above weight
+            a_cmd = np.zeros(2)
+            r_cmd = 0.0
+            d = np.zeros(2)
+        self.last_input = a_cmd
+        self._yaw_rate = r_cmd
+        return np.array([a_cmd[0], a_cmd[1], d[0], d[1], az_cmd, r_cmd])
+
+    def _body_to_world(self, v_flu: Array) -> Array:
+        yaw = self.yaw_enu_rad
+        c, s = math.cos(yaw), math.sin(yaw)
+        return np.array([c * v_flu[0] - s * v_flu[1], s * v_flu[0] + c * v_flu[1], v_flu[2]])
+
+    def _quad_ground_and_state(self) -> None:
+        """Ground contact (z >= 0, no sinking, no sliding) and the landed-state machine."""
+        x = self._x
+        x[9] = il.wrap_pi(float(x[9]))
+        if x[6] <= 0.0:
+            # the ground pushes back: no sinking, no net downward acceleration while standing
+            x[6] = 0.0
+            x[7] = max(0.0, float(x[7]))
+            x[8] = max(0.0, float(x[8]))
+            if x[7] <= 0.0:
+                x[2:6] = 0.0  # friction: a quad standing on the ground does not slide
+            if self._landed in ("in_air", "landing"):
+                self._landed = "on_ground"
+                if self._target.kind == "land" or not self.armed:
+                    self._target = _Target("idle")
+        elif x[6] > _AIRBORNE_M and self._landed == "on_ground":
+            self._landed = "in_air"
+        if self._target.kind == "takeoff" and self._target.p_xyz is not None and x[6] >= self._target.p_xyz[2] - _TAKEOFF_DONE_M:
+            self._landed = "in_air"
+            self._target = _Target("position", p_xyz=self._target.p_xyz, yaw_rad=self._target.yaw_rad)
+
+    # rovers ------------------------------------------------------------
+    def _rover_inputs(self, d: Array) -> Array:
+        """Total input w = sat(u + d) of the native rover model from the active target."""
+        p, x, t = self.params, self._x, self._target
+        heading, v = float(x[2]), float(x[3])
+        v_des, r_des = 0.0, 0.0
+        u1: float | None = None  # set directly by an acceleration target (no speed loop)
+        if self.armed:
+            k = t.kind
+            if k == "velocity":
+                assert t.v_xyz is not None
+                v_des = math.hypot(t.v_xyz[0], t.v_xyz[1])
+                if t.yaw_rate_radps is not None:
+                    r_des = t.yaw_rate_radps
+                elif t.yaw_rad is not None:
+                    r_des = il.heading_to_yaw_rate(t.yaw_rad, heading, p.k_heading_per_s, p.yaw_rate_max_radps)
+                elif v_des > 1e-3:
+                    r_des = il.heading_to_yaw_rate(math.atan2(t.v_xyz[1], t.v_xyz[0]), heading, p.k_heading_per_s, p.yaw_rate_max_radps)
+            elif k == "body_velocity":
+                assert t.v_xyz is not None
+                v_des = float(t.v_xyz[0])
+                r_des = t.yaw_rate_radps or 0.0
+            elif k == "position":
+                assert t.p_xyz is not None
+                e = t.p_xyz[:2] - x[0:2]
+                dist = math.hypot(e[0], e[1])
+                if dist > p.position_accept_m:
+                    v_des = min(p.v_max_mps, p.k_pos_per_s * dist)
+                    r_des = il.heading_to_yaw_rate(math.atan2(e[1], e[0]), heading, p.k_heading_per_s, p.yaw_rate_max_radps)
+            elif k == "accel":
+                assert t.a_xy is not None
+                c, s = math.cos(heading), math.sin(heading)
+                u1 = c * t.a_xy[0] + s * t.a_xy[1]
+                a_lat = -s * t.a_xy[0] + c * t.a_xy[1]
+                r_des = a_lat / v if abs(v) > 0.1 else 0.0
+            # idle / hold: stop, wheels straight
+        v_des = max(-p.v_max_mps, min(p.v_max_mps, v_des))
+        r_des = max(-p.yaw_rate_max_radps, min(p.yaw_rate_max_radps, r_des))
+        if self.kind == "diffdrive":
+            v_des, r_des = il.diffdrive_wheel_limit(v_des, r_des, p.track_m, p.wheel_speed_max_mps)
+        if u1 is None:
+            u1 = il.speed_loop(v_des, v, p.speed_tau_s, p.accel_max_mps2)
+        u1 = max(-p.accel_max_mps2, min(p.accel_max_mps2, u1))
+        if self.kind == "ackermann":
+            delta3 = float(x[4])
+            # steer for the speed we are about to have when (nearly) stopped: a car can steer standing
+            v_steer = v if abs(v) > 0.1 or abs(v_des) < 0.1 else v_des
+            target = il.ackermann_steer_for_yaw_rate(r_des, v_steer, p.l_f_m, p.l_r_m, p.steer_max_rad)
+            if not self.armed:
+                target = delta3  # servo unpowered: steering stays where it is
+            u2 = il.steering_servo(target, delta3, p.steer_tau_s, p.steer_rate_max_radps)
+            w2 = max(-p.steer_rate_max_radps, min(p.steer_rate_max_radps, u2 + d[1]))
+            if (delta3 >= p.steer_max_rad and w2 > 0) or (delta3 <= -p.steer_max_rad and w2 < 0):
+                w2 = 0.0  # against the mechanical stop
+            self._yaw_rate = il.ackermann_yaw_rate(v, delta3, p.l_f_m, p.l_r_m)
+        else:
+            u2 = r_des
+            lim = il.diffdrive_yaw_rate_limit(v, p.track_m, p.wheel_speed_max_mps)
+            w2 = max(-lim, min(lim, u2 + d[1]))
+            self._yaw_rate = w2
+        self.last_input = np.array([u1, u2])
+        return np.array([u1 + d[0], w2])
+
+    def _rover_limits(self) -> None:
+        p, x = self.params, self._x
+        x[2] = il.wrap_pi(float(x[2]))
+        if self.kind == "ackermann":
+            x[4] = max(-p.steer_max_rad, min(p.steer_max_rad, float(x[4])))
+            self._yaw_rate = il.ackermann_yaw_rate(float(x[3]), float(x[4]), p.l_f_m, p.l_r_m)
+        else:
+            # the wheels cannot exceed their top speed whatever the disturbance
+            lim = p.wheel_speed_max_mps
+            x[3] = max(-lim, min(lim, float(x[3])))
+        if not self.armed and abs(x[3]) < 1e-3:
+            x[3] = 0.0
+
+    def _planar_velocity(self) -> Array:
+        model = self._ack if self.kind == "ackermann" else self._uni
+        v = model.velocity(self._x)
+        return np.array([v[0], v[1], 0.0])
+
+    # ------------------------------------------------------------------ truth
+    @property
+    def p_enu_m(self) -> Array:
+        if self.kind == "quadrotor":
+            return np.array([self._x[0], self._x[1], self._x[6]])
+        return np.array([self._x[0], self._x[1], 0.0])
+
+    @property
+    def v_enu_mps(self) -> Array:
+        if self.kind == "quadrotor":
+            return np.array([self._x[2], self._x[3], self._x[7]])
+        return self._planar_velocity()
+
+    @property
+    def a_enu_mps2(self) -> Array:
+        """Acceleration over the last physics sub-step (finite difference of the velocity)."""
+        return self._a_enu.copy()
+
+    @property
+    def yaw_enu_rad(self) -> float:
+        return float(self._x[9] if self.kind == "quadrotor" else self._x[2])
+
+    @property
+    def yaw_rate_enu_radps(self) -> float:
+        return float(self._yaw_rate)
+
+    @property
+    def roll_rad(self) -> float:
+        """Roll of FLU in ENU (quad: from the achieved horizontal acceleration, tan(tilt) = a/g)."""
+        if self.kind != "quadrotor" or self.on_ground:
+            return 0.0
+        return il.tilt_from_accel(self._x[4:6], float(self._x[9]))[0]
+
+    @property
+    def pitch_rad(self) -> float:
+        """Pitch of FLU in ENU, positive nose down (quad: from the achieved horizontal acceleration)."""
+        if self.kind != "quadrotor" or self.on_ground:
+            return 0.0
+        return il.tilt_from_accel(self._x[4:6], float(self._x[9]))[1]
+
+    @property
+    def speed_mps(self) -> float:
+        """Signed forward speed (rovers: the model's v; quad: horizontal velocity along the heading)."""
+        if self.kind == "quadrotor":
+            yaw = float(self._x[9])
+            return float(math.cos(yaw) * self._x[2] + math.sin(yaw) * self._x[3])
+        return float(self._x[3])
+
+    @property
+    def steer_rad(self) -> float:
+        """Ackermann front-wheel angle delta3 (0 for the other kinds)."""
+        return float(self._x[4]) if self.kind == "ackermann" else 0.0
+
+    @property
+    def on_ground(self) -> bool:
+        if self.kind != "quadrotor":
+            return True
+        return bool(self._x[6] <= 0.0 and self._x[7] <= 0.0)
+
+    @property
+    def landed_state(self) -> LandedState:
+        return self._landed
+
+    @property
+    def native_state(self) -> Array:
+        """Copy of the integrated state (quad: the augmented [px, py, vx, vy, ax, ay, z, vz, az, yaw])."""
+        return self._x.copy()
+
+    @property
+    def wheel_speeds_mps(self) -> tuple[float, float]:
+        """Diff drive (left, right) wheel speeds v -/+ omega track/2 of the last step."""
+        half = 0.5 * self.params.track_m
+        v = float(self._x[3]) if self.kind != "quadrotor" else 0.0
+        return v - self._yaw_rate * half, v + self._yaw_rate * half
+
+    def reported(self) -> TelemetrySample:
+        """Telemetry as the autopilot would report it: truth plus the configured Gaussian noise."""
+        p = self._noise_p(self.p_enu_m)
+        v = self._noise_v(self.v_enu_mps)
+        if self.kind != "quadrotor":
+            p[2] = 0.0
+            v[2] = 0.0
+        yaw = il.wrap_pi(float(self._noise_yaw(np.array([self.yaw_enu_rad]))[0]))
+        return TelemetrySample(
+            t_s=self.t_s, p_enu_m=p, v_enu_mps=v, a_enu_mps2=self.a_enu_mps2, yaw_enu_rad=yaw,
+            yaw_rate_enu_radps=self.yaw_rate_enu_radps, roll_rad=self.roll_rad, pitch_rad=self.pitch_rad,
+            speed_mps=self.speed_mps, steer_rad=self.steer_rad, on_ground=self.on_ground,
+            landed_state=self.landed_state, armed=self.armed,
+        )
