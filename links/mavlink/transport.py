@@ -1,0 +1,260 @@
+"""Byte transports for MAVLink: UDP (udpin/udpout) and serial, on the asyncio loop.
+
+URLs:
+
+* ``udpin://HOST:PORT``  listen on HOST:PORT (``udpin://:14540`` means 127.0.0.1). Replies go to
+  the address each system id last spoke from; nothing can be sent before a peer has spoken.
+* ``udpout://HOST:PORT`` send to HOST:PORT from a socket bound to 127.0.0.1:0. A non-loopback
+  HOST needs an explicit bind address: ``udpout://10.0.0.2:14550?bind=10.0.0.1`` (or ``bind=`` kwarg).
+* ``serial:///dev/ttyACM0:57600`` (pyserial, imported only when used).
+
+Every transport delivers whole chunks to ``on_data(data, addr)``: one datagram for UDP (so a
+malformed datagram cannot corrupt the next one), whatever is available for serial.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ipaddress
+import os
+import socket
+from dataclasses import dataclass
+from typing import Any, Callable
+from urllib.parse import parse_qs, urlsplit
+
+from links.errors import LinkConfigError, LinkError
+
+Addr = tuple[str, int]
+OnData = Callable[[bytes, "Addr | None"], None]
+
+LOOPBACK = "127.0.0.1"
+DEFAULT_BAUD = 57600
+
+
+@dataclass(frozen=True, slots=True)
+class LinkUrl:
+    """A parsed link URL."""
+
+    scheme: str  # "udpin" | "udpout" | "serial"
+    host: str = ""
+    port: int = 0
+    bind_host: str = LOOPBACK
+    bind_port: int = 0
+    device: str = ""
+    baud: int = DEFAULT_BAUD
+
+    def __str__(self) -> str:
+        if self.scheme == "serial":
+            return f"serial://{self.device}:{self.baud}"
+        return f"{self.scheme}://{self.host}:{self.port}"
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _port(text: str, url: str) -> int:
+    try:
+        p = int(text)
+    except ValueError:
+        raise LinkConfigError(f"link url {url!r}: port {text!r} is not an integer") from None
+    if not 0 <= p <= 65535:
+        raise LinkConfigError(f"link url {url!r}: port {p} out of range 0..65535")
+    return p
+
+
+def parse_url(url: str, bind: str | None = None) -> LinkUrl:
+    """Parse a link URL; raises LinkConfigError naming the bad part.
+
+    ``bind`` (or ``?bind=HOST[:PORT]`` in the URL) sets the local address of a udpout socket.
+    """
+    if not isinstance(url, str) or "://" not in url:
+        raise LinkConfigError(f"link url {url!r} is invalid; expected udpin://HOST:PORT, udpout://HOST:PORT or serial:///dev/X:BAUD")
+    scheme, rest = url.split("://", 1)
+    scheme = scheme.lower()
+    if scheme == "serial":
+        dev, sep, baud = rest.rpartition(":")
+        if not sep:
+            dev, baud = rest, str(DEFAULT_BAUD)
+        if not dev:
+            raise LinkConfigError(f"link url {url!r}: serial device path missing")
+        try:
+            b = int(baud)
+        except ValueError:
+            raise LinkConfigError(f"link url {url!r}: baud rate {baud!r} is not an integer") from None
+        if b <= 0:
+            raise LinkConfigError(f"link url {url!r}: baud rate must be > 0")
+        return LinkUrl("serial", device=dev, baud=b)
+    if scheme not in ("udpin", "udpout"):
+        hint = " ('udp://' is ambiguous: use udpin:// to listen or udpout:// to connect)" if scheme == "udp" else ""
+        raise LinkConfigError(f"link url {url!r}: scheme {scheme!r} unsupported; allowed: udpin, udpout, serial{hint}")
+    parts = urlsplit(f"x://{rest}")
+    query = parse_qs(parts.query)
+    if "bind" in query:
+        bind = query["bind"][0]
+    hostport = parts.netloc
+    host, sep, port_s = hostport.rpartition(":")
+    if not sep:
+        raise LinkConfigError(f"link url {url!r}: port missing (HOST:PORT)")
+    host = host.strip("[]")
+    port = _port(port_s, url)
+    if scheme == "udpin":
+        host = host or LOOPBACK
+        if bind is not None:
+            raise LinkConfigError(f"link url {url!r}: 'bind' applies to udpout only; udpin binds its own HOST")
+        return LinkUrl("udpin", host=host, port=port, bind_host=host, bind_port=port)
+    if not host:
+        raise LinkConfigError(f"link url {url!r}: udpout needs a remote HOST")
+    if port == 0:
+        raise LinkConfigError(f"link url {url!r}: udpout needs a remote port > 0")
+    bind_host, bind_port = LOOPBACK, 0
+    if bind is not None:
+        bh, sep, bp = bind.rpartition(":")
+        if sep and bh:
+            bind_host, bind_port = bh.strip("[]"), _port(bp, url)
+        else:
+            bind_host = bind
+    elif not _is_loopback(host):
+        raise LinkConfigError(
+            f"link url {url!r}: remote host {host} is not loopback, so the local bind address must be explicit; "
+            f"add ?bind=<local ip> (e.g. udpout://{host}:{port}?bind=0.0.0.0)"
+        )
+    return LinkUrl("udpout", host=host, port=port, bind_host=bind_host, bind_port=bind_port)
+
+
+class Transport:
+    """Base: a byte pipe on the loop. ``send(data, addr)`` never blocks."""
+
+    url: LinkUrl
+    local_addr: Addr | None = None
+
+    def send(self, data: bytes, addr: Addr | None = None) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def close(self) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    @property
+    def needs_peer(self) -> bool:
+        """True when nothing can be sent before a peer address is known (udpin)."""
+        return False
+
+
+class _DatagramProtocol(asyncio.DatagramProtocol):
+    def __init__(self, owner: "UdpTransport") -> None:
+        self.owner = owner
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.owner.on_data(data, (addr[0], addr[1]))
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable on loopback while the peer is not up yet: count, keep going.
+        self.owner.errors += 1
+
+
+class UdpTransport(Transport):
+    def __init__(self, url: LinkUrl, on_data: OnData) -> None:
+        self.url = url
+        self.on_data = on_data
+        self.errors = 0
+        self._tr: asyncio.DatagramTransport | None = None
+        self.remote: Addr | None = (url.host, url.port) if url.scheme == "udpout" else None
+
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        family = socket.AF_INET6 if ":" in self.url.bind_host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            # Larger receive buffer: telemetry bursts of several vehicles share one socket.
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            sock.bind((self.url.bind_host, self.url.bind_port))
+        except OSError as exc:
+            sock.close()
+            raise LinkError(f"cannot bind UDP {self.url.bind_host}:{self.url.bind_port} for {self.url}: {exc}") from exc
+        tr, _ = await loop.create_datagram_endpoint(lambda: _DatagramProtocol(self), sock=sock)
+        self._tr = tr  # type: ignore[assignment]
+        name = sock.getsockname()
+        self.local_addr = (name[0], name[1])
+
+    @property
+    def needs_peer(self) -> bool:
+        return self.url.scheme == "udpin"
+
+    def send(self, data: bytes, addr: Addr | None = None) -> None:
+        if self._tr is None or self._tr.is_closing():
+            raise LinkError(f"link {self.url} is closed")
+        dest = addr or self.remote
+        if dest is None:
+            return  # udpin without a known peer: nothing to send to yet
+        self._tr.sendto(data, dest)
+
+    def close(self) -> None:
+        if self._tr is not None:
+            self._tr.close()
+
+
+class SerialTransport(Transport):
+    """pyserial port read through the loop's reader callback (POSIX)."""
+
+    READ_CHUNK = 4096
+
+    def __init__(self, url: LinkUrl, on_data: OnData) -> None:
+        self.url = url
+        self.on_data = on_data
+        self._ser: Any = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.errors = 0
+
+    async def open(self) -> None:
+        try:
+            import serial  # lazily: only serial links need pyserial
+        except ImportError as exc:
+            raise LinkConfigError(f"link url {self.url}: serial links need pyserial (pip install pyserial)") from exc
+        try:
+            self._ser = serial.Serial(self.url.device, self.url.baud, timeout=0, write_timeout=0)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise LinkError(f"cannot open serial port {self.url.device} at {self.url.baud} baud: {exc}") from exc
+        self._loop = asyncio.get_running_loop()
+        self._loop.add_reader(self._ser.fileno(), self._readable)
+
+    def _readable(self) -> None:
+        try:
+            data = os.read(self._ser.fileno(), self.READ_CHUNK)
+        except BlockingIOError:
+            return
+        except OSError:
+            self.errors += 1
+            return
+        if data:
+            self.on_data(data, None)
+
+    def send(self, data: bytes, addr: Addr | None = None) -> None:
+        if self._ser is None:
+            raise LinkError(f"link {self.url} is closed")
+        try:
+            os.write(self._ser.fileno(), data)
+        except BlockingIOError:
+            self.errors += 1  # output buffer full: drop rather than block the loop
+
+    def close(self) -> None:
+        if self._ser is not None:
+            if self._loop is not None:
+                try:
+                    self._loop.remove_reader(self._ser.fileno())
+                except (ValueError, RuntimeError):
+                    pass
+            self._ser.close()
+            self._ser = None
+
+
+async def open_transport(url: LinkUrl, on_data: OnData) -> Transport:
+    t: UdpTransport | SerialTransport
+    t = SerialTransport(url, on_data) if url.scheme == "serial" else UdpTransport(url, on_data)
+    await t.open()
+    return t

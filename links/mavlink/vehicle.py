@@ -1,0 +1,483 @@
+"""Per-system handle on a :class:`~links.mavlink.link.MavlinkLink`: state, commands, setpoints.
+
+Implements :class:`links.vehicle_link.VehicleLink`. Inputs and telemetry are ENU; the conversion
+to MAVLink's NED happens here through :mod:`links.frames` only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections import deque
+from typing import Any, Mapping, Sequence
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from links import frames
+from links.errors import CommandDenied, LinkError, LinkTimeout
+from links.mavlink import masks
+from links.mavlink.link import (
+    HEARTBEAT_LOSS_S,
+    HEARTBEAT_WAIT_TIMEOUT_S,
+    MESSAGE_WAIT_TIMEOUT_S,
+    MavlinkLink,
+)
+from links.mavlink.modes import (
+    HOLD_ROLE,
+    OFFBOARD_ROLE,
+    Flavour,
+    decode_mode,
+    encode_mode,
+    flavour_of,
+    is_offboard,
+)
+from links.vehicle_link import LandedState, Telemetry
+
+#: after an accepted DO_SET_MODE, the HEARTBEAT must show the mode within this time (MAVSDK: 3 s).
+MODE_CONFIRM_TIMEOUT_S = 3.0
+#: after an accepted arm/disarm, the HEARTBEAT must show it within this time.
+ARM_CONFIRM_TIMEOUT_S = 3.0
+#: a position stream must arrive within this time after the streams are requested.
+READY_TIMEOUT_S = 5.0
+#: climb time allowed per metre of takeoff altitude, plus a fixed margin.
+TAKEOFF_TIMEOUT_PER_M_S = 4.0
+TAKEOFF_TIMEOUT_MARGIN_S = 5.0
+#: takeoff counts as done at this fraction of the requested altitude.
+TAKEOFF_DONE_FRACTION = 0.9
+#: PX4 refuses OFFBOARD unless a setpoint arrived within COM_OF_LOSS_T (1 s); stay well inside it.
+SETPOINT_FRESH_FOR_OFFBOARD_S = 0.5
+#: PARAM_SET echo wait.
+PARAM_TIMEOUT_S = 1.0
+PARAM_ATTEMPTS = 3
+
+#: Streams the controller needs, message -> rate (Hz), requested with SET_MESSAGE_INTERVAL.
+DEFAULT_STREAMS: Mapping[str, float] = {
+    "LOCAL_POSITION_NED": 50.0,
+    "ATTITUDE": 50.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "SYS_STATUS": 2.0,
+    "GLOBAL_POSITION_INT": 5.0,
+}
+
+MAV_FORCE_DISARM_MAGIC = 21196.0
+
+_LANDED = {
+    mavlink2.MAV_LANDED_STATE_UNDEFINED: LandedState.UNKNOWN,
+    mavlink2.MAV_LANDED_STATE_ON_GROUND: LandedState.ON_GROUND,
+    mavlink2.MAV_LANDED_STATE_IN_AIR: LandedState.IN_AIR,
+    mavlink2.MAV_LANDED_STATE_TAKEOFF: LandedState.TAKING_OFF,
+    mavlink2.MAV_LANDED_STATE_LANDING: LandedState.LANDING,
+}
+
+
+def _finite(name: str, values: Sequence[float]) -> list[float]:
+    out = [float(v) for v in values]
+    for i, v in enumerate(out):
+        if not math.isfinite(v):
+            raise ValueError(f"{name}[{i}] is not finite ({v}); refusing to send it as a setpoint")
+    return out
+
+
+class Vehicle:
+    """One autopilot (sysid, compid) reached through a link. Create with ``link.vehicle(sysid)``.
+
+    Attributes:
+        sysid, compid: the autopilot's ids.
+        flavour: PX4 / ArduPilot / OTHER (from its HEARTBEAT; OTHER until one arrived).
+        mav_type: HEARTBEAT.type (2 quadrotor, 10 ground rover, ...).
+        statustexts: the last 32 STATUSTEXT strings (deque), useful in error reports.
+        setpoints_sent: number of setpoint messages sent.
+    """
+
+    def __init__(self, link: MavlinkLink, sysid: int, compid: int = 1) -> None:
+        self.link = link
+        self.sysid = sysid
+        self.compid = compid
+        self.flavour: Flavour = Flavour.OTHER
+        self.mav_type: int = mavlink2.MAV_TYPE_GENERIC
+        self.base_mode = 0
+        self.custom_mode = 0
+        self.system_status = 0
+        self.statustexts: deque[str] = deque(maxlen=32)
+        self.setpoints_sent = 0
+        self.last_setpoint_mono_s = -math.inf
+        self.home_amsl_m: float | None = None
+        self.owns_link = False
+        self._tel = Telemetry()
+        self._streams: dict[str, float] = dict(DEFAULT_STREAMS)
+
+    # ---- inbound -------------------------------------------------------------------------------
+    def _on_message(self, m: Any, t: float) -> None:
+        name = m.get_type()
+        tel = self._tel
+        if name == "HEARTBEAT":
+            if m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
+                return  # a GCS or peripheral sharing our sysid/compid: not the autopilot
+            self.flavour = flavour_of(m.autopilot)
+            self.mav_type = m.type
+            self.base_mode, self.custom_mode, self.system_status = m.base_mode, m.custom_mode, m.system_status
+            mode = decode_mode(m.custom_mode, self.flavour, m.type, m.base_mode)
+            self._tel = _replace(
+                tel,
+                armed=bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED),
+                mode=mode,
+                offboard=is_offboard(mode, self.flavour),
+                t_heartbeat_mono_s=t,
+            )
+        elif name == "LOCAL_POSITION_NED":
+            p = frames.ned_to_enu((m.x, m.y, m.z))
+            v = frames.ned_to_enu((m.vx, m.vy, m.vz))
+            self._tel = _replace(
+                tel,
+                p_enu_m=(float(p[0]), float(p[1]), float(p[2])),
+                v_enu_mps=(float(v[0]), float(v[1]), float(v[2])),
+                t_position_mono_s=t,
+                time_boot_ms=int(m.time_boot_ms),
+            )
+        elif name == "ATTITUDE":
+            self._tel = _replace(
+                tel,
+                yaw_enu_rad=frames.yaw_ned_to_enu(m.yaw),
+                # body z rate ~ world yaw rate for the small tilts of these vehicles
+                yaw_rate_enu_radps=frames.yaw_rate_ned_to_enu(m.yawspeed),
+                t_attitude_mono_s=t,
+            )
+        elif name == "EXTENDED_SYS_STATE":
+            self._tel = _replace(tel, landed_state=_LANDED.get(m.landed_state, LandedState.UNKNOWN), t_landed_mono_s=t)
+        elif name == "GLOBAL_POSITION_INT":
+            self.home_amsl_m = (m.alt - m.relative_alt) / 1000.0
+        elif name == "STATUSTEXT":
+            text = m.text.decode("utf-8", "replace") if isinstance(m.text, (bytes, bytearray)) else str(m.text)
+            self.statustexts.append(text.rstrip("\x00"))
+
+    # ---- state ---------------------------------------------------------------------------------
+    def telemetry(self) -> Telemetry:
+        return self._tel
+
+    @property
+    def armed(self) -> bool:
+        return self._tel.armed
+
+    @property
+    def mode(self) -> str:
+        return self._tel.mode
+
+    @property
+    def is_px4(self) -> bool:
+        return self.flavour is Flavour.PX4
+
+    @property
+    def fill(self) -> float:
+        """Value for unused command params: NaN for PX4, 0 for ArduPilot (MAVLINK.md pitfall 6)."""
+        return math.nan if self.flavour is Flavour.PX4 else 0.0
+
+    def heartbeat_age_s(self) -> float:
+        return self.link._clock() - self._tel.t_heartbeat_mono_s
+
+    def is_connected(self) -> bool:
+        """A heartbeat arrived within HEARTBEAT_LOSS_S."""
+        return self.heartbeat_age_s() < HEARTBEAT_LOSS_S
+
+    # ---- connection ----------------------------------------------------------------------------
+    async def wait_heartbeat(self, timeout_s: float = HEARTBEAT_WAIT_TIMEOUT_S) -> Any:
+        """Wait for a heartbeat of this autopilot (returns immediately if one is fresh)."""
+        if self.is_connected():
+            return self.link.latest(self.sysid, "HEARTBEAT", self.compid)
+        try:
+            return await self.link.wait_message(
+                self.sysid, "HEARTBEAT", timeout_s, predicate=lambda m: m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID
+            )
+        except LinkTimeout:
+            heard = self.link.systems()
+            raise LinkTimeout(
+                f"no HEARTBEAT from sysid {self.sysid} on {self.link.url} within {timeout_s} s"
+                f" (systems heard: {heard or 'none'}; for udpin the vehicle must send first, for udpout check the port)"
+            ) from None
+
+    async def connect(self, timeout_s: float = HEARTBEAT_WAIT_TIMEOUT_S) -> None:
+        if self.link._transport is None:
+            await self.link.open()
+        await self.wait_heartbeat(timeout_s)
+
+    async def request_streams(self, rates_hz: Mapping[str, float] | None = None) -> dict[str, str]:
+        """SET_MESSAGE_INTERVAL for each stream; returns message -> "ok" or the refusal text.
+
+        A refusal of one stream does not stop the others (ArduPilot builds refuse some ids).
+        """
+        rates = dict(self._streams if rates_hz is None else rates_hz)
+        out: dict[str, str] = {}
+        for name, hz in rates.items():
+            try:
+                await self.link.set_message_interval(self.sysid, name, hz, fill=self.fill)
+                out[name] = "ok"
+            except CommandDenied as exc:
+                out[name] = str(exc)
+        return out
+
+    async def wait_ready(self, timeout_s: float = READY_TIMEOUT_S, streams: Mapping[str, float] | None = None) -> None:
+        """Heartbeat seen, streams requested, and a LOCAL_POSITION_NED received."""
+        await self.wait_heartbeat()
+        await self.request_streams(streams)
+        if self._tel.has_position and self._tel.position_age_s(self.link._clock()) < 1.0:
+            return
+        try:
+            await self.link.wait_message(self.sysid, "LOCAL_POSITION_NED", timeout_s)
+        except LinkTimeout:
+            raise LinkTimeout(
+                f"sysid {self.sysid}: no LOCAL_POSITION_NED within {timeout_s} s after requesting streams;"
+                " the autopilot has no local position estimate (EKF/GPS/mocap) or ignores SET_MESSAGE_INTERVAL"
+            ) from None
+
+    async def wait_telemetry(self, timeout_s: float = MESSAGE_WAIT_TIMEOUT_S) -> Telemetry:
+        """The snapshot after the next LOCAL_POSITION_NED."""
+        await self.link.wait_message(self.sysid, "LOCAL_POSITION_NED", timeout_s)
+        return self._tel
+
+    # ---- commands ------------------------------------------------------------------------------
+    async def command(self, command: int, *params: float, **kwargs: Any) -> Any:
+        """COMMAND_LONG to this autopilot with the flavour's fill for unused params."""
+        kwargs.setdefault("fill", self.fill)
+        return await self.link.command_long(self.sysid, command, params, target_compid=self.compid, **kwargs)
+
+    async def _wait_state(self, what: str, cond: Any, timeout_s: float) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while not cond():
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                raise LinkTimeout(
+                    f"sysid {self.sysid}: {what} not confirmed by HEARTBEAT within {timeout_s} s"
+                    f" (mode {self.mode}, armed {self.armed}; last STATUSTEXT: {list(self.statustexts)[-3:]})"
+                )
+            try:
+                await self.link.wait_message(self.sysid, "HEARTBEAT", remaining)
+            except LinkTimeout:
+                continue  # loop re-checks the condition and raises with the full message
+
+    async def arm(self, timeout_s: float = ARM_CONFIRM_TIMEOUT_S) -> None:
+        await self.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0)
+        await self._wait_state("arming", lambda: self.armed, timeout_s)
+
+    async def disarm(self, force: bool = False, timeout_s: float = ARM_CONFIRM_TIMEOUT_S) -> None:
+        """Disarm; ``force`` sends the 21196 magic that disarms even in the air (a kill)."""
+        await self.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, MAV_FORCE_DISARM_MAGIC if force else 0.0)
+        await self._wait_state("disarming", lambda: not self.armed, timeout_s)
+
+    async def set_mode(self, name: str, timeout_s: float = MODE_CONFIRM_TIMEOUT_S) -> None:
+        """DO_SET_MODE to ``name`` (or a role: "OFFBOARD_ROLE", "HOLD_ROLE"), then wait for the HEARTBEAT to show it."""
+        if self.flavour is Flavour.OTHER:
+            await self.wait_heartbeat()
+        mc = encode_mode(name, self.flavour, self.mav_type)
+        flags = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink2.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        await self.command(mavlink2.MAV_CMD_DO_SET_MODE, float(flags), mc.param2, mc.param3)
+        await self._wait_state(f"mode {mc.name}", lambda: self.mode == mc.name, timeout_s)
+
+    async def start_offboard(self, timeout_s: float = MODE_CONFIRM_TIMEOUT_S) -> None:
+        """PX4 OFFBOARD / ArduPilot GUIDED. For PX4 a setpoint must have been sent in the last 0.5 s."""
+        if self.flavour is Flavour.OTHER:
+            await self.wait_heartbeat()
+        if self.flavour is Flavour.PX4:
+            age = self.link._clock() - self.last_setpoint_mono_s
+            if age > SETPOINT_FRESH_FOR_OFFBOARD_S:
+                raise LinkError(
+                    f"sysid {self.sysid}: PX4 enters OFFBOARD only with a live setpoint stream; "
+                    f"last setpoint {age:.2f} s ago: start streaming setpoints before start_offboard()"
+                )
+        await self.set_mode(OFFBOARD_ROLE, timeout_s)
+
+    async def hold(self, timeout_s: float = MODE_CONFIRM_TIMEOUT_S) -> None:
+        await self.set_mode(HOLD_ROLE, timeout_s)
+
+    async def land(self) -> None:
+        """MAV_CMD_NAV_LAND at the current position (returns on ACK; the vehicle descends and disarms)."""
+        if self.flavour is Flavour.PX4:
+            await self.command(mavlink2.MAV_CMD_NAV_LAND)
+        else:
+            await self.command(mavlink2.MAV_CMD_NAV_LAND, 0.0, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0)
+
+    async def takeoff(self, alt_m: float, wait: bool = True, timeout_s: float | None = None) -> None:
+        """Take off to ``alt_m`` above the current position.
+
+        PX4: NAV_TAKEOFF p7 is AMSL, computed from GLOBAL_POSITION_INT's home altitude; without
+        it MIS_TAKEOFF_ALT is set to ``alt_m`` and p7 = NaN. ArduPilot: GUIDED first, then
+        NAV_TAKEOFF with p7 = relative altitude. With ``wait``, returns once the local
+        altitude rose by TAKEOFF_DONE_FRACTION × ``alt_m``.
+        """
+        if not (math.isfinite(alt_m) and alt_m > 0):
+            raise ValueError(f"takeoff altitude must be > 0 m, got {alt_m}")
+        if self.flavour is Flavour.OTHER:
+            await self.wait_heartbeat()
+        z0 = self._tel.p_enu_m[2] if self._tel.has_position else math.nan
+        if self.flavour is Flavour.PX4:
+            if self.home_amsl_m is not None:
+                await self.command(mavlink2.MAV_CMD_NAV_TAKEOFF, math.nan, 0.0, 0.0, math.nan, math.nan, math.nan, self.home_amsl_m + alt_m)
+            else:
+                await self.param_set("MIS_TAKEOFF_ALT", alt_m)
+                await self.command(mavlink2.MAV_CMD_NAV_TAKEOFF)
+        else:
+            if self.mode != "GUIDED":
+                await self.set_mode("GUIDED")
+            await self.command(mavlink2.MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, alt_m)
+        if not wait:
+            return
+        if not math.isfinite(z0):
+            z0 = 0.0
+        target = z0 + TAKEOFF_DONE_FRACTION * alt_m
+        limit = timeout_s if timeout_s is not None else TAKEOFF_TIMEOUT_MARGIN_S + TAKEOFF_TIMEOUT_PER_M_S * alt_m
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + limit
+        while not (self._tel.has_position and self._tel.p_enu_m[2] >= target):
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                raise LinkTimeout(
+                    f"sysid {self.sysid}: takeoff to {alt_m} m not reached within {limit:.1f} s"
+                    f" (z = {self._tel.p_enu_m[2]:.2f} m, mode {self.mode}, last STATUSTEXT: {list(self.statustexts)[-3:]})"
+                )
+            try:
+                await self.link.wait_message(self.sysid, "LOCAL_POSITION_NED", min(remaining, 1.0))
+            except LinkTimeout:
+                continue
+
+    # ---- parameters ----------------------------------------------------------------------------
+    async def param_set(self, name: str, value: float, param_type: int = mavlink2.MAV_PARAM_TYPE_REAL32) -> float:
+        """PARAM_SET and wait for the PARAM_VALUE echo; returns the echoed value (float params only)."""
+        if len(name) > 16:
+            raise ValueError(f"parameter name {name!r} longer than 16 characters")
+        if param_type != mavlink2.MAV_PARAM_TYPE_REAL32:
+            raise ValueError("only REAL32 parameters are supported (integer encodings differ between PX4 and ArduPilot)")
+        enc = name.encode("ascii")
+        for _ in range(PARAM_ATTEMPTS):
+            with self.link.expect(self.sysid, "PARAM_VALUE", lambda m: _param_name(m) == name) as w:
+                self.link.send(mavlink2.MAVLink_param_set_message(self.sysid, self.compid, enc, float(value), param_type), self.sysid)
+                try:
+                    m = await w.wait(PARAM_TIMEOUT_S)
+                except LinkTimeout:
+                    continue
+                return float(m.param_value)
+        raise LinkTimeout(f"sysid {self.sysid}: no PARAM_VALUE echo for {name} after {PARAM_ATTEMPTS} PARAM_SET attempts")
+
+    async def param_get(self, name: str) -> float:
+        """PARAM_REQUEST_READ by name; returns the raw float field."""
+        enc = name.encode("ascii")
+        for _ in range(PARAM_ATTEMPTS):
+            with self.link.expect(self.sysid, "PARAM_VALUE", lambda m: _param_name(m) == name) as w:
+                self.link.send(mavlink2.MAVLink_param_request_read_message(self.sysid, self.compid, enc, -1), self.sysid)
+                try:
+                    m = await w.wait(PARAM_TIMEOUT_S)
+                except LinkTimeout:
+                    continue
+                return float(m.param_value)
+        raise LinkTimeout(f"sysid {self.sysid}: no PARAM_VALUE for {name} after {PARAM_ATTEMPTS} requests")
+
+    # ---- setpoints -----------------------------------------------------------------------------
+    def send_position_target_local_ned(
+        self,
+        type_mask: int,
+        frame: int = masks.MAV_FRAME_LOCAL_NED,
+        p_ned_m: Sequence[float] = (0.0, 0.0, 0.0),
+        v_ned_mps: Sequence[float] = (0.0, 0.0, 0.0),
+        a_ned_mps2: Sequence[float] = (0.0, 0.0, 0.0),
+        yaw_ned_rad: float = 0.0,
+        yaw_rate_ned_radps: float = 0.0,
+    ) -> None:
+        """Raw SET_POSITION_TARGET_LOCAL_NED (NED, already converted). Non-blocking."""
+        msg = mavlink2.MAVLink_set_position_target_local_ned_message(
+            self.link.time_boot_ms(), self.sysid, self.compid, frame, type_mask,
+            float(p_ned_m[0]), float(p_ned_m[1]), float(p_ned_m[2]),
+            float(v_ned_mps[0]), float(v_ned_mps[1]), float(v_ned_mps[2]),
+            float(a_ned_mps2[0]), float(a_ned_mps2[1]), float(a_ned_mps2[2]),
+            float(yaw_ned_rad), float(yaw_rate_ned_radps),
+        )  # fmt: skip
+        self.link.send(msg, self.sysid)
+        self.setpoints_sent += 1
+        self.last_setpoint_mono_s = self.link._clock()
+
+    def accel_setpoint_enu(self, a_enu_mps2: Sequence[float], z_enu_m: float | None = None) -> None:
+        """Acceleration setpoint (sync). u = υ̇ of Eq. sys for the altitude-held quadrotor.
+
+        With ``z_enu_m``: ``MASK_ACCEL_XY_POS_Z`` (planar accel + held altitude; PX4). Without:
+        ``MASK_ACCEL_ONLY`` (0xC3F, ArduCopter's only accepted accel form); a 2-vector then means
+        a_z = 0 (the app's altitude-hold loop supplies a_z as the third component).
+        """
+        a = _finite("a_enu_mps2", a_enu_mps2)
+        if len(a) not in (2, 3):
+            raise ValueError(f"a_enu_mps2 must have 2 or 3 components, got {len(a)}")
+        a3 = a if len(a) == 3 else [a[0], a[1], 0.0]
+        a_ned = frames.enu_to_ned(a3)
+        if z_enu_m is not None:
+            (z,) = _finite("z_enu_m", [z_enu_m])
+            self.send_position_target_local_ned(masks.MASK_ACCEL_XY_POS_Z, p_ned_m=(0.0, 0.0, -z), a_ned_mps2=(a_ned[0], a_ned[1], 0.0))
+        else:
+            self.send_position_target_local_ned(masks.MASK_ACCEL_ONLY, a_ned_mps2=a_ned)
+
+    def velocity_setpoint_enu(self, v_enu_mps: Sequence[float], yaw_enu_rad: float | None = None) -> None:
+        """Velocity setpoint (sync): ``MASK_VEL_YAW`` with a yaw, ``MASK_VEL_ONLY`` without."""
+        v = _finite("v_enu_mps", v_enu_mps)
+        if len(v) not in (2, 3):
+            raise ValueError(f"v_enu_mps must have 2 or 3 components, got {len(v)}")
+        v_ned = frames.enu_to_ned(v if len(v) == 3 else [v[0], v[1], 0.0])
+        if yaw_enu_rad is None:
+            self.send_position_target_local_ned(masks.MASK_VEL_ONLY, v_ned_mps=v_ned)
+        else:
+            (y,) = _finite("yaw_enu_rad", [yaw_enu_rad])
+            self.send_position_target_local_ned(masks.MASK_VEL_YAW, v_ned_mps=v_ned, yaw_ned_rad=frames.yaw_enu_to_ned(y))
+
+    def body_velocity_setpoint(self, forward_mps: float, yaw_rate_enu_radps: float) -> None:
+        """Forward speed + yaw rate in BODY_NED (frame 8, ``MASK_BODY_VEL_YAWRATE`` 0x5C7), sync."""
+        f, r = _finite("body setpoint", [forward_mps, yaw_rate_enu_radps])
+        self.send_position_target_local_ned(
+            masks.MASK_BODY_VEL_YAWRATE,
+            frame=masks.MAV_FRAME_BODY_NED,
+            v_ned_mps=(f, 0.0, 0.0),
+            yaw_rate_ned_radps=frames.yaw_rate_enu_to_ned(r),
+        )
+
+    def position_setpoint_enu(self, p_enu_m: Sequence[float], yaw_enu_rad: float) -> None:
+        """Position + yaw (``MASK_POS_YAW``), e.g. to hold a point (sync)."""
+        p = _finite("p_enu_m", p_enu_m)
+        if len(p) != 3:
+            raise ValueError(f"p_enu_m must have 3 components, got {len(p)}")
+        (y,) = _finite("yaw_enu_rad", [yaw_enu_rad])
+        self.send_position_target_local_ned(masks.MASK_POS_YAW, p_ned_m=frames.enu_to_ned(p), yaw_ned_rad=frames.yaw_enu_to_ned(y))
+
+    # async forms of the VehicleLink protocol (no await inside: sending never blocks)
+    async def send_accel_setpoint_enu(self, a_enu_mps2: Sequence[float], z_enu_m: float | None = None) -> None:
+        self.accel_setpoint_enu(a_enu_mps2, z_enu_m)
+
+    async def send_velocity_setpoint_enu(self, v_enu_mps: Sequence[float], yaw_enu_rad: float | None = None) -> None:
+        self.velocity_setpoint_enu(v_enu_mps, yaw_enu_rad)
+
+    async def send_body_velocity_setpoint(self, forward_mps: float, yaw_rate_enu_radps: float) -> None:
+        self.body_velocity_setpoint(forward_mps, yaw_rate_enu_radps)
+
+    async def close(self) -> None:
+        """Close the link if this handle owns it (``connect_vehicle``); otherwise nothing."""
+        if self.owns_link:
+            await self.link.close()
+
+
+def _param_name(m: Any) -> str:
+    pid = m.param_id
+    if isinstance(pid, (bytes, bytearray)):
+        pid = pid.decode("ascii", "replace")
+    return str(pid).rstrip("\x00")
+
+
+def _replace(tel: Telemetry, **kw: Any) -> Telemetry:
+    # dataclasses.replace on a slots dataclass, without its per-call field introspection cost
+    d = {f: getattr(tel, f) for f in Telemetry.__slots__}  # type: ignore[attr-defined]
+    d.update(kw)
+    return Telemetry(**d)
+
+
+async def connect_vehicle(url: str, sysid: int = 1, *, timeout_s: float = HEARTBEAT_WAIT_TIMEOUT_S, **link_kwargs: Any) -> Vehicle:
+    """Open a link of its own and return the connected vehicle handle (``await v.close()`` closes the link)."""
+    link = await MavlinkLink(url, **link_kwargs).open()
+    v = link.vehicle(sysid)
+    v.owns_link = True
+    try:
+        await v.connect(timeout_s)
+    except BaseException:
+        await link.close()
+        raise
+    return v
