@@ -325,7 +325,7 @@ class SimVehicle:
             v_new = np.array([self._x[2], self._x[3], self._x[7]])
         else:
             v_old = self._planar_velocity()
-            w = self._rover_inputs(d)
+            w = self._rover_inputs(d, h)
             model = self._ack if self.kind == "ackermann" else self._uni
             self._x = rk4_step(model.native_dynamics, self._x, w, h)
             self._rover_limits()
@@ -426,7 +426,7 @@ class SimVehicle:
             self._target = _Target("position", p_xyz=self._target.p_xyz, yaw_rad=self._target.yaw_rad)
 
     # rovers ------------------------------------------------------------
-    def _rover_inputs(self, d: Array) -> Array:
+    def _rover_inputs(self, d: Array, h: float) -> Array:
         """Total input w = sat(u + d) of the native rover model from the active target."""
         p, x, t = self.params, self._x, self._target
         heading, v = float(x[2]), float(x[3])
@@ -480,13 +480,19 @@ class SimVehicle:
             if (delta3 >= p.steer_max_rad and w2 > 0) or (delta3 <= -p.steer_max_rad and w2 < 0):
                 w2 = 0.0  # against the mechanical stop
             self._yaw_rate = il.ackermann_yaw_rate(v, delta3, p.l_f_m, p.l_r_m)
+            w1 = u1 + d[0]
         else:
+            # wheels saturate the total motion: the speed at the end of the sub-step (v_dot is held
+            # over it) must stay within the wheel limit, and the turn rate within what is left
             u2 = r_des
-            lim = il.diffdrive_yaw_rate_limit(v, p.track_m, p.wheel_speed_max_mps)
+            wmax = p.wheel_speed_max_mps
+            v_end = max(-wmax, min(wmax, v + (u1 + d[0]) * h))
+            w1 = (v_end - v) / h
+            lim = il.diffdrive_yaw_rate_limit(max(abs(v), abs(v_end)), p.track_m, wmax)
             w2 = max(-lim, min(lim, u2 + d[1]))
             self._yaw_rate = w2
         self.last_input = np.array([u1, u2])
-        return np.array([u1 + d[0], w2])
+        return np.array([w1, w2])
 
     def _rover_limits(self) -> None:
         p, x = self.params, self._x
