@@ -372,19 +372,33 @@ class RunConfig:
 
 @section(doc="The C3BF-QP safety filter (Eq. eq:main_qp_tv); a vehicle may override it in [vehicles.safety].")
 class SafetyConfig:
-    gamma: float = param(1.0, unit="1/s", range="(0, 1000]", doc="class-K function alpha(h) = gamma h")
+    gamma: float = param(1.0, unit="1/s", range="(0, 1000]", doc="class-K function alpha(h) = gamma h of the C3BF rows")
+    gamma_soft: float = param(2.0, unit="1/s", range="(0, 1000]", doc="alpha_i(h) = gamma_soft h of the soft barriers")
     rho: float = param(1000.0, range="(0, 1e12]", doc="weight of the squared slacks of the soft barriers")
     d_bar: float = param(0.2, unit="input units", range="[0, 100]",
                          doc="matched disturbance bound ||d||_inf <= d_bar used in the robust margin ||L_g h||_1 d_bar")
     max_obstacles: int = param(20, range="[1, 200]", doc="obstacle rows reserved in the QP (built once)")
     activation: str = param("approaching", choices=("always", "approaching", "distance"),
-                            doc="when an obstacle row is on: always, while approaching (inside the sensing radius "
-                                "and closing), or inside the sensing radius")
-    sensing_radius_m: float = param(5.0, unit="m", range="(0, 1000]", doc="obstacles farther than this are ignored")
-    recovery: str = param("distance_barrier", choices=("distance_barrier", "brake"),
-                          doc="what a row that switches on already violated (h < 0) does")
+                            doc="when an obstacle row is on: always; inside the sensing radius (distance); inside it "
+                                "and closing or nearly violated (approaching)")
+    sensing_radius_m: float = param(5.0, unit="m", range="(0, 1000]", doc="clearance beyond which obstacles are ignored")
+    hysteresis_m: float = param(0.25, unit="m", range="[0, 100]", doc="a row switches off beyond sensing radius + this")
+    h_on: float = param(0.05, range="[-10, 10]", doc="approaching: a row is on when h <= h_on even if not closing")
+    h_off: float = param(0.2, range="[-10, 10]", doc="approaching: a row goes off when h > h_off and receding")
+    range_rate_off_mps: float = param(0.02, unit="m/s", range="[0, 10]",
+                                      doc="approaching: receding means range rate above this")
+    recovery: str = param("distance", choices=("distance", "brake", "c3bf"),
+                          doc="a row that switches on violated (h < 0): distance barrier, braking, or keep the C3BF row")
+    recovery_k1: float = param(2.0, unit="1/s", range="(0, 1000]", doc="gain of the second-order distance barrier")
+    recovery_k2: float = param(2.0, unit="1/s", range="(0, 1000]", doc="gain of the second-order distance barrier")
+    speed_floor: str = param("signed", choices=("signed", "paper_symmetric"),
+                             doc="speed floor barrier v - v_min (signed) or the paper's v^2 - v_min^2 (demo of hazard 4)")
     qp_max_iter: int = param(200, range="[1, 100000]", doc="ProxSuite iteration bound per solve")
     qp_eps_abs: float = param(1e-9, range="(0, 1e-2]", doc="ProxSuite absolute tolerance")
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        if self.h_off < self.h_on:
+            yield "h_off", f"{self.h_off} must be >= h_on = {self.h_on} (hysteresis)"
 
 
 @section(doc="Motion capture of the obstacles (the simulator's estimator input and the emulator's Zenoh mocap).")
@@ -449,6 +463,8 @@ class TerminalControllerConfig(ControllerConfig):
     beta: float = param(1.0, range="(0, 1000]", doc="terminal surface gain")
     p: int = param(5, range="[1, 99]", doc="odd numerator of the exponent p/q, 1 < p/q < 2")
     q: int = param(3, range="[1, 99]", doc="odd denominator of the exponent p/q")
+    epsilon_m: float = param(0.05, unit="m", range="(0, 10]",
+                             doc="radius of the C1 cubic core that replaces the singular power near e1 = 0")
 
     def _check(self) -> Iterator[tuple[str, str]]:
         if self.p % 2 == 0:
@@ -570,12 +586,16 @@ class VehicleConfig:
 
         return _build(SMCParams, _controller_fields(self.controller))
 
-    def safety_params(self) -> Any:
-        """``control.safety.SafetyParams`` from the effective safety section (global merged with the override)."""
+    def safety_params(self, control_rate_hz: float | None = None) -> Any:
+        """``control.safety.SafetyParams`` from the effective safety section (global merged with the override);
+        ``control_rate_hz`` (run.control_rate_hz) sets the tick length the braking fallback plans over."""
         from control.safety import SafetyParams
 
         assert self.safety is not None  # resolved by parse_config
-        return _build(SafetyParams, dataclasses.asdict(self.safety))
+        values = dataclasses.asdict(self.safety)
+        if control_rate_hz is not None:
+            values["control_period_s"] = 1.0 / control_rate_hz
+        return _build(SafetyParams, values)
 
     def reference_spec(self) -> dict[str, Any]:
         return self.reference.spec()
@@ -617,9 +637,7 @@ class VehicleConfig:
 
 
 def _controller_fields(c: ControllerConfig) -> dict[str, Any]:
-    out = {f.name: getattr(c, f.name) for f in dataclasses.fields(c)}
-    out.pop("eta", None)  # used by `check` only
-    return out
+    return {f.name: getattr(c, f.name) for f in dataclasses.fields(c)}
 
 
 def _build(cls: type, values: Mapping[str, Any]) -> Any:
@@ -758,6 +776,8 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> MissionCo
         raise ctx.error("vehicles", "required: at least one [[vehicles]] table")
     if not isinstance(raw_vehicles, list) or not all(isinstance(v, dict) for v in raw_vehicles):
         raise ctx.error("vehicles", f"expected an array of tables ([[vehicles]]), got {_toml_type(raw_vehicles)}")
+    if not raw_vehicles:
+        raise ctx.error("vehicles", "expected at least 1 [[vehicles]] table, got 0")
     vehicles = []
     for i, raw in enumerate(raw_vehicles):
         raw = dict(raw)
