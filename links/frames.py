@@ -87,3 +87,23 @@ def yaw_from_quat_wxyz(q_wxyz: ArrayLike) -> float:
     """Yaw about z of a quaternion (w, x, y, z), in the frame the quaternion maps into."""
     w, x, y, z = (float(c) for c in q_wxyz)
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def euler_flu_enu_to_frd_ned(roll_rad: float, pitch_rad: float, yaw_enu_rad: float) -> tuple[float, float, float]:
+    """Attitude (roll, pitch, yaw) of a FLU body in ENU to the same attitude of the FRD body in NED.
+
+    Roll keeps its sign (both rotate about forward, right wing down positive), pitch changes sign
+    (nose-up is positive in FRD, negative about FLU's left axis), yaw is `yaw_enu_to_ned`.
+    """
+    return roll_rad, -pitch_rad, yaw_enu_to_ned(yaw_enu_rad)
+
+
+def body_flu_to_frd(v_flu: ArrayLike) -> Vec:
+    """Body vector FLU (forward, left, up) to FRD (forward, right, down); its own inverse."""
+    v = np.asarray(v_flu, dtype=float)
+    return v * np.array([1.0, -1.0, -1.0])
+
+
+def body_frd_to_flu(v_frd: ArrayLike) -> Vec:
+    """Body vector FRD to FLU (same map as `body_flu_to_frd`)."""
+    return body_flu_to_frd(v_frd)
