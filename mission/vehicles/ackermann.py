@@ -1,0 +1,123 @@
+"""Ackermann car (F1Tenth): Eq. ``eqn: ackermann drive`` / ``eqn: converted ackermann drive``,
+x = [px, py, delta1, v, delta3] ENU, u = [v_dot, delta3_dot].
+
+Telemetry gives p, the heading delta1 (ATTITUDE yaw), the yaw rate and the velocity; the signed
+speed is |v| with the sign of v . heading. The steering angle delta3 is not reported by any
+autopilot, so it is estimated by fusing two sources (a fixed-gain complementary filter):
+
+* prediction: the integrated steering command, delta3 += u2 dt (the model's delta3_dot = u2 + d2);
+* measurement: the yaw rate inverted through delta1_dot = v / l_r sin(delta2) for delta2, then
+  delta3 = atan(tan(delta2) / kappa) (:func:`steer_from_yaw_rate`), used only above a speed
+  where the yaw rate carries information.
+
+Command: u1 integrates to a speed, the steering estimate plus u2 dt gives the steering command, and
+delta1_dot = v / l_r sin(delta2(delta3_cmd)) the turn rate (v measured, as the autopilot inverts it):
+
+* ArduRover: BODY_NED speed + yaw rate (mask 0x5C7);
+* PX4 rover: a LOCAL_NED velocity vector along the integrated heading (PX4's Ackermann rover points
+  its body at the direction of the velocity setpoint).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+import numpy as np
+
+from control.models import Ackermann
+from mission.vehicles.base import AdapterParams, Array, Flavour, Setpoint, Telemetry, check_dt, check_flavour, clip
+from mission.vehicles.rover import (
+    HeadingIntegrator,
+    SpeedIntegrator,
+    body_speed_yaw_rate_setpoint,
+    brake_setpoint,
+    planar_pose_enu,
+    rover_accepts,
+    signed_speed,
+    velocity_setpoint_along,
+)
+
+
+def steer_from_yaw_rate(yaw_rate_radps: float, speed_mps: float, model: Ackermann, steer_max_rad: float) -> float:
+    """Invert delta1_dot = v / l_r sin(delta2) (Eq. ``eqn: ackermann drive``) for the steering angle delta3.
+
+    delta2 = asin(l_r r / v), delta3 = atan(tan(delta2) / kappa); clipped to |delta3| <= steer_max.
+    Undefined at v = 0: the caller only uses it above a minimum speed.
+    """
+    if speed_mps == 0.0:
+        raise ValueError("steering from yaw rate is undefined at zero speed")
+    s = clip(model.l_r_m * yaw_rate_radps / speed_mps, -1.0, 1.0)
+    delta2 = math.asin(s)
+    delta3 = math.atan(math.tan(delta2) / model.kappa) if abs(delta2) < math.pi / 2 else math.copysign(math.pi / 2, delta2)
+    return clip(delta3, -steer_max_rad, steer_max_rad)
+
+
+def yaw_rate_from_steer(steer_rad: float, speed_mps: float, model: Ackermann) -> float:
+    """delta1_dot = v / l_r sin(delta2), delta2 = atan(kappa tan delta3) (Eq. ``eqn: ackermann drive``)."""
+    return speed_mps / model.l_r_m * math.sin(float(model.slip(steer_rad)))
+
+
+class AckermannAdapter:
+    """Telemetry -> [px, py, delta1, v, delta3 estimate]; u* = [v_dot, delta3_dot] -> speed + turn setpoint."""
+
+    kind: ClassVar[str] = "ackermann"
+
+    def __init__(
+        self,
+        flavour: Flavour | str,
+        params: AdapterParams | None = None,
+        l_f_m: float = 0.17145,
+        l_r_m: float = 0.15875,
+    ) -> None:
+        self.flavour: Flavour = check_flavour(flavour)
+        self.params = params or AdapterParams()
+        self.model = Ackermann(l_f_m=l_f_m, l_r_m=l_r_m)
+        self._speed = SpeedIntegrator(self.params)
+        self._heading = HeadingIntegrator(self.params)
+        self.steer_estimate_rad = 0.0
+        self.steer_measured_rad = math.nan
+
+    @property
+    def speed_command_mps(self) -> float:
+        return self._speed.v_cmd_mps
+
+    def reset(self, tel: Telemetry, steer_rad: float = 0.0) -> None:
+        """Start the integrators at the measured speed and heading and a known steering angle."""
+        _, v, yaw, _ = planar_pose_enu(tel)
+        self._speed.reset(signed_speed(v, yaw))
+        self._heading.reset(yaw)
+        self.steer_estimate_rad = clip(steer_rad, -self.params.limits.steer_max_rad, self.params.limits.steer_max_rad)
+
+    def state(self, tel: Telemetry, dt_s: float) -> Array:
+        """x = [px, py, delta1, v, delta3]; corrects the steering estimate with the yaw rate."""
+        p, v, yaw, rate = planar_pose_enu(tel)
+        speed = signed_speed(v, yaw)
+        self.steer_measured_rad = math.nan
+        if abs(speed) >= self.params.steer_fusion_min_speed_mps and math.isfinite(tel.yaw_rate_enu_radps):
+            meas = steer_from_yaw_rate(rate, speed, self.model, self.params.limits.steer_max_rad)
+            self.steer_measured_rad = meas
+            self.steer_estimate_rad += self.params.steer_fusion_gain * (meas - self.steer_estimate_rad)
+        return np.array([p[0], p[1], yaw, speed, self.steer_estimate_rad])
+
+    def command(self, u: Array, x: Array, tel: Telemetry, dt_s: float) -> Setpoint:
+        """Integrate u1 to a speed and u2 to a steering angle, then to a turn rate (ArduRover) or heading (PX4)."""
+        check_dt(dt_s)
+        u1, u2 = float(u[0]), float(u[1])
+        smax = self.params.limits.steer_max_rad
+        v_sp = self._speed.step(u1, float(x[3]), dt_s)
+        self.steer_estimate_rad = clip(self.steer_estimate_rad + u2 * dt_s, -smax, smax)
+        steer_sp = clip(self.steer_estimate_rad + self.params.steer_lead_s * u2, -smax, smax)
+        # The autopilot turns a yaw rate into a steering angle with the speed it measures now, so
+        # the rate is computed with the measured speed: it maps back to exactly steer_sp.
+        rate = yaw_rate_from_steer(steer_sp, float(x[3]), self.model)
+        if self.flavour == "ardupilot":
+            return body_speed_yaw_rate_setpoint(v_sp, rate)
+        heading = self._heading.step(rate, float(x[2]), dt_s)
+        return velocity_setpoint_along(v_sp, heading + self.params.heading_lead_s * rate)
+
+    def brake(self, tel: Telemetry | None) -> Setpoint:
+        return brake_setpoint(self.flavour)
+
+    def accepts(self, sp: Setpoint) -> bool:
+        return rover_accepts(self.flavour, sp)

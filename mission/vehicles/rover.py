@@ -1,0 +1,132 @@
+"""Shared rover logic: no ground autopilot takes acceleration, so u is integrated over the control period.
+
+The rovers' paper inputs are u1 = v_dot and u2 = delta3_dot (Ackermann, Eq. ``eqn: ackermann drive``)
+or u2 = theta_dot (diff drive, Eq. ``eqn: converted unicycle model``). The adapters integrate u1 to a
+speed command and turn u2 into a heading (course) or yaw-rate command, then write (DESIGN.md table):
+
+* PX4 rover: LOCAL_NED velocity vector of length v along the commanded course (mask 0xDC7;
+  PX4 rovers steer to the velocity direction);
+* ArduRover GUIDED: BODY_NED velocity (v, 0, 0) + yaw rate (mask 0x5C7, frame 8: speed + turn rate).
+
+The integrators are anchored to the measurement (anti-windup): a command may lead the measured
+speed/heading by at most ``windup_*``, so after a hold, a brake or a blocked wheel the command
+restarts from where the vehicle really is.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from links.frames import enu_to_ned, wrap_pi, yaw_rate_enu_to_ned
+from mission.vehicles.base import (
+    FRAME_BODY_NED,
+    FRAME_LOCAL_NED,
+    MASK_BODY_VEL_YAW_RATE,
+    MASK_VEL_ONLY,
+    AdapterParams,
+    Flavour,
+    Setpoint,
+    Telemetry,
+    clip,
+)
+
+
+def planar_pose_enu(tel: Telemetry) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(p_enu_m (2,), v_enu_mps (2,), yaw_enu_rad, yaw_rate_enu_radps) of a telemetry snapshot.
+
+    Without an ATTITUDE yaw (NaN) the heading falls back to the velocity direction (forward motion
+    assumed), and the yaw rate to 0.
+    """
+    p = np.asarray(tel.p_enu_m[:2], dtype=float)
+    v = np.asarray(tel.v_enu_mps[:2], dtype=float)
+    yaw = tel.yaw_enu_rad if math.isfinite(tel.yaw_enu_rad) else math.atan2(v[1], v[0])
+    rate = tel.yaw_rate_enu_radps if math.isfinite(tel.yaw_rate_enu_radps) else 0.0
+    return p, v, float(yaw), float(rate)
+
+
+def signed_speed(v_enu_mps: np.ndarray, heading_enu_rad: float) -> float:
+    """Signed forward speed: |v| with the sign of v . [cos heading, sin heading] (reverse < 0)."""
+    speed = float(math.hypot(v_enu_mps[0], v_enu_mps[1]))
+    along = float(v_enu_mps[0] * math.cos(heading_enu_rad) + v_enu_mps[1] * math.sin(heading_enu_rad))
+    return -speed if along < 0.0 else speed
+
+
+def velocity_setpoint_along(speed_mps: float, course_enu_rad: float, kind: str = "track") -> Setpoint:
+    """PX4 rover: LOCAL_NED velocity vector of length ``speed_mps`` along ``course_enu_rad`` (mask 0xDC7)."""
+    v_ned = enu_to_ned([speed_mps * math.cos(course_enu_rad), speed_mps * math.sin(course_enu_rad), 0.0])
+    return Setpoint(FRAME_LOCAL_NED, MASK_VEL_ONLY, vx=v_ned[0], vy=v_ned[1], vz=0.0, kind=kind)
+
+
+def body_speed_yaw_rate_setpoint(speed_mps: float, yaw_rate_enu_radps: float, kind: str = "track") -> Setpoint:
+    """ArduRover: BODY_NED velocity (v, 0, 0) + yaw rate (mask 0x5C7, frame 8). Body FRD: forward = forward."""
+    return Setpoint(
+        FRAME_BODY_NED,
+        MASK_BODY_VEL_YAW_RATE,
+        vx=float(speed_mps),
+        vy=0.0,
+        vz=0.0,
+        yaw_rate=yaw_rate_enu_to_ned(yaw_rate_enu_radps),
+        kind=kind,
+    )
+
+
+def brake_setpoint(flavour: Flavour) -> Setpoint:
+    """Zero speed: PX4 a zero velocity vector, ArduRover zero body speed and turn rate."""
+    if flavour == "px4":
+        return Setpoint(FRAME_LOCAL_NED, MASK_VEL_ONLY, kind="brake")
+    return Setpoint(FRAME_BODY_NED, MASK_BODY_VEL_YAW_RATE, kind="brake")
+
+
+def rover_accepts(flavour: Flavour, sp: Setpoint) -> bool:
+    """Flavour rules (MAVLINK.md A.4): ArduRover drops anything that does not ignore acceleration."""
+    acc_ignored = (sp.type_mask & 0x1C0) == 0x1C0
+    if flavour == "ardupilot":
+        return sp.coordinate_frame in (1, 7, 8, 9) and acc_ignored
+    return sp.coordinate_frame in (FRAME_LOCAL_NED, FRAME_BODY_NED) and acc_ignored
+
+
+class SpeedIntegrator:
+    """v_cmd(k+1) = v_cmd(k) + u1 dt, inside [0, v_max] and within windup of the measured speed.
+
+    The rovers never reverse under the controller: the speed floor v_min of Assumption
+    ``ass:forward_motion`` is the QP's soft barrier; the integrator itself only stops at 0.
+    """
+
+    def __init__(self, params: AdapterParams) -> None:
+        self.params = params
+        self.v_cmd_mps = 0.0
+
+    def reset(self, v_meas_mps: float) -> None:
+        self.v_cmd_mps = clip(v_meas_mps, 0.0, self.params.limits.v_max_mps)
+
+    def step(self, u1_mps2: float, v_meas_mps: float, dt_s: float) -> float:
+        """Advance by one period; returns the speed setpoint held over it.
+
+        The setpoint is the integrated speed at mid-period (v(k) + u1 dt / 2, the value a zero-order
+        hold is centred on) plus the lead ``speed_lead_s * u1``: a first-order loop of that time
+        constant then realises v_dot = u1 without lag or offset.
+        """
+        w = self.params.windup_speed_mps
+        v_max = self.params.limits.v_max_mps
+        v = clip(self.v_cmd_mps + u1_mps2 * dt_s, v_meas_mps - w, v_meas_mps + w)
+        self.v_cmd_mps = clip(v, 0.0, v_max)
+        return clip(self.v_cmd_mps + (self.params.speed_lead_s - 0.5 * dt_s) * u1_mps2, 0.0, v_max)
+
+
+class HeadingIntegrator:
+    """psi_cmd(k+1) = psi_cmd(k) + rate dt, kept within windup of the measured angle (wrapped)."""
+
+    def __init__(self, params: AdapterParams) -> None:
+        self.params = params
+        self.angle_rad = 0.0
+
+    def reset(self, angle_meas_rad: float) -> None:
+        self.angle_rad = wrap_pi(angle_meas_rad)
+
+    def step(self, rate_radps: float, angle_meas_rad: float, dt_s: float) -> float:
+        w = self.params.windup_heading_rad
+        err = clip(wrap_pi(self.angle_rad + rate_radps * dt_s - angle_meas_rad), -w, w)
+        self.angle_rad = wrap_pi(angle_meas_rad + err)
+        return self.angle_rad
