@@ -284,6 +284,196 @@ class TimeScaled:
         return RefSample(r.p, r.v / T, r.a / (T * T))
 
 
+class _UniformBSpline:
+    """C^2 uniform cubic B-spline g(tau) quasi-interpolating samples on tau_j = tau0 + j h.
+
+    Control points c_j = (-g_{j-1} + 8 g_j - g_{j+1}) / 6 make g(tau_j) = g_j + O(h^4). ``periodic``:
+    indices wrap with the sample count; otherwise the samples are padded with their end values, so g is
+    constant (and still C^2) outside the sampled range.
+    """
+
+    _PAD = 4
+
+    def __init__(self, tau0: float, h: float, samples: Array, periodic: bool) -> None:
+        g = np.asarray(samples, float)
+        self.tau0, self.h, self.periodic, self.n = float(tau0), float(h), periodic, len(g)
+        if periodic:
+            ext = np.concatenate([g[-1:], g, g[:1]])
+        else:
+            ext = np.concatenate([np.full(self._PAD + 1, g[0]), g, np.full(self._PAD + 1, g[-1])])
+        c = (-ext[:-2] + 8.0 * ext[1:-1] - ext[2:]) / 6.0
+        if not periodic:
+            c[: self._PAD] = g[0]  # exact constants in the padding
+            c[-self._PAD:] = g[-1]
+        self.c = c
+
+    def _index(self, tau: Array) -> tuple[Array, Array]:
+        x = (tau - self.tau0) / self.h
+        if self.periodic:
+            x = np.mod(x, self.n)
+            i = np.minimum(np.floor(x).astype(int), self.n - 1)
+            return i, x - i
+        # segments i <= 1 - PAD and i >= n + 1 have four equal control points (constant g): clamp into them
+        lo, hi = float(1 - self._PAD), float(self.n + 2)
+        x = np.clip(x, lo, hi)
+        i = np.minimum(np.floor(x), hi - 1).astype(int)
+        return i + self._PAD, x - i
+
+    def __call__(self, tau: ArrayLike) -> tuple[Array, Array]:
+        """(g, dg/dtau) at tau."""
+        tau = np.asarray(tau, float)
+        i, u = self._index(tau)
+        if self.periodic:
+            idx = [np.mod(i + k - 1, self.n) for k in range(4)]
+            cc = [self.c[j] for j in idx]
+        else:
+            cc = [self.c[i + k - 1] for k in range(4)]
+        u2, u3 = u * u, u * u * u
+        b = [(1 - u) ** 3 / 6.0, (3 * u3 - 6 * u2 + 4) / 6.0, (-3 * u3 + 3 * u2 + 3 * u + 1) / 6.0, u3 / 6.0]
+        db = [-(1 - u) ** 2 / 2.0, (9 * u2 - 12 * u) / 6.0, (-9 * u2 + 6 * u + 3) / 6.0, u2 / 2.0]
+        val = sum(ck * bk for ck, bk in zip(cc, b))
+        der = sum(ck * dk for ck, dk in zip(cc, db)) / self.h
+        return val, der
+
+
+class NonUniformTimeScaled:
+    """A smooth time warp: p(t) = ref(sigma(t)) with sigma_dot = g(sigma) > 0, g a C^2 rate on the base time.
+
+    p_dot = ref_dot g, p_ddot = ref_ddot g^2 + ref_dot g' g (the second term is along the velocity, so the
+    heading rate is exactly g times the base heading rate and the path is unchanged). sigma(t) inverts
+    t(sigma) = integral_0^sigma dtau / g(tau) (Gauss-Legendre on the B-spline grid, then Newton).
+    ``rate`` samples g on tau_j = j h over the base period (periodic) or over [0, horizon] (g held at its end
+    values outside). Build one from the vehicle limits with `speed_limited_warp`.
+    """
+
+    def __init__(self, ref: Reference, rate_samples: ArrayLike, h_s: float, periodic: bool) -> None:
+        g = np.asarray(rate_samples, float)
+        if g.ndim != 1 or len(g) < 4 or not np.all(np.isfinite(g)) or np.any(g <= 0):
+            raise ValueError("rate_samples must be at least four finite positive numbers")
+        if periodic and ref.period_s is None:
+            raise ValueError("a periodic warp needs a periodic reference")
+        self.ref, self.h_s, self.periodic = ref, float(h_s), bool(periodic)
+        self.g = _UniformBSpline(0.0, self.h_s, g, self.periodic)
+        if self.periodic and abs(len(g) * self.h_s - float(ref.period_s)) > 1e-9 * float(ref.period_s):
+            raise ValueError("periodic warp: len(rate_samples) * h_s must equal the reference period")
+        if np.any(self.g.c <= 0):
+            raise ValueError("rate_samples vary too fast for the grid (the B-spline rate is not positive)")
+        # t at the grid nodes; the grid covers the padding too when aperiodic
+        if self.periodic:
+            nodes = np.arange(len(g) + 1) * self.h_s
+        else:
+            pad = _UniformBSpline._PAD - 1
+            nodes = np.arange(-pad, len(g) + pad) * self.h_s
+        seg = self._inv_integral(nodes[:-1], nodes[1:])
+        t_nodes = np.concatenate([[0.0], np.cumsum(seg)])
+        if not self.periodic:
+            t_nodes -= np.interp(0.0, nodes, t_nodes)
+        self._tau_nodes, self._t_nodes = nodes, t_nodes
+        self.period_s: float | None = float(t_nodes[-1]) if self.periodic else None
+        self.duration_s = self.period_s if self.periodic else float(np.interp(len(g) * self.h_s, nodes, t_nodes))
+
+    def _inv_integral(self, a: Array, b: Array) -> Array:
+        half = 0.5 * (b - a)
+        x = (0.5 * (a + b))[..., None] + half[..., None] * _GL_X
+        g, _ = self.g(x)
+        return half * ((1.0 / g) @ _GL_W)
+
+    def sigma(self, t_s: ArrayLike) -> Array:
+        """Base time sigma(t) (the warp)."""
+        t = np.asarray(t_s, float).reshape(-1)
+        tn, sn = self._t_nodes, self._tau_nodes
+        if self.periodic:
+            k = np.floor(t / tn[-1])
+            tt = t - k * tn[-1]
+            base = k * sn[-1]
+        else:
+            tt, base = t, np.zeros_like(t)
+        # outside the node table (aperiodic) g is constant: linear extension
+        j = np.clip(np.searchsorted(tn, tt, side="right") - 1, 0, len(tn) - 2)
+        g0, _ = self.g(sn[j])
+        s = sn[j] + (tt - tn[j]) * g0
+        for _ in range(5):
+            g, _ = self.g(s)
+            f = tn[j] + self._inv_integral(sn[j], s) - tt
+            s = s - f * g
+        return (base + s).reshape(np.shape(t_s))
+
+    def __call__(self, t_s: float | ArrayLike) -> RefSample:
+        s = self.sigma(t_s)
+        g, dg = self.g(s)
+        r = self.ref(s)
+        g, dg = g[..., None], dg[..., None]
+        return RefSample(r.p, r.v * g, r.a * g * g + r.v * dg * g)
+
+
+def _soft_min(caps: Sequence[Array], n: float) -> Array:
+    """Smooth lower bound of min(caps): (sum c^-n)^(-1/n) <= min c (and >= N^(-1/n) min c)."""
+    acc = np.zeros_like(np.asarray(caps[0], float))
+    for c in caps:
+        acc = acc + np.power(np.asarray(c, float), -n)
+    return np.power(acc, -1.0 / n)
+
+
+def speed_limited_warp(ref: Reference, kind: str, limits: Any, *, margin: float = 0.9, horizon_s: float | None = None,
+                       dt_s: float = 0.01, sharpness: float = 8.0, l_f_m: float = 0.17145,
+                       l_r_m: float = 0.15875) -> NonUniformTimeScaled:
+    """A non-uniform time warp of ``ref`` that respects the vehicle limits where the path allows it.
+
+    The warped speed along the (unchanged) path is a smooth soft-min of caps, each scaled by ``margin``:
+    v_max; the base speed (sigma_dot <= 1: never faster than ``ref``); diff drive: turn rate
+    |theta_dot| = kappa v <= yaw_rate_max, i.e. v <= yaw_rate_max / |kappa|; Ackermann: steering rate
+    |d delta3/ds| v <= steer_rate_max; quadrotor: centripetal kappa v^2 <= accel_max. The caps on v_max and
+    rates are then lowered together until the tangential acceleration v dv/ds stays within margin * accel_max.
+    The soft-min uses |kappa|^n with even ``sharpness`` n so the rate is smooth where kappa changes sign.
+    v_min is NOT enforced: a path whose curvature exceeds yaw_rate_max / v_min somewhere (the paper's
+    TurtleBot Lissajous) cannot be timed to satisfy both; check the result with
+    control.feasibility.check_feasibility.
+    """
+    if not 0 < margin <= 1:
+        raise ValueError(f"margin must be in (0, 1], got {margin}")
+    periodic = horizon_s is None and ref.period_s is not None
+    H = float(ref.period_s) if periodic else float(horizon_s if horizon_s is not None else 120.0)
+    n = max(8, int(math.ceil(H / dt_s)))
+    h = H / n
+    tau = np.arange(n) * h
+    r = ref(tau)
+    speed = np.maximum(np.linalg.norm(r.v, axis=1), 1e-9)
+    cross = r.v[:, 0] * r.a[:, 1] - r.v[:, 1] * r.a[:, 0]
+    kappa = cross / speed**3
+    inv_caps: list[Array] = []  # caps that scale with the common factor, as 1/cap (0 = no cap)
+    inv_caps.append(np.full(n, 1.0 / (margin * limits.v_max_mps)))
+    if kind == "diffdrive":
+        inv_caps.append(np.abs(kappa) / (margin * limits.yaw_rate_max_radps))
+    elif kind == "ackermann":
+        from control.feasibility import _steering_needed  # local: feasibility imports this module
+        d3 = _steering_needed(kappa, l_f_m, l_r_m)
+        if np.all(np.isfinite(d3)):
+            dd3_ds = np.gradient(np.unwrap(d3), tau) / speed
+            inv_caps.append(np.abs(dd3_ds) / (margin * limits.steer_rate_max_radps))
+    elif kind == "quadrotor":
+        inv_caps.append(np.sqrt(np.abs(kappa) / (margin * limits.accel_max_mps2)))
+    else:
+        raise ValueError(f"unknown vehicle kind {kind!r}")
+
+    def profile(scale: float) -> Array:
+        # soft-min of caps written with inverse caps: (speed^-n + sum (inv/scale)^n)^(-1/n)
+        acc = speed ** (-sharpness)
+        for ic in inv_caps:
+            acc = acc + (ic / scale) ** sharpness
+        return acc ** (-1.0 / sharpness)
+
+    scale, v_des = 1.0, profile(1.0)
+    for _ in range(20):
+        dv_ds = (np.gradient(v_des, tau, edge_order=2) if not periodic
+                 else (np.roll(v_des, -1) - np.roll(v_des, 1)) / (2 * h)) / speed
+        a_peak = float(np.max(np.abs(v_des * dv_ds)))
+        if a_peak <= margin * limits.accel_max_mps2:
+            break
+        scale *= 0.98 * math.sqrt(margin * limits.accel_max_mps2 / a_peak)
+        v_des = profile(scale)
+    return NonUniformTimeScaled(ref, v_des / speed, h, periodic)
+
+
 # --------------------------------------------------------------------------------------------------
 # config
 # --------------------------------------------------------------------------------------------------
@@ -324,3 +514,10 @@ def reference_from_spec(spec: Mapping[str, Any] | Any) -> Reference:
     if scale != 1.0:
         ref = TimeScaled(ref, scale)
     return ref
+
+
+def check_feasibility(ref: Reference, kind: str, limits: Any, horizon_s: float | None = None, **kwargs: Any) -> Any:
+    """Re-export of control.feasibility.check_feasibility (the API contract names it here)."""
+    from control.feasibility import check_feasibility as _check  # local: feasibility imports this module
+
+    return _check(ref, kind, limits, horizon_s, **kwargs)
