@@ -1,0 +1,228 @@
+"""Crash-safe flight log: one CSV row per control tick, appended and flushed to the kernel every tick.
+
+Layout of a run: ``runs/<timestamp>/<vehicle>/flight.csv`` (this module), ``meta.json`` (what the
+columns mean, the vehicle, the config), ``metrics.json`` (mission.metrics) and the plots.
+
+Crash safety: the file is opened for appending, the header is written once, and every row is a
+single ``write`` of a complete line followed by ``flush`` (so it sits in the kernel's page cache:
+a SIGKILL of the app loses nothing that was flushed; ``fsync=True`` adds a disk sync per tick for
+power loss, at a cost). :func:`read_flightlog` ignores a final line without its newline (a write
+cut off by the kill) and reports it.
+
+Values: floats with 9 significant digits (``nan``/``inf`` as text), booleans as 0/1, strings as
+CSV fields. Missing keys of a row are written empty (read back as NaN / "").
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+FLIGHT_LOG_NAME = "flight.csv"
+META_NAME = "meta.json"
+
+
+def _format(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, (bool, np.bool_)):
+        return "1" if value else "0"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return f"{v:.9g}"
+    return str(value)
+
+
+class FlightLog:
+    """Append-only CSV writer, one flushed line per :meth:`write`.
+
+    Use as a context manager, or call :meth:`close`. ``columns`` fixes the header; a row key that
+    is not a column raises KeyError (a typo must not silently vanish from the log).
+    """
+
+    def __init__(self, path: str | Path, columns: Sequence[str], *, fsync: bool = False) -> None:
+        if len(set(columns)) != len(columns):
+            dup = sorted({c for c in columns if list(columns).count(c) > 1})
+            raise ValueError(f"duplicate flight-log columns: {dup}")
+        self.path = Path(path)
+        self.columns = tuple(columns)
+        self._index = {c: i for i, c in enumerate(self.columns)}
+        self.fsync = fsync
+        self.rows = 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        # Unbuffered binary file: one os-level write per line, nothing held in a Python buffer.
+        self._f: IO[bytes] | None = open(self.path, "ab", buffering=0)
+        self._buf = io.StringIO()
+        self._csv = csv.writer(self._buf, lineterminator="\n")
+        if self._f.tell() == 0:
+            self._emit(list(self.columns))
+
+    def _emit(self, fields: list[str]) -> None:
+        assert self._f is not None
+        self._buf.seek(0)
+        self._buf.truncate()
+        self._csv.writerow(fields)
+        self._f.write(self._buf.getvalue().encode("utf-8"))
+        if self.fsync:
+            os.fsync(self._f.fileno())
+
+    def write(self, row: Mapping[str, Any]) -> None:
+        """Append one row (keys are column names) and flush it."""
+        if self._f is None:
+            raise ValueError(f"flight log {self.path} is closed")
+        fields = [""] * len(self.columns)
+        for k, v in row.items():
+            try:
+                fields[self._index[k]] = _format(v)
+            except KeyError:
+                raise KeyError(f"flight-log row key {k!r} is not a column of {self.path.name}") from None
+        self._emit(fields)
+        self.rows += 1
+
+    def close(self) -> None:
+        if self._f is not None:
+            try:
+                os.fsync(self._f.fileno())  # once at the end: cheap, and makes a clean close durable
+            except OSError:
+                pass
+            self._f.close()
+            self._f = None
+
+    @property
+    def closed(self) -> bool:
+        return self._f is None
+
+    def __enter__(self) -> "FlightLog":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass
+class FlightLogData:
+    """A flight log read back: ``columns`` name -> array (float where every value parses, else str)."""
+
+    path: Path
+    columns: dict[str, np.ndarray] = field(default_factory=dict)
+    rows: int = 0
+    truncated_tail: bool = False  # the last line was cut off (the process died mid-write) and dropped
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        try:
+            return self.columns[name]
+        except KeyError:
+            raise KeyError(f"{self.path}: no column {name!r}") from None
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.columns
+
+    def get(self, name: str, default: Any = None) -> Any:
+        return self.columns.get(name, default)
+
+
+def _column(values: list[str]) -> np.ndarray:
+    try:
+        return np.array([float(v) if v != "" else math.nan for v in values], dtype=float)
+    except ValueError:
+        return np.array(values, dtype=object)
+
+
+def read_flightlog(path: str | Path) -> FlightLogData:
+    """Read a flight log; a trailing partial line is dropped (``truncated_tail``), earlier rows are intact."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / FLIGHT_LOG_NAME
+    raw = path.read_bytes()
+    truncated = bool(raw) and not raw.endswith(b"\n")
+    if truncated:
+        raw = raw[: raw.rfind(b"\n") + 1]
+    text = raw.decode("utf-8", errors="replace")
+    reader = csv.reader(io.StringIO(text))
+    try:
+        header = next(reader)
+    except StopIteration:
+        return FlightLogData(path, {}, 0, truncated)
+    cols: list[list[str]] = [[] for _ in header]
+    n = 0
+    for rec in reader:
+        if len(rec) != len(header):
+            continue  # cannot happen for lines written by FlightLog; skip rather than misalign
+        for i, v in enumerate(rec):
+            cols[i].append(v)
+        n += 1
+    return FlightLogData(path, {h: _column(c) for h, c in zip(header, cols)}, n, truncated)
+
+
+def write_meta(directory: str | Path, meta: Mapping[str, Any]) -> Path:
+    """Write ``meta.json`` atomically (temp file + rename), so a kill never leaves half a JSON."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    target = directory / META_NAME
+    tmp = target.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True, default=_json_default) + "\n", encoding="utf-8")
+    os.replace(tmp, target)
+    return target
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return repr(obj)
+
+
+def columns_for(state_names: Iterable[str], bodies: Iterable[str]) -> list[str]:
+    """The column set of a vehicle's log (see :data:`BASE_COLUMNS`) plus its state and obstacle columns."""
+    cols = list(BASE_COLUMNS)
+    cols += [f"x_{n}" for n in state_names]
+    for b in bodies:
+        cols += [f"obs_{b}_px", f"obs_{b}_py", f"obs_{b}_vx", f"obs_{b}_vy", f"obs_{b}_r", f"obs_{b}_h",
+                 f"obs_{b}_active", f"obs_{b}_age_s"]
+    return cols
+
+
+#: Columns every vehicle log has (units in the names; ENU world frame; times in seconds).
+BASE_COLUMNS: tuple[str, ...] = (
+    "tick",            # control tick index since the app started this vehicle
+    "t_s",             # mission time: seconds since the reference clock started (NaN before)
+    "t_mono_s",        # monotonic clock at the tick start
+    "phase",           # flight sequence phase (connect, arm, takeoff, prestream, offboard, launch, track, ...)
+    "jitter_s",        # tick start - scheduled deadline (>= 0 unless the clock is coarse)
+    "period_s",        # time since the previous tick start
+    "compute_us",      # tick work: telemetry -> state -> SMC -> QP -> setpoint sent
+    "qp_us",           # of which the safety filter
+    "tel_age_s",       # age of the telemetry used
+    "px", "py", "vx", "vy",              # p and upsilon (Eq. eqn: sys), ENU
+    "alt_m", "yaw_rad", "speed_mps",
+    "ref_px", "ref_py", "ref_vx", "ref_vy", "ref_ax", "ref_ay",
+    "err_m",           # ||p - p_ref||
+    "S0", "S1",        # sliding variable
+    "u_smc0", "u_smc1",  # nominal SMC input (eqn:control_law_simplified)
+    "u0", "u1",        # filtered input u* (eq:main_qp_tv) actually used
+    "qp_status", "qp_fallback", "qp_iter", "qp_correction", "qp_active_rows",
+    "min_h",           # smallest C3BF value over the obstacles (eqn:c3bf); inf if none
+    "clearance_m",     # smallest distance between the robot disk and an obstacle disk (< 0 = contact)
+    "nearest",         # body of that obstacle
+    "n_obstacles",
+    "sp_kind", "sp_frame", "sp_mask",
+    "sp_x", "sp_y", "sp_z", "sp_vx", "sp_vy", "sp_vz", "sp_afx", "sp_afy", "sp_afz", "sp_yaw_rate",
+    "mode", "armed", "failsafe",
+)
