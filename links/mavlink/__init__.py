@@ -17,6 +17,7 @@ from links.mavlink.link import (
     ONBOARD_HEARTBEAT,
     HeartbeatSpec,
     MavlinkLink,
+    MessageStream,
     MessageWait,
     Received,
     Signing,
@@ -41,6 +42,6 @@ __all__ = [
     "COMMAND_ACK_TIMEOUT_S", "COMMAND_ATTEMPTS", "DEFAULT_STREAMS", "HEARTBEAT_LOSS_S", "HEARTBEAT_PERIOD_S",
     "HEARTBEAT_WAIT_TIMEOUT_S", "MASK_ACCEL_ONLY", "MASK_ACCEL_XY_POS_Z", "MASK_BODY_VEL_YAWRATE", "MASK_POS_YAW",
     "MASK_VEL_ONLY", "MASK_VEL_YAW", "MAV_FRAME_BODY_NED", "MAV_FRAME_LOCAL_NED", "MESSAGE_WAIT_TIMEOUT_S",
-    "ONBOARD_HEARTBEAT", "Flavour", "HeartbeatSpec", "LinkUrl", "MavlinkLink", "MessageWait", "Received", "Signing",
+    "ONBOARD_HEARTBEAT", "Flavour", "HeartbeatSpec", "LinkUrl", "MavlinkLink", "MessageStream", "MessageWait", "Received", "Signing",
     "Vehicle", "connect_vehicle", "decode_mode", "encode_mode", "message_id", "open_link", "parse_url",
 ]

@@ -19,7 +19,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
 
@@ -169,6 +169,50 @@ class MessageWait:
         self.cancel()
 
 
+class MessageStream:
+    """A registered, bounded buffer of every matching message until closed (e.g. all COMMAND_ACKs of
+    one command: IN_PROGRESS and the final result may arrive in the same loop iteration)."""
+
+    def __init__(self, link: "MavlinkLink", key: tuple[int, str], predicate: Callable[[Any], bool] | None, maxlen: int) -> None:
+        self._link = link
+        self.key = key
+        self.predicate = predicate
+        self._buf: deque[Any] = deque(maxlen=maxlen)
+        self._event = asyncio.Event()
+        self._closed = False
+
+    def _push(self, m: Any) -> None:
+        self._buf.append(m)
+        self._event.set()
+
+    def _fail(self) -> None:
+        self._closed = True
+        self._event.set()
+
+    async def next(self, timeout_s: float) -> Any:
+        """The oldest buffered match, waiting up to ``timeout_s``; LinkTimeout / LinkClosed otherwise."""
+        if not self._buf and not self._closed:
+            self._event.clear()
+            try:
+                await asyncio.wait_for(self._event.wait(), timeout_s)
+            except TimeoutError:
+                raise LinkTimeout(f"no {self.key[1]} from sysid {self.key[0]} within {timeout_s} s on {self._link.url}") from None
+        if self._buf:
+            return self._buf.popleft()
+        raise LinkClosed(f"link {self._link.url} closed")
+
+    def close(self) -> None:
+        ss = self._link._streams.get(self.key)
+        if ss and self in ss:
+            ss.remove(self)
+
+    def __enter__(self) -> "MessageStream":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 class MavlinkLink:
     """An asyncio MAVLink 2 endpoint (see module docstring).
 
@@ -222,6 +266,7 @@ class MavlinkLink:
         self._t0 = clock()
         self._cache: dict[tuple[int, int, str], Received] = {}
         self._waiters: dict[tuple[int, str], list[_Waiter]] = {}
+        self._streams: dict[tuple[int, str], list[MessageStream]] = {}
         self._handlers: list[Callable[[Any, float], None]] = []
         self._peers: dict[int, Addr] = {}
         self._all_peers: dict[Addr, float] = {}
@@ -259,6 +304,10 @@ class MavlinkLink:
                     w.future.set_exception(LinkClosed(f"link {self.url} closed"))
                     w.future.exception()  # mark retrieved: a wait nobody awaits must not warn
         self._waiters.clear()
+        for ss in self._streams.values():
+            for st in ss:
+                st._fail()
+        self._streams.clear()
         if self._transport is not None:
             self._transport.close()
 
@@ -378,7 +427,11 @@ class MavlinkLink:
         self.counters["rx_messages"] += 1
         if addr is not None:
             self._peers[src_sys] = addr
+            new_peer = addr not in self._all_peers
             self._all_peers[addr] = t
+            if new_peer and self.heartbeat_spec is not None and self._transport is not None and self._transport.needs_peer:
+                # udpin: our scheduled heartbeats went nowhere until now; introduce ourselves at once
+                self.send_heartbeat()
         name = m.get_type()
         self._cache[(src_sys, src_comp, name)] = Received(m, t)
         veh = self._vehicles.get(src_sys)
@@ -401,6 +454,14 @@ class MavlinkLink:
                 if ok:
                     w.future.set_result(m)
                     ws.remove(w)
+        for st in self._streams.get((src_sys, name), ()):
+            try:
+                ok = st.predicate is None or st.predicate(m)
+            except Exception:  # noqa: BLE001
+                ok = False
+                self.counters["handler_error"] += 1
+            if ok:
+                st._push(m)
         for h in list(self._handlers):
             try:
                 h(m, t)
@@ -429,6 +490,14 @@ class MavlinkLink:
         w = _Waiter((sysid, msg_type), predicate, fut)
         self._waiters.setdefault(w.key, []).append(w)
         return MessageWait(self, w, f"{msg_type} from sysid {sysid}")
+
+    def subscribe(self, sysid: int, msg_type: str, predicate: Callable[[Any], bool] | None = None, maxlen: int = 16) -> MessageStream:
+        """Register now a bounded buffer of every ``msg_type`` from ``sysid`` (matching ``predicate``)."""
+        if self._closed:
+            raise LinkClosed(f"link {self.url} is closed")
+        st = MessageStream(self, (sysid, msg_type), predicate, maxlen)
+        self._streams.setdefault(st.key, []).append(st)
+        return st
 
     def _remove_waiter(self, w: _Waiter) -> None:
         ws = self._waiters.get(w.key)
@@ -512,8 +581,9 @@ class MavlinkLink:
         if attempts < 1:
             raise ValueError("attempts must be >= 1")
         loop = asyncio.get_running_loop()
-        wait = self.expect(sysid, "COMMAND_ACK", self._ack_is_ours(command))
-        try:
+        # Registered before the first transmission and kept across retries: a late ACK of an
+        # earlier attempt counts, and IN_PROGRESS + final ACK arriving together are both seen.
+        with self.subscribe(sysid, "COMMAND_ACK", self._ack_is_ours(command)) as acks:
             for attempt in range(attempts):
                 if is_int:
                     msg = mavlink2.MAVLink_command_int_message(
@@ -529,33 +599,29 @@ class MavlinkLink:
                     if remaining <= 0:
                         break
                     try:
-                        ack = await asyncio.wait_for(asyncio.shield(wait._waiter.future), remaining)
-                    except TimeoutError:
+                        ack = await acks.next(remaining)
+                    except LinkTimeout:
                         break
                     if ack.result == mavlink2.MAV_RESULT_IN_PROGRESS:
-                        # keep listening for the final ACK of the same command
-                        wait.cancel()
-                        wait = self.expect(sysid, "COMMAND_ACK", self._ack_is_ours(command))
-                        deadline = loop.time() + COMMAND_IN_PROGRESS_TIMEOUT_S
+                        deadline = loop.time() + COMMAND_IN_PROGRESS_TIMEOUT_S  # the final ACK follows later
                         continue
                     if ack.result != mavlink2.MAV_RESULT_ACCEPTED:
+                        shown = [round(x, 4) if isinstance(x, float) and math.isfinite(x) else x for x in p[:7]]
                         raise CommandDenied(
                             f"sysid {sysid} answered {command_name(command)} with {result_name(ack.result)}"
-                            f" (params {[round(x, 4) if isinstance(x, float) and math.isfinite(x) else x for x in p[:7]]});"
-                            " check the vehicle's mode, arming state and STATUSTEXT",
+                            f" (params {shown}); check the vehicle's mode, arming state and STATUSTEXT",
                             command=command,
                             result=ack.result,
                             sysid=sysid,
                         )
                     return ack
-                self.counters["command_retries"] += 1 if attempt + 1 < attempts else 0
+                if attempt + 1 < attempts:
+                    self.counters["command_retries"] += 1
             self.counters["command_timeouts"] += 1
             raise LinkTimeout(
                 f"no COMMAND_ACK for {command_name(command)} from sysid {sysid} comp {compid} after {attempts} attempts"
                 f" x {ack_timeout_s} s on {self.url}; is the vehicle connected, is the sysid right, is signing configured the same?"
             )
-        finally:
-            wait.cancel()
 
     async def set_message_interval(self, sysid: int, msg_name_or_id: str | int, rate_hz: float, *, fill: float = 0.0) -> None:
         """MAV_CMD_SET_MESSAGE_INTERVAL: ``rate_hz`` > 0 sets the stream, 0 stops it (interval -1)."""
