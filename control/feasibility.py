@@ -63,6 +63,8 @@ class LimitCheck:
             return "unchanged by time scaling" + ("" if self.ok else ": no time scale helps")
         if self.scale is None:
             return "no time scale satisfies it"
+        if self.bound == "lower" and self.worst <= 1e-9 * max(self.limit, 1e-300):
+            return "any time_scale"  # the quantity is (numerically) zero along this reference
         op = ">=" if self.bound == "lower" else "<="
         return f"time_scale {op} {self.scale:.4g}"
 
