@@ -1,0 +1,341 @@
+"""Emulated motion capture: publishes every scripted obstacle and every emulated vehicle body over
+Zenoh at a fixed rate (DESIGN.md, "Zenoh contract").
+
+- key ``coneguard/mocap/<body>/pose``, JSON ``{"t", "p_enu_m", "q_wxyz", "radius_m"}``
+  (``fmt="cdr"``: ROS 2 ``geometry_msgs/msg/PoseStamped`` CDR on ``mocap/<body>/pose``, as
+  zenoh-bridge-ros2dds would forward it; CDR carries no radius);
+- ``t`` is the sender clock: the emulator's physics time when run as an Emulator extra (so the
+  obstacle ground truth of :mod:`sitl.scripted` and the vehicles share one time base), else seconds
+  since :meth:`MocapPublisher.run` started;
+- optional Gaussian position noise (``noise_std_m`` per axis) and per-sample dropout probability,
+  both seeded;
+- sessions with explicit endpoints, multicast scouting off; by default the mocap *listens* on
+  ``tcp/127.0.0.1:7447``, the endpoint the app connects to by default. Non-loopback endpoints are
+  refused unless ``allow_remote``.
+
+Cost on the emulator's loop (measured on the dev machine): encode + put of one JSON pose ~14 µs,
+so 10 bodies at 120 Hz take ~1.7 % of one core, in bursts of ~0.15 ms every 8.3 ms, well inside the
+5 ms physics period. Zenoh puts use the default ``Drop`` congestion control: a slow subscriber never
+blocks the publisher. ``counters["publish_us"]`` accumulates the time spent, for the bench.
+
+Usable as an Emulator extra (``async def run(self, emulator)``) and standalone
+(``python -m sitl.mocap --fleet examples/sitl_fleet.toml``: the obstacles only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import re
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Literal, Sequence
+
+import numpy as np
+
+from links.frames import quat_wxyz_from_yaw_enu
+from sitl.scripted import ObstacleMotion
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+_BODY_RE = re.compile(r"^[A-Za-z0-9_\-.]+$")  # one key segment: no '/', wildcards or '$'
+_LOOPBACK_HOSTS = ("127.", "localhost", "[::1]")
+
+
+def check_body_name(name: str, what: str = "body name") -> str:
+    """A body name must be one Zenoh key segment (letters, digits, '_', '-', '.')."""
+    if not isinstance(name, str) or not _BODY_RE.match(name):
+        raise ValueError(f"{what} {name!r} is invalid: use letters, digits, '_', '-', '.' (one Zenoh key segment)")
+    return name
+
+
+def check_loopback_endpoint(endpoint: str, what: str = "endpoint") -> str:
+    """Accept ``tcp/127.x.x.x:PORT`` style endpoints only (the emulator never leaves the host by default)."""
+    if not isinstance(endpoint, str) or "/" not in endpoint:
+        raise ValueError(f"{what} {endpoint!r} is invalid: expected e.g. 'tcp/127.0.0.1:7447'")
+    host = endpoint.split("/", 1)[1]
+    if not host.startswith(_LOOPBACK_HOSTS):
+        raise ValueError(f"{what} {endpoint!r} is not a loopback address; set allow_remote to publish off this host")
+    return endpoint
+
+
+@dataclass(frozen=True)
+class MocapSettings:
+    """Mocap emulator settings (see the module docstring)."""
+
+    listen: tuple[str, ...] = (DEFAULT_LISTEN,)
+    connect: tuple[str, ...] = ()
+    rate_hz: float = 120.0
+    noise_std_m: float = 0.0
+    dropout: float = 0.0
+    fmt: Literal["json", "cdr"] = "json"
+    seed: int = 0
+    publish_vehicles: bool = True
+    key_prefix: str | None = None  # None: coneguard/mocap (json) or mocap (cdr)
+    allow_remote: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "listen", tuple(self.listen))
+        object.__setattr__(self, "connect", tuple(self.connect))
+        if not self.listen and not self.connect:
+            raise ValueError("mocap needs a listen or a connect endpoint")
+        if not self.allow_remote:
+            for e in self.listen:
+                check_loopback_endpoint(e, "mocap listen endpoint")
+            for e in self.connect:
+                check_loopback_endpoint(e, "mocap connect endpoint")
+        if not (math.isfinite(self.rate_hz) and 0.0 < self.rate_hz <= 1000.0):
+            raise ValueError(f"mocap rate_hz must be within (0, 1000], got {self.rate_hz}")
+        if not (math.isfinite(self.noise_std_m) and self.noise_std_m >= 0.0):
+            raise ValueError(f"mocap noise_std_m must be >= 0, got {self.noise_std_m}")
+        if not (0.0 <= self.dropout < 1.0):
+            raise ValueError(f"mocap dropout must be within [0, 1), got {self.dropout}")
+        if self.fmt not in ("json", "cdr"):
+            raise ValueError(f"mocap format {self.fmt!r} is invalid: expected 'json' or 'cdr'")
+
+
+@dataclass(frozen=True)
+class MocapObstacle:
+    """A scripted moving obstacle seen by the mocap (ground truth from :mod:`sitl.scripted`)."""
+
+    name: str
+    radius_m: float
+    motion: ObstacleMotion
+    z_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_body_name(self.name, "obstacle name")
+        if not (math.isfinite(self.radius_m) and self.radius_m > 0.0):
+            raise ValueError(f"obstacle {self.name!r} radius_m must be > 0, got {self.radius_m}")
+
+
+@dataclass(frozen=True)
+class MocapBody:
+    """One body pose at one instant, before noise and dropout."""
+
+    name: str
+    p_enu_m: tuple[float, float, float]
+    q_wxyz: tuple[float, float, float, float] | None
+    radius_m: float | None
+
+
+def quat_wxyz_from_euler_flu_enu(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float, float]:
+    """Quaternion (w, x, y, z) of body FLU in ENU from ZYX Euler angles in that same frame pair.
+
+    (Standard ZYX composition, no frame change: the FLU/ENU angles of ``SimVehicle``.)
+    """
+    cr, sr = math.cos(0.5 * roll_rad), math.sin(0.5 * roll_rad)
+    cp, sp = math.cos(0.5 * pitch_rad), math.sin(0.5 * pitch_rad)
+    cy, sy = math.cos(0.5 * yaw_rad), math.sin(0.5 * yaw_rad)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+
+
+def obstacle_body(ob: MocapObstacle, t_s: float) -> MocapBody:
+    """Pose of a scripted obstacle at t: position from its motion, yaw along its velocity when moving."""
+    p, v, _ = ob.motion.state(t_s)
+    q = quat_wxyz_from_yaw_enu(math.atan2(v[1], v[0])) if float(np.hypot(v[0], v[1])) > 1e-9 else (1.0, 0.0, 0.0, 0.0)
+    return MocapBody(ob.name, (float(p[0]), float(p[1]), ob.z_m), q, ob.radius_m)
+
+
+def vehicle_body(name: str, sim: Any, radius_m: float | None = None) -> MocapBody:
+    """Pose of an emulated vehicle (truth: the mocap adds its own noise), FLU in ENU."""
+    p = sim.p_enu_m
+    q = quat_wxyz_from_euler_flu_enu(sim.roll_rad, sim.pitch_rad, sim.yaw_enu_rad)
+    return MocapBody(name, (float(p[0]), float(p[1]), float(p[2])), q, radius_m)
+
+
+def emulator_vehicle_name(ev: Any) -> str:
+    """Body name of an Emulator vehicle: its ``name`` if it has one, else ``<kind><system_id>``."""
+    name = getattr(ev, "name", None)
+    if name:
+        return str(name)
+    return f"{ev.sim.kind}{ev.system_id}"
+
+
+class MocapPublisher:
+    """Publishes the poses of obstacles and vehicles at ``settings.rate_hz`` (see the module docstring).
+
+    Args:
+        settings: endpoints, rate, noise, dropout, format.
+        obstacles: the scripted obstacles.
+        vehicles: for standalone use without an Emulator: ``(name, sim, radius_m or None)`` triples
+            (anything with ``p_enu_m``, ``roll_rad``, ``pitch_rad``, ``yaw_enu_rad``, ``t_s``).
+        vehicle_radii: body radius announced per vehicle name (Emulator use), optional.
+        session: an open Zenoh session to use (then not closed here); None opens one from settings.
+        clock: monotonic clock for the tick schedule (and the sender time when no physics time exists).
+
+    Attributes:
+        counters: ``ticks``, ``late_ticks`` (a tick more than one period late: skipped), ``samples``
+            (bodies x ticks), ``sent``, ``dropped`` (dropout), ``errors``, ``publish_us`` (time spent).
+        started: set once the session is open and the first tick went out.
+    """
+
+    def __init__(
+        self,
+        settings: MocapSettings = MocapSettings(),
+        obstacles: Sequence[MocapObstacle] = (),
+        *,
+        vehicles: Iterable[tuple[str, Any, float | None]] = (),
+        vehicle_radii: dict[str, float] | None = None,
+        session: Any = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.settings = settings
+        self.obstacles = tuple(obstacles)
+        self._vehicles = tuple(vehicles)
+        self._vehicle_radii = dict(vehicle_radii or {})
+        names = [o.name for o in self.obstacles] + [v[0] for v in self._vehicles]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ValueError(f"mocap body names must be unique, repeated: {sorted(dup)}")
+        self._session = session
+        self._own_session = session is None
+        self._clock = clock
+        self._rng = np.random.default_rng(settings.seed)
+        self._publisher: Any = None
+        self._emulator: Any = None
+        self._t0 = 0.0
+        self.counters: Counter[str] = Counter()
+        self.started = asyncio.Event()
+        self.last_t_s: float | None = None
+
+    # ------------------------------------------------------------------ bodies and time
+    def bodies(self, t_s: float) -> list[MocapBody]:
+        """Every body's pose at sender time t_s (obstacles from their motion, vehicles from their sims)."""
+        out = [obstacle_body(o, t_s) for o in self.obstacles]
+        if self.settings.publish_vehicles:
+            for name, sim, radius in self._vehicles:
+                out.append(vehicle_body(name, sim, radius))
+            if self._emulator is not None:
+                for ev in getattr(self._emulator, "vehicles", ()):
+                    name = emulator_vehicle_name(ev)
+                    out.append(vehicle_body(name, ev.sim, self._vehicle_radii.get(name)))
+        return out
+
+    def sender_time_s(self) -> float:
+        """Physics time of the emulator (or of the first standalone vehicle), else time since start."""
+        em = self._emulator
+        if em is not None:
+            t = getattr(em, "t_s", None)
+            if isinstance(t, (int, float)):
+                return float(t)
+            vs = getattr(em, "vehicles", ())
+            if vs:
+                return float(vs[0].sim.t_s)
+        if self._vehicles:
+            return float(self._vehicles[0][1].t_s)
+        return self._clock() - self._t0
+
+    # ------------------------------------------------------------------ publishing
+    def publish_tick(self, t_s: float | None = None) -> int:
+        """Publish one sample of every body (minus dropouts); returns how many went out. Never raises
+        for a single bad body (counted in ``errors``)."""
+        if self._publisher is None:
+            raise RuntimeError("MocapPublisher.publish_tick before open(): no Zenoh session")
+        t0 = time.perf_counter()
+        t = self.sender_time_s() if t_s is None else t_s
+        s = self.settings
+        sent = 0
+        self.counters["ticks"] += 1
+        for b in self.bodies(t):
+            self.counters["samples"] += 1
+            if s.dropout > 0.0 and self._rng.random() < s.dropout:
+                self.counters["dropped"] += 1
+                continue
+            p = b.p_enu_m
+            if s.noise_std_m > 0.0:
+                n = self._rng.normal(0.0, s.noise_std_m, 3)
+                p = (p[0] + n[0], p[1] + n[1], p[2] + n[2])
+            try:
+                self._publisher.publish(b.name, t, p, b.q_wxyz, b.radius_m)
+            except Exception:  # noqa: BLE001 - one bad body (NaN from a diverged sim) must not stop the mocap
+                self.counters["errors"] += 1
+                continue
+            sent += 1
+        self.counters["sent"] += sent
+        self.counters["publish_us"] += int((time.perf_counter() - t0) * 1e6)
+        self.last_t_s = t
+        return sent
+
+    async def open(self) -> None:
+        """Open the Zenoh session (off the loop: opening may take ~0.5 s) and the pose publisher."""
+        from links.zenoh_feed import PosePublisher, open_session
+
+        if self._session is None:
+            s = self.settings
+            self._session = await asyncio.to_thread(open_session, list(s.connect), list(s.listen))
+        self._publisher = PosePublisher(self._session, fmt=self.settings.fmt, key_prefix=self.settings.key_prefix)
+
+    def close(self) -> None:
+        """Undeclare the publishers and close the session if this object opened it. Idempotent."""
+        if self._publisher is not None:
+            self._publisher.close()
+            self._publisher = None
+        if self._own_session and self._session is not None:
+            try:
+                self._session.close()
+            finally:
+                self._session = None
+
+    def key_for(self, body: str) -> str:
+        prefix = self.settings.key_prefix or ("coneguard/mocap" if self.settings.fmt == "json" else "mocap")
+        return f"{prefix}/{body}/pose"
+
+    async def run(self, emulator: Any = None, duration_s: float | None = None) -> None:
+        """Publish at ``rate_hz`` until cancelled (or for ``duration_s``). As an Emulator extra the
+        emulator is passed in and its vehicles are published too."""
+        self._emulator = emulator
+        if self._publisher is None:
+            await self.open()
+        period = 1.0 / self.settings.rate_hz
+        try:
+            start = self._t0 = self._clock()
+            k = 0
+            while duration_s is None or k * period < duration_s:
+                self.publish_tick()
+                if k == 0:
+                    self.started.set()
+                k += 1
+                deadline = start + k * period
+                now = self._clock()
+                if now > deadline + period:
+                    # the loop was blocked: skip the missed ticks rather than burst them out
+                    missed = int((now - deadline) / period)
+                    self.counters["late_ticks"] += missed
+                    k += missed
+                    deadline = start + k * period
+                await asyncio.sleep(max(0.0, deadline - now))
+        finally:
+            self.close()
+
+
+# ---------------------------------------------------------------------- standalone
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--fleet", required=True, help="fleet TOML file (its obstacles and [mocap] table are used)")
+    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    from sitl.fleet import load_fleet, mocap_publisher
+
+    spec = load_fleet(args.fleet)
+    pub = mocap_publisher(spec, include_vehicles=False)
+    try:
+        asyncio.run(pub.run(None, duration_s=args.duration))
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sitl.mocap", description="publish the scripted obstacles of a fleet file as mocap poses over Zenoh")
+    add_arguments(parser)
+    return run_cli(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
