@@ -43,7 +43,7 @@ __all__ = [
     "InitialState", "GeometryConfig", "LimitsConfig", "ControllerConfig", "LinearControllerConfig",
     "TerminalControllerConfig", "ReferenceConfig", "CircleReferenceConfig", "LissajousReferenceConfig",
     "SplineReferenceConfig", "DisturbanceConfig", "ObstacleConfig", "load_config", "parse_config",
-    "schema_markdown",
+    "schema_markdown", "FailsafeConfig", "InnerLoopConfig", "ZenohConfig", "AppConfig",
 ]
 
 VEHICLE_KINDS = ("quadrotor", "ackermann", "diffdrive")
@@ -534,6 +534,86 @@ class DisturbanceConfig:
     velocity_noise_std_mps: float = param(0.0, unit="m/s", range="[0, 10]", doc="Gaussian noise on the measured velocity")
 
 
+# ---- mission app keys (links, failsafes, inner-loop compensation, Zenoh, flight sequence) ----------------
+
+_ZENOH_SCHEMES = ("tcp/", "udp/", "tls/", "quic/", "unixsock-stream/", "ws/")
+
+
+@section(doc="Watchdogs of the mission app (mission.failsafe): what is stale when, and whether to resume.")
+class FailsafeConfig:
+    telemetry_timeout_s: float = param(0.25, unit="s", range="(0, 10]",
+                                       doc="no position for this long: brake (zero-velocity setpoints)")
+    link_timeout_s: float = param(2.0, unit="s", range="(0, 30]", doc="no HEARTBEAT for this long: link lost, brake")
+    track_max_age_s: float = param(0.5, unit="s", range="(0, 30]",
+                                   doc="an obstacle track (last seen inside the sensing radius) older than this: brake")
+    qp_fallback_hold_s: float = param(1.0, unit="s", range="(0, 60]",
+                                      doc="safety filter in its braking fallback for this long: brake setpoints")
+    hold_mode_after_s: float = param(1.0, unit="s", range="(0, 60]",
+                                     doc="link/telemetry loss lasting this long: also ask the autopilot for HOLD")
+    resume_after_link_loss: bool = param(False, doc="resume tracking when the link/telemetry comes back "
+                                                    "(false: the mission of that vehicle ends: land/stop)")
+
+
+@section(doc="Compensation of the autopilot's inner loops by the vehicle adapter (mission.vehicles).")
+class InnerLoopConfig:
+    speed_lead_s: float = param(0.25, unit="s", range="[0, 5]",
+                                doc="rovers: speed setpoint lead = time constant of the autopilot speed loop")
+    heading_lead_s: float = param(0.5, unit="s", range="[0, 5]",
+                                  doc="PX4 rovers: heading setpoint lead = 1 / gain of the autopilot heading loop")
+    steer_lead_s: float = param(0.05, unit="s", range="[0, 1]", doc="Ackermann: steering lead = servo time constant")
+    steer_fusion_gain: float = param(0.1, range="[0, 1]",
+                                     doc="Ackermann steering estimate: weight of the yaw-rate measurement per tick")
+    steer_fusion_min_speed_mps: float = param(0.2, unit="m/s", range="(0, 100]",
+                                              doc="Ackermann: the yaw rate is used for the steering estimate above this speed")
+    windup_speed_mps: float = param(0.5, unit="m/s", range="(0, 100]",
+                                    doc="rovers: how far the integrated speed may lead the measured one")
+    windup_heading_rad: float = param(0.6, unit="rad", range="(0, 3.15]",
+                                      doc="PX4 rovers: how far the integrated heading may lead the measured one")
+    alt_kp_per_s2: float = param(4.0, unit="1/s^2", range="(0, 100]",
+                                 doc="ArduCopter: altitude-hold P gain of the app (accel-only setpoints)")
+    alt_kd_per_s: float = param(3.0, unit="1/s", range="[0, 100]", doc="ArduCopter: altitude-hold D gain")
+    alt_accel_max_mps2: float = param(3.0, unit="m/s^2", range="(0, 20]", doc="ArduCopter: |z acceleration| limit")
+
+
+@section(doc="Zenoh session of the app: the obstacle feed (mocap poses) and the published tracks/states.")
+class ZenohConfig:
+    connect: tuple[str, ...] = param(("tcp/127.0.0.1:7447",), doc="endpoints to connect to (e.g. a zenohd or the mocap)")
+    listen: tuple[str, ...] = param((), doc="endpoints to listen on (none by default)")
+    mode: str = param("peer", choices=("peer", "client"), doc="Zenoh session mode")
+    multicast_scouting: bool = param(False, doc="opt-in multicast scouting (off: explicit endpoints only)")
+    pose_keys: tuple[str, ...] = param(("coneguard/mocap/*/pose", "mocap/*/pose"), min_length=1,
+                                       doc="key expressions of the pose samples (JSON or ROS 2 PoseStamped CDR)")
+    publish_tracks: bool = param(True, doc="publish estimated tracks (coneguard/tracks/<body>) and vehicle states")
+    publish_rate_hz: float = param(10.0, unit="Hz", range="(0, 1000]", doc="rate of those publications")
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        for name in ("connect", "listen"):
+            for i, e in enumerate(getattr(self, name)):
+                if not e.startswith(_ZENOH_SCHEMES) or len(e.split("/", 1)[1]) == 0:
+                    yield f"{name}[{i}]", f"{e!r} is not a Zenoh endpoint: expected e.g. 'tcp/127.0.0.1:7447'"
+        if self.mode == "client" and not self.connect:
+            yield "connect", "a client session needs at least one connect endpoint"
+        for i, k in enumerate(self.pose_keys):
+            if not k or k.startswith("/") or k.endswith("/") or "//" in k:
+                yield f"pose_keys[{i}]", f"{k!r} is not a Zenoh key expression (no leading/trailing or double '/')"
+
+
+@section(doc="Flight sequence of the mission app: timeouts and the start/stop behaviour.")
+class AppConfig:
+    connect_timeout_s: float = param(10.0, unit="s", range="(0, 600]", doc="wait for the first HEARTBEAT")
+    ready_timeout_s: float = param(10.0, unit="s", range="(0, 600]", doc="wait for a streaming position estimate")
+    track_wait_s: float = param(5.0, unit="s", range="[0, 600]",
+                                doc="wait before arming until every configured obstacle has a track")
+    takeoff_timeout_s: float = param(30.0, unit="s", range="(0, 600]", doc="quadrotor: climb to altitude_m")
+    land_timeout_s: float = param(30.0, unit="s", range="(0, 600]", doc="quadrotor: land; rovers: come to a stop")
+    prestream_s: float = param(0.3, unit="s", range="[0, 10]",
+                               doc="stream setpoints this long before asking for OFFBOARD/GUIDED (PX4 needs them)")
+    stop_speed_mps: float = param(0.05, unit="m/s", range="(0, 10]", doc="rovers count as stopped below this speed")
+    fleet_obstacles: bool = param(True, doc="the other vehicles of the mission are obstacles (their mocap bodies)")
+    log_fsync: bool = param(False, doc="fsync the flight log every tick (power-loss safety; costs time per tick)")
+    live_view: bool = param(True, doc="show the live terminal view (plain lines when stdout is not a terminal)")
+
+
 @section(doc="One vehicle.")
 class VehicleConfig:
     name: str = param(REQUIRED, doc="unique name (also its mocap body and log folder)")
@@ -549,8 +629,22 @@ class VehicleConfig:
     reference: ReferenceConfig = param(REQUIRED, doc="reference trajectory")
     disturbance: DisturbanceConfig = param(DisturbanceConfig(), doc="truth disturbance and noise")
     safety: SafetyConfig | None = param(None, doc="per-vehicle override of [safety] (keys not given inherit it)")
+    backend: str = param("mavlink", choices=("mavlink", "mavsdk"),
+                         doc="vehicle link backend: coneguard's asyncio MAVLink, or MAVSDK (PX4 quadrotors)")
+    system_id: int = param(0, range="[0, 255]", doc="autopilot system id on the link (0: the first autopilot heard)")
+    mocap_body: str = param("", doc="own mocap body: excluded from its obstacles, an obstacle for the others "
+                                    "(default: name)")
+    failsafe: FailsafeConfig = param(FailsafeConfig(), doc="watchdogs")
+    inner_loop: InnerLoopConfig = param(InnerLoopConfig(), doc="inner-loop compensation of the adapter")
+
+    @property
+    def body(self) -> str:
+        """The vehicle's own mocap body name."""
+        return self.mocap_body or self.name
 
     def _check(self) -> Iterator[tuple[str, str]]:
+        if self.backend == "mavsdk" and self.link == "sim":
+            yield "backend", "'mavsdk' needs a MAVLink link ('sitl' or a URL), not link = 'sim'"
         lim = self.limits
         if self.kind in ROVER_KINDS:
             if lim.v_min_mps <= 0.0:
@@ -731,6 +825,8 @@ class MissionConfig:
     mocap: MocapConfig = param(MocapConfig(), doc="motion capture of the obstacles")
     vehicles: tuple[VehicleConfig, ...] = param(REQUIRED, min_length=1, doc="[[vehicles]] array of tables")
     obstacles: tuple[ObstacleConfig, ...] = param((), doc="[[obstacles]] array of tables")
+    zenoh: ZenohConfig = param(ZenohConfig(), doc="Zenoh session of the mission app")
+    app: AppConfig = param(AppConfig(), doc="flight sequence of the mission app")
     source: str = field(default="<config>", compare=False, metadata={"internal": True})
 
     def _check(self) -> Iterator[tuple[str, str]]:
