@@ -220,6 +220,8 @@ class SimVehicle:
             self._uni = Unicycle()
             self._x = self._uni.state_from_pose(p0, yaw0, 0.0)
             self._landed = "on_ground"
+        if self.kind != "quadrotor":
+            self._v_planar = self._planar_velocity()
 
     # ------------------------------------------------------------------ motors
     def arm(self) -> None:
@@ -324,12 +326,12 @@ class SimVehicle:
             self._quad_ground_and_state()
             v_new = np.array([self._x[2], self._x[3], self._x[7]])
         else:
-            v_old = self._planar_velocity()
+            v_old = self._v_planar  # cached from the previous sub-step (one model.velocity call per step)
             w = self._rover_inputs(d, h)
             model = self._ack if self.kind == "ackermann" else self._uni
             self._x = rk4_step(model.native_dynamics, self._x, w, h)
             self._rover_limits()
-            v_new = self._planar_velocity()
+            v_new = self._v_planar = self._planar_velocity()
         self._a_enu = (v_new - v_old) / h
         self.t_s += h
         self.physics_steps += 1
@@ -523,7 +525,7 @@ class SimVehicle:
     def v_enu_mps(self) -> Array:
         if self.kind == "quadrotor":
             return np.array([self._x[2], self._x[3], self._x[7]])
-        return self._planar_velocity()
+        return self._v_planar.copy()
 
     @property
     def a_enu_mps2(self) -> Array:

@@ -1,0 +1,186 @@
+"""Emulator capacity benchmark (``python -m bench.emulator [--json] [--quick]``).
+
+Two measurements, both in this one process:
+
+1. **Physics alone**: SimVehicle stepping at 200 Hz (RK4 of the true native models, inner loops,
+   matched disturbance, d_bar > 0) without any I/O; reports the real-time factor (simulated seconds
+   per wall second) per vehicle kind, and how many vehicles one core could step in real time.
+2. **Full emulator**: the protocol half's ``sitl.emulator.Emulator`` with N vehicles, physics at
+   200 Hz, every telemetry stream at its nominal rate, plus the mocap publishing every body at
+   120 Hz over Zenoh; a real UDP client on 127.0.0.1 per vehicle (answering the PX4-SITL style
+   "vehicle sends to 14540 + i" scheme) counts received messages per id and second. N grows until a
+   vehicle falls under 95 % of a nominal rate or the physics under 95 % of 200 steps/s.
+
+Speeds are wall-clock and machine dependent; the numbers are reported, never asserted.
+The last line with ``--json`` is one JSON object with every number.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import socket
+import sys
+import time
+from collections import Counter
+from typing import Any
+
+PHYSICS_RATE_HZ = 200.0
+MOCAP_RATE_HZ = 120.0
+RATE_FRACTION = 0.95
+
+
+# ---------------------------------------------------------------------- physics alone
+
+
+def _moving_vehicle(kind: str, i: int) -> Any:
+    from sitl.vehicle import SimVehicle, SimVehicleParams
+
+    v = SimVehicle(SimVehicleParams(kind, d_bar=0.2, noise_p_std_m=0.01, noise_v_std_mps=0.02, seed=i),  # type: ignore[arg-type]
+                   p_enu_m=(float(i), 0.0, 0.0))
+    v.arm()
+    if kind == "quadrotor":
+        v.takeoff(2.0)
+        v.step(3.0)
+        v.set_accel_target([0.3, 0.2])  # accelerate: every loop branch of a flying quad runs
+    else:
+        v.set_body_velocity_target(0.2 if kind == "diffdrive" else 1.5, 0.0, 0.0, 0.5)
+    return v
+
+
+def bench_physics(kinds: tuple[str, ...], n_vehicles: int, sim_s: float) -> list[dict[str, Any]]:
+    """Step n vehicles of each kind by 1/200 s for sim_s; the RTF of the group and per vehicle."""
+    rows = []
+    dt = 1.0 / PHYSICS_RATE_HZ
+    steps = int(round(sim_s * PHYSICS_RATE_HZ))
+    for kind in kinds:
+        fleet = [_moving_vehicle(kind, i) for i in range(n_vehicles)]
+        for v in fleet:
+            v.step(0.05)  # warm-up (allocations, caches)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            for v in fleet:
+                v.step(dt)
+                v.reported()  # what a telemetry send would read
+        wall = time.perf_counter() - t0
+        rtf_group = sim_s / wall
+        rows.append({
+            "kind": kind,
+            "vehicles": n_vehicles,
+            "sim_s": sim_s,
+            "wall_s": wall,
+            "rtf_group": rtf_group,
+            "us_per_step": wall / (steps * n_vehicles) * 1e6,
+            "vehicles_realtime_1core": rtf_group * n_vehicles,
+        })
+    return rows
+
+
+# ---------------------------------------------------------------------- full emulator
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def emulator_available() -> bool:
+    try:
+        import sitl.emulator  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+async def bench_emulator_n(n: int, window_s: float) -> dict[str, Any]:  # pragma: no cover - needs sitl.emulator
+    """Run N vehicles in one Emulator; measure received rates per message at real UDP clients."""
+    from bench._emulator_clients import measure_emulator
+
+    return await measure_emulator(n, window_s, PHYSICS_RATE_HZ, MOCAP_RATE_HZ)
+
+
+def bench_emulator(max_n: int, window_s: float, start_n: int = 1) -> tuple[list[dict[str, Any]], int | None]:
+    """Grow N (1, 2, 4, ...) until a rate falls under 95 % of nominal; returns rows and the largest passing N."""
+    rows: list[dict[str, Any]] = []
+    best: int | None = None
+    n = start_n
+    while n <= max_n:
+        row = asyncio.run(bench_emulator_n(n, window_s))
+        rows.append(row)
+        if not row["ok"]:
+            break
+        best = n
+        n *= 2
+    if best is not None and rows and not rows[-1]["ok"] and rows[-1]["vehicles"] > best + 1:
+        # bisect between the last good and the first bad N
+        lo, hi = best, rows[-1]["vehicles"]
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            row = asyncio.run(bench_emulator_n(mid, window_s))
+            rows.append(row)
+            if row["ok"]:
+                lo = best = mid
+            else:
+                hi = mid
+    return rows, best
+
+
+# ---------------------------------------------------------------------- report
+
+
+def _table(headers: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
+    line = "  ".join(h.rjust(w) for h, w in zip(headers, widths))
+    out = [line, "  ".join("-" * w for w in widths)]
+    out += ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows]
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.emulator", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object with every number on the last line")
+    ap.add_argument("--quick", action="store_true", help="short windows (a smoke run, noisier numbers)")
+    ap.add_argument("--physics-vehicles", type=int, default=10, help="vehicles per kind in the physics-only run")
+    ap.add_argument("--max-vehicles", type=int, default=64, help="largest fleet tried in the emulator run")
+    ap.add_argument("--no-emulator", action="store_true", help="physics only")
+    args = ap.parse_args(argv)
+    sim_s = 2.0 if args.quick else 10.0
+    window_s = 2.0 if args.quick else 5.0
+
+    result: dict[str, Any] = {"cpu_count": os.cpu_count(), "python": sys.version.split()[0],
+                              "physics_rate_hz": PHYSICS_RATE_HZ}
+    phys = bench_physics(("quadrotor", "ackermann", "diffdrive"), args.physics_vehicles, sim_s)
+    result["physics"] = phys
+    print("Physics alone (SimVehicle.step at 200 Hz + reported(), d_bar = 0.2, no I/O)")
+    print(_table(["kind", "vehicles", "sim s", "wall s", "RTF (group)", "us/step/vehicle", "vehicles @ real time"],
+                 [[r["kind"], str(r["vehicles"]), f"{r['sim_s']:.1f}", f"{r['wall_s']:.2f}", f"{r['rtf_group']:.1f}",
+                   f"{r['us_per_step']:.1f}", f"{r['vehicles_realtime_1core']:.0f}"] for r in phys]))
+    print()
+
+    if args.no_emulator:
+        result["emulator"] = None
+    elif not emulator_available():
+        print("Full emulator: sitl.emulator is not available in this tree; skipped")
+        result["emulator"] = None
+    else:
+        rows, best = bench_emulator(args.max_vehicles, window_s)
+        result["emulator"] = {"rows": rows, "max_vehicles_at_95pct": best, "window_s": window_s}
+        print(f"Full emulator (physics {PHYSICS_RATE_HZ:.0f} Hz, full telemetry, mocap {MOCAP_RATE_HZ:.0f} Hz; "
+              f"window {window_s:.0f} s; ok = every stream >= {RATE_FRACTION:.0%} of nominal)")
+        print(_table(
+            ["vehicles", "physics steps/s (min)", "worst stream", "worst % of nominal", "msgs/s total", "mocap % (min)", "ok"],
+            [[str(r["vehicles"]), f"{r['physics_rate_min_hz']:.1f}", r["worst_stream"], f"{100 * r['worst_fraction']:.1f}",
+              f"{r['rx_msgs_per_s']:.0f}", f"{100 * r['mocap_fraction_min']:.1f}" if r.get("mocap_fraction_min") is not None else "-",
+              "yes" if r["ok"] else "no"] for r in rows]))
+        print(f"largest fleet at >= {RATE_FRACTION:.0%} of every nominal rate: {best}")
+    if args.json:
+        print(json.dumps(result, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
