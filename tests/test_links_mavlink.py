@@ -53,6 +53,7 @@ class PeerAutopilot:
         self.deny: set[int] = set()
         self.in_progress: set[int] = set()
         self.ack_target: tuple[int, int] | None = None  # override ACK addressing
+        self.position_ned = (0.0, 0.0, 0.0)
         self.link.add_handler(self._on)
 
     def _hb(self) -> HeartbeatSpec:
@@ -85,6 +86,9 @@ class PeerAutopilot:
                 self.custom_mode = px4_custom_mode(int(m.param2), int(m.param3)) if self.autopilot == mav.MAV_AUTOPILOT_PX4 else int(m.param2)
             elif m.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
                 self.intervals[int(m.param1)] = m.param2
+            elif m.command == mav.MAV_CMD_NAV_TAKEOFF and math.isnan(m.param7):
+                # PX4 semantics: NaN altitude means MIS_TAKEOFF_ALT; the peer "teleports" up
+                self.position_ned = (0.0, 0.0, -self.params.get("MIS_TAKEOFF_ALT", 2.5))
             self.ack(m, mav.MAV_RESULT_ACCEPTED)
             self._state_changed()
         elif name == "SET_POSITION_TARGET_LOCAL_NED":
@@ -97,11 +101,32 @@ class PeerAutopilot:
     def send_position_ned(self, x: float, y: float, z: float, vx: float = 0.0, vy: float = 0.0, vz: float = 0.0) -> None:
         self.link.send(mav.MAVLink_local_position_ned_message(self.link.time_boot_ms(), x, y, z, vx, vy, vz))
 
+    def start_streaming(self, rate_hz: float = 50.0) -> None:
+        """Stream a hovering-vehicle telemetry set (what MAVSDK needs for health and position)."""
+
+        async def loop() -> None:
+            sensors = 0x1 | 0x2 | 0x4 | 0x20 | (1 << 28)  # gyro, accel, mag, GPS, prearm
+            while True:
+                self.send_position_ned(*self.position_ned)
+                self.link.send(mav.MAVLink_attitude_message(self.link.time_boot_ms(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+                self.link.send(mav.MAVLink_sys_status_message(sensors, sensors, sensors, 500, 12000, -1, -1, 0, 0, 0, 0, 0, 0))
+                self.link.send(mav.MAVLink_extended_sys_state_message(0, mav.MAV_LANDED_STATE_ON_GROUND))
+                await asyncio.sleep(1.0 / rate_hz)
+
+        self._stream_task = asyncio.ensure_future(loop())
+
     async def __aenter__(self) -> "PeerAutopilot":
         await self.link.open()
         return self
 
     async def __aexit__(self, *exc: object) -> None:
+        task = getattr(self, "_stream_task", None)
+        if task is not None:
+            task.cancel()
+            try:
+                await task
+            except asyncio.CancelledError:
+                pass
         await self.link.close()
 
 
@@ -189,8 +214,9 @@ def test_heartbeats_both_ways_and_vehicle_identity():
             await v.wait_heartbeat()
             assert v.flavour is Flavour.PX4 and v.mav_type == mav.MAV_TYPE_QUADROTOR and v.mode == "HOLD" and not v.armed
             assert math.isnan(v.fill)
-            # our heartbeat reaches the peer once it has spoken (udpin learns the address)
-            hb = await peer.link.wait_message(255, "HEARTBEAT", 2.5)
+            # our heartbeat reaches the peer as soon as it has spoken (udpin learns the address then)
+            await until(lambda: peer.link.latest(255, "HEARTBEAT", 190) is not None, what="GCS heartbeat at the peer")
+            hb = peer.link.latest(255, "HEARTBEAT", 190).msg
             assert (hb.type, hb.autopilot, hb.get_srcComponent()) == (mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 190)
             assert hb.get_header().mlen > 0 and hb._header.incompat_flags == 0 and hb.get_msgbuf()[0] == 0xFD  # MAVLink 2
 
