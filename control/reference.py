@@ -214,6 +214,8 @@ class SplineRef:
         self.length_m = float(self._sub_s[-1])
         self.period_s: float | None = self.length_m / self.speed_mps if loop else None
         self.duration_s = self.length_m / self.speed_mps
+        # time at which the reference passes each waypoint (the spline knots)
+        self.knot_times_s = self._sub_s[:: m] / self.speed_mps
 
     def _arc(self, u0: Array, u1: Array, k: Array) -> Array:
         """Arc length between u0 and u1 inside knot interval k (8-point Gauss-Legendre)."""
