@@ -79,6 +79,58 @@ def bench_physics(kinds: tuple[str, ...], n_vehicles: int, sim_s: float) -> list
     return rows
 
 
+# ---------------------------------------------------------------------- mocap publishing cost
+
+
+def bench_mocap(n_bodies: int, ticks: int) -> dict[str, Any]:
+    """Cost of one MocapPublisher tick on the loop that also steps the physics (JSON, a live subscriber)."""
+    from links.zenoh_feed import open_session
+    from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings
+    from sitl.scripted import Circle
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    obstacles = [MocapObstacle(f"b{i}", 0.2, Circle((0.0, 0.0), 1.0 + i, 0.3)) for i in range(n_bodies)]
+    pub = MocapPublisher(MocapSettings(listen=(ep,), noise_std_m=0.01), obstacles)
+    received = Counter()
+
+    async def run() -> None:
+        await pub.open()
+        sub_session = await asyncio.to_thread(open_session, [ep], [])
+        sub = sub_session.declare_subscriber("coneguard/mocap/*/pose", lambda _s: received.update(("n",)))
+        try:
+            deadline = time.monotonic() + 5.0
+            while received["n"] == 0 and time.monotonic() < deadline:
+                pub.publish_tick(0.0)
+                await asyncio.sleep(0.01)
+            pub.counters.clear()
+            t0 = time.perf_counter()
+            worst = 0.0
+            for k in range(ticks):
+                a = time.perf_counter()
+                pub.publish_tick(k / MOCAP_RATE_HZ)
+                worst = max(worst, time.perf_counter() - a)
+            wall = time.perf_counter() - t0
+            pub.counters["wall_us"] = int(wall * 1e6)
+            pub.counters["worst_tick_us"] = int(worst * 1e6)
+        finally:
+            sub.undeclare()
+            sub_session.close()
+            pub.close()
+
+    asyncio.run(run())
+    c = pub.counters
+    us_per_sample = c["wall_us"] / max(1, c["sent"])
+    return {
+        "bodies": n_bodies,
+        "ticks": ticks,
+        "us_per_sample": us_per_sample,
+        "worst_tick_us": c["worst_tick_us"],
+        "core_fraction_at_120hz": us_per_sample * n_bodies * MOCAP_RATE_HZ * 1e-6,
+    }
+
+
 # ---------------------------------------------------------------------- full emulator
 
 
@@ -159,6 +211,14 @@ def main(argv: list[str] | None = None) -> int:
     print(_table(["kind", "vehicles", "sim s", "wall s", "RTF (group)", "us/step/vehicle", "vehicles @ real time"],
                  [[r["kind"], str(r["vehicles"]), f"{r['sim_s']:.1f}", f"{r['wall_s']:.2f}", f"{r['rtf_group']:.1f}",
                    f"{r['us_per_step']:.1f}", f"{r['vehicles_realtime_1core']:.0f}"] for r in phys]))
+    print()
+
+    moc = bench_mocap(10, 300 if args.quick else 2000)
+    result["mocap"] = moc
+    print("Mocap publishing on the physics loop (JSON, noise on, one live subscriber session)")
+    print(_table(["bodies", "us/sample", "worst tick us", "share of one core at 120 Hz"],
+                 [[str(moc["bodies"]), f"{moc['us_per_sample']:.1f}", str(moc["worst_tick_us"]),
+                   f"{100 * moc['core_fraction_at_120hz']:.2f} %"]]))
     print()
 
     if args.no_emulator:
