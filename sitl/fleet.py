@@ -13,7 +13,7 @@ format = "json"                 # or "cdr" (ROS 2 PoseStamped on mocap/<body>/po
 name = "quad"                   # mocap body name (unique)
 kind = "quadrotor"              # quadrotor | ackermann | diffdrive
 autopilot = "px4"               # px4 | ardupilot
-system_id = 1                   # unique, 1..255
+system_id = 1                   # unique, 1..254
 instance = 0                    # port = 14540 + instance unless port is given (unique)
 p_enu_m = [0.0, 0.0, 0.0]
 yaw_enu_rad = 0.0
@@ -74,7 +74,7 @@ class FleetError(ValueError):
 
 
 @dataclass(frozen=True)
-class VehicleSpec:
+class FleetVehicle:
     """One emulated vehicle of a fleet (ENU, SI)."""
 
     name: str
@@ -90,7 +90,7 @@ class VehicleSpec:
 
 
 @dataclass(frozen=True)
-class ObstacleSpec:
+class FleetObstacle:
     """A scripted obstacle: its motion table is kept as given (``sitl.scripted.from_spec`` builds it)."""
 
     name: str
@@ -106,8 +106,8 @@ class ObstacleSpec:
 @dataclass(frozen=True)
 class FleetSpec:
     source: str
-    vehicles: tuple[VehicleSpec, ...]
-    obstacles: tuple[ObstacleSpec, ...]
+    vehicles: tuple[FleetVehicle, ...]
+    obstacles: tuple[FleetObstacle, ...]
     mocap: MocapSettings
     home: tuple[float, float, float] | None  # (lat_deg, lon_deg, alt_m) or None: the emulator's default
 
@@ -208,7 +208,7 @@ def _parse_mocap(c: _Ctx, raw: Any) -> MocapSettings:
         raise c.err("mocap", str(exc)) from None
 
 
-def _parse_vehicle(c: _Ctx, i: int, raw: Any) -> VehicleSpec:
+def _parse_vehicle(c: _Ctx, i: int, raw: Any) -> FleetVehicle:
     key = f"vehicles[{i}]"
     t = c.table(key, raw)
     c.no_unknown(key, t, _VEHICLE_KEYS)
@@ -219,8 +219,8 @@ def _parse_vehicle(c: _Ctx, i: int, raw: Any) -> VehicleSpec:
         check_body_name(name, "vehicle name")
     except ValueError as exc:
         raise c.err(f"{key}.name", str(exc)) from None
-    system_id = c.integer(f"{key}.system_id", c.require(key, t, "system_id"), 1, 255)
-    instance = c.integer(f"{key}.instance", t.get("instance", i), 0, 999)
+    system_id = c.integer(f"{key}.system_id", c.require(key, t, "system_id"), 1, 254)  # 255: ground stations
+    instance = c.integer(f"{key}.instance", t.get("instance", i), 0, 254)
     port = c.integer(f"{key}.port", t.get("port", PX4_BASE_PORT + instance), 1024, 65535)
     p = c.vector(f"{key}.p_enu_m", t.get("p_enu_m", [0.0, 0.0, 0.0]), (2, 3))
     p3 = (p[0], p[1], p[2] if len(p) == 3 else 0.0)
@@ -252,7 +252,7 @@ def _parse_vehicle(c: _Ctx, i: int, raw: Any) -> VehicleSpec:
         field_name = str(exc).split(" ", 1)[0]
         where = f"{key}.{field_name}" if field_name in _VEHICLE_SIM_KEYS else f"{key}.sim.{field_name}"
         raise c.err(where, str(exc)) from None
-    return VehicleSpec(name, kind, autopilot, system_id, instance, port, p3, yaw, radius, params)  # type: ignore[arg-type]
+    return FleetVehicle(name, kind, autopilot, system_id, instance, port, p3, yaw, radius, params)  # type: ignore[arg-type]
 
 
 def _parse_motion(c: _Ctx, key: str, t: Mapping[str, Any]) -> dict[str, Any]:
@@ -287,7 +287,7 @@ def _parse_motion(c: _Ctx, key: str, t: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _parse_obstacle(c: _Ctx, i: int, raw: Any) -> ObstacleSpec:
+def _parse_obstacle(c: _Ctx, i: int, raw: Any) -> FleetObstacle:
     key = f"obstacles[{i}]"
     t = c.table(key, raw)
     name = c.string(f"{key}.name", c.require(key, t, "name"))
@@ -302,7 +302,7 @@ def _parse_obstacle(c: _Ctx, i: int, raw: Any) -> ObstacleSpec:
         from_spec(motion)
     except ValueError as exc:
         raise c.err(key, str(exc)) from None
-    return ObstacleSpec(name, radius, z, motion)
+    return FleetObstacle(name, radius, z, motion)
 
 
 def parse_fleet(data: Mapping[str, Any], source: str = "<fleet>") -> FleetSpec:
@@ -372,3 +372,23 @@ def mocap_publisher(spec: FleetSpec, include_vehicles: bool = True, session: Any
                                     "publish_vehicles": False})
     radii = {v.name: v.radius_m for v in spec.vehicles if v.radius_m is not None}
     return MocapPublisher(settings, mocap_obstacles(spec), vehicle_radii=radii, session=session)
+
+
+def emulator_vehicle_specs(spec: FleetSpec, **overrides: Any) -> list[Any]:
+    """The fleet's vehicles as ``sitl.mavlink_vehicle.VehicleSpec`` for the Emulator.
+
+    ``overrides`` are applied to every vehicle (e.g. ``link="listen", port=0`` in tests, or a
+    ``signing_key``); the fleet's ``home`` becomes every vehicle's geodetic origin.
+    """
+    from sitl.mavlink_vehicle import VehicleSpec
+
+    out = []
+    for v in spec.vehicles:
+        kw: dict[str, Any] = dict(kind=v.kind, autopilot=v.autopilot, instance=v.instance, system_id=v.system_id,
+                                  name=v.name, port=v.port, p_enu_m=v.p_enu_m, yaw_enu_rad=v.yaw_enu_rad,
+                                  sim_params=v.params)
+        if spec.home is not None:
+            kw.update(home_lat_deg=spec.home[0], home_lon_deg=spec.home[1], home_alt_m=spec.home[2])
+        kw.update(overrides)
+        out.append(VehicleSpec(**kw))
+    return out
