@@ -20,7 +20,7 @@ How it maps onto MAVSDK, and what to know (MAVLINK.md, pitfalls 2, 3, 8, 11):
 * ``offboard.start()`` fails locally with NO_SETPOINT_SET unless a ``set_*`` was called first.
 * Acceleration with a held altitude: MAVSDK has no per-axis mask (``set_acceleration_ned`` is
   0xC3F, accel only), so :meth:`MavsdkVehicle.send_accel_setpoint_enu` with ``z_enu_m`` closes
-  an altitude PD loop here (``ALT_HOLD_KP``/``ALT_HOLD_KD``) on the latest telemetry.
+  an altitude PD loop here (``links.vehicle_link.altitude_hold_accel_enu``) on the latest telemetry.
 * Flight modes are MAVSDK's FlightMode names mapped to the PX4 names of ``links.mavlink.modes``.
 """
 
@@ -34,7 +34,7 @@ from typing import Any, Callable, Sequence
 
 from links import frames
 from links.errors import CommandDenied, LinkClosed, LinkConfigError, LinkError, LinkTimeout
-from links.vehicle_link import LandedState, Telemetry
+from links.vehicle_link import LandedState, Telemetry, altitude_hold_accel_enu
 
 #: MAVSDK waits for an autopilot heartbeat (1 Hz) this long.
 CONNECT_TIMEOUT_S = 5.0
@@ -48,10 +48,6 @@ TELEMETRY_WAIT_TIMEOUT_S = 2.0
 TAKEOFF_TIMEOUT_PER_M_S = 4.0
 TAKEOFF_TIMEOUT_MARGIN_S = 5.0
 TAKEOFF_DONE_FRACTION = 0.9
-#: altitude PD loop used when an acceleration setpoint asks for a held z (MAVSDK has no z-position mask).
-ALT_HOLD_KP = 4.0  # 1/s^2
-ALT_HOLD_KD = 3.0  # 1/s
-ALT_HOLD_MAX_ACCEL_MPS2 = 3.0
 #: telemetry rates requested (Hz).
 POSITION_RATE_HZ = 50.0
 ATTITUDE_RATE_HZ = 50.0
@@ -301,6 +297,18 @@ class MavsdkVehicle:
         with self._lock:
             return self._tel
 
+    def is_connected(self) -> bool:
+        """MAVSDK's view: a HEARTBEAT within its 3 s timeout."""
+        return self._system is not None and not self._closed and bool(self._system.is_connected())
+
+    @property
+    def flavour(self) -> str:
+        """"px4", "ardupilot" or "other" (``links.mavlink.modes.Flavour`` values)."""
+        if self._system is None:
+            return "other"
+        name = self._system.autopilot_type().name
+        return {"PX4": "px4", "ARDUPILOT": "ardupilot"}.get(name, "other")
+
     async def wait_telemetry(self, timeout_s: float = TELEMETRY_WAIT_TIMEOUT_S) -> Telemetry:
         try:
             await self._wait_update(True, timeout_s)
@@ -406,9 +414,7 @@ class MavsdkVehicle:
             if not math.isfinite(z_enu_m):
                 raise ValueError(f"z_enu_m is not finite ({z_enu_m})")
             tel = self.telemetry()
-            if tel.has_position:
-                az = ALT_HOLD_KP * (z_enu_m - tel.p_enu_m[2]) - ALT_HOLD_KD * tel.v_enu_mps[2]
-                az = max(-ALT_HOLD_MAX_ACCEL_MPS2, min(ALT_HOLD_MAX_ACCEL_MPS2, az))
+            az = altitude_hold_accel_enu(z_enu_m, tel.p_enu_m[2], tel.v_enu_mps[2])
         n, e, d = frames.enu_to_ned([a[0], a[1], az])
         self._offboard_call("set_acceleration_ned", AccelerationNed(float(n), float(e), float(d)))
 

@@ -80,6 +80,31 @@ class Telemetry:
         return now_mono_s - self.t_position_mono_s
 
 
+#: altitude PD loop used where an autopilot takes no "accel xy + position z" setpoint
+#: (ArduCopter GUIDED, MAVSDK's set_acceleration_ned): a_z = kp (z_ref - z) - kd v_z, clipped.
+ALT_HOLD_KP = 4.0  # 1/s^2
+ALT_HOLD_KD = 3.0  # 1/s
+ALT_HOLD_MAX_ACCEL_MPS2 = 3.0
+
+
+def altitude_hold_accel_enu(
+    z_ref_enu_m: float,
+    z_enu_m: float,
+    vz_enu_mps: float,
+    kp: float = ALT_HOLD_KP,
+    kd: float = ALT_HOLD_KD,
+    max_accel_mps2: float = ALT_HOLD_MAX_ACCEL_MPS2,
+) -> float:
+    """Vertical acceleration (ENU, up positive) that holds ``z_ref_enu_m``: a critically damped-ish PD.
+
+    Returns 0 when the state is not finite (no telemetry yet): better no vertical demand than NaN.
+    """
+    if not (math.isfinite(z_enu_m) and math.isfinite(vz_enu_mps)):
+        return 0.0
+    az = kp * (z_ref_enu_m - z_enu_m) - kd * vz_enu_mps
+    return max(-max_accel_mps2, min(max_accel_mps2, az))
+
+
 @runtime_checkable
 class VehicleLink(Protocol):
     """What the mission app needs from a vehicle backend (MAVLink: ``links.mavlink.Vehicle``,

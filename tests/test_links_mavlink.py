@@ -559,3 +559,25 @@ def test_serial_url_over_a_pty():
             os.close(slave)
 
     run(main())
+
+
+def test_arducopter_accel_with_altitude_uses_accel_only_and_an_altitude_loop():
+    """ArduCopter GUIDED rejects mixed pos/accel groups (MAVLINK.md A.4): z comes from a PD loop."""
+
+    async def main():
+        gcs, peer = await gcs_and_peer(autopilot=mav.MAV_AUTOPILOT_ARDUPILOTMEGA, mav_type=mav.MAV_TYPE_QUADROTOR)
+        async with gcs, peer:
+            v = gcs.vehicle(1)
+            await v.wait_heartbeat()
+            peer.send_position_ned(0.0, 0.0, -1.0)  # 1 m up, target 1.5 m: must accelerate upwards
+            await until(lambda: v.telemetry().has_position)
+            await v.send_accel_setpoint_enu((0.2, 0.0), z_enu_m=1.5)
+            peer.send_position_ned(0.0, 0.0, -2.0)  # now above the target: downwards
+            await until(lambda: v.telemetry().p_enu_m[2] == 2.0)
+            await v.send_accel_setpoint_enu((0.2, 0.0), z_enu_m=1.5)
+            await until(lambda: len(peer.setpoints) == 2)
+            up, down = peer.setpoints
+            assert up.type_mask == down.type_mask == MASK_ACCEL_ONLY
+            assert up.afy == pytest.approx(0.2) and up.afz < 0.0 < down.afz  # NED: negative is up
+
+    run(main())

@@ -31,7 +31,7 @@ from links.mavlink.modes import (
     flavour_of,
     is_offboard,
 )
-from links.vehicle_link import LandedState, Telemetry
+from links.vehicle_link import LandedState, Telemetry, altitude_hold_accel_enu
 
 #: after an accepted DO_SET_MODE, the HEARTBEAT must show the mode within this time (MAVSDK: 3 s).
 MODE_CONFIRM_TIMEOUT_S = 3.0
@@ -103,6 +103,8 @@ class Vehicle:
         self.last_setpoint_mono_s = -math.inf
         self.home_amsl_m: float | None = None
         self.owns_link = False
+        #: send MASK_ACCEL_XY_POS_Z even to non-PX4 autopilots (for autopilots that accept per-axis masks)
+        self.force_per_axis_accel = False
         self._tel = Telemetry()
         self._streams: dict[str, float] = dict(DEFAULT_STREAMS)
 
@@ -395,20 +397,24 @@ class Vehicle:
     def accel_setpoint_enu(self, a_enu_mps2: Sequence[float], z_enu_m: float | None = None) -> None:
         """Acceleration setpoint (sync). u = υ̇ of Eq. sys for the altitude-held quadrotor.
 
-        With ``z_enu_m``: ``MASK_ACCEL_XY_POS_Z`` (planar accel + held altitude; PX4). Without:
-        ``MASK_ACCEL_ONLY`` (0xC3F, ArduCopter's only accepted accel form); a 2-vector then means
-        a_z = 0 (the app's altitude-hold loop supplies a_z as the third component).
+        With ``z_enu_m`` on PX4: ``MASK_ACCEL_XY_POS_Z`` (planar accel + held altitude, per axis).
+        With ``z_enu_m`` elsewhere (ArduCopter GUIDED accepts no mixed groups): ``MASK_ACCEL_ONLY``
+        with a_z from :func:`links.vehicle_link.altitude_hold_accel_enu` on the latest telemetry.
+        Without ``z_enu_m``: ``MASK_ACCEL_ONLY`` (0xC3F); a 2-vector then means a_z = 0.
         """
         a = _finite("a_enu_mps2", a_enu_mps2)
         if len(a) not in (2, 3):
             raise ValueError(f"a_enu_mps2 must have 2 or 3 components, got {len(a)}")
         a3 = a if len(a) == 3 else [a[0], a[1], 0.0]
-        a_ned = frames.enu_to_ned(a3)
         if z_enu_m is not None:
             (z,) = _finite("z_enu_m", [z_enu_m])
-            self.send_position_target_local_ned(masks.MASK_ACCEL_XY_POS_Z, p_ned_m=(0.0, 0.0, -z), a_ned_mps2=(a_ned[0], a_ned[1], 0.0))
-        else:
-            self.send_position_target_local_ned(masks.MASK_ACCEL_ONLY, a_ned_mps2=a_ned)
+            if self.flavour is Flavour.PX4 or self.force_per_axis_accel:
+                a_ned = frames.enu_to_ned(a3)
+                self.send_position_target_local_ned(masks.MASK_ACCEL_XY_POS_Z, p_ned_m=(0.0, 0.0, -z), a_ned_mps2=(a_ned[0], a_ned[1], 0.0))
+                return
+            tel = self._tel
+            a3 = [a3[0], a3[1], altitude_hold_accel_enu(z, tel.p_enu_m[2], tel.v_enu_mps[2])]
+        self.send_position_target_local_ned(masks.MASK_ACCEL_ONLY, a_ned_mps2=frames.enu_to_ned(a3))
 
     def velocity_setpoint_enu(self, v_enu_mps: Sequence[float], yaw_enu_rad: float | None = None) -> None:
         """Velocity setpoint (sync): ``MASK_VEL_YAW`` with a yaw, ``MASK_VEL_ONLY`` without."""
