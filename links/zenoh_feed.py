@@ -445,7 +445,7 @@ class PosePublisher:
         """Put an already encoded (or, in tests, deliberately malformed) payload for ``body``."""
         pub = self._pubs.get(body)
         if pub is None:
-            pub = self._pubs[body] = self._session.declare_publisher(self.key_for(body))
+            pub = self._pubs[body] = self._session.declare_publisher(self.key_for(body), express=True)
         pub.put(payload)
         self.sent += 1
 
