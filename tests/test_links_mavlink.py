@@ -146,6 +146,22 @@ async def gcs_and_peer(**peer_kw: Any) -> tuple[MavlinkLink, PeerAutopilot]:
     return gcs, peer
 
 
+async def read_fd(fd: int, timeout_s: float = WAIT_S) -> bytes:
+    """Read what is available on ``fd`` through the loop (no thread left blocked if nothing comes)."""
+    loop = asyncio.get_running_loop()
+    fut: asyncio.Future[bytes] = loop.create_future()
+
+    def readable() -> None:
+        if not fut.done():
+            fut.set_result(os.read(fd, 65536))
+
+    loop.add_reader(fd, readable)
+    try:
+        return await asyncio.wait_for(fut, timeout_s)
+    finally:
+        loop.remove_reader(fd)
+
+
 def run(coro):
     return asyncio.run(asyncio.wait_for(coro, 20.0))
 
@@ -549,7 +565,7 @@ def test_serial_url_over_a_pty():
                 deadline = loop.time() + WAIT_S
                 got = None
                 while got is None and loop.time() < deadline:
-                    data = await loop.run_in_executor(None, os.read, master, 1024)
+                    data = await read_fd(master)
                     for m in parser.parse_buffer(data) or []:
                         if m.get_type() == "HEARTBEAT":
                             got = m
@@ -579,5 +595,39 @@ def test_arducopter_accel_with_altitude_uses_accel_only_and_an_altitude_loop():
             up, down = peer.setpoints
             assert up.type_mask == down.type_mask == MASK_ACCEL_ONLY
             assert up.afy == pytest.approx(0.2) and up.afz < 0.0 < down.afz  # NED: negative is up
+
+    run(main())
+
+
+def test_serial_writes_never_block_and_never_cut_a_packet():
+    """A serial peer that does not read: the pty fills up, the link buffers whole packets up to a
+    bound and then drops new ones; what comes out later parses without a single CRC error."""
+    pytest.importorskip("serial")
+
+    async def main():
+        master, slave = os.openpty()
+        try:
+            async with MavlinkLink(f"serial://{os.ttyname(slave)}:115200", heartbeat=None) as gcs:
+                tr = gcs._transport
+                n = 3000
+                for i in range(n):  # ~50 bytes each: far more than the pty and the bounded buffer hold
+                    gcs.send(mav.MAVLink_set_position_target_local_ned_message(i, 1, 1, 1, MASK_ACCEL_ONLY, 0, 0, 0, 0, 0, 0, 0.1, 0, 0, 0, 0))
+                assert tr.dropped > 0 and len(tr._out) <= tr.MAX_PENDING_BYTES
+                parser = mav.MAVLink(None)
+                parser.robust_parsing = True
+                got, bad = 0, 0
+                loop = asyncio.get_running_loop()
+                deadline = loop.time() + WAIT_S
+                while got + tr.dropped < n and loop.time() < deadline:
+                    data = await read_fd(master)
+                    for m in parser.parse_buffer(data) or []:
+                        if m.get_type() == "BAD_DATA":
+                            bad += 1
+                        else:
+                            got += 1
+                assert bad == 0 and got + tr.dropped == n
+        finally:
+            os.close(master)
+            os.close(slave)
 
     run(main())

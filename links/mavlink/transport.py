@@ -203,13 +203,17 @@ class SerialTransport(Transport):
     """pyserial port read through the loop's reader callback (POSIX)."""
 
     READ_CHUNK = 4096
+    #: bytes waiting for a slow serial port before new packets are dropped (~1 s at 57600 baud)
+    MAX_PENDING_BYTES = 8192
 
     def __init__(self, url: LinkUrl, on_data: OnData) -> None:
         self.url = url
         self.on_data = on_data
         self._ser: Any = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._out = bytearray()
         self.errors = 0
+        self.dropped = 0
 
     async def open(self) -> None:
         try:
@@ -237,16 +241,44 @@ class SerialTransport(Transport):
     def send(self, data: bytes, addr: Addr | None = None) -> None:
         if self._ser is None:
             raise LinkError(f"link {self.url} is closed")
+        if self._out:
+            # a previous packet is still draining: queue whole packets, bounded, never block
+            if len(self._out) + len(data) > self.MAX_PENDING_BYTES:
+                self.dropped += 1
+                return
+            self._out += data
+            return
         try:
-            os.write(self._ser.fileno(), data)
+            n = os.write(self._ser.fileno(), data)
         except BlockingIOError:
-            self.errors += 1  # output buffer full: drop rather than block the loop
+            n = 0
+        except OSError:
+            self.errors += 1
+            return
+        if n < len(data):
+            # keep the rest so the packet is not cut in half on the wire
+            self._out += data[n:]
+            assert self._loop is not None
+            self._loop.add_writer(self._ser.fileno(), self._writable)
+
+    def _writable(self) -> None:
+        try:
+            n = os.write(self._ser.fileno(), self._out)
+        except BlockingIOError:
+            return
+        except OSError:
+            self.errors += 1
+            n = len(self._out)
+        del self._out[:n]
+        if not self._out and self._loop is not None:
+            self._loop.remove_writer(self._ser.fileno())
 
     def close(self) -> None:
         if self._ser is not None:
             if self._loop is not None:
                 try:
                     self._loop.remove_reader(self._ser.fileno())
+                    self._loop.remove_writer(self._ser.fileno())
                 except (ValueError, RuntimeError):
                     pass
             self._ser.close()
