@@ -1,0 +1,165 @@
+"""Test support for the emulator tests: free ports and a small raw MAVLink client on loopback.
+
+`RawClient` is an independent asyncio UDP client with its own pymavlink codec (a GCS 255/190), so
+the tests check what really goes over the wire: it remembers every message it received and lets a
+test wait on a condition with a timeout (never a sleep).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+from collections import defaultdict
+from typing import Any, Callable
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago (bind 0, read back, release)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class RawClient(asyncio.DatagramProtocol):
+    """A minimal GCS: binds 127.0.0.1, sends to the vehicle, records what comes back."""
+
+    def __init__(self, system_id: int = 255, component_id: int = 190, signing_key: bytes | None = None) -> None:
+        self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
+        if signing_key is not None:
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = 1
+            self.mav.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+        self.transport: asyncio.DatagramTransport | None = None
+        self.remote: tuple[str, int] | None = None
+        self.received: dict[str, list[tuple[float, Any]]] = defaultdict(list)
+        self._changed = asyncio.Event()
+        self.vehicle_sysid: int | None = None
+
+    # -- lifecycle --------------------------------------------------------------------------
+    @classmethod
+    async def listen(cls, port: int, **kw: Any) -> "RawClient":
+        """udpin: bind ``port`` and wait for the vehicle to talk (PX4-SITL style)."""
+        self = cls(**kw)
+        loop = asyncio.get_running_loop()
+        await loop.create_datagram_endpoint(lambda: self, local_addr=("127.0.0.1", port))
+        return self
+
+    @classmethod
+    async def connect(cls, port: int, **kw: Any) -> "RawClient":
+        """udpout: bind any port and talk to the vehicle listening on ``port``."""
+        self = cls(**kw)
+        self.remote = ("127.0.0.1", port)
+        loop = asyncio.get_running_loop()
+        await loop.create_datagram_endpoint(lambda: self, local_addr=("127.0.0.1", 0))
+        return self
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+
+    # -- receive ------------------------------------------------------------------------------
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        if self.remote is None:
+            self.remote = addr
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except mavlink.MAVError:
+            return
+        now = time.monotonic()
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                continue
+            if m.get_type() == "HEARTBEAT" and self.vehicle_sysid is None:
+                self.vehicle_sysid = m.get_srcSystem()
+            self.received[m.get_type()].append((now, m))
+        self._changed.set()
+
+    def last(self, msg_type: str) -> Any | None:
+        lst = self.received.get(msg_type)
+        return lst[-1][1] if lst else None
+
+    def count(self, msg_type: str) -> int:
+        return len(self.received.get(msg_type, ()))
+
+    async def wait_for(self, msg_type: str, predicate: Callable[[Any], bool] = lambda m: True,
+                       timeout_s: float = 3.0, since: float | None = None) -> Any:
+        """The first message of a type (received after ``since``) that satisfies ``predicate``."""
+        deadline = time.monotonic() + timeout_s
+        checked = 0
+        while True:
+            lst = self.received.get(msg_type, [])
+            for t, m in lst[checked:]:
+                if (since is None or t >= since) and predicate(m):
+                    return m
+            checked = len(lst)
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise TimeoutError(f"no {msg_type} matching the condition within {timeout_s} s")
+            self._changed.clear()
+            try:
+                await asyncio.wait_for(self._changed.wait(), remaining)
+            except TimeoutError:
+                pass
+
+    async def wait_stamped(self, msg_type: str, predicate: Callable[[Any], bool] = lambda m: True,
+                           timeout_s: float = 3.0, since: float | None = None) -> tuple[float, Any]:
+        m = await self.wait_for(msg_type, predicate, timeout_s, since)
+        for t, mm in self.received[msg_type]:
+            if mm is m:
+                return t, m
+        raise AssertionError("unreachable")
+
+    # -- send ---------------------------------------------------------------------------------
+    def send(self, msg: Any) -> None:
+        assert self.transport is not None and self.remote is not None, "vehicle address unknown yet"
+        self.transport.sendto(msg.pack(self.mav), self.remote)
+        self.mav.seq = (self.mav.seq + 1) % 256
+
+    def send_raw(self, data: bytes) -> None:
+        assert self.transport is not None and self.remote is not None
+        self.transport.sendto(data, self.remote)
+
+    def heartbeat(self) -> None:
+        self.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+
+    async def command(self, command: int, *params: float, target: tuple[int, int] | None = None,
+                      timeout_s: float = 1.0) -> Any:
+        """COMMAND_LONG; returns the matching COMMAND_ACK (raises TimeoutError without one)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        ts, tc = target if target is not None else (self.vehicle_sysid or 1, 1)
+        since = time.monotonic()
+        self.send(mavlink.MAVLink_command_long_message(ts, tc, command, 0, *p))
+        return await self.wait_for("COMMAND_ACK", lambda m: m.command == command, timeout_s, since)
+
+    async def command_int(self, command: int, frame: int, p1: float, p2: float, p3: float, p4: float,
+                          x: int, y: int, z: float, timeout_s: float = 1.0) -> Any:
+        since = time.monotonic()
+        self.send(mavlink.MAVLink_command_int_message(self.vehicle_sysid or 1, 1, frame, command, 0, 0,
+                                                      p1, p2, p3, p4, x, y, z))
+        return await self.wait_for("COMMAND_ACK", lambda m: m.command == command, timeout_s, since)
+
+    def setpoint_local(self, type_mask: int, frame: int = mavlink.MAV_FRAME_LOCAL_NED,
+                       pos: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                       vel: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                       acc: tuple[float, float, float] = (0.0, 0.0, 0.0), yaw: float = 0.0, yaw_rate: float = 0.0,
+                       target_system: int | None = None) -> None:
+        self.send(mavlink.MAVLink_set_position_target_local_ned_message(
+            0, target_system if target_system is not None else (self.vehicle_sysid or 1), 1, frame, type_mask,
+            *pos, *vel, *acc, yaw, yaw_rate))
+
+
+async def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.01) -> None:
+    """Poll a condition with a timeout (TimeoutError names ``what``)."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(poll_s)
