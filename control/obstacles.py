@@ -235,7 +235,7 @@ class ObstacleTracker:
     """
 
     def __init__(self, radius_m: float, *, meas_std_m: float = 0.005, accel_psd: float = 0.002,
-                 window_s: float = 4.0, min_arc_rad: float = 0.3, min_samples: int = 10,
+                 window_s: float = 6.0, min_arc_rad: float = 0.3, min_samples: int = 10,
                  static_speed_mps: float = 0.02, max_gap_s: float = 2.0, max_path_radius_m: float = 50.0,
                  model: EstimatorChoice = "auto", refit_interval_s: float = 0.05, max_window_samples: int = 2000) -> None:
         if not radius_m >= 0:
