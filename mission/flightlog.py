@@ -1,7 +1,8 @@
 """Crash-safe flight log: one CSV row per control tick, appended and flushed to the kernel every tick.
 
-Layout of a run: ``runs/<timestamp>/<vehicle>/flight.csv`` (this module), ``meta.json`` (what the
-columns mean, the vehicle, the config), ``metrics.json`` (mission.metrics) and the plots.
+Layout of a run: ``runs/<timestamp>/<vehicle>/flight.csv`` (every tick) and ``log.csv`` (the
+tracking-phase ticks, the column contract of ``coneguard simulate``), both written by this module
+and both crash-safe; ``meta.json`` (what the columns mean, the vehicle, the config), ``metrics.json`` (mission.metrics) and the plots.
 
 Crash safety: the file is opened for appending, the header is written once, and every row is a
 single ``write`` of a complete line followed by ``flush`` (so it sits in the kernel's page cache:
@@ -26,7 +27,8 @@ from typing import IO, Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-FLIGHT_LOG_NAME = "flight.csv"
+FLIGHT_LOG_NAME = "flight.csv"  # every tick of the flight (all phases)
+TRACK_LOG_NAME = "log.csv"  # the tracking-phase ticks: the file mission.plots / mission.metrics read
 META_NAME = "meta.json"
 
 
@@ -190,38 +192,44 @@ def _json_default(obj: Any) -> Any:
 
 
 def columns_for(state_names: Iterable[str], bodies: Iterable[str]) -> list[str]:
-    """The column set of a vehicle's log (see :data:`BASE_COLUMNS`) plus its state and obstacle columns."""
+    """The columns of a vehicle's log: :data:`BASE_COLUMNS`, its native state, then 8 per obstacle body."""
     cols = list(BASE_COLUMNS)
-    cols += [f"x_{n}" for n in state_names]
+    cols += [f"state_{n}" for n in state_names]
     for b in bodies:
-        cols += [f"obs_{b}_px", f"obs_{b}_py", f"obs_{b}_vx", f"obs_{b}_vy", f"obs_{b}_r", f"obs_{b}_h",
-                 f"obs_{b}_active", f"obs_{b}_age_s"]
+        cols += [f"obs_{b}_x_m", f"obs_{b}_y_m", f"obs_{b}_vx_mps", f"obs_{b}_vy_mps", f"obs_{b}_r_m", f"h_{b}",
+                 f"clearance_{b}_m", f"on_{b}", f"age_{b}_s"]
     return cols
 
 
-#: Columns every vehicle log has (units in the names; ENU world frame; times in seconds).
+#: Columns every vehicle log has. The first block is the log contract of mission.simulate.write_log
+#: (read by mission.plots and mission.metrics); the rest is what only a real flight has (timings,
+#: setpoint on the wire, autopilot mode, failsafe). ENU world frame, SI units, times in seconds.
 BASE_COLUMNS: tuple[str, ...] = (
-    "tick",            # control tick index since the app started this vehicle
+    # -- shared with coneguard simulate
     "t_s",             # mission time: seconds since the reference clock started (NaN before)
+    "p_x_m", "p_y_m",  # p (Eq. eqn: sys)
+    "p_ref_x_m", "p_ref_y_m", "v_ref_x_mps", "v_ref_y_mps",
+    "e1_x_m", "e1_y_m",          # e1 = p_ref - p
+    "e2_x_mps", "e2_y_mps",      # e2 = p_ref_dot - upsilon
+    "S_x", "S_y",                # sliding variable
+    "u_smc_1", "u_smc_2",        # nominal SMC input (eqn:control_law_simplified)
+    "u_1", "u_2",                # filtered input u* (eq:main_qp_tv) that went out
+    "status",                    # safety filter status (solved, fallback_*)
+    "fallback", "min_h", "clearance_m", "active_rows", "qp_iterations", "correction", "slack_max",
+    "barrier_active",            # an obstacle row on, or the filter changed u
+    "lambda", "robot_radius_m",
+    # -- mission app only
+    "tick",            # control tick index since the vehicle's control loop started
     "t_mono_s",        # monotonic clock at the tick start
-    "phase",           # flight sequence phase (connect, arm, takeoff, prestream, offboard, launch, track, ...)
-    "jitter_s",        # tick start - scheduled deadline (>= 0 unless the clock is coarse)
+    "phase",           # flight sequence phase (prestream, offboard, track, stop, ...)
+    "jitter_s",        # tick start - scheduled deadline
     "period_s",        # time since the previous tick start
     "compute_us",      # tick work: telemetry -> state -> SMC -> QP -> setpoint sent
     "qp_us",           # of which the safety filter
-    "tel_age_s",       # age of the telemetry used
-    "px", "py", "vx", "vy",              # p and upsilon (Eq. eqn: sys), ENU
-    "alt_m", "yaw_rad", "speed_mps",
-    "ref_px", "ref_py", "ref_vx", "ref_vy", "ref_ax", "ref_ay",
-    "err_m",           # ||p - p_ref||
-    "S0", "S1",        # sliding variable
-    "u_smc0", "u_smc1",  # nominal SMC input (eqn:control_law_simplified)
-    "u0", "u1",        # filtered input u* (eq:main_qp_tv) actually used
-    "qp_status", "qp_fallback", "qp_iter", "qp_correction", "qp_active_rows",
-    "min_h",           # smallest C3BF value over the obstacles (eqn:c3bf); inf if none
-    "clearance_m",     # smallest distance between the robot disk and an obstacle disk (< 0 = contact)
-    "nearest",         # body of that obstacle
-    "n_obstacles",
+    "tel_age_s",       # age of the position telemetry used
+    "sample_age_s",    # age of the newest mocap sample used (local receive time -> tick start)
+    "v_x_mps", "v_y_mps", "alt_m", "yaw_rad",
+    "nearest",         # body of the smallest clearance
     "sp_kind", "sp_frame", "sp_mask",
     "sp_x", "sp_y", "sp_z", "sp_vx", "sp_vy", "sp_vz", "sp_afx", "sp_afy", "sp_afz", "sp_yaw_rate",
     "mode", "armed", "failsafe",

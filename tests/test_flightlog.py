@@ -64,9 +64,12 @@ def test_reopen_appends_without_a_second_header(tmp_path: Path) -> None:
 def test_columns_for_vehicle(tmp_path: Path) -> None:
     cols = columns_for(("px", "py", "theta", "v"), ["obst1", "car"])
     assert cols[: len(BASE_COLUMNS)] == list(BASE_COLUMNS)
-    assert "x_theta" in cols and "obs_car_h" in cols and "obs_obst1_px" in cols
+    assert "state_theta" in cols and "h_car" in cols and "obs_obst1_x_m" in cols and "clearance_car_m" in cols
+    # the columns mission.plots needs
+    for c in ("t_s", "p_x_m", "p_ref_x_m", "S_x", "e1_x_m", "e2_x_mps", "correction", "lambda", "on_obst1"):
+        assert c in cols
     meta = write_meta(tmp_path, {"columns": cols, "arr": np.arange(2)})
-    assert meta.read_text().count("obs_car_h") == 1
+    assert meta.read_text().count("h_car") == 1
 
 
 def test_log_is_readable_after_sigkill(tmp_path: Path) -> None:
