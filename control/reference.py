@@ -16,6 +16,7 @@ Every reference is callable with a float or an array of times; the sample's arra
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 from fractions import Fraction
@@ -75,10 +76,16 @@ class CircleRef:
         self.period_s: float | None = 2.0 * math.pi / abs(self.omega_radps)
 
     def __call__(self, t_s: float | ArrayLike) -> RefSample:
-        th = self.omega_radps * np.asarray(t_s, float) + self.phase_rad
+        w, r = self.omega_radps, self.radius_m
+        if np.ndim(t_s) == 0:  # per-tick path: plain floats (numpy's per-call cost would dominate)
+            th = w * float(t_s) + self.phase_rad  # type: ignore[arg-type]
+            c, s = math.cos(th), math.sin(th)
+            cx, cy = float(self.center[0]), float(self.center[1])
+            return RefSample(np.array([cx + r * c, cy + r * s]), np.array([-r * w * s, r * w * c]),
+                             np.array([-r * w * w * c, -r * w * w * s]))
+        th = w * np.asarray(t_s, float) + self.phase_rad
         e = np.stack([np.cos(th), np.sin(th)], -1)
         de = np.stack([-np.sin(th), np.cos(th)], -1)
-        w, r = self.omega_radps, self.radius_m
         return RefSample(self.center + r * e, r * w * de, -r * w * w * e)
 
 
@@ -120,6 +127,7 @@ class LissajousRef:
 # --------------------------------------------------------------------------------------------------
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
+_GL_PAIRS = tuple(zip(_GL_X.tolist(), _GL_W.tolist()))
 
 
 class _CubicSpline2D:
@@ -216,6 +224,18 @@ class SplineRef:
         self.duration_s = self.length_m / self.speed_mps
         # time at which the reference passes each waypoint (the spline knots)
         self.knot_times_s = self._sub_s[:: m] / self.speed_mps
+        # plain-float tables for the per-tick scalar path: local power-basis coefficients per knot interval
+        # P(u_k + b) = c0 + c1 b + c2 b^2 + c3 b^3, and du/ds = 1/|P'| at the sub-knots (Hermite start for Newton)
+        sp = self.spline
+        hk = sp.h[:, None]
+        c1 = np.diff(sp.y, axis=0) / hk - hk * (2.0 * sp.M[:-1] + sp.M[1:]) / 6.0
+        self._coef = [tuple(map(float, np.concatenate([sp.y[i], c1[i], sp.M[i] / 2.0,
+                                                        (sp.M[i + 1] - sp.M[i]) / (6.0 * sp.h[i])])))
+                      for i in range(n)]
+        _, dP_sub, _ = sp.eval(self._sub_u, self._sub_k)
+        self._sub_duds = (1.0 / np.linalg.norm(dP_sub, axis=1)).tolist()
+        self._sub_s_list, self._sub_u_list = self._sub_s.tolist(), self._sub_u.tolist()
+        self._sub_k_list, self._knot_u = self._sub_k.tolist(), sp.u.tolist()
 
     def _arc(self, u0: Array, u1: Array, k: Array) -> Array:
         """Arc length between u0 and u1 inside knot interval k (8-point Gauss-Legendre)."""
@@ -239,7 +259,51 @@ class SplineRef:
             u = np.clip(u - f / np.linalg.norm(dP, axis=1), u0, u1)
         return u, k
 
+    def _scalar(self, t: float) -> RefSample:
+        """One time in plain floats: same arc-length parametrisation as the vectorised path."""
+        v = self.speed_mps
+        s = v * t
+        L = self.length_m
+        if self.loop:
+            s = s % L
+            moving = True
+        else:
+            moving = 0.0 <= s <= L
+            s = min(max(s, 0.0), L)
+        ss = self._sub_s_list
+        j = min(max(bisect.bisect_right(ss, s) - 1, 0), len(ss) - 2)
+        k = self._sub_k_list[j]
+        s0, s1, u0, u1 = ss[j], ss[j + 1], self._sub_u_list[j], self._sub_u_list[j + 1]
+        # cubic Hermite guess of u(s) from the end values and slopes du/ds, then Newton on the GL arc length
+        ds = s1 - s0
+        x = (s - s0) / ds if ds > 0 else 0.0
+        h00, h10, h01, h11 = 2 * x**3 - 3 * x**2 + 1, x**3 - 2 * x**2 + x, -2 * x**3 + 3 * x**2, x**3 - x**2
+        u = h00 * u0 + h10 * ds * self._sub_duds[j] + h01 * u1 + h11 * ds * self._sub_duds[j + 1]
+        uk = self._knot_u[k]
+        ax, ay, bx, by, cx, cy, dx, dy = self._coef[k]
+
+        def speed_at(b: float) -> float:
+            return math.hypot(bx + b * (2 * cx + 3 * dx * b), by + b * (2 * cy + 3 * dy * b))
+
+        for _ in range(2):  # the Hermite guess is already close: two steps reach rounding
+            half, mid = 0.5 * (u - u0), 0.5 * (u + u0) - uk
+            arc = half * sum(w * speed_at(mid + half * xg) for xg, w in _GL_PAIRS)
+            u = min(max(u - (s0 + arc - s) / speed_at(u - uk), u0), u1)
+        b = u - uk
+        P = (ax + b * (bx + b * (cx + b * dx)), ay + b * (by + b * (cy + b * dy)))
+        if not moving:
+            return RefSample(np.array(P), np.zeros(2), np.zeros(2))
+        d1 = (bx + b * (2 * cx + 3 * dx * b), by + b * (2 * cy + 3 * dy * b))
+        d2 = (2 * cx + 6 * dx * b, 2 * cy + 6 * dy * b)
+        nrm = math.hypot(*d1)
+        u_dot = v / nrm
+        u_ddot = -v * v * (d1[0] * d2[0] + d1[1] * d2[1]) / nrm**4
+        return RefSample(np.array(P), np.array([d1[0] * u_dot, d1[1] * u_dot]),
+                         np.array([d2[0] * u_dot**2 + d1[0] * u_ddot, d2[1] * u_dot**2 + d1[1] * u_ddot]))
+
     def __call__(self, t_s: float | ArrayLike) -> RefSample:
+        if np.ndim(t_s) == 0:
+            return self._scalar(float(t_s))  # type: ignore[arg-type]
         t = np.asarray(t_s, float)
         shape = t.shape
         s = self.speed_mps * t.reshape(-1)

@@ -38,6 +38,7 @@ Surfaces:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal, Mapping
 
@@ -175,6 +176,8 @@ class SlidingModeController:
 
     def __call__(self, x_native: ArrayLike, ref: object) -> SMCOutput:
         x = np.asarray(x_native, float)
+        if x.ndim == 1 and type(self.model) in _SCALAR_TERMS:
+            return self._call_scalar(x, ref)
         e1, e2 = self.errors(x, ref)
         s, ds = self.surface.value_and_slope(e1)
         S = s + e2
@@ -182,6 +185,64 @@ class SlidingModeController:
         nu = np.asarray(ref.a, float) - self.model.f_v(x) + ds * e2 + self.params.K * sat(S / self.params.lambda_)  # type: ignore[attr-defined]
         u = np.einsum("...ij,...j->...i", self.model.h_v_inv(x), nu)
         return SMCOutput(u=u, S=S, e1=e1, e2=e2)
+
+
+    def _call_scalar(self, x: Array, ref: object) -> SMCOutput:
+        """The same law for one state in plain floats: the per-tick path of the app and the simulator, where
+        numpy's per-call overhead on (2,) arrays would dominate. Equal to the vectorised path to rounding
+        (tests/test_smc.py checks it on random states of every model)."""
+        px, py, ux, uy, fx, fy, h00, h01, h10, h11 = _SCALAR_TERMS[type(self.model)](self.model, x)
+        rp, rv, ra = ref.p, ref.v, ref.a  # type: ignore[attr-defined]
+        e1 = (float(rp[0]) - px, float(rp[1]) - py)
+        e2 = (float(rv[0]) - ux, float(rv[1]) - uy)
+        prm = self.params
+        sv, dv = [0.0, 0.0], [0.0, 0.0]
+        if prm.surface == "linear":
+            for i in range(2):
+                sv[i], dv[i] = prm.c[i] * e1[i], prm.c[i]
+        else:
+            surf = self.surface
+            eps = prm.epsilon_m
+            for i in range(2):
+                e = e1[i]
+                ae = abs(e)
+                if ae < eps:
+                    sv[i], dv[i] = surf._a * e + surf._b * e * e * e, surf._a + 3.0 * surf._b * e * e
+                else:
+                    pw = ae ** surf._r
+                    sv[i], dv[i] = surf._g * math.copysign(pw, e), surf._g * surf._r * pw / ae
+        S = (sv[0] + e2[0], sv[1] + e2[1])
+        lam, K = prm.lambda_, prm.K
+        n0 = float(ra[0]) - fx + dv[0] * e2[0] + K * min(1.0, max(-1.0, S[0] / lam))
+        n1 = float(ra[1]) - fy + dv[1] * e2[1] + K * min(1.0, max(-1.0, S[1] / lam))
+        u = np.array([h00 * n0 + h01 * n1, h10 * n0 + h11 * n1])
+        return SMCOutput(u=u, S=np.array(S), e1=np.array(e1), e2=np.array(e2))
+
+
+def _terms_double_integrator(model: DoubleIntegrator, x: Array) -> tuple[float, ...]:
+    """p, upsilon, f_v and h_v^-1 (row-major) of one state, plain floats."""
+    return float(x[0]), float(x[1]), float(x[2]), float(x[3]), 0.0, 0.0, 1.0, 0.0, 0.0, 1.0
+
+
+def _terms_unicycle(model: Unicycle, x: Array) -> tuple[float, ...]:
+    th, v = float(x[2]), float(x[3])
+    c, s = math.cos(th), math.sin(th)
+    return float(x[0]), float(x[1]), v * c, v * s, 0.0, 0.0, c, s, -s / v, c / v
+
+
+def _terms_ackermann(model: Ackermann, x: Array) -> tuple[float, ...]:
+    k = model.kappa
+    v, d3 = float(x[3]), float(x[4])
+    t = math.tan(d3)
+    d2 = math.atan(k * t)
+    psi = float(x[2]) + d2
+    c, s = math.cos(psi), math.sin(psi)
+    kv = k * (1.0 + t * t) / (1.0 + k * k * t * t) * v
+    mag = v * v / model.l_r_m * math.sin(d2)
+    return float(x[0]), float(x[1]), v * c, v * s, -mag * s, mag * c, c, s, -s / kv, c / kv
+
+
+_SCALAR_TERMS = {DoubleIntegrator: _terms_double_integrator, Unicycle: _terms_unicycle, Ackermann: _terms_ackermann}
 
 
 # --------------------------------------------------------------------------------------------------

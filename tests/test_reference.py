@@ -43,9 +43,13 @@ def test_derivatives_match_finite_differences(name: str) -> None:
     horizon = ref.period_s or getattr(ref, "duration_s", 20.0)
     t = np.random.default_rng(1).uniform(0.01, 0.99, 60) * horizon
     _fd_check(ref, t)
-    # scalar times give (2,) samples equal to the vector evaluation
-    s = ref(float(t[3]))
-    assert s.p.shape == (2,) and np.allclose(s.p, ref(t).p[3]) and np.allclose(s.a, ref(t).a[3])
+    # scalar times (the per-tick plain-float paths) give (2,) samples equal to the vectorised evaluation
+    vec = ref(np.concatenate([t, [-0.5, horizon * 1.7]]))
+    for i, ti in enumerate(np.concatenate([t, [-0.5, horizon * 1.7]])):
+        s = ref(float(ti))
+        assert s.p.shape == (2,)
+        for field in ("p", "v", "a"):
+            np.testing.assert_allclose(getattr(s, field), getattr(vec, field)[i], rtol=1e-12, atol=1e-12)
 
 
 def test_lissajous_is_the_papers_with_period_200_s() -> None:

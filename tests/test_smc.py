@@ -94,16 +94,23 @@ def test_params_validation_names_the_field() -> None:
     assert SMCParams.from_spec({"surface": "terminal", "K": 0.3, "c": [1, 2], "unknown": 1}).K == 0.3
 
 
-def test_batched_evaluation_equals_single() -> None:
-    model = Ackermann()
-    ctl = SlidingModeController(model, SURFACES[1])
-    x = random_states("ackermann", 20, np.random.default_rng(3))
+@pytest.mark.parametrize("params", SURFACES, ids=lambda p: p.surface)
+@pytest.mark.parametrize("kind", KINDS)
+def test_scalar_fast_path_equals_vectorised_law(kind: str, params: SMCParams) -> None:
+    """One state goes through the plain-float path, a batch through the model's numpy functions: same law."""
+    model = make_model(kind)
+    ctl = SlidingModeController(model, params)
+    rng = np.random.default_rng(3)
+    x = random_states(kind, 40, rng)
     ref = CircleRef((0, 0), 1.0, 0.5)
-    t = np.linspace(0, 3, 20)
-    batched = ctl(x, ref(t))
-    for i in range(20):
+    t = np.linspace(0, 3, 40)
+    r = ref(t)
+    x[:20, 0:2] = r.p[:20] + rng.normal(0, 0.02, (20, 2))  # errors inside the terminal core too
+    batched = ctl(x, r)
+    for i in range(40):
         single = ctl(x[i], ref(t[i]))
-        np.testing.assert_allclose(batched.u[i], single.u, rtol=1e-13, atol=1e-13)
+        for name in ("u", "S", "e1", "e2"):
+            np.testing.assert_allclose(getattr(single, name), getattr(batched, name)[i], rtol=1e-12, atol=1e-12)
 
 
 def test_gain_bounds_f1tenth_and_turtlebot_numbers() -> None:
