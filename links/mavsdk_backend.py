@@ -302,6 +302,11 @@ class MavsdkVehicle:
         return self._system is not None and not self._closed and bool(self._system.is_connected())
 
     @property
+    def system_id(self) -> int:
+        """The autopilot's MAVLink system id (0 before connect)."""
+        return int(self._system.get_system_id()) if self._system is not None else 0
+
+    @property
     def flavour(self) -> str:
         """"px4", "ardupilot" or "other" (``links.mavlink.modes.Flavour`` values)."""
         if self._system is None:

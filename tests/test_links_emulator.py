@@ -176,3 +176,36 @@ def test_signed_link_commands_the_emulator_and_an_unsigned_one_cannot():
                 assert not ev.armed
 
     run(main())
+
+
+def test_udpin_link_with_a_px4_sitl_style_vehicle_and_the_backend_factory():
+    """PX4-SITL style: the vehicle sends to our udpin port (bound first on port 0, so no race)."""
+    from links.errors import LinkConfigError
+    from links.vehicle_link import connect_vehicle
+
+    async def main():
+        async with MavlinkLink("udpin://127.0.0.1:0") as link:
+            spec = VehicleSpec(kind="diffdrive", autopilot="px4", link="connect", port=link.local_addr[1])
+            async with Emulator([spec]) as emu:
+                ev = emu.vehicles[0]
+                v = link.vehicle(ev.system_id)
+                await v.connect()
+                await v.wait_ready()
+                await v.arm()
+                assert ev.armed and v.telemetry().has_position
+                await v.disarm()
+        # the config-selectable factory, both backends, against a listening emulator
+        async with Emulator([VehicleSpec(kind="quadrotor", autopilot="px4", link="listen", port=0)]) as emu:
+            ev = emu.vehicles[0]
+            for backend in ("mavlink", "mavsdk"):
+                v = await connect_vehicle(backend, f"udpout://127.0.0.1:{ev.port}", ev.system_id)
+                try:
+                    await v.arm()
+                    assert ev.armed
+                    await v.disarm()
+                finally:
+                    await v.close()
+            with pytest.raises(LinkConfigError, match="allowed"):
+                await connect_vehicle("grpc", "udpin://127.0.0.1:1")
+
+    run(main())
