@@ -8,7 +8,6 @@ the telemetry that came back.
 from __future__ import annotations
 
 import asyncio
-import math
 import time
 from typing import Any, Awaitable, Callable
 
