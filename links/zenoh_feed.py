@@ -287,9 +287,9 @@ class PoseFeed:
         with self._lock:
             pending, self._pending = self._pending, {}
             self._wake_scheduled = False
+            self.counters["delivered"] += len(pending)  # counters are written by both threads: under the lock
         for body, s in pending.items():
             self._latest[body] = s
-            self.counters["delivered"] += 1
             for key in (body, None):
                 futs = self._waiters.pop(key, None)
                 if futs:
