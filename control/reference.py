@@ -488,8 +488,9 @@ def speed_limited_warp(ref: Reference, kind: str, limits: Any, *, margin: float 
     The warped speed along the (unchanged) path is a smooth soft-min of caps, each scaled by ``margin``:
     v_max; the base speed (sigma_dot <= 1: never faster than ``ref``); diff drive: turn rate
     |theta_dot| = kappa v <= yaw_rate_max, i.e. v <= yaw_rate_max / |kappa|; Ackermann: steering rate
-    |d delta3/ds| v <= steer_rate_max; quadrotor: centripetal kappa v^2 <= accel_max. The caps on v_max and
-    rates are then lowered together until the tangential acceleration v dv/ds stays within margin * accel_max.
+    |d delta3/ds| v <= steer_rate_max; quadrotor: centripetal kappa v^2 <= accel_max. The tangential
+    acceleration v dv/ds is then limited to margin * accel_max by a forward/backward pass on v^2 along the arc
+    length (the profile only slows down ahead of the slow parts and speeds up after them at that rate).
     The soft-min uses |kappa|^n with even ``sharpness`` n so the rate is smooth where kappa changes sign.
     v_min is NOT enforced: a path whose curvature exceeds yaw_rate_max / v_min somewhere (the paper's
     TurtleBot Lissajous) cannot be timed to satisfy both; check the result with
@@ -528,15 +529,45 @@ def speed_limited_warp(ref: Reference, kind: str, limits: Any, *, margin: float 
             acc = acc + (ic / scale) ** sharpness
         return acc ** (-1.0 / sharpness)
 
-    scale, v_des = 1.0, profile(1.0)
+
+    ds = speed * h  # arc length per grid step
+
+    def limit_accel(v_cap: Array, a_lim: float) -> Array:
+        """Largest profile below v_cap with |d(v^2)/ds| <= 2 a (forward then backward pass, as in time-optimal
+        path parametrisation), then a short Hann smoothing of v^2 behind a min-filter, both of which keep it
+        below the pass result and do not raise its slope."""
+        w = v_cap**2
+        lap = 2 if periodic else 1  # a periodic profile needs the passes to wrap around once more
+        for _ in range(lap):
+            for j in range(-n + 1 if periodic else 1, n):
+                w[j] = min(w[j], w[j - 1] + 2.0 * a_lim * ds[j - 1])
+            for j in range(n - 2 + (n if periodic else 0), -1, -1):
+                jj, nxt = j % n, (j + 1) % n
+                w[jj] = min(w[jj], w[nxt] + 2.0 * a_lim * ds[jj])
+        m = 3
+        pad = (np.concatenate([w[-m:], w, w[:m]]) if periodic
+               else np.concatenate([np.full(m, w[0]), w, np.full(m, w[-1])]))
+        low = np.lib.stride_tricks.sliding_window_view(pad, 2 * m + 1).min(axis=1)
+        kern = np.hanning(2 * m + 3)[1:-1]
+        kern /= kern.sum()
+        pad = (np.concatenate([low[-m:], low, low[:m]]) if periodic
+               else np.concatenate([np.full(m, low[0]), low, np.full(m, low[-1])]))
+        return np.sqrt(np.convolve(pad, kern, mode="valid"))
+
+    def peak_accel(v: Array) -> float:
+        dv = (np.roll(v, -1) - np.roll(v, 1)) / (2 * h) if periodic else np.gradient(v, tau, edge_order=2)
+        return float(np.max(np.abs(v * dv / speed)))
+
+    cap = profile(1.0)
+    target = margin * limits.accel_max_mps2
+    a_lim = 0.97 * target  # the smoothing may add a little: start just below the target
+    v_des = limit_accel(cap, a_lim)
     for _ in range(20):
-        dv_ds = (np.gradient(v_des, tau, edge_order=2) if not periodic
-                 else (np.roll(v_des, -1) - np.roll(v_des, 1)) / (2 * h)) / speed
-        a_peak = float(np.max(np.abs(v_des * dv_ds)))
-        if a_peak <= margin * limits.accel_max_mps2:
+        a_peak = peak_accel(v_des)
+        if a_peak <= target:
             break
-        scale *= 0.98 * math.sqrt(margin * limits.accel_max_mps2 / a_peak)
-        v_des = profile(scale)
+        a_lim *= 0.98 * target / a_peak
+        v_des = limit_accel(cap, a_lim)
     return NonUniformTimeScaled(ref, v_des / speed, h, periodic)
 
 
@@ -556,29 +587,44 @@ def _get(spec: Any, key: str, default: Any = ...) -> Any:
     return default
 
 
-def reference_from_spec(spec: Mapping[str, Any] | Any) -> Reference:
+def reference_from_spec(spec: Mapping[str, Any] | Any, *, kind: str | None = None, limits: Any = None,
+                        l_f_m: float = 0.17145, l_r_m: float = 0.15875) -> Reference:
     """Build the reference of a ``[vehicles.reference]`` table (a mapping or a config dataclass).
 
     type = "circle": center_enu_m, radius_m, omega_radps, phase_rad (0);
     type = "lissajous": center_enu_m, amplitude_m, omega_radps, phase_rad ([0, 0]);
     type = "spline": waypoints_enu_m, speed_mps, loop (true);
-    all: time_scale (1.0, uniform t -> t / time_scale).
+    all: time_scale (1.0, uniform t -> t / time_scale, applied first), and optionally
+    time_warp = "none" (default) | "limits": then the (time-scaled) reference is re-timed by
+    `speed_limited_warp` for the vehicle ``kind`` and ``limits`` (both required then), with
+    time_warp_margin (0.9) and, for aperiodic references, time_warp_horizon_s.
     Raises ValueError naming the key.
     """
-    kind = _get(spec, "type")
-    if kind == "circle":
+    kind_ = _get(spec, "type")
+    if kind_ == "circle":
         ref: Reference = CircleRef(_get(spec, "center_enu_m"), float(_get(spec, "radius_m")),
                                    float(_get(spec, "omega_radps")), float(_get(spec, "phase_rad", 0.0)))
-    elif kind == "lissajous":
+    elif kind_ == "lissajous":
         ref = LissajousRef(_get(spec, "center_enu_m"), _get(spec, "amplitude_m"), _get(spec, "omega_radps"),
                            _get(spec, "phase_rad", (0.0, 0.0)))
-    elif kind == "spline":
+    elif kind_ == "spline":
         ref = SplineRef(_get(spec, "waypoints_enu_m"), float(_get(spec, "speed_mps")), bool(_get(spec, "loop", True)))
     else:
-        raise ValueError(f"reference.type must be 'circle', 'lissajous' or 'spline', got {kind!r}")
+        raise ValueError(f"reference.type must be 'circle', 'lissajous' or 'spline', got {kind_!r}")
     scale = float(_get(spec, "time_scale", 1.0))
     if scale != 1.0:
         ref = TimeScaled(ref, scale)
+    warp = _get(spec, "time_warp", "none")
+    if warp == "limits":
+        if kind is None or limits is None:
+            raise ValueError("reference.time_warp = 'limits' needs the vehicle kind and limits")
+        horizon = _get(spec, "time_warp_horizon_s", None)
+        if horizon is None and ref.period_s is None:
+            horizon = getattr(ref, "duration_s", None)
+        ref = speed_limited_warp(ref, kind, limits, margin=float(_get(spec, "time_warp_margin", 0.9)),
+                                 horizon_s=None if horizon is None else float(horizon), l_f_m=l_f_m, l_r_m=l_r_m)
+    elif warp not in ("none", None):
+        raise ValueError(f"reference.time_warp must be 'none' or 'limits', got {warp!r}")
     return ref
 
 

@@ -126,6 +126,18 @@ def test_reference_from_spec_builds_each_type_and_names_bad_keys() -> None:
     assert isinstance(spline, SplineRef) and not spline.loop
     with pytest.raises(ValueError, match="reference.type"):
         reference_from_spec({"type": "figure8"})
+    warped_spec = {"type": "lissajous", "center_enu_m": [2.2, 1.5], "amplitude_m": [1.8, 0.95],
+                   "omega_radps": [0.23 * math.pi, 0.15 * math.pi], "phase_rad": [0, math.pi / 2], "time_warp": "limits"}
+    with pytest.raises(ValueError, match="time_warp"):
+        reference_from_spec(warped_spec)
+    lim = VehicleLimits(v_min_mps=0.001, v_max_mps=0.2, accel_max_mps2=1.0, yaw_rate_max_radps=2.0)
+    warped = reference_from_spec(warped_spec, kind="diffdrive", limits=lim)
+    assert isinstance(warped, NonUniformTimeScaled)
+    rep = check_feasibility(warped, "diffdrive", lim, dt_s=0.02)  # 50k samples over its ~1000 s period
+    assert rep.ok, str(rep)
+    # the warp slows only where needed: much shorter than the smallest feasible uniform scaling of the period
+    uniform = check_feasibility(PAPER_LISSAJOUS, "diffdrive", lim).smallest_scale * 200.0
+    assert warped.period_s < 0.5 * uniform
     with pytest.raises(ValueError, match="radius_m"):
         reference_from_spec({"type": "circle", "center_enu_m": [0, 0], "omega_radps": 1.0})
 
