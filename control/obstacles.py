@@ -229,7 +229,8 @@ class ObstacleTracker:
     Parameters: ``radius_m`` the obstacle body radius (passed through to the estimate); ``meas_std_m`` the
     mocap position noise std; ``accel_psd`` the CV filter's white-acceleration PSD; ``window_s`` the circle /
     line fit window; ``min_arc_rad`` the arc the window must cover before the circle is trusted;
-    ``static_speed_mps`` below which (window line-fit speed) the obstacle is static; ``max_gap_s`` the gap that
+    ``static_speed_mps`` below which (window line-fit speed, once the window spans ``min_static_span_s``) the
+    obstacle is static; ``max_gap_s`` the gap that
     restarts the track; ``model`` "auto", or a forced "constant_velocity" / "circle" (the circle still falls
     back to the filter until a fit is possible); ``refit_interval_s`` rate limit of the window fits.
     """
@@ -237,7 +238,8 @@ class ObstacleTracker:
     def __init__(self, radius_m: float, *, meas_std_m: float = 0.005, accel_psd: float = 0.002,
                  window_s: float = 6.0, min_arc_rad: float = 0.3, min_samples: int = 10,
                  static_speed_mps: float = 0.02, max_gap_s: float = 2.0, max_path_radius_m: float = 50.0,
-                 model: EstimatorChoice = "auto", refit_interval_s: float = 0.05, max_window_samples: int = 2000) -> None:
+                 model: EstimatorChoice = "auto", refit_interval_s: float = 0.05, max_window_samples: int = 2000,
+                 min_static_span_s: float = 0.3) -> None:
         if not radius_m >= 0:
             raise ValueError(f"radius_m must be >= 0, got {radius_m}")
         if not meas_std_m > 0:
@@ -250,6 +252,7 @@ class ObstacleTracker:
         self.static_speed_mps, self.max_gap_s = float(static_speed_mps), float(max_gap_s)
         self.max_path_radius_m, self.model_choice = float(max_path_radius_m), model
         self.refit_interval_s = float(refit_interval_s)
+        self.min_static_span_s = float(min_static_span_s)
         self.kf = ConstantVelocityKF(meas_std_m=meas_std_m, accel_psd=accel_psd)
         self._buf: deque[tuple[float, float, float]] = deque(maxlen=max_window_samples)
         self.counters = {"accepted": 0, "rejected_nonfinite": 0, "dropped_duplicate": 0,
@@ -342,8 +345,10 @@ class ObstacleTracker:
         """The estimate predicted to t_s. Raises NoEstimate before the first accepted sample."""
         if not self._buf:
             raise NoEstimate("no accepted obstacle sample yet")
-        self._refit()
         t = float(t_s)
+        if not math.isfinite(t):
+            raise ValueError(f"estimate time must be finite, got {t_s!r}")
+        self._refit()
         age = t - self._last_t
         n = len(self._buf)
         if self._is_circle and self._circle is not None:
@@ -352,7 +357,10 @@ class ObstacleTracker:
             return ObstacleEstimate(p, v, a, self.radius_m, "circle", t, age, c.rms_m, n,
                                     c.center_enu_m.copy(), c.radius_m, c.omega_radps)
         line = self._line
-        if line is not None and np.linalg.norm(line[1]) < self.static_speed_mps:
+        span = self._last_t - self._buf[0][0]
+        # a short window's line-fit speed is noise-dominated (0.5 m/s std over 3 samples at 5 mm): do not call a
+        # track static before it has been watched for a while
+        if line is not None and span >= self.min_static_span_s and np.linalg.norm(line[1]) < self.static_speed_mps:
             return ObstacleEstimate(line[0].copy(), np.zeros(2), np.zeros(2), self.radius_m, "static", t, age,
                                     line[3], n)
         if n == 1:
