@@ -127,3 +127,92 @@ def test_a_moving_track_is_not_called_static_early() -> None:
             if tr.n_samples >= 2:
                 early.append(tr.estimate(t).model)
         assert "static" not in early
+
+
+def test_irregular_dt_and_gaps_below_the_limit_keep_accuracy() -> None:
+    """Bursts and 0.5 s holes (mocap dropouts) within max_gap_s: the dt-aware filter and the fits still track."""
+    motion = ConstantVelocity((0.0, 0.0), (-0.25, 0.15))
+    rng = np.random.default_rng(8)
+    tr = ObstacleTracker(0.2, meas_std_m=NOISE_M)
+    t = 0.0
+    while t < 15.0:
+        t += rng.choice([0.002, 0.008, 0.5], p=[0.3, 0.69, 0.01])
+        tr.update(t, motion.state(t)[0] + rng.normal(0, NOISE_M, 2))
+    est = tr.estimate(t + 0.02)
+    assert tr.counters["resets"] == 0
+    assert np.linalg.norm(est.v - [-0.25, 0.15]) < 0.03
+
+
+def test_model_switches_when_the_motion_changes() -> None:
+    tr, _, models, _ = run_tracker(PAPER_CIRCLE, 10.0, seed=9)
+    assert models[-1] == "circle"
+    # leave the circle tangentially at constant velocity
+    t_leave = tr._last_t
+    p0, v0, _ = PAPER_CIRCLE.state(t_leave)
+    line = ConstantVelocity(tuple(p0 - v0 * t_leave), tuple(v0))
+    tr, errs, models, est = run_tracker(line, 10.0, seed=10, tracker=tr, t0=t_leave, warmup_s=0.0)
+    assert models[-1] == "constant_velocity"
+    assert np.linalg.norm(est.v - v0) < 0.03
+
+
+def test_forced_models_and_no_samples() -> None:
+    with pytest.raises(NoEstimate):
+        ObstacleTracker(0.2).estimate(0.0)
+    cv, _, models, _ = run_tracker(PAPER_CIRCLE, 8.0, seed=11,
+                                   tracker=ObstacleTracker(0.2, meas_std_m=NOISE_M, model="constant_velocity"))
+    assert set(models) == {"constant_velocity"}
+    circ, _, models, est = run_tracker(PAPER_CIRCLE, 8.0, seed=12,
+                                       tracker=ObstacleTracker(0.2, meas_std_m=NOISE_M, model="circle"))
+    assert set(models) == {"circle"} and est.path_radius_m == pytest.approx(0.8, abs=0.02)
+    with pytest.raises(ValueError, match="estimator"):
+        ObstacleTracker(0.2, model="kalman")  # type: ignore[arg-type]
+
+
+def test_taubin_is_exact_on_noise_free_points_and_better_than_kasa_on_a_short_arc() -> None:
+    th = np.linspace(0.3, 2.0, 30)
+    P = np.stack([1.0 + 2.0 * np.cos(th), -3.0 + 2.0 * np.sin(th)], 1)
+    c, R = taubin_circle(P)
+    assert c == pytest.approx([1.0, -3.0], abs=1e-9) and R == pytest.approx(2.0, abs=1e-9)
+    with pytest.raises(ValueError):
+        taubin_circle(np.stack([np.linspace(0, 1, 10), np.linspace(0, 2, 10)], 1))
+    # 0.4 rad of arc with noise: Kasa's algebraic fit is known to shrink the radius; Taubin stays closer
+    rng = np.random.default_rng(13)
+    r_taubin, r_kasa = [], []
+    for _ in range(200):
+        th = np.linspace(0.0, 0.4, 60)
+        P = np.stack([0.8 * np.cos(th), 0.8 * np.sin(th)], 1) + rng.normal(0, 0.005, (60, 2))
+        r_taubin.append(taubin_circle(P)[1])
+        A = np.stack([P[:, 0], P[:, 1], np.ones(60)], 1)  # Kasa: x^2 + y^2 + D x + E y + F = 0
+        D, E, F = np.linalg.lstsq(A, -(P**2).sum(1), rcond=None)[0]
+        r_kasa.append(math.sqrt(D * D / 4 + E * E / 4 - F))
+    assert abs(np.median(r_taubin) - 0.8) < abs(np.median(r_kasa) - 0.8)
+
+
+def test_circular_motion_fit_recovers_parameters_with_timing() -> None:
+    rng = np.random.default_rng(14)
+    t = np.sort(rng.uniform(10.0, 14.0, 400))
+    p = np.stack([2.5 + 0.8 * np.cos(0.2 * t + 0.7), 1.75 + 0.8 * np.sin(0.2 * t + 0.7)], 1)
+    fit = fit_circular_motion(t, p + rng.normal(0, NOISE_M, p.shape))
+    # 0.8 rad of arc with 5 mm noise: omega and R are each known to ~2 % (1 sigma) from one window
+    assert fit.omega_radps == pytest.approx(0.2, rel=0.05)
+    assert fit.center_enu_m == pytest.approx([2.5, 1.75], abs=0.04)
+    assert fit.radius_m * fit.omega_radps == pytest.approx(0.16, rel=0.005)  # the speed is known much better
+    pt = fit.state(20.0)[0]
+    assert np.linalg.norm(pt - [2.5 + 0.8 * math.cos(4.7), 1.75 + 0.8 * math.sin(4.7)]) < 0.05
+    # clockwise motion gives a negative rate
+    fit_cw = fit_circular_motion(t, np.stack([np.cos(-0.5 * t), np.sin(-0.5 * t)], 1))
+    assert fit_cw.omega_radps == pytest.approx(-0.5, rel=1e-9) and fit_cw.radius_m == pytest.approx(1.0)
+    pm, v, tm, rms = fit_line_motion(t, 0.3 * np.stack([t, -t], 1))
+    assert v == pytest.approx([0.3, -0.3]) and rms < 1e-12
+
+
+def test_kalman_filter_is_dt_aware() -> None:
+    """The same track sampled at 20 Hz or at 500 Hz converges to the same velocity (Q and F use the actual dt)."""
+    for rate in (20.0, 500.0):
+        kf = ConstantVelocityKF(meas_std_m=1e-4, accel_psd=0.01)
+        kf.reset(0.0, np.zeros(2))
+        for k in range(1, int(4 * rate)):
+            t = k / rate
+            kf.update(t, np.array([0.4 * t, -0.1 * t]))
+        assert kf.x[2:] == pytest.approx([0.4, -0.1], abs=2e-3)
+        assert np.allclose(kf.P, kf.P.T) and np.all(np.linalg.eigvalsh(kf.P) > 0)
