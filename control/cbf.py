@@ -30,6 +30,7 @@ the worst case of L_g h d over ||d||_inf <= d_bar (Hoelder), computed per row (h
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Literal, NamedTuple
 
@@ -55,33 +56,61 @@ class ObstacleSet:
     The acceleration is the obstacle's own (Assumption ``ass:obstacle_motion``): 0 for constant velocity,
     -omega^2 (p_obs - p_c) for circular motion. Row i must denote the same track across control ticks
     (the activation hysteresis of the safety filter is kept per index); ``from_estimates`` keeps the order.
+    The three are stored packed in ``pva`` (N, 3, 2) (p, v, a are views of it) so the row build is a few
+    vectorized operations.
     """
 
     p: Array
     v: Array
     a: Array
     radius_m: Array
+    pva: Array = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        p = np.asarray(self.p, float).reshape(-1, 2)
-        n = p.shape[0]
-        arrays = {"p": p}
-        for name in ("v", "a"):
-            arr = np.asarray(getattr(self, name), float)
-            if arr.size != 2 * n:
-                raise ValueError(f"ObstacleSet.{name} must have shape ({n}, 2), got {arr.shape}")
-            arrays[name] = arr.reshape(n, 2)
-        rad = np.broadcast_to(np.asarray(self.radius_m, float), (n,)).copy() if n else np.zeros(0)
-        if np.any(~np.isfinite(rad)) or np.any(rad < 0):
-            raise ValueError(f"ObstacleSet.radius_m must be finite and >= 0, got {rad}")
-        for name, arr in arrays.items():
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"ObstacleSet.{name} contains a non-finite value: {arr}")
-            object.__setattr__(self, name, arr)
+        arrs = []
+        n = -1
+        for name in ("p", "v", "a"):
+            arr = np.asarray(getattr(self, name), dtype=float)
+            if arr.ndim != 2 or arr.shape[1] != 2 or (n >= 0 and arr.shape[0] != n):
+                raise ValueError(f"ObstacleSet.{name} must have shape (N, 2) (N = {max(n, 0)} from p), got {arr.shape}")
+            n = arr.shape[0]
+            arrs.append(arr)
+        pva = np.concatenate(arrs, axis=1).reshape(n, 3, 2)
+        self._finish(pva, self.radius_m)
+
+    def _finish(self, pva: Array, radius_m: ArrayLike) -> None:
+        n = pva.shape[0]
+        rad = np.asarray(radius_m, dtype=float)
+        if rad.ndim == 0:
+            rad = np.full(n, float(rad))
+        if rad.shape != (n,):
+            raise ValueError(f"ObstacleSet.radius_m must have shape ({n},), got {rad.shape}")
+        if n and not (math.isfinite(float(pva.sum()) + float(rad.sum())) and rad.min() >= 0.0):
+            # slow path only for bad input: name the field (a sum is non-finite iff some element is,
+            # barring overflow near 1e308, which is also rejected)
+            for k, nm in enumerate(("p", "v", "a")):
+                if not np.isfinite(pva[:, k]).all():
+                    raise ValueError(f"ObstacleSet.{nm} contains a non-finite value")
+            if not (np.isfinite(rad).all() and rad.min() >= 0.0):
+                raise ValueError(f"ObstacleSet.radius_m must be finite and >= 0, got {rad}")
+        object.__setattr__(self, "pva", pva)
+        object.__setattr__(self, "p", pva[:, 0, :])
+        object.__setattr__(self, "v", pva[:, 1, :])
+        object.__setattr__(self, "a", pva[:, 2, :])
         object.__setattr__(self, "radius_m", rad)
 
+    @classmethod
+    def from_packed(cls, pva: ArrayLike, radius_m: ArrayLike) -> "ObstacleSet":
+        """From a packed (N, 3, 2) array [p, v, a] per obstacle (no copy if already float64 and contiguous)."""
+        arr = np.ascontiguousarray(pva, dtype=float)
+        if arr.ndim != 3 or arr.shape[1:] != (3, 2):
+            raise ValueError(f"ObstacleSet pva must have shape (N, 3, 2), got {arr.shape}")
+        obj = cls.__new__(cls)
+        obj._finish(arr, radius_m)
+        return obj
+
     def __len__(self) -> int:
-        return int(self.p.shape[0])
+        return int(self.pva.shape[0])
 
     @classmethod
     def empty(cls) -> "ObstacleSet":
@@ -184,9 +213,95 @@ def c3bf_constraints(p: ArrayLike, upsilon: ArrayLike, f_v: ArrayLike, h_v: Arra
     Returns (A (N,2), b (N,), h (N,)). Rows of obstacles inside the disk (h = -inf) get b = +inf so that
     nobody can mistake them for satisfiable constraints: use ``distance_hocbf_constraints`` for them.
     """
-    t = c3bf_terms(p, upsilon, f_v, h_v, obs, robot_radius_m, velocity_eps_mps)
-    rhs = -t.lf - t.lt - gamma * t.h + np.abs(t.lg).sum(axis=1) * d_bar
-    return t.lg, np.where(t.inside, np.inf, rhs), t.h
+    state = np.array([np.asarray(p, float), np.asarray(upsilon, float), np.asarray(f_v, float)])
+    rows = c3bf_rows(state, np.asarray(h_v, float), obs, robot_radius_m, gamma, d_bar, velocity_eps_mps)
+    return rows.A, np.where(rows.inside, np.inf, rows.b), np.where(rows.inside, -np.inf, rows.h)
+
+
+class C3BFRows(NamedTuple):
+    """The robust C3BF rows ``A u >= b`` and what the activation rule needs (hot path of the filter)."""
+
+    A: Array             # (N,2) L_g h
+    b: Array             # (N,) -L_f h - L_t h - gamma h + ||L_g h||_1 d_bar (finite also inside: do not use)
+    h: Array             # (N,) h_c3bf with s clamped to INSIDE_TOL_M inside the disk
+    dist_m: Array        # (N,) ||a||
+    clearance_m: Array   # (N,) ||a|| - r
+    ab: Array            # (N,) a.b = ||a|| d||a||/dt
+    inside: Array        # (N,) bool
+
+
+def c3bf_rows(state: Array, h_v: Array, obs: ObstacleSet, robot_radius_m: float, gamma: float, d_bar: float,
+              velocity_eps_mps: float = DEFAULT_VELOCITY_EPS_MPS) -> C3BFRows:
+    """The same rows as ``c3bf_constraints`` with as few numpy calls as possible (the filter's hot path).
+
+    ``state`` = [[p], [upsilon], [f_v]] (3,2). With Y = obs.pva - state, i.e. the rows a, b and
+    w = a_obs - f_v, one batched Gram product gives a.a, a.b, b.b, a.w, b.w, and (module docstring)
+        L_f h + L_t h = dh/da . b + dh/db . w = b.b + phi a.b / s + a.w + (s / n_eps) b.w,
+        L_g h = -(a + (s / n_eps) b) h_v.
+    Cost is a fixed number of vectorized operations, so it grows with N only through numpy's inner loops.
+    """
+    Y = obs.pva - state
+    G = Y @ Y[:, :2].transpose(0, 2, 1)     # G[:, i, j] = Y_i . Y_j for i in (a, b, w), j in (a, b)
+    aa = G[:, 0, 0]
+    ab = G[:, 1, 0]
+    bb = G[:, 1, 1]
+    r = obs.radius_m + robot_radius_m
+    s2 = aa - r * r
+    inside = s2 <= INSIDE_TOL_M**2
+    s = np.sqrt(np.maximum(s2, INSIDE_TOL_M**2))
+    eps = velocity_eps_mps
+    ne = np.sqrt(bb + eps * eps)
+    h = ab + (ne - eps) * s
+    c = s / ne
+    lflt = bb + (ne - eps) * ab / s + G[:, 2, 0] + c * G[:, 2, 1]
+    lg = (Y[:, 0] + c[:, None] * Y[:, 1]) @ -h_v
+    alg = np.abs(lg)
+    rhs = (alg[:, 0] + alg[:, 1]) * d_bar - lflt - gamma * h
+    dist = np.sqrt(aa)
+    return C3BFRows(lg, rhs, h, dist, dist - r, ab, inside)
+
+
+def c3bf_row_scalar(px: float, py: float, vx: float, vy: float, fx: float, fy: float,
+                    h00: float, h01: float, h10: float, h11: float,
+                    ox: float, oy: float, ovx: float, ovy: float, oax: float, oay: float, r: float,
+                    gamma: float, d_bar: float, eps: float = DEFAULT_VELOCITY_EPS_MPS
+                    ) -> tuple[float, float, float, float, float, float, bool]:
+    """One row of ``c3bf_rows`` in plain floats (the filter uses it when there are few obstacles, where it
+    is several times cheaper than numpy's per-call overhead; tests check it equals ``c3bf_rows``).
+
+    Returns (A0, A1, b, h, dist, a.b, inside) with the same meaning as C3BFRows.
+    """
+    ax, ay, bx, by = ox - px, oy - py, ovx - vx, ovy - vy
+    aa = ax * ax + ay * ay
+    s2 = aa - r * r
+    inside = s2 <= INSIDE_TOL_M * INSIDE_TOL_M
+    s = math.sqrt(INSIDE_TOL_M * INSIDE_TOL_M if inside else s2)
+    bb = bx * bx + by * by
+    ne = math.sqrt(bb + eps * eps)
+    phi = ne - eps
+    ab = ax * bx + ay * by
+    h = ab + phi * s
+    c = s / ne
+    wx, wy = oax - fx, oay - fy
+    lflt = bb + phi * ab / s + ax * wx + ay * wy + c * (bx * wx + by * wy)
+    gx, gy = ax + c * bx, ay + c * by
+    a0 = -(gx * h00 + gy * h10)
+    a1 = -(gx * h01 + gy * h11)
+    return a0, a1, (abs(a0) + abs(a1)) * d_bar - lflt - gamma * h, h, math.sqrt(aa), ab, inside
+
+
+def distance_row_scalar(px: float, py: float, vx: float, vy: float, fx: float, fy: float,
+                        h00: float, h01: float, h10: float, h11: float,
+                        ox: float, oy: float, ovx: float, ovy: float, oax: float, oay: float, r: float,
+                        k1: float, k2: float, d_bar: float) -> tuple[float, float, float]:
+    """One row of ``distance_rows`` in plain floats: (A0, A1, b)."""
+    ax, ay, bx, by = ox - px, oy - py, ovx - vx, ovy - vy
+    hd = ax * ax + ay * ay - r * r
+    drift = 2.0 * (bx * bx + by * by) + 2.0 * (ax * (oax - fx) + ay * (oay - fy))
+    a0 = -2.0 * (ax * h00 + ay * h10)
+    a1 = -2.0 * (ax * h01 + ay * h11)
+    rhs = -drift - 2.0 * (k1 + k2) * (ax * bx + ay * by) - k1 * k2 * hd + (abs(a0) + abs(a1)) * d_bar
+    return a0, a1, rhs
 
 
 def distance_hocbf_constraints(p: ArrayLike, upsilon: ArrayLike, f_v: ArrayLike, h_v: ArrayLike, obs: ObstacleSet,
@@ -202,16 +317,22 @@ def distance_hocbf_constraints(p: ArrayLike, upsilon: ArrayLike, f_v: ArrayLike,
     such case. For the rovers a h_v != 0 whenever a != 0 and v != 0, so the row keeps control authority.
     Returns (A (N,2), b (N,), h_d (N,)).
     """
-    p = np.asarray(p, float)
-    ups = np.asarray(upsilon, float)
-    a = obs.p - p
-    b = obs.v - ups
+    state = np.array([np.asarray(p, float), np.asarray(upsilon, float), np.asarray(f_v, float)])
+    return distance_rows(state, np.asarray(h_v, float), obs, robot_radius_m, k1, k2, d_bar)
+
+
+def distance_rows(state: Array, h_v: Array, obs: ObstacleSet, robot_radius_m: float, k1: float, k2: float,
+                  d_bar: float) -> tuple[Array, Array, Array]:
+    """``distance_hocbf_constraints`` from the packed state [[p], [upsilon], [f_v]] (the filter's path)."""
+    Y = obs.pva - state
+    a = Y[:, 0]
+    aa = np.einsum("ij,ij->i", a, a)
+    ab = np.einsum("ij,ij->i", a, Y[:, 1])
     r = obs.radius_m + robot_radius_m
-    hd = np.einsum("ij,ij->i", a, a) - r * r
-    hd_dot = 2.0 * np.einsum("ij,ij->i", a, b)
-    drift = 2.0 * np.einsum("ij,ij->i", b, b) + 2.0 * np.einsum("ij,ij->i", a, obs.a - np.asarray(f_v, float))
-    lg = -2.0 * (a @ np.asarray(h_v, float))
-    rhs = -drift - (k1 + k2) * hd_dot - k1 * k2 * hd + np.abs(lg).sum(axis=1) * d_bar
+    hd = aa - r * r
+    drift = 2.0 * np.einsum("ij,ij->i", Y[:, 1], Y[:, 1]) + 2.0 * np.einsum("ij,ij->i", a, Y[:, 2])
+    lg = a @ (-2.0 * h_v)
+    rhs = -drift - 2.0 * (k1 + k2) * ab - k1 * k2 * hd + np.abs(lg).sum(axis=1) * d_bar
     return lg, rhs, hd
 
 

@@ -25,8 +25,9 @@ What the paper leaves open and this module defines (issue 2 hazards):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import proxsuite
@@ -36,12 +37,14 @@ from control.cbf import (
     DEFAULT_VELOCITY_EPS_MPS,
     ObstacleSet,
     SpeedFloor,
-    c3bf_terms,
-    distance_hocbf_constraints,
+    c3bf_row_scalar,
+    c3bf_rows,
+    distance_row_scalar,
+    distance_rows,
     soft_barrier_names,
-    soft_barrier_rows,
 )
 from control.limits import VehicleLimits
+from control.models import Ackermann, DoubleIntegrator, Unicycle
 
 Array = NDArray[np.float64]
 Activation = Literal["always", "approaching", "distance"]
@@ -66,9 +69,15 @@ class SafetyParams:
       sensing_radius_m + hysteresis_m OR (h > h_off AND range rate > range_rate_off_mps)).
     recovery: what a row that switches on with h < 0 (or a robot inside the disk) does, see module doc.
     recovery_k1, recovery_k2: gains (1/s) of the second-order distance barrier.
+    qp_max_iter: ProxSuite outer iterations per solve (``max_iter``; inner ones per outer are capped by
+      the same number). Feasible warm-started solves here take 2-4 (p99 ~ 20); ProxSuite does not detect
+      infeasibility of these small QPs and runs to the cap, so the cap bounds the time of a failing tick
+      (about 1 ms at 50 obstacles on this machine).
     speed_floor: "signed" (v - v_min, correct) or "paper_symmetric" (v^2 - v_min^2, hazard 4 demo only).
     control_period_s: the tick length, used by the braking fallback so it does not reverse within a tick.
     stop_speed_mps: at or below this speed the fallback holds (zero acceleration) instead of braking.
+    scalar_max_obstacles: up to this many obstacles the rows are built in plain floats (cheaper than
+      numpy's per-call overhead); above it, vectorized numpy. Both give the same rows (tested).
     """
 
     gamma: float = 1.0
@@ -87,12 +96,13 @@ class SafetyParams:
     recovery_k2: float = 2.0
     speed_floor: SpeedFloor = "signed"
     velocity_eps_mps: float = DEFAULT_VELOCITY_EPS_MPS
-    qp_max_iter: int = 200
+    qp_max_iter: int = 50
     qp_eps_abs: float = 1e-9
     row_tighten: float = 1e-9
     accept_tol: float = 1e-7
     control_period_s: float = 0.02
     stop_speed_mps: float = 0.02
+    scalar_max_obstacles: int = 4
 
     def __post_init__(self) -> None:
         positive = ("gamma", "gamma_soft", "rho", "recovery_k1", "recovery_k2", "qp_eps_abs", "accept_tol",
@@ -109,6 +119,8 @@ class SafetyParams:
             raise ValueError(f"SafetyParams.sensing_radius_m must be > 0, got {self.sensing_radius_m!r}")
         if not (isinstance(self.max_obstacles, int) and self.max_obstacles >= 0):
             raise ValueError(f"SafetyParams.max_obstacles must be an int >= 0, got {self.max_obstacles!r}")
+        if not (isinstance(self.scalar_max_obstacles, int) and self.scalar_max_obstacles >= 0):
+            raise ValueError(f"SafetyParams.scalar_max_obstacles must be an int >= 0, got {self.scalar_max_obstacles!r}")
         if not (isinstance(self.qp_max_iter, int) and self.qp_max_iter >= 1):
             raise ValueError(f"SafetyParams.qp_max_iter must be an int >= 1, got {self.qp_max_iter!r}")
         if self.activation not in ("always", "approaching", "distance"):
@@ -180,53 +192,108 @@ class SafetyFilter:
 
     ``filter(x_native, u_nominal, obstacles)`` is the single entry point; it keeps the activation /
     recovery state of each obstacle index and the warm start between ticks.
+    ``limits`` gives the soft barriers (v_min, v_max, steering); omit it (or use infinite limits) for none.
+
+    Implementation note: at 50-100 Hz in Python the cost is dominated by the number of small numpy calls,
+    not by arithmetic. The few-obstacle path therefore works in plain floats end to end (kinematics,
+    rows, activation, verification), and the many-obstacle path is vectorized over N. Tests check that
+    both paths give the same QP and that the scalar kinematics equal control.models.
     """
 
     def __init__(self, model, box: InputBox, params: SafetyParams | None = None, robot_radius_m: float = 0.0,
                  limits: VehicleLimits | None = None) -> None:
-        if not (np.isfinite(robot_radius_m) and robot_radius_m >= 0):
+        if not (math.isfinite(robot_radius_m) and robot_radius_m >= 0):
             raise ValueError(f"robot_radius_m must be finite and >= 0, got {robot_radius_m!r}")
         self.model = model
         self.kind: str = model.kind
         self.box = box
-        self.params = params if params is not None else SafetyParams()
+        self.params = prm = params if params is not None else SafetyParams()
         self.robot_radius_m = float(robot_radius_m)
-        self.limits = limits if limits is not None else VehicleLimits(v_min_mps=-np.inf, v_max_mps=np.inf,
-                                                                      steer_max_rad=np.inf)
-        lim = self.limits
+        self.limits = lim = limits if limits is not None else VehicleLimits(
+            v_min_mps=-np.inf, v_max_mps=np.inf, steer_max_rad=np.inf)
         self.soft_names = soft_barrier_names(self.kind, lim.v_min_mps, lim.v_max_mps, lim.steer_max_rad)
         ns = len(self.soft_names)
-        mo = self.params.max_obstacles
+        mo = prm.max_obstacles
         self.n_soft, self.n, self.m = ns, 2 + ns, mo + ns
-        self._H = np.diag(np.concatenate([[1.0, 1.0], np.full(ns, self.params.rho)]))
+        self._H = np.diag(np.concatenate([[1.0, 1.0], np.full(ns, prm.rho)]))
         self._g = np.zeros(self.n)
         self._C = np.zeros((self.m, self.n))
         self._l = np.full(self.m, -np.inf)
         self._u = np.full(self.m, np.inf)
         self._lbox = np.concatenate([box.lower, np.zeros(ns)])
         self._ubox = np.concatenate([box.upper, np.full(ns, np.inf)])
+        self._box_f = (float(box.lower[0]), float(box.lower[1]), float(box.upper[0]), float(box.upper[1]))
+        self._soft_rows: list[tuple[float, float, float, float, float]] = []  # (a0, a1, b, h, norm)
         self._n_rows_prev = 0
         qp = _pq.dense.QP(self.n, 0, self.m, True)
-        s = qp.settings
-        s.eps_abs = self.params.qp_eps_abs
-        s.eps_rel = 0.0
-        s.check_duality_gap = True
-        s.eps_duality_gap_abs = self.params.qp_eps_abs
-        s.eps_duality_gap_rel = 0.0
-        s.max_iter = self.params.qp_max_iter
-        s.max_iter_in = self.params.qp_max_iter
-        s.verbose = False
-        s.initial_guess = _WARM
+        st = qp.settings
+        st.eps_abs = prm.qp_eps_abs
+        st.eps_rel = 0.0
+        st.check_duality_gap = True
+        st.eps_duality_gap_abs = prm.qp_eps_abs
+        st.eps_duality_gap_rel = 0.0
+        st.max_iter = prm.qp_max_iter
+        st.max_iter_in = prm.qp_max_iter
+        st.verbose = False
+        st.initial_guess = _WARM
         self._qp = qp
         self._init_qp()
         self._needs_cold = True
+        self.reset()
+        if isinstance(model, DoubleIntegrator):
+            self._kin = self._kin_quad
+        elif isinstance(model, Unicycle):
+            self._kin = self._kin_unicycle
+        elif isinstance(model, Ackermann):
+            self._kin = self._kin_ackermann
+        else:
+            self._kin = self._kin_generic
+
+    def reset(self) -> None:
+        """Forget activation/recovery state and the warm start (e.g. after a teleport or a new mission)."""
         self._on = np.zeros(0, bool)
         self._rec = np.zeros(0, bool)
+        self._on_l: list[bool] = []
+        self._rec_l: list[bool] = []
+        self._needs_cold = True
+
+    # ------------------------------------------------------------------ kinematics (Eq. eqn: sys terms)
+    # Scalar closed forms of control.models (the same formulas; tests check them against the models).
+    # Each returns (px, py, vx, vy, fx, fy, h00, h01, h10, h11, v, delta3): p, upsilon, f_v, h_v, the
+    # longitudinal speed (rovers; ||upsilon|| for the quadrotor) and the steering angle (Ackermann).
+    def _kin_generic(self, x: Array) -> tuple[float, ...]:
+        m = self.model
+        (px, py), (vx, vy), (fx, fy) = m.position(x).tolist(), m.velocity(x).tolist(), m.f_v(x).tolist()
+        (h00, h01), (h10, h11) = np.asarray(m.h_v(x), float).tolist()
+        d3 = float(x[4]) if x.shape[0] > 4 else 0.0
+        return px, py, vx, vy, fx, fy, h00, h01, h10, h11, float(m.speed(x)), d3
+
+    @staticmethod
+    def _kin_quad(x: Array) -> tuple[float, ...]:
+        px, py, vx, vy = x.tolist()
+        return px, py, vx, vy, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, math.hypot(vx, vy), 0.0
+
+    @staticmethod
+    def _kin_unicycle(x: Array) -> tuple[float, ...]:
+        px, py, th, v = x.tolist()
+        c, s = math.cos(th), math.sin(th)
+        return px, py, v * c, v * s, 0.0, 0.0, c, -v * s, s, v * c, v, 0.0
+
+    def _kin_ackermann(self, x: Array) -> tuple[float, ...]:
+        px, py, d1, v, d3 = x.tolist()
+        m = self.model
+        kap = m.kappa
+        t = math.tan(d3)
+        d2 = math.atan(kap * t)
+        c, s = math.cos(d1 + d2), math.sin(d1 + d2)
+        kv = kap * (1.0 + t * t) / (1.0 + kap * kap * t * t) * v
+        fmag = v * v / m.l_r_m * math.sin(d2)
+        return px, py, v * c, v * s, -fmag * s, fmag * c, c, -kv * s, s, kv * c, v, d3
 
     # ------------------------------------------------------------------ QP plumbing
     def _init_qp(self) -> None:
-        # The preconditioner is computed on whatever rows exist now and then frozen (update() does not
-        # recompute it); the rows are normalized by hand, so no equilibration is needed: disable it.
+        # The preconditioner would be computed on whatever rows exist at init and then frozen (update()
+        # does not recompute it); every row is normalized by hand instead, so equilibration is disabled.
         self._qp.init(self._H, self._g, None, None, self._C, self._l, self._u,
                       l_box=self._lbox, u_box=self._ubox, compute_preconditioner=False)
 
@@ -241,54 +308,337 @@ class SafetyFilter:
             qp.update(g=self._g, C=self._C, l=self._l, update_preconditioner=False)
             qp.solve()
         res = qp.results
-        return res.info.status, res.x, int(res.info.iter)
+        info = res.info
+        return info.status, res.x, int(info.iter)
 
-    def reset(self) -> None:
-        """Forget activation/recovery state and the warm start (e.g. after a teleport or a new mission)."""
-        self._on = np.zeros(0, bool)
-        self._rec = np.zeros(0, bool)
-        self._needs_cold = True
-
-    # ------------------------------------------------------------------ activation
-    def _activate(self, h: Array, clearance: Array, range_rate: Array, inside: Array) -> tuple[Array, Array]:
-        p = self.params
-        n = h.shape[0]
+    # ------------------------------------------------------------------ activation (hazard 3)
+    def _prev_state(self, n: int) -> tuple[Array, Array]:
+        if self._on.shape[0] == n:
+            return self._on, self._rec
+        # the number of tracks changed: keep the state of the indices that still exist
         prev_on = np.zeros(n, bool)
         prev_rec = np.zeros(n, bool)
         k = min(n, self._on.shape[0])
         prev_on[:k] = self._on[:k]
         prev_rec[:k] = self._rec[:k]
+        return prev_on, prev_rec
+
+    def _activate(self, h: Array, clearance: Array, dist: Array, ab: Array, inside: Array) -> tuple[Array, Array]:
+        """Which obstacle rows are on, and which of them use the recovery barrier (vectorized).
+
+        A row that switches on with h < 0 (possible when it enters the sensing radius already inside the
+        cone, or after a discrete-time jump) starts in recovery; recovery ends once h_c3bf >= 0 and the
+        robot is outside the disk. A row already on whose h dips slightly below 0 (sampling) stays a C3BF
+        row: its extended class-K alpha pulls h back. With "approaching", a row switches on in continuous
+        time only when the range starts closing (a.b < 0) or h <= h_on, and at a.b = 0 we have
+        h = ||b|| s >= 0: along a continuous motion inside the sensing radius it switches on with h >= 0.
+        """
+        p = self.params
+        prev_on, prev_rec = self._prev_state(h.shape[0])
         if p.activation == "always":
-            on = np.ones(n, bool)
+            on = np.ones(h.shape[0], bool)
         elif p.activation == "distance":
             on = np.where(prev_on, clearance <= p.sensing_radius_m + p.hysteresis_m, clearance <= p.sensing_radius_m)
         else:
-            want_on = (clearance <= p.sensing_radius_m) & ((range_rate < 0.0) | (h <= p.h_on))
-            want_off = (clearance > p.sensing_radius_m + p.hysteresis_m) | (
-                (h > p.h_off) & (range_rate > p.range_rate_off_mps))
-            on = np.where(prev_on, ~want_off, want_on)
-        on = on | inside  # a robot inside a disk always has that row on (it must get out)
+            want_on = (clearance <= p.sensing_radius_m) & ((ab < 0.0) | (h <= p.h_on))
+            keep = (clearance <= p.sensing_radius_m + p.hysteresis_m) & (
+                (h <= p.h_off) | (ab <= p.range_rate_off_mps * dist))
+            on = np.where(prev_on, keep, want_on)
+        on |= inside  # a robot inside a disk always has that row on (it must get out)
         if p.recovery == "c3bf":
             rec = on & inside
         else:
-            newly_on = on & ~prev_on
-            rec = np.where(newly_on, h < 0.0, prev_rec & on)
-            rec = (rec & ~(h >= 0.0)) | (on & inside)  # leave recovery once the cone condition holds again
+            rec = on & (h < 0.0) & (prev_rec | ~prev_on)
+            rec |= inside
         self._on, self._rec = on, rec
+        self._on_l = self._rec_l = None  # type: ignore[assignment]  # lists are rebuilt on demand
         return on, rec
+
+    def _activate_one(self, prev_on: bool, prev_rec: bool, h: float, clearance: float, dist: float, ab: float,
+                      inside: bool) -> tuple[bool, bool]:
+        """``_activate`` for one obstacle in plain floats (the scalar path); the same rule."""
+        p = self.params
+        if p.activation == "always":
+            on = True
+        elif p.activation == "distance":
+            on = clearance <= (p.sensing_radius_m + p.hysteresis_m if prev_on else p.sensing_radius_m)
+        elif prev_on:
+            on = clearance <= p.sensing_radius_m + p.hysteresis_m and (
+                h <= p.h_off or ab <= p.range_rate_off_mps * dist)
+        else:
+            on = clearance <= p.sensing_radius_m and (ab < 0.0 or h <= p.h_on)
+        on = on or inside
+        if p.recovery == "c3bf":
+            return on, on and inside
+        return on, (on and h < 0.0 and (prev_rec or not prev_on)) or inside
+
+    # ------------------------------------------------------------------ soft barriers (eq:constraint_generic)
+    def _soft(self, kin: tuple[float, ...]) -> None:
+        """Soft rows A u + delta >= b, written into C (the formulas of control.cbf.soft_barrier_rows)."""
+        prm, lim = self.params, self.limits
+        _, _, vx, vy, fx, fy, h00, h01, h10, h11, v, d3 = kin
+        gam, db = prm.gamma_soft, prm.d_bar
+        C, l = self._C, self._l
+        r0 = prm.max_obstacles
+        rows = []
+        for i, name in enumerate(self.soft_names):
+            lf = 0.0
+            if name == "v_min":
+                if prm.speed_floor == "signed":
+                    h, a0, a1 = v - lim.v_min_mps, 1.0, 0.0
+                else:
+                    h, a0, a1 = v * v - lim.v_min_mps**2, 2.0 * v, 0.0
+            elif name == "steer":
+                h, a0, a1 = lim.steer_max_rad**2 - d3 * d3, 0.0, -2.0 * d3
+            elif self.kind == "quadrotor":  # v_max: v_max^2 - ||upsilon||^2
+                h = lim.v_max_mps**2 - vx * vx - vy * vy
+                lf = -2.0 * (vx * fx + vy * fy)
+                a0 = -2.0 * (vx * h00 + vy * h10)
+                a1 = -2.0 * (vx * h01 + vy * h11)
+            else:  # rover v_max: v_max - v
+                h, a0, a1 = lim.v_max_mps - v, -1.0, 0.0
+            b = -lf - gam * h + (abs(a0) + abs(a1)) * db
+            sn = math.sqrt(a0 * a0 + a1 * a1 + 1.0)
+            rows.append((a0, a1, b, h, sn))
+            C[r0 + i, 0] = a0 / sn
+            C[r0 + i, 1] = a1 / sn
+            C[r0 + i, 2 + i] = 1.0 / sn
+            l[r0 + i] = b / sn
+        self._soft_rows = rows
+
+    # ------------------------------------------------------------------ obstacle rows
+    def _rows_scalar(self, kin: tuple[float, ...], obstacles: ObstacleSet):
+        """Obstacle rows in plain floats (few obstacles). Writes C[:k], l[:k]."""
+        prm = self.params
+        px, py, vx, vy, fx, fy, h00, h01, h10, h11, _, _ = kin
+        R = self.robot_radius_m
+        n = len(obstacles)
+        if self._on_l is not None and len(self._on_l) == n:
+            prev_on, prev_rec = self._on_l, self._rec_l
+        else:
+            po, pr = self._prev_state(n)
+            prev_on, prev_rec = po.tolist(), pr.tolist()
+        gam, db, eps = prm.gamma, prm.d_bar, prm.velocity_eps_mps
+        hs, clr, ons, recs, cand = [], [], [], [], []
+        for i, (((ox, oy), (ovx, ovy), (oax, oay)), rad) in enumerate(
+                zip(obstacles.pva.tolist(), obstacles.radius_m.tolist())):
+            r = rad + R
+            a0, a1, b, h, dist, ab, inside = c3bf_row_scalar(px, py, vx, vy, fx, fy, h00, h01, h10, h11,
+                                                             ox, oy, ovx, ovy, oax, oay, r, gam, db, eps)
+            on, rec = self._activate_one(prev_on[i], prev_rec[i], h, dist - r, dist, ab, inside)
+            if on:
+                if rec and prm.recovery == "distance":
+                    a0, a1, b = distance_row_scalar(px, py, vx, vy, fx, fy, h00, h01, h10, h11,
+                                                    ox, oy, ovx, ovy, oax, oay, r, prm.recovery_k1,
+                                                    prm.recovery_k2, db)
+                cand.append((dist - r, i, a0, a1, b))
+            hs.append(-math.inf if inside else h)
+            clr.append(dist - r)
+            ons.append(on)
+            recs.append(rec)
+        self._on_l, self._rec_l = ons, recs
+        self._on = on_arr = np.array(ons, bool)
+        self._rec = rec_arr = np.array(recs, bool)
+        mo = prm.max_obstacles
+        dropped = 0
+        if len(cand) > mo:
+            dropped = len(cand) - mo
+            cand = sorted(sorted(cand)[:mo], key=lambda c: c[1])
+        C, l = self._C, self._l
+        hard = []
+        tight = prm.row_tighten
+        for j, (_, i, a0, a1, b) in enumerate(cand):
+            nrm = math.hypot(a0, a1)
+            if nrm < 1e-12:
+                nrm = 1.0  # 0 u >= b: left as is, the solver then reports infeasible if b > 0
+            c0, c1, bn = a0 / nrm, a1 / nrm, b / nrm
+            C[j, 0] = c0
+            C[j, 1] = c1
+            l[j] = bn + tight
+            hard.append((i, c0, c1, bn))
+        return hard, None, None, np.array(hs), np.array(clr), on_arr, rec_arr, dropped, any(recs)
+
+    def _rows_vector(self, kin: tuple[float, ...], obstacles: ObstacleSet):
+        """Obstacle rows vectorized over N (many obstacles). Same contract as ``_rows_scalar``."""
+        prm = self.params
+        px, py, vx, vy, fx, fy, h00, h01, h10, h11, _, _ = kin
+        state = np.array([[px, py], [vx, vy], [fx, fy]])
+        h_v = np.array([[h00, h01], [h10, h11]])
+        n = len(obstacles)
+        rows = c3bf_rows(state, h_v, obstacles, self.robot_radius_m, prm.gamma, prm.d_bar, prm.velocity_eps_mps)
+        on, rec = self._activate(rows.h, rows.clearance_m, rows.dist_m, rows.ab, rows.inside)
+        any_rec = bool(rec.any())
+        A, b = rows.A, rows.b
+        if any_rec and prm.recovery == "distance":
+            Ad, bd, _ = distance_rows(state, h_v, obstacles, self.robot_radius_m, prm.recovery_k1,
+                                      prm.recovery_k2, prm.d_bar)
+            A = np.where(rec[:, None], Ad, A)
+            b = np.where(rec, bd, b)
+        idx = np.flatnonzero(on)
+        k = idx.shape[0]
+        mo = prm.max_obstacles
+        dropped = 0
+        if k > mo:  # keep the most critical (smallest clearance) rows
+            dropped = k - mo
+            keep = np.argpartition(rows.clearance_m[idx], mo - 1)[:mo] if mo > 0 else np.zeros(0, int)
+            idx = np.sort(idx[keep])
+            k = mo
+        if k < n:
+            A = A[idx]
+            b = b[idx]
+        norm = np.hypot(A[:, 0], A[:, 1])
+        norm[norm < 1e-12] = 1.0  # 0 u >= b: left as is, the solver then reports infeasible if b > 0
+        b_sel = b / norm
+        self._C[:k, :2] = A / norm[:, None]
+        self._l[:k] = b_sel + prm.row_tighten
+        h = np.where(rows.inside, -np.inf, rows.h)
+        return None, idx, b_sel, h, rows.clearance_m, on, rec, dropped, any_rec
+
+    # ------------------------------------------------------------------ the entry point
+    def filter(self, x_native: ArrayLike, u_nominal: ArrayLike, obstacles: ObstacleSet) -> SafetyResult:
+        """One tick of Eq. ``eq:main_qp_tv`` at native state x for the nominal (SMC) input u_nominal."""
+        tick = self.build(x_native, u_nominal, obstacles)
+        if isinstance(tick, SafetyResult):
+            return tick
+        return self.solve(tick)
+
+    def build(self, x_native: ArrayLike, u_nominal: ArrayLike, obstacles: ObstacleSet) -> "_Tick | SafetyResult":
+        """First half of ``filter``: update the activation state and write this tick's QP data (g, C, l).
+
+        Returns a SafetyResult directly when no QP is to be solved (invalid input, recovery by braking).
+        Exposed for the benchmark and the tests, which solve the very same data with other solvers
+        (``qp_data``); ``filter`` is the entry point everybody else uses.
+        """
+        prm = self.params
+        x = np.asarray(x_native, float)
+        u_nom = np.asarray(u_nominal, float).reshape(2)
+        n_obs = len(obstacles)
+        un0, un1 = u_nom.tolist()
+        kin = self._kin(x) if x.shape[0] >= 4 else None
+        if kin is None or not math.isfinite(sum(kin) + un0 + un1):
+            if kin is not None and math.isfinite(sum(kin)):
+                ups = np.array(kin[2:4])
+            else:
+                ups = np.zeros(2)
+            return self._fallback_result(x, ups, u_nom, "fallback_invalid_input", n_obs, 0)
+        self._soft(kin)
+        hard = idx = b_sel = None
+        k = dropped = 0
+        if n_obs:
+            rows_fn = self._rows_scalar if n_obs <= prm.scalar_max_obstacles else self._rows_vector
+            hard, idx, b_sel, h, clearance, on, rec, dropped, any_rec = rows_fn(kin, obstacles)
+            k = len(hard) if hard is not None else idx.shape[0]
+            if any_rec and prm.recovery == "brake":
+                self._n_rows_prev = max(self._n_rows_prev, k)  # rows were written; cleared next tick
+                return self._fallback_result(x, np.array(kin[2:4]), u_nom, "recovery_brake", n_obs, 0, h,
+                                             clearance, on, rec, dropped)
+        else:
+            h = clearance = _EMPTY
+            on = rec = _EMPTY_BOOL
+        if self._n_rows_prev > k:
+            self._C[k:self._n_rows_prev, :] = 0.0
+            self._l[k:self._n_rows_prev] = -np.inf
+        self._n_rows_prev = k
+        g = self._g
+        g[0] = -un0
+        g[1] = -un1
+        return _Tick(x, kin, u_nom, n_obs, k, hard, idx, b_sel, h, clearance, on, rec, dropped)
+
+    def qp_data(self) -> tuple[Array, Array, Array, Array, Array, Array, Array]:
+        """(H, g, C, l, u, l_box, u_box) of the QP as last built: min 1/2 z'Hz + g'z s.t. l <= Cz <= u,
+        l_box <= z <= u_box, z = [u1, u2, slacks]. Read-only views (the filter reuses the buffers);
+        hard rows are tightened by ``row_tighten``."""
+        return self._H, self._g, self._C, self._l, self._u, self._lbox, self._ubox
+
+    def solve(self, tick: "_Tick") -> SafetyResult:
+        """Second half of ``filter``: solve the QP written by ``build``, verify, retry cold, fall back."""
+        prm = self.params
+        ns = self.n_soft
+        n_obs, hard = tick.n_obs, tick.hard
+        lo0, lo1, hi0, hi1 = self._box_f
+        tol = -prm.accept_tol
+        iters = 0
+        retried = False
+        status = "solved"
+        first_cold = self._needs_cold
+        for attempt in range(1 if first_cold else 2):
+            # A retry is a cold re-initialisation; when the first attempt already was one (first tick, or
+            # after a failure) a second cold solve of the same data is deterministic and would only
+            # double the time spent on an infeasible instance, so it is skipped.
+            cold = first_cold or attempt == 1
+            retried = attempt == 1
+            st, z, it = self._solve(cold)
+            iters += it
+            self._needs_cold = False
+            zl = z.tolist()
+            if st in _INFEASIBLE:
+                status = "fallback_infeasible"
+            elif st != _SOLVED or not math.isfinite(sum(zl)):
+                status = "fallback_not_converged"
+            else:
+                # the box is exact after clipping; every hard row is re-verified at the clipped u
+                u0 = min(max(zl[0], lo0), hi0)
+                u1 = min(max(zl[1], lo1), hi1)
+                if hard is not None:
+                    resid = [c0 * u0 + c1 * u1 - bn for (_, c0, c1, bn) in hard]
+                    ok = not resid or min(resid) >= tol
+                else:
+                    resid_a = self._C[:tick.k, :2] @ np.array([u0, u1]) - tick.b_sel
+                    ok = not tick.k or float(resid_a.min()) >= tol
+                if ok:
+                    status = "solved"
+                    break
+                status = "fallback_bound_violation"
+            # a failed solve poisons the warm start: the next attempt (and the next tick) start cold
+            self._needs_cold = True
+        else:
+            return self._fallback_result(tick.x, np.array(tick.kin[2:4]), tick.u_nom, status, n_obs, iters,
+                                         tick.h, tick.clearance, tick.on, tick.rec, tick.dropped, True)
+
+        active = [False] * (n_obs + ns)
+        if hard is not None:
+            for (i, _, _, _), r in zip(hard, resid):
+                active[i] = r <= _ACTIVE_TOL
+        elif tick.k:
+            for i, r in zip(tick.idx.tolist(), resid_a.tolist()):
+                active[i] = r <= _ACTIVE_TOL
+        slack = []
+        soft_h = []
+        for j, (a0, a1, b, hj, sn) in enumerate(self._soft_rows):
+            # slack >= 0, and it absorbs the tiny change from clipping u into the box
+            sj = max(zl[2 + j], 0.0, b - a0 * u0 - a1 * u1)
+            slack.append(sj)
+            soft_h.append(hj)
+            active[n_obs + j] = (a0 * u0 + a1 * u1 + sj - b) <= _ACTIVE_TOL * sn
+        un0, un1 = tick.u_nom.tolist()
+        h = tick.h
+        return SafetyResult(
+            u=np.array([u0, u1]), u_nominal=tick.u_nom, ok=True, status=status, fallback=False, iterations=iters,
+            slack=np.array(slack), active_obstacles=tick.on, active_rows=np.array(active, bool), h=h,
+            min_h=float(h.min()) if n_obs else math.inf, correction=math.hypot(u0 - un0, u1 - un1),
+            recovering=tick.rec, clearance_m=tick.clearance, soft_h=np.array(soft_h),
+            dropped_obstacles=tick.dropped, retried=retried,
+        )
 
     # ------------------------------------------------------------------ fallback
     def _brake(self, x: Array, upsilon: Array) -> tuple[Array, str]:
-        """Maximal braking within U that does not reverse within one control period; hold when stopped."""
+        """Maximal braking within U that does not reverse within one control period; hold when stopped.
+
+        Rovers: u1 = clip(-v / dt, U) (at most the box's deceleration, never more than stops the car in one
+        tick, so v does not cross zero, where h_v is singular), u2 = 0 (keep the steering angle / no turn).
+        Quadrotor: u = -k upsilon / ||upsilon|| with the largest k <= ||upsilon|| / dt that stays in the box.
+        At or below stop_speed_mps (or with a non-finite state): hold (u = 0 projected into the box).
+        """
         lo, hi = self.box.lower, self.box.upper
         dt = self.params.control_period_s
         stop = self.params.stop_speed_mps
         u = np.clip(np.zeros(2), lo, hi)
         if self.kind == "quadrotor":
-            speed = float(np.hypot(upsilon[0], upsilon[1]))
-            if speed <= stop:
+            ups = np.asarray(upsilon, float)
+            speed = float(math.hypot(ups[0], ups[1]))
+            if not math.isfinite(speed) or speed <= stop:
                 return u, "hold"
-            dirn = -upsilon / speed
+            dirn = -ups / speed
             k = speed / dt
             for i in range(2):  # largest k with k*dirn inside the box
                 if dirn[i] > 0:
@@ -296,129 +646,55 @@ class SafetyFilter:
                 elif dirn[i] < 0:
                     k = min(k, lo[i] / dirn[i])
             return np.clip(max(k, 0.0) * dirn, lo, hi), "brake"
-        v = float(x[3])
-        if abs(v) <= stop:
+        v = float(x[3]) if x.shape[0] > 3 else math.nan
+        if not math.isfinite(v) or abs(v) <= stop:
             return u, "hold"
         u[0] = float(np.clip(-v / dt, lo[0], hi[0]))
         return u, "brake"
 
-    # ------------------------------------------------------------------ the entry point
-    def filter(self, x_native: ArrayLike, u_nominal: ArrayLike, obstacles: ObstacleSet) -> SafetyResult:
-        """One tick of Eq. ``eq:main_qp_tv`` at native state x for the nominal (SMC) input u_nominal."""
-        prm = self.params
-        x = np.asarray(x_native, float)
-        u_nom = np.asarray(u_nominal, float).reshape(2)
-        model = self.model
-        n_obs = len(obstacles)
-        ns = self.n_soft
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u_nom))):
-            ups = np.nan_to_num(model.velocity(x)) if np.all(np.isfinite(x)) else np.zeros(2)
-            return self._fallback_result(x, ups, u_nom, "fallback_invalid_input", n_obs, 0, None)
-        p = model.position(x)
-        ups = model.velocity(x)
-        f_v = model.f_v(x)
-        h_v = model.h_v(x)
-
-        t = c3bf_terms(p, ups, f_v, h_v, obstacles, self.robot_radius_m, prm.velocity_eps_mps)
-        on, rec = self._activate(t.h, t.clearance_m, t.range_rate_mps, t.inside)
-        soft = soft_barrier_rows(self.kind, self.soft_names, x, ups, f_v, h_v, self.limits.v_min_mps,
-                                 self.limits.v_max_mps, self.limits.steer_max_rad, prm.gamma_soft, prm.d_bar,
-                                 prm.speed_floor)
-        if prm.recovery == "brake" and np.any(rec):
-            return self._fallback_result(x, ups, u_nom, "recovery_brake", n_obs, 0, t, on, rec, soft.h)
-
-        # Obstacle rows: C3BF where valid, the distance barrier where recovering.
-        A = t.lg
-        b = -t.lf - t.lt - prm.gamma * t.h + np.abs(t.lg).sum(axis=1) * prm.d_bar
-        if np.any(rec):
-            Ad, bd, _ = distance_hocbf_constraints(p, ups, f_v, h_v, obstacles, self.robot_radius_m,
-                                                   prm.recovery_k1, prm.recovery_k2, prm.d_bar)
-            A = np.where(rec[:, None], Ad, A)
-            b = np.where(rec, bd, b)
-        idx = np.flatnonzero(on)
-        dropped = 0
-        if idx.size > prm.max_obstacles:
-            dropped = idx.size - prm.max_obstacles
-            keep = np.argpartition(t.clearance_m[idx], prm.max_obstacles - 1)[: prm.max_obstacles] \
-                if prm.max_obstacles > 0 else np.zeros(0, int)
-            idx = np.sort(idx[keep])
-        k = idx.size
-        A_sel = A[idx]
-        norm = np.sqrt(np.einsum("ij,ij->i", A_sel, A_sel))
-        norm = np.where(norm > 1e-12, norm, 1.0)
-        b_sel = b[idx] / norm
-        C, l = self._C, self._l
-        C[:k, :2] = A_sel / norm[:, None]
-        l[:k] = b_sel + prm.row_tighten
-        if self._n_rows_prev > k:
-            C[k:self._n_rows_prev, :] = 0.0
-            l[k:self._n_rows_prev] = -np.inf
-        self._n_rows_prev = k
-        mo = prm.max_obstacles
-        snorm = np.sqrt(np.einsum("ij,ij->i", soft.A, soft.A) + 1.0)
-        C[mo:, :2] = soft.A / snorm[:, None]
-        C[mo + np.arange(ns), 2 + np.arange(ns)] = 1.0 / snorm
-        l[mo:] = soft.b / snorm
-        self._g[:2] = -u_nom
-
-        lo, hi = self.box.lower, self.box.upper
-        iters = 0
-        retried = False
-        status = "solved"
-        u = slack = None
-        for attempt in range(2):
-            cold = self._needs_cold or attempt == 1
-            retried = retried or attempt == 1
-            st, z, it = self._solve(cold)
-            iters += it
-            self._needs_cold = False
-            if st in _INFEASIBLE:
-                status = "fallback_infeasible"
-            elif st != _SOLVED or not np.all(np.isfinite(z)):
-                status = "fallback_not_converged"
-            else:
-                u = np.clip(z[:2], lo, hi)
-                resid = C[:k, :2] @ u - b_sel
-                if k and resid.min() < -prm.accept_tol:
-                    status = "fallback_bound_violation"
-                    u = None
-                else:
-                    status = "solved"
-                    slack = np.maximum(z[2:], 0.0)
-                    # the slack may absorb the tiny change from clipping u into the box
-                    slack = np.maximum(slack, soft.b - soft.A @ u)
-                    break
-            # a failed solve poisons the warm start: the next attempt (and the next tick) start cold
-            self._needs_cold = True
-        if u is None:
-            return self._fallback_result(x, ups, u_nom, status, n_obs, iters, t, on, rec, soft.h, dropped, True)
-
-        active_rows = np.zeros(n_obs + ns, bool)
-        if k:
-            active_rows[idx] = (C[:k, :2] @ u - b_sel) <= 1e-6
-        if ns:
-            active_rows[n_obs:] = (soft.A @ u + slack - soft.b) <= 1e-6 * snorm
-        return SafetyResult(
-            u=u, u_nominal=u_nom, ok=True, status=status, fallback=False, iterations=iters, slack=slack,
-            active_obstacles=on, active_rows=active_rows, h=t.h, min_h=float(t.h.min()) if n_obs else np.inf,
-            correction=float(np.hypot(*(u - u_nom))), recovering=rec, clearance_m=t.clearance_m, soft_h=soft.h,
-            dropped_obstacles=dropped, retried=retried,
-        )
-
-    def _fallback_result(self, x: Array, ups: Array, u_nom: Array, status: str, n_obs: int, iters: int, t,
-                         on=None, rec=None, soft_h=None, dropped: int = 0, retried: bool = False) -> SafetyResult:
+    def _fallback_result(self, x: Array, ups: Array, u_nom: Array, status: str, n_obs: int, iters: int,
+                         h: Array | None = None, clearance: Array | None = None, on: Array | None = None,
+                         rec: Array | None = None, dropped: int = 0, retried: bool = False) -> SafetyResult:
         u, action = self._brake(x, ups)
-        h = t.h if t is not None else np.full(n_obs, np.nan)
-        finite_nom = np.all(np.isfinite(u_nom))
+        if h is None:
+            h = np.full(n_obs, np.nan)
+            clearance = np.full(n_obs, np.nan)
+        finite_nom = bool(np.isfinite(u_nom).all())
         return SafetyResult(
             u=u, u_nominal=u_nom, ok=False, status=status, fallback=True, iterations=iters,
             slack=np.zeros(self.n_soft),
             active_obstacles=on if on is not None else np.zeros(n_obs, bool),
             active_rows=np.zeros(n_obs + self.n_soft, bool), h=h,
-            min_h=float(np.min(h)) if n_obs else np.inf,
-            correction=float(np.hypot(*(u - u_nom))) if finite_nom else np.inf,
+            min_h=float(np.min(h)) if n_obs else math.inf,
+            correction=float(math.hypot(*(u - u_nom))) if finite_nom else math.inf,
             recovering=rec if rec is not None else np.zeros(n_obs, bool),
-            clearance_m=t.clearance_m if t is not None else np.full(n_obs, np.nan),
-            soft_h=soft_h if soft_h is not None else np.zeros(self.n_soft),
+            clearance_m=clearance, soft_h=np.array([r[3] for r in self._soft_rows]) if self._soft_rows
+            else np.zeros(self.n_soft),
             fallback_action=action, dropped_obstacles=dropped, retried=retried,
         )
+
+
+class _Tick(NamedTuple):
+    """What ``SafetyFilter.solve`` needs from ``build`` (one control tick)."""
+
+    x: Array
+    kin: tuple[float, ...]
+    u_nom: Array
+    n_obs: int
+    k: int                 # hard rows written (C[:k])
+    hard: list | None      # scalar path: [(obstacle index, c0, c1, b)] normalized, untightened
+    idx: Array | None      # vector path: obstacle index of each hard row
+    b_sel: Array | None    # vector path: untightened normalized right-hand sides
+    h: Array
+    clearance: Array
+    on: Array
+    rec: Array
+    dropped: int
+
+
+_EMPTY = np.zeros(0)
+_EMPTY.setflags(write=False)
+_EMPTY_BOOL = np.zeros(0, bool)
+_EMPTY_BOOL.setflags(write=False)
+#: a row is reported active (binding) when its normalized residual is below this (units of u)
+_ACTIVE_TOL = 1e-6
