@@ -1,0 +1,148 @@
+"""`coneguard sitl`: run the MAVLink vehicle emulator as a process.
+
+    coneguard sitl --vehicle quadrotor --autopilot px4            # sends to udp 127.0.0.1:14540
+    coneguard sitl --vehicle ackermann --autopilot ardupilot --instance 1   # 14541, system id 2
+    coneguard sitl --listen --port 0 ...                          # bind a free port, answer udpout clients
+    coneguard sitl --fleet examples/sitl_fleet.toml               # several vehicles + obstacles + mocap
+
+When the vehicles are up it prints one JSON line on stdout,
+``{"event": "ready", "vehicles": [{"name", "system_id", "kind", "autopilot", "port", "url", ...}]}``,
+so a parent process (a test) can read the ports; then it runs until SIGINT or SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import signal
+import sys
+from typing import Any
+
+from sitl.emulator import Emulator
+from sitl.mavlink_vehicle import VehicleSpec
+
+
+def _hex_key(text: str) -> bytes:
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError("--signing-key: expected 64 hex digits (a 32-byte key)") from None
+    if len(key) != 32:
+        raise argparse.ArgumentTypeError(f"--signing-key: expected 32 bytes (64 hex digits), got {len(key)} bytes")
+    return key
+
+
+def _home(text: str) -> tuple[float, float, float]:
+    try:
+        parts = [float(p) for p in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError("--home: expected LAT,LON,ALT in degrees and metres") from None
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError("--home: expected LAT,LON,ALT in degrees and metres")
+    return parts[0], parts[1], parts[2]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--vehicle", choices=("quadrotor", "ackermann", "diffdrive"), default="quadrotor",
+                        help="vehicle kind (default quadrotor)")
+    parser.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
+                        help="autopilot personality (ardupilot: ArduCopter for a quadrotor, ArduRover otherwise)")
+    parser.add_argument("--instance", type=int, default=0, help="instance i: port 14540+i, system id i+1")
+    parser.add_argument("--port", type=int, default=None,
+                        help="port the client uses (default base port + instance); with --listen, 0 = any free port")
+    parser.add_argument("--base-port", type=int, default=14540, help="PX4-SITL base port (default 14540)")
+    parser.add_argument("--listen", action="store_true",
+                        help="bind --port and answer whoever talks (clients use udpout) instead of sending to it")
+    parser.add_argument("--host", default="127.0.0.1", help="address to bind and send to (default 127.0.0.1)")
+    parser.add_argument("--allow-non-loopback", action="store_true",
+                        help="permit a --host outside 127.0.0.0/8 (off by default)")
+    parser.add_argument("--system-id", type=int, default=None, help="MAVLink system id (default instance+1)")
+    parser.add_argument("--signing-key", type=_hex_key, default=None,
+                        help="MAVLink 2 signing key, 64 hex digits: unsigned commands/setpoints are then rejected")
+    parser.add_argument("--event-log", default=None, help="JSON-lines event log file (appended)")
+    parser.add_argument("--home", type=_home, default=None, help="LAT,LON,ALT of the local origin")
+    parser.add_argument("--physics-rate", type=float, default=200.0, help="physics task rate in Hz (200..2000)")
+    parser.add_argument("--no-hb-on-change", action="store_true",
+                        help="no extra HEARTBEAT on arm/mode change (as real PX4)")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="override an autopilot parameter at start (repeatable)")
+    parser.add_argument("--fleet", default=None,
+                        help="fleet TOML (sitl.fleet): several vehicles, scripted obstacles and the Zenoh mocap")
+    parser.add_argument("--no-mocap", action="store_true", help="with --fleet: do not publish mocap poses")
+
+
+def _params(items: list[str]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--param {item!r}: expected NAME=VALUE")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise ValueError(f"--param {item!r}: VALUE must be a number") from None
+    return out
+
+
+def build(args: argparse.Namespace) -> tuple[list[VehicleSpec], list[Any]]:
+    """The vehicle specs and extras an argument namespace asks for (raises ValueError on bad input)."""
+    common: dict[str, Any] = {"host": args.host, "allow_non_loopback": args.allow_non_loopback,
+                              "signing_key": args.signing_key, "hb_on_change": not args.no_hb_on_change,
+                              "params": _params(args.param)}
+    if args.home is not None:
+        common.update(home_lat_deg=args.home[0], home_lon_deg=args.home[1], home_alt_m=args.home[2])
+    if args.fleet is None:
+        spec = VehicleSpec(kind=args.vehicle, autopilot=args.autopilot, instance=args.instance,
+                           system_id=args.system_id, link="listen" if args.listen else "connect",
+                           port=args.port, base_port=args.base_port, **common)
+        return [spec], []
+    from sitl import fleet as fleet_mod  # the physics half's strict loader
+
+    fl = fleet_mod.load_fleet(args.fleet)
+    if fl.home is not None and args.home is None:
+        common.update(home_lat_deg=fl.home[0], home_lon_deg=fl.home[1], home_alt_m=fl.home[2])
+    specs = [VehicleSpec(kind=v.kind, autopilot=v.autopilot, instance=v.instance, system_id=v.system_id,
+                         name=v.name, link="listen" if args.listen else "connect", port=v.port,
+                         p_enu_m=v.p_enu_m, yaw_enu_rad=v.yaw_enu_rad, sim_params=v.params, **common)
+             for v in fl.vehicles]
+    extras: list[Any] = [] if args.no_mocap else [fleet_mod.mocap_publisher(fl)]
+    return specs, extras
+
+
+async def _serve(emu: Emulator) -> None:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    async with emu:
+        ready = {"event": "ready", "vehicles": [
+            {"name": v.name, "system_id": v.system_id, "kind": v.spec.kind, "autopilot": v.spec.autopilot,
+             "port": v.port, "local_port": v.local_port, "url": v.client_url, "mavproxy": v.mavproxy_master}
+            for v in emu.vehicles]}
+        print(json.dumps(ready), flush=True)
+        await stop.wait()
+    print(json.dumps({"event": "stopped", "stats": emu.stats()}), flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    specs, extras = build(args)
+    emu = Emulator(specs, event_log=args.event_log, physics_rate_hz=args.physics_rate, extras=extras)
+    asyncio.run(_serve(emu))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry (python -m sitl.cli ...), same options as `coneguard sitl`."""
+    parser = argparse.ArgumentParser(prog="coneguard sitl", description="MAVLink vehicle emulator")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except (ValueError, OSError) as exc:
+        print(f"coneguard sitl: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
