@@ -8,12 +8,16 @@ test wait on a condition with a timeout (never a sleep).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
+import struct
 import time
 from collections import defaultdict
-from typing import Any, Callable
+from typing import Any, AsyncIterator, Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from sitl.emulator import Emulator, VehicleSpec
 
 
 def free_udp_port() -> int:
@@ -163,3 +167,36 @@ async def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str,
         if time.monotonic() > deadline:
             raise TimeoutError(f"timed out after {timeout_s} s waiting for {what}")
         await asyncio.sleep(poll_s)
+
+
+@contextlib.asynccontextmanager
+async def emulated(*spec_kwargs: dict[str, Any], **emu_kwargs: Any) -> AsyncIterator[tuple[Emulator, list[RawClient]]]:
+    """An emulator with one raw client per vehicle; each client listens before its vehicle talks."""
+    clients, specs = [], []
+    for i, kw in enumerate(spec_kwargs):
+        port = free_udp_port()
+        clients.append(await RawClient.listen(port))
+        specs.append(VehicleSpec(instance=i, port=port, **kw))
+    try:
+        async with Emulator(specs, **emu_kwargs) as emu:
+            for c in clients:
+                await c.wait_for("HEARTBEAT", timeout_s=2.0)
+            yield emu, clients
+    finally:
+        for c in clients:
+            c.close()
+
+
+def run(coro: Any, timeout_s: float = 30.0) -> Any:
+    return asyncio.run(asyncio.wait_for(coro, timeout_s))
+
+
+async def set_param(c: RawClient, name: str, value: float, ptype: int) -> Any:
+    since = time.monotonic()
+    c.send(mavlink.MAVLink_param_set_message(c.vehicle_sysid, 1, name.encode(), value, ptype))
+    return await c.wait_for("PARAM_VALUE", lambda m: m.param_id == name, 1.0, since)
+
+
+def int32_as_float(v: int) -> float:
+    """PX4's byte-wise encoding of an INT32 parameter value."""
+    return struct.unpack("<f", struct.pack("<i", v))[0]

@@ -9,17 +9,15 @@ as a table against the pure flavour functions.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
 import time
-from typing import Any, AsyncIterator
+from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl.emulator import Emulator, VehicleSpec
 from sitl.flavours import LocalState, SetpointInput, make_flavour
-from tests.sitl_support import RawClient, free_udp_port, wait_until
+from tests.sitl_support import RawClient, emulated, int32_as_float, run, set_param, wait_until
 
 PX4_OFFBOARD = 0x00060000
 PX4_LOITER = 0x03040000
@@ -30,39 +28,6 @@ MASK_ACC_ONLY = 0x0C3F
 MASK_VEL_ONLY = 0x0DC7
 MASK_POS_ONLY = 0x0DF8
 NAN = math.nan
-
-
-@contextlib.asynccontextmanager
-async def emulated(*spec_kwargs: dict[str, Any], **emu_kwargs: Any) -> AsyncIterator[tuple[Emulator, list[RawClient]]]:
-    """An emulator with one raw client per vehicle; each client listens before its vehicle talks."""
-    clients, specs = [], []
-    for i, kw in enumerate(spec_kwargs):
-        port = free_udp_port()
-        clients.append(await RawClient.listen(port))
-        specs.append(VehicleSpec(instance=i, port=port, **kw))
-    try:
-        async with Emulator(specs, **emu_kwargs) as emu:
-            for c in clients:
-                await c.wait_for("HEARTBEAT", timeout_s=2.0)
-            yield emu, clients
-    finally:
-        for c in clients:
-            c.close()
-
-
-def run(coro: Any, timeout_s: float = 30.0) -> Any:
-    return asyncio.run(asyncio.wait_for(coro, timeout_s))
-
-
-async def set_param(c: RawClient, name: str, value: float, ptype: int) -> Any:
-    since = time.monotonic()
-    c.send(mavlink.MAVLink_param_set_message(c.vehicle_sysid, 1, name.encode(), value, ptype))
-    return await c.wait_for("PARAM_VALUE", lambda m: m.param_id == name, 1.0, since)
-
-
-def int32_as_float(v: int) -> float:
-    import struct
-    return struct.unpack("<f", struct.pack("<i", v))[0]
 
 
 async def stream(c: RawClient, duration_s: float, rate_hz: float = 20.0, **setpoint: Any) -> float:
