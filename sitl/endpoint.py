@@ -17,6 +17,7 @@ In ``listen`` mode it binds a known port and only answers peers.
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import ipaddress
 import struct
 import time
@@ -162,6 +163,13 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
             i += total
 
     def _decode(self, packet: bytes, incompat: int, addr: Addr) -> None:
+        if self.signing_key is not None and incompat & mavlink.MAVLINK_IFLAG_SIGNED and not self._signature_ok(packet):
+            # checked before pymavlink sees it: pymavlink records a stream's timestamp before it
+            # compares the signature, so one forged packet with a future timestamp would lock the
+            # real sender out (every later packet "too old")
+            self.counters["rx_bad_signature"] += 1
+            self._reject("bad_signature", packet, addr)
+            return
         try:
             msg = self.mav.decode(bytearray(packet))
         except mavlink.MAVError as exc:
@@ -171,10 +179,7 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
             elif "signature" in text:
                 kind = "bad_signature" if incompat & mavlink.MAVLINK_IFLAG_SIGNED else "unsigned"
                 self.counters["rx_bad_signature" if kind == "bad_signature" else "rx_unsigned_rejected"] += 1
-                self._note_peer(addr)
-                if self.on_reject is not None:
-                    msg_id = packet[7] | (packet[8] << 8) | (packet[9] << 16) if packet[0] == 0xFD else packet[5]
-                    self.on_reject(kind, msg_id, addr)
+                self._reject(kind, packet, addr)
             else:
                 self.counters["rx_malformed"] += 1
             return
@@ -191,6 +196,16 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
             return
         self._note_peer(addr)
         self.on_message(msg, addr)
+
+    def _signature_ok(self, packet: bytes) -> bool:
+        assert self.signing_key is not None
+        return hashlib.sha256(self.signing_key + packet[:-6]).digest()[:6] == packet[-6:]
+
+    def _reject(self, kind: str, packet: bytes, addr: Addr) -> None:
+        self._note_peer(addr)
+        if self.on_reject is not None:
+            msg_id = packet[7] | (packet[8] << 8) | (packet[9] << 16) if packet[0] == 0xFD else packet[5]
+            self.on_reject(kind, msg_id, addr)
 
     def _note_peer(self, addr: Addr) -> None:
         now = self.clock()
