@@ -132,12 +132,12 @@ def bench_mocap(n_bodies: int, ticks: int) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- full emulator
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+#
+# The UDP clients and the mocap subscriber run in a child process (``--receiver``), so the emulator
+# process measured here does nothing but emulate. The child binds one UDP port per vehicle (the
+# PX4-SITL "vehicle sends to 14540 + i" scheme, with free ports), counts MAVLink packets per
+# (system id, message id) from their headers (cheap: no decoding), and counts Zenoh pose samples
+# per body, between a "start" and a "stop" line on its stdin.
 
 
 def emulator_available() -> bool:
@@ -148,15 +148,161 @@ def emulator_available() -> bool:
     return True
 
 
-async def bench_emulator_n(n: int, window_s: float) -> dict[str, Any]:  # pragma: no cover - needs sitl.emulator
-    """Run N vehicles in one Emulator; measure received rates per message at real UDP clients."""
-    from bench._emulator_clients import measure_emulator
+def _mavlink_packets(data: bytes):
+    """(sysid, msgid) of every MAVLink 1/2 packet in a datagram, from the headers only."""
+    i, n = 0, len(data)
+    while i < n:
+        magic = data[i]
+        if magic == 0xFD and i + 10 <= n:
+            length, incompat = data[i + 1], data[i + 2]
+            yield data[i + 5], data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+            i += 12 + length + (13 if incompat & 0x01 else 0)
+        elif magic == 0xFE and i + 6 <= n:
+            length = data[i + 1]
+            yield data[i + 3], data[i + 5]
+            i += 8 + length
+        else:
+            return
 
-    return await measure_emulator(n, window_s, PHYSICS_RATE_HZ, MOCAP_RATE_HZ)
+
+def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in the child process
+    import selectors
+
+    socks = []
+    for _ in range(n_ports):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        s.setblocking(False)
+        socks.append(s)
+    mocap = Counter()
+    counting = [False]
+    session = sub = None
+    if zenoh_endpoint:
+        import threading
+
+        from links.zenoh_feed import open_session
+
+        lock = threading.Lock()
+        session = open_session([zenoh_endpoint], [])
+
+        def on_sample(sample: Any) -> None:
+            if counting[0]:
+                with lock:
+                    mocap[str(sample.key_expr).split("/")[-2]] += 1
+
+        sub = session.declare_subscriber("coneguard/mocap/*/pose", on_sample)
+    print(json.dumps({"ports": [s.getsockname()[1] for s in socks]}), flush=True)
+    sel = selectors.DefaultSelector()
+    for s in socks:
+        sel.register(s, selectors.EVENT_READ)
+    sel.register(sys.stdin, selectors.EVENT_READ)
+    counts: Counter[str] = Counter()
+    t_start = t_stop = 0.0
+    done = False
+    while not done:
+        for key, _ in sel.select(1.0):
+            if key.fileobj is sys.stdin:
+                line = sys.stdin.readline().strip()
+                if line == "start":
+                    counts.clear()
+                    mocap.clear()
+                    counting[0] = True
+                    t_start = time.monotonic()
+                elif line in ("stop", ""):
+                    counting[0] = False
+                    t_stop = time.monotonic()
+                    done = True
+                continue
+            sock = key.fileobj
+            while True:
+                try:
+                    data = sock.recv(65536)  # type: ignore[union-attr]
+                except BlockingIOError:
+                    break
+                if counting[0]:
+                    for sysid, msgid in _mavlink_packets(data):
+                        counts[f"{sysid}:{msgid}"] += 1
+    if sub is not None:
+        sub.undeclare()
+        session.close()
+    print(json.dumps({"window_s": t_stop - t_start, "mavlink": counts, "mocap": dict(mocap)}), flush=True)
+    return 0
+
+
+async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0) -> dict[str, Any]:
+    """N vehicles (kinds and flavours mixed) in one Emulator + the mocap; rates at the child's clients."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from sitl.emulator import Emulator, VehicleSpec
+    from sitl.flavours import StreamDefaults
+    from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings
+    from sitl.scripted import Circle
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        zep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    obstacles = [MocapObstacle(f"obst{i}", 0.2, Circle((0.0, 0.0), 1.0 + i, 0.3)) for i in range(3)]
+    mocap = MocapPublisher(MocapSettings(listen=(zep,), rate_hz=MOCAP_RATE_HZ), obstacles)
+    await mocap.open()  # listening before the child connects
+    child = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "bench.emulator", "--receiver", str(n), "--zenoh", zep,
+        stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
+    try:
+        assert child.stdout is not None and child.stdin is not None
+        ports = json.loads(await asyncio.wait_for(child.stdout.readline(), 30.0))["ports"]
+        kinds = ("quadrotor", "ackermann", "diffdrive")
+        specs = [VehicleSpec(kind=kinds[i % 3], autopilot=("px4", "ardupilot")[(i // 3) % 2], instance=i,
+                             system_id=i + 1, name=f"v{i}", port=ports[i]) for i in range(n)]
+        async with Emulator(specs, physics_rate_hz=PHYSICS_RATE_HZ, extras=[mocap]) as emu:
+            for v in emu.vehicles:  # keep the physics busy: flying / driving vehicles
+                v.sim.arm()
+                if v.sim.kind == "quadrotor":
+                    v.sim.takeoff(2.0)
+                else:
+                    v.sim.set_body_velocity_target(0.2, 0.0, 0.0, 0.3)
+            await asyncio.sleep(warmup_s)  # streams and the Zenoh route settle (a measurement window, not sync)
+            child.stdin.write(b"start\n")
+            await child.stdin.drain()
+            steps0, t0 = emu.physics_steps, time.monotonic()
+            await asyncio.sleep(window_s)
+            child.stdin.write(b"stop\n")
+            await child.stdin.drain()
+            steps1, t1 = emu.physics_steps, time.monotonic()
+            stats = emu.stats()
+        report = json.loads(await asyncio.wait_for(child.stdout.readline(), 30.0))
+    finally:
+        if child.returncode is None:
+            child.kill()
+        await child.wait()
+    win = report["window_s"]
+    nominal = {k: v for k, v in StreamDefaults().rates_hz.items() if v > 0}
+    names = {k: mavlink.mavlink_map[k].msgname if k in mavlink.mavlink_map else str(k) for k in nominal}
+    worst_fraction, worst_stream, total = math.inf, "-", 0
+    for i in range(n):
+        for msg_id, hz in nominal.items():
+            got = report["mavlink"].get(f"{i + 1}:{msg_id}", 0)
+            total += got
+            if hz * win < 20:  # fewer than 20 expected messages: too coarse for a 95 % verdict
+                continue
+            frac = got / (hz * win)
+            if frac < worst_fraction:
+                worst_fraction, worst_stream = frac, f"v{i}:{names[msg_id]}@{hz:g}Hz"
+    bodies = [o.name for o in obstacles] + [f"v{i}" for i in range(n)]
+    mocap_min = min(report["mocap"].get(b, 0) for b in bodies) / (MOCAP_RATE_HZ * win)
+    physics_hz = (steps1 - steps0) / (t1 - t0)
+    ok = worst_fraction >= RATE_FRACTION and physics_hz >= RATE_FRACTION * PHYSICS_RATE_HZ and mocap_min >= RATE_FRACTION
+    return {
+        "vehicles": n, "window_s": win, "physics_rate_min_hz": physics_hz, "worst_stream": worst_stream,
+        "worst_fraction": worst_fraction, "rx_msgs_per_s": total / win, "mocap_fraction_min": mocap_min,
+        "physics_overruns": stats["overruns"], "max_step_gap_ms": 1e3 * stats["max_step_gap_s"],
+        "mocap_publish_us_per_sample": mocap.counters["publish_us"] / max(1, mocap.counters["sent"]),
+        "ok": ok,
+    }
 
 
 def bench_emulator(max_n: int, window_s: float, start_n: int = 1) -> tuple[list[dict[str, Any]], int | None]:
-    """Grow N (1, 2, 4, ...) until a rate falls under 95 % of nominal; returns rows and the largest passing N."""
+    """Grow N (1, 2, 4, ...) until a rate falls under 95 % of nominal, then bisect; returns rows and the largest passing N."""
     rows: list[dict[str, Any]] = []
     best: int | None = None
     n = start_n
@@ -168,7 +314,6 @@ def bench_emulator(max_n: int, window_s: float, start_n: int = 1) -> tuple[list[
         best = n
         n *= 2
     if best is not None and rows and not rows[-1]["ok"] and rows[-1]["vehicles"] > best + 1:
-        # bisect between the last good and the first bad N
         lo, hi = best, rows[-1]["vehicles"]
         while hi - lo > 1:
             mid = (lo + hi) // 2
@@ -199,7 +344,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--physics-vehicles", type=int, default=10, help="vehicles per kind in the physics-only run")
     ap.add_argument("--max-vehicles", type=int, default=64, help="largest fleet tried in the emulator run")
     ap.add_argument("--no-emulator", action="store_true", help="physics only")
+    ap.add_argument("--receiver", type=int, default=None, help=argparse.SUPPRESS)  # internal: the child process
+    ap.add_argument("--zenoh", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.receiver is not None:
+        return receiver_main(args.receiver, args.zenoh)
     sim_s = 2.0 if args.quick else 10.0
     window_s = 2.0 if args.quick else 5.0
 
@@ -232,9 +381,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"Full emulator (physics {PHYSICS_RATE_HZ:.0f} Hz, full telemetry, mocap {MOCAP_RATE_HZ:.0f} Hz; "
               f"window {window_s:.0f} s; ok = every stream >= {RATE_FRACTION:.0%} of nominal)")
         print(_table(
-            ["vehicles", "physics steps/s (min)", "worst stream", "worst % of nominal", "msgs/s total", "mocap % (min)", "ok"],
-            [[str(r["vehicles"]), f"{r['physics_rate_min_hz']:.1f}", r["worst_stream"], f"{100 * r['worst_fraction']:.1f}",
-              f"{r['rx_msgs_per_s']:.0f}", f"{100 * r['mocap_fraction_min']:.1f}" if r.get("mocap_fraction_min") is not None else "-",
+            ["vehicles", "physics steps/s", "max step gap ms", "worst stream", "worst % nominal", "rx msgs/s",
+             "mocap % (worst body)", "ok"],
+            [[str(r["vehicles"]), f"{r['physics_rate_min_hz']:.1f}", f"{r['max_step_gap_ms']:.1f}", r["worst_stream"],
+              f"{100 * r['worst_fraction']:.1f}", f"{r['rx_msgs_per_s']:.0f}", f"{100 * r['mocap_fraction_min']:.1f}",
               "yes" if r["ok"] else "no"] for r in rows]))
         print(f"largest fleet at >= {RATE_FRACTION:.0%} of every nominal rate: {best}")
     if args.json:

@@ -48,6 +48,7 @@ _KIND_DEFAULTS: dict[str, dict[str, float]] = {
 }
 _HOLD_CAPTURE_SPEED_MPS = 0.1  # "hold": brake until slower than this, then hold the position reached
 _TAKEOFF_DONE_M = 0.05  # takeoff ends (IN_AIR) within this of the target altitude
+_BRAKED_SPEED_MPS = 0.02  # a rover slower than this with a zero speed demand stands on its brakes
 _AIRBORNE_M = 0.02  # above this height a quad counts as airborne (landed-state detector)
 
 
@@ -465,6 +466,11 @@ class SimVehicle:
             # idle / hold: stop, wheels straight
         v_des = max(-p.v_max_mps, min(p.v_max_mps, v_des))
         r_des = max(-p.yaw_rate_max_radps, min(p.yaw_rate_max_radps, r_des))
+        if u1 is None and v_des == 0.0 and abs(v) < _BRAKED_SPEED_MPS:
+            # stopped and told to stay stopped (disarmed, hold, idle): the brakes / static friction
+            # hold the rover, a disturbance does not creep it away
+            d = np.zeros(2)
+            self.last_disturbance = d
         if self.kind == "diffdrive":
             v_des, r_des = il.diffdrive_wheel_limit(v_des, r_des, p.track_m, p.wheel_speed_max_mps)
         if u1 is None:

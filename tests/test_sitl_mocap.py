@@ -203,3 +203,49 @@ def test_settings_refuse_bad_values_and_non_loopback():
     with pytest.raises(ValueError, match="unique"):
         MocapPublisher(MocapSettings(), OBSTACLES[:1] * 2)
     assert MocapSettings(listen=("tcp/0.0.0.0:7447",), allow_remote=True).listen == ("tcp/0.0.0.0:7447",)
+
+
+def test_mocap_as_emulator_extra_publishes_fleet_bodies_on_physics_time():
+    """The example fleet in a real Emulator: every obstacle and vehicle body arrives, stamped with
+    the emulator's physics time, at the pose the physics has."""
+    import dataclasses
+    from pathlib import Path
+
+    from sitl.emulator import Emulator
+    from sitl.fleet import emulator_vehicle_specs, load_fleet, mocap_publisher
+
+    spec = load_fleet(Path(__file__).resolve().parents[1] / "examples" / "sitl_fleet.toml")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    spec = dataclasses.replace(spec, mocap=dataclasses.replace(spec.mocap, listen=(ep,), noise_std_m=0.0))
+    pub = mocap_publisher(spec)
+    vehicle_specs = emulator_vehicle_specs(spec, link="listen", port=0)  # free ports, no fixed 1454x in tests
+    assert [v.sysid for v in vehicle_specs] == [1, 2, 3]
+    bodies = {o.name for o in spec.obstacles} | {v.name for v in spec.vehicles}
+
+    async def main():
+        await pub.open()
+        async with Emulator(vehicle_specs, extras=[pub]) as emu:
+            sub_session = await asyncio.to_thread(open_session, [ep], [])
+            sink = Sink("json")
+            sub = sub_session.declare_subscriber("coneguard/mocap/*/pose", sink)
+            try:
+                await wait_until(lambda: bodies <= set(sink.latest_t), 10.0, "a sample of every fleet body")
+                t_now = emu.t_s
+                got = {b: decode_pose_json(p, b) for b, _, p in sink.snapshot()}
+            finally:
+                sub.undeclare()
+                sub_session.close()
+            for v in spec.vehicles:
+                s = got[v.name]
+                assert s.p_enu_m == pytest.approx(v.p_enu_m, abs=1e-9)  # idle on the ground at its start pose
+                assert yaw_from_quat_wxyz(s.q_wxyz) == pytest.approx(v.yaw_enu_rad, abs=1e-9)
+                assert s.radius_m == v.radius_m
+            for o in spec.obstacles:
+                s = got[o.name]
+                assert 0.0 <= s.t_sender_s <= t_now  # the emulator's physics clock, not wall time
+                p, _, _ = o.motion.state(s.t_sender_s)
+                assert s.p_enu_m[:2] == pytest.approx(tuple(p), abs=1e-9)
+            assert pub.counters["errors"] == 0
+            assert emu.physics_errors == 0
+
+    asyncio.run(main())

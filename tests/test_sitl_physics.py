@@ -325,3 +325,18 @@ def test_ackermann_steer_inverse_roundtrip():
             r_max = abs(il.ackermann_yaw_rate(v, 0.4, 0.17145, 0.15875))
             assert abs(d3) <= 0.4
             assert r_back == pytest.approx(max(-r_max, min(r_max, r)), abs=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["ackermann", "diffdrive"])
+def test_stopped_rover_stays_put_under_disturbance(kind):
+    rover = SimVehicle(SimVehicleParams(kind, d_bar=0.5, seed=5), p_enu_m=(1.0, -2.0))
+    run(rover, 2.0)  # disarmed
+    assert np.array_equal(rover.p_enu_m, [1.0, -2.0, 0.0])
+    rover.arm()
+    rover.hold()
+    run(rover, 2.0)  # armed, holding
+    assert np.array_equal(rover.p_enu_m, [1.0, -2.0, 0.0])
+    rover.set_body_velocity_target(0.2, 0.0, 0.0, 0.0)
+    run(rover, 2.0)
+    assert rover.p_enu_m[0] > 1.2  # and the disturbance is back once it drives
+    assert np.abs(rover.last_disturbance).max() > 0.0
