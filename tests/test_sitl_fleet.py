@@ -93,3 +93,15 @@ def test_file_errors_name_the_file(tmp_path):
         load_fleet(f)
     with pytest.raises(FleetError, match="missing.toml"):
         load_fleet(tmp_path / "missing.toml")
+
+
+def test_emulator_vehicle_specs_carry_the_fleet(data):
+    from sitl.fleet import emulator_vehicle_specs
+
+    spec = parse_fleet(data)
+    specs = emulator_vehicle_specs(spec, link="listen", port=0)
+    for fv, ev in zip(spec.vehicles, specs):
+        assert (ev.vehicle_name, ev.kind, ev.autopilot, ev.sysid) == (fv.name, fv.kind, fv.autopilot, fv.system_id)
+        assert ev.sim_params is fv.params and ev.p_enu_m == fv.p_enu_m and ev.link == "listen" and ev.port == 0
+        assert (ev.home_lat_deg, ev.home_lon_deg, ev.home_alt_m) == spec.home
+    assert [s.client_port for s in emulator_vehicle_specs(spec)] == [14540, 14541, 14542]
