@@ -382,10 +382,10 @@ def main(argv: list[str] | None = None) -> int:
               f"window {window_s:.0f} s; ok = every stream >= {RATE_FRACTION:.0%} of nominal)")
         print(_table(
             ["vehicles", "physics steps/s", "max step gap ms", "worst stream", "worst % nominal", "rx msgs/s",
-             "mocap % (worst body)", "ok"],
+             "mocap % (worst body)", "mocap us/sample", "ok"],
             [[str(r["vehicles"]), f"{r['physics_rate_min_hz']:.1f}", f"{r['max_step_gap_ms']:.1f}", r["worst_stream"],
               f"{100 * r['worst_fraction']:.1f}", f"{r['rx_msgs_per_s']:.0f}", f"{100 * r['mocap_fraction_min']:.1f}",
-              "yes" if r["ok"] else "no"] for r in rows]))
+              f"{r['mocap_publish_us_per_sample']:.0f}", "yes" if r["ok"] else "no"] for r in rows]))
         print(f"largest fleet at >= {RATE_FRACTION:.0%} of every nominal rate: {best}")
     if args.json:
         print(json.dumps(result, default=float))

@@ -23,7 +23,7 @@ replaced; timeouts are the protocol layer's job (``sitl.emulator``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Literal
 
 import numpy as np
