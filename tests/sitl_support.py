@@ -9,10 +9,15 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
+import signal
 import socket
 import struct
+import subprocess
+import sys
 import time
 from collections import defaultdict
+from pathlib import Path
 from typing import Any, AsyncIterator, Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -200,3 +205,66 @@ async def set_param(c: RawClient, name: str, value: float, ptype: int) -> Any:
 def int32_as_float(v: int) -> float:
     """PX4's byte-wise encoding of an INT32 parameter value."""
     return struct.unpack("<f", struct.pack("<i", v))[0]
+
+
+class EmulatorProcess:
+    """`coneguard sitl ...` as a subprocess: stdout/stderr to a file (never a PIPE nobody reads),
+    the ready line parsed, and stopped by PID at exit (SIGTERM, then SIGKILL)."""
+
+    def __init__(self, args: list[str], workdir: Path, name: str = "sitl") -> None:
+        self.args = args
+        self.out_path = workdir / f"{name}.out"
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.ready: dict[str, Any] | None = None
+        self.returncode: int | None = None
+
+    def __enter__(self) -> "EmulatorProcess":
+        cmd = [sys.executable, "-m", "mission.cli", "sitl", *self.args]
+        self._out = open(self.out_path, "wb")
+        self.proc = subprocess.Popen(cmd, stdout=self._out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                     cwd=str(Path(__file__).resolve().parents[1]))
+        return self
+
+    def wait_ready(self, timeout_s: float = 15.0) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in self.out_path.read_text(errors="replace").splitlines():
+                if line.startswith("{") and '"ready"' in line:
+                    self.ready = json.loads(line)
+                    return self.ready
+            assert self.proc is not None
+            if self.proc.poll() is not None:
+                raise AssertionError(f"emulator exited with {self.proc.returncode}: {self.out_path.read_text()}")
+            time.sleep(0.05)
+        raise TimeoutError(f"emulator not ready within {timeout_s} s: {self.out_path.read_text()}")
+
+    def stop(self, timeout_s: float = 5.0) -> int:
+        assert self.proc is not None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout_s)
+        self.returncode = self.proc.returncode
+        return self.returncode
+
+    def __exit__(self, *exc: Any) -> None:
+        try:
+            self.stop()
+        finally:
+            self._out.close()
+
+
+def read_events(path: Path) -> list[dict[str, Any]]:
+    """The JSON-lines event log written so far (a torn last line is skipped)."""
+    out = []
+    if not path.exists():
+        return out
+    for line in path.read_text(errors="replace").splitlines():
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            pass
+    return out
