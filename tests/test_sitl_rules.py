@@ -134,6 +134,18 @@ def test_arducopter_guided_velocity_target_expires_after_guid_timeout_position_t
             await c.wait_for("LOCAL_POSITION_NED", lambda m: m.x > x0 + 0.9, 6.0)
             assert v.counters["guided_timeouts"] == 1
 
+            # DO_REPOSITION (COMMAND_INT, what MAVSDK's goto_location sends): 1 m further north, 1 m above home
+            lat = v.spec.home_lat_deg + math.degrees((x0 + 2.0) / 6378137.0)
+            ack = await c.command_int(mavlink.MAV_CMD_DO_REPOSITION, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                      -1, 1, 0, NAN, round(lat * 1e7), round(v.spec.home_lon_deg * 1e7), 1.0)
+            assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+            await c.wait_for("LOCAL_POSITION_NED", lambda m: m.x > x0 + 1.9 and abs(m.z + 1.0) < 0.1, 6.0)
+            # RTL: mode 6 in HEARTBEAT, heading home
+            since = time.monotonic()
+            assert (await c.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH)).result == mavlink.MAV_RESULT_ACCEPTED
+            await c.wait_for("HEARTBEAT", lambda m: m.custom_mode == 6, 1.0, since)
+            await c.wait_for("LOCAL_POSITION_NED", lambda m: m.vx < -0.3, 2.0, since)
+
     run(main())
 
 
