@@ -100,12 +100,8 @@ def build(args: argparse.Namespace) -> tuple[list[VehicleSpec], list[Any]]:
     from sitl import fleet as fleet_mod  # the physics half's strict loader
 
     fl = fleet_mod.load_fleet(args.fleet)
-    if fl.home is not None and args.home is None:
-        common.update(home_lat_deg=fl.home[0], home_lon_deg=fl.home[1], home_alt_m=fl.home[2])
-    specs = [VehicleSpec(kind=v.kind, autopilot=v.autopilot, instance=v.instance, system_id=v.system_id,
-                         name=v.name, link="listen" if args.listen else "connect", port=v.port,
-                         p_enu_m=v.p_enu_m, yaw_enu_rad=v.yaw_enu_rad, sim_params=v.params, **common)
-             for v in fl.vehicles]
+    # the fleet's own ports, system ids and home; the command line adds link, signing and the rest
+    specs = fleet_mod.emulator_vehicle_specs(fl, link="listen" if args.listen else "connect", **common)
     extras: list[Any] = [] if args.no_mocap else [fleet_mod.mocap_publisher(fl)]
     return specs, extras
 
