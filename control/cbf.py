@@ -72,7 +72,8 @@ class ObstacleSet:
         for name in ("p", "v", "a"):
             arr = np.asarray(getattr(self, name), dtype=float)
             if arr.ndim != 2 or arr.shape[1] != 2 or (n >= 0 and arr.shape[0] != n):
-                raise ValueError(f"ObstacleSet.{name} must have shape (N, 2) (N = {max(n, 0)} from p), got {arr.shape}")
+                want = "(N, 2)" if n < 0 else f"({n}, 2) like p"
+                raise ValueError(f"ObstacleSet.{name} must have shape {want}, got {arr.shape}")
             n = arr.shape[0]
             arrs.append(arr)
         pva = np.concatenate(arrs, axis=1).reshape(n, 3, 2)
@@ -227,6 +228,7 @@ class C3BFRows(NamedTuple):
     dist_m: Array        # (N,) ||a||
     clearance_m: Array   # (N,) ||a|| - r
     ab: Array            # (N,) a.b = ||a|| d||a||/dt
+    phi: Array           # (N,) smoothed ||b||
     inside: Array        # (N,) bool
 
 
@@ -258,7 +260,7 @@ def c3bf_rows(state: Array, h_v: Array, obs: ObstacleSet, robot_radius_m: float,
     alg = np.abs(lg)
     rhs = (alg[:, 0] + alg[:, 1]) * d_bar - lflt - gamma * h
     dist = np.sqrt(aa)
-    return C3BFRows(lg, rhs, h, dist, dist - r, ab, inside)
+    return C3BFRows(lg, rhs, h, dist, dist - r, ab, ne - eps, inside)
 
 
 def c3bf_row_scalar(px: float, py: float, vx: float, vy: float, fx: float, fy: float,

@@ -35,6 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from control.cbf import (
     DEFAULT_VELOCITY_EPS_MPS,
+    INSIDE_TOL_M,
     ObstacleSet,
     SpeedFloor,
     c3bf_row_scalar,
@@ -69,13 +70,20 @@ class SafetyParams:
       sensing_radius_m + hysteresis_m OR (h > h_off AND range rate > range_rate_off_mps)).
     recovery: what a row that switches on with h < 0 (or a robot inside the disk) does, see module doc.
     recovery_k1, recovery_k2: gains (1/s) of the second-order distance barrier.
-    qp_max_iter: ProxSuite outer iterations per solve (``max_iter``; inner ones per outer are capped by
-      the same number). Feasible warm-started solves here take 2-4 (p99 ~ 20); ProxSuite does not detect
+    qp_max_iter: ProxSuite outer iterations per solve (``max_iter``); qp_max_iter_in caps the inner ones
+      per outer iteration (``max_iter_in``). Feasible warm-started solves here take 2-4 (p99 ~ 20); ProxSuite does not detect
       infeasibility of these small QPs and runs to the cap, so the cap bounds the time of a failing tick
       (about 1 ms at 50 obstacles on this machine).
     speed_floor: "signed" (v - v_min, correct) or "paper_symmetric" (v^2 - v_min^2, hazard 4 demo only).
     control_period_s: the tick length, used by the braking fallback so it does not reverse within a tick.
     stop_speed_mps: at or below this speed the fallback holds (zero acceleration) instead of braking.
+    margin_m: inflation of every obstacle disk in the rows the QP enforces (r = r_obs + r_robot + margin_m).
+      Why: h_c3bf >= 0 does not keep the clearance away from 0. h = 0 is a tangent relative velocity,
+      and near the disk h >= 0 only bounds the approach speed by ~ sqrt(clearance), so the disk can be
+      reached (grazed) in finite time, and any numerical or sampling error then penetrates it (seen in
+      closed loop with a pursuing nominal and a circling obstacle). With the inflated disk enforced, the
+      true clearance stays >= ~margin_m and the C3BF of the true disk, which is what SafetyResult.h and
+      clearance_m report, stays strictly positive (h is decreasing in r). 0 gives the paper's barrier.
     scalar_max_obstacles: up to this many obstacles the rows are built in plain floats (cheaper than
       numpy's per-call overhead); above it, vectorized numpy. Both give the same rows (tested).
     """
@@ -97,12 +105,14 @@ class SafetyParams:
     speed_floor: SpeedFloor = "signed"
     velocity_eps_mps: float = DEFAULT_VELOCITY_EPS_MPS
     qp_max_iter: int = 50
+    qp_max_iter_in: int = 50
     qp_eps_abs: float = 1e-9
     row_tighten: float = 1e-9
     accept_tol: float = 1e-7
     control_period_s: float = 0.02
     stop_speed_mps: float = 0.02
     scalar_max_obstacles: int = 4
+    margin_m: float = 0.05
 
     def __post_init__(self) -> None:
         positive = ("gamma", "gamma_soft", "rho", "recovery_k1", "recovery_k2", "qp_eps_abs", "accept_tol",
@@ -111,7 +121,7 @@ class SafetyParams:
             val = getattr(self, name)
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"SafetyParams.{name} must be finite and > 0, got {val!r}")
-        for name in ("d_bar", "hysteresis_m", "row_tighten", "stop_speed_mps", "range_rate_off_mps"):
+        for name in ("d_bar", "hysteresis_m", "row_tighten", "stop_speed_mps", "range_rate_off_mps", "margin_m"):
             val = getattr(self, name)
             if not (np.isfinite(val) and val >= 0):
                 raise ValueError(f"SafetyParams.{name} must be finite and >= 0, got {val!r}")
@@ -121,8 +131,10 @@ class SafetyParams:
             raise ValueError(f"SafetyParams.max_obstacles must be an int >= 0, got {self.max_obstacles!r}")
         if not (isinstance(self.scalar_max_obstacles, int) and self.scalar_max_obstacles >= 0):
             raise ValueError(f"SafetyParams.scalar_max_obstacles must be an int >= 0, got {self.scalar_max_obstacles!r}")
-        if not (isinstance(self.qp_max_iter, int) and self.qp_max_iter >= 1):
-            raise ValueError(f"SafetyParams.qp_max_iter must be an int >= 1, got {self.qp_max_iter!r}")
+        for name in ("qp_max_iter", "qp_max_iter_in"):
+            val = getattr(self, name)
+            if not (isinstance(val, int) and val >= 1):
+                raise ValueError(f"SafetyParams.{name} must be an int >= 1, got {val!r}")
         if self.activation not in ("always", "approaching", "distance"):
             raise ValueError(f"SafetyParams.activation must be 'always', 'approaching' or 'distance', "
                              f"got {self.activation!r}")
@@ -185,6 +197,7 @@ class SafetyResult:
     fallback_action: str = ""      # "", "brake" or "hold"
     dropped_obstacles: int = 0     # active obstacles beyond max_obstacles (least critical dropped)
     retried: bool = False          # a cold re-initialisation was needed
+    outer_iterations: int = 0      # ProxSuite outer (proximal) iterations, <= qp_max_iter per attempt
 
 
 class SafetyFilter:
@@ -209,6 +222,7 @@ class SafetyFilter:
         self.box = box
         self.params = prm = params if params is not None else SafetyParams()
         self.robot_radius_m = float(robot_radius_m)
+        self._r_enf = self.robot_radius_m + prm.margin_m  # radius added to each obstacle in the enforced rows
         self.limits = lim = limits if limits is not None else VehicleLimits(
             v_min_mps=-np.inf, v_max_mps=np.inf, steer_max_rad=np.inf)
         self.soft_names = soft_barrier_names(self.kind, lim.v_min_mps, lim.v_max_mps, lim.steer_max_rad)
@@ -233,7 +247,7 @@ class SafetyFilter:
         st.eps_duality_gap_abs = prm.qp_eps_abs
         st.eps_duality_gap_rel = 0.0
         st.max_iter = prm.qp_max_iter
-        st.max_iter_in = prm.qp_max_iter
+        st.max_iter_in = prm.qp_max_iter_in
         st.verbose = False
         st.initial_guess = _WARM
         self._qp = qp
@@ -297,7 +311,7 @@ class SafetyFilter:
         self._qp.init(self._H, self._g, None, None, self._C, self._l, self._u,
                       l_box=self._lbox, u_box=self._ubox, compute_preconditioner=False)
 
-    def _solve(self, cold: bool) -> tuple[object, Array, int]:
+    def _solve(self, cold: bool) -> tuple[object, Array, int, int]:
         qp = self._qp
         if cold:
             qp.settings.initial_guess = _COLD
@@ -309,7 +323,7 @@ class SafetyFilter:
             qp.solve()
         res = qp.results
         info = res.info
-        return info.status, res.x, int(info.iter)
+        return info.status, res.x, int(info.iter), int(info.iter_ext)
 
     # ------------------------------------------------------------------ activation (hazard 3)
     def _prev_state(self, n: int) -> tuple[Array, Array]:
@@ -411,7 +425,8 @@ class SafetyFilter:
         """Obstacle rows in plain floats (few obstacles). Writes C[:k], l[:k]."""
         prm = self.params
         px, py, vx, vy, fx, fy, h00, h01, h10, h11, _, _ = kin
-        R = self.robot_radius_m
+        R = self._r_enf
+        R_true = self.robot_radius_m
         n = len(obstacles)
         if self._on_l is not None and len(self._on_l) == n:
             prev_on, prev_rec = self._on_l, self._rec_l
@@ -425,15 +440,23 @@ class SafetyFilter:
             r = rad + R
             a0, a1, b, h, dist, ab, inside = c3bf_row_scalar(px, py, vx, vy, fx, fy, h00, h01, h10, h11,
                                                              ox, oy, ovx, ovy, oax, oay, r, gam, db, eps)
-            on, rec = self._activate_one(prev_on[i], prev_rec[i], h, dist - r, dist, ab, inside)
+            r_true = rad + R_true
+            clr_true = dist - r_true
+            on, rec = self._activate_one(prev_on[i], prev_rec[i], h, clr_true, dist, ab, inside)
             if on:
                 if rec and prm.recovery == "distance":
                     a0, a1, b = distance_row_scalar(px, py, vx, vy, fx, fy, h00, h01, h10, h11,
                                                     ox, oy, ovx, ovy, oax, oay, r, prm.recovery_k1,
                                                     prm.recovery_k2, db)
-                cand.append((dist - r, i, a0, a1, b))
-            hs.append(-math.inf if inside else h)
-            clr.append(dist - r)
+                cand.append((clr_true, i, a0, a1, b))
+            # report the C3BF of the true disk (>= the enforced one, see SafetyParams.margin_m)
+            s2t = dist * dist - r_true * r_true
+            if s2t <= INSIDE_TOL_M * INSIDE_TOL_M:
+                hs.append(-math.inf)
+            else:
+                bx, by = ovx - vx, ovy - vy
+                hs.append(ab + (math.sqrt(bx * bx + by * by + eps * eps) - eps) * math.sqrt(s2t))
+            clr.append(clr_true)
             ons.append(on)
             recs.append(rec)
         self._on_l, self._rec_l = ons, recs
@@ -465,12 +488,13 @@ class SafetyFilter:
         state = np.array([[px, py], [vx, vy], [fx, fy]])
         h_v = np.array([[h00, h01], [h10, h11]])
         n = len(obstacles)
-        rows = c3bf_rows(state, h_v, obstacles, self.robot_radius_m, prm.gamma, prm.d_bar, prm.velocity_eps_mps)
-        on, rec = self._activate(rows.h, rows.clearance_m, rows.dist_m, rows.ab, rows.inside)
+        rows = c3bf_rows(state, h_v, obstacles, self._r_enf, prm.gamma, prm.d_bar, prm.velocity_eps_mps)
+        clearance = rows.clearance_m + prm.margin_m  # w.r.t. the true disk
+        on, rec = self._activate(rows.h, clearance, rows.dist_m, rows.ab, rows.inside)
         any_rec = bool(rec.any())
         A, b = rows.A, rows.b
         if any_rec and prm.recovery == "distance":
-            Ad, bd, _ = distance_rows(state, h_v, obstacles, self.robot_radius_m, prm.recovery_k1,
+            Ad, bd, _ = distance_rows(state, h_v, obstacles, self._r_enf, prm.recovery_k1,
                                       prm.recovery_k2, prm.d_bar)
             A = np.where(rec[:, None], Ad, A)
             b = np.where(rec, bd, b)
@@ -480,7 +504,7 @@ class SafetyFilter:
         dropped = 0
         if k > mo:  # keep the most critical (smallest clearance) rows
             dropped = k - mo
-            keep = np.argpartition(rows.clearance_m[idx], mo - 1)[:mo] if mo > 0 else np.zeros(0, int)
+            keep = np.argpartition(clearance[idx], mo - 1)[:mo] if mo > 0 else np.zeros(0, int)
             idx = np.sort(idx[keep])
             k = mo
         if k < n:
@@ -491,8 +515,12 @@ class SafetyFilter:
         b_sel = b / norm
         self._C[:k, :2] = A / norm[:, None]
         self._l[:k] = b_sel + prm.row_tighten
-        h = np.where(rows.inside, -np.inf, rows.h)
-        return None, idx, b_sel, h, rows.clearance_m, on, rec, dropped, any_rec
+        # report the C3BF of the true disk (>= the enforced one, see SafetyParams.margin_m)
+        r_true = obstacles.radius_m + self.robot_radius_m
+        s2t = rows.dist_m * rows.dist_m - r_true * r_true
+        with np.errstate(invalid="ignore"):
+            h = np.where(s2t <= INSIDE_TOL_M**2, -np.inf, rows.ab + rows.phi * np.sqrt(np.maximum(s2t, 0.0)))
+        return None, idx, b_sel, h, clearance, on, rec, dropped, any_rec
 
     # ------------------------------------------------------------------ the entry point
     def filter(self, x_native: ArrayLike, u_nominal: ArrayLike, obstacles: ObstacleSet) -> SafetyResult:
@@ -557,7 +585,7 @@ class SafetyFilter:
         n_obs, hard = tick.n_obs, tick.hard
         lo0, lo1, hi0, hi1 = self._box_f
         tol = -prm.accept_tol
-        iters = 0
+        iters = outer = 0
         retried = False
         status = "solved"
         first_cold = self._needs_cold
@@ -567,8 +595,9 @@ class SafetyFilter:
             # double the time spent on an infeasible instance, so it is skipped.
             cold = first_cold or attempt == 1
             retried = attempt == 1
-            st, z, it = self._solve(cold)
+            st, z, it, it_ext = self._solve(cold)
             iters += it
+            outer += it_ext
             self._needs_cold = False
             zl = z.tolist()
             if st in _INFEASIBLE:
@@ -593,7 +622,7 @@ class SafetyFilter:
             self._needs_cold = True
         else:
             return self._fallback_result(tick.x, np.array(tick.kin[2:4]), tick.u_nom, status, n_obs, iters,
-                                         tick.h, tick.clearance, tick.on, tick.rec, tick.dropped, True)
+                                         tick.h, tick.clearance, tick.on, tick.rec, tick.dropped, retried, outer)
 
         active = [False] * (n_obs + ns)
         if hard is not None:
@@ -617,7 +646,7 @@ class SafetyFilter:
             slack=np.array(slack), active_obstacles=tick.on, active_rows=np.array(active, bool), h=h,
             min_h=float(h.min()) if n_obs else math.inf, correction=math.hypot(u0 - un0, u1 - un1),
             recovering=tick.rec, clearance_m=tick.clearance, soft_h=np.array(soft_h),
-            dropped_obstacles=tick.dropped, retried=retried,
+            dropped_obstacles=tick.dropped, retried=retried, outer_iterations=outer,
         )
 
     # ------------------------------------------------------------------ fallback
@@ -654,7 +683,8 @@ class SafetyFilter:
 
     def _fallback_result(self, x: Array, ups: Array, u_nom: Array, status: str, n_obs: int, iters: int,
                          h: Array | None = None, clearance: Array | None = None, on: Array | None = None,
-                         rec: Array | None = None, dropped: int = 0, retried: bool = False) -> SafetyResult:
+                         rec: Array | None = None, dropped: int = 0, retried: bool = False,
+                         outer: int = 0) -> SafetyResult:
         u, action = self._brake(x, ups)
         if h is None:
             h = np.full(n_obs, np.nan)
@@ -670,7 +700,7 @@ class SafetyFilter:
             recovering=rec if rec is not None else np.zeros(n_obs, bool),
             clearance_m=clearance, soft_h=np.array([r[3] for r in self._soft_rows]) if self._soft_rows
             else np.zeros(self.n_soft),
-            fallback_action=action, dropped_obstacles=dropped, retried=retried,
+            fallback_action=action, dropped_obstacles=dropped, retried=retried, outer_iterations=outer,
         )
 
 

@@ -1,0 +1,515 @@
+"""control.safety: the C3BF-QP safety filter (Eq. eq:main_qp_tv) with the real ProxSuite solver.
+
+References are independent of the filter: the QP is rebuilt from the public control.cbf functions and
+solved by cvxpy + Clarabel (an interior-point solver) or by exhaustive active-set enumeration.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from control.cbf import (
+    ObstacleSet,
+    c3bf_constraints,
+    c3bf_terms,
+    c3bf_value,
+    distance_hocbf_constraints,
+    soft_barrier_names,
+    soft_barrier_rows,
+)
+from control.limits import VehicleLimits
+from control.models import make_model
+from control.safety import InputBox, SafetyFilter, SafetyParams
+from sitl.physics import rk4_step
+
+KINDS = ("quadrotor", "diffdrive", "ackermann")
+LIMITS = {
+    "quadrotor": VehicleLimits(v_min_mps=0.0, v_max_mps=2.5, accel_max_mps2=3.0),
+    "diffdrive": VehicleLimits(v_min_mps=0.1, v_max_mps=1.5, accel_max_mps2=2.0, yaw_rate_max_radps=2.5),
+    "ackermann": VehicleLimits(v_min_mps=0.25, v_max_mps=3.0, accel_max_mps2=3.0, steer_max_rad=0.4,
+                               steer_rate_max_radps=3.0),
+}
+ROBOT_R = 0.15
+
+
+def _filter(kind: str, **kw) -> SafetyFilter:
+    lim = LIMITS[kind]
+    params = SafetyParams(**{"d_bar": 0.1, **kw})
+    return SafetyFilter(make_model(kind), InputBox.from_limits(lim, kind), params, ROBOT_R, lim)
+
+
+def _state(model, rng):
+    return model.state_from_pose(rng.uniform(-1, 1, 2), rng.uniform(-np.pi, np.pi), rng.uniform(0.3, 2.0),
+                                 rng.uniform(-0.35, 0.35))
+
+
+def _obstacles(rng, n, p0, min_clear=0.3):
+    """n obstacles at least min_clear from the robot's (inflated) disk."""
+    ps = []
+    while len(ps) < n:
+        q = p0 + rng.uniform(-3.5, 3.5, 2)
+        if np.linalg.norm(q - p0) > 0.5 + ROBOT_R + 0.05 + min_clear:
+            ps.append(q)
+    ps = np.array(ps).reshape(n, 2)
+    return ObstacleSet(ps, rng.uniform(-1, 1, (n, 2)), rng.uniform(-0.4, 0.4, (n, 2)), rng.uniform(0.05, 0.5, n))
+
+
+def _reference_rows(f: SafetyFilter, x, obs):
+    """The QP rows rebuilt from control.cbf (activation 'always', recovery 'c3bf', outside the disks)."""
+    m, prm, lim = f.model, f.params, f.limits
+    p, ups, fv, hv = m.position(x), m.velocity(x), m.f_v(x), m.h_v(x)
+    if len(obs):  # from the terms (tested against finite differences), not from the filter's fast rows
+        t = c3bf_terms(p, ups, fv, hv, obs, ROBOT_R + prm.margin_m)
+        A, b = t.lg, -t.lf - t.lt - prm.gamma * t.h + np.abs(t.lg).sum(axis=1) * prm.d_bar
+    else:
+        A, b = np.zeros((0, 2)), np.zeros(0)
+    names = soft_barrier_names(f.kind, lim.v_min_mps, lim.v_max_mps, lim.steer_max_rad)
+    s = soft_barrier_rows(f.kind, names, x, ups, fv, hv, lim.v_min_mps, lim.v_max_mps, lim.steer_max_rad,
+                          prm.gamma_soft, prm.d_bar, prm.speed_floor)
+    return A, b, s
+
+
+def _reference_cvxpy(f: SafetyFilter, x, u_nom, obs):
+    A, b, s = _reference_rows(f, x, obs)
+    u = cp.Variable(2)
+    cons = [u >= f.box.lower, u <= f.box.upper]
+    if len(b):
+        cons.append(A @ u >= b)
+    obj = cp.sum_squares(u - u_nom)
+    if len(s.names):
+        d = cp.Variable(len(s.names))
+        cons += [s.A @ u + d >= s.b, d >= 0]
+        obj = obj + f.params.rho * cp.sum_squares(d)
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    try:
+        prob.solve(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, max_iter=200)
+    except cp.error.SolverError:
+        return "error", None
+    return prob.status, (None if u.value is None else np.asarray(u.value))
+
+
+def _reference_enumeration(f: SafetyFilter, x, u_nom, obs):
+    """Exact solution by enumerating active sets: min 1/2 z'Hz + g'z s.t. G z >= h (all rows incl. the box)."""
+    A, b, s = _reference_rows(f, x, obs)
+    ns = len(s.names)
+    n = 2 + ns
+    H = np.diag([2.0, 2.0] + [2.0 * f.params.rho] * ns)
+    g = np.concatenate([-2.0 * np.asarray(u_nom), np.zeros(ns)])
+    rows = [np.concatenate([a, np.zeros(ns)]) for a in A] + [np.concatenate([s.A[i], np.eye(ns)[i]]) for i in range(ns)]
+    rhs = list(b) + list(s.b)
+    for i in range(2):
+        e = np.zeros(n)
+        e[i] = 1.0
+        rows += [e, -e]
+        rhs += [f.box.lower[i], -f.box.upper[i]]
+    for i in range(ns):
+        e = np.zeros(n)
+        e[2 + i] = 1.0
+        rows.append(e)
+        rhs.append(0.0)
+    G, hv = np.array(rows), np.array(rhs)
+    best = None
+    for k in range(n + 1):
+        for S in itertools.combinations(range(len(hv)), k):
+            S = list(S)
+            K = np.zeros((n + k, n + k))
+            K[:n, :n] = H
+            K[:n, n:] = -G[S].T
+            K[n:, :n] = G[S]
+            try:
+                sol = np.linalg.solve(K, np.concatenate([-g, hv[S]]))
+            except np.linalg.LinAlgError:
+                continue
+            z, lam = sol[:n], sol[n:]
+            if np.all(lam >= -1e-9) and np.all(G @ z >= hv - 1e-9):
+                val = 0.5 * z @ H @ z + g @ z
+                if best is None or val < best[0] - 1e-12:
+                    best = (val, z)
+    return None if best is None else best[1][:2]
+
+
+# ---------------------------------------------------------------------------------------------- kinematics
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_scalar_kinematics_equal_the_models(kind):
+    f = _filter(kind)
+    m = f.model
+    rng = np.random.default_rng(20)
+    for _ in range(50):
+        x = _state(m, rng)
+        px, py, vx, vy, fx, fy, h00, h01, h10, h11, v, d3 = f._kin(x)
+        np.testing.assert_allclose([px, py], m.position(x), atol=1e-14)
+        np.testing.assert_allclose([vx, vy], m.velocity(x), atol=1e-13)
+        np.testing.assert_allclose([fx, fy], m.f_v(x), atol=1e-13)
+        np.testing.assert_allclose([[h00, h01], [h10, h11]], m.h_v(x), atol=1e-13)
+        assert v == pytest.approx(float(m.speed(x)))
+
+
+# ---------------------------------------------------------------------------------------------- QP vs reference
+
+
+def test_qp_solution_equals_independent_reference_on_random_instances():
+    """>= 100 random instances over the three vehicles, 0-7 obstacles (both row paths), disturbance
+    margins and soft barriers: ProxSuite's u equals Clarabel's within 1e-6. One filter per vehicle is
+    reused across the unrelated instances, so the warm start is exercised on hard jumps too."""
+    rng = np.random.default_rng(21)
+    filters = {k: _filter(k, activation="always", recovery="c3bf", d_bar=0.15, max_obstacles=8, rho=50.0)
+               for k in KINDS}
+    compared = agree_infeasible = 0
+    worst = 0.0
+    for trial in range(170):
+        kind = KINDS[trial % 3]
+        f = filters[kind]
+        x = _state(f.model, rng)
+        obs = _obstacles(rng, int(rng.integers(0, 8)), f.model.position(x))
+        u_nom = rng.uniform(-4, 4, 2)
+        res = f.filter(x, u_nom, obs)
+        assert np.all(res.u >= f.box.lower - 1e-12) and np.all(res.u <= f.box.upper + 1e-12)
+        status, u_ref = _reference_cvxpy(f, x, u_nom, obs)
+        if status == "infeasible":
+            assert res.fallback, (trial, res.status)
+            assert not np.allclose(res.u, u_nom)
+            agree_infeasible += 1
+            continue
+        if status != "optimal":
+            continue
+        assert res.ok, (trial, kind, res.status)
+        worst = max(worst, float(np.abs(res.u - u_ref).max()))
+        assert res.u == pytest.approx(u_ref, abs=1e-6), (trial, kind)
+        assert res.correction == pytest.approx(float(np.linalg.norm(u_ref - u_nom)), abs=1e-6)
+        compared += 1
+    assert compared >= 100, compared
+    assert worst < 1e-6
+
+
+def test_qp_solution_equals_exhaustive_active_set_enumeration():
+    rng = np.random.default_rng(22)
+    f = _filter("quadrotor", activation="always", recovery="c3bf", d_bar=0.2, max_obstacles=4, rho=20.0)
+    compared = 0
+    for _ in range(40):
+        x = _state(f.model, rng)
+        obs = _obstacles(rng, int(rng.integers(1, 4)), f.model.position(x), min_clear=0.05)
+        u_nom = rng.uniform(-5, 5, 2)
+        res = f.filter(x, u_nom, obs)
+        u_ref = _reference_enumeration(f, x, u_nom, obs)
+        if u_ref is None:
+            assert res.fallback
+            continue
+        assert res.ok and res.u == pytest.approx(u_ref, abs=1e-6)
+        compared += 1
+    assert compared >= 25
+
+
+def test_scalar_and_vectorized_paths_build_the_same_qp():
+    """Closed-loop-like random sequences with activation and recovery: both paths, same QP and result."""
+    rng = np.random.default_rng(23)
+    for kind in KINDS:
+        fs = _filter(kind, scalar_max_obstacles=100, max_obstacles=6, sensing_radius_m=2.0)
+        fv = _filter(kind, scalar_max_obstacles=0, max_obstacles=6, sensing_radius_m=2.0)
+        m = fs.model
+        x = _state(m, rng)
+        obs_p = m.position(x) + rng.uniform(-3, 3, (7, 2))
+        obs_v = rng.uniform(-0.8, 0.8, (7, 2))
+        for k in range(60):
+            n = 7 if k < 40 else 3  # the track count changes mid-sequence
+            obs = ObstacleSet(obs_p[:n] + obs_v[:n] * 0.05 * k, obs_v[:n], np.zeros((n, 2)), np.full(n, 0.3))
+            u_nom = rng.uniform(-1.5, 1.5, 2)
+            rs, rv = fs.filter(x, u_nom, obs), fv.filter(x, u_nom, obs)
+            assert rs.status == rv.status
+            np.testing.assert_array_equal(rs.active_obstacles, rv.active_obstacles)
+            np.testing.assert_array_equal(rs.recovering, rv.recovering)
+            np.testing.assert_allclose(rs.h, rv.h, rtol=1e-10, atol=1e-10)
+            np.testing.assert_allclose(rs.clearance_m, rv.clearance_m, atol=1e-12)
+            np.testing.assert_allclose(rs.u, rv.u, atol=1e-7)
+            np.testing.assert_allclose(fs.qp_data()[2], fv.qp_data()[2], atol=1e-10)
+            np.testing.assert_allclose(fs.qp_data()[3], fv.qp_data()[3], rtol=1e-10, atol=1e-10)
+            x = rk4_step(m.native_dynamics, x, rs.u, 0.05)
+            if kind != "quadrotor" and x[3] < 0.2:
+                x[3] = 0.5
+
+
+# ---------------------------------------------------------------------------------------------- infeasibility
+
+
+def _infeasible_case(kind: str):
+    """Driving at 2.5 m/s straight at a close static obstacle with a weak box: no u in the box satisfies
+    the C3BF row (recovery 'c3bf' keeps the C3BF row although h < 0)."""
+    f = _filter(kind, activation="always", recovery="c3bf", d_bar=0.2, qp_max_iter=50)
+    x = f.model.state_from_pose([0.0, 0.0], 0.0, 2.5, 0.0)
+    obs = ObstacleSet(np.array([[1.2, 0.0], [1.2, 0.5]]), np.zeros((2, 2)), np.zeros((2, 2)), np.array([0.3, 0.3]))
+    return f, x, obs
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_infeasible_instance_returns_the_braking_fallback_in_bounded_iterations(kind):
+    f, x, obs = _infeasible_case(kind)
+    u_nom = np.array([1.0, 0.3])
+    assert _reference_cvxpy(f, x, u_nom, obs)[0] == "infeasible"
+    for _ in range(3):  # repeatedly: never the nominal, never more than the iteration cap per attempt
+        res = f.filter(x, u_nom, obs)
+        assert res.fallback and not res.ok
+        assert res.status in ("fallback_infeasible", "fallback_not_converged", "fallback_bound_violation")
+        assert res.outer_iterations <= 2 * f.params.qp_max_iter
+        assert res.iterations <= 2 * f.params.qp_max_iter * f.params.qp_max_iter_in
+        assert res.fallback_action == "brake"
+        assert not np.allclose(res.u, u_nom)
+        lo, hi = f.box.lower, f.box.upper
+        assert np.all(res.u >= lo - 1e-12) and np.all(res.u <= hi + 1e-12)
+        if kind == "quadrotor":  # decelerate along -upsilon, as hard as the box allows
+            ups = f.model.velocity(x)
+            assert res.u @ ups < 0 and abs(res.u[0] * ups[1] - res.u[1] * ups[0]) < 1e-12
+            assert np.max(np.abs(res.u) - hi) == pytest.approx(0.0, abs=1e-12)
+        else:  # maximal deceleration, no steering / turning
+            assert res.u[0] == pytest.approx(lo[0]) and res.u[1] == 0.0
+
+
+def test_recovery_after_infeasibility():
+    """After an infeasible tick the next feasible ticks solve correctly (the warm start is re-initialised)."""
+    f, x_bad, obs_bad = _infeasible_case("quadrotor")
+    rng = np.random.default_rng(24)
+    for cycle in range(4):
+        assert f.filter(x_bad, np.array([1.0, 0.0]), obs_bad).fallback
+        for k in range(3):
+            x = _state(f.model, rng)
+            obs = _obstacles(rng, 2, f.model.position(x))
+            u_nom = rng.uniform(-3, 3, 2)
+            res = f.filter(x, u_nom, obs)
+            status, u_ref = _reference_cvxpy(f, x, u_nom, obs)
+            if status == "optimal":
+                assert res.ok, (cycle, k, res.status)
+                assert res.u == pytest.approx(u_ref, abs=1e-6)
+
+
+def test_braking_fallback_does_not_reverse_a_slow_rover_and_holds_when_stopped():
+    f = _filter("diffdrive", activation="always", recovery="brake", control_period_s=0.02, stop_speed_mps=0.02)
+    obs = ObstacleSet(np.array([[0.6, 0.0]]), np.zeros((1, 2)), np.zeros((1, 2)), np.array([0.3]))
+    # inside the disk -> recovery -> brake: at 0.03 m/s, -v/dt = -1.5 > -a_max
+    res = f.filter(np.array([0.0, 0.0, 0.0, 0.03]), np.array([1.0, 0.0]), obs)
+    assert res.status == "recovery_brake" and res.fallback and res.fallback_action == "brake"
+    assert res.u[0] == pytest.approx(-1.5) and res.u[1] == 0.0
+    res = f.filter(np.array([0.0, 0.0, 0.0, 0.01]), np.array([1.0, 0.0]), obs)
+    assert res.fallback_action == "hold" and np.all(res.u == 0.0)
+
+
+def test_invalid_input_falls_back_and_never_returns_the_nominal():
+    f = _filter("ackermann")
+    obs = ObstacleSet(np.array([[3.0, 0.0]]), np.zeros((1, 2)), np.zeros((1, 2)), np.array([0.3]))
+    x = f.model.state_from_pose([0, 0], 0.0, 1.0, 0.1)
+    for xx, un in ((x, np.array([np.nan, 0.0])), (np.array([0, 0, np.nan, 1.0, 0.0]), np.array([0.5, 0.0]))):
+        res = f.filter(xx, un, obs)
+        assert res.status == "fallback_invalid_input" and res.fallback and np.all(np.isfinite(res.u))
+    # and the filter keeps working afterwards
+    assert f.filter(x, np.array([0.5, 0.0]), obs).ok
+
+
+# ---------------------------------------------------------------------------------------------- speed floor
+
+
+def _speed_floor_run(speed_floor: str) -> float:
+    """Unicycle below v_min with a braking nominal and the disturbance pushing back, moderate slack weight."""
+    lim = VehicleLimits(v_min_mps=0.25, v_max_mps=1.0, accel_max_mps2=2.0, yaw_rate_max_radps=2.0)
+    m = make_model("diffdrive")
+    f = SafetyFilter(m, InputBox.from_limits(lim, "diffdrive"),
+                     SafetyParams(d_bar=0.2, rho=10.0, gamma_soft=1.0, speed_floor=speed_floor), 0.1, lim)
+    x = np.array([0.0, 0.0, 0.0, 0.1])
+    v_min_seen = x[3]
+    for _ in range(100):  # 2 s at 50 Hz
+        res = f.filter(x, np.array([-1.0, 0.0]), ObstacleSet.empty())
+        assert res.ok
+        x = rk4_step(m.native_dynamics, x, res.u + np.array([-0.2, 0.0]), 0.02)
+        v_min_seen = min(v_min_seen, x[3])
+    return v_min_seen
+
+
+def test_signed_speed_floor_keeps_v_positive_where_the_symmetric_one_lets_it_cross():
+    assert _speed_floor_run("signed") > 0.09  # v rises back toward v_min
+    assert _speed_floor_run("paper_symmetric") < 0.0  # the paper's v^2 - v_min^2 lets the rover reverse
+
+
+# ---------------------------------------------------------------------------------------------- activation
+
+
+def test_distance_activation_hysteresis():
+    f = _filter("quadrotor", activation="distance", sensing_radius_m=3.0, hysteresis_m=0.25)
+    obs = ObstacleSet(np.array([[0.0, 0.0]]), np.zeros((1, 2)), np.zeros((1, 2)), np.array([0.2]))
+    r = 0.2 + ROBOT_R
+    seq = [(3.1, False), (2.9, True), (3.1, True), (3.2, True), (3.3, False), (3.1, False), (2.95, True)]
+    for clearance, expect in seq:
+        x = np.array([-(clearance + r), 0.0, 0.0, 0.3])
+        res = f.filter(x, np.zeros(2), obs)
+        assert res.clearance_m[0] == pytest.approx(clearance)
+        assert bool(res.active_obstacles[0]) is expect, clearance
+
+
+def test_approaching_activation_with_hysteresis():
+    f = _filter("quadrotor", activation="approaching", sensing_radius_m=3.0, h_on=0.05, h_off=0.2,
+                range_rate_off_mps=0.02, margin_m=0.0)
+    obs = ObstacleSet(np.array([[0.0, 0.0]]), np.zeros((1, 2)), np.zeros((1, 2)), np.array([0.05]))
+    r = 0.05 + ROBOT_R
+    seq = [  # (robot x velocity at p = (-2, 0), expected on)
+        (1.0, True),      # closing -> on
+        (-1.0, False),    # opening fast, h large -> off
+        (-0.01, True),    # h <= h_on although opening -> on
+        (-0.05, True),    # h_on < h < h_off: stays on (hysteresis)
+        (-0.06, False),   # h > h_off and opening -> off
+        (-0.05, False),   # h_on < h < h_off: stays off (hysteresis)
+        (0.2, True),      # closing again -> on
+    ]
+    for vx, expect in seq:
+        x = np.array([-2.0, 0.0, vx, 0.0])
+        h = float(c3bf_value(np.array([2.0, 0.0]), np.array([-vx, 0.0]), r))
+        res = f.filter(x, np.zeros(2), obs)
+        assert res.h[0] == pytest.approx(h, rel=1e-9)
+        assert bool(res.active_obstacles[0]) is expect, (vx, h)
+    # beyond the sensing radius (+ hysteresis) nothing is on, even when closing
+    res = f.filter(np.array([-4.0, 0.0, 1.0, 0.0]), np.zeros(2), obs)
+    assert not res.active_obstacles[0]
+
+
+def test_always_activation_and_too_many_obstacles_keep_the_closest():
+    f = _filter("quadrotor", activation="always", max_obstacles=3, recovery="c3bf")
+    x = np.array([0.0, 0.0, 0.5, 0.0])
+    dists = np.array([4.0, 1.0, 3.0, 2.0, 5.0, 1.5])
+    ang = np.linspace(0, 2 * np.pi, 6, endpoint=False)
+    obs = ObstacleSet(np.c_[dists * np.cos(ang), dists * np.sin(ang)], np.zeros((6, 2)), np.zeros((6, 2)),
+                      np.full(6, 0.2))
+    res = f.filter(x, np.zeros(2), obs)
+    assert res.ok and res.dropped_obstacles == 3 and res.active_obstacles.all()
+    A, b, _ = c3bf_constraints(x[:2], x[2:], np.zeros(2), np.eye(2), obs, ROBOT_R + f.params.margin_m,
+                               f.params.gamma, f.params.d_bar)
+    kept = np.sort(np.argsort(dists)[:3])
+    C = f.qp_data()[2]
+    np.testing.assert_allclose(C[:3, :2], A[kept] / np.linalg.norm(A[kept], axis=1)[:, None], atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------- recovery
+
+
+def test_row_switching_on_violated_uses_the_distance_barrier_until_h_is_back():
+    f = _filter("quadrotor", activation="always", recovery="distance", recovery_k1=2.0, recovery_k2=3.0, d_bar=0.1)
+    obs = ObstacleSet(np.array([[2.0, 0.0]]), np.zeros((1, 2)), np.zeros((1, 2)), np.array([0.3]))
+    x = np.array([0.0, 0.0, 1.0, 0.0])  # heading straight at it: h < 0 when the row switches on
+    res = f.filter(x, np.zeros(2), obs)
+    assert res.h[0] < 0 and res.recovering[0] and res.ok
+    A, b, _ = distance_hocbf_constraints(x[:2], x[2:], np.zeros(2), np.eye(2), obs, ROBOT_R + f.params.margin_m,
+                                         2.0, 3.0, 0.1)
+    C, l = f.qp_data()[2], f.qp_data()[3]
+    nrm = np.linalg.norm(A[0])
+    np.testing.assert_allclose(C[0, :2], A[0] / nrm, atol=1e-12)
+    assert l[0] == pytest.approx(b[0] / nrm + f.params.row_tighten, abs=1e-12)
+    # still violated: stays in recovery
+    assert f.filter(np.array([0.1, 0.0, 0.9, 0.0]), np.zeros(2), obs).recovering[0]
+    # velocity turned out of the cone: h >= 0, back to the C3BF row
+    x2 = np.array([0.2, 0.0, 0.3, 1.0])
+    res = f.filter(x2, np.zeros(2), obs)
+    assert res.h[0] >= 0 and not res.recovering[0]
+    A2, b2, _ = c3bf_constraints(x2[:2], x2[2:], np.zeros(2), np.eye(2), obs, ROBOT_R + f.params.margin_m,
+                                 f.params.gamma, 0.1)
+    np.testing.assert_allclose(f.qp_data()[2][0, :2], A2[0] / np.linalg.norm(A2[0]), atol=1e-12)
+    # a row already on whose h dips slightly below 0 stays a C3BF row (alpha pulls it back)
+    x3 = np.array([0.2, 0.0, 0.3, 0.0])
+    t = c3bf_terms(x3[:2], x3[2:], np.zeros(2), np.eye(2), obs, ROBOT_R + f.params.margin_m)
+    assert t.h[0] < 0
+    assert not f.filter(x3, np.zeros(2), obs).recovering[0]
+
+
+def test_inside_the_disk_always_recovers_and_brake_recovery_brakes():
+    obs = ObstacleSet(np.array([[0.3, 0.0]]), np.zeros((1, 2)), np.zeros((1, 2)), np.array([0.3]))
+    x = np.array([0.0, 0.0, 0.5, 0.0])
+    for rec_mode in ("distance", "c3bf"):
+        f = _filter("quadrotor", activation="approaching", recovery=rec_mode)
+        res = f.filter(x, np.array([1.0, 0.0]), obs)
+        assert res.active_obstacles[0] and res.recovering[0] and res.h[0] == -np.inf
+        assert res.clearance_m[0] == pytest.approx(0.3 - 0.3 - ROBOT_R)
+        if res.ok:  # the distance barrier pushes the robot out (away from the obstacle, +x is toward it)
+            assert res.u[0] < 0
+    f = _filter("quadrotor", activation="approaching", recovery="brake")
+    res = f.filter(x, np.array([1.0, 0.0]), obs)
+    assert res.status == "recovery_brake" and res.u[0] < 0 and res.u[1] == pytest.approx(0.0)
+
+
+# ---------------------------------------------------------------------------------------------- closed loop
+
+
+def _pursuit_run(motion: str, margin_m: float = 0.05, d_bar_filter: float = 0.2):
+    """A nominal that pursues a moving obstacle, and the worst disturbance -d_bar sign(L_g h), d_bar = 0.2,
+    applied at every RK4 sub-step (1 kHz) under zero-order hold at 50 Hz. Returns (min h, min clearance,
+    active ticks)."""
+    m = make_model("quadrotor")
+    lim = VehicleLimits(v_max_mps=np.inf, accel_max_mps2=6.0)
+    d_bar, dt, sub = 0.2, 0.02, 20
+    f = SafetyFilter(m, InputBox.from_limits(lim, "quadrotor"),
+                     SafetyParams(gamma=1.0, d_bar=d_bar_filter, activation="approaching", sensing_radius_m=4.0,
+                                  control_period_s=dt, margin_m=margin_m), ROBOT_R, lim)
+
+    def obstacle(t):
+        if motion == "circle":
+            th = 0.4 * t
+            e, de = np.array([math.cos(th), math.sin(th)]), np.array([-math.sin(th), math.cos(th)])
+            return np.array([3.0, 1.0]) + e, 0.4 * de, -0.16 * e
+        return np.array([4.0, 1.5]) + np.array([-0.6, 0.0]) * t, np.array([-0.6, 0.0]), np.zeros(2)
+
+    x = np.array([0.0, 0.0, 0.0, 0.0])
+    po, vo, _ = obstacle(0.0)
+    assert c3bf_value(po - x[:2], vo - x[2:], 0.3 + ROBOT_R) > 0  # starts safe
+    t_s, min_h, min_clear, active = 0.0, np.inf, np.inf, 0
+    for _ in range(500):
+        po, vo, ao = obstacle(t_s)
+        obs = ObstacleSet(po[None], vo[None], ao[None], np.array([0.3]))
+        res = f.filter(x, 2.0 * (po - x[:2]) + 2.0 * (vo - x[2:]), obs)
+        assert res.ok, res.status
+        min_h = min(min_h, res.min_h)
+        active += int(res.active_rows[0])
+        for k in range(sub):
+            ps, vs, as_ = obstacle(t_s + k * dt / sub)
+            tk = c3bf_terms(x[:2], x[2:], np.zeros(2), np.eye(2),
+                            ObstacleSet(ps[None], vs[None], as_[None], np.array([0.3])), ROBOT_R)
+            x = rk4_step(m.native_dynamics, x, res.u - d_bar * np.sign(tk.lg[0]), dt / sub)
+            min_clear = min(min_clear, float(np.linalg.norm(ps - x[:2]) - 0.3 - ROBOT_R))
+        t_s += dt
+    return min_h, min_clear, active
+
+
+@pytest.mark.parametrize("motion", ["circle", "crossing"])
+def test_closed_loop_double_integrator_stays_safe_with_disturbance_at_the_bound(motion):
+    min_h, min_clear, active = _pursuit_run(motion)
+    assert min_h >= -1e-6
+    assert min_clear > 0.0
+    assert active > 50  # the barrier really was what kept it out
+
+
+def test_closed_loop_needs_the_robust_margin_and_the_inflation():
+    # hazard 2: the same run with the filter unaware of the disturbance (no ||L_g h||_1 d_bar) collides
+    min_h, min_clear, _ = _pursuit_run("circle", d_bar_filter=0.0)
+    assert min_h < -1e-3 and min_clear < 0.0
+    # the paper's barrier without inflation only guarantees no penetration: it grazes the disk
+    _, min_clear0, _ = _pursuit_run("circle", margin_m=0.0)
+    assert min_clear0 < 2e-3
+    _, min_clear5, _ = _pursuit_run("circle", margin_m=0.05)
+    assert min_clear5 > 0.03
+
+
+# ---------------------------------------------------------------------------------------------- parameters
+
+
+@pytest.mark.parametrize("field,value", [("gamma", 0.0), ("rho", -1.0), ("d_bar", -0.1), ("activation", "near"),
+                                         ("recovery", "stop"), ("max_obstacles", -1), ("qp_max_iter", 0),
+                                         ("speed_floor", "abs"), ("margin_m", -0.01), ("h_off", 0.01)])
+def test_parameter_errors_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        SafetyParams(**{field: value})
+
+
+def test_input_box_validation():
+    with pytest.raises(ValueError, match="InputBox"):
+        InputBox(np.array([1.0, 0.0]), np.array([0.0, 1.0]))
+    lo, hi = LIMITS["ackermann"].input_box("ackermann")
+    box = InputBox.from_limits(LIMITS["ackermann"], "ackermann")
+    np.testing.assert_array_equal(box.lower, lo)
+    np.testing.assert_array_equal(box.upper, hi)
