@@ -21,7 +21,7 @@ from __future__ import annotations
 import asyncio
 import time
 from pathlib import Path
-from typing import Any, Awaitable, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 from sitl.events import EventSink
 from sitl.mavlink_vehicle import EmulatedVehicle, VehicleSpec
@@ -200,8 +200,3 @@ class Emulator:
                 v.tick(now)
             self.physics_steps += 1
 
-
-async def run_emulator(specs: Sequence[VehicleSpec], until: Callable[[Emulator], Awaitable[Any]], **kwargs: Any) -> Any:
-    """Convenience: start an emulator, await ``until(emu)``, stop it; returns its result."""
-    async with Emulator(specs, **kwargs) as emu:
-        return await until(emu)

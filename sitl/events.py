@@ -50,20 +50,22 @@ class EventSink:
     def __init__(self, path: str | Path | None) -> None:
         self.path = Path(path) if path is not None else None
         self._file: IO[str] | None = None
+        self._closed = False
         self._lock = threading.Lock()
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "a", encoding="utf-8", buffering=1)  # line-buffered: crash-safe
 
     def write(self, record: dict[str, Any]) -> None:
-        if self._file is None:
+        if self.path is None or self._closed:
             return
         line = json.dumps(record, separators=(",", ":"))
         with self._lock:
+            if self._file is None:  # opened on first use: an emulator never entered leaves no handle
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self._file = open(self.path, "a", encoding="utf-8", buffering=1)  # line-buffered: crash-safe
             self._file.write(line + "\n")
 
     def close(self) -> None:
         with self._lock:
+            self._closed = True
             if self._file is not None:
                 self._file.close()
                 self._file = None

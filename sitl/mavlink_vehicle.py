@@ -237,14 +237,14 @@ class EmulatedVehicle:
             "MANUAL_CONTROL": self._on_ignored,
             "RC_CHANNELS_OVERRIDE": self._on_ignored,
         }
-        self.events.emit("boot", kind=spec.kind, autopilot=spec.autopilot, mode=self.mode.name,
-                         signing=spec.signing_key is not None)
 
     # =============================================================================================
     # lifecycle and addressing
     # =============================================================================================
     async def open(self) -> None:
         spec = self.spec
+        self.events.emit("boot", kind=spec.kind, autopilot=spec.autopilot, mode=self.mode.name,
+                         signing=spec.signing_key is not None)
         if spec.link == "connect":
             await self.endpoint.open(spec.host, 0, (spec.host, spec.client_port), spec.allow_non_loopback)
         else:
@@ -511,8 +511,7 @@ class EmulatedVehicle:
                                  setpoint_age_s=age)
                 self.counters["offboard_refused"] += 1
                 return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-        if mode.behaviour == "takeoff" and not self.armed:
-            pass  # PX4: TAKEOFF may be selected on the ground; arming then starts the climb
+        # PX4 TAKEOFF may be selected disarmed on the ground: arming then starts the climb (see _arm)
         self.set_mode(mode, source)
         return mavlink.MAV_RESULT_ACCEPTED
 
@@ -738,10 +737,10 @@ class EmulatedVehicle:
         return mavlink.MAV_RESULT_ACCEPTED, [lambda: self.send(self._msg_home_position())]
 
     def _cmd_flight_termination(self, cmd: Command) -> int:
-        if cmd.p[0] > 0.5:
-            if self.armed:
-                self._disarm("termination")
-            return mavlink.MAV_RESULT_ACCEPTED
+        if _nan(cmd.p[0]):
+            return mavlink.MAV_RESULT_DENIED
+        if cmd.p[0] > 0.5 and self.armed:
+            self._disarm("termination")  # motors off at once, wherever the vehicle is
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_mission_start(self, cmd: Command) -> int:
