@@ -212,6 +212,10 @@ class Flavour:
             return caps | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
         return caps | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
 
+    # COMMAND_ACK.command for a SET_MODE *message*: PX4 turns it into DO_SET_MODE and acks that;
+    # ArduPilot acks the message id 11 ("extraordinarily improper", GCS_Common.cpp handle_set_mode).
+    set_mode_ack_command: int = mavlink.MAV_CMD_DO_SET_MODE
+
     def sw_version_word(self) -> int:
         major, minor, patch = self.flight_sw_version
         return (major << 24) | (minor << 16) | (patch << 8) | 255  # 255 = FIRMWARE_VERSION_TYPE_OFFICIAL
@@ -291,13 +295,15 @@ class PX4Flavour(Flavour):
             ParamDef("COM_DISARM_LAND", 2.0, REAL32, -1.0, 20.0),
             ParamDef("COM_DISARM_PRFLT", 10.0, REAL32, -1.0, 30.0),
             ParamDef("MIS_TAKEOFF_ALT", 2.5, REAL32, 0.0, 80.0),
+            ParamDef("MPC_XY_CRUISE", 5.0, REAL32, 3.0, 20.0, used=False),  # MAVSDK get/set_maximum_speed
             ParamDef("RTL_RETURN_ALT", 30.0, REAL32, 0.0, 150.0),
             ParamDef("NAV_DLL_ACT", 0, INT32, 0, 6, used=False),
             ParamDef("COM_RC_IN_MODE", 4, INT32, 0, 4, used=False),  # 4: no RC needed
             ParamDef("MAV_SIGN_CFG", 0, INT32, 0, 2, used=False),
         ]
         if self.is_rover:
-            defs = [d for d in defs if d.name not in ("MIS_TAKEOFF_ALT", "COM_DISARM_LAND", "RTL_RETURN_ALT")]
+            defs = [d for d in defs if d.name not in ("MIS_TAKEOFF_ALT", "MPC_XY_CRUISE", "COM_DISARM_LAND",
+                                                      "RTL_RETURN_ALT")]
         return defs
 
     def setpoint_local(self, sp: SetpointInput, st: LocalState, in_offboard: bool) -> Decision:
@@ -362,6 +368,7 @@ class ArduPilotFlavour(Flavour):
     autopilot_name = "ardupilot"
     mav_autopilot = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
     encoding = "c_cast"
+    set_mode_ack_command = mavlink.MAVLINK_MSG_ID_SET_MODE
     frames_local = frozenset({FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED})
 
     def mode_from_command(self, p1: float, p2: float, p3: float) -> Mode | None:
@@ -408,6 +415,7 @@ class ArduCopterFlavour(ArduPilotFlavour):
             ParamDef("GUID_OPTIONS", 0, INT32, used=False),
             ParamDef("DISARM_DELAY", 10, mavlink.MAV_PARAM_TYPE_INT8, 0, 127),
             ParamDef("RTL_ALT", 1500, mavlink.MAV_PARAM_TYPE_INT32, 30, 300000),
+            ParamDef("WPNAV_SPEED", 500.0, REAL32, 20.0, 2000.0, used=False),
             ParamDef("ARMING_CHECK", 1, INT32, used=False),
             ParamDef("FS_GCS_ENABLE", 0, mavlink.MAV_PARAM_TYPE_INT8, used=False),
             ParamDef("PILOT_TKOFF_ALT", 0.0, REAL32, 0.0, 1000.0, used=False),
@@ -582,6 +590,7 @@ class StreamDefaults:
         mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
         mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
         mavlink.MAVLINK_MSG_ID_ODOMETRY: 30.0,
-        mavlink.MAVLINK_MSG_ID_ALTITUDE: 0.0,  # available on request / SET_MESSAGE_INTERVAL
+        mavlink.MAVLINK_MSG_ID_ALTITUDE: 0.0,  # 0: off by default, available by SET_MESSAGE_INTERVAL / REQUEST_MESSAGE
+        mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 0.0,
         mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
     })

@@ -182,6 +182,7 @@ class EmulatedVehicle:
             mavlink.MAVLINK_MSG_ID_ODOMETRY: self._msg_odometry,
             mavlink.MAVLINK_MSG_ID_ALTITUDE: self._msg_altitude,
             mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: self._msg_system_time,
+            mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self._msg_position_target_local_ned,
         }
         self._on_request_only: dict[int, Callable[[], Any]] = {
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._msg_autopilot_version,
@@ -192,6 +193,7 @@ class EmulatedVehicle:
         self.home_ned_m = tuple(float(v) for v in frames.enu_to_ned(p0))
         self._last_setpoint_s: float | None = None  # PX4 offboard stream: last valid setpoint
         self._last_target: Target | None = None
+        self._applied_target: Target | None = None  # what the physics was last given (POSITION_TARGET feedback)
         self._guided_target_s: float | None = None  # ArduPilot: last accepted target and whether it expires
         self._guided_expires = False
         self._guided_expired = False
@@ -482,7 +484,7 @@ class EmulatedVehicle:
             result = self.request_mode(mode, "SET_MODE") if mode is not None else mavlink.MAV_RESULT_FAILED
         else:
             result = mavlink.MAV_RESULT_UNSUPPORTED
-        self.send(mavlink.MAVLink_command_ack_message(mavlink.MAVLINK_MSG_ID_SET_MODE, result, 0, 0,
+        self.send(mavlink.MAVLink_command_ack_message(self.flavour.set_mode_ack_command, result, 0, 0,
                                                       msg.get_srcSystem(), msg.get_srcComponent()), addr)
         self.events.emit("command", command=mavlink.MAVLINK_MSG_ID_SET_MODE, name="SET_MODE",
                          via="SET_MODE", params=[msg.base_mode, msg.custom_mode],
@@ -812,6 +814,7 @@ class EmulatedVehicle:
     def _apply_target(self, t: Target) -> None:
         """Hand a NED target to the physics in ENU (links.frames is the only ENU<->NED conversion)."""
         sim = self.sim
+        self._applied_target = t
         yaw_enu = None if t.yaw_ned_rad is None else frames.yaw_ned_to_enu(t.yaw_ned_rad)
         rate_enu = None if t.yaw_rate_ned_radps is None else frames.yaw_rate_ned_to_enu(t.yaw_rate_ned_radps)
         if t.kind == "position":
@@ -1232,6 +1235,34 @@ class EmulatedVehicle:
         return mavlink.MAVLink_odometry_message(self._time_usec(), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
                                                 *(float(c) for c in p), list(q), *(float(c) for c in v_body),
                                                 *rates, nan_cov, nan_cov, 0, mavlink.MAV_ESTIMATOR_TYPE_VIO, 100)
+
+    def _msg_position_target_local_ned(self) -> Any:
+        """Feedback of the last target handed to the physics, as PX4/ArduPilot echo it (NED)."""
+        t = self._applied_target
+        z3 = (0.0, 0.0, 0.0)
+        pos, vel, acc, mask = z3, z3, z3, 0xFFF
+        if t is not None:
+            if t.kind == "position" and t.pos_ned_m is not None:
+                pos, mask = t.pos_ned_m, 0xDF8
+            elif t.kind == "velocity" and t.vel_ned_mps is not None:
+                vel, mask = t.vel_ned_mps, 0xDC7
+            elif t.kind == "accel" and t.acc_ned_mps2 is not None:
+                acc = t.acc_ned_mps2
+                mask = 0xC3F
+                if t.z_ned_m is not None:
+                    pos, mask = (0.0, 0.0, t.z_ned_m), 0xD3B
+            elif t.speed_mps is not None or t.body_frd_mps is not None:
+                yaw = self._truth_local().yaw_ned_rad
+                fwd = t.speed_mps if t.speed_mps is not None else t.body_frd_mps[0]  # type: ignore[index]
+                vel, mask = (fwd * math.cos(yaw), fwd * math.sin(yaw), 0.0), 0xDC7
+        yaw_v = t.yaw_ned_rad if t is not None and t.yaw_ned_rad is not None else 0.0
+        rate_v = t.yaw_rate_ned_radps if t is not None and t.yaw_rate_ned_radps is not None else 0.0
+        if t is not None and t.yaw_ned_rad is not None:
+            mask &= ~0x400
+        if t is not None and t.yaw_rate_ned_radps is not None:
+            mask &= ~0x800
+        return mavlink.MAVLink_position_target_local_ned_message(self._time_boot_ms(), mavlink.MAV_FRAME_LOCAL_NED, mask,
+                                                                 *pos, *vel, *acc, yaw_v, rate_v)
 
     def _msg_altitude(self) -> Any:
         r = self._reported()

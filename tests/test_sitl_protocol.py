@@ -55,7 +55,8 @@ def test_identity_ack_addressing_retries_unknown_commands_and_wrong_targets():
             assert (await c.command(mavlink.MAV_CMD_NAV_TAKEOFF, *[NAN] * 7)).result == mavlink.MAV_RESULT_DENIED
             since = time.monotonic()
             c.send(mavlink.MAVLink_set_mode_message(42, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0x00030000))
-            ack = await c.wait_for("COMMAND_ACK", lambda m: m.command == mavlink.MAVLINK_MSG_ID_SET_MODE, 1.0, since)
+            # PX4 acks a SET_MODE message as DO_SET_MODE (ArduPilot as message id 11: see the flavour test)
+            ack = await c.wait_for("COMMAND_ACK", lambda m: m.command == mavlink.MAV_CMD_DO_SET_MODE, 1.0, since)
             assert ack.result == mavlink.MAV_RESULT_ACCEPTED and v.mode_name == "POSCTL"
             await c.wait_for("HEARTBEAT", lambda m: m.custom_mode == 0x00030000, 1.0, since)
             # a mode that needs a mission is refused
@@ -106,6 +107,19 @@ def test_message_intervals_and_one_shot_requests():
             assert av_ack.result == mavlink.MAV_RESULT_ACCEPTED
             assert av.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
             assert (await c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 12345)).result == mavlink.MAV_RESULT_UNSUPPORTED
+            # ArduPilot acks a SET_MODE message with command = 11 (its message id), and shows the mode
+            since = time.monotonic()
+            c.send(mavlink.MAVLink_set_mode_message(c.vehicle_sysid, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4))
+            ack = await c.wait_for("COMMAND_ACK", lambda m: m.command == mavlink.MAVLINK_MSG_ID_SET_MODE, 1.0, since)
+            assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+            await c.wait_for("HEARTBEAT", lambda m: m.custom_mode == 4, 1.0, since)
+            # POSITION_TARGET_LOCAL_NED echoes the active GUIDED target on request
+            c.setpoint_local(0x0DC7, vel=(0.5, -0.25, 0.0))
+            await wait_until(lambda: emu.vehicles[0].counters["setpoints_accepted"] == 1, 1.0, "target accepted")
+            since = time.monotonic()
+            ack = await c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED)
+            pt = await c.wait_for("POSITION_TARGET_LOCAL_NED", timeout_s=1.0, since=since)
+            assert (pt.type_mask, pt.vx, pt.vy) == (0x0DC7, 0.5, -0.25)
 
     run(main())
 
