@@ -483,10 +483,16 @@ class ReferenceConfig:
 
     type: str = param(REQUIRED, choices=("circle", "lissajous", "spline"), doc="trajectory family")
     time_scale: float = param(1.0, range="(0, 1000]", doc="t -> t / time_scale (> 1 slows the reference down)")
+    time_warp: str = param("none", choices=("none", "limits"),
+                           doc="'limits': re-time the (scaled) reference non-uniformly to the vehicle limits "
+                               "(control.reference.speed_limited_warp); the path is unchanged")
+    time_warp_margin: float = param(0.9, range="(0, 1]", doc="time_warp = 'limits': fraction of each limit used")
+    time_warp_horizon_s: float | None = param(None, unit="s", range="(0, 1e6]",
+                                              doc="time_warp = 'limits', aperiodic reference: horizon of the warp")
 
     def spec(self) -> dict[str, Any]:
-        """The table as a plain dict for ``control.reference.reference_from_spec``."""
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        """The table as a plain dict for ``control.reference.reference_from_spec`` (unset keys left out)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if getattr(self, f.name) is not None}
 
 
 @variant(ReferenceConfig, "circle")
@@ -698,7 +704,8 @@ class VehicleConfig:
         """The control.reference Reference of this vehicle."""
         from control.reference import reference_from_spec
 
-        return reference_from_spec(self.reference_spec())
+        return reference_from_spec(self.reference_spec(), kind=self.kind, limits=self.vehicle_limits(),
+                                   l_f_m=self.geometry.l_f_m, l_r_m=self.geometry.l_r_m)
 
     def initial_state(self, model: Any = None, reference: Any = None) -> np.ndarray:
         """Native initial state; without ``initial`` it starts on the reference at t = 0 with its velocity."""

@@ -271,8 +271,12 @@ def _make_track(ob: ObstacleTruth) -> Any:
 def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Episode], *,
                    duration_s: float | None = None, mocap: MocapConfig | None = None,
                    disturbance: Disturbance | None = None, seed: int | None = None,
-                   model: PlanarModel | None = None, reference: Any = None) -> SimResult:
+                   model: PlanarModel | None = None, reference: Any = None, safety_filter: bool = True
+                   ) -> SimResult:
     """Run B = len(episodes) independent closed loops of one vehicle (a pure function of its inputs).
+
+    ``safety_filter=False`` applies u_smc clipped to the input box instead of u* (to show that a scenario is
+    a genuine collision course: without the filter the disks overlap).
 
     ``disturbance`` defaults to the seeded sinusoid-plus-noise d(t) of sitl.physics with the vehicle's
     ``disturbance.d_bar``; ``mocap`` (rate, noise, dropout) feeds the estimators of non-truth obstacles.
@@ -383,7 +387,7 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
             else:
                 obs = ObstacleSet.empty()
             res = filters[b].filter(xm[b], sm.u[b], obs)
-            u_now[b] = res.u
+            u_now[b] = res.u if safety_filter else np.clip(sm.u[b], box.lower, box.upper)
             status[b, k] = res.status
             ok[b, k] = res.ok
             fallback[b, k] = res.fallback
@@ -442,14 +446,14 @@ def episode_from_config(cfg: MissionConfig, vehicle: VehicleConfig, model: Plana
 
 
 def run_case(cfg: MissionConfig, vehicle: int | str = 0, *, duration_s: float | None = None,
-             seed: int | None = None) -> SimResult:
+             seed: int | None = None, safety_filter: bool = True) -> SimResult:
     """Simulate one vehicle of a case file (a batch of one episode)."""
     veh = cfg.vehicles[vehicle] if isinstance(vehicle, int) else cfg.vehicle(vehicle)
     model = veh.make_model()
     reference = veh.make_reference()
     ep = episode_from_config(cfg, veh, model, reference)
     return simulate_batch(veh, cfg.run, [ep], duration_s=duration_s, mocap=cfg.mocap, seed=seed, model=model,
-                          reference=reference)
+                          reference=reference, safety_filter=safety_filter)
 
 
 # --------------------------------------------------------------------------------------------------
