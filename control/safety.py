@@ -25,6 +25,7 @@ What the paper leaves open and this module defines (issue 2 hazards):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
@@ -85,7 +86,10 @@ class SafetyParams:
       true clearance stays >= ~margin_m and the C3BF of the true disk, which is what SafetyResult.h and
       clearance_m report, stays strictly positive (h is decreasing in r). 0 gives the paper's barrier.
     scalar_max_obstacles: up to this many obstacles the rows are built in plain floats (cheaper than
-      numpy's per-call overhead); above it, vectorized numpy. Both give the same rows (tested).
+      numpy's per-call overhead). Above it, a vectorized pre-pass computes h and the clearance of all
+      obstacles and keeps those within sensing_radius_m + hysteresis_m (no other row can be on); if at
+      most this many remain their rows are built in floats, otherwise all rows are built vectorized.
+      All paths give the same QP (tested).
     """
 
     gamma: float = 1.0
@@ -111,7 +115,7 @@ class SafetyParams:
     accept_tol: float = 1e-7
     control_period_s: float = 0.02
     stop_speed_mps: float = 0.02
-    scalar_max_obstacles: int = 4
+    scalar_max_obstacles: int = 8
     margin_m: float = 0.05
 
     def __post_init__(self) -> None:
@@ -176,7 +180,10 @@ class SafetyResult:
       "fallback_invalid_input" | "recovery_brake". ok is True only for "solved" (status, box and every
       hard row verified). active_obstacles: rows switched on by the activation rule (N,). active_rows:
       rows binding at the solution, obstacles first then soft barriers (N + n_soft,). recovering: obstacles
-      handled by the recovery barrier (N,). h: C3BF value per obstacle (-inf inside the disk).
+      handled by the recovery barrier (N,). h: C3BF value per obstacle of the true disk (-inf inside it),
+      min_h its minimum over all obstacles (+inf without). Rows that are off may have h < 0 legitimately
+      (an obstacle beyond the sensing radius on a collision course; rows in recovery start with h < 0),
+      so forward invariance is monitored by min_h_active: the min over rows on and not recovering.
     """
 
     u: Array
@@ -198,6 +205,19 @@ class SafetyResult:
     dropped_obstacles: int = 0     # active obstacles beyond max_obstacles (least critical dropped)
     retried: bool = False          # a cold re-initialisation was needed
     outer_iterations: int = 0      # ProxSuite outer (proximal) iterations, <= qp_max_iter per attempt
+    min_h_active: float = math.inf  # min h over rows that are on and not recovering: the invariance monitor
+
+
+_RESULT_FIELDS = frozenset(f.name for f in dataclasses.fields(SafetyResult))
+
+
+def _result(**fields) -> SafetyResult:
+    """A SafetyResult without the frozen-dataclass __init__ (one object.__setattr__ per field: ~4.5 us of
+    a ~50 us tick). The instance is a normal frozen SafetyResult for its users; every field is given."""
+    assert fields.keys() == _RESULT_FIELDS, sorted(_RESULT_FIELDS ^ fields.keys())
+    r = object.__new__(SafetyResult)
+    r.__dict__.update(fields)
+    return r
 
 
 class SafetyFilter:
@@ -421,8 +441,13 @@ class SafetyFilter:
         self._soft_rows = rows
 
     # ------------------------------------------------------------------ obstacle rows
-    def _rows_scalar(self, kin: tuple[float, ...], obstacles: ObstacleSet):
-        """Obstacle rows in plain floats (few obstacles). Writes C[:k], l[:k]."""
+    def _rows_scalar(self, kin: tuple[float, ...], obstacles: ObstacleSet, sub: list[int] | None = None,
+                     h_all: Array | None = None, clr_all: Array | None = None):
+        """Obstacle rows in plain floats. Writes C[:k], l[:k].
+
+        ``sub``: only these obstacle indices can be on (the others are beyond the sensing radius, see
+        ``_prefilter``, which also gives their h and clearance); None: all obstacles.
+        """
         prm = self.params
         px, py, vx, vy, fx, fy, h00, h01, h10, h11, _, _ = kin
         R = self._r_enf
@@ -434,9 +459,19 @@ class SafetyFilter:
             po, pr = self._prev_state(n)
             prev_on, prev_rec = po.tolist(), pr.tolist()
         gam, db, eps = prm.gamma, prm.d_bar, prm.velocity_eps_mps
-        hs, clr, ons, recs, cand = [], [], [], [], []
-        for i, (((ox, oy), (ovx, ovy), (oax, oay)), rad) in enumerate(
-                zip(obstacles.pva.tolist(), obstacles.radius_m.tolist())):
+        if sub is None:
+            idx_list = range(n)
+            pva_l, rad_l = obstacles.pva.tolist(), obstacles.radius_m.tolist()
+            hs, clr = [], []
+        else:
+            idx_list = sub
+            pva_l, rad_l = obstacles.pva[sub].tolist(), obstacles.radius_m[sub].tolist()
+            hs = clr = None
+        ons = [False] * n
+        recs = [False] * n
+        cand = []
+        act = []
+        for i, ((ox, oy), (ovx, ovy), (oax, oay)), rad in zip(idx_list, pva_l, rad_l):
             r = rad + R
             a0, a1, b, h, dist, ab, inside = c3bf_row_scalar(px, py, vx, vy, fx, fy, h00, h01, h10, h11,
                                                              ox, oy, ovx, ovy, oax, oay, r, gam, db, eps)
@@ -449,16 +484,19 @@ class SafetyFilter:
                                                     ox, oy, ovx, ovy, oax, oay, r, prm.recovery_k1,
                                                     prm.recovery_k2, db)
                 cand.append((clr_true, i, a0, a1, b))
-            # report the C3BF of the true disk (>= the enforced one, see SafetyParams.margin_m)
-            s2t = dist * dist - r_true * r_true
-            if s2t <= INSIDE_TOL_M * INSIDE_TOL_M:
-                hs.append(-math.inf)
-            else:
-                bx, by = ovx - vx, ovy - vy
-                hs.append(ab + (math.sqrt(bx * bx + by * by + eps * eps) - eps) * math.sqrt(s2t))
-            clr.append(clr_true)
-            ons.append(on)
-            recs.append(rec)
+            ons[i] = on
+            recs[i] = rec
+            if on and not rec:
+                act.append(i)
+            if hs is not None:
+                # report the C3BF of the true disk (>= the enforced one, see SafetyParams.margin_m)
+                s2t = dist * dist - r_true * r_true
+                if s2t <= INSIDE_TOL_M * INSIDE_TOL_M:
+                    hs.append(-math.inf)
+                else:
+                    bx, by = ovx - vx, ovy - vy
+                    hs.append(ab + (math.sqrt(bx * bx + by * by + eps * eps) - eps) * math.sqrt(s2t))
+                clr.append(clr_true)
         self._on_l, self._rec_l = ons, recs
         self._on = on_arr = np.array(ons, bool)
         self._rec = rec_arr = np.array(recs, bool)
@@ -479,7 +517,31 @@ class SafetyFilter:
             C[j, 1] = c1
             l[j] = bn + tight
             hard.append((i, c0, c1, bn))
-        return hard, None, None, np.array(hs), np.array(clr), on_arr, rec_arr, dropped, any(recs)
+        if hs is not None:
+            min_act = min([hs[i] for i in act], default=math.inf)
+            h_all, clr_all = np.array(hs), np.array(clr)
+        else:
+            min_act = float(h_all[act].min()) if act else math.inf
+        return hard, None, None, h_all, clr_all, on_arr, rec_arr, dropped, any(recs), min_act
+
+    def _prefilter(self, kin: tuple[float, ...], obstacles: ObstacleSet) -> tuple[Array, Array, Array]:
+        """For every obstacle, vectorized and cheap: h of the true disk, the clearance, and the indices that
+        the activation rule can switch on at all (clearance <= sensing radius + hysteresis, or inside the
+        enforced disk). Every other row is off whatever its history, so its row need not be built."""
+        prm = self.params
+        px, py, vx, vy = kin[:4]
+        Y = obstacles.pva[:, :2, :] - np.array([[px, py], [vx, vy]])
+        G = Y @ Y.transpose(0, 2, 1)  # [[a.a, a.b], [a.b, b.b]] per obstacle
+        aa = G[:, 0, 0]
+        r_true = obstacles.radius_m + self.robot_radius_m
+        dist = np.sqrt(aa)
+        clearance = dist - r_true
+        s2t = aa - r_true * r_true
+        eps = prm.velocity_eps_mps
+        h = G[:, 0, 1] + (np.sqrt(G[:, 1, 1] + eps * eps) - eps) * np.sqrt(np.maximum(s2t, 0.0))
+        h[s2t <= INSIDE_TOL_M**2] = -np.inf
+        reach = max(prm.sensing_radius_m + prm.hysteresis_m, prm.margin_m) + 1e-9
+        return h, clearance, np.flatnonzero(clearance <= reach)
 
     def _rows_vector(self, kin: tuple[float, ...], obstacles: ObstacleSet):
         """Obstacle rows vectorized over N (many obstacles). Same contract as ``_rows_scalar``."""
@@ -520,7 +582,9 @@ class SafetyFilter:
         s2t = rows.dist_m * rows.dist_m - r_true * r_true
         with np.errstate(invalid="ignore"):
             h = np.where(s2t <= INSIDE_TOL_M**2, -np.inf, rows.ab + rows.phi * np.sqrt(np.maximum(s2t, 0.0)))
-        return None, idx, b_sel, h, clearance, on, rec, dropped, any_rec
+        act = on & ~rec
+        min_act = float(h[act].min()) if act.any() else math.inf
+        return None, idx, b_sel, h, clearance, on, rec, dropped, any_rec, min_act
 
     # ------------------------------------------------------------------ the entry point
     def filter(self, x_native: ArrayLike, u_nominal: ArrayLike, obstacles: ObstacleSet) -> SafetyResult:
@@ -553,8 +617,17 @@ class SafetyFilter:
         hard = idx = b_sel = None
         k = dropped = 0
         if n_obs:
-            rows_fn = self._rows_scalar if n_obs <= prm.scalar_max_obstacles else self._rows_vector
-            hard, idx, b_sel, h, clearance, on, rec, dropped, any_rec = rows_fn(kin, obstacles)
+            if n_obs <= prm.scalar_max_obstacles:
+                out = self._rows_scalar(kin, obstacles)
+            else:
+                cand = None
+                if prm.activation != "always":
+                    h_all, clr_all, cand = self._prefilter(kin, obstacles)
+                if cand is not None and cand.shape[0] <= prm.scalar_max_obstacles:
+                    out = self._rows_scalar(kin, obstacles, cand.tolist(), h_all, clr_all)
+                else:
+                    out = self._rows_vector(kin, obstacles)
+            hard, idx, b_sel, h, clearance, on, rec, dropped, any_rec, min_act = out
             k = len(hard) if hard is not None else idx.shape[0]
             if any_rec and prm.recovery == "brake":
                 self._n_rows_prev = max(self._n_rows_prev, k)  # rows were written; cleared next tick
@@ -563,6 +636,7 @@ class SafetyFilter:
         else:
             h = clearance = _EMPTY
             on = rec = _EMPTY_BOOL
+            min_act = math.inf
         if self._n_rows_prev > k:
             self._C[k:self._n_rows_prev, :] = 0.0
             self._l[k:self._n_rows_prev] = -np.inf
@@ -570,7 +644,7 @@ class SafetyFilter:
         g = self._g
         g[0] = -un0
         g[1] = -un1
-        return _Tick(x, kin, u_nom, n_obs, k, hard, idx, b_sel, h, clearance, on, rec, dropped)
+        return _Tick(x, kin, u_nom, n_obs, k, hard, idx, b_sel, h, clearance, on, rec, dropped, min_act)
 
     def qp_data(self) -> tuple[Array, Array, Array, Array, Array, Array, Array]:
         """(H, g, C, l, u, l_box, u_box) of the QP as last built: min 1/2 z'Hz + g'z s.t. l <= Cz <= u,
@@ -641,12 +715,13 @@ class SafetyFilter:
             active[n_obs + j] = (a0 * u0 + a1 * u1 + sj - b) <= _ACTIVE_TOL * sn
         un0, un1 = tick.u_nom.tolist()
         h = tick.h
-        return SafetyResult(
+        return _result(
             u=np.array([u0, u1]), u_nominal=tick.u_nom, ok=True, status=status, fallback=False, iterations=iters,
             slack=np.array(slack), active_obstacles=tick.on, active_rows=np.array(active, bool), h=h,
             min_h=float(h.min()) if n_obs else math.inf, correction=math.hypot(u0 - un0, u1 - un1),
-            recovering=tick.rec, clearance_m=tick.clearance, soft_h=np.array(soft_h),
+            recovering=tick.rec, clearance_m=tick.clearance, soft_h=np.array(soft_h), fallback_action="",
             dropped_obstacles=tick.dropped, retried=retried, outer_iterations=outer,
+            min_h_active=tick.min_h_active,
         )
 
     # ------------------------------------------------------------------ fallback
@@ -686,6 +761,10 @@ class SafetyFilter:
                          rec: Array | None = None, dropped: int = 0, retried: bool = False,
                          outer: int = 0) -> SafetyResult:
         u, action = self._brake(x, ups)
+        min_act = math.inf
+        if h is not None and on is not None and rec is not None and n_obs:
+            act = on & ~rec
+            min_act = float(h[act].min()) if act.any() else math.inf
         if h is None:
             h = np.full(n_obs, np.nan)
             clearance = np.full(n_obs, np.nan)
@@ -701,6 +780,7 @@ class SafetyFilter:
             clearance_m=clearance, soft_h=np.array([r[3] for r in self._soft_rows]) if self._soft_rows
             else np.zeros(self.n_soft),
             fallback_action=action, dropped_obstacles=dropped, retried=retried, outer_iterations=outer,
+            min_h_active=min_act,
         )
 
 
@@ -720,6 +800,7 @@ class _Tick(NamedTuple):
     on: Array
     rec: Array
     dropped: int
+    min_h_active: float
 
 
 _EMPTY = np.zeros(0)

@@ -206,12 +206,15 @@ def test_qp_solution_equals_exhaustive_active_set_enumeration():
     assert compared >= 25
 
 
-def test_scalar_and_vectorized_paths_build_the_same_qp():
-    """Closed-loop-like random sequences with activation and recovery: both paths, same QP and result."""
+@pytest.mark.parametrize("other_scalar_max", [0, 2])
+def test_scalar_and_vectorized_paths_build_the_same_qp(other_scalar_max):
+    """Closed-loop-like random sequences with activation and recovery: the all-floats path and the
+    vectorized one (0) or the pre-filtered one (2: floats for the few obstacles within sensing range,
+    vectorized when more) give the same QP and result."""
     rng = np.random.default_rng(23)
     for kind in KINDS:
         fs = _filter(kind, scalar_max_obstacles=100, max_obstacles=6, sensing_radius_m=2.0)
-        fv = _filter(kind, scalar_max_obstacles=0, max_obstacles=6, sensing_radius_m=2.0)
+        fv = _filter(kind, scalar_max_obstacles=other_scalar_max, max_obstacles=6, sensing_radius_m=2.0)
         m = fs.model
         x = _state(m, rng)
         obs_p = m.position(x) + rng.uniform(-3, 3, (7, 2))
@@ -225,6 +228,9 @@ def test_scalar_and_vectorized_paths_build_the_same_qp():
             np.testing.assert_array_equal(rs.active_obstacles, rv.active_obstacles)
             np.testing.assert_array_equal(rs.recovering, rv.recovering)
             np.testing.assert_allclose(rs.h, rv.h, rtol=1e-10, atol=1e-10)
+            assert rs.min_h_active == pytest.approx(rv.min_h_active, rel=1e-10, abs=1e-10)
+            act = rs.active_obstacles & ~rs.recovering
+            assert rs.min_h_active == (rs.h[act].min() if act.any() else np.inf)
             np.testing.assert_allclose(rs.clearance_m, rv.clearance_m, atol=1e-12)
             np.testing.assert_allclose(rs.u, rv.u, atol=1e-7)
             np.testing.assert_allclose(fs.qp_data()[2], fv.qp_data()[2], atol=1e-10)
@@ -465,6 +471,7 @@ def _pursuit_run(motion: str, margin_m: float = 0.05, d_bar_filter: float = 0.2)
         res = f.filter(x, 2.0 * (po - x[:2]) + 2.0 * (vo - x[2:]), obs)
         assert res.ok, res.status
         min_h = min(min_h, res.min_h)
+        assert res.min_h_active >= res.min_h
         active += int(res.active_rows[0])
         for k in range(sub):
             ps, vs, as_ = obstacle(t_s + k * dt / sub)
