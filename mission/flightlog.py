@@ -4,7 +4,7 @@ Layout of a run: ``runs/<timestamp>/<vehicle>/flight.csv`` (every tick) and ``lo
 tracking-phase ticks, the column contract of ``coneguard simulate``), both written by this module
 and both crash-safe; ``meta.json`` (what the columns mean, the vehicle, the config), ``metrics.json`` (mission.metrics) and the plots.
 
-Crash safety: the file is opened for appending, the header is written once, and every row is a
+Crash safety: the header is written once, and every row is a
 single ``write`` of a complete line followed by ``flush`` (so it sits in the kernel's page cache:
 a SIGKILL of the app loses nothing that was flushed; ``fsync=True`` adds a disk sync per tick for
 power loss, at a cost). :func:`read_flightlog` ignores a final line without its newline (a write
@@ -33,30 +33,32 @@ META_NAME = "meta.json"
 
 
 def _format(value: Any) -> str:
+    t = type(value)
+    if t is float or t is np.float64:
+        return "%.9g" % value  # nan / inf / -inf come out as text
     if value is None:
         return ""
-    if isinstance(value, (bool, np.bool_)):
+    if t is bool or t is np.bool_:
         return "1" if value else "0"
-    if isinstance(value, (int, np.integer)):
+    if t is int or isinstance(value, (int, np.integer)):
         return str(int(value))
     if isinstance(value, (float, np.floating)):
-        v = float(value)
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return f"{v:.9g}"
-    return str(value)
+        return "%.9g" % float(value)
+    text = str(value)
+    if any(c in text for c in ',"\n\r'):
+        return '"' + text.replace('"', '""') + '"'  # CSV quoting (RFC 4180)
+    return text
 
 
 class FlightLog:
     """Append-only CSV writer, one flushed line per :meth:`write`.
 
     Use as a context manager, or call :meth:`close`. ``columns`` fixes the header; a row key that
-    is not a column raises KeyError (a typo must not silently vanish from the log).
+    is not a column raises KeyError (a typo must not silently vanish from the log). An existing file
+    is replaced, or continued (no second header) with ``append=True``.
     """
 
-    def __init__(self, path: str | Path, columns: Sequence[str], *, fsync: bool = False) -> None:
+    def __init__(self, path: str | Path, columns: Sequence[str], *, fsync: bool = False, append: bool = False) -> None:
         if len(set(columns)) != len(columns):
             dup = sorted({c for c in columns if list(columns).count(c) > 1})
             raise ValueError(f"duplicate flight-log columns: {dup}")
@@ -67,33 +69,36 @@ class FlightLog:
         self.rows = 0
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # Unbuffered binary file: one os-level write per line, nothing held in a Python buffer.
-        self._f: IO[bytes] | None = open(self.path, "ab", buffering=0)
-        self._buf = io.StringIO()
-        self._csv = csv.writer(self._buf, lineterminator="\n")
+        self._f: IO[bytes] | None = open(self.path, "ab" if append else "wb", buffering=0)
         if self._f.tell() == 0:
-            self._emit(list(self.columns))
+            self.write_line(",".join(_format(c) for c in self.columns).encode("utf-8") + b"\n")
+            self.rows = 0
 
-    def _emit(self, fields: list[str]) -> None:
-        assert self._f is not None
-        self._buf.seek(0)
-        self._buf.truncate()
-        self._csv.writerow(fields)
-        self._f.write(self._buf.getvalue().encode("utf-8"))
-        if self.fsync:
-            os.fsync(self._f.fileno())
-
-    def write(self, row: Mapping[str, Any]) -> None:
-        """Append one row (keys are column names) and flush it."""
-        if self._f is None:
-            raise ValueError(f"flight log {self.path} is closed")
+    def encode(self, row: Mapping[str, Any]) -> bytes:
+        """One row as a complete CSV line (keys are column names; a key that is not a column raises KeyError)."""
         fields = [""] * len(self.columns)
+        index = self._index
         for k, v in row.items():
             try:
-                fields[self._index[k]] = _format(v)
+                fields[index[k]] = _format(v)
             except KeyError:
                 raise KeyError(f"flight-log row key {k!r} is not a column of {self.path.name}") from None
-        self._emit(fields)
+        return (",".join(fields) + "\n").encode("utf-8")
+
+    def write_line(self, line: bytes) -> None:
+        """Append an encoded line (from :meth:`encode` of a log with the same columns) in one write."""
+        if self._f is None:
+            raise ValueError(f"flight log {self.path} is closed")
+        self._f.write(line)
+        if self.fsync:
+            os.fsync(self._f.fileno())
         self.rows += 1
+
+    def write(self, row: Mapping[str, Any]) -> bytes:
+        """Append one row and flush it; returns the encoded line (to copy into another log)."""
+        line = self.encode(row)
+        self.write_line(line)
+        return line
 
     def close(self) -> None:
         if self._f is not None:

@@ -55,10 +55,13 @@ def test_truncated_tail_is_dropped(tmp_path: Path) -> None:
 def test_reopen_appends_without_a_second_header(tmp_path: Path) -> None:
     p = tmp_path / "f.csv"
     for start in (0, 3):
-        with FlightLog(p, ["tick"]) as log:
+        with FlightLog(p, ["tick"], append=True) as log:
             for i in range(start, start + 3):
                 log.write({"tick": i})
     np.testing.assert_array_equal(read_flightlog(p)["tick"], np.arange(6))
+    with FlightLog(p, ["tick"]) as log:  # without append: a fresh log
+        log.write({"tick": 9})
+    np.testing.assert_array_equal(read_flightlog(p)["tick"], [9])
 
 
 def test_columns_for_vehicle(tmp_path: Path) -> None:

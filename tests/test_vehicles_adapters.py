@@ -108,8 +108,9 @@ def test_quad_brake_is_zero_velocity() -> None:
         assert sp.vx == 0.0 and sp.vy == 0.0
         assert ignored(sp.type_mask, IGNORE_ACC) and not sp.type_mask & (8 | 16)
         assert sp.kind == "brake"
-    # ArduCopter has no per-axis position z: the brake climbs back toward the held altitude
-    assert QuadrotorAdapter("ardupilot", AdapterParams(altitude_m=2.0)).brake(tel(p=(0, 0, 1.0))).vz < 0.0
+        assert sp.type_mask == 0xDC7  # velocity in all three axes: PX4 and ArduCopter both take it
+        # 1 m below the held altitude: climb back (NED vz < 0), bounded
+        assert -0.5 - 1e-12 <= sp.vz < 0.0
 
 
 # ---------------------------------------------------------------- rover helpers

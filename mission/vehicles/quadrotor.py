@@ -8,9 +8,9 @@ Setpoints (DESIGN.md table):
 * ArduCopter GUIDED accepts no mixed groups, so acceleration only (mask 0xC3F) and the z
   acceleration comes from the altitude-hold PD loop here (:func:`altitude_hold_accel_up`).
 
-Brake (stale inputs, fallback hold): a zero velocity setpoint, which both autopilots' own velocity
-loops execute with their own estimator (PX4 with position z, mask 0xDC3; ArduCopter velocity only,
-mask 0xDC7, the vertical velocity from the altitude error).
+Brake (stale inputs, fallback hold): a zero horizontal velocity setpoint (velocity only, mask 0xDC7,
+the vertical velocity from the altitude error), which both autopilots' own velocity loops execute
+with their own estimator.
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ from mission.vehicles.base import (
     MASK_ACC_ONLY,
     MASK_ACC_XY_POS_Z,
     MASK_VEL_ONLY,
-    MASK_VEL_POS_Z,
     AdapterParams,
     Array,
     Flavour,
@@ -81,13 +80,12 @@ class QuadrotorAdapter:
         return Setpoint(FRAME_LOCAL_NED, MASK_ACC_ONLY, afx=a_ned[0], afy=a_ned[1], afz=-a_up)
 
     def brake(self, tel: Telemetry | None) -> Setpoint:
-        """Zero horizontal velocity at the held altitude: the autopilot brakes with its own loops."""
-        alt_ref = self.params.altitude_m
-        if self.flavour == "px4":
-            return Setpoint(FRAME_LOCAL_NED, MASK_VEL_POS_Z, z=-alt_ref, kind="brake")
+        """Zero horizontal velocity, vertical velocity back toward the held altitude (velocity only,
+        mask 0xDC7: both flavours take it, and the autopilot brakes with its own loops and estimator)."""
         vz_ned = 0.0
         if tel is not None and math.isfinite(tel.p_enu_m[2]):
-            climb = clip(BRAKE_ALT_GAIN_PER_S * (alt_ref - tel.p_enu_m[2]), -BRAKE_CLIMB_MAX_MPS, BRAKE_CLIMB_MAX_MPS)
+            climb = clip(BRAKE_ALT_GAIN_PER_S * (self.params.altitude_m - tel.p_enu_m[2]),
+                         -BRAKE_CLIMB_MAX_MPS, BRAKE_CLIMB_MAX_MPS)
             vz_ned = -climb
         return Setpoint(FRAME_LOCAL_NED, MASK_VEL_ONLY, vz=vz_ned, kind="brake")
 

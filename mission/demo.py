@@ -1,0 +1,255 @@
+"""`coneguard demo`: the embedded default mission on the in-process emulator.
+
+Starts the emulator (a PX4 quadrotor, an ArduPilot Ackermann car, a PX4 differential-drive robot)
+and its Zenoh mocap of two moving obstacles (one on a line, one on a circle) on loopback ports
+chosen at start, flies the mission of ``mission/embedded/demo.toml`` with the live view, writes
+``runs/<timestamp>/`` (flight logs, metrics.json per vehicle, plots, summary.json) and prints a
+summary with the same mission in the pure closed-loop simulator (``coneguard simulate``) beside it.
+
+Ctrl-C once: every vehicle lands / stops and disarms, and everything is still written.
+Ctrl-C twice: immediate exit (the emulator's own failsafe takes over the vehicles).
+Exit status 0 only if every vehicle completed with no collision.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import dataclasses
+import json
+import math
+import signal
+import sys
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from mission.config import MissionConfig, load_config
+
+#: Truth clearance sampling of the demo's monitor (Hz): the emulator's ground truth, not the mocap.
+TRUTH_RATE_HZ = 50.0
+
+
+def embedded_config_text() -> str:
+    return resources.files("mission").joinpath("embedded/demo.toml").read_text(encoding="utf-8")
+
+
+def embedded_config_path() -> Path:
+    return Path(str(resources.files("mission").joinpath("embedded/demo.toml")))
+
+
+def load_demo_config(duration_s: float | None = None, log_dir: str | None = None,
+                     path: str | Path | None = None) -> MissionConfig:
+    cfg = load_config(path or embedded_config_path())
+    run = cfg.run
+    if duration_s is not None:
+        if not 0.0 < duration_s <= 3600.0:
+            raise ValueError(f"--duration {duration_s}: allowed (0, 3600] s")
+        run = dataclasses.replace(run, duration_s=float(duration_s))
+    if log_dir is not None:
+        run = dataclasses.replace(run, log_dir=str(log_dir))
+    return dataclasses.replace(cfg, run=run)
+
+
+def shifted_obstacles(cfg: MissionConfig, dt_s: float) -> MissionConfig:
+    """The mission with every scripted obstacle advanced by dt_s (so that t = 0 of a simulation is the
+    emulator time dt_s at which the vehicle started tracking)."""
+    out = []
+    for o in cfg.obstacles:
+        m = o.motion
+        if m == "constant_velocity":
+            p0 = (o.p0_enu_m[0] + o.v_enu_mps[0] * dt_s, o.p0_enu_m[1] + o.v_enu_mps[1] * dt_s)  # type: ignore[attr-defined]
+            o = dataclasses.replace(o, p0_enu_m=p0)
+        elif m == "circle":
+            o = dataclasses.replace(o, theta0_rad=o.theta0_rad + o.omega_radps * dt_s)  # type: ignore[attr-defined]
+        elif m == "waypoints":
+            continue  # no closed-form shift; left out of the comparison
+        out.append(o)
+    return dataclasses.replace(cfg, obstacles=tuple(out))
+
+
+def simulate_side_by_side(cfg: MissionConfig, offsets_s: dict[str, float],
+                          out_dir: Path | None = None) -> dict[str, dict[str, Any]]:
+    """The same vehicles in `coneguard simulate` (pure closed loop, no MAVLink), obstacles time-aligned to
+    the flight; written to ``out_dir/<vehicle>/`` when given, with rmse_clear_m computed the same way."""
+    from mission.app import clear_tracking_error
+    from mission.flightlog import read_flightlog
+    from mission.simulate import run_case, write_run
+
+    out: dict[str, dict[str, Any]] = {}
+    for v in cfg.vehicles:
+        shifted = shifted_obstacles(cfg, offsets_s.get(v.name, 0.0))
+        sim_cfg = dataclasses.replace(shifted, vehicles=tuple(dataclasses.replace(w, link="sim") for w in shifted.vehicles))
+        try:
+            result = run_case(sim_cfg, v.name)
+            if out_dir is None:
+                out[v.name] = result.metrics(0)
+                continue
+            m = dict(write_run(out_dir / v.name, result, plots=False))
+            m.update(clear_tracking_error(read_flightlog(out_dir / v.name / "log.csv")))
+            out[v.name] = m
+        except Exception as exc:  # noqa: BLE001 - the comparison is informative, never fatal
+            out[v.name] = {"error": f"{type(exc).__name__}: {exc}"}
+    return out
+
+
+async def fly_demo(cfg: MissionConfig, *, live: bool = True, plots: bool = True, run_dir: Path | None = None,
+                   stop: asyncio.Event | None = None, force_plain: bool = False,
+                   physics_rate_hz: float = 200.0) -> dict[str, Any]:
+    """Fly ``cfg`` (its sitl vehicles) on the in-process emulator; returns the summary dict."""
+    from mission.app import MissionApp, new_run_dir
+    from mission.inprocess import emulated_mission, truth_clearance
+    from mission.liveview import live_view
+
+    stop = stop or asyncio.Event()
+    run_dir = run_dir or new_run_dir(cfg.run.log_dir)
+    truth_min: dict[str, float] = {}
+    offsets: dict[str, float] = {}
+    run_dir.mkdir(parents=True, exist_ok=True)
+    async with emulated_mission(cfg, physics_rate_hz=physics_rate_hz,
+                                event_log=run_dir / "emulator_events.jsonl") as em:
+
+        def on_tick(runner: Any, row: dict[str, Any]) -> None:
+            name = runner.v.name
+            if name not in offsets and row.get("phase") == "track" and math.isfinite(row.get("t_s", math.nan)):
+                offsets[name] = float(em.emulator.t_s) - float(row["t_s"])
+
+        app = MissionApp(em.cfg, links=em.links, run_dir=run_dir, stop=stop, plots=plots, on_tick=on_tick)
+
+        async def truth_monitor() -> None:
+            period = 1.0 / TRUTH_RATE_HZ
+            while True:
+                await asyncio.sleep(period)
+                for r in app.runners:
+                    if r.phase in ("track", "prestream", "offboard", "stop", "land", "takeoff"):
+                        c = truth_clearance(em, r.v.name)
+                        truth_min[r.v.name] = min(truth_min.get(r.v.name, math.inf), c)
+
+        tasks = [asyncio.ensure_future(truth_monitor())]
+        if live:
+            tasks.append(asyncio.ensure_future(live_view(lambda: app.statuses, force_plain=force_plain,
+                                                         title=f"coneguard demo -> {run_dir}")))
+        try:
+            result = await app.run()
+        finally:
+            for t in tasks:
+                t.cancel()
+            for t in tasks:
+                try:
+                    await t
+                except (asyncio.CancelledError, Exception):  # noqa: BLE001 - the view must not mask the result
+                    pass
+        emu_stats = em.emulator.stats()
+    summary: dict[str, Any] = {"run_dir": str(result.run_dir), "ok": result.ok, "emulator": emu_stats,
+                               "feed": {"counters": result.feed_counters, "drops": result.feed_drops},
+                               "track_start_emulator_time_s": offsets, "vehicles": {}}
+    for r in result.vehicles:
+        m = r.metrics
+        summary["vehicles"][r.name] = {
+            "completed": r.completed, "error": r.error,
+            "flight": {k: m.get(k) for k in ("rmse_m", "max_error_m", "rmse_all_m", "reach_time_s", "min_clearance_m",
+                                             "min_h", "collisions", "qp_fallbacks", "slack_active_steps", "steps",
+                                             "min_clearance_flight_m", "rmse_clear_m", "max_error_clear_m",
+                                             "clear_fraction")},
+            "truth_min_clearance_m": truth_min.get(r.name),
+            "timing": {k: r.stats.get(k) for k in ("jitter_p50_us", "jitter_p99_us", "compute_p50_us",
+                                                   "compute_p99_us", "skipped_deadlines")},
+        }
+    return summary
+
+
+def _fmt(v: Any, nd: int = 3) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def print_summary(summary: dict[str, Any], sim: dict[str, dict[str, Any]] | None, stream: Any = None) -> None:
+    stream = stream or sys.stdout
+    w = lambda s: print(s, file=stream)  # noqa: E731
+    w("")
+    w(f"{'vehicle':<8} {'done':<5} {'rmse_clr':>8} {'(sim)':>8} {'rmse_m':>8} {'(sim)':>8} {'max_err':>8} {'(sim)':>8} "
+      f"{'min_clear':>9} {'(truth)':>8} {'(sim)':>8} {'coll':>4} {'fallbk':>6} {'jit p99 ms':>10} {'cpu p99 ms':>10}")
+    for name, v in summary["vehicles"].items():
+        f, s = v["flight"], (sim or {}).get(name, {})
+        t = v["timing"]
+        w(f"{name:<8} {('yes' if v['completed'] else 'NO'):<5} {_fmt(f['rmse_clear_m']):>8} {_fmt(s.get('rmse_clear_m')):>8} "
+          f"{_fmt(f['rmse_m']):>8} {_fmt(s.get('rmse_m')):>8} "
+          f"{_fmt(f['max_error_m']):>8} {_fmt(s.get('max_error_m')):>8} {_fmt(f['min_clearance_m']):>9} "
+          f"{_fmt(v['truth_min_clearance_m']):>8} {_fmt(s.get('min_clearance_m')):>8} {_fmt(f['collisions']):>4} "
+          f"{_fmt(f['qp_fallbacks']):>6} {_fmt((t['jitter_p99_us'] or math.nan) / 1e3, 2):>10} "
+          f"{_fmt((t['compute_p99_us'] or math.nan) / 1e3, 2):>10}")
+        if v["error"]:
+            w(f"  {name}: {v['error']}")
+    w("rmse_clr: tracking RMSE with no obstacle near (no obstacle row on, clearance >= 0.5 m, 3 s after);"
+      " rmse_m: mission.metrics (barrier ticks excluded); (sim): coneguard simulate, same mission; "
+      "min_clear: measured (mocap + telemetry), (truth): emulator ground truth")
+    w("")
+    w(f"run written to {summary['run_dir']} (flight.csv/log.csv, metrics.json, xy.png/surface.png/barrier.png per "
+      "vehicle; summary.json)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="tracking time per vehicle (default: the embedded mission's 40 s)")
+    parser.add_argument("--log-dir", default=None, metavar="DIR", help="parent of the run directory (default runs/)")
+    parser.add_argument("--config", type=Path, default=None, metavar="TOML",
+                        help="fly this mission instead of the embedded one (its vehicles need link = 'sitl')")
+    parser.add_argument("--print-config", action="store_true", help="print the embedded mission TOML and exit")
+    parser.add_argument("--no-live", action="store_true", help="no live view (status lines are still printed at the end)")
+    parser.add_argument("--plain", action="store_true", help="plain status lines even on a terminal")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    parser.add_argument("--no-compare", action="store_true", help="skip the side-by-side pure simulation")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.print_config:
+        sys.stdout.write(embedded_config_text())
+        return 0
+    cfg = load_demo_config(args.duration, args.log_dir, args.config)
+    summary = asyncio.run(_main(cfg, args))
+    sim = None
+    if not args.no_compare:
+        print("simulating the same mission without MAVLink for comparison ...", flush=True)
+        sim = simulate_side_by_side(cfg, summary.get("track_start_emulator_time_s", {}),
+                                    Path(summary["run_dir"]) / "simulate")
+        summary["simulate"] = sim
+        Path(summary["run_dir"], "summary_demo.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    print_summary(summary, sim)
+    return 0 if summary["ok"] else 1
+
+
+async def _main(cfg: MissionConfig, args: argparse.Namespace) -> dict[str, Any]:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    main_task = asyncio.current_task()
+    presses = 0
+
+    def on_sigint() -> None:
+        nonlocal presses
+        presses += 1
+        if presses == 1:
+            print("\nconeguard demo: stopping: landing / stopping every vehicle (Ctrl-C again to quit now)",
+                  file=sys.stderr, flush=True)
+            stop.set()
+        elif main_task is not None:
+            main_task.cancel()
+
+    try:
+        loop.add_signal_handler(signal.SIGINT, on_sigint)
+    except (NotImplementedError, RuntimeError):  # not the main thread / no signals: Ctrl-C raises as usual
+        pass
+    try:
+        summary = await fly_demo(cfg, live=not args.no_live and cfg.app.live_view, plots=not args.no_plots,
+                                 stop=stop, force_plain=args.plain)
+    except asyncio.CancelledError:
+        raise KeyboardInterrupt from None
+    finally:
+        with contextlib.suppress(Exception):
+            loop.remove_signal_handler(signal.SIGINT)
+    summary["interrupted"] = stop.is_set()
+    Path(summary["run_dir"], "summary_demo.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    return summary

@@ -1,0 +1,105 @@
+"""Live status of a running mission: a rich table on a terminal, plain lines otherwise.
+
+Per vehicle: phase, autopilot mode, armed, tracking error, nearest clearance (and to what), QP state
+(active obstacle rows / fallbacks), failsafe, setpoint and telemetry rates, and the mission progress.
+The view only reads :class:`mission.app.VehicleStatus` objects; it never touches the control loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import sys
+from typing import Callable, Sequence, TextIO
+
+from mission.app import VehicleStatus
+
+#: Refresh of the rich table (Hz) and the period of plain status lines (s).
+REFRESH_HZ = 4.0
+PLAIN_PERIOD_S = 2.0
+
+
+def _f(x: float, fmt: str = "{:.3f}") -> str:
+    return fmt.format(x) if isinstance(x, (int, float)) and math.isfinite(x) else "-"
+
+
+def progress(s: VehicleStatus) -> float:
+    """Fraction of the tracking phase done, in [0, 1] (0 before tracking)."""
+    if s.done and s.phase == "done":
+        return 1.0
+    if not (math.isfinite(s.t_track_s) and math.isfinite(s.duration_s) and s.duration_s > 0):
+        return 0.0
+    return max(0.0, min(1.0, s.t_track_s / s.duration_s))
+
+
+def qp_text(s: VehicleStatus) -> str:
+    if not s.qp_status:
+        return "-"
+    state = "FALLBACK" if s.qp_status.startswith("fallback") else ("active" if s.qp_active else "idle")
+    extra = f" ({s.qp_active} rows)" if s.qp_active else ""
+    fb = f", {s.qp_fallbacks} fb" if s.qp_fallbacks else ""
+    return f"{state}{extra}{fb}"
+
+
+def plain_line(s: VehicleStatus) -> str:
+    """One status line (no colour, for logs and pipes)."""
+    return (f"{s.name:<10} {s.phase:<9} mode={s.mode:<9} armed={'yes' if s.armed else 'no ':<3} "
+            f"err={_f(s.err_m)}m clear={_f(s.clearance_m, '{:.2f}')}m{('(' + s.nearest + ')') if s.nearest else ''} "
+            f"qp={qp_text(s)} sp={s.setpoint_rate_hz:.0f}Hz tel={s.telemetry_rate_hz:.0f}Hz "
+            f"progress={progress(s) * 100:.0f}%" + (f" FAILSAFE {s.failsafe}" if s.failsafe else "")
+            + (f" ERROR {s.error}" if s.error else ""))
+
+
+def rich_table(statuses: Sequence[VehicleStatus], title: str = "coneguard") -> object:
+    from rich.table import Table
+
+    t = Table(title=title, expand=False)
+    for col, kw in (("vehicle", {}), ("kind/autopilot", {}), ("phase", {}), ("mode", {}), ("armed", {}),
+                    ("err m", {"justify": "right"}), ("clearance m", {"justify": "right"}), ("QP", {}),
+                    ("failsafe", {}), ("setpoints", {"justify": "right"}), ("progress", {"justify": "right"})):
+        t.add_column(col, **kw)
+    for s in statuses:
+        clear = _f(s.clearance_m, "{:.2f}")
+        if s.nearest:
+            clear += f" ({s.nearest})"
+        if math.isfinite(s.clearance_m) and s.clearance_m < 0:
+            clear = f"[bold red]{clear}[/]"
+        fs = f"[bold yellow]{s.failsafe}[/]" if s.failsafe else ""
+        if s.error:
+            fs = f"[bold red]{s.error[:40]}[/]"
+        qp = qp_text(s)
+        if qp.startswith("FALLBACK"):
+            qp = f"[bold red]{qp}[/]"
+        t.add_row(s.name, f"{s.kind}/{s.autopilot}", s.phase, s.mode, "yes" if s.armed else "no", _f(s.err_m), clear,
+                  qp, fs, f"{s.setpoint_rate_hz:.0f} Hz", f"{progress(s) * 100:.0f}%")
+    return t
+
+
+async def live_view(get_statuses: Callable[[], Sequence[VehicleStatus]], *, stream: TextIO | None = None,
+                    force_plain: bool = False, title: str = "coneguard") -> None:
+    """Show the statuses until cancelled (rich on a TTY, plain lines every PLAIN_PERIOD_S otherwise)."""
+    stream = stream or sys.stdout
+    tty = stream.isatty() and not force_plain
+    if not tty:
+        try:
+            while True:  # on a pipe: one line per vehicle every period
+                for s in get_statuses():
+                    print(plain_line(s), file=stream, flush=True)
+                await asyncio.sleep(PLAIN_PERIOD_S)
+        except asyncio.CancelledError:
+            for s in get_statuses():
+                print(plain_line(s), file=stream, flush=True)
+            raise
+    from rich.console import Console
+    from rich.live import Live
+
+    console = Console(file=stream)
+    with Live(rich_table(get_statuses(), title), console=console, refresh_per_second=REFRESH_HZ,
+              transient=False) as live:
+        try:
+            while True:
+                await asyncio.sleep(1.0 / REFRESH_HZ)
+                live.update(rich_table(get_statuses(), title))
+        except asyncio.CancelledError:
+            live.update(rich_table(get_statuses(), title))
+            raise

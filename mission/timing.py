@@ -1,0 +1,147 @@
+"""Clocks and the fixed-rate control schedule (injected everywhere a time is read or waited for).
+
+The control tick runs on a monotonic *deadline* schedule: tick k is due at t0 + k T. Waking late
+does not shift later deadlines (no drift); a tick that overruns a whole period skips the missed
+deadlines instead of bursting to catch up (each skipped deadline is counted). The jitter of a tick
+is its start time minus its deadline.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+class Clock(Protocol):
+    """A monotonic clock that can be waited on."""
+
+    def now(self) -> float: ...
+
+    async def sleep_until(self, t_s: float) -> None: ...
+
+
+class MonotonicClock:
+    """``time.monotonic`` and ``asyncio.sleep`` (the loop's own clock is the same monotonic clock)."""
+
+    @staticmethod
+    def now() -> float:
+        return time.monotonic()
+
+    async def sleep_until(self, t_s: float) -> None:
+        delay = t_s - time.monotonic()
+        if delay > 0.0:
+            await asyncio.sleep(delay)
+
+
+class ManualClock:
+    """A clock that moves only when told to (:meth:`advance`); waiters wake when their time comes.
+
+    For tests of schedules and watchdogs without real time passing.
+    """
+
+    def __init__(self, t0_s: float = 0.0) -> None:
+        self._t = t0_s
+        self._waiters: list[tuple[float, asyncio.Future[None]]] = []
+
+    def now(self) -> float:
+        return self._t
+
+    async def sleep_until(self, t_s: float) -> None:
+        if t_s <= self._t:
+            await asyncio.sleep(0)
+            return
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._waiters.append((t_s, fut))
+        await fut
+
+    def advance(self, dt_s: float) -> None:
+        """Move time forward and release every waiter whose time has come."""
+        self._t += dt_s
+        ready = [w for w in self._waiters if w[0] <= self._t]
+        self._waiters = [w for w in self._waiters if w[0] > self._t]
+        for _, fut in ready:
+            if not fut.done():
+                fut.set_result(None)
+
+
+@dataclass(frozen=True, slots=True)
+class Tick:
+    """One control tick: its index, deadline, actual start, jitter (start - deadline) and period."""
+
+    index: int
+    deadline_s: float
+    start_s: float
+    jitter_s: float
+    period_s: float
+    skipped: int  # deadlines missed just before this tick
+
+
+class TickSchedule:
+    """Fixed-rate deadlines t0 + k / rate_hz on an injected clock.
+
+    ``phase_s`` offsets t0 (several vehicles in one process stagger their ticks so they do not all
+    compete for the loop at the same instant).
+    """
+
+    def __init__(self, clock: Clock, rate_hz: float, *, t0_s: float | None = None, phase_s: float = 0.0) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"control rate must be a positive number of Hz, got {rate_hz!r}")
+        self.clock = clock
+        self.period_s = 1.0 / rate_hz
+        self.t0_s = (clock.now() if t0_s is None else t0_s) + phase_s
+        self._k = 0
+        self._last_start = math.nan
+        self.skipped_total = 0
+
+    async def next(self) -> Tick:
+        """Wait for the next deadline and return the tick."""
+        deadline = self.t0_s + self._k * self.period_s
+        now = self.clock.now()
+        skipped = 0
+        if now > deadline + self.period_s:
+            # overran by more than a period: jump to the next deadline still ahead
+            k_new = math.ceil((now - self.t0_s) / self.period_s)
+            skipped = k_new - self._k
+            self._k = k_new
+            deadline = self.t0_s + self._k * self.period_s
+        await self.clock.sleep_until(deadline)
+        start = self.clock.now()
+        period = start - self._last_start if math.isfinite(self._last_start) else self.period_s
+        self._last_start = start
+        tick = Tick(self._k, deadline, start, start - deadline, period, skipped)
+        self._k += 1
+        self.skipped_total += skipped
+        return tick
+
+
+class RunningStats:
+    """Bounded sample keeper for percentiles (keeps the last ``maxlen`` values; O(1) append)."""
+
+    def __init__(self, maxlen: int = 200_000) -> None:
+        self._buf = np.empty(maxlen)
+        self._n = 0
+        self.count = 0
+
+    def add(self, value: float) -> None:
+        self._buf[self._n % self._buf.size] = value
+        self._n += 1
+        self.count += 1
+
+    def values(self) -> np.ndarray:
+        n = min(self._n, self._buf.size)
+        return self._buf[:n].copy()
+
+    def percentiles(self, qs: tuple[float, ...] = (50.0, 99.0)) -> tuple[float, ...]:
+        v = self.values()
+        if v.size == 0:
+            return tuple(math.nan for _ in qs)
+        return tuple(float(x) for x in np.percentile(v, qs))
+
+    def max(self) -> float:
+        v = self.values()
+        return float(v.max()) if v.size else math.nan
