@@ -131,4 +131,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.file)
     checks = check_config(cfg, rule=args.gain_rule, horizon_s=args.horizon)
     print(format_report(args.file, checks))
-    return 0 if all(c.ok for c in checks) else 1
+    # links, rates and failsafes of the mission app (mission.preflight, added by the mission engineer)
+    from mission.preflight import check_links, format_findings
+
+    findings = check_links(cfg)
+    print(format_findings(findings))
+    links_ok = not any(f.level == "error" for f in findings)
+    return 0 if all(c.ok for c in checks) and links_ok else 1
