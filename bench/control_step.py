@@ -13,9 +13,15 @@ At every tick the very same QP (H, g, C, l, box from ``SafetyFilter.qp_data``) i
 A baseline's per-tick time is SMC + build (measured for that tick in our pass) + its own solve of that
 tick's recorded QP, so the columns differ only by the solver. Only the wall-clock timings vary between runs; the loop is seeded.
 Printed as a table; with --json the LAST line is one JSON object:
-{"kind":..., "sizes": {"N": {"ours": {"median_us", "p99_us"}, "cvxpy_osqp": {...}, "daqp": {...},
- "ratio_cvxpy_osqp": median ratio, "ratio_daqp": ..., "smc_median_us", "build_median_us", "qp_median_us",
- "qp_iterations_median", "fallbacks", "max_du_vs_daqp"}}, "growth_50_over_1": ...}
+{"kind":..., "sizes": {"N": {"ours": {"median_us", "p99_us"}, "ours_qp_every_tick": {...},
+ "cvxpy_osqp": {...}, "daqp": {...}, "ratio_cvxpy_osqp": median ratio (and "_qp_every_tick"),
+ "ratio_daqp" (and "_qp_every_tick"), "qp_call_fraction", "smc_median_us", "build_median_us",
+ "qp_median_us", "qp_iterations_median", "fallbacks", "max_du_vs_daqp"}}, "growth_last_over_first": ...}
+
+"ours" is the SafetyFilter with its defaults, which skip ProxSuite on ticks where the nominal input is
+already feasible with zero slack (then it IS the QP's optimum; ``qp_call_fraction`` says how often the
+solver ran); "ours_qp_every_tick" calls ProxSuite on every tick, the fair like-for-like comparison with
+the baselines, which solve every tick.
 """
 
 from __future__ import annotations
@@ -58,6 +64,7 @@ class Timings:
     iters: list[int]
     fallbacks: int
     max_du: float
+    qp_calls: int = 0
 
 
 def _limits(kind: str) -> VehicleLimits:
@@ -133,7 +140,8 @@ def _daqp_solve(H, g, C, l, lbox, ubox) -> tuple[np.ndarray, int]:
     return np.asarray(x), int(flag)
 
 
-def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool = True) -> Timings:
+def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool = True,
+             always_solve: bool = False) -> Timings:
     """Closed loop with our filter (timed), then the recorded QPs replayed through the baselines (timed).
 
     Replaying instead of interleaving keeps cvxpy's large working set from evicting ours from the caches
@@ -143,7 +151,8 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
     model = make_model(kind)
     lim = _limits(kind)
     params = SafetyParams(gamma=1.0, rho=1e3, d_bar=0.1, max_obstacles=n_obs, activation="approaching",
-                          sensing_radius_m=2.0, control_period_s=CONTROL_PERIOD_S)
+                          sensing_radius_m=2.0, control_period_s=CONTROL_PERIOD_S,
+                          skip_qp_if_nominal_safe=not always_solve)
     filt = SafetyFilter(model, InputBox.from_limits(lim, kind), params, ROBOT_RADIUS_M, lim)
     smc = SlidingModeController(model, SMCParams(K=1.0)) if SlidingModeController is not None else None
     ref = CircleRef((0.0, 0.0), 2.0, 0.4)
@@ -174,6 +183,7 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
         tm.ours.append(t3 - t0)
         tm.iters.append(res.iterations)
         tm.fallbacks += int(res.fallback)
+        tm.qp_calls += int(res.qp_called)
         if baselines and not isinstance(tick, SafetyResult):
             _H, g, C, l, _u, _lb, _ub = filt.qp_data()
             recorded.append((k, g.copy(), C.copy(), l.copy(), res.u.copy() if res.ok else None))
@@ -229,31 +239,44 @@ def main(argv: list[str] | None = None) -> int:
     out: dict[str, object] = {"kind": args.kind, "ticks": args.ticks, "smc_included": SlidingModeController is not None,
                               "sizes": {}}
     lines = [f"control step, {args.kind}, {args.ticks} ticks per size (median / p99 microseconds per tick)",
-             f"{'N':>4} {'ours':>16} {'cvxpy+OSQP':>18} {'DAQP':>16} {'x OSQP':>8} {'x DAQP':>7}"
-             f" {'smc':>6} {'build':>6} {'qp':>6} {'iters':>5} {'fallb':>5}"]
+             "ours: SafetyFilter defaults (ProxSuite skipped on ticks whose nominal is already the optimum);"
+             " ours/QP: ProxSuite every tick",
+             f"{'N':>4} {'ours':>15} {'ours/QP':>15} {'cvxpy+OSQP':>17} {'DAQP':>15} {'xOSQP':>6} {'xOSQP/QP':>8}"
+             f" {'xDAQP/QP':>8} {'QP%':>4} {'smc':>5} {'build':>5} {'qp':>5} {'it':>3} {'fb':>3}"]
     for n in sizes:
-        tm = run_size(args.kind, n, args.ticks, args.seed)
-        ours, cvx, dq = _stats(tm.ours, skip), _stats(tm.cvx, skip), _stats(tm.daqp, skip)
+        tq = run_size(args.kind, n, args.ticks, args.seed, baselines=True, always_solve=True)
+        tm = run_size(args.kind, n, args.ticks, args.seed, baselines=False)
+        ours, ours_qp = _stats(tm.ours, skip), _stats(tq.ours, skip)
+        cvx, dq = _stats(tq.cvx, skip), _stats(tq.daqp, skip)
         entry = {
-            "ours": ours, "cvxpy_osqp": cvx, "daqp": dq,
+            "ours": ours, "ours_qp_every_tick": ours_qp, "cvxpy_osqp": cvx, "daqp": dq,
             "ratio_cvxpy_osqp": cvx["median_us"] / ours["median_us"],
+            "ratio_cvxpy_osqp_qp_every_tick": cvx["median_us"] / ours_qp["median_us"],
             "ratio_daqp": dq["median_us"] / ours["median_us"],
+            "ratio_daqp_qp_every_tick": dq["median_us"] / ours_qp["median_us"],
+            "qp_call_fraction": tm.qp_calls / args.ticks,
             "smc_median_us": _stats(tm.smc, skip)["median_us"],
             "build_median_us": _stats(tm.build, skip)["median_us"],
             "qp_median_us": _stats(tm.qp, skip)["median_us"],
-            "qp_iterations_median": float(np.median(tm.iters[skip:])),
-            "qp_iterations_max": int(max(tm.iters[skip:])),
-            "fallbacks": tm.fallbacks, "max_du_vs_daqp": tm.max_du,
+            "qp_every_tick_median_us": _stats(tq.qp, skip)["median_us"],
+            "qp_iterations_median": float(np.median(tq.iters[skip:])),
+            "qp_iterations_max": int(max(tq.iters[skip:])),
+            "fallbacks": tm.fallbacks, "max_du_vs_daqp": tq.max_du,
         }
         out["sizes"][str(n)] = entry  # type: ignore[index]
-        lines.append(f"{n:>4} {ours['median_us']:7.1f} /{ours['p99_us']:7.1f} {cvx['median_us']:8.1f} /{cvx['p99_us']:8.1f}"
-                     f" {dq['median_us']:7.1f} /{dq['p99_us']:7.1f} {entry['ratio_cvxpy_osqp']:7.1f}x"
-                     f" {entry['ratio_daqp']:6.2f}x {entry['smc_median_us']:6.1f} {entry['build_median_us']:6.1f}"
-                     f" {entry['qp_median_us']:6.1f} {entry['qp_iterations_median']:5.0f} {tm.fallbacks:5d}")
+        lines.append(f"{n:>4} {ours['median_us']:6.1f} /{ours['p99_us']:7.1f} {ours_qp['median_us']:6.1f} /{ours_qp['p99_us']:7.1f}"
+                     f" {cvx['median_us']:7.1f} /{cvx['p99_us']:8.1f} {dq['median_us']:6.1f} /{dq['p99_us']:7.1f}"
+                     f" {entry['ratio_cvxpy_osqp']:5.1f}x {entry['ratio_cvxpy_osqp_qp_every_tick']:7.1f}x"
+                     f" {entry['ratio_daqp_qp_every_tick']:7.2f}x {100 * entry['qp_call_fraction']:3.0f}%"
+                     f" {entry['smc_median_us']:5.1f} {entry['build_median_us']:5.1f} {entry['qp_median_us']:5.1f}"
+                     f" {entry['qp_iterations_median']:3.0f} {tm.fallbacks:3d}")
     if len(sizes) > 1:
         first, last = out["sizes"][str(sizes[0])], out["sizes"][str(sizes[-1])]  # type: ignore[index]
         out["growth_last_over_first"] = last["ours"]["median_us"] / first["ours"]["median_us"]
+        out["growth_last_over_first_qp_every_tick"] = (last["ours_qp_every_tick"]["median_us"]
+                                                      / first["ours_qp_every_tick"]["median_us"])
         lines.append(f"cost growth {sizes[-1]} vs {sizes[0]} obstacles: {out['growth_last_over_first']:.2f}x "
+                     f"(QP every tick: {out['growth_last_over_first_qp_every_tick']:.2f}x) "
                      f"for {sizes[-1] / sizes[0]:.0f}x the obstacles")
     print("\n".join(lines))
     if args.json:

@@ -26,6 +26,17 @@ Robust condition, one row per obstacle (Eq. ``eq:main_qp_tv``, first constraint)
     L_g h u >= -L_f h - L_t h - alpha(h) + ||L_g h||_1 d_bar,       alpha(h) = gamma h,
 
 the worst case of L_g h d over ||d||_inf <= d_bar (Hoelder), computed per row (hazard 2).
+
+Other points where the paper is silent or inexact, and what is implemented:
+- ||b|| is not differentiable at b = 0 (robot moving with the obstacle): smoothed conservatively, see
+  DEFAULT_VELOCITY_EPS_MPS. Inside the disk (||a|| <= r) the cone is undefined: ``c3bf_value`` is -inf
+  there and the filter switches the row to the distance barrier of ``distance_hocbf_constraints``.
+- The soft barriers' margins Delta_i of Eq. ``eq:constraint_generic`` are left open: Delta_i =
+  ||L_g h_i||_1 d_bar, the same worst case as the C3BF rows.
+- The speed floor upsilon'upsilon - v_min^2 is symmetric in v and lets a rover pass through v = 0 and
+  reverse (hazard 4): the floor is the signed v - v_min (see ``soft_barrier_rows``).
+- Remark ``rem:c3bf_validity`` (L_g h != 0 for sign-definite v) does hold: dh/db = a + s b / ||b|| cannot
+  vanish for r > 0 (s < ||a||), and h_v is nonsingular for v != 0.
 """
 
 from __future__ import annotations

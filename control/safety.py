@@ -6,7 +6,9 @@
 
 Decision vector z = [u1, u2, delta_1..delta_ns]; the QP has n = 2 + ns variables and
 m = max_obstacles + ns inequality rows. It is built ONCE per vehicle; each tick only g, C and l change
-(``qp.update``) and the solve is warm-started from the previous result. Unused obstacle rows are
+(``qp.update``) and the solve is warm-started from the previous result (a tick whose nominal input is
+already feasible with zero slack is its own optimum and skips the solver, see
+``SafetyParams.skip_qp_if_nominal_safe``). Unused obstacle rows are
 0 z >= -inf. U is a ProxSuite box constraint (slacks boxed to [0, inf)).
 
 What the paper leaves open and this module defines (issue 2 hazards):
@@ -20,7 +22,20 @@ What the paper leaves open and this module defines (issue 2 hazards):
   The unfiltered nominal is never returned.
 - ProxSuite can report "solved" while violating a row by ~1e-5 at default tolerances: eps_abs is tight,
   eps_rel = 0, the duality gap is checked, hard rows are tightened by ``row_tighten`` and the returned u
-  is clipped into the box and re-verified against every hard row with ``accept_tol``.
+  is clipped into the box and re-verified against every hard row with ``accept_tol``. It does not detect
+  the infeasibility of these small QPs (it runs to max_iter, "fallback_not_converged"), so the outer
+  iterations are capped (``qp_max_iter``) to bound a failing tick (< 1 ms at 20 obstacles here), and a
+  cold retry is skipped when the first attempt already was cold (it would repeat the same computation).
+- Grazing: h_c3bf >= 0 keeps the relative velocity outside the cone, but h = 0 is a tangent, so the disk
+  can be reached in finite time while h >= 0 (approach speed ~ sqrt(clearance)); any numerical or
+  sampling error then penetrates it. The enforced disks are inflated by ``margin_m`` (default 5 cm);
+  h and clearance are reported for the true disks (h decreases with r, so it stays > 0).
+- The Theorem's invariance holds for rows that are on. Rows that are off can have h < 0 legitimately, so
+  SafetyResult.min_h_active (rows on and not recovering) is the quantity to monitor, not min_h.
+
+Rows are normalized (||A_i|| = 1) before they enter the QP, so tolerances are in units of u and the
+solver needs no preconditioner. Implementation: see SafetyFilter (floats for few obstacles, vectorized
+with a sensing-range pre-filter for many).
 """
 
 from __future__ import annotations
@@ -85,6 +100,10 @@ class SafetyParams:
       closed loop with a pursuing nominal and a circling obstacle). With the inflated disk enforced, the
       true clearance stays >= ~margin_m and the C3BF of the true disk, which is what SafetyResult.h and
       clearance_m report, stays strictly positive (h is decreasing in r). 0 gives the paper's barrier.
+    skip_qp_if_nominal_safe: when u_nominal is in the box and satisfies every hard row (as tightened)
+      and every soft row with zero slack, (u_nominal, 0) is feasible with objective 0, hence the unique
+      optimum of the strictly convex QP: it is returned without calling ProxSuite (SafetyResult.qp_called
+      is False). Exact, and the common case away from obstacles; False calls ProxSuite every tick.
     scalar_max_obstacles: up to this many obstacles the rows are built in plain floats (cheaper than
       numpy's per-call overhead). Above it, a vectorized pre-pass computes h and the clearance of all
       obstacles and keeps those within sensing_radius_m + hysteresis_m (no other row can be on); if at
@@ -117,6 +136,7 @@ class SafetyParams:
     stop_speed_mps: float = 0.02
     scalar_max_obstacles: int = 8
     margin_m: float = 0.05
+    skip_qp_if_nominal_safe: bool = True
 
     def __post_init__(self) -> None:
         positive = ("gamma", "gamma_soft", "rho", "recovery_k1", "recovery_k2", "qp_eps_abs", "accept_tol",
@@ -206,6 +226,7 @@ class SafetyResult:
     retried: bool = False          # a cold re-initialisation was needed
     outer_iterations: int = 0      # ProxSuite outer (proximal) iterations, <= qp_max_iter per attempt
     min_h_active: float = math.inf  # min h over rows that are on and not recovering: the invariance monitor
+    qp_called: bool = True         # False when the nominal was already the optimum (skip_qp_if_nominal_safe)
 
 
 _RESULT_FIELDS = frozenset(f.name for f in dataclasses.fields(SafetyResult))
@@ -441,7 +462,7 @@ class SafetyFilter:
         self._soft_rows = rows
 
     # ------------------------------------------------------------------ obstacle rows
-    def _rows_scalar(self, kin: tuple[float, ...], obstacles: ObstacleSet, sub: list[int] | None = None,
+    def _rows_scalar(self, kin: tuple[float, ...], obstacles: ObstacleSet, sub: NDArray[np.intp] | None = None,
                      h_all: Array | None = None, clr_all: Array | None = None):
         """Obstacle rows in plain floats. Writes C[:k], l[:k].
 
@@ -453,41 +474,41 @@ class SafetyFilter:
         R = self._r_enf
         R_true = self.robot_radius_m
         n = len(obstacles)
-        if self._on_l is not None and len(self._on_l) == n:
-            prev_on, prev_rec = self._on_l, self._rec_l
-        else:
-            po, pr = self._prev_state(n)
-            prev_on, prev_rec = po.tolist(), pr.tolist()
         gam, db, eps = prm.gamma, prm.d_bar, prm.velocity_eps_mps
         if sub is None:
+            if self._on_l is not None and len(self._on_l) == n:
+                prev_on, prev_rec = self._on_l, self._rec_l
+            else:
+                po, pr = self._prev_state(n)
+                prev_on, prev_rec = po.tolist(), pr.tolist()
             idx_list = range(n)
             pva_l, rad_l = obstacles.pva.tolist(), obstacles.radius_m.tolist()
             hs, clr = [], []
-        else:
-            idx_list = sub
+        else:  # the previous state of the candidates only; every other row is off
+            po, pr = self._prev_state(n)
+            prev_on, prev_rec = po[sub].tolist(), pr[sub].tolist()
+            idx_list = sub.tolist()
             pva_l, rad_l = obstacles.pva[sub].tolist(), obstacles.radius_m[sub].tolist()
             hs = clr = None
-        ons = [False] * n
-        recs = [False] * n
-        cand = []
-        act = []
-        for i, ((ox, oy), (ovx, ovy), (oax, oay)), rad in zip(idx_list, pva_l, rad_l):
+        on_idx, rec_idx, cand, act = [], [], [], []
+        for j, (i, ((ox, oy), (ovx, ovy), (oax, oay)), rad) in enumerate(zip(idx_list, pva_l, rad_l)):
             r = rad + R
             a0, a1, b, h, dist, ab, inside = c3bf_row_scalar(px, py, vx, vy, fx, fy, h00, h01, h10, h11,
                                                              ox, oy, ovx, ovy, oax, oay, r, gam, db, eps)
             r_true = rad + R_true
             clr_true = dist - r_true
-            on, rec = self._activate_one(prev_on[i], prev_rec[i], h, clr_true, dist, ab, inside)
+            on, rec = self._activate_one(prev_on[j], prev_rec[j], h, clr_true, dist, ab, inside)
             if on:
                 if rec and prm.recovery == "distance":
                     a0, a1, b = distance_row_scalar(px, py, vx, vy, fx, fy, h00, h01, h10, h11,
                                                     ox, oy, ovx, ovy, oax, oay, r, prm.recovery_k1,
                                                     prm.recovery_k2, db)
                 cand.append((clr_true, i, a0, a1, b))
-            ons[i] = on
-            recs[i] = rec
-            if on and not rec:
-                act.append(i)
+                on_idx.append(i)
+                if rec:
+                    rec_idx.append(i)
+                else:
+                    act.append(i)
             if hs is not None:
                 # report the C3BF of the true disk (>= the enforced one, see SafetyParams.margin_m)
                 s2t = dist * dist - r_true * r_true
@@ -497,9 +518,17 @@ class SafetyFilter:
                     bx, by = ovx - vx, ovy - vy
                     hs.append(ab + (math.sqrt(bx * bx + by * by + eps * eps) - eps) * math.sqrt(s2t))
                 clr.append(clr_true)
-        self._on_l, self._rec_l = ons, recs
-        self._on = on_arr = np.array(ons, bool)
-        self._rec = rec_arr = np.array(recs, bool)
+        on_arr = np.zeros(n, bool)
+        rec_arr = np.zeros(n, bool)
+        if on_idx:
+            on_arr[on_idx] = True
+            if rec_idx:
+                rec_arr[rec_idx] = True
+        self._on, self._rec = on_arr, rec_arr
+        if sub is None:
+            self._on_l, self._rec_l = on_arr.tolist(), rec_arr.tolist()
+        else:
+            self._on_l = self._rec_l = None  # type: ignore[assignment]
         mo = prm.max_obstacles
         dropped = 0
         if len(cand) > mo:
@@ -522,7 +551,7 @@ class SafetyFilter:
             h_all, clr_all = np.array(hs), np.array(clr)
         else:
             min_act = float(h_all[act].min()) if act else math.inf
-        return hard, None, None, h_all, clr_all, on_arr, rec_arr, dropped, any(recs), min_act
+        return hard, None, None, h_all, clr_all, on_arr, rec_arr, dropped, bool(rec_idx), min_act
 
     def _prefilter(self, kin: tuple[float, ...], obstacles: ObstacleSet) -> tuple[Array, Array, Array]:
         """For every obstacle, vectorized and cheap: h of the true disk, the clearance, and the indices that
@@ -530,15 +559,17 @@ class SafetyFilter:
         enforced disk). Every other row is off whatever its history, so its row need not be built."""
         prm = self.params
         px, py, vx, vy = kin[:4]
-        Y = obstacles.pva[:, :2, :] - np.array([[px, py], [vx, vy]])
-        G = Y @ Y.transpose(0, 2, 1)  # [[a.a, a.b], [a.b, b.b]] per obstacle
-        aa = G[:, 0, 0]
+        P = obstacles.pva
+        ax, ay = P[:, 0, 0] - px, P[:, 0, 1] - py
+        bx, by = P[:, 1, 0] - vx, P[:, 1, 1] - vy
+        dist = np.hypot(ax, ay)
         r_true = obstacles.radius_m + self.robot_radius_m
-        dist = np.sqrt(aa)
         clearance = dist - r_true
-        s2t = aa - r_true * r_true
+        s2t = clearance * (dist + r_true)  # ||a||^2 - r^2
         eps = prm.velocity_eps_mps
-        h = G[:, 0, 1] + (np.sqrt(G[:, 1, 1] + eps * eps) - eps) * np.sqrt(np.maximum(s2t, 0.0))
+        h = ax * bx
+        h += ay * by
+        h += (np.hypot(np.hypot(bx, by), eps) - eps) * np.sqrt(np.maximum(s2t, 0.0))
         h[s2t <= INSIDE_TOL_M**2] = -np.inf
         reach = max(prm.sensing_radius_m + prm.hysteresis_m, prm.margin_m) + 1e-9
         return h, clearance, np.flatnonzero(clearance <= reach)
@@ -624,7 +655,7 @@ class SafetyFilter:
                 if prm.activation != "always":
                     h_all, clr_all, cand = self._prefilter(kin, obstacles)
                 if cand is not None and cand.shape[0] <= prm.scalar_max_obstacles:
-                    out = self._rows_scalar(kin, obstacles, cand.tolist(), h_all, clr_all)
+                    out = self._rows_scalar(kin, obstacles, cand, h_all, clr_all)
                 else:
                     out = self._rows_vector(kin, obstacles)
             hard, idx, b_sel, h, clearance, on, rec, dropped, any_rec, min_act = out
@@ -662,6 +693,10 @@ class SafetyFilter:
         iters = outer = 0
         retried = False
         status = "solved"
+        if prm.skip_qp_if_nominal_safe:
+            done = self._nominal_if_optimal(tick)
+            if done is not None:
+                return done
         first_cold = self._needs_cold
         for attempt in range(1 if first_cold else 2):
             # A retry is a cold re-initialisation; when the first attempt already was one (first tick, or
@@ -721,7 +756,45 @@ class SafetyFilter:
             min_h=float(h.min()) if n_obs else math.inf, correction=math.hypot(u0 - un0, u1 - un1),
             recovering=tick.rec, clearance_m=tick.clearance, soft_h=np.array(soft_h), fallback_action="",
             dropped_obstacles=tick.dropped, retried=retried, outer_iterations=outer,
-            min_h_active=tick.min_h_active,
+            min_h_active=tick.min_h_active, qp_called=True,
+        )
+
+    def _nominal_if_optimal(self, tick: "_Tick") -> SafetyResult | None:
+        """The result u = u_nominal when it is feasible with zero slack (then it is the QP's optimum)."""
+        un0, un1 = tick.u_nom.tolist()
+        lo0, lo1, hi0, hi1 = self._box_f
+        if not (lo0 <= un0 <= hi0 and lo1 <= un1 <= hi1):
+            return None
+        tight = self.params.row_tighten
+        n_obs, ns = tick.n_obs, self.n_soft
+        active = [False] * (n_obs + ns)
+        if tick.hard is not None:
+            for i, c0, c1, bn in tick.hard:
+                r = c0 * un0 + c1 * un1 - bn
+                if r < tight:
+                    return None
+                active[i] = r <= _ACTIVE_TOL
+        elif tick.k:
+            resid = self._C[:tick.k, :2] @ tick.u_nom - tick.b_sel
+            if float(resid.min()) < tight:
+                return None
+            for i, r in zip(tick.idx.tolist(), resid.tolist()):
+                active[i] = r <= _ACTIVE_TOL
+        soft_h = []
+        for j, (a0, a1, b, hj, sn) in enumerate(self._soft_rows):
+            r = a0 * un0 + a1 * un1 - b
+            if r < 0.0:
+                return None
+            active[n_obs + j] = r <= _ACTIVE_TOL * sn
+            soft_h.append(hj)
+        h = tick.h
+        return _result(
+            u=np.array([un0, un1]), u_nominal=tick.u_nom, ok=True, status="solved", fallback=False, iterations=0,
+            slack=np.zeros(ns), active_obstacles=tick.on, active_rows=np.array(active, bool), h=h,
+            min_h=float(h.min()) if n_obs else math.inf, correction=0.0, recovering=tick.rec,
+            clearance_m=tick.clearance, soft_h=np.array(soft_h), fallback_action="",
+            dropped_obstacles=tick.dropped, retried=False, outer_iterations=0,
+            min_h_active=tick.min_h_active, qp_called=False,
         )
 
     # ------------------------------------------------------------------ fallback
@@ -780,7 +853,7 @@ class SafetyFilter:
             clearance_m=clearance, soft_h=np.array([r[3] for r in self._soft_rows]) if self._soft_rows
             else np.zeros(self.n_soft),
             fallback_action=action, dropped_obstacles=dropped, retried=retried, outer_iterations=outer,
-            min_h_active=min_act,
+            min_h_active=min_act, qp_called=iters > 0 or outer > 0,
         )
 
 

@@ -188,6 +188,30 @@ def test_qp_solution_equals_independent_reference_on_random_instances():
     assert worst < 1e-6
 
 
+def test_skipping_the_solver_for_a_safe_nominal_changes_nothing():
+    """skip_qp_if_nominal_safe returns exactly what ProxSuite would, on random instances of all kinds."""
+    rng = np.random.default_rng(25)
+    skipped = 0
+    for kind in KINDS:
+        fa = _filter(kind, skip_qp_if_nominal_safe=True, max_obstacles=8)
+        fb = _filter(kind, skip_qp_if_nominal_safe=False, max_obstacles=8)
+        for _ in range(40):
+            x = _state(fa.model, rng)
+            obs = _obstacles(rng, int(rng.integers(0, 10)), fa.model.position(x))
+            u_nom = rng.uniform(-1.5, 1.5, 2)
+            ra, rb = fa.filter(x, u_nom, obs), fb.filter(x, u_nom, obs)
+            assert rb.qp_called and ra.status == rb.status
+            if not ra.qp_called:
+                skipped += 1
+                assert ra.iterations == 0 and np.array_equal(ra.u, u_nom)
+            np.testing.assert_allclose(ra.u, rb.u, atol=1e-7)
+            # ProxSuite leaves slacks of ~1e-7 where the exact optimum is 0 (rho delta^2 ~ 1e-11 is below its
+            # duality-gap tolerance): compare the slacks at 1e-6
+            np.testing.assert_allclose(ra.slack, rb.slack, atol=1e-6)
+            np.testing.assert_array_equal(ra.active_obstacles, rb.active_obstacles)
+    assert skipped >= 10
+
+
 def test_qp_solution_equals_exhaustive_active_set_enumeration():
     rng = np.random.default_rng(22)
     f = _filter("quadrotor", activation="always", recovery="c3bf", d_bar=0.2, max_obstacles=4, rho=20.0)
