@@ -278,6 +278,7 @@ class SafetyFilter:
         self._lbox = np.concatenate([box.lower, np.zeros(ns)])
         self._ubox = np.concatenate([box.upper, np.full(ns, np.inf)])
         self._box_f = (float(box.lower[0]), float(box.lower[1]), float(box.upper[0]), float(box.upper[1]))
+        self._x_shape = (len(model.state_names),)
         self._soft_rows: list[tuple[float, float, float, float, float]] = []  # (a0, a1, b, h, norm)
         self._n_rows_prev = 0
         qp = _pq.dense.QP(self.n, 0, self.m, True)
@@ -634,12 +635,17 @@ class SafetyFilter:
         """
         prm = self.params
         x = np.asarray(x_native, float)
-        u_nom = np.asarray(u_nominal, float).reshape(2)
+        u_nom = np.asarray(u_nominal, float)
+        if x.shape != self._x_shape:
+            raise ValueError(f"x_native must have shape {self._x_shape} ({', '.join(self.model.state_names)}) "
+                             f"for a {self.kind}, got {x.shape}")
+        if u_nom.shape != (2,):
+            raise ValueError(f"u_nominal must have shape (2,), got {u_nom.shape}")
         n_obs = len(obstacles)
         un0, un1 = u_nom.tolist()
-        kin = self._kin(x) if x.shape[0] >= 4 else None
-        if kin is None or not math.isfinite(sum(kin) + un0 + un1):
-            if kin is not None and math.isfinite(sum(kin)):
+        kin = self._kin(x)
+        if not math.isfinite(sum(kin) + un0 + un1):
+            if math.isfinite(sum(kin)):
                 ups = np.array(kin[2:4])
             else:
                 ups = np.zeros(2)

@@ -336,6 +336,11 @@ def test_invalid_input_falls_back_and_never_returns_the_nominal():
         assert res.status == "fallback_invalid_input" and res.fallback and np.all(np.isfinite(res.u))
     # and the filter keeps working afterwards
     assert f.filter(x, np.array([0.5, 0.0]), obs).ok
+    # wrong shapes are programming errors: a clear exception naming the argument
+    with pytest.raises(ValueError, match="x_native must have shape \\(5,\\)"):
+        f.filter(np.zeros(4), np.zeros(2), obs)
+    with pytest.raises(ValueError, match="u_nominal"):
+        f.filter(x, np.zeros(3), obs)
 
 
 # ---------------------------------------------------------------------------------------------- speed floor
