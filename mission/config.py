@@ -393,7 +393,10 @@ class SafetyConfig:
     recovery_k2: float = param(2.0, unit="1/s", range="(0, 1000]", doc="gain of the second-order distance barrier")
     speed_floor: str = param("signed", choices=("signed", "paper_symmetric"),
                              doc="speed floor barrier v - v_min (signed) or the paper's v^2 - v_min^2 (demo of hazard 4)")
-    qp_max_iter: int = param(200, range="[1, 100000]", doc="ProxSuite iteration bound per solve")
+    margin_m: float = param(0.05, unit="m", range="[0, 10]",
+                            doc="inflation of every obstacle disk in the rows the QP enforces (clearance kept >= ~this)")
+    qp_max_iter: int = param(50, range="[1, 100000]", doc="ProxSuite outer iteration bound per solve")
+    qp_max_iter_in: int = param(50, range="[1, 100000]", doc="ProxSuite inner iteration bound per solve")
     qp_eps_abs: float = param(1e-9, range="(0, 1e-2]", doc="ProxSuite absolute tolerance")
 
     def _check(self) -> Iterator[tuple[str, str]]:

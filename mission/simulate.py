@@ -147,6 +147,7 @@ class SimResult:
     correction: Array         # (B, T) ||u* - u_smc||
     active_rows: NDArray[np.int64]   # (B, T) rows binding at the solution (obstacle + soft)
     on: NDArray[np.bool_]     # (B, T, M) obstacle row switched on by the activation rule
+    recovering: NDArray[np.bool_]  # (B, T, M) row enforced by the recovery barrier instead of the C3BF
     h: Array                  # (B, T, M) filter's C3BF value on the estimated tracks (NaN if absent)
     min_h: Array              # (B, T) filter's min h (+inf without obstacles)
     h_true: Array             # (B, T, M) C3BF value with the true obstacle state
@@ -275,8 +276,8 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
                    ) -> SimResult:
     """Run B = len(episodes) independent closed loops of one vehicle (a pure function of its inputs).
 
-    ``safety_filter=False`` applies u_smc clipped to the input box instead of u* (to show that a scenario is
-    a genuine collision course: without the filter the disks overlap).
+    ``safety_filter=False`` applies u_smc clipped to the input box instead of u*, without building or calling
+    the QP (to show that a scenario is a genuine collision course: without the filter the disks overlap).
 
     ``disturbance`` defaults to the seeded sinusoid-plus-noise d(t) of sitl.physics with the vehicle's
     ``disturbance.d_bar``; ``mocap`` (rate, noise, dropout) feeds the estimators of non-truth obstacles.
@@ -307,8 +308,8 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
     smc = SlidingModeController(model, vehicle.smc_params())
     box = InputBox.from_limits(limits, model.kind)
     sparams = vehicle.safety_params(run.control_rate_hz)
-    filters = [SafetyFilter(model, box, sparams, vehicle.radius_m, limits) for _ in range(B)]
-    tracks = [[_make_track(ob) for ob in ep.obstacles] for ep in episodes]
+    filters = [SafetyFilter(model, box, sparams, vehicle.radius_m, limits) for _ in range(B if safety_filter else 0)]
+    tracks = [[_make_track(ob) for ob in ep.obstacles] if safety_filter else [] for ep in episodes]
     radius = np.full((B, M), np.nan)
     for b, ep in enumerate(episodes):
         radius[b, :len(ep.obstacles)] = [ob.radius_m for ob in ep.obstacles]
@@ -344,6 +345,7 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
     correction = np.zeros((B, T))
     active_rows = np.zeros((B, T), np.int64)
     on = np.zeros((B, T, M), bool)
+    recovering = np.zeros((B, T, M), bool)
     h_f = f(B, T, M)
     min_h = np.full((B, T), np.inf)
     h_true = f(B, T, M)
@@ -377,7 +379,11 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
                         tr.update(float(t_mocap[mocap_next]), mocap_p[b, mocap_next, j])
             mocap_next += 1
         # --- safety filter per episode
-        for b in range(B):
+        if not safety_filter:
+            u_now[:] = np.clip(sm.u, box.lower, box.upper)
+            status[:, k] = "unfiltered"
+            correction[:, k] = np.linalg.norm(u_now - sm.u, axis=-1)
+        for b in range(B if safety_filter else 0):
             nb = len(tracks[b])
             if nb:
                 est = [tr.estimate(tk) for tr in tracks[b]]
@@ -387,7 +393,7 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
             else:
                 obs = ObstacleSet.empty()
             res = filters[b].filter(xm[b], sm.u[b], obs)
-            u_now[b] = res.u if safety_filter else np.clip(sm.u[b], box.lower, box.upper)
+            u_now[b] = res.u
             status[b, k] = res.status
             ok[b, k] = res.ok
             fallback[b, k] = res.fallback
@@ -397,6 +403,8 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
             active_rows[b, k] = int(np.count_nonzero(res.active_rows))
             if nb:
                 on[b, k, :nb] = res.active_obstacles
+                if np.size(res.recovering) == nb:
+                    recovering[b, k, :nb] = res.recovering
                 h_f[b, k, :nb] = res.h
             min_h[b, k] = res.min_h
         u_log[:, k] = u_now
@@ -428,7 +436,7 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
         robot_radius_m=vehicle.radius_m, lambda_=float(vehicle.controller.lambda_),
         control_rate_hz=run.control_rate_hz, t=t, x=out_x, p_ref=ref_p, v_ref=ref_v, e1=e1, e2=e2, S=S,
         e1_true=e1_true, u_smc=u_smc_log, u=u_log, status=status.astype(str), ok=ok, fallback=fallback,
-        iterations=iters, slack_max=slack_max, correction=correction, active_rows=active_rows, on=on, h=h_f,
+        iterations=iters, slack_max=slack_max, correction=correction, active_rows=active_rows, on=on, recovering=recovering, h=h_f,
         min_h=min_h, h_true=h_true, clearance=clearance, obs_p=tick_p, obs_est_p=obs_est, d_max=d_max)
 
 
