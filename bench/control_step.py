@@ -1,27 +1,41 @@
 """Per-tick cost of the control step: SMC + C3BF constraint build + QP, for 1, 5, 20 and 50 obstacles.
 
-    python -m bench.control_step [--json] [--kind quadrotor|diffdrive|ackermann] [--ticks N] [--sizes 1,5,20,50]
+    python -m bench.control_step [--json] [--kind all|quadrotor|diffdrive|ackermann] [--ticks N]
+                                 [--sizes 1,5,20,50]
 
-Closed loop: the vehicle tracks a circle with the SMC (control.smc) through our SafetyFilter
-(ProxSuite dense, built once, warm-started) among N obstacles on circular paths crossing the reference.
+Scene (the same kind for every N, and for every vehicle kind): the vehicle tracks a circle at 0.8 m/s
+with the SMC (control.smc) through our SafetyFilter among N obstacles, each moving on its own circle
+that crosses the reference. The reference circle is sized so that the obstacles are spaced 2.5 m of
+path apart (radius max(2 m, N 2.5 m / 2 pi)): the vehicle meets an obstacle every ~3 s whatever N is,
+so a larger N is never an easier scene by construction; it means more tracks around the path, the
+same encounter rate. Obstacle i crosses the reference at path angle 2 pi (i + 1/2) / N at the very time
+the reference passes there on the first lap (a genuine collision course; crossing angle 45-135 deg,
+0.3-0.8 m/s), later laps meet it at other phases. The loop is seeded; only the timings vary between runs.
+Column "on" is the mean number of obstacle rows the activation rule switched on (sensing radius 2 m):
+it stays ~1-3 at every N, the cost growth with N is that of handling N tracks.
+
 At every tick the very same QP (H, g, C, l, box from ``SafetyFilter.qp_data``) is also solved by
 
-- cvxpy + OSQP: a parametrized cvxpy Problem built once (what most CBF code does), warm-started,
-  OSQP eps_abs = eps_rel = 1e-7 (no polishing: OSQP prints on stdout when it has nothing to polish);
-- DAQP: the dual active-set solver for small dense QPs, called on the numpy arrays directly.
+- cvxpy + OSQP: the QP as a parametrized cvxpy Problem (g, C, l are cvxpy Parameters, the problem is
+  DPP so cvxpy canonicalizes it once), built once, OSQP warm-started, eps_abs = eps_rel = 1e-7 (looser
+  than ours, 1e-9: that favours the baseline; "dOSQP" is its largest deviation from our u), no polish;
+- DAQP: the dual active-set solver for small dense QPs, called on the numpy arrays directly (it has
+  no warm start in its Python API; "dDAQP" is its largest deviation from our u).
 
 A baseline's per-tick time is SMC + build (measured for that tick in our pass) + its own solve of that
-tick's recorded QP, so the columns differ only by the solver. Only the wall-clock timings vary between runs; the loop is seeded.
-Printed as a table; with --json the LAST line is one JSON object:
-{"kind":..., "sizes": {"N": {"ours": {"median_us", "p99_us"}, "ours_qp_every_tick": {...},
- "cvxpy_osqp": {...}, "daqp": {...}, "ratio_cvxpy_osqp": median ratio (and "_qp_every_tick"),
- "ratio_daqp" (and "_qp_every_tick"), "qp_call_fraction", "smc_median_us", "build_median_us",
- "qp_median_us", "qp_iterations_median", "fallbacks", "max_du_vs_daqp"}}, "growth_last_over_first": ...}
+tick's recorded QP, so the columns differ only by the solver.
 
 "ours" is the SafetyFilter with its defaults, which skip ProxSuite on ticks where the nominal input is
-already feasible with zero slack (then it IS the QP's optimum; ``qp_call_fraction`` says how often the
-solver ran); "ours_qp_every_tick" calls ProxSuite on every tick, the fair like-for-like comparison with
-the baselines, which solve every tick.
+already feasible with zero slack (then it IS the QP's optimum; "QP%" says how often the solver ran);
+"ours/QP" calls ProxSuite on every tick (skip_qp_if_nominal_safe=False), the like-for-like comparison
+with the baselines, which solve every tick. "xOSQP" = cvxpy+OSQP median / ours median (and /QP).
+
+Printed as a table per vehicle kind; with --json the LAST line is one JSON object. One kind:
+{"kind":..., "ticks":..., "sizes": {"N": {"ours": {"median_us", "p99_us"}, "ours_qp_every_tick": {...},
+ "cvxpy_osqp": {...}, "daqp": {...}, "ratio_cvxpy_osqp": median ratio (and "_qp_every_tick"),
+ "ratio_daqp" (and "_qp_every_tick"), "qp_call_fraction", "rows_on_mean", "smc_median_us",
+ "build_median_us", "qp_median_us", "qp_iterations_median", "fallbacks", "max_du_vs_daqp",
+ "max_du_vs_osqp"}}, "growth_last_over_first": ...}; --kind all: {"ticks":..., "kinds": {kind: <that>}}.
 """
 
 from __future__ import annotations
@@ -31,7 +45,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -40,30 +54,32 @@ from control.limits import VehicleLimits
 from control.models import make_model
 from control.reference import CircleRef
 from control.safety import InputBox, SafetyFilter, SafetyParams, SafetyResult
-
-try:  # engineer B's controller; the bench times the QP path alone if it is missing
-    from control.smc import SlidingModeController, SMCParams
-except ImportError:  # pragma: no cover - only before control.smc exists
-    SlidingModeController = None  # type: ignore[assignment,misc]
+from control.smc import SlidingModeController, SMCParams
 
 DEFAULT_SIZES = (1, 5, 20, 50)
+KINDS = ("quadrotor", "diffdrive", "ackermann")
 CONTROL_PERIOD_S = 0.02
 ROBOT_RADIUS_M = 0.15
 OBSTACLE_RADIUS_M = 0.15
+REF_SPEED_MPS = 0.8
+REF_MIN_RADIUS_M = 2.0
+SPACING_M = 2.5  # path length between two obstacle crossings
 INF_BOUND = 1e20  # cvxpy parameters and DAQP bounds must be finite
 
 
 @dataclass
 class Timings:
-    smc: list[float]
-    build: list[float]
-    qp: list[float]
-    ours: list[float]
-    cvx: list[float]
-    daqp: list[float]
-    iters: list[int]
-    fallbacks: int
-    max_du: float
+    smc: list[float] = field(default_factory=list)
+    build: list[float] = field(default_factory=list)
+    qp: list[float] = field(default_factory=list)
+    ours: list[float] = field(default_factory=list)
+    cvx: list[float] = field(default_factory=list)
+    daqp: list[float] = field(default_factory=list)
+    iters: list[int] = field(default_factory=list)
+    rows_on: list[int] = field(default_factory=list)
+    fallbacks: int = 0
+    max_du: float = 0.0
+    max_du_osqp: float = 0.0
     qp_calls: int = 0
 
 
@@ -76,20 +92,33 @@ def _limits(kind: str) -> VehicleLimits:
     return VehicleLimits(v_min_mps=0.05, v_max_mps=1.5, accel_max_mps2=2.0, yaw_rate_max_radps=3.0)
 
 
-def _obstacle_paths(n: int, seed: int) -> np.ndarray:
-    """(n, 4): centre x, centre y, path radius, omega of circular obstacle paths.
+def scene(n: int, seed: int) -> tuple[CircleRef, np.ndarray, np.ndarray]:
+    """The reference circle and (n, 4) obstacle paths (centre x, centre y, radius, omega) with phases (n,).
 
-    The centres are spread over a square of half-width max(3, 1.5 sqrt(n)) m around the 2 m reference
-    circle, so the obstacle density (and so the number of rows the activation rule switches on, a few)
-    stays about the same while n grows: the cost growth measured is that of handling n tracks.
+    See the module docstring: obstacle i crosses the reference at path angle th_i = 2 pi (i + 1/2) / n
+    at the time t_i the reference passes there, with velocity at angle psi (45-135 deg, either side) to
+    the path tangent, on a circle of radius 0.6-1.2 m at 0.3-0.8 m/s turning either way.
     """
     rng = np.random.default_rng(seed)
-    half = max(3.0, 1.5 * math.sqrt(n))
+    r_ref = max(REF_MIN_RADIUS_M, n * SPACING_M / (2.0 * math.pi))
+    w_ref = REF_SPEED_MPS / r_ref
+    ref = CircleRef((0.0, 0.0), r_ref, w_ref)
+    th = 2.0 * math.pi * (np.arange(n) + 0.5) / n
+    t_cross = th / w_ref
+    tangent = np.stack([-np.sin(th), np.cos(th)], 1)
+    psi = rng.uniform(math.pi / 4, 3 * math.pi / 4, n) * rng.choice([-1.0, 1.0], n)
+    c, s = np.cos(psi), np.sin(psi)
+    d = np.stack([c * tangent[:, 0] - s * tangent[:, 1], s * tangent[:, 0] + c * tangent[:, 1]], 1)
+    rad = rng.uniform(0.6, 1.2, n)
+    w = rng.choice([-1.0, 1.0], n) * rng.uniform(0.3, 0.8, n) / rad
+    # the position relative to the path centre at the crossing: velocity = w R (-sin, cos)(angle)
+    e = np.sign(w)[:, None] * np.stack([d[:, 1], -d[:, 0]], 1)
     paths = np.empty((n, 4))
-    paths[:, 0:2] = rng.uniform(-half, half, (n, 2))
-    paths[:, 2] = rng.uniform(0.3, 1.2, n)
-    paths[:, 3] = rng.choice([-1.0, 1.0], n) * rng.uniform(0.2, 0.6, n)
-    return paths
+    paths[:, 0:2] = r_ref * np.stack([np.cos(th), np.sin(th)], 1) - rad[:, None] * e
+    paths[:, 2] = rad
+    paths[:, 3] = w
+    phase = np.arctan2(e[:, 1], e[:, 0]) - w * t_cross
+    return ref, paths, phase
 
 
 def _obstacle_pva(paths: np.ndarray, phase: np.ndarray, t_s: float) -> np.ndarray:
@@ -104,7 +133,7 @@ def _obstacle_pva(paths: np.ndarray, phase: np.ndarray, t_s: float) -> np.ndarra
 
 
 class _CvxpyBaseline:
-    """The same QP as a parametrized cvxpy problem solved by OSQP (built once, parameters updated)."""
+    """The same QP as a parametrized (DPP) cvxpy problem solved by OSQP (built once, parameters updated)."""
 
     def __init__(self, H: np.ndarray, C: np.ndarray, lbox: np.ndarray, ubox: np.ndarray) -> None:
         import cvxpy as cp
@@ -119,6 +148,8 @@ class _CvxpyBaseline:
         if fin.any():
             cons.append(self.z[np.flatnonzero(fin)] <= ubox[fin])
         self.prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(self.z, H) + self.g @ self.z), cons)
+        if not self.prob.is_dpp():  # pragma: no cover - guards the fairness claim of the docstring
+            raise RuntimeError("the cvxpy baseline must be DPP (canonicalized once)")
 
     def solve(self, g: np.ndarray, C: np.ndarray, l: np.ndarray) -> np.ndarray | None:
         self.g.value = g
@@ -154,15 +185,13 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
                           sensing_radius_m=2.0, control_period_s=CONTROL_PERIOD_S,
                           skip_qp_if_nominal_safe=not always_solve)
     filt = SafetyFilter(model, InputBox.from_limits(lim, kind), params, ROBOT_RADIUS_M, lim)
-    smc = SlidingModeController(model, SMCParams(K=1.0)) if SlidingModeController is not None else None
-    ref = CircleRef((0.0, 0.0), 2.0, 0.4)
+    smc = SlidingModeController(model, SMCParams(K=1.0))
+    ref, paths, phase = scene(n_obs, seed)
     r0 = ref(0.0)
     x = model.state_from_pose(r0.p, math.atan2(r0.v[1], r0.v[0]), float(np.hypot(*r0.v)))
-    paths = _obstacle_paths(n_obs, seed)
-    phase = np.random.default_rng(seed + 1).uniform(0, 2 * np.pi, n_obs)
     radius = np.full(n_obs, OBSTACLE_RADIUS_M)
     rng = np.random.default_rng(seed + 2)
-    tm = Timings([], [], [], [], [], [], [], 0, 0.0)
+    tm = Timings()
     recorded: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = []
     pc = time.perf_counter
     for k in range(ticks):
@@ -170,7 +199,7 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
         rs = ref(t_s)
         pva = _obstacle_pva(paths, phase, t_s)
         t0 = pc()
-        u_nom = smc(x, rs).u if smc is not None else np.zeros(2)
+        u_nom = smc(x, rs).u
         t1 = pc()
         obs = ObstacleSet.from_packed(pva, radius)
         tick = filt.build(x, u_nom, obs)
@@ -182,6 +211,7 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
         tm.qp.append(t3 - t2)
         tm.ours.append(t3 - t0)
         tm.iters.append(res.iterations)
+        tm.rows_on.append(int(np.count_nonzero(res.active_obstacles)))
         tm.fallbacks += int(res.fallback)
         tm.qp_calls += int(res.qp_called)
         if baselines and not isinstance(tick, SafetyResult):
@@ -196,10 +226,12 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
     if baselines:
         H, _g, C0, _l, _u, lbox, ubox = filt.qp_data()
         cvx = _CvxpyBaseline(H, C0, lbox, ubox)
-        for k, g, C, l, _ in recorded:
+        for k, g, C, l, u_ours in recorded:
             t4 = pc()
-            cvx.solve(g, C, l)
+            z = cvx.solve(g, C, l)
             tm.cvx.append(tm.smc[k] + tm.build[k] + (pc() - t4))
+            if u_ours is not None and z is not None and cvx.prob.status == "optimal":
+                tm.max_du_osqp = max(tm.max_du_osqp, float(np.abs(u_ours - z[:2]).max()))
         for k, g, C, l, u_ours in recorded:
             t5 = pc()
             z, flag = _daqp_solve(H, g, C, l, lbox, ubox)
@@ -224,28 +256,20 @@ def _stats(samples: list[float], skip: int) -> dict[str, float]:
     return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99))}
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bench.control_step", description=__doc__.splitlines()[0])
-    ap.add_argument("--json", action="store_true", help="print one JSON object on the last line")
-    ap.add_argument("--kind", default="quadrotor", choices=("quadrotor", "diffdrive", "ackermann"))
-    ap.add_argument("--ticks", type=int, default=1500, help="control ticks per obstacle count (50 Hz)")
-    ap.add_argument("--sizes", default=",".join(map(str, DEFAULT_SIZES)), help="comma-separated obstacle counts")
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args(argv)
-    sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
-    if not sizes or min(sizes) < 1 or args.ticks < 100:
-        ap.error("--sizes must be positive integers and --ticks >= 100")
-    skip = 50  # warm-up ticks (first cold init, cvxpy canonicalization)
-    out: dict[str, object] = {"kind": args.kind, "ticks": args.ticks, "smc_included": SlidingModeController is not None,
-                              "sizes": {}}
-    lines = [f"control step, {args.kind}, {args.ticks} ticks per size (median / p99 microseconds per tick)",
-             "ours: SafetyFilter defaults (ProxSuite skipped on ticks whose nominal is already the optimum);"
-             " ours/QP: ProxSuite every tick",
-             f"{'N':>4} {'ours':>15} {'ours/QP':>15} {'cvxpy+OSQP':>17} {'DAQP':>15} {'xOSQP':>6} {'xOSQP/QP':>8}"
-             f" {'xDAQP/QP':>8} {'QP%':>4} {'smc':>5} {'build':>5} {'qp':>5} {'it':>3} {'fb':>3}"]
+SKIP_TICKS = 50  # warm-up ticks (first cold init, cvxpy canonicalization)
+HEADER = (f"{'N':>4} {'ours':>14} {'ours/QP':>14} {'cvxpy+OSQP':>15} {'DAQP':>13} {'xOSQP':>6} {'xOSQP/QP':>8}"
+          f" {'DAQP/QP':>7} {'QP%':>4} {'on':>4} {'smc':>4} {'build':>5} {'qp':>5} {'it':>2} {'fb':>3}"
+          f" {'dOSQP':>7} {'dDAQP':>7}")
+
+
+def bench_kind(kind: str, sizes: list[int], ticks: int, seed: int) -> tuple[dict[str, object], list[str]]:
+    """One vehicle kind: the per-size JSON entries and the table lines."""
+    skip = SKIP_TICKS
+    out: dict[str, object] = {"kind": kind, "ticks": ticks, "sizes": {}}
+    lines = [f"{kind}: median / p99 us per tick"]
     for n in sizes:
-        tq = run_size(args.kind, n, args.ticks, args.seed, baselines=True, always_solve=True)
-        tm = run_size(args.kind, n, args.ticks, args.seed, baselines=False)
+        tq = run_size(kind, n, ticks, seed, baselines=True, always_solve=True)
+        tm = run_size(kind, n, ticks, seed, baselines=False)
         ours, ours_qp = _stats(tm.ours, skip), _stats(tq.ours, skip)
         cvx, dq = _stats(tq.cvx, skip), _stats(tq.daqp, skip)
         entry = {
@@ -254,33 +278,63 @@ def main(argv: list[str] | None = None) -> int:
             "ratio_cvxpy_osqp_qp_every_tick": cvx["median_us"] / ours_qp["median_us"],
             "ratio_daqp": dq["median_us"] / ours["median_us"],
             "ratio_daqp_qp_every_tick": dq["median_us"] / ours_qp["median_us"],
-            "qp_call_fraction": tm.qp_calls / args.ticks,
+            "qp_call_fraction": tm.qp_calls / ticks,
+            "rows_on_mean": float(np.mean(tm.rows_on)),
             "smc_median_us": _stats(tm.smc, skip)["median_us"],
             "build_median_us": _stats(tm.build, skip)["median_us"],
             "qp_median_us": _stats(tm.qp, skip)["median_us"],
             "qp_every_tick_median_us": _stats(tq.qp, skip)["median_us"],
             "qp_iterations_median": float(np.median(tq.iters[skip:])),
             "qp_iterations_max": int(max(tq.iters[skip:])),
-            "fallbacks": tm.fallbacks, "max_du_vs_daqp": tq.max_du,
+            "fallbacks": tm.fallbacks, "fallbacks_qp_every_tick": tq.fallbacks,
+            "max_du_vs_daqp": tq.max_du, "max_du_vs_osqp": tq.max_du_osqp,
         }
         out["sizes"][str(n)] = entry  # type: ignore[index]
-        lines.append(f"{n:>4} {ours['median_us']:6.1f} /{ours['p99_us']:7.1f} {ours_qp['median_us']:6.1f} /{ours_qp['p99_us']:7.1f}"
-                     f" {cvx['median_us']:7.1f} /{cvx['p99_us']:8.1f} {dq['median_us']:6.1f} /{dq['p99_us']:7.1f}"
+        lines.append(f"{n:>4} {ours['median_us']:5.1f} /{ours['p99_us']:7.1f} {ours_qp['median_us']:5.1f} /{ours_qp['p99_us']:7.1f}"
+                     f" {cvx['median_us']:6.0f} /{cvx['p99_us']:7.0f} {dq['median_us']:5.1f} /{dq['p99_us']:6.1f}"
                      f" {entry['ratio_cvxpy_osqp']:5.1f}x {entry['ratio_cvxpy_osqp_qp_every_tick']:7.1f}x"
-                     f" {entry['ratio_daqp_qp_every_tick']:7.2f}x {100 * entry['qp_call_fraction']:3.0f}%"
-                     f" {entry['smc_median_us']:5.1f} {entry['build_median_us']:5.1f} {entry['qp_median_us']:5.1f}"
-                     f" {entry['qp_iterations_median']:3.0f} {tm.fallbacks:3d}")
+                     f" {entry['ratio_daqp_qp_every_tick']:6.2f}x {100 * entry['qp_call_fraction']:3.0f}%"
+                     f" {entry['rows_on_mean']:4.1f} {entry['smc_median_us']:4.1f} {entry['build_median_us']:5.1f}"
+                     f" {entry['qp_median_us']:5.1f} {entry['qp_iterations_median']:2.0f} {tm.fallbacks:3d}"
+                     f" {tq.max_du_osqp:7.1e} {tq.max_du:7.1e}")
     if len(sizes) > 1:
         first, last = out["sizes"][str(sizes[0])], out["sizes"][str(sizes[-1])]  # type: ignore[index]
         out["growth_last_over_first"] = last["ours"]["median_us"] / first["ours"]["median_us"]
         out["growth_last_over_first_qp_every_tick"] = (last["ours_qp_every_tick"]["median_us"]
                                                       / first["ours_qp_every_tick"]["median_us"])
-        lines.append(f"cost growth {sizes[-1]} vs {sizes[0]} obstacles: {out['growth_last_over_first']:.2f}x "
-                     f"(QP every tick: {out['growth_last_over_first_qp_every_tick']:.2f}x) "
+        lines.append(f"     cost growth {sizes[-1]} vs {sizes[0]} obstacles: {out['growth_last_over_first']:.2f}x "
+                     f"(ours/QP {out['growth_last_over_first_qp_every_tick']:.2f}x) "
                      f"for {sizes[-1] / sizes[0]:.0f}x the obstacles")
-    print("\n".join(lines))
+    return out, lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.control_step", description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+    ap.add_argument("--kind", default="all", choices=("all",) + KINDS)
+    ap.add_argument("--ticks", type=int, default=1500, help="control ticks per obstacle count (50 Hz)")
+    ap.add_argument("--sizes", default=",".join(map(str, DEFAULT_SIZES)), help="comma-separated obstacle counts")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    try:
+        sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+    except ValueError:
+        ap.error(f"--sizes must be comma-separated integers, got {args.sizes!r}")
+    if not sizes or min(sizes) < 1 or args.ticks < 100:
+        ap.error("--sizes must be positive integers and --ticks >= 100")
+    kinds = KINDS if args.kind == "all" else (args.kind,)
+    print(f"control step: SMC + C3BF rows + QP, {args.ticks} ticks per size, median / p99 microseconds per tick\n"
+          "ours: SafetyFilter defaults (ProxSuite skipped on ticks whose nominal is already the optimum);"
+          " ours/QP: ProxSuite every tick\n"
+          "xOSQP: cvxpy+OSQP median / ours median; DAQP/QP: DAQP median / ours/QP median; on: mean rows on;"
+          " dOSQP, dDAQP: max |u - u_ours|", flush=True)
+    results = {}
+    for kind in kinds:
+        out, lines = bench_kind(kind, sizes, args.ticks, args.seed)
+        results[kind] = out
+        print("\n".join([lines[0], HEADER] + lines[1:]), flush=True)
     if args.json:
-        print(json.dumps(out))
+        print(json.dumps(results[kinds[0]] if len(kinds) == 1 else {"ticks": args.ticks, "kinds": results}))
     return 0
 
 
