@@ -200,7 +200,9 @@ class VehicleRunner:
         self.latency = RunningStats()  # newest mocap sample receive -> its setpoint sent (s)
         self.counters: dict[str, int] = {"ticks": 0, "setpoints": 0, "tick_errors": 0, "send_errors": 0,
                                          "skipped_deadlines": 0, "holds": 0, "offboard_entries": 0,
-                                         "qp_fallbacks": 0}
+                                         "qp_fallbacks": 0, "bad_telemetry": 0}
+        self._good_tel: Telemetry | None = None
+        self._bad_tel_t = math.nan
         self.log: FlightLog | None = None
         self.track_log: FlightLog | None = None
         self.error = ""
@@ -416,6 +418,28 @@ class VehicleRunner:
                 with contextlib.suppress(Exception):
                     await send_setpoint(self.link, self.adapter.brake(self.link.telemetry()))
 
+    def _telemetry_sample(self) -> Telemetry:
+        """The newest telemetry whose position and velocity are finite; a non-finite one is counted and
+        dropped (the last good one ages instead, so only a lasting problem trips the watchdog)."""
+        tel: Telemetry = self.link.telemetry()
+        finite = all(math.isfinite(c) for c in (*tel.p_enu_m, *tel.v_enu_mps[:2]))
+        if finite or not math.isfinite(tel.t_position_mono_s):
+            self._good_tel = tel
+            return tel
+        if tel.t_position_mono_s != self._bad_tel_t:
+            self._bad_tel_t = tel.t_position_mono_s
+            self.counters["bad_telemetry"] += 1
+        good = self._good_tel
+        if good is None:
+            return tel
+        # keep the link's newest mode/armed/heartbeat, the last good position and its age
+        return Telemetry(p_enu_m=good.p_enu_m, v_enu_mps=good.v_enu_mps, yaw_enu_rad=good.yaw_enu_rad,
+                         yaw_rate_enu_radps=good.yaw_rate_enu_radps, armed=tel.armed, mode=tel.mode,
+                         offboard=tel.offboard, landed_state=tel.landed_state,
+                         t_position_mono_s=good.t_position_mono_s, t_attitude_mono_s=good.t_attitude_mono_s,
+                         t_heartbeat_mono_s=tel.t_heartbeat_mono_s, t_landed_mono_s=tel.t_landed_mono_s,
+                         time_boot_ms=good.time_boot_ms)
+
     def _control_state(self, x: np.ndarray) -> np.ndarray:
         """The state the controller sees: rovers keep v above a small floor (h_v^-1 exists, ass:forward_motion)."""
         if self.model.kind == "quadrotor":
@@ -429,7 +453,7 @@ class VehicleRunner:
         t_start = time.perf_counter()
         now = tick.start_s
         link = self.link
-        tel: Telemetry = link.telemetry()
+        tel: Telemetry = self._telemetry_sample()
         dt = self.period_s
         pos_age = now - tel.t_position_mono_s if tel.has_position else math.inf
         hb_age = now - tel.t_heartbeat_mono_s

@@ -15,8 +15,9 @@ Actions, in increasing severity:
   loops; the vehicle stays in OFFBOARD/GUIDED, tracking resumes when the condition clears;
 * ``hold``: as brake, and the autopilot is asked for its own HOLD/BRAKE mode (the condition
   lasted ``hold_mode_after_s`` and our inputs cannot be trusted to come back);
-* ``abort``: the mission of this vehicle ends (land / stop, disarm). Link and telemetry loss latch
-  into ``abort`` when they clear unless ``resume_after_link_loss`` allows resuming.
+* ``abort``: the mission of this vehicle ends (land / stop, disarm). A lost link, and a telemetry
+  loss that lasted into ``hold``, latch into ``abort`` when they clear unless
+  ``resume_after_link_loss`` allows resuming; a short telemetry gap (braked, never held) resumes.
 
 The monitor never reads a clock: :meth:`FailsafeMonitor.update` gets ``now`` from the caller.
 """
@@ -79,6 +80,7 @@ class FailsafeMonitor:
 
     params: FailsafeParams = field(default_factory=FailsafeParams)
     _since: dict[str, float] = field(default_factory=dict)
+    _held: set[str] = field(default_factory=set)
     _fallback_since: float = math.nan
     _latched: str = ""
     counts: dict[str, int] = field(default_factory=dict)
@@ -115,9 +117,11 @@ class FailsafeMonitor:
                 self.counts[c] = self.counts.get(c, 0) + 1
         cleared = [c for c in self._since if c not in active]
         for c in cleared:
-            if c in (LINK_LOST, TELEMETRY_STALE) and not p.resume_after_link_loss and not self._latched:
+            lasting = c == LINK_LOST or c in self._held
+            if lasting and not p.resume_after_link_loss and not self._latched:
                 self._latched = c
             del self._since[c]
+            self._held.discard(c)
 
         if self._latched:
             return FailsafeStatus("abort", frozenset(active), math.nan, True,
@@ -126,8 +130,10 @@ class FailsafeMonitor:
             return FailsafeStatus("track", frozenset(), math.nan)
         since = min(self._since[c] for c in active)
         action: Action = "brake"
-        if (LINK_LOST in active or TELEMETRY_STALE in active) and now_s - since >= p.hold_mode_after_s:
-            action = "hold"
+        for c in (LINK_LOST, TELEMETRY_STALE):
+            if c in active and now_s - self._since[c] >= p.hold_mode_after_s:
+                action = "hold"
+                self._held.add(c)
         reason = ", ".join(sorted(active))
         if stale_bodies:
             reason += f" ({', '.join(stale_bodies)})"

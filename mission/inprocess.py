@@ -127,7 +127,8 @@ async def emulated_mission(
                              dropout=m.dropout, fmt=mocap_format, seed=cfg.run.seed)  # type: ignore[arg-type]
     obstacles = [MocapObstacle(o.name, o.radius_m, o.make_motion()) for o in cfg.obstacles if o.source == "scripted"]
     mocap = MocapPublisher(settings, obstacles, vehicle_radii={v.body: v.radius_m for v in chosen if v.radius_m > 0})
-    zcfg = dataclasses.replace(cfg.zenoh, connect=(endpoint,), listen=(), mode="peer", multicast_scouting=False)
+    # the app connects to the mocap; its own listen endpoints (if any) stay, so other publishers can reach it
+    zcfg = dataclasses.replace(cfg.zenoh, connect=(endpoint,), mode="peer", multicast_scouting=False)
     sysids = {v.name: sp.sysid for v, sp in zip(chosen, specs)}
     new_vehicles = tuple(dataclasses.replace(v, system_id=sysids[v.name]) if v.name in sysids else v
                          for v in cfg.vehicles)

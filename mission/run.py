@@ -1,0 +1,138 @@
+"""`coneguard run MISSION.toml`: fly a mission against external vehicles (or the in-process emulator).
+
+Vehicles with a MAVLink URL (``udpin://127.0.0.1:14540`` for PX4 SITL, ``udpout://127.0.0.1:14550`` /
+``serial:///dev/ttyACM0:57600`` for ArduPilot, ...) are flown over that link with the configured
+backend; vehicles with ``link = "sitl"`` are started on the in-process emulator (together with its
+mocap). Obstacle tracks come from Zenoh (``[zenoh]``: JSON on ``coneguard/mocap/<body>/pose`` or ROS 2
+PoseStamped CDR from zenoh-bridge-ros2dds on ``mocap/<body>/pose``).
+
+Before anything arms the mission is checked (`coneguard check`: reference feasibility, SMC gain,
+links, rates, watchdogs); a failing check refuses to fly unless ``--no-check``.
+Ctrl-C once: land / stop and disarm every vehicle, write everything. Exit 0 only if every vehicle
+completed with no collision.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import dataclasses
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from mission.config import MissionConfig, load_config
+
+
+def preflight(cfg: MissionConfig) -> tuple[bool, str]:
+    """coneguard check's verdict and report for a loaded mission."""
+    from mission.check import check_config, format_report
+    from mission.preflight import check_links, format_findings
+
+    checks = check_config(cfg)
+    findings = check_links(cfg)
+    ok = all(c.ok for c in checks) and not any(f.level == "error" for f in findings)
+    return ok, format_report(cfg.source, checks) + "\n" + format_findings(findings)
+
+
+async def fly_mission(cfg: MissionConfig, *, live: bool = True, plots: bool = True, stop: asyncio.Event | None = None,
+                      force_plain: bool = False, run_dir: Path | None = None) -> Any:
+    """Fly every vehicle of ``cfg``; the sitl ones on an in-process emulator. Returns the MissionResult."""
+    from mission.app import MissionApp, new_run_dir
+    from mission.inprocess import emulated_mission
+    from mission.liveview import live_view
+
+    bad = [v.name for v in cfg.vehicles if v.link == "sim"]
+    if bad:
+        raise ValueError(f"{cfg.source}: vehicle(s) {', '.join(bad)} have link = 'sim': use `coneguard simulate` "
+                         "for them, or give a MAVLink URL / 'sitl'")
+    stop = stop or asyncio.Event()
+    run_dir = run_dir or new_run_dir(cfg.run.log_dir)
+    async with contextlib.AsyncExitStack() as stack:
+        links: dict[str, Any] = {}
+        if any(v.link == "sitl" for v in cfg.vehicles):
+            run_dir.mkdir(parents=True, exist_ok=True)
+            em = await stack.enter_async_context(emulated_mission(cfg, event_log=run_dir / "emulator_events.jsonl"))
+            links.update(em.links)
+            # the emulated vehicles' mocap joins the configured Zenoh session: connect to both
+            z = dataclasses.replace(cfg.zenoh, connect=tuple(dict.fromkeys((*cfg.zenoh.connect, em.zenoh_endpoint))))
+            cfg = dataclasses.replace(cfg, zenoh=z, vehicles=tuple(
+                em.cfg.vehicle(v.name) if v.link == "sitl" else v for v in cfg.vehicles))
+        app = MissionApp(cfg, links=links, run_dir=run_dir, stop=stop, plots=plots)
+        view = asyncio.ensure_future(live_view(lambda: app.statuses, force_plain=force_plain,
+                                               title=f"coneguard run -> {run_dir}")) if live else None
+        try:
+            return await app.run()
+        finally:
+            if view is not None:
+                view.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await view
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("mission", type=Path, metavar="MISSION.toml", help="the mission file")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="override run.duration_s")
+    parser.add_argument("--log-dir", default=None, metavar="DIR", help="override run.log_dir")
+    parser.add_argument("--no-check", action="store_true", help="fly even if `coneguard check` fails (not advised)")
+    parser.add_argument("--no-live", action="store_true", help="no live view")
+    parser.add_argument("--plain", action="store_true", help="plain status lines even on a terminal")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_config(args.mission)
+    r = cfg.run
+    if args.duration is not None:
+        if not 0.0 < args.duration <= 3600.0:
+            raise ValueError(f"--duration {args.duration}: allowed (0, 3600] s")
+        r = dataclasses.replace(r, duration_s=float(args.duration))
+    if args.log_dir is not None:
+        r = dataclasses.replace(r, log_dir=str(args.log_dir))
+    cfg = dataclasses.replace(cfg, run=r)
+    ok, report = preflight(cfg)
+    if not ok:
+        print(report, file=sys.stderr)
+        if not args.no_check:
+            print("coneguard run: the mission does not pass `coneguard check`; not arming (--no-check overrides)",
+                  file=sys.stderr)
+            return 1
+    result = asyncio.run(_main(cfg, args))
+    for v in result.vehicles:
+        m = v.metrics
+        print(f"{v.name}: {'completed' if v.completed else 'NOT completed'}"
+              f"{' (' + v.error + ')' if v.error else ''} rmse_m={m.get('rmse_m')} "
+              f"min_clearance_m={m.get('min_clearance_m')} collisions={m.get('collisions')} "
+              f"qp_fallbacks={m.get('qp_fallbacks')} jitter_p99_us={v.stats.get('jitter_p99_us')}")
+    print(f"run written to {result.run_dir}")
+    return 0 if result.ok else 1
+
+
+async def _main(cfg: MissionConfig, args: argparse.Namespace) -> Any:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    task = asyncio.current_task()
+    presses = 0
+
+    def on_sigint() -> None:
+        nonlocal presses
+        presses += 1
+        if presses == 1:
+            print("\nconeguard run: stopping: landing / stopping every vehicle (Ctrl-C again to quit now)",
+                  file=sys.stderr, flush=True)
+            stop.set()
+        elif task is not None:
+            task.cancel()
+
+    with contextlib.suppress(NotImplementedError, RuntimeError):
+        loop.add_signal_handler(signal.SIGINT, on_sigint)
+    try:
+        return await fly_mission(cfg, live=not args.no_live and cfg.app.live_view, plots=not args.no_plots,
+                                 stop=stop, force_plain=args.plain)
+    except asyncio.CancelledError:
+        raise KeyboardInterrupt from None
+    finally:
+        with contextlib.suppress(Exception):
+            loop.remove_signal_handler(signal.SIGINT)

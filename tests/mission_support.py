@@ -1,0 +1,118 @@
+"""Shared helpers of the mission tests: small missions, the in-process emulator, ground-truth monitors.
+
+Every flight is the real thing on loopback: MAVLink over UDP to sitl.emulator, obstacle poses over
+Zenoh from its mocap (mission.inprocess), the real SMC / ProxSuite QP (mission.app). Waits are on
+conditions with timeouts; the only timed quantity is the mission duration itself.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from pathlib import Path
+from typing import Any, Awaitable, Callable
+
+from mission.config import MissionConfig, parse_config
+
+REFS = {
+    "quadrotor": {"type": "circle", "radius_m": 1.0, "omega_radps": 0.5},
+    "ackermann": {"type": "circle", "radius_m": 1.5, "omega_radps": 0.5},
+    "diffdrive": {"type": "circle", "radius_m": 0.5, "omega_radps": 0.3},
+}
+LIMITS = {
+    "quadrotor": {"v_max_mps": 2.0, "accel_max_mps2": 3.0},
+    "ackermann": {"v_min_mps": 0.25, "v_max_mps": 3.0, "accel_max_mps2": 3.0, "steer_max_rad": 0.4},
+    "diffdrive": {"v_min_mps": 0.05, "v_max_mps": 0.26, "accel_max_mps2": 1.0, "yaw_rate_max_radps": 2.0},
+}
+CONTROLLER = {"quadrotor": {"K": 1.0}, "ackermann": {"K": 1.0}, "diffdrive": {"K": 0.3, "c": [1.0, 1.0]}}
+D_BAR = {"quadrotor": 0.2, "ackermann": 0.2, "diffdrive": 0.05}
+
+
+def vehicle(name: str, kind: str, autopilot: str, center: tuple[float, float], **extra: Any) -> dict[str, Any]:
+    ref = dict(REFS[kind], center_enu_m=list(center))
+    v: dict[str, Any] = {"name": name, "kind": kind, "autopilot": autopilot, "link": "sitl", "altitude_m": 1.2,
+                         "radius_m": 0.2 if kind != "diffdrive" else 0.12, "limits": dict(LIMITS[kind]),
+                         "controller": dict(CONTROLLER[kind]), "reference": ref,
+                         "safety": {"d_bar": D_BAR[kind]}, "disturbance": {"d_bar": D_BAR[kind]}}
+    for k, val in extra.items():
+        if isinstance(val, dict) and isinstance(v.get(k), dict):
+            v[k] = {**v[k], **val}
+        else:
+            v[k] = val
+    return v
+
+
+def mission(vehicles: list[dict[str, Any]], obstacles: list[dict[str, Any]] | None = None, *, duration_s: float = 10.0,
+            log_dir: Path, **top: Any) -> MissionConfig:
+    doc: dict[str, Any] = {
+        "version": 1, "name": "test",
+        "run": {"duration_s": duration_s, "control_rate_hz": 50.0, "seed": 3, "log_dir": str(log_dir)},
+        "safety": {"sensing_radius_m": 1.5, "max_obstacles": 8},
+        "app": {"live_view": False, "track_wait_s": 5.0, "land_timeout_s": 15.0},
+        "vehicles": vehicles, "obstacles": obstacles or [],
+    }
+    for k, val in top.items():
+        doc[k] = {**doc.get(k, {}), **val} if isinstance(val, dict) else val
+    return parse_config(doc, "test-mission")
+
+
+async def until(cond: Callable[[], bool], timeout_s: float, what: str, period_s: float = 0.005) -> float:
+    """Wait for a condition (polled, with a timeout); returns the monotonic time it became true."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: not within {timeout_s} s")
+        await asyncio.sleep(period_s)
+    return time.monotonic()
+
+
+class TruthMonitor:
+    """Samples the emulator's ground truth at every control tick of the app (on_tick hook)."""
+
+    def __init__(self) -> None:
+        self.em: Any = None
+        self.min_clearance: dict[str, float] = {}
+        self.targets: dict[str, set[str]] = {}
+        self.track_rows: dict[str, list[dict[str, Any]]] = {}
+
+    def on_tick(self, runner: Any, row: dict[str, Any]) -> None:
+        from mission.inprocess import truth_clearance
+
+        name = runner.v.name
+        if self.em is None:
+            return
+        if runner.phase in ("track", "offboard", "prestream", "stop", "land"):
+            c = truth_clearance(self.em, name)
+            self.min_clearance[name] = min(self.min_clearance.get(name, math.inf), c)
+        if runner.phase == "track":
+            self.targets.setdefault(name, set()).add(self.em.sim(name).target_kind)
+            self.track_rows.setdefault(name, []).append(row)
+
+
+async def fly(cfg: MissionConfig, run_dir: Path, *, monitor: TruthMonitor | None = None,
+              during: Callable[[Any, Any], Awaitable[None]] | None = None, timeout_s: float = 90.0,
+              **emkw: Any) -> tuple[Any, Any]:
+    """Fly ``cfg`` on the in-process emulator; ``during(em, app)`` runs concurrently. Returns (result, em)."""
+    from mission.app import MissionApp
+    from mission.inprocess import emulated_mission
+
+    monitor = monitor or TruthMonitor()
+
+    async def main() -> tuple[Any, Any]:
+        async with emulated_mission(cfg, **emkw) as em:
+            monitor.em = em
+            app = MissionApp(em.cfg, links=em.links, run_dir=run_dir, plots=False, on_tick=monitor.on_tick)
+            if during is None:
+                return await app.run(), em
+            side = asyncio.ensure_future(during(em, app))
+            try:
+                result = await app.run()
+            finally:
+                if not side.done():
+                    side.cancel()
+            if side.done() and not side.cancelled() and side.exception() is not None:
+                raise side.exception()  # type: ignore[misc]
+            return result, em
+
+    return await asyncio.wait_for(main(), timeout_s)

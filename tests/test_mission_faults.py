@@ -1,0 +1,302 @@
+"""Faults during a real closed-loop flight (emulator over UDP, mocap over Zenoh, all on loopback).
+
+* telemetry stops (the autopilot's position stream is switched off): the app brakes within 0.5 s and
+  asks for HOLD when the loss lasts; the mission of that vehicle then ends;
+* the obstacle's mocap stops: its track goes stale, the vehicle brakes, and tracking resumes when the
+  samples come back;
+* the QP is made infeasible (a fast obstacle against a vehicle with almost no acceleration): the
+  filter's braking fallback is used and logged, the loop keeps its rate, nothing crashes;
+* malformed Zenoh payloads and NaNs (and a NaN MAVLink position): counted and dropped, flight unaffected;
+* the app process is SIGKILLed mid-flight: its flight log is readable up to the last flushed tick and
+  the emulator's own offboard-loss failsafe takes the vehicle to Hold.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("sitl.emulator")
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+from mission.flightlog import read_flightlog  # noqa: E402
+from tests.mission_support import TruthMonitor, fly, mission, until, vehicle  # noqa: E402
+from tests.sitl_support import RawClient  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+async def track_phase(app, name: str, timeout_s: float = 20.0) -> float:
+    return await until(lambda: any(r.v.name == name and r.phase == "track" for r in app.runners), timeout_s,
+                       f"{name} tracking")
+
+
+async def raw_gcs(em, name: str) -> RawClient:
+    """An independent GCS on the vehicle's port (what a second ground station would be)."""
+    c = await RawClient.connect(em.vehicle(name).port)
+    c.heartbeat()
+    await c.wait_for("HEARTBEAT", timeout_s=3.0)
+    return c
+
+
+def test_telemetry_stop_brakes_within_half_a_second_then_holds(tmp_path: Path) -> None:
+    cfg = mission([vehicle("quad", "quadrotor", "px4", (0.0, 0.0))], duration_s=30.0, log_dir=tmp_path,
+                  app={"land_timeout_s": 8.0})
+    marks: dict[str, float] = {}
+
+    async def during(em, app) -> None:
+        await track_phase(app, "quad")
+        runner = app.runners[0]
+        await until(lambda: runner.status.t_track_s > 2.0, 10.0, "2 s of tracking")
+        sim = em.sim("quad")
+        assert sim.target_kind == "accel"  # tracking: PX4 accel x,y + position z
+        gcs = await raw_gcs(em, "quad")
+        ack = await gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1)
+        assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+        link = runner.link
+        # the last position that reached the app: its stamp stops moving
+        last = link.telemetry().t_position_mono_s
+        await until(lambda: time.monotonic() - link.telemetry().t_position_mono_s > 0.1, 2.0, "position stream off")
+        last = link.telemetry().t_position_mono_s
+        t_brake = await until(lambda: sim.target_kind == "velocity", 2.0, "brake setpoint executed", 0.002)
+        marks["delay"] = t_brake - last
+        await until(lambda: em.vehicle("quad").mode_name == "LOITER", 5.0, "HOLD asked for after a lasting loss")
+        marks["hold"] = time.monotonic() - last
+        speed = float(np.hypot(*sim.v_enu_mps[:2]))
+        marks["speed"] = speed
+        # the stream comes back (default rate): the loss lasted into HOLD, resume is not allowed -> mission ends
+        await gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0)
+        gcs.close()
+
+    result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during, timeout_s=90.0))
+    assert marks["delay"] <= 0.5, f"braked {marks['delay']:.3f} s after the last position"
+    assert marks["hold"] < 0.25 + 1.0 + 1.5
+    assert marks["speed"] < 0.2  # the brake really stopped it (its own loops, our zero-velocity setpoint)
+    r = result.vehicles[0]
+    assert not r.completed and "telemetry_stale" in r.error, r.error
+    assert not em.vehicle("quad").armed and em.sim("quad").on_ground  # landed and disarmed afterwards
+    data = read_flightlog(r.run_dir / "flight.csv")
+    fs = [str(f) for f in data["failsafe"]]
+    assert any(f.startswith("brake:telemetry_stale") for f in fs) and any(f.startswith("hold:telemetry_stale") for f in fs)
+    assert "abort" in " ".join(fs)
+    assert r.stats["tick_errors"] == 0 and r.stats["holds"] >= 1
+
+
+def test_obstacle_mocap_stop_makes_the_track_stale_and_the_vehicle_brake(tmp_path: Path) -> None:
+    # a static obstacle in the middle of the circle: always inside the sensing radius, never approached
+    obstacles = [{"name": "post", "radius_m": 0.2, "motion": "static", "p_enu_m": [0.0, 0.0]}]
+    cfg = mission([vehicle("quad", "quadrotor", "px4", (0.0, 0.0))], obstacles, duration_s=9.0, log_dir=tmp_path)
+    marks: dict[str, float] = {}
+
+    async def during(em, app) -> None:
+        await track_phase(app, "quad")
+        runner = app.runners[0]
+        await until(lambda: runner.status.t_track_s > 1.5, 10.0, "tracking")
+        sim = em.sim("quad")
+        saved = em.mocap.obstacles
+        em.mocap.obstacles = ()  # the mocap loses the body
+        t_stop = time.monotonic()
+        t_brake = await until(lambda: sim.target_kind == "velocity", 3.0, "brake on a stale track", 0.002)
+        marks["delay"] = t_brake - t_stop
+        assert "track_stale" in runner.fs.label
+        await until(lambda: float(np.hypot(*sim.v_enu_mps[:2])) < 0.1, 4.0, "stopped")
+        em.mocap.obstacles = saved  # samples again: fresh track, tracking resumes
+        await until(lambda: sim.target_kind == "accel", 3.0, "tracking resumed")
+        marks["resumed"] = time.monotonic()
+
+    result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during))
+    r = result.vehicles[0]
+    assert r.completed, r.error  # a stale track brakes but does not end the mission
+    assert 0.5 - 0.05 <= marks["delay"] <= 0.5 + 0.3, marks["delay"]  # track_max_age_s = 0.5
+    data = read_flightlog(r.run_dir / "log.csv")
+    assert any(str(f).startswith("brake:track_stale") for f in data["failsafe"])
+    assert np.all(np.isfinite(data["age_post_s"])) and np.nanmax(data["age_post_s"]) > 0.5
+
+
+def test_infeasible_qp_falls_back_logs_it_and_keeps_the_loop_running(tmp_path: Path) -> None:
+    # a vehicle that can barely accelerate and an obstacle rushing at it at 2 m/s: no input satisfies the row
+    quad = vehicle("quad", "quadrotor", "px4", (0.0, 0.0), limits={"accel_max_mps2": 0.2, "v_max_mps": 1.0},
+                   reference={"radius_m": 0.3, "omega_radps": 0.5})
+    obstacles = [{"name": "rush", "radius_m": 0.3, "motion": "constant_velocity", "p0_enu_m": [-12.0, 0.0],
+                  "v_enu_mps": [2.0, 0.0]}]
+    cfg = mission([quad], obstacles, duration_s=8.0, log_dir=tmp_path, safety={"sensing_radius_m": 5.0})
+    result, em = asyncio.run(fly(cfg, tmp_path / "run"))
+    r = result.vehicles[0]
+    data = read_flightlog(r.run_dir / "log.csv")
+    status = [str(s) for s in data["status"]]
+    fb = data["fallback"] > 0.5
+    assert fb.any(), f"the QP never fell back: {set(status)}"
+    assert all(s.startswith("fallback") for s, f in zip(status, fb) if f)
+    assert r.metrics["qp_fallbacks"] == int(fb.sum()) > 0
+    assert r.stats["tick_errors"] == 0 and r.completed, r.error  # no crash, the mission went on
+    # the loop kept its rate through the fallback ticks (no tick lost)
+    ticks = data["tick"]
+    assert np.all(np.diff(ticks) >= 1) and abs(np.median(data["period_s"][fb]) - 0.02) < 0.003
+    # what went out during a fallback is the filter's braking input, never the nominal one
+    u = np.stack([data["u_1"][fb], data["u_2"][fb]], -1)
+    u_smc = np.stack([data["u_smc_1"][fb], data["u_smc_2"][fb]], -1)
+    assert np.all(np.abs(u) <= 0.2 + 1e-6)
+    assert np.max(np.linalg.norm(u - u_smc, axis=1)) > 0.0 or np.allclose(u_smc, 0.0)
+
+
+def test_malformed_payloads_and_nans_are_counted_and_dropped(tmp_path: Path) -> None:
+    from links.pose_codec import encode_pose_json
+    from links.zenoh_feed import PosePublisher, open_session
+
+    from mission.inprocess import free_tcp_port
+
+    obstacles = [{"name": "post", "radius_m": 0.2, "motion": "static", "p_enu_m": [0.0, 0.0]}]
+    app_ep = f"tcp/127.0.0.1:{free_tcp_port()}"  # the app listens here too: a second (rogue) publisher
+    cfg = mission([vehicle("quad", "quadrotor", "px4", (0.0, 0.0))], obstacles, duration_s=7.0, log_dir=tmp_path,
+                  zenoh={"listen": [app_ep]})
+    bad = [
+        b"", b"not json", b"[1, 2, 3]", b'{"t": 1.0}',
+        b'{"t": 1.0, "p_enu_m": [NaN, 0, 0]}', b'{"t": 1.0, "p_enu_m": [1e400, 0, 0]}',
+        b'{"t": 1.0, "p_enu_m": [1, 2, 3, 4]}', b'{"t": "now", "p_enu_m": [1, 2, 3]}',
+        b"\x00\x01\x00\x00garbage-cdr", bytes(range(256)) * 4,
+    ]
+    marks: dict[str, float] = {}
+
+    async def during(em, app) -> None:
+        await track_phase(app, "quad")
+        runner = app.runners[0]
+        await until(lambda: runner.status.t_track_s > 1.0, 10.0, "tracking")
+        session = await asyncio.to_thread(open_session, [app_ep], [])
+        pub = PosePublisher(session)
+        before = sum(app.feed.drops.values())
+        try:
+            for _ in range(5):
+                for payload in bad:
+                    pub.put_raw("post", payload)
+                pub.put_raw("ghost", encode_pose_json(1.0, (0.0, 0.0, 0.0)))  # valid, but no such body
+            await until(lambda: sum(app.feed.drops.values()) - before >= 5 * len(bad), 5.0, "drops counted")
+            await until(lambda: app.hub.counters["ignored"] >= 1, 5.0, "unknown body ignored")  # keep-latest: coalesced
+        finally:
+            pub.close()
+            session.close()
+        # a NaN position over MAVLink from the autopilot itself (an estimator glitch): sent from its own socket
+        ev = em.vehicle("quad")
+        for _ in range(3):
+            ev.send(mavlink.MAVLink_local_position_ned_message(0, math.nan, math.nan, math.nan, 0.0, 0.0, 0.0))
+        await until(lambda: runner.counters["bad_telemetry"] >= 1, 3.0, "NaN telemetry counted")
+        marks["err"] = runner.status.err_m
+
+    result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during))
+    r = result.vehicles[0]
+    assert r.completed, r.error
+    drops = result.feed_drops
+    for reason in ("empty", "bad_json", "not_object", "missing_field", "non_finite", "wrong_shape", "wrong_type"):
+        assert drops.get(reason, 0) >= 5, (reason, drops)
+    assert sum(drops.values()) >= 5 * len(bad)
+    assert r.stats["tick_errors"] == 0 and r.stats["bad_telemetry"] >= 1
+    data = read_flightlog(r.run_dir / "log.csv")
+    assert not any(str(f) for f in data["failsafe"] if str(f) not in ("", "nan"))  # nothing tripped
+    assert np.all(np.isfinite(data["u_1"])) and np.all(np.isfinite(data["p_x_m"]))
+    t = data["t_s"]
+    err = np.hypot(data["e1_x_m"], data["e1_y_m"])
+    assert float(np.max(err[t > 3.0])) < 0.15  # tracking unaffected
+
+
+MISSION_TOML = """
+version = 1
+[run]
+duration_s = 60.0
+log_dir = "{log_dir}"
+[app]
+live_view = false
+track_wait_s = 5.0
+[zenoh]
+connect = ["{endpoint}"]
+[safety]
+sensing_radius_m = 1.5
+[[vehicles]]
+name = "quad"
+kind = "quadrotor"
+autopilot = "px4"
+link = "{url}"
+system_id = {sysid}
+altitude_m = 1.2
+[vehicles.limits]
+v_max_mps = 2.0
+accel_max_mps2 = 3.0
+[vehicles.reference]
+type = "circle"
+center_enu_m = [0.0, 0.0]
+radius_m = 1.0
+omega_radps = 0.5
+[[obstacles]]
+name = "post"
+radius_m = 0.2
+source = "zenoh"
+"""
+
+
+def test_sigkill_mid_flight_leaves_a_readable_log_and_the_emulator_holds(tmp_path: Path) -> None:
+    """`coneguard run` in its own process against the emulator here; SIGKILL it while it tracks."""
+    from mission.inprocess import emulated_mission
+
+    obstacles = [{"name": "post", "radius_m": 0.2, "motion": "static", "p_enu_m": [0.0, 0.0]}]
+    cfg = mission([vehicle("quad", "quadrotor", "px4", (0.0, 0.0))], obstacles, log_dir=tmp_path)
+    out: dict[str, object] = {}
+
+    async def main() -> None:
+        async with emulated_mission(cfg) as em:
+            for link in em.links.values():  # the app in the subprocess brings its own link
+                await link.close()
+            ev = em.vehicle("quad")
+            toml = MISSION_TOML.format(log_dir=tmp_path / "runs", endpoint=em.zenoh_endpoint,
+                                       url=f"udpout://127.0.0.1:{ev.port}", sysid=ev.system_id)
+            path = tmp_path / "mission.toml"
+            path.write_text(toml)
+            log = open(tmp_path / "app.log", "wb")
+            proc = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "mission.cli", "run", str(path), "--no-live", "--no-plots",
+                cwd=str(REPO), stdout=log, stderr=subprocess.STDOUT)
+            try:
+                def flight_csv() -> Path | None:
+                    found = list((tmp_path / "runs").glob("*/quad/flight.csv"))
+                    return found[0] if found else None
+
+                def tracked_rows() -> int:
+                    p = flight_csv()
+                    return 0 if p is None else sum(b",track," in line for line in p.read_bytes().split(b"\n"))
+
+                await until(lambda: tracked_rows() > 100, 40.0, "two seconds of tracking in the app's log", 0.05)
+                assert ev.mode_name == "OFFBOARD"
+                proc.send_signal(signal.SIGKILL)
+                t_kill = time.monotonic()
+                await asyncio.wait_for(proc.wait(), 10.0)
+                out["rc"] = proc.returncode
+                await until(lambda: ev.mode_name == "LOITER", 5.0, "the emulator's offboard-loss failsafe")
+                out["failsafe_after_s"] = time.monotonic() - t_kill
+                out["log"] = flight_csv()
+                out["failsafes"] = ev.counters["failsafes"]
+            finally:
+                if proc.returncode is None:
+                    proc.kill()
+                    await proc.wait()
+                log.close()
+
+    asyncio.run(asyncio.wait_for(main(), 90.0))
+    assert out["rc"] == -signal.SIGKILL
+    # PX4 COM_OF_LOSS_T = 1 s (emulator default), then COM_OBL_RC_ACT -> Hold
+    assert out["failsafe_after_s"] < 1.0 + 1.5 and out["failsafes"] >= 1
+    data = read_flightlog(out["log"])
+    assert data.rows > 100
+    assert np.all(np.diff(data["tick"]) >= 1)  # every row intact and in order, up to the last flush
+    phases = [str(p) for p in data["phase"]]
+    assert phases[-1] == "track"
+    assert np.all(np.isfinite(data["t_mono_s"]))
+    meta = json.loads((Path(out["log"]).parent / "meta.json").read_text())
+    assert meta["vehicle"] == "quad"

@@ -1,0 +1,176 @@
+"""Pure parts of the mission app, on an injected clock: the tick schedule, the watchdogs, the obstacle hub,
+the live view's text."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import math
+
+import numpy as np
+import pytest
+
+from links.pose_codec import PoseSample
+from mission.app import VehicleStatus
+from mission.failsafe import LINK_LOST, QP_FALLBACK, TELEMETRY_STALE, TRACK_STALE, FailsafeMonitor, FailsafeParams
+from mission.liveview import live_view, plain_line, progress
+from mission.timing import ManualClock, TickSchedule
+from mission.tracks import PARK_DISTANCE_M, BodySpec, ObstacleHub, clearance_m
+
+# ---------------------------------------------------------------- tick schedule
+
+
+def test_tick_schedule_keeps_deadlines_measures_jitter_and_skips_overruns() -> None:
+    async def main() -> list:
+        clock = ManualClock(100.0)
+        sched = TickSchedule(clock, 50.0, phase_s=0.005)
+        ticks: list = []
+        done = False
+
+        async def driver() -> None:
+            # the loop wakes 0.3 ms late each time; once, the work after tick 5 stalls the loop for 100 ms
+            k = 0
+            while not done:
+                if not clock._waiters:
+                    await asyncio.sleep(0)
+                    continue
+                due = clock._waiters[0][0]
+                clock.advance(due - clock.now() + 0.0003)
+                await asyncio.sleep(0)
+                if k == 5:
+                    clock.advance(0.1)
+                k += 1
+
+        d = asyncio.ensure_future(driver())
+        for _ in range(12):
+            ticks.append(await sched.next())
+        done = True
+        await d
+        return ticks
+
+    ticks = asyncio.run(asyncio.wait_for(main(), 10.0))
+    t0 = 100.005
+    for tk in ticks[:6]:
+        assert tk.deadline_s == pytest.approx(t0 + 0.02 * tk.index)  # no drift from waking late
+        assert tk.jitter_s == pytest.approx(0.0003)
+        assert tk.skipped == 0
+    assert [tk.index for tk in ticks[:7]] == list(range(7))
+    assert ticks[6].jitter_s == pytest.approx(0.0803)  # released late by the stall: measured, not hidden
+    after = ticks[7]
+    assert after.skipped == 4 and after.index == 11  # missed deadlines are skipped, not burst out
+    assert after.deadline_s == pytest.approx(t0 + 0.02 * 11) and after.jitter_s == pytest.approx(0.0003)
+    assert all(b.index == a.index + 1 for a, b in zip(ticks[7:], ticks[8:]))
+    with pytest.raises(ValueError, match="rate"):
+        TickSchedule(ManualClock(), 0.0)
+
+
+# ---------------------------------------------------------------- watchdogs
+
+
+def fresh(mon: FailsafeMonitor, t: float, **kw):
+    args = dict(heartbeat_age_s=0.1, position_age_s=0.01, track_ages_s={}, qp_fallback=False)
+    args.update(kw)
+    return mon.update(t, **args)
+
+
+def test_telemetry_gap_brakes_at_once_holds_when_lasting_and_latches_abort() -> None:
+    mon = FailsafeMonitor(FailsafeParams(telemetry_timeout_s=0.25, hold_mode_after_s=1.0))
+    assert fresh(mon, 0.0).action == "track"
+    s = fresh(mon, 0.3, position_age_s=0.3)
+    assert s.action == "brake" and TELEMETRY_STALE in s.conditions and s.label == "brake:telemetry_stale"
+    assert fresh(mon, 1.29, position_age_s=1.29).action == "brake"
+    assert fresh(mon, 1.31, position_age_s=1.31).action == "hold"
+    back = fresh(mon, 2.0, position_age_s=0.01)
+    assert back.action == "abort" and back.latched_abort  # held, then came back: not allowed to resume
+    assert fresh(mon, 5.0).action == "abort"  # latched
+    assert mon.counts[TELEMETRY_STALE] == 1
+
+
+def test_short_telemetry_gap_resumes_and_resume_policy_for_link_loss() -> None:
+    mon = FailsafeMonitor(FailsafeParams(telemetry_timeout_s=0.25, hold_mode_after_s=1.0))
+    assert fresh(mon, 0.3, position_age_s=0.3).action == "brake"
+    assert fresh(mon, 0.5, position_age_s=0.01).action == "track"  # braked only: resumes
+    # link loss latches unless resume is allowed
+    assert fresh(mon, 3.0, heartbeat_age_s=2.5).action == "brake"
+    assert fresh(mon, 3.2, heartbeat_age_s=0.1).action == "abort"
+    ok = FailsafeMonitor(FailsafeParams(resume_after_link_loss=True))
+    assert fresh(ok, 3.0, heartbeat_age_s=math.inf).action == "brake"  # never heard: lost
+    assert fresh(ok, 4.5, heartbeat_age_s=3.0).action == "hold"
+    assert fresh(ok, 5.0, heartbeat_age_s=0.1).action == "track"
+
+
+def test_stale_track_brakes_and_recovers_qp_fallback_needs_a_streak() -> None:
+    mon = FailsafeMonitor(FailsafeParams(track_max_age_s=0.5, qp_fallback_hold_s=1.0))
+    s = fresh(mon, 1.0, track_ages_s={"walker": 0.6, "car": 0.01})
+    assert s.action == "brake" and TRACK_STALE in s.conditions and "walker" in s.reason and "car" not in s.reason
+    assert fresh(mon, 1.1, track_ages_s={"walker": 0.01}).action == "track"
+    assert fresh(mon, 2.0, qp_fallback=True).action == "track"
+    assert fresh(mon, 2.9, qp_fallback=True).action == "track"
+    s = fresh(mon, 3.01, qp_fallback=True)
+    assert s.action == "brake" and QP_FALLBACK in s.conditions
+    assert fresh(mon, 3.05, qp_fallback=False).action == "track"
+    assert fresh(mon, 3.1, qp_fallback=True).action == "track"  # the streak starts again
+    nan = fresh(mon, 4.0, position_age_s=math.nan, heartbeat_age_s=math.nan)
+    assert {TELEMETRY_STALE, LINK_LOST} <= nan.conditions  # NaN ages count as stale
+    with pytest.raises(ValueError, match="telemetry_timeout_s"):
+        FailsafeParams(telemetry_timeout_s=0.0)
+
+
+# ---------------------------------------------------------------- obstacle hub
+
+
+def sample(body: str, t_sender: float, t_recv: float, p: tuple[float, float]) -> PoseSample:
+    return PoseSample(body, t_sender, (p[0], p[1], 0.0), None, None, t_recv, "json")
+
+
+def test_hub_tracks_in_sender_time_and_queries_at_local_now() -> None:
+    """The sender clock has another epoch and runs 10 % slow; the estimate at local `now` is still right."""
+    hub = ObstacleHub([BodySpec("walker", 0.2), BodySpec("car", 0.3, "constant_velocity", "car")], {"mocap/w1/pose": "walker"})
+    v = np.array([0.5, -0.2])
+    for k in range(240):  # 2 s at 120 Hz of local time
+        t_local = 1000.0 + k / 120
+        t_sender = 5.0 + 0.9 * (t_local - 1000.0)  # slow sender clock, other epoch
+        p = np.array([1.0, 2.0]) + v * (t_sender - 5.0)
+        hub.on_sample(sample("walker", t_sender, t_local + 0.0004, tuple(p)))
+    hub.on_sample(sample("ghost", 1.0, 1000.0, (0.0, 0.0)))  # not configured: ignored
+    now = 1000.0 + 239 / 120 + 0.0004 + 0.1  # 0.1 s after the newest sample arrived
+    vo = hub.for_vehicle(["walker", "car"], now, np.array([0.0, 0.0]))
+    assert vo.names == ("walker", "car") and vo.seen.tolist() == [True, False]
+    t_sender_now = 5.0 + 0.9 * (239 / 120) + 0.1  # newest stamp + local elapsed
+    np.testing.assert_allclose(vo.obstacles.p[0], np.array([1.0, 2.0]) + v * (t_sender_now - 5.0), atol=2e-3)
+    np.testing.assert_allclose(vo.obstacles.v[0], v, atol=1e-2)  # velocity in the sender's time base
+    assert vo.age_s[0] == pytest.approx(0.1, abs=1e-9)
+    assert np.linalg.norm(vo.obstacles.p[1]) > 0.9 * PARK_DISTANCE_M and math.isinf(vo.age_s[1])  # unseen: parked
+    assert hub.counters["ignored"] == 1 and hub.missing(["walker", "car"]) == ["car"]
+    hub.on_sample(sample("mocap/w1/pose", 7.0, 1002.0, (0.0, 0.0)))  # an explicit key aliases to its body
+    assert hub.counters["accepted"] == 241
+    hub.on_sample(sample("walker", 6.0, 1003.0, (0.0, 0.0)))  # out of order in sender time: rejected
+    assert hub.counters["rejected"] == 1
+    np.testing.assert_allclose(clearance_m(np.zeros(2), 0.1, np.array([[1.0, 0.0]]), np.array([0.2])), [0.7])
+
+
+# ---------------------------------------------------------------- live view
+
+
+def test_live_view_prints_plain_lines_on_a_pipe() -> None:
+    s = VehicleStatus("car", "ackermann", "ardupilot", phase="track", mode="GUIDED", armed=True, err_m=0.0123,
+                      clearance_m=0.42, nearest="walker", qp_status="solved", qp_active=1, setpoint_rate_hz=50.0,
+                      t_track_s=10.0, duration_s=40.0, failsafe="brake:track_stale")
+    line = plain_line(s)
+    for part in ("car", "track", "GUIDED", "err=0.012m", "clear=0.42m(walker)", "active (1 rows)", "sp=50Hz",
+                 "progress=25%", "FAILSAFE brake:track_stale"):
+        assert part in line, (part, line)
+    assert progress(s) == 0.25
+
+    async def main() -> str:
+        out = io.StringIO()  # not a TTY
+        task = asyncio.ensure_future(live_view(lambda: [s], stream=out))
+        while "car" not in out.getvalue():
+            await asyncio.sleep(0.01)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        return out.getvalue()
+
+    text = asyncio.run(asyncio.wait_for(main(), 10.0))
+    assert "\x1b[" not in text and text.count("car ") >= 2  # plain text, a final line on exit
