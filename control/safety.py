@@ -367,6 +367,15 @@ class SafetyFilter:
         info = res.info
         return info.status, res.x, int(info.iter), int(info.iter_ext)
 
+    def _duals_ok(self) -> bool:
+        """Every row and every slack has an infinite upper bound, so at a KKT point their ProxSuite
+        multipliers (z < 0: lower bound active, z > 0: upper bound active) are <= 0. ProxSuite 0.8 can
+        report PROXQP_SOLVED after a warm start with z > 0 on a row whose lower bound is the active one
+        (its residuals and duality gap do not see it), at a point that is not the optimum."""
+        z = self._qp.results.z.tolist()
+        m = self.m
+        return max(z[:m] + z[m + 2:], default=0.0) <= _DUAL_TOL
+
     # ------------------------------------------------------------------ activation (hazard 3)
     def _prev_state(self, n: int) -> tuple[Array, Array]:
         if self._on.shape[0] == n:
@@ -719,6 +728,10 @@ class SafetyFilter:
                 status = "fallback_infeasible"
             elif st != _SOLVED or not math.isfinite(sum(zl)):
                 status = "fallback_not_converged"
+            elif not self._duals_ok():
+                # "solved" with a multiplier of the wrong sign: not a KKT point, u is suboptimal (seen
+                # after warm starts: 4e-3 off in u); a cold retry finds the optimum
+                status = "fallback_not_converged"
             else:
                 # the box is exact after clipping; every hard row is re-verified at the clipped u
                 u0 = min(max(zl[0], lo0), hi0)
@@ -888,3 +901,5 @@ _EMPTY_BOOL = np.zeros(0, bool)
 _EMPTY_BOOL.setflags(write=False)
 #: a row is reported active (binding) when its normalized residual is below this (units of u)
 _ACTIVE_TOL = 1e-6
+#: largest ProxSuite multiplier of a lower-bounded-only row accepted as >= 0 rounding (see _duals_ok)
+_DUAL_TOL = 1e-7

@@ -212,6 +212,41 @@ def test_skipping_the_solver_for_a_safe_nominal_changes_nothing():
     assert skipped >= 10
 
 
+def test_warm_started_solves_equal_a_cold_independent_solve_along_a_closed_loop():
+    """Every tick of the benchmark's Ackermann scene (5 crossing obstacles, ProxSuite every tick, warm
+    starts across 450 ticks): u equals DAQP's cold solve of the same QP (qp_data) within 1e-6. Before
+    the multiplier-sign check (SafetyFilter._duals_ok), a warm-started ProxSuite reported "solved" at a
+    non-optimal point here (4e-3 off in u)."""
+    daqp = pytest.importorskip("daqp")
+    from bench.control_step import CONTROL_PERIOD_S, _limits, _obstacle_pva, scene
+    from control.smc import SlidingModeController, SMCParams
+
+    kind, n = "ackermann", 5
+    model, lim = make_model(kind), _limits(kind)
+    f = SafetyFilter(model, InputBox.from_limits(lim, kind),
+                     SafetyParams(d_bar=0.1, max_obstacles=n, sensing_radius_m=2.0, skip_qp_if_nominal_safe=False),
+                     ROBOT_R, lim)
+    smc = SlidingModeController(model, SMCParams(K=1.0))
+    ref, paths, phase = scene(n, 0)
+    r0 = ref(0.0)
+    x = model.state_from_pose(r0.p, math.atan2(r0.v[1], r0.v[0]), float(np.hypot(*r0.v)))
+    rng = np.random.default_rng(2)
+    compared = 0
+    for k in range(450):
+        t = k * CONTROL_PERIOD_S
+        obs = ObstacleSet.from_packed(_obstacle_pva(paths, phase, t), np.full(n, 0.15))
+        res = f.filter(x, smc(x, ref(t)).u, obs)
+        H, g, C, l, _, lb, ub = f.qp_data()
+        big = 1e20
+        z, _, flag, _ = daqp.solve(H, g, C, np.r_[np.minimum(ub, big), np.full(C.shape[0], big)],
+                                   np.r_[lb, np.maximum(l, -big)])
+        if res.ok and flag == 1:
+            assert res.u == pytest.approx(z[:2], abs=1e-6), k
+            compared += 1
+        x = rk4_step(model.native_dynamics, x, res.u + rng.uniform(-0.1, 0.1, 2), CONTROL_PERIOD_S)
+    assert compared >= 400
+
+
 def test_qp_solution_equals_exhaustive_active_set_enumeration():
     rng = np.random.default_rng(22)
     f = _filter("quadrotor", activation="always", recovery="c3bf", d_bar=0.2, max_obstacles=4, rho=20.0)
