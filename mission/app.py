@@ -29,6 +29,7 @@ import contextlib
 import json
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Awaitable, Callable, Mapping, Sequence
@@ -213,8 +214,8 @@ class VehicleRunner:
         self._hold_requested = False
         self._mode_in_hold = False
         self._last_fallback = False
-        self._sp_times: list[float] = []
-        self._tel_times: list[float] = []
+        self._sp_times: deque[float] = deque()  # send times of the last second (setpoint rate)
+        self._tel_times: deque[float] = deque()  # position arrivals of the last second (telemetry rate)
         self._last_tel_t = -math.inf
         self._was_braking = False
         self.last_row: dict[str, Any] = {}
@@ -528,12 +529,15 @@ class VehicleRunner:
             self.counters["send_errors"] += 1
             row["failsafe"] = (row["failsafe"] + " " if row["failsafe"] else "") + f"send_error:{type(exc).__name__}"
         t_end = time.perf_counter()
+        row["sent_s"] = self.clock.now()
         compute = t_end - t_start
         row.update(compute_us=compute * 1e6, sp_kind=sp.kind, sp_frame=sp.coordinate_frame, sp_mask=sp.type_mask,
                    sp_x=sp.x, sp_y=sp.y, sp_z=sp.z, sp_vx=sp.vx, sp_vy=sp.vy, sp_vz=sp.vz, sp_afx=sp.afx,
                    sp_afy=sp.afy, sp_afz=sp.afz, sp_yaw_rate=sp.yaw_rate)
         if vo is not None and math.isfinite(vo.newest_recv_t_s):
             row["sample_age_s"] = now - vo.newest_recv_t_s
+            row["sample_t_s"] = vo.newest_sender_t_s
+            row["sample_recv_s"] = vo.newest_recv_t_s
             if tracking:
                 # mocap sample arrival -> the setpoint that used it left (both on the local monotonic clock)
                 self.latency.add((now - vo.newest_recv_t_s) + compute)
@@ -580,7 +584,8 @@ class VehicleRunner:
             s.qp_active = int(np.count_nonzero(res.active_obstacles))
         s.qp_fallbacks = self.counters["qp_fallbacks"]
         now = row["t_mono_s"]
-        self._sp_times = [t for t in self._sp_times if now - t <= 1.0]
+        while self._sp_times and now - self._sp_times[0] > 1.0:
+            self._sp_times.popleft()
         s.setpoint_rate_hz = float(len(self._sp_times))
         s.t_track_s = row.get("t_s", math.nan)
         if s.ticks % 25 == 0:
@@ -617,7 +622,9 @@ class VehicleRunner:
                 self.status.telemetry_rate_hz = 0.0
                 continue
             now = self.clock.now()
-            self._tel_times = [t for t in self._tel_times if now - t <= 1.0] + [now]
+            self._tel_times.append(now)
+            while now - self._tel_times[0] > 1.0:
+                self._tel_times.popleft()
             self.status.telemetry_rate_hz = float(len(self._tel_times))
             if self.state_publisher is not None and now >= next_pub and tel.has_position:
                 next_pub = now + pub_period

@@ -233,6 +233,9 @@ BASE_COLUMNS: tuple[str, ...] = (
     "qp_us",           # of which the safety filter
     "tel_age_s",       # age of the position telemetry used
     "sample_age_s",    # age of the newest mocap sample used (local receive time -> tick start)
+    "sample_t_s",      # its stamp (sender clock)
+    "sample_recv_s",   # its arrival (monotonic clock)
+    "sent_s",          # monotonic clock when the tick's setpoint had been sent (on the wire)
     "v_x_mps", "v_y_mps", "alt_m", "yaw_rad",
     "nearest",         # body of the smallest clearance
     "sp_kind", "sp_frame", "sp_mask",

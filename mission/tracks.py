@@ -151,7 +151,7 @@ class ObstacleHub:
                     e = b.tracker.estimate(b.last_sender_s + (now_s - b.last_recv_s))
                 except NoEstimate:
                     e = None
-            if e is None or not (np.all(np.isfinite(e.p)) and np.all(np.isfinite(e.v)) and np.all(np.isfinite(e.a))):
+            if e is None or not math.isfinite(float(e.p[0] + e.p[1] + e.v[0] + e.v[1] + e.a[0] + e.a[1])):
                 p[i] = park + 10.0 * i  # distinct parking spots: no two rows coincide
                 ests.append(None)
                 continue
