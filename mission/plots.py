@@ -6,12 +6,13 @@ next to it:
 - ``xy.png``: reference (blue), actual path (red), obstacles (black: path and disks), with time stamps along
   the paths, colour-coded like the paper's Figs. (f1 tenth xy, turtlebot xy, drone plot xy);
 - ``surface.png``: ||S|| with the boundary layer lambda, e1 and e2 over time (Figs. sliding surface);
-- ``barrier.png``: h_c3bf(t) per obstacle (shaded where its row is on) and the QP correction ||u* - u_smc||
-  (fallback ticks marked).
+- ``barrier.png``: h_c3bf(t) per obstacle (shaded where its row is on, zoomed on the encounters), the clearance,
+  and the QP correction ||u* - u_smc|| (fallback ticks marked).
 
 Columns read (the log contract of mission.simulate.write_log, also written by the mission app's flight log):
 t_s, p_x_m, p_y_m, p_ref_x_m, p_ref_y_m, e1_x_m, e1_y_m, e2_x_mps, e2_y_mps, S_x, S_y, lambda, correction,
-fallback, and per obstacle <name>: obs_<name>_x_m, obs_<name>_y_m, obs_<name>_r_m, h_<name>, on_<name>.
+fallback, and per obstacle <name>: obs_<name>_x_m, obs_<name>_y_m, obs_<name>_r_m, h_<name>, on_<name>,
+clearance_<name>_m.
 Optional: robot_radius_m.
 """
 
@@ -71,8 +72,8 @@ def plot_xy(c: dict[str, np.ndarray], path: Path, title: str = "") -> None:
     ax.plot(c["p_x_m"], c["p_y_m"], color=ROBOT_COLOR, lw=1.4, label="actual")
     names = obstacle_names(list(c))
     stamps = _stamp_times(t, 24)
-    xs = [c["p_ref_x_m"], c["p_x_m"]] + [c[f"obs_{n}_x_m"] for n in names]
-    ys = [c["p_ref_y_m"], c["p_y_m"]] + [c[f"obs_{n}_y_m"] for n in names]
+    xs = [c["p_ref_x_m"], c["p_x_m"]]
+    ys = [c["p_ref_y_m"], c["p_y_m"]]
     extent = max(float(np.nanmax(np.concatenate(xs)) - np.nanmin(np.concatenate(xs))),
                  float(np.nanmax(np.concatenate(ys)) - np.nanmin(np.concatenate(ys))), 1e-3)
     gap = 0.07 * extent
@@ -81,7 +82,11 @@ def plot_xy(c: dict[str, np.ndarray], path: Path, title: str = "") -> None:
         ox, oy = c[f"obs_{name}_x_m"], c[f"obs_{name}_y_m"]
         r = float(np.nanmax(c[f"obs_{name}_r_m"])) if np.isfinite(c[f"obs_{name}_r_m"]).any() else 0.0
         ax.plot(ox, oy, color=OBST_COLOR, lw=0.8, ls="--", label="obstacle" if i == 0 else None)
-        for k in _spread(t, ox, oy, stamps, max(gap, 2 * r), limit=8):
+        lo_x, hi_x = np.nanmin(np.concatenate(xs)) - gap, np.nanmax(np.concatenate(xs)) + gap
+        lo_y, hi_y = np.nanmin(np.concatenate(ys)) - gap, np.nanmax(np.concatenate(ys)) + gap
+        near = (ox >= lo_x) & (ox <= hi_x) & (oy >= lo_y) & (oy <= hi_y)
+        ox_n, oy_n = np.where(near, ox, np.nan), np.where(near, oy, np.nan)  # stamps only inside the frame
+        for k in _spread(t, ox_n, oy_n, stamps, max(gap, 2 * r), limit=8):
             ax.add_patch(Disk((ox[k], oy[k]), r, fill=False, color=OBST_COLOR, lw=0.9, alpha=0.8))
             ax.annotate(f"{t[k]:g}s", (ox[k], oy[k]), color=OBST_COLOR, fontsize=7, ha="center", va="center")
     for k in _spread(t, c["p_ref_x_m"], c["p_ref_y_m"], stamps, gap):
@@ -95,7 +100,13 @@ def plot_xy(c: dict[str, np.ndarray], path: Path, title: str = "") -> None:
         if robot_r > 0 and names:
             ax.add_patch(Disk((c["p_x_m"][k], c["p_y_m"][k]), robot_r, fill=False, color=ROBOT_COLOR, lw=0.6,
                               alpha=0.6))
-    ax.set_aspect("equal", adjustable="datalim")
+    # frame the robot and its reference; a far-away obstacle path must not shrink them to a dot
+    px = np.concatenate([c["p_ref_x_m"], c["p_x_m"]])
+    py = np.concatenate([c["p_ref_y_m"], c["p_y_m"]])
+    pad = max(0.5, 0.15 * max(np.nanmax(px) - np.nanmin(px), np.nanmax(py) - np.nanmin(py)))
+    ax.set_xlim(np.nanmin(px) - pad, np.nanmax(px) + pad)
+    ax.set_ylim(np.nanmin(py) - pad, np.nanmax(py) + pad)
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("x (east) [m]")
     ax.set_ylabel("y (north) [m]")
     ax.grid(True, alpha=0.3)
@@ -134,9 +145,10 @@ def plot_surface(c: dict[str, np.ndarray], path: Path, title: str = "") -> None:
 def plot_barrier(c: dict[str, np.ndarray], path: Path, title: str = "") -> None:
     t = c["t_s"]
     names = obstacle_names(list(c))
-    fig, axes = plt.subplots(2, 1, figsize=(7.0, 5.2), sharex=True)
-    ax = axes[0]
+    fig, axes = plt.subplots(3, 1, figsize=(7.0, 7.0), sharex=True)
+    ax, axc = axes[0], axes[1]
     if names:
+        focus_vals = []
         for name in names:
             h = c[f"h_{name}"]
             line, = ax.plot(t, h, label=f"h {name}")
@@ -144,18 +156,32 @@ def plot_barrier(c: dict[str, np.ndarray], path: Path, title: str = "") -> None:
             if on is not None and np.any(on > 0.5):
                 ax.fill_between(t, 0, 1, where=on > 0.5, transform=ax.get_xaxis_transform(), color=line.get_color(),
                                 alpha=0.12, lw=0)
-        finite = np.concatenate([c[f"h_{n}"][np.isfinite(c[f"h_{n}"])] for n in names])
-        if finite.size:
-            lo, hi = np.percentile(finite, [0, 98])
+            clr = c[f"clearance_{name}_m"]
+            axc.plot(t, clr, color=line.get_color(), label=f"clearance {name}")
+            # zoom on the encounters: the rows that are on, or obstacles within 2 m (h grows without bound far away)
+            focus = ((on > 0.5) if on is not None else np.zeros(t.size, bool)) | (clr < 2.0)
+            sel = h[focus & np.isfinite(h)]
+            if sel.size:
+                focus_vals.append(sel)
+        if focus_vals:
+            vals = np.concatenate(focus_vals)
+            lo, hi = min(float(vals.min()), 0.0), max(float(vals.max()), 0.0)
             pad = 0.1 * max(hi - lo, 1e-3)
-            ax.set_ylim(min(lo, 0.0) - pad, hi + pad)
+            ax.set_ylim(lo - pad, hi + pad)
         ax.axhline(0.0, color="k", lw=0.8)
+        axc.axhline(0.0, color="k", lw=0.8)
         ax.legend(loc="upper right", fontsize=8)
+        axc.legend(loc="upper right", fontsize=8)
+        finite = np.concatenate([c[f"clearance_{n}_m"][np.isfinite(c[f"clearance_{n}_m"])] for n in names])
+        if finite.size:
+            axc.set_ylim(min(float(finite.min()), 0.0) - 0.05, min(float(finite.max()), 3.0) + 0.05)
     else:
         ax.text(0.5, 0.5, "no obstacles", transform=ax.transAxes, ha="center", va="center")
     ax.set_ylabel("h_c3bf (shaded: row on)")
+    axc.set_ylabel("clearance [m]")
     ax.grid(True, alpha=0.3)
-    ax = axes[1]
+    axc.grid(True, alpha=0.3)
+    ax = axes[2]
     ax.plot(t, c["correction"], color="tab:orange", label="||u* − u_smc||")
     fb = c.get("fallback")
     if fb is not None and np.any(fb > 0.5):
@@ -164,7 +190,7 @@ def plot_barrier(c: dict[str, np.ndarray], path: Path, title: str = "") -> None:
     ax.set_xlabel("t [s]")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="upper right", fontsize=8)
-    axes[0].set_title(title or "barrier values and safety-filter correction")
+    axes[0].set_title(title or "barrier values, clearance and safety-filter correction")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
