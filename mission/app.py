@@ -36,6 +36,7 @@ from typing import Any, Awaitable, Callable, Mapping, Sequence
 
 import numpy as np
 
+from control.reference import RefSample
 from control.safety import InputBox, SafetyFilter, SafetyResult
 from control.smc import SlidingModeController
 from links.errors import CommandDenied, LinkError, LinkTimeout
@@ -58,6 +59,10 @@ MIN_CONTROL_SPEED_MPS = 0.05
 ACTION_TIMEOUT_S = 3.0
 #: Telemetry task: wait for the next position at most this long before re-checking.
 TELEMETRY_POLL_S = 0.5
+#: Before landing, the quadrotor holds its point with the filter on until no obstacle row was on for
+#: HOVER_CLEAR_S (at most HOVER_MAX_S): LAND is flown by the autopilot, blind to the obstacles.
+HOVER_CLEAR_S = 1.0
+HOVER_MAX_S = 10.0
 #: Disarm may fail while the autopilot still sees motion; retry this often.
 DISARM_ATTEMPTS = 3
 
@@ -203,6 +208,9 @@ class VehicleRunner:
                                          "skipped_deadlines": 0, "holds": 0, "offboard_entries": 0,
                                          "qp_fallbacks": 0, "bad_telemetry": 0}
         self._good_tel: Telemetry | None = None
+        self._hold_ref: RefSample | None = None  # the point held (with the filter on) before landing
+        self._last_on_s = -math.inf  # last tick with an obstacle row on
+        self.stop_now: asyncio.Event | None = None  # a second stop request: skip the hover, land now
         self._bad_tel_t = math.nan
         self.log: FlightLog | None = None
         self.track_log: FlightLog | None = None
@@ -369,6 +377,7 @@ class VehicleRunner:
             self._streaming.clear()
             return
         if self.v.kind == "quadrotor":
+            await self._hover_until_clear()
             self._set_phase("land")
             self._streaming.clear()
             with contextlib.suppress(Exception):
@@ -400,6 +409,27 @@ class VehicleRunner:
                 break
             except (LinkTimeout, CommandDenied, LinkError, TimeoutError):
                 await self._sleep(0.5)
+
+    async def _hover_until_clear(self) -> None:
+        """Before landing (which the autopilot flies on its own, blind to the obstacles): hold the current
+        point under the safety filter until no obstacle row has been on for HOVER_CLEAR_S (at most
+        HOVER_MAX_S). Skipped when the inputs are not trustworthy (a failsafe is active) or not in OFFBOARD."""
+        tel = self.link.telemetry()
+        if self.fs.action != "track" or not tel.has_position or not tel.offboard or self._second_stop():
+            return
+        p = np.array(tel.p_enu_m[:2], float)
+        self._hold_ref = RefSample(p, np.zeros(2), np.zeros(2))
+        self._set_phase("hover")
+        self._streaming.set()
+        start = self.clock.now()
+        self._last_on_s = max(self._last_on_s, start)
+        while self.clock.now() - start < HOVER_MAX_S and self.fs.action == "track" and not self._second_stop():
+            if self.clock.now() - self._last_on_s >= HOVER_CLEAR_S:
+                break
+            await self._sleep(0.05)
+
+    def _second_stop(self) -> bool:
+        return self.stop_now is not None and self.stop_now.is_set()
 
     # ------------------------------------------------------------------ control loop
     async def _control_loop(self) -> None:
@@ -459,6 +489,7 @@ class VehicleRunner:
         pos_age = now - tel.t_position_mono_s if tel.has_position else math.inf
         hb_age = now - tel.t_heartbeat_mono_s
         tracking = self.phase == "track" and math.isfinite(self.t_ref0)
+        controlled = tracking or (self.phase == "hover" and self._hold_ref is not None)
         row: dict[str, Any] = {"tick": tick.index, "t_mono_s": now, "phase": self.phase, "jitter_s": tick.jitter_s,
                                "period_s": tick.period_s, "tel_age_s": pos_age, "mode": tel.mode,
                                "armed": tel.armed, "lambda": self.lambda_, "robot_radius_m": self.v.radius_m}
@@ -488,15 +519,17 @@ class VehicleRunner:
         if self.fs.action == "abort":
             self._abort.set()
         sp: Setpoint
-        if tracking and x is not None and vo is not None:
+        if controlled and x is not None and vo is not None:
             t_ref = now - self.t_ref0
-            ref = self.reference(t_ref)
+            ref = self.reference(t_ref) if tracking else self._hold_ref
             xc = self._control_state(x)
             out = self.smc(xc, ref)
             t_qp = time.perf_counter()
             res = self.safety.filter(xc, out.u, vo.obstacles)
             row["qp_us"] = (time.perf_counter() - t_qp) * 1e6
             self._last_fallback = bool(res.fallback)
+            if np.any(res.active_obstacles):
+                self._last_on_s = now
             if res.fallback:
                 self.counters["qp_fallbacks"] += 1
             e1_true = np.asarray(ref.p) - self.model.position(x)
@@ -622,6 +655,7 @@ class VehicleRunner:
                 self.status.telemetry_rate_hz = 0.0
                 continue
             now = self.clock.now()
+            self.status.mode, self.status.armed = tel.mode, tel.armed  # also while no tick runs (land, disarm)
             self._tel_times.append(now)
             while now - self._tel_times[0] > 1.0:
                 self._tel_times.popleft()

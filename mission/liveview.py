@@ -50,18 +50,22 @@ def plain_line(s: VehicleStatus) -> str:
             + (f" ERROR {s.error}" if s.error else ""))
 
 
+_KIND = {"quadrotor": "quad", "ackermann": "car", "diffdrive": "diff"}
+_AP = {"px4": "PX4", "ardupilot": "AP"}
+
+
 def rich_table(statuses: Sequence[VehicleStatus], title: str = "coneguard") -> object:
     from rich.table import Table
 
-    t = Table(title=title, expand=False)
-    for col, kw in (("vehicle", {}), ("kind/autopilot", {}), ("phase", {}), ("mode", {}), ("armed", {}),
-                    ("err m", {"justify": "right"}), ("clearance m", {"justify": "right"}), ("QP", {}),
-                    ("failsafe", {}), ("setpoints", {"justify": "right"}), ("progress", {"justify": "right"})):
+    t = Table(title=title, expand=False, pad_edge=False)
+    for col, kw in (("vehicle", {}), ("type", {}), ("phase", {}), ("mode", {}), ("armed", {}),
+                    ("err m", {"justify": "right"}), ("clear m", {"justify": "right"}), ("QP", {}),
+                    ("failsafe", {}), ("sp Hz", {"justify": "right"}), ("done", {"justify": "right"})):
         t.add_column(col, **kw)
     for s in statuses:
         clear = _f(s.clearance_m, "{:.2f}")
         if s.nearest:
-            clear += f" ({s.nearest})"
+            clear += f" {s.nearest}"
         if math.isfinite(s.clearance_m) and s.clearance_m < 0:
             clear = f"[bold red]{clear}[/]"
         fs = f"[bold yellow]{s.failsafe}[/]" if s.failsafe else ""
@@ -70,8 +74,9 @@ def rich_table(statuses: Sequence[VehicleStatus], title: str = "coneguard") -> o
         qp = qp_text(s)
         if qp.startswith("FALLBACK"):
             qp = f"[bold red]{qp}[/]"
-        t.add_row(s.name, f"{s.kind}/{s.autopilot}", s.phase, s.mode, "yes" if s.armed else "no", _f(s.err_m), clear,
-                  qp, fs, f"{s.setpoint_rate_hz:.0f} Hz", f"{progress(s) * 100:.0f}%")
+        t.add_row(s.name, f"{_KIND.get(s.kind, s.kind)}/{_AP.get(s.autopilot, s.autopilot)}", s.phase, s.mode,
+                  "yes" if s.armed else "no", _f(s.err_m), clear, qp, fs, f"{s.setpoint_rate_hz:.0f}",
+                  f"{progress(s) * 100:.0f}%")
     return t
 
 
