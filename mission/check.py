@@ -88,12 +88,15 @@ def check_vehicle(name: str, kind: str, limits: VehicleLimits, reference: Refere
 def check_config(cfg: Any, *, rule: GainRule = "remark", horizon_s: float | None = None) -> list[VehicleCheck]:
     """Check every vehicle of a loaded mission.config.MissionConfig.
 
-    Horizon: ``horizon_s`` if given, else the reference's period when it is periodic, else run.duration_s.
+    Horizon: ``horizon_s`` if given, else the shorter of the reference's period and run.duration_s.
     """
     out = []
     for v in cfg.vehicles:
         ref = v.make_reference()
-        H = horizon_s if horizon_s is not None else (ref.period_s if ref.period_s is not None else cfg.run.duration_s)
+        # The mission only flies run.duration_s: a reference must be feasible over what is flown (a whole
+        # period at most), not over a 2000 s period of a slowed Lissajous that is never reached.
+        H = horizon_s if horizon_s is not None else (
+            min(ref.period_s, cfg.run.duration_s) if ref.period_s is not None else cfg.run.duration_s)
         design_d_bar = v.safety.d_bar if v.safety is not None else cfg.safety.d_bar
         out.append(check_vehicle(v.name, v.kind, v.vehicle_limits(), ref, v.smc_params(), design_d_bar,
                                  l_f_m=v.geometry.l_f_m, l_r_m=v.geometry.l_r_m,

@@ -72,7 +72,8 @@ def write(tmp_path: Path, name: str, text: str) -> str:
 
 def test_paper_lissajous_is_flagged(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = write(tmp_path, "paper.toml", TURTLEBOT_TOML.format(v_min=0.01, K=0.3, time_scale=1.0))
-    assert main(["check", path]) == 1
+    # over the whole 200 s period of the Lissajous (the default horizon is what the mission flies)
+    assert main(["check", path, "--horizon", "200"]) == 1
     out = capsys.readouterr().out
     assert "INFEASIBLE" in out and "no single uniform time scale satisfies all limits" in out
     assert "FAIL speed v_max" in out and "time_scale >= 6.87" in out
@@ -85,12 +86,12 @@ def test_paper_lissajous_is_flagged(tmp_path: Path, capsys: pytest.CaptureFixtur
 def test_time_scaled_variant_passes_with_relaxed_floor(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # the path's sharpest turn (1084 1/m) needs v_min <= yaw_rate_max / kappa_max = 1.8 mm/s, and time_scale >= 16.2
     path = write(tmp_path, "scaled.toml", TURTLEBOT_TOML.format(v_min=0.001, K=0.3, time_scale=17.0))
-    assert main(["check", path]) == 0, capsys.readouterr().out
+    assert main(["check", path, "--horizon", "3400"]) == 0, capsys.readouterr().out
     out = capsys.readouterr().out
     assert "feasible as given" in out and "result: ok" in out
     # too slow for the floor: time_scale 40 > v_low / v_min = 29.8 fails
     path = write(tmp_path, "slow.toml", TURTLEBOT_TOML.format(v_min=0.001, K=0.3, time_scale=40.0))
-    assert main(["check", path]) == 1
+    assert main(["check", path, "--horizon", "8000"]) == 1
     out = capsys.readouterr().out
     assert "FAIL speed v_min" in out and "feasible with time_scale in [16.1" in out
 
@@ -135,3 +136,14 @@ def test_examples(path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """Every shipped example passes, except the paper's Lissajous as stated, which must be flagged."""
     expected = 1 if "lissajous_paper" in path.name else 0
     assert main(["check", str(path)]) == expected, capsys.readouterr().out
+
+
+def test_default_horizon_is_what_the_mission_flies(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A slowed reference is checked over run.duration_s, not over a period the mission never reaches."""
+    path = write(tmp_path, "scaled.toml", TURTLEBOT_TOML.format(v_min=0.01, K=0.3, time_scale=17.0))
+    whole_period = main(["check", path, "--horizon", "3400"])
+    capsys.readouterr()
+    flown = main(["check", path])
+    out = capsys.readouterr().out
+    assert whole_period == 1  # the near-cusp (t = 93.5 s unscaled, about 1590 s here) is far beyond the flight
+    assert flown == 0, out
