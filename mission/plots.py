@@ -61,6 +61,13 @@ def _spread(t: np.ndarray, x: np.ndarray, y: np.ndarray, stamps: np.ndarray, min
     return kept
 
 
+def _label(t_k: float, stamps: np.ndarray) -> str:
+    """The stamp a tick stands for ("2s", not the tick's own "2.00924s")."""
+    if stamps.size == 0:
+        return f"{t_k:.3g}s"
+    return f"{float(stamps[np.argmin(np.abs(stamps - t_k))]):g}s"
+
+
 def _at(t: np.ndarray, tq: float) -> int:
     return int(np.clip(np.searchsorted(t, tq - 1e-9), 0, t.size - 1))
 
@@ -88,14 +95,14 @@ def plot_xy(c: dict[str, np.ndarray], path: Path, title: str = "") -> None:
         ox_n, oy_n = np.where(near, ox, np.nan), np.where(near, oy, np.nan)  # stamps only inside the frame
         for k in _spread(t, ox_n, oy_n, stamps, max(gap, 2 * r), limit=8):
             ax.add_patch(Disk((ox[k], oy[k]), r, fill=False, color=OBST_COLOR, lw=0.9, alpha=0.8))
-            ax.annotate(f"{t[k]:g}s", (ox[k], oy[k]), color=OBST_COLOR, fontsize=7, ha="center", va="center")
+            ax.annotate(_label(t[k], stamps), (ox[k], oy[k]), color=OBST_COLOR, fontsize=7, ha="center", va="center")
     for k in _spread(t, c["p_ref_x_m"], c["p_ref_y_m"], stamps, gap):
         ax.plot(c["p_ref_x_m"][k], c["p_ref_y_m"][k], "o", color=REF_COLOR, ms=4)
-        ax.annotate(f"{t[k]:g}s", (c["p_ref_x_m"][k], c["p_ref_y_m"][k]), color=REF_COLOR, fontsize=7,
+        ax.annotate(_label(t[k], stamps), (c["p_ref_x_m"][k], c["p_ref_y_m"][k]), color=REF_COLOR, fontsize=7,
                     xytext=(4, 4), textcoords="offset points")
     for k in _spread(t, c["p_x_m"], c["p_y_m"], stamps, gap):
         ax.plot(c["p_x_m"][k], c["p_y_m"][k], "s", color=ROBOT_COLOR, ms=4)
-        ax.annotate(f"{t[k]:g}s", (c["p_x_m"][k], c["p_y_m"][k]), color=ROBOT_COLOR, fontsize=7,
+        ax.annotate(_label(t[k], stamps), (c["p_x_m"][k], c["p_y_m"][k]), color=ROBOT_COLOR, fontsize=7,
                     xytext=(4, -10), textcoords="offset points")
         if robot_r > 0 and names:
             ax.add_patch(Disk((c["p_x_m"][k], c["p_y_m"][k]), robot_r, fill=False, color=ROBOT_COLOR, lw=0.6,
