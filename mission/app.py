@@ -59,10 +59,6 @@ MIN_CONTROL_SPEED_MPS = 0.05
 ACTION_TIMEOUT_S = 3.0
 #: Telemetry task: wait for the next position at most this long before re-checking.
 TELEMETRY_POLL_S = 0.5
-#: Before landing, the quadrotor holds its point with the filter on until no obstacle row was on for
-#: HOVER_CLEAR_S (at most HOVER_MAX_S): LAND is flown by the autopilot, blind to the obstacles.
-HOVER_CLEAR_S = 1.0
-HOVER_MAX_S = 10.0
 #: Disarm may fail while the autopilot still sees motion; retry this often.
 DISARM_ATTEMPTS = 3
 
@@ -412,10 +408,12 @@ class VehicleRunner:
 
     async def _hover_until_clear(self) -> None:
         """Before landing (which the autopilot flies on its own, blind to the obstacles): hold the current
-        point under the safety filter until no obstacle row has been on for HOVER_CLEAR_S (at most
-        HOVER_MAX_S). Skipped when the inputs are not trustworthy (a failsafe is active) or not in OFFBOARD."""
+        point under the safety filter until no obstacle row has been on for ``app.hover_clear_s`` (at most
+        ``app.hover_max_s``). Skipped when the inputs are not trustworthy (a failsafe is active) or not in
+        OFFBOARD."""
         tel = self.link.telemetry()
-        if self.fs.action != "track" or not tel.has_position or not tel.offboard or self._second_stop():
+        max_s, clear_s = self.cfg.app.hover_max_s, self.cfg.app.hover_clear_s
+        if max_s <= 0 or self.fs.action != "track" or not tel.has_position or not tel.offboard or self._second_stop():
             return
         p = np.array(tel.p_enu_m[:2], float)
         self._hold_ref = RefSample(p, np.zeros(2), np.zeros(2))
@@ -423,8 +421,8 @@ class VehicleRunner:
         self._streaming.set()
         start = self.clock.now()
         self._last_on_s = max(self._last_on_s, start)
-        while self.clock.now() - start < HOVER_MAX_S and self.fs.action == "track" and not self._second_stop():
-            if self.clock.now() - self._last_on_s >= HOVER_CLEAR_S:
+        while self.clock.now() - start < max_s and self.fs.action == "track" and not self._second_stop():
+            if self.clock.now() - self._last_on_s >= clear_s:
                 break
             await self._sleep(0.05)
 

@@ -39,6 +39,7 @@ def test_defaults() -> None:
     assert cfg.zenoh.connect == ("tcp/127.0.0.1:7447",) and cfg.zenoh.multicast_scouting is False
     assert cfg.zenoh.pose_keys == ("coneguard/mocap/*/pose", "mocap/*/pose")
     assert cfg.app.fleet_obstacles is True and cfg.app.prestream_s == 0.3
+    assert cfg.app.hover_max_s == 10.0 and cfg.app.hover_clear_s == 1.0
 
 
 def test_values_are_taken() -> None:
@@ -93,6 +94,8 @@ ERRORS: list[tuple[str, Callable[[dict[str, Any]], Any], str, str]] = [
     ("app stop speed", lambda d: d.update(app={"stop_speed_mps": 0}), "app.stop_speed_mps", "(0, 10]"),
     ("app bool", lambda d: d.update(app={"log_fsync": "yes"}), "app.log_fsync", "true or false"),
     ("app unknown", lambda d: d.update(app={"fsync": True}), "app.fsync", "unknown key"),
+    ("app hover max", lambda d: d.update(app={"hover_max_s": -1}), "app.hover_max_s", "[0, 600]"),
+    ("app hover clear", lambda d: d.update(app={"hover_clear_s": 0}), "app.hover_clear_s", "(0, 60]"),
 ]
 
 
