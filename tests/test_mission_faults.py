@@ -6,7 +6,8 @@
   samples come back;
 * the QP is made infeasible (a fast obstacle against a vehicle with almost no acceleration): the
   filter's braking fallback is used and logged, the loop keeps its rate, nothing crashes;
-* malformed Zenoh payloads and NaNs (and a NaN MAVLink position): counted and dropped, flight unaffected;
+* malformed Zenoh payloads and NaNs (and a NaN MAVLink position): counted and dropped, flight unaffected
+  (that flight's mocap speaks ROS 2 PoseStamped CDR, the zenoh-bridge-ros2dds format);
 * the app process is SIGKILLed mid-flight: its flight log is readable up to the last flushed tick and
   the emulator's own offboard-loss failsafe takes the vehicle to Hold.
 """
@@ -172,6 +173,8 @@ def test_malformed_payloads_and_nans_are_counted_and_dropped(tmp_path: Path) -> 
         await track_phase(app, "quad")
         runner = app.runners[0]
         await until(lambda: runner.status.t_track_s > 1.0, 10.0, "tracking")
+        # this flight's mocap speaks ROS 2: PoseStamped CDR on mocap/<body>/pose (zenoh-bridge-ros2dds style)
+        assert app.feed.latest("post") is not None and app.feed.latest("post").fmt == "cdr"
         session = await asyncio.to_thread(open_session, [app_ep], [])
         pub = PosePublisher(session)
         before = sum(app.feed.drops.values())
@@ -192,7 +195,7 @@ def test_malformed_payloads_and_nans_are_counted_and_dropped(tmp_path: Path) -> 
         await until(lambda: runner.counters["bad_telemetry"] >= 1, 3.0, "NaN telemetry counted")
         marks["err"] = runner.status.err_m
 
-    result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during))
+    result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during, mocap_format="cdr"))
     r = result.vehicles[0]
     assert r.completed, r.error
     drops = result.feed_drops
