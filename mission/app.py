@@ -59,6 +59,8 @@ MIN_CONTROL_SPEED_MPS = 0.05
 ACTION_TIMEOUT_S = 3.0
 #: Telemetry task: wait for the next position at most this long before re-checking.
 TELEMETRY_POLL_S = 0.5
+#: An obstacle closes in when its range rate is below -CLOSING_MPS (hover before landing).
+CLOSING_MPS = 0.05
 #: Disarm may fail while the autopilot still sees motion; retry this often.
 DISARM_ATTEMPTS = 3
 
@@ -205,7 +207,7 @@ class VehicleRunner:
                                          "qp_fallbacks": 0, "bad_telemetry": 0}
         self._good_tel: Telemetry | None = None
         self._hold_ref: RefSample | None = None  # the point held (with the filter on) before landing
-        self._last_on_s = -math.inf  # last tick with an obstacle row on
+        self._last_on_s = -math.inf  # last tick with an obstacle closing in (hover before landing)
         self.stop_now: asyncio.Event | None = None  # a second stop request: skip the hover, land now
         self._bad_tel_t = math.nan
         self.log: FlightLog | None = None
@@ -408,8 +410,8 @@ class VehicleRunner:
 
     async def _hover_until_clear(self) -> None:
         """Before landing (which the autopilot flies on its own, blind to the obstacles): hold the current
-        point under the safety filter until no obstacle row has been on for ``app.hover_clear_s`` (at most
-        ``app.hover_max_s``). Skipped when the inputs are not trustworthy (a failsafe is active) or not in
+        point under the safety filter until no obstacle in the sensing radius has been closing in for
+        ``app.hover_clear_s`` (at most ``app.hover_max_s``). Skipped when the inputs are not trustworthy (a failsafe is active) or not in
         OFFBOARD."""
         tel = self.link.telemetry()
         max_s, clear_s = self.cfg.app.hover_max_s, self.cfg.app.hover_clear_s
@@ -425,6 +427,19 @@ class VehicleRunner:
             if self.clock.now() - self._last_on_s >= clear_s:
                 break
             await self._sleep(0.05)
+
+    def _closing_in(self, vo: VehicleObstacles, p: np.ndarray, ups: np.ndarray) -> bool:
+        """Is an obstacle inside the sensing radius getting closer (range rate below -CLOSING_MPS)?
+
+        The hover before landing waits for this to be false: "no row on" would not do, since a C3BF row
+        switches on near h = 0, and h -> 0 for any obstacle as the vehicle comes to rest."""
+        if not np.any(vo.seen):
+            return False
+        rel = vo.obstacles.p - p
+        dist = np.linalg.norm(rel, axis=1)
+        rate = np.einsum("ij,ij->i", rel, vo.obstacles.v - ups) / np.maximum(dist, 1e-9)
+        near = vo.seen & (dist - vo.obstacles.radius_m - self.v.radius_m <= self.safety.params.sensing_radius_m)
+        return bool(np.any(near & (rate < -CLOSING_MPS)))
 
     def _second_stop(self) -> bool:
         return self.stop_now is not None and self.stop_now.is_set()
@@ -526,7 +541,7 @@ class VehicleRunner:
             res = self.safety.filter(xc, out.u, vo.obstacles)
             row["qp_us"] = (time.perf_counter() - t_qp) * 1e6
             self._last_fallback = bool(res.fallback)
-            if np.any(res.active_obstacles):
+            if self._closing_in(vo, self.model.position(xc), self.model.velocity(xc)):
                 self._last_on_s = now
             if res.fallback:
                 self.counters["qp_fallbacks"] += 1

@@ -114,3 +114,34 @@ def test_moving_obstacle_on_a_collision_course_is_avoided_and_tracking_recovers(
     recovered = t > t_last_on + 4.0
     assert recovered.sum() > 50, "too little flight left after the encounter"
     assert float(np.max(err[recovered])) < 0.1, f"tracking did not recover: {np.max(err[recovered]):.3f} m"
+
+
+def test_stop_request_mid_flight_stops_lands_disarms_and_writes_everything(tmp_path: Path) -> None:
+    """What Ctrl-C does (the CLI sets the app's stop event): the rover brakes to a stop and holds, the
+    quadrotor holds its point under the filter while an obstacle closes in, then lands; all disarm."""
+    # the walker heads for the quadrotor's circle start at 0.4 m/s and passes ~1 m from its hold point
+    obstacles = [{"name": "walker", "radius_m": 0.2, "motion": "constant_velocity", "p0_enu_m": [4.0, 3.0],
+                  "v_enu_mps": [-0.3, -0.3]}]
+    vehicles = [vehicle("quad", "quadrotor", "px4", (0.0, 0.0)), vehicle("dd", "diffdrive", "ardupilot", (8.0, 0.0))]
+    cfg = mission(vehicles, obstacles, duration_s=30.0, log_dir=tmp_path, app={"hover_max_s": 8.0})
+    mon = TruthMonitor()
+    marks: dict[str, float] = {}
+
+    async def during(em, app) -> None:
+        from tests.mission_support import until
+
+        await until(lambda: len(app.runners) == 2 and all(r.phase == "track" for r in app.runners) and
+                    min(r.status.t_track_s for r in app.runners) > 2.0, 30.0, "both tracking")
+        app.stop.set()
+        await until(lambda: all(r.status.done for r in app.runners), 40.0, "all done")
+
+    result, em = asyncio.run(fly(cfg, tmp_path / "run", monitor=mon, during=during))
+    for r in result.vehicles:
+        assert not r.completed and r.error == "" and r.phase == "stopped", (r.name, r.phase, r.error)
+        assert not em.vehicle(r.name).armed, r.name
+        assert (r.run_dir / "metrics.json").is_file() and (r.run_dir / "flight.csv").is_file()
+        assert r.metrics["steps"] > 50
+    assert em.sim("quad").on_ground and em.vehicle("dd").mode_name == "HOLD"
+    phases = [str(p) for p in read_flightlog(result.vehicles[0].run_dir / "flight.csv")["phase"]]
+    assert "hover" in phases and phases.index("hover") > phases.index("track")
+    assert mon.min_clearance["quad"] >= 0.0 and mon.min_clearance["dd"] >= 0.0
