@@ -25,15 +25,17 @@ At every tick the very same QP (H, g, C, l, box from ``SafetyFilter.qp_data``) i
 A baseline's per-tick time is SMC + build (measured for that tick in our pass) + its own solve of that
 tick's recorded QP, so the columns differ only by the solver.
 
-"ours" is the SafetyFilter with its defaults, which skip ProxSuite on ticks where the nominal input is
-already feasible with zero slack (then it IS the QP's optimum; "QP%" says how often the solver ran);
-"ours/QP" calls ProxSuite on every tick (skip_qp_if_nominal_safe=False), the like-for-like comparison
-with the baselines, which solve every tick. "xOSQP" = cvxpy+OSQP median / ours median (and /QP).
+"ours" is the SafetyFilter with its defaults, which skip ProxSuite on ticks whose optimum is known
+exactly without it: the nominal input already feasible with zero slack (then it IS the QP's optimum),
+or the previous tick's active set still satisfying the KKT conditions (the optimum in closed form, a
+2x2 solve); "PS%" says on how many ticks ProxSuite ran. "ours/QP" calls ProxSuite on every tick
+(skip_qp_if_nominal_safe=False), the like-for-like comparison of solvers with the baselines, which
+solve every tick. "xOSQP" = cvxpy+OSQP median / ours median (and /QP).
 
 Printed as a table per vehicle kind; with --json the LAST line is one JSON object. One kind:
 {"kind":..., "ticks":..., "sizes": {"N": {"ours": {"median_us", "p99_us"}, "ours_qp_every_tick": {...},
  "cvxpy_osqp": {...}, "daqp": {...}, "ratio_cvxpy_osqp": median ratio (and "_qp_every_tick"),
- "ratio_daqp" (and "_qp_every_tick"), "qp_call_fraction", "rows_on_mean", "smc_median_us",
+ "ratio_daqp" (and "_qp_every_tick"), "qp_call_fraction" (ProxSuite ran), "rows_on_mean", "smc_median_us",
  "build_median_us", "qp_median_us", "qp_iterations_median", "fallbacks", "max_du_vs_daqp",
  "max_du_vs_osqp"}}, "growth_last_over_first": ...}; --kind all: {"ticks":..., "kinds": {kind: <that>}}.
 """
@@ -213,7 +215,7 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
         tm.iters.append(res.iterations)
         tm.rows_on.append(int(np.count_nonzero(res.active_obstacles)))
         tm.fallbacks += int(res.fallback)
-        tm.qp_calls += int(res.qp_called)
+        tm.qp_calls += int(res.iterations > 0 or res.outer_iterations > 0)  # ProxSuite ran
         if baselines and not isinstance(tick, SafetyResult):
             _H, g, C, l, _u, _lb, _ub = filt.qp_data()
             recorded.append((k, g.copy(), C.copy(), l.copy(), res.u.copy() if res.ok else None))
@@ -258,7 +260,7 @@ def _stats(samples: list[float], skip: int) -> dict[str, float]:
 
 SKIP_TICKS = 50  # warm-up ticks (first cold init, cvxpy canonicalization)
 HEADER = (f"{'N':>4} {'ours':>14} {'ours/QP':>14} {'cvxpy+OSQP':>15} {'DAQP':>13} {'xOSQP':>6} {'xOSQP/QP':>8}"
-          f" {'DAQP/QP':>7} {'QP%':>4} {'on':>4} {'smc':>4} {'build':>5} {'qp':>5} {'it':>2} {'fb':>3}"
+          f" {'DAQP/QP':>7} {'PS%':>4} {'on':>4} {'smc':>4} {'build':>5} {'qp':>5} {'it':>2} {'fb':>3}"
           f" {'dOSQP':>7} {'dDAQP':>7}")
 
 
@@ -324,8 +326,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--sizes must be positive integers and --ticks >= 100")
     kinds = KINDS if args.kind == "all" else (args.kind,)
     print(f"control step: SMC + C3BF rows + QP, {args.ticks} ticks per size, median / p99 microseconds per tick\n"
-          "ours: SafetyFilter defaults (ProxSuite skipped on ticks whose nominal is already the optimum);"
-          " ours/QP: ProxSuite every tick\n"
+          "ours: SafetyFilter defaults (ProxSuite skipped when the optimum is exact without it: nominal feasible, or"
+          " the last active set passes KKT; PS%: ticks ProxSuite ran); ours/QP: ProxSuite every tick\n"
           "xOSQP: cvxpy+OSQP median / ours median; DAQP/QP: DAQP median / ours/QP median; on: mean rows on;"
           " dOSQP, dDAQP: max |u - u_ours|", flush=True)
     results = {}

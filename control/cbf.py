@@ -49,6 +49,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 Array = NDArray[np.float64]
+_add_reduce = np.add.reduce
+_min_reduce = np.minimum.reduce
 
 #: Smoothing of ||b|| (m/s). ||b|| is not differentiable at b = 0, and the cone term of h multiplies it.
 #: We use phi(b) = sqrt(||b||^2 + eps^2) - eps, which is C-infinity, satisfies ||b|| - eps <= phi <= ||b||,
@@ -93,11 +95,13 @@ class ObstacleSet:
     def _finish(self, pva: Array, radius_m: ArrayLike) -> None:
         n = pva.shape[0]
         rad = np.asarray(radius_m, dtype=float)
-        if rad.ndim == 0:
-            rad = np.full(n, float(rad))
         if rad.shape != (n,):
-            raise ValueError(f"ObstacleSet.radius_m must have shape ({n},), got {rad.shape}")
-        if n and not (math.isfinite(float(pva.sum()) + float(rad.sum())) and rad.min() >= 0.0):
+            if rad.ndim == 0:
+                rad = np.full(n, float(rad))
+            else:
+                raise ValueError(f"ObstacleSet.radius_m must have shape ({n},), got {rad.shape}")
+        # (np.add.reduce / np.minimum.reduce: the ufunc methods skip ndarray.sum's Python wrapper)
+        if n and not (math.isfinite(_add_reduce(pva, None) + _add_reduce(rad)) and _min_reduce(rad) >= 0.0):
             # slow path only for bad input: name the field (a sum is non-finite iff some element is,
             # barring overflow near 1e308, which is also rejected)
             for k, nm in enumerate(("p", "v", "a")):

@@ -6,9 +6,10 @@
 
 Decision vector z = [u1, u2, delta_1..delta_ns]; the QP has n = 2 + ns variables and
 m = max_obstacles + ns inequality rows. It is built ONCE per vehicle; each tick only g, C and l change
-(``qp.update``) and the solve is warm-started from the previous result (a tick whose nominal input is
-already feasible with zero slack is its own optimum and skips the solver, see
-``SafetyParams.skip_qp_if_nominal_safe``). Unused obstacle rows are
+(``qp.update``) and the solve is warm-started from the previous result. Two exact shortcuts skip the
+solver (``SafetyParams.skip_qp_if_nominal_safe``): a tick whose nominal input is already feasible with
+zero slack is its own optimum, and a tick whose optimum has the previous tick's active set is solved in
+closed form and certified by its KKT conditions (``SafetyFilter._closed_form``). Unused obstacle rows are
 0 z >= -inf. U is a ProxSuite box constraint (slacks boxed to [0, inf)).
 
 What the paper leaves open and this module defines (issue 2 hazards):
@@ -103,7 +104,11 @@ class SafetyParams:
     skip_qp_if_nominal_safe: when u_nominal is in the box and satisfies every hard row (as tightened)
       and every soft row with zero slack, (u_nominal, 0) is feasible with objective 0, hence the unique
       optimum of the strictly convex QP: it is returned without calling ProxSuite (SafetyResult.qp_called
-      is False). Exact, and the common case away from obstacles; False calls ProxSuite every tick.
+      is False). Exact, and the common case away from obstacles. Also, when the previous tick's active
+      set (binding hard rows and box faces, at most 2, and the soft rows with slack) gives a KKT point,
+      that point is the unique optimum: it is returned in closed form (qp_called True, iterations 0;
+      within ProxSuite's eps_abs of its answer, tested). The common case near obstacles, where the
+      binding set changes on a few % of the ticks. False calls ProxSuite every tick.
     scalar_max_obstacles: up to this many obstacles the rows are built in plain floats (cheaper than
       numpy's per-call overhead). Above it, a vectorized pre-pass computes h and the clearance of all
       obstacles and keeps those within sensing_radius_m + hysteresis_m (no other row can be on); if at
@@ -226,7 +231,8 @@ class SafetyResult:
     retried: bool = False          # a cold re-initialisation was needed
     outer_iterations: int = 0      # ProxSuite outer (proximal) iterations, <= qp_max_iter per attempt
     min_h_active: float = math.inf  # min h over rows that are on and not recovering: the invariance monitor
-    qp_called: bool = True         # False when the nominal was already the optimum (skip_qp_if_nominal_safe)
+    qp_called: bool = True         # False when the nominal was already the optimum (skip_qp_if_nominal_safe);
+    #                                iterations == 0 with qp_called: solved in closed form, ProxSuite not run
 
 
 _RESULT_FIELDS = frozenset(f.name for f in dataclasses.fields(SafetyResult))
@@ -264,6 +270,9 @@ class SafetyFilter:
         self.params = prm = params if params is not None else SafetyParams()
         self.robot_radius_m = float(robot_radius_m)
         self._r_enf = self.robot_radius_m + prm.margin_m  # radius added to each obstacle in the enforced rows
+        # beyond this true clearance no activation rule can switch a row on (and the robot is outside the
+        # enforced disk, so no recovery either): see _prefilter
+        self._reach = max(prm.sensing_radius_m + prm.hysteresis_m, prm.margin_m) + 1e-9
         self.limits = lim = limits if limits is not None else VehicleLimits(
             v_min_mps=-np.inf, v_max_mps=np.inf, steer_max_rad=np.inf)
         self.soft_names = soft_barrier_names(self.kind, lim.v_min_mps, lim.v_max_mps, lim.steer_max_rad)
@@ -280,6 +289,12 @@ class SafetyFilter:
         self._box_f = (float(box.lower[0]), float(box.lower[1]), float(box.upper[0]), float(box.upper[1]))
         self._x_shape = (len(model.state_names),)
         self._soft_rows: list[tuple[float, float, float, float, float]] = []  # (a0, a1, b, h, norm)
+        self._soft_codes = [_soft_code(name, self.kind, prm.speed_floor) for name in self.soft_names]
+        for i, code in enumerate(self._soft_codes):
+            if code <= _SOFT_VMAX_ROVER:  # A = [+-1, 0]: the normalized C row never changes
+                sn = math.sqrt(2.0)
+                self._C[mo + i, 0] = (1.0 if code == _SOFT_VMIN_SIGNED else -1.0) / sn
+                self._C[mo + i, 2 + i] = 1.0 / sn
         self._n_rows_prev = 0
         qp = _pq.dense.QP(self.n, 0, self.m, True)
         st = qp.settings
@@ -312,6 +327,7 @@ class SafetyFilter:
         self._on_l: list[bool] = []
         self._rec_l: list[bool] = []
         self._needs_cold = True
+        self._guess = _NO_GUESS  # active set of the last solution (see _closed_form)
 
     # ------------------------------------------------------------------ kinematics (Eq. eqn: sys terms)
     # Scalar closed forms of control.models (the same formulas; tests check them against the models).
@@ -446,28 +462,28 @@ class SafetyFilter:
         C, l = self._C, self._l
         r0 = prm.max_obstacles
         rows = []
-        for i, name in enumerate(self.soft_names):
+        for i, code in enumerate(self._soft_codes):
             lf = 0.0
-            if name == "v_min":
-                if prm.speed_floor == "signed":
-                    h, a0, a1 = v - lim.v_min_mps, 1.0, 0.0
-                else:
-                    h, a0, a1 = v * v - lim.v_min_mps**2, 2.0 * v, 0.0
-            elif name == "steer":
+            if code == _SOFT_VMIN_SIGNED:
+                h, a0, a1 = v - lim.v_min_mps, 1.0, 0.0
+            elif code == _SOFT_VMAX_ROVER:
+                h, a0, a1 = lim.v_max_mps - v, -1.0, 0.0
+            elif code == _SOFT_STEER:
                 h, a0, a1 = lim.steer_max_rad**2 - d3 * d3, 0.0, -2.0 * d3
-            elif self.kind == "quadrotor":  # v_max: v_max^2 - ||upsilon||^2
+            elif code == _SOFT_VMAX_QUAD:  # v_max^2 - ||upsilon||^2
                 h = lim.v_max_mps**2 - vx * vx - vy * vy
                 lf = -2.0 * (vx * fx + vy * fy)
                 a0 = -2.0 * (vx * h00 + vy * h10)
                 a1 = -2.0 * (vx * h01 + vy * h11)
-            else:  # rover v_max: v_max - v
-                h, a0, a1 = lim.v_max_mps - v, -1.0, 0.0
+            else:  # _SOFT_VMIN_SYMMETRIC
+                h, a0, a1 = v * v - lim.v_min_mps**2, 2.0 * v, 0.0
             b = -lf - gam * h + (abs(a0) + abs(a1)) * db
             sn = math.sqrt(a0 * a0 + a1 * a1 + 1.0)
             rows.append((a0, a1, b, h, sn))
-            C[r0 + i, 0] = a0 / sn
-            C[r0 + i, 1] = a1 / sn
-            C[r0 + i, 2 + i] = 1.0 / sn
+            if code > _SOFT_VMAX_ROVER:  # the rovers' speed rows have a constant C row (written at init)
+                C[r0 + i, 0] = a0 / sn
+                C[r0 + i, 1] = a1 / sn
+                C[r0 + i, 2 + i] = 1.0 / sn
             l[r0 + i] = b / sn
         self._soft_rows = rows
 
@@ -485,6 +501,9 @@ class SafetyFilter:
         R_true = self.robot_radius_m
         n = len(obstacles)
         gam, db, eps = prm.gamma, prm.d_bar, prm.velocity_eps_mps
+        # An obstacle whose true clearance is beyond the reach of the activation rule (see _prefilter) is
+        # off whatever its history: only its h and clearance are computed, not its row.
+        far = self._reach if prm.activation != "always" else math.inf
         if sub is None:
             if self._on_l is not None and len(self._on_l) == n:
                 prev_on, prev_rec = self._on_l, self._rec_l
@@ -501,11 +520,22 @@ class SafetyFilter:
             pva_l, rad_l = obstacles.pva[sub].tolist(), obstacles.radius_m[sub].tolist()
             hs = clr = None
         on_idx, rec_idx, cand, act = [], [], [], []
+        eps2 = eps * eps
         for j, (i, ((ox, oy), (ovx, ovy), (oax, oay)), rad) in enumerate(zip(idx_list, pva_l, rad_l)):
+            r_true = rad + R_true
+            if hs is not None:
+                ax, ay = ox - px, oy - py
+                dist = math.sqrt(ax * ax + ay * ay)  # the same operations as in c3bf_row_scalar
+                clr_true = dist - r_true
+                if clr_true > far:
+                    bx, by = ovx - vx, ovy - vy
+                    hs.append(ax * bx + ay * by + (math.sqrt(bx * bx + by * by + eps2) - eps)
+                              * math.sqrt(dist * dist - r_true * r_true))
+                    clr.append(clr_true)
+                    continue
             r = rad + R
             a0, a1, b, h, dist, ab, inside = c3bf_row_scalar(px, py, vx, vy, fx, fy, h00, h01, h10, h11,
                                                              ox, oy, ovx, ovy, oax, oay, r, gam, db, eps)
-            r_true = rad + R_true
             clr_true = dist - r_true
             on, rec = self._activate_one(prev_on[j], prev_rec[j], h, clr_true, dist, ab, inside)
             if on:
@@ -528,17 +558,24 @@ class SafetyFilter:
                     bx, by = ovx - vx, ovy - vy
                     hs.append(ab + (math.sqrt(bx * bx + by * by + eps * eps) - eps) * math.sqrt(s2t))
                 clr.append(clr_true)
-        on_arr = np.zeros(n, bool)
-        rec_arr = np.zeros(n, bool)
-        if on_idx:
-            on_arr[on_idx] = True
-            if rec_idx:
-                rec_arr[rec_idx] = True
-        self._on, self._rec = on_arr, rec_arr
         if sub is None:
-            self._on_l, self._rec_l = on_arr.tolist(), rec_arr.tolist()
+            on_l = [False] * n
+            rec_l = [False] * n
+            for i in on_idx:
+                on_l[i] = True
+            for i in rec_idx:
+                rec_l[i] = True
+            on_arr, rec_arr = np.array(on_l, bool), np.array(rec_l, bool)
+            self._on_l, self._rec_l = on_l, rec_l
         else:
+            on_arr = np.zeros(n, bool)
+            rec_arr = np.zeros(n, bool)
+            if on_idx:
+                on_arr[on_idx] = True
+                if rec_idx:
+                    rec_arr[rec_idx] = True
             self._on_l = self._rec_l = None  # type: ignore[assignment]
+        self._on, self._rec = on_arr, rec_arr
         mo = prm.max_obstacles
         dropped = 0
         if len(cand) > mo:
@@ -567,22 +604,25 @@ class SafetyFilter:
         """For every obstacle, vectorized and cheap: h of the true disk, the clearance, and the indices that
         the activation rule can switch on at all (clearance <= sensing radius + hysteresis, or inside the
         enforced disk). Every other row is off whatever its history, so its row need not be built."""
-        prm = self.params
         px, py, vx, vy = kin[:4]
-        P = obstacles.pva
-        ax, ay = P[:, 0, 0] - px, P[:, 0, 1] - py
-        bx, by = P[:, 1, 0] - vx, P[:, 1, 1] - vy
+        D = obstacles.pva[:, :2, :] - np.array([[px, py], [vx, vy]])  # [a; -b'] rows: p_obs - p, v_obs - upsilon
+        ax, ay, bx, by = D[:, 0, 0], D[:, 0, 1], D[:, 1, 0], D[:, 1, 1]
         dist = np.hypot(ax, ay)
         r_true = obstacles.radius_m + self.robot_radius_m
         clearance = dist - r_true
         s2t = clearance * (dist + r_true)  # ||a||^2 - r^2
-        eps = prm.velocity_eps_mps
+        inside = s2t <= INSIDE_TOL_M**2
+        eps = self.params.velocity_eps_mps
         h = ax * bx
         h += ay * by
-        h += (np.hypot(np.hypot(bx, by), eps) - eps) * np.sqrt(np.maximum(s2t, 0.0))
-        h[s2t <= INSIDE_TOL_M**2] = -np.inf
-        reach = max(prm.sensing_radius_m + prm.hysteresis_m, prm.margin_m) + 1e-9
-        return h, clearance, np.flatnonzero(clearance <= reach)
+        phi = np.hypot(np.hypot(bx, by), eps)
+        phi -= eps
+        np.maximum(s2t, 0.0, out=s2t)
+        np.sqrt(s2t, out=s2t)
+        phi *= s2t
+        h += phi
+        h[inside] = -np.inf
+        return h, clearance, (clearance <= self._reach).nonzero()[0]
 
     def _rows_vector(self, kin: tuple[float, ...], obstacles: ObstacleSet):
         """Obstacle rows vectorized over N (many obstacles). Same contract as ``_rows_scalar``."""
@@ -701,7 +741,6 @@ class SafetyFilter:
     def solve(self, tick: "_Tick") -> SafetyResult:
         """Second half of ``filter``: solve the QP written by ``build``, verify, retry cold, fall back."""
         prm = self.params
-        ns = self.n_soft
         n_obs, hard = tick.n_obs, tick.hard
         lo0, lo1, hi0, hi1 = self._box_f
         tol = -prm.accept_tol
@@ -711,7 +750,14 @@ class SafetyFilter:
         if prm.skip_qp_if_nominal_safe:
             done = self._nominal_if_optimal(tick)
             if done is not None:
+                self._guess = _NO_GUESS
                 return done
+            if self._guess is not _NO_GUESS:
+                done = self._closed_form(tick)
+                if done is not None:
+                    return done
+        if hard is None:
+            hard = self._hard_list(tick)
         first_cold = self._needs_cold
         for attempt in range(1 if first_cold else 2):
             # A retry is a cold re-initialisation; when the first attempt already was one (first tick, or
@@ -736,47 +782,151 @@ class SafetyFilter:
                 # the box is exact after clipping; every hard row is re-verified at the clipped u
                 u0 = min(max(zl[0], lo0), hi0)
                 u1 = min(max(zl[1], lo1), hi1)
-                if hard is not None:
-                    resid = [c0 * u0 + c1 * u1 - bn for (_, c0, c1, bn) in hard]
-                    ok = not resid or min(resid) >= tol
-                else:
-                    resid_a = self._C[:tick.k, :2] @ np.array([u0, u1]) - tick.b_sel
-                    ok = not tick.k or float(resid_a.min()) >= tol
-                if ok:
+                resid = [c0 * u0 + c1 * u1 - bn for (_, c0, c1, bn) in hard]
+                if not resid or min(resid) >= tol:
                     status = "solved"
                     break
                 status = "fallback_bound_violation"
             # a failed solve poisons the warm start: the next attempt (and the next tick) start cold
             self._needs_cold = True
         else:
+            self._guess = _NO_GUESS
             return self._fallback_result(tick.x, np.array(tick.kin[2:4]), tick.u_nom, status, n_obs, iters,
                                          tick.h, tick.clearance, tick.on, tick.rec, tick.dropped, retried, outer)
+        if prm.skip_qp_if_nominal_safe:
+            self._guess = self._guess_from_duals(hard, u0, u1)
+        return self._solved(tick, hard, resid, u0, u1, zl[2:], iters, outer, retried)
 
-        active = [False] * (n_obs + ns)
-        if hard is not None:
-            for (i, _, _, _), r in zip(hard, resid):
-                active[i] = r <= _ACTIVE_TOL
-        elif tick.k:
-            for i, r in zip(tick.idx.tolist(), resid_a.tolist()):
-                active[i] = r <= _ACTIVE_TOL
+    def _hard_list(self, tick: "_Tick") -> list[tuple[int, float, float, float]]:
+        """The vector path's hard rows as the scalar path's list [(obstacle index, c0, c1, b)]."""
+        if not tick.k:
+            return []
+        C = self._C[:tick.k, :2].tolist()
+        return [(i, c0, c1, bn) for i, (c0, c1), bn in zip(tick.idx.tolist(), C, tick.b_sel.tolist())]
+
+    def _solved(self, tick: "_Tick", hard: list, resid: list[float], u0: float, u1: float, slack_z: list[float],
+                iters: int, outer: int, retried: bool) -> SafetyResult:
+        """The result of a verified solution u = (u0, u1) in the box; resid[j] = hard[j] residual at u."""
+        n_obs = tick.n_obs
+        active = [False] * (n_obs + self.n_soft)
+        for (i, _, _, _), r in zip(hard, resid):
+            active[i] = r <= _ACTIVE_TOL
         slack = []
         soft_h = []
         for j, (a0, a1, b, hj, sn) in enumerate(self._soft_rows):
             # slack >= 0, and it absorbs the tiny change from clipping u into the box
-            sj = max(zl[2 + j], 0.0, b - a0 * u0 - a1 * u1)
+            sj = max(slack_z[j], 0.0, b - a0 * u0 - a1 * u1)
             slack.append(sj)
             soft_h.append(hj)
             active[n_obs + j] = (a0 * u0 + a1 * u1 + sj - b) <= _ACTIVE_TOL * sn
         un0, un1 = tick.u_nom.tolist()
         h = tick.h
         return _result(
-            u=np.array([u0, u1]), u_nominal=tick.u_nom, ok=True, status=status, fallback=False, iterations=iters,
+            u=np.array([u0, u1]), u_nominal=tick.u_nom, ok=True, status="solved", fallback=False, iterations=iters,
             slack=np.array(slack), active_obstacles=tick.on, active_rows=np.array(active, bool), h=h,
             min_h=float(h.min()) if n_obs else math.inf, correction=math.hypot(u0 - un0, u1 - un1),
             recovering=tick.rec, clearance_m=tick.clearance, soft_h=np.array(soft_h), fallback_action="",
             dropped_obstacles=tick.dropped, retried=retried, outer_iterations=outer,
             min_h_active=tick.min_h_active, qp_called=True,
         )
+
+    # ------------------------------------------------------------------ closed-form certificate
+    def _guess_from_duals(self, hard: list, u0: float, u1: float) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """The active set of ProxSuite's solution, as the next tick's guess for ``_closed_form``: hard rows
+        (by obstacle index) and box faces with a nonzero multiplier, soft rows with a positive slack."""
+        z = self._qp.results.z.tolist()
+        m = self.m
+        W = [i for (i, _, _, _), zj in zip(hard, z) if zj < -_GUESS_Z]
+        for c in range(2):
+            zb = z[m + c]
+            if zb < -_GUESS_Z:
+                W.append(-1 - 2 * c)   # u_c >= lower_c
+            elif zb > _GUESS_Z:
+                W.append(-2 - 2 * c)   # u_c <= upper_c
+        P = tuple(j for j, (a0, a1, b, _, _) in enumerate(self._soft_rows) if b - a0 * u0 - a1 * u1 > _GUESS_Z)
+        return tuple(W), P
+
+    def _closed_form(self, tick: "_Tick") -> SafetyResult | None:
+        """The QP's optimum in closed form when the previous tick's active set is still the optimal one.
+
+        With the slacks eliminated (delta_i = max(0, b_i - a_i u) at the optimum), Eq. ``eq:main_qp_tv`` is
+        min_u 1/2 ||u - u_smc||^2 + rho/2 sum_i max(0, b_i - a_i u)^2 over the hard rows and the box: strictly
+        convex in u in R^2. For a guessed set W of active constraints (|W| <= 2: hard rows c u >= l, box
+        faces) and P of soft rows with positive slack, the stationarity and W's equalities give u and the
+        multipliers by 2x2 solves. If every multiplier is >= 0, every other constraint holds and P is
+        consistent with u, u is a KKT point, hence THE optimum (to rounding, where ProxSuite is within its
+        eps_abs): ProxSuite is not called (iterations 0). Otherwise None and ProxSuite solves the tick.
+        """
+        W, P = self._guess
+        if len(W) > 2:
+            return None
+        prm = self.params
+        rho, tight = prm.rho, prm.row_tighten
+        lo0, lo1, hi0, hi1 = self._box_f
+        hard = tick.hard if tick.hard is not None else self._hard_list(tick)
+        un0, un1 = tick.u_nom.tolist()
+        # M = I + rho sum_P a'a,  q = u_smc + rho sum_P b a:  gradient of the objective = M u - q
+        m00 = m11 = 1.0
+        m01 = 0.0
+        q0, q1 = un0, un1
+        soft = self._soft_rows
+        for j in P:
+            a0, a1, b, _, _ = soft[j]
+            m00 += rho * a0 * a0
+            m01 += rho * a0 * a1
+            m11 += rho * a1 * a1
+            q0 += rho * b * a0
+            q1 += rho * b * a1
+        cons = []
+        for key in W:
+            if key >= 0:
+                for i, c0, c1, bn in hard:
+                    if i == key:
+                        cons.append((c0, c1, bn + tight))
+                        break
+                else:
+                    return None  # that obstacle's row is off now
+            else:
+                cons.append(_BOX_FACES[key](lo0, lo1, hi0, hi1))
+        det = m00 * m11 - m01 * m01
+        i00, i01, i11 = m11 / det, -m01 / det, m00 / det
+        w0, w1 = i00 * q0 + i01 * q1, i01 * q0 + i11 * q1  # M^-1 q: the optimum without constraints
+        if not cons:
+            u0, u1 = w0, w1
+        elif len(cons) == 1:
+            c0, c1, L = cons[0]
+            v0, v1 = i00 * c0 + i01 * c1, i01 * c0 + i11 * c1  # M^-1 c
+            den = c0 * v0 + c1 * v1
+            if not den > 1e-12:
+                return None
+            lam = (L - c0 * w0 - c1 * w1) / den
+            if lam < -_KKT_TOL:
+                return None
+            u0, u1 = w0 + lam * v0, w1 + lam * v1
+        else:
+            (c0, c1, L0), (d0, d1, L1) = cons
+            det2 = c0 * d1 - c1 * d0
+            if not abs(det2) > 1e-9:
+                return None
+            u0, u1 = (L0 * d1 - c1 * L1) / det2, (c0 * L1 - d0 * L0) / det2
+            r0, r1 = m00 * u0 + m01 * u1 - q0, m01 * u0 + m11 * u1 - q1  # = lam0 c + lam1 d
+            if (r0 * d1 - d0 * r1) / det2 < -_KKT_TOL or (c0 * r1 - c1 * r0) / det2 < -_KKT_TOL:
+                return None
+        if not (lo0 - _KKT_TOL <= u0 <= hi0 + _KKT_TOL and lo1 - _KKT_TOL <= u1 <= hi1 + _KKT_TOL):
+            return None
+        u0 = min(max(u0, lo0), hi0)
+        u1 = min(max(u1, lo1), hi1)
+        resid = [c0 * u0 + c1 * u1 - bn for (_, c0, c1, bn) in hard]
+        for r in resid:
+            if r < tight - _KKT_TOL:
+                return None
+        slack_z = []
+        for j, (a0, a1, b, _, _) in enumerate(soft):
+            d = b - a0 * u0 - a1 * u1
+            if (d < -_KKT_TOL) if j in P else (d > _KKT_TOL):
+                return None
+            slack_z.append(max(d, 0.0))
+        return self._solved(tick, hard, resid, u0, u1, slack_z, 0, 0, False)
 
     def _nominal_if_optimal(self, tick: "_Tick") -> SafetyResult | None:
         """The result u = u_nominal when it is feasible with zero slack (then it is the QP's optimum)."""
@@ -894,6 +1044,32 @@ class _Tick(NamedTuple):
     dropped: int
     min_h_active: float
 
+
+_SOFT_VMIN_SIGNED, _SOFT_VMAX_ROVER, _SOFT_STEER, _SOFT_VMAX_QUAD, _SOFT_VMIN_SYMMETRIC = range(5)
+
+
+def _soft_code(name: str, kind: str, speed_floor: str) -> int:
+    """Which formula of ``SafetyFilter._soft`` a soft barrier uses (decided once, not per tick)."""
+    if name == "v_min":
+        return _SOFT_VMIN_SIGNED if speed_floor == "signed" else _SOFT_VMIN_SYMMETRIC
+    if name == "steer":
+        return _SOFT_STEER
+    return _SOFT_VMAX_QUAD if kind == "quadrotor" else _SOFT_VMAX_ROVER
+
+
+#: no active-set guess (first tick, after a reset or a fallback); more than 2 faces: never certified
+_NO_GUESS: tuple[tuple[int, ...], tuple[int, ...]] = ((-99, -99, -99), ())
+#: box faces as rows c u >= l: -1 u0 >= lo0, -2 -u0 >= -hi0, -3 u1 >= lo1, -4 -u1 >= -hi1
+_BOX_FACES = {
+    -1: lambda lo0, lo1, hi0, hi1: (1.0, 0.0, lo0),
+    -2: lambda lo0, lo1, hi0, hi1: (-1.0, 0.0, -hi0),
+    -3: lambda lo0, lo1, hi0, hi1: (0.0, 1.0, lo1),
+    -4: lambda lo0, lo1, hi0, hi1: (0.0, -1.0, -hi1),
+}
+#: ProxSuite multipliers (and slacks) beyond this magnitude mark an active constraint in the next guess
+_GUESS_Z = 1e-10
+#: rounding allowance of the closed-form KKT certificate (multiplier signs, feasibility, slack signs)
+_KKT_TOL = 1e-12
 
 _EMPTY = np.zeros(0)
 _EMPTY.setflags(write=False)

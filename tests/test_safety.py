@@ -247,6 +247,86 @@ def test_warm_started_solves_equal_a_cold_independent_solve_along_a_closed_loop(
     assert compared >= 400
 
 
+@pytest.mark.parametrize("kind", KINDS)
+def test_closed_form_certificate_equals_proxsuite_along_a_closed_loop(kind):
+    """The default filter (nominal skip + closed-form certificate of the previous active set) and one
+    that calls ProxSuite every tick, fed the same inputs along the benchmark's closed loop (20 crossing
+    obstacles, disturbance): same status, activation and binding rows at every tick, u within 1e-7,
+    slacks within 1e-6; the certificate must actually carry most of the ticks that need a QP."""
+    from bench.control_step import CONTROL_PERIOD_S, _limits, _obstacle_pva, scene
+    from control.smc import SlidingModeController, SMCParams
+
+    n = 20
+    model, lim = make_model(kind), _limits(kind)
+    box = InputBox.from_limits(lim, kind)
+    mk = lambda skip: SafetyFilter(model, box, SafetyParams(d_bar=0.1, max_obstacles=n, sensing_radius_m=2.0,  # noqa: E731
+                                                            skip_qp_if_nominal_safe=skip), ROBOT_R, lim)
+    fa, fb = mk(True), mk(False)
+    smc = SlidingModeController(model, SMCParams(K=1.0))
+    ref, paths, phase = scene(n, 0)
+    r0 = ref(0.0)
+    x = model.state_from_pose(r0.p, math.atan2(r0.v[1], r0.v[0]), float(np.hypot(*r0.v)))
+    rng = np.random.default_rng(3)
+    closed_form = qp_ticks = 0
+    for k in range(600):
+        t = k * CONTROL_PERIOD_S
+        obs = ObstacleSet.from_packed(_obstacle_pva(paths, phase, t), np.full(n, 0.15))
+        u_nom = smc(x, ref(t)).u
+        ra, rb = fa.filter(x, u_nom, obs), fb.filter(x, u_nom, obs)
+        assert ra.status == rb.status, k
+        np.testing.assert_array_equal(ra.active_obstacles, rb.active_obstacles)
+        if rb.ok:
+            np.testing.assert_allclose(ra.u, rb.u, atol=1e-7, err_msg=str(k))
+            np.testing.assert_allclose(ra.slack, rb.slack, atol=1e-6, err_msg=str(k))
+            np.testing.assert_array_equal(ra.active_rows, rb.active_rows)
+            assert ra.correction == pytest.approx(rb.correction, abs=1e-7)
+        if ra.qp_called and not ra.fallback:
+            qp_ticks += 1
+            closed_form += ra.iterations == 0
+        x = rk4_step(model.native_dynamics, x, ra.u + rng.uniform(-0.1, 0.1, 2), CONTROL_PERIOD_S)
+        if kind != "quadrotor" and x[3] < 0.02:
+            x = model.state_from_pose(ref(t).p, math.atan2(ref(t).v[1], ref(t).v[0]), float(np.hypot(*ref(t).v)))
+            fa.reset()
+            fb.reset()
+    assert qp_ticks >= 200 and closed_form >= 0.8 * qp_ticks, (qp_ticks, closed_form)
+
+
+def test_closed_form_certificate_never_accepts_a_wrong_active_set():
+    """Random instances with random guessed active sets (hard rows, box faces, soft rows): whenever the
+    certificate accepts a guess its u is the optimum (Clarabel within 1e-6); the right guess is accepted."""
+    rng = np.random.default_rng(29)
+    accepted = rejected = 0
+    for trial in range(150):
+        kind = KINDS[trial % 3]
+        f = _filter(kind, activation="always", recovery="c3bf", d_bar=0.15, max_obstacles=8, rho=50.0)
+        x = _state(f.model, rng)
+        obs = _obstacles(rng, int(rng.integers(0, 5)), f.model.position(x))
+        u_nom = rng.uniform(-4, 4, 2)
+        tick = f.build(x, u_nom, obs)
+        status, u_ref = _reference_cvxpy(f, x, u_nom, obs)
+        if status != "optimal":
+            continue
+        res = f.solve(tick)  # ProxSuite (no guess yet): its active set becomes the guess
+        assert res.ok and res.u == pytest.approx(u_ref, abs=1e-6)
+        right = f._guess if res.qp_called else ((), ())
+        guesses = [right]
+        for _ in range(6):
+            keys = [i for i in range(len(obs))] + [-1, -2, -3, -4]
+            W = tuple(rng.choice(keys, int(rng.integers(0, 3)), replace=False).tolist())
+            P = tuple(j for j in range(f.n_soft) if rng.random() < 0.5)
+            guesses.append((W, P))
+        for g in guesses:
+            f._guess = g
+            out = f._closed_form(tick)
+            rejected += out is None
+            if out is not None:
+                accepted += 1
+                assert out.ok and out.iterations == 0 and out.qp_called
+                assert out.u == pytest.approx(u_ref, abs=1e-6), (trial, g, right)
+                np.testing.assert_array_equal(out.active_rows, res.active_rows)
+    assert accepted >= 100 and rejected >= 300, (accepted, rejected)
+
+
 def test_qp_solution_equals_exhaustive_active_set_enumeration():
     rng = np.random.default_rng(22)
     f = _filter("quadrotor", activation="always", recovery="c3bf", d_bar=0.2, max_obstacles=4, rho=20.0)
