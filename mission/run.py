@@ -99,7 +99,14 @@ def run(args: argparse.Namespace) -> int:
             print("coneguard run: the mission does not pass `coneguard check`; not arming (--no-check overrides)",
                   file=sys.stderr)
             return 1
-    result = asyncio.run(_main(cfg, args))
+    from links.errors import LinkError
+    from mission.app import MissionError
+
+    try:
+        result = asyncio.run(_main(cfg, args))
+    except (MissionError, LinkError) as exc:  # nothing armed: a link could not be opened, a vehicle is missing
+        print(f"coneguard run: error: {exc}", file=sys.stderr)
+        return 2
     for v in result.vehicles:
         m = v.metrics
         print(f"{v.name}: {'completed' if v.completed else 'NOT completed'}"

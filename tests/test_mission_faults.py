@@ -17,7 +17,6 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -32,7 +31,7 @@ pytest.importorskip("sitl.emulator")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from mission.flightlog import read_flightlog  # noqa: E402
-from tests.mission_support import TruthMonitor, fly, mission, until, vehicle  # noqa: E402
+from tests.mission_support import fly, mission, until, vehicle  # noqa: E402
 from tests.sitl_support import RawClient  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
