@@ -273,6 +273,8 @@ class SafetyFilter:
         # beyond this true clearance no activation rule can switch a row on (and the robot is outside the
         # enforced disk, so no recovery either): see _prefilter
         self._reach = max(prm.sensing_radius_m + prm.hysteresis_m, prm.margin_m) + 1e-9
+        self._sens_h = prm.sensing_radius_m + prm.hysteresis_m
+        self._act_mode = {"always": _ACT_ALWAYS, "distance": _ACT_DISTANCE, "approaching": _ACT_APPROACHING}[prm.activation]
         self.limits = lim = limits if limits is not None else VehicleLimits(
             v_min_mps=-np.inf, v_max_mps=np.inf, steer_max_rad=np.inf)
         self.soft_names = soft_barrier_names(self.kind, lim.v_min_mps, lim.v_max_mps, lim.steer_max_rad)
@@ -322,10 +324,9 @@ class SafetyFilter:
 
     def reset(self) -> None:
         """Forget activation/recovery state and the warm start (e.g. after a teleport or a new mission)."""
-        self._on = np.zeros(0, bool)
-        self._rec = np.zeros(0, bool)
-        self._on_l: list[bool] = []
-        self._rec_l: list[bool] = []
+        # obstacle indices whose row was on / recovering at the last tick (the hysteresis state)
+        self._prev_on: set[int] = set()
+        self._prev_rec: set[int] = set()
         self._needs_cold = True
         self._guess = _NO_GUESS  # active set of the last solution (see _closed_form)
 
@@ -394,14 +395,15 @@ class SafetyFilter:
 
     # ------------------------------------------------------------------ activation (hazard 3)
     def _prev_state(self, n: int) -> tuple[Array, Array]:
-        if self._on.shape[0] == n:
-            return self._on, self._rec
-        # the number of tracks changed: keep the state of the indices that still exist
+        """The last tick's on / recovering state as (n,) arrays (indices >= n: tracks that are gone)."""
         prev_on = np.zeros(n, bool)
         prev_rec = np.zeros(n, bool)
-        k = min(n, self._on.shape[0])
-        prev_on[:k] = self._on[:k]
-        prev_rec[:k] = self._rec[:k]
+        for i in self._prev_on:
+            if i < n:
+                prev_on[i] = True
+        for i in self._prev_rec:
+            if i < n:
+                prev_rec[i] = True
         return prev_on, prev_rec
 
     def _activate(self, h: Array, clearance: Array, dist: Array, ab: Array, inside: Array) -> tuple[Array, Array]:
@@ -431,27 +433,8 @@ class SafetyFilter:
         else:
             rec = on & (h < 0.0) & (prev_rec | ~prev_on)
             rec |= inside
-        self._on, self._rec = on, rec
-        self._on_l = self._rec_l = None  # type: ignore[assignment]  # lists are rebuilt on demand
+        self._prev_on, self._prev_rec = set(np.flatnonzero(on).tolist()), set(np.flatnonzero(rec).tolist())
         return on, rec
-
-    def _activate_one(self, prev_on: bool, prev_rec: bool, h: float, clearance: float, dist: float, ab: float,
-                      inside: bool) -> tuple[bool, bool]:
-        """``_activate`` for one obstacle in plain floats (the scalar path); the same rule."""
-        p = self.params
-        if p.activation == "always":
-            on = True
-        elif p.activation == "distance":
-            on = clearance <= (p.sensing_radius_m + p.hysteresis_m if prev_on else p.sensing_radius_m)
-        elif prev_on:
-            on = clearance <= p.sensing_radius_m + p.hysteresis_m and (
-                h <= p.h_off or ab <= p.range_rate_off_mps * dist)
-        else:
-            on = clearance <= p.sensing_radius_m and (ab < 0.0 or h <= p.h_on)
-        on = on or inside
-        if p.recovery == "c3bf":
-            return on, on and inside
-        return on, (on and h < 0.0 and (prev_rec or not prev_on)) or inside
 
     # ------------------------------------------------------------------ soft barriers (eq:constraint_generic)
     def _soft(self, kin: tuple[float, ...]) -> None:
@@ -494,6 +477,7 @@ class SafetyFilter:
 
         ``sub``: only these obstacle indices can be on (the others are beyond the sensing radius, see
         ``_prefilter``, which also gives their h and clearance); None: all obstacles.
+        The activation rule is ``_activate``'s, per obstacle (tests check both paths agree).
         """
         prm = self.params
         px, py, vx, vy, fx, fy, h00, h01, h10, h11, _, _ = kin
@@ -501,27 +485,26 @@ class SafetyFilter:
         R_true = self.robot_radius_m
         n = len(obstacles)
         gam, db, eps = prm.gamma, prm.d_bar, prm.velocity_eps_mps
+        mode = self._act_mode
+        sens, sens_h = prm.sensing_radius_m, self._sens_h
+        h_on, h_off, rr_off = prm.h_on, prm.h_off, prm.range_rate_off_mps
+        rec_c3bf = prm.recovery == "c3bf"
+        rec_dist = prm.recovery == "distance"
+        prev_on, prev_rec = self._prev_on, self._prev_rec  # sets of obstacle indices of the last tick
         # An obstacle whose true clearance is beyond the reach of the activation rule (see _prefilter) is
         # off whatever its history: only its h and clearance are computed, not its row.
-        far = self._reach if prm.activation != "always" else math.inf
+        far = self._reach if mode != _ACT_ALWAYS else math.inf
         if sub is None:
-            if self._on_l is not None and len(self._on_l) == n:
-                prev_on, prev_rec = self._on_l, self._rec_l
-            else:
-                po, pr = self._prev_state(n)
-                prev_on, prev_rec = po.tolist(), pr.tolist()
             idx_list = range(n)
             pva_l, rad_l = obstacles.pva.tolist(), obstacles.radius_m.tolist()
             hs, clr = [], []
-        else:  # the previous state of the candidates only; every other row is off
-            po, pr = self._prev_state(n)
-            prev_on, prev_rec = po[sub].tolist(), pr[sub].tolist()
+        else:
             idx_list = sub.tolist()
-            pva_l, rad_l = obstacles.pva[sub].tolist(), obstacles.radius_m[sub].tolist()
+            pva_l, rad_l = obstacles.pva.take(sub, 0).tolist(), obstacles.radius_m.take(sub).tolist()
             hs = clr = None
         on_idx, rec_idx, cand, act = [], [], [], []
         eps2 = eps * eps
-        for j, (i, ((ox, oy), (ovx, ovy), (oax, oay)), rad) in enumerate(zip(idx_list, pva_l, rad_l)):
+        for i, ((ox, oy), (ovx, ovy), (oax, oay)), rad in zip(idx_list, pva_l, rad_l):
             r_true = rad + R_true
             if hs is not None:
                 ax, ay = ox - px, oy - py
@@ -537,9 +520,25 @@ class SafetyFilter:
             a0, a1, b, h, dist, ab, inside = c3bf_row_scalar(px, py, vx, vy, fx, fy, h00, h01, h10, h11,
                                                              ox, oy, ovx, ovy, oax, oay, r, gam, db, eps)
             clr_true = dist - r_true
-            on, rec = self._activate_one(prev_on[j], prev_rec[j], h, clr_true, dist, ab, inside)
+            # activation (hazard 3): the rule of _activate for one obstacle
+            was_on = i in prev_on
+            if mode == _ACT_APPROACHING:
+                if was_on:
+                    on = clr_true <= sens_h and (h <= h_off or ab <= rr_off * dist)
+                else:
+                    on = clr_true <= sens and (ab < 0.0 or h <= h_on)
+            elif mode == _ACT_DISTANCE:
+                on = clr_true <= (sens_h if was_on else sens)
+            else:
+                on = True
+            if inside:
+                on = rec = True  # a robot inside a disk always has that row on, recovering
+            elif rec_c3bf:
+                rec = False
+            else:
+                rec = on and h < 0.0 and (i in prev_rec or not was_on)
             if on:
-                if rec and prm.recovery == "distance":
+                if rec and rec_dist:
                     a0, a1, b = distance_row_scalar(px, py, vx, vy, fx, fy, h00, h01, h10, h11,
                                                     ox, oy, ovx, ovy, oax, oay, r, prm.recovery_k1,
                                                     prm.recovery_k2, db)
@@ -558,24 +557,13 @@ class SafetyFilter:
                     bx, by = ovx - vx, ovy - vy
                     hs.append(ab + (math.sqrt(bx * bx + by * by + eps * eps) - eps) * math.sqrt(s2t))
                 clr.append(clr_true)
-        if sub is None:
-            on_l = [False] * n
-            rec_l = [False] * n
-            for i in on_idx:
-                on_l[i] = True
-            for i in rec_idx:
-                rec_l[i] = True
-            on_arr, rec_arr = np.array(on_l, bool), np.array(rec_l, bool)
-            self._on_l, self._rec_l = on_l, rec_l
-        else:
-            on_arr = np.zeros(n, bool)
-            rec_arr = np.zeros(n, bool)
-            if on_idx:
-                on_arr[on_idx] = True
-                if rec_idx:
-                    rec_arr[rec_idx] = True
-            self._on_l = self._rec_l = None  # type: ignore[assignment]
-        self._on, self._rec = on_arr, rec_arr
+        on_arr = np.zeros(n, bool)
+        rec_arr = np.zeros(n, bool)
+        for i in on_idx:
+            on_arr[i] = True
+        for i in rec_idx:
+            rec_arr[i] = True
+        self._prev_on, self._prev_rec = set(on_idx), set(rec_idx)
         mo = prm.max_obstacles
         dropped = 0
         if len(cand) > mo:
@@ -597,7 +585,7 @@ class SafetyFilter:
             min_act = min([hs[i] for i in act], default=math.inf)
             h_all, clr_all = np.array(hs), np.array(clr)
         else:
-            min_act = float(h_all[act].min()) if act else math.inf
+            min_act = min(h_all.take(act).tolist(), default=math.inf) if act else math.inf
         return hard, None, None, h_all, clr_all, on_arr, rec_arr, dropped, bool(rec_idx), min_act
 
     def _prefilter(self, kin: tuple[float, ...], obstacles: ObstacleSet) -> tuple[Array, Array, Array]:
@@ -1045,6 +1033,7 @@ class _Tick(NamedTuple):
     min_h_active: float
 
 
+_ACT_ALWAYS, _ACT_DISTANCE, _ACT_APPROACHING = range(3)
 _SOFT_VMIN_SIGNED, _SOFT_VMAX_ROVER, _SOFT_STEER, _SOFT_VMAX_QUAD, _SOFT_VMIN_SYMMETRIC = range(5)
 
 
