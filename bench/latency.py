@@ -19,7 +19,8 @@ sent_s): for the newest mocap sample the tick used,
   with a free-running 120 Hz mocap is up to one mocap period (8.3 ms): the freshest sample is used.
 * ``pipeline``: what the system adds to that: Zenoh transport (published -> delivered to the loop) plus
   the tick's work (tick start -> sent): the latency of a sample that arrives as the tick starts.
-* ``tick jitter``: tick start - its deadline.
+* ``tick jitter``: tick start - its deadline; beside it the jitter of an empty 50 Hz asyncio loop run in
+  its own process at the same time (the floor the machine imposes: scheduler, other load).
 
 Targets (issue 4): p99 latency <= 3 ms (the pipeline; the sampling wait is set by the rates), p99 jitter
 <= 2 ms. The last line with ``--json`` is one JSON object.
@@ -80,6 +81,27 @@ def mocap_child(endpoint: str, rate_hz: float, duration_s: float) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------------- baseline child
+
+def baseline_child(duration_s: float, out_path: str) -> int:
+    """The same 50 Hz deadline schedule with no work at all, in a process of its own, during the bench:
+    its jitter is what the machine (scheduler, other load) imposes on any asyncio loop."""
+    from mission.timing import MonotonicClock, TickSchedule
+
+    async def run() -> list[float]:
+        sched = TickSchedule(MonotonicClock(), 50.0)
+        jit = []
+        t_end = time.monotonic() + duration_s
+        while time.monotonic() < t_end:
+            jit.append((await sched.next()).jitter_s)
+        return jit
+
+    jit = np.asarray(asyncio.run(run()))
+    Path(out_path).write_text(json.dumps({"jitter_p50_us": pct(jit, 50) * 1e6, "jitter_p99_us": pct(jit, 99) * 1e6,
+                                          "ticks": int(jit.size)}))
+    return 0
+
+
 # ------------------------------------------------------------------------------------------- the bench
 
 def fleet_toml(cfg, ports: dict[str, int]) -> str:
@@ -136,6 +158,7 @@ def run_bench(duration_s: float, mocap_rate_hz: float) -> dict:
                                      cwd=str(REPO), stdout=fh, stderr=subprocess.STDOUT)
         procs.append(mocap)
         ready = wait_ready(emu_out, emu, 30.0)
+        baseline_out = tmp / "baseline.json"
         by_name = {v["name"]: v for v in ready["vehicles"]}
         # the demo mission, its vehicles on the emulator process, the two mocap bodies as obstacles
         raw = __import__("tomllib").loads(Path(demo.source).read_text())
@@ -154,9 +177,15 @@ def run_bench(duration_s: float, mocap_rate_hz: float) -> dict:
             doc["vehicles"].append(v)
         cfg = parse_config(doc, "bench")
         app = MissionApp(cfg, plots=False)
+        # the idle-loop baseline runs alongside for the whole flight (setup ~5 s + tracking + landing)
+        procs.append(subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--baseline-child",
+                                       str(baseline_out), "--duration", str(duration_s + 5.0)], cwd=str(REPO),
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         t0 = time.monotonic()
         result = asyncio.run(app.run())
         wall = time.monotonic() - t0
+        if len(procs) > 2:
+            procs[2].wait(timeout=duration_s + 30.0)  # the baseline ends by itself
     finally:
         for p in procs:
             if p.poll() is None:
@@ -199,6 +228,10 @@ def run_bench(duration_s: float, mocap_rate_hz: float) -> dict:
         "jitter_p50_us": pct(allv["jit"], 50) * 1e6, "jitter_p99_us": pct(allv["jit"], 99) * 1e6,
     }
     a = out["all"]
+    try:
+        out["baseline_idle_loop"] = json.loads(baseline_out.read_text())
+    except (OSError, ValueError):
+        out["baseline_idle_loop"] = None
     out["targets"] = {"pipeline_p99_le_3000_us": a["pipeline_p99_us"] <= 3000.0,
                       "jitter_p99_le_2000_us": a["jitter_p99_us"] <= 2000.0}
     return out
@@ -217,6 +250,10 @@ def print_table(res: dict) -> None:
             v = res["all"] if n == "all" else res["vehicles"][n]
             cells.append(f"{v[key + '_p50_us']:8.0f} /{v[key + '_p99_us']:7.0f}")
         print(f"{label:<20}" + "".join(f"{c:>18}" for c in cells))
+    b = res.get("baseline_idle_loop")
+    if b:
+        print(f"{'idle-loop baseline':<20}{'':>54}{b['jitter_p50_us']:8.0f} /{b['jitter_p99_us']:7.0f}   "
+              "(tick jitter of an empty 50 Hz loop in its own process, same time: the machine's floor)")
     t = res["targets"]
     print(f"targets: pipeline p99 <= 3000 us: {'ok' if t['pipeline_p99_le_3000_us'] else 'MISSED'}; "
           f"jitter p99 <= 2000 us: {'ok' if t['jitter_p99_le_2000_us'] else 'MISSED'}")
@@ -229,7 +266,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mocap-rate", type=float, default=120.0, help="mocap sample rate (Hz), default 120")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON line at the end")
     ap.add_argument("--mocap-child", default=None, metavar="ENDPOINT", help=argparse.SUPPRESS)
+    ap.add_argument("--baseline-child", default=None, metavar="OUT", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.baseline_child:
+        return baseline_child(args.duration, args.baseline_child)
     if args.mocap_child:
         return mocap_child(args.mocap_child, args.mocap_rate, args.duration)
     res = run_bench(args.duration, args.mocap_rate)
