@@ -6,7 +6,11 @@
 
 Decision vector z = [u1, u2, delta_1..delta_ns]; the QP has n = 2 + ns variables and
 m = max_obstacles + ns inequality rows. It is built ONCE per vehicle; each tick only g, C and l change
-(``qp.update``) and the solve is warm-started from the previous result. Two exact shortcuts skip the
+(``qp.update``) and the solve is warm-started from the previous result. The ProxSuite problem holds the
+rows that are on at the top and only as many obstacle rows as have been needed so far (at least 4; grown,
+with a cold solve, when more switch on; ProxSuite's dense cost grows with its row count even for rows
+that are off). Cold solves start from ProxSuite's equality-constrained guess (here the unconstrained
+optimum u_smc), which converges where a start at 0 hits max_iter. Two exact shortcuts skip the
 solver (``SafetyParams.skip_qp_if_nominal_safe``): a tick whose nominal input is already feasible with
 zero slack is its own optimum, and a tick whose optimum has the previous tick's active set is solved in
 closed form and certified by its KKT conditions (``SafetyFilter._closed_form``). Unused obstacle rows are
@@ -72,7 +76,7 @@ _pq = proxsuite.proxqp
 _SOLVED = _pq.QPSolverOutput.PROXQP_SOLVED
 _INFEASIBLE = (_pq.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE, _pq.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE)
 _WARM = _pq.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-_COLD = _pq.InitialGuess.NO_INITIAL_GUESS
+_COLD = _pq.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
 
 
 @dataclass(frozen=True)
@@ -283,9 +287,13 @@ class SafetyFilter:
         self.n_soft, self.n, self.m = ns, 2 + ns, mo + ns
         self._H = np.diag(np.concatenate([[1.0, 1.0], np.full(ns, prm.rho)]))
         self._g = np.zeros(self.n)
-        self._C = np.zeros((self.m, self.n))
-        self._l = np.full(self.m, -np.inf)
-        self._u = np.full(self.m, np.inf)
+        # ProxSuite's dense cost grows with its row count even for rows that are off (0 z >= -inf), and
+        # few rows are on at a time: the solver's problem has `_cap` obstacle rows (grown on demand, see
+        # _grow, never shrunk) followed by the soft rows; qp_data() shows the full max_obstacles layout.
+        self._cap = min(mo, _INITIAL_CAPACITY)
+        self._C = np.zeros((self._cap + ns, self.n))
+        self._l = np.full(self._cap + ns, -np.inf)
+        self._u = np.full(self._cap + ns, np.inf)
         self._lbox = np.concatenate([box.lower, np.zeros(ns)])
         self._ubox = np.concatenate([box.upper, np.full(ns, np.inf)])
         self._box_f = (float(box.lower[0]), float(box.lower[1]), float(box.upper[0]), float(box.upper[1]))
@@ -295,21 +303,13 @@ class SafetyFilter:
         for i, code in enumerate(self._soft_codes):
             if code <= _SOFT_VMAX_ROVER:  # A = [+-1, 0]: the normalized C row never changes
                 sn = math.sqrt(2.0)
-                self._C[mo + i, 0] = (1.0 if code == _SOFT_VMIN_SIGNED else -1.0) / sn
-                self._C[mo + i, 2 + i] = 1.0 / sn
+                self._C[self._cap + i, 0] = (1.0 if code == _SOFT_VMIN_SIGNED else -1.0) / sn
+                self._C[self._cap + i, 2 + i] = 1.0 / sn
         self._n_rows_prev = 0
-        qp = _pq.dense.QP(self.n, 0, self.m, True)
-        st = qp.settings
-        st.eps_abs = prm.qp_eps_abs
-        st.eps_rel = 0.0
-        st.check_duality_gap = True
-        st.eps_duality_gap_abs = prm.qp_eps_abs
-        st.eps_duality_gap_rel = 0.0
-        st.max_iter = prm.qp_max_iter
-        st.max_iter_in = prm.qp_max_iter_in
-        st.verbose = False
-        st.initial_guess = _WARM
-        self._qp = qp
+        # the linear-algebra backend ProxSuite picks for the full max_obstacles problem ("Automatic"
+        # depends on the row count): kept for every capacity, so growing changes the size, not the method
+        self._backend = _pq.dense.QP(self.n, 0, mo + ns, True).which_dense_backend()
+        self._qp = self._new_qp()
         self._init_qp()
         self._needs_cold = True
         self.reset()
@@ -364,6 +364,39 @@ class SafetyFilter:
         return px, py, v * c, v * s, -fmag * s, fmag * c, c, -kv * s, s, kv * c, v, d3
 
     # ------------------------------------------------------------------ QP plumbing
+    def _new_qp(self):
+        """A ProxSuite dense QP with the current capacity and the filter's settings."""
+        prm = self.params
+        qp = _pq.dense.QP(self.n, 0, self._cap + self.n_soft, True, _pq.dense.HessianType.Dense, self._backend)
+        st = qp.settings
+        st.eps_abs = prm.qp_eps_abs
+        st.eps_rel = 0.0
+        st.check_duality_gap = True
+        st.eps_duality_gap_abs = prm.qp_eps_abs
+        st.eps_duality_gap_rel = 0.0
+        st.max_iter = prm.qp_max_iter
+        st.max_iter_in = prm.qp_max_iter_in
+        st.verbose = False
+        st.initial_guess = _WARM
+        return qp
+
+    def _grow(self, k: int) -> None:
+        """Make room for k obstacle rows (k <= max_obstacles): a larger ProxSuite problem, solved cold next."""
+        if k <= self._cap:
+            return
+        old_cap, ns = self._cap, self.n_soft
+        cap = min(self.params.max_obstacles, max(k, 2 * old_cap))
+        C = np.zeros((cap + ns, self.n))
+        l = np.full(cap + ns, -np.inf)
+        C[:old_cap] = self._C[:old_cap]
+        l[:old_cap] = self._l[:old_cap]
+        C[cap:] = self._C[old_cap:]
+        l[cap:] = self._l[old_cap:]
+        self._cap, self._C, self._l, self._u = cap, C, l, np.full(cap + ns, np.inf)
+        self._qp = self._new_qp()
+        self._init_qp()
+        self._needs_cold = True
+
     def _init_qp(self) -> None:
         # The preconditioner would be computed on whatever rows exist at init and then frozen (update()
         # does not recompute it); every row is normalized by hand instead, so equilibration is disabled.
@@ -390,7 +423,7 @@ class SafetyFilter:
         report PROXQP_SOLVED after a warm start with z > 0 on a row whose lower bound is the active one
         (its residuals and duality gap do not see it), at a point that is not the optimum."""
         z = self._qp.results.z.tolist()
-        m = self.m
+        m = self._cap + self.n_soft
         return max(z[:m] + z[m + 2:], default=0.0) <= _DUAL_TOL
 
     # ------------------------------------------------------------------ activation (hazard 3)
@@ -443,7 +476,7 @@ class SafetyFilter:
         _, _, vx, vy, fx, fy, h00, h01, h10, h11, v, d3 = kin
         gam, db = prm.gamma_soft, prm.d_bar
         C, l = self._C, self._l
-        r0 = prm.max_obstacles
+        r0 = self._cap
         rows = []
         for i, code in enumerate(self._soft_codes):
             lf = 0.0
@@ -569,6 +602,8 @@ class SafetyFilter:
         if len(cand) > mo:
             dropped = len(cand) - mo
             cand = sorted(sorted(cand)[:mo], key=lambda c: c[1])
+        if len(cand) > self._cap:
+            self._grow(len(cand))
         C, l = self._C, self._l
         hard = []
         tight = prm.row_tighten
@@ -644,6 +679,7 @@ class SafetyFilter:
         norm = np.hypot(A[:, 0], A[:, 1])
         norm[norm < 1e-12] = 1.0  # 0 u >= b: left as is, the solver then reports infeasible if b > 0
         b_sel = b / norm
+        self._grow(k)
         self._C[:k, :2] = A / norm[:, None]
         self._l[:k] = b_sel + prm.row_tighten
         # report the C3BF of the true disk (>= the enforced one, see SafetyParams.margin_m)
@@ -722,9 +758,17 @@ class SafetyFilter:
 
     def qp_data(self) -> tuple[Array, Array, Array, Array, Array, Array, Array]:
         """(H, g, C, l, u, l_box, u_box) of the QP as last built: min 1/2 z'Hz + g'z s.t. l <= Cz <= u,
-        l_box <= z <= u_box, z = [u1, u2, slacks]. Read-only views (the filter reuses the buffers);
-        hard rows are tightened by ``row_tighten``."""
-        return self._H, self._g, self._C, self._l, self._u, self._lbox, self._ubox
+        l_box <= z <= u_box, z = [u1, u2, slacks]. Rows: max_obstacles obstacle rows (the k on first, the
+        others 0 z >= -inf), then the soft rows; hard rows are tightened by ``row_tighten``. H, g and the
+        boxes are read-only views of the filter's buffers, C, l, u fresh arrays."""
+        mo, cap, ns = self.params.max_obstacles, self._cap, self.n_soft
+        C = np.zeros((mo + ns, self.n))
+        l = np.full(mo + ns, -np.inf)
+        C[:cap] = self._C[:cap]
+        l[:cap] = self._l[:cap]
+        C[mo:] = self._C[cap:]
+        l[mo:] = self._l[cap:]
+        return self._H, self._g, C, l, np.full(mo + ns, np.inf), self._lbox, self._ubox
 
     def solve(self, tick: "_Tick") -> SafetyResult:
         """Second half of ``filter``: solve the QP written by ``build``, verify, retry cold, fall back."""
@@ -823,7 +867,7 @@ class SafetyFilter:
         """The active set of ProxSuite's solution, as the next tick's guess for ``_closed_form``: hard rows
         (by obstacle index) and box faces with a nonzero multiplier, soft rows with a positive slack."""
         z = self._qp.results.z.tolist()
-        m = self.m
+        m = self._cap + self.n_soft
         W = [i for (i, _, _, _), zj in zip(hard, z) if zj < -_GUESS_Z]
         for c in range(2):
             zb = z[m + c]
@@ -1046,6 +1090,8 @@ def _soft_code(name: str, kind: str, speed_floor: str) -> int:
     return _SOFT_VMAX_QUAD if kind == "quadrotor" else _SOFT_VMAX_ROVER
 
 
+#: obstacle rows of the ProxSuite problem before it first grows (SafetyFilter._grow)
+_INITIAL_CAPACITY = 4
 #: no active-set guess (first tick, after a reset or a fallback); more than 2 faces: never certified
 _NO_GUESS: tuple[tuple[int, ...], tuple[int, ...]] = ((-99, -99, -99), ())
 #: box faces as rows c u >= l: -1 u0 >= lo0, -2 -u0 >= -hi0, -3 u1 >= lo1, -4 -u1 >= -hi1

@@ -327,6 +327,30 @@ def test_closed_form_certificate_never_accepts_a_wrong_active_set():
     assert accepted >= 100 and rejected >= 300, (accepted, rejected)
 
 
+def test_solver_problem_grows_past_its_initial_rows_and_qp_data_keeps_the_full_layout():
+    """ProxSuite's problem starts with a few obstacle rows and grows when more are on (never shrinks);
+    qp_data() always shows max_obstacles + n_soft rows, and the answers equal Clarabel's before,
+    across and after the growth."""
+    rng = np.random.default_rng(31)
+    f = _filter("ackermann", activation="always", recovery="c3bf", d_bar=0.1, max_obstacles=12, rho=50.0,
+                skip_qp_if_nominal_safe=False)
+    shape = (12 + f.n_soft, f.n)
+    grown = False
+    for n in (1, 3, 11, 2, 12, 0):
+        for _ in range(3):
+            x = _state(f.model, rng)
+            obs = _obstacles(rng, n, f.model.position(x))
+            res = f.filter(x, rng.uniform(-3, 3, 2), obs)
+            C, l = f.qp_data()[2], f.qp_data()[3]
+            assert C.shape == shape and l.shape == (shape[0],)
+            assert np.all(C[n:12] == 0.0) and np.all(l[n:12] == -np.inf)
+            grown |= f._cap > 4
+            status, u_ref = _reference_cvxpy(f, x, res.u_nominal, obs)
+            if status == "optimal":
+                assert res.ok and res.u == pytest.approx(u_ref, abs=1e-6), (n, res.status)
+    assert grown and f._cap == 12
+
+
 def test_qp_solution_equals_exhaustive_active_set_enumeration():
     rng = np.random.default_rng(22)
     f = _filter("quadrotor", activation="always", recovery="c3bf", d_bar=0.2, max_obstacles=4, rho=20.0)
