@@ -30,3 +30,15 @@ def test_ci_runs_the_readme_test_command_verbatim() -> None:
     test_command = _shell_blocks((ROOT / "README.md").read_text())[1]
     ci_lines = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()]
     assert test_command in ci_lines
+
+
+def test_readme_config_reference_is_the_schema() -> None:
+    """Every config key, unit and default in the README comes from the schema itself."""
+    import re
+
+    from mission.config import schema_markdown
+
+    text = (ROOT / "README.md").read_text()
+    block = text.split("<!-- config-reference:begin -->")[1].split("<!-- config-reference:end -->")[0].strip()
+    generated = re.sub(r"^### ", "#### ", schema_markdown(), flags=re.M).strip()
+    assert block == generated, "README config reference is stale: regenerate it with python -m mission.config --markdown"
