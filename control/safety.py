@@ -69,6 +69,7 @@ from control.limits import VehicleLimits
 from control.models import Ackermann, DoubleIntegrator, Unicycle
 
 Array = NDArray[np.float64]
+_min_reduce = np.minimum.reduce  # ndarray.min without its Python wrapper
 Activation = Literal["always", "approaching", "distance"]
 Recovery = Literal["distance", "brake", "c3bf"]
 
@@ -242,12 +243,17 @@ class SafetyResult:
 _RESULT_FIELDS = frozenset(f.name for f in dataclasses.fields(SafetyResult))
 
 
+_N_RESULT_FIELDS = len(_RESULT_FIELDS)
+
+
 def _result(**fields) -> SafetyResult:
     """A SafetyResult without the frozen-dataclass __init__ (one object.__setattr__ per field: ~4.5 us of
-    a ~50 us tick). The instance is a normal frozen SafetyResult for its users; every field is given."""
-    assert fields.keys() == _RESULT_FIELDS, sorted(_RESULT_FIELDS ^ fields.keys())
+    a ~50 us tick). The instance is a normal frozen SafetyResult for its users; every field is given
+    (the keyword dict becomes its __dict__; tests compare the key set with the dataclass fields)."""
+    if len(fields) != _N_RESULT_FIELDS:
+        raise AssertionError(sorted(_RESULT_FIELDS ^ fields.keys()))
     r = object.__new__(SafetyResult)
-    r.__dict__.update(fields)
+    object.__setattr__(r, "__dict__", fields)
     return r
 
 
@@ -840,9 +846,10 @@ class SafetyFilter:
                 iters: int, outer: int, retried: bool) -> SafetyResult:
         """The result of a verified solution u = (u0, u1) in the box; resid[j] = hard[j] residual at u."""
         n_obs = tick.n_obs
-        active = [False] * (n_obs + self.n_soft)
+        active = np.zeros(n_obs + self.n_soft, bool)
         for (i, _, _, _), r in zip(hard, resid):
-            active[i] = r <= _ACTIVE_TOL
+            if r <= _ACTIVE_TOL:
+                active[i] = True
         slack = []
         soft_h = []
         for j, (a0, a1, b, hj, sn) in enumerate(self._soft_rows):
@@ -850,13 +857,14 @@ class SafetyFilter:
             sj = max(slack_z[j], 0.0, b - a0 * u0 - a1 * u1)
             slack.append(sj)
             soft_h.append(hj)
-            active[n_obs + j] = (a0 * u0 + a1 * u1 + sj - b) <= _ACTIVE_TOL * sn
+            if (a0 * u0 + a1 * u1 + sj - b) <= _ACTIVE_TOL * sn:
+                active[n_obs + j] = True
         un0, un1 = tick.u_nom.tolist()
         h = tick.h
         return _result(
             u=np.array([u0, u1]), u_nominal=tick.u_nom, ok=True, status="solved", fallback=False, iterations=iters,
-            slack=np.array(slack), active_obstacles=tick.on, active_rows=np.array(active, bool), h=h,
-            min_h=float(h.min()) if n_obs else math.inf, correction=math.hypot(u0 - un0, u1 - un1),
+            slack=np.array(slack), active_obstacles=tick.on, active_rows=active, h=h,
+            min_h=float(_min_reduce(h)) if n_obs else math.inf, correction=math.hypot(u0 - un0, u1 - un1),
             recovering=tick.rec, clearance_m=tick.clearance, soft_h=np.array(soft_h), fallback_action="",
             dropped_obstacles=tick.dropped, retried=retried, outer_iterations=outer,
             min_h_active=tick.min_h_active, qp_called=True,
@@ -968,31 +976,37 @@ class SafetyFilter:
             return None
         tight = self.params.row_tighten
         n_obs, ns = tick.n_obs, self.n_soft
-        active = [False] * (n_obs + ns)
+        act_idx = []
         if tick.hard is not None:
             for i, c0, c1, bn in tick.hard:
                 r = c0 * un0 + c1 * un1 - bn
                 if r < tight:
                     return None
-                active[i] = r <= _ACTIVE_TOL
+                if r <= _ACTIVE_TOL:
+                    act_idx.append(i)
         elif tick.k:
             resid = self._C[:tick.k, :2] @ tick.u_nom - tick.b_sel
             if float(resid.min()) < tight:
                 return None
             for i, r in zip(tick.idx.tolist(), resid.tolist()):
-                active[i] = r <= _ACTIVE_TOL
+                if r <= _ACTIVE_TOL:
+                    act_idx.append(i)
         soft_h = []
         for j, (a0, a1, b, hj, sn) in enumerate(self._soft_rows):
             r = a0 * un0 + a1 * un1 - b
             if r < 0.0:
                 return None
-            active[n_obs + j] = r <= _ACTIVE_TOL * sn
+            if r <= _ACTIVE_TOL * sn:
+                act_idx.append(n_obs + j)
             soft_h.append(hj)
+        active = np.zeros(n_obs + ns, bool)
+        for i in act_idx:
+            active[i] = True
         h = tick.h
         return _result(
             u=np.array([un0, un1]), u_nominal=tick.u_nom, ok=True, status="solved", fallback=False, iterations=0,
-            slack=np.zeros(ns), active_obstacles=tick.on, active_rows=np.array(active, bool), h=h,
-            min_h=float(h.min()) if n_obs else math.inf, correction=0.0, recovering=tick.rec,
+            slack=np.zeros(ns), active_obstacles=tick.on, active_rows=active, h=h,
+            min_h=float(_min_reduce(h)) if n_obs else math.inf, correction=0.0, recovering=tick.rec,
             clearance_m=tick.clearance, soft_h=np.array(soft_h), fallback_action="",
             dropped_obstacles=tick.dropped, retried=False, outer_iterations=0,
             min_h_active=tick.min_h_active, qp_called=False,

@@ -351,6 +351,27 @@ def test_solver_problem_grows_past_its_initial_rows_and_qp_data_keeps_the_full_l
     assert grown and f._cap == 12
 
 
+def test_every_result_path_fills_every_field():
+    """Results built without the dataclass __init__ (nominal skip, closed form, ProxSuite, fallback) carry
+    exactly the SafetyResult fields."""
+    import dataclasses
+
+    from control.safety import SafetyResult
+
+    names = {fl.name for fl in dataclasses.fields(SafetyResult)}
+    f = _filter("quadrotor", activation="always", recovery="c3bf")
+    obs = ObstacleSet(np.array([[2.0, 0.0]]), np.zeros((1, 2)), np.zeros((1, 2)), np.array([0.3]))
+    x = np.array([0.0, 0.0, 0.5, 0.0])
+    seen = set()
+    for u_nom in ([0.0, 0.0], [2.0, 0.0], [2.0, 0.01], [-1.0, 0.0], [np.nan, 0.0]):
+        res = f.filter(x, np.array(u_nom), obs)
+        assert set(vars(res)) == names
+        repr(res)
+        seen.add("fallback" if res.fallback else "nominal" if not res.qp_called else
+                 "closed_form" if res.iterations == 0 else "proxsuite")
+    assert seen == {"nominal", "closed_form", "proxsuite", "fallback"}, seen
+
+
 def test_qp_solution_equals_exhaustive_active_set_enumeration():
     rng = np.random.default_rng(22)
     f = _filter("quadrotor", activation="always", recovery="c3bf", d_bar=0.2, max_obstacles=4, rho=20.0)
