@@ -44,6 +44,7 @@ from links.vehicle_link import LandedState, Telemetry
 from mission.config import MissionConfig, VehicleConfig
 from mission.failsafe import FailsafeMonitor, FailsafeParams, FailsafeStatus
 from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, FlightLog, columns_for, read_flightlog, write_meta
+from mission.runctl import cancel_and_wait
 from mission.timing import Clock, MonotonicClock, RunningStats, Tick, TickSchedule
 from mission.tracks import BodySpec, ObstacleHub, VehicleObstacles, clearance_m
 from mission.vehicles import AdapterParams, make_adapter
@@ -117,11 +118,7 @@ def _wait_any(*aws: Awaitable[Any]) -> Awaitable[None]:
         try:
             await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         finally:
-            for t in tasks:
-                t.cancel()
-            for t in tasks:
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await t
+            await cancel_and_wait(*tasks)
 
     return run()
 

@@ -15,17 +15,16 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import dataclasses
 import json
 import math
-import signal
 import sys
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from mission.config import MissionConfig, load_config
+from mission.runctl import cancel_and_wait, fly_until_interrupted, override_run
 
 #: Truth clearance sampling of the demo's monitor (Hz): the emulator's ground truth, not the mocap.
 TRUTH_RATE_HZ = 50.0
@@ -41,15 +40,7 @@ def embedded_config_path() -> Path:
 
 def load_demo_config(duration_s: float | None = None, log_dir: str | None = None,
                      path: str | Path | None = None) -> MissionConfig:
-    cfg = load_config(path or embedded_config_path())
-    run = cfg.run
-    if duration_s is not None:
-        if not 0.0 < duration_s <= 3600.0:
-            raise ValueError(f"--duration {duration_s}: allowed (0, 3600] s")
-        run = dataclasses.replace(run, duration_s=float(duration_s))
-    if log_dir is not None:
-        run = dataclasses.replace(run, log_dir=str(log_dir))
-    return dataclasses.replace(cfg, run=run)
+    return override_run(load_config(path or embedded_config_path()), duration_s, log_dir)
 
 
 def shifted_obstacles(cfg: MissionConfig, dt_s: float) -> MissionConfig:
@@ -126,20 +117,13 @@ async def fly_demo(cfg: MissionConfig, *, live: bool = True, plots: bool = True,
                         c = truth_clearance(em, r.v.name)
                         truth_min[r.v.name] = min(truth_min.get(r.v.name, math.inf), c)
 
-        tasks = [asyncio.ensure_future(truth_monitor())]
-        if live:
-            tasks.append(asyncio.ensure_future(live_view(lambda: app.statuses, force_plain=force_plain,
-                                                         title=f"coneguard demo -> {run_dir}")))
+        monitor = asyncio.ensure_future(truth_monitor())
+        view = asyncio.ensure_future(live_view(lambda: app.statuses, force_plain=force_plain,
+                                               title=f"coneguard demo -> {run_dir}")) if live else None
         try:
             result = await app.run()
         finally:
-            for t in tasks:
-                t.cancel()
-            for t in tasks:
-                try:
-                    await t
-                except (asyncio.CancelledError, Exception):  # noqa: BLE001 - the view must not mask the result
-                    pass
+            await cancel_and_wait(monitor, view)
         emu_stats = em.emulator.stats()
     summary: dict[str, Any] = {"run_dir": str(result.run_dir), "ok": result.ok, "emulator": emu_stats,
                                "feed": {"counters": result.feed_counters, "drops": result.feed_drops},
@@ -223,33 +207,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _main(cfg: MissionConfig, args: argparse.Namespace) -> dict[str, Any]:
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    main_task = asyncio.current_task()
-    presses = 0
+    def notice() -> None:
+        print("\nconeguard demo: stopping: landing / stopping every vehicle (Ctrl-C again to quit now)",
+              file=sys.stderr, flush=True)
 
-    def on_sigint() -> None:
-        nonlocal presses
-        presses += 1
-        if presses == 1:
-            print("\nconeguard demo: stopping: landing / stopping every vehicle (Ctrl-C again to quit now)",
-                  file=sys.stderr, flush=True)
-            stop.set()
-        elif main_task is not None:
-            main_task.cancel()
-
-    try:
-        loop.add_signal_handler(signal.SIGINT, on_sigint)
-    except (NotImplementedError, RuntimeError):  # not the main thread / no signals: Ctrl-C raises as usual
-        pass
-    try:
-        summary = await fly_demo(cfg, live=not args.no_live and cfg.app.live_view, plots=not args.no_plots,
-                                 stop=stop, force_plain=args.plain)
-    except asyncio.CancelledError:
-        raise KeyboardInterrupt from None
-    finally:
-        with contextlib.suppress(Exception):
-            loop.remove_signal_handler(signal.SIGINT)
-    summary["interrupted"] = stop.is_set()
+    summary, interrupted = await fly_until_interrupted(
+        lambda stop: fly_demo(cfg, live=not args.no_live and cfg.app.live_view, plots=not args.no_plots,
+                              stop=stop, force_plain=args.plain), notice)
+    summary["interrupted"] = interrupted
     Path(summary["run_dir"], "summary_demo.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return summary

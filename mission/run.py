@@ -18,12 +18,12 @@ import argparse
 import asyncio
 import contextlib
 import dataclasses
-import signal
 import sys
 from pathlib import Path
 from typing import Any
 
 from mission.config import MissionConfig, load_config
+from mission.runctl import cancel_and_wait, fly_until_interrupted, override_run
 
 
 def preflight(cfg: MissionConfig) -> tuple[bool, str]:
@@ -66,10 +66,7 @@ async def fly_mission(cfg: MissionConfig, *, live: bool = True, plots: bool = Tr
         try:
             return await app.run()
         finally:
-            if view is not None:
-                view.cancel()
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await view
+            await cancel_and_wait(view)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -83,15 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = load_config(args.mission)
-    r = cfg.run
-    if args.duration is not None:
-        if not 0.0 < args.duration <= 3600.0:
-            raise ValueError(f"--duration {args.duration}: allowed (0, 3600] s")
-        r = dataclasses.replace(r, duration_s=float(args.duration))
-    if args.log_dir is not None:
-        r = dataclasses.replace(r, log_dir=str(args.log_dir))
-    cfg = dataclasses.replace(cfg, run=r)
+    cfg = override_run(load_config(args.mission), args.duration, args.log_dir)
     ok, report = preflight(cfg)
     if not ok:
         print(report, file=sys.stderr)
@@ -118,28 +107,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _main(cfg: MissionConfig, args: argparse.Namespace) -> Any:
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    task = asyncio.current_task()
-    presses = 0
+    def notice() -> None:
+        print("\nconeguard run: stopping: landing / stopping every vehicle (Ctrl-C again to quit now)",
+              file=sys.stderr, flush=True)
 
-    def on_sigint() -> None:
-        nonlocal presses
-        presses += 1
-        if presses == 1:
-            print("\nconeguard run: stopping: landing / stopping every vehicle (Ctrl-C again to quit now)",
-                  file=sys.stderr, flush=True)
-            stop.set()
-        elif task is not None:
-            task.cancel()
-
-    with contextlib.suppress(NotImplementedError, RuntimeError):
-        loop.add_signal_handler(signal.SIGINT, on_sigint)
-    try:
-        return await fly_mission(cfg, live=not args.no_live and cfg.app.live_view, plots=not args.no_plots,
-                                 stop=stop, force_plain=args.plain)
-    except asyncio.CancelledError:
-        raise KeyboardInterrupt from None
-    finally:
-        with contextlib.suppress(Exception):
-            loop.remove_signal_handler(signal.SIGINT)
+    result, _ = await fly_until_interrupted(
+        lambda stop: fly_mission(cfg, live=not args.no_live and cfg.app.live_view, plots=not args.no_plots,
+                                 stop=stop, force_plain=args.plain), notice)
+    return result

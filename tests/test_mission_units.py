@@ -174,3 +174,66 @@ def test_live_view_prints_plain_lines_on_a_pipe() -> None:
 
     text = asyncio.run(asyncio.wait_for(main(), 10.0))
     assert "\x1b[" not in text and text.count("car ") >= 2  # plain text, a final line on exit
+
+
+# ---------------------------------------------------------------- run control (coneguard demo / run)
+
+
+def test_override_run_replaces_only_what_is_given_and_names_the_option() -> None:
+    from mission.demo import load_demo_config
+    from mission.runctl import override_run
+
+    cfg = load_demo_config()
+    same = override_run(cfg)
+    assert same.run == cfg.run
+    out = override_run(cfg, 12.5, "elsewhere")
+    assert (out.run.duration_s, out.run.log_dir) == (12.5, "elsewhere")
+    assert out.run.control_rate_hz == cfg.run.control_rate_hz and out.vehicles == cfg.vehicles
+    for bad in (0.0, -1.0, 3600.5):
+        with pytest.raises(ValueError, match="--duration"):
+            override_run(cfg, bad)
+
+
+def test_first_ctrl_c_requests_a_stop_the_second_interrupts() -> None:
+    import signal
+
+    from mission.runctl import fly_until_interrupted
+
+    notices: list[str] = []
+
+    async def fly(stop: asyncio.Event) -> str:
+        signal.raise_signal(signal.SIGINT)  # handled by the loop: sets stop, never a KeyboardInterrupt here
+        await asyncio.wait_for(stop.wait(), 5.0)
+        return "landed"
+
+    assert asyncio.run(fly_until_interrupted(fly, lambda: notices.append("stopping"))) == ("landed", True)
+    assert notices == ["stopping"]
+
+    async def stuck(stop: asyncio.Event) -> str:
+        signal.raise_signal(signal.SIGINT)
+        await asyncio.wait_for(stop.wait(), 5.0)
+        signal.raise_signal(signal.SIGINT)  # second press: the flight is cancelled
+        await asyncio.Event().wait()  # only the cancellation by the second press ends this
+        return "not reached"
+
+    with pytest.raises(KeyboardInterrupt):
+        asyncio.run(fly_until_interrupted(stuck, lambda: None))
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler was removed
+
+
+def test_cancel_and_wait_swallows_the_tasks_own_failures() -> None:
+    from mission.runctl import cancel_and_wait
+
+    async def main() -> tuple[bool, bool]:
+        async def boom() -> None:
+            raise RuntimeError("view broke")
+
+        async def forever() -> None:
+            await asyncio.Event().wait()
+
+        failed, running = asyncio.ensure_future(boom()), asyncio.ensure_future(forever())
+        await asyncio.sleep(0)  # both start; boom fails
+        await cancel_and_wait(failed, running, None)
+        return failed.done(), running.cancelled()
+
+    assert asyncio.run(main()) == (True, True)

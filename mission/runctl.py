@@ -1,0 +1,78 @@
+"""Run control shared by `coneguard demo` and `coneguard run`: config overrides, Ctrl-C, task teardown.
+
+Ctrl-C once asks the app to stop (every vehicle lands / stops and disarms, everything is written);
+Ctrl-C again cancels the flight at once (the autopilots' own failsafes take over) and surfaces as
+KeyboardInterrupt. Nothing here prints: the CLI passes what to say.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import signal
+from pathlib import Path
+from typing import Awaitable, Callable, TypeVar
+
+from mission.config import MissionConfig
+
+T = TypeVar("T")
+
+#: What --duration accepts (s): the bounds of run.duration_s.
+DURATION_RANGE_S = (0.0, 3600.0)
+
+
+def override_run(cfg: MissionConfig, duration_s: float | None = None, log_dir: str | Path | None = None) -> MissionConfig:
+    """``cfg`` with run.duration_s / run.log_dir replaced by the command-line values that are given."""
+    run = cfg.run
+    if duration_s is not None:
+        lo, hi = DURATION_RANGE_S
+        if not lo < duration_s <= hi:
+            raise ValueError(f"--duration {duration_s}: allowed ({lo:g}, {hi:g}] s")
+        run = dataclasses.replace(run, duration_s=float(duration_s))
+    if log_dir is not None:
+        run = dataclasses.replace(run, log_dir=str(log_dir))
+    return dataclasses.replace(cfg, run=run)
+
+
+async def cancel_and_wait(*tasks: asyncio.Future[object] | None) -> None:
+    """Cancel background tasks and wait for them; their own failures are swallowed (they must not mask
+    the result of what they ran beside)."""
+    live = [t for t in tasks if t is not None]
+    for t in live:
+        t.cancel()
+    for t in live:
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await t
+
+
+async def fly_until_interrupted(fly: Callable[[asyncio.Event], Awaitable[T]],
+                                on_stop_request: Callable[[], None]) -> tuple[T, bool]:
+    """Await ``fly(stop)`` with SIGINT wired to ``stop``; returns (its result, whether a stop was requested).
+
+    First SIGINT: ``on_stop_request()`` then ``stop.set()``. Second: the flight is cancelled and
+    KeyboardInterrupt raised. Without signal support (not the main thread) Ctrl-C raises as usual.
+    """
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    task = asyncio.current_task()
+    presses = 0
+
+    def on_sigint() -> None:
+        nonlocal presses
+        presses += 1
+        if presses == 1:
+            on_stop_request()
+            stop.set()
+        elif task is not None:
+            task.cancel()
+
+    with contextlib.suppress(NotImplementedError, RuntimeError):
+        loop.add_signal_handler(signal.SIGINT, on_sigint)
+    try:
+        return await fly(stop), stop.is_set()
+    except asyncio.CancelledError:
+        raise KeyboardInterrupt from None
+    finally:
+        with contextlib.suppress(Exception):
+            loop.remove_signal_handler(signal.SIGINT)
