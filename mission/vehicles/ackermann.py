@@ -26,17 +26,8 @@ from typing import ClassVar
 import numpy as np
 
 from control.models import Ackermann
-from mission.vehicles.base import AdapterParams, Array, Flavour, Setpoint, Telemetry, check_dt, check_flavour, clip
-from mission.vehicles.rover import (
-    HeadingIntegrator,
-    SpeedIntegrator,
-    body_speed_yaw_rate_setpoint,
-    brake_setpoint,
-    planar_pose_enu,
-    rover_accepts,
-    signed_speed,
-    velocity_setpoint_along,
-)
+from mission.vehicles.base import AdapterParams, Array, Flavour, Setpoint, Telemetry, check_dt, clip
+from mission.vehicles.rover import RoverAdapter, planar_pose_enu, signed_speed
 
 
 def steer_from_yaw_rate(yaw_rate_radps: float, speed_mps: float, model: Ackermann, steer_max_rad: float) -> float:
@@ -58,10 +49,11 @@ def yaw_rate_from_steer(steer_rad: float, speed_mps: float, model: Ackermann) ->
     return speed_mps / model.l_r_m * math.sin(float(model.slip(steer_rad)))
 
 
-class AckermannAdapter:
+class AckermannAdapter(RoverAdapter):
     """Telemetry -> [px, py, delta1, v, delta3 estimate]; u* = [v_dot, delta3_dot] -> speed + turn setpoint."""
 
     kind: ClassVar[str] = "ackermann"
+    model: Ackermann
 
     def __init__(
         self,
@@ -70,23 +62,13 @@ class AckermannAdapter:
         l_f_m: float = 0.17145,
         l_r_m: float = 0.15875,
     ) -> None:
-        self.flavour: Flavour = check_flavour(flavour)
-        self.params = params or AdapterParams()
-        self.model = Ackermann(l_f_m=l_f_m, l_r_m=l_r_m)
-        self._speed = SpeedIntegrator(self.params)
-        self._heading = HeadingIntegrator(self.params)
+        super().__init__(flavour, params, Ackermann(l_f_m=l_f_m, l_r_m=l_r_m))
         self.steer_estimate_rad = 0.0
         self.steer_measured_rad = math.nan
 
-    @property
-    def speed_command_mps(self) -> float:
-        return self._speed.v_cmd_mps
-
     def reset(self, tel: Telemetry, steer_rad: float = 0.0) -> None:
         """Start the integrators at the measured speed and heading and a known steering angle."""
-        _, v, yaw, _ = planar_pose_enu(tel)
-        self._speed.reset(signed_speed(v, yaw))
-        self._heading.reset(yaw)
+        super().reset(tel)
         self.steer_estimate_rad = clip(steer_rad, -self.params.limits.steer_max_rad, self.params.limits.steer_max_rad)
 
     def state(self, tel: Telemetry, dt_s: float) -> Array:
@@ -111,13 +93,4 @@ class AckermannAdapter:
         # The autopilot turns a yaw rate into a steering angle with the speed it measures now, so
         # the rate is computed with the measured speed: it maps back to exactly steer_sp.
         rate = yaw_rate_from_steer(steer_sp, float(x[3]), self.model)
-        if self.flavour == "ardupilot":
-            return body_speed_yaw_rate_setpoint(v_sp, rate)
-        heading = self._heading.step(rate, float(x[2]), dt_s)
-        return velocity_setpoint_along(v_sp, heading + self.params.heading_lead_s * rate)
-
-    def brake(self, tel: Telemetry | None) -> Setpoint:
-        return brake_setpoint(self.flavour)
-
-    def accepts(self, sp: Setpoint) -> bool:
-        return rover_accepts(self.flavour, sp)
+        return self.turn_setpoint(v_sp, rate, float(x[2]), dt_s)

@@ -16,40 +16,17 @@ from typing import ClassVar
 import numpy as np
 
 from control.models import Unicycle
-from mission.vehicles.base import AdapterParams, Array, Flavour, Setpoint, Telemetry, check_dt, check_flavour
-from mission.vehicles.rover import (
-    HeadingIntegrator,
-    SpeedIntegrator,
-    body_speed_yaw_rate_setpoint,
-    brake_setpoint,
-    planar_pose_enu,
-    rover_accepts,
-    signed_speed,
-    velocity_setpoint_along,
-)
+from mission.vehicles.base import AdapterParams, Array, Flavour, Setpoint, Telemetry, check_dt
+from mission.vehicles.rover import RoverAdapter, planar_pose_enu, signed_speed
 
 
-class DiffDriveAdapter:
+class DiffDriveAdapter(RoverAdapter):
     """Telemetry -> [px, py, theta, v]; u* = [v_dot, theta_dot] -> speed + heading / turn-rate setpoint."""
 
     kind: ClassVar[str] = "diffdrive"
 
     def __init__(self, flavour: Flavour | str, params: AdapterParams | None = None) -> None:
-        self.flavour: Flavour = check_flavour(flavour)
-        self.params = params or AdapterParams()
-        self.model = Unicycle()
-        self._speed = SpeedIntegrator(self.params)
-        self._heading = HeadingIntegrator(self.params)
-
-    def reset(self, tel: Telemetry) -> None:
-        """Start the integrators at the measured speed and heading."""
-        _, v, yaw, _ = planar_pose_enu(tel)
-        self._speed.reset(signed_speed(v, yaw))
-        self._heading.reset(yaw)
-
-    @property
-    def speed_command_mps(self) -> float:
-        return self._speed.v_cmd_mps
+        super().__init__(flavour, params, Unicycle())
 
     def state(self, tel: Telemetry, dt_s: float) -> Array:
         """x = [px, py, theta, v] with v the signed forward speed."""
@@ -61,13 +38,4 @@ class DiffDriveAdapter:
         check_dt(dt_s)
         u1, u2 = float(u[0]), float(u[1])
         v_sp = self._speed.step(u1, float(x[3]), dt_s)
-        if self.flavour == "ardupilot":
-            return body_speed_yaw_rate_setpoint(v_sp, u2)
-        heading = self._heading.step(u2, float(x[2]), dt_s)
-        return velocity_setpoint_along(v_sp, heading + self.params.heading_lead_s * u2)
-
-    def brake(self, tel: Telemetry | None) -> Setpoint:
-        return brake_setpoint(self.flavour)
-
-    def accepts(self, sp: Setpoint) -> bool:
-        return rover_accepts(self.flavour, sp)
+        return self.turn_setpoint(v_sp, u2, float(x[2]), dt_s)

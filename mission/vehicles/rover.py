@@ -16,9 +16,11 @@ restarts from where the vehicle really is.
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import numpy as np
 
+from control.models import PlanarModel
 from links.frames import enu_to_ned, wrap_pi, yaw_rate_enu_to_ned
 from mission.vehicles.base import (
     FRAME_BODY_NED,
@@ -29,6 +31,7 @@ from mission.vehicles.base import (
     Flavour,
     Setpoint,
     Telemetry,
+    check_flavour,
     clip,
 )
 
@@ -130,3 +133,44 @@ class HeadingIntegrator:
         err = clip(wrap_pi(self.angle_rad + rate_radps * dt_s - angle_meas_rad), -w, w)
         self.angle_rad = wrap_pi(angle_meas_rad + err)
         return self.angle_rad
+
+
+class RoverAdapter:
+    """What the Ackermann and diff-drive adapters share: the speed and heading integrators, the last step
+    from (speed, turn rate) to the flavour's setpoint, the brake and the flavour's rules.
+
+    Subclasses give ``state`` and ``command`` (how u2 becomes a turn rate is the model's business).
+    """
+
+    kind: ClassVar[str]
+
+    def __init__(self, flavour: Flavour | str, params: AdapterParams | None, model: PlanarModel) -> None:
+        self.flavour: Flavour = check_flavour(flavour)
+        self.params = params or AdapterParams()
+        self.model = model
+        self._speed = SpeedIntegrator(self.params)
+        self._heading = HeadingIntegrator(self.params)
+
+    @property
+    def speed_command_mps(self) -> float:
+        return self._speed.v_cmd_mps
+
+    def reset(self, tel: Telemetry) -> None:
+        """Start the integrators at the measured speed and heading."""
+        _, v, yaw, _ = planar_pose_enu(tel)
+        self._speed.reset(signed_speed(v, yaw))
+        self._heading.reset(yaw)
+
+    def turn_setpoint(self, speed_mps: float, yaw_rate_enu_radps: float, heading_meas_rad: float,
+                      dt_s: float) -> Setpoint:
+        """ArduRover: the speed and turn rate as they are; PX4: the rate integrated to a course, with its lead."""
+        if self.flavour == "ardupilot":
+            return body_speed_yaw_rate_setpoint(speed_mps, yaw_rate_enu_radps)
+        heading = self._heading.step(yaw_rate_enu_radps, heading_meas_rad, dt_s)
+        return velocity_setpoint_along(speed_mps, heading + self.params.heading_lead_s * yaw_rate_enu_radps)
+
+    def brake(self, tel: Telemetry | None) -> Setpoint:
+        return brake_setpoint(self.flavour)
+
+    def accepts(self, sp: Setpoint) -> bool:
+        return rover_accepts(self.flavour, sp)
