@@ -156,6 +156,34 @@ def body_from_key(key: str, key_expr: str) -> str | None:
     return "/".join(parts) or None
 
 
+def _undeclare(entity: Any) -> None:
+    """Undeclare a subscriber or publisher; one whose session is already closed has nothing left to undo."""
+    try:
+        entity.undeclare()
+    except zenoh.ZError:
+        pass
+
+
+class _Publishers:
+    """One Zenoh publisher per key, declared on first put, undeclared together."""
+
+    def __init__(self, session: zenoh.Session, **options: Any) -> None:
+        self._session = session
+        self._options = options
+        self._pubs: dict[str, Any] = {}
+
+    def put(self, key: str, payload: bytes) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self._session.declare_publisher(key, **self._options)
+        pub.put(payload)
+
+    def close(self) -> None:
+        for pub in self._pubs.values():
+            _undeclare(pub)
+        self._pubs.clear()
+
+
 class PoseFeed:
     """Keep-latest mocap poses per body, fed from Zenoh threads into asyncio.
 
@@ -219,10 +247,7 @@ class PoseFeed:
         """Undeclare the subscribers and fail pending waits with LinkClosed. Idempotent."""
         self._closed = True
         for sub in self._subs:
-            try:
-                sub.undeclare()
-            except zenoh.ZError:
-                pass  # session already closed: nothing left to undeclare
+            _undeclare(sub)
         self._subs.clear()
         for futs in self._waiters.values():
             for f in futs:
@@ -363,10 +388,7 @@ class StateFeed:
 
     def close(self) -> None:
         if self._sub is not None:
-            try:
-                self._sub.undeclare()
-            except zenoh.ZError:
-                pass
+            _undeclare(self._sub)
             self._sub = None
 
     async def __aenter__(self) -> "StateFeed":
@@ -417,10 +439,9 @@ class PosePublisher:
     def __init__(self, session: zenoh.Session, fmt: str = "json", key_prefix: str | None = None) -> None:
         if fmt not in ("json", "cdr"):
             raise LinkConfigError(f"pose format {fmt!r} is invalid; allowed: json, cdr")
-        self._session = session
         self.fmt = fmt
         self.key_prefix = key_prefix if key_prefix is not None else ("coneguard/mocap" if fmt == "json" else "mocap")
-        self._pubs: dict[str, Any] = {}
+        self._pubs = _Publishers(session, express=True)
         self.sent = 0
 
     def key_for(self, body: str) -> str:
@@ -443,33 +464,18 @@ class PosePublisher:
 
     def put_raw(self, body: str, payload: bytes) -> None:
         """Put an already encoded (or, in tests, deliberately malformed) payload for ``body``."""
-        pub = self._pubs.get(body)
-        if pub is None:
-            pub = self._pubs[body] = self._session.declare_publisher(self.key_for(body), express=True)
-        pub.put(payload)
+        self._pubs.put(self.key_for(body), payload)
         self.sent += 1
 
     def close(self) -> None:
-        for pub in self._pubs.values():
-            try:
-                pub.undeclare()
-            except zenoh.ZError:
-                pass
-        self._pubs.clear()
+        self._pubs.close()
 
 
 class StatePublisher:
     """Publishes the app's estimated tracks and own vehicle states (JSON)."""
 
     def __init__(self, session: zenoh.Session) -> None:
-        self._session = session
-        self._pubs: dict[str, Any] = {}
-
-    def _put(self, key: str, payload: bytes) -> None:
-        pub = self._pubs.get(key)
-        if pub is None:
-            pub = self._pubs[key] = self._session.declare_publisher(key)
-        pub.put(payload)
+        self._pubs = _Publishers(session)
 
     def publish_track(
         self,
@@ -483,7 +489,7 @@ class StatePublisher:
         extra: dict[str, Any] | None = None,
     ) -> None:
         """Put on ``coneguard/tracks/<body>``."""
-        self._put(f"{TRACK_KEY_PREFIX}/{body}", encode_track_json(t_s, p_enu_m, v_enu_mps, radius_m, a_enu_mps2, model, extra))
+        self._pubs.put(f"{TRACK_KEY_PREFIX}/{body}", encode_track_json(t_s, p_enu_m, v_enu_mps, radius_m, a_enu_mps2, model, extra))
 
     def publish_vehicle_state(
         self,
@@ -495,15 +501,10 @@ class StatePublisher:
         **fields: Any,
     ) -> None:
         """Put on ``coneguard/vehicles/<name>/state`` (fields: radius_m, kind, mode, armed, extra)."""
-        self._put(
+        self._pubs.put(
             f"{VEHICLE_KEY_PREFIX}/{name}/state",
             encode_vehicle_state_json(t_s, p_enu_m, v_enu_mps, yaw_enu_rad, **fields),
         )
 
     def close(self) -> None:
-        for pub in self._pubs.values():
-            try:
-                pub.undeclare()
-            except zenoh.ZError:
-                pass
-        self._pubs.clear()
+        self._pubs.close()
