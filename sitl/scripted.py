@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping, Protocol
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
