@@ -3,6 +3,7 @@ reference_from_spec, and the feasibility numbers of the paper's case studies (co
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -256,5 +257,5 @@ def test_quadrotor_checks_per_axis_acceleration() -> None:
 
 def test_refsample_is_frozen() -> None:
     s = RefSample(np.zeros(2), np.zeros(2), np.zeros(2))
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         s.p = np.ones(2)  # type: ignore[misc]
