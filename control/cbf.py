@@ -109,11 +109,8 @@ class ObstacleSet:
                     raise ValueError(f"ObstacleSet.{nm} contains a non-finite value")
             if not (np.isfinite(rad).all() and rad.min() >= 0.0):
                 raise ValueError(f"ObstacleSet.radius_m must be finite and >= 0, got {rad}")
-        object.__setattr__(self, "pva", pva)
-        object.__setattr__(self, "p", pva[:, 0, :])
-        object.__setattr__(self, "v", pva[:, 1, :])
-        object.__setattr__(self, "a", pva[:, 2, :])
-        object.__setattr__(self, "radius_m", rad)
+        # one dict update instead of five frozen-dataclass object.__setattr__ calls (per-tick path)
+        self.__dict__.update(pva=pva, p=pva[:, 0, :], v=pva[:, 1, :], a=pva[:, 2, :], radius_m=rad)
 
     @classmethod
     def from_packed(cls, pva: ArrayLike, radius_m: ArrayLike) -> "ObstacleSet":

@@ -522,7 +522,7 @@ class SafetyFilter:
         px, py, vx, vy, fx, fy, h00, h01, h10, h11, _, _ = kin
         R = self._r_enf
         R_true = self.robot_radius_m
-        n = len(obstacles)
+        n = obstacles.pva.shape[0]
         gam, db, eps = prm.gamma, prm.d_bar, prm.velocity_eps_mps
         mode = self._act_mode
         sens, sens_h = prm.sensing_radius_m, self._sens_h
@@ -626,7 +626,7 @@ class SafetyFilter:
             min_act = min([hs[i] for i in act], default=math.inf)
             h_all, clr_all = np.array(hs), np.array(clr)
         else:
-            min_act = min(h_all.take(act).tolist(), default=math.inf) if act else math.inf
+            min_act = min([float(h_all[i]) for i in act], default=math.inf)
         return hard, None, None, h_all, clr_all, on_arr, rec_arr, dropped, bool(rec_idx), min_act
 
     def _prefilter(self, kin: tuple[float, ...], obstacles: ObstacleSet) -> tuple[Array, Array, Array]:
@@ -720,7 +720,7 @@ class SafetyFilter:
                              f"for a {self.kind}, got {x.shape}")
         if u_nom.shape != (2,):
             raise ValueError(f"u_nominal must have shape (2,), got {u_nom.shape}")
-        n_obs = len(obstacles)
+        n_obs = obstacles.pva.shape[0]
         un0, un1 = u_nom.tolist()
         kin = self._kin(x)
         if not math.isfinite(sum(kin) + un0 + un1):
@@ -760,7 +760,8 @@ class SafetyFilter:
         g = self._g
         g[0] = -un0
         g[1] = -un1
-        return _Tick(x, kin, u_nom, n_obs, k, hard, idx, b_sel, h, clearance, on, rec, dropped, min_act)
+        # tuple.__new__: the NamedTuple's own __new__ is a Python-level wrapper (~0.7 us)
+        return _tuple_new(_Tick, (x, kin, u_nom, n_obs, k, hard, idx, b_sel, h, clearance, on, rec, dropped, min_act))
 
     def qp_data(self) -> tuple[Array, Array, Array, Array, Array, Array, Array]:
         """(H, g, C, l, u, l_box, u_box) of the QP as last built: min 1/2 z'Hz + g'z s.t. l <= Cz <= u,
@@ -1120,6 +1121,7 @@ _GUESS_Z = 1e-10
 #: rounding allowance of the closed-form KKT certificate (multiplier signs, feasibility, slack signs)
 _KKT_TOL = 1e-12
 
+_tuple_new = tuple.__new__
 _EMPTY = np.zeros(0)
 _EMPTY.setflags(write=False)
 _EMPTY_BOOL = np.zeros(0, bool)
