@@ -634,22 +634,25 @@ class SafetyFilter:
         the activation rule can switch on at all (clearance <= sensing radius + hysteresis, or inside the
         enforced disk). Every other row is off whatever its history, so its row need not be built."""
         px, py, vx, vy = kin[:4]
-        D = obstacles.pva[:, :2, :] - np.array([[px, py], [vx, vy]])  # [a; -b'] rows: p_obs - p, v_obs - upsilon
-        ax, ay, bx, by = D[:, 0, 0], D[:, 0, 1], D[:, 1, 0], D[:, 1, 1]
-        dist = np.hypot(ax, ay)
+        # p and v of every obstacle as complex numbers (a view of the packed (N, 3, 2) array): a and b in
+        # two subtractions, ||a|| and ||b|| by abs (hypot), a.b = Re(conj(a) b): fewer numpy calls
+        Z = obstacles.pva.view(np.complex128)
+        A = Z[:, 0, 0] - complex(px, py)
+        B = Z[:, 1, 0] - complex(vx, vy)
+        dist = np.abs(A)
         r_true = obstacles.radius_m + self.robot_radius_m
         clearance = dist - r_true
         s2t = clearance * (dist + r_true)  # ||a||^2 - r^2
         inside = s2t <= INSIDE_TOL_M**2
         eps = self.params.velocity_eps_mps
-        h = ax * bx
-        h += ay * by
-        phi = np.hypot(np.hypot(bx, by), eps)
+        np.conjugate(A, out=A)
+        A *= B
+        phi = np.hypot(np.abs(B), eps)
         phi -= eps
         np.maximum(s2t, 0.0, out=s2t)
         np.sqrt(s2t, out=s2t)
         phi *= s2t
-        h += phi
+        h = np.add(A.real, phi)  # a.b + phi s, a contiguous float array
         h[inside] = -np.inf
         return h, clearance, (clearance <= self._reach).nonzero()[0]
 
