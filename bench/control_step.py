@@ -135,7 +135,10 @@ def _obstacle_pva(paths: np.ndarray, phase: np.ndarray, t_s: float) -> np.ndarra
 
 
 class _CvxpyBaseline:
-    """The same QP as a parametrized (DPP) cvxpy problem solved by OSQP (built once, parameters updated)."""
+    """The same QP as a parametrized (DPP) cvxpy problem solved by OSQP (built once, parameters updated).
+
+    g, C, l and the box on u are Parameters (the filter may tighten the box per tick); the slacks'
+    bounds [0, inf) are constant."""
 
     def __init__(self, H: np.ndarray, C: np.ndarray, lbox: np.ndarray, ubox: np.ndarray) -> None:
         import cvxpy as cp
@@ -145,18 +148,25 @@ class _CvxpyBaseline:
         self.g = cp.Parameter(n)
         self.C = cp.Parameter((m, n))
         self.l = cp.Parameter(m)
-        cons = [self.C @ self.z >= self.l, self.z >= lbox]
-        fin = np.isfinite(ubox)
-        if fin.any():
-            cons.append(self.z[np.flatnonzero(fin)] <= ubox[fin])
+        self.lu = cp.Parameter(2)
+        self.uu = cp.Parameter(2)
+        cons = [self.C @ self.z >= self.l, self.z[:2] >= self.lu, self.z[:2] <= self.uu]
+        if n > 2:
+            cons.append(self.z[2:] >= lbox[2:])
+            fin = np.flatnonzero(np.isfinite(ubox[2:]))
+            if fin.size:
+                cons.append(self.z[2 + fin] <= ubox[2 + fin])
         self.prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(self.z, H) + self.g @ self.z), cons)
         if not self.prob.is_dpp():  # pragma: no cover - guards the fairness claim of the docstring
             raise RuntimeError("the cvxpy baseline must be DPP (canonicalized once)")
 
-    def solve(self, g: np.ndarray, C: np.ndarray, l: np.ndarray) -> np.ndarray | None:
+    def solve(self, g: np.ndarray, C: np.ndarray, l: np.ndarray, lbox: np.ndarray, ubox: np.ndarray
+              ) -> np.ndarray | None:
         self.g.value = g
         self.C.value = C
         self.l.value = np.maximum(l, -INF_BOUND)
+        self.lu.value = lbox[:2]
+        self.uu.value = ubox[:2]
         try:
             self.prob.solve(solver="OSQP", warm_start=True, eps_abs=1e-7, eps_rel=1e-7, polish=False, verbose=False)
         except Exception:  # noqa: BLE001 - a baseline failure is counted, not fatal
@@ -194,7 +204,7 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
     radius = np.full(n_obs, OBSTACLE_RADIUS_M)
     rng = np.random.default_rng(seed + 2)
     tm = Timings()
-    recorded: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = []
+    recorded: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = []
     pc = time.perf_counter
     for k in range(ticks):
         t_s = k * CONTROL_PERIOD_S
@@ -217,8 +227,8 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
         tm.fallbacks += int(res.fallback)
         tm.qp_calls += int(res.iterations > 0 or res.outer_iterations > 0)  # ProxSuite ran
         if baselines and not isinstance(tick, SafetyResult):
-            _H, g, C, l, _u, _lb, _ub = filt.qp_data()
-            recorded.append((k, g.copy(), C.copy(), l.copy(), res.u.copy() if res.ok else None))
+            _H, g, C, l, _u, lb, ub = filt.qp_data()
+            recorded.append((k, g.copy(), C.copy(), l.copy(), lb.copy(), ub.copy(), res.u.copy() if res.ok else None))
         # advance the true model one control period (ZOH), disturbance within the bound
         w = res.u + rng.uniform(-params.d_bar, params.d_bar, 2)
         x = _rk4(model, x, w, CONTROL_PERIOD_S)
@@ -228,15 +238,15 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
     if baselines:
         H, _g, C0, _l, _u, lbox, ubox = filt.qp_data()
         cvx = _CvxpyBaseline(H, C0, lbox, ubox)
-        for k, g, C, l, u_ours in recorded:
+        for k, g, C, l, lb, ub, u_ours in recorded:
             t4 = pc()
-            z = cvx.solve(g, C, l)
+            z = cvx.solve(g, C, l, lb, ub)
             tm.cvx.append(tm.smc[k] + tm.build[k] + (pc() - t4))
             if u_ours is not None and z is not None and cvx.prob.status == "optimal":
                 tm.max_du_osqp = max(tm.max_du_osqp, float(np.abs(u_ours - z[:2]).max()))
-        for k, g, C, l, u_ours in recorded:
+        for k, g, C, l, lb, ub, u_ours in recorded:
             t5 = pc()
-            z, flag = _daqp_solve(H, g, C, l, lbox, ubox)
+            z, flag = _daqp_solve(H, g, C, l, lb, ub)
             tm.daqp.append(tm.smc[k] + tm.build[k] + (pc() - t5))
             if u_ours is not None and flag == 1:
                 tm.max_du = max(tm.max_du, float(np.abs(u_ours - z[:2]).max()))
