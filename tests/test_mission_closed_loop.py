@@ -53,7 +53,7 @@ def test_every_kind_and_flavour_flies_its_mission(tmp_path: Path, flight: str) -
     cfg = mission(vehicles, duration_s=10.0, log_dir=tmp_path)
     mon = TruthMonitor()
     result, em = asyncio.run(fly(cfg, tmp_path / "run", monitor=mon, timeout_s=120.0))
-    for name, kind, ap, backend in flavours:
+    for name, kind, ap, _backend in flavours:
         r = next(v for v in result.vehicles if v.name == name)
         assert r.completed, f"{name}: {r.error} (phase {r.phase})"
         ev = em.vehicle(name)
@@ -125,7 +125,6 @@ def test_stop_request_mid_flight_stops_lands_disarms_and_writes_everything(tmp_p
     vehicles = [vehicle("quad", "quadrotor", "px4", (0.0, 0.0)), vehicle("dd", "diffdrive", "ardupilot", (8.0, 0.0))]
     cfg = mission(vehicles, obstacles, duration_s=30.0, log_dir=tmp_path, app={"hover_max_s": 8.0})
     mon = TruthMonitor()
-    marks: dict[str, float] = {}
 
     async def during(em, app) -> None:
         from tests.mission_support import until
