@@ -50,12 +50,6 @@ if str(REPO) not in sys.path:
 MOCAP_BODIES = (("m0", (0.0, 6.0), 1.0, 0.3), ("m1", (6.0, 6.0), 1.0, -0.3))  # name, centre, radius, omega
 
 
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 # ------------------------------------------------------------------------------------------- mocap child
 
 def mocap_child(endpoint: str, rate_hz: float, duration_s: float) -> int:
@@ -137,13 +131,14 @@ def run_bench(duration_s: float, mocap_rate_hz: float) -> dict:
     from mission.config import parse_config
     from mission.demo import load_demo_config
     from mission.flightlog import read_flightlog
+    from sitl.endpoint import free_loopback_port
 
     demo = load_demo_config(duration_s)
     tmp = Path(tempfile.mkdtemp(prefix="coneguard-bench-"))
-    ports = {v.name: free_port(socket.SOCK_DGRAM) for v in demo.vehicles}
+    ports = {v.name: free_loopback_port(socket.SOCK_DGRAM) for v in demo.vehicles}
     fleet = tmp / "fleet.toml"
     fleet.write_text(fleet_toml(demo, ports))
-    zport = free_port(socket.SOCK_STREAM)
+    zport = free_loopback_port(socket.SOCK_STREAM)
     endpoint = f"tcp/127.0.0.1:{zport}"
     emu_out = tmp / "emulator.out"
     procs: list[subprocess.Popen] = []

@@ -21,13 +21,6 @@ from typing import Any, AsyncIterator, Mapping
 from mission.config import MissionConfig, VehicleConfig
 
 
-def free_tcp_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago (bind 0, read back, release)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @dataclass
 class EmulatedMission:
     """What :func:`emulated_mission` yields."""
@@ -99,12 +92,13 @@ async def emulated_mission(
     """
     from links.mavlink import MavlinkLink
     from sitl.emulator import Emulator, VehicleSpec
+    from sitl.endpoint import free_loopback_port
     from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings
 
     chosen = [v for v in cfg.vehicles if (v.link == "sitl" if vehicles is None else v.name in vehicles)]
     if not chosen:
         raise ValueError(f"{cfg.source}: no vehicle with link = 'sitl' to emulate")
-    port = free_tcp_port()
+    port = free_loopback_port(socket.SOCK_STREAM)
     endpoint = f"tcp/127.0.0.1:{port}"
     specs = []
     used = {v.system_id for v in chosen if v.system_id}

@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import ipaddress
+import socket
 import struct
 import time
 from collections import Counter, OrderedDict
@@ -55,6 +56,15 @@ def check_loopback(host: str, allow_non_loopback: bool, what: str) -> str:
             f"{what} {host} is not a loopback address; the emulator stays on 127.0.0.1 unless "
             "allow_non_loopback=True (--allow-non-loopback) is given")
     return host
+
+
+def free_loopback_port(sock_type: int = socket.SOCK_DGRAM) -> int:
+    """A UDP (default) or TCP (``socket.SOCK_STREAM``) port on 127.0.0.1 that was free a moment ago
+    (bind 0, read back, release): for endpoints that must be named before they are bound, e.g. a Zenoh
+    listen endpoint, or a client port the emulator sends to."""
+    with socket.socket(socket.AF_INET, sock_type) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 def signing_timestamp_now() -> int:

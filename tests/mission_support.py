@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import time
 from pathlib import Path
 from typing import Any, Awaitable, Callable
 
@@ -55,16 +54,6 @@ def mission(vehicles: list[dict[str, Any]], obstacles: list[dict[str, Any]] | No
     for k, val in top.items():
         doc[k] = {**doc.get(k, {}), **val} if isinstance(val, dict) else val
     return parse_config(doc, "test-mission")
-
-
-async def until(cond: Callable[[], bool], timeout_s: float, what: str, period_s: float = 0.005) -> float:
-    """Wait for a condition (polled, with a timeout); returns the monotonic time it became true."""
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what}: not within {timeout_s} s")
-        await asyncio.sleep(period_s)
-    return time.monotonic()
 
 
 class TruthMonitor:

@@ -11,7 +11,6 @@ import asyncio
 import contextlib
 import json
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -23,13 +22,7 @@ from typing import Any, AsyncIterator, Callable
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl.emulator import Emulator, VehicleSpec
-
-
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago (bind 0, read back, release)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from tests.support import free_udp_port
 
 
 class RawClient(asyncio.DatagramProtocol):
@@ -163,15 +156,6 @@ class RawClient(asyncio.DatagramProtocol):
         self.send(mavlink.MAVLink_set_position_target_local_ned_message(
             0, target_system if target_system is not None else (self.vehicle_sysid or 1), 1, frame, type_mask,
             *pos, *vel, *acc, yaw, yaw_rate))
-
-
-async def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.01) -> None:
-    """Poll a condition with a timeout (TimeoutError names ``what``)."""
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"timed out after {timeout_s} s waiting for {what}")
-        await asyncio.sleep(poll_s)
 
 
 @contextlib.asynccontextmanager

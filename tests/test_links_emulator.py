@@ -8,7 +8,6 @@ the telemetry that came back.
 from __future__ import annotations
 
 import asyncio
-import time
 from typing import Any, Awaitable, Callable
 
 import pytest
@@ -20,20 +19,13 @@ from links.errors import LinkTimeout  # noqa: E402
 from links.mavlink import MavlinkLink, Signing  # noqa: E402
 from links.mavlink.modes import Flavour  # noqa: E402
 from links.vehicle_link import LandedState, VehicleLink  # noqa: E402
+from tests.support import until  # noqa: E402
 
 SETPOINT_PERIOD_S = 0.02  # 50 Hz, the controller's rate
 
 
 def run(coro):
     return asyncio.run(asyncio.wait_for(coro, 45.0))
-
-
-async def until(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what} not met within {timeout_s} s")
-        await asyncio.sleep(0.01)
 
 
 class Streamer:

@@ -31,6 +31,7 @@ from links.mavlink import (
 )
 from links.mavlink.modes import Flavour, decode_mode, encode_mode, px4_custom_mode
 from links.vehicle_link import LandedState, VehicleLink
+from tests.support import until
 
 KEY = "a1" * 32
 WAIT_S = 3.0
@@ -128,14 +129,6 @@ class PeerAutopilot:
             except asyncio.CancelledError:
                 pass
         await self.link.close()
-
-
-async def until(cond, timeout_s: float = WAIT_S, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what} not met within {timeout_s} s")
-        await asyncio.sleep(0.002)
 
 
 async def gcs_and_peer(**peer_kw: Any) -> tuple[MavlinkLink, PeerAutopilot]:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import socket
 import time
 
 import pytest
@@ -20,13 +19,8 @@ from links.errors import CommandDenied, LinkConfigError, LinkError, LinkTimeout 
 from links.mavlink import MASK_ACCEL_ONLY, MASK_BODY_VEL_YAWRATE, MASK_VEL_YAW  # noqa: E402
 from links.mavsdk_backend import MavsdkVehicle  # noqa: E402
 from links.vehicle_link import LandedState, VehicleLink  # noqa: E402
-from tests.test_links_mavlink import PeerAutopilot, until  # noqa: E402
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from tests.support import free_udp_port, until  # noqa: E402
+from tests.test_links_mavlink import PeerAutopilot  # noqa: E402
 
 
 def run(coro):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import socket
 import time
 
 import pytest
@@ -32,14 +31,7 @@ from links.zenoh_feed import (
     make_config,
     open_session,
 )
-
-WAIT_S = 5.0
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from tests.support import WAIT_S, free_tcp_port, until
 
 
 def ros_pose_stamped_cdr(t: float, p: tuple[float, float, float], q_xyzw=(0.0, 0.0, 0.0, 1.0), little_endian: bool = True) -> bytes:
@@ -190,14 +182,6 @@ async def publish_until(feed: PoseFeed, body: str, publish, timeout_s: float = W
     raise AssertionError(f"no sample of {body} within {timeout_s} s")
 
 
-async def wait_for(cond, timeout_s: float = WAIT_S, what: str = "condition"):
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what} not met within {timeout_s} s")
-        await asyncio.sleep(0.005)
-
-
 def test_feed_receives_json_and_bridge_cdr_over_real_zenoh(sessions):
     pub_s, sub_s = sessions
 
@@ -237,7 +221,7 @@ def test_malformed_and_nan_payloads_are_counted_and_dropped(sessions):
             for b in bad:
                 pj.put_raw("m1", b)
             pj.publish("m1", 9.0, (9.0, 9.0, 0.0))  # the good one after the bad ones still arrives
-            await wait_for(lambda: feed.latest("m1").t_sender_s == 9.0, what="good sample after bad ones")
+            await until(lambda: feed.latest("m1").t_sender_s == 9.0, what="good sample after bad ones")
             assert feed.drops == {"bad_json": 1, "non_finite": 2, "wrong_shape": 1, "bad_cdr": 1}
             assert feed.latest("m1").p_enu_m == (9.0, 9.0, 0.0)
 
@@ -265,7 +249,7 @@ def test_keep_latest_under_a_burst_while_the_loop_is_busy(sessions):
                 assert time.monotonic() < deadline, "Zenoh thread did not ingest the burst while the loop was busy"
                 time.sleep(0.001)
             assert feed.latest("burst").t_sender_s == -1.0  # nothing reached the loop yet
-            await wait_for(lambda: feed.latest("burst").t_sender_s == n - 1, what="latest sample delivered")
+            await until(lambda: feed.latest("burst").t_sender_s == n - 1, what="latest sample delivered")
             assert feed.counters["delivered"] - base_del == 1
             assert feed.counters["superseded"] >= n - 1
             assert feed.latest("burst").p_enu_m[0] == n - 1
@@ -299,7 +283,7 @@ def test_unconfigured_bodies_are_dropped(sessions):
         async with PoseFeed(sub_s, DEFAULT_POSE_KEY, bodies={"only"}) as feed:
             pj = PosePublisher(pub_s)
             await publish_until(feed, "only", lambda: (pj.publish("stranger", 1.0, (0, 0, 0)), pj.publish("only", 1.0, (0, 0, 0))))
-            await wait_for(lambda: feed.drops["bad_key"] > 0, what="stranger dropped")
+            await until(lambda: feed.drops["bad_key"] > 0, what="stranger dropped")
             assert "stranger" not in feed.snapshot()
 
     asyncio.run(main())
@@ -325,7 +309,7 @@ def test_tracks_and_vehicle_states_roundtrip(sessions):
             st, _ = states.latest("quad")
             assert st["kind"] == "quadrotor" and st["armed"] is True and st["yaw_enu_rad"] == 0.5
             pub_s.put("coneguard/tracks/o1", b'{"t": 1, "p_enu_m": [0, 0], "v_enu_mps": [NaN, 0]}')
-            await wait_for(lambda: tracks.drops["non_finite"] == 1, what="NaN track dropped")
+            await until(lambda: tracks.drops["non_finite"] == 1, what="NaN track dropped")
             assert tracks.latest("o1")[0]["model"] == "circle"
             sp.close()
 

@@ -127,7 +127,7 @@ def test_stop_request_mid_flight_stops_lands_disarms_and_writes_everything(tmp_p
     mon = TruthMonitor()
 
     async def during(em, app) -> None:
-        from tests.mission_support import until
+        from tests.support import until
 
         await until(lambda: len(app.runners) == 2 and all(r.phase == "track" for r in app.runners) and
                     min(r.status.t_track_s for r in app.runners) > 2.0, 30.0, "both tracking")

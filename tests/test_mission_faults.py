@@ -31,7 +31,8 @@ pytest.importorskip("sitl.emulator")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from mission.flightlog import read_flightlog  # noqa: E402
-from tests.mission_support import fly, mission, until, vehicle  # noqa: E402
+from tests.mission_support import fly, mission, vehicle  # noqa: E402
+from tests.support import free_tcp_port, until  # noqa: E402
 from tests.sitl_support import RawClient  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -153,8 +154,6 @@ def test_infeasible_qp_falls_back_logs_it_and_keeps_the_loop_running(tmp_path: P
 def test_malformed_payloads_and_nans_are_counted_and_dropped(tmp_path: Path) -> None:
     from links.pose_codec import encode_pose_json
     from links.zenoh_feed import PosePublisher, open_session
-
-    from mission.inprocess import free_tcp_port
 
     obstacles = [{"name": "post", "radius_m": 0.2, "motion": "static", "p_enu_m": [0.0, 0.0]}]
     app_ep = f"tcp/127.0.0.1:{free_tcp_port()}"  # the app listens here too: a second (rogue) publisher

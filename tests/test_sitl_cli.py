@@ -10,7 +10,8 @@ import sys
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from tests.sitl_support import EmulatorProcess, RawClient, free_udp_port, read_events, run
+from tests.sitl_support import EmulatorProcess, RawClient, read_events, run
+from tests.support import free_udp_port
 
 
 def test_listen_mode_subprocess_answers_a_udpout_client_and_stops_cleanly(tmp_path):

@@ -19,7 +19,8 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from tests.sitl_support import RawClient, emulated, run, wait_until
+from tests.sitl_support import RawClient, emulated, run
+from tests.support import until
 
 N_DATAGRAMS = 12_000
 RATE_PER_S = 4_000.0
@@ -134,7 +135,7 @@ def test_fuzz_while_a_client_flies_nothing_crashes_physics_keeps_rate_commands_a
             sp = dict(type_mask=MASK_ACC_XY_POS_Z, pos=(0.0, 0.0, -1.0), acc=(0.2, 0.0, 0.0))
             assert (await c.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)).result == mavlink.MAV_RESULT_ACCEPTED
             c.setpoint_local(**sp)
-            await wait_until(lambda: v.counters["setpoints_accepted"] >= 1, 1.0, "first setpoint")
+            await until(lambda: v.counters["setpoints_accepted"] >= 1, 1.0, "first setpoint")
             assert (await c.command(mavlink.MAV_CMD_DO_SET_MODE, 129, 6, 0)).result == mavlink.MAV_RESULT_ACCEPTED
             stop = asyncio.Event()
             latencies: list[float] = []

@@ -19,7 +19,8 @@ from typing import Any, Callable
 import pytest
 
 from sitl.flavours import make_flavour
-from tests.sitl_support import EmulatorProcess, free_udp_port, read_events
+from tests.sitl_support import EmulatorProcess, read_events
+from tests.support import free_udp_port
 
 MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
 if not MAVPROXY.exists():

@@ -30,7 +30,7 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryA
 
 from sitl.emulator import Emulator, EmulatedVehicle, VehicleSpec  # noqa: E402
 from sitl.flavours import ROVER_ACCEL_TEXT  # noqa: E402
-from tests.sitl_support import free_udp_port  # noqa: E402
+from tests.support import free_udp_port  # noqa: E402
 
 TAKEOFF_ALT_M = 1.5
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import socket
 import threading
 from collections import defaultdict
 
@@ -18,6 +17,7 @@ from links.zenoh_feed import open_session
 from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings
 from sitl.scripted import Circle, ConstantVelocity, Waypoints
 from sitl.vehicle import SimVehicle, SimVehicleParams
+from tests.support import free_tcp_port, until
 
 OBSTACLES = (
     MocapObstacle("obst1", 0.2, Circle((2.5, 1.75), 0.8, 0.2)),
@@ -25,12 +25,6 @@ OBSTACLES = (
     MocapObstacle("obst3", 0.25, Waypoints(((-2.0, 3.0), (2.0, 3.0), (2.0, 5.0)), 0.3)),
 )
 WINDOW_TICKS = 150  # ~1.25 s at 120 Hz
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Sink:
@@ -55,22 +49,13 @@ class Sink:
             return list(self.samples)
 
 
-async def wait_until(cond, timeout_s: float, what: str) -> None:
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    while not cond():
-        if loop.time() > deadline:
-            raise TimeoutError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.005)
-
-
 def sample_t(fmt: str, payload: bytes) -> float:
     return decode_pose_json(payload).t_sender_s if fmt == "json" else decode_pose_cdr(payload).t_sender_s
 
 
 async def run_window(settings_kw: dict, obstacles=OBSTACLES, vehicles=(), key="coneguard/mocap/*/pose"):
     """Publish, subscribe from a second session, and return (samples in the window, ticks, T0, T1, pub)."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     settings = MocapSettings(listen=(ep,), **settings_kw)
     fmt = settings.fmt
     pub = MocapPublisher(settings, obstacles, vehicles=vehicles)
@@ -80,10 +65,10 @@ async def run_window(settings_kw: dict, obstacles=OBSTACLES, vehicles=(), key="c
     sink = Sink(fmt)
     sub = sub_session.declare_subscriber(key, sink)
     try:
-        await wait_until(lambda: len(sink.snapshot()) > 0, 10.0, "the first mocap sample")
+        await until(lambda: len(sink.snapshot()) > 0, 10.0, "the first mocap sample")
         # window boundaries in sender time, read between two ticks on the publisher's own loop
         k0, t0 = pub.counters["ticks"], pub.last_t_s
-        await wait_until(lambda: pub.counters["ticks"] >= k0 + WINDOW_TICKS, 10.0, "the window ticks")
+        await until(lambda: pub.counters["ticks"] >= k0 + WINDOW_TICKS, 10.0, "the window ticks")
         k1, t1 = pub.counters["ticks"], pub.last_t_s
         bodies = {o.name for o in obstacles} | {v[0] for v in vehicles}
 
@@ -92,7 +77,7 @@ async def run_window(settings_kw: dict, obstacles=OBSTACLES, vehicles=(), key="c
             with sink.lock:
                 return all(sink.latest_t.get(b, -1.0) > t1 for b in bodies)
 
-        await wait_until(past_window, 10.0, "samples after the window")
+        await until(past_window, 10.0, "samples after the window")
         inside = [(b, p) for b, t, p in sink.snapshot() if t0 < t <= t1]
         return inside, k1 - k0, t0, t1, pub
     finally:
@@ -215,7 +200,7 @@ def test_mocap_as_emulator_extra_publishes_fleet_bodies_on_physics_time():
     from sitl.fleet import emulator_vehicle_specs, load_fleet, mocap_publisher
 
     spec = load_fleet(Path(__file__).resolve().parents[1] / "examples" / "sitl_fleet.toml")
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     spec = dataclasses.replace(spec, mocap=dataclasses.replace(spec.mocap, listen=(ep,), noise_std_m=0.0))
     pub = mocap_publisher(spec)
     vehicle_specs = emulator_vehicle_specs(spec, link="listen", port=0)  # free ports, no fixed 1454x in tests
@@ -229,7 +214,7 @@ def test_mocap_as_emulator_extra_publishes_fleet_bodies_on_physics_time():
             sink = Sink("json")
             sub = sub_session.declare_subscriber("coneguard/mocap/*/pose", sink)
             try:
-                await wait_until(lambda: bodies <= set(sink.latest_t), 10.0, "a sample of every fleet body")
+                await until(lambda: bodies <= set(sink.latest_t), 10.0, "a sample of every fleet body")
                 t_now = emu.t_s
                 got = {b: decode_pose_json(p, b) for b, _, p in sink.snapshot()}
             finally:

@@ -15,7 +15,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl.params import INT32, REAL32, ParamDef, ParamError, ParamStore
 from sitl.emulator import Emulator, VehicleSpec
-from tests.sitl_support import emulated, free_udp_port, int32_as_float, run, set_param
+from tests.sitl_support import emulated, int32_as_float, run, set_param
+from tests.support import free_udp_port
 
 mavsdk = pytest.importorskip("mavsdk")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402

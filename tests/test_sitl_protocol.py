@@ -14,7 +14,8 @@ from links import frames
 from sitl.emulator import Emulator, VehicleSpec
 from sitl.endpoint import LoopbackOnlyError
 from sitl.flavours import ArduRoverFlavour
-from tests.sitl_support import emulated, free_udp_port, run, wait_until
+from tests.sitl_support import emulated, run
+from tests.support import free_udp_port, until
 
 NAN = math.nan
 EARTH_R = 6378137.0
@@ -115,7 +116,7 @@ def test_message_intervals_and_one_shot_requests():
             await c.wait_for("HEARTBEAT", lambda m: m.custom_mode == 4, 1.0, since)
             # POSITION_TARGET_LOCAL_NED echoes the active GUIDED target on request
             c.setpoint_local(0x0DC7, vel=(0.5, -0.25, 0.0))
-            await wait_until(lambda: emu.vehicles[0].counters["setpoints_accepted"] == 1, 1.0, "target accepted")
+            await until(lambda: emu.vehicles[0].counters["setpoints_accepted"] == 1, 1.0, "target accepted")
             since = time.monotonic()
             ack = await c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED)
             pt = await c.wait_for("POSITION_TARGET_LOCAL_NED", timeout_s=1.0, since=since)
@@ -195,7 +196,7 @@ def test_ping_timesync_mission_and_ftp_stubs():
             assert int.from_bytes(reply[0:2], "little") == 6 and reply[3] == 129 and reply[5] == 4 and reply[12] == 10
             # REQUEST_DATA_STREAM (MAVProxy) is accepted silently
             c.send(mavlink.MAVLink_request_data_stream_message(v.system_id, 1, 0, 4, 1))
-            await wait_until(lambda: v.counters["request_data_stream"] == 1, 1.0, "REQUEST_DATA_STREAM")
+            await until(lambda: v.counters["request_data_stream"] == 1, 1.0, "REQUEST_DATA_STREAM")
 
     run(main())
 

@@ -17,7 +17,8 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl.flavours import LocalState, SetpointInput, make_flavour
-from tests.sitl_support import RawClient, emulated, int32_as_float, run, set_param, wait_until
+from tests.sitl_support import RawClient, emulated, int32_as_float, run, set_param
+from tests.support import until
 
 PX4_OFFBOARD = 0x00060000
 PX4_LOITER = 0x03040000
@@ -55,7 +56,7 @@ def test_px4_refuses_offboard_without_a_recent_setpoint_stream():
             assert v.events.of("mode_refused")[-1]["reason"] == "no offboard setpoint stream"
             # one setpoint makes the stream "recent": now the mode is accepted and shown in HEARTBEAT
             c.setpoint_local(MASK_VEL_ONLY)
-            await wait_until(lambda: v.counters["setpoints_accepted"] == 1, 1.0, "setpoint received")
+            await until(lambda: v.counters["setpoints_accepted"] == 1, 1.0, "setpoint received")
             since = time.monotonic()
             ack = await c.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 6, NAN)
             assert ack.result == mavlink.MAV_RESULT_ACCEPTED
@@ -76,7 +77,7 @@ def test_px4_offboard_loss_failsafe_fires_com_of_loss_t_after_the_stream_stops()
             assert (await c.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)).result == mavlink.MAV_RESULT_ACCEPTED
             sp = dict(type_mask=MASK_ACC_XY_POS_Z, pos=(0.0, 0.0, -1.0), acc=(0.0, 0.0, 0.0))
             c.setpoint_local(**sp)
-            await wait_until(lambda: v.counters["setpoints_accepted"] >= 1, 1.0, "first setpoint")
+            await until(lambda: v.counters["setpoints_accepted"] >= 1, 1.0, "first setpoint")
             assert (await c.command(mavlink.MAV_CMD_DO_SET_MODE, 129, 6, 0)).result == mavlink.MAV_RESULT_ACCEPTED
             # the per-axis PX4 mask flies: x,y by acceleration, z by position (climbs to 1 m)
             t_last = await stream(c, 1.2, **sp)
@@ -91,7 +92,7 @@ def test_px4_offboard_loss_failsafe_fires_com_of_loss_t_after_the_stream_stops()
             pv = await set_param(c, "COM_OBL_RC_ACT", int32_as_float(4), mavlink.MAV_PARAM_TYPE_INT32)
             assert pv.param_value == int32_as_float(4)
             c.setpoint_local(**sp)
-            await wait_until(lambda: v.offboard_stream_age_s() < 0.5, 1.0, "fresh stream")
+            await until(lambda: v.offboard_stream_age_s() < 0.5, 1.0, "fresh stream")
             assert (await c.command(mavlink.MAV_CMD_DO_SET_MODE, 129, 6, 0)).result == mavlink.MAV_RESULT_ACCEPTED
             t_last = await stream(c, 0.5, **sp)
             hb_t, _ = await c.wait_stamped("HEARTBEAT", lambda m: m.custom_mode == PX4_LAND, 2.0, t_last)
@@ -113,16 +114,16 @@ def test_arducopter_guided_velocity_target_expires_after_guid_timeout_position_t
             v = emu.vehicles[0]
             # setpoints outside GUIDED are ignored (not even counted as accepted)
             c.setpoint_local(MASK_VEL_ONLY, vel=(0.5, 0.0, 0.0))
-            await wait_until(lambda: v.counters["setpoints_ignored"] == 1, 1.0, "ignored outside GUIDED")
+            await until(lambda: v.counters["setpoints_ignored"] == 1, 1.0, "ignored outside GUIDED")
             assert (await c.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 4)).result == mavlink.MAV_RESULT_ACCEPTED
             assert (await c.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)).result == mavlink.MAV_RESULT_ACCEPTED
             assert (await c.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0)).result == mavlink.MAV_RESULT_ACCEPTED
-            await wait_until(lambda: v.events.of("takeoff_complete"), 6.0, "takeoff complete")
+            await until(lambda: v.events.of("takeoff_complete"), 6.0, "takeoff complete")
             assert float(v.params["GUID_TIMEOUT"]) == 3.0
             c.setpoint_local(MASK_VEL_ONLY, vel=(0.5, 0.0, 0.0))  # one shot, north 0.5 m/s
             t_sent = time.monotonic()
             await c.wait_for("LOCAL_POSITION_NED", lambda m: m.vx > 0.4, 2.0)
-            await wait_until(lambda: v.counters["guided_timeouts"] == 1, 4.0, "GUIDED timeout")
+            await until(lambda: v.counters["guided_timeouts"] == 1, 4.0, "GUIDED timeout")
             assert time.monotonic() - t_sent == pytest.approx(3.0, abs=0.15)
             assert v.events.of("guided_timeout")[-1]["target_age_s"] == pytest.approx(3.0, abs=0.02)
             await c.wait_for("LOCAL_POSITION_NED", lambda m: abs(m.vx) < 0.05, 2.0)
@@ -190,25 +191,25 @@ def test_masks_on_the_wire_px4_per_axis_and_arducopter_groups():
             # PX4: x by acceleration, y by velocity is not a valid pair -> rejected, stream not refreshed
             bad = 0b1101_1010_1111  # ignore pos, vx, vz, ay, az, yaw, rate: x accel + y vel + nothing on z
             c_px4.setpoint_local(bad)
-            await wait_until(lambda: px4.counters["setpoints_rejected"] == 1, 1.0, "PX4 rejection")
+            await until(lambda: px4.counters["setpoints_rejected"] == 1, 1.0, "PX4 rejection")
             assert px4.offboard_stream_age_s() is None
             assert "axis z" in px4.events.of("setpoint_rejected")[-1]["reason"]
             c_px4.setpoint_local(MASK_ACC_XY_POS_Z, pos=(0, 0, -1))
-            await wait_until(lambda: px4.counters["setpoints_accepted"] == 1, 1.0, "PX4 per-axis mask accepted")
+            await until(lambda: px4.counters["setpoints_accepted"] == 1, 1.0, "PX4 per-axis mask accepted")
 
             # ArduCopter GUIDED: the PX4 per-axis mask mixes groups -> rejected and the copter stops
             assert (await c_apm.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 4)).result == mavlink.MAV_RESULT_ACCEPTED
             c_apm.setpoint_local(MASK_ACC_XY_POS_Z, pos=(0, 0, -1))
-            await wait_until(lambda: apm.counters["setpoints_rejected"] == 1, 1.0, "ArduCopter rejection")
+            await until(lambda: apm.counters["setpoints_rejected"] == 1, 1.0, "ArduCopter rejection")
             ev = apm.events.of("setpoint_rejected")[-1]
             assert ev["stop"] is True and ev["type_mask"] == "0xD3B"
             assert apm.sim.target_kind == "hold"
             c_apm.setpoint_local(MASK_ACC_ONLY, acc=(0.5, 0, 0))
-            await wait_until(lambda: apm.counters["setpoints_accepted"] == 1, 1.0, "accel-only accepted")
+            await until(lambda: apm.counters["setpoints_accepted"] == 1, 1.0, "accel-only accepted")
             assert apm.sim.target_kind == "accel"
             # an unsupported frame is refused by name
             c_apm.setpoint_local(MASK_ACC_ONLY, frame=mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, acc=(0.5, 0, 0))
-            await wait_until(lambda: apm.counters["setpoints_rejected"] == 2, 1.0, "frame rejection")
+            await until(lambda: apm.counters["setpoints_rejected"] == 2, 1.0, "frame rejection")
             assert "frame 10" in apm.events.of("setpoint_rejected")[-1]["reason"]
 
     run(main())

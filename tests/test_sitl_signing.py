@@ -10,7 +10,8 @@ import struct
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl.emulator import Emulator, VehicleSpec
-from tests.sitl_support import RawClient, free_udp_port, run, wait_until
+from tests.sitl_support import RawClient, run
+from tests.support import free_udp_port, until
 
 KEY = hashlib.sha256(b"coneguard test key").digest()
 OTHER_KEY = hashlib.sha256(b"not the key").digest()
@@ -43,25 +44,25 @@ def test_signed_commands_accepted_unsigned_wrong_and_replayed_rejected():
 
             # setpoints too: an unsigned stream does not count as an offboard stream
             unsigned.setpoint_local(0x0DC7)
-            await wait_until(lambda: v.counters["rx_unsigned_rejected"] == 2, 1.0, "unsigned setpoint rejected")
+            await until(lambda: v.counters["rx_unsigned_rejected"] == 2, 1.0, "unsigned setpoint rejected")
             assert v.offboard_stream_age_s() is None and v.counters["setpoints_accepted"] == 0
 
             # correctly signed: obeyed
             ack = await good.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
             assert ack.result == mavlink.MAV_RESULT_ACCEPTED and ack._signed and v.armed
             good.setpoint_local(0x0DC7)
-            await wait_until(lambda: v.counters["setpoints_accepted"] == 1, 1.0, "signed setpoint accepted")
+            await until(lambda: v.counters["setpoints_accepted"] == 1, 1.0, "signed setpoint accepted")
 
             # a captured signed packet replayed later is rejected (its timestamp is not newer)
             msg = mavlink.MAVLink_command_long_message(v.system_id, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
                                                        0, 0, 0, 0, 0, 0, 0)
             packet = msg.pack(good.mav)
             good.send_raw(packet)
-            await wait_until(lambda: not v.armed, 1.0, "signed disarm obeyed")
+            await until(lambda: not v.armed, 1.0, "signed disarm obeyed")
             assert (await good.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)).result == mavlink.MAV_RESULT_ACCEPTED
             before = v.counters["rx_bad_signature"]
             good.send_raw(packet)
-            await wait_until(lambda: v.counters["rx_bad_signature"] == before + 1, 1.0, "replay rejected")
+            await until(lambda: v.counters["rx_bad_signature"] == before + 1, 1.0, "replay rejected")
             assert v.armed
 
             # a forged packet claiming the good sender's stream with a far-future timestamp must not
@@ -70,7 +71,7 @@ def test_signed_commands_accepted_unsigned_wrong_and_replayed_rejected():
                 v.system_id, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0).pack(good.mav))
             forged[-12:-6] = struct.pack("<Q", good.mav.signing.timestamp + 10**9)[:6]
             good.send_raw(bytes(forged))
-            await wait_until(lambda: v.counters["rx_bad_signature"] == before + 2, 1.0, "forgery rejected")
+            await until(lambda: v.counters["rx_bad_signature"] == before + 2, 1.0, "forgery rejected")
             ack = await good.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0)
             assert ack.result == mavlink.MAV_RESULT_ACCEPTED and not v.armed
         for c in (good, unsigned, wrong):
