@@ -161,7 +161,8 @@ def test_fuzz_while_a_client_flies_nothing_crashes_physics_keeps_rate_commands_a
                 for d in datagrams[i:i + batch]:
                     fuzz.send_raw(d)
                 await asyncio.sleep(max(0.0, t0 + (i + batch) / RATE_PER_S - time.monotonic()))
-            await asyncio.sleep(0.2)  # let the last datagrams drain before measuring
+            # every datagram is seen on loopback: wait for (nearly) all of them before measuring
+            await until(lambda: v.counters["rx_datagrams"] - rx0 >= 0.95 * N_DATAGRAMS, 5.0, "the flood received")
             t1, steps1 = time.monotonic(), emu.physics_steps
             stop.set()
             await flyer
