@@ -187,10 +187,14 @@ def test_malformed_payloads_and_nans_are_counted_and_dropped(tmp_path: Path) -> 
             pub.close()
             session.close()
         # a NaN position over MAVLink from the autopilot itself (an estimator glitch): sent from its own socket
+        # The app samples the newest position each tick and the emulator's next good one (30 Hz) replaces a NaN
+        # one, so under load a tick can miss it: repeat the glitch until a tick has seen (and dropped) one.
         ev = em.vehicle("quad")
-        for _ in range(3):
+        deadline = asyncio.get_running_loop().time() + 3.0
+        while runner.counters["bad_telemetry"] < 1:
+            assert asyncio.get_running_loop().time() < deadline, "NaN telemetry counted: not within 3.0 s"
             ev.send(mavlink.MAVLink_local_position_ned_message(0, math.nan, math.nan, math.nan, 0.0, 0.0, 0.0))
-        await until(lambda: runner.counters["bad_telemetry"] >= 1, 3.0, "NaN telemetry counted")
+            await asyncio.sleep(0.005)  # pacing of the glitch stream, not synchronisation: the loop waits on the counter
         marks["err"] = runner.status.err_m
 
     result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during, mocap_format="cdr"))
