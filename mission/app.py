@@ -43,7 +43,16 @@ from links.errors import CommandDenied, LinkError, LinkTimeout
 from links.vehicle_link import LandedState, Telemetry
 from mission.config import MissionConfig, VehicleConfig
 from mission.failsafe import FailsafeMonitor, FailsafeParams, FailsafeStatus
-from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, FlightLog, columns_for, read_flightlog, write_meta
+from mission.flightlog import (
+    FLIGHT_LOG_NAME,
+    TRACK_LOG_NAME,
+    BodyColumns,
+    FlightLog,
+    columns_for,
+    read_flightlog,
+    state_columns,
+    write_meta,
+)
 from mission.runctl import cancel_and_wait
 from mission.timing import Clock, MonotonicClock, RunningStats, Tick, TickSchedule
 from mission.tracks import BodySpec, ObstacleHub, VehicleObstacles, clearance_m
@@ -191,6 +200,8 @@ class VehicleRunner:
                                    vcfg.safety_params(cfg.run.control_rate_hz), vcfg.radius_m, self.limits)
         self.monitor = FailsafeMonitor(failsafe_params(vcfg))
         self.rows = obstacle_rows(cfg, vcfg)
+        self._state_cols = state_columns(self.model.state_names)
+        self._row_cols = tuple(BodyColumns.of(name) for name in self.rows)
         self.lambda_ = float(vcfg.smc_params().lambda_)
         self.status = VehicleStatus(vcfg.name, vcfg.kind, vcfg.autopilot, duration_s=cfg.run.duration_s)
         self.phase = "init"
@@ -511,7 +522,7 @@ class VehicleRunner:
             x = self.adapter.state(tel, dt)
             p = self.model.position(x)
             ups = self.model.velocity(x)
-            row.update({f"state_{n}": float(v) for n, v in zip(self.model.state_names, x)})
+            row.update(zip(self._state_cols, x.tolist()))
             row.update(p_x_m=p[0], p_y_m=p[1], v_x_mps=ups[0], v_y_mps=ups[1], alt_m=tel.p_enu_m[2],
                        yaw_rad=tel.yaw_enu_rad)
             vo = self.hub.for_vehicle(self.rows, now, p)
@@ -520,8 +531,8 @@ class VehicleRunner:
         track_ages: dict[str, float] = {}
         if vo is not None:
             sensing = self.safety.params.sensing_radius_m
-            for i, name in enumerate(vo.names):
-                if vo.seen[i] and row.get(f"clearance_{name}_m", math.inf) <= sensing:
+            for i, (name, cols) in enumerate(zip(vo.names, self._row_cols)):
+                if vo.seen[i] and row.get(cols.clearance, math.inf) <= sensing:
                     track_ages[name] = float(vo.age_s[i])
         self.fs = self.monitor.update(now, heartbeat_age_s=hb_age, position_age_s=pos_age, track_ages_s=track_ages,
                                       qp_fallback=self._last_fallback and tracking)
@@ -538,11 +549,11 @@ class VehicleRunner:
             res = self.safety.filter(xc, out.u, vo.obstacles)
             row["qp_us"] = (time.perf_counter() - t_qp) * 1e6
             self._last_fallback = bool(res.fallback)
-            if self._closing_in(vo, self.model.position(xc), self.model.velocity(xc)):
+            if self._closing_in(vo, p, self.model.velocity(xc)):  # xc differs from x in the speed only
                 self._last_on_s = now
             if res.fallback:
                 self.counters["qp_fallbacks"] += 1
-            e1_true = np.asarray(ref.p) - self.model.position(x)
+            e1_true = np.asarray(ref.p) - p
             row.update(t_s=t_ref, p_ref_x_m=ref.p[0], p_ref_y_m=ref.p[1], v_ref_x_mps=ref.v[0], v_ref_y_mps=ref.v[1],
                        e1_x_m=e1_true[0], e1_y_m=e1_true[1], e2_x_mps=out.e2[0], e2_y_mps=out.e2[1], S_x=out.S[0],
                        S_y=out.S[1], u_smc_1=out.u[0], u_smc_2=out.u[1], u_1=res.u[0], u_2=res.u[1],
@@ -550,9 +561,10 @@ class VehicleRunner:
                        qp_iterations=res.iterations, correction=res.correction,
                        slack_max=float(np.max(res.slack)) if np.size(res.slack) else 0.0,
                        barrier_active=bool(np.any(res.active_obstacles)) or res.correction > CORRECTION_TOL)
-            for i, name in enumerate(self.rows):
-                row[f"h_{name}"] = float(res.h[i]) if i < len(res.h) else math.nan
-                row[f"on_{name}"] = bool(res.active_obstacles[i]) if i < len(res.active_obstacles) else False
+            n_h, n_on = len(res.h), len(res.active_obstacles)
+            for i, cols in enumerate(self._row_cols):
+                row[cols.h] = float(res.h[i]) if i < n_h else math.nan
+                row[cols.on] = bool(res.active_obstacles[i]) if i < n_on else False
             if self.fs.action == "track" and np.all(np.isfinite(res.u)):
                 if self._was_braking:
                     self.adapter.reset(tel)  # resume from where the vehicle really is
@@ -599,17 +611,17 @@ class VehicleRunner:
     def _obstacle_columns(self, row: dict[str, Any], vo: VehicleObstacles, p: np.ndarray) -> None:
         meas_clear = clearance_m(p, self.v.radius_m, vo.p_meas_enu_m, vo.obstacles.radius_m)
         best, best_name = math.inf, ""
-        for i, name in enumerate(vo.names):
+        for i, (name, cols) in enumerate(zip(vo.names, self._row_cols)):
             if vo.seen[i]:
-                row[f"obs_{name}_x_m"] = vo.p_meas_enu_m[i, 0]
-                row[f"obs_{name}_y_m"] = vo.p_meas_enu_m[i, 1]
-                row[f"obs_{name}_vx_mps"] = vo.obstacles.v[i, 0]
-                row[f"obs_{name}_vy_mps"] = vo.obstacles.v[i, 1]
-                row[f"clearance_{name}_m"] = meas_clear[i]
-                row[f"age_{name}_s"] = vo.age_s[i]
+                row[cols.x] = vo.p_meas_enu_m[i, 0]
+                row[cols.y] = vo.p_meas_enu_m[i, 1]
+                row[cols.vx] = vo.obstacles.v[i, 0]
+                row[cols.vy] = vo.obstacles.v[i, 1]
+                row[cols.clearance] = meas_clear[i]
+                row[cols.age] = vo.age_s[i]
                 if meas_clear[i] < best:
                     best, best_name = float(meas_clear[i]), name
-            row[f"obs_{name}_r_m"] = vo.obstacles.radius_m[i]
+            row[cols.r] = vo.obstacles.radius_m[i]
         row["clearance_m"] = best if best_name else math.nan
         row["nearest"] = best_name
 

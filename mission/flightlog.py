@@ -23,7 +23,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Iterable, Mapping, Sequence
+from typing import IO, Any, Iterable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -196,13 +196,35 @@ def _json_default(obj: Any) -> Any:
     return repr(obj)
 
 
+class BodyColumns(NamedTuple):
+    """The log columns of one obstacle body (formatted once per vehicle, not per tick)."""
+
+    x: str
+    y: str
+    vx: str
+    vy: str
+    r: str
+    h: str
+    clearance: str
+    on: str
+    age: str
+
+    @classmethod
+    def of(cls, body: str) -> "BodyColumns":
+        return cls(f"obs_{body}_x_m", f"obs_{body}_y_m", f"obs_{body}_vx_mps", f"obs_{body}_vy_mps", f"obs_{body}_r_m",
+                   f"h_{body}", f"clearance_{body}_m", f"on_{body}", f"age_{body}_s")
+
+
+def state_columns(state_names: Iterable[str]) -> tuple[str, ...]:
+    return tuple(f"state_{n}" for n in state_names)
+
+
 def columns_for(state_names: Iterable[str], bodies: Iterable[str]) -> list[str]:
-    """The columns of a vehicle's log: :data:`BASE_COLUMNS`, its native state, then 8 per obstacle body."""
+    """The columns of a vehicle's log: :data:`BASE_COLUMNS`, its native state, then 9 per obstacle body."""
     cols = list(BASE_COLUMNS)
-    cols += [f"state_{n}" for n in state_names]
+    cols += state_columns(state_names)
     for b in bodies:
-        cols += [f"obs_{b}_x_m", f"obs_{b}_y_m", f"obs_{b}_vx_mps", f"obs_{b}_vy_mps", f"obs_{b}_r_m", f"h_{b}",
-                 f"clearance_{b}_m", f"on_{b}", f"age_{b}_s"]
+        cols += BodyColumns.of(b)
     return cols
 
 
