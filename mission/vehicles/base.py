@@ -101,7 +101,9 @@ class Setpoint:
         }
 
     def is_finite(self) -> bool:
-        return all(math.isfinite(float(v)) for v in self.fields().values())
+        # checked before every send: the float fields directly, without building fields()
+        return all(map(math.isfinite, (self.x, self.y, self.z, self.vx, self.vy, self.vz, self.afx, self.afy,
+                                       self.afz, self.yaw, self.yaw_rate)))
 
     @property
     def p_ned_m(self) -> tuple[float, float, float]:

@@ -9,6 +9,7 @@ through :mod:`links.frames`; the backend converts them to NED again).
 
 from __future__ import annotations
 
+import functools
 import inspect
 from typing import Any
 
@@ -25,7 +26,13 @@ from mission.vehicles.base import (
 
 def has_raw_setpoints(link: Any) -> bool:
     """Whether ``link`` sends SET_POSITION_TARGET_LOCAL_NED with a caller-chosen mask (synchronously)."""
-    raw = getattr(link, "send_position_target_local_ned", None)
+    return _raw_setpoints_type(type(link))
+
+
+@functools.lru_cache(maxsize=None)
+def _raw_setpoints_type(cls: type) -> bool:
+    # a property of the backend class, asked on every tick: inspected once per class
+    raw = getattr(cls, "send_position_target_local_ned", None)
     return raw is not None and not inspect.iscoroutinefunction(raw)
 
 
