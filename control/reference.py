@@ -472,14 +472,6 @@ class NonUniformTimeScaled:
         return RefSample(r.p, r.v * g, r.a * g * g + r.v * dg * g)
 
 
-def _soft_min(caps: Sequence[Array], n: float) -> Array:
-    """Smooth lower bound of min(caps): (sum c^-n)^(-1/n) <= min c (and >= N^(-1/n) min c)."""
-    acc = np.zeros_like(np.asarray(caps[0], float))
-    for c in caps:
-        acc = acc + np.power(np.asarray(c, float), -n)
-    return np.power(acc, -1.0 / n)
-
-
 def speed_limited_warp(ref: Reference, kind: str, limits: Any, *, margin: float = 0.9, horizon_s: float | None = None,
                        dt_s: float = 0.01, sharpness: float = 8.0, l_f_m: float = 0.17145,
                        l_r_m: float = 0.15875) -> NonUniformTimeScaled:

@@ -29,7 +29,6 @@ from dataclasses import dataclass, field
 from typing import Literal, Mapping
 
 Action = Literal["track", "brake", "hold", "abort"]
-_SEVERITY = {"track": 0, "brake": 1, "hold": 2, "abort": 3}
 
 LINK_LOST = "link_lost"
 TELEMETRY_STALE = "telemetry_stale"
@@ -138,7 +137,3 @@ class FailsafeMonitor:
         if stale_bodies:
             reason += f" ({', '.join(stale_bodies)})"
         return FailsafeStatus(action, frozenset(active), since, False, reason)
-
-
-def more_severe(a: Action, b: Action) -> Action:
-    return a if _SEVERITY[a] >= _SEVERITY[b] else b

@@ -126,9 +126,6 @@ class ObstacleHub:
         b = self._bodies[name]
         return now_s - b.last_recv_s if b.samples else math.inf
 
-    def last_position(self, name: str) -> tuple[float, float, float]:
-        return self._bodies[name].last_p_enu_m
-
     def for_vehicle(self, names: Sequence[str], now_s: float, p_self_enu_m: np.ndarray) -> VehicleObstacles:
         """The obstacles of one vehicle at local time ``now_s``, in the row order of ``names``."""
         n = len(names)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
-from typing import Callable, Iterable, Literal
+from typing import Iterable, Literal
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -79,7 +79,6 @@ class ParamStore:
         if len(self._index) != len(self._defs):
             raise ValueError("duplicate parameter names")
         self._values: list[float | int] = [self._coerce(d, d.default) for d in self._defs]
-        self._listeners: list[Callable[[str, float | int], None]] = []
         for name, value in (overrides or {}).items():
             self.set(name, value)
 
@@ -108,9 +107,6 @@ class ParamStore:
     def __getitem__(self, name: str) -> float | int:
         return self.get(name)
 
-    def on_change(self, callback: Callable[[str, float | int], None]) -> None:
-        self._listeners.append(callback)
-
     # -- local set (config overrides, tests) ----------------------------------------------------
     def _coerce(self, d: ParamDef, value: float) -> float | int:
         value = float(value)
@@ -132,11 +128,7 @@ class ParamStore:
     def set(self, name: str, value: float) -> float | int:
         i = self.index_of(name)
         v = self._coerce(self._defs[i], value)
-        changed = v != self._values[i]
         self._values[i] = v
-        if changed:
-            for cb in self._listeners:
-                cb(name, v)
         return v
 
     # -- wire encoding ----------------------------------------------------------------------------

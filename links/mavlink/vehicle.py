@@ -165,10 +165,6 @@ class Vehicle:
         return self._tel.mode
 
     @property
-    def is_px4(self) -> bool:
-        return self.flavour is Flavour.PX4
-
-    @property
     def fill(self) -> float:
         """Value for unused command params: NaN for PX4, 0 for ArduPilot (MAVLINK.md pitfall 6)."""
         return math.nan if self.flavour is Flavour.PX4 else 0.0

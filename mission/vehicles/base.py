@@ -19,7 +19,7 @@ MAVLink type_mask bits (POSITION_TARGET_TYPEMASK): a set bit means "ignore this 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import ClassVar, Literal, Protocol
 
 import numpy as np
@@ -116,9 +116,6 @@ class Setpoint:
     @property
     def a_ned_mps2(self) -> tuple[float, float, float]:
         return (self.afx, self.afy, self.afz)
-
-    def with_kind(self, kind: str) -> "Setpoint":
-        return replace(self, kind=kind)
 
 
 @dataclass(frozen=True)
