@@ -96,7 +96,6 @@ class TickSchedule:
         self.t0_s = (clock.now() if t0_s is None else t0_s) + phase_s
         self._k = 0
         self._last_start = math.nan
-        self.skipped_total = 0
 
     async def next(self) -> Tick:
         """Wait for the next deadline and return the tick."""
@@ -115,7 +114,6 @@ class TickSchedule:
         self._last_start = start
         tick = Tick(self._k, deadline, start, start - deadline, period, skipped)
         self._k += 1
-        self.skipped_total += skipped
         return tick
 
 
@@ -124,13 +122,11 @@ class RunningStats:
 
     def __init__(self, maxlen: int = 200_000) -> None:
         self._buf = np.empty(maxlen)
-        self._n = 0
-        self.count = 0
+        self._n = 0  # values added so far (the buffer keeps the last maxlen)
 
     def add(self, value: float) -> None:
         self._buf[self._n % self._buf.size] = value
         self._n += 1
-        self.count += 1
 
     def values(self) -> np.ndarray:
         n = min(self._n, self._buf.size)
