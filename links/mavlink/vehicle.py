@@ -9,7 +9,7 @@ from __future__ import annotations
 import asyncio
 import math
 from collections import deque
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -237,20 +237,26 @@ class Vehicle:
         kwargs.setdefault("fill", self.fill)
         return await self.link.command_long(self.sysid, command, params, target_compid=self.compid, **kwargs)
 
-    async def _wait_state(self, what: str, cond: Any, timeout_s: float) -> None:
+    async def _wait_on_messages(self, cond: Callable[[], bool], msg_type: str, timeout_s: float,
+                                timeout_text: Callable[[], str], max_wait_s: float = math.inf) -> None:
+        """Re-check ``cond`` on each ``msg_type`` from this system (at least every ``max_wait_s``) until it
+        holds; LinkTimeout(timeout_text()) after ``timeout_s`` (the text is built then, with the state then)."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
         while not cond():
             remaining = deadline - loop.time()
             if remaining <= 0:
-                raise LinkTimeout(
-                    f"sysid {self.sysid}: {what} not confirmed by HEARTBEAT within {timeout_s} s"
-                    f" (mode {self.mode}, armed {self.armed}; last STATUSTEXT: {list(self.statustexts)[-3:]})"
-                )
+                raise LinkTimeout(timeout_text())
             try:
-                await self.link.wait_message(self.sysid, "HEARTBEAT", remaining)
+                await self.link.wait_message(self.sysid, msg_type, min(remaining, max_wait_s))
             except LinkTimeout:
                 continue  # loop re-checks the condition and raises with the full message
+
+    async def _wait_state(self, what: str, cond: Callable[[], bool], timeout_s: float) -> None:
+        await self._wait_on_messages(
+            cond, "HEARTBEAT", timeout_s,
+            lambda: f"sysid {self.sysid}: {what} not confirmed by HEARTBEAT within {timeout_s} s"
+                    f" (mode {self.mode}, armed {self.armed}; last STATUSTEXT: {list(self.statustexts)[-3:]})")
 
     async def arm(self, timeout_s: float = ARM_CONFIRM_TIMEOUT_S) -> None:
         await self.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0)
@@ -322,19 +328,11 @@ class Vehicle:
             z0 = 0.0
         target = z0 + TAKEOFF_DONE_FRACTION * alt_m
         limit = timeout_s if timeout_s is not None else TAKEOFF_TIMEOUT_MARGIN_S + TAKEOFF_TIMEOUT_PER_M_S * alt_m
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + limit
-        while not (self._tel.has_position and self._tel.p_enu_m[2] >= target):
-            remaining = deadline - loop.time()
-            if remaining <= 0:
-                raise LinkTimeout(
-                    f"sysid {self.sysid}: takeoff to {alt_m} m not reached within {limit:.1f} s"
-                    f" (z = {self._tel.p_enu_m[2]:.2f} m, mode {self.mode}, last STATUSTEXT: {list(self.statustexts)[-3:]})"
-                )
-            try:
-                await self.link.wait_message(self.sysid, "LOCAL_POSITION_NED", min(remaining, 1.0))
-            except LinkTimeout:
-                continue
+        await self._wait_on_messages(
+            lambda: self._tel.has_position and self._tel.p_enu_m[2] >= target, "LOCAL_POSITION_NED", limit,
+            lambda: f"sysid {self.sysid}: takeoff to {alt_m} m not reached within {limit:.1f} s"
+                    f" (z = {self._tel.p_enu_m[2]:.2f} m, mode {self.mode}, last STATUSTEXT: {list(self.statustexts)[-3:]})",
+            max_wait_s=1.0)
 
     # ---- parameters ----------------------------------------------------------------------------
     async def param_set(self, name: str, value: float, param_type: int = mavlink2.MAV_PARAM_TYPE_REAL32) -> float:
