@@ -446,27 +446,25 @@ class MavlinkLink:
                 if w.future.done():
                     ws.remove(w)
                     continue
-                try:
-                    ok = w.predicate is None or w.predicate(m)
-                except Exception:  # noqa: BLE001
-                    ok = False
-                    self.counters["handler_error"] += 1
-                if ok:
+                if self._matches(w.predicate, m):
                     w.future.set_result(m)
                     ws.remove(w)
         for st in self._streams.get((src_sys, name), ()):
-            try:
-                ok = st.predicate is None or st.predicate(m)
-            except Exception:  # noqa: BLE001
-                ok = False
-                self.counters["handler_error"] += 1
-            if ok:
+            if self._matches(st.predicate, m):
                 st._push(m)
         for h in list(self._handlers):
             try:
                 h(m, t)
             except Exception:  # noqa: BLE001
                 self.counters["handler_error"] += 1
+
+    def _matches(self, predicate: Callable[[Any], bool] | None, m: Any) -> bool:
+        """A waiter's or stream's predicate; one that raises is a handler bug: counted, no match."""
+        try:
+            return predicate is None or bool(predicate(m))
+        except Exception:  # noqa: BLE001 - a predicate bug must not stop reception
+            self.counters["handler_error"] += 1
+            return False
 
     # ---- cache and waits -----------------------------------------------------------------------
     def add_handler(self, handler: Callable[[Any, float], None]) -> Callable[[], None]:
