@@ -390,8 +390,9 @@ def test_param_set_and_px4_takeoff_altitude():
             assert peer.commands[-1].param7 == pytest.approx(490.0)
             assert not task.done()  # waits for the climb
             peer.send_position_ned(0.0, 0.0, -1.0)
-            await asyncio.sleep(0.02)
-            assert not task.done()
+            await until(lambda: v.telemetry().p_enu_m[2] == 1.0, what="1 m climb received")
+            await asyncio.sleep(0)  # one loop pass: the takeoff task re-checks its condition on that message
+            assert not task.done()  # 1 m of 2 m is not done
             peer.send_position_ned(0.0, 0.0, -1.9)
             await task
 
