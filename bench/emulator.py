@@ -85,12 +85,11 @@ def bench_physics(kinds: tuple[str, ...], n_vehicles: int, sim_s: float) -> list
 def bench_mocap(n_bodies: int, ticks: int) -> dict[str, Any]:
     """Cost of one MocapPublisher tick on the loop that also steps the physics (JSON, a live subscriber)."""
     from links.zenoh_feed import open_session
+    from sitl.endpoint import free_loopback_port
     from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings
     from sitl.scripted import Circle
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    ep = f"tcp/127.0.0.1:{free_loopback_port(socket.SOCK_STREAM)}"
     obstacles = [MocapObstacle(f"b{i}", 0.2, Circle((0.0, 0.0), 1.0 + i, 0.3)) for i in range(n_bodies)]
     pub = MocapPublisher(MocapSettings(listen=(ep,), noise_std_m=0.01), obstacles)
     received = Counter()
@@ -235,13 +234,12 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0) -> di
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     from sitl.emulator import Emulator, VehicleSpec
+    from sitl.endpoint import free_loopback_port
     from sitl.flavours import StreamDefaults
     from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings
     from sitl.scripted import Circle
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        zep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    zep = f"tcp/127.0.0.1:{free_loopback_port(socket.SOCK_STREAM)}"
     obstacles = [MocapObstacle(f"obst{i}", 0.2, Circle((0.0, 0.0), 1.0 + i, 0.3)) for i in range(3)]
     mocap = MocapPublisher(MocapSettings(listen=(zep,), rate_hz=MOCAP_RATE_HZ), obstacles)
     await mocap.open()  # listening before the child connects
