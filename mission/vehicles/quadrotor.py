@@ -22,6 +22,7 @@ import numpy as np
 
 from control.models import DoubleIntegrator
 from links.frames import enu_to_ned
+from links.vehicle_link import altitude_hold_accel_enu
 from mission.vehicles.base import (
     FRAME_LOCAL_NED,
     MASK_ACC_ONLY,
@@ -43,12 +44,13 @@ BRAKE_ALT_GAIN_PER_S = 1.0
 
 
 def altitude_hold_accel_up(alt_ref_m: float, alt_m: float, v_up_mps: float, params: AdapterParams) -> float:
-    """PD altitude hold: a_up = kp (alt_ref - alt) - kd v_up, clipped to +-alt_accel_max (m/s^2, ENU up).
+    """PD altitude hold: a_up = kp (alt_ref - alt) - kd v_up, clipped to +-alt_accel_max (m/s^2, ENU up),
+    with the adapter's gains: the links' loop (:func:`links.vehicle_link.altitude_hold_accel_enu`).
 
     Gravity is the autopilot's job: GUIDED/OFFBOARD accelerations are kinematic.
     """
-    a = params.alt_kp_per_s2 * (alt_ref_m - alt_m) - params.alt_kd_per_s * v_up_mps
-    return clip(a, -params.alt_accel_max_mps2, params.alt_accel_max_mps2)
+    return altitude_hold_accel_enu(alt_ref_m, alt_m, v_up_mps, params.alt_kp_per_s2, params.alt_kd_per_s,
+                                   params.alt_accel_max_mps2)
 
 
 class QuadrotorAdapter:
