@@ -34,7 +34,14 @@ from typing import Any, Callable, Sequence
 
 from links import frames
 from links.errors import CommandDenied, LinkClosed, LinkConfigError, LinkError, LinkTimeout
-from links.vehicle_link import LandedState, Telemetry, altitude_hold_accel_enu
+from links.vehicle_link import (
+    TAKEOFF_DONE_FRACTION,
+    TAKEOFF_TIMEOUT_MARGIN_S,
+    TAKEOFF_TIMEOUT_PER_M_S,
+    LandedState,
+    Telemetry,
+    altitude_hold_accel_enu,
+)
 
 #: MAVSDK waits for an autopilot heartbeat (1 Hz) this long.
 CONNECT_TIMEOUT_S = 5.0
@@ -44,10 +51,6 @@ READY_TIMEOUT_S = 10.0
 STATE_CONFIRM_TIMEOUT_S = 3.0
 #: default wait for the next position update.
 TELEMETRY_WAIT_TIMEOUT_S = 2.0
-#: climb time per metre of takeoff altitude, plus a margin; done at this fraction of the altitude.
-TAKEOFF_TIMEOUT_PER_M_S = 4.0
-TAKEOFF_TIMEOUT_MARGIN_S = 5.0
-TAKEOFF_DONE_FRACTION = 0.9
 #: telemetry rates requested (Hz).
 POSITION_RATE_HZ = 50.0
 ATTITUDE_RATE_HZ = 50.0

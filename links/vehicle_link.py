@@ -80,6 +80,12 @@ class Telemetry:
         return now_mono_s - self.t_position_mono_s
 
 
+#: takeoff(): climb time allowed per metre of altitude plus a fixed margin; done at this fraction
+#: of the requested altitude (both backends).
+TAKEOFF_TIMEOUT_PER_M_S = 4.0
+TAKEOFF_TIMEOUT_MARGIN_S = 5.0
+TAKEOFF_DONE_FRACTION = 0.9
+
 #: altitude PD loop used where an autopilot takes no "accel xy + position z" setpoint
 #: (ArduCopter GUIDED, MAVSDK's set_acceleration_ned): a_z = kp (z_ref - z) - kd v_z, clipped.
 ALT_HOLD_KP = 4.0  # 1/s^2

@@ -31,7 +31,14 @@ from links.mavlink.modes import (
     flavour_of,
     is_offboard,
 )
-from links.vehicle_link import LandedState, Telemetry, altitude_hold_accel_enu
+from links.vehicle_link import (
+    TAKEOFF_DONE_FRACTION,
+    TAKEOFF_TIMEOUT_MARGIN_S,
+    TAKEOFF_TIMEOUT_PER_M_S,
+    LandedState,
+    Telemetry,
+    altitude_hold_accel_enu,
+)
 
 #: after an accepted DO_SET_MODE, the HEARTBEAT must show the mode within this time (MAVSDK: 3 s).
 MODE_CONFIRM_TIMEOUT_S = 3.0
@@ -39,11 +46,6 @@ MODE_CONFIRM_TIMEOUT_S = 3.0
 ARM_CONFIRM_TIMEOUT_S = 3.0
 #: a position stream must arrive within this time after the streams are requested.
 READY_TIMEOUT_S = 5.0
-#: climb time allowed per metre of takeoff altitude, plus a fixed margin.
-TAKEOFF_TIMEOUT_PER_M_S = 4.0
-TAKEOFF_TIMEOUT_MARGIN_S = 5.0
-#: takeoff counts as done at this fraction of the requested altitude.
-TAKEOFF_DONE_FRACTION = 0.9
 #: PX4 refuses OFFBOARD unless a setpoint arrived within COM_OF_LOSS_T (1 s); stay well inside it.
 SETPOINT_FRESH_FOR_OFFBOARD_S = 0.5
 #: PARAM_SET echo wait.
