@@ -445,8 +445,9 @@ class MavsdkVehicle:
         """set_velocity_body (BODY_NED, mask 0x5C7): forward speed + yaw rate."""
         from mavsdk.plugins.offboard import VelocityBodyYawspeed
 
-        if not (math.isfinite(forward_mps) and math.isfinite(yaw_rate_enu_radps)):
-            raise ValueError("body velocity setpoint is not finite")
+        for name, value in (("forward_mps", forward_mps), ("yaw_rate_enu_radps", yaw_rate_enu_radps)):
+            if not math.isfinite(value):
+                raise ValueError(f"body velocity setpoint: {name} = {value} is not finite")
         yawspeed_deg_s = math.degrees(frames.yaw_rate_enu_to_ned(yaw_rate_enu_radps))
         self._offboard_call("set_velocity_body", VelocityBodyYawspeed(float(forward_mps), 0.0, 0.0, yawspeed_deg_s))
 

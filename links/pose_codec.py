@@ -206,8 +206,9 @@ def encode_pose_cdr(
     if len(p) != 3:
         raise ValueError(f"p_enu_m must have 2 or 3 elements, got {len(p)}")
     w, x, y, z = (1.0, 0.0, 0.0, 0.0) if q_wxyz is None else (float(c) for c in q_wxyz)
-    if not all(math.isfinite(c) for c in (*p, w, x, y, z, float(t_s))):
-        raise ValueError("encode_pose_cdr: non-finite value")
+    for name, values in (("t_s", (float(t_s),)), ("p_enu_m", p), ("q_wxyz", (w, x, y, z))):
+        if not all(math.isfinite(c) for c in values):
+            raise ValueError(f"encode_pose_cdr: {name} is not finite: {list(values)}")
     ts = _typestore()
     T = ts.types
     sec = math.floor(t_s)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections import Counter
 from dataclasses import dataclass
 from typing import Iterable, Literal
 
@@ -77,7 +78,8 @@ class ParamStore:
         self._defs: list[ParamDef] = list(defs)
         self._index = {d.name: i for i, d in enumerate(self._defs)}
         if len(self._index) != len(self._defs):
-            raise ValueError("duplicate parameter names")
+            dup = sorted(n for n, k in Counter(d.name for d in self._defs).items() if k > 1)
+            raise ValueError(f"duplicate parameter names: {dup}")
         self._values: list[float | int] = [self._coerce(d, d.default) for d in self._defs]
         for name, value in (overrides or {}).items():
             self.set(name, value)

@@ -317,3 +317,10 @@ def test_tracks_and_vehicle_states_roundtrip(sessions):
     assert decode_state_json(encode_track_json(1.0, (0, 0), (1, 1), 0.2))["radius_m"] == 0.2
     with pytest.raises(PayloadError):
         decode_state_json(json.dumps({"t": 1, "p_enu_m": [0, 0]}).encode())
+
+
+def test_encoders_name_the_non_finite_field():
+    for args, field in (((1.0, (0.0, math.nan, 0.0)), "p_enu_m"), ((math.inf, (0.0, 0.0)), "t_s"),
+                        ((1.0, (0.0, 0.0, 0.0), (math.nan, 0.0, 0.0, 1.0)), "q_wxyz")):
+        with pytest.raises(ValueError, match=field):
+            encode_pose_cdr(*args)
