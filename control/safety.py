@@ -21,10 +21,24 @@ What the paper leaves open and this module defines (issue 2 hazards):
 - Rows that switch on already violated (h < 0) or a robot inside the obstacle disk: ``recovery`` =
   "distance" (second-order distance CBF until h_c3bf >= 0 again), "brake" (fallback braking) or "c3bf"
   (keep the C3BF row; its extended class-K alpha pulls h back up; distance barrier only inside the disk).
-- Feasibility is not guaranteed under the input box: on an infeasible / not converged / bound-violating
-  solve the QP is re-initialised cold and retried once, then the result is the braking fallback
-  (maximal deceleration within U that does not reverse within one control period, then hold at rest).
-  The unfiltered nominal is never returned.
+- Hard state limits (``hard_state_limits``, rovers): v in [v_min, v_max] and |delta3| <= delta3_max are
+  physical limits, not preferences; kept only as soft barriers, a hard C3BF row overrode them in the Monte
+  Carlo (the car reversed, |delta3| -> pi/2, h_v singular). The input box U is therefore intersected each
+  tick with the bounds that keep them over the control period under the disturbance bound
+  (control.state_limits); the soft rows stay as the paper has them.
+- Feasibility is not guaranteed under the input box (and with the hard limits it fails more often): on
+  an infeasible / not converged / bound-violating solve the QP is re-initialised cold and retried once
+  (ProxSuite is not even called when the exact 2-D test of control.least_violation proves the hard rows
+  infeasible: it would run to max_iter and poison its warm start), then
+  the result is the least-violation input (``least_violation``: the hard rows relaxed by heavily weighted
+  slacks, control.least_violation), or, if that fails too, the braking fallback (maximal deceleration
+  within this tick's box, then hold). Both are flagged (ok False, fallback True, fallback_action). The
+  unfiltered nominal is never returned.
+- Backup-maneuver check (``backup_horizon_s``, rovers; control.backup): the C3BF-QP is myopic and a car
+  that cannot stop gets trapped by it (it brakes in front of an obstacle that keeps coming). Each tick the
+  input is accepted only if some backup maneuver (hard turn / straight, full / no / negative acceleration)
+  keeps the predicted true clearance >= ``backup_clearance_m`` after it; otherwise the safest backup is
+  applied (status "backup" if the QP itself was solved, fallback_action "backup").
 - ProxSuite can report "solved" while violating a row by ~1e-5 at default tolerances: eps_abs is tight,
   eps_rel = 0, the duality gap is checked, hard rows are tightened by ``row_tighten`` and the returned u
   is clipped into the box and re-verified against every hard row with ``accept_tol``. It does not detect
@@ -65,8 +79,11 @@ from control.cbf import (
     distance_rows,
     soft_barrier_names,
 )
+from control.backup import BackupParams, Gatekeeper, RoverLimits
+from control.least_violation import LeastViolation, hard_rows_feasible
 from control.limits import VehicleLimits
 from control.models import Ackermann, DoubleIntegrator, Unicycle
+from control.state_limits import state_input_box
 
 Array = NDArray[np.float64]
 _min_reduce = np.minimum.reduce  # ndarray.min without its Python wrapper
@@ -119,6 +136,15 @@ class SafetyParams:
       obstacles and keeps those within sensing_radius_m + hysteresis_m (no other row can be on); if at
       most this many remain their rows are built in floats, otherwise all rows are built vectorized.
       All paths give the same QP (tested).
+    hard_state_limits: rovers only: intersect U each tick with the bounds that keep v in [v_min, v_max]
+      and |delta3| <= steer_max over the next control period under |d| <= d_bar (control.state_limits).
+      False leaves those limits to the soft barriers alone (the paper's formulation; tests of it only).
+    least_violation: on an infeasible hard QP, apply the input that violates the hard rows least
+      (control.least_violation; violation_weight is its linear penalty w) instead of braking.
+    backup_horizon_s: rovers only: horizon of the backup-maneuver check (control.backup; 0 disables it);
+      backup_tail_s: straight-line continuation also checked; backup_dt_s: rollout step;
+      backup_clearance_m: the predicted true clearance every accepted plan must keep; backup_range_m:
+      obstacles beyond this true clearance are not checked (see control.backup.BackupParams.range_m).
     """
 
     gamma: float = 1.0
@@ -147,15 +173,24 @@ class SafetyParams:
     scalar_max_obstacles: int = 8
     margin_m: float = 0.05
     skip_qp_if_nominal_safe: bool = True
+    hard_state_limits: bool = True
+    least_violation: bool = True
+    violation_weight: float = 1e3
+    backup_horizon_s: float = 3.0
+    backup_tail_s: float = 3.0
+    backup_dt_s: float = 0.05
+    backup_clearance_m: float = 0.05
+    backup_range_m: float = 2.0
 
     def __post_init__(self) -> None:
         positive = ("gamma", "gamma_soft", "rho", "recovery_k1", "recovery_k2", "qp_eps_abs", "accept_tol",
-                    "control_period_s", "velocity_eps_mps")
+                    "control_period_s", "velocity_eps_mps", "violation_weight", "backup_dt_s")
         for name in positive:
             val = getattr(self, name)
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"SafetyParams.{name} must be finite and > 0, got {val!r}")
-        for name in ("d_bar", "hysteresis_m", "row_tighten", "stop_speed_mps", "range_rate_off_mps", "margin_m"):
+        for name in ("d_bar", "hysteresis_m", "row_tighten", "stop_speed_mps", "range_rate_off_mps", "margin_m",
+                     "backup_horizon_s", "backup_tail_s", "backup_clearance_m", "backup_range_m"):
             val = getattr(self, name)
             if not (np.isfinite(val) and val >= 0):
                 raise ValueError(f"SafetyParams.{name} must be finite and >= 0, got {val!r}")
@@ -206,9 +241,17 @@ class InputBox:
 class SafetyResult:
     """The outcome of one filter tick.
 
-    status: "solved" | "fallback_infeasible" | "fallback_not_converged" | "fallback_bound_violation" |
-      "fallback_invalid_input" | "recovery_brake". ok is True only for "solved" (status, box and every
-      hard row verified). active_obstacles: rows switched on by the activation rule (N,). active_rows:
+    status: what the QP gave: "solved" | "fallback_infeasible" | "fallback_not_converged" |
+      "fallback_bound_violation" | "fallback_invalid_input" | "recovery_brake" | "backup" (solved, but
+      the backup-maneuver check replaced u*). ok is True only when u is the verified QP solution ("solved":
+      status, box and every hard row verified). fallback_action says what was applied instead:
+      "least_violation" (violation: its largest hard-row violation, normalized rows, units of u), "brake",
+      "hold" or "backup". iterations: ProxSuite inner iterations, outer_iterations: its outer (proximal)
+      iterations, both summed over every ProxSuite solve of the tick (at most three: warm, cold retry,
+      least violation), so outer <= 2 qp_max_iter + 200 and inner <= (qp_max_iter_in + 1) x outer.
+      backup_clearance_m: the predicted min true clearance of the plan that justified u (+inf when no
+      obstacle was within reach of the check).
+      active_obstacles: rows switched on by the activation rule (N,). active_rows:
       rows binding at the solution, obstacles first then soft barriers (N + n_soft,). recovering: obstacles
       handled by the recovery barrier (N,). h: C3BF value per obstacle of the true disk (-inf inside it),
       min_h its minimum over all obstacles (+inf without). Rows that are off may have h < 0 legitimately
@@ -238,6 +281,8 @@ class SafetyResult:
     min_h_active: float = math.inf  # min h over rows that are on and not recovering: the invariance monitor
     qp_called: bool = True         # False when the nominal was already the optimum (skip_qp_if_nominal_safe);
     #                                iterations == 0 with qp_called: solved in closed form, ProxSuite not run
+    violation: float = 0.0         # least-violation fallback: largest normalized hard-row violation
+    backup_clearance_m: float = math.inf  # predicted clearance of the backup plan that justified u
 
 
 _RESULT_FIELDS = frozenset(f.name for f in dataclasses.fields(SafetyResult))
@@ -303,6 +348,8 @@ class SafetyFilter:
         self._lbox = np.concatenate([box.lower, np.zeros(ns)])
         self._ubox = np.concatenate([box.upper, np.full(ns, np.inf)])
         self._box_f = (float(box.lower[0]), float(box.lower[1]), float(box.upper[0]), float(box.upper[1]))
+        self._box_act = self._box_f  # the actuator box; _box_f is this tick's box (see _set_box)
+        self._hard_limits = prm.hard_state_limits and self.kind != "quadrotor"
         self._x_shape = (len(model.state_names),)
         self._soft_rows: list[tuple[float, float, float, float, float]] = []  # (a0, a1, b, h, norm)
         self._soft_codes = [_soft_code(name, self.kind, prm.speed_floor) for name in self.soft_names]
@@ -318,6 +365,19 @@ class SafetyFilter:
         self._qp = self._new_qp()
         self._init_qp()
         self._needs_cold = True
+        self._lv = LeastViolation(prm.violation_weight)
+        self._gate: Gatekeeper | None = None
+        if self.kind != "quadrotor" and prm.backup_horizon_s > 0:
+            turn = lim.steer_max_rad if self.kind == "ackermann" else lim.yaw_rate_max_radps
+            turn = min(turn, float(box.upper[1])) if self.kind == "diffdrive" else turn
+            if math.isfinite(turn) and math.isfinite(lim.v_min_mps) and math.isfinite(lim.v_max_mps):
+                self._gate = Gatekeeper(
+                    self.kind, RoverLimits(lim.v_min_mps, lim.v_max_mps, float(box.upper[0]), turn,
+                                           min(lim.steer_rate_max_radps, float(box.upper[1]))),
+                    BackupParams(prm.backup_horizon_s, prm.backup_tail_s, prm.backup_dt_s,
+                                 clearance_m=prm.backup_clearance_m, range_m=prm.backup_range_m),
+                    self.robot_radius_m, getattr(model, "l_r_m", 0.0), getattr(model, "kappa", 0.0))
+        self._obs: ObstacleSet | None = None
         self.reset()
         if isinstance(model, DoubleIntegrator):
             self._kin = self._kin_quad
@@ -335,6 +395,8 @@ class SafetyFilter:
         self._prev_rec: set[int] = set()
         self._needs_cold = True
         self._guess = _NO_GUESS  # active set of the last solution (see _closed_form)
+        if getattr(self, "_gate", None) is not None:
+            self._gate.reset()
 
     # ------------------------------------------------------------------ kinematics (Eq. eqn: sys terms)
     # Scalar closed forms of control.models (the same formulas; tests check them against the models).
@@ -417,7 +479,11 @@ class SafetyFilter:
             qp.solve()
             qp.settings.initial_guess = _WARM
         else:
-            qp.update(g=self._g, C=self._C, l=self._l, update_preconditioner=False)
+            if self._hard_limits:  # this tick's box (control.state_limits)
+                qp.update(g=self._g, C=self._C, l=self._l, l_box=self._lbox, u_box=self._ubox,
+                          update_preconditioner=False)
+            else:
+                qp.update(g=self._g, C=self._C, l=self._l, update_preconditioner=False)
             qp.solve()
         res = qp.results
         info = res.info
@@ -727,11 +793,15 @@ class SafetyFilter:
         un0, un1 = u_nom.tolist()
         kin = self._kin(x)
         if not math.isfinite(sum(kin) + un0 + un1):
+            self._box_f = self._box_act
             if math.isfinite(sum(kin)):
                 ups = np.array(kin[2:4])
             else:
                 ups = np.zeros(2)
             return self._fallback_result(x, ups, u_nom, "fallback_invalid_input", n_obs, 0)
+        if self._hard_limits:
+            self._set_box(kin[10], kin[11])
+        self._obs = obstacles
         self._soft(kin)
         hard = idx = b_sel = None
         k = dropped = 0
@@ -781,7 +851,30 @@ class SafetyFilter:
         return self._H, self._g, C, l, np.full(mo + ns, np.inf), self._lbox, self._ubox
 
     def solve(self, tick: "_Tick") -> SafetyResult:
-        """Second half of ``filter``: solve the QP written by ``build``, verify, retry cold, fall back."""
+        """Second half of ``filter``: the QP written by ``build`` (``_solve_qp``: shortcuts, ProxSuite,
+        verification, cold retry, fallbacks), then for the rovers the backup-maneuver check (control.backup)."""
+        res = self._solve_qp(tick)
+        gate = self._gate
+        if gate is None or not tick.n_obs or res.status == "fallback_invalid_input":
+            return res
+        lo0, lo1, hi0, hi1 = self._box_f
+        obs = self._obs
+        u, clr, override = gate.check(tick.x, res.u, self.params.control_period_s, (lo0, lo1), (hi0, hi1),
+                                      obs.pva, obs.radius_m)
+        if clr == math.inf and not override:
+            return res
+        d = dict(res.__dict__)
+        d["backup_clearance_m"] = clr
+        if override:
+            un0, un1 = tick.u_nom.tolist()
+            d.update(u=u, ok=False, fallback=True, fallback_action="backup",
+                     status="backup" if res.status == "solved" else res.status,
+                     correction=math.hypot(float(u[0]) - un0, float(u[1]) - un1))
+            self._guess = _NO_GUESS  # the applied u is not the QP's: its active set is no guess
+        return _result(**d)
+
+    def _solve_qp(self, tick: "_Tick") -> SafetyResult:
+        """The QP of the tick: exact shortcuts, ProxSuite, verification, cold retry, fallbacks."""
         prm = self.params
         n_obs, hard = tick.n_obs, tick.hard
         lo0, lo1, hi0, hi1 = self._box_f
@@ -800,6 +893,11 @@ class SafetyFilter:
                     return done
         if hard is None:
             hard = self._hard_list(tick)
+        if hard and not hard_rows_feasible([(c0, c1, bn + prm.row_tighten) for _, c0, c1, bn in hard],
+                                           lo0, lo1, hi0, hi1):
+            # infeasible (exact 2-D test, a few us): ProxSuite would only run to max_iter on it and poison
+            # its warm start
+            return self._infeasible(tick, hard, "fallback_infeasible", 0, 0, False)
         first_cold = self._needs_cold
         for attempt in range(1 if first_cold else 2):
             # A retry is a cold re-initialisation; when the first attempt already was one (first tick, or
@@ -832,12 +930,62 @@ class SafetyFilter:
             # a failed solve poisons the warm start: the next attempt (and the next tick) start cold
             self._needs_cold = True
         else:
-            self._guess = _NO_GUESS
-            return self._fallback_result(tick.x, np.array(tick.kin[2:4]), tick.u_nom, status, n_obs, iters,
-                                         tick.h, tick.clearance, tick.on, tick.rec, tick.dropped, retried, outer)
+            return self._infeasible(tick, hard, status, iters, outer, retried)
         if prm.skip_qp_if_nominal_safe:
             self._guess = self._guess_from_duals(hard, u0, u1)
         return self._solved(tick, hard, resid, u0, u1, zl[2:], iters, outer, retried)
+
+    def _infeasible(self, tick: "_Tick", hard: list, status: str, iters: int, outer: int, retried: bool
+                    ) -> SafetyResult:
+        """No verified QP solution this tick: the least-violation input (control.least_violation), else the
+        braking fallback. ``status`` says why; either way ok is False and fallback True."""
+        prm = self.params
+        self._guess = _NO_GUESS
+        if prm.least_violation and hard:
+            lo0, lo1, hi0, hi1 = self._box_f
+            rows = [(c0, c1, bn) for _, c0, c1, bn in hard]
+            solved, (u0, u1), sigma, it, it_ext = self._lv.solve(tick.u_nom.tolist(), rows, lo0, lo1, hi0, hi1)
+            iters += it
+            outer += it_ext
+            if solved:
+                n_obs = tick.n_obs
+                active = [False] * (n_obs + self.n_soft)
+                for i, c0, c1, bn in hard:  # binding or violated at u
+                    active[i] = c0 * u0 + c1 * u1 - bn <= _ACTIVE_TOL
+                slack = [max(0.0, b - a0 * u0 - a1 * u1) for (a0, a1, b, _, _) in self._soft_rows]
+                un0, un1 = tick.u_nom.tolist()
+                h = tick.h
+                return _result(
+                    u=np.array([u0, u1]), u_nominal=tick.u_nom, ok=False, status=status, fallback=True,
+                    iterations=iters, slack=np.array(slack), active_obstacles=tick.on,
+                    active_rows=np.array(active, bool), h=h, min_h=float(_min_reduce(h)) if n_obs else math.inf,
+                    correction=math.hypot(u0 - un0, u1 - un1), recovering=tick.rec, clearance_m=tick.clearance,
+                    soft_h=np.array([r[3] for r in self._soft_rows]), fallback_action="least_violation",
+                    dropped_obstacles=tick.dropped, retried=retried, outer_iterations=outer,
+                    min_h_active=tick.min_h_active, qp_called=True, violation=max(sigma),
+                    backup_clearance_m=math.inf)
+        return self._fallback_result(tick.x, np.array(tick.kin[2:4]), tick.u_nom, status, tick.n_obs, iters,
+                                     tick.h, tick.clearance, tick.on, tick.rec, tick.dropped, retried, outer)
+
+    def tick_box(self, x_native: ArrayLike) -> InputBox:
+        """The input set U the QP uses at native state x: the actuator box, intersected for the rovers (with
+        hard_state_limits) with the per-tick state-limit bounds of control.state_limits."""
+        if not self._hard_limits:
+            return self.box
+        kin = self._kin(np.asarray(x_native, float))
+        prm = self.params
+        lo0, lo1, hi0, hi1 = state_input_box(self.kind, self.limits, self._box_act, kin[10], kin[11],
+                                             prm.control_period_s, prm.d_bar)
+        return InputBox(np.array([lo0, lo1]), np.array([hi0, hi1]))
+
+    def _set_box(self, v: float, delta3: float) -> None:
+        """This tick's input box: the actuator box intersected with the hard state limits (control.state_limits),
+        written into the QP's box bounds (ProxSuite gets them with the tick's update)."""
+        prm = self.params
+        b = state_input_box(self.kind, self.limits, self._box_act, v, delta3, prm.control_period_s, prm.d_bar)
+        self._box_f = b
+        lb, ub = self._lbox, self._ubox
+        lb[0], lb[1], ub[0], ub[1] = b
 
     def _hard_list(self, tick: "_Tick") -> list[tuple[int, float, float, float]]:
         """The vector path's hard rows as the scalar path's list [(obstacle index, c0, c1, b)]."""
@@ -871,7 +1019,7 @@ class SafetyFilter:
             min_h=float(_min_reduce(h)) if n_obs else math.inf, correction=math.hypot(u0 - un0, u1 - un1),
             recovering=tick.rec, clearance_m=tick.clearance, soft_h=np.array(soft_h), fallback_action="",
             dropped_obstacles=tick.dropped, retried=retried, outer_iterations=outer,
-            min_h_active=tick.min_h_active, qp_called=True,
+            min_h_active=tick.min_h_active, qp_called=True, violation=0.0, backup_clearance_m=math.inf,
         )
 
     # ------------------------------------------------------------------ closed-form certificate
@@ -1013,7 +1161,7 @@ class SafetyFilter:
             min_h=float(_min_reduce(h)) if n_obs else math.inf, correction=0.0, recovering=tick.rec,
             clearance_m=tick.clearance, soft_h=np.array(soft_h), fallback_action="",
             dropped_obstacles=tick.dropped, retried=False, outer_iterations=0,
-            min_h_active=tick.min_h_active, qp_called=False,
+            min_h_active=tick.min_h_active, qp_called=False, violation=0.0, backup_clearance_m=math.inf,
         )
 
     # ------------------------------------------------------------------ fallback
@@ -1021,11 +1169,13 @@ class SafetyFilter:
         """Maximal braking within U that does not reverse within one control period; hold when stopped.
 
         Rovers: u1 = clip(-v / dt, U) (at most the box's deceleration, never more than stops the car in one
-        tick, so v does not cross zero, where h_v is singular), u2 = 0 (keep the steering angle / no turn).
+        tick, so v does not cross zero, where h_v is singular; with hard_state_limits U is this tick's box,
+        so braking ends at v_min), u2 = 0 projected into U (keep the steering angle / no turn).
         Quadrotor: u = -k upsilon / ||upsilon|| with the largest k <= ||upsilon|| / dt that stays in the box.
         At or below stop_speed_mps (or with a non-finite state): hold (u = 0 projected into the box).
         """
-        lo, hi = self.box.lower, self.box.upper
+        lo0, lo1, hi0, hi1 = self._box_f  # this tick's box: braking stops at v_min (control.state_limits)
+        lo, hi = np.array([lo0, lo1]), np.array([hi0, hi1])
         dt = self.params.control_period_s
         stop = self.params.stop_speed_mps
         u = np.clip(np.zeros(2), lo, hi)

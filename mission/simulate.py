@@ -355,6 +355,9 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
 
     x = np.stack([np.asarray(ep.x0, float).reshape(n) for ep in episodes])
     dyn = model.native_dynamics
+    # the Ackermann's steering servo stops at its limit, as a real one does (the model's delta3_dot = u2 + d2
+    # would let an unfiltered or soft-limited run steer to pi/2); the safety filter keeps inside it anyway
+    steer_sat = limits.steer_max_rad if model.kind == "ackermann" and math.isfinite(limits.steer_max_rad) else None
     u_now = np.zeros((B, 2))
     for k in range(T):
         tk = float(t[k])
@@ -422,6 +425,8 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
             d = np.asarray(disturbance(ts, x), float)
             d_max[:, k] = np.maximum(d_max[:, k], np.abs(d).max(axis=-1))
             x = rk4_step(dyn, x, u_now + d, sub_dt)
+            if steer_sat is not None:
+                np.clip(x[:, 4], -steer_sat, steer_sat, out=x[:, 4])
             if M:
                 gap = np.linalg.norm(truth_phys_p[:, k * n_sub + s] - model.position(x)[:, None, :], axis=-1)
                 cmin = np.minimum(cmin, gap - r_comb)

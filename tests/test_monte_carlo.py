@@ -8,9 +8,17 @@ episode starts in the safe set of the enforced barrier (h_c3bf >= 0 for the infl
 The obstacle state is the truth (estimator = "truth") and the state is measured without noise, so what is tested is
 the filter's guarantee itself (the estimator has its own tests; the examples run with it).
 
+The rovers fly their real limits: the simulated steering servo saturates at |delta3| <= steer_max, and the filter
+keeps v >= v_min and |delta3| <= steer_max as hard per-tick bounds (control.state_limits), so when the QP is
+infeasible it applies the least-violation input (control.least_violation), and a backup-maneuver check
+(control.backup) replaces inputs that would leave no collision-free continuation. Those ticks are fallbacks
+(ok False) and are counted in the printed table.
+
 Asserted:
 - zero collisions: the true clearance (centre distance minus combined radius), evaluated at every physics step
   (1 kHz), never goes below 0;
+- the rovers' state limits: v >= v_min (Assumption ass:forward_motion) and, for the Ackermann, |delta3| <=
+  steer_max at every tick (no reversing, no steering past the servo: the failure this file once xfailed);
 - forward invariance (Theorem thm:main_tv): once an obstacle row is enforced as a C3BF row with h >= 0, h of the
   true obstacle stays >= -1e-6 at every tick that follows a tick where the QP was feasible, for as long as the row
   stays on. With activation = "always" (quadrotor) every row is on from t = 0, so this is h >= -1e-6 at every tick
@@ -18,7 +26,7 @@ Asserted:
   then the C3BF (recovery = "c3bf") or the distance barrier pulls it back, and the invariance claim starts once
   h >= 0 again).
 
-Budget: about 45 s on one core for the four batches.
+Budget: about 60 s on one core for the five batches.
 """
 
 from __future__ import annotations
@@ -40,13 +48,11 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 EPISODES = 200
 H_TOL = 1e-6
 
-#: Found by this Monte Carlo, reported to the owner of control/safety.py: with circular obstacles that curve
-#: into the car, the hard C3BF row overrides the soft speed floor and the soft steering barrier; the car brakes
-#: through v = 0 and reverses (to -1.5 m/s) with |delta3| driven to ~pi/2 (limit 0.4 rad), h_v becomes singular,
-#: ProxSuite stops converging and the braking fallback cannot avoid the obstacle (6 of 200 episodes collide; no
-#: config setting tried (rho, gamma, gamma_soft, sensing radius, recovery) removes it).
-ACKERMANN_CIRCLE_FAILURE = ("Ackermann vs circular obstacles: soft speed floor / steering barrier overridden, car "
-                            "reverses, QP fallback, collisions (control.safety)")
+#: Campaign 203 (Ackermann vs circular obstacles) was a strict xfail until the filter enforced the car's limits:
+#: the hard C3BF row overrode the soft speed floor and steering barrier, the car braked through v = 0 and
+#: reversed with |delta3| ~ pi/2, and 5 of 200 episodes collided. With the limits hard and nothing else, 28 of
+#: 200 collided (the car slowed to v_min in front of obstacles that kept coming), although from each episode's
+#: initial state a constant maneuver within the limits stays clear: the backup-maneuver check removed them.
 
 
 @dataclass(frozen=True)
@@ -60,7 +66,6 @@ class Campaign:
     seed: int
     safety: tuple[tuple[str, Any], ...] = ()
     motions: tuple[str, ...] = ("constant_velocity", "circle")
-    known_failure: str = ""            # non-empty: the campaign is expected to fail for this reason (strict xfail)
 
 
 CAMPAIGNS = [
@@ -68,8 +73,7 @@ CAMPAIGNS = [
              (("activation", "always"),)),
     Campaign("ackermann", "ackermann_circle_obstacle.toml", 5.0, (1.5, 3.5), (0.2, 1.0), True, 202,
              motions=("constant_velocity",)),
-    Campaign("ackermann", "ackermann_circle_obstacle.toml", 5.0, (1.5, 3.5), (0.2, 1.0), True, 203,
-             known_failure=ACKERMANN_CIRCLE_FAILURE),
+    Campaign("ackermann", "ackermann_circle_obstacle.toml", 5.0, (1.5, 3.5), (0.2, 1.0), True, 203),
     Campaign("diffdrive", "diffdrive_lissajous_obstacle.toml", 8.0, (3.0, 6.0), (0.05, 0.16), True, 303),
     Campaign("diffdrive", "diffdrive_lissajous_obstacle.toml", 8.0, (3.0, 6.0), (0.05, 0.16), True, 304,
              (("sensing_radius_m", 3.0),)),
@@ -122,23 +126,25 @@ def candidates(c: Campaign, veh: Any, n: int, rng: np.random.Generator) -> list[
     return out
 
 
-def invariance_violations(r: SimResult) -> np.ndarray:
+def invariance_violations(r: SimResult) -> tuple[np.ndarray, float]:
     """Per episode: ticks k where h_true[k] < -H_TOL although tick k-1 was a feasible, enforced C3BF tick of a
-    segment that had reached h >= 0 (the forward-invariance claim)."""
+    segment that had reached h >= 0 (the forward-invariance claim); and the min of h over all those ticks k."""
     h = r.h_true[..., 0]
     enforced = r.on[..., 0] & ~r.recovering[..., 0] & r.ok
     in_segment = np.zeros(r.batch, bool)
     bad = np.zeros(r.batch, np.int64)
+    h_min = np.inf
     for k in range(r.t.size):
         if k:
             bad += in_segment & ~(h[:, k] >= -H_TOL)
+            if in_segment.any():
+                h_min = min(h_min, float(np.min(h[in_segment, k])))
         in_segment = enforced[:, k] & (in_segment | (h[:, k] >= 0.0))
-    return bad
+    return bad, h_min
 
 
 def _param(c: Campaign) -> Any:
-    marks = [pytest.mark.xfail(reason=c.known_failure, strict=True)] if c.known_failure else []
-    return pytest.param(c, id=f"{c.kind}-{c.seed}", marks=marks)
+    return pytest.param(c, id=f"{c.kind}-{c.seed}")
 
 
 @pytest.mark.slow
@@ -162,16 +168,26 @@ def test_monte_carlo_no_collision_and_invariance(c: Campaign) -> None:
     assert np.allclose(r.d_max, d_bar)  # at the bound at every tick
 
     min_clear = r.min_clearance.min(axis=1)
-    bad = invariance_violations(r)
+    bad, h_inv = invariance_violations(r)
     h = r.h_true[..., 0]
+    backup = r.status == "backup"  # QP solved, its u* replaced by a backup maneuver
+    qp_failed = r.fallback & ~backup
     print(f"\n{c.kind} seed {c.seed} ({', '.join(f'{k}={v}' for k, v in c.safety) or 'example settings'}): "
-          f"{len(episodes)} collision-course episodes of {c.duration_s} s; collisions {int((min_clear < 0).sum())}; "
-          f"min clearance {min_clear.min():.4f} m; invariance violations {int(bad.sum())} ticks in "
-          f"{int((bad > 0).sum())} episodes; min h after a feasible tick {np.nanmin(np.where(r.ok[:, :-1], h[:, 1:], np.inf)):.3g}; "
-          f"QP fallbacks {int(r.fallback.sum())} ticks in {int(r.fallback.any(axis=1).sum())} episodes; "
-          f"recovering ticks {int(r.recovering.sum())}; filter active in {int(r.on.any(axis=(1, 2)).sum())} episodes")
+          f"{len(episodes)} collision-course episodes of {c.duration_s} s ({r.ok.size} ticks); "
+          f"collisions {int((min_clear < 0).sum())}; min clearance {min_clear.min():.4f} m; "
+          f"fallback ticks {int(r.fallback.sum())} in {int(r.fallback.any(axis=1).sum())} episodes "
+          f"(QP infeasible/failed {int(qp_failed.sum())}, backup over a solved QP {int(backup.sum())}); "
+          f"invariance violations {int(bad.sum())} ticks; min h in the invariance segments after feasible ticks "
+          f"{h_inv:.3g}; recovering ticks {int(r.recovering.sum())}; "
+          f"filter active in {int(r.on.any(axis=(1, 2)).sum())} episodes")
 
     assert r.on.any(axis=(1, 2)).all()  # every episode needed the filter
+    if c.kind != "quadrotor":  # the rovers' limits held at every tick (true state)
+        lim = veh.vehicle_limits()
+        assert r.x[..., 3].min() >= lim.v_min_mps - 1e-9, r.x[..., 3].min()
+        assert r.x[..., 3].max() <= lim.v_max_mps + 1e-9, r.x[..., 3].max()
+        if c.kind == "ackermann":
+            assert np.abs(r.x[..., 4]).max() <= lim.steer_max_rad + 1e-9, np.abs(r.x[..., 4]).max()
     assert (min_clear >= 0.0).all(), f"collisions in episodes {np.flatnonzero(min_clear < 0)[:10]}"
     assert not bad.any(), f"h < -{H_TOL} after feasible ticks in episodes {np.flatnonzero(bad)[:10]}"
     if dict(c.safety).get("activation") == "always":

@@ -38,8 +38,10 @@ ROBOT_R = 0.15
 
 
 def _filter(kind: str, **kw) -> SafetyFilter:
+    """A filter of the QP itself: the backup-maneuver check (control.backup, which may replace u* by a
+    backup input) is off unless asked for; it has its own tests below."""
     lim = LIMITS[kind]
-    params = SafetyParams(**{"d_bar": 0.1, **kw})
+    params = SafetyParams(**{"d_bar": 0.1, "backup_horizon_s": 0.0, **kw})
     return SafetyFilter(make_model(kind), InputBox.from_limits(lim, kind), params, ROBOT_R, lim)
 
 
@@ -77,7 +79,8 @@ def _reference_rows(f: SafetyFilter, x, obs):
 def _reference_cvxpy(f: SafetyFilter, x, u_nom, obs):
     A, b, s = _reference_rows(f, x, obs)
     u = cp.Variable(2)
-    cons = [u >= f.box.lower, u <= f.box.upper]
+    box = f.tick_box(x)  # U at this state (the rovers' hard state limits, control.state_limits)
+    cons = [u >= box.lower, u <= box.upper]
     if len(b):
         cons.append(A @ u >= b)
     obj = cp.sum_squares(u - u_nom)
@@ -96,6 +99,7 @@ def _reference_cvxpy(f: SafetyFilter, x, u_nom, obs):
 def _reference_enumeration(f: SafetyFilter, x, u_nom, obs):
     """Exact solution by enumerating active sets: min 1/2 z'Hz + g'z s.t. G z >= h (all rows incl. the box)."""
     A, b, s = _reference_rows(f, x, obs)
+    box = f.tick_box(x)
     ns = len(s.names)
     n = 2 + ns
     H = np.diag([2.0, 2.0] + [2.0 * f.params.rho] * ns)
@@ -106,7 +110,7 @@ def _reference_enumeration(f: SafetyFilter, x, u_nom, obs):
         e = np.zeros(n)
         e[i] = 1.0
         rows += [e, -e]
-        rhs += [f.box.lower[i], -f.box.upper[i]]
+        rhs += [box.lower[i], -box.upper[i]]
     for i in range(ns):
         e = np.zeros(n)
         e[2 + i] = 1.0
@@ -170,7 +174,8 @@ def test_qp_solution_equals_independent_reference_on_random_instances():
         obs = _obstacles(rng, int(rng.integers(0, 8)), f.model.position(x))
         u_nom = rng.uniform(-4, 4, 2)
         res = f.filter(x, u_nom, obs)
-        assert np.all(res.u >= f.box.lower - 1e-12) and np.all(res.u <= f.box.upper + 1e-12)
+        box = f.tick_box(x)
+        assert np.all(res.u >= box.lower - 1e-12) and np.all(res.u <= box.upper + 1e-12)
         status, u_ref = _reference_cvxpy(f, x, u_nom, obs)
         if status == "infeasible":
             assert res.fallback, (trial, res.status)
@@ -436,27 +441,73 @@ def _infeasible_case(kind: str):
     return f, x, obs
 
 
+def _least_violation_reference(f: SafetyFilter, x, u_nom, obs):
+    """min 1/2 ||u - u_nom||^2 + w sum sigma + 1/2 sum sigma^2 s.t. c_j u + sigma_j >= b_j (rows normalized),
+    u in the tick's box, sigma >= 0: the least-violation QP of control.least_violation, by Clarabel."""
+    A, b, _ = _reference_rows(f, x, obs)
+    nrm = np.linalg.norm(A, axis=1)
+    c, bn = A / nrm[:, None], b / nrm
+    box = f.tick_box(x)
+    u, sig = cp.Variable(2), cp.Variable(len(bn))
+    w = f.params.violation_weight
+    prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(u - u_nom) + w * cp.sum(sig) + 0.5 * cp.sum_squares(sig)),
+                      [c @ u + sig >= bn, sig >= 0, u >= box.lower, u <= box.upper])
+    prob.solve(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    return np.asarray(u.value), float(np.max(np.maximum(bn - c @ u.value, 0.0)))
+
+
+def _iteration_bounds_hold(f: SafetyFilter, res) -> bool:
+    """SafetyResult's documented bounds: outer <= 2 qp_max_iter + 200 (warm, cold retry, least violation),
+    inner <= (qp_max_iter_in + 1) per outer iteration (ProxSuite's inner loop runs max_iter_in + 1 times)."""
+    p = f.params
+    return (res.outer_iterations <= 2 * p.qp_max_iter + 200
+            and res.iterations <= (p.qp_max_iter_in + 1) * res.outer_iterations)
+
+
 @pytest.mark.parametrize("kind", KINDS)
-def test_infeasible_instance_returns_the_braking_fallback_in_bounded_iterations(kind):
+def test_infeasible_instance_returns_the_least_violation_input_in_bounded_iterations(kind):
+    """No u in the box satisfies the hard rows: the filter applies the least-violation input (equal to an
+    independent Clarabel solve of that QP), flagged as a fallback, within the documented iteration bounds;
+    on the next ticks the exact 2-D test skips the doomed ProxSuite solve."""
     f, x, obs = _infeasible_case(kind)
     u_nom = np.array([1.0, 0.3])
     assert _reference_cvxpy(f, x, u_nom, obs)[0] == "infeasible"
-    for _ in range(3):  # repeatedly: never the nominal, never more than the iteration cap per attempt
+    u_lv, viol = _least_violation_reference(f, x, u_nom, obs)
+    assert viol > 1e-3  # really infeasible: the least violation is not ~0
+    for tick in range(3):  # repeatedly: never the nominal, bounded iterations
         res = f.filter(x, u_nom, obs)
         assert res.fallback and not res.ok
         assert res.status in ("fallback_infeasible", "fallback_not_converged", "fallback_bound_violation")
-        assert res.outer_iterations <= 2 * f.params.qp_max_iter
-        assert res.iterations <= 2 * f.params.qp_max_iter * f.params.qp_max_iter_in
-        assert res.fallback_action == "brake"
+        assert res.fallback_action == "least_violation"
+        assert _iteration_bounds_hold(f, res), (res.iterations, res.outer_iterations)
+        if tick:  # proved infeasible without ProxSuite's max_iter run: only the least-violation solve
+            assert res.outer_iterations <= 200
+        box = f.tick_box(x)
+        assert np.all(res.u >= box.lower - 1e-12) and np.all(res.u <= box.upper + 1e-12)
+        assert res.u == pytest.approx(u_lv, abs=1e-6)
+        assert res.violation == pytest.approx(viol, abs=1e-6)
         assert not np.allclose(res.u, u_nom)
-        lo, hi = f.box.lower, f.box.upper
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_infeasible_instance_without_least_violation_brakes(kind):
+    f, x, obs = _infeasible_case(kind)
+    f = _filter(kind, activation="always", recovery="c3bf", d_bar=0.2, qp_max_iter=50, least_violation=False)
+    u_nom = np.array([1.0, 0.3])
+    for _ in range(3):
+        res = f.filter(x, u_nom, obs)
+        assert res.fallback and not res.ok and res.fallback_action == "brake"
+        assert _iteration_bounds_hold(f, res)
+        assert not np.allclose(res.u, u_nom)
+        box = f.tick_box(x)
+        lo, hi = box.lower, box.upper
         assert np.all(res.u >= lo - 1e-12) and np.all(res.u <= hi + 1e-12)
         if kind == "quadrotor":  # decelerate along -upsilon, as hard as the box allows
             ups = f.model.velocity(x)
             assert res.u @ ups < 0 and abs(res.u[0] * ups[1] - res.u[1] * ups[0]) < 1e-12
             assert np.max(np.abs(res.u) - hi) == pytest.approx(0.0, abs=1e-12)
-        else:  # maximal deceleration, no steering / turning
-            assert res.u[0] == pytest.approx(lo[0]) and res.u[1] == 0.0
+        else:  # maximal deceleration within this tick's box, no steering / turning
+            assert res.u[0] == pytest.approx(lo[0]) and res.u[1] == pytest.approx(float(np.clip(0.0, lo[1], hi[1])))
 
 
 def test_recovery_after_infeasibility():
@@ -477,7 +528,9 @@ def test_recovery_after_infeasibility():
 
 
 def test_braking_fallback_does_not_reverse_a_slow_rover_and_holds_when_stopped():
-    f = _filter("diffdrive", activation="always", recovery="brake", control_period_s=0.02, stop_speed_mps=0.02)
+    # below v_min (0.1 here), where the hard state limits would demand acceleration: this tests _brake itself
+    f = _filter("diffdrive", activation="always", recovery="brake", control_period_s=0.02, stop_speed_mps=0.02,
+                hard_state_limits=False)
     obs = ObstacleSet(np.array([[0.6, 0.0]]), np.zeros((1, 2)), np.zeros((1, 2)), np.array([0.3]))
     # inside the disk -> recovery -> brake: at 0.03 m/s, -v/dt = -1.5 > -a_max
     res = f.filter(np.array([0.0, 0.0, 0.0, 0.03]), np.array([1.0, 0.0]), obs)
@@ -507,11 +560,13 @@ def test_invalid_input_falls_back_and_never_returns_the_nominal():
 
 
 def _speed_floor_run(speed_floor: str) -> float:
-    """Unicycle below v_min with a braking nominal and the disturbance pushing back, moderate slack weight."""
+    """Unicycle below v_min with a braking nominal and the disturbance pushing back, moderate slack weight,
+    the soft barriers alone (hard_state_limits=False: the paper's formulation)."""
     lim = VehicleLimits(v_min_mps=0.25, v_max_mps=1.0, accel_max_mps2=2.0, yaw_rate_max_radps=2.0)
     m = make_model("diffdrive")
     f = SafetyFilter(m, InputBox.from_limits(lim, "diffdrive"),
-                     SafetyParams(d_bar=0.2, rho=10.0, gamma_soft=1.0, speed_floor=speed_floor), 0.1, lim)
+                     SafetyParams(d_bar=0.2, rho=10.0, gamma_soft=1.0, speed_floor=speed_floor,
+                                  hard_state_limits=False), 0.1, lim)
     x = np.array([0.0, 0.0, 0.0, 0.1])
     v_min_seen = x[3]
     for _ in range(100):  # 2 s at 50 Hz
@@ -525,6 +580,41 @@ def _speed_floor_run(speed_floor: str) -> float:
 def test_signed_speed_floor_keeps_v_positive_where_the_symmetric_one_lets_it_cross():
     assert _speed_floor_run("signed") > 0.09  # v rises back toward v_min
     assert _speed_floor_run("paper_symmetric") < 0.0  # the paper's v^2 - v_min^2 lets the rover reverse
+
+
+def _car_pushed_by_a_hard_row(hard_state_limits: bool, speed_floor: str) -> tuple[float, float]:
+    """(min v, max |delta3|) over every 1 ms physics step of 3 s: F1Tenth at 0.5 m/s facing an obstacle that
+    drives at it (the hard C3BF row wants braking and turning), a nominal that brakes and steers hard, and
+    the disturbance at the bound pushing the same way (d = (-d_bar, +d_bar)): the Monte Carlo's failure."""
+    kind = "ackermann"
+    lim = LIMITS[kind]
+    m = make_model(kind)
+    f = SafetyFilter(m, InputBox.from_limits(lim, kind),
+                     SafetyParams(d_bar=0.2, activation="always", recovery="c3bf", speed_floor=speed_floor,
+                                  hard_state_limits=hard_state_limits, backup_horizon_s=0.0), ROBOT_R, lim)
+    x = m.state_from_pose([0.0, 0.0], 0.0, 0.5, 0.3)
+    d = np.array([-0.2, 0.2])
+    v_lo, d3_hi = x[3], abs(x[4])
+    for k in range(150):
+        t = 0.02 * k
+        obs = ObstacleSet(np.array([[2.5 - 0.8 * t, 0.05]]), np.array([[-0.8, 0.0]]), np.zeros((1, 2)), np.array([0.3]))
+        res = f.filter(x, np.array([-3.0, 3.0]), obs)
+        for _ in range(20):
+            x = rk4_step(m.native_dynamics, x, res.u + d, 0.001)
+            v_lo, d3_hi = min(v_lo, x[3]), max(d3_hi, abs(x[4]))
+    return v_lo, d3_hi
+
+
+@pytest.mark.parametrize("speed_floor", ["signed", "paper_symmetric"])
+def test_hard_state_limits_hold_against_a_hard_row_and_the_worst_disturbance(speed_floor):
+    """control.state_limits: v >= v_min and |delta3| <= delta3_max at every physics step, whatever the hard
+    rows, the nominal and the (bounded) disturbance ask; with the soft barriers alone (the paper's
+    formulation) the same scene drives v below v_min or the steering past its limit."""
+    lim = LIMITS["ackermann"]
+    v_lo, d3_hi = _car_pushed_by_a_hard_row(True, speed_floor)
+    assert v_lo >= lim.v_min_mps - 1e-12 and d3_hi <= lim.steer_max_rad + 1e-12, (v_lo, d3_hi)
+    v_lo, d3_hi = _car_pushed_by_a_hard_row(False, speed_floor)
+    assert v_lo < lim.v_min_mps - 0.05 or d3_hi > lim.steer_max_rad + 0.05, (v_lo, d3_hi)
 
 
 # ---------------------------------------------------------------------------------------------- activation

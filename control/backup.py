@@ -1,0 +1,332 @@
+"""Backup-maneuver verification ("gatekeeper") for the rovers: a horizon check on top of the C3BF-QP.
+
+Why (measured in tests/test_monte_carlo.py): with the state limits the F1Tenth really has (v >= v_min,
+|delta3| <= delta3_max, enforced as a hard per-tick input box, see control.hard_limits) the C3BF-QP of
+Eq. ``eq:main_qp_tv`` is myopic. The cheapest way to turn the relative velocity out of the collision cone
+(Eq. ``eqn:c3bf``) is usually to brake; a car cannot brake below v_min, so against an obstacle that keeps
+coming (circular motion, Assumption ``ass:obstacle_motion``) it slows down in front of it, the QP turns
+infeasible, and no input within the limits avoids contact any more. 28 of 200 episodes collided that way,
+although from their initial state a single constant maneuver (e.g. full throttle straight ahead) stays
+clear: the encounters are avoidable, the one-step filter just does not look ahead. The paper's Theorem
+``thm:main_tv`` assumes the QP stays feasible under the input box, which is exactly what fails here.
+
+What this module does (the "gatekeeper" pattern of backup-set safety filters): a small family of backup
+maneuvers (steer / turn hard left, straight or hard right for a duration, then straight, with full
+acceleration, constant speed or full braking down to v_min) is rolled out over a horizon with the vehicle's
+kinematics and the obstacles' own motion model (constant velocity or circle, from their p, v, a). At each
+tick the filter's input u* is accepted if, after applying it for one control period, at least one backup
+maneuver keeps the true clearance >= ``clearance_m`` over the whole horizon (plus a straight-line tail).
+Otherwise the safest backup from the current state (or the continuation of the one already executing) is
+applied instead. If the predictions were exact, the backup validated at tick k is still valid at tick k+1,
+so the filter always has a collision-free continuation (the usual gatekeeper induction); disturbance and
+sampling errors are covered by ``clearance_m`` (> 0) and by re-planning every tick.
+
+Pure numpy, ENU, SI, no state except what ``Gatekeeper`` keeps between ticks (the committed plan).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class BackupParams:
+    """horizon_s: maneuver horizon (0 disables the check); tail_s: straight-line continuation checked after it;
+    dt_s / tail_dt_s: sample steps (the clearance is exact along straight segments between samples);
+    clearance_m: the predicted true clearance a plan must keep; durations_s: turn durations of the family;
+    range_m: obstacles whose true clearance is larger are not checked (they cost a rollout every tick, and a
+    trap only forms near an obstacle: in the Monte Carlo every decision is the same for any range >= 1 m,
+    with 0.6 m collisions come back); they are also skipped when they cannot come within clearance_m over
+    the checked span at the vehicle's top speed."""
+
+    horizon_s: float = 3.0
+    tail_s: float = 3.0
+    dt_s: float = 0.1
+    tail_dt_s: float = 0.2
+    clearance_m: float = 0.05
+    durations_s: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0)
+    range_m: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("horizon_s", "tail_s", "clearance_m", "range_m"):
+            val = getattr(self, name)
+            if not (math.isfinite(val) and val >= 0):
+                raise ValueError(f"BackupParams.{name} must be finite and >= 0, got {val!r}")
+        for name in ("dt_s", "tail_dt_s"):
+            val = getattr(self, name)
+            if not (math.isfinite(val) and val > 0):
+                raise ValueError(f"BackupParams.{name} must be finite and > 0, got {val!r}")
+        if not self.durations_s or not all(math.isfinite(d) and d > 0 for d in self.durations_s):
+            raise ValueError(f"BackupParams.durations_s must be positive durations, got {self.durations_s!r}")
+
+
+def maneuver_family(turn_max: float, accel_max: float, durations_s: tuple[float, ...]) -> Array:
+    """(K, 3) rows [turn target, turn duration s, acceleration]: straight, or +-turn_max for each duration,
+    each with acceleration +accel_max, 0, -accel_max (the speed saturates at its limits).
+
+    turn target: the steering angle delta3 (Ackermann) or the turn rate theta_dot (diff drive)."""
+    rows = []
+    for acc in (accel_max, 0.0, -accel_max):
+        rows.append((0.0, 0.0, acc))
+        for sgn in (-1.0, 1.0):
+            for tau in durations_s:
+                rows.append((sgn * turn_max, tau, acc))
+    return np.array(rows, float)
+
+
+def predict_obstacles(pva: Array, t: Array) -> tuple[Array, Array]:
+    """Positions (x (M, N), y (M, N)) of obstacles [p, v, a] (M, 3, 2) at times t (N,) under Assumption
+    ``ass:obstacle_motion``: circular motion when the turn rate omega = (v x a) / |v|^2 has |omega| >= 1e-3
+    rad/s (centre p + a / omega^2: exact for uniform circular motion), otherwise constant acceleration
+    p + v t + a t^2 / 2 (constant velocity when a = 0)."""
+    m = pva.shape[0]
+    ox = np.empty((m, t.shape[0]))
+    oy = np.empty((m, t.shape[0]))
+    half_t2 = None
+    for j, ((px, py), (vx, vy), (ax, ay)) in enumerate(pva.tolist()):   # M is small (obstacles in range)
+        nv2 = vx * vx + vy * vy
+        w = (vx * ay - vy * ax) / nv2 if nv2 > 1e-12 else 0.0
+        if abs(w) >= 1e-3:
+            cx, cy = px + ax / (w * w), py + ay / (w * w)
+            z = complex(px - cx, py - cy) * np.exp((1j * w) * t)
+            ox[j] = z.real
+            ox[j] += cx
+            oy[j] = z.imag
+            oy[j] += cy
+        else:
+            if half_t2 is None:
+                half_t2 = 0.5 * t * t
+            ox[j] = px + vx * t + ax * half_t2
+            oy[j] = py + vy * t + ay * half_t2
+    return ox, oy
+
+
+def min_clearance(X: Array, Y: Array, OX: Array, OY: Array, r_comb: Array) -> Array:
+    """(K,) min over obstacles and time of the centre distance minus r_comb, taken exactly along each straight
+    segment between consecutive samples of the relative position. X, Y (K, N) robot, OX, OY (M, N) obstacles."""
+    qx = X[:, None, :] - OX[None, :, :]          # (K, M, N)
+    qy = Y[:, None, :] - OY[None, :, :]
+    q0x, q0y = qx[..., :-1], qy[..., :-1]
+    dx = qx[..., 1:] - q0x
+    dy = qy[..., 1:] - q0y
+    dd = dx * dx + dy * dy
+    s = -(q0x * dx + q0y * dy)
+    np.divide(s, dd, out=s, where=dd > 0.0)
+    np.clip(s, 0.0, 1.0, out=s)
+    cx = q0x + s * dx
+    cy = q0y + s * dy
+    d2 = (cx * cx + cy * cy).min(axis=-1)        # (K, M)
+    return (np.sqrt(d2) - r_comb[None, :]).min(axis=-1)
+
+
+@dataclass(frozen=True)
+class RoverLimits:
+    """What the rollouts need: speed range, acceleration, turn limit (steer angle or turn rate), steering rate."""
+
+    v_min: float
+    v_max: float
+    accel_max: float
+    turn_max: float
+    steer_rate_max: float = math.inf
+
+
+class Gatekeeper:
+    """Backup-maneuver verification for one rover (Ackermann kinematic bicycle or diff drive), see module doc.
+
+    ``check(x, u, T, lo, hi, pva, radius_m)`` returns (u to apply, predicted min clearance of the plan that
+    justifies it, True if u is a backup input instead of the given u). ``lo``/``hi`` is this tick's input
+    box, which also bounds every backup input.
+    """
+
+    def __init__(self, kind: str, limits: RoverLimits, params: BackupParams, robot_radius_m: float,
+                 l_r_m: float = 0.0, kappa: float = 0.0) -> None:
+        if kind not in ("ackermann", "diffdrive"):
+            raise ValueError(f"Gatekeeper is for the rovers, got kind {kind!r}")
+        if kind == "ackermann" and not (l_r_m > 0 and kappa > 0):
+            raise ValueError("an Ackermann Gatekeeper needs l_r_m > 0 and kappa > 0")
+        self.kind, self.lim, self.params, self.robot_radius_m = kind, limits, params, float(robot_radius_m)
+        self.l_r_m, self.kappa = float(l_r_m), float(kappa)
+        self.family = maneuver_family(limits.turn_max, limits.accel_max, params.durations_s)
+        self._T = math.nan
+        self.reset()
+
+    def reset(self) -> None:
+        self._committed = 0           # index of the backup validated last (checked first: the cheap common case)
+        self._plan: Array | None = None  # the backup being executed: [turn target, remaining turn s, accel]
+
+    def _prepare(self, T: float) -> None:
+        """The sample grid for control period T (cached): [0, T, T + dt, ..., >= horizon] then the tail."""
+        if self._T == T:
+            return
+        p = self.params
+        n = max(1, int(math.ceil((p.horizon_s - T) / p.dt_s - 1e-9)))
+        t = np.concatenate([[0.0, T], T + p.dt_s * np.arange(1, n + 1)])
+        m = int(math.ceil(p.tail_s / p.tail_dt_s - 1e-9)) if p.tail_s > 0 else 0
+        tail = t[-1] + p.tail_dt_s * np.arange(1, m + 1)
+        self._T, self._t, self._t_all = T, t, np.concatenate([t, tail])
+        self._t2 = np.maximum(t - T, 0.0)[None, :]              # time since the end of the current tick
+        self._rt2 = self.lim.steer_rate_max * self._t2 if math.isfinite(self.lim.steer_rate_max) else None
+        self._half_dt = 0.5 * np.diff(t)[None, :]
+        self._tail_rel = (tail - t[-1])[None, :]
+
+    def first_input(self, x: Array, man: Array, T: float, lo: Array, hi: Array) -> Array:
+        """(K, 2) the input each maneuver applies during the current control period (within the box)."""
+        u1 = np.clip(man[:, 2], lo[0], hi[0])
+        target = np.where(man[:, 1] > 0.0, man[:, 0], 0.0)
+        if self.kind == "ackermann":
+            u2 = np.clip((target - float(x[4])) / T, lo[1], hi[1])
+        else:
+            u2 = np.clip(target, lo[1], hi[1])
+        return np.stack([u1, u2], -1)
+
+    def rollout(self, x: Array, u0: Array, man: Array, T: float) -> tuple[Array, Array, Array]:
+        """Positions X, Y (K, N) and their times (N,): u0 (K, 2) for one control period, then the maneuver
+        (K, 3), then a straight-line tail at the final velocity. Kinematics of Eq. ``eqn: ackermann drive``
+        (slip angle delta2 = atan(kappa tan delta3), heading rate v sin(delta2) / l_r, course delta1 + delta2)
+        or of the unicycle, speed saturated at [v_min, v_max], steering ramped at the steering-rate limit;
+        integrated per sample step with the exact arc of a linearly varying course at the mean speed.
+        (Written for few numpy calls: at K = 1 the cost is the number of calls, not the arithmetic.)"""
+        self._prepare(T)
+        lim = self.lim
+        t2 = self._t2
+        v0 = float(x[3])
+        # samples: t_0 = 0 (the state now), t_1 = T (after u0), then the maneuver from T on
+        v = np.minimum(np.maximum(v0 + u0[:, 0:1] * T, lim.v_min), lim.v_max) + man[:, 2:3] * t2
+        np.maximum(v, lim.v_min, out=v)
+        np.minimum(v, lim.v_max, out=v)
+        v[:, 0] = v0
+        tau, target = man[:, 1:2], man[:, 0:1]
+        turning = t2 < tau
+        if self.kind == "ackermann":
+            r = lim.steer_rate_max
+            d30 = float(x[4])
+            s1 = np.minimum(np.maximum(d30 + u0[:, 1:2] * T, -lim.turn_max), lim.turn_max)   # (K, 1)
+            ds = target - s1
+            s_end = s1 + np.minimum(np.maximum(ds, -r * tau), r * tau)                        # at the turn's end
+            rt = self._rt2
+            steer = np.minimum(np.maximum(ds, -rt), rt)
+            steer += s1                                                                          # ramp to target
+            rb = np.maximum(rt - r * tau, 0.0)
+            back = np.minimum(np.maximum(-s_end, -rb), rb)
+            back += s_end                                                                        # ramp back to 0
+            np.copyto(steer, back, where=~turning)
+            steer[:, 0] = d30
+            kt = np.tan(steer)
+            kt *= self.kappa                                    # tan(delta2)
+            rate = kt / np.sqrt(1.0 + kt * kt)                  # sin(delta2)
+            rate *= v
+            inc = rate[:, 1:] + rate[:, :-1]                    # trapezoid of delta1_dot = v sin(delta2) / l_r
+            inc *= self._half_dt
+            inc *= 1.0 / self.l_r_m
+            d2 = np.arctan(kt)
+        else:
+            # the turn rate is piecewise constant with steps at sample times: exact on the grid (the rate of
+            # the segment (t_j, t_j+1] is the one at its start t_j)
+            inc = np.where(turning[:, :-1], target, 0.0)
+            inc[:, 0:1] = u0[:, 1:2]
+            inc *= 2.0 * self._half_dt
+            d2 = None
+        K, n = v.shape
+        psi = np.empty((K, n))
+        psi[:, 0] = 0.0
+        np.cumsum(inc, axis=1, out=psi[:, 1:])
+        psi += float(x[2])
+        if d2 is not None:
+            psi += d2
+        # a step with the course varying linearly from psi_j to psi_j+1 at the mean speed moves by
+        # v dt [cos, sin](psi_mid) sin(h)/h, h = (psi_j+1 - psi_j)/2 (|h| < 0.1 here: 3-term series, error < 1e-9)
+        pm = psi[:, 1:] + psi[:, :-1]
+        pm *= 0.5
+        h = psi[:, 1:] - psi[:, :-1]
+        h *= h
+        step = h * (-1.0 / 24.0 + h * (1.0 / 1920.0))          # sin(x)/x - 1, x = dpsi/2, h = dpsi^2
+        step += 1.0
+        step *= v[:, 1:] + v[:, :-1]
+        step *= self._half_dt
+        N = self._t_all.shape[0]
+        X = np.empty((K, N))
+        Y = np.empty((K, N))
+        X[:, 0] = float(x[0])
+        Y[:, 0] = float(x[1])
+        np.cumsum(step * np.cos(pm), axis=1, out=X[:, 1:n])
+        np.cumsum(step * np.sin(pm), axis=1, out=Y[:, 1:n])
+        X[:, 1:n] += float(x[0])
+        Y[:, 1:n] += float(x[1])
+        if N > n:
+            pe, ve = psi[:, -1:], v[:, -1:]
+            np.multiply(ve * np.cos(pe), self._tail_rel, out=X[:, n:])
+            X[:, n:] += X[:, n - 1:n]
+            np.multiply(ve * np.sin(pe), self._tail_rel, out=Y[:, n:])
+            Y[:, n:] += Y[:, n - 1:n]
+        return X, Y, self._t_all
+
+    def clearance(self, x: Array, u0: Array, man: Array, T: float, pva: Array, radius_m: Array) -> Array:
+        """(K,) predicted min true clearance of each (u0, maneuver) plan against the obstacles."""
+        X, Y, t = self.rollout(x, u0, man, T)
+        ox, oy = predict_obstacles(pva, t)
+        return min_clearance(X, Y, ox, oy, radius_m + self.robot_radius_m)
+
+    def relevant(self, x: Array, pva: Array, radius_m: Array) -> list[int]:
+        """Obstacles within range_m of true clearance that could come within clearance_m of the robot during
+        the checked span (robot at its top speed, obstacle at its speed and acceleration)."""
+        p = self.params
+        span = p.horizon_s + p.tail_s
+        px, py = float(x[0]), float(x[1])
+        R = self.robot_radius_m
+        out = []
+        for j, (((ox, oy), (vx, vy), (ax, ay)), r) in enumerate(zip(pva.tolist(), radius_m.tolist())):
+            d = math.hypot(ox - px, oy - py) - r - R
+            reach = p.clearance_m + (self.lim.v_max + math.hypot(vx, vy)) * span + 0.5 * math.hypot(ax, ay) * span * span
+            if d <= p.range_m and d <= reach:
+                out.append(j)
+        return out
+
+    def check(self, x: Array, u: Array, T: float, lo: Array, hi: Array, pva: Array, radius_m: Array
+              ) -> tuple[Array, float, bool]:
+        """The gatekeeper decision for one tick (see class doc)."""
+        p = self.params
+        if p.horizon_s <= 0.0 or pva.shape[0] == 0:
+            self._plan = None
+            return u, math.inf, False
+        idx = self.relevant(x, pva, radius_m)
+        if not idx:
+            self._plan = None
+            return u, math.inf, False
+        self._prepare(T)
+        if len(idx) < pva.shape[0]:
+            pva, radius_m = pva[idx], radius_m[idx]
+        ox, oy = predict_obstacles(pva, self._t_all)
+        r = radius_m + self.robot_radius_m
+        fam = self.family
+        # 1. u now, then the backup validated last tick (the common case: one rollout)
+        u0 = np.asarray(u, float).reshape(1, 2)
+        b = self._committed
+        X, Y, _ = self.rollout(x, u0, fam[b:b + 1], T)
+        c = min_clearance(X, Y, ox, oy, r)
+        if c[0] >= p.clearance_m:
+            self._plan = None
+            return u, float(c[0]), False
+        # 2. u now, then any backup
+        X, Y, _ = self.rollout(x, np.repeat(u0, fam.shape[0], 0), fam, T)
+        c = min_clearance(X, Y, ox, oy, r)
+        k = int(np.argmax(c))
+        if c[k] >= p.clearance_m:
+            self._committed, self._plan = k, None
+            return u, float(c[k]), False
+        # 3. no backup justifies u: execute the safest backup from now (or continue the one executing)
+        cand = fam if self._plan is None else np.vstack([self._plan[None, :], fam])
+        u0s = self.first_input(x, cand, T, lo, hi)
+        X, Y, _ = self.rollout(x, u0s, cand, T)
+        c = min_clearance(X, Y, ox, oy, r)
+        k = int(np.argmax(c))
+        turn, tau, acc = cand[k]
+        self._plan = np.array([turn, max(tau - T, 0.0), acc])
+        if k >= cand.shape[0] - fam.shape[0]:
+            self._committed = k - (cand.shape[0] - fam.shape[0])
+        return u0s[k].copy(), float(c[k]), True

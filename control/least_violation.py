@@ -1,0 +1,115 @@
+"""What the safety filter does when the QP of Eq. ``eq:main_qp_tv`` has no solution: an exact feasibility test
+of the hard rows in the input box, and the least-violation QP.
+
+Feasibility (``hard_rows_feasible``): the hard rows c_j u >= b_j (normalized, ||c_j|| = 1) and the box
+live in the plane of u = (u1, u2) (the soft rows always have a feasible slack), so the feasible set is a
+convex polygon: the box clipped by each half-plane. Exact, a few microseconds, and unlike ProxSuite it
+tells "infeasible" from "not converged" (ProxSuite runs to max_iter on infeasible problems, see
+control.safety).
+
+Least violation (``LeastViolation``): the QP with every hard row relaxed by its own slack sigma_j >= 0,
+
+    min  1/2 ||u - u_nom||^2 + w sum_j sigma_j + 1/2 sum_j sigma_j^2   s.t.  c_j u + sigma_j >= b_j,  u in box,
+                                                                            sigma >= 0,
+
+an exact penalty (the multipliers of the hard rows are bounded by ||u - u_nom|| ~ 10 here, w = 1e3: when
+the hard problem is feasible its solution is the hard optimum). When the hard problem is infeasible it
+returns the input in the box that violates the (normalized) barrier conditions least in sum, the closest
+to the nominal among those: it turns the relative velocity out of the collision cone as hard as the limits
+allow instead of braking blindly. The soft rows of Eq. ``eq:constraint_generic`` are left out: their
+penalty rho would compete with w (rho = 1e3 by default), and in this emergency the vehicle's hard limits
+are already in the box (control.state_limits). Units: rows are normalized, so sigma is in units of u.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+import proxsuite
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+_pq = proxsuite.proxqp
+
+
+def hard_rows_feasible(rows: Sequence[tuple[float, float, float]], lo0: float, lo1: float, hi0: float,
+                       hi1: float, tol: float = 1e-9) -> bool:
+    """True iff some u in [lo0, hi0] x [lo1, hi1] has c0 u1 + c1 u2 >= b - tol for every (c0, c1, b) in rows."""
+    poly = [(lo0, lo1), (hi0, lo1), (hi0, hi1), (lo0, hi1)]
+    for c0, c1, b in rows:
+        out = []
+        n = len(poly)
+        for i in range(n):
+            p0, p1 = poly[i], poly[(i + 1) % n]
+            s0 = c0 * p0[0] + c1 * p0[1] - b + tol
+            s1 = c0 * p1[0] + c1 * p1[1] - b + tol
+            if s0 >= 0.0:
+                out.append(p0)
+            if (s0 >= 0.0) != (s1 >= 0.0):
+                f = s0 / (s0 - s1)
+                out.append((p0[0] + f * (p1[0] - p0[0]), p0[1] + f * (p1[1] - p0[1])))
+        if not out:
+            return False
+        poly = out
+    return True
+
+
+class LeastViolation:
+    """The least-violation QP (module doc) with ProxSuite dense, re-initialised cold at every call (it runs
+    only on ticks whose hard QP is infeasible). ``weight`` is w; ``max_iter`` / ``max_iter_in`` bound it."""
+
+    def __init__(self, weight: float = 1e3, eps_abs: float = 1e-9, max_iter: int = 200, max_iter_in: int = 50) -> None:
+        if not (math.isfinite(weight) and weight > 0):
+            raise ValueError(f"LeastViolation weight must be finite and > 0, got {weight!r}")
+        self.weight, self.eps_abs, self.max_iter, self.max_iter_in = float(weight), eps_abs, max_iter, max_iter_in
+        self._qps: dict[int, object] = {}
+
+    def _qp(self, k: int):
+        qp = self._qps.get(k)
+        if qp is None:
+            qp = _pq.dense.QP(2 + k, 0, k, True)
+            st = qp.settings
+            st.eps_abs = self.eps_abs
+            st.eps_rel = 0.0
+            st.check_duality_gap = True
+            st.eps_duality_gap_abs = self.eps_abs
+            st.eps_duality_gap_rel = 0.0
+            st.max_iter = self.max_iter
+            st.max_iter_in = self.max_iter_in
+            st.verbose = False
+            st.initial_guess = _pq.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+            self._qps[k] = qp
+        return qp
+
+    def solve(self, u_nom: Sequence[float], rows: Sequence[tuple[float, float, float]], lo0: float, lo1: float,
+              hi0: float, hi1: float) -> tuple[bool, tuple[float, float], list[float], int, int]:
+        """The least-violation input for hard rows (c0, c1, b) meaning c u >= b, in the box.
+
+        Returns (solved, u in the box, sigma_j >= 0 = max(0, b_j - c_j u) at that u, inner iterations,
+        outer iterations)."""
+        k = len(rows)
+        if k == 0:
+            u = (min(max(u_nom[0], lo0), hi0), min(max(u_nom[1], lo1), hi1))
+            return True, u, [], 0, 0
+        n = 2 + k
+        H = np.eye(n)
+        g = np.concatenate([[-float(u_nom[0]), -float(u_nom[1])], np.full(k, self.weight)])
+        C = np.zeros((k, n))
+        C[:, :2] = [(c0, c1) for c0, c1, _ in rows]
+        C[np.arange(k), 2 + np.arange(k)] = 1.0
+        lb = np.concatenate([[lo0, lo1], np.zeros(k)])
+        ub = np.concatenate([[hi0, hi1], np.full(k, np.inf)])
+        qp = self._qp(k)
+        qp.init(H, g, None, None, C, np.array([b for _, _, b in rows], float), np.full(k, np.inf), l_box=lb,
+                u_box=ub, compute_preconditioner=False)
+        qp.solve()
+        res = qp.results
+        info = res.info
+        z = res.x.tolist()
+        ok = info.status == _pq.QPSolverOutput.PROXQP_SOLVED and math.isfinite(sum(z))
+        u0 = min(max(z[0], lo0), hi0) if ok else lo0
+        u1 = min(max(z[1], lo1), hi1) if ok else lo1
+        sigma = [max(0.0, b - c0 * u0 - c1 * u1) for c0, c1, b in rows]
+        return ok, (u0, u1), sigma, int(info.iter), int(info.iter_ext)
