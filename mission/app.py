@@ -101,7 +101,6 @@ class VehicleStatus:
     t_track_s: float = math.nan
     duration_s: float = math.nan
     ticks: int = 0
-    jitter_p99_ms: float = math.nan
     error: str = ""
     done: bool = False
 
@@ -643,8 +642,6 @@ class VehicleRunner:
             self._sp_times.popleft()
         s.setpoint_rate_hz = float(len(self._sp_times))
         s.t_track_s = row.get("t_s", math.nan)
-        if s.ticks % 25 == 0:
-            s.jitter_p99_ms = self.jitter.percentiles((99.0,))[0] * 1e3
 
     # ------------------------------------------------------------------ watchdog and telemetry
     async def _watchdog(self) -> None:
