@@ -113,6 +113,7 @@ class MavsdkVehicle:
         self._subs: list[tuple[Callable[[Any], None], Any]] = []
         self._closed = False
         self.setpoints_sent = 0
+        self.rate_errors: list[str] = []  # telemetry rates the autopilot refused (reported, not fatal)
         self.last_setpoint_mono_s = -math.inf
 
     # ---- MAVSDK thread -> loop --------------------------------------------------------------
@@ -242,19 +243,12 @@ class MavsdkVehicle:
             try:
                 await asyncio.to_thread(setter, hz)
             except Exception as exc:  # noqa: BLE001 - a refused rate is reported, not fatal
-                self.rate_errors = getattr(self, "rate_errors", []) + [str(exc)]
-        deadline = self._clock() + timeout_s
-        while not (self._health is not None and self._health.is_local_position_ok and self._tel.has_position):
-            remaining = deadline - self._clock()
-            if remaining <= 0:
-                raise LinkTimeout(
-                    f"MAVSDK vehicle on {self.url} not ready within {timeout_s} s (local position ok:"
-                    f" {getattr(self._health, 'is_local_position_ok', None)}, position received: {self._tel.has_position})"
-                )
-            try:
-                await self._wait_update(False, min(remaining, 0.5))
-            except TimeoutError:
-                pass
+                self.rate_errors.append(str(exc))
+        await self._wait_for(
+            lambda: self._health is not None and self._health.is_local_position_ok and self._tel.has_position,
+            False, timeout_s, 0.5,
+            lambda: f"MAVSDK vehicle on {self.url} not ready within {timeout_s} s (local position ok:"
+                    f" {getattr(self._health, 'is_local_position_ok', None)}, position received: {self._tel.has_position})")
 
     def _require(self) -> None:
         if self._closed:
@@ -324,17 +318,26 @@ class MavsdkVehicle:
             raise LinkTimeout(f"no telemetry from the MAVSDK vehicle on {self.url} within {timeout_s} s") from None
         return self.telemetry()
 
-    async def _confirm(self, what: str, cond: Callable[[Telemetry], bool], timeout_s: float = STATE_CONFIRM_TIMEOUT_S) -> None:
+    async def _wait_for(self, cond: Callable[[], bool], position: bool, timeout_s: float, max_wait_s: float,
+                        timeout_text: Callable[[], str]) -> None:
+        """Re-check ``cond`` on each position (``position``) or state update, at least every ``max_wait_s``,
+        until it holds; LinkTimeout(timeout_text()) after ``timeout_s`` (built then, with the state then)."""
         deadline = self._clock() + timeout_s
-        while not cond(self.telemetry()):
+        while not cond():
             remaining = deadline - self._clock()
             if remaining <= 0:
-                t = self.telemetry()
-                raise LinkTimeout(f"MAVSDK vehicle on {self.url}: {what} not confirmed within {timeout_s} s (mode {t.mode}, armed {t.armed})")
+                raise LinkTimeout(timeout_text())
             try:
-                await self._wait_update(False, min(remaining, 0.5))
+                await self._wait_update(position, min(remaining, max_wait_s))
             except TimeoutError:
                 pass
+
+    async def _confirm(self, what: str, cond: Callable[[Telemetry], bool], timeout_s: float = STATE_CONFIRM_TIMEOUT_S) -> None:
+        def text() -> str:
+            t = self.telemetry()
+            return f"MAVSDK vehicle on {self.url}: {what} not confirmed within {timeout_s} s (mode {t.mode}, armed {t.armed})"
+
+        await self._wait_for(lambda: cond(self.telemetry()), False, timeout_s, 0.5, text)
 
     async def _action_call(self, name: str, fn: Callable[..., Any], *args: Any) -> None:
         self._require()
@@ -370,15 +373,9 @@ class MavsdkVehicle:
             return
         limit = timeout_s if timeout_s is not None else TAKEOFF_TIMEOUT_MARGIN_S + TAKEOFF_TIMEOUT_PER_M_S * alt_m
         target = z0 + TAKEOFF_DONE_FRACTION * alt_m
-        deadline = self._clock() + limit
-        while not (self._tel.has_position and self._tel.p_enu_m[2] >= target):
-            remaining = deadline - self._clock()
-            if remaining <= 0:
-                raise LinkTimeout(f"MAVSDK takeoff to {alt_m} m not reached within {limit:.1f} s (z = {self._tel.p_enu_m[2]:.2f} m)")
-            try:
-                await self._wait_update(True, min(remaining, 1.0))
-            except TimeoutError:
-                pass
+        await self._wait_for(
+            lambda: self._tel.has_position and self._tel.p_enu_m[2] >= target, True, limit, 1.0,
+            lambda: f"MAVSDK takeoff to {alt_m} m not reached within {limit:.1f} s (z = {self._tel.p_enu_m[2]:.2f} m)")
 
     async def start_offboard(self) -> None:
         """offboard.start(): needs a prior set_* call (else NO_SETPOINT_SET); confirmed by flight mode."""
