@@ -344,28 +344,26 @@ class Vehicle:
         if param_type != mavlink2.MAV_PARAM_TYPE_REAL32:
             raise ValueError("only REAL32 parameters are supported (integer encodings differ between PX4 and ArduPilot)")
         enc = name.encode("ascii")
-        for _ in range(PARAM_ATTEMPTS):
-            with self.link.expect(self.sysid, "PARAM_VALUE", lambda m: _param_name(m) == name) as w:
-                self.link.send(mavlink2.MAVLink_param_set_message(self.sysid, self.compid, enc, float(value), param_type), self.sysid)
-                try:
-                    m = await w.wait(PARAM_TIMEOUT_S)
-                except LinkTimeout:
-                    continue
-                return float(m.param_value)
-        raise LinkTimeout(f"sysid {self.sysid}: no PARAM_VALUE echo for {name} after {PARAM_ATTEMPTS} PARAM_SET attempts")
+        msg = mavlink2.MAVLink_param_set_message(self.sysid, self.compid, enc, float(value), param_type)
+        return await self._param_exchange(name, msg, f"no PARAM_VALUE echo for {name} after {PARAM_ATTEMPTS} PARAM_SET attempts")
 
     async def param_get(self, name: str) -> float:
         """PARAM_REQUEST_READ by name; returns the raw float field."""
-        enc = name.encode("ascii")
+        msg = mavlink2.MAVLink_param_request_read_message(self.sysid, self.compid, name.encode("ascii"), -1)
+        return await self._param_exchange(name, msg, f"no PARAM_VALUE for {name} after {PARAM_ATTEMPTS} requests")
+
+    async def _param_exchange(self, name: str, request: Any, failure: str) -> float:
+        """Send ``request`` until the PARAM_VALUE of ``name`` answers (the expectation registered before
+        each send), at most PARAM_ATTEMPTS times; returns its raw float field."""
         for _ in range(PARAM_ATTEMPTS):
             with self.link.expect(self.sysid, "PARAM_VALUE", lambda m: _param_name(m) == name) as w:
-                self.link.send(mavlink2.MAVLink_param_request_read_message(self.sysid, self.compid, enc, -1), self.sysid)
+                self.link.send(request, self.sysid)
                 try:
                     m = await w.wait(PARAM_TIMEOUT_S)
                 except LinkTimeout:
                     continue
                 return float(m.param_value)
-        raise LinkTimeout(f"sysid {self.sysid}: no PARAM_VALUE for {name} after {PARAM_ATTEMPTS} requests")
+        raise LinkTimeout(f"sysid {self.sysid}: {failure}")
 
     # ---- setpoints -----------------------------------------------------------------------------
     def send_position_target_local_ned(
