@@ -80,49 +80,47 @@ def maneuver_family(turn_max: float, accel_max: float, durations_s: tuple[float,
     return np.array(rows, float)
 
 
-def predict_obstacles(pva: Array, t: Array) -> tuple[Array, Array]:
-    """Positions (x (M, N), y (M, N)) of obstacles [p, v, a] (M, 3, 2) at times t (N,) under Assumption
-    ``ass:obstacle_motion``: circular motion when the turn rate omega = (v x a) / |v|^2 has |omega| >= 1e-3
-    rad/s (centre p + a / omega^2: exact for uniform circular motion), otherwise constant acceleration
-    p + v t + a t^2 / 2 (constant velocity when a = 0)."""
-    m = pva.shape[0]
-    ox = np.empty((m, t.shape[0]))
-    oy = np.empty((m, t.shape[0]))
+def predict_obstacles(pva: Array, t: Array) -> NDArray[np.complex128]:
+    """Positions (M, N) as complex numbers x + i y of obstacles [p, v, a] (M, 3, 2) at times t (N,) under
+    Assumption ``ass:obstacle_motion``: circular motion when the turn rate omega = (v x a) / |v|^2 has
+    |omega| >= 1e-3 rad/s (centre p + a / omega^2: exact for uniform circular motion), otherwise constant
+    acceleration p + v t + a t^2 / 2 (constant velocity when a = 0)."""
+    out = np.empty((pva.shape[0], t.shape[0]), complex)
     half_t2 = None
     for j, ((px, py), (vx, vy), (ax, ay)) in enumerate(pva.tolist()):   # M is small (obstacles in range)
         nv2 = vx * vx + vy * vy
         w = (vx * ay - vy * ax) / nv2 if nv2 > 1e-12 else 0.0
         if abs(w) >= 1e-3:
-            cx, cy = px + ax / (w * w), py + ay / (w * w)
-            z = complex(px - cx, py - cy) * np.exp((1j * w) * t)
-            ox[j] = z.real
-            ox[j] += cx
-            oy[j] = z.imag
-            oy[j] += cy
+            c = complex(px + ax / (w * w), py + ay / (w * w))
+            np.multiply(complex(px, py) - c, np.exp((1j * w) * t), out=out[j])
+            out[j] += c
         else:
             if half_t2 is None:
                 half_t2 = 0.5 * t * t
-            ox[j] = px + vx * t + ax * half_t2
-            oy[j] = py + vy * t + ay * half_t2
-    return ox, oy
+            np.multiply(complex(vx, vy), t, out=out[j])
+            out[j] += complex(px, py)
+            if ax or ay:
+                out[j] += complex(ax, ay) * half_t2
+    return out
 
 
-def min_clearance(X: Array, Y: Array, OX: Array, OY: Array, r_comb: Array) -> Array:
+def min_clearance(P: NDArray[np.complex128], O: NDArray[np.complex128], r_comb: Array) -> Array:
     """(K,) min over obstacles and time of the centre distance minus r_comb, taken exactly along each straight
-    segment between consecutive samples of the relative position. X, Y (K, N) robot, OX, OY (M, N) obstacles."""
-    qx = X[:, None, :] - OX[None, :, :]          # (K, M, N)
-    qy = Y[:, None, :] - OY[None, :, :]
-    q0x, q0y = qx[..., :-1], qy[..., :-1]
-    dx = qx[..., 1:] - q0x
-    dy = qy[..., 1:] - q0y
-    dd = dx * dx + dy * dy
-    s = -(q0x * dx + q0y * dy)
+    segment between consecutive samples of the relative position. P (K, N), O (M, N) complex x + i y."""
+    q = P[:, None, :] - O[None, :, :]          # (K, M, N)
+    q0 = q[..., :-1]
+    dq = q[..., 1:] - q0
+    dd = dq.real * dq.real
+    dd += dq.imag * dq.imag
+    s = q0.real * dq.real
+    s += q0.imag * dq.imag
+    np.negative(s, out=s)
     np.divide(s, dd, out=s, where=dd > 0.0)
     np.clip(s, 0.0, 1.0, out=s)
-    cx = q0x + s * dx
-    cy = q0y + s * dy
-    d2 = (cx * cx + cy * cy).min(axis=-1)        # (K, M)
-    return (np.sqrt(d2) - r_comb[None, :]).min(axis=-1)
+    c = q0 + s * dq
+    d2 = c.real * c.real
+    d2 += c.imag * c.imag
+    return (np.sqrt(d2.min(axis=-1)) - r_comb[None, :]).min(axis=-1)
 
 
 @dataclass(frozen=True)
@@ -160,6 +158,11 @@ class Gatekeeper:
         self._committed = 0           # index of the backup validated last (checked first: the cheap common case)
         self._plan: Array | None = None  # the backup being executed: [turn target, remaining turn s, accel]
 
+    @property
+    def executing(self) -> bool:
+        """A backup maneuver was applied at the last check (and not yet released by an accepted input)."""
+        return self._plan is not None
+
     def _prepare(self, T: float) -> None:
         """The sample grid for control period T (cached): [0, T, T + dt, ..., >= horizon] then the tail."""
         if self._T == T:
@@ -185,8 +188,8 @@ class Gatekeeper:
             u2 = np.clip(target, lo[1], hi[1])
         return np.stack([u1, u2], -1)
 
-    def rollout(self, x: Array, u0: Array, man: Array, T: float) -> tuple[Array, Array, Array]:
-        """Positions X, Y (K, N) and their times (N,): u0 (K, 2) for one control period, then the maneuver
+    def rollout(self, x: Array, u0: Array, man: Array, T: float) -> tuple[NDArray[np.complex128], Array]:
+        """Positions (K, N) as complex x + i y and their times (N,): u0 (K, 2) for one control period, then the maneuver
         (K, 3), then a straight-line tail at the final velocity. Kinematics of Eq. ``eqn: ackermann drive``
         (slip angle delta2 = atan(kappa tan delta3), heading rate v sin(delta2) / l_r, course delta1 + delta2)
         or of the unicycle, speed saturated at [v_min, v_max], steering ramped at the steering-rate limit;
@@ -250,27 +253,21 @@ class Gatekeeper:
         step *= v[:, 1:] + v[:, :-1]
         step *= self._half_dt
         N = self._t_all.shape[0]
-        X = np.empty((K, N))
-        Y = np.empty((K, N))
-        X[:, 0] = float(x[0])
-        Y[:, 0] = float(x[1])
-        np.cumsum(step * np.cos(pm), axis=1, out=X[:, 1:n])
-        np.cumsum(step * np.sin(pm), axis=1, out=Y[:, 1:n])
-        X[:, 1:n] += float(x[0])
-        Y[:, 1:n] += float(x[1])
+        P = np.empty((K, N), complex)
+        p0 = complex(float(x[0]), float(x[1]))
+        P[:, 0] = p0
+        step = step * np.exp(1j * pm)
+        np.cumsum(step, axis=1, out=P[:, 1:n])
+        P[:, 1:n] += p0
         if N > n:
-            pe, ve = psi[:, -1:], v[:, -1:]
-            np.multiply(ve * np.cos(pe), self._tail_rel, out=X[:, n:])
-            X[:, n:] += X[:, n - 1:n]
-            np.multiply(ve * np.sin(pe), self._tail_rel, out=Y[:, n:])
-            Y[:, n:] += Y[:, n - 1:n]
-        return X, Y, self._t_all
+            np.multiply(v[:, -1:] * np.exp(1j * psi[:, -1:]), self._tail_rel, out=P[:, n:])
+            P[:, n:] += P[:, n - 1:n]
+        return P, self._t_all
 
     def clearance(self, x: Array, u0: Array, man: Array, T: float, pva: Array, radius_m: Array) -> Array:
         """(K,) predicted min true clearance of each (u0, maneuver) plan against the obstacles."""
-        X, Y, t = self.rollout(x, u0, man, T)
-        ox, oy = predict_obstacles(pva, t)
-        return min_clearance(X, Y, ox, oy, radius_m + self.robot_radius_m)
+        P, t = self.rollout(x, u0, man, T)
+        return min_clearance(P, predict_obstacles(pva, t), radius_m + self.robot_radius_m)
 
     def relevant(self, x: Array, pva: Array, radius_m: Array) -> list[int]:
         """Obstacles within range_m of true clearance that could come within clearance_m of the robot during
@@ -301,32 +298,30 @@ class Gatekeeper:
         self._prepare(T)
         if len(idx) < pva.shape[0]:
             pva, radius_m = pva[idx], radius_m[idx]
-        ox, oy = predict_obstacles(pva, self._t_all)
+        O = predict_obstacles(pva, self._t_all)
         r = radius_m + self.robot_radius_m
         fam = self.family
         # 1. u now, then the backup validated last tick (the common case: one rollout)
         u0 = np.asarray(u, float).reshape(1, 2)
         b = self._committed
-        X, Y, _ = self.rollout(x, u0, fam[b:b + 1], T)
-        c = min_clearance(X, Y, ox, oy, r)
+        c = min_clearance(self.rollout(x, u0, fam[b:b + 1], T)[0], O, r)
         if c[0] >= p.clearance_m:
             self._plan = None
             return u, float(c[0]), False
-        # 2. u now, then any backup
-        X, Y, _ = self.rollout(x, np.repeat(u0, fam.shape[0], 0), fam, T)
-        c = min_clearance(X, Y, ox, oy, r)
-        k = int(np.argmax(c))
+        # 2. u now, then any backup; and 3. (used if 2 finds none) the backups from now, or the continuation of
+        # the one executing: one rollout for both (2 alone rarely succeeds once 1 failed)
+        K = fam.shape[0]
+        cand = fam if self._plan is None else np.vstack([self._plan[None, :], fam])
+        u0s = self.first_input(x, cand, T, lo, hi)
+        c = min_clearance(self.rollout(x, np.vstack([np.repeat(u0, K, 0), u0s]), np.vstack([fam, cand]), T)[0], O, r)
+        k = int(np.argmax(c[:K]))
         if c[k] >= p.clearance_m:
             self._committed, self._plan = k, None
             return u, float(c[k]), False
-        # 3. no backup justifies u: execute the safest backup from now (or continue the one executing)
-        cand = fam if self._plan is None else np.vstack([self._plan[None, :], fam])
-        u0s = self.first_input(x, cand, T, lo, hi)
-        X, Y, _ = self.rollout(x, u0s, cand, T)
-        c = min_clearance(X, Y, ox, oy, r)
+        c = c[K:]
         k = int(np.argmax(c))
         turn, tau, acc = cand[k]
         self._plan = np.array([turn, max(tau - T, 0.0), acc])
-        if k >= cand.shape[0] - fam.shape[0]:
-            self._committed = k - (cand.shape[0] - fam.shape[0])
+        if k >= cand.shape[0] - K:
+            self._committed = k - (cand.shape[0] - K)
         return u0s[k].copy(), float(c[k]), True

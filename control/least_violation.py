@@ -84,15 +84,22 @@ class LeastViolation:
         return qp
 
     def solve(self, u_nom: Sequence[float], rows: Sequence[tuple[float, float, float]], lo0: float, lo1: float,
-              hi0: float, hi1: float) -> tuple[bool, tuple[float, float], list[float], int, int]:
+              hi0: float, hi1: float, proved_infeasible: bool = False
+              ) -> tuple[bool, tuple[float, float], list[float], int, int]:
         """The least-violation input for hard rows (c0, c1, b) meaning c u >= b, in the box.
 
+        ``proved_infeasible``: the rows are known to have no solution in the box (``hard_rows_feasible``);
+        with a single row the QP is then solved in closed form (``_one_row``, no ProxSuite call).
         Returns (solved, u in the box, sigma_j >= 0 = max(0, b_j - c_j u) at that u, inner iterations,
         outer iterations)."""
         k = len(rows)
         if k == 0:
             u = (min(max(u_nom[0], lo0), hi0), min(max(u_nom[1], lo1), hi1))
             return True, u, [], 0, 0
+        if k == 1 and proved_infeasible:
+            c0, c1, b = rows[0]
+            u0, u1 = self._one_row(float(u_nom[0]), float(u_nom[1]), c0, c1, b, lo0, lo1, hi0, hi1)
+            return True, (u0, u1), [max(0.0, b - c0 * u0 - c1 * u1)], 0, 0
         n = 2 + k
         H = np.eye(n)
         g = np.concatenate([[-float(u_nom[0]), -float(u_nom[1])], np.full(k, self.weight)])
@@ -113,3 +120,34 @@ class LeastViolation:
         u1 = min(max(z[1], lo1), hi1) if ok else lo1
         sigma = [max(0.0, b - c0 * u0 - c1 * u1) for c0, c1, b in rows]
         return ok, (u0, u1), sigma, int(info.iter), int(info.iter_ext)
+
+    def _one_row(self, n0: float, n1: float, c0: float, c1: float, b: float, lo0: float, lo1: float, hi0: float,
+                 hi1: float) -> tuple[float, float]:
+        """One row with no solution in the box: sigma = b - c u > 0 on the whole box, so the QP is
+        min_u f(u) = 1/2 ||u - n||^2 + w (b - c u) + 1/2 (b - c u)^2 over the box: a strictly convex quadratic
+        with Hessian I + c c'. Its minimizer is the unconstrained one if that lies in the box, else the best
+        of the four edge minimizers (each a clipped 1-D minimizer, exact for a convex f)."""
+        w = self.weight
+        q0, q1 = n0 + (w + b) * c0, n1 + (w + b) * c1          # f = 1/2 u'(I + cc')u - q'u + const
+        cc = c0 * c0 + c1 * c1
+        cq = (c0 * q0 + c1 * q1) / (1.0 + cc)
+        u0, u1 = q0 - c0 * cq, q1 - c1 * cq                    # (I + cc')^-1 q
+        if lo0 <= u0 <= hi0 and lo1 <= u1 <= hi1:
+            return u0, u1
+
+        def f(a0: float, a1: float) -> float:
+            s_ = b - c0 * a0 - c1 * a1
+            return 0.5 * ((a0 - n0) ** 2 + (a1 - n1) ** 2) + w * s_ + 0.5 * s_ * s_
+
+        best = None
+        for e in (lo0, hi0):   # u0 = e: minimize over u1
+            a1 = min(max((q1 - c0 * c1 * e) / (1.0 + c1 * c1), lo1), hi1)
+            val = f(e, a1)
+            if best is None or val < best[0]:
+                best = (val, e, a1)
+        for e in (lo1, hi1):   # u1 = e: minimize over u0
+            a0 = min(max((q0 - c0 * c1 * e) / (1.0 + c0 * c0), lo0), hi0)
+            val = f(a0, e)
+            if val < best[0]:
+                best = (val, a0, e)
+        return best[1], best[2]

@@ -38,7 +38,8 @@ What the paper leaves open and this module defines (issue 2 hazards):
   that cannot stop gets trapped by it (it brakes in front of an obstacle that keeps coming). Each tick the
   input is accepted only if some backup maneuver (hard turn / straight, full / no / negative acceleration)
   keeps the predicted true clearance >= ``backup_clearance_m`` after it; otherwise the safest backup is
-  applied (status "backup" if the QP itself was solved, fallback_action "backup").
+  applied (status "backup" if the QP itself was solved, fallback_action "backup"). The check runs while
+  an obstacle row is on or a backup executes, against every obstacle within ``backup_range_m``.
 - ProxSuite can report "solved" while violating a row by ~1e-5 at default tolerances: eps_abs is tight,
   eps_rel = 0, the duality gap is checked, hard rows are tightened by ``row_tighten`` and the returned u
   is clipped into the box and re-verified against every hard row with ``accept_tol``. It does not detect
@@ -248,7 +249,10 @@ class SafetyResult:
       "least_violation" (violation: its largest hard-row violation, normalized rows, units of u), "brake",
       "hold" or "backup". iterations: ProxSuite inner iterations, outer_iterations: its outer (proximal)
       iterations, both summed over every ProxSuite solve of the tick (at most three: warm, cold retry,
-      least violation), so outer <= 2 qp_max_iter + 200 and inner <= (qp_max_iter_in + 1) x outer.
+      least violation, each capped at qp_max_iter outer iterations), so outer <= 3 qp_max_iter and inner
+      <= (qp_max_iter_in + 1) x outer (ProxSuite's inner loop runs up to max_iter_in + 1 times). 0 with
+      qp_called: the tick was solved in closed form (or proved infeasible and its single row relaxed in
+      closed form).
       backup_clearance_m: the predicted min true clearance of the plan that justified u (+inf when no
       obstacle was within reach of the check).
       active_obstacles: rows switched on by the activation rule (N,). active_rows:
@@ -365,7 +369,7 @@ class SafetyFilter:
         self._qp = self._new_qp()
         self._init_qp()
         self._needs_cold = True
-        self._lv = LeastViolation(prm.violation_weight)
+        self._lv = LeastViolation(prm.violation_weight, max_iter=prm.qp_max_iter, max_iter_in=prm.qp_max_iter_in)
         self._gate: Gatekeeper | None = None
         if self.kind != "quadrotor" and prm.backup_horizon_s > 0:
             turn = lim.steer_max_rad if self.kind == "ackermann" else lim.yaw_rate_max_radps
@@ -855,7 +859,11 @@ class SafetyFilter:
         verification, cold retry, fallbacks), then for the rovers the backup-maneuver check (control.backup)."""
         res = self._solve_qp(tick)
         gate = self._gate
-        if gate is None or not tick.n_obs or res.status == "fallback_invalid_input":
+        # the check runs while some obstacle row is on (the activation rule's relevant obstacles: every
+        # override in the Monte Carlo happened then) or a backup is executing; it rolls out against every
+        # obstacle within backup_range_m
+        if (gate is None or not tick.n_obs or res.status == "fallback_invalid_input"
+                or not (gate.executing or tick.on.any())):
             return res
         lo0, lo1, hi0, hi1 = self._box_f
         obs = self._obs
@@ -897,7 +905,7 @@ class SafetyFilter:
                                            lo0, lo1, hi0, hi1):
             # infeasible (exact 2-D test, a few us): ProxSuite would only run to max_iter on it and poison
             # its warm start
-            return self._infeasible(tick, hard, "fallback_infeasible", 0, 0, False)
+            return self._infeasible(tick, hard, "fallback_infeasible", 0, 0, False, proved=True)
         first_cold = self._needs_cold
         for attempt in range(1 if first_cold else 2):
             # A retry is a cold re-initialisation; when the first attempt already was one (first tick, or
@@ -935,16 +943,18 @@ class SafetyFilter:
             self._guess = self._guess_from_duals(hard, u0, u1)
         return self._solved(tick, hard, resid, u0, u1, zl[2:], iters, outer, retried)
 
-    def _infeasible(self, tick: "_Tick", hard: list, status: str, iters: int, outer: int, retried: bool
-                    ) -> SafetyResult:
+    def _infeasible(self, tick: "_Tick", hard: list, status: str, iters: int, outer: int, retried: bool,
+                    proved: bool = False) -> SafetyResult:
         """No verified QP solution this tick: the least-violation input (control.least_violation), else the
-        braking fallback. ``status`` says why; either way ok is False and fallback True."""
+        braking fallback. ``status`` says why; either way ok is False and fallback True. ``proved``: the
+        exact 2-D test showed the hard rows infeasible in the box."""
         prm = self.params
         self._guess = _NO_GUESS
         if prm.least_violation and hard:
             lo0, lo1, hi0, hi1 = self._box_f
             rows = [(c0, c1, bn) for _, c0, c1, bn in hard]
-            solved, (u0, u1), sigma, it, it_ext = self._lv.solve(tick.u_nom.tolist(), rows, lo0, lo1, hi0, hi1)
+            solved, (u0, u1), sigma, it, it_ext = self._lv.solve(tick.u_nom.tolist(), rows, lo0, lo1, hi0, hi1,
+                                                                 proved_infeasible=proved)
             iters += it
             outer += it_ext
             if solved:

@@ -457,10 +457,10 @@ def _least_violation_reference(f: SafetyFilter, x, u_nom, obs):
 
 
 def _iteration_bounds_hold(f: SafetyFilter, res) -> bool:
-    """SafetyResult's documented bounds: outer <= 2 qp_max_iter + 200 (warm, cold retry, least violation),
+    """SafetyResult's documented bounds: outer <= 3 qp_max_iter (warm, cold retry, least violation),
     inner <= (qp_max_iter_in + 1) per outer iteration (ProxSuite's inner loop runs max_iter_in + 1 times)."""
     p = f.params
-    return (res.outer_iterations <= 2 * p.qp_max_iter + 200
+    return (res.outer_iterations <= 3 * p.qp_max_iter
             and res.iterations <= (p.qp_max_iter_in + 1) * res.outer_iterations)
 
 
@@ -481,7 +481,7 @@ def test_infeasible_instance_returns_the_least_violation_input_in_bounded_iterat
         assert res.fallback_action == "least_violation"
         assert _iteration_bounds_hold(f, res), (res.iterations, res.outer_iterations)
         if tick:  # proved infeasible without ProxSuite's max_iter run: only the least-violation solve
-            assert res.outer_iterations <= 200
+            assert res.outer_iterations <= f.params.qp_max_iter
         box = f.tick_box(x)
         assert np.all(res.u >= box.lower - 1e-12) and np.all(res.u <= box.upper + 1e-12)
         assert res.u == pytest.approx(u_lv, abs=1e-6)
