@@ -47,7 +47,7 @@ class BackupParams:
 
     horizon_s: float = 3.0
     tail_s: float = 3.0
-    dt_s: float = 0.1
+    dt_s: float = 0.05
     tail_dt_s: float = 0.2
     clearance_m: float = 0.05
     durations_s: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0)
@@ -178,10 +178,19 @@ class Gatekeeper:
         self._half_dt = 0.5 * np.diff(t)[None, :]
         self._tail_rel = (tail - t[-1])[None, :]
 
+    @staticmethod
+    def continuation(man: Array, T: float) -> Array:
+        """What is left of maneuvers (K, 3) after their first control period: the turn shortened by T. A
+        maneuver started now is u0 = first_input(man) for this tick, then continuation(man) from T on; the
+        executing plan is advanced the same way every tick, so the rollout and the execution agree."""
+        out = man.copy()
+        out[:, 1] = np.maximum(out[:, 1] - T, 0.0)
+        return out
+
     def first_input(self, x: Array, man: Array, T: float, lo: Array, hi: Array) -> Array:
         """(K, 2) the input each maneuver applies during the current control period (within the box)."""
         u1 = np.clip(man[:, 2], lo[0], hi[0])
-        target = np.where(man[:, 1] > 0.0, man[:, 0], 0.0)
+        target = np.where(man[:, 1] > 1e-9, man[:, 0], 0.0)  # (the remaining turn is a sum of -T steps)
         if self.kind == "ackermann":
             u2 = np.clip((target - float(x[4])) / T, lo[1], hi[1])
         else:
@@ -204,7 +213,9 @@ class Gatekeeper:
         np.maximum(v, lim.v_min, out=v)
         np.minimum(v, lim.v_max, out=v)
         v[:, 0] = v0
-        tau, target = man[:, 1:2], man[:, 0:1]
+        # a turn of duration tau executed tick by tick lasts ceil(tau / T) whole ticks (see continuation)
+        tau = np.ceil(man[:, 1:2] * (1.0 / T) - 1e-9) * T
+        target = man[:, 0:1]
         turning = t2 < tau
         if self.kind == "ackermann":
             r = lim.steer_rate_max
@@ -229,11 +240,11 @@ class Gatekeeper:
             inc *= 1.0 / self.l_r_m
             d2 = np.arctan(kt)
         else:
-            # the turn rate is piecewise constant with steps at sample times: exact on the grid (the rate of
-            # the segment (t_j, t_j+1] is the one at its start t_j)
-            inc = np.where(turning[:, :-1], target, 0.0)
-            inc[:, 0:1] = u0[:, 1:2]
-            inc *= 2.0 * self._half_dt
+            # the turn rate is piecewise constant: u0 over [0, T], the target over [T, T + tau], then 0. Each
+            # sample step (t_j, t_j+1] (t_j >= T) turns for its overlap with [T, T + tau]: exact
+            inc = np.minimum(np.maximum(tau - self._t2[:, :-1], 0.0), 2.0 * self._half_dt)
+            inc *= target
+            inc[:, 0:1] = u0[:, 1:2] * T
             d2 = None
         K, n = v.shape
         psi = np.empty((K, n))
@@ -313,15 +324,15 @@ class Gatekeeper:
         K = fam.shape[0]
         cand = fam if self._plan is None else np.vstack([self._plan[None, :], fam])
         u0s = self.first_input(x, cand, T, lo, hi)
-        c = min_clearance(self.rollout(x, np.vstack([np.repeat(u0, K, 0), u0s]), np.vstack([fam, cand]), T)[0], O, r)
+        nxt = self.continuation(cand, T)
+        c = min_clearance(self.rollout(x, np.vstack([np.repeat(u0, K, 0), u0s]), np.vstack([fam, nxt]), T)[0], O, r)
         k = int(np.argmax(c[:K]))
         if c[k] >= p.clearance_m:
             self._committed, self._plan = k, None
             return u, float(c[k]), False
         c = c[K:]
         k = int(np.argmax(c))
-        turn, tau, acc = cand[k]
-        self._plan = np.array([turn, max(tau - T, 0.0), acc])
+        self._plan = nxt[k].copy()
         if k >= cand.shape[0] - K:
             self._committed = k - (cand.shape[0] - K)
         return u0s[k].copy(), float(c[k]), True
