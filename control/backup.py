@@ -85,9 +85,24 @@ def predict_obstacles(pva: Array, t: Array) -> NDArray[np.complex128]:
     Assumption ``ass:obstacle_motion``: circular motion when the turn rate omega = (v x a) / |v|^2 has
     |omega| >= 1e-3 rad/s (centre p + a / omega^2: exact for uniform circular motion), otherwise constant
     acceleration p + v t + a t^2 / 2 (constant velocity when a = 0)."""
-    out = np.empty((pva.shape[0], t.shape[0]), complex)
+    m = pva.shape[0]
+    if m > 3:   # vectorized (few obstacles: the loop below makes fewer numpy calls)
+        p = pva[:, 0, 0] + 1j * pva[:, 0, 1]
+        v = pva[:, 1, 0] + 1j * pva[:, 1, 1]
+        a = pva[:, 2, 0] + 1j * pva[:, 2, 1]
+        nv2 = (v * v.conj()).real
+        w = np.zeros(m)
+        np.divide((v.conj() * a).imag, nv2, out=w, where=nv2 > 1e-12)
+        circ = np.abs(w) >= 1e-3
+        ws = np.where(circ, w, 1.0)
+        c = p + a / (ws * ws)
+        tt = t[None, :]
+        out = np.where(circ[:, None], c[:, None] + (p - c)[:, None] * np.exp(1j * ws[:, None] * tt),
+                       p[:, None] + v[:, None] * tt + (0.5 * a)[:, None] * (tt * tt))
+        return out
+    out = np.empty((m, t.shape[0]), complex)
     half_t2 = None
-    for j, ((px, py), (vx, vy), (ax, ay)) in enumerate(pva.tolist()):   # M is small (obstacles in range)
+    for j, ((px, py), (vx, vy), (ax, ay)) in enumerate(pva.tolist()):
         nv2 = vx * vx + vy * vy
         w = (vx * ay - vy * ax) / nv2 if nv2 > 1e-12 else 0.0
         if abs(w) >= 1e-3:
@@ -208,21 +223,34 @@ class Gatekeeper:
         lim = self.lim
         t2 = self._t2
         v0 = float(x[3])
+        K1 = man.shape[0] == 1
+        # per-maneuver quantities: (K, 1) arrays, or floats for a single plan (the common check: fewer calls).
+        # A turn of duration tau executed tick by tick lasts ceil(tau / T) whole ticks (see continuation).
+        if K1:
+            (target, tau, acc), (u01, u02) = man[0].tolist(), u0[0].tolist()
+            tau = math.ceil(tau / T - 1e-9) * T
+            v1 = min(max(v0 + u01 * T, lim.v_min), lim.v_max)
+        else:
+            target, acc, u01, u02 = man[:, 0:1], man[:, 2:3], u0[:, 0:1], u0[:, 1:2]
+            tau = np.ceil(man[:, 1:2] * (1.0 / T) - 1e-9) * T
+            v1 = np.minimum(np.maximum(v0 + u01 * T, lim.v_min), lim.v_max)
         # samples: t_0 = 0 (the state now), t_1 = T (after u0), then the maneuver from T on
-        v = np.minimum(np.maximum(v0 + u0[:, 0:1] * T, lim.v_min), lim.v_max) + man[:, 2:3] * t2
+        v = v1 + acc * t2
         np.maximum(v, lim.v_min, out=v)
         np.minimum(v, lim.v_max, out=v)
         v[:, 0] = v0
-        # a turn of duration tau executed tick by tick lasts ceil(tau / T) whole ticks (see continuation)
-        tau = np.ceil(man[:, 1:2] * (1.0 / T) - 1e-9) * T
-        target = man[:, 0:1]
         turning = t2 < tau
         if self.kind == "ackermann":
-            r = lim.steer_rate_max
+            r, sm = lim.steer_rate_max, lim.turn_max
             d30 = float(x[4])
-            s1 = np.minimum(np.maximum(d30 + u0[:, 1:2] * T, -lim.turn_max), lim.turn_max)   # (K, 1)
-            ds = target - s1
-            s_end = s1 + np.minimum(np.maximum(ds, -r * tau), r * tau)                        # at the turn's end
+            if K1:
+                s1 = min(max(d30 + u02 * T, -sm), sm)
+                ds = target - s1
+                s_end = s1 + min(max(ds, -r * tau), r * tau)                                     # at the turn's end
+            else:
+                s1 = np.minimum(np.maximum(d30 + u02 * T, -sm), sm)
+                ds = target - s1
+                s_end = s1 + np.minimum(np.maximum(ds, -r * tau), r * tau)
             rt = self._rt2
             steer = np.minimum(np.maximum(ds, -rt), rt)
             steer += s1                                                                          # ramp to target
@@ -244,7 +272,7 @@ class Gatekeeper:
             # sample step (t_j, t_j+1] (t_j >= T) turns for its overlap with [T, T + tau]: exact
             inc = np.minimum(np.maximum(tau - self._t2[:, :-1], 0.0), 2.0 * self._half_dt)
             inc *= target
-            inc[:, 0:1] = u0[:, 1:2] * T
+            inc[:, 0:1] = u02 * T
             d2 = None
         K, n = v.shape
         psi = np.empty((K, n))
@@ -295,6 +323,30 @@ class Gatekeeper:
                 out.append(j)
         return out
 
+    def far_margin(self, pva: Array, O: NDArray[np.complex128], r: Array, p0: complex) -> Array:
+        """(M, N) how far each predicted obstacle sample is from p0 beyond what can matter (see _clear): its
+        distance from p0 minus r, the required clearance and the largest relative motion over half a sample
+        step (top speed plus the obstacle's speed)."""
+        p = self.params
+        slack = p.clearance_m + 0.5 * max(p.dt_s, p.tail_dt_s) * (
+            self.lim.v_max + float(np.abs(pva[:, 1, 0] + 1j * pva[:, 1, 1]).max()))
+        return np.abs(O - p0) - r[:, None] - slack
+
+    @staticmethod
+    def _clear(P: NDArray[np.complex128], p0: complex, O: NDArray[np.complex128], O_far: Array, r: Array) -> Array:
+        """min_clearance of the plans P (K, N) against the obstacles that can matter to them: obstacle j is
+        left out when at every sample its distance from p0, less r_j, the required clearance and the largest
+        relative motion over half a sample step (O_far), exceeds the farthest any plan has got from p0 by then;
+        then every plan keeps more than the required clearance from it, so no decision changes (+inf if no
+        obstacle is left)."""
+        reach = np.abs(P - p0).max(axis=0)                 # (N,) farthest any plan is from p0 at each sample
+        near = (O_far <= reach[None, :]).any(axis=1)
+        if near.all():
+            return min_clearance(P, O, r)
+        if not near.any():
+            return np.full(P.shape[0], np.inf)
+        return min_clearance(P, O[near], r[near])
+
     def check(self, x: Array, u: Array, T: float, lo: Array, hi: Array, pva: Array, radius_m: Array
               ) -> tuple[Array, float, bool]:
         """The gatekeeper decision for one tick (see class doc)."""
@@ -311,11 +363,19 @@ class Gatekeeper:
             pva, radius_m = pva[idx], radius_m[idx]
         O = predict_obstacles(pva, self._t_all)
         r = radius_m + self.robot_radius_m
+        p0 = complex(float(x[0]), float(x[1]))
         fam = self.family
-        # 1. u now, then the backup validated last tick (the common case: one rollout)
+        # 1. u now, then the backup validated last tick (the common case: one rollout, one or two obstacles:
+        # the exact clearance costs less than deciding which obstacles could be left out)
         u0 = np.asarray(u, float).reshape(1, 2)
         b = self._committed
-        c = min_clearance(self.rollout(x, u0, fam[b:b + 1], T)[0], O, r)
+        P = self.rollout(x, u0, fam[b:b + 1], T)[0]
+        O_far = None
+        if O.shape[0] <= 2:
+            c = min_clearance(P, O, r)
+        else:
+            O_far = self.far_margin(pva, O, r, p0)
+            c = self._clear(P, p0, O, O_far, r)
         if c[0] >= p.clearance_m:
             self._plan = None
             return u, float(c[0]), False
@@ -325,7 +385,10 @@ class Gatekeeper:
         cand = fam if self._plan is None else np.vstack([self._plan[None, :], fam])
         u0s = self.first_input(x, cand, T, lo, hi)
         nxt = self.continuation(cand, T)
-        c = min_clearance(self.rollout(x, np.vstack([np.repeat(u0, K, 0), u0s]), np.vstack([fam, nxt]), T)[0], O, r)
+        P = self.rollout(x, np.vstack([np.repeat(u0, K, 0), u0s]), np.vstack([fam, nxt]), T)[0]
+        if O_far is None:
+            O_far = self.far_margin(pva, O, r, p0)
+        c = self._clear(P, p0, O, O_far, r)
         k = int(np.argmax(c[:K]))
         if c[k] >= p.clearance_m:
             self._committed, self._plan = k, None

@@ -121,6 +121,37 @@ def test_segment_clearance_is_the_exact_minimum_between_samples():
         assert got[k] <= float(np.min(np.abs(P[k][None, :] - O), axis=1).min() - r.max()) + 1.0  # sane scale
 
 
+def test_leaving_out_far_obstacles_changes_no_decision():
+    """Gatekeeper._clear drops obstacles that stay farther from the start than any plan gets: against the exact
+    min_clearance over all obstacles, every plan is on the same side of the required clearance and, below
+    it, has the same value. Real rollouts of the family among 12 crossing obstacles, 50 random states."""
+    g, model, lim = _gatekeeper("ackermann")
+    rng = np.random.default_rng(12)
+    c_req = g.params.clearance_m
+    dropped = 0
+    for _ in range(50):
+        x = model.state_from_pose(rng.uniform(-1, 1, 2), rng.uniform(-np.pi, np.pi), rng.uniform(0.3, 2.5),
+                                  rng.uniform(-0.4, 0.4))
+        n = 12
+        pva = np.zeros((n, 3, 2))
+        pva[:, 0] = x[:2] + rng.uniform(-6, 6, (n, 2))
+        pva[:, 1] = rng.uniform(-1, 1, (n, 2))
+        pva[:n // 2, 2] = rng.uniform(-0.3, 0.3, (n // 2, 2))
+        rad = rng.uniform(0.1, 0.4, n)
+        lo, hi = _tick_box("ackermann", lim, x)
+        P, t = g.rollout(x, g.first_input(x, g.family, T, lo, hi), g.continuation(g.family, T), T)
+        O = predict_obstacles(pva, t)
+        r = rad + g.robot_radius_m
+        p0 = complex(x[0], x[1])
+        pruned = g._clear(P, p0, O, g.far_margin(pva, O, r, p0), r)
+        exact = min_clearance(P, O, r)
+        assert np.array_equal(pruned >= c_req, exact >= c_req)
+        below = exact < c_req
+        np.testing.assert_allclose(pruned[below], exact[below], atol=1e-12)
+        dropped += int((pruned != exact).any())
+    assert dropped > 0  # the pruning did leave obstacles out somewhere
+
+
 def test_check_accepts_a_safe_input_and_ignores_obstacles_out_of_range():
     g, model, lim = _gatekeeper("ackermann")
     x = model.state_from_pose([0.0, 0.0], 0.0, 1.0, 0.0)
