@@ -398,6 +398,15 @@ class SafetyConfig:
     qp_max_iter: int = param(50, range="[1, 100000]", doc="ProxSuite outer iteration bound per solve")
     qp_max_iter_in: int = param(50, range="[1, 100000]", doc="ProxSuite inner iteration bound per solve")
     qp_eps_abs: float = param(1e-9, range="(0, 1e-2]", doc="ProxSuite absolute tolerance")
+    # (additive, control.safety owner) the rovers' hard limits, the infeasible-QP fallback, the backup check
+    hard_state_limits: bool = param(True, doc="rovers: v in [v_min, v_max] and |steer| <= steer_max as hard per-tick "
+                                              "input bounds (control.state_limits); false: soft barriers only")
+    least_violation: bool = param(True, doc="infeasible QP: apply the input violating the obstacle rows least "
+                                            "(control.least_violation) instead of braking")
+    backup_horizon_s: float = param(3.0, unit="s", range="[0, 30]",
+                                    doc="rovers: horizon of the backup-maneuver check (control.backup); 0 disables it")
+    backup_range_m: float = param(2.0, unit="m", range="[0, 1000]",
+                                  doc="rovers: obstacles farther than this clearance are left out of the backup check")
 
     def _check(self) -> Iterator[tuple[str, str]]:
         if self.h_off < self.h_on:
