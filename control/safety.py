@@ -6,7 +6,8 @@
 
 Decision vector z = [u1, u2, delta_1..delta_ns]; the QP has n = 2 + ns variables and
 m = max_obstacles + ns inequality rows. It is built ONCE per vehicle; each tick only g, C and l change
-(``qp.update``) and the solve is warm-started from the previous result. The ProxSuite problem holds the
+(``qp.update``; for the rovers also the box on u, see hard_state_limits) and the solve is warm-started from
+the previous result. The ProxSuite problem holds the
 rows that are on at the top and only as many obstacle rows as have been needed so far (at least 4; grown,
 with a cold solve, when more switch on; ProxSuite's dense cost grows with its row count even for rows
 that are off). Cold solves start from ProxSuite's equality-constrained guess (here the unconstrained
@@ -278,7 +279,7 @@ class SafetyResult:
     recovering: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
     clearance_m: Array = field(default_factory=lambda: np.zeros(0))
     soft_h: Array = field(default_factory=lambda: np.zeros(0))
-    fallback_action: str = ""      # "", "brake" or "hold"
+    fallback_action: str = ""      # "", "least_violation", "backup", "brake" or "hold"
     dropped_obstacles: int = 0     # active obstacles beyond max_obstacles (least critical dropped)
     retried: bool = False          # a cold re-initialisation was needed
     outer_iterations: int = 0      # ProxSuite outer (proximal) iterations, <= qp_max_iter per attempt
