@@ -19,6 +19,7 @@ Asserted:
   (1 kHz), never goes below 0;
 - the rovers' state limits: v >= v_min (Assumption ass:forward_motion) and, for the Ackermann, |delta3| <=
   steer_max at every tick (no reversing, no steering past the servo: the failure this file once xfailed);
+- the ProxSuite iterations reported per tick stay within SafetyResult's documented bound;
 - forward invariance (Theorem thm:main_tv): once an obstacle row is enforced as a C3BF row with h >= 0, h of the
   true obstacle stays >= -1e-6 at every tick that follows a tick where the QP was feasible, for as long as the row
   stays on. With activation = "always" (quadrotor) every row is on from t = 0, so this is h >= -1e-6 at every tick
@@ -178,10 +179,13 @@ def test_monte_carlo_no_collision_and_invariance(c: Campaign) -> None:
           f"fallback ticks {int(r.fallback.sum())} in {int(r.fallback.any(axis=1).sum())} episodes "
           f"(QP infeasible/failed {int(qp_failed.sum())}, backup over a solved QP {int(backup.sum())}); "
           f"invariance violations {int(bad.sum())} ticks; min h in the invariance segments after feasible ticks "
-          f"{h_inv:.3g}; recovering ticks {int(r.recovering.sum())}; "
+          f"{h_inv:.3g}; recovering ticks {int(r.recovering.sum())}; max ProxSuite iterations per tick "
+          f"{int(r.iterations.max())}; "
           f"filter active in {int(r.on.any(axis=(1, 2)).sum())} episodes")
 
     assert r.on.any(axis=(1, 2)).all()  # every episode needed the filter
+    sp = veh.safety_params(cfg.run.control_rate_hz)  # SafetyResult.iterations: inner, <= 3 solves x cap x (in + 1)
+    assert r.iterations.max() <= 3 * sp.qp_max_iter * (sp.qp_max_iter_in + 1), r.iterations.max()
     if c.kind != "quadrotor":  # the rovers' limits held at every tick (true state)
         lim = veh.vehicle_limits()
         assert r.x[..., 3].min() >= lim.v_min_mps - 1e-9, r.x[..., 3].min()
