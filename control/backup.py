@@ -183,9 +183,9 @@ class Gatekeeper:
         if self._T == T:
             return
         p = self.params
-        n = max(1, int(math.ceil((p.horizon_s - T) / p.dt_s - 1e-9)))
+        n = max(1, math.ceil((p.horizon_s - T) / p.dt_s - 1e-9))
         t = np.concatenate([[0.0, T], T + p.dt_s * np.arange(1, n + 1)])
-        m = int(math.ceil(p.tail_s / p.tail_dt_s - 1e-9)) if p.tail_s > 0 else 0
+        m = math.ceil(p.tail_s / p.tail_dt_s - 1e-9) if p.tail_s > 0 else 0
         tail = t[-1] + p.tail_dt_s * np.arange(1, m + 1)
         self._T, self._t, self._t_all = T, t, np.concatenate([t, tail])
         self._t2 = np.maximum(t - T, 0.0)[None, :]              # time since the end of the current tick

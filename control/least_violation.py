@@ -24,7 +24,7 @@ are already in the box (control.state_limits). Units: rows are normalized, so si
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import proxsuite

@@ -885,7 +885,7 @@ class SafetyFilter:
     def _solve_qp(self, tick: "_Tick") -> SafetyResult:
         """The QP of the tick: exact shortcuts, ProxSuite, verification, cold retry, fallbacks."""
         prm = self.params
-        n_obs, hard = tick.n_obs, tick.hard
+        hard = tick.hard
         lo0, lo1, hi0, hi1 = self._box_f
         tol = -prm.accept_tol
         iters = outer = 0

@@ -69,7 +69,7 @@ def test_rollout_matches_the_true_dynamics_under_the_maneuver(kind, tol_m):
     a, turn = lim.accel_max_mps2, (lim.steer_max_rad if kind == "ackermann" else lim.yaw_rate_max_radps)
     x, plan = np.repeat(x0[None, :], K, 0), fam.copy()
     pos = [np.full(K, complex(*x0[:2]))]                          # after every 1 ms physics step
-    for k in range(int(math.ceil(t[-1] / T - 1e-9))):
+    for k in range(math.ceil(t[-1] / T - 1e-9)):
         if k:   # the filter's execution of a backup: advance the plan one tick, apply its first input in the box
             plan = g.continuation(plan, T)
             v = x[:, 3]
