@@ -547,7 +547,9 @@ class VehicleRunner:
             t_qp = time.perf_counter()
             res = self.safety.filter(xc, out.u, vo.obstacles)
             row["qp_us"] = (time.perf_counter() - t_qp) * 1e6
-            self._last_fallback = bool(res.fallback)
+            # Only the braking fallback arms the QP-fallback watchdog: a least-violation input or a backup
+            # maneuver is a deliberate evasion that a brake after qp_fallback_hold_s would cut short.
+            self._last_fallback = res.fallback_action in ("brake", "hold")
             if self._closing_in(vo, p, self.model.velocity(xc)):  # xc differs from x in the speed only
                 self._last_on_s = now
             if res.fallback:
