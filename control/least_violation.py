@@ -30,6 +30,8 @@ import numpy as np
 import proxsuite
 from numpy.typing import NDArray
 
+from control.qp_settings import apply_tight_settings
+
 Array = NDArray[np.float64]
 _pq = proxsuite.proxqp
 
@@ -70,16 +72,8 @@ class LeastViolation:
         qp = self._qps.get(k)
         if qp is None:
             qp = _pq.dense.QP(2 + k, 0, k, True)
-            st = qp.settings
-            st.eps_abs = self.eps_abs
-            st.eps_rel = 0.0
-            st.check_duality_gap = True
-            st.eps_duality_gap_abs = self.eps_abs
-            st.eps_duality_gap_rel = 0.0
-            st.max_iter = self.max_iter
-            st.max_iter_in = self.max_iter_in
-            st.verbose = False
-            st.initial_guess = _pq.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+            apply_tight_settings(qp, self.eps_abs, self.max_iter, self.max_iter_in,
+                                 _pq.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS)
             self._qps[k] = qp
         return qp
 

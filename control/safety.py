@@ -85,6 +85,7 @@ from control.backup import BackupParams, Gatekeeper, RoverLimits
 from control.least_violation import LeastViolation, hard_rows_feasible
 from control.limits import VehicleLimits
 from control.models import Ackermann, DoubleIntegrator, Unicycle
+from control.qp_settings import apply_tight_settings
 from control.state_limits import state_input_box
 
 Array = NDArray[np.float64]
@@ -441,16 +442,7 @@ class SafetyFilter:
         """A ProxSuite dense QP with the current capacity and the filter's settings."""
         prm = self.params
         qp = _pq.dense.QP(self.n, 0, self._cap + self.n_soft, True, _pq.dense.HessianType.Dense, self._backend)
-        st = qp.settings
-        st.eps_abs = prm.qp_eps_abs
-        st.eps_rel = 0.0
-        st.check_duality_gap = True
-        st.eps_duality_gap_abs = prm.qp_eps_abs
-        st.eps_duality_gap_rel = 0.0
-        st.max_iter = prm.qp_max_iter
-        st.max_iter_in = prm.qp_max_iter_in
-        st.verbose = False
-        st.initial_guess = _WARM
+        apply_tight_settings(qp, prm.qp_eps_abs, prm.qp_max_iter, prm.qp_max_iter_in, _WARM)
         return qp
 
     def _grow(self, k: int) -> None:
