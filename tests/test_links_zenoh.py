@@ -282,8 +282,15 @@ def test_unconfigured_bodies_are_dropped(sessions):
     async def main():
         async with PoseFeed(sub_s, DEFAULT_POSE_KEY, bodies={"only"}) as feed:
             pj = PosePublisher(pub_s)
-            await publish_until(feed, "only", lambda: (pj.publish("stranger", 1.0, (0, 0, 0)), pj.publish("only", 1.0, (0, 0, 0))))
-            await until(lambda: feed.drops["bad_key"] > 0, what="stranger dropped")
+            await publish_until(feed, "only", lambda: pj.publish("only", 1.0, (0, 0, 0)))
+            # Each key has its own lazily declared publisher, so the stranger's route is set up on its
+            # own schedule: keep putting until its first sample reaches (and is refused by) the feed.
+            deadline = time.monotonic() + WAIT_S
+            while feed.drops["bad_key"] == 0:
+                assert time.monotonic() < deadline, "no sample of the stranger reached the feed"
+                pj.publish("stranger", 1.0, (0, 0, 0))
+                await asyncio.sleep(0.02)
+            assert feed.counters["received"] > feed.counters["accepted"]
             assert "stranger" not in feed.snapshot()
 
     asyncio.run(main())
