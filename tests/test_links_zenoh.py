@@ -315,8 +315,12 @@ def test_tracks_and_vehicle_states_roundtrip(sessions):
             assert t_recv <= time.monotonic()
             st, _ = states.latest("quad")
             assert st["kind"] == "quadrotor" and st["armed"] is True and st["yaw_enu_rad"] == 0.5
-            pub_s.put("coneguard/tracks/o1", b'{"t": 1, "p_enu_m": [0, 0], "v_enu_mps": [NaN, 0]}')
-            await until(lambda: tracks.drops["non_finite"] == 1, what="NaN track dropped")
+            # a plain session put takes its own route (no declared publisher): repeat until one arrives
+            deadline = time.monotonic() + WAIT_S
+            while tracks.drops["non_finite"] == 0:
+                assert time.monotonic() < deadline, "NaN track dropped: not within the wait"
+                pub_s.put("coneguard/tracks/o1", b'{"t": 1, "p_enu_m": [0, 0], "v_enu_mps": [NaN, 0]}')
+                await asyncio.sleep(0.02)
             assert tracks.latest("o1")[0]["model"] == "circle"
             sp.close()
 

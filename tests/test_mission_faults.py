@@ -151,6 +151,9 @@ def test_infeasible_qp_falls_back_logs_it_and_keeps_the_loop_running(tmp_path: P
     assert np.max(np.linalg.norm(u - u_smc, axis=1)) > 0.0 or np.allclose(u_smc, 0.0)
 
 
+REASONS = ("empty", "bad_json", "not_object", "missing_field", "non_finite", "wrong_shape", "wrong_type")
+
+
 def test_malformed_payloads_and_nans_are_counted_and_dropped(tmp_path: Path) -> None:
     from links.pose_codec import encode_pose_json
     from links.zenoh_feed import PosePublisher, open_session
@@ -176,13 +179,22 @@ def test_malformed_payloads_and_nans_are_counted_and_dropped(tmp_path: Path) -> 
         session = await asyncio.to_thread(open_session, [app_ep], [])
         pub = PosePublisher(session)
         before = sum(app.feed.drops.values())
+
+        def all_counted() -> bool:
+            drops = app.feed.drops
+            return (sum(drops.values()) - before >= 5 * len(bad) and all(drops.get(r, 0) >= 5 for r in REASONS)
+                    and app.hub.counters["ignored"] >= 1)  # the unknown body: keep-latest, so coalesced
+
         try:
-            for _ in range(5):
+            # A fresh session's routes to the app's subscriber come up on Zenoh's schedule, so the first
+            # puts may go nowhere: send batches until every reason has been counted five times.
+            deadline = asyncio.get_running_loop().time() + 5.0
+            while not all_counted():
+                assert asyncio.get_running_loop().time() < deadline, f"drops counted: {dict(app.feed.drops)}"
                 for payload in bad:
                     pub.put_raw("post", payload)
                 pub.put_raw("ghost", encode_pose_json(1.0, (0.0, 0.0, 0.0)))  # valid, but no such body
-            await until(lambda: sum(app.feed.drops.values()) - before >= 5 * len(bad), 5.0, "drops counted")
-            await until(lambda: app.hub.counters["ignored"] >= 1, 5.0, "unknown body ignored")  # keep-latest: coalesced
+                await asyncio.sleep(0.02)
         finally:
             pub.close()
             session.close()
@@ -201,7 +213,7 @@ def test_malformed_payloads_and_nans_are_counted_and_dropped(tmp_path: Path) -> 
     r = result.vehicles[0]
     assert r.completed, r.error
     drops = result.feed_drops
-    for reason in ("empty", "bad_json", "not_object", "missing_field", "non_finite", "wrong_shape", "wrong_type"):
+    for reason in REASONS:
         assert drops.get(reason, 0) >= 5, (reason, drops)
     assert sum(drops.values()) >= 5 * len(bad)
     assert r.stats["tick_errors"] == 0 and r.stats["bad_telemetry"] >= 1
