@@ -436,12 +436,17 @@ class PosePublisher:
     ``fmt="cdr"`` imitates zenoh-bridge-ros2dds: PoseStamped CDR on ``mocap/<body>/pose``.
     """
 
-    def __init__(self, session: zenoh.Session, fmt: str = "json", key_prefix: str | None = None) -> None:
+    def __init__(self, session: zenoh.Session, fmt: str = "json", key_prefix: str | None = None,
+                 block: bool = False) -> None:
+        """``block=False`` (mocap): a full transmit queue drops the pose, since a late pose is worthless and
+        the next one supersedes it. ``block=True`` makes ``put`` wait instead (recorders, and tests that count
+        every sample)."""
         if fmt not in ("json", "cdr"):
             raise LinkConfigError(f"pose format {fmt!r} is invalid; allowed: json, cdr")
         self.fmt = fmt
         self.key_prefix = key_prefix if key_prefix is not None else ("coneguard/mocap" if fmt == "json" else "mocap")
-        self._pubs = _Publishers(session, express=True)
+        congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        self._pubs = _Publishers(session, express=True, congestion_control=congestion)
         self.sent = 0
 
     def key_for(self, body: str) -> str:

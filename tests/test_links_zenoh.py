@@ -209,7 +209,7 @@ def test_malformed_and_nan_payloads_are_counted_and_dropped(sessions):
 
     async def main():
         async with PoseFeed(sub_s, DEFAULT_POSE_KEY) as feed:
-            pj = PosePublisher(pub_s)
+            pj = PosePublisher(pub_s, block=True)  # every payload counts: none may be dropped by a full queue
             await publish_until(feed, "m1", lambda: pj.publish("m1", 0.0, (0.0, 0.0, 0.0)))
             bad = [
                 b"not json",
