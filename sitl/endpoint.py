@@ -100,6 +100,10 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
         self.target: Addr | None = None
         self.peers: OrderedDict[Addr, float] = OrderedDict()
         self.local_addr: Addr | None = None
+        # Fault injection: while True the radio is "out of range": every datagram in either direction is
+        # lost (counted as rx_link_down / tx_link_down). Outgoing packets still take a sequence number, so
+        # the receiver sees the gap as packet loss, as it would on a real link.
+        self.link_down = False
 
     # -- lifecycle ------------------------------------------------------------------------------
     async def open(self, host: str, port: int, target: Addr | None, allow_non_loopback: bool = False) -> Addr:
@@ -131,6 +135,9 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
 
     # -- receive --------------------------------------------------------------------------------
     def datagram_received(self, data: bytes, addr: Addr) -> None:
+        if self.link_down:
+            self.counters["rx_link_down"] += 1
+            return
         self.counters["rx_datagrams"] += 1
         try:
             self._frame(data, addr)
@@ -250,6 +257,9 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
         if not dests:
             return
         buf = self.pack(msg)
+        if self.link_down:
+            self.counters["tx_link_down"] += len(dests)
+            return
         for dest in dests:
             if self.transport.get_write_buffer_size() > MAX_TX_BUFFER_BYTES:
                 self.counters["tx_dropped"] += 1

@@ -258,6 +258,13 @@ class EmulatedVehicle:
     def close(self) -> None:
         self.endpoint.close()
 
+    def set_link_down(self, down: bool) -> None:
+        """Fault injection: lose every datagram to and from this vehicle while ``down`` (a radio out of
+        range); the physics and the autopilot's own failsafes (offboard loss, GUIDED timeout) run on."""
+        if bool(down) != self.endpoint.link_down:
+            self.endpoint.link_down = bool(down)
+            self.events.emit("link_down" if down else "link_up")
+
     @property
     def port(self) -> int:
         """The port a client uses: the target port (connect) or the bound port (listen)."""
