@@ -9,7 +9,10 @@
 * malformed Zenoh payloads and NaNs (and a NaN MAVLink position): counted and dropped, flight unaffected
   (that flight's mocap speaks ROS 2 PoseStamped CDR, the zenoh-bridge-ros2dds format);
 * the app process is SIGKILLed mid-flight: its flight log is readable up to the last flushed tick and
-  the emulator's own offboard-loss failsafe takes the vehicle to Hold.
+  the emulator's own offboard-loss failsafe takes the vehicle to Hold;
+* the radio goes out of range for 3 s (every datagram lost both ways): the app brakes, holds and declares
+  the link lost, the vehicle fails safe on its own; when the link returns the app resumes only if
+  ``resume_after_link_loss`` allows it, else that vehicle's mission ends.
 """
 
 from __future__ import annotations
@@ -317,3 +320,63 @@ def test_sigkill_mid_flight_leaves_a_readable_log_and_the_emulator_holds(tmp_pat
     assert np.all(np.isfinite(data["t_mono_s"]))
     meta = json.loads((Path(out["log"]).parent / "meta.json").read_text())
     assert meta["vehicle"] == "quad"
+
+
+@pytest.mark.parametrize("resume", [True, False], ids=["resume-allowed", "resume-refused"])
+def test_link_outage_holds_then_resumes_only_if_allowed(tmp_path: Path, resume: bool) -> None:
+    """The radio goes out of range for 3 s (every datagram lost both ways), then comes back.
+
+    During the outage the app brakes, then asks for HOLD (the command is lost) and declares the link lost;
+    the vehicle's own offboard-loss failsafe (PX4 COM_OF_LOSS_T = 1 s) takes it to Hold. When the link
+    returns: with ``resume_after_link_loss`` the app re-enters OFFBOARD and tracks to the end; without it
+    the mission of that vehicle ends (land, disarm)."""
+    cfg = mission([vehicle("quad", "quadrotor", "px4", (0.0, 0.0), failsafe={"resume_after_link_loss": resume})],
+                  duration_s=14.0, log_dir=tmp_path, app={"land_timeout_s": 8.0})
+    marks: dict[str, float] = {}
+
+    async def during(em, app) -> None:
+        await track_phase(app, "quad")
+        runner = app.runners[0]
+        await until(lambda: runner.status.t_track_s > 2.0, 10.0, "2 s of tracking")
+        ev = em.vehicle("quad")
+        ev.set_link_down(True)
+        t_down = time.monotonic()
+        seen = {"lost_after_s": lambda: "link_lost" in runner.fs.conditions,   # the app's watchdog
+                "vehicle_hold_after_s": lambda: ev.mode_name == "LOITER"}       # the vehicle's own failsafe
+        while len(marks) < len(seen):
+            assert time.monotonic() - t_down < 4.0, f"not within 4 s of the outage: {set(seen) - set(marks)}"
+            for name, cond in seen.items():
+                if name not in marks and cond():
+                    marks[name] = time.monotonic() - t_down
+            await asyncio.sleep(0.005)
+        await asyncio.sleep(max(0.0, 3.0 - (time.monotonic() - t_down)))
+        marks["rx_lost"] = ev.counters["rx_link_down"]
+        ev.set_link_down(False)
+        t_up = time.monotonic()
+        if resume:
+            await until(lambda: ev.mode_name == "OFFBOARD", 5.0, "OFFBOARD entered again")
+            marks["resumed_after_s"] = time.monotonic() - t_up
+
+    result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during, timeout_s=90.0))
+    r = result.vehicles[0]
+    # link_timeout_s = 2 s without a HEARTBEAT; they come at 1 Hz, so the last one came up to 1 s before the outage
+    assert 1.0 <= marks["lost_after_s"] <= 2.0 + 0.3, marks
+    # COM_OF_LOSS_T = 1 s after the last setpoint, which left the app up to one 20 ms tick before the outage
+    assert 1.0 - 0.05 <= marks["vehicle_hold_after_s"] <= 1.0 + 0.5, marks
+    assert marks["rx_lost"] > 100  # the app kept streaming (its setpoints at 50 Hz) into the outage
+    data = read_flightlog(r.run_dir / "flight.csv")
+    fs = [str(f) for f in data["failsafe"]]
+    assert any(f.startswith("brake:") for f in fs) and any(f.startswith("hold:") and "link_lost" in f for f in fs)
+    assert r.stats["tick_errors"] == 0 and r.stats["holds"] >= 1
+    events = [e["event"] for e in em.vehicle("quad").events]
+    assert events.index("link_down") < events.index("failsafe") < events.index("link_up")
+    if resume:
+        assert r.completed, r.error
+        assert r.stats["offboard_entries"] == 2 and marks["resumed_after_s"] < 2.0, marks
+        # tracking after the return: the flight log's last seconds are back on the circle
+        t, err = data["t_s"], np.hypot(data["e1_x_m"], data["e1_y_m"])
+        assert float(np.max(err[t > t[-1] - 2.0])) < 0.15
+    else:
+        assert not r.completed and "cleared but resume_after_link_loss is false" in r.error, r.error
+        assert r.stats["offboard_entries"] == 1
+    assert not em.vehicle("quad").armed and em.sim("quad").on_ground  # landed and disarmed either way
