@@ -47,7 +47,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -184,7 +184,7 @@ def _daqp_solve(H, g, C, l, lbox, ubox) -> tuple[np.ndarray, int]:
 
 
 def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool = True,
-             always_solve: bool = False) -> Timings:
+             always_solve: bool = False, backup_horizon_s: float | None = None) -> Timings:
     """Closed loop with our filter (timed), then the recorded QPs replayed through the baselines (timed).
 
     Replaying instead of interleaving keeps cvxpy's large working set from evicting ours from the caches
@@ -196,6 +196,8 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
     params = SafetyParams(gamma=1.0, rho=1e3, d_bar=0.1, max_obstacles=n_obs, activation="approaching",
                           sensing_radius_m=2.0, control_period_s=CONTROL_PERIOD_S,
                           skip_qp_if_nominal_safe=not always_solve)
+    if backup_horizon_s is not None:  # rovers: the backup-maneuver check's horizon (0 switches it off)
+        params = replace(params, backup_horizon_s=backup_horizon_s)
     filt = SafetyFilter(model, InputBox.from_limits(lim, kind), params, ROBOT_RADIUS_M, lim)
     smc = SlidingModeController(model, SMCParams(K=1.0))
     ref, paths, phase = scene(n_obs, seed)
@@ -274,14 +276,15 @@ HEADER = (f"{'N':>4} {'ours':>14} {'ours/QP':>14} {'cvxpy+OSQP':>15} {'DAQP':>13
           f" {'dOSQP':>7} {'dDAQP':>7}")
 
 
-def bench_kind(kind: str, sizes: list[int], ticks: int, seed: int) -> tuple[dict[str, object], list[str]]:
+def bench_kind(kind: str, sizes: list[int], ticks: int, seed: int, backup_horizon_s: float | None = None
+               ) -> tuple[dict[str, object], list[str]]:
     """One vehicle kind: the per-size JSON entries and the table lines."""
     skip = SKIP_TICKS
     out: dict[str, object] = {"kind": kind, "ticks": ticks, "sizes": {}}
     lines = [f"{kind}: median / p99 us per tick"]
     for n in sizes:
-        tq = run_size(kind, n, ticks, seed, baselines=True, always_solve=True)
-        tm = run_size(kind, n, ticks, seed, baselines=False)
+        tq = run_size(kind, n, ticks, seed, baselines=True, always_solve=True, backup_horizon_s=backup_horizon_s)
+        tm = run_size(kind, n, ticks, seed, baselines=False, backup_horizon_s=backup_horizon_s)
         ours, ours_qp = _stats(tm.ours, skip), _stats(tq.ours, skip)
         cvx, dq = _stats(tq.cvx, skip), _stats(tq.daqp, skip)
         entry = {
@@ -327,11 +330,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ticks", type=int, default=1500, help="control ticks per obstacle count (50 Hz)")
     ap.add_argument("--sizes", default=",".join(map(str, DEFAULT_SIZES)), help="comma-separated obstacle counts")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--backup-horizon", type=float, default=None, metavar="S",
+                    help="rovers: horizon of the backup-maneuver check in s (default: the filter's, 3; 0 switches it "
+                         "off to time the QP path alone)")
     args = ap.parse_args(argv)
     try:
         sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     except ValueError:
         ap.error(f"--sizes must be comma-separated integers, got {args.sizes!r}")
+    if args.backup_horizon is not None and not (math.isfinite(args.backup_horizon) and args.backup_horizon >= 0):
+        ap.error(f"--backup-horizon must be a finite number of seconds >= 0, got {args.backup_horizon}")
     if not sizes or min(sizes) < 1 or args.ticks < 100:
         ap.error("--sizes must be positive integers and --ticks >= 100")
     kinds = KINDS if args.kind == "all" else (args.kind,)
@@ -342,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
           " dOSQP, dDAQP: max |u - u_ours|", flush=True)
     results = {}
     for kind in kinds:
-        out, lines = bench_kind(kind, sizes, args.ticks, args.seed)
+        out, lines = bench_kind(kind, sizes, args.ticks, args.seed, args.backup_horizon)
         results[kind] = out
         print("\n".join([lines[0], HEADER] + lines[1:]), flush=True)
     if args.json:
