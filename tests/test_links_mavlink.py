@@ -571,6 +571,61 @@ def test_serial_url_over_a_pty():
     run(main())
 
 
+def test_serial_device_unplugged_and_replugged_is_reopened(tmp_path):
+    """A USB radio unplugged mid-flight: the port is closed (not spun on at 100 % CPU), sends are counted
+    and dropped, and when a device appears again under the same name the link re-opens it and traffic
+    flows both ways. The device name is a symlink to a pty, re-pointed at a new pty for the replug."""
+    pytest.importorskip("serial")
+
+    def heartbeat(custom_mode: int) -> bytes:
+        return mav.MAVLink_heartbeat_message(2, 12, 1, custom_mode, 4, 3).pack(mav.MAVLink(None, 1, 1))
+
+    async def gcs_heartbeat(master: int) -> Any:
+        parser = mav.MAVLink(None)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + WAIT_S
+        while loop.time() < deadline:
+            for m in parser.parse_buffer(await read_fd(master)) or []:
+                if m.get_type() == "HEARTBEAT":
+                    return m
+        raise AssertionError("no GCS heartbeat on the serial port")
+
+    async def main():
+        dev = tmp_path / "ttyRADIO"
+        m1, s1 = os.openpty()
+        os.symlink(os.ttyname(s1), dev)
+        m2 = s2 = -1
+        try:
+            async with MavlinkLink(f"serial://{dev}:57600", heartbeat_period_s=0.05) as gcs:
+                tr = gcs._transport
+                v = gcs.vehicle(1)
+                os.write(m1, heartbeat(px4_custom_mode(6)))
+                await v.wait_heartbeat()
+                assert v.mode == "OFFBOARD" and (await gcs_heartbeat(m1)).type == mav.MAV_TYPE_GCS
+                os.close(m1)  # unplugged: the device node's other end is gone
+                os.close(s1)
+                m1 = s1 = -1
+                await until(lambda: tr.disconnects == 1, what="the loss noticed")
+                assert not tr.connected
+                cpu0, dropped0 = time.process_time(), tr.dropped
+                await asyncio.sleep(1.0)
+                assert time.process_time() - cpu0 < 0.5, "the loop spins on a dead port"  # the old code: ~1.0
+                assert tr.dropped > dropped0 + 5  # the link's 20 Hz heartbeats, counted while the port is gone
+                m2, s2 = os.openpty()  # replugged: a new node under the same name
+                os.symlink(os.ttyname(s2), tmp_path / "new")
+                os.replace(tmp_path / "new", dev)
+                await until(lambda: tr.reconnects == 1, timeout_s=3.0, what="the port re-opened")
+                assert tr.connected and (await gcs_heartbeat(m2)).type == mav.MAV_TYPE_GCS
+                os.write(m2, heartbeat(px4_custom_mode(4, 3)))  # AUTO.LOITER, from the vehicle on the new port
+                await until(lambda: v.mode == "HOLD", what="the vehicle heard again")
+        finally:
+            for fd in (m1, s1, m2, s2):
+                if fd >= 0:
+                    os.close(fd)
+
+    run(main())
+
+
 def test_arducopter_accel_with_altitude_uses_accel_only_and_an_altitude_loop():
     """ArduCopter GUIDED rejects mixed pos/accel groups (MAVLINK.md A.4): z comes from a PD loop."""
 

@@ -200,11 +200,20 @@ class UdpTransport(Transport):
 
 
 class SerialTransport(Transport):
-    """pyserial port read through the loop's reader callback (POSIX)."""
+    """pyserial port read through the loop's reader callback (POSIX), re-opened when it goes away.
+
+    A USB telemetry radio or flight controller that is unplugged (or resets) makes the port return EOF or
+    EIO forever: left registered, the reader callback would spin the loop at 100 % CPU. Instead the port is
+    closed (``disconnects`` += 1) and re-opened every ``REOPEN_PERIOD_S`` until the device is back
+    (``reconnects`` += 1); meanwhile :meth:`send` drops and counts (``dropped``), so the app's ticks go on
+    and its watchdogs see the loss as a HEARTBEAT / telemetry age. Only :meth:`close` ends it.
+    """
 
     READ_CHUNK = 4096
     #: bytes waiting for a slow serial port before new packets are dropped (~1 s at 57600 baud)
     MAX_PENDING_BYTES = 8192
+    #: how often a lost port is tried again
+    REOPEN_PERIOD_S = 0.5
 
     def __init__(self, url: LinkUrl, on_data: OnData) -> None:
         self.url = url
@@ -212,35 +221,99 @@ class SerialTransport(Transport):
         self._ser: Any = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._out = bytearray()
+        self._closed = False
+        self._reopen_task: asyncio.Task[None] | None = None
         self.errors = 0
         self.dropped = 0
+        self.disconnects = 0
+        self.reconnects = 0
+        self.last_error = ""
+
+    @property
+    def connected(self) -> bool:
+        """The port is open (False while it is lost and being re-opened, and after close)."""
+        return self._ser is not None
+
+    def _open_port(self) -> None:
+        import serial  # lazily: only serial links need pyserial
+
+        try:
+            ser = serial.Serial(self.url.device, self.url.baud, timeout=0, write_timeout=0)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise LinkError(f"cannot open serial port {self.url.device} at {self.url.baud} baud: {exc}") from exc
+        self._ser = ser
+        assert self._loop is not None
+        self._loop.add_reader(ser.fileno(), self._readable)
 
     async def open(self) -> None:
         try:
-            import serial  # lazily: only serial links need pyserial
+            import serial  # noqa: F401 - lazily: only serial links need pyserial
         except ImportError as exc:
             raise LinkConfigError(f"link url {self.url}: serial links need pyserial (pip install pyserial)") from exc
-        try:
-            self._ser = serial.Serial(self.url.device, self.url.baud, timeout=0, write_timeout=0)
-        except (serial.SerialException, OSError, ValueError) as exc:
-            raise LinkError(f"cannot open serial port {self.url.device} at {self.url.baud} baud: {exc}") from exc
         self._loop = asyncio.get_running_loop()
-        self._loop.add_reader(self._ser.fileno(), self._readable)
+        self._open_port()
+
+    def _release_port(self) -> None:
+        ser, self._ser = self._ser, None
+        if ser is None:
+            return
+        if self._loop is not None:
+            try:
+                self._loop.remove_reader(ser.fileno())
+                self._loop.remove_writer(ser.fileno())
+            except (ValueError, RuntimeError, OSError):
+                pass
+        try:
+            ser.close()
+        except OSError:
+            pass
+
+    def _lost(self, why: str) -> None:
+        """The device went away: close it, drop what was queued for it, and start re-opening it."""
+        if self._ser is None or self._closed:
+            return
+        self.errors += 1
+        self.disconnects += 1
+        self.last_error = why
+        self._release_port()
+        self._out.clear()
+        assert self._loop is not None
+        self._reopen_task = self._loop.create_task(self._reopen())
+
+    async def _reopen(self) -> None:
+        while not self._closed:
+            await asyncio.sleep(self.REOPEN_PERIOD_S)
+            if self._closed:
+                return
+            try:
+                self._open_port()
+            except LinkError as exc:
+                self.last_error = str(exc)
+                continue
+            self.reconnects += 1
+            return
 
     def _readable(self) -> None:
+        if self._ser is None:
+            return
         try:
             data = os.read(self._ser.fileno(), self.READ_CHUNK)
-        except BlockingIOError:
+        except (BlockingIOError, InterruptedError):
             return
-        except OSError:
-            self.errors += 1
+        except OSError as exc:
+            self._lost(f"read: {exc}")
             return
-        if data:
-            self.on_data(data, None)
+        if not data:
+            self._lost("read: end of file (device gone)")
+            return
+        self.on_data(data, None)
 
     def send(self, data: bytes, addr: Addr | None = None) -> None:
-        if self._ser is None:
+        if self._closed:
             raise LinkError(f"link {self.url} is closed")
+        if self._ser is None:
+            self.dropped += 1  # lost, re-opening: counted like a full buffer, never raised into a tick
+            return
         if self._out:
             # a previous packet is still draining: queue whole packets, bounded, never block
             if len(self._out) + len(data) > self.MAX_PENDING_BYTES:
@@ -250,10 +323,10 @@ class SerialTransport(Transport):
             return
         try:
             n = os.write(self._ser.fileno(), data)
-        except BlockingIOError:
+        except (BlockingIOError, InterruptedError):
             n = 0
-        except OSError:
-            self.errors += 1
+        except OSError as exc:
+            self._lost(f"write: {exc}")
             return
         if n < len(data):
             # keep the rest so the packet is not cut in half on the wire
@@ -262,27 +335,25 @@ class SerialTransport(Transport):
             self._loop.add_writer(self._ser.fileno(), self._writable)
 
     def _writable(self) -> None:
+        if self._ser is None:
+            return
         try:
             n = os.write(self._ser.fileno(), self._out)
-        except BlockingIOError:
+        except (BlockingIOError, InterruptedError):
             return
-        except OSError:
-            self.errors += 1
-            n = len(self._out)
+        except OSError as exc:
+            self._lost(f"write: {exc}")
+            return
         del self._out[:n]
         if not self._out and self._loop is not None:
             self._loop.remove_writer(self._ser.fileno())
 
     def close(self) -> None:
-        if self._ser is not None:
-            if self._loop is not None:
-                try:
-                    self._loop.remove_reader(self._ser.fileno())
-                    self._loop.remove_writer(self._ser.fileno())
-                except (ValueError, RuntimeError):
-                    pass
-            self._ser.close()
-            self._ser = None
+        self._closed = True
+        if self._reopen_task is not None:
+            self._reopen_task.cancel()
+            self._reopen_task = None
+        self._release_port()
 
 
 async def open_transport(url: LinkUrl, on_data: OnData) -> Transport:
