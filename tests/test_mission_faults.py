@@ -12,7 +12,8 @@
   the emulator's own offboard-loss failsafe takes the vehicle to Hold;
 * the radio goes out of range for 3 s (every datagram lost both ways): the app brakes, holds and declares
   the link lost, the vehicle fails safe on its own; when the link returns the app resumes only if
-  ``resume_after_link_loss`` allows it, else that vehicle's mission ends.
+  ``resume_after_link_loss`` allows it, else that vehicle's mission ends (quadrotor, PX4); an ArduRover car
+  is stopped by ArduPilot's guided timeout and, resumed, drives back to its path.
 """
 
 from __future__ import annotations
@@ -380,3 +381,37 @@ def test_link_outage_holds_then_resumes_only_if_allowed(tmp_path: Path, resume: 
         assert not r.completed and "cleared but resume_after_link_loss is false" in r.error, r.error
         assert r.stats["offboard_entries"] == 1
     assert not em.vehicle("quad").armed and em.sim("quad").on_ground  # landed and disarmed either way
+
+
+def test_rover_link_outage_stops_it_and_tracking_resumes_from_where_it_is(tmp_path: Path) -> None:
+    """ArduRover car, radio out for 4 s: the car runs on its last GUIDED target until ArduPilot's own
+    3 s guided timeout stops it; the app resumes (allowed), drives back from ~2 m off the path and tracks
+    as before."""
+    cfg = mission([vehicle("car", "ackermann", "ardupilot", (0.0, 0.0), failsafe={"resume_after_link_loss": True})],
+                  duration_s=20.0, log_dir=tmp_path)
+    marks: dict[str, float] = {}
+
+    async def during(em, app) -> None:
+        await track_phase(app, "car")
+        runner = app.runners[0]
+        await until(lambda: runner.status.t_track_s > 3.0, 10.0, "3 s of tracking")
+        ev = em.vehicle("car")
+        ev.set_link_down(True)
+        await asyncio.sleep(4.0)
+        marks["speed_at_return"] = float(np.hypot(*em.sim("car").v_enu_mps[:2]))
+        ev.set_link_down(False)
+        marks["t_up"] = runner.status.t_track_s
+
+    result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during, timeout_s=90.0))
+    r = result.vehicles[0]
+    assert r.completed, r.error
+    assert r.stats["offboard_entries"] == 2 and r.stats["tick_errors"] == 0
+    assert marks["speed_at_return"] < 0.02, marks  # stopped by the autopilot's guided timeout, not by us
+    events = [e["event"] for e in em.vehicle("car").events]
+    assert events.index("link_down") < events.index("guided_timeout") < events.index("link_up")
+    data = read_flightlog(r.run_dir / "flight.csv")
+    t, err = data["t_s"], np.hypot(data["e1_x_m"], data["e1_y_m"])
+    after = t > marks["t_up"]
+    assert float(np.nanmax(err[after])) > 1.0  # it really was far off the path when the link came back
+    end = t > np.nanmax(t) - 5.0
+    assert float(np.nanmax(err[end])) < 0.05, float(np.nanmax(err[end]))  # and tracks as before the outage
