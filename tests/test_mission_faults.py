@@ -323,6 +323,16 @@ def test_sigkill_mid_flight_leaves_a_readable_log_and_the_emulator_holds(tmp_pat
     assert meta["vehicle"] == "quad"
 
 
+async def cut_the_link(em, app, name: str, after_tracking_s: float):
+    """Once ``name`` has tracked for ``after_tracking_s``, put its radio out of range; returns (runner, vehicle)."""
+    await track_phase(app, name)
+    runner = next(r for r in app.runners if r.v.name == name)
+    await until(lambda: runner.status.t_track_s > after_tracking_s, 10.0, f"{after_tracking_s} s of tracking")
+    ev = em.vehicle(name)
+    ev.set_link_down(True)
+    return runner, ev
+
+
 @pytest.mark.parametrize("resume", [True, False], ids=["resume-allowed", "resume-refused"])
 def test_link_outage_holds_then_resumes_only_if_allowed(tmp_path: Path, resume: bool) -> None:
     """The radio goes out of range for 3 s (every datagram lost both ways), then comes back.
@@ -336,11 +346,7 @@ def test_link_outage_holds_then_resumes_only_if_allowed(tmp_path: Path, resume: 
     marks: dict[str, float] = {}
 
     async def during(em, app) -> None:
-        await track_phase(app, "quad")
-        runner = app.runners[0]
-        await until(lambda: runner.status.t_track_s > 2.0, 10.0, "2 s of tracking")
-        ev = em.vehicle("quad")
-        ev.set_link_down(True)
+        runner, ev = await cut_the_link(em, app, "quad", after_tracking_s=2.0)
         t_down = time.monotonic()
         seen = {"lost_after_s": lambda: "link_lost" in runner.fs.conditions,   # the app's watchdog
                 "vehicle_hold_after_s": lambda: ev.mode_name == "LOITER"}       # the vehicle's own failsafe
@@ -392,11 +398,7 @@ def test_rover_link_outage_stops_it_and_tracking_resumes_from_where_it_is(tmp_pa
     marks: dict[str, float] = {}
 
     async def during(em, app) -> None:
-        await track_phase(app, "car")
-        runner = app.runners[0]
-        await until(lambda: runner.status.t_track_s > 3.0, 10.0, "3 s of tracking")
-        ev = em.vehicle("car")
-        ev.set_link_down(True)
+        runner, ev = await cut_the_link(em, app, "car", after_tracking_s=3.0)
         await asyncio.sleep(4.0)
         marks["speed_at_return"] = float(np.hypot(*em.sim("car").v_enu_mps[:2]))
         ev.set_link_down(False)
