@@ -87,7 +87,7 @@ def bench_mocap(n_bodies: int, ticks: int) -> dict[str, Any]:
     from links.zenoh_feed import open_session
     from sitl.endpoint import free_loopback_port
     from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings
-    from sitl.scripted import Circle
+    from sim.scripted import Circle
 
     ep = f"tcp/127.0.0.1:{free_loopback_port(socket.SOCK_STREAM)}"
     obstacles = [MocapObstacle(f"b{i}", 0.2, Circle((0.0, 0.0), 1.0 + i, 0.3)) for i in range(n_bodies)]
@@ -237,7 +237,7 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0) -> di
     from sitl.endpoint import free_loopback_port
     from sitl.flavours import StreamDefaults
     from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings
-    from sitl.scripted import Circle
+    from sim.scripted import Circle
 
     zep = f"tcp/127.0.0.1:{free_loopback_port(socket.SOCK_STREAM)}"
     obstacles = [MocapObstacle(f"obst{i}", 0.2, Circle((0.0, 0.0), 1.0 + i, 0.3)) for i in range(3)]

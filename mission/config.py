@@ -776,7 +776,7 @@ class ObstacleConfig:
     source: str = param("scripted", choices=("scripted", "zenoh"), doc="scripted motion, or a track from Zenoh")
     key: str = param("", doc="Zenoh key of the pose samples (default coneguard/mocap/<name>/pose)")
     motion: str = param("none", choices=("constant_velocity", "circle", "waypoints", "static", "none"),
-                        doc="scripted motion (sitl.scripted.from_spec); 'none' only with source = 'zenoh'")
+                        doc="scripted motion (sim.scripted.from_spec); 'none' only with source = 'zenoh'")
     estimator: str = param("auto", choices=("auto", "constant_velocity", "circle", "truth"),
                            doc="obstacle motion model of the tracker; truth (simulate only) bypasses the estimator")
 
@@ -791,12 +791,12 @@ class ObstacleConfig:
         return self.key or f"coneguard/mocap/{self.name}/pose"
 
     def motion_spec(self) -> dict[str, Any]:
-        """The table for ``sitl.scripted.from_spec``."""
+        """The table for ``sim.scripted.from_spec``."""
         common = {f.name for f in dataclasses.fields(ObstacleConfig)} - {"motion"}
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in common}
 
     def make_motion(self) -> Any:
-        from sitl.scripted import from_spec
+        from sim.scripted import from_spec
 
         return from_spec(self.motion_spec())
 

@@ -5,7 +5,7 @@ One control tick (``run.control_rate_hz``, zero-order hold until the next tick):
     measured state (truth + optional noise) --> control.smc (Eq. eqn:control_law_simplified) --> u_smc
     obstacle tracks (control.obstacles fed with mocap samples, or the truth) --> control.safety (Eq. eq:main_qp_tv)
     u* --> true native dynamics (control.models ``native_dynamics``, Eq. eqn: sys with w = u* + d)
-           integrated with sitl.physics RK4 at ``run.physics_rate_hz`` (>= 1 kHz), d(t) matched, ||d||_inf <= d_bar
+           integrated with sim.physics RK4 at ``run.physics_rate_hz`` (>= 1 kHz), d(t) matched, ||d||_inf <= d_bar
 
 The loop is the pure function :func:`simulate_batch` over a BATCH of independent episodes of one vehicle:
 the physics, the disturbance and the SMC are vectorized over the leading episode axis; the QP (one
@@ -25,9 +25,9 @@ import argparse
 import csv
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -38,8 +38,8 @@ from control.safety import InputBox, SafetyFilter
 from control.smc import SlidingModeController
 from mission.config import MissionConfig, MocapConfig, RunConfig, VehicleConfig, load_config
 from mission.metrics import compute_metrics
-from sitl.physics import MatchedDisturbance, rk4_step
-from sitl.scripted import Circle, ConstantVelocity, ObstacleMotion, Static
+from sim.physics import Disturbance, SinusoidDisturbance, rk4_step
+from sim.scripted import ObstacleMotion, motion_states
 
 Array = NDArray[np.float64]
 
@@ -70,48 +70,6 @@ class Episode:
 
     x0: Array
     obstacles: tuple[ObstacleTruth, ...] = ()
-
-
-class Disturbance(Protocol):
-    """Matched disturbance of a batch: d(t, x) -> (B, 2) with ||d||_inf <= d_bar (x: (B, n) true states)."""
-
-    def __call__(self, t_s: float, x: Array) -> Array: ...
-
-
-@dataclass
-class SinusoidDisturbance:
-    """sitl.physics.MatchedDisturbance (seeded sinusoids plus bounded noise) over a batch of B episodes."""
-
-    d_bar: float
-    batch: int
-    seed: int = 0
-    _d: MatchedDisturbance = field(init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        self._d = MatchedDisturbance(self.d_bar, dim=2, seed=self.seed, shape=(self.batch,))
-
-    def __call__(self, t_s: float, x: Array) -> Array:
-        return self._d(t_s)
-
-
-@dataclass
-class SquareDisturbance:
-    """Bang-bang disturbance: every component is +-d_bar at all times (seeded random switching phases),
-    so ||d||_inf = d_bar always (the Monte Carlo runs at the bound, not merely below it)."""
-
-    d_bar: float
-    batch: int
-    seed: int = 0
-    freq_range_hz: tuple[float, float] = (0.2, 2.0)
-
-    def __post_init__(self) -> None:
-        rng = np.random.default_rng(self.seed)
-        self._f = rng.uniform(*self.freq_range_hz, size=(self.batch, 2))
-        self._phi = rng.uniform(0.0, 2.0 * np.pi, size=(self.batch, 2))
-
-    def __call__(self, t_s: float, x: Array) -> Array:
-        s = np.sin(2.0 * np.pi * self._f * t_s + self._phi)
-        return self.d_bar * np.where(s >= 0.0, 1.0, -1.0)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -186,26 +144,6 @@ class SimResult:
 # Obstacle truth, vectorized in time
 # --------------------------------------------------------------------------------------------------
 
-def motion_states(motion: ObstacleMotion, t_s: Array) -> tuple[Array, Array, Array]:
-    """(p, v, a) of a scripted motion at an array of times, each (K, 2); closed forms where known."""
-    t = np.asarray(t_s, float)
-    if isinstance(motion, Circle):
-        th = motion.omega_radps * t + motion.theta0_rad
-        e = np.stack([np.cos(th), np.sin(th)], -1)
-        de = np.stack([-np.sin(th), np.cos(th)], -1)
-        c = np.asarray(motion.center_enu_m, float)
-        w, r = motion.omega_radps, motion.radius_m
-        return c + r * e, r * w * de, -r * w * w * e
-    if isinstance(motion, ConstantVelocity):
-        p0, v = np.asarray(motion.p0_enu_m, float), np.asarray(motion.v_enu_mps, float)
-        return p0 + v * t[:, None], np.broadcast_to(v, (t.size, 2)).copy(), np.zeros((t.size, 2))
-    if isinstance(motion, Static):
-        p = np.asarray(motion.p_enu_m, float)
-        return np.broadcast_to(p, (t.size, 2)).copy(), np.zeros((t.size, 2)), np.zeros((t.size, 2))
-    states = [motion.state(float(tk)) for tk in t]
-    return tuple(np.array([s[i] for s in states]).reshape(t.size, 2) for i in range(3))  # type: ignore[return-value]
-
-
 def _truth_grid(episodes: Sequence[Episode], t_s: Array, m: int) -> tuple[Array, Array, Array]:
     """True obstacle (p, v, a) on a time grid: (B, K, M, 2), NaN where an episode has fewer obstacles."""
     out = np.full((3, len(episodes), t_s.size, m, 2), np.nan)
@@ -279,7 +217,7 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
     ``safety_filter=False`` applies u_smc clipped to the input box instead of u*, without building or calling
     the QP (to show that a scenario is a genuine collision course: without the filter the disks overlap).
 
-    ``disturbance`` defaults to the seeded sinusoid-plus-noise d(t) of sitl.physics with the vehicle's
+    ``disturbance`` defaults to the seeded sinusoid-plus-noise d(t) of sim.physics with the vehicle's
     ``disturbance.d_bar``; ``mocap`` (rate, noise, dropout) feeds the estimators of non-truth obstacles.
     """
     if not episodes:

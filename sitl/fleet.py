@@ -25,7 +25,7 @@ noise_v_std_mps = 0.0
 [[obstacles]]
 name = "obst1"
 radius_m = 0.3
-motion = "circle"               # + the keys of sitl.scripted.from_spec for that motion
+motion = "circle"               # + the keys of sim.scripted.from_spec for that motion
 center_enu_m = [2.5, 1.75]
 path_radius_m = 0.8
 omega_radps = 0.2
@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any, Literal, Mapping
 
 from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings, check_body_name
-from sitl.scripted import ObstacleMotion, from_spec
+from sim.scripted import ObstacleMotion, from_spec
 from sitl.vehicle import SimVehicleParams
 
 PX4_BASE_PORT = 14540
@@ -91,7 +91,7 @@ class FleetVehicle:
 
 @dataclass(frozen=True)
 class FleetObstacle:
-    """A scripted obstacle: its motion table is kept as given (``sitl.scripted.from_spec`` builds it)."""
+    """A scripted obstacle: its motion table is kept as given (``sim.scripted.from_spec`` builds it)."""
 
     name: str
     radius_m: float

@@ -1,7 +1,7 @@
 """The emulated vehicle: the paper's true native models with autopilot inner loops, a matched
 disturbance and sensor noise. Everything here is ENU, SI units, radians; no MAVLink, no clock.
 
-Models (``control.models``), integrated with :func:`sitl.physics.rk4_step` at ``physics_rate_hz``:
+Models (``control.models``), integrated with :func:`sim.physics.rk4_step` at ``physics_rate_hz``:
 
 - quadrotor in altitude hold: ``DoubleIntegrator`` in xy (Eq. ``eqn: sys`` with f_v = 0, h_v = I)
   driven by the *achieved* acceleration a_act plus the matched disturbance d, where a_act follows
@@ -12,7 +12,7 @@ Models (``control.models``), integrated with :func:`sitl.physics.rk4_step` at ``
 - differential drive: ``Unicycle.native_dynamics`` (Eq. ``eqn: converted unicycle model``),
   w = u + d with u = [v_dot, theta_dot].
 
-The disturbance is :class:`sitl.physics.MatchedDisturbance` (||d||_inf <= d_bar, seeded) on the two
+The disturbance is :class:`sim.physics.MatchedDisturbance` (||d||_inf <= d_bar, seeded) on the two
 u channels. Physical actuator limits (steering rate and angle stop, wheel speeds) saturate the
 *total* input u + d: a servo cannot slew faster because of a model error.
 
@@ -31,7 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from control.models import Ackermann, DoubleIntegrator, Unicycle
 from sitl import inner_loops as il
-from sitl.physics import GaussianNoise, MatchedDisturbance, rk4_step
+from sim.physics import GaussianNoise, MatchedDisturbance, rk4_step
 
 Array = NDArray[np.float64]
 VehicleKind = Literal["quadrotor", "ackermann", "diffdrive"]

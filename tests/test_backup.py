@@ -2,7 +2,7 @@
 filter uses when the rovers' real limits make the C3BF-QP infeasible or myopic. Real ProxSuite, real models.
 
 The rollouts are checked against the true native dynamics integrated at 1 kHz with the maneuver applied tick by
-tick through the filter's own input box; the obstacle prediction against sitl.scripted motions; the segment
+tick through the filter's own input box; the obstacle prediction against sim.scripted motions; the segment
 clearance against dense sampling; the least-violation QP against Clarabel; and, in closed loop, the check turns
 an Ackermann encounter that the C3BF-QP alone loses (found by tests/test_monte_carlo.py) into a clear pass.
 """
@@ -26,8 +26,8 @@ from control.safety import InputBox, SafetyFilter
 from control.smc import SlidingModeController
 from control.state_limits import state_input_box
 from mission.config import load_config
-from sitl.physics import rk4_step
-from sitl.scripted import Circle, ConstantVelocity
+from sim.physics import rk4_step
+from sim.scripted import Circle, ConstantVelocity
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 T = 0.02

@@ -1,7 +1,7 @@
 """control.cbf: the C3BF (Eq. eqn:c3bf), its gradients and Lie derivatives, the recovery and soft barriers.
 
 The Lie derivatives are checked against central finite differences of h along the TRUE motion: the native
-model of each vehicle (control.models.native_dynamics, RK4) and a scripted obstacle (sitl.scripted),
+model of each vehicle (control.models.native_dynamics, RK4) and a scripted obstacle (sim.scripted),
 not against the formulas they were derived from.
 """
 
@@ -24,8 +24,8 @@ from control.cbf import (
     soft_barrier_rows,
 )
 from control.models import make_model
-from sitl.physics import rk4_step
-from sitl.scripted import Circle, ConstantVelocity
+from sim.physics import rk4_step
+from sim.scripted import Circle, ConstantVelocity
 
 KINDS = ("quadrotor", "diffdrive", "ackermann")
 EPS = DEFAULT_VELOCITY_EPS_MPS

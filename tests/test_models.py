@@ -9,7 +9,7 @@ import pytest
 from control.limits import VehicleLimits
 from control.models import Ackermann, DoubleIntegrator, Unicycle, make_model
 from control.smc import h_inf_bound, sigma_max_bound
-from sitl.physics import rk4_step
+from sim.physics import rk4_step
 
 RNG_SEED = 20240611
 KINDS = ("quadrotor", "ackermann", "diffdrive")

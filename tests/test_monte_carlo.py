@@ -42,8 +42,9 @@ import pytest
 
 from control.cbf import c3bf_value
 from mission.config import MissionConfig, load_config
-from mission.simulate import Episode, ObstacleTruth, SimResult, SquareDisturbance, simulate_batch
-from sitl.scripted import Circle, ConstantVelocity
+from mission.simulate import Episode, ObstacleTruth, SimResult, simulate_batch
+from sim.physics import SquareDisturbance
+from sim.scripted import Circle, ConstantVelocity
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 EPISODES = 200

@@ -9,7 +9,7 @@ import pytest
 
 from control.obstacles import (ConstantVelocityKF, NoEstimate, ObstacleTracker, fit_circular_motion, fit_line_motion,
                                taubin_circle)
-from sitl.scripted import Circle, ConstantVelocity, Static
+from sim.scripted import Circle, ConstantVelocity, Static
 
 NOISE_M = 0.005
 PAPER_CIRCLE = Circle((2.5, 1.75), 0.8, 0.2, theta0_rad=0.7)  # the TurtleBot case's obstacle (v_obs = 0.16 m/s)

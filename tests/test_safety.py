@@ -25,7 +25,7 @@ from control.cbf import (
 from control.limits import VehicleLimits
 from control.models import make_model
 from control.safety import InputBox, SafetyFilter, SafetyParams
-from sitl.physics import rk4_step
+from sim.physics import rk4_step
 
 KINDS = ("quadrotor", "diffdrive", "ackermann")
 LIMITS = {

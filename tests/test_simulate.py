@@ -15,9 +15,11 @@ import pytest
 
 from mission.config import parse_config
 from mission.metrics import METRIC_KEYS, compute_metrics, metrics_from_log, read_log
-from mission.simulate import (Episode, ObstacleTruth, SquareDisturbance, episode_from_config, motion_states,
+from sim.physics import SquareDisturbance
+from sim.scripted import motion_states
+from mission.simulate import (Episode, ObstacleTruth, episode_from_config,
                               run_case, simulate_batch)
-from sitl.scripted import Circle, ConstantVelocity, Static, Waypoints
+from sim.scripted import Circle, ConstantVelocity, Static, Waypoints
 
 REPO = Path(__file__).resolve().parents[1]
 

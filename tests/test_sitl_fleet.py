@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from sitl.fleet import FleetError, load_fleet, mocap_obstacles, mocap_publisher, parse_fleet
-from sitl.scripted import from_spec
+from sim.scripted import from_spec
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sitl_fleet.toml"
 

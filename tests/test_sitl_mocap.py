@@ -15,7 +15,7 @@ from links.frames import yaw_from_quat_wxyz
 from links.pose_codec import decode_pose_cdr, decode_pose_json
 from links.zenoh_feed import open_session
 from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings
-from sitl.scripted import Circle, ConstantVelocity, Waypoints
+from sim.scripted import Circle, ConstantVelocity, Waypoints
 from sitl.vehicle import SimVehicle, SimVehicleParams
 from tests.support import free_tcp_port, until
 

@@ -10,7 +10,7 @@ from control.limits import VehicleLimits
 from control.models import Ackermann, make_model
 from control.reference import CircleRef, LissajousRef, RefSample
 from control.smc import (SlidingModeController, SlidingSurface, SMCParams, gain_bounds, gain_lower_bound, sat)
-from sitl.physics import MatchedDisturbance, rk4_step
+from sim.physics import MatchedDisturbance, rk4_step
 from tests.test_models import random_states
 
 KINDS = ("quadrotor", "ackermann", "diffdrive")

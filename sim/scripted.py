@@ -112,3 +112,23 @@ def from_spec(spec: Mapping[str, Any]) -> ObstacleMotion:
     except KeyError as exc:
         raise ValueError(f"obstacle motion {kind!r} needs key {exc.args[0]!r}") from None
     raise ValueError(f"unknown obstacle motion {kind!r}: expected constant_velocity, circle, waypoints or static")
+
+
+def motion_states(motion: ObstacleMotion, t_s: Array) -> tuple[Array, Array, Array]:
+    """(p, v, a) of a scripted motion at an array of times, each (K, 2); closed forms where known."""
+    t = np.asarray(t_s, float)
+    if isinstance(motion, Circle):
+        th = motion.omega_radps * t + motion.theta0_rad
+        e = np.stack([np.cos(th), np.sin(th)], -1)
+        de = np.stack([-np.sin(th), np.cos(th)], -1)
+        c = np.asarray(motion.center_enu_m, float)
+        w, r = motion.omega_radps, motion.radius_m
+        return c + r * e, r * w * de, -r * w * w * e
+    if isinstance(motion, ConstantVelocity):
+        p0, v = np.asarray(motion.p0_enu_m, float), np.asarray(motion.v_enu_mps, float)
+        return p0 + v * t[:, None], np.broadcast_to(v, (t.size, 2)).copy(), np.zeros((t.size, 2))
+    if isinstance(motion, Static):
+        p = np.asarray(motion.p_enu_m, float)
+        return np.broadcast_to(p, (t.size, 2)).copy(), np.zeros((t.size, 2)), np.zeros((t.size, 2))
+    states = [motion.state(float(tk)) for tk in t]
+    return tuple(np.array([s[i] for s in states]).reshape(t.size, 2) for i in range(3))  # type: ignore[return-value]

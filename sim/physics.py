@@ -7,7 +7,7 @@ total input w = u + d (Eq. ``eqn: sys``: the disturbance enters through the same
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -102,3 +102,45 @@ class GaussianNoise:
         if not np.any(std):
             return value.copy()
         return value + self._rng.normal(size=value.shape) * std
+
+
+class Disturbance(Protocol):
+    """Matched disturbance of a batch: d(t, x) -> (B, 2) with ||d||_inf <= d_bar (x: (B, n) true states)."""
+
+    def __call__(self, t_s: float, x: Array) -> Array: ...
+
+
+@dataclass
+class SinusoidDisturbance:
+    """MatchedDisturbance (seeded sinusoids plus bounded noise) over a batch of B episodes."""
+
+    d_bar: float
+    batch: int
+    seed: int = 0
+    _d: MatchedDisturbance = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._d = MatchedDisturbance(self.d_bar, dim=2, seed=self.seed, shape=(self.batch,))
+
+    def __call__(self, t_s: float, x: Array) -> Array:
+        return self._d(t_s)
+
+
+@dataclass
+class SquareDisturbance:
+    """Bang-bang disturbance: every component is +-d_bar at all times (seeded random switching phases),
+    so ||d||_inf = d_bar always (the Monte Carlo runs at the bound, not merely below it)."""
+
+    d_bar: float
+    batch: int
+    seed: int = 0
+    freq_range_hz: tuple[float, float] = (0.2, 2.0)
+
+    def __post_init__(self) -> None:
+        rng = np.random.default_rng(self.seed)
+        self._f = rng.uniform(*self.freq_range_hz, size=(self.batch, 2))
+        self._phi = rng.uniform(0.0, 2.0 * np.pi, size=(self.batch, 2))
+
+    def __call__(self, t_s: float, x: Array) -> Array:
+        s = np.sin(2.0 * np.pi * self._f * t_s + self._phi)
+        return self.d_bar * np.where(s >= 0.0, 1.0, -1.0)
