@@ -34,6 +34,7 @@ from typing import Literal
 import numpy as np
 
 from control.limits import VehicleLimits
+from control.models import Ackermann
 from control.reference import Reference
 
 Bound = Literal["lower", "upper", "invariant"]
@@ -141,14 +142,6 @@ class FeasibilityReport:
         return (": " + "; ".join(parts)) if parts else ""
 
 
-def _steering_needed(kappa: np.ndarray, l_f_m: float, l_r_m: float) -> np.ndarray:
-    """Quasi-static delta3 for path curvature kappa (nan where |kappa| l_r > 1: no steering angle gives it)."""
-    x = kappa * l_r_m
-    d2 = np.where(np.abs(x) <= 1.0, np.arcsin(np.clip(x, -1.0, 1.0)), np.nan)
-    k = l_r_m / (l_r_m + l_f_m)
-    return np.arctan(np.tan(d2) / k)
-
-
 def _worst(values: np.ndarray, t: np.ndarray, mode: Literal["max", "min"]) -> tuple[float, float]:
     if np.any(np.isnan(values)):
         i = int(np.argmax(np.isnan(values)))
@@ -171,7 +164,7 @@ def _metrics(ref: Reference, t: np.ndarray, kind: str, l_f_m: float, l_r_m: floa
         out["accel"] = np.abs(np.einsum("ij,ij->i", v, a)) / safe
         out["rate"] = np.abs(cross) / safe**2  # heading rate of the velocity
         if kind == "ackermann":
-            delta3 = _steering_needed(cross / safe**3, l_f_m, l_r_m)
+            delta3 = Ackermann(l_f_m=l_f_m, l_r_m=l_r_m).steer_for_curvature(cross / safe**3)
             out["steer"] = np.abs(delta3)
             out["steer_rate"] = np.abs(np.gradient(delta3, t)) if np.all(np.isfinite(delta3)) else np.full_like(t, np.nan)
     return out

@@ -19,6 +19,8 @@ For the rovers h_v is singular at v = 0 (Assumption ``ass:forward_motion``): cal
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from typing import ClassVar, Literal, Protocol
 
@@ -209,6 +211,33 @@ class Ackermann:
         t = np.tan(np.asarray(delta3, float))
         k = self.kappa
         return k * (1.0 + t * t) / (1.0 + k * k * t * t)
+
+    def steer_for_curvature(self, curvature_per_m: ArrayLike) -> Array:
+        """Quasi-static steering angle delta3 that drives a path of curvature kappa_path (1/m).
+
+        Eq. ``eqn: ackermann drive``: the course turns at delta1_dot = v sin(delta2) / l_r, so a path of
+        curvature c needs sin(delta2) = c l_r and delta3 = atan(tan(delta2) / kappa). NaN where |c| l_r > 1
+        (no steering angle gives that curvature). The one place this inverse is written.
+        """
+        x = np.asarray(curvature_per_m, float) * self.l_r_m
+        d2 = np.where(np.abs(x) <= 1.0, np.arcsin(np.clip(x, -1.0, 1.0)), np.nan)
+        return np.arctan(np.tan(d2) / self.kappa)
+
+    def yaw_rate(self, speed_mps: float, delta3_rad: float) -> float:
+        """Body yaw rate delta1_dot = v sin(delta2) / l_r, delta2 = atan(kappa tan delta3) (scalar)."""
+        return speed_mps / self.l_r_m * math.sin(math.atan(self.kappa * math.tan(delta3_rad)))
+
+    def steer_for_yaw_rate(self, yaw_rate_radps: float, speed_mps: float, steer_max_rad: float) -> float:
+        """Steering angle giving body yaw rate r at speed v: :meth:`steer_for_curvature` of r / v, clipped to
+        +-steer_max (scalar). At |v| < 1e-3 m/s no steering angle gives a yaw rate: 0 (wheels straight)."""
+        if abs(speed_mps) < 1e-3:
+            return 0.0
+        k = self.kappa
+        # sin(delta2) beyond the largest reachable slip angle is clipped first (no asin domain error)
+        s2_max = math.sin(math.atan(k * math.tan(steer_max_rad)))
+        s2 = max(-s2_max, min(s2_max, yaw_rate_radps * self.l_r_m / speed_mps))
+        delta3 = math.atan(math.tan(math.asin(s2)) / k)
+        return max(-steer_max_rad, min(steer_max_rad, delta3))
 
     def course(self, x: ArrayLike) -> Array:
         """Velocity direction psi = delta1 + delta2."""

@@ -25,6 +25,8 @@ from typing import Any, Mapping, Protocol, Sequence, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from control.models import Ackermann
+
 Array = NDArray[np.float64]
 
 
@@ -504,8 +506,7 @@ def speed_limited_warp(ref: Reference, kind: str, limits: Any, *, margin: float 
     if kind == "diffdrive":
         inv_caps.append(np.abs(kappa) / (margin * limits.yaw_rate_max_radps))
     elif kind == "ackermann":
-        from control.feasibility import _steering_needed  # local: feasibility imports this module
-        d3 = _steering_needed(kappa, l_f_m, l_r_m)
+        d3 = Ackermann(l_f_m=l_f_m, l_r_m=l_r_m).steer_for_curvature(kappa)
         if np.all(np.isfinite(d3)):
             dd3_ds = np.gradient(np.unwrap(d3), tau) / speed
             inv_caps.append(np.abs(dd3_ds) / (margin * limits.steer_rate_max_radps))
@@ -618,10 +619,3 @@ def reference_from_spec(spec: Mapping[str, Any] | Any, *, kind: str | None = Non
     elif warp not in ("none", None):
         raise ValueError(f"reference.time_warp must be 'none' or 'limits', got {warp!r}")
     return ref
-
-
-def check_feasibility(ref: Reference, kind: str, limits: Any, horizon_s: float | None = None, **kwargs: Any) -> Any:
-    """Re-export of control.feasibility.check_feasibility (the API contract names it here)."""
-    from control.feasibility import check_feasibility as _check  # local: feasibility imports this module
-
-    return _check(ref, kind, limits, horizon_s, **kwargs)

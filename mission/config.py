@@ -743,14 +743,12 @@ class VehicleConfig:
             a = np.asarray(r0.a, float)
             speed_ref = max(float(np.hypot(*v)), 1e-9)
             curvature = float(v[0] * a[1] - v[1] * a[0]) / speed_ref ** 3
-            geo = self.geometry
-            # kinematic bicycle: curvature = sin(delta2) / l_r with delta2 = atan(kappa tan delta3)
-            delta2 = float(np.arcsin(np.clip(curvature * geo.l_r_m, -1.0, 1.0)))
-            kappa = geo.l_r_m / (geo.l_r_m + geo.l_f_m)
-            steer = float(np.clip(np.arctan(np.tan(delta2) / kappa), -self.limits.steer_max_rad,
-                                  self.limits.steer_max_rad))
-            delta2 = float(np.arctan(kappa * np.tan(steer)))
-            yaw -= delta2
+            ack = model  # control.models.Ackermann with this vehicle's geometry
+            lim = self.limits.steer_max_rad
+            # beyond the reachable curvature the steering stops at its limit
+            wanted = float(ack.steer_for_curvature(np.clip(curvature, -1.0 / ack.l_r_m, 1.0 / ack.l_r_m)))
+            steer = float(np.clip(wanted, -lim, lim))
+            yaw -= float(ack.slip(steer))
         return model.state_from_pose(np.asarray(r0.p, float), yaw, speed, steer)
 
 

@@ -6,7 +6,7 @@ sub-step (zero-order hold over the sub-step) and integrates the result with RK4.
 
 - Multicopter: a cascaded P (position) -> P (velocity) -> acceleration demand, limited in norm by
   the tilt limit (tan(tilt) = |a_xy| / g) and the acceleration limit; a vertical P-P altitude loop.
-- Ackermann: the steering angle delta3 that yields a commanded yaw rate, from the kinematic
+- Ackermann: the steering angle delta3 that yields a commanded yaw rate (control.models.Ackermann.steer_for_yaw_rate, the kinematic
   bicycle of Eq. ``eqn: ackermann drive`` (delta1_dot = v sin(delta2) / l_r,
   delta2 = atan(kappa tan delta3)), inverted for delta3; a slew-limited steering servo.
 - Differential drive: wheel-speed limits |v +- omega track/2| <= wheel_speed_max.
@@ -87,29 +87,6 @@ def speed_loop(v_target_mps: float, v_mps: float, tau_s: float, accel_max_mps2: 
 def heading_to_yaw_rate(heading_target_rad: float, heading_rad: float, k_per_s: float, yaw_rate_max: float) -> float:
     """Heading P loop: r = k wrap(psi_target - psi), within +-yaw_rate_max."""
     return min(yaw_rate_max, max(-yaw_rate_max, k_per_s * wrap_pi(heading_target_rad - heading_rad)))
-
-
-def ackermann_steer_for_yaw_rate(yaw_rate_radps: float, v_mps: float, l_f_m: float, l_r_m: float, steer_max_rad: float) -> float:
-    """Steering angle delta3 giving body yaw rate r at speed v (inverse of Eq. ``eqn: ackermann drive``).
-
-    delta1_dot = v sin(delta2) / l_r  =>  delta2 = asin(r l_r / v),  delta3 = atan(tan(delta2) / kappa),
-    kappa = l_r / (l_r + l_f); clipped to +-steer_max. At |v| ~ 0 no steering angle gives a yaw rate:
-    the wheels point straight.
-    """
-    if abs(v_mps) < 1e-3:
-        return 0.0
-    kappa = l_r_m / (l_r_m + l_f_m)
-    # sin(delta2) beyond the largest reachable slip angle is clipped first (no asin domain error)
-    s2_max = math.sin(math.atan(kappa * math.tan(steer_max_rad)))
-    s2 = max(-s2_max, min(s2_max, yaw_rate_radps * l_r_m / v_mps))
-    delta3 = math.atan(math.tan(math.asin(s2)) / kappa)
-    return max(-steer_max_rad, min(steer_max_rad, delta3))
-
-
-def ackermann_yaw_rate(v_mps: float, delta3_rad: float, l_f_m: float, l_r_m: float) -> float:
-    """Body yaw rate delta1_dot = v sin(atan(kappa tan delta3)) / l_r (Eq. ``eqn: ackermann drive``)."""
-    kappa = l_r_m / (l_r_m + l_f_m)
-    return v_mps * math.sin(math.atan(kappa * math.tan(delta3_rad))) / l_r_m
 
 
 def steering_servo(delta3_target_rad: float, delta3_rad: float, tau_s: float, rate_max_radps: float) -> float:

@@ -480,14 +480,14 @@ class SimVehicle:
             delta3 = float(x[4])
             # steer for the speed we are about to have when (nearly) stopped: a car can steer standing
             v_steer = v if abs(v) > 0.1 or abs(v_des) < 0.1 else v_des
-            target = il.ackermann_steer_for_yaw_rate(r_des, v_steer, p.l_f_m, p.l_r_m, p.steer_max_rad)
+            target = self._ack.steer_for_yaw_rate(r_des, v_steer, p.steer_max_rad)
             if not self.armed:
                 target = delta3  # servo unpowered: steering stays where it is
             u2 = il.steering_servo(target, delta3, p.steer_tau_s, p.steer_rate_max_radps)
             w2 = max(-p.steer_rate_max_radps, min(p.steer_rate_max_radps, u2 + d[1]))
             if (delta3 >= p.steer_max_rad and w2 > 0) or (delta3 <= -p.steer_max_rad and w2 < 0):
                 w2 = 0.0  # against the mechanical stop
-            self._yaw_rate = il.ackermann_yaw_rate(v, delta3, p.l_f_m, p.l_r_m)
+            self._yaw_rate = self._ack.yaw_rate(v, delta3)
             w1 = u1 + d[0]
         else:
             # wheels saturate the total motion: the speed at the end of the sub-step (v_dot is held
@@ -507,7 +507,7 @@ class SimVehicle:
         x[2] = il.wrap_pi(float(x[2]))
         if self.kind == "ackermann":
             x[4] = max(-p.steer_max_rad, min(p.steer_max_rad, float(x[4])))
-            self._yaw_rate = il.ackermann_yaw_rate(float(x[3]), float(x[4]), p.l_f_m, p.l_r_m)
+            self._yaw_rate = self._ack.yaw_rate(float(x[3]), float(x[4]))
         else:
             # the wheels cannot exceed their top speed whatever the disturbance
             lim = p.wheel_speed_max_mps
@@ -582,11 +582,6 @@ class SimVehicle:
     @property
     def landed_state(self) -> LandedState:
         return self._landed
-
-    @property
-    def native_state(self) -> Array:
-        """Copy of the integrated state (quad: the augmented [px, py, vx, vy, ax, ay, z, vz, az, yaw])."""
-        return self._x.copy()
 
     @property
     def wheel_speeds_mps(self) -> tuple[float, float]:

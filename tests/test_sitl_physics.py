@@ -7,8 +7,11 @@ import math
 import numpy as np
 import pytest
 
+from control.models import Ackermann
 from sitl import inner_loops as il
 from sitl.vehicle import SimVehicle, SimVehicleParams
+
+ACK = Ackermann(l_f_m=0.17145, l_r_m=0.15875)
 
 DT = 0.005  # one physics period at the default 200 Hz
 
@@ -320,9 +323,9 @@ def test_diffdrive_feasible_yaw_rate_reached():
 def test_ackermann_steer_inverse_roundtrip():
     for r in (-2.0, -0.3, 0.0, 0.7, 2.5):
         for v in (-1.0, 0.5, 3.0):
-            d3 = il.ackermann_steer_for_yaw_rate(r, v, 0.17145, 0.15875, 0.4)
-            r_back = il.ackermann_yaw_rate(v, d3, 0.17145, 0.15875)
-            r_max = abs(il.ackermann_yaw_rate(v, 0.4, 0.17145, 0.15875))
+            d3 = ACK.steer_for_yaw_rate(r, v, 0.4)
+            r_back = ACK.yaw_rate(v, d3)
+            r_max = abs(ACK.yaw_rate(v, 0.4))
             assert abs(d3) <= 0.4
             assert r_back == pytest.approx(max(-r_max, min(r_max, r)), abs=1e-9)
 

@@ -17,7 +17,7 @@ from control.models import Ackermann, Unicycle
 from links.frames import enu_to_ned, ned_to_enu, yaw_rate_ned_to_enu
 from links.vehicle_link import Telemetry
 from mission.vehicles import make_adapter
-from mission.vehicles.ackermann import AckermannAdapter, steer_from_yaw_rate, yaw_rate_from_steer
+from mission.vehicles.ackermann import AckermannAdapter
 from mission.vehicles.base import (
     FRAME_BODY_NED,
     FRAME_LOCAL_NED,
@@ -211,12 +211,12 @@ def test_steer_yaw_rate_round_trip() -> None:
     m = Ackermann()
     for d3 in np.linspace(-0.4, 0.4, 17):
         for v in (0.3, 1.0, 2.5, -0.8):
-            r = yaw_rate_from_steer(float(d3), v, m)
+            r = m.yaw_rate(v, float(d3))
             # Eq. eqn: ackermann drive: delta1_dot of the model's native dynamics
             xdot = m.native_dynamics(np.array([0, 0, 0.3, v, d3]), np.zeros(2))
             assert r == pytest.approx(float(xdot[2]))
-            assert steer_from_yaw_rate(r, v, m, 0.4) == pytest.approx(float(d3), abs=1e-9)
-    assert steer_from_yaw_rate(100.0, 0.5, m, 0.4) == pytest.approx(0.4)  # clipped at the stop
+            assert m.steer_for_yaw_rate(r, v, 0.4) == pytest.approx(float(d3), abs=1e-9)
+    assert m.steer_for_yaw_rate(100.0, 0.5, 0.4) == pytest.approx(0.4)  # clipped at the stop
 
 
 def test_ackermann_state_from_telemetry_of_the_true_model() -> None:
@@ -258,7 +258,7 @@ def test_ackermann_command_integrates_u(flavour: str) -> None:
     sp = a.command(u, x, t0, DT)
     assert a.steer_estimate_rad == pytest.approx(2.0 * DT)
     assert a.speed_command_mps == pytest.approx(1.0 + 0.5 * DT)
-    r_expected = yaw_rate_from_steer(2.0 * DT, 1.0, m)  # the measured speed, as the autopilot inverts
+    r_expected = m.yaw_rate(1.0, 2.0 * DT)  # the measured speed, as the autopilot inverts
     assert a.accepts(sp)
     if flavour == "ardupilot":
         assert (sp.coordinate_frame, sp.type_mask) == (FRAME_BODY_NED, 0x5C7)

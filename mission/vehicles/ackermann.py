@@ -7,7 +7,7 @@ autopilot, so it is estimated by fusing two sources (a fixed-gain complementary 
 
 * prediction: the integrated steering command, delta3 += u2 dt (the model's delta3_dot = u2 + d2);
 * measurement: the yaw rate inverted through delta1_dot = v / l_r sin(delta2) for delta2, then
-  delta3 = atan(tan(delta2) / kappa) (:func:`steer_from_yaw_rate`), used only above a speed
+  delta3 = atan(tan(delta2) / kappa) (``control.models.Ackermann.steer_for_yaw_rate``), used only above a speed
   where the yaw rate carries information.
 
 Command: u1 integrates to a speed, the steering estimate plus u2 dt gives the steering command, and
@@ -28,25 +28,6 @@ import numpy as np
 from control.models import Ackermann
 from mission.vehicles.base import AdapterParams, Array, Flavour, Setpoint, Telemetry, check_dt, clip
 from mission.vehicles.rover import RoverAdapter, planar_pose_enu, signed_speed
-
-
-def steer_from_yaw_rate(yaw_rate_radps: float, speed_mps: float, model: Ackermann, steer_max_rad: float) -> float:
-    """Invert delta1_dot = v / l_r sin(delta2) (Eq. ``eqn: ackermann drive``) for the steering angle delta3.
-
-    delta2 = asin(l_r r / v), delta3 = atan(tan(delta2) / kappa); clipped to |delta3| <= steer_max.
-    Undefined at v = 0: the caller only uses it above a minimum speed.
-    """
-    if speed_mps == 0.0:
-        raise ValueError("steering from yaw rate is undefined at zero speed")
-    s = clip(model.l_r_m * yaw_rate_radps / speed_mps, -1.0, 1.0)
-    delta2 = math.asin(s)
-    delta3 = math.atan(math.tan(delta2) / model.kappa) if abs(delta2) < math.pi / 2 else math.copysign(math.pi / 2, delta2)
-    return clip(delta3, -steer_max_rad, steer_max_rad)
-
-
-def yaw_rate_from_steer(steer_rad: float, speed_mps: float, model: Ackermann) -> float:
-    """delta1_dot = v / l_r sin(delta2), delta2 = atan(kappa tan delta3) (Eq. ``eqn: ackermann drive``)."""
-    return speed_mps / model.l_r_m * math.sin(float(model.slip(steer_rad)))
 
 
 class AckermannAdapter(RoverAdapter):
@@ -77,7 +58,7 @@ class AckermannAdapter(RoverAdapter):
         speed = signed_speed(v, yaw)
         self.steer_measured_rad = math.nan
         if abs(speed) >= self.params.steer_fusion_min_speed_mps and math.isfinite(tel.yaw_rate_enu_radps):
-            meas = steer_from_yaw_rate(rate, speed, self.model, self.params.limits.steer_max_rad)
+            meas = self.model.steer_for_yaw_rate(rate, speed, self.params.limits.steer_max_rad)
             self.steer_measured_rad = meas
             self.steer_estimate_rad += self.params.steer_fusion_gain * (meas - self.steer_estimate_rad)
         return np.array([p[0], p[1], yaw, speed, self.steer_estimate_rad])
@@ -92,5 +73,5 @@ class AckermannAdapter(RoverAdapter):
         steer_sp = clip(self.steer_estimate_rad + self.params.steer_lead_s * u2, -smax, smax)
         # The autopilot turns a yaw rate into a steering angle with the speed it measures now, so
         # the rate is computed with the measured speed: it maps back to exactly steer_sp.
-        rate = yaw_rate_from_steer(steer_sp, float(x[3]), self.model)
+        rate = self.model.yaw_rate(float(x[3]), steer_sp)
         return self.turn_setpoint(v_sp, rate, float(x[2]), dt_s)
