@@ -6,7 +6,7 @@ Modules (one job each):
   yaw_ned = pi/2 - yaw_enu). Everything above the links speaks ENU.
 * ``links.mavlink`` — asyncio MAVLink 2 (pymavlink as codec only). ``MavlinkLink(url)`` opens
   ``udpin://HOST:PORT`` / ``udpout://HOST:PORT[?bind=ADDR]`` / ``serial:///dev/X:BAUD``; sockets bind
-  127.0.0.1 unless an address is given explicitly. ``link.vehicle(sysid)`` gives a ``Vehicle``:
+  127.0.0.1 unless an address is given explicitly. ``Vehicle.on(link, sysid)`` gives a ``Vehicle``:
   ``connect``, ``wait_ready``, ``arm``, ``takeoff``, ``start_offboard``, ``send_*_setpoint*``,
   ``hold``, ``land``, ``disarm``, ``telemetry()``. Commands register their COMMAND_ACK before sending,
   retry (``COMMAND_ATTEMPTS`` × ``COMMAND_ACK_TIMEOUT_S``) and raise ``CommandDenied`` / ``LinkTimeout``.

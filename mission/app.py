@@ -708,12 +708,12 @@ async def open_vehicle_link(v: VehicleConfig, url: str | None = None, *, system_
         from links.mavsdk_backend import MavsdkVehicle
 
         return MavsdkVehicle(url)
-    from links.mavlink import MavlinkLink
+    from links.mavlink import MavlinkLink, Vehicle
 
     link = await MavlinkLink(url).open()
     if sysid == 0:
         sysid = await _first_autopilot(link, 10.0)
-    veh = link.vehicle(sysid)
+    veh = Vehicle.on(link, sysid)
     veh.owns_link = True
     return veh
 

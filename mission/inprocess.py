@@ -90,7 +90,7 @@ async def emulated_mission(
     ``sim_overrides``: vehicle name -> SimVehicleParams fields; ``vehicle_params``: vehicle name ->
     autopilot parameters (e.g. ``{"COM_OF_LOSS_T": 0.5}``); ``extras`` more emulator extras.
     """
-    from links.mavlink import MavlinkLink
+    from links.mavlink import MavlinkLink, Vehicle
     from sitl.emulator import Emulator, VehicleSpec
     from sitl.endpoint import free_loopback_port
     from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings
@@ -139,7 +139,7 @@ async def emulated_mission(
                 links[v.name] = MavsdkVehicle(ev.client_url)
             else:
                 link = await MavlinkLink(ev.client_url).open()
-                veh = link.vehicle(ev.system_id)
+                veh = Vehicle.on(link, ev.system_id)
                 veh.owns_link = True
                 links[v.name] = veh
         try:

@@ -155,23 +155,6 @@ class Emulator:
             v.close()
         self._sink.close()
 
-    async def serve_forever(self, stop: asyncio.Event | None = None) -> None:
-        """Run until ``stop`` is set (or forever); for the CLI."""
-        async with self:
-            if stop is None:
-                await asyncio.Event().wait()
-            else:
-                await stop.wait()
-
-    async def wait_until(self, predicate: Callable[[], bool], timeout_s: float, what: str,
-                         poll_s: float = 0.005) -> None:
-        """Wait for a condition on the emulator's state; TimeoutError names ``what``."""
-        deadline = self.clock() + timeout_s
-        while not predicate():
-            if self.clock() > deadline:
-                raise TimeoutError(f"emulator: timed out after {timeout_s} s waiting for {what}")
-            await asyncio.sleep(poll_s)
-
     # ---------------------------------------------------------------------------------- physics
     async def _physics(self) -> None:
         dt = self.dt_s

@@ -5,7 +5,7 @@ Zenoh at a fixed rate (DESIGN.md, "Zenoh contract").
   (``fmt="cdr"``: ROS 2 ``geometry_msgs/msg/PoseStamped`` CDR on ``mocap/<body>/pose``, as
   zenoh-bridge-ros2dds would forward it; CDR carries no radius);
 - ``t`` is the sender clock: the emulator's physics time when run as an Emulator extra (so the
-  obstacle ground truth of :mod:`sitl.scripted` and the vehicles share one time base), else seconds
+  obstacle ground truth of :mod:`sim.scripted` and the vehicles share one time base), else seconds
   since :meth:`MocapPublisher.run` started;
 - optional Gaussian position noise (``noise_std_m`` per axis) and per-sample dropout probability,
   both seeded;
@@ -18,13 +18,12 @@ so 10 bodies at 120 Hz take ~1.7 % of one core, in bursts of ~0.15 ms every 8.3 
 5 ms physics period. Zenoh puts use the default ``Drop`` congestion control: a slow subscriber never
 blocks the publisher. ``counters["publish_us"]`` accumulates the time spent, for the bench.
 
-Usable as an Emulator extra (``async def run(self, emulator)``) and standalone
-(``python -m sitl.mocap --fleet examples/sitl_fleet.toml``: the obstacles only).
+Usable as an Emulator extra (``async def run(self, emulator)``, as ``coneguard sitl --fleet`` runs it) and
+on its own (``await MocapPublisher(...).run(None)``: the obstacles only).
 """
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import math
 import re
@@ -36,7 +35,7 @@ from typing import Any, Callable, Iterable, Literal, Sequence
 import numpy as np
 
 from links.frames import quat_wxyz_from_yaw_enu
-from sitl.scripted import ObstacleMotion
+from sim.scripted import ObstacleMotion
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 _BODY_RE = re.compile(r"^[A-Za-z0-9_\-.]+$")  # one key segment: no '/', wildcards or '$'
@@ -97,7 +96,7 @@ class MocapSettings:
 
 @dataclass(frozen=True)
 class MocapObstacle:
-    """A scripted moving obstacle seen by the mocap (ground truth from :mod:`sitl.scripted`)."""
+    """A scripted moving obstacle seen by the mocap (ground truth from :mod:`sim.scripted`)."""
 
     name: str
     radius_m: float
@@ -309,33 +308,3 @@ class MocapPublisher:
                 await asyncio.sleep(max(0.0, deadline - now))
         finally:
             self.close()
-
-
-# ---------------------------------------------------------------------- standalone
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--fleet", required=True, help="fleet TOML file (its obstacles and [mocap] table are used)")
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
-
-
-def run_cli(args: argparse.Namespace) -> int:
-    from sitl.fleet import load_fleet, mocap_publisher
-
-    spec = load_fleet(args.fleet)
-    pub = mocap_publisher(spec, include_vehicles=False)
-    try:
-        asyncio.run(pub.run(None, duration_s=args.duration))
-    except KeyboardInterrupt:
-        pass
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sitl.mocap", description="publish the scripted obstacles of a fleet file as mocap poses over Zenoh")
-    add_arguments(parser)
-    return run_cli(parser.parse_args(argv))
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

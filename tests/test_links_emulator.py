@@ -16,7 +16,7 @@ emulator = pytest.importorskip("sitl.emulator")
 Emulator, VehicleSpec = emulator.Emulator, emulator.VehicleSpec
 
 from links.errors import LinkTimeout  # noqa: E402
-from links.mavlink import MavlinkLink, Signing  # noqa: E402
+from links.mavlink import MavlinkLink, Signing, Vehicle  # noqa: E402
 from links.mavlink.modes import Flavour  # noqa: E402
 from links.vehicle_link import LandedState, VehicleLink  # noqa: E402
 from tests.support import until  # noqa: E402
@@ -88,7 +88,7 @@ def test_mavlink_quadrotor_flies_accel_offboard(autopilot: str):
         async with Emulator([VehicleSpec(kind="quadrotor", autopilot=autopilot, link="listen", port=0)]) as emu:
             ev = emu.vehicles[0]
             async with MavlinkLink(f"udpout://127.0.0.1:{ev.port}") as link:
-                v = link.vehicle(ev.system_id)
+                v = Vehicle.on(link, ev.system_id)
                 await fly_quadrotor(v, ev)
                 assert v.flavour is (Flavour.PX4 if autopilot == "px4" else Flavour.ARDUPILOT)
                 assert link.counters["bad_crc"] == 0 and link.counters["command_timeouts"] == 0
@@ -124,7 +124,7 @@ def test_mavlink_rovers_accept_their_setpoints(kind: str, autopilot: str):
         async with Emulator([VehicleSpec(kind=kind, autopilot=autopilot, link="listen", port=0)]) as emu:
             ev = emu.vehicles[0]
             async with MavlinkLink(f"udpout://127.0.0.1:{ev.port}") as link:
-                v = link.vehicle(ev.system_id)
+                v = Vehicle.on(link, ev.system_id)
                 await v.connect()
                 await v.wait_ready()
                 await v.arm()
@@ -153,14 +153,14 @@ def test_signed_link_commands_the_emulator_and_an_unsigned_one_cannot():
         async with Emulator([spec]) as emu:
             ev = emu.vehicles[0]
             async with MavlinkLink(f"udpout://127.0.0.1:{ev.port}", signing=Signing(key.hex(), link_id=3)) as link:
-                v = link.vehicle(ev.system_id)
+                v = Vehicle.on(link, ev.system_id)
                 hb = await v.wait_heartbeat()
                 assert hb._signed
                 await v.arm()
                 assert ev.armed
                 await v.disarm()
             async with MavlinkLink(f"udpout://127.0.0.1:{ev.port}") as plain:
-                v = plain.vehicle(ev.system_id)
+                v = Vehicle.on(plain, ev.system_id)
                 await v.wait_heartbeat()  # unsigned side still hears the (signed) vehicle
                 with pytest.raises(LinkTimeout, match="COMMAND_ACK"):
                     await v.command(400, 1.0, ack_timeout_s=0.2, attempts=2)
@@ -172,14 +172,14 @@ def test_signed_link_commands_the_emulator_and_an_unsigned_one_cannot():
 def test_udpin_link_with_a_px4_sitl_style_vehicle_and_the_backend_factory():
     """PX4-SITL style: the vehicle sends to our udpin port (bound first on port 0, so no race)."""
     from links.errors import LinkConfigError
-    from links.vehicle_link import connect_vehicle
+    from links.backends import connect_vehicle
 
     async def main():
         async with MavlinkLink("udpin://127.0.0.1:0") as link:
             spec = VehicleSpec(kind="diffdrive", autopilot="px4", link="connect", port=link.local_addr[1])
             async with Emulator([spec]) as emu:
                 ev = emu.vehicles[0]
-                v = link.vehicle(ev.system_id)
+                v = Vehicle.on(link, ev.system_id)
                 await v.connect()
                 await v.wait_ready()
                 await v.arm()

@@ -27,6 +27,7 @@ from links.mavlink import (
     HeartbeatSpec,
     MavlinkLink,
     Signing,
+    Vehicle,
     parse_url,
 )
 from links.mavlink.modes import Flavour, decode_mode, encode_mode, px4_custom_mode
@@ -218,7 +219,7 @@ def test_heartbeats_both_ways_and_vehicle_identity():
     async def main():
         gcs, peer = await gcs_and_peer()
         async with gcs, peer:
-            v = gcs.vehicle(1)
+            v = Vehicle.on(gcs, 1)
             assert isinstance(v, VehicleLink)
             await v.wait_heartbeat()
             assert v.flavour is Flavour.PX4 and v.mav_type == mav.MAV_TYPE_QUADROTOR and v.mode == "HOLD" and not v.armed
@@ -237,7 +238,7 @@ def test_udpout_gcs_to_listening_vehicle():
         peer = PeerAutopilot("udpin://127.0.0.1:0")
         async with peer:
             async with MavlinkLink(f"udpout://127.0.0.1:{peer.link.local_addr[1]}") as gcs:
-                v = gcs.vehicle(1)
+                v = Vehicle.on(gcs, 1)
                 await v.wait_heartbeat()  # peer answers our heartbeat's address
                 await v.arm()
                 assert peer.armed and v.armed
@@ -249,7 +250,7 @@ def test_telemetry_is_converted_to_enu_with_receive_times():
     async def main():
         gcs, peer = await gcs_and_peer()
         async with gcs, peer:
-            v = gcs.vehicle(1)
+            v = Vehicle.on(gcs, 1)
             await v.wait_heartbeat()
             t0 = time.monotonic()
             wait = gcs.expect(1, "LOCAL_POSITION_NED")
@@ -282,7 +283,7 @@ def test_wait_message_times_out_with_a_helpful_message():
             with pytest.raises(LinkTimeout, match="ODOMETRY from sysid 1"):
                 await gcs.wait_message(1, "ODOMETRY", 0.05)
             with pytest.raises(LinkTimeout, match="systems heard"):
-                await gcs.vehicle(7).wait_heartbeat(0.05)
+                await Vehicle.on(gcs, 7).wait_heartbeat(0.05)
 
     run(main())
 
@@ -295,7 +296,7 @@ def test_arm_mode_and_streams_reach_the_peer():
     async def main():
         gcs, peer = await gcs_and_peer()
         async with gcs, peer:
-            v = gcs.vehicle(1)
+            v = Vehicle.on(gcs, 1)
             await v.wait_heartbeat()
             res = await v.request_streams({"LOCAL_POSITION_NED": 50.0, "ATTITUDE": 25.0, "EXTENDED_SYS_STATE": 0.0})
             assert set(res.values()) == {"ok"}
@@ -325,7 +326,7 @@ def test_retries_keep_the_registered_wait_and_bump_confirmation():
     async def main():
         gcs, peer = await gcs_and_peer()
         async with gcs, peer:
-            v = gcs.vehicle(1)
+            v = Vehicle.on(gcs, 1)
             await v.wait_heartbeat()
             peer.drop_first = 2
             await v.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, ack_timeout_s=0.1, attempts=4)
@@ -339,7 +340,7 @@ def test_no_ack_raises_link_timeout_after_all_attempts():
     async def main():
         gcs, peer = await gcs_and_peer()
         async with gcs, peer:
-            v = gcs.vehicle(1)
+            v = Vehicle.on(gcs, 1)
             await v.wait_heartbeat()
             peer.drop_first = 100
             with pytest.raises(LinkTimeout, match=r"MAV_CMD_NAV_TAKEOFF\(22\).*3 attempts") as ei:
@@ -355,7 +356,7 @@ def test_denied_in_progress_and_misaddressed_acks():
     async def main():
         gcs, peer = await gcs_and_peer()
         async with gcs, peer:
-            v = gcs.vehicle(1)
+            v = Vehicle.on(gcs, 1)
             await v.wait_heartbeat()
             peer.deny.add(mav.MAV_CMD_COMPONENT_ARM_DISARM)
             with pytest.raises(CommandDenied, match="DENIED") as ei:
@@ -378,7 +379,7 @@ def test_param_set_and_px4_takeoff_altitude():
     async def main():
         gcs, peer = await gcs_and_peer()
         async with gcs, peer:
-            v = gcs.vehicle(1)
+            v = Vehicle.on(gcs, 1)
             await v.wait_heartbeat()
             assert await v.param_set("MIS_TAKEOFF_ALT", 2.5) == 2.5 and peer.params["MIS_TAKEOFF_ALT"] == 2.5
             # home at 488 m AMSL: PX4's NAV_TAKEOFF p7 is AMSL
@@ -403,7 +404,7 @@ def test_ardupilot_rover_modes_and_zero_fill():
     async def main():
         gcs, peer = await gcs_and_peer(autopilot=mav.MAV_AUTOPILOT_ARDUPILOTMEGA, mav_type=mav.MAV_TYPE_GROUND_ROVER)
         async with gcs, peer:
-            v = gcs.vehicle(1)
+            v = Vehicle.on(gcs, 1)
             await v.wait_heartbeat()
             assert v.flavour is Flavour.ARDUPILOT and v.fill == 0.0 and v.mode == "MANUAL"
             await v.start_offboard()  # GUIDED 15; no PX4 stream rule
@@ -423,7 +424,7 @@ def test_setpoints_are_converted_to_ned_with_named_masks():
     async def main():
         gcs, peer = await gcs_and_peer()
         async with gcs, peer:
-            v = gcs.vehicle(1)
+            v = Vehicle.on(gcs, 1)
             await v.wait_heartbeat()
             await v.send_accel_setpoint_enu((1.0, -2.0), z_enu_m=1.5)  # east 1, north -2, hold 1.5 m up
             await v.send_accel_setpoint_enu((0.5, 0.25, -0.1))
@@ -457,9 +458,9 @@ def test_one_link_carries_several_system_ids():
         p1 = PeerAutopilot(url, sysid=1)
         p2 = PeerAutopilot(url, sysid=2, autopilot=mav.MAV_AUTOPILOT_ARDUPILOTMEGA, mav_type=mav.MAV_TYPE_GROUND_ROVER)
         async with gcs, p1, p2:
-            v1, v2 = gcs.vehicle(1), gcs.vehicle(2)
+            v1, v2 = Vehicle.on(gcs, 1), Vehicle.on(gcs, 2)
             await asyncio.gather(v1.wait_heartbeat(), v2.wait_heartbeat())
-            assert gcs.vehicle(1) is v1 and gcs.systems() == [1, 2]
+            assert Vehicle.on(gcs, 1) is v1 and gcs.systems() == [1, 2]
             assert (v1.flavour, v2.flavour) == (Flavour.PX4, Flavour.ARDUPILOT)
             await asyncio.gather(v1.arm(), v2.start_offboard())
             assert p1.armed and not p2.armed and p2.custom_mode == 15 and p1.custom_mode != 15
@@ -480,7 +481,7 @@ def test_malformed_datagrams_are_counted_and_dropped():
     async def main():
         gcs, peer = await gcs_and_peer()
         async with gcs, peer:
-            v = gcs.vehicle(1)
+            v = Vehicle.on(gcs, 1)
             await v.wait_heartbeat()
             codec = mav.MAVLink(None, 1, 1)
             good = mav.MAVLink_local_position_ned_message(0, 1.0, 2.0, 3.0, 0, 0, 0).pack(codec)
@@ -504,7 +505,7 @@ def test_signing_accepts_the_right_key_and_drops_others():
     async def main():
         gcs, peer = await gcs_and_peer(gcs_signing=Signing(KEY, link_id=1), signing=Signing(KEY, link_id=2))
         async with gcs, peer:
-            v = gcs.vehicle(1)
+            v = Vehicle.on(gcs, 1)
             hb = await v.wait_heartbeat()
             assert hb._signed
             await v.arm()  # commands and ACKs signed both ways
@@ -551,7 +552,7 @@ def test_serial_url_over_a_pty():
                 # one heartbeat split across two writes: serial is a byte stream
                 os.write(master, hb[:5])
                 os.write(master, hb[5:])
-                v = gcs.vehicle(1)
+                v = Vehicle.on(gcs, 1)
                 await v.wait_heartbeat()
                 assert v.mode == "OFFBOARD"
                 parser = mav.MAVLink(None)
@@ -598,7 +599,7 @@ def test_serial_device_unplugged_and_replugged_is_reopened(tmp_path):
         try:
             async with MavlinkLink(f"serial://{dev}:57600", heartbeat_period_s=0.05) as gcs:
                 tr = gcs._transport
-                v = gcs.vehicle(1)
+                v = Vehicle.on(gcs, 1)
                 os.write(m1, heartbeat(px4_custom_mode(6)))
                 await v.wait_heartbeat()
                 assert v.mode == "OFFBOARD" and (await gcs_heartbeat(m1)).type == mav.MAV_TYPE_GCS
@@ -632,7 +633,7 @@ def test_arducopter_accel_with_altitude_uses_accel_only_and_an_altitude_loop():
     async def main():
         gcs, peer = await gcs_and_peer(autopilot=mav.MAV_AUTOPILOT_ARDUPILOTMEGA, mav_type=mav.MAV_TYPE_QUADROTOR)
         async with gcs, peer:
-            v = gcs.vehicle(1)
+            v = Vehicle.on(gcs, 1)
             await v.wait_heartbeat()
             peer.send_position_ned(0.0, 0.0, -1.0)  # 1 m up, target 1.5 m: must accelerate upwards
             await until(lambda: v.telemetry().has_position)

@@ -3,13 +3,13 @@
 pymavlink is used as a codec only: a generated ``MAVLink`` object of the ardupilotmega v2.0
 dialect packs and parses bytes; the sockets belong to :mod:`links.mavlink.transport`; no mavutil.
 
-One link may carry several systems (vehicles with distinct system ids); :meth:`MavlinkLink.vehicle`
+One link may carry several systems (vehicles with distinct system ids); :meth:`links.mavlink.vehicle.Vehicle.on`
 returns the per-sysid handle (:class:`links.mavlink.vehicle.Vehicle`).
 
 Usage::
 
     async with MavlinkLink("udpin://127.0.0.1:14540") as link:
-        v = link.vehicle(1)
+        v = Vehicle.on(link, 1)
         await v.wait_heartbeat()
         await v.arm()
 """
@@ -630,18 +630,21 @@ class MavlinkLink:
         await self.command_long(sysid, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, [mid, interval_us], fill=fill)
 
     # ---- vehicles ------------------------------------------------------------------------------
-    def vehicle(self, sysid: int, compid: int = MAV_COMP_ID_AUTOPILOT1) -> Any:
-        """The :class:`~links.mavlink.vehicle.Vehicle` handle of ``sysid`` on this link (one per sysid)."""
-        from links.mavlink.vehicle import Vehicle
+    def attach(self, handle: Any) -> None:
+        """Route the messages of ``handle.sysid`` / ``handle.compid`` to ``handle._on_message`` (one handle per
+        system id), seeded from the messages that arrived before it existed. ``links.mavlink.vehicle.Vehicle.on``
+        is the usual way in."""
+        sysid, compid = handle.sysid, handle.compid
+        if sysid in self._vehicles:
+            raise LinkConfigError(f"{self.url}: system id {sysid} already has a vehicle handle")
+        self._vehicles[sysid] = handle
+        for (s, c, _name), rec in list(self._cache.items()):
+            if s == sysid and c == compid:
+                handle._on_message(rec.msg, rec.t_recv_mono_s)
 
-        v = self._vehicles.get(sysid)
-        if v is None:
-            v = self._vehicles[sysid] = Vehicle(self, sysid, compid)
-            # seed from messages that arrived before the handle existed
-            for (s, c, _name), rec in list(self._cache.items()):
-                if s == sysid and c == compid:
-                    v._on_message(rec.msg, rec.t_recv_mono_s)
-        return v
+    def attached(self, sysid: int) -> Any:
+        """The handle attached for ``sysid``, or None."""
+        return self._vehicles.get(sysid)
 
     def vehicles(self) -> Iterable[Any]:
         return self._vehicles.values()

@@ -81,7 +81,7 @@ def _finite(name: str, values: Sequence[float]) -> list[float]:
 
 
 class Vehicle:
-    """One autopilot (sysid, compid) reached through a link. Create with ``link.vehicle(sysid)``.
+    """One autopilot (sysid, compid) reached through a link. Create with ``Vehicle.on(link, sysid)``.
 
     Attributes:
         sysid, compid: the autopilot's ids.
@@ -109,6 +109,15 @@ class Vehicle:
         self.force_per_axis_accel = False
         self._tel = Telemetry()
         self._streams: dict[str, float] = dict(DEFAULT_STREAMS)
+
+    @classmethod
+    def on(cls, link: MavlinkLink, sysid: int, compid: int = 1) -> "Vehicle":
+        """The handle of ``sysid`` on ``link``: the one already attached, or a new one attached now."""
+        v = link.attached(sysid)
+        if v is None:
+            v = cls(link, sysid, compid)
+            link.attach(v)
+        return v
 
     # ---- inbound -------------------------------------------------------------------------------
     def _on_message(self, m: Any, t: float) -> None:
@@ -347,11 +356,6 @@ class Vehicle:
         msg = mavlink2.MAVLink_param_set_message(self.sysid, self.compid, enc, float(value), param_type)
         return await self._param_exchange(name, msg, f"no PARAM_VALUE echo for {name} after {PARAM_ATTEMPTS} PARAM_SET attempts")
 
-    async def param_get(self, name: str) -> float:
-        """PARAM_REQUEST_READ by name; returns the raw float field."""
-        msg = mavlink2.MAVLink_param_request_read_message(self.sysid, self.compid, name.encode("ascii"), -1)
-        return await self._param_exchange(name, msg, f"no PARAM_VALUE for {name} after {PARAM_ATTEMPTS} requests")
-
     async def _param_exchange(self, name: str, request: Any, failure: str) -> float:
         """Send ``request`` until the PARAM_VALUE of ``name`` answers (the expectation registered before
         each send), at most PARAM_ATTEMPTS times; returns its raw float field."""
@@ -432,14 +436,6 @@ class Vehicle:
             yaw_rate_ned_radps=frames.yaw_rate_enu_to_ned(r),
         )
 
-    def position_setpoint_enu(self, p_enu_m: Sequence[float], yaw_enu_rad: float) -> None:
-        """Position + yaw (``MASK_POS_YAW``), e.g. to hold a point (sync)."""
-        p = _finite("p_enu_m", p_enu_m)
-        if len(p) != 3:
-            raise ValueError(f"p_enu_m must have 3 components, got {len(p)}")
-        (y,) = _finite("yaw_enu_rad", [yaw_enu_rad])
-        self.send_position_target_local_ned(masks.MASK_POS_YAW, p_ned_m=frames.enu_to_ned(p), yaw_ned_rad=frames.yaw_enu_to_ned(y))
-
     # async forms of the VehicleLink protocol (no await inside: sending never blocks)
     async def send_accel_setpoint_enu(self, a_enu_mps2: Sequence[float], z_enu_m: float | None = None) -> None:
         self.accel_setpoint_enu(a_enu_mps2, z_enu_m)
@@ -473,7 +469,7 @@ def _replace(tel: Telemetry, **kw: Any) -> Telemetry:
 async def connect_vehicle(url: str, sysid: int = 1, *, timeout_s: float = HEARTBEAT_WAIT_TIMEOUT_S, **link_kwargs: Any) -> Vehicle:
     """Open a link of its own and return the connected vehicle handle (``await v.close()`` closes the link)."""
     link = await MavlinkLink(url, **link_kwargs).open()
-    v = link.vehicle(sysid)
+    v = Vehicle.on(link, sysid)
     v.owns_link = True
     try:
         await v.connect(timeout_s)
