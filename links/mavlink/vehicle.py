@@ -16,6 +16,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from links import frames
 from links.errors import CommandDenied, LinkError, LinkTimeout
 from links.mavlink import masks
+from links.mavlink.autopilots import Autopilot, SetpointEncoding, autopilot_of_heartbeat
 from links.mavlink.link import (
     HEARTBEAT_LOSS_S,
     HEARTBEAT_WAIT_TIMEOUT_S,
@@ -28,8 +29,8 @@ from links.mavlink.modes import (
     Flavour,
     decode_mode,
     encode_mode,
+    describe,
     flavour_of,
-    is_offboard,
 )
 from links.vehicle_link import (
     TAKEOFF_DONE_FRACTION,
@@ -86,6 +87,8 @@ class Vehicle:
     Attributes:
         sysid, compid: the autopilot's ids.
         flavour: PX4 / ArduPilot / OTHER (from its HEARTBEAT; OTHER until one arrived).
+        autopilot: the firmware's description (:mod:`links.mavlink.autopilots`) for its HEARTBEAT's
+            autopilot and type, None until one arrived (or for other autopilots / vehicle types).
         mav_type: HEARTBEAT.type (2 quadrotor, 10 ground rover, ...).
         statustexts: the last 32 STATUSTEXT strings (deque), useful in error reports.
         setpoints_sent: number of setpoint messages sent.
@@ -96,6 +99,7 @@ class Vehicle:
         self.sysid = sysid
         self.compid = compid
         self.flavour: Flavour = Flavour.OTHER
+        self.autopilot: Autopilot | None = None
         self.mav_type: int = mavlink2.MAV_TYPE_GENERIC
         self.base_mode = 0
         self.custom_mode = 0
@@ -108,6 +112,7 @@ class Vehicle:
         #: send MASK_ACCEL_XY_POS_Z even to non-PX4 autopilots (for autopilots that accept per-axis masks)
         self.force_per_axis_accel = False
         self._tel = Telemetry()
+        self._hb_key: tuple[int, int] = (-1, -1)
         self._streams: dict[str, float] = dict(DEFAULT_STREAMS)
 
     @classmethod
@@ -126,15 +131,19 @@ class Vehicle:
         if name == "HEARTBEAT":
             if m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
                 return  # a GCS or peripheral sharing our sysid/compid: not the autopilot
-            self.flavour = flavour_of(m.autopilot)
+            if m.autopilot != self._hb_key[0] or m.type != self._hb_key[1]:
+                self._hb_key = (m.autopilot, m.type)
+                self.flavour = flavour_of(m.autopilot)
+                self.autopilot = autopilot_of_heartbeat(m.autopilot, m.type)
             self.mav_type = m.type
             self.base_mode, self.custom_mode, self.system_status = m.base_mode, m.custom_mode, m.system_status
             mode = decode_mode(m.custom_mode, self.flavour, m.type, m.base_mode)
+            ap = self.autopilot
             self._tel = _replace(
                 tel,
                 armed=bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED),
                 mode=mode,
-                offboard=is_offboard(mode, self.flavour),
+                offboard=ap is not None and ap.is_offboard(mode),
                 t_heartbeat_mono_s=t,
             )
         elif name == "LOCAL_POSITION_NED":
@@ -177,7 +186,9 @@ class Vehicle:
 
     @property
     def fill(self) -> float:
-        """Value for unused command params: NaN for PX4, 0 for ArduPilot (MAVLINK.md pitfall 6)."""
+        """Value for unused command params: the description's (PX4 NaN, ArduPilot 0; MAVLINK.md pitfall 6)."""
+        if self.autopilot is not None:
+            return self.autopilot.unused_param
         return math.nan if self.flavour is Flavour.PX4 else 0.0
 
     def heartbeat_age_s(self) -> float:
@@ -288,14 +299,16 @@ class Vehicle:
         await self._wait_state(f"mode {mc.name}", lambda: self.mode == mc.name, timeout_s)
 
     async def start_offboard(self, timeout_s: float = MODE_CONFIRM_TIMEOUT_S) -> None:
-        """PX4 OFFBOARD / ArduPilot GUIDED. For PX4 a setpoint must have been sent in the last 0.5 s."""
+        """The offboard mode (PX4 OFFBOARD / ArduPilot GUIDED). A firmware with an offboard-loss
+        failsafe (PX4) enters it only with a live stream: a setpoint must have gone out in the last 0.5 s."""
         if self.flavour is Flavour.OTHER:
             await self.wait_heartbeat()
-        if self.flavour is Flavour.PX4:
+        ap = describe(self.flavour, self.mav_type)
+        if ap.offboard_loss is not None:
             age = self.link._clock() - self.last_setpoint_mono_s
             if age > SETPOINT_FRESH_FOR_OFFBOARD_S:
                 raise LinkError(
-                    f"sysid {self.sysid}: PX4 enters OFFBOARD only with a live setpoint stream; "
+                    f"sysid {self.sysid}: {ap} enters {ap.offboard_mode_name} only with a live setpoint stream; "
                     f"last setpoint {age:.2f} s ago: start streaming setpoints before start_offboard()"
                 )
         await self.set_mode(OFFBOARD_ROLE, timeout_s)
@@ -304,11 +317,10 @@ class Vehicle:
         await self.set_mode(HOLD_ROLE, timeout_s)
 
     async def land(self) -> None:
-        """MAV_CMD_NAV_LAND at the current position (returns on ACK; the vehicle descends and disarms)."""
-        if self.flavour is Flavour.PX4:
-            await self.command(mavlink2.MAV_CMD_NAV_LAND)
-        else:
-            await self.command(mavlink2.MAV_CMD_NAV_LAND, 0.0, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0)
+        """MAV_CMD_NAV_LAND at the current position (returns on ACK; the vehicle descends and disarms).
+        p4 (yaw) NaN = keep the heading; the others the firmware's unused value (PX4 NaN, ArduPilot 0)."""
+        f = self.fill
+        await self.command(mavlink2.MAV_CMD_NAV_LAND, f, f, f, math.nan, f, f, f)
 
     async def takeoff(self, alt_m: float, wait: bool = True, timeout_s: float | None = None) -> None:
         """Take off to ``alt_m`` above the current position.
@@ -322,16 +334,17 @@ class Vehicle:
             raise ValueError(f"takeoff altitude must be > 0 m, got {alt_m}")
         if self.flavour is Flavour.OTHER:
             await self.wait_heartbeat()
+        ap = describe(self.flavour, self.mav_type)
         z0 = self._tel.p_enu_m[2] if self._tel.has_position else math.nan
-        if self.flavour is Flavour.PX4:
+        if ap.takeoff_altitude == "amsl":
             if self.home_amsl_m is not None:
                 await self.command(mavlink2.MAV_CMD_NAV_TAKEOFF, math.nan, 0.0, 0.0, math.nan, math.nan, math.nan, self.home_amsl_m + alt_m)
             else:
-                await self.param_set("MIS_TAKEOFF_ALT", alt_m)
+                await self.param_set(ap.takeoff_alt_param or "MIS_TAKEOFF_ALT", alt_m)
                 await self.command(mavlink2.MAV_CMD_NAV_TAKEOFF)
         else:
-            if self.mode != "GUIDED":
-                await self.set_mode("GUIDED")
+            if ap.takeoff_mode_name is None and self.mode != ap.offboard_mode_name:
+                await self.set_mode(ap.offboard_mode_name)  # ArduCopter takes off in GUIDED only
             await self.command(mavlink2.MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, alt_m)
         if not wait:
             return
@@ -392,6 +405,14 @@ class Vehicle:
         self.setpoints_sent += 1
         self.last_setpoint_mono_s = self.link._clock()
 
+    def _accepts(self, kind: str) -> bool:
+        """Whether this vehicle's firmware takes a setpoint kind (False before its HEARTBEAT)."""
+        return self.autopilot is not None and self.autopilot.accepts(kind)
+
+    def setpoint_encoding(self, kind: str) -> SetpointEncoding:
+        """Frame and type_mask of a setpoint kind for this vehicle's firmware (LinkConfigError if none)."""
+        return describe(self.flavour, self.mav_type).setpoint(kind)
+
     def accel_setpoint_enu(self, a_enu_mps2: Sequence[float], z_enu_m: float | None = None) -> None:
         """Acceleration setpoint (sync). u = υ̇ of Eq. sys for the altitude-held quadrotor.
 
@@ -406,7 +427,7 @@ class Vehicle:
         a3 = a if len(a) == 3 else [a[0], a[1], 0.0]
         if z_enu_m is not None:
             (z,) = _finite("z_enu_m", [z_enu_m])
-            if self.flavour is Flavour.PX4 or self.force_per_axis_accel:
+            if self._accepts("accel_xy_alt") or self.force_per_axis_accel:
                 a_ned = frames.enu_to_ned(a3)
                 self.send_position_target_local_ned(masks.MASK_ACCEL_XY_POS_Z, p_ned_m=(0.0, 0.0, -z), a_ned_mps2=(a_ned[0], a_ned[1], 0.0))
                 return
