@@ -1,10 +1,12 @@
-"""Autopilot personalities of the emulator: PX4 (multicopter, rover), ArduCopter and ArduRover.
+"""The emulator's side of each autopilot firmware: PX4 (multicopter, rover), ArduCopter and ArduRover.
 
-Everything that differs between the firmwares lives here as data or as pure functions:
-HEARTBEAT identity, the custom_mode encodings (MAVLINK.md A.3), the mode semantics, the parameter
-tables and their wire encoding, AUTOPILOT_VERSION, and which SET_POSITION_TARGET_* type_masks and
-frames each firmware accepts (MAVLINK.md A.4). The protocol state machine (`sitl.mavlink_vehicle`)
-asks a `Flavour` and never branches on firmware names itself.
+The firmware's *description* (modes and their roles, offboard / hold modes, fill values, failsafe
+timers and their parameters, auto-disarm, RC and fence parameters) is shared with the app's link:
+:mod:`links.mavlink.autopilots`, ``Flavour.autopilot``. This module adds what only an emulator
+needs: the parameter tables with their ranges and wire encoding, AUTOPILOT_VERSION, and which
+SET_POSITION_TARGET_* type_masks and frames each firmware accepts and how it reads them
+(MAVLINK.md A.4), as pure functions. The protocol state machine (`sitl.mavlink_vehicle`) asks a
+`Flavour` and its description and never branches on firmware names itself.
 
 All setpoint quantities here are MAVLink's: local NED (x north, y east, z down), yaw clockwise
 from north, body FRD. The conversion to the physics' ENU happens in `sitl.mavlink_vehicle`
@@ -19,11 +21,11 @@ from typing import Literal
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from links.mavlink.autopilots import Autopilot, Mode, autopilot_for, vehicle_class_of_kind
 from sitl.params import INT32, REAL32, ParamDef
 
 Kind = Literal["quadrotor", "ackermann", "diffdrive"]
 AutopilotName = Literal["px4", "ardupilot"]
-Behaviour = Literal["offboard", "hold", "takeoff", "land", "rtl", "manual", "mission", "unavailable"]
 
 # type_mask bits (POSITION_TARGET_TYPEMASK)
 POS_BITS = 0b000_000_111
@@ -42,16 +44,6 @@ ROVER_ACCEL_TEXT = "Ignoring SET_POSITION_TARGET_LOCAL_NED; set ACC_IGNORE in ma
 
 BASE_CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 BASE_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-
-
-@dataclass(frozen=True)
-class Mode:
-    """One flight mode: its name (as MAVProxy/mavutil print it), custom_mode and what it does here."""
-
-    name: str
-    custom_mode: int
-    behaviour: Behaviour
-    allows_arming: bool = True
 
 
 @dataclass(frozen=True)
@@ -130,6 +122,24 @@ def _rot_yaw(x: float, y: float, yaw_ned_rad: float) -> tuple[float, float]:
     return c * x - s * y, s * x + c * y
 
 
+def without_ignored_fields(sp: SetpointInput) -> SetpointInput:
+    """The message with every field its type_mask ignores set to 0.
+
+    Neither firmware reads an ignored field: PX4's mavlink_receiver.cpp overwrites each ignored
+    component with NaN from the mask before anything uses it, ArduPilot (GCS_MAVLink_Copter.cpp,
+    GCS_MAVLink_Rover.cpp) reads a pos / vel / acc group only when its ignore bits are clear. So a
+    NaN, inf or 1e38 in an ignored field is harmless on a real autopilot; zeroing it here keeps it
+    out of every later computation (frame rotation, ENU conversion, the stored target).
+    """
+    m = sp.type_mask
+    groups = []
+    for g, vec in enumerate((sp.pos, sp.vel, sp.acc)):
+        groups.append(tuple(0.0 if m & (1 << (3 * g + i)) else float(v) for i, v in enumerate(vec)))
+    yaw = 0.0 if m & YAW_BIT else float(sp.yaw)
+    rate = 0.0 if m & YAW_RATE_BIT else float(sp.yaw_rate)
+    return SetpointInput(sp.frame, m, groups[0], groups[1], groups[2], yaw, rate)  # type: ignore[arg-type]
+
+
 def resolve_frame(sp: SetpointInput, st: LocalState) -> tuple[tuple[float, float, float], tuple[float, float, float],
                                                             tuple[float, float, float], float]:
     """(pos, vel, acc, yaw) in local NED from a LOCAL_NED / LOCAL_OFFSET_NED / BODY_NED / BODY_OFFSET_NED message.
@@ -154,52 +164,53 @@ def resolve_frame(sp: SetpointInput, st: LocalState) -> tuple[tuple[float, float
 
 
 class Flavour:
-    """Base class: one autopilot firmware for one vehicle kind."""
+    """One autopilot firmware for one vehicle kind, as the emulator runs it.
 
-    autopilot_name: AutopilotName
-    mav_autopilot: int
-    encoding: Literal["bytewise", "c_cast"]
-    modes: tuple[Mode, ...]
-    frames_local: frozenset[int]
+    The firmware's *description* (modes, mode roles, fill values, failsafe timers and their
+    parameters, RC mapping, fence) is ``self.autopilot``, the same object the app's link reads
+    (:mod:`links.mavlink.autopilots`); this class adds what only an emulator needs: the parameter
+    table, the setpoint acceptance rules and the identity (AUTOPILOT_VERSION).
+    """
+
+    flight_sw_version: tuple[int, int, int]
 
     def __init__(self, kind: Kind) -> None:
         if kind not in ("quadrotor", "ackermann", "diffdrive"):
             raise ValueError(f"vehicle kind must be quadrotor, ackermann or diffdrive, got {kind!r}")
         self.kind: Kind = kind
         self.is_rover = kind != "quadrotor"
-        self.mav_type = mavlink.MAV_TYPE_GROUND_ROVER if self.is_rover else mavlink.MAV_TYPE_QUADROTOR
-        self._by_custom = {m.custom_mode: m for m in self.modes}
-        self._by_name = {m.name: m for m in self.modes}
+        self.autopilot: Autopilot = autopilot_for(self.autopilot_name, vehicle_class_of_kind(kind))
+        ap = self.autopilot
+        self.mav_autopilot = ap.mav_autopilot
+        self.mav_type = ap.mav_type
+        self.encoding = ap.param_encoding
+        self.modes = ap.modes
+        self.frames_local = self.FRAMES_LOCAL
+        self.set_mode_ack_command = ap.set_mode_ack_command
+
+    autopilot_name: AutopilotName
+    FRAMES_LOCAL: frozenset[int]
 
     # -- modes ----------------------------------------------------------------------------------
     def mode(self, name: str) -> Mode:
-        return self._by_name[name]
+        return self.autopilot.mode(name)
 
     def mode_from_custom(self, custom_mode: int) -> Mode | None:
-        return self._by_custom.get(int(custom_mode))
+        return self.autopilot.mode_from_custom(custom_mode)
 
     def mode_from_command(self, p1: float, p2: float, p3: float) -> Mode | None:
         """The mode a DO_SET_MODE(p1 base_mode, p2, p3) asks for; None if it names no mode."""
-        raise NotImplementedError
-
-    initial_mode_name: str
-    hold_mode_name: str
-    offboard_mode_name: str
-    land_mode_name: str | None
-    takeoff_mode_name: str | None
-    rtl_mode_name: str
+        return self.autopilot.mode_from_command(p1, p2, p3)
 
     def base_mode(self, mode: Mode, armed: bool) -> int:
         flags = BASE_CUSTOM | (BASE_ARMED if armed else 0)
-        if mode.behaviour != "manual":
+        if mode.role != "manual":
             flags |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-        if mode.behaviour in ("takeoff", "land", "rtl", "mission", "hold"):
+        if mode.role in ("takeoff", "land", "rtl", "mission", "hold"):
             flags |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
         return flags
 
     # -- identity ---------------------------------------------------------------------------------
-    flight_sw_version: tuple[int, int, int]
-
     def capabilities(self) -> int:
         caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -212,13 +223,21 @@ class Flavour:
             return caps | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
         return caps | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
 
-    # COMMAND_ACK.command for a SET_MODE *message*: PX4 turns it into DO_SET_MODE and acks that;
-    # ArduPilot acks the message id 11 ("extraordinarily improper", GCS_Common.cpp handle_set_mode).
-    set_mode_ack_command: int = mavlink.MAV_CMD_DO_SET_MODE
-
     def sw_version_word(self) -> int:
         major, minor, patch = self.flight_sw_version
         return (major << 24) | (minor << 16) | (patch << 8) | 255  # 255 = FIRMWARE_VERSION_TYPE_OFFICIAL
+
+    vendor_id: int = 0
+    #: DO_SET_MODE without the CUSTOM_MODE flag: PX4 DENIED, ArduPilot UNSUPPORTED (GCS_Common.cpp)
+    no_custom_mode_result: int = mavlink.MAV_RESULT_DENIED
+    #: where DO_REPOSITION flies: PX4 in Hold (Commander), ArduPilot in GUIDED
+    reposition_in: Literal["hold", "offboard"] = "hold"
+    #: ArduCopter refuses a GUIDED destination outside an enabled fence (check_destination_within_fence)
+    fence_checks_destination: bool = False
+    arming_denied_kill_text = "Arming denied: kill switch engaged"
+
+    def arming_denied_text(self, mode: Mode) -> str:
+        return f"Arming denied: switch to a mode that allows arming (not {mode.gcs_name})"
 
     # -- parameters ---------------------------------------------------------------------------------
     def param_defs(self, system_id: int) -> list[ParamDef]:
@@ -233,56 +252,55 @@ class Flavour:
         return Decision(reason="SET_ATTITUDE_TARGET is not modelled by the emulator for this vehicle")
 
 
+def _rc_params(ap: Autopilot) -> list[ParamDef]:
+    """The RC mode-switch and kill-switch parameters of a description, with the firmware defaults
+    (PX4: channels unassigned, COM_FLTMODEx -1; ArduCopter FLTMODE_CH 5, ArduRover MODE_CH 8, modes as
+    the firmware ships them; no RCn_OPTION set)."""
+    rc = ap.rc
+    if rc is None:
+        return []
+    out = []
+    if ap.family == "px4":
+        out.append(ParamDef(rc.mode_channel_param, 0, INT32, 0, 18))
+        out += [ParamDef(n, -1, INT32, -1, 13) for n in rc.slot_params]
+        if rc.kill_channel_param:
+            out.append(ParamDef(rc.kill_channel_param, 0, INT32, 0, 18))
+        if rc.kill_disarm_param:
+            out.append(ParamDef(rc.kill_disarm_param, 5.0, REAL32, 0.0, 30.0))
+        return out
+    copter = ap.vehicle_class == "copter"
+    out.append(ParamDef(rc.mode_channel_param, 5 if copter else 8, mavlink.MAV_PARAM_TYPE_INT8, 0, 16))
+    defaults = (0, 2, 5, 6, 4, 9) if copter else (0, 0, 0, 0, 0, 0)
+    for n, d in zip(rc.slot_params, defaults):
+        out.append(ParamDef(n, d, mavlink.MAV_PARAM_TYPE_INT8, 0, 30))
+    out += [ParamDef(f"RC{i}_OPTION", 0, mavlink.MAV_PARAM_TYPE_INT16, 0, 400) for i in range(5, 17)]
+    return out
+
+
+def _fence_params(ap: Autopilot) -> list[ParamDef]:
+    """Fence parameters with the firmware defaults, the fence off (PX4 GF_ACTION 2 Hold with both
+    distances 0 = disabled; ArduPilot FENCE_ENABLE 0, FENCE_ACTION 1 RTL, radius 300 m, alt 100 m)."""
+    gf = ap.geofence
+    if gf is None:
+        return []
+    if gf.enable_param is None:
+        return [ParamDef(gf.action_param, 2, INT32, 0, 5), ParamDef(gf.radius_param, 0.0, REAL32, 0.0, 10000.0),
+                ParamDef(gf.alt_param, 0.0, REAL32, 0.0, 10000.0)]
+    return [ParamDef(gf.enable_param, 0, mavlink.MAV_PARAM_TYPE_INT8, 0, 1),
+            ParamDef("FENCE_TYPE", 3, mavlink.MAV_PARAM_TYPE_INT8, 0, 15),  # bit 0 max altitude, bit 1 circle
+            ParamDef(gf.action_param, 1, mavlink.MAV_PARAM_TYPE_INT8, 0, 5),
+            ParamDef(gf.radius_param, 300.0, REAL32, 30.0, 10000.0),
+            ParamDef(gf.alt_param, 100.0, REAL32, 10.0, 1000.0)]
+
+
 # =================================================================================================
 # PX4
 # =================================================================================================
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    """PX4 custom_mode: main mode in byte 2, sub mode in byte 3 (px4_custom_mode.hpp)."""
-    return (main << 16) | (sub << 24)
-
-
 class PX4Flavour(Flavour):
     autopilot_name = "px4"
-    mav_autopilot = mavlink.MAV_AUTOPILOT_PX4
-    encoding = "bytewise"
     flight_sw_version = (1, 15, 4)
-    frames_local = frozenset({FRAME_LOCAL_NED, FRAME_BODY_NED})
-    modes = (
-        Mode("MANUAL", px4_custom_mode(1), "manual"),
-        Mode("ALTCTL", px4_custom_mode(2), "manual"),
-        Mode("POSCTL", px4_custom_mode(3), "manual"),
-        Mode("READY", px4_custom_mode(4, 1), "hold"),
-        Mode("TAKEOFF", px4_custom_mode(4, 2), "takeoff"),
-        Mode("LOITER", px4_custom_mode(4, 3), "hold"),  # "Hold"; mavutil and MAVProxy call it LOITER
-        Mode("MISSION", px4_custom_mode(4, 4), "mission", allows_arming=False),
-        Mode("RTL", px4_custom_mode(4, 5), "rtl", allows_arming=False),
-        Mode("LAND", px4_custom_mode(4, 6), "land", allows_arming=False),
-        Mode("FOLLOWME", px4_custom_mode(4, 8), "unavailable", allows_arming=False),
-        Mode("ACRO", px4_custom_mode(5), "manual"),
-        Mode("OFFBOARD", px4_custom_mode(6), "offboard"),
-        Mode("STABILIZED", px4_custom_mode(7), "manual"),
-    )
-    initial_mode_name = "LOITER"
-    hold_mode_name = "LOITER"
-    offboard_mode_name = "OFFBOARD"
-    rtl_mode_name = "RTL"
-
-    def __init__(self, kind: Kind) -> None:
-        super().__init__(kind)
-        self.land_mode_name = None if self.is_rover else "LAND"
-        self.takeoff_mode_name = None if self.is_rover else "TAKEOFF"
-
-    def mode_from_command(self, p1: float, p2: float, p3: float) -> Mode | None:
-        if not _finite(p1, p2) or not int(p1) & BASE_CUSTOM:
-            return None
-        sub = int(p3) if math.isfinite(p3) else 0  # MAVSDK sends NaN for an unused sub mode
-        main = int(p2)
-        if not (0 <= main <= 255 and 0 <= sub <= 255):
-            return None
-        return self.mode_from_custom(px4_custom_mode(main, sub))
-
-    # COM_OBL_RC_ACT -> mode name (PX4 v1.14+ meaning; see MAVLINK.md pitfall 21)
-    OBL_ACTIONS = {0: "POSCTL", 1: "ALTCTL", 2: "STABILIZED", 3: "RTL", 4: "LAND", 5: "LOITER"}
+    vendor_id = 0x26AC
+    FRAMES_LOCAL = frozenset({FRAME_LOCAL_NED, FRAME_BODY_NED})
 
     def param_defs(self, system_id: int) -> list[ParamDef]:
         autostart = {"quadrotor": 4001, "ackermann": 51000, "diffdrive": 50000}[self.kind]
@@ -300,7 +318,7 @@ class PX4Flavour(Flavour):
             ParamDef("NAV_DLL_ACT", 0, INT32, 0, 6, used=False),
             ParamDef("COM_RC_IN_MODE", 4, INT32, 0, 4, used=False),  # 4: no RC needed
             ParamDef("MAV_SIGN_CFG", 0, INT32, 0, 2, used=False),
-        ]
+        ] + _rc_params(self.autopilot) + _fence_params(self.autopilot)
         if self.is_rover:
             defs = [d for d in defs if d.name not in ("MIS_TAKEOFF_ALT", "MPC_XY_CRUISE", "COM_DISARM_LAND",
                                                       "RTL_RETURN_ALT")]
@@ -318,6 +336,7 @@ class PX4Flavour(Flavour):
         """
         if sp.frame not in self.frames_local:
             return Decision(reason=f"frame {sp.frame} not supported by PX4 (LOCAL_NED 1 or BODY_NED 8)")
+        sp = without_ignored_fields(sp)
         m = sp.type_mask
         if m & FORCE_BIT and (m & ACC_BITS) != ACC_BITS:
             return Decision(reason="force setpoints (FORCE_SET bit) are not supported by PX4")
@@ -366,40 +385,19 @@ class PX4Flavour(Flavour):
 # =================================================================================================
 class ArduPilotFlavour(Flavour):
     autopilot_name = "ardupilot"
-    mav_autopilot = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
-    encoding = "c_cast"
-    set_mode_ack_command = mavlink.MAVLINK_MSG_ID_SET_MODE
-    frames_local = frozenset({FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED})
+    vendor_id = 0x1209
+    no_custom_mode_result = mavlink.MAV_RESULT_UNSUPPORTED
+    reposition_in = "offboard"
+    arming_denied_kill_text = "Arm: Motor Emergency Stopped"
 
-    def mode_from_command(self, p1: float, p2: float, p3: float) -> Mode | None:
-        if not _finite(p1, p2) or not int(p1) & BASE_CUSTOM or p2 < 0 or p2 != int(p2):
-            return None
-        return self.mode_from_custom(int(p2))
+    def arming_denied_text(self, mode: Mode) -> str:
+        return f"Arm: Mode not armable ({mode.gcs_name})"
+    FRAMES_LOCAL = frozenset({FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED})
 
 
 class ArduCopterFlavour(ArduPilotFlavour):
     flight_sw_version = (4, 5, 7)
-    modes = (
-        Mode("STABILIZE", 0, "manual"),
-        Mode("ACRO", 1, "manual"),
-        Mode("ALT_HOLD", 2, "manual"),
-        Mode("AUTO", 3, "mission", allows_arming=False),
-        Mode("GUIDED", 4, "offboard"),
-        Mode("LOITER", 5, "hold"),
-        Mode("RTL", 6, "rtl", allows_arming=False),
-        Mode("CIRCLE", 7, "unavailable", allows_arming=False),
-        Mode("LAND", 9, "land", allows_arming=False),
-        Mode("POSHOLD", 16, "hold"),
-        Mode("BRAKE", 17, "hold", allows_arming=False),  # what MAVSDK 4.1.0 sends for Hold (pitfall 9)
-        Mode("GUIDED_NOGPS", 20, "unavailable"),
-        Mode("SMART_RTL", 21, "rtl", allows_arming=False),
-    )
-    initial_mode_name = "STABILIZE"
-    hold_mode_name = "BRAKE"
-    offboard_mode_name = "GUIDED"
-    land_mode_name = "LAND"
-    takeoff_mode_name = None  # ArduCopter takes off inside GUIDED
-    rtl_mode_name = "RTL"
+    fence_checks_destination = True
 
     def __init__(self, kind: Kind) -> None:
         if kind != "quadrotor":
@@ -419,7 +417,7 @@ class ArduCopterFlavour(ArduPilotFlavour):
             ParamDef("ARMING_CHECK", 1, INT32, used=False),
             ParamDef("FS_GCS_ENABLE", 0, mavlink.MAV_PARAM_TYPE_INT8, used=False),
             ParamDef("PILOT_TKOFF_ALT", 0.0, REAL32, 0.0, 1000.0, used=False),
-        ]
+        ] + _rc_params(self.autopilot) + _fence_params(self.autopilot)
 
     def setpoint_local(self, sp: SetpointInput, st: LocalState, in_offboard: bool) -> Decision:
         """ArduCopter GUIDED (GCS_MAVLink_Copter.cpp): all-or-nothing groups.
@@ -433,6 +431,7 @@ class ArduCopterFlavour(ArduPilotFlavour):
             return Decision(reason="not in GUIDED: ignored")
         if sp.frame not in self.frames_local:
             return Decision(reason=f"frame {sp.frame} not supported by ArduCopter")
+        sp = without_ignored_fields(sp)
         m = sp.type_mask
         pos_on, vel_on, acc_on = not m & POS_BITS, not m & VEL_BITS, not m & ACC_BITS
         if acc_on and m & FORCE_BIT:
@@ -457,28 +456,6 @@ class ArduCopterFlavour(ArduPilotFlavour):
 
 class ArduRoverFlavour(ArduPilotFlavour):
     flight_sw_version = (4, 5, 7)
-    modes = (
-        Mode("MANUAL", 0, "manual"),
-        Mode("ACRO", 1, "manual"),
-        Mode("STEERING", 3, "manual"),
-        Mode("HOLD", 4, "hold"),
-        Mode("LOITER", 5, "hold"),
-        Mode("FOLLOW", 6, "unavailable"),
-        Mode("SIMPLE", 7, "manual"),
-        Mode("AUTO", 10, "mission"),
-        Mode("RTL", 11, "rtl"),
-        Mode("SMART_RTL", 12, "rtl"),
-        Mode("GUIDED", 15, "offboard"),
-        Mode("INITIALISING", 16, "unavailable", allows_arming=False),
-    )
-    initial_mode_name = "MANUAL"
-    hold_mode_name = "HOLD"
-    offboard_mode_name = "GUIDED"
-    land_mode_name = None
-    takeoff_mode_name = None
-    rtl_mode_name = "RTL"
-    # Rover's guided targets time out after a fixed 3 s (mode_guided.cpp), there is no GUID_TIMEOUT.
-    GUIDED_TIMEOUT_S = 3.0
 
     def __init__(self, kind: Kind) -> None:
         if kind == "quadrotor":
@@ -494,7 +471,7 @@ class ArduRoverFlavour(ArduPilotFlavour):
             ParamDef("CRUISE_SPEED", 2.0, REAL32, 0.0, 100.0, used=False),
             ParamDef("ARMING_CHECK", 1, INT32, used=False),
             ParamDef("FS_GCS_ENABLE", 0, mavlink.MAV_PARAM_TYPE_INT8, used=False),
-        ]
+        ] + _rc_params(self.autopilot) + _fence_params(self.autopilot)
 
     def setpoint_local(self, sp: SetpointInput, st: LocalState, in_offboard: bool) -> Decision:
         """ArduRover GUIDED (GCS_MAVLink_Rover.cpp).
@@ -509,6 +486,7 @@ class ArduRoverFlavour(ArduPilotFlavour):
             return Decision(reason="not in GUIDED: ignored")
         if sp.frame not in self.frames_local:
             return Decision(reason=f"frame {sp.frame} not supported by ArduRover")
+        sp = without_ignored_fields(sp)
         m = sp.type_mask
         pos_ignore = (m & POS_BITS) == POS_BITS
         vel_ignore = (m & VEL_BITS) == VEL_BITS

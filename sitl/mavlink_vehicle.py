@@ -1,11 +1,20 @@
 """The MAVLink side of one emulated vehicle: the autopilot's protocol state machine.
 
-`EmulatedVehicle` owns one `MavlinkEndpoint`, one `Flavour` (PX4 / ArduCopter / ArduRover), one
-`ParamStore` and one physics object (`sitl.vehicle.SimVehicle`, ENU/SI, knows nothing of MAVLink).
-It answers commands (COMMAND_LONG / COMMAND_INT, ACK to the sender's ids, idempotent so MAVSDK's
-retries are harmless), validates setpoints by the flavour's rules and converts them NED -> ENU
-with `links.frames`, runs the autopilot timers (PX4 offboard loss COM_OF_LOSS_T -> COM_OBL_RC_ACT,
-ArduPilot GUID_TIMEOUT, auto-disarm), and streams telemetry at the SET_MESSAGE_INTERVAL rates.
+`EmulatedVehicle` owns one `MavlinkEndpoint`, one `Flavour` (PX4 / ArduCopter / ArduRover: the
+firmware's description from :mod:`links.mavlink.autopilots` plus the emulator's setpoint rules),
+one `ParamStore`, one `TelemetryStreamer` (:mod:`sitl.telemetry`: what is reported and when) and
+one physics object (`sitl.vehicle.SimVehicle`, ENU/SI, knows nothing of MAVLink). It answers
+commands (COMMAND_LONG / COMMAND_INT, ACK to the sender's ids, idempotent so MAVSDK's retries are
+harmless), validates setpoints by the flavour's rules and converts them NED -> ENU with
+`links.frames`, and runs the autopilot's own decisions: the failsafe timers the description names
+(PX4 COM_OF_LOSS_T -> COM_OBL_RC_ACT, ArduPilot GUID_TIMEOUT, auto-disarm), the pilot's RC mode
+switch and kill switch (:mod:`sitl.rc`), and the geofence. It never branches on a firmware's name:
+it asks the description.
+
+Every mode change or disarm the client did not ask for (failsafe, RC switch, kill switch, fence)
+goes out in a HEARTBEAT at once (with ``hb_on_change``) and is announced with a STATUSTEXT
+carrying the reason, and is an event (``mode_change`` with ``reason``).
+
 `tick(now)` is called by the emulator's physics task after every physics step; message handlers
 run from the datagram callback. Both run on the event loop thread, so no locking is needed.
 
@@ -28,30 +37,24 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from links import frames
+from links.mavlink.autopilots import Mode
 from sitl.endpoint import COMPONENT_ID, Addr, MavlinkEndpoint
 from sitl.events import EventSink, VehicleEvents
-from sitl.flavours import (
-    ArduRoverFlavour,
-    Decision,
-    LocalState,
-    Mode,
-    PX4Flavour,
-    SetpointInput,
-    StreamDefaults,
-    Target,
-    make_flavour,
-)
+from sitl.flavours import Decision, LocalState, SetpointInput, Target, make_flavour
 from sitl.params import ParamError, ParamStore
+from sitl.rc import RcInput
+from sitl.telemetry import Geodesy, TelemetryStreamer
 
-EARTH_RADIUS_M = 6378137.0
-ACK_RESULT_NAMES = {v.name: k for k, v in mavlink.enums["MAV_RESULT"].items()}
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2: force (disarm in flight / arm without checks)
 TAKEOFF_REACHED_TOL_M = 0.15
 RTL_ARRIVE_TOL_M = 0.5
 PARAMS_PER_TICK = 10
 STATUSTEXT_REPEAT_S = 0.5  # the same text at most twice a second (MAVSDK re-sends setpoints at 20 Hz)
 DUPLICATE_WINDOW_S = 1.0
-MAX_STREAM_HZ = 200.0
+# DO_SET_HOME bounds: what HOME_POSITION can carry (int32 mm altitude) and a sane distance from the
+# local origin (ArduPilot refuses a home far from the EKF origin; 50 km here)
+HOME_ALT_LIMIT_M = 1.0e5
+HOME_DISTANCE_LIMIT_M = 5.0e4
 
 
 @dataclass(frozen=True)
@@ -140,6 +143,14 @@ def _nan(x: float) -> bool:
     return not math.isfinite(x)
 
 
+def struct_bits(value: float) -> int:
+    """Bit pattern of a float32 parameter, so NaN == NaN when spotting retries."""
+    try:
+        return struct.unpack("<I", struct.pack("<f", value))[0]
+    except OverflowError:
+        return -1
+
+
 class EmulatedVehicle:
     """One emulated autopilot: protocol state machine over a physics `SimVehicle` (see module doc)."""
 
@@ -151,6 +162,7 @@ class EmulatedVehicle:
         self.name = spec.vehicle_name
         self.clock = clock
         self.flavour = make_flavour(spec.autopilot, spec.kind)
+        self.autopilot = self.flavour.autopilot  # the firmware's description (links.mavlink.autopilots)
         self.counters: Counter[str] = Counter()
         self.events = VehicleEvents(sink, self.system_id, self.name, self.counters, clock)
         self.params = ParamStore(self.flavour.param_defs(self.system_id), self.flavour.encoding,
@@ -158,42 +170,21 @@ class EmulatedVehicle:
         self.endpoint = MavlinkEndpoint(self.system_id, self._on_message, self.counters,
                                         signing_key=spec.signing_key, on_error=self._on_internal_error,
                                         on_reject=self._on_signature_reject, clock=clock)
-        self.boot_s = clock()
-        self.mode: Mode = self.flavour.mode(self.flavour.initial_mode_name)
-        # streams: msg id -> [interval_s or None, next due]
-        defaults = StreamDefaults().rates_hz
-        self._default_rates = dict(defaults)
-        self._default_rates.update({int(k): float(v) for k, v in spec.stream_rates_hz.items()})
-        self._streams: dict[int, list[float | None]] = {}
-        for msg_id, hz in self._default_rates.items():
-            self._set_stream(msg_id, 1.0 / hz if hz > 0 else None)
-        self._builders: dict[int, Callable[[], Any]] = {
-            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._msg_heartbeat,
-            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._msg_sys_status,
-            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._msg_gps_raw_int,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE: self._msg_attitude,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._msg_attitude_quaternion,
-            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._msg_local_position_ned,
-            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._msg_global_position_int,
-            mavlink.MAVLINK_MSG_ID_VFR_HUD: self._msg_vfr_hud,
-            mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: self._msg_battery_status,
-            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._msg_home_position,
-            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._msg_extended_sys_state,
-            mavlink.MAVLINK_MSG_ID_ODOMETRY: self._msg_odometry,
-            mavlink.MAVLINK_MSG_ID_ALTITUDE: self._msg_altitude,
-            mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: self._msg_system_time,
-            mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self._msg_position_target_local_ned,
-        }
-        self._on_request_only: dict[int, Callable[[], Any]] = {
-            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._msg_autopilot_version,
-            mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._msg_gps_global_origin,
-        }
+        self.geo = Geodesy(spec.home_lat_deg, spec.home_lon_deg, spec.home_alt_m)
+        self.telemetry = TelemetryStreamer(self, sim, self.geo, self.send, self.counters, self._on_internal_error,
+                                           spec.stream_rates_hz, clock=clock)
+        self.mode: Mode = self.autopilot.mode(self.autopilot.initial_mode)
+        self.rc = RcInput(self.autopilot)
         # autopilot state
         p0 = np.asarray(spec.p_enu_m, float)
-        self.home_ned_m = tuple(float(v) for v in frames.enu_to_ned(p0))
+        self.home_ned_m: tuple[float, float, float] = tuple(float(v) for v in frames.enu_to_ned(p0))  # type: ignore[assignment]
+        self._armed = False
+        self._lockdown_since_s: float | None = None  # kill switch engaged: motors off, still armed
+        self._estop = False  # ArduPilot motor emergency stop engaged
+        self._estop_since_s = 0.0
         self._last_setpoint_s: float | None = None  # PX4 offboard stream: last valid setpoint
         self._last_target: Target | None = None
-        self._applied_target: Target | None = None  # what the physics was last given (POSITION_TARGET feedback)
+        self.applied_target: Target | None = None  # what the physics was last given (POSITION_TARGET feedback)
         self._guided_target_s: float | None = None  # ArduPilot: last accepted target and whether it expires
         self._guided_expires = False
         self._guided_expired = False
@@ -203,12 +194,10 @@ class EmulatedVehicle:
         self._takeoff_alt_m: float | None = None  # active takeoff (PX4 TAKEOFF mode / ArduCopter GUIDED)
         self._rtl_alt_m: float | None = None
         self._rtl_landing = False
-        self._param_queue: list[int] = []
+        self._fence_breached = False
+        self._param_queue: list[tuple[int, Addr]] = []
         self._last_cmd: tuple[Any, float] | None = None
         self._statustext_last: dict[str, float] = {}
-        self._sample: Any = None
-        self._prev_att: tuple[float, float, float] | None = None
-        self._rates_frd = (0.0, 0.0, 0.0)
         self._handlers: dict[str, Callable[[Any, Addr], None]] = {
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command_long,
@@ -237,7 +226,22 @@ class EmulatedVehicle:
             "SYSTEM_TIME": self._on_ignored,
             "RADIO_STATUS": self._on_ignored,
             "MANUAL_CONTROL": self._on_ignored,
-            "RC_CHANNELS_OVERRIDE": self._on_ignored,
+            "RC_CHANNELS_OVERRIDE": self._on_rc_channels_override,
+        }
+        self._commands: dict[int, Callable[[Command], Any]] = {
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
+            mavlink.MAV_CMD_DO_SET_MODE: self._cmd_do_set_mode,
+            mavlink.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
+            mavlink.MAV_CMD_NAV_LAND: self._cmd_land,
+            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: self._cmd_rtl,
+            mavlink.MAV_CMD_DO_REPOSITION: self._cmd_reposition,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
+            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_autopilot_capabilities,
+            mavlink.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home_position,
+            mavlink.MAV_CMD_DO_SET_HOME: self._cmd_do_set_home,
+            mavlink.MAV_CMD_DO_FLIGHTTERMINATION: self._cmd_flight_termination,
+            mavlink.MAV_CMD_MISSION_START: self._cmd_mission_start,
         }
 
     # =============================================================================================
@@ -245,7 +249,7 @@ class EmulatedVehicle:
     # =============================================================================================
     async def open(self) -> None:
         spec = self.spec
-        self.events.emit("boot", kind=spec.kind, autopilot=spec.autopilot, mode=self.mode.name,
+        self.events.emit("boot", kind=spec.kind, autopilot=spec.autopilot, mode=self.mode_name,
                          signing=spec.signing_key is not None)
         if spec.link == "connect":
             await self.endpoint.open(spec.host, 0, (spec.host, spec.client_port), spec.allow_non_loopback)
@@ -292,11 +296,15 @@ class EmulatedVehicle:
 
     @property
     def mode_name(self) -> str:
-        return self.mode.name
+        """The mode as mavutil/MAVProxy name it (PX4 AUTO.LOITER is "LOITER")."""
+        return self.mode.gcs_name
 
     @property
     def armed(self) -> bool:
-        return bool(self.sim.armed)
+        return self._armed
+
+    def stream_interval_s(self, msg_id: int) -> float | None:
+        return self.telemetry.interval_s(msg_id)
 
     # =============================================================================================
     # sending helpers
@@ -322,11 +330,26 @@ class EmulatedVehicle:
         self.counters["statustext_sent"] += 1
         self.events.emit("statustext", severity=severity, text=text)
 
-    def _time_boot_ms(self) -> int:
-        return int((self.clock() - self.boot_s) * 1000.0) & 0xFFFFFFFF
+    # =============================================================================================
+    # state the telemetry streamer reads (sitl.telemetry.AutopilotView)
+    # =============================================================================================
+    def heartbeat_fields(self) -> tuple[int, int, int]:
+        armed = self._armed
+        return (self.flavour.base_mode(self.mode, armed), self.mode.custom_mode,
+                mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY)
 
-    def _time_usec(self) -> int:
-        return int((self.clock() - self.boot_s) * 1e6)
+    def landed_state_mav(self) -> int:
+        if self.flavour.is_rover:
+            return mavlink.MAV_LANDED_STATE_ON_GROUND
+        return {"on_ground": mavlink.MAV_LANDED_STATE_ON_GROUND, "takeoff": mavlink.MAV_LANDED_STATE_TAKEOFF,
+                "in_air": mavlink.MAV_LANDED_STATE_IN_AIR, "landing": mavlink.MAV_LANDED_STATE_LANDING
+                }.get(str(self.sim.landed_state), mavlink.MAV_LANDED_STATE_UNDEFINED)
+
+    def sys_status_sensors(self) -> tuple[int, int, int]:
+        s = TelemetryStreamer.SENSORS
+        if self._fence_breached:  # present and enabled, not healthy: MAVProxy prints "fence breach"
+            return s, s, s & ~mavlink.MAV_SYS_STATUS_GEOFENCE
+        return s, s, s
 
     # =============================================================================================
     # state helpers
@@ -342,20 +365,11 @@ class EmulatedVehicle:
     def _on_ground(self) -> bool:
         return bool(self.sim.on_ground)
 
-    def _param(self, name: str, default: float) -> float:
-        return float(self.params.get(name)) if name in self.params else default
+    def _param(self, name: str | None, default: float) -> float:
+        return float(self.params.get(name)) if name is not None and name in self.params else default
 
-    def _ned_to_geo(self, n: float, e: float, d: float) -> tuple[float, float, float]:
-        lat0 = math.radians(self.spec.home_lat_deg)
-        lat = self.spec.home_lat_deg + math.degrees(n / EARTH_RADIUS_M)
-        lon = self.spec.home_lon_deg + math.degrees(e / (EARTH_RADIUS_M * math.cos(lat0)))
-        return lat, lon, self.spec.home_alt_m - d
-
-    def _geo_to_ned(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
-        lat0 = math.radians(self.spec.home_lat_deg)
-        n = math.radians(lat_deg - self.spec.home_lat_deg) * EARTH_RADIUS_M
-        e = math.radians(lon_deg - self.spec.home_lon_deg) * EARTH_RADIUS_M * math.cos(lat0)
-        return n, e
+    def _param_table(self) -> dict[str, float]:
+        return {n: float(self.params.get(n)) for n in self.params.names()}
 
     def offboard_stream_age_s(self) -> float | None:
         return None if self._last_setpoint_s is None else self.clock() - self._last_setpoint_s
@@ -411,19 +425,26 @@ class EmulatedVehicle:
                                   "COMMAND_INT", frame=msg.frame))
 
     def _run_command(self, cmd: Command) -> None:
+        """Run a command and ACK it to its sender. The ACK goes out whatever the handler does: a
+        handler failure is counted and answered FAILED, never left unanswered."""
         now = self.clock()
         key = (cmd.src, cmd.command, tuple(struct_bits(v) for v in cmd.p), cmd.via)
         repeat = self._last_cmd is not None and self._last_cmd[0] == key and now - self._last_cmd[1] < DUPLICATE_WINDOW_S
         self._last_cmd = (key, now)
         if repeat:
             self.counters["commands_repeated"] += 1
-        handler = self._commands().get(cmd.command)
+        handler = self._commands.get(cmd.command)
         after: list[Callable[[], None]] = []
         if handler is None:
             result = mavlink.MAV_RESULT_UNSUPPORTED
         else:
-            out = handler(cmd)
-            result, after = (out if isinstance(out, tuple) else (out, []))
+            try:
+                out = handler(cmd)
+                result, after = (out if isinstance(out, tuple) else (out, []))
+            except Exception as exc:  # noqa: BLE001 - counted and logged; the client still gets its ACK
+                self.counters["handler_errors"] += 1
+                self._on_internal_error(cmd.name, exc)
+                result = mavlink.MAV_RESULT_FAILED
         self.send(mavlink.MAVLink_command_ack_message(cmd.command, result, 0, 0, cmd.src[0], cmd.src[1]), cmd.addr)
         self.counters["commands"] += 1
         if result != mavlink.MAV_RESULT_ACCEPTED:
@@ -434,55 +455,37 @@ class EmulatedVehicle:
         for fn in after:
             fn()
 
-    def _commands(self) -> dict[int, Callable[[Command], Any]]:
-        return {
-            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
-            mavlink.MAV_CMD_DO_SET_MODE: self._cmd_do_set_mode,
-            mavlink.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
-            mavlink.MAV_CMD_NAV_LAND: self._cmd_land,
-            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: self._cmd_rtl,
-            mavlink.MAV_CMD_DO_REPOSITION: self._cmd_reposition,
-            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
-            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
-            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_autopilot_capabilities,
-            mavlink.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home_position,
-            mavlink.MAV_CMD_DO_SET_HOME: self._cmd_do_set_home,
-            mavlink.MAV_CMD_DO_FLIGHTTERMINATION: self._cmd_flight_termination,
-            mavlink.MAV_CMD_MISSION_START: self._cmd_mission_start,
-        }
-
     def _cmd_arm_disarm(self, cmd: Command) -> int:
         p1, p2 = cmd.p[0], cmd.p[1]
         force = math.isfinite(p2) and int(p2) == FORCE_MAGIC
+        refused = self.autopilot.refused_result
         if p1 == 1.0:
-            if self.armed:
+            if self._armed:
                 return mavlink.MAV_RESULT_ACCEPTED
+            if self._lockdown_since_s is not None or self._estop:
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, self.flavour.arming_denied_kill_text)
+                return refused
             if not self.mode.allows_arming and not force:
-                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, self._arming_denied_text())
-                return mavlink.MAV_RESULT_DENIED if self.flavour.autopilot_name == "px4" else mavlink.MAV_RESULT_FAILED
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, self.flavour.arming_denied_text(self.mode))
+                return refused
             self._arm("command" if not force else "command_force")
             return mavlink.MAV_RESULT_ACCEPTED
         if p1 == 0.0:
-            if not self.armed:
+            if not self._armed:
                 return mavlink.MAV_RESULT_ACCEPTED
             if not self.flavour.is_rover and not self._on_ground() and not force:
                 self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
-                return mavlink.MAV_RESULT_DENIED if self.flavour.autopilot_name == "px4" else mavlink.MAV_RESULT_FAILED
+                return refused
             self._disarm("force" if force else "command")
             return mavlink.MAV_RESULT_ACCEPTED
         return mavlink.MAV_RESULT_DENIED
 
-    def _arming_denied_text(self) -> str:
-        if self.flavour.autopilot_name == "px4":
-            return f"Arming denied: switch to a mode that allows arming (not {self.mode.name})"
-        return f"Arm: Mode not armable ({self.mode.name})"
-
     def _cmd_do_set_mode(self, cmd: Command) -> int:
         mode = self.flavour.mode_from_command(cmd.p[0], cmd.p[1], cmd.p[2])
         if mode is None:
-            if self.flavour.autopilot_name == "ardupilot" and not (math.isfinite(cmd.p[0]) and int(cmd.p[0]) & 1):
-                return mavlink.MAV_RESULT_UNSUPPORTED
-            return mavlink.MAV_RESULT_DENIED if self.flavour.autopilot_name == "px4" else mavlink.MAV_RESULT_FAILED
+            if not (math.isfinite(cmd.p[0]) and int(cmd.p[0]) & 1):
+                return self.flavour.no_custom_mode_result
+            return self.autopilot.refused_result
         return self.request_mode(mode, "command")
 
     def _on_set_mode(self, msg: Any, addr: Addr) -> None:
@@ -491,7 +494,7 @@ class EmulatedVehicle:
             result = self.request_mode(mode, "SET_MODE") if mode is not None else mavlink.MAV_RESULT_FAILED
         else:
             result = mavlink.MAV_RESULT_UNSUPPORTED
-        self.send(mavlink.MAVLink_command_ack_message(self.flavour.set_mode_ack_command, result, 0, 0,
+        self.send(mavlink.MAVLink_command_ack_message(self.autopilot.set_mode_ack_command, result, 0, 0,
                                                       msg.get_srcSystem(), msg.get_srcComponent()), addr)
         self.events.emit("command", command=mavlink.MAVLINK_MSG_ID_SET_MODE, name="SET_MODE",
                          via="SET_MODE", params=[msg.base_mode, msg.custom_mode],
@@ -500,23 +503,23 @@ class EmulatedVehicle:
 
     def request_mode(self, mode: Mode, source: str) -> int:
         """Mode change with the firmware's entry checks; returns the MAV_RESULT."""
-        px4 = self.flavour.autopilot_name == "px4"
-        refused = mavlink.MAV_RESULT_DENIED if px4 else mavlink.MAV_RESULT_FAILED
+        refused = self.autopilot.refused_result
         if mode == self.mode:
             return mavlink.MAV_RESULT_ACCEPTED  # idempotent: MAVSDK retries must not re-trigger anything
-        if mode.behaviour == "unavailable":
-            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Mode {mode.name} not available in the emulator")
+        if mode.role == "unavailable":
+            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Mode {mode.gcs_name} not available in the emulator")
             return refused
-        if mode.behaviour == "mission":
+        if mode.role == "mission":
             self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Mode change denied: no valid mission")
             return refused
-        if self.flavour.is_rover and mode.behaviour in ("takeoff", "land"):
+        if self.flavour.is_rover and mode.role in ("takeoff", "land"):
             return refused
-        if px4 and mode.behaviour == "offboard":
+        loss = self.autopilot.offboard_loss
+        if loss is not None and mode.role == "offboard":
             age = self.offboard_stream_age_s()
-            if age is None or age > float(self.params["COM_OF_LOSS_T"]):
+            if age is None or age > self._param(loss.timeout_param, 1.0):
                 self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
-                self.events.emit("mode_refused", mode=mode.name, reason="no offboard setpoint stream",
+                self.events.emit("mode_refused", mode=mode.gcs_name, reason="no offboard setpoint stream",
                                  setpoint_age_s=age)
                 self.counters["offboard_refused"] += 1
                 return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
@@ -524,33 +527,35 @@ class EmulatedVehicle:
         self.set_mode(mode, source)
         return mavlink.MAV_RESULT_ACCEPTED
 
-    def set_mode(self, mode: Mode, reason: str, apply: bool = True) -> None:
+    def set_mode(self, mode: Mode, reason: str, apply: bool = True, announce: str | None = None) -> None:
         """Enter a mode unconditionally (checks are done by `request_mode` / the failsafes).
 
         ``apply=False`` changes only the reported mode (PX4 TAKEOFF -> Hold: the physics already
-        holds at the takeoff point).
+        holds at the takeoff point). ``announce``: the STATUSTEXT of a change the client did not ask
+        for (failsafe, RC switch, fence).
         """
         old = self.mode
         self.mode = mode
         self._rtl_alt_m = None
         self._rtl_landing = False
-        if old.behaviour == "takeoff" and mode.behaviour != "takeoff":
+        if old.role == "takeoff" and mode.role != "takeoff":
             self._takeoff_alt_m = None
-        b = mode.behaviour if apply else "none"
+        b = mode.role if apply else "none"
+        if self._lockdown_since_s is not None or self._estop:
+            b = "none"  # motors stopped: nothing to fly
         if b in ("hold", "manual"):
             self.sim.hold()
         elif b == "offboard":
             self._guided_target_s = None
             self._guided_expired = False
-            if self.flavour.autopilot_name == "px4" and self._last_target is not None:
+            if self.autopilot.setpoints_outside_offboard == "kept" and self._last_target is not None:
                 self._apply_target(self._last_target)
             else:
                 self.sim.hold()
-            if self.flavour.autopilot_name == "ardupilot":
                 self._takeoff_alt_m = None
         elif b == "takeoff":
-            if self.armed:
-                self._start_px4_takeoff(float(self.params["MIS_TAKEOFF_ALT"]))
+            if self._armed:
+                self._start_takeoff(self._param(self.autopilot.takeoff_alt_param, 2.5))
         elif b == "land":
             self._takeoff_alt_m = None
             self.sim.land()
@@ -558,36 +563,43 @@ class EmulatedVehicle:
             self._takeoff_alt_m = None
             self._start_rtl()
         self.counters["mode_changes"] += 1
-        self.events.emit("mode_change", old=old.name, new=mode.name, reason=reason)
+        self.events.emit("mode_change", old=old.gcs_name, new=mode.gcs_name, reason=reason)
+        if announce:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING if mode.role != "manual" else mavlink.MAV_SEVERITY_INFO,
+                            announce)
         self._heartbeat_on_change()
 
     def _arm(self, reason: str) -> None:
+        self._armed = True
         self.sim.arm()
         self._armed_at_s = self.clock()
         self._airborne_since_arm = False
         self._on_ground_since_s = self.clock() if self._on_ground() else None
-        self.events.emit("armed", reason=reason, mode=self.mode.name)
-        if self.mode.behaviour == "takeoff":
-            self._start_px4_takeoff(float(self.params["MIS_TAKEOFF_ALT"]))
-        elif self.mode.behaviour == "offboard" and self.flavour.autopilot_name == "px4" and self._last_target is not None:
+        self.events.emit("armed", reason=reason, mode=self.mode_name)
+        if self.mode.role == "takeoff":
+            self._start_takeoff(self._param(self.autopilot.takeoff_alt_param, 2.5))
+        elif (self.mode.role == "offboard" and self.autopilot.setpoints_outside_offboard == "kept"
+              and self._last_target is not None):
             self._apply_target(self._last_target)
         elif self.flavour.is_rover:
             self.sim.hold()
         # a quad on the ground idles after arming (SimVehicle.arm) until a takeoff or a climbing setpoint
         self._heartbeat_on_change()
 
-    def _disarm(self, reason: str) -> None:
+    def _disarm(self, reason: str, text: str | None = None) -> None:
+        """Disarm; ``text`` is the firmware's STATUSTEXT for a disarm the client did not ask for."""
+        self._armed = False
+        self._lockdown_since_s = None
         self.sim.disarm()
         self._armed_at_s = None
         self._takeoff_alt_m = None
         self.counters["disarms_" + reason] += 1
-        self.events.emit("disarmed", reason=reason, mode=self.mode.name)
-        if reason.startswith("auto"):
-            self.statustext(mavlink.MAV_SEVERITY_INFO, "Disarmed by auto disarm" if self.flavour.autopilot_name == "px4"
-                            else "Disarming motors")
+        self.events.emit("disarmed", reason=reason, mode=self.mode_name)
+        if text:
+            self.statustext(mavlink.MAV_SEVERITY_INFO, text)
         self._heartbeat_on_change()
 
-    def _start_px4_takeoff(self, alt_m: float) -> None:
+    def _start_takeoff(self, alt_m: float) -> None:
         self._takeoff_alt_m = alt_m
         self.sim.takeoff(alt_m)
         self.events.emit("takeoff_started", altitude_m=alt_m)
@@ -595,53 +607,52 @@ class EmulatedVehicle:
     def _cmd_takeoff(self, cmd: Command) -> int:
         if self.flavour.is_rover:
             return mavlink.MAV_RESULT_UNSUPPORTED
+        ap = self.autopilot
         p7 = cmd.p[6]
-        if self.flavour.autopilot_name == "px4":
-            if not self.armed:
+        if ap.takeoff_mode_name is not None:  # PX4: NAV_TAKEOFF selects the TAKEOFF mode
+            if not self._armed:
                 self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Takeoff denied: disarmed")
                 return mavlink.MAV_RESULT_DENIED
-            default = float(self.params["MIS_TAKEOFF_ALT"])
+            default = self._param(ap.takeoff_alt_param, 2.5)
             home_amsl = self.spec.home_alt_m - self.home_ned_m[2]
-            # p7 is AMSL; NaN (MAVSDK) or anything below home + 1 m means MIS_TAKEOFF_ALT (an assumption, pitfall 7)
+            # p7 is AMSL; NaN (MAVSDK) or anything below home + 1 m means the default (an assumption, pitfall 7)
             alt = default if _nan(p7) or p7 - home_amsl < 1.0 else p7 - home_amsl
-            if self.mode.behaviour == "takeoff" and self._takeoff_alt_m is not None and abs(self._takeoff_alt_m - alt) < 1e-6:
+            if self.mode.role == "takeoff" and self._takeoff_alt_m is not None and abs(self._takeoff_alt_m - alt) < 1e-6:
                 return mavlink.MAV_RESULT_ACCEPTED
-            if self.mode.behaviour != "takeoff":
-                self.set_mode(self.flavour.mode("TAKEOFF"), "takeoff_command", apply=False)
-            self._start_px4_takeoff(alt)
+            if self.mode.role != "takeoff":
+                self.set_mode(ap.mode(ap.takeoff_mode_name), "takeoff_command", apply=False)
+            self._start_takeoff(alt)
             return mavlink.MAV_RESULT_ACCEPTED
         # ArduCopter: armed, in GUIDED, landed, and the target above the current altitude
         alt = p7
-        if self.mode.behaviour != "offboard" or not self.armed or _nan(alt) or alt <= 0.0:
+        if self.mode.role != "offboard" or not self._armed or _nan(alt) or alt <= 0.0 or alt > HOME_ALT_LIMIT_M:
             return mavlink.MAV_RESULT_FAILED
         if self._takeoff_alt_m is not None:
             return mavlink.MAV_RESULT_ACCEPTED if abs(self._takeoff_alt_m - alt) < 1e-6 else mavlink.MAV_RESULT_FAILED
         if not self._on_ground() or alt <= self._up_above_home_m():
             return mavlink.MAV_RESULT_FAILED
-        self._takeoff_alt_m = float(alt)
         self._guided_target_s = None
-        self.sim.takeoff(float(alt))
-        self.events.emit("takeoff_started", altitude_m=float(alt))
+        self._start_takeoff(float(alt))
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_land(self, cmd: Command) -> int:
-        if self.flavour.land_mode_name is None:
+        name = self.autopilot.land_mode_name
+        if name is None:
             return mavlink.MAV_RESULT_UNSUPPORTED
-        mode = self.flavour.mode(self.flavour.land_mode_name)
+        mode = self.autopilot.mode(name)
         if self.mode != mode:
             self.set_mode(mode, "land_command")
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_rtl(self, cmd: Command) -> int:
-        return self.request_mode(self.flavour.mode(self.flavour.rtl_mode_name), "rtl_command")
+        return self.request_mode(self.autopilot.mode(self.autopilot.rtl_mode_name), "rtl_command")
 
     def _start_rtl(self) -> None:
-        if self.flavour.is_rover:
+        rtl = self.autopilot.rtl_alt
+        if self.flavour.is_rover or rtl is None:
             self._rtl_alt_m = 0.0
-        elif self.flavour.autopilot_name == "px4":
-            self._rtl_alt_m = max(self._up_above_home_m(), float(self.params["RTL_RETURN_ALT"]))
         else:
-            self._rtl_alt_m = max(self._up_above_home_m(), float(self.params["RTL_ALT"]) / 100.0)
+            self._rtl_alt_m = max(self._up_above_home_m(), self._param(rtl[0], 30.0 / rtl[1]) * rtl[1])
         n, e, d = self.home_ned_m
         target = frames.ned_to_enu([n, e, d - self._rtl_alt_m])
         self.sim.set_position_target(target)
@@ -658,8 +669,10 @@ class EmulatedVehicle:
             lat, lon, frame = x, y, mavlink.MAV_FRAME_GLOBAL
         if x == 0 and y == 0 or _nan(lat) or _nan(lon):
             n, e = st.pos_ned_m[0], st.pos_ned_m[1]
+        elif not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            return mavlink.MAV_RESULT_DENIED  # check_latlng (ArduPilot); PX4 rejects an invalid global position too
         else:
-            n, e = self._geo_to_ned(lat, lon)
+            n, e = self.geo.geo_to_ned(lat, lon)
         if _nan(z):
             d = st.pos_ned_m[2]
         elif frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
@@ -668,69 +681,58 @@ class EmulatedVehicle:
             d = -(z - self.spec.home_alt_m)
         if self.flavour.is_rover:
             d = 0.0
+        if abs(d) > HOME_ALT_LIMIT_M:
+            return mavlink.MAV_RESULT_DENIED
         target = Target("position", pos_ned_m=(n, e, d), yaw_ned_rad=None if _nan(yaw) else yaw, expires=False)
-        if self.flavour.autopilot_name == "px4":
-            if not self.armed:
+        ap = self.autopilot
+        if self.flavour.reposition_in == "hold":
+            if not self._armed:
                 return mavlink.MAV_RESULT_DENIED
-            hold = self.flavour.mode(self.flavour.hold_mode_name)
-            if self.mode != hold:
-                self.set_mode(hold, "reposition")
+            if self.mode != ap.hold_mode:
+                self.set_mode(ap.hold_mode, "reposition")
             self._apply_target(target)
             return mavlink.MAV_RESULT_ACCEPTED
-        if self.mode.behaviour != "offboard":
+        if self.mode.role != "offboard":
             if not (math.isfinite(flags) and int(flags) & 1):
                 return mavlink.MAV_RESULT_FAILED
-            self.set_mode(self.flavour.mode(self.flavour.offboard_mode_name), "reposition")
+            self.set_mode(ap.offboard_mode, "reposition")
         self._apply_target(target)
         self._guided_target_s = self.clock()
         self._guided_expires = False
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_set_message_interval(self, cmd: Command) -> int:
-        msg_id, interval_us = cmd.p[0], cmd.p[1]
-        if _nan(msg_id) or msg_id != int(msg_id) or _nan(interval_us):
-            return mavlink.MAV_RESULT_DENIED
-        msg_id = int(msg_id)
-        if msg_id not in self._builders:
-            return mavlink.MAV_RESULT_UNSUPPORTED
-        if interval_us == 0:
-            hz = self._default_rates.get(msg_id, 0.0)
-            interval = 1.0 / hz if hz > 0 else None
-        elif interval_us < 0:
-            interval = None
-        else:
-            interval = max(interval_us * 1e-6, 1.0 / MAX_STREAM_HZ)
-        if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT and (interval is None or interval > 1.0):
-            return mavlink.MAV_RESULT_DENIED  # the heartbeat never goes below 1 Hz: clients time out after 3 s
-        self._set_stream(msg_id, interval)
-        return mavlink.MAV_RESULT_ACCEPTED
+        return self.telemetry.set_message_interval(cmd.p[0], cmd.p[1])
 
-    def _set_stream(self, msg_id: int, interval_s: float | None) -> None:
-        self._streams[msg_id] = [interval_s, self.clock()]
-
-    def stream_interval_s(self, msg_id: int) -> float | None:
-        entry = self._streams.get(msg_id)
-        return None if entry is None else entry[0]
+    def _one_shot(self, msg_id: int, addr: Addr | None) -> Callable[[], None]:
+        def send() -> None:
+            msg = self.telemetry.build(msg_id)
+            if msg is not None:
+                self.send(msg, addr)
+        return send
 
     def _cmd_request_message(self, cmd: Command) -> Any:
         msg_id = cmd.p[0]
         if _nan(msg_id) or msg_id != int(msg_id):
             return mavlink.MAV_RESULT_DENIED
-        builder = self._builders.get(int(msg_id)) or self._on_request_only.get(int(msg_id))
-        if builder is None:
+        if self.telemetry.builder(int(msg_id)) is None:
             return mavlink.MAV_RESULT_UNSUPPORTED
-        addr = cmd.addr
-        return mavlink.MAV_RESULT_ACCEPTED, [lambda: self.send(builder(), addr)]
+        return mavlink.MAV_RESULT_ACCEPTED, [self._one_shot(int(msg_id), cmd.addr)]
 
     def _cmd_request_autopilot_capabilities(self, cmd: Command) -> Any:
-        addr = cmd.addr
-        return mavlink.MAV_RESULT_ACCEPTED, [lambda: self.send(self._msg_autopilot_version(), addr)]
+        return mavlink.MAV_RESULT_ACCEPTED, [self._one_shot(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, cmd.addr)]
 
     def _cmd_get_home_position(self, cmd: Command) -> Any:
-        addr = cmd.addr
-        return mavlink.MAV_RESULT_ACCEPTED, [lambda: self.send(self._msg_home_position(), addr)]
+        return mavlink.MAV_RESULT_ACCEPTED, [self._one_shot(mavlink.MAVLINK_MSG_ID_HOME_POSITION, cmd.addr)]
 
     def _cmd_do_set_home(self, cmd: Command) -> Any:
+        """DO_SET_HOME: p1 = 1 the current position, else p5/p6/p7 lat, lon, altitude AMSL.
+
+        Refused, with nothing changed: a non-finite value (PX4 Commander: DENIED), a latitude or
+        longitude out of range (ArduPilot check_latlng: DENIED), an altitude HOME_POSITION cannot
+        carry or a home more than 50 km from the local origin (ArduPilot refuses a home far from the
+        EKF origin: FAILED; the emulator applies the same bounds to PX4, which has none).
+        """
         if cmd.p[0] == 1.0:
             st = self._truth_local()
             self.home_ned_m = st.pos_ned_m
@@ -740,15 +742,22 @@ class EmulatedVehicle:
                 lat, lon = lat / 1e7, lon / 1e7
             if _nan(lat) or _nan(lon) or _nan(alt):
                 return mavlink.MAV_RESULT_DENIED
-            n, e = self._geo_to_ned(lat, lon)
-            self.home_ned_m = (n, e, -(alt - self.spec.home_alt_m))
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+                self.events.emit("home_refused", lat=lat, lon=lon, alt=alt, reason="latitude/longitude out of range")
+                return mavlink.MAV_RESULT_DENIED
+            n, e = self.geo.geo_to_ned(lat, lon)
+            d = -(alt - self.spec.home_alt_m)
+            if abs(d) > HOME_ALT_LIMIT_M or math.hypot(n, e) > HOME_DISTANCE_LIMIT_M:
+                self.events.emit("home_refused", lat=lat, lon=lon, alt=alt, reason="too far from the local origin")
+                return mavlink.MAV_RESULT_FAILED
+            self.home_ned_m = (n, e, d)
         self.events.emit("home_set", home_ned_m=list(self.home_ned_m))
-        return mavlink.MAV_RESULT_ACCEPTED, [lambda: self.send(self._msg_home_position())]
+        return mavlink.MAV_RESULT_ACCEPTED, [self._one_shot(mavlink.MAVLINK_MSG_ID_HOME_POSITION, None)]
 
     def _cmd_flight_termination(self, cmd: Command) -> int:
         if _nan(cmd.p[0]):
             return mavlink.MAV_RESULT_DENIED
-        if cmd.p[0] > 0.5 and self.armed:
+        if cmd.p[0] > 0.5 and self._armed:
             self._disarm("termination")  # motors off at once, wherever the vehicle is
         return mavlink.MAV_RESULT_ACCEPTED
 
@@ -759,10 +768,13 @@ class EmulatedVehicle:
     # =============================================================================================
     # setpoints
     # =============================================================================================
+    def _in_offboard(self) -> bool:
+        return self.mode.role == "offboard"
+
     def _on_set_position_target_local_ned(self, msg: Any, addr: Addr) -> None:
         sp = SetpointInput(msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),
                            (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate)
-        decision = self.flavour.setpoint_local(sp, self._truth_local(), self.mode.behaviour == "offboard")
+        decision = self.flavour.setpoint_local(sp, self._truth_local(), self._in_offboard())
         self._apply_decision(decision, "SET_POSITION_TARGET_LOCAL_NED", msg.type_mask, msg.coordinate_frame)
 
     def _on_set_position_target_global_int(self, msg: Any, addr: Addr) -> None:
@@ -772,46 +784,48 @@ class EmulatedVehicle:
             self._apply_decision(Decision(reason=f"frame {frame} not supported for GLOBAL_INT targets"),
                                  "SET_POSITION_TARGET_GLOBAL_INT", msg.type_mask, frame)
             return
-        n, e = self._geo_to_ned(msg.lat_int / 1e7, msg.lon_int / 1e7)
+        n, e = self.geo.geo_to_ned(msg.lat_int / 1e7, msg.lon_int / 1e7)
         if frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT):
             d = self.home_ned_m[2] - msg.alt
         else:
             d = -(msg.alt - self.spec.home_alt_m)
         sp = SetpointInput(mavlink.MAV_FRAME_LOCAL_NED, msg.type_mask, (n, e, d), (msg.vx, msg.vy, msg.vz),
                            (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate)
-        decision = self.flavour.setpoint_local(sp, self._truth_local(), self.mode.behaviour == "offboard")
+        decision = self.flavour.setpoint_local(sp, self._truth_local(), self._in_offboard())
         self._apply_decision(decision, "SET_POSITION_TARGET_GLOBAL_INT", msg.type_mask, frame)
 
     def _on_set_attitude_target(self, msg: Any, addr: Addr) -> None:
         decision = self.flavour.attitude_target(msg.type_mask, tuple(msg.q), msg.body_yaw_rate, msg.thrust,
-                                                {n: self.params.get(n) for n in self.params.names()},
-                                                self.mode.behaviour == "offboard")
+                                                self._param_table(), self._in_offboard())
         self._apply_decision(decision, "SET_ATTITUDE_TARGET", msg.type_mask, None)
 
     def _apply_decision(self, decision: Decision, msg_name: str, type_mask: int, frame: int | None) -> None:
         now = self.clock()
         if decision.target is not None:
-            self.counters["setpoints_accepted"] += 1
             target = decision.target
-            if self.flavour.autopilot_name == "px4":
-                self._last_setpoint_s = now
-                self._last_target = target
-                if self.mode.behaviour == "offboard":
-                    self._apply_target(target)
+            if not self._fence_allows(target):
+                decision = Decision(reason="target outside the fence", statustext=None)
             else:
-                if self._takeoff_alt_m is not None:
-                    self._takeoff_alt_m = None  # a new guided target ends ArduCopter's takeoff
-                self._apply_target(target)
-                self._guided_target_s = now
-                self._guided_expires = target.expires
-                self._guided_expired = False
-            return
+                self.counters["setpoints_accepted"] += 1
+                if self.autopilot.setpoints_outside_offboard == "kept":
+                    self._last_setpoint_s = now
+                    self._last_target = target
+                    if self._in_offboard():
+                        self._apply_target(target)
+                else:
+                    if self._takeoff_alt_m is not None:
+                        self._takeoff_alt_m = None  # a new guided target ends ArduCopter's takeoff
+                    self._apply_target(target)
+                    self._guided_target_s = now
+                    self._guided_expires = target.expires
+                    self._guided_expired = False
+                return
         if decision.reason.startswith("not in GUIDED"):
             self.counters["setpoints_ignored"] += 1
             return
         self.counters["setpoints_rejected"] += 1
         self.events.emit("setpoint_rejected", msg=msg_name, type_mask=f"0x{type_mask:03X}", frame=frame,
-                         reason=decision.reason, mode=self.mode.name, stop=decision.stop)
+                         reason=decision.reason, mode=self.mode_name, stop=decision.stop)
         if decision.statustext:
             self.statustext(mavlink.MAV_SEVERITY_WARNING, decision.statustext)
         if decision.stop:
@@ -819,9 +833,25 @@ class EmulatedVehicle:
             self._guided_target_s = None
 
     def _apply_target(self, t: Target) -> None:
-        """Hand a NED target to the physics in ENU (links.frames is the only ENU<->NED conversion)."""
+        """Hand a NED target to the physics in ENU (links.frames is the only ENU<->NED conversion).
+
+        The physics refuses what it cannot fly (a non-finite value): then the vehicle holds, the
+        refusal is counted, and the stored target is dropped, so nothing later re-applies it."""
+        if self._lockdown_since_s is not None or self._estop:
+            return  # motors stopped by the kill switch: the target is kept for nothing
+        try:
+            self._hand_to_physics(t)
+        except ValueError as exc:
+            self.counters["targets_refused_by_physics"] += 1
+            self.events.emit("target_refused", kind=t.kind, error=str(exc))
+            if self._last_target is t:
+                self._last_target = None
+            self.sim.hold()
+            return
+        self.applied_target = t
+
+    def _hand_to_physics(self, t: Target) -> None:
         sim = self.sim
-        self._applied_target = t
         yaw_enu = None if t.yaw_ned_rad is None else frames.yaw_ned_to_enu(t.yaw_ned_rad)
         rate_enu = None if t.yaw_rate_ned_radps is None else frames.yaw_rate_ned_to_enu(t.yaw_rate_ned_radps)
         if t.kind == "position":
@@ -864,9 +894,11 @@ class EmulatedVehicle:
         self.send(mavlink.MAVLink_param_error_message(src[0], src[1], name[:16], index, code), addr)
 
     def _on_param_request_list(self, msg: Any, addr: Addr) -> None:
-        # a restart replaces a running list: a flood of requests cannot multiply the output
-        self._param_queue = list(range(len(self.params)))
-        self.events.emit("param_list", src=[msg.get_srcSystem(), msg.get_srcComponent()])
+        """The whole list, to the requester only (a stranger's request must not flood every other
+        peer); a new request from the same address restarts its list, so a flood cannot multiply it."""
+        self._param_queue = [q for q in self._param_queue if q[1] != addr]
+        self._param_queue.extend((i, addr) for i in range(len(self.params)))
+        self.events.emit("param_list", src=[msg.get_srcSystem(), msg.get_srcComponent()], src_addr=list(addr))
 
     @staticmethod
     def _param_name(raw: Any) -> str:
@@ -906,6 +938,15 @@ class EmulatedVehicle:
         self.events.emit("param_set", name=name, old=old, new=new, src=list(src))
         self.send(self._param_value_msg(self.params.index_of(name)))  # broadcast, as the autopilots do
 
+    def set_param(self, name: str, value: float, source: str = "injection") -> float | int:
+        """Set a parameter locally (fault injection / tests), with the same range checks as PARAM_SET;
+        the new value is broadcast as PARAM_VALUE, as a GCS-side change would be."""
+        old = self.params.get(name)
+        new = self.params.set(name, value)
+        self.events.emit("param_set", name=name, old=old, new=new, src=source)
+        self.send(self._param_value_msg(self.params.index_of(name)))
+        return new
+
     # =============================================================================================
     # small protocols: ping, timesync, mission and FTP stubs
     # =============================================================================================
@@ -918,7 +959,7 @@ class EmulatedVehicle:
 
     def _on_timesync(self, msg: Any, addr: Addr) -> None:
         if msg.tc1 == 0:
-            now_ns = int((self.clock() - self.boot_s) * 1e9)
+            now_ns = int((self.clock() - self.telemetry.boot_s) * 1e9)
             self.send(mavlink.MAVLink_timesync_message(now_ns, msg.ts1), addr)
 
     def _mission_ack(self, msg: Any, addr: Addr, result: int) -> None:
@@ -976,50 +1017,262 @@ class EmulatedVehicle:
         self.counters["request_data_stream"] += 1  # ArduPilot-era stream control: keep streaming as configured
 
     # =============================================================================================
+    # the pilot: RC mode switch, kill switch (sitl.rc) and their in-process injection
+    # =============================================================================================
+    def _on_rc_channels_override(self, msg: Any, addr: Addr) -> None:
+        values = [getattr(msg, f"chan{i}_raw", 65535) for i in range(1, 19)]
+        self.rc.override(values, self.clock())
+
+    def inject_rc_mode(self, mode_name: str) -> int:
+        """Fault injection: the pilot flips the mode switch to the slot of ``mode_name`` and holds it
+        there. If no slot selects that mode, the pilot's radio setup is made first (the mode channel
+        assigned and slot 6 set to the mode, as a parameter change). Returns the PWM held."""
+        rc = self.autopilot.rc
+        if rc is None:
+            raise ValueError(f"{self.autopilot} has no RC mode switch")
+        mode = self.autopilot.mode(mode_name)
+        params = self._param_table()
+        if int(params.get(rc.mode_channel_param, 0)) <= 0:
+            self.set_param(rc.mode_channel_param, 5)
+        slot = self.rc.slot_for_mode(mode.name, self._param_table())
+        if slot is None:
+            slot = 6
+            if rc.slot_value_modes is not None:
+                value = next(k for k, v in rc.slot_value_modes.items() if v == mode.name)
+            else:
+                value = mode.custom_mode
+            self.set_param(rc.slot_params[slot - 1], value)
+        channel = int(self.params.get(rc.mode_channel_param))
+        pwm = rc.slot_pwm(slot)
+        self.rc.hold(channel, pwm)
+        self.events.emit("rc_injected", what="mode_switch", mode=mode.gcs_name, channel=channel, pwm=pwm)
+        self._rc_tick(self.clock())
+        return pwm
+
+    def inject_kill_switch(self, engaged: bool = True) -> None:
+        """Fault injection: the pilot's kill switch (PX4 RC_MAP_KILL_SW; ArduPilot a channel with
+        RCn_OPTION 31, motor emergency stop), assigned to channel 7 first if none is."""
+        rc = self.autopilot.rc
+        if rc is None:
+            raise ValueError(f"{self.autopilot} has no RC kill switch")
+        channel = self.rc._kill_channel(rc, self._param_table())
+        if channel is None:
+            channel = 7
+            self.set_param(rc.kill_channel_param or f"RC{channel}_OPTION",
+                           channel if rc.kill_channel_param else rc.estop_option)  # type: ignore[arg-type]
+        self.rc.hold(channel, 2000 if engaged else 1000)
+        self.events.emit("rc_injected", what="kill_switch", engaged=engaged, channel=channel)
+        self._rc_tick(self.clock())
+
+    def inject_rc_disarm(self) -> None:
+        """Fault injection, ArduPilot: the pilot's arm/disarm switch (RCn_OPTION 153) to low."""
+        rc = self.autopilot.rc
+        if rc is None or rc.arm_disarm_option is None:
+            raise ValueError(f"{self.autopilot} has no RC arm/disarm switch option")
+        channel = self.rc._option_channel(rc.arm_disarm_option, self._param_table())
+        if channel is None:
+            channel = 8 if int(self._param(rc.mode_channel_param, 0)) != 8 else 9
+            self.set_param(f"RC{channel}_OPTION", rc.arm_disarm_option)
+            self.rc.hold(channel, 2000)  # the switch was up (armed) before the pilot moves it
+            self._rc_tick(self.clock())
+        self.rc.hold(channel, 1000)
+        self.events.emit("rc_injected", what="arm_disarm_switch", engaged=False, channel=channel)
+        self._rc_tick(self.clock())
+
+    def release_rc(self) -> None:
+        """Fault injection: the pilot lets go of every injected channel (the switches stay where they are)."""
+        self.rc.release()
+        self.events.emit("rc_released")
+
+    def inject_geofence_breach(self) -> None:
+        """Fault injection: the vehicle crossed the autopilot's own fence (whatever its geometry)."""
+        self._fence_breach("injected")
+
+    def _rc_tick(self, now: float) -> None:
+        for ev in self.rc.poll(now, self._param_table()):
+            if ev[0] == "mode":
+                mode = self.autopilot.mode(ev[1])
+                if mode == self.mode:
+                    continue
+                self.counters["rc_mode_switches"] += 1
+                result = self.request_mode_from_rc(mode)
+                self.events.emit("rc_mode_switch", mode=mode.gcs_name, slot=ev[2],
+                                 result=mavlink.enums["MAV_RESULT"][result].name)
+            elif ev[0] == "kill":
+                self._kill_switch(bool(ev[1]))
+            elif ev[0] == "arm_switch":
+                if not ev[1] and self._armed:
+                    self._disarm("rc_switch", self.autopilot.disarm_statustext.format(reason="RC switch"))
+
+    def request_mode_from_rc(self, mode: Mode) -> int:
+        """A mode switch change: the firmware's entry checks apply as for a GCS request."""
+        refused = self.autopilot.refused_result
+        if mode.role in ("unavailable", "mission") or (self.flavour.is_rover and mode.role in ("takeoff", "land")):
+            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"RC mode switch: {mode.gcs_name} not available")
+            return refused
+        if mode.role == "offboard" and self.autopilot.offboard_loss is not None:
+            age = self.offboard_stream_age_s()
+            if age is None or age > self._param(self.autopilot.offboard_loss.timeout_param, 1.0):
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        self.set_mode(mode, "rc_switch", announce=f"RC mode switch: {mode.gcs_name}")
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _kill_switch(self, engaged: bool) -> None:
+        rc = self.autopilot.rc
+        assert rc is not None
+        on_text, off_text = rc.kill_texts
+        if engaged:
+            self.counters["kill_switch"] += 1
+            self.events.emit("kill_switch", engaged=True, armed=self._armed)
+            if rc.kill_channel_param is not None:  # PX4: lockdown, disarm after COM_KILL_DISARM
+                if self._armed:
+                    self._lockdown_since_s = self.clock()
+                    self.sim.disarm()  # motors off; the autopilot stays armed
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, on_text)
+            else:  # ArduPilot motor emergency stop: motors off; Copter disarms after DISARM_DELAY / 2
+                self._estop = True
+                self._estop_since_s = self.clock()
+                if self._armed:
+                    self.sim.disarm()
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Motor emergency stop")
+            self._heartbeat_on_change()
+        else:
+            self.events.emit("kill_switch", engaged=False, armed=self._armed)
+            if self._lockdown_since_s is not None:
+                self._lockdown_since_s = None
+                if self._armed:
+                    self.sim.arm()
+                    self.sim.hold()
+            if self._estop:
+                self._estop = False
+                if self._armed:
+                    self.sim.arm()
+                    self.sim.hold()
+            if off_text:
+                self.statustext(mavlink.MAV_SEVERITY_INFO, off_text)
+
+    # =============================================================================================
+    # geofence (the autopilot's own: a cylinder around home)
+    # =============================================================================================
+    def _fence_enabled(self) -> tuple[float, float] | None:
+        """(radius, max altitude above home) of the active fence, 0 = that limit off; None: no fence."""
+        gf = self.autopilot.geofence
+        if gf is None:
+            return None
+        if gf.enable_param is not None and int(self._param(gf.enable_param, 0)) != 1:
+            return None
+        radius = self._param(gf.radius_param, 0.0)
+        alt = self._param(gf.alt_param, 0.0)
+        if gf.enable_param is not None:
+            ftype = int(self._param("FENCE_TYPE", 3))
+            radius = radius if ftype & 2 else 0.0
+            alt = alt if ftype & 1 and not self.flavour.is_rover else 0.0
+        if radius <= 0.0 and alt <= 0.0:
+            return None
+        return radius, alt
+
+    def _outside_fence(self, n: float, e: float, d: float) -> bool:
+        fence = self._fence_enabled()
+        if fence is None:
+            return False
+        radius, alt = fence
+        hn, he, hd = self.home_ned_m
+        return (radius > 0.0 and math.hypot(n - hn, e - he) > radius) or (alt > 0.0 and hd - d > alt)
+
+    def _fence_allows(self, t: Target) -> bool:
+        """ArduCopter refuses a GUIDED position target outside an enabled fence
+        (mode_guided.cpp, check_destination_within_fence); PX4 takes it and breaches."""
+        if t.kind != "position" or t.pos_ned_m is None or self.flavour.fence_checks_destination is False:
+            return True
+        return not self._outside_fence(*t.pos_ned_m)
+
+    def _fence_tick(self) -> None:
+        if self._fence_enabled() is None:
+            self._fence_breached = False
+            return
+        st = self._truth_local()
+        outside = self._outside_fence(*st.pos_ned_m)
+        if outside and not self._fence_breached and self._armed and not (self._on_ground() and not self.flavour.is_rover):
+            self._fence_breach("position")
+        elif not outside and self._fence_breached:
+            self._fence_breached = False
+            self.events.emit("fence_cleared")
+
+    def _fence_breach(self, cause: str) -> None:
+        gf = self.autopilot.geofence
+        if gf is None:
+            raise ValueError(f"{self.autopilot} has no geofence")
+        self._fence_breached = True
+        action = int(self._param(gf.action_param, 0))
+        target = gf.actions.get(action)
+        if self.flavour.is_rover and target == "LAND":
+            target = self.autopilot.hold_mode_name
+        self.counters["fence_breaches"] += 1
+        self.events.emit("failsafe", cause="geofence", trigger=cause, action_param=action, action=target)
+        if target is None:
+            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, gf.statustext)
+            self._heartbeat_on_change()
+            return
+        if target == "":
+            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, gf.statustext)
+            if self._armed:
+                self._disarm("fence_terminate", self.autopilot.disarm_statustext.format(reason="geofence"))
+            return
+        mode = self.autopilot.mode(target)
+        if mode != self.mode:
+            self.set_mode(mode, "failsafe_geofence", announce=f"{gf.statustext}: {mode.gcs_name}")
+        else:
+            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, gf.statustext)
+
+    # =============================================================================================
     # tick: timers, failsafes, telemetry
     # =============================================================================================
     def tick(self, now: float) -> None:
-        """After each physics step: autopilot timers and due telemetry. Never raises."""
-        try:
-            self._sample = None
-            self._update_attitude_rates()
-            self._timers(now)
-            self._telemetry(now)
-            self._params_tick()
-        except Exception as exc:
-            self.counters["tick_errors"] += 1
-            self._on_internal_error("tick", exc)
+        """After each physics step: the pilot's switches, the autopilot timers, due telemetry and the
+        parameter list. Never raises: each part's failure is counted and the others still run."""
+        for part in (self._rc_tick, self._timers, self._telemetry_tick, self._params_tick):
+            try:
+                part(now)
+            except Exception as exc:  # noqa: BLE001 - counted and logged; the vehicle goes on
+                self.counters["tick_errors"] += 1
+                self._on_internal_error(f"tick {part.__name__}", exc)
+
+    def _telemetry_tick(self, now: float) -> None:
+        self.telemetry.tick(now, bool(self.endpoint.destinations()))
 
     def _timers(self, now: float) -> None:
         sim = self.sim
+        ap = self.autopilot
         on_ground = self._on_ground()
         if on_ground:
             if self._on_ground_since_s is None:
                 self._on_ground_since_s = now
         else:
             self._on_ground_since_s = None
-        if self.armed and sim.landed_state == "in_air":
+        if self._armed and sim.landed_state == "in_air":
             self._airborne_since_arm = True
-        px4 = self.flavour.autopilot_name == "px4"
-        b = self.mode.behaviour
+        role = self.mode.role
 
-        # takeoff completion
+        # takeoff completion (PX4: TAKEOFF -> Hold)
         if self._takeoff_alt_m is not None and sim.landed_state == "in_air" \
                 and self._up_above_home_m() >= self._takeoff_alt_m - TAKEOFF_REACHED_TOL_M:
             alt = self._takeoff_alt_m
             self._takeoff_alt_m = None
             self.events.emit("takeoff_complete", altitude_m=alt)
-            if px4 and b == "takeoff":
-                self.set_mode(self.flavour.mode(self.flavour.hold_mode_name), "takeoff_complete", apply=False)
+            if role == "takeoff":
+                self.set_mode(ap.hold_mode, "takeoff_complete", apply=False)
 
-        # offboard / guided setpoint loss
-        if b == "offboard" and px4:
+        # offboard setpoint loss (PX4) / guided target timeout (ArduPilot)
+        if role == "offboard" and ap.offboard_loss is not None:
             age = self.offboard_stream_age_s()
-            loss_t = float(self.params["COM_OF_LOSS_T"])
+            loss_t = self._param(ap.offboard_loss.timeout_param, 1.0)
             if age is None or age > loss_t:
                 self._offboard_failsafe(age, loss_t)
-        elif b == "offboard" and self._guided_target_s is not None and self._guided_expires and not self._guided_expired:
-            timeout = ArduRoverFlavour.GUIDED_TIMEOUT_S if self.flavour.is_rover else float(self.params["GUID_TIMEOUT"])
+        elif role == "offboard" and ap.guided_timeout is not None and self._guided_target_s is not None \
+                and self._guided_expires and not self._guided_expired:
+            gt = ap.guided_timeout
+            timeout = self._param(gt.timeout_param, gt.fixed_timeout_s or 3.0)
             age = now - self._guided_target_s
             if age > timeout:
                 self._guided_expired = True
@@ -1028,7 +1281,7 @@ class EmulatedVehicle:
                 self.events.emit("guided_timeout", target_age_s=age, timeout_s=timeout)
 
         # RTL progress
-        if b == "rtl" and self._rtl_alt_m is not None and not self._rtl_landing:
+        if role == "rtl" and self._rtl_alt_m is not None and not self._rtl_landing:
             p_ned = frames.enu_to_ned(np.asarray(sim.p_enu_m, float))
             dist = math.hypot(p_ned[0] - self.home_ned_m[0], p_ned[1] - self.home_ned_m[1])
             if dist < RTL_ARRIVE_TOL_M:
@@ -1039,259 +1292,73 @@ class EmulatedVehicle:
                 else:
                     self.sim.land()
 
-        # auto-disarm (multicopters only; the rovers' land detectors never disarm them)
-        if self.armed and not self.flavour.is_rover and on_ground and sim.landed_state == "on_ground" \
-                and self._takeoff_alt_m is None and self._armed_at_s is not None:
-            ground_s = now - (self._on_ground_since_s or now)
-            if px4:
-                if self._airborne_since_arm:
-                    delay = float(self.params["COM_DISARM_LAND"])
-                    if delay > 0 and ground_s > delay:
-                        self._disarm("auto_land")
-                else:
-                    delay = float(self.params["COM_DISARM_PRFLT"])
-                    if delay > 0 and now - self._armed_at_s > delay:
-                        self._disarm("auto_preflight")
-            else:
-                if b == "land" and self._airborne_since_arm:
-                    self._disarm("auto_land")  # ArduCopter LAND disarms at touchdown
-                else:
-                    delay = float(self.params["DISARM_DELAY"])
-                    since = max(self._armed_at_s, self._on_ground_since_s or now)
-                    if delay > 0 and now - since > delay:
-                        self._disarm("auto_disarm_delay")
+        self._kill_timers(now)
+        self._fence_tick()
+        self._auto_disarm(now, on_ground)
+
+    def _kill_timers(self, now: float) -> None:
+        rc = self.autopilot.rc
+        if self._lockdown_since_s is not None and rc is not None:
+            delay = self._param(rc.kill_disarm_param, 5.0)
+            if now - self._lockdown_since_s > delay:
+                self._disarm("kill_switch", self.autopilot.disarm_statustext.format(reason="kill-switch"))
+        if self._estop and self._armed and self.autopilot.auto_disarm is not None:
+            delay = self._param(self.autopilot.auto_disarm.delay_param, 10.0) / 2.0
+            if delay > 0 and now - self._estop_since_s > delay:
+                self._disarm("estop", self.autopilot.disarm_statustext)
+
+    def _auto_disarm(self, now: float, on_ground: bool) -> None:
+        """The description's auto-disarm rule (multicopters; a rover's land detector never disarms it)."""
+        rule = self.autopilot.auto_disarm
+        sim = self.sim
+        if rule is None or not self._armed or not on_ground or sim.landed_state != "on_ground" \
+                or self._takeoff_alt_m is not None or self._armed_at_s is None or self._lockdown_since_s is not None:
+            return
+        ground_s = now - (self._on_ground_since_s or now)
+        text = self.autopilot.disarm_statustext
+        if rule.after_landing_param is not None and self._airborne_since_arm:
+            delay = self._param(rule.after_landing_param, 2.0)
+            if delay > 0 and ground_s > delay:
+                self._disarm("auto_land", text.format(reason="landing"))
+            return
+        if rule.preflight_param is not None and not self._airborne_since_arm:
+            delay = self._param(rule.preflight_param, 10.0)
+            if delay > 0 and now - self._armed_at_s > delay:
+                self._disarm("auto_preflight", text.format(reason="auto preflight disarming"))
+            return
+        if rule.land_mode_disarms and self.mode.role == "land" and self._airborne_since_arm:
+            self._disarm("auto_land", text)  # ArduCopter LAND disarms at touchdown
+            return
+        if rule.delay_param is not None:
+            delay = self._param(rule.delay_param, 10.0)
+            since = max(self._armed_at_s, self._on_ground_since_s or now)
+            if delay > 0 and now - since > delay:
+                self._disarm("auto_disarm_delay", text)
 
     def _offboard_failsafe(self, age: float | None, loss_t: float) -> None:
-        action = int(self.params["COM_OBL_RC_ACT"])
-        name = PX4Flavour.OBL_ACTIONS.get(action, "LOITER")
-        if self.flavour.is_rover and name == "LAND":
-            name = "LOITER"
-        if not self.armed and name in ("LAND", "RTL"):
-            name = "LOITER"
+        loss = self.autopilot.offboard_loss
+        assert loss is not None
+        action = int(self._param(loss.action_param, 5))
+        name = loss.actions.get(action, self.autopilot.hold_mode_name)
+        if (self.flavour.is_rover and name == "LAND") or (not self._armed and name in ("LAND", "RTL")):
+            name = self.autopilot.hold_mode_name
+        mode = self.autopilot.mode(name)
         self.counters["failsafes"] += 1
         self.events.emit("failsafe", cause="offboard_loss", setpoint_age_s=age, com_of_loss_t=loss_t,
-                         com_obl_rc_act=action, action=name)
-        self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe activated: no offboard signal")
-        self.set_mode(self.flavour.mode(name), "failsafe_offboard_loss")
+                         com_obl_rc_act=action, action=mode.gcs_name)
+        self.set_mode(mode, "failsafe_offboard_loss", announce=loss.statustext)
 
-    def _update_attitude_rates(self) -> None:
-        """Roll/pitch rates by finite difference of the truth (the physics reports yaw rate only)."""
-        roll, pitch, _ = frames.euler_flu_enu_to_frd_ned(float(self.sim.roll_rad), float(self.sim.pitch_rad), 0.0)
-        t = float(self.sim.t_s)
-        if self._prev_att is not None and t > self._prev_att[2]:
-            dt = t - self._prev_att[2]
-            self._rates_frd = ((roll - self._prev_att[0]) / dt, (pitch - self._prev_att[1]) / dt,
-                               frames.yaw_rate_enu_to_ned(float(self.sim.yaw_rate_enu_radps)))
-        self._prev_att = (roll, pitch, t)
-
-    def _telemetry(self, now: float) -> None:
-        if not self.endpoint.destinations():
-            return
-        for msg_id, entry in self._streams.items():
-            interval, due = entry
-            if interval is None or now < due:
-                continue
-            builder = self._builders.get(msg_id)
-            if builder is None:
-                continue
-            self.send(builder())
-            due += interval
-            entry[1] = due if due > now - interval else now + interval  # late: re-anchor, don't burst
-
-    def _params_tick(self) -> None:
+    def _params_tick(self, now: float) -> None:
         for _ in range(min(PARAMS_PER_TICK, len(self._param_queue))):
-            self.send(self._param_value_msg(self._param_queue.pop(0)))
+            index, addr = self._param_queue.pop(0)
+            self.send(self._param_value_msg(index), addr)
 
     def _heartbeat_on_change(self) -> None:
+        """An out-of-band HEARTBEAT after an arm or mode change (``hb_on_change``; real PX4 waits for
+        the next periodic one, which is what ``--no-hb-on-change`` emulates)."""
         if self.spec.hb_on_change:
             self._send_heartbeat_now()
 
     def _send_heartbeat_now(self) -> None:
-        self.send(self._msg_heartbeat())
-        entry = self._streams.get(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
-        if entry is not None and entry[0] is not None:
-            entry[1] = self.clock() + entry[0]
-
-    # =============================================================================================
-    # message builders (reported = truth + the physics' configured noise)
-    # =============================================================================================
-    def _reported(self) -> Any:
-        if self._sample is None:
-            self._sample = self.sim.reported()
-        return self._sample
-
-    def landed_state_mav(self) -> int:
-        if self.flavour.is_rover:
-            return mavlink.MAV_LANDED_STATE_ON_GROUND
-        return {"on_ground": mavlink.MAV_LANDED_STATE_ON_GROUND, "takeoff": mavlink.MAV_LANDED_STATE_TAKEOFF,
-                "in_air": mavlink.MAV_LANDED_STATE_IN_AIR, "landing": mavlink.MAV_LANDED_STATE_LANDING
-                }.get(str(self.sim.landed_state), mavlink.MAV_LANDED_STATE_UNDEFINED)
-
-    def _msg_heartbeat(self) -> Any:
-        armed = self.armed
-        return mavlink.MAVLink_heartbeat_message(
-            self.flavour.mav_type, self.flavour.mav_autopilot, self.flavour.base_mode(self.mode, armed),
-            self.mode.custom_mode, mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY, 3)
-
-    SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-               | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-               | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-               | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION
-               | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-               | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mavlink.MAV_SYS_STATUS_GEOFENCE
-               | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
-               | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
-
-    def _battery_mv(self) -> int:
-        return 12150 if self.flavour.is_rover else 16200
-
-    def _msg_sys_status(self) -> Any:
-        s = self.SENSORS
-        return mavlink.MAVLink_sys_status_message(s, s, s, 120, self._battery_mv(), -1, 85, 0, 0, 0, 0, 0, 0)
-
-    def _global(self) -> tuple[int, int, int, int]:
-        r = self._reported()
-        n, e, d = frames.enu_to_ned(np.asarray(r.p_enu_m, float))
-        lat, lon, alt = self._ned_to_geo(float(n), float(e), float(d))
-        rel = alt - (self.spec.home_alt_m - self.home_ned_m[2])
-        return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), int(round(rel * 1000))
-
-    def _heading_cdeg(self, yaw_ned: float) -> int:
-        return int(round(math.degrees(yaw_ned) % 360.0 * 100)) % 36000
-
-    def _msg_gps_raw_int(self) -> Any:
-        r = self._reported()
-        lat, lon, alt, _ = self._global()
-        v_ned = frames.enu_to_ned(np.asarray(r.v_enu_mps, float))
-        gs = math.hypot(v_ned[0], v_ned[1])
-        cog = self._heading_cdeg(math.atan2(v_ned[1], v_ned[0])) if gs > 0.2 else 65535
-        return mavlink.MAVLink_gps_raw_int_message(self._time_usec(), 3, lat, lon, alt, 70, 110,
-                                                   int(round(gs * 100)), cog, 14)
-
-    def _attitude(self) -> tuple[float, float, float]:
-        r = self._reported()
-        return frames.euler_flu_enu_to_frd_ned(float(r.roll_rad), float(r.pitch_rad), float(r.yaw_enu_rad))
-
-    def _msg_attitude(self) -> Any:
-        roll, pitch, yaw = self._attitude()
-        p, q, rr = self._rates_frd
-        return mavlink.MAVLink_attitude_message(self._time_boot_ms(), roll, pitch, yaw, p, q, rr)
-
-    def _msg_attitude_quaternion(self) -> Any:
-        roll, pitch, yaw = self._attitude()
-        w, x, y, z = frames.quat_wxyz_from_euler_ned(roll, pitch, yaw)
-        p, q, rr = self._rates_frd
-        return mavlink.MAVLink_attitude_quaternion_message(self._time_boot_ms(), w, x, y, z, p, q, rr, [0, 0, 0, 0])
-
-    def _msg_local_position_ned(self) -> Any:
-        r = self._reported()
-        p = frames.enu_to_ned(np.asarray(r.p_enu_m, float))
-        v = frames.enu_to_ned(np.asarray(r.v_enu_mps, float))
-        return mavlink.MAVLink_local_position_ned_message(self._time_boot_ms(), *(float(c) for c in p),
-                                                          *(float(c) for c in v))
-
-    def _msg_global_position_int(self) -> Any:
-        r = self._reported()
-        lat, lon, alt, rel = self._global()
-        v = frames.enu_to_ned(np.asarray(r.v_enu_mps, float))
-        vx, vy, vz = (max(-32767, min(32767, int(round(c * 100)))) for c in v)
-        hdg = self._heading_cdeg(frames.yaw_enu_to_ned(float(r.yaw_enu_rad)))
-        return mavlink.MAVLink_global_position_int_message(self._time_boot_ms(), lat, lon, alt, rel, vx, vy, vz, hdg)
-
-    def _msg_vfr_hud(self) -> Any:
-        r = self._reported()
-        v = np.asarray(r.v_enu_mps, float)
-        gs = float(math.hypot(v[0], v[1]))
-        heading = int(round(math.degrees(frames.yaw_enu_to_ned(float(r.yaw_enu_rad))) % 360.0)) % 360
-        throttle = 0 if not self.armed else (50 if not self.flavour.is_rover else int(min(100, gs * 20)))
-        alt = self.spec.home_alt_m + float(r.p_enu_m[2])
-        return mavlink.MAVLink_vfr_hud_message(gs, gs, heading, throttle, alt, float(v[2]))
-
-    def _msg_battery_status(self) -> Any:
-        cells = 3 if self.flavour.is_rover else 4
-        mv = self._battery_mv() // cells
-        voltages = [mv] * cells + [65535] * (10 - cells)
-        return mavlink.MAVLink_battery_status_message(0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO,
-                                                      32767, voltages, -1, -1, -1, 85)
-
-    def _msg_home_position(self) -> Any:
-        n, e, d = self.home_ned_m
-        lat, lon, alt = self._ned_to_geo(n, e, d)
-        return mavlink.MAVLink_home_position_message(int(round(lat * 1e7)), int(round(lon * 1e7)),
-                                                     int(round(alt * 1000)), n, e, d, [1.0, 0.0, 0.0, 0.0],
-                                                     0.0, 0.0, 0.0, self._time_usec())
-
-    def _msg_gps_global_origin(self) -> Any:
-        return mavlink.MAVLink_gps_global_origin_message(int(round(self.spec.home_lat_deg * 1e7)),
-                                                         int(round(self.spec.home_lon_deg * 1e7)),
-                                                         int(round(self.spec.home_alt_m * 1000)), self._time_usec())
-
-    def _msg_extended_sys_state(self) -> Any:
-        return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed_state_mav())
-
-    def _msg_odometry(self) -> Any:
-        r = self._reported()
-        p = frames.enu_to_ned(np.asarray(r.p_enu_m, float))
-        roll, pitch, yaw = self._attitude()
-        q = frames.quat_wxyz_from_euler_ned(roll, pitch, yaw)
-        v_ned = frames.enu_to_ned(np.asarray(r.v_enu_mps, float))
-        c, s = math.cos(yaw), math.sin(yaw)
-        v_body = (c * v_ned[0] + s * v_ned[1], -s * v_ned[0] + c * v_ned[1], v_ned[2])  # yaw-only rotation
-        rates = self._rates_frd
-        nan_cov = [math.nan] + [0.0] * 20
-        return mavlink.MAVLink_odometry_message(self._time_usec(), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
-                                                *(float(c) for c in p), list(q), *(float(c) for c in v_body),
-                                                *rates, nan_cov, nan_cov, 0, mavlink.MAV_ESTIMATOR_TYPE_VIO, 100)
-
-    def _msg_position_target_local_ned(self) -> Any:
-        """Feedback of the last target handed to the physics, as PX4/ArduPilot echo it (NED)."""
-        t = self._applied_target
-        z3 = (0.0, 0.0, 0.0)
-        pos, vel, acc, mask = z3, z3, z3, 0xFFF
-        if t is not None:
-            if t.kind == "position" and t.pos_ned_m is not None:
-                pos, mask = t.pos_ned_m, 0xDF8
-            elif t.kind == "velocity" and t.vel_ned_mps is not None:
-                vel, mask = t.vel_ned_mps, 0xDC7
-            elif t.kind == "accel" and t.acc_ned_mps2 is not None:
-                acc = t.acc_ned_mps2
-                mask = 0xC3F
-                if t.z_ned_m is not None:
-                    pos, mask = (0.0, 0.0, t.z_ned_m), 0xD3B
-            elif t.speed_mps is not None or t.body_frd_mps is not None:
-                yaw = self._truth_local().yaw_ned_rad
-                fwd = t.speed_mps if t.speed_mps is not None else t.body_frd_mps[0]  # type: ignore[index]
-                vel, mask = (fwd * math.cos(yaw), fwd * math.sin(yaw), 0.0), 0xDC7
-        yaw_v = t.yaw_ned_rad if t is not None and t.yaw_ned_rad is not None else 0.0
-        rate_v = t.yaw_rate_ned_radps if t is not None and t.yaw_rate_ned_radps is not None else 0.0
-        if t is not None and t.yaw_ned_rad is not None:
-            mask &= ~0x400
-        if t is not None and t.yaw_rate_ned_radps is not None:
-            mask &= ~0x800
-        return mavlink.MAVLink_position_target_local_ned_message(self._time_boot_ms(), mavlink.MAV_FRAME_LOCAL_NED, mask,
-                                                                 *pos, *vel, *acc, yaw_v, rate_v)
-
-    def _msg_altitude(self) -> Any:
-        r = self._reported()
-        up = float(r.p_enu_m[2])
-        amsl = self.spec.home_alt_m + up
-        rel = up + self.home_ned_m[2]
-        return mavlink.MAVLink_altitude_message(self._time_usec(), amsl, amsl, up, rel, math.nan, rel)
-
-    def _msg_system_time(self) -> Any:
-        return mavlink.MAVLink_system_time_message(int(time.time() * 1e6), self._time_boot_ms())
-
-    def _msg_autopilot_version(self) -> Any:
-        uid = 0x434F4E4547554100 | self.system_id  # "CONEGUA" + sysid
-        return mavlink.MAVLink_autopilot_version_message(
-            self.flavour.capabilities(), self.flavour.sw_version_word(), 0, 0, 0,
-            [0] * 8, [0] * 8, [0] * 8, 0x26AC if self.flavour.autopilot_name == "px4" else 0x1209,
-            0x0011, uid)
-
-
-def struct_bits(value: float) -> int:
-    """Bit pattern of a float32 parameter, so NaN == NaN when spotting retries."""
-    try:
-        return struct.unpack("<I", struct.pack("<f", value))[0]
-    except OverflowError:
-        return -1
+        self.send(self.telemetry.heartbeat())
+        self.telemetry.heartbeat_sent_now()

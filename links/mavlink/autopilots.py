@@ -180,6 +180,32 @@ class RcMapping:
     arm_disarm_option: int | None = None
     kill_disarm_param: str | None = None  # PX4 COM_KILL_DISARM: disarm this long after the kill
     kill_texts: tuple[str, str] = ("", "")  # STATUSTEXT on engage / release
+    #: upper PWM edges of slots 1..5 (slot 6 above the last). ArduPilot RC_Channel::read_6pos_switch;
+    #: PX4 cuts the normalised channel into six equal slots (rc_update.cpp)
+    slot_edges_pwm: tuple[int, int, int, int, int] = (1167, 1333, 1500, 1667, 1833)
+    #: a two-position switch is on above this PWM (PX4 RC_KILLSWITCH_TH 0.75 of [0, 1]; ArduPilot aux HIGH > 1800)
+    switch_on_pwm: int = 1750
+    switch_off_pwm: int = 1200  # ArduPilot aux LOW < 1200
+    #: a switch position must hold this long before it acts (ArduPilot SWITCH_DEBOUNCE_TIME_MS 200)
+    debounce_s: float = 0.0
+    #: ArduPilot applies the mode switch position when RC first appears (reset_mode_switch); PX4 only on a change
+    applies_first_position: bool = False
+    #: RC_CHANNELS_OVERRIDE values expire after this (ArduPilot RC_OVERRIDE_TIME 3 s; PX4 COM_RC_LOSS_T 0.5 s)
+    override_timeout_s: float = 0.5
+
+    def slot_of(self, pwm: int) -> int | None:
+        """The 1-based slot of a mode-switch PWM; None outside 900..2100 (an invalid channel)."""
+        if not 900 < pwm < 2100:
+            return None
+        for i, edge in enumerate(self.slot_edges_pwm):
+            if pwm < edge:
+                return i + 1
+        return 6
+
+    def slot_pwm(self, slot: int) -> int:
+        """A PWM in the middle of a 1-based slot (what a pilot's switch position sends)."""
+        edges = (1000, *self.slot_edges_pwm, 2000)
+        return (edges[slot - 1] + edges[slot]) // 2
 
 
 @dataclass(frozen=True)
@@ -469,7 +495,8 @@ class ArduCopter(ArduPilot):
     guided_timeout = GuidedTimeout("GUID_TIMEOUT")
     auto_disarm = AutoDisarm(delay_param="DISARM_DELAY", land_mode_disarms=True)
     rc = RcMapping("FLTMODE_CH", tuple(f"FLTMODE{i}" for i in range(1, 7)), None, None,
-                   estop_option=31, arm_disarm_option=153)
+                   estop_option=31, arm_disarm_option=153, slot_edges_pwm=(1231, 1361, 1491, 1621, 1750),
+                   switch_on_pwm=1800, debounce_s=0.2, applies_first_position=True, override_timeout_s=3.0)
     geofence = Geofence("FENCE_ENABLE", "FENCE_RADIUS", "FENCE_ALT_MAX", "FENCE_ACTION", _COPTER_FENCE_ACTIONS,
                         "Fence Breached")
     setpoints = {
@@ -505,7 +532,8 @@ class ArduRover(ArduPilot):
     hold_mode_name = "HOLD"
     guided_timeout = GuidedTimeout(None, fixed_timeout_s=3.0)
     rc = RcMapping("MODE_CH", tuple(f"MODE{i}" for i in range(1, 7)), None, None,
-                   estop_option=31, arm_disarm_option=153)
+                   estop_option=31, arm_disarm_option=153, slot_edges_pwm=(1231, 1361, 1491, 1621, 1750),
+                   switch_on_pwm=1800, debounce_s=0.2, applies_first_position=True, override_timeout_s=3.0)
     geofence = Geofence("FENCE_ENABLE", "FENCE_RADIUS", "FENCE_ALT_MAX", "FENCE_ACTION", _ROVER_FENCE_ACTIONS,
                         "Fence Breached")
     setpoints = {
