@@ -422,7 +422,10 @@ class SimVehicle:
                 self._landed = "on_ground"
                 if self._target.kind == "land" or not self.armed:
                     self._target = _Target("idle")
-        elif x[6] > _AIRBORNE_M and self._landed == "on_ground":
+        elif x[6] > _AIRBORNE_M and (self._landed == "on_ground"
+                                     or (self._landed == "takeoff" and self._target.kind != "takeoff")):
+            # a takeoff interrupted by another target (offboard started before the takeoff
+            # altitude): airborne is airborne, as PX4's land detector sees it
             self._landed = "in_air"
         if self._target.kind == "takeoff" and self._target.p_xyz is not None and x[6] >= self._target.p_xyz[2] - _TAKEOFF_DONE_M:
             self._landed = "in_air"
