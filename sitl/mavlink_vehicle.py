@@ -182,6 +182,7 @@ class EmulatedVehicle:
         self._lockdown_since_s: float | None = None  # kill switch engaged: motors off, still armed
         self._estop = False  # ArduPilot motor emergency stop engaged
         self._estop_since_s = 0.0
+        self._kill_engaged = False  # the pilot's kill / emergency-stop switch is on
         self._last_setpoint_s: float | None = None  # PX4 offboard stream: last valid setpoint
         self._last_target: Target | None = None
         self.applied_target: Target | None = None  # what the physics was last given (POSITION_TARGET feedback)
@@ -462,7 +463,7 @@ class EmulatedVehicle:
         if p1 == 1.0:
             if self._armed:
                 return mavlink.MAV_RESULT_ACCEPTED
-            if self._lockdown_since_s is not None or self._estop:
+            if self._kill_engaged:
                 self.statustext(mavlink.MAV_SEVERITY_CRITICAL, self.flavour.arming_denied_kill_text)
                 return refused
             if not self.mode.allows_arming and not force:
@@ -1034,15 +1035,19 @@ class EmulatedVehicle:
         params = self._param_table()
         if int(params.get(rc.mode_channel_param, 0)) <= 0:
             self.set_param(rc.mode_channel_param, 5)
+        channel = int(self.params.get(rc.mode_channel_param))
+        held = rc.slot_of(self.rc.pwm[channel]) if channel in self.rc.pwm else None
         slot = self.rc.slot_for_mode(mode.name, self._param_table())
-        if slot is None:
-            slot = 6
+        if slot is None or slot == held:
+            slot = next(k for k in (6, 5, 4, 3, 2, 1) if k != held)
             if rc.slot_value_modes is not None:
                 value = next(k for k, v in rc.slot_value_modes.items() if v == mode.name)
             else:
                 value = mode.custom_mode
             self.set_param(rc.slot_params[slot - 1], value)
         channel = int(self.params.get(rc.mode_channel_param))
+        if channel not in self.rc.pwm:  # the radio was on, the switch in another slot (already acted on)
+            self.rc.assume_mode_switch_at(1 if slot != 1 else 2)
         pwm = rc.slot_pwm(slot)
         self.rc.hold(channel, pwm)
         self.events.emit("rc_injected", what="mode_switch", mode=mode.gcs_name, channel=channel, pwm=pwm)
@@ -1122,6 +1127,7 @@ class EmulatedVehicle:
         rc = self.autopilot.rc
         assert rc is not None
         on_text, off_text = rc.kill_texts
+        self._kill_engaged = engaged
         if engaged:
             self.counters["kill_switch"] += 1
             self.events.emit("kill_switch", engaged=True, armed=self._armed)

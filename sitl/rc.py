@@ -81,6 +81,10 @@ class RcInput:
         self.pwm[channel] = int(pwm)
         self.held.add(channel)
 
+    def assume_mode_switch_at(self, slot: int) -> None:
+        """The pilot's radio has been on with the mode switch in ``slot`` (already acted on)."""
+        self._mode.initialised, self._mode.applied, self._mode.pending = True, slot, None
+
     def release(self, channel: int | None = None) -> None:
         for ch in ([channel] if channel is not None else list(self.pwm)):
             self.pwm.pop(ch, None)
