@@ -5,9 +5,25 @@
     coneguard sitl --listen --port 0 ...                          # bind a free port, answer udpout clients
     coneguard sitl --fleet examples/sitl_fleet.toml               # several vehicles + obstacles + mocap
 
-When the vehicles are up it prints one JSON line on stdout,
-``{"event": "ready", "vehicles": [{"name", "system_id", "kind", "autopilot", "port", "url", ...}]}``,
-so a parent process (a test) can read the ports; then it runs until SIGINT or SIGTERM.
+As a child process (the demo, closed-loop tests):
+
+    coneguard sitl --fleet FLEET.toml --ready-file ready.json --control-port 0 [--control-stdin]
+
+Once every MAVLink endpoint is open and the mocap has published its first sample, it writes one
+JSON object (atomically: a temporary file renamed into place) to ``--ready-file`` and prints the
+same object as one line on stdout::
+
+    {"event": "ready", "pid": 1234,
+     "vehicles": [{"name": "quad", "system_id": 1, "kind": "quadrotor", "autopilot": "px4",
+                   "port": 14540, "local_port": 40123, "url": "udpin://127.0.0.1:14540",
+                   "mavproxy": "udpin:127.0.0.1:14540"}, ...],
+     "mocap": {"listen": ["tcp/127.0.0.1:7447"], "connect": [], "key_prefix": "coneguard/mocap",
+               "format": "json", "rate_hz": 120.0} | null,
+     "control": {"tcp": "127.0.0.1:40999" | null, "stdin": true | false}}
+
+``--control-port`` opens a loopback TCP socket and ``--control-stdin`` reads stdin for JSON-lines
+fault-injection commands (:mod:`sitl.control`; with ``--control-stdin`` the emulator stops when
+stdin closes, i.e. when its parent goes away). It runs until SIGINT, SIGTERM or a ``stop`` command.
 """
 
 from __future__ import annotations
@@ -19,8 +35,14 @@ import signal
 import sys
 from typing import Any
 
+import os
+from pathlib import Path
+
+from sitl.control import ControlChannel
 from sitl.emulator import Emulator
 from sitl.mavlink_vehicle import VehicleSpec
+
+MOCAP_READY_TIMEOUT_S = 10.0
 
 
 def _hex_key(text: str) -> bytes:
@@ -70,6 +92,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fleet", default=None,
                         help="fleet TOML (sitl.fleet): several vehicles, scripted obstacles and the Zenoh mocap")
     parser.add_argument("--no-mocap", action="store_true", help="with --fleet: do not publish mocap poses")
+    parser.add_argument("--ready-file", default=None,
+                        help="write the ready JSON (vehicles, ports, URLs, mocap endpoint, control port) here once up")
+    parser.add_argument("--control-port", type=int, default=None,
+                        help="JSON-lines fault-injection commands on a loopback TCP port (0 = any free port)")
+    parser.add_argument("--control-stdin", action="store_true",
+                        help="JSON-lines fault-injection commands on stdin (replies on stdout); stop at EOF")
 
 
 def _params(items: list[str]) -> dict[str, float]:
@@ -106,25 +134,76 @@ def build(args: argparse.Namespace) -> tuple[list[VehicleSpec], list[Any]]:
     return specs, extras
 
 
-async def _serve(emu: Emulator) -> None:
+def ready_record(emu: Emulator, control_tcp: str | None, control_stdin: bool) -> dict[str, Any]:
+    """What a parent process needs to talk to the running emulator (see the module docstring)."""
+    mocap = None
+    for extra in emu.extras:
+        settings = getattr(extra, "settings", None)
+        if settings is not None and hasattr(settings, "listen"):
+            mocap = {"listen": list(settings.listen), "connect": list(settings.connect),
+                     "key_prefix": settings.key_prefix or ("coneguard/mocap" if settings.fmt == "json" else "mocap"),
+                     "format": settings.fmt, "rate_hz": settings.rate_hz}
+    return {"event": "ready", "pid": os.getpid(), "vehicles": [
+        {"name": v.name, "system_id": v.system_id, "kind": v.spec.kind, "autopilot": v.spec.autopilot,
+         "port": v.port, "local_port": v.local_port, "url": v.client_url, "mavproxy": v.mavproxy_master}
+        for v in emu.vehicles], "mocap": mocap, "control": {"tcp": control_tcp, "stdin": control_stdin}}
+
+
+def write_ready_file(path: str | Path, record: dict[str, Any]) -> None:
+    """Atomically: a reader sees no file or the whole object, never half of it."""
+    p = Path(path)
+    tmp = p.with_name(p.name + f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(record) + "\n", encoding="utf-8")
+    os.replace(tmp, p)
+
+
+async def _serve(emu: Emulator, args: argparse.Namespace | None = None) -> None:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    control_port = getattr(args, "control_port", None)
+    control_stdin = bool(getattr(args, "control_stdin", False))
+    ready_file = getattr(args, "ready_file", None)
     async with emu:
-        ready = {"event": "ready", "vehicles": [
-            {"name": v.name, "system_id": v.system_id, "kind": v.spec.kind, "autopilot": v.spec.autopilot,
-             "port": v.port, "local_port": v.local_port, "url": v.client_url, "mavproxy": v.mavproxy_master}
-            for v in emu.vehicles]}
-        print(json.dumps(ready), flush=True)
-        await stop.wait()
+        for extra in emu.extras:  # the mocap's first sample is out: its endpoint is up
+            started = getattr(extra, "started", None)
+            if isinstance(started, asyncio.Event):
+                await asyncio.wait_for(started.wait(), MOCAP_READY_TIMEOUT_S)
+        channel = ControlChannel(emu, stop.set)
+        server = None
+        tasks: list[asyncio.Task[Any]] = []
+        tcp = None
+        if control_port is not None:
+            server, port = await channel.start_tcp(control_port)
+            tcp = f"127.0.0.1:{port}"
+        if control_stdin:
+            async def stdin_then_stop() -> None:
+                try:
+                    await channel.serve_stdin(lambda text: print(text, end="", flush=True))
+                finally:
+                    stop.set()  # stdin closed: the parent is gone
+            tasks.append(asyncio.create_task(stdin_then_stop()))
+        record = ready_record(emu, tcp, control_stdin)
+        if ready_file:
+            write_ready_file(ready_file, record)
+        print(json.dumps(record), flush=True)
+        try:
+            await stop.wait()
+        finally:
+            for t in tasks:
+                t.cancel()
+            if server is not None:
+                server.close()
     print(json.dumps({"event": "stopped", "stats": emu.stats()}), flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.control_port is not None and not 0 <= args.control_port <= 65535:
+        raise ValueError(f"--control-port: must be within 0..65535, got {args.control_port}")
     specs, extras = build(args)
     emu = Emulator(specs, event_log=args.event_log, physics_rate_hz=args.physics_rate, extras=extras)
-    asyncio.run(_serve(emu))
+    asyncio.run(_serve(emu, args))
     return 0
 
 
