@@ -25,6 +25,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from sitl.events import EventSink
 from sitl.mavlink_vehicle import EmulatedVehicle, VehicleSpec
+from sitl.vehicle import SimVehicle, step_batch
 
 __all__ = ["Emulator", "VehicleSpec", "EmulatedVehicle", "default_sim_factory"]
 
@@ -33,7 +34,7 @@ SimFactory = Callable[[VehicleSpec], Any]
 
 def default_sim_factory(spec: VehicleSpec) -> Any:
     """The physics half's `SimVehicle` for a spec (its defaults for the kind unless sim_params is given)."""
-    from sitl.vehicle import SimVehicle, SimVehicleParams
+    from sitl.vehicle import SimVehicleParams
 
     params = spec.sim_params if spec.sim_params is not None else SimVehicleParams(kind=spec.kind)
     if params.kind != spec.kind:
@@ -85,6 +86,9 @@ class Emulator:
         self._sink = EventSink(self.event_log)
         self.vehicles: list[EmulatedVehicle] = [EmulatedVehicle(s, factory(s), self._sink, clock=clock)
                                                 for s in spec_list]
+        self._batched = [v.sim for v in self.vehicles if isinstance(v.sim, SimVehicle)]
+        self._unbatched = [v for v in self.vehicles if not isinstance(v.sim, SimVehicle)]
+        self._by_sim = {id(v.sim): v for v in self.vehicles}
         # physics statistics (read by tests and the bench)
         self.physics_steps = 0
         self.physics_overruns = 0
@@ -156,6 +160,24 @@ class Emulator:
         self._sink.close()
 
     # ---------------------------------------------------------------------------------- physics
+    def _step_physics(self, dt: float) -> None:
+        """Every vehicle's physics by dt: the SimVehicles in one vectorised RK4 call per kind
+        (`sitl.vehicle.step_batch`), any other physics object one by one. A failure is counted and
+        logged for its vehicle; the other vehicles keep flying."""
+        failed: list[tuple[Any, BaseException]] = []
+        if self._batched:
+            failed.extend(step_batch(self._batched, dt))
+        for v in self._unbatched:
+            try:
+                v.sim.step(dt)
+            except Exception as exc:  # noqa: BLE001
+                failed.append((v.sim, exc))
+        for sim, exc in failed:
+            self.physics_errors += 1
+            v = self._by_sim[id(sim)]
+            v.counters["physics_errors"] += 1
+            v.events.emit("physics_error", error=repr(exc))
+
     async def _physics(self) -> None:
         dt = self.dt_s
         clock = self.clock
@@ -173,13 +195,8 @@ class Emulator:
                 next_t = now
             self.max_step_gap_s = max(self.max_step_gap_s, now - last_step)
             last_step = now
+            self._step_physics(dt)
             for v in self.vehicles:
-                try:
-                    v.sim.step(dt)
-                except Exception as exc:  # counted and logged; the other vehicles keep flying
-                    self.physics_errors += 1
-                    v.counters["physics_errors"] += 1
-                    v.events.emit("physics_error", error=repr(exc))
                 v.tick(now)
             self.physics_steps += 1
 

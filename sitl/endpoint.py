@@ -23,9 +23,11 @@ import socket
 import struct
 import time
 from collections import Counter, OrderedDict
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from sitl.wire import packer_for
 
 Addr = tuple[str, int]
 COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
@@ -34,6 +36,8 @@ MAX_PEERS = 8
 PEER_TIMEOUT_S = 10.0
 # asyncio buffers datagrams it cannot send at once without bound; past this we drop and count.
 MAX_TX_BUFFER_BYTES = 256 * 1024
+# telemetry frames of one tick share a datagram up to this size (below the loopback and Ethernet MTU)
+DATAGRAM_BYTES = 1400
 # Unsigned messages a signing vehicle still accepts (ArduPilot accepts RADIO_STATUS unsigned).
 ALLOWED_UNSIGNED = frozenset({mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01, the MAVLink 2 signing timestamp origin (units of 10 us)
@@ -249,6 +253,36 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
         self.mav.seq = (self.mav.seq + 1) % 256
         return buf
 
+    def send_fields(self, messages: Sequence[tuple[Any, Sequence[Any]]], dests: list[Addr],
+                    on_error: Callable[[Any, Exception], None] | None = None) -> None:
+        """Send messages given as (class, constructor-order values) to ``dests``: framed by `sitl.wire`
+        without a message object on an unsigned link (through pymavlink when signing), and several
+        frames to one datagram up to ``DATAGRAM_BYTES``, as PX4 fills its UDP buffer per loop."""
+        if self.transport is None or not dests or not messages:
+            return
+        chunk: list[bytes] = []
+        size = 0
+        for cls, values in messages:
+            try:
+                if self.signing_key is not None:
+                    buf = self.pack(cls(*values))
+                else:
+                    buf = packer_for(cls).frame(values, self.mav.seq, self.system_id, COMPONENT_ID)
+                    self.mav.seq = (self.mav.seq + 1) % 256
+            except (struct.error, TypeError, ValueError, OverflowError, IndexError) as exc:
+                # a value the field cannot carry: this message is lost (reported), the others go out
+                if on_error is None:
+                    raise
+                on_error(cls, exc)
+                continue
+            if size + len(buf) > DATAGRAM_BYTES and chunk:
+                self._sendto(b"".join(chunk), dests, len(chunk))
+                chunk, size = [], 0
+            chunk.append(buf)
+            size += len(buf)
+        if chunk:
+            self._sendto(b"".join(chunk), dests, len(chunk))
+
     def send(self, msg: Any, addr: Addr | None = None) -> None:
         """Send to one address, or to the target and every live peer."""
         if self.transport is None:
@@ -256,16 +290,20 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
         dests = [addr] if addr is not None else self.destinations()
         if not dests:
             return
-        buf = self.pack(msg)
+        self._sendto(self.pack(msg), dests)
+
+    def _sendto(self, buf: bytes, dests: list[Addr], packets: int = 1) -> None:
+        assert self.transport is not None
         if self.link_down:
-            self.counters["tx_link_down"] += len(dests)
+            self.counters["tx_link_down"] += len(dests) * packets
             return
         for dest in dests:
             if self.transport.get_write_buffer_size() > MAX_TX_BUFFER_BYTES:
-                self.counters["tx_dropped"] += 1
+                self.counters["tx_dropped"] += packets
                 continue
             try:
                 self.transport.sendto(buf, dest)
-                self.counters["tx_packets"] += 1
+                self.counters["tx_packets"] += packets
+                self.counters["tx_datagrams"] += 1
             except OSError:
                 self.counters["tx_errors"] += 1

@@ -171,7 +171,8 @@ class EmulatedVehicle:
                                         signing_key=spec.signing_key, on_error=self._on_internal_error,
                                         on_reject=self._on_signature_reject, clock=clock)
         self.geo = Geodesy(spec.home_lat_deg, spec.home_lon_deg, spec.home_alt_m)
-        self.telemetry = TelemetryStreamer(self, sim, self.geo, self.send, self.counters, self._on_internal_error,
+        self.telemetry = TelemetryStreamer(self, sim, self.geo, self.endpoint.send_fields, self.counters,
+                                           self._on_internal_error,
                                            spec.stream_rates_hz, clock=clock)
         self.mode: Mode = self.autopilot.mode(self.autopilot.initial_mode)
         self.rc = RcInput(self.autopilot)
@@ -1094,6 +1095,8 @@ class EmulatedVehicle:
         self._fence_breach("injected")
 
     def _rc_tick(self, now: float) -> None:
+        if not self.rc.pwm:
+            return  # no transmitter: nothing to read (the common case, kept cheap)
         for ev in self.rc.poll(now, self._param_table()):
             if ev[0] == "mode":
                 mode = self.autopilot.mode(ev[1])
@@ -1245,7 +1248,7 @@ class EmulatedVehicle:
                 self._on_internal_error(f"tick {part.__name__}", exc)
 
     def _telemetry_tick(self, now: float) -> None:
-        self.telemetry.tick(now, bool(self.endpoint.destinations()))
+        self.telemetry.tick(now, self.endpoint.destinations())
 
     def _timers(self, now: float) -> None:
         sim = self.sim

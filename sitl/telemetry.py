@@ -14,8 +14,9 @@ silence the vehicle. Integer fields are clamped to what the wire type carries.
 from __future__ import annotations
 
 import math
+import struct
 import time
-from typing import Any, Callable, Mapping, Protocol
+from typing import Any, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -24,6 +25,7 @@ from links import frames
 from sitl.flavours import Flavour, StreamDefaults, Target
 
 EARTH_RADIUS_M = 6378137.0
+Fields = tuple[Any, Sequence[Any]]  # (pymavlink message class, constructor-order field values)
 MAX_STREAM_HZ = 200.0
 INT32_MAX = 2**31 - 1
 
@@ -83,14 +85,15 @@ class TelemetryStreamer:
                | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
                | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
 
-    def __init__(self, ap: AutopilotView, sim: Any, geo: Geodesy, send: Callable[[Any], None],
+    def __init__(self, ap: AutopilotView, sim: Any, geo: Geodesy,
+                 send_fields: Callable[..., None],
                  counters: Any, on_error: Callable[[str, Exception], None],
                  rate_overrides: Mapping[int, float] | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.ap = ap
         self.sim = sim
         self.geo = geo
-        self._send = send
+        self._send_fields = send_fields
         self.counters = counters
         self._on_error = on_error
         self.clock = clock
@@ -98,10 +101,11 @@ class TelemetryStreamer:
         self.default_rates = dict(StreamDefaults().rates_hz)
         self.default_rates.update({int(k): float(v) for k, v in (rate_overrides or {}).items()})
         self.streams: dict[int, list[float | None]] = {}
+        self._next_due = -math.inf
         for msg_id, hz in self.default_rates.items():
             self.set_stream(msg_id, 1.0 / hz if hz > 0 else None)
         self.builders: dict[int, Callable[[], Any]] = {
-            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
             mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw_int,
             mavlink.MAVLINK_MSG_ID_ATTITUDE: self._attitude_msg,
@@ -110,7 +114,7 @@ class TelemetryStreamer:
             mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position_int,
             mavlink.MAVLINK_MSG_ID_VFR_HUD: self._vfr_hud,
             mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
-            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self.home_position,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
             mavlink.MAVLINK_MSG_ID_ODOMETRY: self._odometry,
             mavlink.MAVLINK_MSG_ID_ALTITUDE: self._altitude,
@@ -118,10 +122,11 @@ class TelemetryStreamer:
             mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self._position_target_local_ned,
         }
         self.on_request_only: dict[int, Callable[[], Any]] = {
-            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
+            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
             mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._gps_global_origin,
         }
         self._sample: Any = None
+        self._ned: tuple[Any, Any] | None = None
         self._prev_att: tuple[float, float, float] | None = None
         self._rates_frd = (0.0, 0.0, 0.0)
         self._last_error_s: dict[str, float] = {}
@@ -130,15 +135,17 @@ class TelemetryStreamer:
         self._battery_mv = 12150 if f.is_rover else 16200
         # constant messages, built once (a message object is packed afresh on every send)
         s = self.SENSORS
-        self._battery_msg = mavlink.MAVLink_battery_status_message(
+        self._battery = (mavlink.MAVLink_battery_status_message, (
             0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767,
-            [self._battery_mv // cells] * cells + [65535] * (10 - cells), -1, -1, -1, 85)
-        self._sys_status_default = (s, s, s)
-        self._sys_status_msgs: dict[tuple[int, int, int], Any] = {}
+            [self._battery_mv // cells] * cells + [65535] * (10 - cells), -1, -1, -1, 85))
+        self._sys_status_fields: dict[tuple[int, int, int], Fields] = {}
+        del s
 
     # ----------------------------------------------------------------------------------- streams
     def set_stream(self, msg_id: int, interval_s: float | None) -> None:
-        self.streams[msg_id] = [interval_s, self.clock()]
+        now = self.clock()
+        self.streams[msg_id] = [interval_s, now]
+        self._next_due = now
 
     def interval_s(self, msg_id: int) -> float | None:
         entry = self.streams.get(msg_id)
@@ -166,8 +173,8 @@ class TelemetryStreamer:
     def builder(self, msg_id: int) -> Callable[[], Any] | None:
         return self.builders.get(msg_id) or self.on_request_only.get(msg_id)
 
-    def build(self, msg_id: int) -> Any | None:
-        """One message (for REQUEST_MESSAGE and out-of-band sends); None if it cannot be built (counted)."""
+    def fields(self, msg_id: int) -> Fields | None:
+        """(message class, constructor-order values); None if it cannot be built (counted and logged)."""
         b = self.builder(msg_id)
         if b is None:
             return None
@@ -177,27 +184,51 @@ class TelemetryStreamer:
             self._builder_failed(msg_id, exc)
             return None
 
-    def tick(self, now: float, has_destinations: bool) -> None:
-        """After a physics step: refresh the attitude rates, then send every due stream."""
+    def build(self, msg_id: int) -> Any | None:
+        """One message object (REQUEST_MESSAGE and out-of-band sends); None if it cannot be built."""
+        f = self.fields(msg_id)
+        if f is None:
+            return None
+        try:
+            return f[0](*f[1])
+        except Exception as exc:  # noqa: BLE001
+            self._builder_failed(msg_id, exc)
+            return None
+
+    def tick(self, now: float, destinations: list[Any]) -> None:
+        """After a physics step: refresh the attitude rates, then send every due stream to
+        ``destinations`` (computed once per tick by the caller)."""
         self._sample = None
         self._update_attitude_rates()
-        if not has_destinations:
+        if not destinations:
             return
+        if now < self._next_due:
+            return  # nothing due this tick (most ticks: ~130 messages a second over 200 ticks)
+        batch: list[Fields] = []
+        next_due = math.inf
         for msg_id, entry in self.streams.items():
             interval, due = entry
-            if interval is None or now < due:  # type: ignore[operator]
+            if interval is None:
                 continue
-            due += interval  # type: ignore[operator]
-            entry[1] = due if due > now - interval else now + interval  # late: re-anchor, don't burst
-            msg = self.build(msg_id)
-            if msg is not None:
-                self._send(msg)
+            if now >= due:  # type: ignore[operator]
+                due += interval  # type: ignore[operator]
+                entry[1] = due = due if due > now - interval else now + interval  # late: re-anchor, don't burst
+                f = self.fields(msg_id)
+                if f is not None:
+                    batch.append(f)
+            next_due = min(next_due, due)  # type: ignore[type-var]
+        self._next_due = next_due
+        self._send_fields(batch, destinations, self._pack_failed)
 
     def heartbeat_sent_now(self) -> None:
         """An out-of-band HEARTBEAT went out: the next periodic one is a full period later."""
         entry = self.streams.get(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
         if entry is not None and entry[0] is not None:
             entry[1] = self.clock() + entry[0]
+            self._next_due = min(self._next_due, entry[1])
+
+    def _pack_failed(self, cls: Any, exc: Exception) -> None:
+        self._builder_failed(int(cls.id), exc)
 
     def _builder_failed(self, msg_id: int, exc: Exception) -> None:
         self.counters["telemetry_errors"] += 1
@@ -218,7 +249,15 @@ class TelemetryStreamer:
     def reported(self) -> Any:
         if self._sample is None:
             self._sample = self.sim.reported()
+            self._ned = None
         return self._sample
+
+    def _ned_pv(self) -> tuple[Any, Any]:
+        """Reported position and velocity in NED, converted once per tick (links.frames)."""
+        r = self.reported()
+        if self._ned is None:
+            self._ned = (frames.enu_to_ned(np.asarray(r.p_enu_m, float)), frames.enu_to_ned(np.asarray(r.v_enu_mps, float)))
+        return self._ned
 
     def _update_attitude_rates(self) -> None:
         """Roll/pitch rates by finite difference of the truth (the physics reports yaw rate only)."""
@@ -234,21 +273,25 @@ class TelemetryStreamer:
 
     # ----------------------------------------------------------------------------------- builders
     def heartbeat(self) -> Any:
+        """The HEARTBEAT message (out-of-band sends)."""
+        cls, values = self._heartbeat()
+        return cls(*values)
+
+    def _heartbeat(self) -> Fields:
         base, custom, status = self.ap.heartbeat_fields()
         f = self.ap.flavour
-        return mavlink.MAVLink_heartbeat_message(f.mav_type, f.mav_autopilot, base, custom, status, 3)
+        return mavlink.MAVLink_heartbeat_message, (f.mav_type, f.mav_autopilot, base, custom, status, 3,)
 
-    def _sys_status(self) -> Any:
+    def _sys_status(self) -> Fields:
         key = self.ap.sys_status_sensors()
-        msg = self._sys_status_msgs.get(key)
-        if msg is None:
-            msg = self._sys_status_msgs[key] = mavlink.MAVLink_sys_status_message(
-                key[0], key[1], key[2], 120, self._battery_mv, -1, 85, 0, 0, 0, 0, 0, 0)
-        return msg
+        f = self._sys_status_fields.get(key)
+        if f is None:
+            f = self._sys_status_fields[key] = (mavlink.MAVLink_sys_status_message,
+                                                (key[0], key[1], key[2], 120, self._battery_mv, -1, 85, 0, 0, 0, 0, 0, 0))
+        return f
 
     def _global(self) -> tuple[int, int, int, int]:
-        r = self.reported()
-        n, e, d = frames.enu_to_ned(np.asarray(r.p_enu_m, float))
+        n, e, d = self._ned_pv()[0]
         lat, lon, alt = self.geo.ned_to_geo(float(n), float(e), float(d))
         rel = alt - (self.geo.alt0_m - self.ap.home_ned_m[2])
         return clamp_int(lat * 1e7), clamp_int(lon * 1e7), clamp_int(alt * 1000), clamp_int(rel * 1000)
@@ -258,13 +301,12 @@ class TelemetryStreamer:
         return int(round(math.degrees(yaw_ned) % 360.0 * 100)) % 36000
 
     def _gps_raw_int(self) -> Any:
-        r = self.reported()
         lat, lon, alt, _ = self._global()
-        v_ned = frames.enu_to_ned(np.asarray(r.v_enu_mps, float))
+        v_ned = self._ned_pv()[1]
         gs = math.hypot(v_ned[0], v_ned[1])
         cog = self._heading_cdeg(math.atan2(v_ned[1], v_ned[0])) if gs > 0.2 else 65535
-        return mavlink.MAVLink_gps_raw_int_message(self.time_usec(), 3, lat, lon, alt, 70, 110,
-                                                   clamp_int(gs * 100, 0, 65534), cog, 14)
+        return mavlink.MAVLink_gps_raw_int_message, (self.time_usec(), 3, lat, lon, alt, 70, 110,
+                                                   clamp_int(gs * 100, 0, 65534), cog, 14,)
 
     def _attitude(self) -> tuple[float, float, float]:
         r = self.reported()
@@ -273,28 +315,26 @@ class TelemetryStreamer:
     def _attitude_msg(self) -> Any:
         roll, pitch, yaw = self._attitude()
         p, q, rr = self._rates_frd
-        return mavlink.MAVLink_attitude_message(self.time_boot_ms(), roll, pitch, yaw, p, q, rr)
+        return mavlink.MAVLink_attitude_message, (self.time_boot_ms(), roll, pitch, yaw, p, q, rr,)
 
     def _attitude_quaternion(self) -> Any:
         roll, pitch, yaw = self._attitude()
         w, x, y, z = frames.quat_wxyz_from_euler_ned(roll, pitch, yaw)
         p, q, rr = self._rates_frd
-        return mavlink.MAVLink_attitude_quaternion_message(self.time_boot_ms(), w, x, y, z, p, q, rr, [0, 0, 0, 0])
+        return mavlink.MAVLink_attitude_quaternion_message, (self.time_boot_ms(), w, x, y, z, p, q, rr, [0, 0, 0, 0],)
 
     def _local_position_ned(self) -> Any:
-        r = self.reported()
-        p = frames.enu_to_ned(np.asarray(r.p_enu_m, float))
-        v = frames.enu_to_ned(np.asarray(r.v_enu_mps, float))
-        return mavlink.MAVLink_local_position_ned_message(self.time_boot_ms(), float(p[0]), float(p[1]), float(p[2]),
-                                                          float(v[0]), float(v[1]), float(v[2]))
+        p, v = self._ned_pv()
+        return mavlink.MAVLink_local_position_ned_message, (self.time_boot_ms(), float(p[0]), float(p[1]), float(p[2]),
+                                                          float(v[0]), float(v[1]), float(v[2]),)
 
     def _global_position_int(self) -> Any:
         r = self.reported()
         lat, lon, alt, rel = self._global()
-        v = frames.enu_to_ned(np.asarray(r.v_enu_mps, float))
+        v = self._ned_pv()[1]
         vx, vy, vz = (clamp_int(c * 100, -32767, 32767) for c in v)
         hdg = self._heading_cdeg(frames.yaw_enu_to_ned(float(r.yaw_enu_rad)))
-        return mavlink.MAVLink_global_position_int_message(self.time_boot_ms(), lat, lon, alt, rel, vx, vy, vz, hdg)
+        return mavlink.MAVLink_global_position_int_message, (self.time_boot_ms(), lat, lon, alt, rel, vx, vy, vz, hdg,)
 
     def _vfr_hud(self) -> Any:
         r = self.reported()
@@ -304,38 +344,36 @@ class TelemetryStreamer:
         rover = self.ap.flavour.is_rover
         throttle = 0 if not self.ap.armed else (50 if not rover else int(min(100, gs * 20)))
         alt = self.geo.alt0_m + float(r.p_enu_m[2])
-        return mavlink.MAVLink_vfr_hud_message(gs, gs, heading, throttle, alt, float(v[2]))
+        return mavlink.MAVLink_vfr_hud_message, (gs, gs, heading, throttle, alt, float(v[2]),)
 
-    def _battery_status(self) -> Any:
-        return self._battery_msg
+    def _battery_status(self) -> Fields:
+        return self._battery
 
-    def home_position(self) -> Any:
+    def _home_position(self) -> Fields:
         n, e, d = self.ap.home_ned_m
         lat, lon, alt = self.geo.ned_to_geo(n, e, d)
-        return mavlink.MAVLink_home_position_message(clamp_int(lat * 1e7), clamp_int(lon * 1e7), clamp_int(alt * 1000),
-                                                     n, e, d, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.time_usec())
+        return mavlink.MAVLink_home_position_message, (clamp_int(lat * 1e7), clamp_int(lon * 1e7), clamp_int(alt * 1000),
+                                                     n, e, d, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.time_usec(),)
 
     def _gps_global_origin(self) -> Any:
         g = self.geo
-        return mavlink.MAVLink_gps_global_origin_message(clamp_int(g.lat0_deg * 1e7), clamp_int(g.lon0_deg * 1e7),
-                                                         clamp_int(g.alt0_m * 1000), self.time_usec())
+        return mavlink.MAVLink_gps_global_origin_message, (clamp_int(g.lat0_deg * 1e7), clamp_int(g.lon0_deg * 1e7),
+                                                         clamp_int(g.alt0_m * 1000), self.time_usec(),)
 
     def _extended_sys_state(self) -> Any:
-        return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, self.ap.landed_state_mav())
+        return mavlink.MAVLink_extended_sys_state_message, (mavlink.MAV_VTOL_STATE_UNDEFINED, self.ap.landed_state_mav(),)
 
     def _odometry(self) -> Any:
-        r = self.reported()
-        p = frames.enu_to_ned(np.asarray(r.p_enu_m, float))
+        p, v_ned = self._ned_pv()
         roll, pitch, yaw = self._attitude()
         q = frames.quat_wxyz_from_euler_ned(roll, pitch, yaw)
-        v_ned = frames.enu_to_ned(np.asarray(r.v_enu_mps, float))
         c, s = math.cos(yaw), math.sin(yaw)
         v_body = (c * v_ned[0] + s * v_ned[1], -s * v_ned[0] + c * v_ned[1], v_ned[2])  # yaw-only rotation
         nan_cov = [math.nan] + [0.0] * 20
-        return mavlink.MAVLink_odometry_message(self.time_usec(), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
+        return mavlink.MAVLink_odometry_message, (self.time_usec(), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
                                                 float(p[0]), float(p[1]), float(p[2]), list(q),
                                                 float(v_body[0]), float(v_body[1]), float(v_body[2]),
-                                                *self._rates_frd, nan_cov, nan_cov, 0, mavlink.MAV_ESTIMATOR_TYPE_VIO, 100)
+                                                *self._rates_frd, nan_cov, nan_cov, 0, mavlink.MAV_ESTIMATOR_TYPE_VIO, 100,)
 
     def _position_target_local_ned(self) -> Any:
         """Feedback of the last target handed to the physics, as PX4/ArduPilot echo it (NED)."""
@@ -363,25 +401,25 @@ class TelemetryStreamer:
         if t is not None and t.yaw_rate_ned_radps is not None:
             mask &= ~0x800
         f32 = _float32_sat
-        return mavlink.MAVLink_position_target_local_ned_message(
+        return mavlink.MAVLink_position_target_local_ned_message, (
             self.time_boot_ms(), mavlink.MAV_FRAME_LOCAL_NED, mask, *(f32(v) for v in (*pos, *vel, *acc)),
-            f32(yaw_v), f32(rate_v))
+            f32(yaw_v), f32(rate_v),)
 
     def _altitude(self) -> Any:
         r = self.reported()
         up = float(r.p_enu_m[2])
         amsl = self.geo.alt0_m + up
         rel = up + self.ap.home_ned_m[2]
-        return mavlink.MAVLink_altitude_message(self.time_usec(), amsl, amsl, up, rel, math.nan, rel)
+        return mavlink.MAVLink_altitude_message, (self.time_usec(), amsl, amsl, up, rel, math.nan, rel,)
 
     def _system_time(self) -> Any:
-        return mavlink.MAVLink_system_time_message(int(time.time() * 1e6), self.time_boot_ms())
+        return mavlink.MAVLink_system_time_message, (int(time.time() * 1e6), self.time_boot_ms(),)
 
-    def autopilot_version(self) -> Any:
+    def _autopilot_version(self) -> Fields:
         f = self.ap.flavour
         uid = 0x434F4E4547554100 | self.ap.system_id  # "CONEGUA" + sysid
-        return mavlink.MAVLink_autopilot_version_message(
-            f.capabilities(), f.sw_version_word(), 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, f.vendor_id, 0x0011, uid)
+        return mavlink.MAVLink_autopilot_version_message, (
+            f.capabilities(), f.sw_version_word(), 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, f.vendor_id, 0x0011, uid,)
 
 
 _F32_MAX = 3.4028234663852886e38

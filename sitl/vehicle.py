@@ -222,7 +222,9 @@ class SimVehicle:
             self._x = self._uni.state_from_pose(p0, yaw0, 0.0)
             self._landed = "on_ground"
         if self.kind != "quadrotor":
+            self._model = self._ack if self.kind == "ackermann" else self._uni
             self._v_planar = self._planar_velocity()
+        self._v_old = np.zeros(3)
 
     # ------------------------------------------------------------------ motors
     def arm(self) -> None:
@@ -312,42 +314,63 @@ class SimVehicle:
         """Advance by dt_s with RK4 sub-steps of at most 1/physics_rate_hz (inputs held per sub-step)."""
         if not dt_s > 0.0 or not math.isfinite(dt_s):
             raise ValueError(f"dt_s must be a positive finite number, got {dt_s!r}")
-        n = max(1, math.ceil(dt_s / self._h_s - 1e-9))
+        n = self.substeps(dt_s)
         h = dt_s / n
         for _ in range(n):
             self._substep(h)
 
     def _substep(self, h: float) -> None:
+        w = self._pre_substep(h)
+        self._post_substep(rk4_step(self._dynamics, self._x, w, h), h)
+        self._finish_substep(self._velocity_after(), h)
+
+    # The three phases of a sub-step, so that `step_batch` can integrate many vehicles in one RK4 call
+    # with exactly the arithmetic of `_substep` (the dynamics are elementwise over the batch axis).
+    def _pre_substep(self, h: float) -> Array:
+        """Disturbance and inputs W held over the sub-step (zero-order hold); remembers v before."""
         d = self.disturbance(self.t_s)
         self.last_disturbance = d
         if self.kind == "quadrotor":
-            v_old = np.array([self._x[2], self._x[3], self._x[7]])
-            w = self._quad_inputs(d)
-            self._x = rk4_step(self._quad_dynamics, self._x, w, h)
+            self._v_old = np.array([self._x[2], self._x[3], self._x[7]])
+            return self._quad_inputs(d)
+        self._v_old = self._v_planar  # cached from the previous sub-step (one model.velocity call per step)
+        return self._rover_inputs(d, h)
+
+    def _post_substep(self, x_new: Array, h: float) -> None:
+        """The integrated state, then ground contact / actuator stops."""
+        self._x = x_new
+        if self.kind == "quadrotor":
             self._quad_ground_and_state()
-            v_new = np.array([self._x[2], self._x[3], self._x[7]])
         else:
-            v_old = self._v_planar  # cached from the previous sub-step (one model.velocity call per step)
-            w = self._rover_inputs(d, h)
-            model = self._ack if self.kind == "ackermann" else self._uni
-            self._x = rk4_step(model.native_dynamics, self._x, w, h)
             self._rover_limits()
-            v_new = self._v_planar = self._planar_velocity()
-        self._a_enu = (v_new - v_old) / h
+
+    def _velocity_after(self) -> Array:
+        if self.kind == "quadrotor":
+            return np.array([self._x[2], self._x[3], self._x[7]])
+        return self._planar_velocity()
+
+    def _finish_substep(self, v_new: Array, h: float) -> None:
+        if self.kind != "quadrotor":
+            self._v_planar = v_new
+        self._a_enu = (v_new - self._v_old) / h
         self.t_s += h
         self.physics_steps += 1
 
-    # quadrotor ---------------------------------------------------------
-    def _quad_dynamics(self, x: Array, w: Array) -> Array:
-        """X_dot: DoubleIntegrator(xy; w = a_act + d), first-order accel lags, vertical double integrator, yaw."""
-        p = self.params
-        xy_dot = self._di.native_dynamics(x[0:4], x[4:6] + w[2:4])
-        return np.concatenate([
-            xy_dot,
-            (w[0:2] - x[4:6]) / p.accel_tau_s,
-            [x[7], x[8], (w[4] - x[8]) / p.az_tau_s, w[5]],
-        ])
+    def _dynamics(self, x: Array, w: Array) -> Array:
+        if self.kind == "quadrotor":
+            return quad_dynamics(self._di, x, w, self.params.accel_tau_s, self.params.az_tau_s)
+        return self._model.native_dynamics(x, w)
 
+    def batch_key(self) -> tuple:
+        """Vehicles with equal keys share one dynamics function (kind and model geometry)."""
+        if self.kind == "ackermann":
+            return (self.kind, self._ack.l_f_m, self._ack.l_r_m)
+        return (self.kind,)
+
+    def substeps(self, dt_s: float) -> int:
+        return max(1, math.ceil(dt_s / self._h_s - 1e-9))
+
+    # quadrotor ---------------------------------------------------------
     def _quad_inputs(self, d: Array) -> Array:
         """W = [ax_cmd, ay_cmd, dx, dy, az_cmd, yaw_rate_cmd] from the active target."""
         p, x, t = self.params, self._x, self._target
@@ -519,8 +542,7 @@ class SimVehicle:
             x[3] = 0.0
 
     def _planar_velocity(self) -> Array:
-        model = self._ack if self.kind == "ackermann" else self._uni
-        v = model.velocity(self._x)
+        v = self._model.velocity(self._x)
         return np.array([v[0], v[1], 0.0])
 
     # ------------------------------------------------------------------ truth
@@ -595,15 +617,81 @@ class SimVehicle:
 
     def reported(self) -> TelemetrySample:
         """Telemetry as the autopilot would report it: truth plus the configured Gaussian noise."""
-        p = self._noise_p(self.p_enu_m)
-        v = self._noise_v(self.v_enu_mps)
+        pr = self.params  # a zero standard deviation draws nothing: skip the call (the result is the same)
+        p = self._noise_p(self.p_enu_m) if pr.noise_p_std_m > 0.0 else self.p_enu_m
+        v = self._noise_v(self.v_enu_mps) if pr.noise_v_std_mps > 0.0 else self.v_enu_mps
         if self.kind != "quadrotor":
             p[2] = 0.0
             v[2] = 0.0
-        yaw = il.wrap_pi(float(self._noise_yaw(np.array([self.yaw_enu_rad]))[0]))
+        yaw = self.yaw_enu_rad
+        if pr.noise_yaw_std_rad > 0.0:
+            yaw = float(self._noise_yaw(np.array([yaw]))[0])
+        yaw = il.wrap_pi(yaw)
         return TelemetrySample(
             t_s=self.t_s, p_enu_m=p, v_enu_mps=v, a_enu_mps2=self.a_enu_mps2, yaw_enu_rad=yaw,
             yaw_rate_enu_radps=self.yaw_rate_enu_radps, roll_rad=self.roll_rad, pitch_rad=self.pitch_rad,
             speed_mps=self.speed_mps, steer_rad=self.steer_rad, on_ground=self.on_ground,
             landed_state=self.landed_state, armed=self.armed,
         )
+
+
+def quad_dynamics(di: DoubleIntegrator, x: Array, w: Array, accel_tau_s: float | Array, az_tau_s: float | Array) -> Array:
+    """X_dot of the altitude-held quadrotor, broadcast over leading axes (a batch of vehicles):
+    DoubleIntegrator in xy driven by w = a_act + d (Eq. ``eqn: sys`` with f_v = 0, h_v = I), first-order
+    lags of the achieved accelerations (tau: scalars, or one per vehicle), a vertical double
+    integrator and the yaw rate. X = [px, py, vx, vy, ax_act, ay_act, z, vz, az_act, yaw],
+    W = [ax_cmd, ay_cmd, dx, dy, az_cmd, yaw_rate_cmd]."""
+    xy_dot = di.native_dynamics(x[..., 0:4], x[..., 4:6] + w[..., 2:4])
+    tau_a = np.asarray(accel_tau_s, float)[..., None]
+    return np.concatenate([
+        xy_dot,
+        (w[..., 0:2] - x[..., 4:6]) / tau_a,
+        np.stack([x[..., 7], x[..., 8], (w[..., 4] - x[..., 8]) / az_tau_s, w[..., 5]], -1),
+    ], -1)
+
+
+def step_batch(vehicles: "list[SimVehicle]", dt_s: float) -> list[tuple["SimVehicle", Exception]]:
+    """``v.step(dt_s)`` for every vehicle, with one vectorised RK4 call per sub-step for each group of
+    vehicles of the same kind and geometry instead of one call per vehicle. Each vehicle gets exactly
+    the arithmetic of its own ``step`` (the dynamics are elementwise over the batch axis), so the
+    states are bit for bit those of stepping them one by one. A vehicle whose input computation
+    fails does not move; the failures are returned (the caller counts them), the others go on."""
+    if not dt_s > 0.0 or not math.isfinite(dt_s):
+        raise ValueError(f"dt_s must be a positive finite number, got {dt_s!r}")
+    groups: dict[tuple, list[SimVehicle]] = {}
+    for v in vehicles:
+        groups.setdefault((v.batch_key(), v.substeps(dt_s)), []).append(v)
+    errors: list[tuple[SimVehicle, Exception]] = []
+    for (key, n), group in groups.items():
+        h = dt_s / n
+        for _ in range(n):
+            ok, ws = [], []
+            for v in group:
+                try:
+                    ws.append(v._pre_substep(h))
+                    ok.append(v)
+                except Exception as exc:  # noqa: BLE001 - reported to the caller, the others move
+                    errors.append((v, exc))
+            if not ok:
+                break
+            x_new = rk4_step(_group_dynamics(ok), np.stack([v._x for v in ok]), np.stack(ws), h)
+            for i, v in enumerate(ok):
+                v._post_substep(x_new[i].copy(), h)
+            if key[0] == "quadrotor":
+                for v in ok:
+                    v._finish_substep(v._velocity_after(), h)
+            else:
+                vel = ok[0]._model.velocity(np.stack([v._x for v in ok]))
+                for i, v in enumerate(ok):
+                    v._finish_substep(np.array([vel[i, 0], vel[i, 1], 0.0]), h)
+            group = ok
+    return errors
+
+
+def _group_dynamics(group: "list[SimVehicle]"):
+    v0 = group[0]
+    if v0.kind != "quadrotor":
+        return v0._model.native_dynamics
+    tau_a = np.array([v.params.accel_tau_s for v in group])
+    tau_z = np.array([v.params.az_tau_s for v in group])
+    return lambda x, w: quad_dynamics(v0._di, x, w, tau_a, tau_z)

@@ -343,3 +343,39 @@ def test_stopped_rover_stays_put_under_disturbance(kind):
     run(rover, 2.0)
     assert rover.p_enu_m[0] > 1.2  # and the disturbance is back once it drives
     assert np.abs(rover.last_disturbance).max() > 0.0
+
+
+def test_batched_physics_is_bit_for_bit_the_per_vehicle_physics():
+    """step_batch integrates a fleet with one RK4 call per kind and sub-step; every vehicle ends
+    exactly where stepping it alone puts it (same targets, disturbance, noise seeds)."""
+    from sitl.vehicle import step_batch
+
+    def fleet():
+        out = []
+        for i, kind in enumerate(("quadrotor", "ackermann", "diffdrive") * 3):
+            v = SimVehicle(SimVehicleParams(kind, d_bar=0.2, seed=i, accel_tau_s=0.05 + 0.01 * i,
+                                            l_f_m=0.17145 if i < 6 else 0.2),  # type: ignore[arg-type]
+                           p_enu_m=(float(i), 0.5 * i, 0.0), yaw_enu_rad=0.1 * i)
+            v.arm()
+            if kind == "quadrotor":
+                v.takeoff(1.0 + 0.2 * i)
+            else:
+                v.set_body_velocity_target(0.2 + 0.1 * i, 0.0, 0.0, 0.3 - 0.1 * i)
+            out.append(v)
+        return out
+
+    alone, batched = fleet(), fleet()
+    for k in range(600):
+        if k == 300:  # mid-flight target changes hit both copies
+            for a, b in zip(alone, batched):
+                for v in (a, b):
+                    if v.kind == "quadrotor":
+                        v.set_accel_target([0.4, -0.3])
+                    else:
+                        v.set_velocity_target([0.3, 0.2])
+        for v in alone:
+            v.step(1 / 200)
+        assert step_batch(batched, 1 / 200) == []
+    for a, b in zip(alone, batched):
+        assert np.array_equal(a._x, b._x), (a.kind, a._x - b._x)
+        assert np.array_equal(a.a_enu_mps2, b.a_enu_mps2) and a.t_s == b.t_s and a.landed_state == b.landed_state

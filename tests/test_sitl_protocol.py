@@ -219,3 +219,23 @@ def test_loopback_only_unless_allowed_and_spec_validation():
         Emulator([VehicleSpec(instance=0, system_id=3), VehicleSpec(instance=1, system_id=3)])
     with pytest.raises(ValueError, match="share the port"):
         Emulator([VehicleSpec(instance=0, port=15000), VehicleSpec(instance=1, port=15000)])
+
+
+def test_fast_framing_is_byte_for_byte_what_pymavlink_packs():
+    """Every telemetry message of every firmware: sitl.wire frames exactly pymavlink's bytes."""
+    from sitl.events import EventSink
+    from sitl.emulator import default_sim_factory
+    from sitl.mavlink_vehicle import EmulatedVehicle
+    from sitl.wire import packer_for
+
+    for kind, ap in (("quadrotor", "px4"), ("quadrotor", "ardupilot"), ("ackermann", "ardupilot"), ("diffdrive", "px4")):
+        spec = VehicleSpec(kind=kind, autopilot=ap, system_id=7)
+        v = EmulatedVehicle(spec, default_sim_factory(spec), EventSink(None))
+        v.sim.arm()
+        v.sim.step(0.05)
+        mav = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+        ids = list(v.telemetry.builders) + list(v.telemetry.on_request_only)
+        for seq, msg_id in enumerate(ids):
+            cls, values = v.telemetry.fields(msg_id)
+            mav.seq = seq
+            assert packer_for(cls).frame(values, seq, 7, 1) == cls(*values).pack(mav), (kind, ap, cls.msgname)
