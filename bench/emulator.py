@@ -11,6 +11,11 @@ Two measurements, both in this one process:
    "vehicle sends to 14540 + i" scheme) counts received messages per id and second. N grows until a
    vehicle falls under 95 % of a nominal rate or the physics under 95 % of 200 steps/s.
 
+Both report the emulator process's CPU time per vehicle and physics step (``process_time`` over the
+window / (vehicles x steps)): unlike the rates, it does not depend on how much of a core the
+process got. ``--load K`` starts K CPU-bound processes (``while True: pass``) beside the run, as a
+busy companion computer; ``--vehicles N`` measures one fleet size instead of searching.
+
 Speeds are wall-clock and machine dependent; the numbers are reported, never asserted.
 The last line with ``--json`` is one JSON object with every number.
 """
@@ -23,6 +28,7 @@ import json
 import math
 import os
 import socket
+import subprocess
 import sys
 import time
 from collections import Counter
@@ -51,8 +57,11 @@ def _moving_vehicle(kind: str, i: int) -> Any:
     return v
 
 
-def bench_physics(kinds: tuple[str, ...], n_vehicles: int, sim_s: float) -> list[dict[str, Any]]:
-    """Step n vehicles of each kind by 1/200 s for sim_s; the RTF of the group and per vehicle."""
+def bench_physics(kinds: tuple[str, ...], n_vehicles: int, sim_s: float, batched: bool = True) -> list[dict[str, Any]]:
+    """Step n vehicles of each kind by 1/200 s for sim_s (one by one, or ``step_batch`` as the
+    emulator does); the RTF of the group and the CPU per vehicle-step."""
+    from sitl.vehicle import step_batch
+
     rows = []
     dt = 1.0 / PHYSICS_RATE_HZ
     steps = int(round(sim_s * PHYSICS_RATE_HZ))
@@ -60,12 +69,17 @@ def bench_physics(kinds: tuple[str, ...], n_vehicles: int, sim_s: float) -> list
         fleet = [_moving_vehicle(kind, i) for i in range(n_vehicles)]
         for v in fleet:
             v.step(0.05)  # warm-up (allocations, caches)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(steps):
+            if batched:
+                step_batch(fleet, dt)
+            else:
+                for v in fleet:
+                    v.step(dt)
             for v in fleet:
-                v.step(dt)
                 v.reported()  # what a telemetry send would read
         wall = time.perf_counter() - t0
+        cpu = time.process_time() - c0
         rtf_group = sim_s / wall
         rows.append({
             "kind": kind,
@@ -74,6 +88,8 @@ def bench_physics(kinds: tuple[str, ...], n_vehicles: int, sim_s: float) -> list
             "wall_s": wall,
             "rtf_group": rtf_group,
             "us_per_step": wall / (steps * n_vehicles) * 1e6,
+            "cpu_us_per_step": cpu / (steps * n_vehicles) * 1e6,
+            "batched": batched,
             "vehicles_realtime_1core": rtf_group * n_vehicles,
         })
     return rows
@@ -262,11 +278,11 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0) -> di
             await asyncio.sleep(warmup_s)  # streams and the Zenoh route settle (a measurement window, not sync)
             child.stdin.write(b"start\n")
             await child.stdin.drain()
-            steps0, t0 = emu.physics_steps, time.monotonic()
+            steps0, t0, c0 = emu.physics_steps, time.monotonic(), time.process_time()
             await asyncio.sleep(window_s)
             child.stdin.write(b"stop\n")
             await child.stdin.drain()
-            steps1, t1 = emu.physics_steps, time.monotonic()
+            steps1, t1, c1 = emu.physics_steps, time.monotonic(), time.process_time()
             stats = emu.stats()
         report = json.loads(await asyncio.wait_for(child.stdout.readline(), 30.0))
     finally:
@@ -294,6 +310,8 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0) -> di
         "vehicles": n, "window_s": win, "physics_rate_min_hz": physics_hz, "worst_stream": worst_stream,
         "worst_fraction": worst_fraction, "rx_msgs_per_s": total / win, "mocap_fraction_min": mocap_min,
         "physics_overruns": stats["overruns"], "max_step_gap_ms": 1e3 * stats["max_step_gap_s"],
+        "cpu_fraction": (c1 - c0) / (t1 - t0),
+        "cpu_us_per_vehicle_step": (c1 - c0) / max(1, (steps1 - steps0) * n) * 1e6,
         "mocap_publish_us_per_sample": mocap.counters["publish_us"] / max(1, mocap.counters["sent"]),
         "ok": ok,
     }
@@ -342,6 +360,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--physics-vehicles", type=int, default=10, help="vehicles per kind in the physics-only run")
     ap.add_argument("--max-vehicles", type=int, default=64, help="largest fleet tried in the emulator run")
     ap.add_argument("--no-emulator", action="store_true", help="physics only")
+    ap.add_argument("--vehicles", type=int, default=None, help="measure this one fleet size (no search)")
+    ap.add_argument("--load", type=int, default=0, help="CPU-bound processes to run beside the benchmark")
+    ap.add_argument("--no-physics", action="store_true", help="skip the physics-only and mocap tables")
     ap.add_argument("--receiver", type=int, default=None, help=argparse.SUPPRESS)  # internal: the child process
     ap.add_argument("--zenoh", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -350,23 +371,40 @@ def main(argv: list[str] | None = None) -> int:
     sim_s = 2.0 if args.quick else 10.0
     window_s = 2.0 if args.quick else 5.0
 
-    result: dict[str, Any] = {"cpu_count": os.cpu_count(), "python": sys.version.split()[0],
-                              "physics_rate_hz": PHYSICS_RATE_HZ}
-    phys = bench_physics(("quadrotor", "ackermann", "diffdrive"), args.physics_vehicles, sim_s)
-    result["physics"] = phys
-    print("Physics alone (SimVehicle.step at 200 Hz + reported(), d_bar = 0.2, no I/O)")
-    print(_table(["kind", "vehicles", "sim s", "wall s", "RTF (group)", "us/step/vehicle", "vehicles @ real time"],
-                 [[r["kind"], str(r["vehicles"]), f"{r['sim_s']:.1f}", f"{r['wall_s']:.2f}", f"{r['rtf_group']:.1f}",
-                   f"{r['us_per_step']:.1f}", f"{r['vehicles_realtime_1core']:.0f}"] for r in phys]))
-    print()
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
+    try:
+        return _run(args, sim_s, window_s)
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
 
-    moc = bench_mocap(10, 300 if args.quick else 2000)
-    result["mocap"] = moc
-    print("Mocap publishing on the physics loop (JSON, noise on, one live subscriber session)")
-    print(_table(["bodies", "us/sample", "worst tick us", "share of one core at 120 Hz"],
-                 [[str(moc["bodies"]), f"{moc['us_per_sample']:.1f}", str(moc["worst_tick_us"]),
-                   f"{100 * moc['core_fraction_at_120hz']:.2f} %"]]))
-    print()
+
+def _run(args: argparse.Namespace, sim_s: float, window_s: float) -> int:
+    result: dict[str, Any] = {"cpu_count": os.cpu_count(), "python": sys.version.split()[0],
+                              "physics_rate_hz": PHYSICS_RATE_HZ, "load_processes": args.load,
+                              "loadavg_1min": os.getloadavg()[0]}
+    print(f"load: {args.load} CPU-bound processes beside the run; 1-min load average {os.getloadavg()[0]:.2f} "
+          f"on {os.cpu_count()} cores")
+    if not args.no_physics:
+        phys = [r for b in (False, True) for r in bench_physics(("quadrotor", "ackermann", "diffdrive"),
+                                                                 args.physics_vehicles, sim_s, batched=b)]
+        result["physics"] = phys
+        print("Physics alone (200 Hz + reported(), d_bar = 0.2, no I/O): one by one, then step_batch")
+        print(_table(["kind", "batched", "vehicles", "sim s", "wall s", "RTF (group)", "us/step/vehicle",
+                      "CPU us/step/vehicle", "vehicles @ real time"],
+                     [[r["kind"], "yes" if r["batched"] else "no", str(r["vehicles"]), f"{r['sim_s']:.1f}",
+                       f"{r['wall_s']:.2f}", f"{r['rtf_group']:.1f}", f"{r['us_per_step']:.1f}",
+                       f"{r['cpu_us_per_step']:.1f}", f"{r['vehicles_realtime_1core']:.0f}"] for r in phys]))
+        print()
+
+        moc = bench_mocap(10, 300 if args.quick else 2000)
+        result["mocap"] = moc
+        print("Mocap publishing on the physics loop (JSON, noise on, one live subscriber session)")
+        print(_table(["bodies", "us/sample", "worst tick us", "share of one core at 120 Hz"],
+                     [[str(moc["bodies"]), f"{moc['us_per_sample']:.1f}", str(moc["worst_tick_us"]),
+                       f"{100 * moc['core_fraction_at_120hz']:.2f} %"]]))
+        print()
 
     if args.no_emulator:
         result["emulator"] = None
@@ -374,16 +412,21 @@ def main(argv: list[str] | None = None) -> int:
         print("Full emulator: sitl.emulator is not available in this tree; skipped")
         result["emulator"] = None
     else:
-        rows, best = bench_emulator(args.max_vehicles, window_s)
+        if args.vehicles is not None:
+            row = asyncio.run(bench_emulator_n(args.vehicles, window_s))
+            rows, best = [row], (args.vehicles if row["ok"] else None)
+        else:
+            rows, best = bench_emulator(args.max_vehicles, window_s)
         result["emulator"] = {"rows": rows, "max_vehicles_at_95pct": best, "window_s": window_s}
         print(f"Full emulator (physics {PHYSICS_RATE_HZ:.0f} Hz, full telemetry, mocap {MOCAP_RATE_HZ:.0f} Hz; "
               f"window {window_s:.0f} s; ok = every stream >= {RATE_FRACTION:.0%} of nominal)")
         print(_table(
             ["vehicles", "physics steps/s", "max step gap ms", "worst stream", "worst % nominal", "rx msgs/s",
-             "mocap % (worst body)", "mocap us/sample", "ok"],
+             "mocap % (worst body)", "mocap us/sample", "CPU %", "CPU us/vehicle-step", "ok"],
             [[str(r["vehicles"]), f"{r['physics_rate_min_hz']:.1f}", f"{r['max_step_gap_ms']:.1f}", r["worst_stream"],
               f"{100 * r['worst_fraction']:.1f}", f"{r['rx_msgs_per_s']:.0f}", f"{100 * r['mocap_fraction_min']:.1f}",
-              f"{r['mocap_publish_us_per_sample']:.0f}", "yes" if r["ok"] else "no"] for r in rows]))
+              f"{r['mocap_publish_us_per_sample']:.0f}", f"{100 * r['cpu_fraction']:.0f}",
+              f"{r['cpu_us_per_vehicle_step']:.0f}", "yes" if r["ok"] else "no"] for r in rows]))
         print(f"largest fleet at >= {RATE_FRACTION:.0%} of every nominal rate: {best}")
     if args.json:
         print(json.dumps(result, default=float))

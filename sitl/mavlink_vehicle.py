@@ -197,6 +197,7 @@ class EmulatedVehicle:
         self._rtl_alt_m: float | None = None
         self._rtl_landing = False
         self._fence_breached = False
+        self._fence_cfg: tuple[int, tuple[float, float] | None] = (-1, None)
         self._param_queue: list[tuple[int, Addr]] = []
         self._last_cmd: tuple[Any, float] | None = None
         self._statustext_last: dict[str, float] = {}
@@ -745,11 +746,13 @@ class EmulatedVehicle:
             if _nan(lat) or _nan(lon) or _nan(alt):
                 return mavlink.MAV_RESULT_DENIED
             if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+                self.counters["home_refused"] += 1
                 self.events.emit("home_refused", lat=lat, lon=lon, alt=alt, reason="latitude/longitude out of range")
                 return mavlink.MAV_RESULT_DENIED
             n, e = self.geo.geo_to_ned(lat, lon)
             d = -(alt - self.spec.home_alt_m)
             if abs(d) > HOME_ALT_LIMIT_M or math.hypot(n, e) > HOME_DISTANCE_LIMIT_M:
+                self.counters["home_refused"] += 1
                 self.events.emit("home_refused", lat=lat, lon=lon, alt=alt, reason="too far from the local origin")
                 return mavlink.MAV_RESULT_FAILED
             self.home_ned_m = (n, e, d)
@@ -931,6 +934,7 @@ class EmulatedVehicle:
             old = self.params.get(name)
             new = self.params.set_from_wire(name, msg.param_value, msg.param_type)
         except ParamError as exc:
+            self.counters["params_rejected"] += 1
             self.events.emit("param_rejected", name=name, value=msg.param_value, type=msg.param_type,
                              reason=str(exc), src=list(src))
             self._param_error(addr, src, name.encode("ascii", "replace"), -1, exc.code)
@@ -1165,7 +1169,13 @@ class EmulatedVehicle:
     # geofence (the autopilot's own: a cylinder around home)
     # =============================================================================================
     def _fence_enabled(self) -> tuple[float, float] | None:
-        """(radius, max altitude above home) of the active fence, 0 = that limit off; None: no fence."""
+        """(radius, max altitude above home) of the active fence, 0 = that limit off; None: no fence.
+        Derived from the parameters once per change of them."""
+        if self._fence_cfg[0] != self.params.version:
+            self._fence_cfg = (self.params.version, self._fence_config())
+        return self._fence_cfg[1]
+
+    def _fence_config(self) -> tuple[float, float] | None:
         gf = self.autopilot.geofence
         if gf is None:
             return None
@@ -1248,7 +1258,7 @@ class EmulatedVehicle:
                 self._on_internal_error(f"tick {part.__name__}", exc)
 
     def _telemetry_tick(self, now: float) -> None:
-        self.telemetry.tick(now, self.endpoint.destinations())
+        self.telemetry.tick(now, self.endpoint.destinations)
 
     def _timers(self, now: float) -> None:
         sim = self.sim

@@ -141,7 +141,8 @@ def obstacle_body(ob: MocapObstacle, t_s: float) -> MocapBody:
 def vehicle_body(name: str, sim: Any, radius_m: float | None = None) -> MocapBody:
     """Pose of an emulated vehicle (truth: the mocap adds its own noise), FLU in ENU."""
     p = sim.p_enu_m
-    q = quat_wxyz_from_euler_flu_enu(sim.roll_rad, sim.pitch_rad, sim.yaw_enu_rad)
+    roll, pitch = sim.roll_pitch_rad() if hasattr(sim, "roll_pitch_rad") else (sim.roll_rad, sim.pitch_rad)
+    q = quat_wxyz_from_euler_flu_enu(roll, pitch, sim.yaw_enu_rad)
     return MocapBody(name, (float(p[0]), float(p[1]), float(p[2])), q, radius_m)
 
 

@@ -81,6 +81,8 @@ class ParamStore:
             dup = sorted(n for n, k in Counter(d.name for d in self._defs).items() if k > 1)
             raise ValueError(f"duplicate parameter names: {dup}")
         self._values: list[float | int] = [self._coerce(d, d.default) for d in self._defs]
+        #: bumped on every change, so readers can cache what they derive from the values
+        self.version = 0
         for name, value in (overrides or {}).items():
             self.set(name, value)
 
@@ -131,6 +133,7 @@ class ParamStore:
         i = self.index_of(name)
         v = self._coerce(self._defs[i], value)
         self._values[i] = v
+        self.version += 1
         return v
 
     # -- wire encoding ----------------------------------------------------------------------------

@@ -195,13 +195,10 @@ class TelemetryStreamer:
             self._builder_failed(msg_id, exc)
             return None
 
-    def tick(self, now: float, destinations: list[Any]) -> None:
-        """After a physics step: refresh the attitude rates, then send every due stream to
-        ``destinations`` (computed once per tick by the caller)."""
+    def tick(self, now: float, destinations: Callable[[], list[Any]]) -> None:
+        """After a physics step: send every due stream to ``destinations()`` (asked only when
+        something is due, once per tick)."""
         self._sample = None
-        self._update_attitude_rates()
-        if not destinations:
-            return
         if now < self._next_due:
             return  # nothing due this tick (most ticks: ~130 messages a second over 200 ticks)
         batch: list[Fields] = []
@@ -218,7 +215,10 @@ class TelemetryStreamer:
                     batch.append(f)
             next_due = min(next_due, due)  # type: ignore[type-var]
         self._next_due = next_due
-        self._send_fields(batch, destinations, self._pack_failed)
+        if batch:
+            dests = destinations()
+            if dests:
+                self._send_fields(batch, dests, self._pack_failed)
 
     def heartbeat_sent_now(self) -> None:
         """An out-of-band HEARTBEAT went out: the next periodic one is a full period later."""
@@ -259,17 +259,23 @@ class TelemetryStreamer:
             self._ned = (frames.enu_to_ned(np.asarray(r.p_enu_m, float)), frames.enu_to_ned(np.asarray(r.v_enu_mps, float)))
         return self._ned
 
-    def _update_attitude_rates(self) -> None:
-        """Roll/pitch rates by finite difference of the truth (the physics reports yaw rate only)."""
+    def _rates(self) -> tuple[float, float, float]:
+        """Body rates (FRD): roll and pitch rates as the mean rate of the truth since the last
+        attitude report (the physics reports the yaw rate only), the yaw rate from the physics.
+        Computed when a message needs them, not every physics step."""
         sim = self.sim
-        roll, pitch, _ = frames.euler_flu_enu_to_frd_ned(float(sim.roll_rad), float(sim.pitch_rad), 0.0)
+        rp = sim.roll_pitch_rad() if hasattr(sim, "roll_pitch_rad") else (sim.roll_rad, sim.pitch_rad)
+        roll, pitch, _ = frames.euler_flu_enu_to_frd_ned(float(rp[0]), float(rp[1]), 0.0)
         t = float(sim.t_s)
         prev = self._prev_att
         if prev is not None and t > prev[2]:
             dt = t - prev[2]
             self._rates_frd = ((roll - prev[0]) / dt, (pitch - prev[1]) / dt,
                                frames.yaw_rate_enu_to_ned(float(sim.yaw_rate_enu_radps)))
-        self._prev_att = (roll, pitch, t)
+            self._prev_att = (roll, pitch, t)
+        elif prev is None:
+            self._prev_att = (roll, pitch, t)
+        return self._rates_frd
 
     # ----------------------------------------------------------------------------------- builders
     def heartbeat(self) -> Any:
@@ -314,13 +320,13 @@ class TelemetryStreamer:
 
     def _attitude_msg(self) -> Any:
         roll, pitch, yaw = self._attitude()
-        p, q, rr = self._rates_frd
+        p, q, rr = self._rates()
         return mavlink.MAVLink_attitude_message, (self.time_boot_ms(), roll, pitch, yaw, p, q, rr,)
 
     def _attitude_quaternion(self) -> Any:
         roll, pitch, yaw = self._attitude()
         w, x, y, z = frames.quat_wxyz_from_euler_ned(roll, pitch, yaw)
-        p, q, rr = self._rates_frd
+        p, q, rr = self._rates()
         return mavlink.MAVLink_attitude_quaternion_message, (self.time_boot_ms(), w, x, y, z, p, q, rr, [0, 0, 0, 0],)
 
     def _local_position_ned(self) -> Any:
@@ -373,7 +379,7 @@ class TelemetryStreamer:
         return mavlink.MAVLink_odometry_message, (self.time_usec(), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
                                                 float(p[0]), float(p[1]), float(p[2]), list(q),
                                                 float(v_body[0]), float(v_body[1]), float(v_body[2]),
-                                                *self._rates_frd, nan_cov, nan_cov, 0, mavlink.MAV_ESTIMATOR_TYPE_VIO, 100,)
+                                                *self._rates(), nan_cov, nan_cov, 0, mavlink.MAV_ESTIMATOR_TYPE_VIO, 100,)
 
     def _position_target_local_ned(self) -> Any:
         """Feedback of the last target handed to the physics, as PX4/ArduPilot echo it (NED)."""

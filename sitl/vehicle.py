@@ -574,16 +574,18 @@ class SimVehicle:
     @property
     def roll_rad(self) -> float:
         """Roll of FLU in ENU (quad: from the achieved horizontal acceleration, tan(tilt) = a/g)."""
+        return self.roll_pitch_rad()[0]
+
+    def roll_pitch_rad(self) -> tuple[float, float]:
+        """(roll, pitch) of FLU in ENU at once (one tilt computation)."""
         if self.kind != "quadrotor" or self.on_ground:
-            return 0.0
-        return il.tilt_from_accel(self._x[4:6], float(self._x[9]))[0]
+            return 0.0, 0.0
+        return il.tilt_from_accel(self._x[4:6], float(self._x[9]))
 
     @property
     def pitch_rad(self) -> float:
         """Pitch of FLU in ENU, positive nose down (quad: from the achieved horizontal acceleration)."""
-        if self.kind != "quadrotor" or self.on_ground:
-            return 0.0
-        return il.tilt_from_accel(self._x[4:6], float(self._x[9]))[1]
+        return self.roll_pitch_rad()[1]
 
     @property
     def speed_mps(self) -> float:
@@ -627,9 +629,10 @@ class SimVehicle:
         if pr.noise_yaw_std_rad > 0.0:
             yaw = float(self._noise_yaw(np.array([yaw]))[0])
         yaw = il.wrap_pi(yaw)
+        roll, pitch = self.roll_pitch_rad()
         return TelemetrySample(
             t_s=self.t_s, p_enu_m=p, v_enu_mps=v, a_enu_mps2=self.a_enu_mps2, yaw_enu_rad=yaw,
-            yaw_rate_enu_radps=self.yaw_rate_enu_radps, roll_rad=self.roll_rad, pitch_rad=self.pitch_rad,
+            yaw_rate_enu_radps=self.yaw_rate_enu_radps, roll_rad=roll, pitch_rad=pitch,
             speed_mps=self.speed_mps, steer_rad=self.steer_rad, on_ground=self.on_ground,
             landed_state=self.landed_state, armed=self.armed,
         )

@@ -12,6 +12,7 @@ has it). Signed links keep pymavlink's path (the signature needs its stream stat
 from __future__ import annotations
 
 import inspect
+import operator
 import struct
 from typing import Any, Sequence
 
@@ -31,7 +32,7 @@ def _crc(buf: bytes) -> int:
 class FramePacker:
     """Frames messages of one pymavlink class from their constructor-order field values."""
 
-    __slots__ = ("cls", "msg_id", "crc_extra", "_struct", "_order", "_arrays", "_defaults")
+    __slots__ = ("cls", "msg_id", "crc_extra", "_struct", "_order", "_arrays", "_defaults", "_getter")
 
     def __init__(self, cls: Any) -> None:
         self.cls = cls
@@ -45,10 +46,14 @@ class FramePacker:
         # extension fields a caller leaves out take the constructor's defaults
         params = list(inspect.signature(cls.__init__).parameters.values())[1:]
         self._defaults = [p.default for p in params]
+        # no array field: one C-level reorder (itemgetter) instead of a Python loop
+        self._getter = operator.itemgetter(*self._order) if not any(self._arrays) and len(self._order) > 1 else None
 
     def payload(self, values: Sequence[Any]) -> bytes:
         if len(values) < len(self._defaults):
             values = list(values) + self._defaults[len(values):]
+        if self._getter is not None:
+            return self._struct.pack(*self._getter(values))
         flat: list[Any] = []
         for idx, is_array in zip(self._order, self._arrays):
             v = values[idx]

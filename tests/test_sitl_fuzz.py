@@ -1,28 +1,42 @@
-"""Robustness: >= 10,000 random and mutated datagrams while a client flies the vehicle.
+"""Robustness: fuzzed MAVLink datagrams while a client flies the vehicle.
 
 The fuzzer (its own socket) sends random bytes, header-shaped junk, mutated copies of valid packets
 (bit flips, truncation, length bytes, concatenation), valid packets for other systems, unknown
 message ids with a valid frame, bad signatures, and well-formed messages with hostile field values
-(NaN, inf, 1e38, random masks, random names). Meanwhile the flying client streams setpoints at
-20 Hz and sends a command every 0.1 s. Nothing may crash, the physics keeps its rate, every client
-command is ACKed within 0.5 s, and every kind of junk shows up in its counter.
+(NaN, inf, 1e38, random masks, random names), NaN/inf in *ignored* setpoint fields, absurd finite
+magnitudes (1e30..3.4e38) in used fields, DO_SET_HOME and parameter values out of range.
+
+- default suite: 12,000 datagrams while a raw client streams setpoints at 20 Hz and sends a command
+  every 0.1 s;
+- ``pytest -m campaign``: 100,000 datagrams while a MAVSDK client (the native 4.x binding) flies
+  offboard and sends a command every 0.25 s.
+
+Nothing may crash, the physics keeps its rate, every client command is ACKed, and every kind of
+junk shows up in its counter (the campaign prints the counts).
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import random
 import struct
 import time
 from typing import Callable
 
+import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from tests.sitl_support import RawClient, emulated, run
 from tests.support import until
 
 N_DATAGRAMS = 12_000
+CAMPAIGN_DATAGRAMS = 100_000
+#: every one of these counts something in a flood (each kind of junk has its reason)
+FUZZ_COUNTERS = ("rx_bad_crc", "rx_garbage", "rx_truncated", "rx_unknown_msgid", "rx_wrong_target", "rx_malformed",
+                 "setpoints_rejected", "param_errors", "params_rejected", "home_refused", "ftp_naks",
+                 "commands_not_accepted")
 RATE_PER_S = 4_000.0
 MASK_ACC_XY_POS_Z = 0xD3B
 HOSTILE_FLOATS = (math.nan, math.inf, -math.inf, 1e38, -1e38, 0.0, -0.0, 1e-45, 3.4e38)
@@ -52,10 +66,30 @@ def make_fuzzer(sysid: int, seed: int = 20240611) -> Callable[[], bytes]:
             mavlink.MAVLink_command_long_message(other, 1, 176, 0, 1, 4, 6, 0, 0, 0, 0),
         ]))
 
+    absurd = (1e30, -1e30, 3.4e38, -3.4e38, 1e35)
+
     def structured() -> bytes:
         """Well-formed, correctly framed messages with hostile values (none may derail the flight
         by design: no arm/mode/land commands; setpoints and params are fair game)."""
-        k = rng.randrange(11)
+        k = rng.randrange(15)
+        if k == 11:  # NaN / inf in the ignored fields of the client's own mask: flown, never poisons
+            bad = lambda: rng.choice((math.nan, math.inf, -math.inf, 3.4e38))  # noqa: E731
+            return pack(mavlink.MAVLink_set_position_target_local_ned_message(
+                0, sysid, 1, 1, MASK_ACC_XY_POS_Z, bad(), bad(), -1.0, bad(), bad(), bad(),
+                rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), bad(), bad(), bad()))
+        if k == 12:  # absurd finite magnitudes in used fields: clamped by the vehicle's limits
+            mask = rng.choice((0xDC7, 0xC3F, MASK_ACC_XY_POS_Z, 0xDF8))
+            return pack(mavlink.MAVLink_set_position_target_local_ned_message(
+                0, rng.choice((sysid, other)), 1, 1, mask, *(rng.choice(absurd) for _ in range(11))))
+        if k == 13:  # DO_SET_HOME out of range: refused
+            lat, lon, alt = rng.choice(((91.0, 8.5, 500.0), (47.0, 181.0, 500.0), (47.0, 8.5, 1e30),
+                                        (-1e38, 8.5, 500.0), (47.0, 8.5, -3.4e38), (12.0, 8.5, 500.0)))
+            return pack(mavlink.MAVLink_command_long_message(sysid, 1, 179, 0, 0, 0, 0, 0, lat, lon, alt))
+        if k == 14:  # parameter values out of range, with the right type: refused, old value echoed
+            name, value, ptype = rng.choice(((b"COM_OF_LOSS_T", 1e30, 9), (b"COM_OF_LOSS_T", -5.0, 9),
+                                             (b"MIS_TAKEOFF_ALT", 3.4e38, 9), (b"COM_OF_LOSS_T", math.nan, 9),
+                                             (b"COM_OBL_RC_ACT", struct.unpack("<f", struct.pack("<i", 99))[0], 6)))
+            return pack(mavlink.MAVLink_param_set_message(sysid, 1, name, value, ptype))
         if k == 0:  # a real command for somebody else
             return pack(mavlink.MAVLink_command_long_message(rng.choice([2, 99, 250]), 1, 400, 0, 0, 21196, 0, 0, 0, 0, 0))
         if k == 1:  # unknown commands for us, hostile params
@@ -178,9 +212,9 @@ def test_fuzz_while_a_client_flies_nothing_crashes_physics_keeps_rate_commands_a
             assert v.counters["rx_handler_errors"] == 0
             # every datagram was seen (loopback) and each kind of junk was classified
             assert v.counters["rx_datagrams"] - rx0 >= 0.95 * N_DATAGRAMS
-            for key in ("rx_bad_crc", "rx_garbage", "rx_truncated", "rx_unknown_msgid", "rx_wrong_target",
-                        "rx_malformed", "setpoints_rejected", "param_errors", "ftp_naks"):
+            for key in FUZZ_COUNTERS:
                 assert v.counters[key] > 0, key
+            assert v.counters["telemetry_errors"] == 0 and v.counters["targets_refused_by_physics"] == 0
             # still flying the client's mission: armed and in OFFBOARD
             assert v.armed and v.mode_name == "OFFBOARD", [e for e in v.events if e["event"] in ("disarmed", "mode_change")]
             assert all(math.isfinite(x) for x in v.sim.p_enu_m)
@@ -188,3 +222,76 @@ def test_fuzz_while_a_client_flies_nothing_crashes_physics_keeps_rate_commands_a
             assert len(v.events.recent) <= 5000
 
     run(main(), 60.0)
+
+
+@pytest.mark.campaign
+def test_fuzz_campaign_100k_datagrams_while_a_mavsdk_client_flies_offboard():
+    """100,000 fuzzed datagrams at ~4,000/s against a PX4 quadrotor that a MAVSDK client (native 4.x
+    binding) flies in OFFBOARD; the client sends a command (SET_MESSAGE_INTERVAL via
+    ``telemetry.set_rate_position``, which raises unless ACKed) every 0.25 s. Prints the counts."""
+    pytest.importorskip("mavsdk")
+    from mavsdk.asyncio.plugins.offboard import AccelerationNed
+
+    from sitl.emulator import Emulator, VehicleSpec
+    from tests.support import free_udp_port
+    from tests.test_sitl_mavsdk import Client, poll
+
+    gen = make_fuzzer(sysid=1, seed=20261217)
+    datagrams = [gen() for _ in range(CAMPAIGN_DATAGRAMS)]
+
+    async def main() -> dict[str, int]:
+        spec = VehicleSpec(kind="quadrotor", autopilot="px4", port=free_udp_port(), params={"MIS_TAKEOFF_ALT": 1.5})
+        async with Emulator(spec) as emu:
+            v = emu.vehicles[0]
+            async with Client(v.client_url) as c:
+                await c.wait_healthy()
+                await c.action.arm()
+                await c.action.takeoff()
+                await poll(c.telemetry.in_air, bool, 6.0, "in air")
+                await c.offboard.set_acceleration_ned(AccelerationNed(0.0, 0.0, 0.0))
+                await c.offboard.start()
+                stop = asyncio.Event()
+                results = {"commands_ok": 0, "commands_failed": 0}
+
+                async def commands() -> None:
+                    while not stop.is_set():
+                        try:
+                            await c.telemetry.set_rate_position(10.0)
+                            results["commands_ok"] += 1
+                        except Exception:  # noqa: BLE001 - counted: the assertion below names it
+                            results["commands_failed"] += 1
+                        await asyncio.sleep(0.25)
+
+                cmd_task = asyncio.create_task(commands())
+                fuzz = await RawClient.connect(v.local_port, system_id=201)
+                rx0, steps0, t0 = v.counters["rx_datagrams"], emu.physics_steps, time.monotonic()
+                batch = 40
+                for i in range(0, CAMPAIGN_DATAGRAMS, batch):
+                    for d in datagrams[i:i + batch]:
+                        fuzz.send_raw(d)
+                    await asyncio.sleep(max(0.0, t0 + (i + batch) / RATE_PER_S - time.monotonic()))
+                await until(lambda: v.counters["rx_datagrams"] - rx0 >= 0.95 * CAMPAIGN_DATAGRAMS, 10.0,
+                            "the flood received")
+                t1, steps1 = time.monotonic(), emu.physics_steps
+                stop.set()
+                await cmd_task
+                fuzz.close()
+                assert await c.offboard.is_active()
+                rate = (steps1 - steps0) / (t1 - t0)
+                assert rate >= 0.9 * emu.physics_rate_hz, (rate, emu.stats())
+                assert results["commands_failed"] == 0 and results["commands_ok"] >= 40, results
+                assert emu.physics_errors == 0 and v.counters["tick_errors"] == 0
+                assert v.counters["handler_errors"] == 0 and v.counters["rx_handler_errors"] == 0
+                assert v.counters["telemetry_errors"] == 0
+                for key in FUZZ_COUNTERS:
+                    assert v.counters[key] > 0, key
+                assert v.armed and v.mode_name == "OFFBOARD"
+                assert all(math.isfinite(x) for x in v.sim.p_enu_m)
+                out = {k: int(n) for k, n in sorted(v.counters.items()) if k.startswith(("rx_", "setpoints_", "param",
+                       "home_", "commands", "ftp", "targets_"))}
+                out.update(results, datagrams_sent=CAMPAIGN_DATAGRAMS, physics_rate_hz=round(rate, 1),
+                           window_s=round(t1 - t0, 1))
+                return out
+
+    counts = run(main(), 180.0)
+    print("fuzz campaign counts:", json.dumps(counts, sort_keys=True))
