@@ -392,6 +392,18 @@ class ArduPilotFlavour(Flavour):
 
     def arming_denied_text(self, mode: Mode) -> str:
         return f"Arm: Mode not armable ({mode.gcs_name})"
+
+    def _identity_params(self, system_id: int, format_version: int) -> list[ParamDef]:
+        """What every ArduPilot vehicle reports first (SYSID_THISMAV, FORMAT_VERSION, FRAME_CLASS)."""
+        return [
+            ParamDef("SYSID_THISMAV", system_id, mavlink.MAV_PARAM_TYPE_INT16, 1, 255, used=False),
+            ParamDef("FORMAT_VERSION", format_version, mavlink.MAV_PARAM_TYPE_INT16, used=False),
+            ParamDef("FRAME_CLASS", 1, mavlink.MAV_PARAM_TYPE_INT8, used=False),
+        ]
+
+    def _safety_params(self) -> list[ParamDef]:
+        return [ParamDef("ARMING_CHECK", 1, INT32, used=False),
+                ParamDef("FS_GCS_ENABLE", 0, mavlink.MAV_PARAM_TYPE_INT8, used=False)]
     FRAMES_LOCAL = frozenset({FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED})
 
 
@@ -405,17 +417,13 @@ class ArduCopterFlavour(ArduPilotFlavour):
         super().__init__(kind)
 
     def param_defs(self, system_id: int) -> list[ParamDef]:
-        return [
-            ParamDef("SYSID_THISMAV", system_id, mavlink.MAV_PARAM_TYPE_INT16, 1, 255, used=False),
-            ParamDef("FORMAT_VERSION", 120, mavlink.MAV_PARAM_TYPE_INT16, used=False),
-            ParamDef("FRAME_CLASS", 1, mavlink.MAV_PARAM_TYPE_INT8, used=False),
+        return self._identity_params(system_id, 120) + [
             ParamDef("GUID_TIMEOUT", 3.0, REAL32, 0.1, 5.0),
             ParamDef("GUID_OPTIONS", 0, INT32, used=False),
             ParamDef("DISARM_DELAY", 10, mavlink.MAV_PARAM_TYPE_INT8, 0, 127),
             ParamDef("RTL_ALT", 1500, mavlink.MAV_PARAM_TYPE_INT32, 30, 300000),
             ParamDef("WPNAV_SPEED", 500.0, REAL32, 20.0, 2000.0, used=False),
-            ParamDef("ARMING_CHECK", 1, INT32, used=False),
-            ParamDef("FS_GCS_ENABLE", 0, mavlink.MAV_PARAM_TYPE_INT8, used=False),
+        ] + self._safety_params() + [
             ParamDef("PILOT_TKOFF_ALT", 0.0, REAL32, 0.0, 1000.0, used=False),
         ] + _rc_params(self.autopilot) + _fence_params(self.autopilot)
 
@@ -463,15 +471,10 @@ class ArduRoverFlavour(ArduPilotFlavour):
         super().__init__(kind)
 
     def param_defs(self, system_id: int) -> list[ParamDef]:
-        return [
-            ParamDef("SYSID_THISMAV", system_id, mavlink.MAV_PARAM_TYPE_INT16, 1, 255, used=False),
-            ParamDef("FORMAT_VERSION", 16, mavlink.MAV_PARAM_TYPE_INT16, used=False),
-            ParamDef("FRAME_CLASS", 1, mavlink.MAV_PARAM_TYPE_INT8, used=False),
+        return self._identity_params(system_id, 16) + [
             ParamDef("WP_SPEED", 2.0, REAL32, 0.0, 100.0),
             ParamDef("CRUISE_SPEED", 2.0, REAL32, 0.0, 100.0, used=False),
-            ParamDef("ARMING_CHECK", 1, INT32, used=False),
-            ParamDef("FS_GCS_ENABLE", 0, mavlink.MAV_PARAM_TYPE_INT8, used=False),
-        ] + _rc_params(self.autopilot) + _fence_params(self.autopilot)
+        ] + self._safety_params() + _rc_params(self.autopilot) + _fence_params(self.autopilot)
 
     def setpoint_local(self, sp: SetpointInput, st: LocalState, in_offboard: bool) -> Decision:
         """ArduRover GUIDED (GCS_MAVLink_Rover.cpp).

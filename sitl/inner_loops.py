@@ -20,13 +20,14 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from links.frames import wrap_pi
+
+__all__ = ["G_MPS2", "wrap_pi", "clip_norm", "horizontal_accel_limit", "velocity_to_accel", "position_to_velocity",
+           "tilt_from_accel", "altitude_to_vz", "vz_to_az", "speed_loop", "heading_to_yaw_rate", "steering_servo",
+           "diffdrive_wheel_limit", "diffdrive_yaw_rate_limit"]
+
 Array = NDArray[np.float64]
 G_MPS2 = 9.80665
-
-
-def wrap_pi(angle_rad: float) -> float:
-    """Wrap to (-pi, pi] (local copy: this is not a frame conversion, just angle arithmetic)."""
-    return math.atan2(math.sin(angle_rad), math.cos(angle_rad))
 
 
 def clip_norm(v: Array, max_norm: float) -> Array:

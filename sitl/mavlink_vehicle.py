@@ -1107,7 +1107,7 @@ class EmulatedVehicle:
                 if mode == self.mode:
                     continue
                 self.counters["rc_mode_switches"] += 1
-                result = self.request_mode_from_rc(mode)
+                result = self._rc_request_mode(mode)
                 self.events.emit("rc_mode_switch", mode=mode.gcs_name, slot=ev[2],
                                  result=mavlink.enums["MAV_RESULT"][result].name)
             elif ev[0] == "kill":
@@ -1116,7 +1116,7 @@ class EmulatedVehicle:
                 if not ev[1] and self._armed:
                     self._disarm("rc_switch", self.autopilot.disarm_statustext.format(reason="RC switch"))
 
-    def request_mode_from_rc(self, mode: Mode) -> int:
+    def _rc_request_mode(self, mode: Mode) -> int:
         """A mode switch change: the firmware's entry checks apply as for a GCS request."""
         refused = self.autopilot.refused_result
         if mode.role in ("unavailable", "mission") or (self.flavour.is_rover and mode.role in ("takeoff", "land")):

@@ -283,9 +283,6 @@ class Autopilot:
             raise LinkConfigError(f"unknown {self} mode {name!r}; allowed: {sorted(x.name for x in self.modes)}")
         return m
 
-    def has_mode(self, name: str) -> bool:
-        return name.strip().upper() in self._by_name
-
     def mode_from_custom(self, custom_mode: int) -> Mode | None:
         return self._by_custom.get(int(custom_mode))
 
@@ -330,6 +327,17 @@ class Autopilot:
     def __str__(self) -> str:
         return f"{self.family.value} {self.vehicle_class}"
 
+
+# The encodings of the setpoint kinds (MAVSDK's masks, MAVLINK.md A.4); each firmware takes a subset.
+_VELOCITY_POSITION_SETPOINTS = {
+    "velocity": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_VEL_ONLY),
+    "velocity_yaw": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_VEL_YAW),
+    "body_velocity_yaw_rate": SetpointEncoding(masks.MAV_FRAME_BODY_NED, masks.MASK_BODY_VEL_YAWRATE),
+    "position": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_POS_YAW),
+}
+_ACCEL_SETPOINTS = {"accel": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_ACCEL_ONLY)}
+#: acceleration x, y with the altitude held by position z: per-axis masks (PX4 only)
+_ACCEL_XY_ALT = SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_ACCEL_XY_POS_Z)
 
 # =================================================================================================
 # PX4
@@ -412,14 +420,7 @@ class PX4Multicopter(PX4):
     takeoff_mode_name = "TAKEOFF"
     rtl_alt = ("RTL_RETURN_ALT", 1.0)
     auto_disarm = AutoDisarm(after_landing_param="COM_DISARM_LAND", preflight_param="COM_DISARM_PRFLT")
-    setpoints = {
-        "accel": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_ACCEL_ONLY),
-        "accel_xy_alt": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_ACCEL_XY_POS_Z),
-        "velocity": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_VEL_ONLY),
-        "velocity_yaw": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_VEL_YAW),
-        "body_velocity_yaw_rate": SetpointEncoding(masks.MAV_FRAME_BODY_NED, masks.MASK_BODY_VEL_YAWRATE),
-        "position": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_POS_YAW),
-    }
+    setpoints = {**_VELOCITY_POSITION_SETPOINTS, **_ACCEL_SETPOINTS, "accel_xy_alt": _ACCEL_XY_ALT}
 
 
 class PX4Rover(PX4):
@@ -427,12 +428,7 @@ class PX4Rover(PX4):
 
     vehicle_class = "rover"
     mav_type = MAV_TYPE_GROUND_ROVER
-    setpoints = {
-        "velocity": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_VEL_ONLY),
-        "velocity_yaw": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_VEL_YAW),
-        "body_velocity_yaw_rate": SetpointEncoding(masks.MAV_FRAME_BODY_NED, masks.MASK_BODY_VEL_YAWRATE),
-        "position": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_POS_YAW),
-    }
+    setpoints = _VELOCITY_POSITION_SETPOINTS  # no acceleration targets
 
 
 # =================================================================================================
@@ -499,13 +495,7 @@ class ArduCopter(ArduPilot):
                    switch_on_pwm=1800, debounce_s=0.2, applies_first_position=True, override_timeout_s=3.0)
     geofence = Geofence("FENCE_ENABLE", "FENCE_RADIUS", "FENCE_ALT_MAX", "FENCE_ACTION", _COPTER_FENCE_ACTIONS,
                         "Fence Breached")
-    setpoints = {
-        "accel": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_ACCEL_ONLY),
-        "velocity": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_VEL_ONLY),
-        "velocity_yaw": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_VEL_YAW),
-        "body_velocity_yaw_rate": SetpointEncoding(masks.MAV_FRAME_BODY_NED, masks.MASK_BODY_VEL_YAWRATE),
-        "position": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_POS_YAW),
-    }
+    setpoints = {**_VELOCITY_POSITION_SETPOINTS, **_ACCEL_SETPOINTS}  # GUIDED takes whole groups only
 
 
 class ArduRover(ArduPilot):
@@ -536,12 +526,7 @@ class ArduRover(ArduPilot):
                    switch_on_pwm=1800, debounce_s=0.2, applies_first_position=True, override_timeout_s=3.0)
     geofence = Geofence("FENCE_ENABLE", "FENCE_RADIUS", "FENCE_ALT_MAX", "FENCE_ACTION", _ROVER_FENCE_ACTIONS,
                         "Fence Breached")
-    setpoints = {
-        "velocity": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_VEL_ONLY),
-        "velocity_yaw": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_VEL_YAW),
-        "body_velocity_yaw_rate": SetpointEncoding(masks.MAV_FRAME_BODY_NED, masks.MASK_BODY_VEL_YAWRATE),
-        "position": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_POS_YAW),
-    }
+    setpoints = _VELOCITY_POSITION_SETPOINTS  # no acceleration targets
 
 
 _BY_KEY: dict[tuple[AutopilotFamily, VehicleClass], type[Autopilot]] = {

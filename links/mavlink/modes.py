@@ -31,7 +31,7 @@ HOLD_ROLE = "HOLD_ROLE"
 LAND_ROLE = "LAND_ROLE"
 
 __all__ = ["COPTER_TYPES", "ROVER_TYPES", "Flavour", "ModeCommand", "HOLD_ROLE", "LAND_ROLE", "OFFBOARD_ROLE",
-           "describe", "decode_mode", "encode_mode", "flavour_of", "is_offboard", "px4_custom_mode", "px4_main_sub"]
+           "describe", "decode_mode", "encode_mode", "flavour_of", "px4_custom_mode", "px4_main_sub"]
 
 
 def describe(flavour: AutopilotFamily, mav_type: int) -> Autopilot:
@@ -76,11 +76,3 @@ def decode_mode(custom_mode: int, flavour: AutopilotFamily, mav_type: int, base_
     except LinkConfigError:
         return f"UNKNOWN({custom_mode})"
     return ap.decode_mode(custom_mode, base_mode)
-
-
-def is_offboard(mode_name: str, flavour: AutopilotFamily, mav_type: int = 2) -> bool:
-    """True when the mode accepts our setpoints (PX4 OFFBOARD, ArduPilot GUIDED)."""
-    try:
-        return describe(flavour, mav_type).is_offboard(mode_name)
-    except LinkConfigError:
-        return False

@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from links import frames
 from links.errors import CommandDenied, LinkError, LinkTimeout
 from links.mavlink import masks
-from links.mavlink.autopilots import Autopilot, SetpointEncoding, autopilot_of_heartbeat
+from links.mavlink.autopilots import Autopilot, autopilot_of_heartbeat
 from links.mavlink.link import (
     HEARTBEAT_LOSS_S,
     HEARTBEAT_WAIT_TIMEOUT_S,
@@ -408,10 +408,6 @@ class Vehicle:
     def _accepts(self, kind: str) -> bool:
         """Whether this vehicle's firmware takes a setpoint kind (False before its HEARTBEAT)."""
         return self.autopilot is not None and self.autopilot.accepts(kind)
-
-    def setpoint_encoding(self, kind: str) -> SetpointEncoding:
-        """Frame and type_mask of a setpoint kind for this vehicle's firmware (LinkConfigError if none)."""
-        return describe(self.flavour, self.mav_type).setpoint(kind)
 
     def accel_setpoint_enu(self, a_enu_mps2: Sequence[float], z_enu_m: float | None = None) -> None:
         """Acceleration setpoint (sync). u = υ̇ of Eq. sys for the altitude-held quadrotor.
