@@ -95,6 +95,78 @@ def bench_physics(kinds: tuple[str, ...], n_vehicles: int, sim_s: float, batched
     return rows
 
 
+# ---------------------------------------------------------------------- the emulator loop in virtual time
+
+
+async def _cpu_virtual(n: int, steps: int) -> dict[str, Any]:
+    from sitl.emulator import Emulator, VehicleSpec
+
+    class Clock:
+        t = 1000.0
+
+        def __call__(self) -> float:
+            return self.t
+
+    clk = Clock()
+    sinks = []
+    for _ in range(n):
+        s_ = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s_.bind(("127.0.0.1", 0))
+        s_.setblocking(False)
+        sinks.append(s_)
+    kinds = ("quadrotor", "ackermann", "diffdrive")
+    specs = [VehicleSpec(kind=kinds[i % 3], autopilot=("px4", "ardupilot")[(i // 3) % 2], instance=i, system_id=i + 1,
+                         name=f"v{i}", port=sinks[i].getsockname()[1]) for i in range(n)]
+    emu = Emulator(specs, physics_rate_hz=PHYSICS_RATE_HZ, clock=clk)
+    try:
+        for v in emu.vehicles:
+            await v.open()
+            v.sim.arm()
+            if v.sim.kind == "quadrotor":
+                v.sim.takeoff(2.0)
+            else:
+                v.sim.set_body_velocity_target(0.2, 0.0, 0.0, 0.3)
+        dt = 1.0 / PHYSICS_RATE_HZ
+
+        def drain() -> None:
+            for sk in sinks:
+                try:
+                    while True:
+                        sk.recv(65536)
+                except BlockingIOError:
+                    pass
+
+        cpu = 0.0
+        tx0 = 0
+        for k in range(steps + 200):  # 200 warm-up steps
+            if k == 200:
+                tx0 = sum(v.counters["tx_packets"] for v in emu.vehicles)
+            clk.t += dt
+            c0 = time.process_time()
+            emu._step_physics(dt)
+            for v in emu.vehicles:
+                v.tick(clk.t)
+            if k >= 200:
+                cpu += time.process_time() - c0
+            drain()
+        tx = sum(v.counters["tx_packets"] for v in emu.vehicles) - tx0
+    finally:
+        for v in emu.vehicles:
+            v.close()
+        for sk in sinks:
+            sk.close()
+    us = cpu / (steps * n) * 1e6
+    return {"vehicles": n, "steps": steps, "cpu_us_per_vehicle_step": us, "msgs_per_vehicle_s": tx / (n * steps * dt),
+            "vehicles_per_core_at_200hz": 1e6 / (us * PHYSICS_RATE_HZ)}
+
+
+def bench_cpu_virtual(n: int, steps: int) -> dict[str, Any]:
+    """CPU per vehicle and physics step of the emulator loop (physics + autopilot ticks + telemetry,
+    real UDP sends) driven in virtual time: no sleeping, so the number does not depend on how much
+    of a core the process gets; the receiving sockets are drained outside the measured time."""
+    return asyncio.run(_cpu_virtual(n, steps))
+
+
 # ---------------------------------------------------------------------- mocap publishing cost
 
 
@@ -245,8 +317,9 @@ def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in t
     return 0
 
 
-async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0) -> dict[str, Any]:
-    """N vehicles (kinds and flavours mixed) in one Emulator + the mocap; rates at the child's clients."""
+async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap_process: bool = True) -> dict[str, Any]:
+    """N vehicles (kinds and flavours mixed) in one Emulator + the mocap (in its own process, as
+    ``coneguard sitl --mocap-process`` runs it, or on the physics loop); rates at the child's clients."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     from sitl.emulator import Emulator, VehicleSpec
@@ -257,8 +330,13 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0) -> di
 
     zep = f"tcp/127.0.0.1:{free_loopback_port(socket.SOCK_STREAM)}"
     obstacles = [MocapObstacle(f"obst{i}", 0.2, Circle((0.0, 0.0), 1.0 + i, 0.3)) for i in range(3)]
-    mocap = MocapPublisher(MocapSettings(listen=(zep,), rate_hz=MOCAP_RATE_HZ), obstacles)
-    await mocap.open()  # listening before the child connects
+    settings = MocapSettings(listen=(zep,), rate_hz=MOCAP_RATE_HZ)
+    if mocap_process:
+        from sitl.mocap_process import MocapProcess
+        mocap: Any = MocapProcess(settings, obstacles)
+    else:
+        mocap = MocapPublisher(settings, obstacles)
+        await mocap.open()  # listening before the child connects
     child = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "bench.emulator", "--receiver", str(n), "--zenoh", zep,
         stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
@@ -269,6 +347,7 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0) -> di
         specs = [VehicleSpec(kind=kinds[i % 3], autopilot=("px4", "ardupilot")[(i // 3) % 2], instance=i,
                              system_id=i + 1, name=f"v{i}", port=ports[i]) for i in range(n)]
         async with Emulator(specs, physics_rate_hz=PHYSICS_RATE_HZ, extras=[mocap]) as emu:
+            await asyncio.wait_for(mocap.started.wait(), 30.0)
             for v in emu.vehicles:  # keep the physics busy: flying / driving vehicles
                 v.sim.arm()
                 if v.sim.kind == "quadrotor":
@@ -312,18 +391,21 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0) -> di
         "physics_overruns": stats["overruns"], "max_step_gap_ms": 1e3 * stats["max_step_gap_s"],
         "cpu_fraction": (c1 - c0) / (t1 - t0),
         "cpu_us_per_vehicle_step": (c1 - c0) / max(1, (steps1 - steps0) * n) * 1e6,
-        "mocap_publish_us_per_sample": mocap.counters["publish_us"] / max(1, mocap.counters["sent"]),
+        "mocap_publish_us_per_sample": (mocap.counters["publish_us"] / max(1, mocap.counters["sent"])
+                                        if not mocap_process else float("nan")),
+        "mocap_process": mocap_process,
         "ok": ok,
     }
 
 
-def bench_emulator(max_n: int, window_s: float, start_n: int = 1) -> tuple[list[dict[str, Any]], int | None]:
+def bench_emulator(max_n: int, window_s: float, start_n: int = 1,
+                   mocap_process: bool = True) -> tuple[list[dict[str, Any]], int | None]:
     """Grow N (1, 2, 4, ...) until a rate falls under 95 % of nominal, then bisect; returns rows and the largest passing N."""
     rows: list[dict[str, Any]] = []
     best: int | None = None
     n = start_n
     while n <= max_n:
-        row = asyncio.run(bench_emulator_n(n, window_s))
+        row = asyncio.run(bench_emulator_n(n, window_s, mocap_process=mocap_process))
         rows.append(row)
         if not row["ok"]:
             break
@@ -333,7 +415,7 @@ def bench_emulator(max_n: int, window_s: float, start_n: int = 1) -> tuple[list[
         lo, hi = best, rows[-1]["vehicles"]
         while hi - lo > 1:
             mid = (lo + hi) // 2
-            row = asyncio.run(bench_emulator_n(mid, window_s))
+            row = asyncio.run(bench_emulator_n(mid, window_s, mocap_process=mocap_process))
             rows.append(row)
             if row["ok"]:
                 lo = best = mid
@@ -363,6 +445,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--vehicles", type=int, default=None, help="measure this one fleet size (no search)")
     ap.add_argument("--load", type=int, default=0, help="CPU-bound processes to run beside the benchmark")
     ap.add_argument("--no-physics", action="store_true", help="skip the physics-only and mocap tables")
+    ap.add_argument("--mocap-in-process", action="store_true",
+                    help="publish the mocap on the emulator's loop (default: in its own process)")
     ap.add_argument("--receiver", type=int, default=None, help=argparse.SUPPRESS)  # internal: the child process
     ap.add_argument("--zenoh", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -406,6 +490,14 @@ def _run(args: argparse.Namespace, sim_s: float, window_s: float) -> int:
                        f"{100 * moc['core_fraction_at_120hz']:.2f} %"]]))
         print()
 
+    virt = [bench_cpu_virtual(n, 300 if args.quick else 1000) for n in (10, 50)]
+    result["virtual_time"] = virt
+    print("Emulator loop in virtual time (physics + autopilot + telemetry, UDP sends; CPU, not wall time)")
+    print(_table(["vehicles", "CPU us/vehicle-step", "msgs/vehicle/s", "vehicles per core at 200 Hz"],
+                 [[str(r["vehicles"]), f"{r['cpu_us_per_vehicle_step']:.1f}", f"{r['msgs_per_vehicle_s']:.0f}",
+                   f"{r['vehicles_per_core_at_200hz']:.0f}"] for r in virt]))
+    print()
+
     if args.no_emulator:
         result["emulator"] = None
     elif not emulator_available():
@@ -413,12 +505,13 @@ def _run(args: argparse.Namespace, sim_s: float, window_s: float) -> int:
         result["emulator"] = None
     else:
         if args.vehicles is not None:
-            row = asyncio.run(bench_emulator_n(args.vehicles, window_s))
+            row = asyncio.run(bench_emulator_n(args.vehicles, window_s, mocap_process=not args.mocap_in_process))
             rows, best = [row], (args.vehicles if row["ok"] else None)
         else:
-            rows, best = bench_emulator(args.max_vehicles, window_s)
+            rows, best = bench_emulator(args.max_vehicles, window_s, mocap_process=not args.mocap_in_process)
         result["emulator"] = {"rows": rows, "max_vehicles_at_95pct": best, "window_s": window_s}
-        print(f"Full emulator (physics {PHYSICS_RATE_HZ:.0f} Hz, full telemetry, mocap {MOCAP_RATE_HZ:.0f} Hz; "
+        where = "on the physics loop" if args.mocap_in_process else "in its own process"
+        print(f"Full emulator (physics {PHYSICS_RATE_HZ:.0f} Hz, full telemetry, mocap {MOCAP_RATE_HZ:.0f} Hz {where}; "
               f"window {window_s:.0f} s; ok = every stream >= {RATE_FRACTION:.0%} of nominal)")
         print(_table(
             ["vehicles", "physics steps/s", "max step gap ms", "worst stream", "worst % nominal", "rx msgs/s",

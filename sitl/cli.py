@@ -92,6 +92,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fleet", default=None,
                         help="fleet TOML (sitl.fleet): several vehicles, scripted obstacles and the Zenoh mocap")
     parser.add_argument("--no-mocap", action="store_true", help="with --fleet: do not publish mocap poses")
+    parser.add_argument("--mocap-process", action="store_true",
+                        help="with --fleet: run the mocap in a process of its own (off the physics loop)")
     parser.add_argument("--ready-file", default=None,
                         help="write the ready JSON (vehicles, ports, URLs, mocap endpoint, control port) here once up")
     parser.add_argument("--control-port", type=int, default=None,
@@ -130,7 +132,12 @@ def build(args: argparse.Namespace) -> tuple[list[VehicleSpec], list[Any]]:
     fl = fleet_mod.load_fleet(args.fleet)
     # the fleet's own ports, system ids and home; the command line adds link, signing and the rest
     specs = fleet_mod.emulator_vehicle_specs(fl, link="listen" if args.listen else "connect", **common)
-    extras: list[Any] = [] if args.no_mocap else [fleet_mod.mocap_publisher(fl)]
+    if args.no_mocap:
+        extras: list[Any] = []
+    elif getattr(args, "mocap_process", False):
+        extras = [fleet_mod.mocap_process(fl)]
+    else:
+        extras = [fleet_mod.mocap_publisher(fl)]
     return specs, extras
 
 

@@ -374,6 +374,14 @@ def mocap_publisher(spec: FleetSpec, include_vehicles: bool = True, session: Any
     return MocapPublisher(settings, mocap_obstacles(spec), vehicle_radii=radii, session=session)
 
 
+def mocap_process(spec: FleetSpec) -> Any:
+    """The fleet's mocap as a `sitl.mocap_process.MocapProcess` (its own process, off the physics GIL)."""
+    from sitl.mocap_process import MocapProcess
+
+    radii = {v.name: v.radius_m for v in spec.vehicles if v.radius_m is not None}
+    return MocapProcess(spec.mocap, mocap_obstacles(spec), vehicle_radii=radii)
+
+
 def emulator_vehicle_specs(spec: FleetSpec, **overrides: Any) -> list[Any]:
     """The fleet's vehicles as ``sitl.mavlink_vehicle.VehicleSpec`` for the Emulator.
 

@@ -238,3 +238,44 @@ def test_mocap_as_emulator_extra_publishes_fleet_bodies_on_physics_time():
             assert emu.physics_errors == 0
 
     asyncio.run(main())
+
+
+def test_mocap_in_its_own_process_publishes_the_emulators_vehicles_and_obstacles():
+    """MocapProcess: the same payloads from a child process; vehicle poses come through shared
+    memory and follow the physics (a climbing quad), obstacles at the emulator's physics time."""
+    from sitl.emulator import Emulator, VehicleSpec
+    from sitl.mocap_process import MocapProcess
+    from tests.support import free_udp_port
+
+    async def main():
+        ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+        mocap = MocapProcess(MocapSettings(listen=(ep,), rate_hz=60.0), OBSTACLES[:1], vehicle_radii={"q": 0.25})
+        spec = VehicleSpec(kind="quadrotor", autopilot="px4", name="q", port=free_udp_port(), p_enu_m=(1.0, 2.0, 0.0))
+        async with Emulator(spec, extras=[mocap]) as emu:
+            await asyncio.wait_for(mocap.started.wait(), 25.0)
+            sink = Sink("json")
+            session = await asyncio.to_thread(open_session, [ep], [])
+            sub = session.declare_subscriber("coneguard/mocap/*/pose", sink)
+            try:
+                sim = emu.vehicles[0].sim
+                sim.arm()
+                sim.takeoff(1.0)
+                await until(lambda: sim.p_enu_m[2] > 0.6, 5.0, "the quad climbs")
+                t_seen = len(sink.snapshot())
+                await until(lambda: len(sink.snapshot()) > t_seen + 20, 5.0, "samples while climbing")
+                samples = sink.snapshot()
+                q = [decode_pose_json(p) for b, _t, p in samples if b == "q"]
+                assert q and max(s.p_enu_m[2] for s in q) > 0.5 and q[-1].p_enu_m[:2] == pytest.approx((1.0, 2.0), abs=1e-6)
+                assert q[-1].radius_m == 0.25
+                obst = [(t, decode_pose_json(p)) for b, t, p in samples if b == "obst1"]
+                t_last, o = obst[-1]
+                p_true, _v, _a = OBSTACLES[0].motion.state(t_last)
+                assert o.p_enu_m[:2] == pytest.approx(tuple(p_true[:2]), abs=1e-6)
+                assert abs(t_last - emu.t_s) < 0.5  # the physics time base, shared
+                assert mocap.process.is_alive()
+            finally:
+                sub.undeclare()
+                session.close()
+        assert not mocap.process.is_alive()
+
+    asyncio.run(asyncio.wait_for(main(), 60.0))
