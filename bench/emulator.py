@@ -60,7 +60,12 @@ def _moving_vehicle(kind: str, i: int) -> Any:
 def bench_physics(kinds: tuple[str, ...], n_vehicles: int, sim_s: float, batched: bool = True) -> list[dict[str, Any]]:
     """Step n vehicles of each kind by 1/200 s for sim_s (one by one, or ``step_batch`` as the
     emulator does); the RTF of the group and the CPU per vehicle-step."""
-    from sitl.vehicle import step_batch
+    try:
+        from sitl.vehicle import step_batch
+    except ImportError:  # a baseline tree without batched physics: only the one-by-one row
+        if batched:
+            return []
+        step_batch = None  # type: ignore[assignment]
 
     rows = []
     dt = 1.0 / PHYSICS_RATE_HZ
@@ -143,7 +148,12 @@ async def _cpu_virtual(n: int, steps: int) -> dict[str, Any]:
                 tx0 = sum(v.counters["tx_packets"] for v in emu.vehicles)
             clk.t += dt
             c0 = time.process_time()
-            emu._step_physics(dt)
+            step = getattr(emu, "_step_physics", None)
+            if step is not None:
+                step(dt)
+            else:  # an emulator without batched physics (a baseline tree): one vehicle at a time
+                for v in emu.vehicles:
+                    v.sim.step(dt)
             for v in emu.vehicles:
                 v.tick(clk.t)
             if k >= 200:

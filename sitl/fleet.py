@@ -21,6 +21,8 @@ d_bar = 0.0                     # matched disturbance bound
 noise_p_std_m = 0.0
 noise_v_std_mps = 0.0
 [vehicles.sim]                  # optional: any other sitl.vehicle.SimVehicleParams field
+[vehicles.params]               # optional: autopilot parameters at start (checked against its table)
+COM_OF_LOSS_T = 1.0
 
 [[obstacles]]
 name = "obst1"
@@ -39,7 +41,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, Mapping
 
@@ -56,7 +58,7 @@ _TOP_KEYS = {"mocap", "vehicles", "obstacles", "home"}
 _MOCAP_KEYS = {"listen", "connect", "rate_hz", "noise_std_m", "dropout", "format", "seed", "publish_vehicles", "key_prefix"}
 _HOME_KEYS = {"lat_deg", "lon_deg", "alt_m"}
 _VEHICLE_KEYS = {"name", "kind", "autopilot", "system_id", "instance", "port", "p_enu_m", "yaw_enu_rad",
-                 "radius_m", "d_bar", "noise_p_std_m", "noise_v_std_mps", "seed", "sim"}
+                 "radius_m", "d_bar", "noise_p_std_m", "noise_v_std_mps", "seed", "sim", "params"}
 # keys at vehicle level that are SimVehicleParams fields (so they may not be repeated in [vehicles.sim])
 _VEHICLE_SIM_KEYS = ("d_bar", "noise_p_std_m", "noise_v_std_mps", "seed")
 _SIM_FIELDS = {f.name for f in fields(SimVehicleParams)} - {"kind"}
@@ -87,6 +89,7 @@ class FleetVehicle:
     yaw_enu_rad: float
     radius_m: float | None
     params: SimVehicleParams
+    autopilot_params: Mapping[str, float] = field(default_factory=dict)  # checked against the firmware's table
 
 
 @dataclass(frozen=True)
@@ -252,7 +255,29 @@ def _parse_vehicle(c: _Ctx, i: int, raw: Any) -> FleetVehicle:
         field_name = str(exc).split(" ", 1)[0]
         where = f"{key}.{field_name}" if field_name in _VEHICLE_SIM_KEYS else f"{key}.sim.{field_name}"
         raise c.err(where, str(exc)) from None
-    return FleetVehicle(name, kind, autopilot, system_id, instance, port, p3, yaw, radius, params)  # type: ignore[arg-type]
+    ap_params: dict[str, float] = {}
+    if "params" in t:
+        raw = c.table(f"{key}.params", t["params"])
+        for pname, pval in raw.items():
+            ap_params[pname] = c.number(f"{key}.params.{pname}", pval)
+        _check_autopilot_params(c, key, kind, autopilot, system_id, ap_params)
+    return FleetVehicle(name, kind, autopilot, system_id, instance, port, p3, yaw, radius, params,  # type: ignore[arg-type]
+                        ap_params)
+
+
+def _check_autopilot_params(c: _Ctx, key: str, kind: str, autopilot: str, system_id: int,
+                            values: Mapping[str, float]) -> None:
+    """Each name must exist in the firmware's table and each value be in its range (before anything runs)."""
+    from sitl.flavours import make_flavour
+    from sitl.params import ParamError, ParamStore
+
+    flavour = make_flavour(autopilot, kind)
+    store = ParamStore(flavour.param_defs(system_id), flavour.encoding)
+    for name, value in values.items():
+        try:
+            store.set(name, value)
+        except ParamError as exc:
+            raise c.err(f"{key}.params.{name}", str(exc)) from None
 
 
 def _parse_motion(c: _Ctx, key: str, t: Mapping[str, Any]) -> dict[str, Any]:
@@ -397,6 +422,9 @@ def emulator_vehicle_specs(spec: FleetSpec, **overrides: Any) -> list[Any]:
                                   sim_params=v.params)
         if spec.home is not None:
             kw.update(home_lat_deg=spec.home[0], home_lon_deg=spec.home[1], home_alt_m=spec.home[2])
-        kw.update(overrides)
+        merged = dict(v.autopilot_params or {})
+        merged.update(overrides.get("params", {}) or {})  # the command line's --param wins
+        kw.update({k: val for k, val in overrides.items() if k != "params"})
+        kw["params"] = merged
         out.append(VehicleSpec(**kw))
     return out

@@ -105,3 +105,18 @@ def test_emulator_vehicle_specs_carry_the_fleet(data):
         assert ev.sim_params is fv.params and ev.p_enu_m == fv.p_enu_m and ev.link == "listen" and ev.port == 0
         assert (ev.home_lat_deg, ev.home_lon_deg, ev.home_alt_m) == spec.home
     assert [s.client_port for s in emulator_vehicle_specs(spec)] == [14540, 14541, 14542]
+
+
+def test_fleet_autopilot_params_are_checked_and_reach_the_vehicle():
+    from sitl.fleet import emulator_vehicle_specs
+
+    base = {"vehicles": [{"name": "q", "kind": "quadrotor", "autopilot": "px4", "system_id": 3,
+                          "params": {"RC_MAP_FLTMODE": 6, "COM_KILL_DISARM": 2.0}}]}
+    spec = parse_fleet(base, "f.toml")
+    (vs,) = emulator_vehicle_specs(spec, params={"COM_KILL_DISARM": 1.0})
+    assert vs.params == {"RC_MAP_FLTMODE": 6, "COM_KILL_DISARM": 1.0}
+    for bad, where in (({"NOPE": 1}, "vehicles[0].params.NOPE"), ({"RC_MAP_FLTMODE": 99}, "vehicles[0].params.RC_MAP_FLTMODE"),
+                       ({"COM_OF_LOSS_T": "x"}, "vehicles[0].params.COM_OF_LOSS_T")):
+        b = {"vehicles": [dict(base["vehicles"][0], params=bad)]}
+        with pytest.raises(FleetError, match=where.replace("[", r"\[").replace("]", r"\]")):
+            parse_fleet(b, "f.toml")
