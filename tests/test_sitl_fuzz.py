@@ -158,6 +158,23 @@ def make_fuzzer(sysid: int, seed: int = 20240611) -> Callable[[], bytes]:
     return one
 
 
+async def flood(emu, v, datagrams: list[bytes], settle_s: float) -> tuple[float, float, int, int, int]:
+    """Send the datagrams from a fuzzer socket at RATE_PER_S in bursts of 40, then wait until (nearly)
+    all were seen: loopback loses some at bursts when the receive buffer is full (the caller reports
+    sent - received). Returns t0, t1, physics steps at both and rx_datagrams before the flood."""
+    fuzz = await RawClient.connect(v.local_port, system_id=201)
+    rx0, steps0, t0 = v.counters["rx_datagrams"], emu.physics_steps, time.monotonic()
+    batch = 40
+    for i in range(0, len(datagrams), batch):
+        for d in datagrams[i:i + batch]:
+            fuzz.send_raw(d)
+        await asyncio.sleep(max(0.0, t0 + (i + batch) / RATE_PER_S - time.monotonic()))
+    await until(lambda: v.counters["rx_datagrams"] - rx0 >= 0.95 * len(datagrams), settle_s, "the flood received")
+    t1, steps1 = time.monotonic(), emu.physics_steps
+    fuzz.close()
+    return t0, t1, steps0, steps1, rx0
+
+
 def test_fuzz_while_a_client_flies_nothing_crashes_physics_keeps_rate_commands_acked():
     # generated up front: building 12k packets takes a few hundred ms that must not stall the loop
     gen = make_fuzzer(sysid=1)
@@ -188,19 +205,9 @@ def test_fuzz_while_a_client_flies_nothing_crashes_physics_keeps_rate_commands_a
                     await asyncio.sleep(0.05)
 
             flyer = asyncio.create_task(fly())
-            fuzz = await RawClient.connect(v.local_port, system_id=201)
-            rx0, steps0, t0 = v.counters["rx_datagrams"], emu.physics_steps, time.monotonic()
-            batch = 40
-            for i in range(0, N_DATAGRAMS, batch):
-                for d in datagrams[i:i + batch]:
-                    fuzz.send_raw(d)
-                await asyncio.sleep(max(0.0, t0 + (i + batch) / RATE_PER_S - time.monotonic()))
-            # every datagram is seen on loopback: wait for (nearly) all of them before measuring
-            await until(lambda: v.counters["rx_datagrams"] - rx0 >= 0.95 * N_DATAGRAMS, 5.0, "the flood received")
-            t1, steps1 = time.monotonic(), emu.physics_steps
+            t0, t1, steps0, steps1, rx0 = await flood(emu, v, datagrams, 5.0)
             stop.set()
             await flyer
-            fuzz.close()
 
             # the physics kept its rate under the flood, and every client command was ACKed in time
             rate = (steps1 - steps0) / (t1 - t0)
@@ -263,19 +270,9 @@ def test_fuzz_campaign_100k_datagrams_while_a_mavsdk_client_flies_offboard():
                         await asyncio.sleep(0.25)
 
                 cmd_task = asyncio.create_task(commands())
-                fuzz = await RawClient.connect(v.local_port, system_id=201)
-                rx0, steps0, t0 = v.counters["rx_datagrams"], emu.physics_steps, time.monotonic()
-                batch = 40
-                for i in range(0, CAMPAIGN_DATAGRAMS, batch):
-                    for d in datagrams[i:i + batch]:
-                        fuzz.send_raw(d)
-                    await asyncio.sleep(max(0.0, t0 + (i + batch) / RATE_PER_S - time.monotonic()))
-                await until(lambda: v.counters["rx_datagrams"] - rx0 >= 0.95 * CAMPAIGN_DATAGRAMS, 10.0,
-                            "the flood received")
-                t1, steps1 = time.monotonic(), emu.physics_steps
+                t0, t1, steps0, steps1, rx0 = await flood(emu, v, datagrams, 10.0)
                 stop.set()
                 await cmd_task
-                fuzz.close()
                 assert await c.offboard.is_active()
                 rate = (steps1 - steps0) / (t1 - t0)
                 assert rate >= 0.9 * emu.physics_rate_hz, (rate, emu.stats())
@@ -289,7 +286,8 @@ def test_fuzz_campaign_100k_datagrams_while_a_mavsdk_client_flies_offboard():
                 assert all(math.isfinite(x) for x in v.sim.p_enu_m)
                 out = {k: int(n) for k, n in sorted(v.counters.items()) if k.startswith(("rx_", "setpoints_", "param",
                        "home_", "commands", "ftp", "targets_"))}
-                out.update(results, datagrams_sent=CAMPAIGN_DATAGRAMS, physics_rate_hz=round(rate, 1),
+                out.update(results, datagrams_sent=CAMPAIGN_DATAGRAMS, lost_on_loopback=CAMPAIGN_DATAGRAMS - (
+                           v.counters["rx_datagrams"] - rx0), physics_rate_hz=round(rate, 1),
                            window_s=round(t1 - t0, 1))
                 return out
 
