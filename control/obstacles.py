@@ -2,22 +2,37 @@
 
 The C3BF needs the obstacle velocity (L_f h in relative coordinates) and acceleration (L_t h), and
 Assumption ``ass:obstacle_motion`` says each obstacle moves either with constant velocity or on a circle
-with constant angular rate. Mocap gives noisy, irregularly timed positions, so per obstacle we run
+with constant angular rate (Sawarkar, Sangeerth, Saharsh, Jagtap: "Sliding Mode Control for Safe Trajectory
+Tracking with Moving Obstacles Avoidance"). Mocap gives noisy, irregularly timed positions. Per obstacle,
+:class:`ObstacleTracker` runs three recursive estimators, each O(1) per sample:
 
 * a constant-velocity Kalman filter (state [p, v], white-acceleration process noise of spectral density
-  ``accel_psd``, exact discretisation for the actual dt of every sample), and
-* a circular-motion fit over a sliding window: algebraic circle fit (Taubin, which is unbiased on
-  short arcs where Kasa's fit shrinks the radius), then angle vs time by least squares on the unwrapped
-  phase, refined by Gauss-Newton on the full model p(t) = c + R [cos(phi0 + w t), sin(phi0 + w t)],
+  ``accel_psd``, exact discretisation for the actual dt of every sample; the two axes share one 2x2
+  covariance, so the update is a handful of float operations);
+* an exponentially weighted least-squares line p = p_m + v (t - t_m) (time constant ``window_s / 2``, the
+  same mean age as a ``window_s`` box window), kept as running sums: its residual RMS says how well a
+  straight line explains the recent motion, its slope decides "static";
+* an extended Kalman filter on the circular motion p = c + R [cos phi, sin phi], phi_dot = omega
+  (state [c_x, c_y, R, phi, omega]), which gives upsilon_dot = -omega^2 (p - c). It is initialised once by
+  a window fit (Taubin's algebraic circle, unbiased on short arcs where Kasa's shrinks the radius, then the
+  phase line and Gauss-Newton on the full model, :func:`fit_circular_motion`) with the fit's least-squares
+  covariance, so the filter continues exactly where the batch solution stands; that fit is tried at most
+  every ``init_interval_s`` while no circle is established and a straight line does not explain the window.
 
-and choose by fit quality: the circle when it explains the window to about the measurement noise, covers
-a minimum arc, and beats a straight-line (constant-velocity) fit of the same window clearly; static when
-the window's speed is below a threshold; otherwise the Kalman filter's constant velocity. The circle gives
-upsilon_dot = -w^2 (p - c). Estimates are predicted to the query time (``age_s`` = query - last sample).
+and chooses by residuals: the circle while its filter's innovation RMS stays within about the measurement
+noise and clearly beats the line (entry: fit RMS <= 3 sigma, line RMS > 1.5 x circle RMS and > 2 sigma, an
+arc of at least ``min_arc_rad``; staying: circle RMS <= 4 sigma and line RMS > 1.2 x circle RMS, so the
+choice does not flap); static when the line's speed is below ``static_speed_mps`` once the track spans
+``min_static_span_s``; otherwise the Kalman filter's constant velocity. Estimates are predicted to the query
+time (``age_s`` = query - last sample) in closed form.
 
 Robustness: non-finite samples are rejected, samples with a timestamp equal to (duplicate) or older than
 (out of order) the newest accepted one are dropped, and a gap longer than ``max_gap_s`` restarts the track
-(the phase unwrap and the filter would otherwise bridge unknown motion). All counted in ``counters``.
+(the phase and the filters would otherwise bridge unknown motion). All counted in ``counters``. Plausibility
+(timestamps far off, impossible speeds, positions out of bounds) is the job of
+:mod:`control.obstacle_gate`, in front of this estimator.
+
+:class:`WindowFitTracker` is the previous estimator (window refits), kept as the bench's baseline.
 """
 
 from __future__ import annotations
@@ -223,8 +238,417 @@ class ConstantVelocityKF:
         self.t_s = t_s
 
 
+def circle_fit_covariance(t_s: ArrayLike, fit: CircleFit, t_ref_s: float, sigma_m: float) -> list[float]:
+    """Least-squares covariance sigma^2 (J^T J)^-1 of the circle parameters [c_x, c_y, R, phi(t_ref), omega]
+    at ``fit`` over the sample times ``t_s`` (row-major 5x5 list): the state covariance the circle filter
+    starts with, so that it continues the batch solution instead of forgetting it."""
+    t = np.asarray(t_s, float)
+    tau = t - t_ref_s
+    th = fit.phi0_rad + fit.omega_radps * t
+    cs, sn = np.cos(th), np.sin(th)
+    n = len(t)
+    J = np.zeros((2 * n, 5))
+    J[:n, 0] = 1.0
+    J[n:, 1] = 1.0
+    J[:n, 2] = cs
+    J[n:, 2] = sn
+    J[:n, 3] = -fit.radius_m * sn
+    J[n:, 3] = fit.radius_m * cs
+    J[:n, 4] = -fit.radius_m * sn * tau
+    J[n:, 4] = fit.radius_m * cs * tau
+    cov = np.linalg.pinv(J.T @ J) * sigma_m**2
+    return [float(c) for c in cov.reshape(-1)]
+
+
+class _CircleEKF:
+    """EKF on uniform circular motion, state [c_x, c_y, R, phi, omega] at time ``t_s`` (phi the phase then).
+
+    Scalar Python on the 15 entries of the symmetric covariance: the measurement Jacobian is sparse
+    (dp/d[c, R, phi] only), so one update is ~150 float operations and no numpy call."""
+
+    __slots__ = ("x", "P", "t_s", "r2", "q_c", "q_w")
+
+    def __init__(self, fit: CircleFit, t_s: float, P0: list[float], meas_std_m: float) -> None:
+        self.x = [float(fit.center_enu_m[0]), float(fit.center_enu_m[1]), fit.radius_m,
+                  fit.phi0_rad + fit.omega_radps * t_s, fit.omega_radps]
+        # upper triangle of the covariance, row-major: p00 p01 p02 p03 p04 p11 p12 ... p44
+        self.P = tuple(P0[5 * i + j] for i in range(5) for j in range(i, 5))
+        self.t_s = t_s
+        self.r2 = meas_std_m**2
+        # a trickle of process noise keeps the filter from freezing over a long track (per second)
+        self.q_c = (1e-4 * max(meas_std_m / 0.005, 1.0)) ** 2
+        self.q_w = 1e-8
+
+    def update(self, t_s: float, px: float, py: float) -> float:
+        """Predict to ``t_s`` and fold in one position; returns the squared innovation norm (before the update).
+
+        Unrolled on the 15 entries of the symmetric covariance: the measurement Jacobian is sparse
+        (H row 0 = [1, 0, cos, -R sin, 0], row 1 = [0, 1, sin, R cos, 0]), F = I + dt e_phi e_omega^T."""
+        p00, p01, p02, p03, p04, p11, p12, p13, p14, p22, p23, p24, p33, p34, p44 = self.P
+        cx, cy, R, phi, w = self.x
+        dt = t_s - self.t_s
+        if dt != 0.0:
+            phi += w * dt
+            p33 += dt * (2.0 * p34 + dt * p44)
+            p34 += dt * p44
+            p03 += dt * p04
+            p13 += dt * p14
+            p23 += dt * p24
+            qc = self.q_c * abs(dt)
+            p00 += qc
+            p11 += qc
+            p22 += qc
+            p44 += self.q_w * abs(dt)
+            self.t_s = t_s
+        c, s = math.cos(phi), math.sin(phi)
+        a3, b3 = -R * s, R * c
+        ex, ey = px - (cx + R * c), py - (cy + R * s)
+        A0 = p00 + c * p02 + a3 * p03
+        B0 = p01 + s * p02 + b3 * p03
+        A1 = p01 + c * p12 + a3 * p13
+        B1 = p11 + s * p12 + b3 * p13
+        A2 = p02 + c * p22 + a3 * p23
+        B2 = p12 + s * p22 + b3 * p23
+        A3 = p03 + c * p23 + a3 * p33
+        B3 = p13 + s * p23 + b3 * p33
+        A4 = p04 + c * p24 + a3 * p34
+        B4 = p14 + s * p24 + b3 * p34
+        s00 = A0 + c * A2 + a3 * A3 + self.r2
+        s01 = A1 + s * A2 + b3 * A3
+        s11 = B1 + s * B2 + b3 * B3 + self.r2
+        det = s00 * s11 - s01 * s01
+        if not det > 0.0:
+            self.x = [cx, cy, R, phi, w]
+            return ex * ex + ey * ey
+        i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+        K0, M0 = A0 * i00 + B0 * i01, A0 * i01 + B0 * i11
+        K1, M1 = A1 * i00 + B1 * i01, A1 * i01 + B1 * i11
+        K2, M2 = A2 * i00 + B2 * i01, A2 * i01 + B2 * i11
+        K3, M3 = A3 * i00 + B3 * i01, A3 * i01 + B3 * i11
+        K4, M4 = A4 * i00 + B4 * i01, A4 * i01 + B4 * i11
+        cx += K0 * ex + M0 * ey
+        cy += K1 * ex + M1 * ey
+        R += K2 * ex + M2 * ey
+        phi += K3 * ex + M3 * ey
+        w += K4 * ex + M4 * ey
+        self.x = [cx, cy, R, phi, w]
+        self.P = (p00 - K0 * A0 - M0 * B0, p01 - K0 * A1 - M0 * B1, p02 - K0 * A2 - M0 * B2, p03 - K0 * A3 - M0 * B3, p04 - K0 * A4 - M0 * B4, p11 - K1 * A1 - M1 * B1, p12 - K1 * A2 - M1 * B2, p13 - K1 * A3 - M1 * B3, p14 - K1 * A4 - M1 * B4, p22 - K2 * A2 - M2 * B2, p23 - K2 * A3 - M2 * B3, p24 - K2 * A4 - M2 * B4, p33 - K3 * A3 - M3 * B3, p34 - K3 * A4 - M3 * B4, p44 - K4 * A4 - M4 * B4)
+        return ex * ex + ey * ey
+
+    def state(self, t_s: float) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
+        cx, cy, R, phi, w = self.x
+        th = phi + w * (t_s - self.t_s)
+        c, s = math.cos(th), math.sin(th)
+        return (cx + R * c, cy + R * s), (-R * w * s, R * w * c), (-w * w * R * c, -w * w * R * s)
+
+
+class _EwLine:
+    """Exponentially weighted least-squares line through (t, x, y), as running sums (time constant tau_s).
+
+    Times and positions are kept relative to a reference (the first sample, re-based when time runs far)
+    so the sums stay well conditioned."""
+
+    __slots__ = ("tau_s", "t0", "x0", "y0", "t_last", "S0", "St", "Stt", "Sx", "Sy", "Stx", "Sty", "Sxx", "Syy")
+
+    REBASE_S = 60.0
+
+    def __init__(self, tau_s: float) -> None:
+        self.tau_s = tau_s
+        self.clear()
+
+    def clear(self) -> None:
+        self.t0 = self.x0 = self.y0 = math.nan
+        self.t_last = -math.inf
+        self.S0 = self.St = self.Stt = self.Sx = self.Sy = self.Stx = self.Sty = self.Sxx = self.Syy = 0.0
+
+    def add(self, t_s: float, px: float, py: float) -> None:
+        if self.S0 == 0.0:
+            self.t0, self.x0, self.y0 = t_s, px, py
+        else:
+            lam = math.exp(-(t_s - self.t_last) / self.tau_s)
+            self.S0 *= lam
+            self.St *= lam
+            self.Stt *= lam
+            self.Sx *= lam
+            self.Sy *= lam
+            self.Stx *= lam
+            self.Sty *= lam
+            self.Sxx *= lam
+            self.Syy *= lam
+            if t_s - self.t0 > self.REBASE_S:
+                self._rebase(t_s)
+        self.t_last = t_s
+        t, x, y = t_s - self.t0, px - self.x0, py - self.y0
+        self.S0 += 1.0
+        self.St += t
+        self.Stt += t * t
+        self.Sx += x
+        self.Sy += y
+        self.Stx += t * x
+        self.Sty += t * y
+        self.Sxx += x * x
+        self.Syy += y * y
+
+    def _rebase(self, t_new: float) -> None:
+        d = t_new - self.t0
+        self.Stt += -2.0 * d * self.St + d * d * self.S0
+        self.Stx -= d * self.Sx
+        self.Sty -= d * self.Sy
+        self.St -= d * self.S0
+        self.t0 = t_new
+
+    def fit(self) -> tuple[tuple[float, float], tuple[float, float], float, float]:
+        """(p at the weighted mean time, velocity, that time (absolute), residual RMS over both axes)."""
+        S0 = self.S0
+        tm = self.St / S0
+        xm, ym = self.Sx / S0, self.Sy / S0
+        var_t = self.Stt / S0 - tm * tm
+        if var_t > 1e-18:
+            vx = (self.Stx / S0 - tm * xm) / var_t
+            vy = (self.Sty / S0 - tm * ym) / var_t
+        else:
+            vx = vy = 0.0
+        rx = self.Sxx / S0 - xm * xm - vx * vx * var_t
+        ry = self.Syy / S0 - ym * ym - vy * vy * var_t
+        rms = math.sqrt(max(rx + ry, 0.0))
+        return (xm + self.x0, ym + self.y0), (vx, vy), tm + self.t0, rms
+
+
 class ObstacleTracker:
-    """Track one obstacle from position samples; see the module docstring for the method.
+    """Track one obstacle from position samples, recursively; see the module docstring for the method.
+
+    Parameters: ``radius_m`` the obstacle body radius (passed through to the estimate); ``meas_std_m`` the
+    mocap position noise std; ``accel_psd`` the CV filter's white-acceleration PSD; ``window_s`` the memory of
+    the line (time constant ``window_s / 2``) and the span of the circle's initialising fit; ``min_arc_rad``
+    the arc that fit must cover; ``min_samples`` the samples before a circle is tried; ``static_speed_mps``
+    below which (line speed, once the track spans ``min_static_span_s``) the obstacle is static; ``max_gap_s``
+    the gap that restarts the track; ``max_path_radius_m`` the largest circle taken as a circle; ``model``
+    "auto", or a forced "constant_velocity" / "circle" (the circle still falls back to the filter until a fit
+    is possible); ``init_interval_s`` how often the circle's initialising fit is tried (it is the only
+    O(window) step, and it stops once a circle is established).
+    """
+
+    def __init__(self, radius_m: float, *, meas_std_m: float = 0.005, accel_psd: float = 0.002,
+                 window_s: float = 6.0, min_arc_rad: float = 0.3, min_samples: int = 10,
+                 static_speed_mps: float = 0.02, max_gap_s: float = 2.0, max_path_radius_m: float = 50.0,
+                 model: EstimatorChoice = "auto", init_interval_s: float = 0.5, max_window_samples: int = 2000,
+                 min_static_span_s: float = 0.3) -> None:
+        if not radius_m >= 0:
+            raise ValueError(f"radius_m must be >= 0, got {radius_m}")
+        if not meas_std_m > 0:
+            raise ValueError(f"meas_std_m must be > 0, got {meas_std_m}")
+        if model not in ("auto", "constant_velocity", "circle"):
+            raise ValueError(f"estimator model must be auto, constant_velocity or circle, got {model!r}")
+        if not (window_s > 0 and max_gap_s > 0 and init_interval_s > 0):
+            raise ValueError("window_s, max_gap_s and init_interval_s must be > 0")
+        self.radius_m = float(radius_m)
+        self.meas_std_m = float(meas_std_m)
+        self.accel_psd = float(accel_psd)
+        self.window_s, self.min_arc_rad, self.min_samples = float(window_s), float(min_arc_rad), int(min_samples)
+        self.static_speed_mps, self.max_gap_s = float(static_speed_mps), float(max_gap_s)
+        self.max_path_radius_m, self.model_choice = float(max_path_radius_m), model
+        self.init_interval_s = float(init_interval_s)
+        self.min_static_span_s = float(min_static_span_s)
+        self._buf: deque[tuple[float, float, float]] = deque(maxlen=max_window_samples)
+        self._line = _EwLine(self.window_s / 2.0)
+        self.counters = {"accepted": 0, "rejected_nonfinite": 0, "dropped_duplicate": 0,
+                         "dropped_out_of_order": 0, "resets": 0, "circle_fits": 0}
+        self.reset()
+
+    def reset(self) -> None:
+        self._buf.clear()
+        self._line.clear()
+        self._last_t = -math.inf
+        self._first_t = math.nan
+        # CV filter: per-axis state [p, v], one shared covariance [[p11, p12], [p12, p22]]
+        self._kx = self._ky = self._kvx = self._kvy = 0.0
+        self._p11 = self._p12 = self._p22 = 0.0
+        self._circle: _CircleEKF | None = None
+        self._c_w = self._c_r2 = 0.0  # EW sums of the circle filter's squared innovations
+        self._try_t = -math.inf
+
+    @property
+    def n_samples(self) -> int:
+        """Samples within the last ``window_s`` (at most ``max_window_samples``)."""
+        return len(self._buf)
+
+    @property
+    def last_t_s(self) -> float:
+        """Stamp of the newest accepted sample (sender clock); -inf before the first."""
+        return self._last_t
+
+    # ---- constant-velocity Kalman filter, scalar -------------------------------------------------
+    def _kf_update(self, dt: float, px: float, py: float) -> None:
+        q = self.accel_psd
+        p11, p12, p22 = self._p11, self._p12, self._p22
+        # predict: F = [[1, dt], [0, 1]], Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]
+        p11 = p11 + 2.0 * dt * p12 + dt * dt * p22 + q * dt**3 / 3.0
+        p12 = p12 + dt * p22 + q * dt * dt / 2.0
+        p22 = p22 + q * dt
+        xx, yy = self._kx + dt * self._kvx, self._ky + dt * self._kvy
+        s = p11 + self.meas_std_m**2
+        k1, k2 = p11 / s, p12 / s
+        ex, ey = px - xx, py - yy
+        self._kx, self._kvx = xx + k1 * ex, self._kvx + k2 * ex
+        self._ky, self._kvy = yy + k1 * ey, self._kvy + k2 * ey
+        self._p11, self._p12, self._p22 = (1.0 - k1) * p11, (1.0 - k1) * p12, p22 - k2 * p12
+
+    def cv_prediction(self, t_s: float) -> tuple[float, float, float, float]:
+        """The constant-velocity filter's (x, y, vx, vy) predicted to ``t_s`` (the gate's prediction)."""
+        dt = t_s - self._last_t
+        return self._kx + dt * self._kvx, self._ky + dt * self._kvy, self._kvx, self._kvy
+
+    # ---- samples ---------------------------------------------------------------------------------
+    def update(self, t_s: float, p_meas_enu_m: ArrayLike) -> bool:
+        """Add one position sample; returns whether it was accepted (never raises on bad data)."""
+        try:
+            t = float(t_s)
+            if isinstance(p_meas_enu_m, (tuple, list)) and len(p_meas_enu_m) >= 2:
+                px, py = float(p_meas_enu_m[0]), float(p_meas_enu_m[1])
+            else:
+                p = np.asarray(p_meas_enu_m, float).reshape(-1)
+                if p.shape[0] < 2:
+                    raise ValueError("need x and y")
+                px, py = float(p[0]), float(p[1])
+        except (TypeError, ValueError, IndexError):
+            self.counters["rejected_nonfinite"] += 1
+            return False
+        if not (math.isfinite(t) and math.isfinite(px) and math.isfinite(py)):
+            self.counters["rejected_nonfinite"] += 1
+            return False
+        if t == self._last_t:
+            self.counters["dropped_duplicate"] += 1
+            return False
+        if t < self._last_t:
+            self.counters["dropped_out_of_order"] += 1
+            return False
+        self.add_checked(t, px, py)
+        return True
+
+    def add_checked(self, t: float, px: float, py: float) -> None:
+        """:meth:`update` for a sample already known to be finite and newer than the last one (the gate's path)."""
+        if self._buf and t - self._last_t > self.max_gap_s:
+            self.reset()
+            self.counters["resets"] += 1
+        if not self._buf:
+            r2, v2 = self.meas_std_m**2, 1.0
+            self._kx, self._ky, self._kvx, self._kvy = px, py, 0.0, 0.0
+            self._p11, self._p12, self._p22 = r2, 0.0, v2
+            self._first_t = t
+        else:
+            self._kf_update(t - self._last_t, px, py)
+        self._line.add(t, px, py)
+        buf = self._buf
+        buf.append((t, px, py))
+        while buf[0][0] < t - self.window_s:
+            buf.popleft()
+        c = self._circle
+        if c is not None:
+            lam = math.exp(-(t - self._last_t) / self._line.tau_s)
+            e2 = c.update(t, px, py)
+            self._c_w = self._c_w * lam + 1.0
+            self._c_r2 = self._c_r2 * lam + e2
+        self._last_t = t
+        self.counters["accepted"] += 1
+        if t - self._try_t >= self.init_interval_s:
+            self._periodic(t)
+
+    def _line_rms(self) -> float:
+        return self._line.fit()[3] if len(self._buf) >= 3 else math.nan
+
+    def circle_rms_m(self) -> float:
+        """Innovation RMS of the circle filter (NaN without one)."""
+        return math.sqrt(self._c_r2 / self._c_w) if self._circle is not None and self._c_w > 0 else math.nan
+
+    def _circle_fits(self) -> bool:
+        c = self._circle
+        return c is not None and self.circle_rms_m() <= 4.0 * self.meas_std_m and abs(c.x[2]) <= self.max_path_radius_m
+
+    def _periodic(self, t: float) -> None:
+        """At most every ``init_interval_s``: drop a circle the motion has left, try the circle's initialising fit
+        (the only O(window) step: while no circle is established and a straight line does not explain the window)."""
+        self._try_t = t
+        if self.model_choice == "constant_velocity":
+            return
+        forced = self.model_choice == "circle"
+        if self._circle is not None:
+            if self._circle_fits():
+                return
+            if not forced:
+                self._circle = None  # the motion left the circle: start over
+                return
+        if len(self._buf) < self.min_samples:
+            return
+        line_rms = self._line_rms()
+        if not forced and not line_rms > 2.0 * self.meas_std_m:
+            return  # a straight line explains the window: no circle to look for
+        self._init_circle(forced, line_rms)  # a forced circle that no longer fits is replaced once a fit succeeds
+
+    def _choose_circle(self) -> bool:
+        """Circle or not, from the residuals now (entry rules were applied when the circle was initialised)."""
+        if self._circle is None or self.model_choice == "constant_velocity":
+            return False
+        if self.model_choice == "circle":
+            return True
+        return self._circle_fits() and self._line_rms() > 1.2 * self.circle_rms_m()
+
+    def _init_circle(self, forced: bool, line_rms: float) -> None:
+        arr = np.asarray(self._buf, float)
+        t, P = arr[:, 0], arr[:, 1:]
+        self.counters["circle_fits"] += 1
+        try:
+            fit = fit_circular_motion(t, P)
+        except (ValueError, np.linalg.LinAlgError):
+            return
+        if not (math.isfinite(fit.rms_m) and 0 < fit.radius_m <= self.max_path_radius_m):
+            return
+        if fit.arc_rad < self.min_arc_rad:
+            return  # too short an arc: centre and rate are not determined yet (forced or not)
+        if not forced:
+            sigma = self.meas_std_m
+            if not (fit.rms_m <= 3.0 * sigma and line_rms > 1.5 * fit.rms_m):
+                return
+        t_last = float(t[-1])
+        # the fit's residual, not the nominal noise, scales its covariance (a poor fit is trusted less)
+        sigma_fit = max(fit.rms_m / math.sqrt(2.0), self.meas_std_m)
+        P0 = circle_fit_covariance(t, fit, t_last, sigma_fit)
+        self._circle = _CircleEKF(fit, t_last, P0, self.meas_std_m)
+        self._c_w, self._c_r2 = 1.0, fit.rms_m**2
+
+    # ---- estimates -------------------------------------------------------------------------------
+    def estimate(self, t_s: float) -> ObstacleEstimate:
+        """The estimate predicted to t_s. Raises NoEstimate before the first accepted sample."""
+        if not self._buf:
+            raise NoEstimate("no accepted obstacle sample yet")
+        t = float(t_s)
+        if not math.isfinite(t):
+            raise ValueError(f"estimate time must be finite, got {t_s!r}")
+        age = t - self._last_t
+        n = len(self._buf)
+        c = self._circle
+        if c is not None and self._choose_circle():
+            (px, py), (vx, vy), (ax, ay) = c.state(t)
+            cx, cy, R, _phi, w = c.x
+            return ObstacleEstimate(np.array([px, py]), np.array([vx, vy]), np.array([ax, ay]), self.radius_m,
+                                    "circle", t, age, self.circle_rms_m(), n, np.array([cx, cy]), abs(R), w)
+        if n == 1:
+            p0 = np.array(self._buf[0][1:])
+            return ObstacleEstimate(p0, np.zeros(2), np.zeros(2), self.radius_m, "static", t, age, math.nan, n)
+        quality = math.nan
+        if n >= 3:
+            pm, v, _tm, quality = self._line.fit()
+            # a short track's line speed is noise-dominated (0.5 m/s std over 3 samples at 5 mm): do not call
+            # it static before it has been watched for a while
+            if self._last_t - self._first_t >= self.min_static_span_s and math.hypot(*v) < self.static_speed_mps:
+                return ObstacleEstimate(np.array(pm), np.zeros(2), np.zeros(2), self.radius_m, "static", t, age,
+                                        quality, n)
+        x, y, vx, vy = self.cv_prediction(t)
+        return ObstacleEstimate(np.array([x, y]), np.array([vx, vy]), np.zeros(2), self.radius_m,
+                                "constant_velocity", t, age, quality, n)
+
+class WindowFitTracker:
+    """The window-refit estimator (the speed and accuracy baseline of :class:`ObstacleTracker`): a CV Kalman
+    filter plus circle and line fits over the whole sliding window, redone at most every ``refit_interval_s``.
 
     Parameters: ``radius_m`` the obstacle body radius (passed through to the estimate); ``meas_std_m`` the
     mocap position noise std; ``accel_psd`` the CV filter's white-acceleration PSD; ``window_s`` the circle /
