@@ -13,7 +13,9 @@ Every pose sample of a body passes, in this order (the first failure is its drop
   t + 1e6 s made every later genuine sample "out of order" and froze the track for good;
 * ``duplicate`` / ``out_of_order``: the stamp equals / precedes the newest accepted one;
 * ``speed``: the displacement from the newest accepted sample needs more than ``max_speed_mps`` (3-D, plus a
-  noise allowance ``position_tolerance_m``);
+  noise allowance ``position_tolerance_m``), and so does the displacement from a baseline sample renewed every
+  ``speed_baseline_s`` (the per-sample check alone is dominated by the noise allowance: a track dragged away by
+  a few centimetres per sample would pass it at any speed);
 * ``accel``: the sample departs from the constant-velocity prediction (newest sample + estimated velocity x dt)
   by more than an obstacle with ``max_accel_mps2`` can (0.5 a dt^2, plus ``velocity_tolerance_mps`` x dt for
   the velocity estimate's error, plus the noise allowance); checked once the track has ``min_track_samples``.
@@ -68,6 +70,7 @@ class GateParams:
     bounds_min_enu_m: Vec3 = (-100.0, -100.0, -10.0)
     bounds_max_enu_m: Vec3 = (100.0, 100.0, 100.0)
     position_tolerance_m: float = 0.05
+    speed_baseline_s: float = 0.5
     velocity_tolerance_mps: float = 0.5
     min_track_samples: int = 10
     trust_window: int = 20
@@ -76,7 +79,7 @@ class GateParams:
     offset_gain: float = 0.05
 
     def __post_init__(self) -> None:
-        for name in ("max_speed_mps", "max_accel_mps2", "max_stamp_skew_s", "position_tolerance_m"):
+        for name in ("max_speed_mps", "max_accel_mps2", "max_stamp_skew_s", "position_tolerance_m", "speed_baseline_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"GateParams.{name} must be finite and > 0, got {v!r}")
@@ -106,6 +109,11 @@ class _Hypothesis:
     p: Vec3
     offset_s: float
     n: int = 1
+    base_t_s: float = math.nan
+    base_p: Vec3 = (math.nan, math.nan, math.nan)
+
+    def __post_init__(self) -> None:
+        self.base_t_s, self.base_p = self.t_sender_s, self.p
 
 
 class GatedTrack:
@@ -145,6 +153,9 @@ class GatedTrack:
         dx, dy, dz = p[0] - h.p[0], p[1] - h.p[1], p[2] - h.p[2]
         if math.sqrt(dx * dx + dy * dy + dz * dz) > g.max_speed_mps * dt + g.position_tolerance_m:
             return SPEED
+        bx, by, bz = p[0] - h.base_p[0], p[1] - h.base_p[1], p[2] - h.base_p[2]
+        if math.sqrt(bx * bx + by * by + bz * bz) > g.max_speed_mps * (t - h.base_t_s) + g.position_tolerance_m:
+            return SPEED
         if with_accel:
             tr = self.tracker
             ex, ey = dx - tr._kvx * dt, dy - tr._kvy * dt  # the constant-velocity filter's velocity
@@ -156,6 +167,8 @@ class GatedTrack:
         h.offset_s += self.params.offset_gain * ((t - t_recv) - h.offset_s)
         h.t_sender_s, h.t_recv_s, h.p = t, t_recv, p
         h.n += 1
+        if t - h.base_t_s >= self.params.speed_baseline_s:
+            h.base_t_s, h.base_p = t, p
 
     # ---- one sample ------------------------------------------------------------------------------
     def offer(self, t_sender_s: float, t_recv_s: float, p_enu_m: Sequence[float]) -> str:

@@ -6,6 +6,9 @@ Conditions (DESIGN.md, "Safety behaviour"):
 * ``telemetry_stale``: no position for ``telemetry_timeout_s``.
 * ``track_stale``: an obstacle track that matters (last seen inside the sensing radius) is older than
   ``track_max_age_s``.
+* ``track_untrusted``: an obstacle track that matters is untrusted: its samples keep failing the
+  plausibility gate (control.obstacle_gate). Its estimate may be a lie, so it is handled like a stale one:
+  brake, resume when the track is trusted again. Never dropped silently.
 * ``qp_fallback``: the safety filter has been in its braking fallback for ``qp_fallback_hold_s``.
 
 Actions, in increasing severity:
@@ -26,13 +29,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal, Mapping
+from typing import Iterable, Literal, Mapping
 
 Action = Literal["track", "brake", "hold", "abort"]
 
 LINK_LOST = "link_lost"
 TELEMETRY_STALE = "telemetry_stale"
 TRACK_STALE = "track_stale"
+TRACK_UNTRUSTED = "track_untrusted"
 QP_FALLBACK = "qp_fallback"
 
 
@@ -92,7 +96,10 @@ class FailsafeMonitor:
         position_age_s: float,
         track_ages_s: Mapping[str, float] | None = None,
         qp_fallback: bool = False,
+        untrusted_tracks: Iterable[str] = (),
     ) -> FailsafeStatus:
+        """One tick. ``track_ages_s``: local ages of the tracks that matter (last seen inside the sensing radius);
+        ``untrusted_tracks``: those of them whose samples fail the plausibility gate."""
         p = self.params
         active: set[str] = set()
         if not heartbeat_age_s <= p.link_timeout_s:  # NaN / inf count as lost
@@ -102,6 +109,9 @@ class FailsafeMonitor:
         stale_bodies = sorted(b for b, age in (track_ages_s or {}).items() if not age <= p.track_max_age_s)
         if stale_bodies:
             active.add(TRACK_STALE)
+        untrusted = sorted(set(untrusted_tracks))
+        if untrusted:
+            active.add(TRACK_UNTRUSTED)
         if qp_fallback:
             if math.isnan(self._fallback_since):
                 self._fallback_since = now_s
@@ -136,4 +146,6 @@ class FailsafeMonitor:
         reason = ", ".join(sorted(active))
         if stale_bodies:
             reason += f" ({', '.join(stale_bodies)})"
+        if untrusted:
+            reason += f" (untrusted: {', '.join(untrusted)})"
         return FailsafeStatus(action, frozenset(active), since, False, reason)

@@ -1,4 +1,4 @@
-"""Obstacle tracks of the mission app: Zenoh pose samples -> one ObstacleTracker per body -> ObstacleSet.
+"""Obstacle tracks of the mission app: Zenoh pose samples -> plausibility gate -> one tracker per body -> ObstacleSet.
 
 Bodies are the configured ``[[obstacles]]`` and, when ``app.fleet_obstacles`` is on, the other
 vehicles of the mission (their own mocap bodies); a vehicle never sees its own body. Samples of
@@ -6,115 +6,210 @@ bodies that are neither are counted (``ignored``) and dropped. Every body keeps 
 in each vehicle's ObstacleSet (the safety filter's activation memory is per row); a body with no
 estimate yet is parked far away (out of every sensing radius) until it shows up.
 
+Untrusted input. Every sample passes :class:`control.obstacle_gate.GatedTrack` (finite, in bounds, a stamp
+that agrees with the local receive time, a plausible speed and acceleration) before its tracker sees it;
+each rejection is counted per reason (hub-wide in ``counters`` as ``rejected_<reason>``, per body in
+:meth:`ObstacleHub.body_counters`). A body whose samples keep failing is flagged untrusted in every
+:class:`VehicleObstacles` row (``untrusted``); the failsafe brakes for an untrusted body that was last seen
+within the sensing radius (:meth:`VehicleObstacles.watched`), the track itself is never dropped.
+
+Height. A body may carry a vertical extent (:class:`BodySpec` ``height_m``: standing on the ground, z in
+[0, height], or around its measured mocap z for a flying body); a vehicle passes its own interval to
+:meth:`ObstacleHub.for_vehicle`, and a body whose interval does not overlap it (with ``vertical_margin_m``)
+is not a row for that vehicle this tick: parked like an unseen body and flagged ``vertical_clear``.
+
 Time: mocap stamps are in the *sender's* clock (the emulator's physics time, a mocap PC's clock),
 which may have any epoch and may even run at a different rate than ours (an emulator that falls
 behind real time). Each body's tracker therefore runs in its sender's time base (so transport
 jitter does not enter the motion estimate), and is queried at the sender time that corresponds to
-our ``now``: the newest sample's stamp plus the local time elapsed since it arrived. Only that short
-extrapolation uses our clock, so neither an offset nor a rate difference between the clocks
-matters. The age of a track is local: now minus the arrival of its newest sample.
+our ``now``: the newest accepted sample's stamp plus the local time elapsed since it arrived. Only that
+short extrapolation uses our clock, so neither an offset nor a rate difference between the clocks
+matters. The age of a track is local: now minus the arrival of its newest accepted sample.
+
+Cost: the trackers are recursive (O(1) per sample), and an estimate is computed once per body per query
+time: vehicles that tick at the same ``now`` share it (:meth:`ObstacleHub.estimate` caches the last one).
 
 Runs on the asyncio loop (:meth:`ObstacleHub.on_sample` is the PoseFeed's loop-side callback).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Iterable, Mapping, Sequence
+from typing import Iterable, Literal, Mapping, Sequence
 
 import numpy as np
 
 from control.cbf import ObstacleSet
+from control.obstacle_gate import REASONS, GatedTrack, GateParams
 from control.obstacles import NoEstimate, ObstacleEstimate, ObstacleTracker
 from links.pose_codec import PoseSample
 
 #: Where an unseen body is put: far beyond any sensing radius (metres from the vehicle).
 PARK_DISTANCE_M = 1.0e5
-#: Rate limit of the trackers' window fits (s).
-REFIT_INTERVAL_S = 0.1
+#: Default gap between a vehicle's vertical interval and a body's below which the body is still a row (m).
+VERTICAL_MARGIN_M = 0.3
+
+VerticalMode = Literal["ground", "measured"]
 
 
 @dataclass(frozen=True)
 class BodySpec:
-    """A body the app tracks: name, disk radius (m), estimator choice, and the fleet vehicle it is (or '')."""
+    """A body the app tracks.
+
+    Attributes:
+        name, radius_m: body name (its mocap key) and disk radius (m).
+        estimator: "auto", "constant_velocity" or "circle" (control.obstacles.ObstacleTracker ``model``).
+        vehicle: the fleet vehicle this body is ('' for an obstacle).
+        max_speed_mps, max_accel_mps2: this body's plausibility bounds (None: the hub's GateParams).
+        height_m: vertical extent (inf: a column at every height, a row for every vehicle).
+        vertical: "ground": the body spans z in [0, height_m]; "measured": [z - height_m/2, z + height_m/2]
+            around its newest accepted mocap z (a flying body).
+    """
 
     name: str
     radius_m: float
     estimator: str = "auto"
     vehicle: str = ""
+    max_speed_mps: float | None = None
+    max_accel_mps2: float | None = None
+    height_m: float = math.inf
+    vertical: VerticalMode = "ground"
+
+    def vertical_interval(self, z_meas_m: float) -> tuple[float, float]:
+        """The body's z interval (ENU, m) given its measured z; (-inf, inf) without a height."""
+        return vertical_interval(self.vertical, self.height_m, z_meas_m)
+
+
+def vertical_interval(mode: str, height_m: float | None, z_m: float) -> tuple[float, float]:
+    """z interval of a body or vehicle: ``mode`` "ground" -> [0, h]; "measured" -> z +- h/2; no height -> all z."""
+    if height_m is None or not math.isfinite(height_m):
+        return (-math.inf, math.inf)
+    if mode == "measured":
+        if not math.isfinite(z_m):
+            return (-math.inf, math.inf)  # no usable z: assume it could be at any height
+        return (z_m - height_m / 2.0, z_m + height_m / 2.0)
+    return (0.0, height_m)
+
+
+def intervals_overlap(a: tuple[float, float], b: tuple[float, float], margin_m: float) -> bool:
+    """Do two z intervals come within ``margin_m`` of each other?"""
+    return a[0] - margin_m <= b[1] and b[0] - margin_m <= a[1]
 
 
 @dataclass
 class _Body:
     spec: BodySpec
-    tracker: ObstacleTracker
-    last_recv_s: float = -math.inf
-    last_sender_s: float = -math.inf
-    last_p_enu_m: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    track: GatedTrack
     samples: int = 0
+    cache_t: float = math.nan
+    cache_est: ObstacleEstimate | None = None
+
+    @property
+    def tracker(self) -> ObstacleTracker:
+        return self.track.tracker
 
 
 @dataclass(frozen=True)
 class VehicleObstacles:
-    """What one vehicle's tick sees: body names (row order), the ObstacleSet, ages and raw positions."""
+    """What one vehicle's tick sees: body names (row order), the ObstacleSet, ages and raw positions.
+
+    ``seen``: the row carries an estimate this tick (False when never seen, or vertically clear).
+    ``untrusted``: the body's samples keep failing the plausibility gate (see mission.tracks).
+    ``vertical_clear``: the body's vertical interval does not overlap the vehicle's: not a row this tick.
+    """
 
     names: tuple[str, ...]
     obstacles: ObstacleSet
-    age_s: np.ndarray          # (N,) local seconds since the newest sample (inf if never seen)
+    age_s: np.ndarray          # (N,) local seconds since the newest accepted sample (inf if never seen)
     seen: np.ndarray           # (N,) bool
-    p_meas_enu_m: np.ndarray   # (N, 2) newest raw sample (NaN if never seen), for the clearance
+    p_meas_enu_m: np.ndarray   # (N, 2) newest accepted raw sample (NaN if not seen), for the clearance
     estimates: tuple[ObstacleEstimate | None, ...]
     newest_sender_t_s: float   # newest sample time used (sender clock), for latency bookkeeping
     newest_recv_t_s: float     # its local receive time
+    untrusted: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))       # (N,) bool
+    vertical_clear: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # (N,) bool
+
+    def watched(self, p_self_enu_m: np.ndarray, robot_radius_m: float,
+                sensing_radius_m: float) -> tuple[dict[str, float], tuple[str, ...]]:
+        """The rows that matter to the watchdogs: last seen within the sensing radius (clearance of the newest
+        accepted sample). Returns (track ages by name, names of the untrusted ones) for
+        :meth:`mission.failsafe.FailsafeMonitor.update` (``track_ages_s``, ``untrusted_tracks``)."""
+        clear = clearance_m(p_self_enu_m, robot_radius_m, self.p_meas_enu_m, self.obstacles.radius_m)
+        ages: dict[str, float] = {}
+        untrusted: list[str] = []
+        for i, name in enumerate(self.names):
+            if self.seen[i] and clear[i] <= sensing_radius_m:
+                ages[name] = float(self.age_s[i])
+                if self.untrusted.size and self.untrusted[i]:
+                    untrusted.append(name)
+        return ages, tuple(untrusted)
 
 
 @dataclass
 class ObstacleHub:
-    """Keeps one tracker per body, fed by :meth:`on_sample`.
+    """Keeps one gated tracker per body, fed by :meth:`on_sample`.
 
     Args:
         bodies: every body to track.
         aliases: full Zenoh key -> body name, for obstacles configured with an explicit ``key``.
+        meas_std_m: mocap position noise std of the trackers.
+        gate: plausibility bounds shared by the bodies (a body's own speed/accel bounds override them).
+        vertical_margin_m: see :func:`intervals_overlap`.
+
+    ``counters``: ``accepted``, ``ignored`` (unknown body), ``rejected`` (all reasons) and
+    ``rejected_<reason>`` per reason of :data:`control.obstacle_gate.REASONS`, ``reinit``.
     """
 
     bodies: Sequence[BodySpec]
     aliases: Mapping[str, str] = field(default_factory=dict)
     meas_std_m: float = 0.005
     counters: Counter[str] = field(default_factory=Counter)
+    gate: GateParams = field(default_factory=GateParams)
+    vertical_margin_m: float = VERTICAL_MARGIN_M
 
     def __post_init__(self) -> None:
         names = [b.name for b in self.bodies]
         if len(set(names)) != len(names):
             raise ValueError(f"body names must be unique: {names}")
+        if not (math.isfinite(self.vertical_margin_m) and self.vertical_margin_m >= 0):
+            raise ValueError(f"vertical_margin_m must be finite and >= 0, got {self.vertical_margin_m}")
         self._bodies: dict[str, _Body] = {}
         for b in self.bodies:
             kwargs = {} if b.estimator in ("auto", "truth") else {"model": b.estimator}
-            # window fits at 10 Hz: the circle parameters change slowly, a fit costs ~1 ms
-            self._bodies[b.name] = _Body(b, ObstacleTracker(b.radius_m, meas_std_m=self.meas_std_m,
-                                                            refit_interval_s=REFIT_INTERVAL_S, **kwargs))
+            gp = self.gate
+            if b.max_speed_mps is not None or b.max_accel_mps2 is not None:
+                gp = dataclasses.replace(gp, max_speed_mps=b.max_speed_mps or gp.max_speed_mps,
+                                         max_accel_mps2=b.max_accel_mps2 or gp.max_accel_mps2)
+            tracker = ObstacleTracker(b.radius_m, meas_std_m=self.meas_std_m, **kwargs)
+            self._bodies[b.name] = _Body(b, GatedTrack(tracker, gp))
 
     @property
     def names(self) -> tuple[str, ...]:
         return tuple(self._bodies)
 
     def on_sample(self, s: PoseSample) -> None:
-        """Loop-side callback of links.zenoh_feed.PoseFeed: map the stamp, update the body's tracker."""
+        """Loop-side callback of links.zenoh_feed.PoseFeed: gate the sample, update the body's tracker."""
         name = self.aliases.get(s.body, s.body)
         body = self._bodies.get(name)
         if body is None:
             self.counters["ignored"] += 1
             return
-        if not body.tracker.update(s.t_sender_s, s.p_enu_m[:2]):
-            self.counters["rejected"] += 1  # non-finite, duplicate or out-of-order stamp
+        reinit = body.track.counters["reinit"]
+        reason = body.track.offer(s.t_sender_s, s.t_recv_mono_s, s.p_enu_m)
+        body.cache_t = math.nan  # a new sample (or a re-initialised track) invalidates the cached estimate
+        if body.track.counters["reinit"] != reinit:
+            self.counters["reinit"] += 1
+        if reason:
+            self.counters["rejected"] += 1
+            self.counters[f"rejected_{reason}"] += 1
             return
-        body.last_recv_s = s.t_recv_mono_s
-        body.last_sender_s = s.t_sender_s
-        body.last_p_enu_m = s.p_enu_m
         body.samples += 1
         self.counters["accepted"] += 1
 
+    # ---- queries --------------------------------------------------------------------------------
     def seen(self, name: str) -> bool:
         return self._bodies[name].samples > 0
 
@@ -122,12 +217,53 @@ class ObstacleHub:
         """Bodies among ``names`` that have no sample yet."""
         return [n for n in names if n in self._bodies and self._bodies[n].samples == 0]
 
-    def age_s(self, name: str, now_s: float) -> float:
-        b = self._bodies[name]
-        return now_s - b.last_recv_s if b.samples else math.inf
+    def untrusted(self, name: str) -> bool:
+        """Are the body's samples failing the plausibility gate (see control.obstacle_gate)?"""
+        return self._bodies[name].track.untrusted
 
-    def for_vehicle(self, names: Sequence[str], now_s: float, p_self_enu_m: np.ndarray) -> VehicleObstacles:
-        """The obstacles of one vehicle at local time ``now_s``, in the row order of ``names``."""
+    def body_counters(self, name: str) -> dict[str, int]:
+        """Per-body gate counters: accepted, each drop reason, reinit, became_untrusted."""
+        return dict(self._bodies[name].track.counters)
+
+    def rejections(self) -> dict[str, int]:
+        """Hub-wide drops by reason (every reason present, zeros included): what the live view shows."""
+        return {r: self.counters.get(f"rejected_{r}", 0) for r in REASONS}
+
+    def status(self) -> dict[str, object]:
+        """One summary for the live view and the run summary: drops by reason, re-initialisations, untrusted."""
+        return {"accepted": self.counters.get("accepted", 0), "ignored": self.counters.get("ignored", 0),
+                "rejected": self.rejections(), "reinit": self.counters.get("reinit", 0),
+                "untrusted": [n for n, b in self._bodies.items() if b.track.untrusted]}
+
+    def age_s(self, name: str, now_s: float) -> float:
+        last = self._bodies[name].track.last_sample
+        return now_s - last[1] if last is not None and self._bodies[name].samples else math.inf
+
+    def estimate(self, name: str, now_s: float) -> ObstacleEstimate | None:
+        """The body's estimate at local time ``now_s`` (None before its first sample or if not finite).
+
+        Computed once per body per query time: the last one is cached until a new sample arrives."""
+        b = self._bodies[name]
+        if b.cache_t == now_s:
+            return b.cache_est
+        e = None
+        last = b.track.last_sample
+        if b.samples and last is not None:
+            try:
+                e = b.tracker.estimate(last[0] + (now_s - last[1]))
+            except NoEstimate:
+                e = None
+            if e is not None and not math.isfinite(float(e.p[0] + e.p[1] + e.v[0] + e.v[1] + e.a[0] + e.a[1])):
+                e = None
+        b.cache_t, b.cache_est = now_s, e
+        return e
+
+    def for_vehicle(self, names: Sequence[str], now_s: float, p_self_enu_m: np.ndarray,
+                    z_interval_m: tuple[float, float] | None = None) -> VehicleObstacles:
+        """The obstacles of one vehicle at local time ``now_s``, in the row order of ``names``.
+
+        ``z_interval_m``: the vehicle's own vertical interval (None: every body is a row, whatever its height).
+        """
         n = len(names)
         p = np.empty((n, 2))
         v = np.zeros((n, 2))
@@ -135,6 +271,8 @@ class ObstacleHub:
         r = np.empty(n)
         age = np.full(n, math.inf)
         seen = np.zeros(n, bool)
+        untrusted = np.zeros(n, bool)
+        vclear = np.zeros(n, bool)
         meas = np.full((n, 2), math.nan)
         ests: list[ObstacleEstimate | None] = []
         newest_sender, newest_recv = -math.inf, -math.inf
@@ -142,25 +280,26 @@ class ObstacleHub:
         for i, name in enumerate(names):
             b = self._bodies[name]
             r[i] = b.spec.radius_m
-            e = None
-            if b.samples:
-                try:
-                    e = b.tracker.estimate(b.last_sender_s + (now_s - b.last_recv_s))
-                except NoEstimate:
+            untrusted[i] = b.track.untrusted
+            e = self.estimate(name, now_s)
+            last = b.track.last_sample
+            if e is not None and last is not None and z_interval_m is not None:
+                if not intervals_overlap(b.spec.vertical_interval(last[2][2]), z_interval_m, self.vertical_margin_m):
+                    vclear[i] = True
                     e = None
-            if e is None or not math.isfinite(float(e.p[0] + e.p[1] + e.v[0] + e.v[1] + e.a[0] + e.a[1])):
+            if e is None or last is None:
                 p[i] = park + 10.0 * i  # distinct parking spots: no two rows coincide
                 ests.append(None)
                 continue
             p[i], v[i], a[i] = e.p, e.v, e.a
-            age[i] = now_s - b.last_recv_s
+            age[i] = now_s - last[1]
             seen[i] = True
-            meas[i] = b.last_p_enu_m[:2]
+            meas[i] = last[2][:2]
             ests.append(e)
-            if b.last_recv_s > newest_recv:
-                newest_recv, newest_sender = b.last_recv_s, b.last_sender_s
+            if last[1] > newest_recv:
+                newest_recv, newest_sender = last[1], last[0]
         return VehicleObstacles(tuple(names), ObstacleSet(p, v, a, r), age, seen, meas, tuple(ests),
-                                newest_sender, newest_recv)
+                                newest_sender, newest_recv, untrusted, vclear)
 
 
 def clearance_m(p_self_enu_m: np.ndarray, robot_radius_m: float, p_obs_enu_m: np.ndarray, r_obs_m: np.ndarray) -> np.ndarray:

@@ -142,10 +142,10 @@ def test_hub_tracks_in_sender_time_and_queries_at_local_now() -> None:
     assert vo.age_s[0] == pytest.approx(0.1, abs=1e-9)
     assert np.linalg.norm(vo.obstacles.p[1]) > 0.9 * PARK_DISTANCE_M and math.isinf(vo.age_s[1])  # unseen: parked
     assert hub.counters["ignored"] == 1 and hub.missing(["walker", "car"]) == ["car"]
-    hub.on_sample(sample("mocap/w1/pose", 7.0, 1002.0, (0.0, 0.0)))  # an explicit key aliases to its body
+    hub.on_sample(sample("mocap/w1/pose", 6.8, 1002.0, (1.9, 1.64)))  # an explicit key aliases to its body
     assert hub.counters["accepted"] == 241
-    hub.on_sample(sample("walker", 6.0, 1003.0, (0.0, 0.0)))  # out of order in sender time: rejected
-    assert hub.counters["rejected"] == 1
+    hub.on_sample(sample("walker", 6.0, 1003.0, (1.9, 1.64)))  # a stamp 1.8 s behind the receive time: rejected
+    assert hub.counters["rejected"] == 1 and hub.rejections()["stale_stamp"] == 1
     np.testing.assert_allclose(clearance_m(np.zeros(2), 0.1, np.array([[1.0, 0.0]]), np.array([0.2])), [0.7])
 
 
