@@ -481,15 +481,16 @@ def test_malformed_datagrams_are_counted_and_dropped():
     async def main():
         gcs, peer = await gcs_and_peer()
         async with gcs, peer:
-            v = Vehicle.on(gcs, 1)
-            await v.wait_heartbeat()
-            codec = mav.MAVLink(None, 1, 1)
+            codec = mav.MAVLink(None, 7, 1)  # a second system on the link, behind the raw socket
             good = mav.MAVLink_local_position_ned_message(0, 1.0, 2.0, 3.0, 0, 0, 0).pack(codec)
             bad_crc = bytearray(good)
             bad_crc[-1] ^= 0xFF
             port = gcs.local_addr[1]
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
                 raw.bind(("127.0.0.1", 0))
+                v = Vehicle.on(gcs, 7)
+                raw.sendto(mav.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(codec), ("127.0.0.1", port))
+                await v.wait_heartbeat()
                 for d in (bytes(bad_crc), b"\x01\x02\x03 hello", good[: len(good) - 5], bytes(good[:10]) + b"\xfd", os.urandom(0)):
                     raw.sendto(d, ("127.0.0.1", port))
                 raw.sendto(good, ("127.0.0.1", port))  # a good one after the bad ones

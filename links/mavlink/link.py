@@ -17,6 +17,7 @@ Usage::
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import math
 import time
 from collections import Counter, deque
@@ -54,6 +55,51 @@ GCS_SYSID = 255
 _RESULT_NAMES = {v: k for k, v in vars(mavlink2).items() if k.startswith("MAV_RESULT_") and isinstance(v, int) and k != "MAV_RESULT_ENUM_END"}
 _CMD_NAMES = {k: v.name for k, v in mavlink2.enums.get("MAV_CMD", {}).items()}
 _MSG_IDS: dict[str, int] = {cls.msgname: mid for mid, cls in mavlink2.mavlink_map.items()}
+
+
+_MAGIC_V2 = mavlink2.PROTOCOL_MARKER_V2
+_MAGIC_V1 = mavlink2.PROTOCOL_MARKER_V1
+#: a serial stream that yields no frame for this many bytes is garbage (a wrong baud rate): dropped
+_MAX_STREAM_BUFFER = 64 * 1024
+
+#: What the app's vehicle handle consumes (links.mavlink.vehicle.Vehicle._on_message, its waits and commands);
+#: ``MavlinkLink(..., wanted=VEHICLE_MESSAGES)`` decodes only these (waits and streams add theirs).
+VEHICLE_MESSAGES = ("HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT",
+                    "STATUSTEXT", "COMMAND_ACK", "PARAM_VALUE")
+
+
+def _next_magic(buf: bytes | bytearray, start: int) -> int:
+    """Index of the next MAVLink start byte at or after ``start``, or -1."""
+    a, b = buf.find(bytes((_MAGIC_V2,)), start), buf.find(bytes((_MAGIC_V1,)), start)
+    if a < 0:
+        return b
+    return a if b < 0 else min(a, b)
+
+
+#: message classes without arrays or strings: decoded by _fast_decode (their CRC is checked before)
+_FLAT = frozenset(c for c in mavlink2.mavlink_map.values()
+                  if sum(c.lengths) == len(c.lengths) and b"s" not in bytes(c.native_format)
+                  and b"c" not in bytes(c.native_format))
+
+
+def _fast_decode(cls: Any, frame: bytes, hdr: int, plen: int, signed: int) -> Any:
+    """pymavlink's MAVLink.decode for a flat message whose CRC was already verified: the same message object
+    (fields, _header, _payload, _crc, _msgbuf) at about half the cost (no second CRC, no header re-parse)."""
+    size = cls.unpacker.size
+    payload = frame[hdr:hdr + plen]
+    mbuf = payload[:size] if plen >= size else payload + bytes(size - plen)  # MAVLink 2 trims trailing zeros
+    t = cls.unpacker.unpack(mbuf)
+    m = cls(*[t[o] for o in cls.orders])
+    if hdr == 10:
+        m._header = mavlink2.MAVLink_header(cls.id, frame[2], frame[3], plen, frame[4], frame[5], frame[6])
+    else:
+        m._header = mavlink2.MAVLink_header(cls.id, 0, 0, plen, frame[2], frame[3], frame[4])
+    m._msgbuf = bytearray(frame)
+    m._payload = m._msgbuf[6:len(frame) - 2 - (mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN if signed else 0)]  # as pymavlink
+    m._crc = frame[hdr + plen] | (frame[hdr + plen + 1] << 8)
+    if signed:
+        m._link_id = frame[-13]
+    return m
 
 
 def command_name(cmd: int) -> str:
@@ -223,11 +269,20 @@ class MavlinkLink:
         signing: optional :class:`Signing`.
         bind: local bind address of a udpout socket (overrides ``?bind=``).
         clock: monotonic clock (injectable for tests).
+        source_lock: (UDP) a system id belongs to the address its first HEARTBEAT came from (the handshake);
+            frames claiming it from any other address are dropped (``foreign_source``), never re-point replies.
+            Before its first HEARTBEAT a system's other messages are accepted but replies do not go to them.
+        source_change_after_s: allow the locked address to change, for radios and bridges that re-enumerate
+            (a new UDP source port): a HEARTBEAT from a new address re-locks once the locked one has been
+            silent this long (``source_changes``). None (default): never.
+        wanted: message names to decode (None: all). Others are counted ``skipped`` and not decoded (with
+            signing they are still CRC- and signature-checked); waits and streams add their message type.
 
     Attributes:
         counters: ``rx_datagrams``, ``rx_messages``, ``tx_messages``, and per drop reason
             ``bad_crc``, ``bad_signature``, ``bad_prefix``, ``bad_length``, ``bad_data``,
-            ``truncated``, ``unknown_msgid``, ``handler_error``.
+            ``truncated``, ``unknown_msgid``, ``handler_error``, ``foreign_source``, ``source_changes``,
+            ``skipped``; with signing ``unsigned_rejected``, ``forged``, ``replayed``, ``stale_stream``.
     """
 
     def __init__(
@@ -241,6 +296,9 @@ class MavlinkLink:
         bind: str | None = None,
         clock: Callable[[], float] = time.monotonic,
         heartbeat_period_s: float = HEARTBEAT_PERIOD_S,
+        source_lock: bool = True,
+        source_change_after_s: float | None = None,
+        wanted: Iterable[str] | None = None,
     ) -> None:
         if not 1 <= sysid <= 255:
             raise LinkConfigError(f"sysid {sysid} out of range 1..255")
@@ -254,9 +312,21 @@ class MavlinkLink:
         self._clock = clock
         self._signing_cfg = signing
         self._mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self._mav.robust_parsing = True  # bad bytes become BAD_DATA messages we count, not exceptions
+        # the decoder: no signing state of its own (signatures are checked in _check_signature, first)
+        self._codec = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        if source_change_after_s is not None and not (math.isfinite(source_change_after_s) and source_change_after_s > 0):
+            raise LinkConfigError(f"source_change_after_s must be finite and > 0, got {source_change_after_s!r}")
+        self.source_lock = source_lock
+        self.source_change_after_s = source_change_after_s
+        self._wanted_ids: set[int] | None = None if wanted is None else {message_id(nm) for nm in wanted}
+        self._locked: dict[int, Addr] = {}
+        self._locked_rx: dict[int, float] = {}
+        self._stream_ts: dict[tuple[int, int, int], int] = {}
+        self._rx_buf = bytearray()
+        self._signing_key = b""
         if signing is not None:
-            self._mav.signing.secret_key = signing.key()
+            self._signing_key = signing.key()
+            self._mav.signing.secret_key = self._signing_key
             self._mav.signing.link_id = signing.link_id
             self._mav.signing.timestamp = signing.timestamp if signing.timestamp is not None else signing_timestamp_now()
             self._mav.signing.sign_outgoing = True
@@ -326,6 +396,20 @@ class MavlinkLink:
     def closed(self) -> bool:
         return self._closed
 
+    def silence_report(self) -> str:
+        """Why nothing may have been heard, for a connect timeout: the URL, what was received, the socket's last
+        error (an ICMP 'connection refused' means nothing listens at a udpout's HOST:PORT)."""
+        c = self.counters
+        err = getattr(self._transport, "last_error", "") if self._transport is not None else ""
+        parts = [f"{self.url}: {c['rx_datagrams']} datagram(s), {c['rx_messages']} message(s) received, "
+                 f"{c['tx_messages']} sent"]
+        if err:
+            parts.append(f"last socket error {err} ({getattr(self._transport, 'errors', 0)} in all)")
+        dropped = {k: c[k] for k in ("foreign_source", "bad_signature", "bad_crc") if c.get(k)}
+        if dropped:
+            parts.append(f"dropped {dropped}")
+        return "; ".join(parts)
+
     def time_boot_ms(self) -> int:
         """Milliseconds since this link was created (the time_boot_ms field of our messages)."""
         return int((self._clock() - self._t0) * 1000.0) & 0xFFFFFFFF
@@ -375,58 +459,179 @@ class MavlinkLink:
 
     # ---- receive -------------------------------------------------------------------------------
     def _on_data(self, data: bytes, addr: Addr | None) -> None:
+        """One UDP datagram (parsed alone: a malformed one cannot corrupt the next) or a serial chunk.
+
+        Frames are framed here from their header (MAVLink 2: magic 0xFD, length, flags, source, msgid; MAVLink 1:
+        0xFE), so that before anything is decoded: a frame of a locked system id from another address is dropped
+        (``foreign_source``); with signing, the signature is verified *before* its timestamp is recorded (a forged
+        frame with a future timestamp cannot lock the genuine stream out); a message the link does not want
+        (``wanted``) is skipped after those checks without decoding (``skipped``). pymavlink decodes the rest."""
         if self._closed:
             return
         t = self._clock()
         self.counters["rx_datagrams"] += 1
-        mavp = self._mav
-        if addr is not None:
-            # UDP: each datagram stands alone, so reset the parser; leftovers are truncated packets.
-            mavp.buf = bytearray()
-            mavp.buf_index = 0
-            mavp.expected_length = mavlink2.HEADER_LEN_V1 + 2
-            mavp.have_prefix_error = False
-        try:
-            msgs = mavp.parse_buffer(data) or []
-        except Exception:  # noqa: BLE001 - pymavlink may raise on garbage even in robust mode
-            self.counters["bad_data"] += 1
+        if addr is None:  # serial: a byte stream, frames may span chunks
+            self._rx_buf += data
+            used = self._parse_frames(self._rx_buf, addr, t, final=False)
+            del self._rx_buf[:used]
+            if len(self._rx_buf) > _MAX_STREAM_BUFFER:
+                self.counters["bad_data"] += 1
+                self._rx_buf.clear()
             return
-        if addr is not None and mavp.buf_len() > 0:
+        self._parse_frames(data, addr, t, final=True)
+
+    def _parse_frames(self, buf: bytes | bytearray, addr: Addr | None, t: float, *, final: bool) -> int:
+        """Handle every whole frame in ``buf``; returns the bytes consumed (the rest is an incomplete frame).
+        ``final``: nothing follows (a datagram): an incomplete tail is counted ``truncated``."""
+        n = len(buf)
+        i = 0
+        garbage = False
+        while i < n:
+            magic = buf[i]
+            if magic == _MAGIC_V2:
+                hdr = 10
+            elif magic == _MAGIC_V1:
+                hdr = 6
+            else:
+                if not garbage:
+                    self.counters["bad_prefix"] += 1
+                    garbage = True
+                j = _next_magic(buf, i + 1)
+                i = n if j < 0 else j
+                continue
+            if n - i < hdr:
+                break
+            plen = buf[i + 1]
+            if hdr == 10:
+                signed = buf[i + 2] & mavlink2.MAVLINK_IFLAG_SIGNED
+                if buf[i + 2] & ~mavlink2.MAVLINK_IFLAG_SIGNED:
+                    self.counters["bad_data"] += 1  # an incompatibility flag we do not know: not for us
+                    i += 1
+                    continue
+                total = hdr + plen + 2 + (mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN if signed else 0)
+                src_sys, src_comp = buf[i + 5], buf[i + 6]
+                msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
+            else:
+                signed = 0
+                total = hdr + plen + 2
+                src_sys, src_comp, msgid = buf[i + 3], buf[i + 4], buf[i + 5]
+            if n - i < total:
+                break
+            frame = bytes(buf[i:i + total])
+            ok = self._frame(frame, hdr, plen, signed, src_sys, src_comp, msgid, addr, t)
+            if ok is None:
+                i += 1  # bad CRC: the length byte may be what is corrupt; resynchronise on the next magic
+                garbage = True
+                continue
+            garbage = False
+            i += total
+        if final and i < n:
             self.counters["truncated"] += 1
-        for m in msgs:
-            self._dispatch(m, addr, t)
+            return n
+        return i
 
-    def _count_bad(self, m: Any) -> None:
-        reason = str(getattr(m, "reason", ""))
-        if "CRC" in reason:
-            self.counters["bad_crc"] += 1
-        elif "signature" in reason:
-            self.counters["bad_signature"] += 1
-        elif "prefix" in reason:
-            self.counters["bad_prefix"] += 1
-        elif "length" in reason:
-            self.counters["bad_length"] += 1
-        else:
-            self.counters["bad_data"] += 1
-
-    def _dispatch(self, m: Any, addr: Addr | None, t: float) -> None:
-        mid = m.get_msgId()
-        if mid == mavlink2.MAVLINK_MSG_ID_BAD_DATA:
-            self._count_bad(m)
-            return
-        if mid == mavlink2.MAVLINK_MSG_ID_UNKNOWN:
+    def _frame(self, frame: bytes, hdr: int, plen: int, signed: int, src_sys: int, src_comp: int, msgid: int,
+               addr: Addr | None, t: float) -> bool | None:
+        """One whole frame; None on a bad CRC (the caller resynchronises), else True (handled or dropped)."""
+        cls = mavlink2.mavlink_map.get(msgid)
+        if cls is None:
             self.counters["unknown_msgid"] += 1
-            return
-        src_sys, src_comp = m.get_srcSystem(), m.get_srcComponent()
+            return True
         if src_sys == 0:
             self.counters["bad_sysid"] += 1
-            return
-        if self._signing_cfg is not None and not self._signing_cfg.allow_unsigned and not getattr(m, "_signed", False):
+            return True
+        is_heartbeat = msgid == mavlink2.MAVLINK_MSG_ID_HEARTBEAT
+        locked = self._locked.get(src_sys) if addr is not None and self.source_lock else None
+        relock = False
+        if locked is not None and addr != locked:
+            quiet = t - self._locked_rx.get(src_sys, -math.inf)
+            if is_heartbeat and self.source_change_after_s is not None and quiet >= self.source_change_after_s:
+                relock = True  # the locked source has been silent long enough: allowed to move (documented option)
+            else:
+                self.counters["foreign_source"] += 1
+                return True
+        wanted = self._wanted_ids is None or msgid in self._wanted_ids
+        if wanted or self._signing_cfg is not None or relock or (is_heartbeat and locked is None):
+            crc = frame[hdr + plen] | (frame[hdr + plen + 1] << 8)
+            if mavlink2.x25crc(frame[1:hdr + plen] + bytes((cls.crc_extra,))).crc != crc:
+                self.counters["bad_crc"] += 1
+                return None
+        if self._signing_cfg is not None and not self._check_signature(frame, signed, src_sys, src_comp):
+            return True
+        if not wanted and not relock and not (is_heartbeat and locked is None):
+            self.counters["skipped"] += 1
+            if locked is not None:
+                self._locked_rx[src_sys] = t
+            return True
+        try:
+            m = _fast_decode(cls, frame, hdr, plen, signed) if cls in _FLAT else self._codec.decode(bytearray(frame))
+        except Exception:  # noqa: BLE001 - pymavlink raises MAVError (and others) on malformed payloads
+            self.counters["bad_data"] += 1
+            return True
+        m._signed = bool(signed) and self._signing_cfg is not None
+        if addr is not None and self.source_lock:
+            if relock:
+                self._locked[src_sys] = addr
+                self.counters["source_changes"] += 1
+            elif locked is None and is_heartbeat:
+                self._locked[src_sys] = addr  # the handshake: this address is the system from now on
+            if src_sys in self._locked:
+                self._locked_rx[src_sys] = t
+        self._dispatch(m, addr, t)
+        return True
+
+    def _check_signature(self, frame: bytes, signed: int, src_sys: int, src_comp: int) -> bool:
+        """MAVLink 2 signing, with the signature verified BEFORE the stream's timestamp is recorded.
+
+        pymavlink's own check stores the timestamp first: one forged frame carrying a future timestamp then
+        makes every genuine frame "old" (the stream is locked out). Here a frame whose signature does not verify
+        changes nothing. Counters: ``bad_signature`` (every rejection) and its kind: ``unsigned_rejected``,
+        ``forged`` (signature does not verify), ``replayed`` (timestamp not newer than the stream's), ``stale_stream``
+        (a new stream more than a minute behind our clock)."""
+        cfg = self._signing_cfg
+        assert cfg is not None
+        if not signed:
+            if cfg.allow_unsigned:
+                self.counters["unsigned_accepted"] += 1
+                return True
             self.counters["bad_signature"] += 1
-            return
+            self.counters["unsigned_rejected"] += 1
+            return False
+        h = hashlib.sha256()
+        h.update(self._signing_key)
+        h.update(frame[:-6])
+        if h.digest()[:6] != frame[-6:]:
+            self.counters["bad_signature"] += 1
+            self.counters["forged"] += 1
+            return False
+        link_id = frame[-13]
+        ts = int.from_bytes(frame[-12:-6], "little")
+        key = (link_id, src_sys, src_comp)
+        last = self._stream_ts.get(key)
+        if last is not None:
+            if ts <= last:
+                self.counters["bad_signature"] += 1
+                self.counters["replayed"] += 1
+                return False
+        elif ts + 6_000_000 < self._mav.signing.timestamp:  # a new stream at most one minute behind us
+            self.counters["bad_signature"] += 1
+            self.counters["stale_stream"] += 1
+            return False
+        self._stream_ts[key] = ts
+        self._mav.signing.timestamp = max(self._mav.signing.timestamp, ts)
+        return True
+
+    def want(self, *names: str) -> None:
+        """Decode these message types too (when the link was opened with ``wanted``; no-op otherwise)."""
+        if self._wanted_ids is not None:
+            self._wanted_ids.update(message_id(nm) for nm in names)
+
+    def _dispatch(self, m: Any, addr: Addr | None, t: float) -> None:
+        src_sys, src_comp = m.get_srcSystem(), m.get_srcComponent()
         self.counters["rx_messages"] += 1
         if addr is not None:
-            self._peers[src_sys] = addr
+            if not self.source_lock or self._locked.get(src_sys) == addr:
+                self._peers[src_sys] = addr  # replies go to the locked source only, never where a stranger spoke
             new_peer = addr not in self._all_peers
             self._all_peers[addr] = t
             if new_peer and self.heartbeat_spec is not None and self._transport is not None and self._transport.needs_peer:
@@ -458,6 +663,10 @@ class MavlinkLink:
             except Exception:  # noqa: BLE001
                 self.counters["handler_error"] += 1
 
+    def locked_source(self, sysid: int) -> Addr | None:
+        """The address ``sysid`` is locked to (its first HEARTBEAT's), or None."""
+        return self._locked.get(sysid)
+
     def _matches(self, predicate: Callable[[Any], bool] | None, m: Any) -> bool:
         """A waiter's or stream's predicate; one that raises is a handler bug: counted, no match."""
         try:
@@ -485,6 +694,7 @@ class MavlinkLink:
         if self._closed:
             raise LinkClosed(f"link {self.url} is closed")
         fut: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
+        self.want(msg_type)
         w = _Waiter((sysid, msg_type), predicate, fut)
         self._waiters.setdefault(w.key, []).append(w)
         return MessageWait(self, w, f"{msg_type} from sysid {sysid}")
@@ -493,6 +703,7 @@ class MavlinkLink:
         """Register now a bounded buffer of every ``msg_type`` from ``sysid`` (matching ``predicate``)."""
         if self._closed:
             raise LinkClosed(f"link {self.url} is closed")
+        self.want(msg_type)
         st = MessageStream(self, (sysid, msg_type), predicate, maxlen)
         self._streams.setdefault(st.key, []).append(st)
         return st
