@@ -82,7 +82,10 @@ def _finite_vector(obj: dict[str, Any], field: str, lengths: Sequence[int]) -> t
         # bool is an int subclass; a True coordinate is a sender bug, not 1.0
         if isinstance(c, bool) or not isinstance(c, (int, float)):
             raise PayloadError(REASON_WRONG_TYPE, f"field {field!r}[{i}] must be a number, got {type(c).__name__}")
-        f = float(c)
+        try:
+            f = float(c)
+        except OverflowError:  # a JSON integer too large for a float (e.g. 10**400)
+            raise PayloadError(REASON_BAD_JSON, f"field {field!r}[{i}] is an integer too large for a float") from None
         if not math.isfinite(f):
             raise PayloadError(REASON_NON_FINITE, f"field {field!r}[{i}] is not finite ({f})")
         out.append(f)
@@ -93,7 +96,10 @@ def _finite_scalar(obj: dict[str, Any], field: str) -> float:
     value = obj[field]
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise PayloadError(REASON_WRONG_TYPE, f"field {field!r} must be a number, got {type(value).__name__}")
-    f = float(value)
+    try:
+        f = float(value)
+    except OverflowError:  # a JSON integer too large for a float
+        raise PayloadError(REASON_BAD_JSON, f"field {field!r} is an integer too large for a float") from None
     if not math.isfinite(f):
         raise PayloadError(REASON_NON_FINITE, f"field {field!r} is not finite ({f})")
     return f
@@ -123,6 +129,8 @@ def decode_pose_json(payload: bytes | str, body: str = "") -> PoseSample:
         raise PayloadError(REASON_NON_FINITE, f"JSON literal {exc.args[0]} is not allowed") from None
     except (json.JSONDecodeError, RecursionError) as exc:
         raise PayloadError(REASON_BAD_JSON, f"invalid JSON: {exc}") from None
+    except ValueError as exc:  # an integer literal longer than Python's int-conversion limit (4300 digits)
+        raise PayloadError(REASON_BAD_JSON, f"invalid JSON number: {str(exc)[:80]}") from None
     if not isinstance(obj, dict):
         raise PayloadError(REASON_NOT_OBJECT, f"JSON payload must be an object, got {type(obj).__name__}")
     for field in ("t", "p_enu_m"):
@@ -342,6 +350,8 @@ def decode_state_json(payload: bytes) -> dict[str, Any]:
         raise PayloadError(REASON_NON_FINITE, f"JSON literal {exc.args[0]} is not allowed") from None
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise PayloadError(REASON_BAD_JSON, f"invalid JSON: {exc}") from None
+    except ValueError as exc:  # an integer literal longer than Python's int-conversion limit
+        raise PayloadError(REASON_BAD_JSON, f"invalid JSON number: {str(exc)[:80]}") from None
     if not isinstance(obj, dict):
         raise PayloadError(REASON_NOT_OBJECT, "JSON payload must be an object")
     for field in ("t", "p_enu_m", "v_enu_mps"):

@@ -44,6 +44,7 @@ __all__ = [
     "TerminalControllerConfig", "ReferenceConfig", "CircleReferenceConfig", "LissajousReferenceConfig",
     "SplineReferenceConfig", "DisturbanceConfig", "ObstacleConfig", "load_config", "parse_config",
     "schema_markdown", "FailsafeConfig", "InnerLoopConfig", "ZenohConfig", "AppConfig",
+    "SigningConfig", "TracksConfig",
 ]
 
 VEHICLE_KINDS = ("quadrotor", "ackermann", "diffdrive")
@@ -572,6 +573,93 @@ class FailsafeConfig:
                                                     "(false: the mission of that vehicle ends: land/stop)")
 
 
+@section(doc="MAVLink 2 signing of one vehicle's link: the key from a file or an environment variable, never inline.")
+class SigningConfig:
+    key_file: str = param("", doc="file holding the 32-byte secret key as 64 hex digits (e.g. sha256 of a passphrase)")
+    key_env: str = param("", doc="environment variable holding the key as 64 hex digits")
+    link_id: int = param(0, range="[0, 255]", doc="our link id in outgoing signatures")
+    allow_unsigned: bool = param(False, doc="accept unsigned incoming frames (false: counted and dropped)")
+    key: str = param("", doc="refused: a key must not sit in the mission file (use key_file or key_env)")
+    key_hex: str = param("", doc="refused: a key must not sit in the mission file (use key_file or key_env)")
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        for name in ("key", "key_hex"):
+            if getattr(self, name):
+                yield name, ("an inline signing key is refused (anyone who reads the mission file could fly the "
+                             "vehicle): put it in a file (key_file) or an environment variable (key_env)")
+        if bool(self.key_file) == bool(self.key_env):
+            yield "key_file", "give exactly one of key_file and key_env"
+
+    def load_key_hex(self) -> str:
+        """The key as 64 hex digits, read now; ConfigError naming the key (key_file / key_env) when missing or malformed."""
+        import os
+
+        if self.key_file:
+            where, key = "key_file", "key_file"
+            try:
+                text = Path(self.key_file).expanduser().read_text(encoding="ascii").strip()
+            except (OSError, UnicodeDecodeError) as exc:
+                raise ConfigError("<signing>", key, f"cannot read {self.key_file!r}: {exc}") from None
+        else:
+            where, key = f"${self.key_env}", "key_env"
+            text = os.environ.get(self.key_env, "").strip()
+            if not text:
+                raise ConfigError("<signing>", key, f"environment variable {self.key_env!r} is not set or empty")
+        if len(text) != 64 or any(c not in "0123456789abcdefABCDEF" for c in text):
+            raise ConfigError("<signing>", key, f"{where} must hold 64 hexadecimal digits (32 bytes), got {len(text)} "
+                                                "characters")
+        return text.lower()
+
+    def link_signing(self) -> Any:
+        """The ``links.mavlink.Signing`` of this table (reads the key now)."""
+        from links.mavlink.link import Signing
+
+        return Signing(self.load_key_hex(), link_id=self.link_id, allow_unsigned=self.allow_unsigned)
+
+
+@section(doc="Plausibility gate of the obstacle tracks (control.obstacle_gate): what a mocap sample may claim.")
+class TracksConfig:
+    max_speed_mps: float = param(10.0, unit="m/s", range="(0, 1000]",
+                                 doc="fastest plausible body (per obstacle: obstacles.max_speed_mps)")
+    max_accel_mps2: float = param(20.0, unit="m/s^2", range="(0, 10000]",
+                                  doc="largest plausible acceleration (per obstacle: obstacles.max_accel_mps2)")
+    max_stamp_skew_s: float = param(0.25, unit="s", range="(0, 60]",
+                                    doc="a sample's stamp may disagree with its receive time by this much (offset-corrected)")
+    workspace_min_enu_m: tuple[float, float, float] = param((-100.0, -100.0, -10.0), unit="m",
+                                                            doc="lower corner of the box a sample must lie in")
+    workspace_max_enu_m: tuple[float, float, float] = param((100.0, 100.0, 100.0), unit="m",
+                                                            doc="upper corner of that box")
+    keep_in_margin_m: float = param(2.0, unit="m", range="[0, 1000]",
+                                    doc="with a keep-in region: the box is its bounding box grown by this")
+    position_tolerance_m: float = param(0.05, unit="m", range="(0, 10]", doc="noise allowance of the speed/accel tests")
+    trust_window: int = param(20, range="[1, 10000]", doc="samples over which the failure share is counted")
+    untrusted_share: float = param(0.5, range="(0, 1]", doc="failing share that makes a track untrusted (brake)")
+    reinit_samples: int = param(10, range="[2, 10000]",
+                                doc="consistent samples at a new place that re-initialise a track")
+    vertical_margin_m: float = param(0.3, unit="m", range="[0, 100]",
+                                     doc="bodies whose height interval misses the vehicle's by more are not rows")
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        for i, (lo, hi) in enumerate(zip(self.workspace_min_enu_m, self.workspace_max_enu_m)):
+            if not lo < hi:
+                yield f"workspace_max_enu_m[{i}]", f"{hi} must be above workspace_min_enu_m[{i}] = {lo}"
+
+    def gate_params(self, keep_in_min_max: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None) -> Any:
+        """``control.obstacle_gate.GateParams``: the bounds are ``keep_in_min_max`` (the mission's keep-in region's
+        bounding box, if it has one) grown by keep_in_margin_m, else the workspace box."""
+        from control.obstacle_gate import GateParams
+
+        lo, hi = self.workspace_min_enu_m, self.workspace_max_enu_m
+        if keep_in_min_max is not None:
+            m = self.keep_in_margin_m
+            lo = tuple(float(v) - m for v in keep_in_min_max[0])  # type: ignore[assignment]
+            hi = tuple(float(v) + m for v in keep_in_min_max[1])  # type: ignore[assignment]
+        return GateParams(max_speed_mps=self.max_speed_mps, max_accel_mps2=self.max_accel_mps2,
+                          max_stamp_skew_s=self.max_stamp_skew_s, bounds_min_enu_m=lo, bounds_max_enu_m=hi,
+                          position_tolerance_m=self.position_tolerance_m, trust_window=self.trust_window,
+                          untrusted_share=self.untrusted_share, reinit_samples=self.reinit_samples)
+
+
 @section(doc="Compensation of the autopilot's inner loops by the vehicle adapter (mission.vehicles).")
 class InnerLoopConfig:
     speed_lead_s: float = param(0.25, unit="s", range="[0, 5]",
@@ -659,6 +747,13 @@ class VehicleConfig:
                                     "(default: name)")
     failsafe: FailsafeConfig = param(FailsafeConfig(), doc="watchdogs")
     inner_loop: InnerLoopConfig = param(InnerLoopConfig(), doc="inner-loop compensation of the adapter")
+    signing: SigningConfig | None = param(None, doc="MAVLink 2 signing of this vehicle's link ([vehicles.signing])")
+    height_m: float | None = param(None, unit="m", range="(0, 100]",
+                                   doc="vertical extent (quadrotor: centred on its altitude; rovers: from the ground); "
+                                       "none: every obstacle is a row whatever its height")
+    source_change_after_s: float | None = param(None, unit="s", range="(0, 3600]",
+                                                doc="let the link's source address change after the locked one was "
+                                                    "silent this long (radios that re-enumerate); none: never")
 
     @property
     def body(self) -> str:
@@ -668,6 +763,9 @@ class VehicleConfig:
     def _check(self) -> Iterator[tuple[str, str]]:
         if self.backend == "mavsdk" and self.link == "sim":
             yield "backend", "'mavsdk' needs a MAVLink link ('sitl' or a URL), not link = 'sim'"
+        if self.signing is not None and self.backend == "mavsdk":
+            yield "signing", ("MAVLink signing is not available with backend = 'mavsdk' (the MAVSDK 4.x binding has "
+                              "no signing API): use backend = 'mavlink'")
         lim = self.limits
         if self.kind in ROVER_KINDS:
             if lim.v_min_mps <= 0.0:
@@ -777,6 +875,14 @@ class ObstacleConfig:
                         doc="scripted motion (sim.scripted.from_spec); 'none' only with source = 'zenoh'")
     estimator: str = param("auto", choices=("auto", "constant_velocity", "circle", "truth"),
                            doc="obstacle motion model of the tracker; truth (simulate only) bypasses the estimator")
+    max_speed_mps: float | None = param(None, unit="m/s", range="(0, 1000]",
+                                        doc="plausibility bound of this body's samples (none: tracks.max_speed_mps)")
+    max_accel_mps2: float | None = param(None, unit="m/s^2", range="(0, 10000]",
+                                         doc="plausibility bound (none: tracks.max_accel_mps2)")
+    height_m: float | None = param(None, unit="m", range="(0, 1000]",
+                                   doc="vertical extent (none: a column at every height, a row for every vehicle)")
+    vertical: str = param("ground", choices=("ground", "measured"),
+                          doc="ground: z in [0, height_m]; measured: the mocap z +- height_m / 2 (a flying body)")
 
     def _check(self) -> Iterator[tuple[str, str]]:
         if self.source == "scripted" and self.motion == "none":
@@ -849,6 +955,7 @@ class MissionConfig:
     obstacles: tuple[ObstacleConfig, ...] = param((), doc="[[obstacles]] array of tables")
     zenoh: ZenohConfig = param(ZenohConfig(), doc="Zenoh session of the mission app")
     app: AppConfig = param(AppConfig(), doc="flight sequence of the mission app")
+    tracks: TracksConfig = param(TracksConfig(), doc="plausibility gate of the obstacle tracks")
     source: str = field(default="<config>", compare=False, metadata={"internal": True})
 
     def _check(self) -> Iterator[tuple[str, str]]:
@@ -943,8 +1050,42 @@ def load_config(path: str | Path) -> MissionConfig:
     except UnicodeDecodeError as exc:
         raise ConfigError(str(path), "", f"not UTF-8 text (byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(path), "", f"TOML syntax error: {exc}") from None
+        key = _toml_error_key(raw.decode("utf-8"), exc)
+        what = str(exc)
+        if key and ("overwrite" in what or "twice" in what or "Duplicate" in what):
+            raise ConfigError(str(path), key, f"duplicate key {key!r} ({what})") from None
+        raise ConfigError(str(path), key, f"TOML syntax error: {exc}") from None
     return parse_config(data, source=str(path))
+
+
+_TOML_AT = re.compile(r"\(at line (\d+), column (\d+)\)")
+_TOML_TABLE = re.compile(r"^\s*\[\[?\s*([^\]]+?)\s*\]\]?")
+
+
+def _toml_error_key(text: str, exc: Exception) -> str:
+    """The dotted key a TOML error is about (tomllib names the line and column only): the key on that line,
+    prefixed by the table header above it; '' when the line holds no key (a syntax error elsewhere)."""
+    m = _TOML_AT.search(str(exc))
+    if m is None:
+        return ""
+    lines = text.splitlines()
+    n = int(m.group(1))
+    if not 1 <= n <= len(lines):
+        return ""
+    line = lines[n - 1]
+    head = _TOML_TABLE.match(line)
+    if head:
+        return head.group(1).replace(" ", "")  # "Cannot declare ('x',) twice": the table itself
+    key = line.split("=", 1)[0].strip() if "=" in line else ""
+    if not key or key.startswith("#"):
+        return ""
+    table = ""
+    for prev in reversed(lines[: n - 1]):
+        h = _TOML_TABLE.match(prev)
+        if h:
+            table = h.group(1).replace(" ", "")
+            break
+    return f"{table}.{key}" if table else key
 
 
 # --------------------------------------------------------------------------------------------------

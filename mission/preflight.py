@@ -33,8 +33,23 @@ def check_links(cfg: Any) -> list[Finding]:
     out: list[Finding] = []
     seen: dict[tuple[str, int], str] = {}
     rate = cfg.run.control_rate_hz
+    flown = [v for v in cfg.vehicles if v.link != "sim"]
     for i, v in enumerate(cfg.vehicles):
         k = f"vehicles[{i}]"
+        if v.link == "sim":
+            # `coneguard run` refuses a vehicle without a link; a case file (every vehicle 'sim') is for simulate
+            level = "error" if flown else "warning"
+            out.append(Finding(level, f"{k}.link", f"vehicle {v.name!r} has no link (link = 'sim'): `coneguard run` "
+                                                   "refuses it; give a MAVLink URL or 'sitl' (or fly the file with "
+                                                   "`coneguard simulate`)"))
+        signing = getattr(v, "signing", None)
+        if signing is not None:
+            from mission.config import ConfigError
+
+            try:
+                signing.load_key_hex()
+            except ConfigError as exc:
+                out.append(Finding("error", f"{k}.signing.{exc.key}", exc.detail))
         if v.link not in ("sim", "sitl"):
             try:
                 parse_url(v.link)
@@ -81,6 +96,19 @@ def check_links(cfg: Any) -> list[Finding]:
         if bodies.count(v.body) > 1:
             out.append(Finding("error", f"vehicles[{i}].mocap_body", f"{v.body!r} is also another body's name"))
     return out
+
+
+def link_failure_message(cfg: Any, vehicle_name: str, exc: BaseException, link: Any = None) -> str:
+    """The error of a vehicle whose link did not come up (a connect timeout), naming the config key and the URL:
+    ``vehicles[0].link = 'udpout://127.0.0.1:14999': no HEARTBEAT within 10 s (...)``. ``link``: the backend
+    object, whose link's ``silence_report()`` (links.mavlink) says what was heard."""
+    i, v = next((i, v) for i, v in enumerate(cfg.vehicles) if v.name == vehicle_name)
+    text = str(exc) or f"no HEARTBEAT within {cfg.app.connect_timeout_s:g} s (app.connect_timeout_s)"
+    report = ""
+    inner = getattr(link, "link", link)
+    if inner is not None and hasattr(inner, "silence_report"):
+        report = f" [{inner.silence_report()}]"
+    return f"vehicles[{i}].link = {v.link!r}: {type(exc).__name__}: {text}{report}"
 
 
 def format_findings(findings: list[Finding]) -> str:

@@ -153,8 +153,9 @@ class _DatagramProtocol(asyncio.DatagramProtocol):
         self.owner.on_data(data, (addr[0], addr[1]))
 
     def error_received(self, exc: Exception) -> None:
-        # ICMP port unreachable on loopback while the peer is not up yet: count, keep going.
+        # ICMP port unreachable on loopback while the peer is not up yet: count, keep going (and say it later).
         self.owner.errors += 1
+        self.owner.last_error = f"{type(exc).__name__}: {exc}"
 
 
 class UdpTransport(Transport):
@@ -162,6 +163,7 @@ class UdpTransport(Transport):
         self.url = url
         self.on_data = on_data
         self.errors = 0
+        self.last_error = ""
         self._tr: asyncio.DatagramTransport | None = None
         self.remote: Addr | None = (url.host, url.port) if url.scheme == "udpout" else None
 
