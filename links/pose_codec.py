@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, Sequence
@@ -217,18 +218,22 @@ def encode_pose_cdr(
     for name, values in (("t_s", (float(t_s),)), ("p_enu_m", p), ("q_wxyz", (w, x, y, z))):
         if not all(math.isfinite(c) for c in values):
             raise ValueError(f"encode_pose_cdr: {name} is not finite: {list(values)}")
-    ts = _typestore()
-    T = ts.types
     sec = math.floor(t_s)
     nanosec = min(int(round((t_s - sec) * 1e9)), 999_999_999)
-    msg = T[POSE_STAMPED](
-        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=int(sec), nanosec=nanosec), frame_id=frame_id),
-        pose=T["geometry_msgs/msg/Pose"](
-            position=T["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=p[2]),
-            orientation=T["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w),
-        ),
-    )
-    return bytes(ts.serialize_cdr(msg, POSE_STAMPED, little_endian=little_endian))
+    return _pose_stamped_cdr(int(sec), nanosec, frame_id, p, (x, y, z, w), little_endian)
+
+
+def _pose_stamped_cdr(sec: int, nanosec: int, frame_id: str, p: Sequence[float], q_xyzw: Sequence[float],
+                      little_endian: bool) -> bytes:
+    """PoseStamped in CDR (XCDR1, as ROS 2 / rosbags write it), packed directly: the layout is fixed, so one
+    struct.pack replaces the generic serializer (~0.3 ms per pose). Alignment is relative to the byte after
+    the 4-byte encapsulation header; the doubles start 8-aligned after the frame_id string."""
+    e = "<" if little_endian else ">"
+    name = frame_id.encode("utf-8") + b"\x00"
+    body = struct.pack(f"{e}iII", sec, nanosec, len(name)) + name
+    body += b"\x00" * (-len(body) % 8)
+    body += struct.pack(f"{e}7d", p[0], p[1], p[2], *q_xyzw)
+    return (b"\x00\x01\x00\x00" if little_endian else b"\x00\x00\x00\x00") + body
 
 
 def decode_pose_cdr(payload: bytes, body: str = "") -> PoseSample:
