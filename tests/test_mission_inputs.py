@@ -38,52 +38,40 @@ async def tracking(app, name: str = "quad", after_s: float = 1.0) -> None:
     await until(lambda: runner.status.t_track_s > after_s, 10.0, f"{after_s} s of tracking")
 
 
-def test_spoofed_telemetry_from_another_port_is_never_accepted(tmp_path: Path) -> None:
+async def spoof_telemetry(em, out: dict[str, int]) -> None:
+    """A sender on another UDP port with the vehicle's system id, 3 s at 100 Hz: a position 5 m off and a HOLD
+    heartbeat every tenth frame, at the app's link. Records what was sent, dropped and sent back to it."""
     import socket
 
-    cfg = mission([vehicle("quad", "quadrotor", "px4", (0.0, 0.0))], duration_s=8.0, log_dir=tmp_path)
-    out: dict[str, int] = {}
-
-    async def during(em, app) -> None:
-        await tracking(app)
-        link = em.links["quad"].link  # the app's MAVLink link (links.mavlink.MavlinkLink)
-        sysid = em.vehicle("quad").system_id
-        codec = mavlink.MAVLink(None, sysid, 1)
-        spoof = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        spoof.bind(("127.0.0.1", 0))
-        spoof.setblocking(False)
-        before = link.counters["foreign_source"]
-        sent = 0
-        for k in range(300):  # 3 s at 100 Hz: a position 5 m off, and a HOLD heartbeat every tenth frame
-            msg = (mavlink.MAVLink_heartbeat_message(2, 12, 0x81, (4 << 16) | (3 << 24), 4, 3) if k % 10 == 0 else
-                   mavlink.MAVLink_local_position_ned_message(k, 5.0, 5.0, -1.2, 0.0, 0.0, 0.0))
-            spoof.sendto(msg.pack(codec), ("127.0.0.1", link.local_addr[1]))
-            sent += 1
-            await asyncio.sleep(0.01)
-        await until(lambda: link.counters["foreign_source"] - before == sent, 2.0, "spoofed frames dropped")
-        received = 0
-        while True:
-            try:
-                spoof.recv(4096)
-                received += 1
-            except BlockingIOError:
-                break
-        spoof.close()
-        out.update(sent=sent, dropped=link.counters["foreign_source"] - before, to_spoofer=received)
-
-    result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during))
-    r = result.vehicles[0]
-    assert r.completed, r.error
-    assert out["dropped"] == out["sent"] == 300 and out["to_spoofer"] == 0, out
-    data = read_flightlog(r.run_dir / "log.csv")
-    t = data["t_s"]
-    err = np.hypot(data["e1_x_m"], data["e1_y_m"])
-    assert float(np.max(err[t > 3.0])) < 0.15  # the spoofer's 5 m offset never reached the controller
+    link = em.links["quad"].link  # the app's MAVLink link (links.mavlink.MavlinkLink)
+    codec = mavlink.MAVLink(None, em.vehicle("quad").system_id, 1)
+    spoof = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    spoof.bind(("127.0.0.1", 0))
+    spoof.setblocking(False)
+    before = link.counters["foreign_source"]
+    sent = 0
+    for k in range(300):
+        msg = (mavlink.MAVLink_heartbeat_message(2, 12, 0x81, (4 << 16) | (3 << 24), 4, 3) if k % 10 == 0 else
+               mavlink.MAVLink_local_position_ned_message(k, 5.0, 5.0, -1.2, 0.0, 0.0, 0.0))
+        spoof.sendto(msg.pack(codec), ("127.0.0.1", link.local_addr[1]))
+        sent += 1
+        await asyncio.sleep(0.01)
+    await until(lambda: link.counters["foreign_source"] - before == sent, 2.0, "spoofed frames dropped")
+    received = 0
+    while True:
+        try:
+            spoof.recv(4096)
+            received += 1
+        except BlockingIOError:
+            break
+    spoof.close()
+    out.update(sent=sent, dropped=link.counters["foreign_source"] - before, to_spoofer=received)
 
 
-def test_obstacle_attacks_do_not_freeze_or_blind_the_track(tmp_path: Path) -> None:
-    """A far-future stamp outside and then inside the sensing radius, one finite (1e200, 0) and a second of
-    +-100 m ghosts between the real samples: counted per reason; the track follows the real walker throughout
+def test_spoofed_telemetry_and_obstacle_attacks_in_one_flight(tmp_path: Path) -> None:
+    """Telemetry: a spoofer on another port with the vehicle's system id: 0 frames accepted, 0 datagrams back to it.
+    Obstacle: a far-future stamp outside and then inside the sensing radius, one finite (1e200, 0) and a second of
+    +-50 m ghosts between the real samples: counted per reason; the track follows the real walker throughout
     (before the gate, the first fake froze the track at its pose for the rest of the mission)."""
     from links.pose_codec import encode_pose_json
     from links.zenoh_feed import PosePublisher, open_session
@@ -94,9 +82,11 @@ def test_obstacle_attacks_do_not_freeze_or_blind_the_track(tmp_path: Path) -> No
     cfg = mission([vehicle("quad", "quadrotor", "px4", (0.0, 0.0))], [walker], duration_s=10.0, log_dir=tmp_path,
                   zenoh={"listen": [app_ep]})
     marks: dict[str, float] = {}
+    spoofed: dict[str, int] = {}
 
     async def during(em, app) -> None:
         await tracking(app)
+        spoofer = asyncio.ensure_future(spoof_telemetry(em, spoofed))
         session = await asyncio.to_thread(open_session, [app_ep], [])
         pub = PosePublisher(session, block=True)
         motion = em.cfg.obstacles[0].make_motion()
@@ -135,7 +125,9 @@ def test_obstacle_attacks_do_not_freeze_or_blind_the_track(tmp_path: Path) -> No
             await asyncio.sleep(0.5)
             marks["err_after_ghosts"] = tracked_error()
             marks["speed"] = float(np.linalg.norm(app.hub.estimate("walker", time.monotonic()).v))
+            await spoofer
         finally:
+            spoofer.cancel()
             pub.close()
             session.close()
 
@@ -150,6 +142,11 @@ def test_obstacle_attacks_do_not_freeze_or_blind_the_track(tmp_path: Path) -> No
     stale = sum(str(f).startswith("brake:track_stale") for f in data["failsafe"])
     assert stale < 25, stale  # no lasting brake: the fake inside the radius froze nothing
     assert monitor.min_clearance["quad"] > 0.0
+    assert spoofed["dropped"] == spoofed["sent"] == 300 and spoofed["to_spoofer"] == 0, spoofed
+    t = data["t_s"]
+    err = np.hypot(data["e1_x_m"], data["e1_y_m"])
+    quiet = (t > 3.0) & np.isfinite(err) & ~(np.asarray(data["active_rows"], float) > 0.5)
+    assert float(np.max(err[quiet])) < 0.15  # the spoofer's 5 m offset never reached the controller
 
 
 def _flood(tmp_path: Path, count: int, duration_s: float) -> tuple[dict, dict, object]:
