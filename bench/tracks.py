@@ -13,7 +13,7 @@ Per tracker and scene, in the same run:
   (median, p99, mean); the window-refit tracker re-fits inside ``estimate`` at most every 0.1 s (the hub's
   rate limit of today), so its median hides the fits and its mean does not: both are printed;
 * ``gated`` (µs): the hub's path (plausibility gate + recursive tracker, control.obstacle_gate.GatedTrack);
-* ``cpu_per_sample_us``: process CPU time of the whole scene / samples;
+* ``cpu_per_sample_us``: process CPU time spent in the tracker's calls (updates and queries) / samples;
 * accuracy after 5 s of warm-up: RMS and max error of position, velocity, acceleration against the truth.
 
 ``ratio`` = window-refit median per_sample / recursive median per_sample (and the same for means).
@@ -59,23 +59,25 @@ def run_scene(motion: Any, make: Callable[[], Any], duration_s: float, seed: int
     t, next_q = 0.0, 0.0
     upd, est, per = [], [], []
     errs: list[list[float]] = []
-    cpu0 = time.process_time()
+    cpu = 0.0
     n = 0
     while t < duration_s:
         t += rng.uniform(1 / 140, 1 / 100)
         p = np.asarray(motion.state(t)[0], float) + rng.normal(0, NOISE_M, 2)
-        a = time.perf_counter()
+        c0, a = time.process_time(), time.perf_counter()
         if gated:
             obj.offer(t, t, (float(p[0]), float(p[1]), 0.0))
         else:
             obj.update(t, p)
         cost = time.perf_counter() - a
+        cpu += time.process_time() - c0
         upd.append(cost)
         n += 1
         while next_q <= t:
-            b = time.perf_counter()
+            c1, b = time.process_time(), time.perf_counter()
             e = tracker.estimate(t + 0.005)
             dq = time.perf_counter() - b
+            cpu += time.process_time() - c1
             est.append(dq)
             cost += dq
             if t > 5.0:
@@ -84,7 +86,6 @@ def run_scene(motion: Any, make: Callable[[], Any], duration_s: float, seed: int
                              float(np.linalg.norm(e.a - at))])
             next_q += QUERY_PERIOD_S
         per.append(cost)
-    cpu = time.process_time() - cpu0
     E = np.asarray(errs)
     acc = {f"{k}_{s}": float(f(E[:, i])) for i, k in enumerate(("pos_m", "vel_mps", "acc_mps2"))
            for s, f in (("rms", lambda c: np.sqrt(np.mean(c**2))), ("max", np.max))}
