@@ -19,8 +19,8 @@ How it maps onto MAVSDK, and what to know (MAVLINK.md, pitfalls 2, 3, 8, 11):
   watchdogs must brake/hold explicitly; do not rely on the autopilot's setpoint-loss failsafe.
 * ``offboard.start()`` fails locally with NO_SETPOINT_SET unless a ``set_*`` was called first.
 * Acceleration with a held altitude: MAVSDK has no per-axis mask (``set_acceleration_ned`` is
-  0xC3F, accel only), so :meth:`MavsdkVehicle.send_accel_setpoint_enu` with ``z_enu_m`` closes
-  an altitude PD loop here (``links.vehicle_link.altitude_hold_accel_enu``) on the latest telemetry.
+  0xC3F, accel only), so the app's quadrotor adapter gives the vertical acceleration of its altitude
+  loop (``links.vehicle_link.altitude_hold_accel_enu``); :meth:`MavsdkVehicle.send_setpoint` only converts.
 * Flight modes are MAVSDK's FlightMode names mapped to the PX4 names of ``links.mavlink.modes``.
 """
 
@@ -38,8 +38,12 @@ from links.vehicle_link import (
     TAKEOFF_DONE_FRACTION,
     TAKEOFF_TIMEOUT_MARGIN_S,
     TAKEOFF_TIMEOUT_PER_M_S,
+    AccelSetpoint,
     LandedState,
+    Setpoint,
+    SpeedYawRateSetpoint,
     Telemetry,
+    VelocitySetpoint,
     altitude_hold_accel_enu,
 )
 
@@ -403,14 +407,50 @@ class MavsdkVehicle:
         self.setpoints_sent += 1
         self.last_setpoint_mono_s = self._clock()
 
+    def send_setpoint(self, sp: Setpoint) -> None:
+        """A typed ENU setpoint (links.vehicle_link) as its MAVSDK offboard call, converted once with
+        links.frames (ENU -> NED); the one place this backend maps setpoints. Non-blocking.
+
+        ==================================  ==========================================================
+        setpoint                            MAVSDK call
+        ==================================  ==========================================================
+        AccelSetpoint with a_up_mps2        set_acceleration_ned(n, e, -a_up) (mask 0xC3F)
+        AccelSetpoint with z_enu_m          refused: MAVSDK has no per-axis mask; the adapter gives a_up
+        VelocitySetpoint                    set_velocity_ned(n, e, d, yaw) (0x9C7: MAVSDK always sends a
+                                            yaw; without one the current heading is held)
+        SpeedYawRateSetpoint                set_velocity_body(speed, 0, 0, yawspeed NED in deg/s)
+        ==================================  ==========================================================
+        """
+        from mavsdk.plugins.offboard import AccelerationNed, VelocityBodyYawspeed, VelocityNedYaw
+
+        t = type(sp)
+        if t is AccelSetpoint:
+            if sp.z_enu_m is not None:
+                raise ValueError("MAVSDK has no 'acceleration x, y + position z' setpoint: send a_up_mps2 (the "
+                                 "adapter's altitude loop, links.vehicle_link.altitude_hold_accel_enu)")
+            n, e, d = frames.enu_to_ned((sp.ax_enu_mps2, sp.ay_enu_mps2, sp.a_up_mps2 or 0.0)).tolist()
+            self._offboard_call("set_acceleration_ned", AccelerationNed(n, e, d))
+        elif t is VelocitySetpoint:
+            yaw = sp.yaw_enu_rad
+            if yaw is None:
+                yaw = self.telemetry().yaw_enu_rad
+                if not math.isfinite(yaw):
+                    yaw = math.pi / 2  # north, until attitude arrives
+            n, e, d = frames.enu_to_ned((sp.vx_enu_mps, sp.vy_enu_mps, sp.vz_enu_mps)).tolist()
+            self._offboard_call("set_velocity_ned", VelocityNedYaw(n, e, d, math.degrees(frames.yaw_enu_to_ned(yaw))))
+        elif t is SpeedYawRateSetpoint:
+            yawspeed_deg_s = math.degrees(frames.yaw_rate_enu_to_ned(sp.yaw_rate_enu_radps))
+            self._offboard_call("set_velocity_body", VelocityBodyYawspeed(float(sp.speed_mps), 0.0, 0.0, yawspeed_deg_s))
+        else:
+            raise ValueError(f"{type(sp).__name__} has no MAVSDK form (a model input goes to the perfect autopilot only)")
+
+    # convenience forms (scripts, tests): each builds one typed setpoint
     async def send_accel_setpoint_enu(self, a_enu_mps2: Sequence[float], z_enu_m: float | None = None) -> None:
         """Acceleration setpoint (u = υ̇ of Eq. sys), sent as set_acceleration_ned (mask 0xC3F).
 
-        With ``z_enu_m`` the z acceleration comes from the altitude PD loop (see module docstring);
-        a 3-vector's z component is then replaced.
+        With ``z_enu_m`` the z acceleration comes from the altitude PD loop on the latest telemetry
+        (:func:`links.vehicle_link.altitude_hold_accel_enu`); a 3-vector's z component is then replaced.
         """
-        from mavsdk.plugins.offboard import AccelerationNed
-
         a = [float(c) for c in a_enu_mps2]
         if len(a) not in (2, 3) or not all(math.isfinite(c) for c in a):
             raise ValueError(f"a_enu_mps2 must be 2 or 3 finite components, got {a}")
@@ -420,33 +460,18 @@ class MavsdkVehicle:
                 raise ValueError(f"z_enu_m is not finite ({z_enu_m})")
             tel = self.telemetry()
             az = altitude_hold_accel_enu(z_enu_m, tel.p_enu_m[2], tel.v_enu_mps[2])
-        n, e, d = frames.enu_to_ned([a[0], a[1], az])
-        self._offboard_call("set_acceleration_ned", AccelerationNed(float(n), float(e), float(d)))
+        self.send_setpoint(AccelSetpoint(a[0], a[1], a_up_mps2=az))
 
     async def send_velocity_setpoint_enu(self, v_enu_mps: Sequence[float], yaw_enu_rad: float | None = None) -> None:
         """set_velocity_ned (mask 0x9C7: MAVSDK always sends a yaw; without one, the current yaw is held)."""
-        from mavsdk.plugins.offboard import VelocityNedYaw
-
         v = [float(c) for c in v_enu_mps]
         if len(v) not in (2, 3) or not all(math.isfinite(c) for c in v):
             raise ValueError(f"v_enu_mps must be 2 or 3 finite components, got {v}")
-        if yaw_enu_rad is None:
-            yaw_enu_rad = self.telemetry().yaw_enu_rad
-            if not math.isfinite(yaw_enu_rad):
-                yaw_enu_rad = math.pi / 2  # north, until attitude arrives
-        n, e, d = frames.enu_to_ned(v if len(v) == 3 else [v[0], v[1], 0.0])
-        yaw_deg = math.degrees(frames.yaw_enu_to_ned(yaw_enu_rad))
-        self._offboard_call("set_velocity_ned", VelocityNedYaw(float(n), float(e), float(d), yaw_deg))
+        self.send_setpoint(VelocitySetpoint(v[0], v[1], v[2] if len(v) == 3 else 0.0, yaw_enu_rad))
 
     async def send_body_velocity_setpoint(self, forward_mps: float, yaw_rate_enu_radps: float) -> None:
         """set_velocity_body (BODY_NED, mask 0x5C7): forward speed + yaw rate."""
-        from mavsdk.plugins.offboard import VelocityBodyYawspeed
-
-        for name, value in (("forward_mps", forward_mps), ("yaw_rate_enu_radps", yaw_rate_enu_radps)):
-            if not math.isfinite(value):
-                raise ValueError(f"body velocity setpoint: {name} = {value} is not finite")
-        yawspeed_deg_s = math.degrees(frames.yaw_rate_enu_to_ned(yaw_rate_enu_radps))
-        self._offboard_call("set_velocity_body", VelocityBodyYawspeed(float(forward_mps), 0.0, 0.0, yawspeed_deg_s))
+        self.send_setpoint(SpeedYawRateSetpoint(float(forward_mps), float(yaw_rate_enu_radps)))
 
 
 class _Now:

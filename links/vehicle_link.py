@@ -3,12 +3,18 @@
 Everything here is in the ENU world frame (x east, y north, z up, yaw counter-clockwise from
 east), SI units; the backends convert to NED with :mod:`links.frames`.
 
-Setpoint semantics (DESIGN.md, "Vehicle → setpoint mapping"):
+Setpoints are typed and in ENU (:data:`Setpoint`); each backend maps them to its wire format in one
+place (``links.mavlink.Vehicle.send_setpoint``: SET_POSITION_TARGET_LOCAL_NED through links.frames;
+``links.mavsdk_backend.MavsdkVehicle.send_setpoint``: its offboard calls; the perfect autopilot of
+``sim.perfect_autopilot``: the model input itself):
 
-* :meth:`VehicleLink.send_accel_setpoint_enu` — planar acceleration a = υ̇ (the input u of
-  Eq. sys for the altitude-held quadrotor) plus, optionally, a z position to hold.
-* :meth:`VehicleLink.send_velocity_setpoint_enu` — a velocity vector (PX4 rovers steer to it).
-* :meth:`VehicleLink.send_body_velocity_setpoint` — forward speed + yaw rate (ArduRover GUIDED).
+* :class:`AccelSetpoint` — planar acceleration a = υ̇ (the input u of Eq. sys for the altitude-held
+  quadrotor) plus either an altitude to hold (autopilots that mix per axis: PX4) or the vertical
+  acceleration itself (accel-only autopilots: ArduCopter GUIDED, MAVSDK; the adapter closes the
+  altitude loop, :func:`altitude_hold_accel_enu`).
+* :class:`VelocitySetpoint` — a velocity vector, optionally with a heading (PX4 rovers steer to it; brakes).
+* :class:`SpeedYawRateSetpoint` — forward speed + yaw rate (ArduRover GUIDED).
+* :class:`ModelInputSetpoint` — the paper's input u* itself (only the perfect-autopilot backend).
 
 Streaming: the MAVLink backend sends exactly one message per call; the app owns the rate.
 The MAVSDK backend additionally re-sends the last setpoint at 20 Hz by itself (MAVSDK does that
@@ -22,7 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from typing import Protocol, Sequence, runtime_checkable
+from typing import Protocol, Sequence, Union, runtime_checkable
 
 
 class LandedState(str, Enum):
@@ -56,6 +62,8 @@ class Telemetry:
         landed_state: from EXTENDED_SYS_STATE.
         t_position_mono_s, t_attitude_mono_s, t_heartbeat_mono_s, t_landed_mono_s: receive times.
         time_boot_ms: autopilot time of the position message (0 if unknown).
+        steer_rad: front-wheel steering angle (Ackermann delta3) when the vehicle reports it (NaN: not
+            reported; the Ackermann adapter then estimates it).
     """
 
     p_enu_m: tuple[float, float, float] = _NAN3
@@ -71,6 +79,7 @@ class Telemetry:
     t_heartbeat_mono_s: float = -math.inf
     t_landed_mono_s: float = -math.inf
     time_boot_ms: int = 0
+    steer_rad: float = math.nan
 
     @property
     def has_position(self) -> bool:
@@ -111,6 +120,76 @@ def altitude_hold_accel_enu(
     return max(-max_accel_mps2, min(max_accel_mps2, az))
 
 
+def _check_finite(what: str, **values: float | None) -> None:
+    for name, v in values.items():
+        if v is not None and not math.isfinite(v):
+            raise ValueError(f"{what}.{name} = {v!r} is not finite; refusing to send it as a setpoint")
+
+
+@dataclass(frozen=True, slots=True)
+class AccelSetpoint:
+    """Planar acceleration (ENU, m/s^2) with the vertical axis given as exactly one of: an altitude to
+    hold (``z_enu_m``, ENU up) or a vertical acceleration (``a_up_mps2``); neither: a_up = 0."""
+
+    ax_enu_mps2: float
+    ay_enu_mps2: float
+    z_enu_m: float | None = None
+    a_up_mps2: float | None = None
+    purpose: str = "track"
+
+    def __post_init__(self) -> None:
+        _check_finite("AccelSetpoint", ax_enu_mps2=self.ax_enu_mps2, ay_enu_mps2=self.ay_enu_mps2,
+                      z_enu_m=self.z_enu_m, a_up_mps2=self.a_up_mps2)
+        if self.z_enu_m is not None and self.a_up_mps2 is not None:
+            raise ValueError("AccelSetpoint: give z_enu_m (altitude hold) or a_up_mps2, not both")
+
+
+@dataclass(frozen=True, slots=True)
+class VelocitySetpoint:
+    """Velocity vector (ENU, m/s), optionally with a heading to point at (ENU yaw, rad)."""
+
+    vx_enu_mps: float
+    vy_enu_mps: float
+    vz_enu_mps: float = 0.0
+    yaw_enu_rad: float | None = None
+    purpose: str = "track"
+
+    def __post_init__(self) -> None:
+        _check_finite("VelocitySetpoint", vx_enu_mps=self.vx_enu_mps, vy_enu_mps=self.vy_enu_mps,
+                      vz_enu_mps=self.vz_enu_mps, yaw_enu_rad=self.yaw_enu_rad)
+
+
+@dataclass(frozen=True, slots=True)
+class SpeedYawRateSetpoint:
+    """Forward speed along the body x axis (m/s) and yaw rate about up (ENU, counter-clockwise, rad/s)."""
+
+    speed_mps: float
+    yaw_rate_enu_radps: float
+    purpose: str = "track"
+
+    def __post_init__(self) -> None:
+        _check_finite("SpeedYawRateSetpoint", speed_mps=self.speed_mps, yaw_rate_enu_radps=self.yaw_rate_enu_radps)
+
+
+@dataclass(frozen=True, slots=True)
+class ModelInputSetpoint:
+    """The model input u* of the paper's native model (u1, u2 in the model's units), applied as it is."""
+
+    u1: float
+    u2: float
+    purpose: str = "track"
+
+    def __post_init__(self) -> None:
+        _check_finite("ModelInputSetpoint", u1=self.u1, u2=self.u2)
+
+
+Setpoint = Union[AccelSetpoint, VelocitySetpoint, SpeedYawRateSetpoint, ModelInputSetpoint]
+
+#: The name of each setpoint type in logs (``sp_kind`` = ``<kind>/<purpose>``).
+SETPOINT_KIND: dict[type, str] = {AccelSetpoint: "accel", VelocitySetpoint: "velocity",
+                                  SpeedYawRateSetpoint: "speed_yaw_rate", ModelInputSetpoint: "model_input"}
+
+
 @runtime_checkable
 class VehicleLink(Protocol):
     """What the mission app needs from a vehicle backend (MAVLink: ``links.mavlink.Vehicle``,
@@ -140,11 +219,9 @@ class VehicleLink(Protocol):
         OFFBOARD without a live setpoint stream; MAVSDK refuses locally with NO_SETPOINT_SET).
         """
 
-    async def send_accel_setpoint_enu(self, a_enu_mps2: Sequence[float], z_enu_m: float | None = None) -> None: ...
-
-    async def send_velocity_setpoint_enu(self, v_enu_mps: Sequence[float], yaw_enu_rad: float | None = None) -> None: ...
-
-    async def send_body_velocity_setpoint(self, forward_mps: float, yaw_rate_enu_radps: float) -> None: ...
+    def send_setpoint(self, sp: Setpoint) -> None:
+        """Put one typed ENU setpoint on the wire (never blocks). Raises ValueError for a type this backend
+        cannot express (e.g. a ModelInputSetpoint to a real autopilot)."""
 
     def telemetry(self) -> Telemetry:
         """The latest snapshot (never blocks)."""

@@ -652,8 +652,9 @@ class VehicleConfig:
     reference: ReferenceConfig = param(REQUIRED, doc="reference trajectory")
     disturbance: DisturbanceConfig = param(DisturbanceConfig(), doc="truth disturbance and noise")
     safety: SafetyConfig | None = param(None, doc="per-vehicle override of [safety] (keys not given inherit it)")
-    backend: str = param("mavlink", choices=("mavlink", "mavsdk"),
-                         doc="vehicle link backend: coneguard's asyncio MAVLink, or MAVSDK (PX4 quadrotors)")
+    backend: str = param("mavlink", choices=("mavlink", "mavsdk", "perfect"),
+                         doc="vehicle link backend: coneguard's asyncio MAVLink, MAVSDK (PX4 quadrotors), or the "
+                             "in-process perfect autopilot (u* applied to the true model; tests, dry runs)")
     system_id: int = param(0, range="[0, 255]", doc="autopilot system id on the link (0: the first autopilot heard)")
     mocap_body: str = param("", doc="own mocap body: excluded from its obstacles, an obstacle for the others "
                                     "(default: name)")

@@ -196,71 +196,118 @@ def _json_default(obj: Any) -> Any:
     return repr(obj)
 
 
+class RowLayout:
+    """A fixed log row: numeric columns held in a preallocated float64 buffer, then a few text columns.
+
+    :meth:`encode` formats the whole row with one precompiled ``%``-format (9 significant digits, the
+    monotonic-clock columns with microseconds), so a tick costs one C-level format call, not a dict per row.
+    Non-finite values come out as ``nan`` / ``inf`` (read back as floats); booleans are stored as 0.0 / 1.0.
+    """
+
+    def __init__(self, numeric: Sequence[str], text: Sequence[str] = ()) -> None:
+        cols = tuple(numeric) + tuple(text)
+        if len(set(cols)) != len(cols):
+            dup = sorted({c for c in cols if cols.count(c) > 1})
+            raise ValueError(f"duplicate flight-log columns: {dup}")
+        self.numeric = tuple(numeric)
+        self.text = tuple(text)
+        self.columns = cols
+        self._index = {c: i for i, c in enumerate(self.numeric)}
+        fmts = ["%.6f" if c in CLOCK_COLUMNS else "%.9g" for c in self.numeric] + ["%s"] * len(self.text)
+        self._fmt = ",".join(fmts) + "\n"
+
+    def index(self, name: str) -> int:
+        """Position of a numeric column in the buffer."""
+        try:
+            return self._index[name]
+        except KeyError:
+            raise KeyError(f"{name!r} is not a numeric column of this log") from None
+
+    def buffer(self) -> np.ndarray:
+        return np.full(len(self.numeric), np.nan)
+
+    def encode(self, values: np.ndarray, texts: Sequence[str] = ()) -> bytes:
+        """One complete CSV line from the numeric buffer and the text values (in :attr:`text` order)."""
+        return (self._fmt % (*values.tolist(), *map(_text, texts))).encode("utf-8")
+
+
+def _text(value: Any) -> str:
+    s = "" if value is None else str(value)
+    if "," in s or '"' in s or "\n" in s or "\r" in s:
+        return '"' + s.replace('"', '""') + '"'  # CSV quoting (RFC 4180)
+    return s
+
+
+#: Columns on the local monotonic clock (large values): written with microseconds, not 9 digits.
+CLOCK_COLUMNS = frozenset({"t_mono_s", "sent_s", "sample_t_s", "sample_recv_s"})
+
+
 class BodyColumns(NamedTuple):
-    """The log columns of one obstacle body (formatted once per vehicle, not per tick)."""
+    """The measurement columns of one obstacle body (the filter's h/on/recovering come from the control step)."""
 
     x: str
     y: str
     vx: str
     vy: str
     r: str
-    h: str
     clearance: str
-    on: str
     age: str
 
     @classmethod
     def of(cls, body: str) -> "BodyColumns":
-        return cls(f"obs_{body}_x_m", f"obs_{body}_y_m", f"obs_{body}_vx_mps", f"obs_{body}_vy_mps", f"obs_{body}_r_m",
-                   f"h_{body}", f"clearance_{body}_m", f"on_{body}", f"age_{body}_s")
+        return cls(f"obs_{body}_x_m", f"obs_{body}_y_m", f"obs_{body}_vx_mps", f"obs_{body}_vy_mps",
+                   f"obs_{body}_r_m", f"clearance_{body}_m", f"age_{body}_s")
 
 
 def state_columns(state_names: Iterable[str]) -> tuple[str, ...]:
     return tuple(f"state_{n}" for n in state_names)
 
 
-def columns_for(state_names: Iterable[str], bodies: Iterable[str]) -> list[str]:
-    """The columns of a vehicle's log: :data:`BASE_COLUMNS`, its native state, then 9 per obstacle body."""
-    cols = list(BASE_COLUMNS)
-    cols += state_columns(state_names)
+def vehicle_layout(state_names: Sequence[str], bodies: Sequence[str]) -> RowLayout:
+    """The one log schema of a vehicle (flight.csv, log.csv of the app and of `coneguard simulate`).
+
+    Numeric columns: the control step's record (:func:`control.step.record_columns`: reference, errors,
+    S, u_smc, u*, filter summary, dt and telemetry age, native state, h/on/recovering per body), then
+    :data:`APP_COLUMNS`, then :class:`BodyColumns` per body; text columns: :data:`TEXT_COLUMNS`.
+    """
+    from control.step import record_columns
+
+    numeric = list(record_columns(state_names, bodies)) + list(APP_COLUMNS)
     for b in bodies:
-        cols += BodyColumns.of(b)
-    return cols
+        numeric += BodyColumns.of(b)
+    return RowLayout(numeric, TEXT_COLUMNS)
 
 
-#: Columns every vehicle log has. The first block is the log contract of mission.simulate.write_log
-#: (read by mission.plots and mission.metrics); the rest is what only a real flight has (timings,
-#: setpoint on the wire, autopilot mode, failsafe). ENU world frame, SI units, times in seconds.
-BASE_COLUMNS: tuple[str, ...] = (
-    # -- shared with coneguard simulate
-    "t_s",             # mission time: seconds since the reference clock started (NaN before)
-    "p_x_m", "p_y_m",  # p (Eq. eqn: sys)
-    "p_ref_x_m", "p_ref_y_m", "v_ref_x_mps", "v_ref_y_mps",
-    "e1_x_m", "e1_y_m",          # e1 = p_ref - p
-    "e2_x_mps", "e2_y_mps",      # e2 = p_ref_dot - upsilon
-    "S_x", "S_y",                # sliding variable
-    "u_smc_1", "u_smc_2",        # nominal SMC input (eqn:control_law_simplified)
-    "u_1", "u_2",                # filtered input u* (eq:main_qp_tv) that went out
-    "status",                    # safety filter status (solved, fallback_*)
-    "fallback", "min_h", "clearance_m", "active_rows", "qp_iterations", "correction", "slack_max",
-    "barrier_active",            # an obstacle row on, or the filter changed u
-    "lambda", "robot_radius_m",
-    # -- mission app only
+def columns_for(state_names: Iterable[str], bodies: Iterable[str]) -> list[str]:
+    """The column names of :func:`vehicle_layout`."""
+    return list(vehicle_layout(tuple(state_names), tuple(bodies)).columns)
+
+
+#: What a real flight adds to the control step's record (ENU world frame, SI units, times in seconds).
+#: `coneguard simulate` fills them with its own equivalents (tick = k, t_mono_s = t, no jitter).
+APP_COLUMNS: tuple[str, ...] = (
     "tick",            # control tick index since the vehicle's control loop started
     "t_mono_s",        # monotonic clock at the tick start
-    "phase",           # flight sequence phase (prestream, offboard, track, stop, ...)
     "jitter_s",        # tick start - scheduled deadline
     "period_s",        # time since the previous tick start
+    "skipped",         # deadlines skipped just before this tick (the loop overran)
     "compute_us",      # tick work: telemetry -> state -> SMC -> QP -> setpoint sent
-    "qp_us",           # of which the safety filter
-    "tel_age_s",       # age of the position telemetry used
     "sample_age_s",    # age of the newest mocap sample used (local receive time -> tick start)
     "sample_t_s",      # its stamp (sender clock)
     "sample_recv_s",   # its arrival (monotonic clock)
     "sent_s",          # monotonic clock when the tick's setpoint had been sent (on the wire)
-    "v_x_mps", "v_y_mps", "alt_m", "yaw_rad",
+    "alt_m", "yaw_rad", "armed",
+    "clearance_m",     # smallest measured clearance over the bodies (NaN if none seen)
+    # the setpoint that went out, typed and in ENU (links.vehicle_link); fields a kind does not use are NaN
+    "sp_ax_mps2", "sp_ay_mps2", "sp_aup_mps2", "sp_z_m", "sp_vx_mps", "sp_vy_mps", "sp_vup_mps",
+    "sp_speed_mps", "sp_yaw_rate_radps", "sp_yaw_rad",
+)
+
+#: Text columns (at the end of every row).
+TEXT_COLUMNS: tuple[str, ...] = (
+    "status",          # safety filter status (solved, fallback_*, backup, ...); empty when no step ran
+    "phase",           # flight sequence phase (prestream, offboard, track, stop, ...)
+    "sp_kind",         # setpoint type and purpose, e.g. accel/track, velocity/brake
+    "mode", "failsafe",
     "nearest",         # body of the smallest clearance
-    "sp_kind", "sp_frame", "sp_mask",
-    "sp_x", "sp_y", "sp_z", "sp_vx", "sp_vy", "sp_vz", "sp_afx", "sp_afy", "sp_afz", "sp_yaw_rate",
-    "mode", "armed", "failsafe",
 )

@@ -12,7 +12,7 @@ import math
 import sys
 from typing import Callable, Sequence, TextIO
 
-from mission.app import VehicleStatus
+from mission.observers import VehicleStatus
 
 #: Refresh of the rich table (Hz) and the period of plain status lines (s).
 REFRESH_HZ = 4.0

@@ -22,7 +22,6 @@ computed on the estimated tracks.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 from dataclasses import dataclass
@@ -34,20 +33,17 @@ from numpy.typing import NDArray
 
 from control.cbf import ObstacleSet, c3bf_value
 from control.models import PlanarModel
-from control.safety import InputBox, SafetyFilter
-from control.smc import SlidingModeController
+from control.step import SLACK_TOL, ControlStep, record_columns
+from links.pose_codec import PoseSample
 from mission.config import MissionConfig, MocapConfig, RunConfig, VehicleConfig, load_config
 from mission.metrics import compute_metrics
-from sim.physics import Disturbance, SinusoidDisturbance, rk4_step
+from mission.tracks import BodySpec, ObstacleHub
+from sim.physics import Disturbance, SinusoidDisturbance
+from sim.plant import Plant, substeps
 from sim.scripted import ObstacleMotion, motion_states
 
 Array = NDArray[np.float64]
 
-#: Slack and correction thresholds below which a QP row / correction counts as inactive.
-SLACK_TOL = 1e-6
-CORRECTION_TOL = 1e-6
-#: Where a track without any sample yet is placed (far beyond every sensing radius).
-UNSEEN_M = 1e6
 
 
 # --------------------------------------------------------------------------------------------------
@@ -78,7 +74,11 @@ class Episode:
 
 @dataclass
 class SimResult:
-    """Arrays of a batch of B episodes over T control ticks and M obstacles (padded with NaN)."""
+    """Arrays of a batch of B episodes over T control ticks and M obstacles (padded with NaN).
+
+    ``records`` (B, T, C) holds every tick's control-step record (control.step, columns ``columns``); the
+    named fields below are views of it, beside the ground truth that only a simulation has.
+    """
 
     kind: str
     state_names: tuple[str, ...]
@@ -87,41 +87,114 @@ class SimResult:
     robot_radius_m: float
     lambda_: float
     control_rate_hz: float
+    columns: tuple[str, ...]  # of records (the obstacle columns of the widest episode)
+    records: Array            # (B, T, C) control-step records
+    status: NDArray[np.str_]  # (B, T)
     t: Array                  # (T,)
     x: Array                  # (B, T, n) true native state at the tick
-    p_ref: Array              # (T, 2)
-    v_ref: Array              # (T, 2)
-    e1: Array                 # (B, T, 2) on the measured state (what the controller used)
-    e2: Array
-    S: Array
     e1_true: Array            # (B, T, 2) p_ref - true p (the tracking error that is scored)
-    u_smc: Array              # (B, T, 2)
-    u: Array                  # (B, T, 2) u* applied over [t, t + dt)
-    status: NDArray[np.str_]  # (B, T)
-    ok: NDArray[np.bool_]     # (B, T) QP solved and verified
-    fallback: NDArray[np.bool_]
-    iterations: NDArray[np.int64]
-    slack_max: Array          # (B, T)
-    correction: Array         # (B, T) ||u* - u_smc||
-    active_rows: NDArray[np.int64]   # (B, T) rows binding at the solution (obstacle + soft)
-    on: NDArray[np.bool_]     # (B, T, M) obstacle row switched on by the activation rule
-    recovering: NDArray[np.bool_]  # (B, T, M) row enforced by the recovery barrier instead of the C3BF
-    h: Array                  # (B, T, M) filter's C3BF value on the estimated tracks (NaN if absent)
-    min_h: Array              # (B, T) filter's min h (+inf without obstacles)
     h_true: Array             # (B, T, M) C3BF value with the true obstacle state
     clearance: Array          # (B, T, M) min over the physics steps of [t, t + dt) of the true clearance
     obs_p: Array              # (B, T, M, 2) true obstacle positions at the tick
+    obs_v: Array              # (B, T, M, 2) true obstacle velocities at the tick
     obs_est_p: Array          # (B, T, M, 2) estimated obstacle positions used by the filter
     d_max: Array              # (B, T) max over the tick's physics steps of ||d||_inf (check of the bound)
+
+    def col(self, name: str) -> Array:
+        """(B, T) view of one record column."""
+        return self.records[..., self.columns.index(name)]
+
+    def _pair(self, a: str, b: str) -> Array:
+        i = self.columns.index(a)
+        assert self.columns[i + 1] == b
+        return self.records[..., i:i + 2]
 
     @property
     def batch(self) -> int:
         return self.x.shape[0]
 
     @property
+    def p_ref(self) -> Array:
+        return self._pair("p_ref_x_m", "p_ref_y_m")[0]
+
+    @property
+    def v_ref(self) -> Array:
+        return self._pair("v_ref_x_mps", "v_ref_y_mps")[0]
+
+    @property
+    def e1(self) -> Array:
+        """(B, T, 2) on the measured state (what the controller used)."""
+        return self._pair("e1_x_m", "e1_y_m")
+
+    @property
+    def e2(self) -> Array:
+        return self._pair("e2_x_mps", "e2_y_mps")
+
+    @property
+    def S(self) -> Array:
+        return self._pair("S_x", "S_y")
+
+    @property
+    def u_smc(self) -> Array:
+        return self._pair("u_smc_1", "u_smc_2")
+
+    @property
+    def u(self) -> Array:
+        """(B, T, 2) u* applied over [t, t + dt)."""
+        return self._pair("u_1", "u_2")
+
+    @property
+    def ok(self) -> NDArray[np.bool_]:
+        return self.col("ok") > 0.5
+
+    @property
+    def fallback(self) -> NDArray[np.bool_]:
+        return self.col("fallback") > 0.5
+
+    @property
+    def iterations(self) -> NDArray[np.int64]:
+        return self.col("qp_iterations").astype(np.int64)
+
+    @property
+    def slack_max(self) -> Array:
+        return self.col("slack_max")
+
+    @property
+    def correction(self) -> Array:
+        return self.col("correction")
+
+    @property
+    def active_rows(self) -> NDArray[np.int64]:
+        return self.col("active_rows").astype(np.int64)
+
+    @property
+    def min_h(self) -> Array:
+        return self.col("min_h")
+
+    def _obstacle_cols(self, prefix: str) -> Array:
+        m = self.obstacle_radius_m.shape[1]
+        first = len(self.columns) - 3 * m
+        return self.records[..., first:].reshape(self.records.shape[:2] + (m, 3))[..., ("h", "on", "rec").index(prefix)]
+
+    @property
+    def on(self) -> NDArray[np.bool_]:
+        """(B, T, M) obstacle row switched on by the activation rule."""
+        return self._obstacle_cols("on") > 0.5
+
+    @property
+    def recovering(self) -> NDArray[np.bool_]:
+        """(B, T, M) row enforced by the recovery barrier instead of the C3BF."""
+        return self._obstacle_cols("rec") > 0.5
+
+    @property
+    def h(self) -> Array:
+        """(B, T, M) the filter's C3BF value on the estimated tracks (NaN if absent)."""
+        return self._obstacle_cols("h")
+
+    @property
     def barrier_active(self) -> NDArray[np.bool_]:
         """(B, T): an obstacle row is on, or some row changed the input (the filter was not transparent)."""
-        return self.on.any(axis=-1) | (self.correction > CORRECTION_TOL)
+        return self.col("barrier_active") > 0.5
 
     @property
     def min_clearance(self) -> Array:
@@ -154,58 +227,55 @@ def _truth_grid(episodes: Sequence[Episode], t_s: Array, m: int) -> tuple[Array,
     return out[0], out[1], out[2]
 
 
-class _TruthTrack:
-    """Bypass of the estimator (``estimator = "truth"``): the exact scripted state."""
-
-    def __init__(self, motion: ObstacleMotion, radius_m: float) -> None:
-        self.motion = motion
-        self.radius_m = radius_m
-
-    def update(self, t_s: float, p: Array) -> None:
-        pass
-
-    def estimate(self, t_s: float) -> tuple[Array, Array, Array]:
-        p, v, a = self.motion.state(t_s)
-        return np.asarray(p, float), np.asarray(v, float), np.asarray(a, float)
+#: The obstacle hub's measurement noise floor (what the mission app gives it: mission.app).
+HUB_MIN_MEAS_STD_M = 0.002
 
 
-class _EstimatedTrack:
-    """control.obstacles.ObstacleTracker behind the same two calls."""
+class EpisodeObstacles:
+    """The ObstacleSet of one episode each tick, the way the mission app gets it: the estimated obstacles
+    through mission.tracks.ObstacleHub fed with mocap samples (one tracker per body, the same refits and
+    query-time extrapolation), the ``estimator = "truth"`` ones from their scripted motion."""
 
-    def __init__(self, radius_m: float, estimator: str) -> None:
-        from control.obstacles import ObstacleTracker  # engineer B's estimator
+    def __init__(self, obstacles: Sequence[ObstacleTruth], meas_std_m: float) -> None:
+        self.obstacles = tuple(obstacles)
+        self.names = tuple(o.name for o in obstacles)
+        self.radius = np.array([o.radius_m for o in obstacles], float)
+        est = [o for o in obstacles if o.estimator != "truth"]
+        self.truth_rows = [j for j, o in enumerate(obstacles) if o.estimator == "truth"]
+        self.hub = ObstacleHub([BodySpec(o.name, o.radius_m, o.estimator) for o in est],
+                               meas_std_m=max(meas_std_m, HUB_MIN_MEAS_STD_M)) if est else None
+        self.est_names = tuple(o.name for o in est)
 
-        kwargs: dict[str, Any] = {}
-        if estimator != "auto":
-            kwargs["model"] = estimator
-        self._tracker = ObstacleTracker(radius_m, **kwargs)
-        self.radius_m = radius_m
-        self._has_data = False
+    def feed(self, j: int, t_s: float, p: Array) -> None:
+        """A mocap sample of obstacle j (local receive time = its stamp: no transport in a simulation)."""
+        if self.hub is not None and self.obstacles[j].estimator != "truth":
+            self.hub.on_sample(PoseSample(self.names[j], t_s, (float(p[0]), float(p[1]), 0.0), None, None, t_s, "sim"))
 
-    def update(self, t_s: float, p: Array) -> None:
-        self._tracker.update(t_s, p)
-        self._has_data = True
-
-    def estimate(self, t_s: float) -> tuple[Array, Array, Array]:
-        from control.obstacles import NoEstimate
-
-        try:
-            e = self._tracker.estimate(t_s)
-        except NoEstimate:
-            # not seen yet (mocap dropout at the start): keep the row index, put the track out of reach
-            return np.full(2, UNSEEN_M), np.zeros(2), np.zeros(2)
-        return np.asarray(e.p, float), np.asarray(e.v, float), np.asarray(e.a, float)
-
-
-def _make_track(ob: ObstacleTruth) -> Any:
-    if ob.estimator == "truth":
-        return _TruthTrack(ob.motion, ob.radius_m)
-    return _EstimatedTrack(ob.radius_m, ob.estimator)
+    def at(self, t_s: float, p_self: Array, truth_p: Array, truth_v: Array, truth_a: Array) -> ObstacleSet:
+        if not self.names:
+            return ObstacleSet.empty()
+        if not self.truth_rows:
+            return self.hub.for_vehicle(self.names, t_s, p_self).obstacles  # type: ignore[union-attr]
+        p, v, a = truth_p.copy(), truth_v.copy(), truth_a.copy()
+        if self.hub is not None:
+            vo = self.hub.for_vehicle(self.est_names, t_s, p_self).obstacles
+            rows = [j for j in range(len(self.names)) if j not in self.truth_rows]
+            p[rows], v[rows], a[rows] = vo.p, vo.v, vo.a
+        return ObstacleSet(p, v, a, self.radius)
 
 
 # --------------------------------------------------------------------------------------------------
 # The closed loop
 # --------------------------------------------------------------------------------------------------
+
+def make_step(vehicle: VehicleConfig, run: RunConfig, obstacle_names: Sequence[str], *, model: PlanarModel | None = None,
+              reference: Any = None, timer: Any = None, record: Array | None = None) -> ControlStep:
+    """The control step of a vehicle (the one the mission app builds for it too)."""
+    model = model if model is not None else vehicle.make_model()
+    reference = reference if reference is not None else vehicle.make_reference()
+    return ControlStep(model, reference, vehicle.smc_params(), vehicle.safety_params(run.control_rate_hz),
+                       vehicle.vehicle_limits(), vehicle.radius_m, obstacle_names, record=record, timer=timer)
+
 
 def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Episode], *,
                    duration_s: float | None = None, mocap: MocapConfig | None = None,
@@ -214,8 +284,10 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
                    ) -> SimResult:
     """Run B = len(episodes) independent closed loops of one vehicle (a pure function of its inputs).
 
-    ``safety_filter=False`` applies u_smc clipped to the input box instead of u*, without building or calling
-    the QP (to show that a scenario is a genuine collision course: without the filter the disks overlap).
+    Every tick of every episode is one :class:`control.step.ControlStep` call (the mission app's step),
+    and the true vehicles are one :class:`sim.plant.Plant` (the perfect-autopilot backend's physics).
+    ``safety_filter=False`` applies u_smc clipped to the input box instead of u*, without calling the QP
+    (to show that a scenario is a genuine collision course: without the filter the disks overlap).
 
     ``disturbance`` defaults to the seeded sinusoid-plus-noise d(t) of sim.physics with the vehicle's
     ``disturbance.d_bar``; ``mocap`` (rate, noise, dropout) feeds the estimators of non-truth obstacles.
@@ -237,27 +309,32 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
 
     ctrl_dt = 1.0 / run.control_rate_hz
     T = int(math.floor(duration * run.control_rate_hz + 1e-9))
-    n_sub = max(1, int(math.ceil(run.physics_rate_hz / run.control_rate_hz - 1e-9)))
-    sub_dt = ctrl_dt / n_sub
+    n_sub, sub_dt = substeps(run.control_rate_hz, run.physics_rate_hz)
     t = np.arange(T) * ctrl_dt
 
-    # controller, filter (one QP per episode), tracks
-    limits = vehicle.vehicle_limits()
-    smc = SlidingModeController(model, vehicle.smc_params())
-    box = InputBox.from_limits(limits, model.kind)
-    sparams = vehicle.safety_params(run.control_rate_hz)
-    filters = [SafetyFilter(model, box, sparams, vehicle.radius_m, limits) for _ in range(B if safety_filter else 0)]
-    tracks = [[_make_track(ob) for ob in ep.obstacles] if safety_filter else [] for ep in episodes]
     radius = np.full((B, M), np.nan)
     for b, ep in enumerate(episodes):
         radius[b, :len(ep.obstacles)] = [ob.radius_m for ob in ep.obstacles]
     r_comb = radius + vehicle.radius_m
+    widest = max(episodes, key=lambda ep: len(ep.obstacles))
+    pad_names = [ob.name for ob in widest.obstacles]
+    limits = vehicle.vehicle_limits()
+    steps = []
+    for ep in episodes:
+        names = [ob.name for ob in ep.obstacles]
+        st = make_step(vehicle, run, names, model=model, reference=reference)
+        st.filtered = safety_filter
+        steps.append(st)
+    columns = record_columns(model.state_names, pad_names)
+    C = len(columns)
+    records = np.full((B, T, C), np.nan)
+    status = np.full((B, T), "", dtype=object)
+    views = [EpisodeObstacles(ep.obstacles, mocap.position_noise_std_m) for ep in episodes]
 
     # ground truth on the physics grid (clearance at every physics step) and the mocap grid
     t_phys = (np.arange(T * n_sub) + 1) * sub_dt                  # end of each physics step
-    t_tick = t
     truth_phys_p = _truth_grid(episodes, t_phys, M)[0]            # (B, T*n_sub, M, 2)
-    tick_p, tick_v, tick_a = _truth_grid(episodes, t_tick, M)     # (B, T, M, 2)
+    tick_p, tick_v, tick_a = _truth_grid(episodes, t, M)          # (B, T, M, 2)
     n_mocap = int(math.floor(duration * mocap.rate_hz + 1e-9)) + 1
     t_mocap = np.arange(n_mocap) / mocap.rate_hz
     mocap_p = _truth_grid(episodes, t_mocap, M)[0]
@@ -270,35 +347,20 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
     vel_std = vehicle.disturbance.velocity_noise_std_mps
     vel_idx = {"quadrotor": [2, 3], "ackermann": [3], "diffdrive": [3]}[model.kind]
 
-    # outputs
-    f = lambda *shape: np.full(shape, np.nan)  # noqa: E731
-    out_x = f(B, T, n)
-    ref_p, ref_v = f(T, 2), f(T, 2)
-    e1, e2, S, e1_true, u_smc_log, u_log = (f(B, T, 2) for _ in range(6))
-    status = np.full((B, T), "", dtype=object)
-    ok = np.zeros((B, T), bool)
-    fallback = np.zeros((B, T), bool)
-    iters = np.zeros((B, T), np.int64)
-    slack_max = np.zeros((B, T))
-    correction = np.zeros((B, T))
-    active_rows = np.zeros((B, T), np.int64)
-    on = np.zeros((B, T, M), bool)
-    recovering = np.zeros((B, T, M), bool)
-    h_f = f(B, T, M)
-    min_h = np.full((B, T), np.inf)
-    h_true = f(B, T, M)
-    clearance = f(B, T, M)
-    obs_est = f(B, T, M, 2)
+    out_x = np.full((B, T, n), np.nan)
+    e1_true = np.full((B, T, 2), np.nan)
+    h_true = np.full((B, T, M), np.nan)
+    clearance = np.full((B, T, M), np.nan)
+    obs_est = np.full((B, T, M, 2), np.nan)
     d_max = np.zeros((B, T))
-
-    x = np.stack([np.asarray(ep.x0, float).reshape(n) for ep in episodes])
-    dyn = model.native_dynamics
-    # the Ackermann's steering servo stops at its limit, as a real one does (the model's delta3_dot = u2 + d2
-    # would let an unfiltered or soft-limited run steer to pi/2); the safety filter keeps inside it anyway
     steer_sat = limits.steer_max_rad if model.kind == "ackermann" and math.isfinite(limits.steer_max_rad) else None
+    plant = Plant(model, np.stack([np.asarray(ep.x0, float).reshape(n) for ep in episodes]), disturbance, sub_dt,
+                  steer_sat)
     u_now = np.zeros((B, 2))
+    positions = np.empty((n_sub, B, 2))
     for k in range(T):
         tk = float(t[k])
+        x = plant.x
         out_x[:, k] = x
         # --- measurement
         xm = x.copy()
@@ -306,49 +368,26 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
             xm[:, 0:2] += rng.normal(scale=pos_std, size=(B, 2))
         if vel_std > 0:
             xm[:, vel_idx] += rng.normal(scale=vel_std, size=(B, len(vel_idx)))
-        # --- reference and SMC (batched)
-        ref = reference(tk)
-        ref_p[k], ref_v[k] = ref.p, ref.v
-        sm = smc(xm, ref)
-        e1[:, k], e2[:, k], S[:, k], u_smc_log[:, k] = sm.e1, sm.e2, sm.S, sm.u
-        e1_true[:, k] = np.asarray(ref.p) - model.position(x)
         # --- mocap samples up to now feed the estimators
         while mocap_next < n_mocap and t_mocap[mocap_next] <= tk + 1e-12:
+            tm = float(t_mocap[mocap_next])
             for b in range(B):
-                for j, tr in enumerate(tracks[b]):
+                for j in range(len(episodes[b].obstacles)):
                     if mocap_ok[b, mocap_next, j]:
-                        tr.update(float(t_mocap[mocap_next]), mocap_p[b, mocap_next, j])
+                        views[b].feed(j, tm, mocap_p[b, mocap_next, j])
             mocap_next += 1
-        # --- safety filter per episode
-        if not safety_filter:
-            u_now[:] = np.clip(sm.u, box.lower, box.upper)
-            status[:, k] = "unfiltered"
-            correction[:, k] = np.linalg.norm(u_now - sm.u, axis=-1)
-        for b in range(B if safety_filter else 0):
-            nb = len(tracks[b])
-            if nb:
-                est = [tr.estimate(tk) for tr in tracks[b]]
-                obs = ObstacleSet(np.array([e[0] for e in est]), np.array([e[1] for e in est]),
-                                  np.array([e[2] for e in est]), radius[b, :nb])
-                obs_est[b, k, :nb] = obs.p
-            else:
-                obs = ObstacleSet.empty()
-            res = filters[b].filter(xm[b], sm.u[b], obs)
+        # --- the control step of each episode
+        for b in range(B):
+            st = steps[b]
+            st.record = records[b, k, :len(st.columns)]  # a narrower episode: a prefix of the widest layout
+            nb = len(episodes[b].obstacles)
+            obs = views[b].at(tk, xm[b, 0:2], tick_p[b, k, :nb], tick_v[b, k, :nb], tick_a[b, k, :nb])
+            res = st(xm[b], tk, obs, dt_s=ctrl_dt, tel_age_s=0.0)
+            st.applied(res.u)
             u_now[b] = res.u
-            status[b, k] = res.status
-            ok[b, k] = res.ok
-            fallback[b, k] = res.fallback
-            iters[b, k] = res.iterations
-            slack_max[b, k] = float(np.max(res.slack)) if np.size(res.slack) else 0.0
-            correction[b, k] = res.correction
-            active_rows[b, k] = int(np.count_nonzero(res.active_rows))
-            if nb:
-                on[b, k, :nb] = res.active_obstacles
-                if np.size(res.recovering) == nb:
-                    recovering[b, k, :nb] = res.recovering
-                h_f[b, k, :nb] = res.h
-            min_h[b, k] = res.min_h
-        u_log[:, k] = u_now
+            status[b, k] = res.safety.status
+            obs_est[b, k, :nb] = obs.p[:nb]
+        e1_true[:, k] = records[:, k, 5:7] - model.position(x)  # p_ref - true p
         # --- true C3BF value at the tick (true obstacle state, true robot state)
         if M:
             p_rel = tick_p[:, k] - model.position(x)[:, None, :]
@@ -357,30 +396,21 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
                                                                          np.nan_to_num(v_rel),
                                                                          np.nan_to_num(r_comb)))
         # --- physics: n_sub RK4 steps with u held, d evaluated at each step start
-        cmin = np.full((B, M), np.inf)
-        for s in range(n_sub):
-            ts = tk + s * sub_dt
-            d = np.asarray(disturbance(ts, x), float)
-            d_max[:, k] = np.maximum(d_max[:, k], np.abs(d).max(axis=-1))
-            x = rk4_step(dyn, x, u_now + d, sub_dt)
-            if steer_sat is not None:
-                np.clip(x[:, 4], -steer_sat, steer_sat, out=x[:, 4])
-            if M:
-                gap = np.linalg.norm(truth_phys_p[:, k * n_sub + s] - model.position(x)[:, None, :], axis=-1)
-                cmin = np.minimum(cmin, gap - r_comb)
+        d_max[:, k] = plant.advance(u_now, tk, n_sub, positions if M else None)
         if M:
-            # the tick's clearance also covers its own start instant
+            # min over the tick's physics steps and its own start instant
+            gap = np.linalg.norm(truth_phys_p[:, k * n_sub:(k + 1) * n_sub] - positions.transpose(1, 0, 2)[:, :, None, :],
+                                 axis=-1).min(axis=1) - r_comb
             gap0 = np.linalg.norm(tick_p[:, k] - model.position(out_x[:, k])[:, None, :], axis=-1) - r_comb
-            clearance[:, k] = np.where(np.isnan(radius), np.nan, np.minimum(cmin, gap0))
+            clearance[:, k] = np.where(np.isnan(radius), np.nan, np.minimum(gap, gap0))
 
     names = tuple(tuple(ob.name for ob in ep.obstacles) for ep in episodes)
     return SimResult(
         kind=model.kind, state_names=tuple(model.state_names), obstacle_names=names, obstacle_radius_m=radius,
         robot_radius_m=vehicle.radius_m, lambda_=float(vehicle.controller.lambda_),
-        control_rate_hz=run.control_rate_hz, t=t, x=out_x, p_ref=ref_p, v_ref=ref_v, e1=e1, e2=e2, S=S,
-        e1_true=e1_true, u_smc=u_smc_log, u=u_log, status=status.astype(str), ok=ok, fallback=fallback,
-        iterations=iters, slack_max=slack_max, correction=correction, active_rows=active_rows, on=on, recovering=recovering, h=h_f,
-        min_h=min_h, h_true=h_true, clearance=clearance, obs_p=tick_p, obs_est_p=obs_est, d_max=d_max)
+        control_rate_hz=run.control_rate_hz, columns=columns, records=records, status=status.astype(str), t=t,
+        x=out_x, e1_true=e1_true, h_true=h_true, clearance=clearance, obs_p=tick_p, obs_v=tick_v,
+        obs_est_p=obs_est, d_max=d_max)
 
 
 def episode_from_config(cfg: MissionConfig, vehicle: VehicleConfig, model: PlanarModel | None = None,
@@ -411,42 +441,69 @@ def run_case(cfg: MissionConfig, vehicle: int | str = 0, *, duration_s: float | 
 # Files: log.csv, metrics.json, plots
 # --------------------------------------------------------------------------------------------------
 
-def log_columns(result: SimResult, episode: int = 0) -> list[str]:
-    cols = ["t_s", *(f"state_{s}" for s in result.state_names), "p_x_m", "p_y_m", "p_ref_x_m", "p_ref_y_m",
-            "v_ref_x_mps", "v_ref_y_mps", "e1_x_m", "e1_y_m", "e2_x_mps", "e2_y_mps", "S_x", "S_y",
-            "u_smc_1", "u_smc_2", "u_1", "u_2", "status", "fallback", "min_h", "clearance_m", "active_rows",
-            "qp_iterations", "correction", "slack_max", "barrier_active", "lambda", "robot_radius_m"]
-    for name in result.obstacle_names[episode]:
-        cols += [f"obs_{name}_x_m", f"obs_{name}_y_m", f"obs_{name}_r_m", f"h_{name}", f"clearance_{name}_m",
-                 f"on_{name}"]
-    return cols
+def log_rows(result: SimResult, episode: int = 0) -> tuple[Any, Array, list[list[str]]]:
+    """(layout, numeric rows (T, C), text rows) of one episode in the one vehicle log schema
+    (mission.flightlog.vehicle_layout: what the mission app writes). A simulation knows the truth, so the
+    position, state and e1 columns are the true ones (the controller's measured view is in the records),
+    ``obs_*`` and ``clearance_*`` are the true obstacles, and the app-only columns hold their simulated
+    equivalents (tick k, t_mono_s = t, no jitter, the input applied as a model input)."""
+    from mission.flightlog import BodyColumns, vehicle_layout
+
+    b = episode
+    names = result.obstacle_names[b]
+    layout = vehicle_layout(result.state_names, names)
+    T = result.t.size
+    rows = np.full((T, len(layout.numeric)), np.nan)
+    ncol = len(record_columns(result.state_names, names))
+    rows[:, :ncol] = result.records[b, :, :ncol]
+    ix = layout.index
+    x = result.x[b]
+    from control.models import make_model
+
+    model = make_model(result.kind)  # type: ignore[arg-type]
+    p = x[:, 0:2]
+    rows[:, ix("p_x_m")], rows[:, ix("p_y_m")] = p[:, 0], p[:, 1]
+    for j, sname in enumerate(result.state_names):
+        rows[:, ix(f"state_{sname}")] = x[:, j]
+    rows[:, ix("e1_x_m")], rows[:, ix("e1_y_m")] = result.e1_true[b, :, 0], result.e1_true[b, :, 1]
+    if result.kind != "ackermann":
+        ups = model.velocity(x)
+        rows[:, ix("v_x_mps")], rows[:, ix("v_y_mps")] = ups[:, 0], ups[:, 1]
+    dt = 1.0 / result.control_rate_hz
+    rows[:, ix("tick")] = np.arange(T)
+    rows[:, ix("t_mono_s")] = result.t
+    rows[:, ix("sent_s")] = result.t
+    rows[:, ix("jitter_s")] = 0.0
+    rows[:, ix("period_s")] = dt
+    rows[:, ix("skipped")] = 0.0
+    rows[:, ix("armed")] = 1.0
+    rows[:, ix("yaw_rad")] = model.heading(x) if result.kind != "quadrotor" else np.nan
+    rows[:, ix("sp_ax_mps2")], rows[:, ix("sp_ay_mps2")] = result.u[b, :, 0], result.u[b, :, 1]
+    cmin = result.min_clearance[b]
+    rows[:, ix("clearance_m")] = np.where(np.isfinite(cmin), cmin, np.nan)
+    nearest = [""] * T
+    if names:
+        c = np.where(np.isnan(result.clearance[b, :, :len(names)]), np.inf, result.clearance[b, :, :len(names)])
+        near = np.argmin(c, axis=1)
+        nearest = [names[int(j)] for j in near]
+    for j, name in enumerate(names):
+        cols = BodyColumns.of(name)
+        rows[:, ix(cols.x)], rows[:, ix(cols.y)] = result.obs_p[b, :, j, 0], result.obs_p[b, :, j, 1]
+        rows[:, ix(cols.vx)], rows[:, ix(cols.vy)] = result.obs_v[b, :, j, 0], result.obs_v[b, :, j, 1]
+        rows[:, ix(cols.r)] = result.obstacle_radius_m[b, j]
+        rows[:, ix(cols.clearance)] = result.clearance[b, :, j]
+        rows[:, ix(cols.age)] = 0.0
+    texts = [[str(result.status[b, k]), "track", "model_input/track", "SIM", "", nearest[k]] for k in range(T)]
+    return layout, rows, texts
 
 
 def write_log(path: Path, result: SimResult, episode: int = 0) -> None:
-    """One row per control tick (the column contract that mission.plots and mission.metrics read)."""
-    b = episode
-    names = result.obstacle_names[b]
-    p = result.x[b, :, 0:2]
-    cmin = result.min_clearance[b]
-    barrier = result.barrier_active[b]
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(log_columns(result, b))
-        for k in range(result.t.size):
-            row: list[Any] = [f"{result.t[k]:.6f}", *(f"{v:.9g}" for v in result.x[b, k]),
-                              *(f"{v:.9g}" for v in p[k]), *(f"{v:.9g}" for v in result.p_ref[k]),
-                              *(f"{v:.9g}" for v in result.v_ref[k]), *(f"{v:.9g}" for v in result.e1_true[b, k]),
-                              *(f"{v:.9g}" for v in result.e2[b, k]), *(f"{v:.9g}" for v in result.S[b, k]),
-                              *(f"{v:.9g}" for v in result.u_smc[b, k]), *(f"{v:.9g}" for v in result.u[b, k]),
-                              result.status[b, k], int(result.fallback[b, k]), f"{result.min_h[b, k]:.9g}",
-                              f"{cmin[k]:.9g}", int(result.active_rows[b, k]), int(result.iterations[b, k]),
-                              f"{result.correction[b, k]:.9g}", f"{result.slack_max[b, k]:.9g}", int(barrier[k]),
-                              f"{result.lambda_:.9g}", f"{result.robot_radius_m:.9g}"]
-            for j in range(len(names)):
-                row += [f"{result.obs_p[b, k, j, 0]:.9g}", f"{result.obs_p[b, k, j, 1]:.9g}",
-                        f"{result.obstacle_radius_m[b, j]:.9g}", f"{result.h[b, k, j]:.9g}",
-                        f"{result.clearance[b, k, j]:.9g}", int(result.on[b, k, j])]
-            w.writerow(row)
+    """One row per control tick in the vehicle log schema (mission.flightlog.vehicle_layout), the columns
+    mission.plots and mission.metrics read."""
+    layout, rows, texts = log_rows(result, episode)
+    with open(path, "wb") as fh:
+        fh.write((",".join(layout.columns) + "\n").encode())
+        fh.write(b"".join(layout.encode(rows[k], texts[k]) for k in range(rows.shape[0])))
 
 
 def write_run(out_dir: Path, result: SimResult, *, plots: bool = True, extra: dict[str, Any] | None = None

@@ -84,6 +84,33 @@ class MatchedDisturbance:
         raw = a * np.sin(2.0 * np.pi * self._freq * t_s + self._phase) + self.noise_fraction * self._noise
         return self.d_bar * np.clip(raw, -1.0, 1.0)
 
+    def grid(self, ts: ArrayLike) -> Array:
+        """d at the non-decreasing times ``ts`` (K,) -> (K, *shape, dim), one vectorised evaluation.
+
+        The noise of period k is drawn the first time k is reached and kept, so evaluating overlapping
+        grids (a look-ahead, then the committed step) sees the same realisation as one sequence of calls.
+        """
+        ts = np.asarray(ts, float)
+        full = self.shape + (self.dim,)
+        if self.d_bar == 0.0:
+            return np.zeros(ts.shape + full)
+        ks = np.floor(ts / self.noise_period_s).astype(np.int64)
+        cache = self.__dict__.setdefault("_noise_cache", {})
+        if self._noise_k >= 0:
+            cache.setdefault(self._noise_k, self._noise)
+        noise = np.empty(ts.shape + full)
+        for k in np.unique(ks).tolist():
+            if k not in cache:
+                cache[k] = self._rng.uniform(-1.0, 1.0, size=full)
+                self._noise_k, self._noise = k, cache[k]
+            noise[ks == k] = cache[k]
+        for k in [k for k in cache if k < ks[0] - 1] if ts.size else ():
+            del cache[k]
+        a = 1.0 - self.noise_fraction
+        tcol = ts.reshape(ts.shape + (1,) * len(full))
+        raw = a * np.sin(2.0 * np.pi * self._freq * tcol + self._phase) + self.noise_fraction * noise
+        return self.d_bar * np.clip(raw, -1.0, 1.0)
+
 
 @dataclass
 class GaussianNoise:
@@ -125,6 +152,10 @@ class SinusoidDisturbance:
     def __call__(self, t_s: float, x: Array) -> Array:
         return self._d(t_s)
 
+    def grid(self, ts: ArrayLike) -> Array:
+        """(K, B, 2) at the times ts (see MatchedDisturbance.grid)."""
+        return self._d.grid(ts)
+
 
 @dataclass
 class SquareDisturbance:
@@ -143,4 +174,10 @@ class SquareDisturbance:
 
     def __call__(self, t_s: float, x: Array) -> Array:
         s = np.sin(2.0 * np.pi * self._f * t_s + self._phi)
+        return self.d_bar * np.where(s >= 0.0, 1.0, -1.0)
+
+    def grid(self, ts: ArrayLike) -> Array:
+        """(K, B, 2) at the times ts, one vectorised evaluation."""
+        t = np.asarray(ts, float)[:, None, None]
+        s = np.sin(2.0 * np.pi * self._f * t + self._phi)
         return self.d_bar * np.where(s >= 0.0, 1.0, -1.0)

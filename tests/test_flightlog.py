@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mission.flightlog import BASE_COLUMNS, FlightLog, columns_for, read_flightlog, write_meta
+from mission.flightlog import FlightLog, RowLayout, columns_for, read_flightlog, vehicle_layout, write_meta
 
 
 def test_round_trip_types(tmp_path: Path) -> None:
@@ -65,14 +65,38 @@ def test_reopen_appends_without_a_second_header(tmp_path: Path) -> None:
 
 
 def test_columns_for_vehicle(tmp_path: Path) -> None:
+    from control.step import record_columns
+
     cols = columns_for(("px", "py", "theta", "v"), ["obst1", "car"])
-    assert cols[: len(BASE_COLUMNS)] == list(BASE_COLUMNS)
+    step_cols = record_columns(("px", "py", "theta", "v"), ["obst1", "car"])
+    assert tuple(cols[: len(step_cols)]) == step_cols  # the row starts with the control step's record
     assert "state_theta" in cols and "h_car" in cols and "obs_obst1_x_m" in cols and "clearance_car_m" in cols
-    # the columns mission.plots needs
-    for c in ("t_s", "p_x_m", "p_ref_x_m", "S_x", "e1_x_m", "e2_x_mps", "correction", "lambda", "on_obst1"):
-        assert c in cols
+    # the columns mission.plots and mission.metrics need
+    for c in ("t_s", "p_x_m", "p_ref_x_m", "S_x", "e1_x_m", "e2_x_mps", "correction", "lambda", "on_obst1",
+              "fallback", "slack_max", "qp_iterations", "barrier_active", "status", "phase", "tick", "jitter_s"):
+        assert c in cols, c
     meta = write_meta(tmp_path, {"columns": cols, "arr": np.arange(2)})
     assert meta.read_text().count("h_car") == 1
+
+
+def test_row_layout_encodes_the_buffer_and_reads_back(tmp_path: Path) -> None:
+    """One preallocated buffer per tick, one format call: values, non-finite ones and quoted text survive."""
+    lay = RowLayout(["tick", "t_mono_s", "x", "flag"], ["phase", "failsafe"])
+    buf = lay.buffer()
+    p = tmp_path / "rows.csv"
+    with FlightLog(p, lay.columns) as log:
+        for k in range(5):
+            buf[:] = (k, 12345.000001 * (k + 1), 1.0 / 3.0 if k else np.nan, k % 2)
+            log.write_line(lay.encode(buf, ["track", "brake:link_lost, hold" if k == 3 else ""]))
+    d = read_flightlog(p)
+    np.testing.assert_array_equal(d["tick"], np.arange(5))
+    np.testing.assert_allclose(d["t_mono_s"], 12345.000001 * (np.arange(5) + 1), rtol=0, atol=1e-6)  # microseconds
+    assert np.isnan(d["x"][0]) and d["x"][1] == pytest.approx(1.0 / 3.0, rel=1e-8)
+    assert list(d["failsafe"])[3] == "brake:link_lost, hold" and list(d["phase"]) == ["track"] * 5
+    with pytest.raises(ValueError, match="duplicate"):
+        RowLayout(["a", "b"], ["a"])
+    with pytest.raises(KeyError, match="numeric column"):
+        vehicle_layout(("px",), ()).index("phase")
 
 
 def test_log_is_readable_after_sigkill(tmp_path: Path) -> None:

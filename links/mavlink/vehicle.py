@@ -35,8 +35,12 @@ from links.vehicle_link import (
     TAKEOFF_DONE_FRACTION,
     TAKEOFF_TIMEOUT_MARGIN_S,
     TAKEOFF_TIMEOUT_PER_M_S,
+    AccelSetpoint,
     LandedState,
+    Setpoint,
+    SpeedYawRateSetpoint,
     Telemetry,
+    VelocitySetpoint,
     altitude_hold_accel_enu,
 )
 
@@ -392,6 +396,45 @@ class Vehicle:
         self.setpoints_sent += 1
         self.last_setpoint_mono_s = self.link._clock()
 
+    def send_setpoint(self, sp: Setpoint) -> None:
+        """A typed ENU setpoint (links.vehicle_link) as one SET_POSITION_TARGET_LOCAL_NED: the one place
+        where this backend chooses the frame and type_mask (links.mavlink.masks) and converts to NED
+        (links.frames). Non-blocking.
+
+        =====================================  =========  =====================  ==========================
+        setpoint                               frame      type_mask              NED fields
+        =====================================  =========  =====================  ==========================
+        AccelSetpoint with z_enu_m             LOCAL_NED  MASK_ACCEL_XY_POS_Z    afx, afy; z = -z_enu
+        AccelSetpoint with a_up_mps2 (or no z) LOCAL_NED  MASK_ACCEL_ONLY        afx, afy, afz = -a_up
+        VelocitySetpoint                       LOCAL_NED  MASK_VEL_ONLY          vx, vy, vz = -vz_enu
+        VelocitySetpoint with yaw_enu_rad      LOCAL_NED  MASK_VEL_YAW           ... and yaw (NED)
+        SpeedYawRateSetpoint                   BODY_NED   MASK_BODY_VEL_YAWRATE  vx = speed, yaw_rate (NED)
+        =====================================  =========  =====================  ==========================
+        """
+        t = type(sp)
+        if t is AccelSetpoint:
+            a_ned = frames.enu_to_ned((sp.ax_enu_mps2, sp.ay_enu_mps2))
+            if sp.z_enu_m is not None:
+                self.send_position_target_local_ned(masks.MASK_ACCEL_XY_POS_Z, p_ned_m=(0.0, 0.0, -sp.z_enu_m),
+                                                    a_ned_mps2=(a_ned[0], a_ned[1], 0.0))
+            else:
+                a_up = sp.a_up_mps2 if sp.a_up_mps2 is not None else 0.0
+                self.send_position_target_local_ned(masks.MASK_ACCEL_ONLY, a_ned_mps2=(a_ned[0], a_ned[1], -a_up))
+        elif t is VelocitySetpoint:
+            v_ned = frames.enu_to_ned((sp.vx_enu_mps, sp.vy_enu_mps, sp.vz_enu_mps))
+            if sp.yaw_enu_rad is None:
+                self.send_position_target_local_ned(masks.MASK_VEL_ONLY, v_ned_mps=v_ned)
+            else:
+                self.send_position_target_local_ned(masks.MASK_VEL_YAW, v_ned_mps=v_ned,
+                                                    yaw_ned_rad=frames.yaw_enu_to_ned(sp.yaw_enu_rad))
+        elif t is SpeedYawRateSetpoint:
+            self.send_position_target_local_ned(masks.MASK_BODY_VEL_YAWRATE, frame=masks.MAV_FRAME_BODY_NED,
+                                                v_ned_mps=(sp.speed_mps, 0.0, 0.0),
+                                                yaw_rate_ned_radps=frames.yaw_rate_enu_to_ned(sp.yaw_rate_enu_radps))
+        else:
+            raise ValueError(f"{type(sp).__name__} has no MAVLink form (a model input goes to the perfect autopilot only)")
+
+    # convenience forms (scripts, tests): each builds one typed setpoint
     def accel_setpoint_enu(self, a_enu_mps2: Sequence[float], z_enu_m: float | None = None) -> None:
         """Acceleration setpoint (sync). u = υ̇ of Eq. sys for the altitude-held quadrotor.
 
@@ -403,40 +446,28 @@ class Vehicle:
         a = _finite("a_enu_mps2", a_enu_mps2)
         if len(a) not in (2, 3):
             raise ValueError(f"a_enu_mps2 must have 2 or 3 components, got {len(a)}")
-        a3 = a if len(a) == 3 else [a[0], a[1], 0.0]
+        a_up = a[2] if len(a) == 3 else 0.0
         if z_enu_m is not None:
             (z,) = _finite("z_enu_m", [z_enu_m])
             if self.flavour is Flavour.PX4 or self.force_per_axis_accel:
-                a_ned = frames.enu_to_ned(a3)
-                self.send_position_target_local_ned(masks.MASK_ACCEL_XY_POS_Z, p_ned_m=(0.0, 0.0, -z), a_ned_mps2=(a_ned[0], a_ned[1], 0.0))
+                self.send_setpoint(AccelSetpoint(a[0], a[1], z_enu_m=z))
                 return
             tel = self._tel
-            a3 = [a3[0], a3[1], altitude_hold_accel_enu(z, tel.p_enu_m[2], tel.v_enu_mps[2])]
-        self.send_position_target_local_ned(masks.MASK_ACCEL_ONLY, a_ned_mps2=frames.enu_to_ned(a3))
+            a_up = altitude_hold_accel_enu(z, tel.p_enu_m[2], tel.v_enu_mps[2])
+        self.send_setpoint(AccelSetpoint(a[0], a[1], a_up_mps2=a_up))
 
     def velocity_setpoint_enu(self, v_enu_mps: Sequence[float], yaw_enu_rad: float | None = None) -> None:
         """Velocity setpoint (sync): ``MASK_VEL_YAW`` with a yaw, ``MASK_VEL_ONLY`` without."""
         v = _finite("v_enu_mps", v_enu_mps)
         if len(v) not in (2, 3):
             raise ValueError(f"v_enu_mps must have 2 or 3 components, got {len(v)}")
-        v_ned = frames.enu_to_ned(v if len(v) == 3 else [v[0], v[1], 0.0])
-        if yaw_enu_rad is None:
-            self.send_position_target_local_ned(masks.MASK_VEL_ONLY, v_ned_mps=v_ned)
-        else:
-            (y,) = _finite("yaw_enu_rad", [yaw_enu_rad])
-            self.send_position_target_local_ned(masks.MASK_VEL_YAW, v_ned_mps=v_ned, yaw_ned_rad=frames.yaw_enu_to_ned(y))
+        self.send_setpoint(VelocitySetpoint(v[0], v[1], v[2] if len(v) == 3 else 0.0, yaw_enu_rad))
 
     def body_velocity_setpoint(self, forward_mps: float, yaw_rate_enu_radps: float) -> None:
         """Forward speed + yaw rate in BODY_NED (frame 8, ``MASK_BODY_VEL_YAWRATE`` 0x5C7), sync."""
         f, r = _finite("body setpoint", [forward_mps, yaw_rate_enu_radps])
-        self.send_position_target_local_ned(
-            masks.MASK_BODY_VEL_YAWRATE,
-            frame=masks.MAV_FRAME_BODY_NED,
-            v_ned_mps=(f, 0.0, 0.0),
-            yaw_rate_ned_radps=frames.yaw_rate_enu_to_ned(r),
-        )
+        self.send_setpoint(SpeedYawRateSetpoint(f, r))
 
-    # async forms of the VehicleLink protocol (no await inside: sending never blocks)
     async def send_accel_setpoint_enu(self, a_enu_mps2: Sequence[float], z_enu_m: float | None = None) -> None:
         self.accel_setpoint_enu(a_enu_mps2, z_enu_m)
 

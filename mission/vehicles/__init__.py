@@ -1,13 +1,14 @@
-"""One adapter per vehicle kind: telemetry -> model state, filtered u* -> the flavour's setpoint."""
+"""One adapter per vehicle kind: telemetry -> model state, filtered u* -> the flavour's typed ENU setpoint."""
 
 from __future__ import annotations
 
-from mission.vehicles.base import AdapterParams, Setpoint, Telemetry, VehicleAdapter
+from mission.vehicles.base import AdapterParams, Telemetry, VehicleAdapter
 
 
 def make_adapter(kind: str, flavour: str, params: AdapterParams | None = None,
                  l_f_m: float = 0.17145, l_r_m: float = 0.15875) -> VehicleAdapter:
-    """The adapter of a vehicle kind ('quadrotor', 'ackermann', 'diffdrive') for an autopilot flavour."""
+    """The adapter of a vehicle kind ('quadrotor', 'ackermann', 'diffdrive') for an autopilot flavour
+    ('px4', 'ardupilot', or 'model' for the perfect autopilot)."""
     if kind == "quadrotor":
         from mission.vehicles.quadrotor import QuadrotorAdapter
 
@@ -23,4 +24,4 @@ def make_adapter(kind: str, flavour: str, params: AdapterParams | None = None,
     raise ValueError(f"unknown vehicle kind {kind!r}: expected 'quadrotor', 'ackermann' or 'diffdrive'")
 
 
-__all__ = ["AdapterParams", "Setpoint", "Telemetry", "VehicleAdapter", "make_adapter"]
+__all__ = ["AdapterParams", "Telemetry", "VehicleAdapter", "make_adapter"]

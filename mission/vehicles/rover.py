@@ -1,12 +1,17 @@
-"""Shared rover logic: no ground autopilot takes acceleration, so u is integrated over the control period.
+"""Shared rover logic: no ground autopilot takes acceleration, so u is integrated over time.
 
 The rovers' paper inputs are u1 = v_dot and u2 = delta3_dot (Ackermann, Eq. ``eqn: ackermann drive``)
 or u2 = theta_dot (diff drive, Eq. ``eqn: converted unicycle model``). The adapters integrate u1 to a
-speed command and turn u2 into a heading (course) or yaw-rate command, then write (DESIGN.md table):
+speed command and turn u2 into a heading (course) or yaw-rate command, then write (typed, ENU):
 
-* PX4 rover: LOCAL_NED velocity vector of length v along the commanded course (mask 0xDC7;
-  PX4 rovers steer to the velocity direction);
-* ArduRover GUIDED: BODY_NED velocity (v, 0, 0) + yaw rate (mask 0x5C7, frame 8: speed + turn rate).
+* PX4 rover: a velocity vector of length v along the commanded course (PX4 rovers steer to the
+  velocity direction);
+* ArduRover GUIDED: forward speed + yaw rate;
+* the perfect autopilot: u* itself (nothing to integrate).
+
+Timing: a command integrates the previous input over the time it was really held (``elapsed_s``, the
+measured time since the previous setpoint) and plans the new one over the nominal period: a late or
+early tick leaves the integrators where the vehicle's commanded motion really is.
 
 The integrators are anchored to the measurement (anti-windup): a command may lead the measured
 speed/heading by at most ``windup_*``, so after a hold, a brake or a blocked wheel the command
@@ -21,19 +26,9 @@ from typing import ClassVar
 import numpy as np
 
 from control.models import PlanarModel
-from links.frames import enu_to_ned, wrap_pi, yaw_rate_enu_to_ned
-from mission.vehicles.base import (
-    FRAME_BODY_NED,
-    FRAME_LOCAL_NED,
-    MASK_BODY_VEL_YAW_RATE,
-    MASK_VEL_ONLY,
-    AdapterParams,
-    Flavour,
-    Setpoint,
-    Telemetry,
-    check_flavour,
-    clip,
-)
+from links.frames import wrap_pi
+from links.vehicle_link import ModelInputSetpoint, Setpoint, SpeedYawRateSetpoint, VelocitySetpoint
+from mission.vehicles.base import AdapterParams, Flavour, HeldInput, Telemetry, check_flavour, clip
 
 
 def planar_pose_enu(tel: Telemetry) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -56,42 +51,28 @@ def signed_speed(v_enu_mps: np.ndarray, heading_enu_rad: float) -> float:
     return -speed if along < 0.0 else speed
 
 
-def velocity_setpoint_along(speed_mps: float, course_enu_rad: float, kind: str = "track") -> Setpoint:
-    """PX4 rover: LOCAL_NED velocity vector of length ``speed_mps`` along ``course_enu_rad`` (mask 0xDC7)."""
-    v_ned = enu_to_ned([speed_mps * math.cos(course_enu_rad), speed_mps * math.sin(course_enu_rad), 0.0])
-    return Setpoint(FRAME_LOCAL_NED, MASK_VEL_ONLY, vx=v_ned[0], vy=v_ned[1], vz=0.0, kind=kind)
-
-
-def body_speed_yaw_rate_setpoint(speed_mps: float, yaw_rate_enu_radps: float, kind: str = "track") -> Setpoint:
-    """ArduRover: BODY_NED velocity (v, 0, 0) + yaw rate (mask 0x5C7, frame 8). Body FRD: forward = forward."""
-    return Setpoint(
-        FRAME_BODY_NED,
-        MASK_BODY_VEL_YAW_RATE,
-        vx=float(speed_mps),
-        vy=0.0,
-        vz=0.0,
-        yaw_rate=yaw_rate_enu_to_ned(yaw_rate_enu_radps),
-        kind=kind,
-    )
+def velocity_setpoint_along(speed_mps: float, course_enu_rad: float, purpose: str = "track") -> VelocitySetpoint:
+    """PX4 rover: a velocity vector of length ``speed_mps`` along ``course_enu_rad`` (ENU)."""
+    return VelocitySetpoint(speed_mps * math.cos(course_enu_rad), speed_mps * math.sin(course_enu_rad), 0.0,
+                            purpose=purpose)
 
 
 def brake_setpoint(flavour: Flavour) -> Setpoint:
-    """Zero speed: PX4 a zero velocity vector, ArduRover zero body speed and turn rate."""
-    if flavour == "px4":
-        return Setpoint(FRAME_LOCAL_NED, MASK_VEL_ONLY, kind="brake")
-    return Setpoint(FRAME_BODY_NED, MASK_BODY_VEL_YAW_RATE, kind="brake")
+    """Zero speed: PX4 (and the perfect autopilot) a zero velocity vector, ArduRover zero speed and turn rate."""
+    if flavour == "ardupilot":
+        return SpeedYawRateSetpoint(0.0, 0.0, purpose="brake")
+    return VelocitySetpoint(0.0, 0.0, 0.0, purpose="brake")
 
 
 def rover_accepts(flavour: Flavour, sp: Setpoint) -> bool:
-    """Flavour rules (MAVLINK.md A.4): ArduRover drops anything that does not ignore acceleration."""
-    acc_ignored = (sp.type_mask & 0x1C0) == 0x1C0
-    if flavour == "ardupilot":
-        return sp.coordinate_frame in (1, 7, 8, 9) and acc_ignored
-    return sp.coordinate_frame in (FRAME_LOCAL_NED, FRAME_BODY_NED) and acc_ignored
+    """Flavour rules: no ground autopilot executes acceleration (ArduRover drops it with a STATUSTEXT)."""
+    if isinstance(sp, (VelocitySetpoint, SpeedYawRateSetpoint)):
+        return True
+    return isinstance(sp, ModelInputSetpoint) and flavour == "model"
 
 
 class SpeedIntegrator:
-    """v_cmd(k+1) = v_cmd(k) + u1 dt, inside [0, v_max] and within windup of the measured speed.
+    """v_cmd += u1 dt, inside [0, v_max] and within windup of the measured speed.
 
     The rovers never reverse under the controller: the speed floor v_min of Assumption
     ``ass:forward_motion`` is the QP's soft barrier; the integrator itself only stops at 0.
@@ -100,38 +81,50 @@ class SpeedIntegrator:
     def __init__(self, params: AdapterParams) -> None:
         self.params = params
         self.v_cmd_mps = 0.0
+        self._held = HeldInput()
 
     def reset(self, v_meas_mps: float) -> None:
         self.v_cmd_mps = clip(v_meas_mps, 0.0, self.params.limits.v_max_mps)
+        self._held.reset()
 
-    def step(self, u1_mps2: float, v_meas_mps: float, dt_s: float) -> float:
-        """Advance by one period; returns the speed setpoint held over it.
+    def step(self, u1_mps2: float, v_meas_mps: float, elapsed_s: float, period_s: float | None = None) -> float:
+        """Advance to the end of the coming period; returns the speed setpoint held over it.
 
-        The setpoint is the integrated speed at mid-period (v(k) + u1 dt / 2, the value a zero-order
-        hold is centred on) plus the lead ``speed_lead_s * u1``: a first-order loop of that time
-        constant then realises v_dot = u1 without lag or offset.
+        The previous u1 is integrated over the time it was really held (``elapsed_s``; the plan assumed
+        the previous period), the new u1 over ``period_s`` (default: ``elapsed_s``). The setpoint is the
+        integrated speed at mid-period (the value a zero-order hold is centred on) plus the lead
+        ``speed_lead_s * u1``: a first-order loop of that time constant then realises v_dot = u1.
         """
+        period = elapsed_s if period_s is None else period_s
         w = self.params.windup_speed_mps
         v_max = self.params.limits.v_max_mps
-        v = clip(self.v_cmd_mps + u1_mps2 * dt_s, v_meas_mps - w, v_meas_mps + w)
+        v0 = self.v_cmd_mps + self._held.correction(elapsed_s)
+        v = clip(v0 + u1_mps2 * period, v_meas_mps - w, v_meas_mps + w)
         self.v_cmd_mps = clip(v, 0.0, v_max)
-        return clip(self.v_cmd_mps + (self.params.speed_lead_s - 0.5 * dt_s) * u1_mps2, 0.0, v_max)
+        self._held.hold(u1_mps2, period)
+        return clip(self.v_cmd_mps + (self.params.speed_lead_s - 0.5 * period) * u1_mps2, 0.0, v_max)
 
 
 class HeadingIntegrator:
-    """psi_cmd(k+1) = psi_cmd(k) + rate dt, kept within windup of the measured angle (wrapped)."""
+    """psi_cmd += rate dt (the previous rate over the elapsed time, the new one over the period), kept
+    within windup of the measured angle (wrapped)."""
 
     def __init__(self, params: AdapterParams) -> None:
         self.params = params
         self.angle_rad = 0.0
+        self._held = HeldInput()
 
     def reset(self, angle_meas_rad: float) -> None:
         self.angle_rad = wrap_pi(angle_meas_rad)
+        self._held.reset()
 
-    def step(self, rate_radps: float, angle_meas_rad: float, dt_s: float) -> float:
+    def step(self, rate_radps: float, angle_meas_rad: float, elapsed_s: float, period_s: float | None = None) -> float:
+        period = elapsed_s if period_s is None else period_s
         w = self.params.windup_heading_rad
-        err = clip(wrap_pi(self.angle_rad + rate_radps * dt_s - angle_meas_rad), -w, w)
+        a0 = self.angle_rad + self._held.correction(elapsed_s)
+        err = clip(wrap_pi(a0 + rate_radps * period - angle_meas_rad), -w, w)
         self.angle_rad = wrap_pi(angle_meas_rad + err)
+        self._held.hold(rate_radps, period)
         return self.angle_rad
 
 
@@ -143,6 +136,7 @@ class RoverAdapter:
     """
 
     kind: ClassVar[str]
+    keep_indices: tuple[int, ...] = ()
 
     def __init__(self, flavour: Flavour | str, params: AdapterParams | None, model: PlanarModel) -> None:
         self.flavour: Flavour = check_flavour(flavour)
@@ -162,11 +156,11 @@ class RoverAdapter:
         self._heading.reset(yaw)
 
     def turn_setpoint(self, speed_mps: float, yaw_rate_enu_radps: float, heading_meas_rad: float,
-                      dt_s: float) -> Setpoint:
+                      elapsed_s: float) -> Setpoint:
         """ArduRover: the speed and turn rate as they are; PX4: the rate integrated to a course, with its lead."""
         if self.flavour == "ardupilot":
-            return body_speed_yaw_rate_setpoint(speed_mps, yaw_rate_enu_radps)
-        heading = self._heading.step(yaw_rate_enu_radps, heading_meas_rad, dt_s)
+            return SpeedYawRateSetpoint(speed_mps, yaw_rate_enu_radps)
+        heading = self._heading.step(yaw_rate_enu_radps, heading_meas_rad, elapsed_s, self.params.period_s)
         return velocity_setpoint_along(speed_mps, heading + self.params.heading_lead_s * yaw_rate_enu_radps)
 
     def brake(self, tel: Telemetry | None) -> Setpoint:

@@ -1,0 +1,243 @@
+"""One control step of the closed loop, shared by the mission app, `coneguard simulate`, the Monte Carlo
+and the benchmarks: measured native state, reference time, obstacle set -> filtered input u* and one
+tick record.
+
+The step (paper: Section ``sec:sliding`` and the C3BF-QP ``eq:main_qp_tv``):
+
+1. prediction: the measured state is ``tel_age_s`` old (telemetry travels, ticks wake late); it is
+   carried forward to the tick with the model's native dynamics under the input applied since the
+   previous setpoint (zero-order hold, one explicit Euler step: the ages are a few ms, the error is
+   O(age^2)). Components the caller estimated up to now (the Ackermann's integrated steering) are kept.
+2. the rovers' speed floor: h_v is singular at v = 0 (Assumption ``ass:forward_motion``), so the
+   SMC sees v >= max(v_min, ``min_control_speed_mps``). The filter sees the state as measured: its rows
+   need h_v, not its inverse, and its speed limits must act on the true speed (a floored speed would let
+   it brake a slower vehicle through v = 0);
+3. SMC: u_smc of Eq. ``eqn:control_law_simplified`` (control.smc);
+4. safety filter: u* of Eq. ``eq:main_qp_tv`` (control.safety);
+5. the tick record: one float64 vector with a fixed column layout (:attr:`ControlStep.columns`) written
+   in place, so observers (flight log, live view, publishers) read it without building a dict.
+
+Pure: no clock, no I/O. ``timer`` (e.g. ``time.perf_counter``), when given, is only read to fill the
+``qp_us`` / ``step_us`` columns.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.cbf import ObstacleSet
+from control.limits import VehicleLimits
+from control.models import PlanarModel
+from control.reference import RefSample
+from control.safety import InputBox, SafetyFilter, SafetyParams, SafetyResult
+from control.smc import SlidingModeController, SMCOutput, SMCParams
+
+Array = NDArray[np.float64]
+
+#: Correction ||u* - u_smc|| above which the filter counts as not transparent (barrier_active).
+CORRECTION_TOL = 1e-6
+#: A soft-barrier slack above this counts as active (slack_active_steps of mission.metrics).
+SLACK_TOL = 1e-6
+
+
+@dataclass(frozen=True)
+class StepParams:
+    """What the step adds to the controller and the filter.
+
+    min_control_speed_mps: rovers: the controller's speed floor (with limits.v_min_mps, the larger wins).
+    max_prediction_s: the state is predicted forward over at most this age (older telemetry is the
+      watchdogs' business: mission.failsafe brakes on it).
+    """
+
+    min_control_speed_mps: float = 0.05
+    max_prediction_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.min_control_speed_mps) and self.min_control_speed_mps >= 0.0):
+            raise ValueError(f"StepParams.min_control_speed_mps must be >= 0, got {self.min_control_speed_mps!r}")
+        if not (math.isfinite(self.max_prediction_s) and self.max_prediction_s >= 0.0):
+            raise ValueError(f"StepParams.max_prediction_s must be >= 0, got {self.max_prediction_s!r}")
+
+
+#: The fixed part of the record, in order (ENU, SI). Then ``state_<name>`` per native state component,
+#: then ``h_<body>``, ``on_<body>``, ``recovering_<body>`` per obstacle row.
+FIXED_COLUMNS: tuple[str, ...] = (
+    "t_s",                        # reference time of the tick
+    "p_x_m", "p_y_m",             # p of the state used (Eq. eqn: sys)
+    "v_x_mps", "v_y_mps",         # upsilon of the state used
+    "p_ref_x_m", "p_ref_y_m", "v_ref_x_mps", "v_ref_y_mps",
+    "e1_x_m", "e1_y_m",           # e1 = p_ref - p
+    "e2_x_mps", "e2_y_mps",       # e2 = p_ref_dot - upsilon
+    "S_x", "S_y",                 # sliding variable
+    "u_smc_1", "u_smc_2",         # nominal input (eqn:control_law_simplified)
+    "u_1", "u_2",                 # filtered input u* (eq:main_qp_tv)
+    "ok", "fallback", "min_h", "active_rows", "qp_iterations", "correction", "slack_max", "barrier_active",
+    "lambda", "robot_radius_m",
+    "dt_s",                       # measured time since the previous setpoint
+    "tel_age_s",                  # age of the measurement the step used
+    "prediction_s",               # how far the state was predicted forward (min(age, max_prediction_s))
+    "qp_us", "step_us",           # filter time, whole step time (NaN without a timer)
+)
+_IX = {name: i for i, name in enumerate(FIXED_COLUMNS)}
+
+
+def record_columns(state_names: Sequence[str], obstacle_names: Sequence[str]) -> tuple[str, ...]:
+    """The record layout of a vehicle with these native states and obstacle rows."""
+    cols = list(FIXED_COLUMNS)
+    cols += [f"state_{s}" for s in state_names]
+    for b in obstacle_names:
+        cols += [f"h_{b}", f"on_{b}", f"recovering_{b}"]
+    return tuple(cols)
+
+
+class StepOutput(NamedTuple):
+    """What one step returns: u* (2,), the SMC output, the filter's full result, the reference sample and
+    the (predicted) state the filter used; the record itself is :attr:`ControlStep.record` (overwritten
+    every step)."""
+
+    u: Array
+    smc: SMCOutput
+    safety: SafetyResult
+    ref: RefSample
+    x: Array
+
+
+class ControlStep:
+    """The SMC + C3BF-QP step of one vehicle, with its tick record.
+
+    Args:
+        model, reference: the native model (control.models) and p_ref(t) (control.reference).
+        smc_params, safety_params, limits, robot_radius_m: controller, filter (built once), input box.
+        obstacle_names: the fixed row order of the ObstacleSets passed to :meth:`__call__`.
+        record: a float64 buffer of ``len(columns)`` to write the record into (a slice of a log row, so
+            the log encodes it without a copy); None allocates one.
+        timer: a seconds counter read only for the ``qp_us`` / ``step_us`` columns.
+        keep_indices: state components not to predict (estimated up to now by the caller).
+    """
+
+    def __init__(self, model: PlanarModel, reference: Any, smc_params: SMCParams, safety_params: SafetyParams,
+                 limits: VehicleLimits, robot_radius_m: float, obstacle_names: Sequence[str] = (), *,
+                 params: StepParams | None = None, record: Array | None = None,
+                 timer: Callable[[], float] | None = None, keep_indices: Sequence[int] = ()) -> None:
+        self.model = model
+        self.reference = reference
+        self.limits = limits
+        self.params = params or StepParams()
+        self.smc = SlidingModeController(model, smc_params)
+        self.box = InputBox.from_limits(limits, model.kind)
+        self.safety = SafetyFilter(model, self.box, safety_params, robot_radius_m, limits)
+        self.robot_radius_m = float(robot_radius_m)
+        self.obstacle_names = tuple(obstacle_names)
+        self.columns = record_columns(model.state_names, self.obstacle_names)
+        n = len(self.columns)
+        if record is None:
+            record = np.full(n, np.nan)
+        elif record.shape != (n,) or record.dtype != np.float64:
+            raise ValueError(f"record buffer must be float64 of shape ({n},), got {record.dtype} {record.shape}")
+        self.record = record
+        self.status = ""
+        self.timer = timer
+        self._n_state = len(model.state_names)
+        self._state0 = len(FIXED_COLUMNS)
+        self._obs0 = self._state0 + self._n_state
+        self._rover = model.kind != "quadrotor"
+        self._speed_floor = max(limits.v_min_mps, self.params.min_control_speed_mps)
+        self.keep = tuple(int(i) for i in keep_indices)
+        self._u_applied: Array | None = None  # the input held since the previous setpoint (for prediction)
+        self.lambda_ = float(smc_params.lambda_)
+        self.filtered = True
+
+    # ------------------------------------------------------------------------------------------
+    def applied(self, u: Array | None) -> None:
+        """Tell the step what the vehicle executes until the next setpoint: u* (tracking) or None (a brake,
+        a hold: the autopilot's own loops, so the prediction assumes no input)."""
+        self._u_applied = None if u is None else np.array(u, float)
+
+    def predict(self, x: Array, age_s: float) -> tuple[Array, float]:
+        """x carried forward over min(age, max_prediction_s) under the applied input (explicit Euler)."""
+        h = min(max(age_s, 0.0), self.params.max_prediction_s) if math.isfinite(age_s) else 0.0
+        if h <= 0.0:
+            return x, 0.0
+        w = self._u_applied if self._u_applied is not None else np.zeros(2)
+        xp = x + h * np.asarray(self.model.native_dynamics(x, w), float)
+        for i in self.keep:
+            xp[i] = x[i]
+        return xp, h
+
+    def controller_state(self, x: Array) -> Array:
+        """The state the SMC sees: rovers keep v above the floor (ass:forward_motion)."""
+        if self._rover and x[3] < self._speed_floor:
+            x = x.copy()
+            x[3] = self._speed_floor
+        return x
+
+    def __call__(self, x_meas: Array, t_ref: float, obstacles: ObstacleSet, *, dt_s: float = math.nan,
+                 tel_age_s: float = 0.0, ref: RefSample | None = None) -> StepOutput:
+        """One tick at reference time ``t_ref`` (``ref`` overrides the reference sample, e.g. a held point)."""
+        timer = self.timer
+        t0 = timer() if timer is not None else math.nan
+        x, pred = self.predict(np.asarray(x_meas, float), tel_age_s)
+        xc = self.controller_state(x)
+        if ref is None:
+            ref = self.reference(t_ref)
+        out = self.smc(xc, ref)
+        t1 = timer() if timer is not None else math.nan
+        res = self.safety.filter(x, out.u, obstacles) if self.filtered else self._unfiltered(out.u, obstacles)
+        t2 = timer() if timer is not None else math.nan
+        self._write(t_ref, x, xc, ref, out, res, dt_s, tel_age_s, pred, (t2 - t1) * 1e6, (t2 - t0) * 1e6)
+        self.status = res.status
+        return StepOutput(res.u, out, res, ref, x)
+
+    def _unfiltered(self, u_smc: Array, obstacles: ObstacleSet) -> SafetyResult:
+        """No filter (``filtered = False``: shows that a scenario is a genuine collision course): u_smc
+        clipped to the input box, no QP built or called."""
+        box = self.box
+        u = np.clip(u_smc, box.lower, box.upper)
+        n = obstacles.p.shape[0]
+        return SafetyResult(u=u, u_nominal=np.asarray(u_smc, float), ok=False, status="unfiltered", fallback=False,
+                            iterations=0, slack=np.zeros(0), active_obstacles=np.zeros(n, bool),
+                            active_rows=np.zeros(n, bool), h=np.full(n, np.nan), min_h=math.inf,
+                            correction=float(np.linalg.norm(u - u_smc)), qp_called=False)
+
+    # ------------------------------------------------------------------------------------------
+    def _write(self, t_ref: float, x: Array, xc: Array, ref: RefSample, out: SMCOutput, res: SafetyResult,
+               dt_s: float, age_s: float, pred_s: float, qp_us: float, step_us: float) -> None:
+        r = self.record
+        p = self.model.position(x)
+        ups = self.model.velocity(x)
+        rp, rv = ref.p, ref.v
+        e2, S, uu, us = out.e2, out.S, res.u, out.u
+        slack = res.slack
+        r[0:19] = (t_ref, p[0], p[1], ups[0], ups[1], rp[0], rp[1], rv[0], rv[1],
+                   float(rp[0]) - float(p[0]), float(rp[1]) - float(p[1]), e2[0], e2[1], S[0], S[1],
+                   us[0], us[1], uu[0], uu[1])
+        active = bool(np.any(res.active_obstacles))
+        r[19:27] = (1.0 if res.ok else 0.0, 1.0 if res.fallback else 0.0, res.min_h,
+                    float(np.count_nonzero(res.active_rows)), float(res.iterations), res.correction,
+                    float(np.max(slack)) if np.size(slack) else 0.0,
+                    1.0 if (active or res.correction > CORRECTION_TOL) else 0.0)
+        r[27:34] = (self.lambda_, self.robot_radius_m, dt_s, age_s, pred_s, qp_us, step_us)
+        s0 = self._state0
+        r[s0:s0 + self._n_state] = x
+        m = len(self.obstacle_names)
+        if m:
+            o = r[self._obs0:self._obs0 + 3 * m].reshape(m, 3)
+            n_h = min(len(res.h), m)
+            o[:, 0] = np.nan
+            o[:n_h, 0] = res.h[:n_h]
+            o[:, 1] = 0.0
+            n_on = min(len(res.active_obstacles), m)
+            o[:n_on, 1] = res.active_obstacles[:n_on]
+            o[:, 2] = 0.0
+            n_rec = min(np.size(res.recovering), m)
+            if n_rec:
+                o[:n_rec, 2] = res.recovering[:n_rec]
+
+    def column(self, name: str) -> int:
+        """Index of a column in :attr:`record`."""
+        return self.columns.index(name)

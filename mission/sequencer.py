@@ -1,0 +1,497 @@
+"""One vehicle's mission in the app: the phase sequencer, its control loop and its watchdog.
+
+Per vehicle (:class:`VehicleRunner`), four tasks in one TaskGroup:
+
+* ``sequence``: connect -> health (a streaming position) -> obstacle tracks present -> arm ->
+  (quadrotor: takeoff) -> stream setpoints -> OFFBOARD/GUIDED -> track for ``run.duration_s`` ->
+  (quadrotor: hover until no obstacle closes in) -> land (quadrotor) / stop (rovers) -> disarm; a failure
+  in any phase lands / stops the vehicle.
+* ``control``: from the first streamed setpoint on, the fixed-rate tick (mission.tick) on a monotonic
+  deadline schedule (``run.control_rate_hz``); after each tick its record goes to the observers
+  (mission.observers: flight log, live status, Zenoh state), which are never part of the control path.
+* ``watchdog``: carries out the slow failsafe actions the tick decides (mission.failsafe): asking
+  the autopilot for HOLD, re-entering OFFBOARD when the mission may resume, ending it otherwise.
+* ``telemetry``: follows the position stream (rate, mode and armed state for the status, also while no
+  tick runs).
+
+The clock is injected (:class:`mission.timing.Clock`); it must be the clock the link stamps its
+telemetry with (``time.monotonic`` for the real links, the loop's time for the perfect autopilot). A stop
+request (Ctrl-C) ends tracking and runs the normal land/stop/disarm path; the flight log is flushed every
+tick regardless.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Awaitable, Callable
+
+import numpy as np
+
+from control.reference import RefSample
+from control.step import ControlStep, record_columns
+from links.errors import CommandDenied, LinkError, LinkTimeout
+from links.vehicle_link import LandedState
+from mission.config import MissionConfig, VehicleConfig
+from mission.failsafe import FailsafeMonitor, FailsafeParams, FailsafeStatus
+from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, FlightLog, vehicle_layout, write_meta
+from mission.observers import FlightLogObserver, Observer, StatePublisherObserver, StatusObserver, VehicleStatus
+from mission.runctl import cancel_and_wait
+from mission.tick import TickPlan, TickRecord, VehicleTick
+from mission.timing import Clock, MonotonicClock, RunningStats, TickSchedule
+from mission.tracks import BodySpec, ObstacleHub
+from mission.vehicles import AdapterParams, make_adapter
+
+#: How long a watchdog action (HOLD, OFFBOARD) may take before it is retried.
+ACTION_TIMEOUT_S = 3.0
+#: Telemetry task: wait for the next position at most this long before re-checking.
+TELEMETRY_POLL_S = 0.5
+#: Disarm may fail while the autopilot still sees motion; retry this often.
+DISARM_ATTEMPTS = 3
+
+
+class MissionError(RuntimeError):
+    """A vehicle could not fly its mission (the message says which step and why)."""
+
+
+@dataclass
+class VehicleResult:
+    """The outcome of one vehicle's mission."""
+
+    name: str
+    completed: bool
+    error: str
+    phase: str
+    run_dir: Path
+    metrics: dict[str, Any] = field(default_factory=dict)
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def _wait_any(*aws: Awaitable[Any]) -> Awaitable[None]:
+    """Wait until the first of several awaitables completes; the others are cancelled."""
+
+    async def run() -> None:
+        tasks = [asyncio.ensure_future(a) for a in aws]
+        try:
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            await cancel_and_wait(*tasks)
+
+    return run()
+
+
+def adapter_flavour(v: VehicleConfig) -> str:
+    """The setpoint flavour of a vehicle: its autopilot's, or the model input for the perfect autopilot."""
+    return "model" if v.backend == "perfect" else v.autopilot
+
+
+def adapter_params(v: VehicleConfig, control_rate_hz: float = 50.0) -> AdapterParams:
+    il = v.inner_loop
+    return AdapterParams(
+        limits=v.vehicle_limits(), altitude_m=v.altitude_m, period_s=1.0 / control_rate_hz,
+        per_axis_accel=None if v.backend == "mavlink" else False,  # MAVSDK: acceleration only
+        alt_kp_per_s2=il.alt_kp_per_s2, alt_kd_per_s=il.alt_kd_per_s,
+        alt_accel_max_mps2=il.alt_accel_max_mps2, speed_lead_s=il.speed_lead_s, heading_lead_s=il.heading_lead_s,
+        steer_lead_s=il.steer_lead_s, windup_speed_mps=il.windup_speed_mps, windup_heading_rad=il.windup_heading_rad,
+        steer_fusion_gain=il.steer_fusion_gain, steer_fusion_min_speed_mps=il.steer_fusion_min_speed_mps,
+    )
+
+
+def failsafe_params(v: VehicleConfig) -> FailsafeParams:
+    f = v.failsafe
+    return FailsafeParams(f.telemetry_timeout_s, f.link_timeout_s, f.track_max_age_s, f.qp_fallback_hold_s,
+                          f.hold_mode_after_s, f.resume_after_link_loss)
+
+
+def body_specs(cfg: MissionConfig) -> tuple[list[BodySpec], dict[str, str]]:
+    """Every tracked body (obstacles, then the vehicles' own bodies) and the key aliases."""
+    bodies = [BodySpec(o.name, o.radius_m, o.estimator if o.estimator != "truth" else "auto") for o in cfg.obstacles]
+    aliases = {o.key: o.name for o in cfg.obstacles if o.key}
+    if cfg.app.fleet_obstacles:
+        bodies += [BodySpec(v.body, max(v.radius_m, 1e-3), "constant_velocity", v.name) for v in cfg.vehicles]
+    return bodies, aliases
+
+
+def obstacle_rows(cfg: MissionConfig, v: VehicleConfig) -> list[str]:
+    """The fixed row order of one vehicle's ObstacleSet: the obstacles, then the other vehicles."""
+    rows = [o.name for o in cfg.obstacles]
+    if cfg.app.fleet_obstacles:
+        rows += [w.body for w in cfg.vehicles if w.name != v.name and w.body != v.body]
+    return rows
+
+
+def _us(seconds: float) -> float | None:
+    return round(seconds * 1e6, 1) if math.isfinite(seconds) else None
+
+
+class VehicleRunner:
+    """Flies one vehicle's mission on an open :class:`links.vehicle_link.VehicleLink`."""
+
+    def __init__(
+        self,
+        cfg: MissionConfig,
+        vcfg: VehicleConfig,
+        link: Any,
+        hub: ObstacleHub,
+        run_dir: Path,
+        *,
+        clock: Clock | None = None,
+        stop: asyncio.Event | None = None,
+        phase_s: float = 0.0,
+        state_publisher: Any = None,
+        on_tick: Callable[["VehicleRunner", TickRecord], None] | None = None,
+    ) -> None:
+        self.cfg, self.v, self.link, self.hub = cfg, vcfg, link, hub
+        self.clock: Clock = clock or MonotonicClock()
+        self.stop = stop or asyncio.Event()
+        self.run_dir = Path(run_dir) / vcfg.name
+        self.phase_s = phase_s
+        self.period_s = 1.0 / cfg.run.control_rate_hz
+        self.rows = obstacle_rows(cfg, vcfg)
+        self.adapter = make_adapter(vcfg.kind, adapter_flavour(vcfg), adapter_params(vcfg, cfg.run.control_rate_hz),
+                                    vcfg.geometry.l_f_m, vcfg.geometry.l_r_m)
+        self.model = self.adapter.model
+        self.layout = vehicle_layout(self.model.state_names, self.rows)
+        self.record = TickRecord(self.layout)
+        n_ctrl = len(record_columns(self.model.state_names, self.rows))  # the row starts with the step's record
+        self.step = ControlStep(self.model, vcfg.make_reference(), vcfg.smc_params(),
+                                vcfg.safety_params(cfg.run.control_rate_hz), vcfg.vehicle_limits(), vcfg.radius_m,
+                                self.rows, record=self.record.values[:n_ctrl], timer=time.perf_counter)
+        self.safety = self.step.safety
+        self.monitor = FailsafeMonitor(failsafe_params(vcfg))
+        self.counters: dict[str, int] = {"ticks": 0, "setpoints": 0, "tick_errors": 0, "send_errors": 0,
+                                         "skipped_deadlines": 0, "holds": 0, "offboard_entries": 0,
+                                         "qp_fallbacks": 0, "bad_telemetry": 0, "observer_errors": 0}
+        self.tick = VehicleTick(link=link, adapter=self.adapter, step=self.step, hub=hub, rows=self.rows,
+                                monitor=self.monitor, record=self.record, robot_radius_m=vcfg.radius_m,
+                                sensing_radius_m=self.safety.params.sensing_radius_m, counters=self.counters,
+                                clock_now=self.clock.now)
+        self.status = VehicleStatus(vcfg.name, vcfg.kind, vcfg.autopilot, duration_s=cfg.run.duration_s)
+        self.plan = TickPlan()
+        self.observers: list[Observer] = [StatusObserver(self.status, self.counters)]
+        if state_publisher is not None:
+            self.observers.append(StatePublisherObserver(state_publisher, vcfg.name, link, cfg.zenoh.publish_rate_hz,
+                                                         radius_m=vcfg.radius_m, kind=vcfg.kind))
+        self.on_tick = on_tick
+        self.jitter = RunningStats()
+        self.compute = RunningStats()
+        self.latency = RunningStats()  # newest mocap sample receive -> its setpoint sent (s)
+        self.stop_now: asyncio.Event | None = None  # a second stop request: skip the hover, land now
+        self.log: FlightLog | None = None
+        self.track_log: FlightLog | None = None
+        self.error = ""
+        self.completed = False
+        self._done = asyncio.Event()
+        self._abort = asyncio.Event()
+        self._streaming = asyncio.Event()
+        self._ref_started = asyncio.Event()
+        self._mode_in_hold = False
+        self._tel_times: deque[float] = deque()  # position arrivals of the last second (telemetry rate)
+
+    # ------------------------------------------------------------------ state the tests and views read
+    @property
+    def phase(self) -> str:
+        return self.plan.phase
+
+    @property
+    def fs(self) -> FailsafeStatus:
+        return self.tick.fs
+
+    @property
+    def t_ref0(self) -> float:
+        return self.plan.t_ref0
+
+    # ------------------------------------------------------------------ lifecycle
+    async def run(self) -> VehicleResult:
+        """Fly the mission; never raises for a vehicle failure (the result says what happened)."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        cols = self.layout.columns
+        self.log = FlightLog(self.run_dir / FLIGHT_LOG_NAME, cols, fsync=self.cfg.app.log_fsync)
+        self.track_log = FlightLog(self.run_dir / TRACK_LOG_NAME, cols, fsync=self.cfg.app.log_fsync)
+        self.observers.insert(0, FlightLogObserver(self.log, self.track_log))
+        self._write_meta()
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._sequence_guarded(), name=f"{self.v.name}.sequence")
+                tg.create_task(self._control_loop(), name=f"{self.v.name}.control")
+                tg.create_task(self._watchdog(), name=f"{self.v.name}.watchdog")
+                tg.create_task(self._telemetry(), name=f"{self.v.name}.telemetry")
+        except* Exception as eg:  # a bug in a task: record it, the vehicle's mission failed
+            self.error = self.error or "; ".join(f"{type(e).__name__}: {e}" for e in eg.exceptions)
+        finally:
+            for lg in (self.log, self.track_log):
+                if lg is not None:
+                    lg.close()
+            self.status.done = True
+            self.status.error = self.error
+            self._write_meta()
+        return VehicleResult(self.v.name, self.completed, self.error, self.phase, self.run_dir, {}, self.stats())
+
+    def stats(self) -> dict[str, Any]:
+        j50, j99 = self.jitter.percentiles()
+        c50, c99 = self.compute.percentiles()
+        l50, l99 = self.latency.percentiles()
+        return {
+            **self.counters,
+            "jitter_p50_us": _us(j50), "jitter_p99_us": _us(j99), "jitter_max_us": _us(self.jitter.max()),
+            "compute_p50_us": _us(c50), "compute_p99_us": _us(c99),
+            "sample_to_setpoint_p50_us": _us(l50), "sample_to_setpoint_p99_us": _us(l99),
+            "failsafe_counts": dict(self.monitor.counts),
+            "completed": self.completed, "error": self.error, "phase": self.phase,
+        }
+
+    def _write_meta(self) -> None:
+        write_meta(self.run_dir, {
+            "vehicle": self.v.name, "kind": self.v.kind, "autopilot": self.v.autopilot, "backend": self.v.backend,
+            "link": self.v.link, "config": self.cfg.source, "control_rate_hz": self.cfg.run.control_rate_hz,
+            "duration_s": self.cfg.run.duration_s, "obstacle_rows": self.rows, "radius_m": self.v.radius_m,
+            "state_names": list(self.model.state_names), "frame": "ENU (x east, y north), SI units, radians",
+            "columns": list(self.layout.columns), "stats": self.stats(),
+        })
+
+    def _set_phase(self, phase: str) -> None:
+        self.plan.phase = phase
+        self.status.phase = phase
+
+    async def _sequence_guarded(self) -> None:
+        try:
+            await self._sequence()
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a vehicle failure must land the vehicle, not crash the app
+            self.error = f"{self.phase}: {type(exc).__name__}: {exc}"
+            self._set_phase("failed")
+            with contextlib.suppress(Exception):
+                await self._safe_stop()
+        finally:
+            self._done.set()
+
+    # ------------------------------------------------------------------ flight sequence
+    async def _sequence(self) -> None:
+        app = self.cfg.app
+        link = self.link
+        self._set_phase("connect")
+        await asyncio.wait_for(link.connect(), app.connect_timeout_s)
+        self._set_phase("health")
+        await asyncio.wait_for(link.wait_ready(), app.ready_timeout_s)
+        tel = await link.wait_telemetry(app.ready_timeout_s)
+        if not tel.has_position:
+            raise MissionError("no finite local position from the autopilot: check its estimator / streams")
+        self._set_phase("tracks")
+        await self._wait_tracks(app.track_wait_s)
+        if self.stop.is_set():
+            return
+        self._set_phase("arm")
+        await link.arm()
+        if self.v.kind == "quadrotor":
+            self._set_phase("takeoff")
+            await self._interruptible(link.takeoff(self.v.altitude_m), app.takeoff_timeout_s)
+            if self.stop.is_set():
+                await self._safe_stop()
+                return
+        self.adapter.reset(link.telemetry())
+        if app.prestream_s > 0:
+            # PX4 refuses OFFBOARD without a live setpoint stream: brake setpoints first
+            self._set_phase("prestream")
+            self._streaming.set()
+            await self._sleep(app.prestream_s)
+            self._set_phase("offboard")
+            await self._enter_offboard()
+        else:
+            self._set_phase("offboard")
+            await self._enter_offboard()
+        self.adapter.reset(link.telemetry())
+        # the reference clock starts at the first tracking tick's deadline (t_s = 0 there, on the tick grid)
+        self._set_phase("track")
+        self._streaming.set()
+        await _wait_any(self._ref_started.wait(), self.stop.wait(), self._abort.wait())
+        if self._ref_started.is_set():
+            await _wait_any(self.clock.sleep_until(self.plan.t_ref0 + self.cfg.run.duration_s), self.stop.wait(),
+                            self._abort.wait())
+        finished = not self.stop.is_set() and not self._abort.is_set()
+        await self._safe_stop()
+        if self._abort.is_set() and not self.error:
+            self.error = f"aborted by failsafe: {self.fs.reason}"
+        self.completed = finished and not self.error
+        self._set_phase("done" if self.completed else ("stopped" if self.stop.is_set() else "aborted"))
+
+    async def _interruptible(self, aw: Awaitable[Any], timeout_s: float) -> None:
+        task = asyncio.ensure_future(asyncio.wait_for(aw, timeout_s))
+        stop = asyncio.ensure_future(self.stop.wait())
+        try:
+            await asyncio.wait([task, stop], return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stop.cancel()
+        if task.done():
+            task.result()  # re-raise a failure
+        else:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+
+    async def _sleep(self, dt_s: float) -> None:
+        await self.clock.sleep_until(self.clock.now() + dt_s)
+
+    async def _wait_tracks(self, timeout_s: float) -> None:
+        """Before arming: every configured obstacle must have a track (fleet bodies may come later)."""
+        wanted = [o.name for o in self.cfg.obstacles]
+        if timeout_s <= 0 or not wanted:
+            return
+        deadline = self.clock.now() + timeout_s
+        while self.hub.missing(wanted):
+            if self.clock.now() >= deadline:
+                raise MissionError(f"no mocap samples for obstacle(s) {', '.join(self.hub.missing(wanted))} within "
+                                   f"{timeout_s} s (keys {list(self.cfg.zenoh.pose_keys)}, endpoints "
+                                   f"{list(self.cfg.zenoh.connect)}): not arming")
+            await self._sleep(0.02)
+
+    async def _enter_offboard(self) -> None:
+        await asyncio.wait_for(self.link.start_offboard(), ACTION_TIMEOUT_S + 1.0)
+        self.counters["offboard_entries"] += 1
+        self._mode_in_hold = False
+
+    async def _safe_stop(self) -> None:
+        """End of the mission or a failure: brake, land (quadrotor) / stop and hold (rovers), disarm."""
+        app = self.cfg.app
+        link = self.link
+        tel = link.telemetry()
+        if not tel.armed:
+            self._streaming.clear()
+            return
+        if self.v.kind == "quadrotor":
+            await self._hover_until_clear()
+            self._set_phase("land")
+            self._streaming.clear()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(link.land(), ACTION_TIMEOUT_S + 1.0)
+            deadline = self.clock.now() + app.land_timeout_s
+            while self.clock.now() < deadline:
+                t = link.telemetry()
+                if not t.armed or (t.landed_state is LandedState.ON_GROUND and t.p_enu_m[2] < 0.1):
+                    break
+                await self._sleep(0.05)
+        else:
+            self._set_phase("stop")  # the control loop streams brake setpoints in this phase
+            self._streaming.set()
+            deadline = self.clock.now() + app.land_timeout_s
+            while self.clock.now() < deadline:
+                t = link.telemetry()
+                if t.has_position and math.hypot(t.v_enu_mps[0], t.v_enu_mps[1]) < app.stop_speed_mps:
+                    break
+                await self._sleep(0.02)
+            self._streaming.clear()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(link.hold(), ACTION_TIMEOUT_S + 1.0)
+        self._set_phase("disarm")
+        for _ in range(DISARM_ATTEMPTS):
+            if not link.telemetry().armed:
+                break
+            try:
+                await asyncio.wait_for(link.disarm(), ACTION_TIMEOUT_S + 1.0)
+                break
+            except (LinkTimeout, CommandDenied, LinkError, TimeoutError):
+                await self._sleep(0.5)
+
+    async def _hover_until_clear(self) -> None:
+        """Before landing (which the autopilot flies on its own, blind to the obstacles): hold the current
+        point under the safety filter until no obstacle in the sensing radius has been closing in for
+        ``app.hover_clear_s`` (at most ``app.hover_max_s``). Skipped when the inputs are not trustworthy (a
+        failsafe is active) or not in OFFBOARD."""
+        tel = self.link.telemetry()
+        max_s, clear_s = self.cfg.app.hover_max_s, self.cfg.app.hover_clear_s
+        if max_s <= 0 or self.fs.action != "track" or not tel.has_position or not tel.offboard or self._second_stop():
+            return
+        p = np.array(tel.p_enu_m[:2], float)
+        self.plan.hold_ref = RefSample(p, np.zeros(2), np.zeros(2))
+        self._set_phase("hover")
+        self._streaming.set()
+        start = self.clock.now()
+        self.tick.last_on_s = max(self.tick.last_on_s, start)
+        while self.clock.now() - start < max_s and self.fs.action == "track" and not self._second_stop():
+            if self.clock.now() - self.tick.last_on_s >= clear_s:
+                break
+            await self._sleep(0.05)
+
+    def _second_stop(self) -> bool:
+        return self.stop_now is not None and self.stop_now.is_set()
+
+    # ------------------------------------------------------------------ control loop
+    async def _control_loop(self) -> None:
+        """From the first streamed setpoint on: one tick per deadline, then its observers."""
+        await _wait_any(self._streaming.wait(), self._done.wait())
+        schedule = TickSchedule(self.clock, self.cfg.run.control_rate_hz, phase_s=self.phase_s)
+        while not self._done.is_set():
+            tick = await schedule.next()
+            if self._done.is_set():
+                break
+            self.counters["skipped_deadlines"] += tick.skipped
+            if not self._streaming.is_set():
+                continue
+            plan = self.plan
+            if plan.phase == "track" and not self._ref_started.is_set():
+                plan.t_ref0 = tick.deadline_s  # the reference starts on the tick grid
+                self._ref_started.set()
+            try:
+                rec = self.tick.run(tick, plan)
+            except Exception as exc:  # noqa: BLE001 - the loop must keep braking whatever a tick did
+                self.counters["tick_errors"] += 1
+                self.error = self.error or f"tick error: {type(exc).__name__}: {exc}"
+                with contextlib.suppress(Exception):
+                    self.tick.brake_now()
+                continue
+            if self.tick.fs.action == "abort":
+                self._abort.set()
+            self.jitter.add(tick.jitter_s)
+            self.compute.add(self.tick.compute_s)
+            if math.isfinite(self.tick.latency_s):
+                self.latency.add(self.tick.latency_s)
+            for obs in self.observers:
+                try:
+                    obs(rec)
+                except Exception:  # noqa: BLE001 - an observer never stops the control loop
+                    self.counters["observer_errors"] += 1
+            if self.on_tick is not None:
+                try:
+                    self.on_tick(self, rec)
+                except Exception:  # noqa: BLE001
+                    self.counters["observer_errors"] += 1
+
+    # ------------------------------------------------------------------ watchdog and telemetry
+    async def _watchdog(self) -> None:
+        """Slow failsafe actions, outside the tick: HOLD after a lasting loss, OFFBOARD again on resume."""
+        period = self.period_s
+        while not self._done.is_set():
+            await self._sleep(period)
+            if self.phase != "track":
+                continue
+            fs = self.fs
+            try:
+                if fs.action == "hold" and not self._mode_in_hold:
+                    self.counters["holds"] += 1
+                    self._mode_in_hold = True
+                    await asyncio.wait_for(self.link.hold(), ACTION_TIMEOUT_S)
+                elif fs.action in ("track", "brake") and self._mode_in_hold and not fs.latched_abort:
+                    if self.link.telemetry().has_position:
+                        await self._enter_offboard()
+            except (LinkTimeout, CommandDenied, LinkError, TimeoutError):
+                pass  # tried; the tick keeps braking and the next pass retries
+
+    async def _telemetry(self) -> None:
+        """Position stream rate, mode and armed state for the status (also while no tick runs)."""
+        while not self._done.is_set():
+            try:
+                tel = await self.link.wait_telemetry(TELEMETRY_POLL_S)
+            except (LinkTimeout, TimeoutError, LinkError):
+                self.status.telemetry_rate_hz = 0.0
+                continue
+            now = self.clock.now()
+            self.status.mode, self.status.armed = tel.mode, tel.armed
+            self._tel_times.append(now)
+            while now - self._tel_times[0] > 1.0:
+                self._tel_times.popleft()
+            self.status.telemetry_rate_hz = float(len(self._tel_times))

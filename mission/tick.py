@@ -1,0 +1,315 @@
+"""The control tick of one vehicle in the mission app: the control path, and nothing else.
+
+One tick (``run.control_rate_hz``, on the deadline schedule of mission.timing):
+
+    telemetry (newest finite) -> native state (mission.vehicles) -> obstacles (mission.tracks) ->
+    watchdogs (mission.failsafe) -> control.step (prediction over the telemetry age, SMC, C3BF-QP) ->
+    typed ENU setpoint (mission.vehicles) -> link.send_setpoint
+
+Timing (what a late or skipped tick gets): the reference is sampled at the tick's real start, the state
+is predicted over the real age of the telemetry it used, and the rover adapters integrate the previous
+input over the real time since the previous setpoint; the jitter, the skipped deadlines, that time and
+the age are all in the record. The tick fills one preallocated log row (mission.flightlog.vehicle_layout);
+the observers (flight log, live status, Zenoh state, mission.observers) read it after the setpoint left.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from control.reference import RefSample
+from control.step import ControlStep
+from links.errors import LinkError
+from links.vehicle_link import (
+    SETPOINT_KIND,
+    AccelSetpoint,
+    ModelInputSetpoint,
+    Setpoint,
+    SpeedYawRateSetpoint,
+    Telemetry,
+    VelocitySetpoint,
+)
+from mission.failsafe import FailsafeMonitor, FailsafeStatus
+from mission.flightlog import BodyColumns, RowLayout
+from mission.timing import Tick
+from mission.tracks import ObstacleHub, VehicleObstacles, clearance_m
+
+#: An obstacle closes in when its range rate is below -CLOSING_MPS (hover before landing).
+CLOSING_MPS = 0.05
+
+TEXT_STATUS, TEXT_PHASE, TEXT_SP_KIND, TEXT_MODE, TEXT_FAILSAFE, TEXT_NEAREST = range(6)
+
+
+@dataclass
+class TickPlan:
+    """What the sequencer asks the tick to do: the phase, and either track (t_ref0: the reference clock's
+    start), hold a point under the filter (hold_ref) or neither (brake setpoints only)."""
+
+    phase: str = "init"
+    t_ref0: float = math.nan
+    hold_ref: RefSample | None = None
+
+    @property
+    def tracking(self) -> bool:
+        return self.phase == "track" and math.isfinite(self.t_ref0)
+
+    @property
+    def controlled(self) -> bool:
+        return self.tracking or (self.phase == "hover" and self.hold_ref is not None)
+
+
+class TickRecord:
+    """The record of the last tick: the numeric row and its text fields, read by name (``rec["t_s"]``,
+    ``rec.get("phase")``) by observers. A view: overwritten by the next tick."""
+
+    __slots__ = ("layout", "values", "texts", "tracking", "filtered")
+
+    def __init__(self, layout: RowLayout) -> None:
+        self.layout = layout
+        self.values = layout.buffer()
+        self.texts = [""] * len(layout.text)
+        self.tracking = False
+        self.filtered = False
+
+    def get(self, name: str, default: Any = None) -> Any:
+        if name in self.layout.text:
+            return self.texts[self.layout.text.index(name)]
+        try:
+            return float(self.values[self.layout.index(name)])
+        except KeyError:
+            return default
+
+    def __getitem__(self, name: str) -> Any:
+        value = self.get(name, KeyError)
+        if value is KeyError:
+            raise KeyError(name)
+        return value
+
+    def encode(self) -> bytes:
+        return self.layout.encode(self.values, self.texts)
+
+
+class VehicleTick:
+    """The control path of one vehicle. ``counters`` is the runner's (ticks, setpoints, send_errors, ...)."""
+
+    def __init__(self, *, link: Any, adapter: Any, step: ControlStep, hub: ObstacleHub, rows: Sequence[str],
+                 monitor: FailsafeMonitor, record: TickRecord, robot_radius_m: float, sensing_radius_m: float,
+                 counters: dict[str, int], clock_now: Callable[[], float],
+                 timer: Callable[[], float] = time.perf_counter) -> None:
+        self.link, self.adapter, self.step, self.hub = link, adapter, step, hub
+        self.rows = tuple(rows)
+        self.monitor = monitor
+        self.record = record
+        self.robot_radius_m = robot_radius_m
+        self.sensing_radius_m = sensing_radius_m
+        self.counters = counters
+        self.now = clock_now
+        self.timer = timer
+        self.fs = FailsafeStatus("track", frozenset(), math.nan)
+        self.last_on_s = -math.inf  # last tick with an obstacle closing in (hover before landing)
+        self.latency_s = math.nan   # newest mocap sample arrival -> its setpoint sent (tracking ticks)
+        self.compute_s = math.nan
+        self._good_tel: Telemetry | None = None
+        self._bad_tel_t = math.nan
+        self._last_fallback = False
+        self._was_braking = True
+        self._last_sent_s = math.nan
+        lay = record.layout
+        ix = lay.index
+        self._ix_app = [ix(c) for c in ("tick", "t_mono_s", "jitter_s", "period_s", "skipped")]
+        self._ix = {c: ix(c) for c in ("compute_us", "sample_age_s", "sample_t_s", "sample_recv_s", "sent_s",
+                                       "alt_m", "yaw_rad", "armed", "clearance_m", "tel_age_s", "dt_s")}
+        self._ix_sp = ix("sp_ax_mps2")
+        self._ix_ctrl = (0, len(step.columns))
+        self._ix_state = ix(f"state_{step.model.state_names[0]}")
+        self._ix_p = ix("p_x_m")
+        self._body_ix = [[ix(c) for c in BodyColumns.of(b)] for b in self.rows]
+        if not np.shares_memory(step.record, record.values):
+            raise ValueError("the control step must write into the tick record's row (ControlStep(record=...))")
+
+    # ------------------------------------------------------------------ telemetry
+    def telemetry_sample(self) -> Telemetry:
+        """The newest telemetry whose position and velocity are finite; a non-finite one is counted and
+        dropped (the last good one ages instead, so only a lasting problem trips the watchdog)."""
+        tel: Telemetry = self.link.telemetry()
+        p, v = tel.p_enu_m, tel.v_enu_mps
+        finite = math.isfinite(p[0] + p[1] + p[2] + v[0] + v[1])
+        if finite or not math.isfinite(tel.t_position_mono_s):
+            self._good_tel = tel
+            return tel
+        if tel.t_position_mono_s != self._bad_tel_t:
+            self._bad_tel_t = tel.t_position_mono_s
+            self.counters["bad_telemetry"] += 1
+        good = self._good_tel
+        if good is None:
+            return tel
+        # keep the link's newest mode/armed/heartbeat, the last good position and its age
+        return Telemetry(p_enu_m=good.p_enu_m, v_enu_mps=good.v_enu_mps, yaw_enu_rad=good.yaw_enu_rad,
+                         yaw_rate_enu_radps=good.yaw_rate_enu_radps, armed=tel.armed, mode=tel.mode,
+                         offboard=tel.offboard, landed_state=tel.landed_state,
+                         t_position_mono_s=good.t_position_mono_s, t_attitude_mono_s=good.t_attitude_mono_s,
+                         t_heartbeat_mono_s=tel.t_heartbeat_mono_s, t_landed_mono_s=tel.t_landed_mono_s,
+                         time_boot_ms=good.time_boot_ms, steer_rad=good.steer_rad)
+
+    # ------------------------------------------------------------------ the tick
+    def run(self, tick: Tick, plan: TickPlan) -> TickRecord:
+        """One tick: decide, send, fill the record. Never raises for a link send failure (counted)."""
+        t_start = self.timer()
+        now = tick.start_s
+        rec = self.record
+        vals = rec.values
+        vals.fill(np.nan)
+        texts = rec.texts
+        tel = self.telemetry_sample()
+        pos_age = now - tel.t_position_mono_s if tel.has_position else math.inf
+        hb_age = now - tel.t_heartbeat_mono_s
+        elapsed = now - self._last_sent_s  # measured time since the previous setpoint
+        i0, i1, i2, i3, i4 = self._ix_app
+        vals[i0], vals[i1], vals[i2], vals[i3], vals[i4] = tick.index, now, tick.jitter_s, tick.period_s, tick.skipped
+        ix = self._ix
+        vals[ix["tel_age_s"]] = pos_age
+        vals[ix["dt_s"]] = elapsed
+        vals[ix["armed"]] = 1.0 if tel.armed else 0.0
+        texts[:] = ("", plan.phase, "", tel.mode, "", "")
+        tracking = plan.tracking
+        vo: VehicleObstacles | None = None
+        x = None
+        if tel.has_position and math.isfinite(tel.v_enu_mps[0] + tel.v_enu_mps[1]):
+            x = self.adapter.state(tel)
+            vals[ix["alt_m"]] = tel.p_enu_m[2]
+            vals[ix["yaw_rad"]] = tel.yaw_enu_rad
+            vo = self.hub.for_vehicle(self.rows, now, x[0:2])
+            self._obstacle_columns(vals, texts, vo, x[0:2])
+        track_ages = self._track_ages(vals, vo)
+        self.fs = fs = self.monitor.update(now, heartbeat_age_s=hb_age, position_age_s=pos_age,
+                                           track_ages_s=track_ages, qp_fallback=self._last_fallback and tracking)
+        texts[TEXT_FAILSAFE] = fs.label
+        sp: Setpoint
+        res = None
+        if plan.controlled and x is not None and vo is not None:
+            step = self.step
+            step.keep = self.adapter.keep_indices
+            t_ref = now - plan.t_ref0 if tracking else math.nan
+            out = step(x, t_ref, vo.obstacles, dt_s=elapsed, tel_age_s=pos_age,
+                       ref=None if tracking else plan.hold_ref)
+            res = out.safety
+            texts[TEXT_STATUS] = res.status
+            # Only the braking fallback arms the QP-fallback watchdog: a least-violation input or a backup
+            # maneuver is a deliberate evasion that a brake after qp_fallback_hold_s would cut short.
+            self._last_fallback = res.fallback_action in ("brake", "hold")
+            if self._closing_in(vo, x[0:2], step.model.velocity(out.x)):
+                self.last_on_s = now
+            if res.fallback:
+                self.counters["qp_fallbacks"] += 1
+            if fs.action == "track" and np.all(np.isfinite(res.u)):
+                if self._was_braking:
+                    self.adapter.reset(tel)  # resume from where the vehicle really is
+                    self._was_braking = False
+                sp = self.adapter.command(res.u, out.x, tel, elapsed)
+                step.applied(res.u)
+            else:
+                sp = self._brake(tel)
+        else:
+            sp = self._brake(tel if tel.has_position else None)
+        rec.tracking = tracking and res is not None
+        rec.filtered = res is not None
+        try:
+            self.link.send_setpoint(sp)
+            self.counters["setpoints"] += 1
+            self._last_sent_s = now
+        except (ValueError, OSError, LinkError) as exc:
+            self.counters["send_errors"] += 1
+            texts[TEXT_FAILSAFE] = (fs.label + " " if fs.label else "") + f"send_error:{type(exc).__name__}"
+        vals[ix["sent_s"]] = self.now()
+        self._setpoint_columns(vals, texts, sp)
+        self.compute_s = compute = self.timer() - t_start
+        vals[ix["compute_us"]] = compute * 1e6
+        self.latency_s = math.nan
+        if vo is not None and math.isfinite(vo.newest_recv_t_s):
+            vals[ix["sample_age_s"]] = now - vo.newest_recv_t_s
+            vals[ix["sample_t_s"]] = vo.newest_sender_t_s
+            vals[ix["sample_recv_s"]] = vo.newest_recv_t_s
+            if tracking:
+                # mocap sample arrival -> the setpoint that used it left (both on the local monotonic clock)
+                self.latency_s = (now - vo.newest_recv_t_s) + compute
+        self.counters["ticks"] += 1
+        return rec
+
+    def brake_now(self) -> None:
+        """After a failed tick: a brake setpoint on the latest telemetry (best effort)."""
+        self.link.send_setpoint(self._brake(self.link.telemetry()))
+
+    # ------------------------------------------------------------------ parts
+    def _brake(self, tel: Telemetry | None) -> Setpoint:
+        self._was_braking = True
+        self.step.applied(None)
+        return self.adapter.brake(tel)
+
+    def _obstacle_columns(self, vals: np.ndarray, texts: list[str], vo: VehicleObstacles, p: np.ndarray) -> None:
+        meas_clear = clearance_m(p, self.robot_radius_m, vo.p_meas_enu_m, vo.obstacles.radius_m)
+        best, best_name = math.inf, ""
+        seen = vo.seen.tolist()
+        pm = vo.p_meas_enu_m.tolist()
+        v = vo.obstacles.v.tolist()
+        r = vo.obstacles.radius_m.tolist()
+        ages = vo.age_s.tolist()
+        mc = meas_clear.tolist()
+        for i, (name, cx) in enumerate(zip(vo.names, self._body_ix)):
+            vals[cx[4]] = r[i]
+            if seen[i]:
+                vals[cx[0]], vals[cx[1]] = pm[i]
+                vals[cx[2]], vals[cx[3]] = v[i]
+                vals[cx[5]] = mc[i]
+                vals[cx[6]] = ages[i]
+                if mc[i] < best:
+                    best, best_name = mc[i], name
+        vals[self._ix["clearance_m"]] = best if best_name else math.nan
+        texts[TEXT_NEAREST] = best_name
+
+    def _track_ages(self, vals: np.ndarray, vo: VehicleObstacles | None) -> dict[str, float]:
+        """Watchdogs: which tracks matter (last seen inside the sensing radius), and their ages."""
+        ages: dict[str, float] = {}
+        if vo is None:
+            return ages
+        for i, (name, cx) in enumerate(zip(vo.names, self._body_ix)):
+            c = vals[cx[5]]
+            if vo.seen[i] and c <= self.sensing_radius_m:
+                ages[name] = float(vo.age_s[i])
+        return ages
+
+    def _closing_in(self, vo: VehicleObstacles, p: np.ndarray, ups: np.ndarray) -> bool:
+        """Is an obstacle inside the sensing radius getting closer (range rate below -CLOSING_MPS)?
+
+        The hover before landing waits for this to be false: "no row on" would not do, since a C3BF row
+        switches on near h = 0, and h -> 0 for any obstacle as the vehicle comes to rest."""
+        if not np.any(vo.seen):
+            return False
+        rel = vo.obstacles.p - p
+        dist = np.linalg.norm(rel, axis=1)
+        rate = np.einsum("ij,ij->i", rel, vo.obstacles.v - ups) / np.maximum(dist, 1e-9)
+        near = vo.seen & (dist - vo.obstacles.radius_m - self.robot_radius_m <= self.sensing_radius_m)
+        return bool(np.any(near & (rate < -CLOSING_MPS)))
+
+    def _setpoint_columns(self, vals: np.ndarray, texts: list[str], sp: Setpoint) -> None:
+        i = self._ix_sp  # sp_ax, sp_ay, sp_aup, sp_z, sp_vx, sp_vy, sp_vup, sp_speed, sp_yaw_rate, sp_yaw
+        t = type(sp)
+        if t is AccelSetpoint:
+            vals[i], vals[i + 1] = sp.ax_enu_mps2, sp.ay_enu_mps2
+            if sp.a_up_mps2 is not None:
+                vals[i + 2] = sp.a_up_mps2
+            if sp.z_enu_m is not None:
+                vals[i + 3] = sp.z_enu_m
+        elif t is VelocitySetpoint:
+            vals[i + 4], vals[i + 5], vals[i + 6] = sp.vx_enu_mps, sp.vy_enu_mps, sp.vz_enu_mps
+            if sp.yaw_enu_rad is not None:
+                vals[i + 9] = sp.yaw_enu_rad
+        elif t is SpeedYawRateSetpoint:
+            vals[i + 7], vals[i + 8] = sp.speed_mps, sp.yaw_rate_enu_radps
+        elif t is ModelInputSetpoint:
+            vals[i], vals[i + 1] = sp.u1, sp.u2
+        texts[TEXT_SP_KIND] = f"{SETPOINT_KIND[t]}/{sp.purpose}"
