@@ -279,7 +279,9 @@ class VehicleRunner:
         await asyncio.wait_for(link.connect(), app.connect_timeout_s)
         self._set_phase("health")
         await asyncio.wait_for(link.wait_ready(), app.ready_timeout_s)
-        tel = await link.wait_telemetry(app.ready_timeout_s)
+        tel = link.telemetry()
+        if not tel.has_position:  # wait_ready saw one stream; wait for a position on it
+            tel = await link.wait_telemetry(app.ready_timeout_s)
         if not tel.has_position:
             raise MissionError("no finite local position from the autopilot: check its estimator / streams")
         self._set_phase("tracks")

@@ -1,4 +1,15 @@
-"""Clocks and the fixed-rate control schedule (injected everywhere a time is read or waited for).
+"""Clocks, virtual time and the fixed-rate control schedule (injected everywhere a time is read or waited for).
+
+Clocks: MonotonicClock (``time.monotonic``, the clock real links stamp telemetry with), LoopClock (the
+running event loop's clock: the same in production, virtual on a VirtualTimeLoop), ManualClock (moves
+only when told to; unit tests).
+
+Virtual time (VirtualTimeLoop, run_virtual): an asyncio event loop whose clock jumps to the next timer
+whenever nothing is ready to run, i.e. when every task waits. Every timer of the program becomes virtual
+(sleeps, ``asyncio.wait_for`` timeouts, the tick schedule) without passing a clock to each, and a timer set
+for t fires at exactly t (a float), so a tick due at k T runs at k T: the times `coneguard simulate` uses.
+For in-process flights only (the perfect autopilot): real sockets and other threads would see virtual
+time race past them.
 
 The control tick runs on a monotonic *deadline* schedule: tick k is due at t0 + k T. Waking late
 does not shift later deadlines (no drift); a tick that overruns a whole period skips the missed
@@ -12,9 +23,13 @@ import asyncio
 import math
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
+
+
+#: Two instants closer than this are one (asyncio's own clock resolution for time.monotonic).
+CLOCK_EPS_S = 1e-9
 
 
 class Clock(Protocol):
@@ -36,6 +51,82 @@ class MonotonicClock:
         delay = t_s - time.monotonic()
         if delay > 0.0:
             await asyncio.sleep(delay)
+
+
+class LoopClock:
+    """The running event loop's clock (``loop.time()``); a wait ends at exactly its time (``call_at``).
+
+    On the default loop this is ``time.monotonic``; on a :class:`VirtualTimeLoop` it is virtual.
+    """
+
+    @staticmethod
+    def now() -> float:
+        return asyncio.get_running_loop().time()
+
+    async def sleep_until(self, t_s: float) -> None:
+        loop = asyncio.get_running_loop()
+        if t_s <= loop.time():
+            return
+        fut: asyncio.Future[None] = loop.create_future()
+        handle = loop.call_at(t_s, _set_done, fut)
+        try:
+            await fut
+        finally:
+            handle.cancel()
+
+
+def _set_done(fut: "asyncio.Future[None]") -> None:
+    if not fut.done():
+        fut.set_result(None)
+
+
+class VirtualTimeLoop(asyncio.SelectorEventLoop):
+    """An event loop on virtual time: when no callback is ready and no I/O is pending, the clock jumps
+    to the earliest timer (exactly its ``when``) instead of sleeping.
+
+    Idle means what asyncio's own ``_run_once`` means by it: it asks the selector to wait because its
+    ready queue is empty, so every task waits on a timer or on I/O; I/O is polled first (a non-blocking
+    select) and served if any. With no timer left the loop waits for real I/O as usual. Relies on
+    ``BaseEventLoop._scheduled`` (the timer heap) and ``_selector`` (tests/test_virtual_time.py checks it).
+    """
+
+    def __init__(self, start_s: float = 0.0) -> None:
+        super().__init__()
+        self._vnow = float(start_s)
+        self._real_select = self._selector.select
+        self._selector.select = self._select  # type: ignore[method-assign]
+        self.jumps = 0
+
+    def time(self) -> float:
+        return self._vnow
+
+    def _select(self, timeout: float | None = None) -> list:
+        events = self._real_select(0)
+        if events or timeout == 0:
+            return events
+        if timeout is None:  # nothing scheduled at all: only I/O or another thread can wake us
+            return self._real_select(None)
+        timers = self._scheduled  # asyncio's timer heap, earliest first
+        if timers:
+            when = timers[0]._when
+            if when > self._vnow:
+                self._vnow = when
+                self.jumps += 1
+        return []
+
+
+def run_virtual(main: Any, *, start_s: float = 0.0) -> Any:
+    """``asyncio.run`` on a :class:`VirtualTimeLoop` (a coroutine in, its result out)."""
+    loop = VirtualTimeLoop(start_s)
+    try:
+        asyncio.set_event_loop(loop)
+        return loop.run_until_complete(main)
+    finally:
+        try:
+            loop.run_until_complete(loop.shutdown_asyncgens())
+        finally:
+            asyncio.set_event_loop(None)
+            loop.close()
 
 
 class ManualClock:
@@ -109,7 +200,11 @@ class TickSchedule:
             self._k = k_new
             deadline = self.t0_s + self._k * self.period_s
         await self.clock.sleep_until(deadline)
+        # asyncio fires a timer up to its clock resolution early (and a float sum of periods lands an ulp off
+        # the grid): a tick that wakes within CLOCK_EPS_S of its deadline starts at its deadline
         start = self.clock.now()
+        if abs(start - deadline) < CLOCK_EPS_S:
+            start = deadline
         period = start - self._last_start if math.isfinite(self._last_start) else self.period_s
         self._last_start = start
         tick = Tick(self._k, deadline, start, start - deadline, period, skipped)
