@@ -63,7 +63,9 @@ class SMCParams:
     """
 
     surface: Surface = "linear"
-    c: tuple[float, float] = (1.0, 1.0)
+    # 1.5 1/s: the slope every shipped mission and test flies (the paper gives none); an error closes with
+    # time constant 1/c = 0.67 s while c e2 stays inside the vehicles' acceleration boxes
+    c: tuple[float, float] = (1.5, 1.5)
     K: float = 1.0
     lambda_: float = 0.05
     eta: float = 0.05

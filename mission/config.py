@@ -348,6 +348,44 @@ def _parse_section(ctx: _Ctx, cls: type, table: Mapping[str, Any], prefix: str, 
 
 
 # --------------------------------------------------------------------------------------------------
+# Defaults: one source of truth, the dataclasses the config is converted to
+# --------------------------------------------------------------------------------------------------
+
+def dataclass_defaults(cls: type) -> dict[str, Any]:
+    """Field name -> default of a dataclass (default_factory called; lists as tuples): what a key of the
+    schema defaults to when its section converts to that class. tests/test_config_defaults.py checks that
+    every key of such a section is a field of its class with this very default."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            v = f.default
+        elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+            v = f.default_factory()  # type: ignore[misc]
+        else:
+            continue
+        out[f.name] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+def _defaults_of() -> dict[str, dict[str, Any]]:
+    from control.limits import VehicleLimits
+    from control.models import Ackermann
+    from control.safety import SafetyParams
+    from control.smc import SMCParams
+    from mission.failsafe import FailsafeParams
+    from mission.vehicles.base import AdapterParams
+
+    return {"safety": dataclass_defaults(SafetyParams), "geometry": dataclass_defaults(Ackermann),
+            "limits": dataclass_defaults(VehicleLimits), "smc": dataclass_defaults(SMCParams),
+            "failsafe": dataclass_defaults(FailsafeParams), "inner": dataclass_defaults(AdapterParams)}
+
+
+_DEFAULTS = _defaults_of()
+_SAFETY, _GEOMETRY, _LIMITS = _DEFAULTS["safety"], _DEFAULTS["geometry"], _DEFAULTS["limits"]
+_SMC, _FAILSAFE, _INNER = _DEFAULTS["smc"], _DEFAULTS["failsafe"], _DEFAULTS["inner"]
+
+
+# --------------------------------------------------------------------------------------------------
 # The schema
 # --------------------------------------------------------------------------------------------------
 
@@ -372,40 +410,40 @@ class RunConfig:
 
 @section(doc="The C3BF-QP safety filter (Eq. eq:main_qp_tv); a vehicle may override it in [vehicles.safety].")
 class SafetyConfig:
-    gamma: float = param(1.0, unit="1/s", range="(0, 1000]", doc="class-K function alpha(h) = gamma h of the C3BF rows")
-    gamma_soft: float = param(2.0, unit="1/s", range="(0, 1000]", doc="alpha_i(h) = gamma_soft h of the soft barriers")
-    rho: float = param(1000.0, range="(0, 1e12]", doc="weight of the squared slacks of the soft barriers")
-    d_bar: float = param(0.2, unit="input units", range="[0, 100]",
+    gamma: float = param(_SAFETY['gamma'], unit="1/s", range="(0, 1000]", doc="class-K function alpha(h) = gamma h of the C3BF rows")
+    gamma_soft: float = param(_SAFETY['gamma_soft'], unit="1/s", range="(0, 1000]", doc="alpha_i(h) = gamma_soft h of the soft barriers")
+    rho: float = param(_SAFETY['rho'], range="(0, 1e12]", doc="weight of the squared slacks of the soft barriers")
+    d_bar: float = param(_SAFETY['d_bar'], unit="input units", range="[0, 100]",
                          doc="matched disturbance bound ||d||_inf <= d_bar used in the robust margin ||L_g h||_1 d_bar")
-    max_obstacles: int = param(20, range="[1, 200]", doc="obstacle rows reserved in the QP (built once)")
-    activation: str = param("approaching", choices=("always", "approaching", "distance"),
+    max_obstacles: int = param(_SAFETY['max_obstacles'], range="[1, 200]", doc="obstacle rows reserved in the QP (built once)")
+    activation: str = param(_SAFETY['activation'], choices=("always", "approaching", "distance"),
                             doc="when an obstacle row is on: always; inside the sensing radius (distance); inside it "
                                 "and closing or nearly violated (approaching)")
-    sensing_radius_m: float = param(5.0, unit="m", range="(0, 1000]", doc="clearance beyond which obstacles are ignored")
-    hysteresis_m: float = param(0.25, unit="m", range="[0, 100]", doc="a row switches off beyond sensing radius + this")
-    h_on: float = param(0.05, range="[-10, 10]", doc="approaching: a row is on when h <= h_on even if not closing")
-    h_off: float = param(0.2, range="[-10, 10]", doc="approaching: a row goes off when h > h_off and receding")
-    range_rate_off_mps: float = param(0.02, unit="m/s", range="[0, 10]",
+    sensing_radius_m: float = param(_SAFETY['sensing_radius_m'], unit="m", range="(0, 1000]", doc="clearance beyond which obstacles are ignored")
+    hysteresis_m: float = param(_SAFETY['hysteresis_m'], unit="m", range="[0, 100]", doc="a row switches off beyond sensing radius + this")
+    h_on: float = param(_SAFETY['h_on'], range="[-10, 10]", doc="approaching: a row is on when h <= h_on even if not closing")
+    h_off: float = param(_SAFETY['h_off'], range="[-10, 10]", doc="approaching: a row goes off when h > h_off and receding")
+    range_rate_off_mps: float = param(_SAFETY['range_rate_off_mps'], unit="m/s", range="[0, 10]",
                                       doc="approaching: receding means range rate above this")
-    recovery: str = param("distance", choices=("distance", "brake", "c3bf"),
+    recovery: str = param(_SAFETY['recovery'], choices=("distance", "brake", "c3bf"),
                           doc="a row that switches on violated (h < 0): distance barrier, braking, or keep the C3BF row")
-    recovery_k1: float = param(2.0, unit="1/s", range="(0, 1000]", doc="gain of the second-order distance barrier")
-    recovery_k2: float = param(2.0, unit="1/s", range="(0, 1000]", doc="gain of the second-order distance barrier")
-    speed_floor: str = param("signed", choices=("signed", "paper_symmetric"),
+    recovery_k1: float = param(_SAFETY['recovery_k1'], unit="1/s", range="(0, 1000]", doc="gain of the second-order distance barrier")
+    recovery_k2: float = param(_SAFETY['recovery_k2'], unit="1/s", range="(0, 1000]", doc="gain of the second-order distance barrier")
+    speed_floor: str = param(_SAFETY['speed_floor'], choices=("signed", "paper_symmetric"),
                              doc="speed floor barrier v - v_min (signed) or the paper's v^2 - v_min^2 (demo of hazard 4)")
-    margin_m: float = param(0.05, unit="m", range="[0, 10]",
+    margin_m: float = param(_SAFETY['margin_m'], unit="m", range="[0, 10]",
                             doc="inflation of every obstacle disk in the rows the QP enforces (clearance kept >= ~this)")
-    qp_max_iter: int = param(50, range="[1, 100000]", doc="ProxSuite outer iteration bound per solve")
-    qp_max_iter_in: int = param(50, range="[1, 100000]", doc="ProxSuite inner iteration bound per solve")
-    qp_eps_abs: float = param(1e-9, range="(0, 1e-2]", doc="ProxSuite absolute tolerance")
+    qp_max_iter: int = param(_SAFETY['qp_max_iter'], range="[1, 100000]", doc="ProxSuite outer iteration bound per solve")
+    qp_max_iter_in: int = param(_SAFETY['qp_max_iter_in'], range="[1, 100000]", doc="ProxSuite inner iteration bound per solve")
+    qp_eps_abs: float = param(_SAFETY['qp_eps_abs'], range="(0, 1e-2]", doc="ProxSuite absolute tolerance")
     # (additive, control.safety owner) the rovers' hard limits, the infeasible-QP fallback, the backup check
-    hard_state_limits: bool = param(True, doc="rovers: v in [v_min, v_max] and |steer| <= steer_max as hard per-tick "
+    hard_state_limits: bool = param(_SAFETY['hard_state_limits'], doc="rovers: v in [v_min, v_max] and |steer| <= steer_max as hard per-tick "
                                               "input bounds (control.state_limits); false: soft barriers only")
-    least_violation: bool = param(True, doc="infeasible QP: apply the input violating the obstacle rows least "
+    least_violation: bool = param(_SAFETY['least_violation'], doc="infeasible QP: apply the input violating the obstacle rows least "
                                             "(control.least_violation) instead of braking")
-    backup_horizon_s: float = param(3.0, unit="s", range="[0, 30]",
+    backup_horizon_s: float = param(_SAFETY['backup_horizon_s'], unit="s", range="[0, 30]",
                                     doc="rovers: horizon of the backup-maneuver check (control.backup); 0 disables it")
-    backup_range_m: float = param(2.0, unit="m", range="[0, 1000]",
+    backup_range_m: float = param(_SAFETY['backup_range_m'], unit="m", range="[0, 1000]",
                                   doc="rovers: obstacles farther than this clearance are left out of the backup check")
 
     def _check(self) -> Iterator[tuple[str, str]]:
@@ -430,19 +468,19 @@ class InitialState:
 
 @section(doc="Ackermann geometry (Eq. eqn: ackermann drive); ignored by the other kinds.")
 class GeometryConfig:
-    l_f_m: float = param(0.17145, unit="m", range="(0, 10]", doc="centre of mass to front axle")
-    l_r_m: float = param(0.15875, unit="m", range="(0, 10]", doc="centre of mass to rear axle")
+    l_f_m: float = param(_GEOMETRY['l_f_m'], unit="m", range="(0, 10]", doc="centre of mass to front axle")
+    l_r_m: float = param(_GEOMETRY['l_r_m'], unit="m", range="(0, 10]", doc="centre of mass to rear axle")
 
 
 @section(doc="Actuator and operating limits: the input box U and the soft barriers (Eq. eq:constraint_generic).")
 class LimitsConfig:
-    v_min_mps: float = param(0.0, unit="m/s", range="[0, 100]",
+    v_min_mps: float = param(_LIMITS['v_min_mps'], unit="m/s", range="[0, 100]",
                              doc="forward-motion floor, must be > 0 for rovers (Assumption ass:forward_motion)")
-    v_max_mps: float = param(1.0, unit="m/s", range="(0, 100]", doc="speed ceiling")
-    accel_max_mps2: float = param(2.0, unit="m/s^2", range="(0, 100]", doc="|u1| (and quadrotor |u2|) box")
-    steer_max_rad: float = param(0.4, unit="rad", range="(0, 1.5]", doc="Ackermann |delta3|")
-    steer_rate_max_radps: float = param(3.0, unit="rad/s", range="(0, 100]", doc="Ackermann |u2| box")
-    yaw_rate_max_radps: float = param(2.0, unit="rad/s", range="(0, 100]", doc="differential drive |u2| box")
+    v_max_mps: float = param(_LIMITS['v_max_mps'], unit="m/s", range="(0, 100]", doc="speed ceiling")
+    accel_max_mps2: float = param(_LIMITS['accel_max_mps2'], unit="m/s^2", range="(0, 100]", doc="|u1| (and quadrotor |u2|) box")
+    steer_max_rad: float = param(_LIMITS['steer_max_rad'], unit="rad", range="(0, 1.5]", doc="Ackermann |delta3|")
+    steer_rate_max_radps: float = param(_LIMITS['steer_rate_max_radps'], unit="rad/s", range="(0, 100]", doc="Ackermann |u2| box")
+    yaw_rate_max_radps: float = param(_LIMITS['yaw_rate_max_radps'], unit="rad/s", range="(0, 100]", doc="differential drive |u2| box")
 
     def _check(self) -> Iterator[tuple[str, str]]:
         if self.v_min_mps >= self.v_max_mps:
@@ -457,10 +495,10 @@ class ControllerConfig:
 
     surface: str = param("linear", choices=("linear", "terminal"),
                          doc="sliding surface: linear s = c e1, or nonsingular terminal (Feng et al. 2013)")
-    c: Vec2 = param((1.5, 1.5), unit="1/s", range="(0, 1000]", doc="per-axis slope of s(e1)")
-    K: float = param(1.0, range="(0, 1000]", doc="switching gain (eqn: bounded_k)")
-    lambda_: float = param(0.05, range="(0, 100]", doc="boundary layer of sat(S / lambda)")
-    eta: float = param(0.05, range="(0, 100]", doc="reaching margin in the gain check K > sqrt(2) sigma_max d_bar + eta")
+    c: Vec2 = param(_SMC['c'], unit="1/s", range="(0, 1000]", doc="per-axis slope of s(e1)")
+    K: float = param(_SMC['K'], range="(0, 1000]", doc="switching gain (eqn: bounded_k)")
+    lambda_: float = param(_SMC['lambda_'], range="(0, 100]", doc="boundary layer of sat(S / lambda)")
+    eta: float = param(_SMC['eta'], range="(0, 100]", doc="reaching margin in the gain check K > sqrt(2) sigma_max d_bar + eta")
 
 
 @variant(ControllerConfig, "linear")
@@ -472,10 +510,10 @@ class LinearControllerConfig(ControllerConfig):
 class TerminalControllerConfig(ControllerConfig):
     """Nonsingular terminal surface with exponent p/q."""
 
-    beta: float = param(1.0, range="(0, 1000]", doc="terminal surface gain")
-    p: int = param(5, range="[1, 99]", doc="odd numerator of the exponent p/q, 1 < p/q < 2")
-    q: int = param(3, range="[1, 99]", doc="odd denominator of the exponent p/q")
-    epsilon_m: float = param(0.05, unit="m", range="(0, 10]",
+    beta: float = param(_SMC['beta'], range="(0, 1000]", doc="terminal surface gain")
+    p: int = param(_SMC['p'], range="[1, 99]", doc="odd numerator of the exponent p/q, 1 < p/q < 2")
+    q: int = param(_SMC['q'], range="[1, 99]", doc="odd denominator of the exponent p/q")
+    epsilon_m: float = param(_SMC['epsilon_m'], unit="m", range="(0, 10]",
                              doc="radius of the C1 cubic core that replaces the singular power near e1 = 0")
 
     def _check(self) -> Iterator[tuple[str, str]]:
@@ -559,38 +597,38 @@ _ZENOH_SCHEMES = ("tcp/", "udp/", "tls/", "quic/", "unixsock-stream/", "ws/")
 
 @section(doc="Watchdogs of the mission app (mission.failsafe): what is stale when, and whether to resume.")
 class FailsafeConfig:
-    telemetry_timeout_s: float = param(0.25, unit="s", range="(0, 10]",
+    telemetry_timeout_s: float = param(_FAILSAFE['telemetry_timeout_s'], unit="s", range="(0, 10]",
                                        doc="no position for this long: brake (zero-velocity setpoints)")
-    link_timeout_s: float = param(2.0, unit="s", range="(0, 30]", doc="no HEARTBEAT for this long: link lost, brake")
-    track_max_age_s: float = param(0.5, unit="s", range="(0, 30]",
+    link_timeout_s: float = param(_FAILSAFE['link_timeout_s'], unit="s", range="(0, 30]", doc="no HEARTBEAT for this long: link lost, brake")
+    track_max_age_s: float = param(_FAILSAFE['track_max_age_s'], unit="s", range="(0, 30]",
                                    doc="an obstacle track (last seen inside the sensing radius) older than this: brake")
-    qp_fallback_hold_s: float = param(1.0, unit="s", range="(0, 60]",
+    qp_fallback_hold_s: float = param(_FAILSAFE['qp_fallback_hold_s'], unit="s", range="(0, 60]",
                                       doc="safety filter in its braking fallback for this long: brake setpoints")
-    hold_mode_after_s: float = param(1.0, unit="s", range="(0, 60]",
+    hold_mode_after_s: float = param(_FAILSAFE['hold_mode_after_s'], unit="s", range="(0, 60]",
                                      doc="link/telemetry loss lasting this long: also ask the autopilot for HOLD")
-    resume_after_link_loss: bool = param(False, doc="resume tracking when the link/telemetry comes back "
+    resume_after_link_loss: bool = param(_FAILSAFE['resume_after_link_loss'], doc="resume tracking when the link/telemetry comes back "
                                                     "(false: the mission of that vehicle ends: land/stop)")
 
 
 @section(doc="Compensation of the autopilot's inner loops by the vehicle adapter (mission.vehicles).")
 class InnerLoopConfig:
-    speed_lead_s: float = param(0.25, unit="s", range="[0, 5]",
+    speed_lead_s: float = param(_INNER['speed_lead_s'], unit="s", range="[0, 5]",
                                 doc="rovers: speed setpoint lead = time constant of the autopilot speed loop")
-    heading_lead_s: float = param(0.5, unit="s", range="[0, 5]",
+    heading_lead_s: float = param(_INNER['heading_lead_s'], unit="s", range="[0, 5]",
                                   doc="PX4 rovers: heading setpoint lead = 1 / gain of the autopilot heading loop")
-    steer_lead_s: float = param(0.05, unit="s", range="[0, 1]", doc="Ackermann: steering lead = servo time constant")
-    steer_fusion_gain: float = param(0.1, range="[0, 1]",
+    steer_lead_s: float = param(_INNER['steer_lead_s'], unit="s", range="[0, 1]", doc="Ackermann: steering lead = servo time constant")
+    steer_fusion_gain: float = param(_INNER['steer_fusion_gain'], range="[0, 1]",
                                      doc="Ackermann steering estimate: weight of the yaw-rate measurement per tick")
-    steer_fusion_min_speed_mps: float = param(0.2, unit="m/s", range="(0, 100]",
+    steer_fusion_min_speed_mps: float = param(_INNER['steer_fusion_min_speed_mps'], unit="m/s", range="(0, 100]",
                                               doc="Ackermann: the yaw rate is used for the steering estimate above this speed")
-    windup_speed_mps: float = param(0.5, unit="m/s", range="(0, 100]",
+    windup_speed_mps: float = param(_INNER['windup_speed_mps'], unit="m/s", range="(0, 100]",
                                     doc="rovers: how far the integrated speed may lead the measured one")
-    windup_heading_rad: float = param(0.6, unit="rad", range="(0, 3.15]",
+    windup_heading_rad: float = param(_INNER['windup_heading_rad'], unit="rad", range="(0, 3.15]",
                                       doc="PX4 rovers: how far the integrated heading may lead the measured one")
-    alt_kp_per_s2: float = param(4.0, unit="1/s^2", range="(0, 100]",
+    alt_kp_per_s2: float = param(_INNER['alt_kp_per_s2'], unit="1/s^2", range="(0, 100]",
                                  doc="ArduCopter: altitude-hold P gain of the app (accel-only setpoints)")
-    alt_kd_per_s: float = param(3.0, unit="1/s", range="[0, 100]", doc="ArduCopter: altitude-hold D gain")
-    alt_accel_max_mps2: float = param(3.0, unit="m/s^2", range="(0, 20]", doc="ArduCopter: |z acceleration| limit")
+    alt_kd_per_s: float = param(_INNER['alt_kd_per_s'], unit="1/s", range="[0, 100]", doc="ArduCopter: altitude-hold D gain")
+    alt_accel_max_mps2: float = param(_INNER['alt_accel_max_mps2'], unit="m/s^2", range="(0, 20]", doc="ArduCopter: |z acceleration| limit")
 
 
 @section(doc="Zenoh session of the app: the obstacle feed (mocap poses) and the published tracks/states.")
@@ -758,10 +796,15 @@ def _controller_fields(c: ControllerConfig) -> dict[str, Any]:
 
 
 def _build(cls: type, values: Mapping[str, Any]) -> Any:
-    """Construct a control/ dataclass from config values; the keys it does not know are left out, and the
-    keys it has but the config lacks keep their defaults (the control/ side may grow independently)."""
-    names = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set(values)
-    return cls(**{k: v for k, v in values.items() if k in names})
+    """Construct a control/ dataclass from config values. A key the class does not know is refused (a
+    schema key that reached nothing would be a setting silently ignored); the class's fields the config
+    does not set keep their defaults (not every parameter is a config key)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(k for k in values if k not in names)
+    if unknown:
+        raise TypeError(f"{cls.__name__} has no field(s) {', '.join(unknown)}: the config schema and "
+                        f"{cls.__module__}.{cls.__name__} disagree")
+    return cls(**values)
 
 
 @section(doc="One obstacle: scripted motion (simulate, emulator mocap) or a Zenoh mocap track.")

@@ -117,6 +117,11 @@ class PerfectAutopilot:
         self._t_commit = t_n if rest > TIME_EPS_S else t
         self._x_look = None
 
+    def last_state(self) -> np.ndarray:
+        """The latest state computed (no integration: up to one control tick old), for the mocap bodies."""
+        look = self._x_look
+        return (look[1] if look is not None else self.plant.x)[0]
+
     def true_state(self) -> np.ndarray:
         """The true native state now (one vehicle, (n,))."""
         return self._state_at(self.world.now())[1][0].copy()
@@ -295,7 +300,7 @@ class PerfectWorld:
                                            self.t0 + tm, "perfect"))
                 self.counters["samples"] += 1
             for name, ap in self.links.items():  # the vehicles' own mocap bodies (fleet obstacles)
-                x = ap.true_state()
+                x = ap.last_state()
                 body = ap.v.body
                 self._on_sample(PoseSample(body, self.t0 + tm, (float(x[0]), float(x[1]), ap.altitude_m), None, None,
                                            self.t0 + tm, "perfect"))
