@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 
 from dataclasses import dataclass
-from typing import ClassVar, Literal, Protocol
+from typing import Callable, ClassVar, Literal, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -310,3 +310,49 @@ def make_model(kind: VehicleKind, l_f_m: float = 0.17145, l_r_m: float = 0.15875
     if kind == "ackermann":
         return Ackermann(l_f_m=l_f_m, l_r_m=l_r_m)
     raise ValueError(f"unknown vehicle kind {kind!r}: expected 'quadrotor', 'ackermann' or 'diffdrive'")
+
+
+# ---------------------------------------------------------------------------------------------- one state in floats
+ScalarDyn = Callable[[tuple[float, ...], float, float], tuple[float, ...]]
+
+
+def _di(model: DoubleIntegrator) -> ScalarDyn:
+    def f(x: tuple[float, ...], w0: float, w1: float) -> tuple[float, ...]:
+        return (x[2], x[3], w0, w1)
+
+    return f
+
+
+def _uni(model: Unicycle) -> ScalarDyn:
+    cos, sin = math.cos, math.sin
+
+    def f(x: tuple[float, ...], w0: float, w1: float) -> tuple[float, ...]:
+        th, v = x[2], x[3]
+        return (v * cos(th), v * sin(th), w1, w0)
+
+    return f
+
+
+def _ack(model: Ackermann) -> ScalarDyn:
+    cos, sin, atan, tan = math.cos, math.sin, math.atan, math.tan
+    k, l_r = model.kappa, model.l_r_m
+
+    def f(x: tuple[float, ...], w0: float, w1: float) -> tuple[float, ...]:
+        d2 = atan(k * tan(x[4]))
+        psi, v = x[2] + d2, x[3]
+        return (v * cos(psi), v * sin(psi), v / l_r * sin(d2), w0, w1)
+
+    return f
+
+
+_SCALAR: dict[type, Callable[[Any], ScalarDyn]] = {DoubleIntegrator: _di, Unicycle: _uni, Ackermann: _ack}
+
+
+def scalar_dynamics(model: PlanarModel) -> ScalarDyn:
+    """``model.native_dynamics`` of one state in plain floats: f(x, w0, w1) -> x_dot (the per-tick and
+    per-physics-step path, where numpy's per-call overhead on 5-element arrays would dominate; equal to the
+    array form to rounding, tests/test_models.py)."""
+    try:
+        return _SCALAR[type(model)](model)
+    except KeyError:
+        raise TypeError(f"no scalar dynamics for {type(model).__name__}") from None

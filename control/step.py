@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 
 from control.cbf import ObstacleSet
 from control.limits import VehicleLimits
-from control.models import PlanarModel
+from control.models import PlanarModel, scalar_dynamics
 from control.reference import RefSample
 from control.safety import InputBox, SafetyFilter, SafetyParams, SafetyResult
 from control.smc import SlidingModeController, SMCOutput, SMCParams
@@ -148,7 +148,8 @@ class ControlStep:
         self._rover = model.kind != "quadrotor"
         self._speed_floor = max(limits.v_min_mps, self.params.min_control_speed_mps)
         self.keep = tuple(int(i) for i in keep_indices)
-        self._u_applied: Array | None = None  # the input held since the previous setpoint (for prediction)
+        self._u_applied: tuple[float, float] = (0.0, 0.0)  # held since the previous setpoint (for prediction)
+        self._f = scalar_dynamics(model)
         self.lambda_ = float(smc_params.lambda_)
         self.filtered = True
 
@@ -156,17 +157,18 @@ class ControlStep:
     def applied(self, u: Array | None) -> None:
         """Tell the step what the vehicle executes until the next setpoint: u* (tracking) or None (a brake,
         a hold: the autopilot's own loops, so the prediction assumes no input)."""
-        self._u_applied = None if u is None else np.array(u, float)
+        self._u_applied = (0.0, 0.0) if u is None else (float(u[0]), float(u[1]))
 
     def predict(self, x: Array, age_s: float) -> tuple[Array, float]:
         """x carried forward over min(age, max_prediction_s) under the applied input (explicit Euler)."""
         h = min(max(age_s, 0.0), self.params.max_prediction_s) if math.isfinite(age_s) else 0.0
         if h <= 0.0:
             return x, 0.0
-        w = self._u_applied if self._u_applied is not None else np.zeros(2)
-        xp = x + h * np.asarray(self.model.native_dynamics(x, w), float)
+        xs = x.tolist()
+        dx = self._f(xs, *self._u_applied)
+        xp = np.array([a + h * b for a, b in zip(xs, dx)])
         for i in self.keep:
-            xp[i] = x[i]
+            xp[i] = xs[i]
         return xp, h
 
     def controller_state(self, x: Array) -> Array:
@@ -208,20 +210,25 @@ class ControlStep:
     def _write(self, t_ref: float, x: Array, xc: Array, ref: RefSample, out: SMCOutput, res: SafetyResult,
                dt_s: float, age_s: float, pred_s: float, qp_us: float, step_us: float) -> None:
         r = self.record
-        p = self.model.position(x)
-        ups = self.model.velocity(x)
         rp, rv = ref.p, ref.v
-        e2, S, uu, us = out.e2, out.S, res.u, out.u
+        e1 = out.e1.tolist()
+        e2 = out.e2.tolist()
+        S = out.S.tolist()
+        us = out.u.tolist()
+        uu = res.u.tolist()
+        px, py = float(rp[0]) - e1[0], float(rp[1]) - e1[1]
+        if xc is x:  # the SMC saw the state itself: upsilon = p_ref_dot - e2
+            vx, vy = float(rv[0]) - e2[0], float(rv[1]) - e2[1]
+        else:  # the speed was floored for the SMC: the state's own velocity
+            vx, vy = self.model.velocity(x).tolist()
         slack = res.slack
-        r[0:19] = (t_ref, p[0], p[1], ups[0], ups[1], rp[0], rp[1], rv[0], rv[1],
-                   float(rp[0]) - float(p[0]), float(rp[1]) - float(p[1]), e2[0], e2[1], S[0], S[1],
-                   us[0], us[1], uu[0], uu[1])
-        active = bool(np.any(res.active_obstacles))
-        r[19:27] = (1.0 if res.ok else 0.0, 1.0 if res.fallback else 0.0, res.min_h,
-                    float(np.count_nonzero(res.active_rows)), float(res.iterations), res.correction,
-                    float(np.max(slack)) if np.size(slack) else 0.0,
-                    1.0 if (active or res.correction > CORRECTION_TOL) else 0.0)
-        r[27:34] = (self.lambda_, self.robot_radius_m, dt_s, age_s, pred_s, qp_us, step_us)
+        active = bool(res.active_obstacles.any()) if res.active_obstacles.size else False
+        r[0:34] = (t_ref, px, py, vx, vy, rp[0], rp[1], rv[0], rv[1], e1[0], e1[1], e2[0], e2[1], S[0], S[1],
+                   us[0], us[1], uu[0], uu[1], 1.0 if res.ok else 0.0, 1.0 if res.fallback else 0.0, res.min_h,
+                   float(np.count_nonzero(res.active_rows)), float(res.iterations), res.correction,
+                   float(slack.max()) if slack.size else 0.0,
+                   1.0 if (active or res.correction > CORRECTION_TOL) else 0.0,
+                   self.lambda_, self.robot_radius_m, dt_s, age_s, pred_s, qp_us, step_us)
         s0 = self._state0
         r[s0:s0 + self._n_state] = x
         m = len(self.obstacle_names)

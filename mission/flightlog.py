@@ -144,6 +144,10 @@ class FlightLogData:
 
 def _column(values: list[str]) -> np.ndarray:
     try:
+        return np.array(values, dtype=float)  # "nan", "inf" parse; "" does not
+    except ValueError:
+        pass
+    try:
         return np.array([float(v) if v != "" else math.nan for v in values], dtype=float)
     except ValueError:
         return np.array(values, dtype=object)
@@ -164,15 +168,10 @@ def read_flightlog(path: str | Path) -> FlightLogData:
         header = next(reader)
     except StopIteration:
         return FlightLogData(path, {}, 0, truncated)
-    cols: list[list[str]] = [[] for _ in header]
-    n = 0
-    for rec in reader:
-        if len(rec) != len(header):
-            continue  # cannot happen for lines written by FlightLog; skip rather than misalign
-        for i, v in enumerate(rec):
-            cols[i].append(v)
-        n += 1
-    return FlightLogData(path, {h: _column(c) for h, c in zip(header, cols)}, n, truncated)
+    width = len(header)
+    recs = [rec for rec in reader if len(rec) == width]  # other lengths cannot come from FlightLog: skipped
+    cols = list(zip(*recs)) if recs else [()] * width
+    return FlightLogData(path, {h: _column(list(c)) for h, c in zip(header, cols)}, len(recs), truncated)
 
 
 def write_meta(directory: str | Path, meta: Mapping[str, Any]) -> Path:

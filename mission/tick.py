@@ -202,7 +202,7 @@ class VehicleTick:
             # Only the braking fallback arms the QP-fallback watchdog: a least-violation input or a backup
             # maneuver is a deliberate evasion that a brake after qp_fallback_hold_s would cut short.
             self._last_fallback = res.fallback_action in ("brake", "hold")
-            if self._closing_in(vo, x[0:2], step.model.velocity(out.x)):
+            if self._closing_in(vo, x[0:2], vals[3:5]):  # the step's v_x_mps, v_y_mps
                 self.last_on_s = now
             if res.fallback:
                 self.counters["qp_fallbacks"] += 1
@@ -287,13 +287,18 @@ class VehicleTick:
 
         The hover before landing waits for this to be false: "no row on" would not do, since a C3BF row
         switches on near h = 0, and h -> 0 for any obstacle as the vehicle comes to rest."""
-        if not np.any(vo.seen):
-            return False
-        rel = vo.obstacles.p - p
-        dist = np.linalg.norm(rel, axis=1)
-        rate = np.einsum("ij,ij->i", rel, vo.obstacles.v - ups) / np.maximum(dist, 1e-9)
-        near = vo.seen & (dist - vo.obstacles.radius_m - self.robot_radius_m <= self.sensing_radius_m)
-        return bool(np.any(near & (rate < -CLOSING_MPS)))
+        px, py = float(p[0]), float(p[1])
+        ux, uy = float(ups[0]), float(ups[1])
+        reach = self.sensing_radius_m + self.robot_radius_m
+        obs = vo.obstacles
+        for (ox, oy), (vx, vy), r, seen in zip(obs.p.tolist(), obs.v.tolist(), obs.radius_m.tolist(), vo.seen.tolist()):
+            if not seen:
+                continue
+            rx, ry = ox - px, oy - py
+            d = math.hypot(rx, ry)
+            if d - r <= reach and (rx * (vx - ux) + ry * (vy - uy)) / max(d, 1e-9) < -CLOSING_MPS:
+                return True
+        return False
 
     def _setpoint_columns(self, vals: np.ndarray, texts: list[str], sp: Setpoint) -> None:
         i = self._ix_sp  # sp_ax, sp_ay, sp_aup, sp_z, sp_vx, sp_vy, sp_vup, sp_speed, sp_yaw_rate, sp_yaw

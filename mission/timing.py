@@ -100,6 +100,11 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
     def time(self) -> float:
         return self._vnow
 
+    def stall(self, dt_s: float) -> None:
+        """The loop was busy for dt_s (a slow callback, another process on the core): its clock moves on and
+        every timer due meanwhile fires late (for tests of late and skipped ticks)."""
+        self._vnow += float(dt_s)
+
     def _select(self, timeout: float | None = None) -> list:
         events = self._real_select(0)
         if events or timeout == 0:

@@ -5,8 +5,8 @@ disturbance, shared by `coneguard simulate` (a batch of episodes) and the perfec
 Why not ``sim.physics.rk4_step`` on arrays for one vehicle: a batch of one makes every RK4 stage a
 handful of numpy calls on 5-element arrays, where numpy's per-call overhead is most of the cost (it was
 ~60 % of a `coneguard simulate` run). For one episode the same RK4 runs on plain floats with the
-model's native dynamics written out per kind (tests/test_plant.py checks them against
-``control.models`` to rounding); batches keep the vectorised path.
+model's native dynamics in floats (``control.models.scalar_dynamics``, tested against the array form);
+batches keep the vectorised path.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from control.models import Ackermann, DoubleIntegrator, PlanarModel, Unicycle
+from control.models import PlanarModel, ScalarDyn, scalar_dynamics
 from sim.physics import rk4_step
 
 Array = NDArray[np.float64]
@@ -29,50 +29,6 @@ def substeps(control_rate_hz: float, physics_rate_hz: float) -> tuple[int, float
     ctrl_dt = 1.0 / control_rate_hz
     n_sub = max(1, int(math.ceil(physics_rate_hz / control_rate_hz - 1e-9)))
     return n_sub, ctrl_dt / n_sub
-
-
-# ---------------------------------------------------------------------------------------------- scalar dynamics
-ScalarDyn = Callable[[tuple[float, ...], float, float], tuple[float, ...]]
-
-
-def _di(model: DoubleIntegrator) -> ScalarDyn:
-    def f(x: tuple[float, ...], w0: float, w1: float) -> tuple[float, ...]:
-        return (x[2], x[3], w0, w1)
-
-    return f
-
-
-def _uni(model: Unicycle) -> ScalarDyn:
-    cos, sin = math.cos, math.sin
-
-    def f(x: tuple[float, ...], w0: float, w1: float) -> tuple[float, ...]:
-        th, v = x[2], x[3]
-        return (v * cos(th), v * sin(th), w1, w0)
-
-    return f
-
-
-def _ack(model: Ackermann) -> ScalarDyn:
-    cos, sin, atan, tan = math.cos, math.sin, math.atan, math.tan
-    k, l_r = model.kappa, model.l_r_m
-
-    def f(x: tuple[float, ...], w0: float, w1: float) -> tuple[float, ...]:
-        d2 = atan(k * tan(x[4]))
-        psi, v = x[2] + d2, x[3]
-        return (v * cos(psi), v * sin(psi), v / l_r * sin(d2), w0, w1)
-
-    return f
-
-
-_SCALAR: dict[type, Callable[[Any], ScalarDyn]] = {DoubleIntegrator: _di, Unicycle: _uni, Ackermann: _ack}
-
-
-def scalar_dynamics(model: PlanarModel) -> ScalarDyn:
-    """``model.native_dynamics`` of one state in plain floats: f(x, w0, w1) -> x_dot."""
-    try:
-        return _SCALAR[type(model)](model)
-    except KeyError:
-        raise TypeError(f"no scalar dynamics for {type(model).__name__}") from None
 
 
 def _rk4_scalar(f: ScalarDyn, x: tuple[float, ...], w0: float, w1: float, h: float) -> tuple[float, ...]:

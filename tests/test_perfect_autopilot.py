@@ -96,3 +96,63 @@ def test_the_app_on_the_perfect_autopilot_flies_the_simulated_trajectory(tmp_pat
     # the scenario is not trivial: the filter acted, the vehicle moved along its reference
     assert sim.on[0].any() and sim.correction[0].max() > 1e-3
     assert np.ptp(sim.x[0, :, 0]) > 0.5
+
+
+@pytest.mark.parametrize("stall_s,skipped", [(0.015, 0), (0.045, 2)], ids=["late-15ms", "skipped"])
+def test_a_late_or_skipped_tick_is_logged_and_uses_the_real_time(tmp_path: Path, stall_s: float, skipped: int) -> None:
+    """The loop stalls just before a tick's deadline (virtual time: deterministic). That tick runs late (or its
+    deadline is skipped and the next one runs), is logged as such, and computes its input for the real time:
+    the reference at the real elapsed time, the state the vehicle really has then (the previous input was
+    held the whole time: the perfect autopilot integrated it), the measured time since the previous setpoint."""
+    import asyncio
+
+    cfg = case("quadrotor", tmp_path, duration_s=2.0)
+    seen: list[dict[str, float]] = []
+    K = 40  # the tick whose deadline the stall straddles (0.8 s into tracking)
+
+    async def main() -> Any:
+        clock = LoopClock()
+        world = PerfectWorld(cfg, clock)
+
+        def on_tick(runner: Any, rec: Any) -> None:
+            if rec.tracking:
+                x = world.links["v"].true_state()
+                seen.append({**{c: rec[c] for c in ("t_s", "t_mono_s", "jitter_s", "period_s", "skipped", "dt_s",
+                                                     "tel_age_s", "prediction_s", "p_ref_x_m", "p_ref_y_m", "state_px",
+                                                     "state_py")},
+                             "true_px": float(x[0]), "true_py": float(x[1]), "true_vx": float(x[2]),
+                             "true_vy": float(x[3])})
+
+        app = MissionApp(cfg, links=world.links, run_dir=tmp_path / "run", clock=clock, plots=False, feed=world,
+                         on_tick=on_tick)
+        world.attach(app.hub.on_sample)
+        loop = asyncio.get_running_loop()
+        loop.call_at(K * 0.02 - 1e-4, loop.stall, stall_s)  # type: ignore[attr-defined]
+        return await app.run()
+
+    result = run_virtual(main())
+    assert result.vehicles[0].completed, result.vehicles[0].error
+    ref = cfg.vehicles[0].make_reference()
+    late = next(i for i, s in enumerate(seen) if s["jitter_s"] > 1e-6)
+    s, before = seen[late], seen[late - 1]
+    wake = K * 0.02 - 1e-4 + stall_s  # when the loop could run again
+    assert s["t_mono_s"] == pytest.approx(wake, abs=1e-9) and s["skipped"] == 0
+    assert s["jitter_s"] == pytest.approx(wake - K * 0.02, abs=1e-9)  # start - its deadline: measured
+    assert s["period_s"] == pytest.approx(wake - before["t_mono_s"], abs=1e-9)
+    assert s["dt_s"] == pytest.approx(wake - before["t_mono_s"], abs=1e-9)  # measured since the previous setpoint
+    assert s["t_s"] == pytest.approx(wake, abs=1e-9)  # the reference clock started at 0: the real time, not k T
+    rp = ref(s["t_s"]).p
+    assert (s["p_ref_x_m"], s["p_ref_y_m"]) == pytest.approx((float(rp[0]), float(rp[1])), abs=1e-12)
+    # the telemetry is the state of the last whole physics step (1 ms grid): its age is measured and the step
+    # predicts over it; the state used is the true state at the tick (true_* read after the tick), to O(age^2)
+    age = s["tel_age_s"]
+    assert 0.0 < age < 1e-3 + 1e-9 and s["prediction_s"] == age
+    speed = math.hypot(s["true_vx"], s["true_vy"])
+    err = math.hypot(s["state_px"] - s["true_px"], s["state_py"] - s["true_py"])
+    assert speed * age > 1e-4 and err < 0.02 * speed * age, (err, speed * age)  # unpredicted: err = speed * age
+    nxt = seen[late + 1]
+    if skipped:  # the deadlines the late tick ran past are skipped (counted), not burst out
+        assert nxt["skipped"] == skipped and nxt["t_mono_s"] == pytest.approx((K + 1 + skipped) * 0.02, abs=1e-9)
+        assert nxt["dt_s"] == pytest.approx(nxt["t_mono_s"] - wake, abs=1e-9)
+    on_grid = seen[late + 2:late + 6] if skipped else seen[late + 1:late + 5]
+    assert all(abs(q["jitter_s"]) < 1e-9 and q["skipped"] == 0 for q in on_grid)  # back on the grid, no drift
