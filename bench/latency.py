@@ -11,6 +11,9 @@ Setup (as deployed: the autopilots and the mocap are other processes):
   is one clock for every process of the machine);
 * the mission app here (mission.app.MissionApp), the demo mission with those two bodies as obstacles.
 
+CPU: the app process's CPU time over the flight (setup, every tick of every phase, the end-of-run metrics)
+divided by the vehicle-ticks it ran (every row of every flight.csv): the all-in cost of one vehicle-tick.
+
 Measured per control tick while tracking, from the flight logs (sample_t_s, sample_recv_s, t_mono_s,
 sent_s): for the newest mocap sample the tick used,
 
@@ -177,7 +180,9 @@ def run_bench(duration_s: float, mocap_rate_hz: float) -> dict:
                                        str(baseline_out), "--duration", str(duration_s + 5.0)], cwd=str(REPO),
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         t0 = time.monotonic()
+        cpu0 = time.process_time()
         result = asyncio.run(app.run())
+        cpu_s = time.process_time() - cpu0  # this process: the app alone (emulator, mocap are children)
         wall = time.monotonic() - t0
         if len(procs) > 2:
             procs[2].wait(timeout=duration_s + 30.0)  # the baseline ends by itself
@@ -191,7 +196,10 @@ def run_bench(duration_s: float, mocap_rate_hz: float) -> dict:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(timeout=10)
+    ticks = sum(read_flightlog(r.run_dir / "flight.csv").rows for r in result.vehicles)
     out: dict = {"duration_s": duration_s, "wall_s": wall, "run_dir": str(result.run_dir), "vehicles": {},
+                 "app_cpu_s": cpu_s, "vehicle_ticks": ticks,
+                 "cpu_per_vehicle_tick_us": cpu_s / ticks * 1e6 if ticks else math.nan,
                  "mocap_rate_hz": mocap_rate_hz, "control_rate_hz": 50.0, "cpus": os.cpu_count(),
                  "loadavg": os.getloadavg()}
     pooled = {"e2e": [], "pipe": [], "jit": [], "transport": [], "work": []}
@@ -249,6 +257,9 @@ def print_table(res: dict) -> None:
     if b:
         print(f"{'idle-loop baseline':<20}{'':>54}{b['jitter_p50_us']:8.0f} /{b['jitter_p99_us']:7.0f}   "
               "(tick jitter of an empty 50 Hz loop in its own process, same time: the machine's floor)")
+    print(f"app process CPU {res['app_cpu_s']:.2f} s over {res['vehicle_ticks']} vehicle-ticks: "
+          f"{res['cpu_per_vehicle_tick_us']:.0f} us per vehicle-tick all-in (telemetry parsing, mocap feed and tracks, "
+          "control, logging, the end-of-run metrics; target 300 us)")
     t = res["targets"]
     print(f"targets: pipeline p99 <= 3000 us: {'ok' if t['pipeline_p99_le_3000_us'] else 'MISSED'}; "
           f"jitter p99 <= 2000 us: {'ok' if t['jitter_p99_le_2000_us'] else 'MISSED'}")

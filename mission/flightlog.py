@@ -1,17 +1,20 @@
 """Crash-safe flight log: one CSV row per control tick, appended and flushed to the kernel every tick.
 
 Layout of a run: ``runs/<timestamp>/<vehicle>/flight.csv`` (every tick) and ``log.csv`` (the
-tracking-phase ticks, the column contract of ``coneguard simulate``), both written by this module
-and both crash-safe; ``meta.json`` (what the columns mean, the vehicle, the config), ``metrics.json`` (mission.metrics) and the plots.
+tracking-phase ticks: what mission.plots and mission.metrics read), both in the one vehicle log schema
+(:func:`vehicle_layout`, the schema `coneguard simulate` writes too) and both crash-safe; ``meta.json``
+(the vehicle, the config, the columns), ``metrics.json`` (mission.metrics) and the plots.
 
-Crash safety: the header is written once, and every row is a
-single ``write`` of a complete line followed by ``flush`` (so it sits in the kernel's page cache:
-a SIGKILL of the app loses nothing that was flushed; ``fsync=True`` adds a disk sync per tick for
-power loss, at a cost). :func:`read_flightlog` ignores a final line without its newline (a write
-cut off by the kill) and reports it.
+Crash safety: the header is written once, and every row is a single ``write`` of a complete line (the
+file is unbuffered, so it sits in the kernel's page cache: a SIGKILL of the app loses nothing that was
+written; ``fsync=True`` adds a disk sync per tick for power loss, at a cost). :func:`read_flightlog`
+ignores a final line without its newline (a write cut off by the kill) and reports it.
 
-Values: floats with 9 significant digits (``nan``/``inf`` as text), booleans as 0/1, strings as
-CSV fields. Missing keys of a row are written empty (read back as NaN / "").
+Rows: a :class:`RowLayout` row is a preallocated float64 buffer (the control step writes its record
+straight into it) plus a few text fields, encoded by one precompiled ``%``-format: floats with 9 significant
+digits (the monotonic-clock columns with microseconds), ``nan``/``inf`` as text, booleans as 0/1, text
+as CSV fields. :meth:`FlightLog.write` (a dict per row) stays for small logs.
+
 """
 
 from __future__ import annotations

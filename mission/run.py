@@ -3,7 +3,8 @@
 Vehicles with a MAVLink URL (``udpin://127.0.0.1:14540`` for PX4 SITL, ``udpout://127.0.0.1:14550`` /
 ``serial:///dev/ttyACM0:57600`` for ArduPilot, ...) are flown over that link with the configured
 backend; vehicles with ``link = "sitl"`` are started on the in-process emulator (together with its
-mocap). Obstacle tracks come from Zenoh (``[zenoh]``: JSON on ``coneguard/mocap/<body>/pose`` or ROS 2
+mocap); vehicles with ``backend = "perfect"`` fly the in-process perfect autopilot (sim.perfect_autopilot:
+u* applied to the true model, the file's scripted obstacles as mocap), in real time. Obstacle tracks come from Zenoh (``[zenoh]``: JSON on ``coneguard/mocap/<body>/pose`` or ROS 2
 PoseStamped CDR from zenoh-bridge-ros2dds on ``mocap/<body>/pose``).
 
 Before anything arms the mission is checked (`coneguard check`: reference feasibility, SMC gain,
@@ -44,7 +45,7 @@ async def fly_mission(cfg: MissionConfig, *, live: bool = True, plots: bool = Tr
     from mission.inprocess import emulated_mission
     from mission.liveview import live_view
 
-    bad = [v.name for v in cfg.vehicles if v.link == "sim"]
+    bad = [v.name for v in cfg.vehicles if v.link == "sim" and v.backend != "perfect"]
     if bad:
         raise ValueError(f"{cfg.source}: vehicle(s) {', '.join(bad)} have link = 'sim': use `coneguard simulate` "
                          "for them, or give a MAVLink URL / 'sitl'")
@@ -60,7 +61,17 @@ async def fly_mission(cfg: MissionConfig, *, live: bool = True, plots: bool = Tr
             z = dataclasses.replace(cfg.zenoh, connect=tuple(dict.fromkeys((*cfg.zenoh.connect, em.zenoh_endpoint))))
             cfg = dataclasses.replace(cfg, zenoh=z, vehicles=tuple(
                 em.cfg.vehicle(v.name) if v.link == "sitl" else v for v in cfg.vehicles))
+        world = None
+        if any(v.backend == "perfect" for v in cfg.vehicles):
+            # the perfect autopilot in this process, on the loop's clock (time.monotonic here: real time)
+            from mission.timing import LoopClock
+            from sim.perfect_autopilot import PerfectWorld
+
+            world = PerfectWorld(cfg, LoopClock())
+            links.update(world.links)
         app = MissionApp(cfg, links=links, run_dir=run_dir, stop=stop, plots=plots)
+        if world is not None:
+            world.attach(app.hub.on_sample)  # the scripted obstacles' mocap, beside any Zenoh feed
         view = asyncio.ensure_future(live_view(lambda: app.statuses, force_plain=force_plain,
                                                title=f"coneguard run -> {run_dir}")) if live else None
         try:

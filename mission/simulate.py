@@ -1,17 +1,22 @@
 """`coneguard simulate CASE.toml --out DIR`: the closed loop of the paper without MAVLink.
 
-One control tick (``run.control_rate_hz``, zero-order hold until the next tick):
+One control tick (``run.control_rate_hz``, zero-order hold until the next tick) is the mission app's:
 
-    measured state (truth + optional noise) --> control.smc (Eq. eqn:control_law_simplified) --> u_smc
-    obstacle tracks (control.obstacles fed with mocap samples, or the truth) --> control.safety (Eq. eq:main_qp_tv)
-    u* --> true native dynamics (control.models ``native_dynamics``, Eq. eqn: sys with w = u* + d)
-           integrated with sim.physics RK4 at ``run.physics_rate_hz`` (>= 1 kHz), d(t) matched, ||d||_inf <= d_bar
+    measured state (truth + optional noise) --+
+    obstacle tracks (mocap samples -> mission.tracks.ObstacleHub, or the truth) --> control.step.ControlStep:
+        SMC u_smc (Eq. eqn:control_law_simplified) -> C3BF-QP u* (Eq. eq:main_qp_tv) -> one tick record
+    u* --> the true native dynamics (sim.plant.Plant: Eq. eqn: sys with w = u* + d, RK4 at
+           ``run.physics_rate_hz`` >= 1 kHz, d(t) matched, ||d||_inf <= d_bar)
+
+The app and this simulator differ only in where the state comes from and where the input goes: the app
+flying the perfect autopilot (sim.perfect_autopilot) gives this trajectory tick for tick.
 
 The loop is the pure function :func:`simulate_batch` over a BATCH of independent episodes of one vehicle:
-the physics, the disturbance and the SMC are vectorized over the leading episode axis; the QP (one
-ProxSuite problem per episode, built once) and the obstacle trackers run per episode per tick.
-:func:`run_case` runs one vehicle of a mission config (batch of one). Everything is returned as arrays in
-a :class:`SimResult`; writing files (``log.csv``, ``metrics.json``, plots) is done by :func:`write_run`.
+the physics and the disturbance are vectorized over the leading episode axis (one episode runs in floats);
+the control step (one ProxSuite problem per episode, built once) and the obstacle hubs run per episode per
+tick. :func:`run_case` runs one vehicle of a mission config (batch of one). Everything is returned as arrays
+in a :class:`SimResult` (the step's records plus the ground truth); :func:`write_run` writes ``log.csv``
+(the app's vehicle log schema, mission.flightlog.vehicle_layout), ``metrics.json`` and the plots.
 
 Ground truth for scoring: the clearance (centre distance minus combined radius) is evaluated at EVERY
 physics step against the true obstacle positions (a collision between two control ticks is not missed);

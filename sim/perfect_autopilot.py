@@ -90,6 +90,8 @@ class PerfectAutopilot:
         self.setpoints_sent = 0
         self.counters: Counter[str] = Counter()
         self.closed = False
+        self.position_stream = True  # False: the position stops updating (its stamp ages), like a stream switched off
+        self._frozen: Telemetry | None = None
 
     # ------------------------------------------------------------------ physics
     def _state_at(self, t: float) -> tuple[float, np.ndarray]:
@@ -171,6 +173,19 @@ class PerfectAutopilot:
     def telemetry(self) -> Telemetry:
         now = self.world.now()
         self.world.deliver(now)
+        if not self.position_stream:  # the position stream is off (a fault to test the watchdogs): it ages
+            if self._frozen is None:
+                self._frozen = self._telemetry_at(now)
+            f = self._frozen
+            return Telemetry(p_enu_m=f.p_enu_m, v_enu_mps=f.v_enu_mps, yaw_enu_rad=f.yaw_enu_rad,
+                             yaw_rate_enu_radps=f.yaw_rate_enu_radps, armed=self.armed, mode=self.mode,
+                             offboard=self.offboard, landed_state=self.landed, t_position_mono_s=f.t_position_mono_s,
+                             t_attitude_mono_s=f.t_attitude_mono_s, t_heartbeat_mono_s=now, t_landed_mono_s=now,
+                             steer_rad=f.steer_rad)
+        self._frozen = None
+        return self._telemetry_at(now)
+
+    def _telemetry_at(self, now: float) -> Telemetry:
         t, xb = self._state_at(now)
         x = xb[0]
         p = self.model.position(x)
