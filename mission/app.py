@@ -237,19 +237,19 @@ def new_run_dir(log_dir: str | Path) -> Path:
 def write_vehicle_outputs(r: VehicleResult, cfg: MissionConfig, *, plots: bool = True) -> dict[str, Any]:
     """metrics.json (mission.metrics over log.csv, the tracking phase: the keys of coneguard simulate) plus
     the whole flight's clearance from flight.csv, and the plots (mission.plots) of one vehicle."""
-    from mission.metrics import metrics_from_log
+    from mission.metrics import metrics_from_columns
 
     metrics: dict[str, Any] = {}
     track_log = r.run_dir / TRACK_LOG_NAME
+    data = None
     try:
-        if read_flightlog(track_log).rows:
-            metrics = metrics_from_log(track_log)
-        else:
-            metrics = {"error": "no tracking-phase ticks were logged"}
+        data = read_flightlog(track_log)  # read once: the metrics and the clear-tracking error both use it
+        metrics = metrics_from_columns(data.columns) if data.rows else {"error": "no tracking-phase ticks were logged"}
     except (OSError, ValueError, KeyError, IndexError) as exc:
         metrics = {"error": f"cannot compute metrics from {track_log}: {exc}"}
-    with contextlib.suppress(OSError, ValueError, KeyError):
-        metrics.update(clear_tracking_error(read_flightlog(track_log)))
+    if data is not None:
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            metrics.update(clear_tracking_error(data))
     with contextlib.suppress(OSError, ValueError, KeyError):
         metrics.update(flight_clearance(read_flightlog(r.run_dir / FLIGHT_LOG_NAME)))
     metrics["completed"] = r.completed

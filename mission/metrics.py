@@ -25,7 +25,7 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -106,11 +106,15 @@ def obstacle_names(columns: Sequence[str]) -> list[str]:
 
 
 def metrics_from_log(path: str | Path) -> dict[str, Any]:
-    """metrics.json recomputed from a log.csv written with the column contract of mission.simulate.write_log
-    (t_s, e1_x_m, e1_y_m, S_x, S_y, lambda, barrier_active, clearance_<obs>_m, h_<obs>, fallback, slack_max,
+    """metrics.json recomputed from a log.csv in the vehicle log schema (mission.flightlog.vehicle_layout:
+    t_s, e1_x_m, e1_y_m, S_x, S_y, lambda, barrier_active, clearance_<obs>_m, h_<obs>, fallback, slack_max,
     qp_iterations)."""
-    c = read_log(path)
-    names = obstacle_names(list(c))
+    return metrics_from_columns(read_log(path))
+
+
+def metrics_from_columns(c: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """The same from a log already read (column name -> array)."""
+    names = obstacle_names(list(c.keys()))
     T = c["t_s"].size
     clearance = np.stack([c[f"clearance_{n}_m"] for n in names], -1) if names else np.zeros((T, 0))
     h = np.stack([c[f"h_{n}"] for n in names], -1) if names else np.zeros((T, 0))
@@ -119,4 +123,4 @@ def metrics_from_log(path: str | Path) -> dict[str, Any]:
         t_s=c["t_s"], e1=np.stack([c["e1_x_m"], c["e1_y_m"]], -1), S=np.stack([c["S_x"], c["S_y"]], -1),
         lambda_=lam, barrier_active=c["barrier_active"] > 0.5, clearance=clearance if names else None,
         h=h if names else None, fallback=c["fallback"] > 0.5, slack_active=c["slack_max"] > 1e-6,
-        iterations=c["qp_iterations"].astype(np.int64))
+        iterations=np.nan_to_num(c["qp_iterations"]).astype(np.int64))

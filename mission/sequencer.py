@@ -425,8 +425,12 @@ class VehicleRunner:
     # ------------------------------------------------------------------ control loop
     async def _control_loop(self) -> None:
         """From the first streamed setpoint on: one tick per deadline, then its observers."""
+        origin = self.clock.now()  # every runner starts at the same instant: their phases stagger the ticks
         await _wait_any(self._streaming.wait(), self._done.wait())
-        schedule = TickSchedule(self.clock, self.cfg.run.control_rate_hz, phase_s=self.phase_s)
+        period = self.period_s
+        k0 = max(0, math.ceil((self.clock.now() - origin - self.phase_s) / period - 1e-9))
+        schedule = TickSchedule(self.clock, self.cfg.run.control_rate_hz, t0_s=origin + k0 * period,
+                                phase_s=self.phase_s)
         while not self._done.is_set():
             tick = await schedule.next()
             if self._done.is_set():
