@@ -49,12 +49,14 @@ SLACK_TOL = 1e-6
 class StepParams:
     """What the step adds to the controller and the filter.
 
-    min_control_speed_mps: rovers: the controller's speed floor (with limits.v_min_mps, the larger wins).
+    min_control_speed_mps: rovers: the SMC's speed floor besides limits.v_min_mps (the larger wins). 0: the floor
+      is v_min itself (> 0 for rovers, mission.config refuses less), which keeps h_v^-1 finite; a larger one
+      would change the nominal input of every vehicle flying between v_min and it.
     max_prediction_s: the state is predicted forward over at most this age (older telemetry is the
       watchdogs' business: mission.failsafe brakes on it).
     """
 
-    min_control_speed_mps: float = 0.05
+    min_control_speed_mps: float = 0.0
     max_prediction_s: float = 0.1
 
     def __post_init__(self) -> None:

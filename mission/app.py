@@ -39,6 +39,7 @@ from mission.sequencer import (
     failsafe_params,
     obstacle_rows,
 )
+from mission.simulate import HUB_MIN_MEAS_STD_M  # the same hub as coneguard simulate's
 from mission.tick import TickRecord
 from mission.timing import Clock, MonotonicClock
 from mission.tracks import ObstacleHub
@@ -137,7 +138,7 @@ class MissionApp:
         self.stop = stop or asyncio.Event()
         self.on_tick = on_tick
         bodies, aliases = body_specs(cfg)
-        self.hub = ObstacleHub(bodies, aliases, meas_std_m=max(cfg.mocap.position_noise_std_m, 0.002))
+        self.hub = ObstacleHub(bodies, aliases, meas_std_m=max(cfg.mocap.position_noise_std_m, HUB_MIN_MEAS_STD_M))
         self.runners: list[VehicleRunner] = []
         self.feed: Any = feed
         self._own_feed = feed is None

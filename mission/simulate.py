@@ -232,7 +232,7 @@ def _truth_grid(episodes: Sequence[Episode], t_s: Array, m: int) -> tuple[Array,
     return out[0], out[1], out[2]
 
 
-#: The obstacle hub's measurement noise floor (what the mission app gives it: mission.app).
+#: The obstacle hub's measurement noise floor (the mission app's hub uses it too).
 HUB_MIN_MEAS_STD_M = 0.002
 
 

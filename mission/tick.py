@@ -194,7 +194,7 @@ class VehicleTick:
         if plan.controlled and x is not None and vo is not None:
             step = self.step
             step.keep = self.adapter.keep_indices
-            t_ref = now - plan.t_ref0 if tracking else math.nan
+            t_ref = now - plan.t_ref0  # mission time (NaN before tracking started); the hover holds hold_ref
             out = step(x, t_ref, vo.obstacles, dt_s=elapsed, tel_age_s=pos_age,
                        ref=None if tracking else plan.hold_ref)
             res = out.safety
