@@ -4,10 +4,9 @@ tick record.
 
 The step (paper: Section ``sec:sliding`` and the C3BF-QP ``eq:main_qp_tv``):
 
-1. prediction: the measured state is ``tel_age_s`` old (telemetry travels, ticks wake late); it is
-   carried forward to the tick with the model's native dynamics under the input applied since the
-   previous setpoint (zero-order hold, one explicit Euler step: the ages are a few ms, the error is
-   O(age^2)). Components the caller estimated up to now (the Ackermann's integrated steering) are kept.
+1. prediction: the measured state is ``tel_age_s`` old (telemetry travels, ticks wake late); its position
+   is carried forward to the tick with its own velocity (one explicit Euler step of p_dot = upsilon: the
+   ages are a few ms, the error O(age^2)); the other components are left as measured (see predict).
 2. the rovers' speed floor: h_v is singular at v = 0 (Assumption ``ass:forward_motion``), so the
    SMC sees v >= max(v_min, ``min_control_speed_mps``). The filter sees the state as measured: its rows
    need h_v, not its inverse, and its speed limits must act on the true speed (a floored speed would let
@@ -162,15 +161,22 @@ class ControlStep:
         self._u_applied = (0.0, 0.0) if u is None else (float(u[0]), float(u[1]))
 
     def predict(self, x: Array, age_s: float) -> tuple[Array, float]:
-        """x carried forward over min(age, max_prediction_s) under the applied input (explicit Euler)."""
+        """The position carried forward over min(age, max_prediction_s) with the measured velocity.
+
+        Only p: p_dot = upsilon is kinematics, exact whatever the autopilot does; the rest of the state
+        (velocity, heading, speed) moves through the autopilot's inner loops, which the model does not know.
+        Predicting it too with the commanded input tracked no better against the emulator (rovers at ~10 ms
+        median jitter: car rmse 0.20-0.25 m, against 0.07-0.60 m without any prediction and 0.12-0.38 m with
+        p alone, run to run), so the step does not claim what it cannot model.
+        """
         h = min(max(age_s, 0.0), self.params.max_prediction_s) if math.isfinite(age_s) else 0.0
         if h <= 0.0:
             return x, 0.0
         xs = x.tolist()
         dx = self._f(xs, *self._u_applied)
-        xp = np.array([a + h * b for a, b in zip(xs, dx)])
-        for i in self.keep:
-            xp[i] = xs[i]
+        xp = x.copy()
+        xp[0] = xs[0] + h * dx[0]
+        xp[1] = xs[1] + h * dx[1]
         return xp, h
 
     def controller_state(self, x: Array) -> Array:
