@@ -14,7 +14,6 @@ silence the vehicle. Integer fields are clamped to what the wire type carries.
 from __future__ import annotations
 
 import math
-import struct
 import time
 from typing import Any, Callable, Mapping, Protocol, Sequence
 

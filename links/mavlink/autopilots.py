@@ -338,6 +338,9 @@ _VELOCITY_POSITION_SETPOINTS = {
 _ACCEL_SETPOINTS = {"accel": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_ACCEL_ONLY)}
 #: acceleration x, y with the altitude held by position z: per-axis masks (PX4 only)
 _ACCEL_XY_ALT = SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_ACCEL_XY_POS_Z)
+#: the generic MAVLink encodings (a firmware without a description, or before its HEARTBEAT): PX4's set
+GENERIC_SETPOINTS: dict[str, SetpointEncoding] = {**_VELOCITY_POSITION_SETPOINTS, **_ACCEL_SETPOINTS,
+                                                  "accel_xy_alt": _ACCEL_XY_ALT}
 
 # =================================================================================================
 # PX4
@@ -420,7 +423,7 @@ class PX4Multicopter(PX4):
     takeoff_mode_name = "TAKEOFF"
     rtl_alt = ("RTL_RETURN_ALT", 1.0)
     auto_disarm = AutoDisarm(after_landing_param="COM_DISARM_LAND", preflight_param="COM_DISARM_PRFLT")
-    setpoints = {**_VELOCITY_POSITION_SETPOINTS, **_ACCEL_SETPOINTS, "accel_xy_alt": _ACCEL_XY_ALT}
+    setpoints = GENERIC_SETPOINTS
 
 
 class PX4Rover(PX4):
