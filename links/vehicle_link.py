@@ -185,6 +185,22 @@ class ModelInputSetpoint:
 
 Setpoint = Union[AccelSetpoint, VelocitySetpoint, SpeedYawRateSetpoint, ModelInputSetpoint]
 
+def encoding_kind(sp: Setpoint) -> str:
+    """The setpoint kind an autopilot description (links.mavlink.autopilots) encodes or refuses: "accel_xy_alt"
+    (acceleration x, y + an altitude to hold), "accel", "velocity", "velocity_yaw", "body_velocity_yaw_rate",
+    or "model_input" (the perfect autopilot only)."""
+    t = type(sp)
+    if t is AccelSetpoint:
+        return "accel_xy_alt" if sp.z_enu_m is not None else "accel"  # type: ignore[union-attr]
+    if t is VelocitySetpoint:
+        return "velocity" if sp.yaw_enu_rad is None else "velocity_yaw"  # type: ignore[union-attr]
+    if t is SpeedYawRateSetpoint:
+        return "body_velocity_yaw_rate"
+    if t is ModelInputSetpoint:
+        return "model_input"
+    raise TypeError(f"{t.__name__} is not a setpoint")
+
+
 #: The name of each setpoint type in logs (``sp_kind`` = ``<kind>/<purpose>``).
 SETPOINT_KIND: dict[type, str] = {AccelSetpoint: "accel", VelocitySetpoint: "velocity",
                                   SpeedYawRateSetpoint: "speed_yaw_rate", ModelInputSetpoint: "model_input"}

@@ -52,6 +52,14 @@ __all__ = ["MissionApp", "MissionResult", "MissionError", "VehicleResult", "Vehi
 # ---------------------------------------------------------------------- links
 
 
+def mavlink_options(v: VehicleConfig) -> dict[str, Any]:
+    """The MavlinkLink options of a vehicle: its signing, its source policy, and the messages the loop decodes."""
+    from links.mavlink.link import VEHICLE_MESSAGES
+
+    return {"signing": v.signing.link_signing() if v.signing is not None else None,
+            "source_change_after_s": v.source_change_after_s, "wanted": VEHICLE_MESSAGES}
+
+
 async def open_vehicle_link(v: VehicleConfig, url: str | None = None, *, system_id: int | None = None) -> Any:
     """Create (not yet connect) the backend of ``v``: links.mavlink.Vehicle or links.mavsdk_backend.MavsdkVehicle."""
     url = url or v.link
@@ -68,7 +76,7 @@ async def open_vehicle_link(v: VehicleConfig, url: str | None = None, *, system_
         return MavsdkVehicle(url)
     from links.mavlink import MavlinkLink, Vehicle
 
-    link = await MavlinkLink(url).open()
+    link = await MavlinkLink(url, **mavlink_options(v)).open()
     if sysid == 0:
         sysid = await _first_autopilot(link, 10.0)
     veh = Vehicle.on(link, sysid)
@@ -138,7 +146,8 @@ class MissionApp:
         self.stop = stop or asyncio.Event()
         self.on_tick = on_tick
         bodies, aliases = body_specs(cfg)
-        self.hub = ObstacleHub(bodies, aliases, meas_std_m=max(cfg.mocap.position_noise_std_m, HUB_MIN_MEAS_STD_M))
+        self.hub = ObstacleHub(bodies, aliases, meas_std_m=max(cfg.mocap.position_noise_std_m, HUB_MIN_MEAS_STD_M),
+                               gate=cfg.tracks.gate_params(), vertical_margin_m=cfg.tracks.vertical_margin_m)
         self.runners: list[VehicleRunner] = []
         self.feed: Any = feed
         self._own_feed = feed is None
@@ -204,6 +213,7 @@ class MissionApp:
             "vehicles": {r.name: {"completed": r.completed, "error": r.error, "metrics": r.metrics, "stats": r.stats}
                          for r in results},
             "feed": {"counters": counters, "drops": drops, "hub": dict(self.hub.counters)},
+            "gate": self.hub.status(),
         }
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str, allow_nan=False) + "\n")
         return MissionResult(self.run_dir, results, counters, drops)

@@ -371,19 +371,22 @@ def dataclass_defaults(cls: type) -> dict[str, Any]:
 def _defaults_of() -> dict[str, dict[str, Any]]:
     from control.limits import VehicleLimits
     from control.models import Ackermann
+    from control.obstacle_gate import GateParams
     from control.safety import SafetyParams
     from control.smc import SMCParams
     from mission.failsafe import FailsafeParams
+    from mission.tracks import VERTICAL_MARGIN_M
     from mission.vehicles.base import AdapterParams
 
     return {"safety": dataclass_defaults(SafetyParams), "geometry": dataclass_defaults(Ackermann),
             "limits": dataclass_defaults(VehicleLimits), "smc": dataclass_defaults(SMCParams),
-            "failsafe": dataclass_defaults(FailsafeParams), "inner": dataclass_defaults(AdapterParams)}
+            "failsafe": dataclass_defaults(FailsafeParams), "inner": dataclass_defaults(AdapterParams),
+            "gate": dataclass_defaults(GateParams), "hub": {"vertical_margin_m": VERTICAL_MARGIN_M}}
 
 
 _DEFAULTS = _defaults_of()
 _SAFETY, _GEOMETRY, _LIMITS = _DEFAULTS["safety"], _DEFAULTS["geometry"], _DEFAULTS["limits"]
-_SMC, _FAILSAFE, _INNER = _DEFAULTS["smc"], _DEFAULTS["failsafe"], _DEFAULTS["inner"]
+_SMC, _FAILSAFE, _INNER, _GATE = _DEFAULTS["smc"], _DEFAULTS["failsafe"], _DEFAULTS["inner"], _DEFAULTS["gate"]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -657,24 +660,24 @@ class SigningConfig:
 
 @section(doc="Plausibility gate of the obstacle tracks (control.obstacle_gate): what a mocap sample may claim.")
 class TracksConfig:
-    max_speed_mps: float = param(10.0, unit="m/s", range="(0, 1000]",
+    max_speed_mps: float = param(_GATE['max_speed_mps'], unit="m/s", range="(0, 1000]",
                                  doc="fastest plausible body (per obstacle: obstacles.max_speed_mps)")
-    max_accel_mps2: float = param(20.0, unit="m/s^2", range="(0, 10000]",
+    max_accel_mps2: float = param(_GATE['max_accel_mps2'], unit="m/s^2", range="(0, 10000]",
                                   doc="largest plausible acceleration (per obstacle: obstacles.max_accel_mps2)")
-    max_stamp_skew_s: float = param(0.25, unit="s", range="(0, 60]",
+    max_stamp_skew_s: float = param(_GATE['max_stamp_skew_s'], unit="s", range="(0, 60]",
                                     doc="a sample's stamp may disagree with its receive time by this much (offset-corrected)")
-    workspace_min_enu_m: tuple[float, float, float] = param((-100.0, -100.0, -10.0), unit="m",
+    workspace_min_enu_m: tuple[float, float, float] = param(_GATE['bounds_min_enu_m'], unit="m",
                                                             doc="lower corner of the box a sample must lie in")
-    workspace_max_enu_m: tuple[float, float, float] = param((100.0, 100.0, 100.0), unit="m",
+    workspace_max_enu_m: tuple[float, float, float] = param(_GATE['bounds_max_enu_m'], unit="m",
                                                             doc="upper corner of that box")
     keep_in_margin_m: float = param(2.0, unit="m", range="[0, 1000]",
                                     doc="with a keep-in region: the box is its bounding box grown by this")
-    position_tolerance_m: float = param(0.05, unit="m", range="(0, 10]", doc="noise allowance of the speed/accel tests")
-    trust_window: int = param(20, range="[1, 10000]", doc="samples over which the failure share is counted")
-    untrusted_share: float = param(0.5, range="(0, 1]", doc="failing share that makes a track untrusted (brake)")
-    reinit_samples: int = param(10, range="[2, 10000]",
+    position_tolerance_m: float = param(_GATE['position_tolerance_m'], unit="m", range="(0, 10]", doc="noise allowance of the speed/accel tests")
+    trust_window: int = param(_GATE['trust_window'], range="[1, 10000]", doc="samples over which the failure share is counted")
+    untrusted_share: float = param(_GATE['untrusted_share'], range="(0, 1]", doc="failing share that makes a track untrusted (brake)")
+    reinit_samples: int = param(_GATE['reinit_samples'], range="[2, 10000]",
                                 doc="consistent samples at a new place that re-initialise a track")
-    vertical_margin_m: float = param(0.3, unit="m", range="[0, 100]",
+    vertical_margin_m: float = param(_DEFAULTS["hub"]["vertical_margin_m"], unit="m", range="[0, 100]",
                                      doc="bodies whose height interval misses the vehicle's by more are not rows")
 
     def _check(self) -> Iterator[tuple[str, str]]:

@@ -118,7 +118,7 @@ async def fly_demo(cfg: MissionConfig, *, live: bool = True, plots: bool = True,
                         truth_min[r.v.name] = min(truth_min.get(r.v.name, math.inf), c)
 
         monitor = asyncio.ensure_future(truth_monitor())
-        view = asyncio.ensure_future(live_view(lambda: app.statuses, force_plain=force_plain,
+        view = asyncio.ensure_future(live_view(lambda: app.statuses, force_plain=force_plain, get_inputs=app.hub.status,
                                                title=f"coneguard demo -> {run_dir}")) if live else None
         try:
             result = await app.run()

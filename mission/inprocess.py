@@ -91,6 +91,7 @@ async def emulated_mission(
     autopilot parameters (e.g. ``{"COM_OF_LOSS_T": 0.5}``); ``extras`` more emulator extras.
     """
     from links.mavlink import MavlinkLink, Vehicle
+    from mission.app import mavlink_options
     from sitl.emulator import Emulator, VehicleSpec
     from sitl.endpoint import free_loopback_port
     from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings
@@ -114,6 +115,7 @@ async def emulated_mission(
         specs.append(VehicleSpec(kind=v.kind, autopilot=v.autopilot, instance=i, system_id=sysid, name=v.body,  # type: ignore[arg-type]
                                  link="listen", port=0, p_enu_m=p0, yaw_enu_rad=yaw0,
                                  params=dict((vehicle_params or {}).get(v.name, {})),
+                                 signing_key=bytes.fromhex(v.signing.load_key_hex()) if v.signing is not None else None,
                                  sim_params=sim_params(v, cfg.run.seed + i, max(physics_rate_hz, 200.0),
                                                        (sim_overrides or {}).get(v.name))))
     m = cfg.mocap
@@ -138,7 +140,7 @@ async def emulated_mission(
 
                 links[v.name] = MavsdkVehicle(ev.client_url)
             else:
-                link = await MavlinkLink(ev.client_url).open()
+                link = await MavlinkLink(ev.client_url, **mavlink_options(v2)).open()
                 veh = Vehicle.on(link, ev.system_id)
                 veh.owns_link = True
                 links[v.name] = veh

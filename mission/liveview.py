@@ -2,7 +2,9 @@
 
 Per vehicle: phase, autopilot mode, armed, tracking error, nearest clearance (and to what), QP state
 (active obstacle rows / fallbacks), failsafe, setpoint and telemetry rates, and the mission progress.
-The view only reads :class:`mission.app.VehicleStatus` objects; it never touches the control loop.
+Below the vehicles, one line on the mocap input (``mission.tracks.ObstacleHub.status``): samples accepted,
+the ones the plausibility gate dropped by reason, and the tracks it no longer trusts (their vehicles brake).
+The view only reads status objects; it never touches the control loop.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from __future__ import annotations
 import asyncio
 import math
 import sys
-from typing import Callable, Sequence, TextIO
+from typing import Any, Callable, Mapping, Sequence, TextIO
 
 from mission.observers import VehicleStatus
 
@@ -50,14 +52,33 @@ def plain_line(s: VehicleStatus) -> str:
             + (f" ERROR {s.error}" if s.error else ""))
 
 
+def inputs_line(status: Mapping[str, Any] | None) -> str:
+    """The mocap input in one line: ``mocap: 1200 accepted; dropped speed 3, future_stamp 1; UNTRUSTED walker``."""
+    if not status:
+        return ""
+    dropped = ", ".join(f"{k} {v}" for k, v in sorted(status.get("rejected", {}).items()) if v)
+    text = f"mocap: {status.get('accepted', 0)} accepted"
+    if dropped:
+        text += f"; dropped {dropped}"
+    if status.get("reinit"):
+        text += f"; {status['reinit']} re-initialised"
+    if status.get("untrusted"):
+        text += f"; UNTRUSTED {', '.join(status['untrusted'])}"
+    return text
+
+
 _KIND = {"quadrotor": "quad", "ackermann": "car", "diffdrive": "diff"}
 _AP = {"px4": "PX4", "ardupilot": "AP"}
 
 
-def rich_table(statuses: Sequence[VehicleStatus], title: str = "coneguard") -> object:
+def rich_table(statuses: Sequence[VehicleStatus], title: str = "coneguard",
+               inputs: Mapping[str, Any] | None = None) -> object:
     from rich.table import Table
 
-    t = Table(title=title, expand=False, pad_edge=False)
+    caption = inputs_line(inputs)
+    if inputs and inputs.get("untrusted"):
+        caption = f"[bold yellow]{caption}[/]"
+    t = Table(title=title, caption=caption or None, expand=False, pad_edge=False)
     for col, kw in (("vehicle", {}), ("type", {}), ("phase", {}), ("mode", {}), ("armed", {}),
                     ("err m", {"justify": "right"}), ("clear m", {"justify": "right"}), ("QP", {}),
                     ("failsafe", {}), ("sp Hz", {"justify": "right"}), ("done", {"justify": "right"})):
@@ -81,30 +102,39 @@ def rich_table(statuses: Sequence[VehicleStatus], title: str = "coneguard") -> o
 
 
 async def live_view(get_statuses: Callable[[], Sequence[VehicleStatus]], *, stream: TextIO | None = None,
-                    force_plain: bool = False, title: str = "coneguard") -> None:
-    """Show the statuses until cancelled (rich on a TTY, plain lines every PLAIN_PERIOD_S otherwise)."""
+                    force_plain: bool = False, title: str = "coneguard",
+                    get_inputs: Callable[[], Mapping[str, Any]] | None = None) -> None:
+    """Show the statuses until cancelled (rich on a TTY, plain lines every PLAIN_PERIOD_S otherwise);
+    ``get_inputs``: the obstacle hub's status (mission.tracks.ObstacleHub.status) for the input line."""
     stream = stream or sys.stdout
     tty = stream.isatty() and not force_plain
+    inputs = get_inputs or (lambda: {})
+
+    def plain_lines() -> None:
+        for s in get_statuses():
+            print(plain_line(s), file=stream, flush=True)
+        line = inputs_line(inputs())
+        if line:
+            print(line, file=stream, flush=True)
+
     if not tty:
         try:
             while True:  # on a pipe: one line per vehicle every period
-                for s in get_statuses():
-                    print(plain_line(s), file=stream, flush=True)
+                plain_lines()
                 await asyncio.sleep(PLAIN_PERIOD_S)
         except asyncio.CancelledError:
-            for s in get_statuses():
-                print(plain_line(s), file=stream, flush=True)
+            plain_lines()
             raise
     from rich.console import Console
     from rich.live import Live
 
     console = Console(file=stream)
-    with Live(rich_table(get_statuses(), title), console=console, refresh_per_second=REFRESH_HZ,
+    with Live(rich_table(get_statuses(), title, inputs()), console=console, refresh_per_second=REFRESH_HZ,
               transient=False) as live:
         try:
             while True:
                 await asyncio.sleep(1.0 / REFRESH_HZ)
-                live.update(rich_table(get_statuses(), title))
+                live.update(rich_table(get_statuses(), title, inputs()))
         except asyncio.CancelledError:
-            live.update(rich_table(get_statuses(), title))
+            live.update(rich_table(get_statuses(), title, inputs()))
             raise

@@ -72,7 +72,7 @@ async def fly_mission(cfg: MissionConfig, *, live: bool = True, plots: bool = Tr
         app = MissionApp(cfg, links=links, run_dir=run_dir, stop=stop, plots=plots)
         if world is not None:
             world.attach(app.hub.on_sample)  # the scripted obstacles' mocap, beside any Zenoh feed
-        view = asyncio.ensure_future(live_view(lambda: app.statuses, force_plain=force_plain,
+        view = asyncio.ensure_future(live_view(lambda: app.statuses, force_plain=force_plain, get_inputs=app.hub.status,
                                                title=f"coneguard run -> {run_dir}")) if live else None
         try:
             return await app.run()

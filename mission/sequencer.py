@@ -39,6 +39,7 @@ from links.errors import CommandDenied, LinkError, LinkTimeout
 from links.vehicle_link import LandedState
 from mission.config import MissionConfig, VehicleConfig
 from mission.failsafe import FailsafeMonitor, FailsafeParams, FailsafeStatus
+from mission.preflight import link_failure_message
 from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, FlightLog, vehicle_layout, write_meta
 from mission.observers import FlightLogObserver, Observer, StatePublisherObserver, StatusObserver, VehicleStatus
 from mission.runctl import cancel_and_wait
@@ -110,11 +111,21 @@ def failsafe_params(v: VehicleConfig) -> FailsafeParams:
 
 def body_specs(cfg: MissionConfig) -> tuple[list[BodySpec], dict[str, str]]:
     """Every tracked body (obstacles, then the vehicles' own bodies) and the key aliases."""
-    bodies = [BodySpec(o.name, o.radius_m, o.estimator if o.estimator != "truth" else "auto") for o in cfg.obstacles]
+    bodies = [BodySpec(o.name, o.radius_m, o.estimator if o.estimator != "truth" else "auto",
+                       max_speed_mps=o.max_speed_mps, max_accel_mps2=o.max_accel_mps2,
+                       height_m=o.height_m if o.height_m is not None else math.inf, vertical=o.vertical)  # type: ignore[arg-type]
+              for o in cfg.obstacles]
     aliases = {o.key: o.name for o in cfg.obstacles if o.key}
     if cfg.app.fleet_obstacles:
-        bodies += [BodySpec(v.body, max(v.radius_m, 1e-3), "constant_velocity", v.name) for v in cfg.vehicles]
+        bodies += [BodySpec(v.body, max(v.radius_m, 1e-3), "constant_velocity", v.name,
+                            height_m=v.height_m if v.height_m is not None else math.inf, vertical=vertical_mode(v))
+                   for v in cfg.vehicles]
     return bodies, aliases
+
+
+def vertical_mode(v: VehicleConfig) -> str:
+    """How a vehicle's vertical extent is placed: the quadrotor around its measured altitude, rovers on the ground."""
+    return "measured" if v.kind == "quadrotor" else "ground"
 
 
 def obstacle_rows(cfg: MissionConfig, v: VehicleConfig) -> list[str]:
@@ -170,7 +181,7 @@ class VehicleRunner:
         self.tick = VehicleTick(link=link, adapter=self.adapter, step=self.step, hub=hub, rows=self.rows,
                                 monitor=self.monitor, record=self.record, robot_radius_m=vcfg.radius_m,
                                 sensing_radius_m=self.safety.params.sensing_radius_m, counters=self.counters,
-                                clock_now=self.clock.now)
+                                clock_now=self.clock.now, vertical=vertical_mode(vcfg), height_m=vcfg.height_m)
         self.status = VehicleStatus(vcfg.name, vcfg.kind, vcfg.autopilot, duration_s=cfg.run.duration_s)
         self.plan = TickPlan()
         self.observers: list[Observer] = [StatusObserver(self.status, self.counters)]
@@ -264,7 +275,10 @@ class VehicleRunner:
         except asyncio.CancelledError:
             raise
         except Exception as exc:  # noqa: BLE001 - a vehicle failure must land the vehicle, not crash the app
-            self.error = f"{self.phase}: {type(exc).__name__}: {exc}"
+            if self.phase == "connect":  # name the config key, the URL and what was heard
+                self.error = f"connect: {link_failure_message(self.cfg, self.v.name, exc, self.link)}"
+            else:
+                self.error = f"{self.phase}: {type(exc).__name__}: {exc}"
             self._set_phase("failed")
             with contextlib.suppress(Exception):
                 await self._safe_stop()

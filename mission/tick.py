@@ -37,7 +37,7 @@ from links.vehicle_link import (
 from mission.failsafe import FailsafeMonitor, FailsafeStatus
 from mission.flightlog import BodyColumns, RowLayout
 from mission.timing import Tick
-from mission.tracks import ObstacleHub, VehicleObstacles, clearance_m
+from mission.tracks import ObstacleHub, VehicleObstacles, clearance_m, vertical_interval
 
 #: An obstacle closes in when its range rate is below -CLOSING_MPS (hover before landing).
 CLOSING_MPS = 0.05
@@ -100,13 +100,15 @@ class VehicleTick:
     def __init__(self, *, link: Any, adapter: Any, step: ControlStep, hub: ObstacleHub, rows: Sequence[str],
                  monitor: FailsafeMonitor, record: TickRecord, robot_radius_m: float, sensing_radius_m: float,
                  counters: dict[str, int], clock_now: Callable[[], float],
-                 timer: Callable[[], float] = time.perf_counter) -> None:
+                 timer: Callable[[], float] = time.perf_counter, vertical: str = "ground",
+                 height_m: float | None = None) -> None:
         self.link, self.adapter, self.step, self.hub = link, adapter, step, hub
         self.rows = tuple(rows)
         self.monitor = monitor
         self.record = record
         self.robot_radius_m = robot_radius_m
         self.sensing_radius_m = sensing_radius_m
+        self.vertical, self.height_m = vertical, height_m  # the vehicle's own z interval (height-aware rows)
         self.counters = counters
         self.now = clock_now
         self.timer = timer
@@ -183,11 +185,15 @@ class VehicleTick:
             x = self.adapter.state(tel)
             vals[ix["alt_m"]] = tel.p_enu_m[2]
             vals[ix["yaw_rad"]] = tel.yaw_enu_rad
-            vo = self.hub.for_vehicle(self.rows, now, x[0:2])
+            vo = self.hub.for_vehicle(self.rows, now, x[0:2],
+                                      z_interval_m=vertical_interval(self.vertical, self.height_m, tel.p_enu_m[2]))
             self._obstacle_columns(vals, texts, vo, x[0:2])
-        track_ages = self._track_ages(vals, vo)
+            track_ages, untrusted = vo.watched(x[0:2], self.robot_radius_m, self.sensing_radius_m)
+        else:
+            track_ages, untrusted = {}, ()
         self.fs = fs = self.monitor.update(now, heartbeat_age_s=hb_age, position_age_s=pos_age,
-                                           track_ages_s=track_ages, qp_fallback=self._last_fallback and tracking)
+                                           track_ages_s=track_ages, untrusted_tracks=untrusted,
+                                           qp_fallback=self._last_fallback and tracking)
         texts[TEXT_FAILSAFE] = fs.label
         sp: Setpoint
         res = None
@@ -270,17 +276,6 @@ class VehicleTick:
                     best, best_name = mc[i], name
         vals[self._ix["clearance_m"]] = best if best_name else math.nan
         texts[TEXT_NEAREST] = best_name
-
-    def _track_ages(self, vals: np.ndarray, vo: VehicleObstacles | None) -> dict[str, float]:
-        """Watchdogs: which tracks matter (last seen inside the sensing radius), and their ages."""
-        ages: dict[str, float] = {}
-        if vo is None:
-            return ages
-        for i, (name, cx) in enumerate(zip(vo.names, self._body_ix)):
-            c = vals[cx[5]]
-            if vo.seen[i] and c <= self.sensing_radius_m:
-                ages[name] = float(vo.age_s[i])
-        return ages
 
     def _closing_in(self, vo: VehicleObstacles, p: np.ndarray, ups: np.ndarray) -> bool:
         """Is an obstacle inside the sensing radius getting closer (range rate below -CLOSING_MPS)?

@@ -57,3 +57,21 @@ def test_build_refuses_a_key_the_class_does_not_know() -> None:
     with pytest.raises(TypeError, match="SMCParams has no field.*gain"):
         C._build(SMCParams, {"K": 1.0, "gain": 2.0})
     assert C._build(SMCParams, {"K": 2.0}).K == 2.0  # fields the config does not set keep their defaults
+
+
+#: TracksConfig key -> control.obstacle_gate.GateParams field (the bounds box has a config name of its own)
+GATE_NAMES = {"max_speed_mps": "max_speed_mps", "max_accel_mps2": "max_accel_mps2",
+              "max_stamp_skew_s": "max_stamp_skew_s", "workspace_min_enu_m": "bounds_min_enu_m",
+              "workspace_max_enu_m": "bounds_max_enu_m", "position_tolerance_m": "position_tolerance_m",
+              "trust_window": "trust_window", "untrusted_share": "untrusted_share", "reinit_samples": "reinit_samples"}
+
+
+def test_tracks_section_defaults_are_the_gate_defaults() -> None:
+    from control.obstacle_gate import GateParams
+
+    keys = _schema_keys(C.TracksConfig)
+    gate = C.dataclass_defaults(GateParams)
+    wrong = {k: (keys[k], gate[g]) for k, g in GATE_NAMES.items() if keys[k] != gate[g]}
+    assert not wrong, f"TracksConfig defaults differ from GateParams (schema, class): {wrong}"
+    assert set(keys) - set(GATE_NAMES) == {"keep_in_margin_m", "vertical_margin_m"}  # the hub's, not the gate's
+    assert C.TracksConfig().gate_params() == GateParams()

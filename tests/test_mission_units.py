@@ -176,6 +176,24 @@ def test_live_view_prints_plain_lines_on_a_pipe() -> None:
     assert "\x1b[" not in text and text.count("car ") >= 2  # plain text, a final line on exit
 
 
+def test_live_view_shows_the_gate_drops_and_the_untrusted_tracks() -> None:
+    from mission.liveview import inputs_line, rich_table
+    from mission.tracks import BodySpec, ObstacleHub
+    from links.pose_codec import PoseSample
+
+    hub = ObstacleHub([BodySpec("walker", 0.3)])
+    for k in range(5):  # a plausible walk, then a sample 100 m away and one from the future
+        hub.on_sample(PoseSample("walker", 0.1 * k, (0.1 * k, 0.0, 0.0), None, None, 0.1 * k, "json"))
+    hub.on_sample(PoseSample("walker", 0.6, (100.0, 0.0, 0.0), None, None, 0.6, "json"))
+    hub.on_sample(PoseSample("walker", 1e6, (0.6, 0.0, 0.0), None, None, 0.7, "json"))
+    line = inputs_line(hub.status())
+    assert line.startswith("mocap: 5 accepted; dropped ") and "future_stamp 1" in line, line
+    assert inputs_line({"accepted": 3, "rejected": {}, "untrusted": ["walker"]}) == "mocap: 3 accepted; UNTRUSTED walker"
+    assert inputs_line({}) == ""
+    table = rich_table([], inputs={"accepted": 3, "rejected": {"speed": 2}, "untrusted": []})
+    assert "speed 2" in str(table.caption)  # type: ignore[attr-defined]
+
+
 # ---------------------------------------------------------------- run control (coneguard demo / run)
 
 

@@ -251,6 +251,10 @@ class Autopilot:
     takeoff_alt_param: str | None = None
     #: RTL climb: (parameter, metres per unit)
     rtl_alt: tuple[str, float] | None = None
+    #: rovers: the setpoint kind this firmware's ground controller follows best (the app's rover command).
+    #: PX4 rovers steer to the direction of a velocity vector; ArduRover's velocity+yaw steers to the yaw
+    #: field, so it gets forward speed + turn rate (Rover/GCS_MAVLink_Rover.cpp).
+    rover_command: str | None = None
     offboard_loss: OffboardLoss | None = None
     guided_timeout: GuidedTimeout | None = None
     auto_disarm: AutoDisarm | None = None
@@ -432,6 +436,7 @@ class PX4Rover(PX4):
     vehicle_class = "rover"
     mav_type = MAV_TYPE_GROUND_ROVER
     setpoints = _VELOCITY_POSITION_SETPOINTS  # no acceleration targets
+    rover_command = "velocity"
 
 
 # =================================================================================================
@@ -530,6 +535,7 @@ class ArduRover(ArduPilot):
     geofence = Geofence("FENCE_ENABLE", "FENCE_RADIUS", "FENCE_ALT_MAX", "FENCE_ACTION", _ROVER_FENCE_ACTIONS,
                         "Fence Breached")
     setpoints = _VELOCITY_POSITION_SETPOINTS  # no acceleration targets
+    rover_command = "body_velocity_yaw_rate"
 
 
 _BY_KEY: dict[tuple[AutopilotFamily, VehicleClass], type[Autopilot]] = {

@@ -38,11 +38,13 @@ from links.vehicle_link import (
     TAKEOFF_TIMEOUT_PER_M_S,
     AccelSetpoint,
     LandedState,
+    ModelInputSetpoint,
     Setpoint,
     SpeedYawRateSetpoint,
     Telemetry,
     VelocitySetpoint,
     altitude_hold_accel_enu,
+    encoding_kind,
 )
 
 #: after an accepted DO_SET_MODE, the HEARTBEAT must show the mode within this time (MAVSDK: 3 s).
@@ -438,32 +440,24 @@ class Vehicle:
         SpeedYawRateSetpoint                   body_velocity_yaw_rate    vx = speed, yaw_rate (NED)
         =====================================  ========================  ==========================
         """
-        t = type(sp)
-        if t is AccelSetpoint:
+        if isinstance(sp, ModelInputSetpoint):
+            raise ValueError("a model input has no MAVLink form: it goes to the perfect autopilot only")
+        enc = self._encoding(encoding_kind(sp))
+        if isinstance(sp, AccelSetpoint):
             a_ned = frames.enu_to_ned((sp.ax_enu_mps2, sp.ay_enu_mps2))
             if sp.z_enu_m is not None:
-                enc = self._encoding("accel_xy_alt")
                 self.send_position_target_local_ned(enc.type_mask, enc.frame, p_ned_m=(0.0, 0.0, -sp.z_enu_m),
                                                     a_ned_mps2=(a_ned[0], a_ned[1], 0.0))
             else:
                 a_up = sp.a_up_mps2 if sp.a_up_mps2 is not None else 0.0
-                enc = self._encoding("accel")
                 self.send_position_target_local_ned(enc.type_mask, enc.frame, a_ned_mps2=(a_ned[0], a_ned[1], -a_up))
-        elif t is VelocitySetpoint:
+        elif isinstance(sp, VelocitySetpoint):
             v_ned = frames.enu_to_ned((sp.vx_enu_mps, sp.vy_enu_mps, sp.vz_enu_mps))
-            if sp.yaw_enu_rad is None:
-                enc = self._encoding("velocity")
-                self.send_position_target_local_ned(enc.type_mask, enc.frame, v_ned_mps=v_ned)
-            else:
-                enc = self._encoding("velocity_yaw")
-                self.send_position_target_local_ned(enc.type_mask, enc.frame, v_ned_mps=v_ned,
-                                                    yaw_ned_rad=frames.yaw_enu_to_ned(sp.yaw_enu_rad))
-        elif t is SpeedYawRateSetpoint:
-            enc = self._encoding("body_velocity_yaw_rate")
+            yaw = frames.yaw_enu_to_ned(sp.yaw_enu_rad) if sp.yaw_enu_rad is not None else 0.0
+            self.send_position_target_local_ned(enc.type_mask, enc.frame, v_ned_mps=v_ned, yaw_ned_rad=yaw)
+        else:
             self.send_position_target_local_ned(enc.type_mask, enc.frame, v_ned_mps=(sp.speed_mps, 0.0, 0.0),
                                                 yaw_rate_ned_radps=frames.yaw_rate_enu_to_ned(sp.yaw_rate_enu_radps))
-        else:
-            raise ValueError(f"{type(sp).__name__} has no MAVLink form (a model input goes to the perfect autopilot only)")
 
     # convenience forms (scripts, tests): each builds one typed setpoint
     def accel_setpoint_enu(self, a_enu_mps2: Sequence[float], z_enu_m: float | None = None) -> None:

@@ -71,7 +71,7 @@ class AckermannAdapter(RoverAdapter):
     def command(self, u: Array, x: Array, tel: Telemetry, elapsed_s: float) -> Setpoint:
         """Integrate u1 to a speed and u2 to a steering angle, then to a turn rate (ArduRover) or heading (PX4)."""
         u1, u2 = float(u[0]), float(u[1])
-        if self.flavour == "model":
+        if self.autopilot is None:  # the perfect autopilot takes u* itself
             return ModelInputSetpoint(u1, u2)
         period = self.params.period_s
         smax = self.params.limits.steer_max_rad

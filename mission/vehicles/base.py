@@ -10,8 +10,10 @@ A vehicle adapter sits between the vehicle link and the control step (data flow:
   flavour executes (:data:`links.vehicle_link.Setpoint`). Adapters never build wire messages: each backend
   maps the typed setpoint to its wire format in one place (frames, masks and NED signs live there).
 
-Flavours: "px4", "ardupilot" (real autopilots, their setpoint rules), and "model" (the perfect autopilot
-of ``sim.perfect_autopilot``: u* goes out as it is, a :class:`~links.vehicle_link.ModelInputSetpoint`).
+Flavours: the autopilot families of :mod:`links.mavlink.autopilots` ("px4", "ardupilot"), whose description
+of each firmware says which setpoint kinds it executes (the adapters ask it, they keep no firmware rules of
+their own), and "model" (the perfect autopilot of ``sim.perfect_autopilot``: u* goes out as it is, a
+:class:`~links.vehicle_link.ModelInputSetpoint`).
 
 Adapters are plain synchronous objects: no clock, no I/O. ``command`` gets the measured time since the
 previous setpoint (``elapsed_s``): the rovers integrate the previous input over the time it really
@@ -22,18 +24,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import ClassVar, Literal, Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from control.limits import VehicleLimits
 from control.models import PlanarModel
-from links.vehicle_link import Setpoint, Telemetry
+from links.mavlink.autopilots import Autopilot, AutopilotFamily, autopilot_for
+from links.vehicle_link import Setpoint, Telemetry, encoding_kind
 
 Array = NDArray[np.float64]
-Flavour = Literal["px4", "ardupilot", "model"]
-FLAVOURS: tuple[str, ...] = ("px4", "ardupilot", "model")
+#: An autopilot family's value, or MODEL_INPUT for the perfect autopilot.
+Flavour = str
+MODEL_INPUT = "model"
+FLAVOURS: tuple[str, ...] = (AutopilotFamily.PX4.value, AutopilotFamily.ARDUPILOT.value, MODEL_INPUT)
 
 
 @dataclass(frozen=True)
@@ -106,7 +111,18 @@ class VehicleAdapter(Protocol):
 def check_flavour(flavour: str) -> Flavour:
     if flavour not in FLAVOURS:
         raise ValueError(f"autopilot flavour {flavour!r} is invalid; allowed: {', '.join(map(repr, FLAVOURS))}")
-    return flavour  # type: ignore[return-value]
+    return str(flavour)
+
+
+def describe(flavour: Flavour, vehicle_class: str) -> Autopilot | None:
+    """The firmware description of a flavour for 'copter' / 'rover' (None for the perfect autopilot)."""
+    return None if flavour == MODEL_INPUT else autopilot_for(flavour, vehicle_class)
+
+
+def executes(autopilot: Autopilot | None, sp: Setpoint) -> bool:
+    """Whether that firmware executes ``sp``; the perfect autopilot executes every kind (model inputs exactly,
+    the others through ideal loops: sim.perfect_autopilot)."""
+    return autopilot is None or autopilot.accepts(encoding_kind(sp))
 
 
 def check_dt(dt_s: float) -> float:

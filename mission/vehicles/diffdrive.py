@@ -37,7 +37,7 @@ class DiffDriveAdapter(RoverAdapter):
     def command(self, u: Array, x: Array, tel: Telemetry, elapsed_s: float) -> Setpoint:
         """Integrate u1 to a speed; u2 is the turn rate (ArduRover) or integrated to a heading (PX4)."""
         u1, u2 = float(u[0]), float(u[1])
-        if self.flavour == "model":
+        if self.autopilot is None:  # the perfect autopilot takes u* itself
             return ModelInputSetpoint(u1, u2)
         v_sp = self._speed.step(u1, float(x[3]), elapsed_s, self.params.period_s)
         return self.turn_setpoint(v_sp, u2, float(x[2]), elapsed_s)

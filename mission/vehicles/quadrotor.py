@@ -28,7 +28,8 @@ from links.vehicle_link import (
     VelocitySetpoint,
     altitude_hold_accel_enu,
 )
-from mission.vehicles.base import AdapterParams, Array, Flavour, Telemetry, check_dt, check_flavour, clip
+from mission.vehicles.base import (AdapterParams, Array, Flavour, Telemetry, check_dt, check_flavour, clip, describe,
+                                   executes)
 
 # Vertical speed limit of the brake setpoint's altitude correction.
 BRAKE_CLIMB_MAX_MPS = 0.5
@@ -53,10 +54,13 @@ class QuadrotorAdapter:
 
     def __init__(self, flavour: Flavour | str, params: AdapterParams | None = None) -> None:
         self.flavour: Flavour = check_flavour(flavour)
+        self.autopilot = describe(self.flavour, "copter")
         self.params = params or AdapterParams()
         self.model = DoubleIntegrator()
         per_axis = self.params.per_axis_accel
-        self.per_axis = (self.flavour == "px4") if per_axis is None else bool(per_axis)
+        if per_axis is None:  # by the firmware: PX4 takes acceleration x, y with an altitude, ArduCopter does not
+            per_axis = self.autopilot is not None and self.autopilot.accepts("accel_xy_alt")
+        self.per_axis = bool(per_axis)
 
     def reset(self, tel: Telemetry) -> None:
         """Nothing to integrate: the quadrotor state is measured directly."""
@@ -69,7 +73,7 @@ class QuadrotorAdapter:
     def command(self, u: Array, x: Array, tel: Telemetry, elapsed_s: float) -> Setpoint:
         """u = [ax, ay] ENU (m/s^2) -> the flavour's setpoint (accelerations are not integrated)."""
         ax, ay = float(u[0]), float(u[1])
-        if self.flavour == "model":
+        if self.autopilot is None:
             return ModelInputSetpoint(ax, ay)
         alt_ref = self.params.altitude_m
         if self.per_axis:
@@ -87,12 +91,7 @@ class QuadrotorAdapter:
         return VelocitySetpoint(0.0, 0.0, climb, purpose="brake")
 
     def accepts(self, sp: Setpoint) -> bool:
-        """Whether this flavour executes ``sp`` (ArduCopter GUIDED: whole groups only, no accel + position)."""
-        if isinstance(sp, VelocitySetpoint):
-            return True
-        if isinstance(sp, AccelSetpoint):
-            return self.flavour == "px4" or sp.z_enu_m is None
-        return isinstance(sp, ModelInputSetpoint) and self.flavour == "model"
-
+        """Whether this firmware executes ``sp`` (its description; ArduCopter GUIDED: no accel + position)."""
+        return executes(self.autopilot, sp)
 
 __all__ = ["QuadrotorAdapter", "altitude_hold_accel_up", "check_dt"]

@@ -27,8 +27,9 @@ import numpy as np
 
 from control.models import PlanarModel
 from links.frames import wrap_pi
-from links.vehicle_link import ModelInputSetpoint, Setpoint, SpeedYawRateSetpoint, VelocitySetpoint
-from mission.vehicles.base import AdapterParams, Flavour, HeldInput, Telemetry, check_flavour, clip
+from links.mavlink.autopilots import Autopilot
+from links.vehicle_link import Setpoint, SpeedYawRateSetpoint, VelocitySetpoint
+from mission.vehicles.base import AdapterParams, Flavour, HeldInput, Telemetry, check_flavour, clip, describe, executes
 
 
 def planar_pose_enu(tel: Telemetry) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -57,18 +58,12 @@ def velocity_setpoint_along(speed_mps: float, course_enu_rad: float, purpose: st
                             purpose=purpose)
 
 
-def brake_setpoint(flavour: Flavour) -> Setpoint:
-    """Zero speed: PX4 (and the perfect autopilot) a zero velocity vector, ArduRover zero speed and turn rate."""
-    if flavour == "ardupilot":
+def brake_setpoint(autopilot: Autopilot | None) -> Setpoint:
+    """Zero speed in the firmware's rover command: a zero velocity vector (PX4, and the perfect autopilot's
+    velocity brake), or zero speed and turn rate (ArduRover)."""
+    if autopilot is not None and autopilot.rover_command == "body_velocity_yaw_rate":
         return SpeedYawRateSetpoint(0.0, 0.0, purpose="brake")
     return VelocitySetpoint(0.0, 0.0, 0.0, purpose="brake")
-
-
-def rover_accepts(flavour: Flavour, sp: Setpoint) -> bool:
-    """Flavour rules: no ground autopilot executes acceleration (ArduRover drops it with a STATUSTEXT)."""
-    if isinstance(sp, (VelocitySetpoint, SpeedYawRateSetpoint)):
-        return True
-    return isinstance(sp, ModelInputSetpoint) and flavour == "model"
 
 
 class SpeedIntegrator:
@@ -140,6 +135,7 @@ class RoverAdapter:
 
     def __init__(self, flavour: Flavour | str, params: AdapterParams | None, model: PlanarModel) -> None:
         self.flavour: Flavour = check_flavour(flavour)
+        self.autopilot = describe(self.flavour, "rover")
         self.params = params or AdapterParams()
         self.model = model
         self._speed = SpeedIntegrator(self.params)
@@ -157,14 +153,16 @@ class RoverAdapter:
 
     def turn_setpoint(self, speed_mps: float, yaw_rate_enu_radps: float, heading_meas_rad: float,
                       elapsed_s: float) -> Setpoint:
-        """ArduRover: the speed and turn rate as they are; PX4: the rate integrated to a course, with its lead."""
-        if self.flavour == "ardupilot":
+        """The firmware's rover command: speed and turn rate as they are (ArduRover), or the rate integrated to a
+        course along which a velocity vector points, with its lead (PX4)."""
+        if self.autopilot is not None and self.autopilot.rover_command == "body_velocity_yaw_rate":
             return SpeedYawRateSetpoint(speed_mps, yaw_rate_enu_radps)
         heading = self._heading.step(yaw_rate_enu_radps, heading_meas_rad, elapsed_s, self.params.period_s)
         return velocity_setpoint_along(speed_mps, heading + self.params.heading_lead_s * yaw_rate_enu_radps)
 
     def brake(self, tel: Telemetry | None) -> Setpoint:
-        return brake_setpoint(self.flavour)
+        return brake_setpoint(self.autopilot)
 
     def accepts(self, sp: Setpoint) -> bool:
-        return rover_accepts(self.flavour, sp)
+        """Whether this firmware executes ``sp`` (no ground autopilot executes acceleration targets)."""
+        return executes(self.autopilot, sp)
