@@ -10,7 +10,9 @@ drives its faults without sharing its interpreter. One command per line, one rep
     {"id": 5, "cmd": "release_rc", "vehicle": "car"}                   the pilot lets go of the sticks
     {"id": 6, "cmd": "geofence_breach", "vehicle": "quad"}             the autopilot's own fence fires
     {"id": 7, "cmd": "param_set", "vehicle": "quad", "name": "COM_OF_LOSS_T", "value": 0.5}
-    {"id": 8, "cmd": "status"}                                         mode, armed, position per vehicle
+    {"id": 8, "cmd": "status"}                                         per vehicle: mode, armed, truth
+                                                                       position/velocity, target kind,
+                                                                       on_ground, counters; physics time
     {"id": 9, "cmd": "stop"}                                           shut the emulator down
 
     -> {"id": 1, "ok": true, "result": ...}   or   {"id": 1, "ok": false, "error": "vehicle 'x': no such vehicle"}
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 from typing import Any, Callable
 
 MAX_LINE_BYTES = 64 * 1024
@@ -139,9 +142,16 @@ class ControlChannel:
     def _status(self, req: dict[str, Any]) -> Any:
         out = []
         for v in self.emulator.vehicles:
-            p = v.sim.p_enu_m
-            out.append({"name": v.name, "system_id": v.system_id, "mode": v.mode_name, "armed": v.armed,
-                        "link_down": v.endpoint.link_down, "p_enu_m": [float(c) for c in p]})
+            sim = v.sim
+            p = sim.p_enu_m
+            row = {"name": v.name, "system_id": v.system_id, "mode": v.mode_name, "armed": v.armed,
+                   "link_down": v.endpoint.link_down, "p_enu_m": [float(c) for c in p]}
+            # the ground truth a parent process checks a flight against (what it cannot read in-process)
+            row["v_enu_mps"] = [float(c) for c in getattr(sim, "v_enu_mps", (math.nan,) * 3)]
+            row["target_kind"] = str(getattr(sim, "target_kind", ""))
+            row["on_ground"] = bool(getattr(sim, "on_ground", False))
+            row["counters"] = {k: int(n) for k, n in v.counters.items()}
+            out.append(row)
         return {"vehicles": out, "physics": self.emulator.stats()}
 
     def _stop(self, req: dict[str, Any]) -> Any:

@@ -105,3 +105,71 @@ async def fly(cfg: MissionConfig, run_dir: Path, *, monitor: TruthMonitor | None
             return result, em
 
     return await asyncio.wait_for(main(), timeout_s)
+
+
+#: Ground-truth sampling of the child-process emulator (Hz): its control channel's ``status``.
+TRUTH_RATE_HZ = 50.0
+TRUTH_PHASES = ("track", "offboard", "prestream", "stop", "land")
+
+
+class ChildTruthMonitor:
+    """Samples the ground truth of the emulator child (mission.emulator_process: ``status`` over its control
+    channel) while the app flies: the true clearance of each vehicle and the setpoint kind its physics follows."""
+
+    def __init__(self) -> None:
+        self.em: Any = None
+        self.min_clearance: dict[str, float] = {}
+        self.targets: dict[str, set[str]] = {}
+        self.samples = 0
+
+    def sample(self, app: Any, status: dict[str, Any]) -> None:
+        from mission.emulator_process import truth_clearance_from_status
+
+        self.samples += 1
+        for r in app.runners:
+            name = r.v.name
+            if r.phase in TRUTH_PHASES:
+                c = truth_clearance_from_status(self.em.cfg, status, name)
+                self.min_clearance[name] = min(self.min_clearance.get(name, math.inf), c)
+            if r.phase == "track" and name in status["vehicles"]:
+                self.targets.setdefault(name, set()).add(status["vehicles"][name]["target_kind"])
+
+    async def run(self, app: Any) -> None:
+        period = 1.0 / TRUTH_RATE_HZ
+        while True:
+            self.sample(app, await self.em.status())
+            await asyncio.sleep(period)
+
+
+async def fly_child(cfg: MissionConfig, run_dir: Path, *, monitor: ChildTruthMonitor | None = None,
+                    during: Callable[[Any, Any], Awaitable[None]] | None = None, timeout_s: float = 90.0,
+                    app_start_s: float = 0.0, **emkw: Any) -> tuple[Any, Any, dict[str, Any]]:
+    """Fly ``cfg`` against the emulator in its own process (mission.emulator_process, as deployed);
+    ``during(em, app)`` runs concurrently; the app starts once the emulator's physics time reaches
+    ``app_start_s`` (scripted obstacles are timed in it). Returns (result, em, its status after the flight)."""
+    from mission.app import MissionApp
+    from mission.emulator_process import emulator_process
+    from mission.runctl import cancel_and_wait
+
+    monitor = monitor or ChildTruthMonitor()
+
+    async def main() -> tuple[Any, Any, dict[str, Any]]:
+        async with emulator_process(cfg, work_dir=run_dir.parent / f"{run_dir.name}-sitl", **emkw) as em:
+            monitor.em = em
+            while (await em.status())["t_s"] < app_start_s:
+                await asyncio.sleep(0.01)
+            app = MissionApp(em.cfg, links=em.links, run_dir=run_dir, plots=False)
+            watch = asyncio.ensure_future(monitor.run(app))
+            side = asyncio.ensure_future(during(em, app)) if during is not None else None
+            try:
+                result = await app.run()
+            finally:
+                if side is not None and not side.done():
+                    side.cancel()
+                await cancel_and_wait(watch)
+            if side is not None and side.done() and not side.cancelled() and side.exception() is not None:
+                raise side.exception()  # type: ignore[misc]
+            final = await em.status()
+            return result, em, final
+
+    return await asyncio.wait_for(main(), timeout_s)

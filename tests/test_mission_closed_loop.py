@@ -1,5 +1,9 @@
 """The mission app in closed loop against the emulator over real UDP and real Zenoh on loopback.
 
+The emulator and its mocap run in a process of their own (mission.emulator_process), as deployed: the
+app's loop never shares a GIL with the physics; the ground truth comes over the emulator's control
+channel (``status``).
+
 * every vehicle kind in each autopilot flavour (and the quadrotor once more over the MAVSDK backend),
   flown together in one mission: each completes connect -> arm -> (takeoff) -> OFFBOARD/GUIDED ->
   track -> land/stop -> disarm, tracks its circle, and the emulator executed the setpoint type the
@@ -21,10 +25,10 @@ import pytest
 pytest.importorskip("sitl.emulator")
 
 from mission.flightlog import read_flightlog  # noqa: E402
-from tests.mission_support import TruthMonitor, fly, mission, vehicle  # noqa: E402
+from tests.mission_support import ChildTruthMonitor, fly_child, mission, vehicle  # noqa: E402
 
-# two flights (copters, rovers) rather than one: seven vehicles, the emulator, its mocap and the app on
-# one event loop of a shared 2-core machine is more than the loop can do without stalls
+# two flights (copters, rovers) rather than one: seven vehicles beside the emulator's seven on a shared 2-core
+# machine
 FLIGHTS = {
     "copters": [("quad_px4", "quadrotor", "px4", "mavlink"),
                 ("quad_ap", "quadrotor", "ardupilot", "mavlink"),
@@ -51,18 +55,18 @@ def test_every_kind_and_flavour_flies_its_mission(tmp_path: Path, flight: str) -
     vehicles = [vehicle(name, kind, ap, (8.0 * i, 0.0), backend=backend)
                 for i, (name, kind, ap, backend) in enumerate(flavours)]
     cfg = mission(vehicles, duration_s=10.0, log_dir=tmp_path)
-    mon = TruthMonitor()
-    result, em = asyncio.run(fly(cfg, tmp_path / "run", monitor=mon, timeout_s=120.0))
+    mon = ChildTruthMonitor()
+    result, em, final = asyncio.run(fly_child(cfg, tmp_path / "run", monitor=mon, timeout_s=120.0))
     for name, kind, ap, _backend in flavours:
         r = next(v for v in result.vehicles if v.name == name)
         assert r.completed, f"{name}: {r.error} (phase {r.phase})"
-        ev = em.vehicle(name)
-        assert ev.counters["setpoints_rejected"] == 0, f"{name}: the emulator rejected setpoints"
-        assert ev.counters["setpoints_accepted"] >= 450, name  # 10 s at 50 Hz (MAVSDK adds its own resends)
+        ev = final["vehicles"][name]
+        assert ev["counters"].get("setpoints_rejected", 0) == 0, f"{name}: the emulator rejected setpoints"
+        assert ev["counters"]["setpoints_accepted"] >= 450, name  # 10 s at 50 Hz (MAVSDK adds its own resends)
         assert EXPECTED_TARGET[(kind, ap)] in mon.targets[name], (name, mon.targets[name])
-        assert not ev.armed, f"{name} still armed after the mission"
+        assert not ev["armed"], f"{name} still armed after the mission"
         if kind == "quadrotor":
-            assert em.sim(name).on_ground, f"{name} did not land"
+            assert ev["on_ground"], f"{name} did not land"
         data = read_flightlog(r.run_dir / "log.csv")
         t = data["t_s"]
         err = np.hypot(data["e1_x_m"], data["e1_y_m"])
@@ -81,8 +85,9 @@ def test_moving_obstacle_on_a_collision_course_is_avoided_and_tracking_recovers(
     """A walker crossing the quadrotor's circle where the quadrotor will be: avoided, then back on track."""
     center = np.array([0.0, 0.0])
     R, w = 1.0, 0.5  # the reference: p_ref(t) = c + R [cos wt, sin wt], 0.5 m/s
-    T_START = 2.4  # emulator time at which the quadrotor starts tracking (connect, arm, takeoff to 1.2 m)
-    T_HIT = 5.5  # the walker reaches the reference point p_ref(T_HIT - T_START) at emulator time T_HIT
+    APP_START = 3.0  # emulator time at which the app starts (the child is up well before)
+    T_START = APP_START + 2.4  # emulator time at which the quadrotor starts tracking (connect, arm, takeoff)
+    T_HIT = APP_START + 5.5  # the walker reaches the reference point p_ref(T_HIT - T_START) at emulator time T_HIT
     phase = w * (T_HIT - T_START)
     p_hit = center + R * np.array([math.cos(phase), math.sin(phase)])
     v_obs = 0.6 * (p_hit - center) / R  # radially outward: it crosses the circle there and leaves
@@ -94,12 +99,12 @@ def test_moving_obstacle_on_a_collision_course_is_avoided_and_tracking_recovers(
     # the course really collides without a filter: the walker passes through the reference point while the
     # reference is there (within +-0.3 s of the assumed start time the disks still overlap)
     for dt in (-0.3, 0.0, 0.3):
-        ts = np.linspace(0.0, 14.0, 2801)
+        ts = np.linspace(0.0, APP_START + 14.0, 2801)
         ref = center + R * np.stack([np.cos(w * (ts - T_START - dt)), np.sin(w * (ts - T_START - dt))], -1)
         obs = p0 + np.outer(ts, v_obs)
         assert np.min(np.linalg.norm(ref - obs, axis=1)) < 0.2 + 0.2
-    mon = TruthMonitor()
-    result, em = asyncio.run(fly(cfg, tmp_path / "run", monitor=mon))
+    mon = ChildTruthMonitor()
+    result, em, _final = asyncio.run(fly_child(cfg, tmp_path / "run", monitor=mon, app_start_s=APP_START))
     r = result.vehicles[0]
     assert r.completed, r.error
     assert mon.min_clearance["quad"] >= 0.0, f"ground-truth clearance {mon.min_clearance['quad']:.3f} m"
@@ -124,7 +129,7 @@ def test_stop_request_mid_flight_stops_lands_disarms_and_writes_everything(tmp_p
                   "v_enu_mps": [-0.3, -0.3]}]
     vehicles = [vehicle("quad", "quadrotor", "px4", (0.0, 0.0)), vehicle("dd", "diffdrive", "ardupilot", (8.0, 0.0))]
     cfg = mission(vehicles, obstacles, duration_s=30.0, log_dir=tmp_path, app={"hover_max_s": 8.0})
-    mon = TruthMonitor()
+    mon = ChildTruthMonitor()
 
     async def during(em, app) -> None:
         from tests.support import until
@@ -134,13 +139,13 @@ def test_stop_request_mid_flight_stops_lands_disarms_and_writes_everything(tmp_p
         app.stop.set()
         await until(lambda: all(r.status.done for r in app.runners), 40.0, "all done")
 
-    result, em = asyncio.run(fly(cfg, tmp_path / "run", monitor=mon, during=during))
+    result, em, final = asyncio.run(fly_child(cfg, tmp_path / "run", monitor=mon, during=during))
     for r in result.vehicles:
         assert not r.completed and r.error == "" and r.phase == "stopped", (r.name, r.phase, r.error)
-        assert not em.vehicle(r.name).armed, r.name
+        assert not final["vehicles"][r.name]["armed"], r.name
         assert (r.run_dir / "metrics.json").is_file() and (r.run_dir / "flight.csv").is_file()
         assert r.metrics["steps"] > 50
-    assert em.sim("quad").on_ground and em.vehicle("dd").mode_name == "HOLD"
+    assert final["vehicles"]["quad"]["on_ground"] and final["vehicles"]["dd"]["mode"] == "HOLD"
     phases = [str(p) for p in read_flightlog(result.vehicles[0].run_dir / "flight.csv")["phase"]]
     assert "hover" in phases and phases.index("hover") > phases.index("track")
     assert mon.min_clearance["quad"] >= 0.0 and mon.min_clearance["dd"] >= 0.0
