@@ -1,13 +1,16 @@
-"""`coneguard demo`: the embedded default mission on the in-process emulator.
+"""`coneguard demo`: the embedded default mission against the emulator in a process of its own.
 
 Starts the emulator (a PX4 quadrotor, an ArduPilot Ackermann car, a PX4 differential-drive robot)
-and its Zenoh mocap of two moving obstacles (one on a line, one on a circle) on loopback ports
-chosen at start, flies the mission of ``mission/embedded/demo.toml`` with the live view, writes
+and its Zenoh mocap of two moving obstacles (one on a line, one on a circle) as a child process
+(mission.emulator_process: ``coneguard sitl --fleet``, its mocap in a process of its own) on loopback
+ports chosen at start, so the app's loop never shares a GIL with the physics, flies the mission of ``mission/embedded/demo.toml`` with the live view, writes
 ``runs/<timestamp>/`` (flight logs, metrics.json per vehicle, plots, summary.json) and prints a
 summary with the same mission in the pure closed-loop simulator (``coneguard simulate``) beside it.
 
 Ctrl-C once: every vehicle lands / stops and disarms, and everything is still written.
-Ctrl-C twice: immediate exit (the emulator's own failsafe takes over the vehicles).
+Ctrl-C twice: immediate exit (the emulator's own failsafe takes over the vehicles). The emulator child
+is ended by its PID on every way out (and stops by itself if this process dies: its stdin closes).
+The truth monitor reads the emulator's ground truth over its control channel (``status``).
 Exit status 0 only if every vehicle completed with no collision.
 """
 
@@ -88,9 +91,9 @@ def simulate_side_by_side(cfg: MissionConfig, offsets_s: dict[str, float],
 async def fly_demo(cfg: MissionConfig, *, live: bool = True, plots: bool = True, run_dir: Path | None = None,
                    stop: asyncio.Event | None = None, force_plain: bool = False,
                    physics_rate_hz: float = 200.0) -> dict[str, Any]:
-    """Fly ``cfg`` (its sitl vehicles) on the in-process emulator; returns the summary dict."""
+    """Fly ``cfg`` (its sitl vehicles) against the emulator child process; returns the summary dict."""
     from mission.app import MissionApp, new_run_dir
-    from mission.inprocess import emulated_mission, truth_clearance
+    from mission.emulator_process import emulator_process, truth_clearance_from_status
     from mission.liveview import live_view
 
     stop = stop or asyncio.Event()
@@ -98,24 +101,24 @@ async def fly_demo(cfg: MissionConfig, *, live: bool = True, plots: bool = True,
     truth_min: dict[str, float] = {}
     offsets: dict[str, float] = {}
     run_dir.mkdir(parents=True, exist_ok=True)
-    async with emulated_mission(cfg, physics_rate_hz=physics_rate_hz,
-                                event_log=run_dir / "emulator_events.jsonl") as em:
-
-        def on_tick(runner: Any, row: dict[str, Any]) -> None:
-            name = runner.v.name
-            if name not in offsets and row.get("phase") == "track" and math.isfinite(row.get("t_s", math.nan)):
-                offsets[name] = float(em.emulator.t_s) - float(row["t_s"])
-
-        app = MissionApp(em.cfg, links=em.links, run_dir=run_dir, stop=stop, plots=plots, on_tick=on_tick)
+    async with emulator_process(cfg, physics_rate_hz=physics_rate_hz, event_log=run_dir / "emulator_events.jsonl",
+                                work_dir=run_dir / "emulator") as em:
+        app = MissionApp(em.cfg, links=em.links, run_dir=run_dir, stop=stop, plots=plots)
 
         async def truth_monitor() -> None:
             period = 1.0 / TRUTH_RATE_HZ
             while True:
-                await asyncio.sleep(period)
+                t0 = app.clock.now()
+                st = await em.status()
+                t_local = 0.5 * (t0 + app.clock.now())  # the status was taken about halfway through the request
                 for r in app.runners:
+                    name = r.v.name
                     if r.phase in ("track", "prestream", "offboard", "stop", "land", "takeoff"):
-                        c = truth_clearance(em, r.v.name)
-                        truth_min[r.v.name] = min(truth_min.get(r.v.name, math.inf), c)
+                        c = truth_clearance_from_status(em.cfg, st, name)
+                        truth_min[name] = min(truth_min.get(name, math.inf), c)
+                    if name not in offsets and r.phase == "track" and math.isfinite(r.t_ref0):
+                        offsets[name] = st["t_s"] - (t_local - r.t_ref0)  # emulator time at mission time 0
+                await asyncio.sleep(period)
 
         monitor = asyncio.ensure_future(truth_monitor())
         view = asyncio.ensure_future(live_view(lambda: app.statuses, force_plain=force_plain, get_inputs=app.hub.status,
@@ -124,7 +127,7 @@ async def fly_demo(cfg: MissionConfig, *, live: bool = True, plots: bool = True,
             result = await app.run()
         finally:
             await cancel_and_wait(monitor, view)
-        emu_stats = em.emulator.stats()
+        emu_stats = (await em.status())["physics"]
     summary: dict[str, Any] = {"run_dir": str(result.run_dir), "ok": result.ok, "emulator": emu_stats,
                                "feed": {"counters": result.feed_counters, "drops": result.feed_drops},
                                "track_start_emulator_time_s": offsets, "vehicles": {}}

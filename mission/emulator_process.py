@@ -68,13 +68,16 @@ class ControlClient:
             self._n += 1
             self.writer.write((json.dumps({"id": self._n, "cmd": cmd, **kw}) + "\n").encode())
             await self.writer.drain()
-            line = await asyncio.wait_for(self.reader.readline(), COMMAND_TIMEOUT_S)
-            if not line:
-                raise EmulatorProcessError(f"control channel closed while waiting for {cmd!r}")
-            reply = json.loads(line)
-            if reply.get("id") != self._n:
-                raise EmulatorProcessError(f"control reply out of order: {reply!r}")
-            return reply
+            while True:  # the reply of a request cancelled while in flight may come first: skipped
+                line = await asyncio.wait_for(self.reader.readline(), COMMAND_TIMEOUT_S)
+                if not line:
+                    raise EmulatorProcessError(f"control channel closed while waiting for {cmd!r}")
+                reply = json.loads(line)
+                rid = reply.get("id")
+                if rid == self._n:
+                    return reply
+                if not (isinstance(rid, int) and rid < self._n):
+                    raise EmulatorProcessError(f"control reply out of order: {reply!r}")
 
     async def __call__(self, cmd: str, **kw: Any) -> Any:
         """The command's result; EmulatorProcessError when the child refused it."""
@@ -292,4 +295,4 @@ async def emulator_process(
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(control.request("stop"), 2.0)
             control.close()
-        await asyncio.to_thread(end_process, proc)
+        end_process(proc)  # blocking (at most a few seconds), so that it runs even while the loop winds down

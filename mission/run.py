@@ -2,8 +2,8 @@
 
 Vehicles with a MAVLink URL (``udpin://127.0.0.1:14540`` for PX4 SITL, ``udpout://127.0.0.1:14550`` /
 ``serial:///dev/ttyACM0:57600`` for ArduPilot, ...) are flown over that link with the configured
-backend; vehicles with ``link = "sitl"`` are started on the in-process emulator (together with its
-mocap); vehicles with ``backend = "perfect"`` fly the in-process perfect autopilot (sim.perfect_autopilot:
+backend; vehicles with ``link = "sitl"`` are started on the emulator in a child process (together with
+its mocap: mission.emulator_process); vehicles with ``backend = "perfect"`` fly the in-process perfect autopilot (sim.perfect_autopilot:
 u* applied to the true model, the file's scripted obstacles as mocap), in real time. Obstacle tracks come from Zenoh (``[zenoh]``: JSON on ``coneguard/mocap/<body>/pose`` or ROS 2
 PoseStamped CDR from zenoh-bridge-ros2dds on ``mocap/<body>/pose``).
 
@@ -40,9 +40,9 @@ def preflight(cfg: MissionConfig) -> tuple[bool, str]:
 
 async def fly_mission(cfg: MissionConfig, *, live: bool = True, plots: bool = True, stop: asyncio.Event | None = None,
                       force_plain: bool = False, run_dir: Path | None = None) -> Any:
-    """Fly every vehicle of ``cfg``; the sitl ones on an in-process emulator. Returns the MissionResult."""
+    """Fly every vehicle of ``cfg``; the sitl ones on an emulator child process. Returns the MissionResult."""
     from mission.app import MissionApp, new_run_dir
-    from mission.inprocess import emulated_mission
+    from mission.emulator_process import emulator_process
     from mission.liveview import live_view
 
     bad = [v.name for v in cfg.vehicles if v.link == "sim" and v.backend != "perfect"]
@@ -55,7 +55,8 @@ async def fly_mission(cfg: MissionConfig, *, live: bool = True, plots: bool = Tr
         links: dict[str, Any] = {}
         if any(v.link == "sitl" for v in cfg.vehicles):
             run_dir.mkdir(parents=True, exist_ok=True)
-            em = await stack.enter_async_context(emulated_mission(cfg, event_log=run_dir / "emulator_events.jsonl"))
+            em = await stack.enter_async_context(emulator_process(cfg, event_log=run_dir / "emulator_events.jsonl",
+                                                                  work_dir=run_dir / "emulator"))
             links.update(em.links)
             # the emulated vehicles' mocap joins the configured Zenoh session: connect to both
             z = dataclasses.replace(cfg.zenoh, connect=tuple(dict.fromkeys((*cfg.zenoh.connect, em.zenoh_endpoint))))

@@ -1,6 +1,6 @@
-"""`coneguard demo` end to end (the README's first command): its own process, the in-process emulator
-with its Zenoh mocap on loopback ports picked at start, a short mission; and Ctrl-C (SIGINT) once, which
-must stop / land and disarm every vehicle and still write the run."""
+"""`coneguard demo` end to end (the README's first command): its own process, the emulator and its Zenoh
+mocap in a child process on loopback ports picked at start, a short mission; and Ctrl-C (SIGINT) once,
+which must stop / land and disarm every vehicle and still write the run, and leaves no emulator behind."""
 
 from __future__ import annotations
 
