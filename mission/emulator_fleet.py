@@ -88,9 +88,11 @@ def obstacle_motion_spec(o: Any) -> dict[str, Any] | None:
 def fleet_toml(cfg: MissionConfig, vehicles: Sequence[VehicleConfig], ports: Mapping[str, int],
                system_ids: Mapping[str, int], *, mocap_listen: str, physics_rate_hz: float = 200.0,
                mocap_format: str = "json", sim_overrides: Mapping[str, Mapping[str, Any]] | None = None,
-               vehicle_params: Mapping[str, Mapping[str, float]] | None = None, mocap: bool = True) -> str:
+               vehicle_params: Mapping[str, Mapping[str, float]] | None = None, mocap: bool = True,
+               obstacles: bool = True) -> str:
     """The fleet TOML (sitl.fleet) for ``vehicles`` of ``cfg``: ports and system ids by mission vehicle name,
-    the mocap listening on ``mocap_listen`` (a ``tcp/127.0.0.1:PORT`` endpoint)."""
+    the mocap listening on ``mocap_listen`` (a ``tcp/127.0.0.1:PORT`` endpoint); ``obstacles``: its mocap
+    publishes the scripted obstacles too (one emulator of several does)."""
     from mission.inprocess import sim_params, spawn_pose
     from sitl.vehicle import SimVehicleParams
 
@@ -121,7 +123,7 @@ def fleet_toml(cfg: MissionConfig, vehicles: Sequence[VehicleConfig], ports: Map
         ap = dict((vehicle_params or {}).get(v.name, {}))
         if ap:
             _table(lines, "[vehicles.params]", {k: float(x) for k, x in ap.items()})
-    for o in cfg.obstacles:
+    for o in cfg.obstacles if obstacles else ():
         spec = obstacle_motion_spec(o)
         if spec is None:
             continue

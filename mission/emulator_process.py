@@ -220,9 +220,11 @@ async def emulator_process(
     work_dir: str | Path | None = None,
     ready_timeout_s: float = READY_TIMEOUT_S,
     open_links: bool = True,
+    obstacles: bool = True,
 ) -> AsyncIterator[EmulatorChild]:
     """Run the emulator for the ``sitl`` vehicles of ``cfg`` (or the named ``vehicles``) and its mocap in a
-    child process (see the module docstring); the same arguments as mission.inprocess.emulated_mission."""
+    child process (see the module docstring); the same arguments as mission.inprocess.emulated_mission, and
+    ``obstacles``: its mocap publishes the scripted obstacles (False for all but one of several children)."""
     from mission.emulator_fleet import assign_system_ids, fleet_toml
     from sitl.endpoint import free_loopback_port
 
@@ -242,7 +244,7 @@ async def emulator_process(
     fleet = wd / "fleet.toml"
     fleet.write_text(fleet_toml(cfg, chosen, ports, sysids, mocap_listen=endpoint, physics_rate_hz=physics_rate_hz,
                                 mocap_format=mocap_format, sim_overrides=sim_overrides,
-                                vehicle_params=vehicle_params), encoding="utf-8")
+                                vehicle_params=vehicle_params, obstacles=obstacles), encoding="utf-8")
     ready_path = wd / "ready.json"
     ready_path.unlink(missing_ok=True)
     log_path = Path(event_log) if event_log is not None else wd / "emulator_events.jsonl"

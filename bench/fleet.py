@@ -1,0 +1,309 @@
+"""One app process flying N vehicles at 50 Hz: CPU per vehicle-tick, tick jitter beside the machine's floor,
+skipped deadlines, sample -> setpoint latency.
+
+    python -m bench.fleet [--vehicles 1,10,25,50] [--duration 20] [--backend emulator|perfect]
+                          [--per-emulator 25] [--load 0] [--fleet-obstacles] [--json]
+
+Setup per N (as deployed: the autopilots and the mocap are other processes):
+
+* the vehicles: the demo's quadrotor (PX4), Ackermann car (ArduPilot) and differential-drive robot (PX4)
+  in turn, each on its own circle on a 10 m grid; the demo's two moving obstacles beside the first cell;
+* ``--backend emulator`` (default): the emulator in ``ceil(N / --per-emulator)`` child processes
+  (mission.emulator_process: ``coneguard sitl --fleet``, the mocap of each in a process of its own;
+  the first publishes the obstacles), real MAVLink over UDP and real Zenoh on loopback;
+  ``--backend perfect``: the perfect autopilot (sim.perfect_autopilot) in the app process, real time, no
+  MAVLink, no Zenoh: the floor of the app's own work (its physics included);
+* the mission app (mission.app.MissionApp) in this process, the flight logs on disk as in a real run;
+* an idle 50 Hz asyncio loop in its own process at the same time: the jitter floor the machine imposes;
+* ``--load K``: K CPU-bound processes (``python -c "while True: pass"``) beside everything.
+
+Measured (the app process only; every tick of every phase counts, none is dropped):
+
+* CPU per vehicle-tick all-in: this process's CPU time over ``app.run()`` (connect, takeoff, every tick,
+  landing, the end-of-run metrics; every thread: the loop, Zenoh's, the executor's) / the vehicle-ticks run;
+  and steady: the same over the window in which every vehicle was tracking;
+* per thread: CPU seconds of each thread over the tracking window (/proc/self/task), by thread name;
+* tick jitter (tick start - deadline) p50/p99/max of every tick, beside the idle loop's;
+* skipped deadlines (ticks that overran a whole period), tick work (tick start -> setpoint sent) p50/p99;
+* sample -> setpoint: the newest mocap sample's arrival in this process -> the setpoint that used it left,
+  tracking ticks (it includes the wait for the tick: up to one 50 Hz period).
+
+Targets: <= 300 us CPU per vehicle-tick; jitter p99 <= floor + 2 ms with no skipped deadline. The largest
+N that holds both is reported. ``--json``: the last line is one JSON object (the summary).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+TARGET_CPU_US = 300.0
+TARGET_JITTER_OVER_FLOOR_US = 2000.0
+GRID_M = 10.0
+
+
+def pct(x: np.ndarray, q: float) -> float:
+    return float(np.percentile(x, q)) if x.size else math.nan
+
+
+# ------------------------------------------------------------------------------------------- helpers
+
+def thread_cpu() -> dict[str, float]:
+    """CPU seconds per thread of this process, summed by thread name (/proc/self/task/*/stat)."""
+    hz = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    main = str(os.getpid())
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            stat = Path(f"/proc/self/task/{tid}/stat").read_text()
+        except OSError:
+            continue
+        name = stat[stat.index("(") + 1:stat.rindex(")")]
+        f = stat[stat.rindex(")") + 2:].split()
+        key = "main (event loop)" if tid == main else name
+        out[key] = out.get(key, 0.0) + (int(f[11]) + int(f[12])) / hz
+    return out
+
+
+def baseline_child(duration_s: float, out_path: str) -> int:
+    """An empty 50 Hz deadline schedule in a process of its own: the jitter the machine imposes on any loop."""
+    from mission.timing import MonotonicClock, TickSchedule
+
+    async def run() -> list[float]:
+        sched = TickSchedule(MonotonicClock(), 50.0)
+        jit = []
+        t_end = time.monotonic() + duration_s
+        while time.monotonic() < t_end and not Path(out_path + ".stop").exists():
+            jit.append((await sched.next()).jitter_s)
+        return jit
+
+    jit = np.asarray(asyncio.run(run()))
+    Path(out_path).write_text(json.dumps({"jitter_p50_us": pct(jit, 50) * 1e6, "jitter_p99_us": pct(jit, 99) * 1e6,
+                                          "jitter_max_us": float(jit.max()) * 1e6 if jit.size else math.nan,
+                                          "ticks": int(jit.size)}))
+    return 0
+
+
+def fleet_mission(n: int, duration_s: float, log_dir: Path, backend: str, fleet_obstacles: bool) -> Any:
+    """N vehicles (the demo's three kinds in turn), each on its own circle on a GRID_M grid."""
+    from mission.config import parse_config
+    from mission.demo import embedded_config_path
+
+    raw = tomllib.loads(embedded_config_path().read_text(encoding="utf-8"))
+    kinds = raw["vehicles"]
+    side = max(1, math.ceil(math.sqrt(n)))
+    vehicles = []
+    for i in range(n):
+        v = json.loads(json.dumps(kinds[i % len(kinds)]))
+        v["name"] = f"v{i:03d}"
+        cx, cy = GRID_M * (i % side), GRID_M * (i // side)
+        v["reference"]["center_enu_m"] = [cx, cy]
+        if backend == "perfect":
+            v.update(link="sim", backend="perfect")
+        vehicles.append(v)
+    doc = {"version": 1, "name": f"bench.fleet N={n}",
+           "run": {**raw["run"], "duration_s": duration_s, "log_dir": str(log_dir)},
+           "safety": raw["safety"], "mocap": raw["mocap"],
+           "app": {"live_view": False, "track_wait_s": 20.0, "fleet_obstacles": fleet_obstacles,
+                   "connect_timeout_s": 30.0, "ready_timeout_s": 30.0},
+           "obstacles": raw["obstacles"], "vehicles": vehicles}
+    return parse_config(doc, f"bench.fleet N={n}")
+
+
+class Sampler:
+    """Process CPU, thread CPU and vehicle-ticks while the app runs; marks the window where all vehicles track."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+        self.window: dict[str, Any] = {}
+
+    def ticks(self) -> int:
+        return sum(r.counters["ticks"] for r in self.app.runners)
+
+    async def run(self) -> None:
+        n = len(self.app.cfg.vehicles)
+        while True:
+            runners = self.app.runners
+            tracking = len(runners) == n and all(r.phase == "track" for r in runners)
+            if tracking and "cpu0" not in self.window:
+                self.window.update(cpu0=time.process_time(), ticks0=self.ticks(), t0=time.monotonic(),
+                                   threads0=thread_cpu())
+            elif not tracking and "cpu0" in self.window and "cpu1" not in self.window:
+                self.window.update(cpu1=time.process_time(), ticks1=self.ticks(), t1=time.monotonic(),
+                                   threads1=thread_cpu())
+            await asyncio.sleep(0.05)
+
+
+async def fly(cfg: Any, backend: str, per_emulator: int, work: Path) -> tuple[Any, dict[str, Any], dict[str, Any], Any]:
+    """Fly cfg; returns (result, all-in numbers, tracking-window numbers, the app)."""
+    from mission.app import MissionApp
+    from mission.runctl import cancel_and_wait
+
+    async with contextlib.AsyncExitStack() as stack:
+        links: dict[str, Any] = {}
+        world = None
+        if backend == "emulator":
+            names = [v.name for v in cfg.vehicles]
+            from mission.emulator_process import emulator_process
+
+            endpoints = []
+            groups = [names[i:i + per_emulator] for i in range(0, len(names), per_emulator)]
+            children = await asyncio.gather(*(stack.enter_async_context(
+                emulator_process(cfg, vehicles=g, obstacles=(k == 0), work_dir=work / f"sitl{k}"))
+                for k, g in enumerate(groups)))
+            for em in children:
+                links.update(em.links)
+                endpoints.append(em.zenoh_endpoint)
+            import dataclasses
+
+            sysids = {}
+            for em in children:
+                sysids.update({v.name: v.system_id for v in em.cfg.vehicles if v.name in em.links})
+            cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(children[0].cfg.zenoh, connect=tuple(endpoints)),
+                                      vehicles=tuple(dataclasses.replace(v, system_id=sysids.get(v.name, v.system_id))
+                                                     for v in cfg.vehicles))
+        else:
+            from mission.timing import LoopClock
+            from sim.perfect_autopilot import PerfectWorld
+
+            world = PerfectWorld(cfg, LoopClock())
+            links.update(world.links)
+        app = MissionApp(cfg, links=links, run_dir=work / "run", plots=False,
+                         feed=world if world is not None else None)
+        if world is not None:
+            world.attach(app.hub.on_sample)
+        sampler = Sampler(app)
+        watch = asyncio.ensure_future(sampler.run())
+        cpu0, t0 = time.process_time(), time.monotonic()
+        try:
+            result = await app.run()
+        finally:
+            await cancel_and_wait(watch)
+        allin = {"cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - t0, "ticks": sampler.ticks()}
+        return result, allin, sampler.window, app
+
+
+def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
+    work = Path(tempfile.mkdtemp(prefix=f"coneguard-fleet{n}-"))
+    cfg = fleet_mission(n, args.duration, work / "runs", args.backend, args.fleet_obstacles)
+    base_out = work / "baseline.json"
+    base = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--baseline-child", str(base_out),
+                             "--duration", str(args.duration + 120.0)], cwd=str(REPO),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        result, allin, win, app = asyncio.run(fly(cfg, args.backend, args.per_emulator, work))
+    finally:
+        Path(str(base_out) + ".stop").write_text("")
+        try:
+            base.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            base.kill()
+            base.wait(timeout=5.0)
+    floor = json.loads(base_out.read_text()) if base_out.exists() else {}
+    jit = np.concatenate([r.jitter.values() for r in app.runners]) if app.runners else np.zeros(0)
+    work_s = np.concatenate([r.compute.values() for r in app.runners]) if app.runners else np.zeros(0)
+    lat = np.concatenate([r.latency.values() for r in app.runners]) if app.runners else np.zeros(0)
+    skipped = sum(r.counters["skipped_deadlines"] for r in app.runners)
+    completed = sum(1 for v in result.vehicles if v.completed)
+    out: dict[str, Any] = {
+        "vehicles": n, "backend": args.backend, "completed": completed, "vehicle_ticks": allin["ticks"],
+        "cpu_per_vehicle_tick_us": allin["cpu_s"] / allin["ticks"] * 1e6 if allin["ticks"] else math.nan,
+        "app_cpu_s": allin["cpu_s"], "wall_s": allin["wall_s"],
+        "jitter_p50_us": pct(jit, 50) * 1e6, "jitter_p99_us": pct(jit, 99) * 1e6,
+        "jitter_max_us": float(jit.max()) * 1e6 if jit.size else math.nan,
+        "floor_p50_us": floor.get("jitter_p50_us", math.nan), "floor_p99_us": floor.get("jitter_p99_us", math.nan),
+        "skipped_deadlines": skipped,
+        "tick_work_p50_us": pct(work_s, 50) * 1e6, "tick_work_p99_us": pct(work_s, 99) * 1e6,
+        "sample_to_setpoint_p50_us": pct(lat, 50) * 1e6, "sample_to_setpoint_p99_us": pct(lat, 99) * 1e6,
+        "errors": sorted({v.error for v in result.vehicles if v.error})[:3],
+    }
+    if "cpu1" in win:
+        dt = win["ticks1"] - win["ticks0"]
+        out["steady_cpu_per_vehicle_tick_us"] = (win["cpu1"] - win["cpu0"]) / dt * 1e6 if dt else math.nan
+        out["steady_window_s"] = win["t1"] - win["t0"]
+        th = {k: win["threads1"].get(k, 0.0) - win["threads0"].get(k, 0.0) for k in win["threads1"]}
+        out["threads_cpu_per_vehicle_tick_us"] = {k: v / dt * 1e6 for k, v in sorted(th.items(), key=lambda kv: -kv[1])
+                                                  if v > 0} if dt else {}
+    out["holds"] = bool(out["cpu_per_vehicle_tick_us"] <= TARGET_CPU_US and skipped == 0
+                        and out["jitter_p99_us"] <= out["floor_p99_us"] + TARGET_JITTER_OVER_FLOOR_US)
+    return out
+
+
+def print_row(r: dict[str, Any]) -> None:
+    print(f"N={r['vehicles']:<3d} {r['backend']:<8} done {r['completed']:>3d}/{r['vehicles']:<3d} "
+          f"CPU/vehicle-tick all-in {r['cpu_per_vehicle_tick_us']:7.0f} us, steady "
+          f"{r.get('steady_cpu_per_vehicle_tick_us', math.nan):7.0f} us | jitter p50/p99/max "
+          f"{r['jitter_p50_us']:6.0f}/{r['jitter_p99_us']:6.0f}/{r['jitter_max_us']:6.0f} us "
+          f"(floor {r['floor_p50_us']:5.0f}/{r['floor_p99_us']:6.0f}) | skipped {r['skipped_deadlines']:4d} | "
+          f"tick work p50/p99 {r['tick_work_p50_us']:5.0f}/{r['tick_work_p99_us']:6.0f} us | sample->setpoint "
+          f"p50/p99 {r['sample_to_setpoint_p50_us']:6.0f}/{r['sample_to_setpoint_p99_us']:6.0f} us | "
+          f"{'HOLDS' if r['holds'] else 'misses'}", flush=True)
+    th = r.get("threads_cpu_per_vehicle_tick_us")
+    if th:
+        print("       per thread (us per vehicle-tick, tracking window): "
+              + ", ".join(f"{k} {v:.0f}" for k, v in list(th.items())[:6]), flush=True)
+    if r["errors"]:
+        print(f"       errors: {r['errors']}", flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--vehicles", default="1,10,25,50", help="comma-separated fleet sizes (default 1,10,25,50)")
+    ap.add_argument("--duration", type=float, default=20.0, help="tracking time per vehicle (s), default 20")
+    ap.add_argument("--backend", choices=("emulator", "perfect"), default="emulator")
+    ap.add_argument("--per-emulator", type=int, default=25, help="vehicles per emulator child (default 25)")
+    ap.add_argument("--load", type=int, default=0, help="CPU-bound processes beside the bench (default 0)")
+    ap.add_argument("--fleet-obstacles", action="store_true",
+                    help="every vehicle is an obstacle row of every other (app.fleet_obstacles); default off")
+    ap.add_argument("--json", action="store_true", help="print the summary as one JSON line at the end")
+    ap.add_argument("--baseline-child", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.baseline_child:
+        return baseline_child(args.duration, args.baseline_child)
+    sizes = [int(s) for s in args.vehicles.split(",") if s.strip()]
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
+    rows = []
+    try:
+        print(f"bench.fleet: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}, {args.load} CPU-bound "
+              f"process(es) beside, backend {args.backend}, {args.duration:g} s tracking, fleet obstacles "
+              f"{'on' if args.fleet_obstacles else 'off'}", flush=True)
+        for n in sizes:
+            r = run_one(n, args)
+            rows.append(r)
+            print_row(r)
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    held = [r["vehicles"] for r in rows if r["holds"]]
+    summary = {"bench": "fleet", "cpus": os.cpu_count(), "load": args.load, "backend": args.backend,
+               "duration_s": args.duration, "fleet_obstacles": args.fleet_obstacles, "rows": rows,
+               "largest_n_that_holds": max(held) if held else None,
+               "targets": {"cpu_per_vehicle_tick_us": TARGET_CPU_US,
+                           "jitter_p99_over_floor_us": TARGET_JITTER_OVER_FLOOR_US, "skipped_deadlines": 0}}
+    print(f"largest N that holds (<= {TARGET_CPU_US:g} us CPU per vehicle-tick all-in, jitter p99 <= floor + "
+          f"{TARGET_JITTER_OVER_FLOOR_US / 1e3:g} ms, no skipped deadline): {summary['largest_n_that_holds']}")
+    if args.json:
+        print(json.dumps(summary, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
