@@ -11,11 +11,22 @@ Contract (DESIGN.md, "Zenoh contract"):
 Sessions are opened with explicit endpoints (default: connect ``tcp/127.0.0.1:7447``, listen on
 nothing) and multicast scouting OFF; multicast scouting is opt-in (``multicast_scouting=True``).
 
-Threading: Zenoh calls subscriber callbacks on its own threads. :class:`PoseFeed` decodes there
-(cheap, a few µs), stores the sample in a per-body keep-latest slot under a short lock, and wakes
-the asyncio loop with ``loop.call_soon_threadsafe`` at most once per drain, so a burst of N samples
-costs one loop callback and memory bounded by the number of bodies. The Zenoh thread never
-waits on the loop.
+Threading. :class:`PoseFeed` has two ways in:
+
+* ``poll_period_s`` set (what the mission app uses): no Python runs on Zenoh's threads. Each subscriber
+  has a ring channel (``zenoh.handlers.RingChannel``: Zenoh's receive thread never blocks, the oldest
+  sample goes when it is full) that the asyncio loop drains without blocking, every ``poll_period_s`` and
+  whenever :meth:`PoseFeed.poll` is called (the app calls it just before each control tick, so a tick
+  sees every sample that has arrived). A sample's receive time is the drain's, at most ``poll_period_s``
+  after its arrival. This removes a thread handoff per sample (the callback thread waiting for the GIL
+  held by the loop, then waking the loop through its self-pipe), which cost more than the decoding.
+* ``poll_period_s=None``: Zenoh calls subscriber callbacks on its own threads; the feed decodes there
+  (a few µs), stores the sample in a per-body keep-latest slot under a short lock, and wakes the asyncio
+  loop with ``loop.call_soon_threadsafe`` at most once per drain.
+
+Either way a drain delivers the newest sample of each body (an older one of the same body in the same
+drain is counted ``superseded``), so a burst of N samples costs one delivery per body and memory bounded
+by the number of bodies (and the ring's capacity). The Zenoh thread never waits on the loop.
 """
 
 from __future__ import annotations
@@ -67,6 +78,10 @@ VEHICLE_KEY_PREFIX = "coneguard/vehicles"
 MAX_BODIES = 256
 # Default wait for the next sample of a body (a 120 Hz mocap sends one every 8 ms).
 NEXT_SAMPLE_TIMEOUT_S = 1.0
+# Samples one polled subscriber holds between drains (52 bodies at 120 Hz fill it in 0.6 s of a stalled loop).
+POLL_RING_CAPACITY = 4096
+# Drain period of a polled feed when nothing else drains it (the app drains before each tick as well).
+POLL_PERIOD_S = 0.005
 
 _VALID_SCHEMES = ("tcp/", "udp/", "tls/", "quic/", "unixsock-stream/", "ws/")
 
@@ -199,7 +214,8 @@ class PoseFeed:
 
     Attributes:
         counters: ``received`` (callbacks), ``accepted`` (decoded), ``delivered`` (reached the loop),
-            ``superseded`` (overwritten by a newer sample of the same body before the loop ran).
+            ``superseded`` (overwritten by a newer sample of the same body before the loop ran), ``skipped``
+            (a polled feed's ``skip_bodies``, not decoded).
         drops: reason → count (see the REASON_* constants of :mod:`links.pose_codec`).
     """
 
@@ -211,7 +227,20 @@ class PoseFeed:
         bodies: Iterable[str] | None = None,
         clock: Callable[[], float] = time.monotonic,
         on_sample: Callable[[PoseSample], None] | None = None,
+        poll_period_s: float | None = None,
+        skip_bodies: Iterable[str] = (),
     ) -> None:
+        """``poll_period_s``: drain ring channels from the loop at this period (and on :meth:`poll`) instead of
+        running callbacks on Zenoh's threads (see the module docstring). ``skip_bodies`` (polled feeds): bodies
+        known to be of no use here (the fleet's vehicles when nobody tracks them): counted ``skipped``, not
+        decoded."""
+        self._skip = frozenset(skip_bodies)
+        if poll_period_s is not None and not (math.isfinite(poll_period_s) and poll_period_s > 0):
+            raise LinkConfigError(f"poll_period_s must be a positive number of seconds, got {poll_period_s!r}")
+        self.poll_period_s = poll_period_s
+        self._polled: list[tuple[str, Any]] = []
+        self._poll_task: asyncio.Task[None] | None = None
+        self._last_poll_s = -math.inf
         self._session = session
         self.key_exprs: tuple[str, ...] = (key_exprs,) if isinstance(key_exprs, str) else tuple(key_exprs)
         if not self.key_exprs:
@@ -238,17 +267,28 @@ class PoseFeed:
         self._loop = asyncio.get_running_loop()
         for ke in self.key_exprs:
             try:
-                self._subs.append(self._session.declare_subscriber(ke, self._make_callback(ke)))
+                if self.poll_period_s is None:
+                    self._subs.append(self._session.declare_subscriber(ke, self._make_callback(ke)))
+                else:
+                    sub = self._session.declare_subscriber(ke, zenoh.handlers.RingChannel(POLL_RING_CAPACITY))
+                    self._subs.append(sub)
+                    self._polled.append((ke, sub))
             except zenoh.ZError as exc:
                 self.close()
                 raise LinkConfigError(f"cannot subscribe to zenoh key expression {ke!r}: {exc}") from exc
+        if self._polled:
+            self._poll_task = self._loop.create_task(self._poll_loop(), name="zenoh-pose-poll")
 
     def close(self) -> None:
         """Undeclare the subscribers and fail pending waits with LinkClosed. Idempotent."""
         self._closed = True
+        if self._poll_task is not None:
+            self._poll_task.cancel()
+            self._poll_task = None
         for sub in self._subs:
             _undeclare(sub)
         self._subs.clear()
+        self._polled.clear()
         for futs in self._waiters.values():
             for f in futs:
                 if not f.done():
@@ -274,9 +314,49 @@ class PoseFeed:
 
         return callback
 
-    def _ingest(self, key_expr: str, key: str, payload: bytes) -> None:
-        """Decode one payload and put it into the keep-latest slot (thread-safe; also used by tests)."""
-        t_recv = self._clock()
+    # -- polled: the loop thread drains Zenoh's ring channels ---------------------------------
+    def poll(self) -> int:
+        """Drain every sample Zenoh holds for this feed (never blocks) and deliver the newest of each body to
+        the loop side (``on_sample``, waiters); returns the number of samples taken. No-op for a callback feed."""
+        if not self._polled or self._closed:
+            return 0
+        n = 0
+        clock = self._last_poll_s = self._clock()
+        try:
+            for ke, sub in self._polled:
+                while True:
+                    s = sub.try_recv()
+                    if s is None:
+                        break
+                    n += 1
+                    try:
+                        key = str(s.key_expr)
+                        if self._skip and (body_from_key(key, ke) or key) in self._skip:
+                            self.counters["skipped"] += 1
+                            continue
+                        self._ingest(ke, key, s.payload.to_bytes(), t_recv=clock, wake=False)
+                    except Exception:  # noqa: BLE001 - one bad sample must not stop the drain
+                        self.drops["internal_error"] += 1
+        except zenoh.ZError:  # the session closed under us (shutdown): nothing more to take
+            pass
+        if self._pending:
+            self._drain()
+        return n
+
+    async def _poll_loop(self) -> None:
+        """Drain at least every ``poll_period_s``: a wake-up only when nobody else (a tick) drained meanwhile."""
+        period = self.poll_period_s
+        assert period is not None
+        while not self._closed:
+            await asyncio.sleep(max(0.0, self._last_poll_s + period - self._clock()))
+            if self._clock() - self._last_poll_s >= period * 0.999:
+                self.poll()
+
+    def _ingest(self, key_expr: str, key: str, payload: bytes, *, t_recv: float | None = None,
+                wake: bool = True) -> None:
+        """Decode one payload and put it into the keep-latest slot (thread-safe; also used by tests).
+        ``wake``: schedule the loop-side drain (a callback feed; a polled one drains itself)."""
+        t_recv = self._clock() if t_recv is None else t_recv
         if self._closed:
             return
         body = body_from_key(key, key_expr) or key
@@ -299,6 +379,8 @@ class PoseFeed:
             if body in self._pending:
                 self.counters["superseded"] += 1
             self._pending[body] = s
+            if not wake:
+                return
             schedule = not self._wake_scheduled
             self._wake_scheduled = True
         if schedule and self._loop is not None:

@@ -151,12 +151,21 @@ class MissionApp:
         self.runners: list[VehicleRunner] = []
         self.feed: Any = feed
         self._own_feed = feed is None
+        self.priority: dict[str, object] = {}
 
     @property
     def statuses(self) -> list[VehicleStatus]:
         return [r.status for r in self.runners]
 
     async def run(self) -> MissionResult:
+        from mission.runctl import scheduling_priority
+
+        # the app's ticks before other load on the computer (the threads it starts, Zenoh's, inherit it)
+        with scheduling_priority(self.cfg.app.nice) as priority:
+            self.priority = priority
+            return await self._run()
+
+    async def _run(self) -> MissionResult:
         cfg = self.cfg
         self.run_dir.mkdir(parents=True, exist_ok=True)
         publisher = None
@@ -166,7 +175,7 @@ class MissionApp:
         try:
             async with contextlib.AsyncExitStack() as stack:
                 if self._own_feed:
-                    from links.zenoh_feed import PoseFeed, StatePublisher, open_session
+                    from links.zenoh_feed import POLL_PERIOD_S, PoseFeed, StatePublisher, open_session
 
                     if self.session is None:
                         z = cfg.zenoh
@@ -174,9 +183,16 @@ class MissionApp:
                                                                mode=z.mode, multicast_scouting=z.multicast_scouting)
                     keys = list(dict.fromkeys([*cfg.zenoh.pose_keys, *(o.key for o in cfg.obstacles if o.key)]))
                     publisher = StatePublisher(self.session) if cfg.zenoh.publish_tracks else None
+                    # polled from the loop (and before each tick): no Python on Zenoh's threads, no GIL handoff;
+                    # the fleet's own bodies are not decoded when no vehicle tracks them (fleet_obstacles off)
+                    tracked = set(self.hub.names) | set(self.hub.aliases)
+                    untracked = [v.body for v in cfg.vehicles if v.body not in tracked]
                     self.feed = await stack.enter_async_context(PoseFeed(self.session, keys,
-                                                                         on_sample=self.hub.on_sample))
+                                                                         on_sample=self.hub.on_sample,
+                                                                         poll_period_s=POLL_PERIOD_S,
+                                                                         skip_bodies=untracked))
                 feed = self.feed
+                poll = getattr(feed, "poll", None)  # drain the mocap before each tick: it sees every sample in
                 n = len(cfg.vehicles)
                 period = 1.0 / cfg.run.control_rate_hz
                 for i, v in enumerate(cfg.vehicles):
@@ -186,7 +202,8 @@ class MissionApp:
                         self.links[v.name] = link
                     self.runners.append(VehicleRunner(cfg, v, link, self.hub, self.run_dir, clock=self.clock,
                                                       stop=self.stop, phase_s=i * period / n,
-                                                      state_publisher=publisher, on_tick=self.on_tick))
+                                                      state_publisher=publisher, on_tick=self.on_tick,
+                                                      before_tick=poll))
                 tracks_task = asyncio.ensure_future(self._publish_tracks(publisher)) if publisher else None
                 try:
                     results = list(await asyncio.gather(*(r.run() for r in self.runners)))
@@ -214,6 +231,7 @@ class MissionApp:
                          for r in results},
             "feed": {"counters": counters, "drops": drops, "hub": dict(self.hub.counters)},
             "gate": self.hub.status(),
+            "priority": dict(self.priority),
         }
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str, allow_nan=False) + "\n")
         return MissionResult(self.run_dir, results, counters, drops)

@@ -40,6 +40,9 @@ READY_TIMEOUT_S = 30.0
 COMMAND_TIMEOUT_S = 5.0
 #: Grace for the child to stop after ``stop`` / SIGTERM before its process group is killed.
 STOP_GRACE_S = 5.0
+#: Scheduling priority (nice) of the child when the caller may raise it (root, CAP_SYS_NICE): the emulator stands
+#: for the vehicles' own computers and the physical world, which load beside the app does not slow down.
+EMULATOR_NICE = -10
 
 
 class EmulatorProcessError(RuntimeError):
@@ -221,10 +224,12 @@ async def emulator_process(
     ready_timeout_s: float = READY_TIMEOUT_S,
     open_links: bool = True,
     obstacles: bool = True,
+    nice: int | None = EMULATOR_NICE,
 ) -> AsyncIterator[EmulatorChild]:
     """Run the emulator for the ``sitl`` vehicles of ``cfg`` (or the named ``vehicles``) and its mocap in a
     child process (see the module docstring); the same arguments as mission.inprocess.emulated_mission, and
-    ``obstacles``: its mocap publishes the scripted obstacles (False for all but one of several children)."""
+    ``obstacles``: its mocap publishes the scripted obstacles (False for all but one of several children);
+    ``nice``: the child's scheduling priority where this process may set it (None: inherited)."""
     from mission.emulator_fleet import assign_system_ids, fleet_toml
     from sitl.endpoint import free_loopback_port
 
@@ -262,6 +267,10 @@ async def emulator_process(
     with open(out, "wb") as fh:
         proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=fh, stderr=subprocess.STDOUT, cwd=str(wd),
                                 env=env, start_new_session=True)
+    if nice is not None:
+        # before the child spawns its mocap (which inherits it); not permitted (no root / CAP_SYS_NICE): unchanged
+        with contextlib.suppress(PermissionError, OSError):
+            os.setpriority(os.PRIO_PROCESS, proc.pid, nice)
     control: ControlClient | None = None
     links: dict[str, Any] = {}
     try:

@@ -70,16 +70,16 @@ class StatusObserver:
         self.status = status
         self.counters = counters
         self._sp_times: deque[float] = deque()  # send times of the last second (setpoint rate)
-        lay = None
+        self._pos_times: deque[float] = deque()  # distinct telemetry position stamps the ticks saw in the last second
         self._ix: dict[str, int] = {}
-        self._lay = lay
+        self._lay: Any = None
 
     def __call__(self, rec: TickRecord) -> None:
         s = self.status
         if self._lay is not rec.layout:
             self._lay = rec.layout
             self._ix = {c: rec.layout.index(c) for c in ("e1_x_m", "e1_y_m", "clearance_m", "t_s", "t_mono_s",
-                                                         "armed", "active_rows")}
+                                                         "armed", "active_rows", "tel_age_s")}
             self._on = [i for i, c in enumerate(rec.layout.numeric) if c.startswith("on_")]
         v = rec.values
         ix = self._ix
@@ -99,6 +99,14 @@ class StatusObserver:
         while self._sp_times and now - self._sp_times[0] > 1.0:
             self._sp_times.popleft()
         s.setpoint_rate_hz = float(len(self._sp_times))
+        # telemetry rate while ticks run: new position stamps per second (at most the tick rate)
+        t_pos = now - float(v[ix["tel_age_s"]])
+        pt = self._pos_times
+        if math.isfinite(t_pos) and (not pt or t_pos > pt[-1]):
+            pt.append(t_pos)
+        while pt and now - pt[0] > 1.0:
+            pt.popleft()
+        s.telemetry_rate_hz = float(len(pt))
         s.t_track_s = float(v[ix["t_s"]])
 
 

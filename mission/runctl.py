@@ -1,4 +1,4 @@
-"""Run control shared by `coneguard demo` and `coneguard run`: config overrides, Ctrl-C, task teardown.
+"""Run control shared by `coneguard demo` and `coneguard run`: config overrides, Ctrl-C, task teardown, priority.
 
 Ctrl-C once asks the app to stop (every vehicle lands / stops and disarms, everything is written);
 Ctrl-C again cancels the flight at once (the autopilots' own failsafes take over) and surfaces as
@@ -10,9 +10,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import os
 import signal
 from pathlib import Path
-from typing import Awaitable, Callable, TypeVar
+from typing import Awaitable, Callable, Iterator, TypeVar
 
 from mission.config import MissionConfig
 
@@ -33,6 +34,35 @@ def override_run(cfg: MissionConfig, duration_s: float | None = None, log_dir: s
     if log_dir is not None:
         run = dataclasses.replace(run, log_dir=str(log_dir))
     return dataclasses.replace(cfg, run=run)
+
+
+@contextlib.contextmanager
+def scheduling_priority(nice: int | None) -> Iterator[dict[str, object]]:
+    """Run the block at Unix nice ``nice`` (lower runs first) when this process may raise its priority, and put
+    the previous one back after. Yields ``{"requested", "nice", "error"}``: what was asked, what the block ran at
+    and why not (no root / CAP_SYS_NICE). Threads started inside the block inherit it (Linux nice is per thread:
+    the calling thread's is changed)."""
+    info: dict[str, object] = {"requested": nice, "nice": None, "error": ""}
+    try:
+        before = os.getpriority(os.PRIO_PROCESS, 0)
+    except (AttributeError, OSError):  # not a Unix
+        info["error"] = "no Unix scheduling priorities here"
+        yield info
+        return
+    changed = False
+    if nice is not None and nice < before:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+            changed = True
+        except OSError as exc:
+            info["error"] = f"kept nice {before}: {exc.strerror or exc} (needs root or CAP_SYS_NICE)"
+    info["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
+    try:
+        yield info
+    finally:
+        if changed:
+            with contextlib.suppress(OSError):
+                os.setpriority(os.PRIO_PROCESS, 0, before)
 
 
 async def cancel_and_wait(*tasks: asyncio.Future[object] | None) -> None:

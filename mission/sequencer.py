@@ -10,9 +10,10 @@ Per vehicle (:class:`VehicleRunner`), four tasks in one TaskGroup:
   deadline schedule (``run.control_rate_hz``); after each tick its record goes to the observers
   (mission.observers: flight log, live status, Zenoh state), which are never part of the control path.
 * ``watchdog``: carries out the slow failsafe actions the tick decides (mission.failsafe): asking
-  the autopilot for HOLD, re-entering OFFBOARD when the mission may resume, ending it otherwise.
-* ``telemetry``: follows the position stream (rate, mode and armed state for the status, also while no
-  tick runs).
+  the autopilot for HOLD, re-entering OFFBOARD when the mission may resume, ending it otherwise. It
+  sleeps until a tick finds such an action due (an event, not a timer: no wake-up per tick).
+* ``telemetry``: follows the position stream (rate, mode and armed state for the status) while no tick
+  runs; while ticks run the status observer keeps them from the tick record.
 
 The clock is injected (:class:`mission.timing.Clock`); it must be the clock the link stamps its
 telemetry with (``time.monotonic`` for the real links, the loop's time for the perfect autopilot). A stop
@@ -156,8 +157,10 @@ class VehicleRunner:
         phase_s: float = 0.0,
         state_publisher: Any = None,
         on_tick: Callable[["VehicleRunner", TickRecord], None] | None = None,
+        before_tick: Callable[[], object] | None = None,
     ) -> None:
         self.cfg, self.v, self.link, self.hub = cfg, vcfg, link, hub
+        self.before_tick = before_tick  # e.g. drain the obstacle feed, so the tick sees every sample arrived
         self.clock: Clock = clock or MonotonicClock()
         self.stop = stop or asyncio.Event()
         self.run_dir = Path(run_dir) / vcfg.name
@@ -202,6 +205,7 @@ class VehicleRunner:
         self._streaming = asyncio.Event()
         self._ref_started = asyncio.Event()
         self._mode_in_hold = False
+        self._watch = asyncio.Event()  # a tick found a watchdog action due (or the mission ended)
         self._tel_times: deque[float] = deque()  # position arrivals of the last second (telemetry rate)
 
     # ------------------------------------------------------------------ state the tests and views read
@@ -284,6 +288,7 @@ class VehicleRunner:
                 await self._safe_stop()
         finally:
             self._done.set()
+            self._watch.set()
 
     # ------------------------------------------------------------------ flight sequence
     async def _sequence(self) -> None:
@@ -457,6 +462,8 @@ class VehicleRunner:
                 plan.t_ref0 = tick.deadline_s  # the reference starts on the tick grid
                 self._ref_started.set()
             try:
+                if self.before_tick is not None:
+                    self.before_tick()
                 rec = self.tick.run(tick, plan)
             except Exception as exc:  # noqa: BLE001 - the loop must keep braking whatever a tick did
                 self.counters["tick_errors"] += 1
@@ -464,8 +471,11 @@ class VehicleRunner:
                 with contextlib.suppress(Exception):
                     self.tick.brake_now()
                 continue
-            if self.tick.fs.action == "abort":
+            fs = self.tick.fs
+            if fs.action == "abort":
                 self._abort.set()
+            if plan.phase == "track" and self._watchdog_due(fs):
+                self._watch.set()
             self.jitter.add(tick.jitter_s)
             self.compute.add(self.tick.compute_s)
             if math.isfinite(self.tick.latency_s):
@@ -482,11 +492,20 @@ class VehicleRunner:
                     self.counters["observer_errors"] += 1
 
     # ------------------------------------------------------------------ watchdog and telemetry
+    def _watchdog_due(self, fs: FailsafeStatus) -> bool:
+        """Has the watchdog something to do: HOLD not yet asked for, or OFFBOARD to re-enter?"""
+        if fs.action == "hold":
+            return not self._mode_in_hold
+        return fs.action in ("track", "brake") and self._mode_in_hold and not fs.latched_abort
+
     async def _watchdog(self) -> None:
-        """Slow failsafe actions, outside the tick: HOLD after a lasting loss, OFFBOARD again on resume."""
-        period = self.period_s
+        """Slow failsafe actions, outside the tick: HOLD after a lasting loss, OFFBOARD again on resume. Woken by
+        the tick that finds one due; a failed attempt is retried when the next tick finds it still due."""
         while not self._done.is_set():
-            await self._sleep(period)
+            await self._watch.wait()
+            self._watch.clear()
+            if self._done.is_set():
+                return
             if self.phase != "track":
                 continue
             fs = self.fs
@@ -502,8 +521,12 @@ class VehicleRunner:
                 pass  # tried; the tick keeps braking and the next pass retries
 
     async def _telemetry(self) -> None:
-        """Position stream rate, mode and armed state for the status (also while no tick runs)."""
+        """Position stream rate, mode and armed state for the status while no tick runs (then the ticks do)."""
         while not self._done.is_set():
+            if self._streaming.is_set():
+                self._tel_times.clear()
+                await self._sleep(TELEMETRY_POLL_S)  # StatusObserver keeps mode, armed and the rate
+                continue
             try:
                 tel = await self.link.wait_telemetry(TELEMETRY_POLL_S)
             except (LinkTimeout, TimeoutError, LinkError):
