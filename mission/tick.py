@@ -37,7 +37,7 @@ from links.vehicle_link import (
 from mission.failsafe import FailsafeMonitor, FailsafeStatus
 from mission.flightlog import BodyColumns, RowLayout
 from mission.timing import Tick
-from mission.tracks import ObstacleHub, VehicleObstacles, clearance_m, vertical_interval
+from mission.tracks import ObstacleHub, VehicleObstacles, vertical_interval
 
 #: An obstacle closes in when its range rate is below -CLOSING_MPS (hover before landing).
 CLOSING_MPS = 0.05
@@ -257,23 +257,27 @@ class VehicleTick:
         return self.adapter.brake(tel)
 
     def _obstacle_columns(self, vals: np.ndarray, texts: list[str], vo: VehicleObstacles, p: np.ndarray) -> None:
-        meas_clear = clearance_m(p, self.robot_radius_m, vo.p_meas_enu_m, vo.obstacles.radius_m)
+        """Per body: the newest raw sample, the estimated velocity, radius, measured clearance
+        (mission.tracks.clearance_m, written out in scalars: a handful of rows costs less than numpy's calls)."""
         best, best_name = math.inf, ""
+        px, py = float(p[0]), float(p[1])
+        rr = self.robot_radius_m
         seen = vo.seen.tolist()
         pm = vo.p_meas_enu_m.tolist()
         v = vo.obstacles.v.tolist()
         r = vo.obstacles.radius_m.tolist()
         ages = vo.age_s.tolist()
-        mc = meas_clear.tolist()
         for i, (name, cx) in enumerate(zip(vo.names, self._body_ix)):
             vals[cx[4]] = r[i]
             if seen[i]:
-                vals[cx[0]], vals[cx[1]] = pm[i]
+                mx, my = pm[i]
+                c = math.hypot(mx - px, my - py) - (r[i] + rr)
+                vals[cx[0]], vals[cx[1]] = mx, my
                 vals[cx[2]], vals[cx[3]] = v[i]
-                vals[cx[5]] = mc[i]
+                vals[cx[5]] = c
                 vals[cx[6]] = ages[i]
-                if mc[i] < best:
-                    best, best_name = mc[i], name
+                if c < best:
+                    best, best_name = c, name
         vals[self._ix["clearance_m"]] = best if best_name else math.nan
         texts[TEXT_NEAREST] = best_name
 

@@ -173,3 +173,20 @@ async def fly_child(cfg: MissionConfig, run_dir: Path, *, monitor: ChildTruthMon
             return result, em, final
 
     return await asyncio.wait_for(main(), timeout_s)
+
+
+async def until_status(em: Any, pred: Callable[[dict[str, Any]], bool], timeout_s: float, what: str,
+                       period_s: float = 0.005) -> tuple[float, dict[str, Any]]:
+    """Poll the emulator child's ``status`` until ``pred(status)``; returns (the monotonic time, that status).
+    The time is taken when the status request went out (the child answered within the poll)."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        t = time.monotonic()
+        st = await em.status()
+        if pred(st):
+            return t, st
+        if t > deadline:
+            raise AssertionError(f"{what}: not within {timeout_s} s")
+        await asyncio.sleep(period_s)

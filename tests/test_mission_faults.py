@@ -1,5 +1,9 @@
 """Faults during a real closed-loop flight (emulator over UDP, mocap over Zenoh, all on loopback).
 
+The emulator runs in a process of its own (mission.emulator_process, as deployed), its faults injected and
+its ground truth read over its control channel; the two faults that need the emulator's insides (its mocap
+losing a body, a NaN position from the autopilot's own socket) use the in-process emulator.
+
 * telemetry stops (the autopilot's position stream is switched off): the app brakes within 0.5 s and
   asks for HOLD when the loss lasts; the mission of that vehicle then ends;
 * the obstacle's mocap stops: its track goes stale, the vehicle brakes, and tracking resumes when the
@@ -35,7 +39,7 @@ pytest.importorskip("sitl.emulator")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from mission.flightlog import read_flightlog  # noqa: E402
-from tests.mission_support import fly, mission, vehicle  # noqa: E402
+from tests.mission_support import fly, fly_child, mission, until_status, vehicle  # noqa: E402
 from tests.support import free_tcp_port, until  # noqa: E402
 from tests.sitl_support import RawClient  # noqa: E402
 
@@ -49,7 +53,7 @@ async def track_phase(app, name: str, timeout_s: float = 20.0) -> float:
 
 async def raw_gcs(em, name: str) -> RawClient:
     """An independent GCS on the vehicle's port (what a second ground station would be)."""
-    c = await RawClient.connect(em.vehicle(name).port)
+    c = await RawClient.connect(em.vehicle_info(name)["port"])
     c.heartbeat()
     await c.wait_for("HEARTBEAT", timeout_s=3.0)
     return c
@@ -64,8 +68,8 @@ def test_telemetry_stop_brakes_within_half_a_second_then_holds(tmp_path: Path) -
         await track_phase(app, "quad")
         runner = app.runners[0]
         await until(lambda: runner.status.t_track_s > 2.0, 10.0, "2 s of tracking")
-        sim = em.sim("quad")
-        assert sim.target_kind == "accel"  # tracking: PX4 accel x,y + position z
+        quad = lambda st: st["vehicles"]["quad"]  # noqa: E731
+        assert quad(await em.status())["target_kind"] == "accel"  # tracking: PX4 accel x,y + position z
         gcs = await raw_gcs(em, "quad")
         ack = await gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1)
         assert ack.result == mavlink.MAV_RESULT_ACCEPTED
@@ -74,23 +78,25 @@ def test_telemetry_stop_brakes_within_half_a_second_then_holds(tmp_path: Path) -
         last = link.telemetry().t_position_mono_s
         await until(lambda: time.monotonic() - link.telemetry().t_position_mono_s > 0.1, 2.0, "position stream off")
         last = link.telemetry().t_position_mono_s
-        t_brake = await until(lambda: sim.target_kind == "velocity", 2.0, "brake setpoint executed", 0.002)
+        t_brake, _ = await until_status(em, lambda st: quad(st)["target_kind"] == "velocity", 2.0,
+                                        "brake setpoint executed", 0.002)
         marks["delay"] = t_brake - last
-        await until(lambda: em.vehicle("quad").mode_name == "LOITER", 5.0, "HOLD asked for after a lasting loss")
+        _, st = await until_status(em, lambda st: quad(st)["mode"] == "LOITER", 5.0,
+                                   "HOLD asked for after a lasting loss")
         marks["hold"] = time.monotonic() - last
-        speed = float(np.hypot(*sim.v_enu_mps[:2]))
-        marks["speed"] = speed
+        marks["speed"] = float(np.hypot(*quad(st)["v_enu_mps"][:2]))
         # the stream comes back (default rate): the loss lasted into HOLD, resume is not allowed -> mission ends
         await gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0)
         gcs.close()
 
-    result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during, timeout_s=90.0))
+    result, em, final = asyncio.run(fly_child(cfg, tmp_path / "run", during=during, timeout_s=90.0))
     assert marks["delay"] <= 0.5, f"braked {marks['delay']:.3f} s after the last position"
     assert marks["hold"] < 0.25 + 1.0 + 1.5
     assert marks["speed"] < 0.2  # the brake really stopped it (its own loops, our zero-velocity setpoint)
     r = result.vehicles[0]
     assert not r.completed and "telemetry_stale" in r.error, r.error
-    assert not em.vehicle("quad").armed and em.sim("quad").on_ground  # landed and disarmed afterwards
+    q = final["vehicles"]["quad"]
+    assert not q["armed"] and q["on_ground"]  # landed and disarmed afterwards
     data = read_flightlog(r.run_dir / "flight.csv")
     fs = [str(f) for f in data["failsafe"]]
     assert any(f.startswith("brake:telemetry_stale") for f in fs) and any(f.startswith("hold:telemetry_stale") for f in fs)
@@ -136,7 +142,7 @@ def test_infeasible_qp_falls_back_logs_it_and_keeps_the_loop_running(tmp_path: P
     obstacles = [{"name": "rush", "radius_m": 0.3, "motion": "constant_velocity", "p0_enu_m": [-12.0, 0.0],
                   "v_enu_mps": [2.0, 0.0]}]
     cfg = mission([quad], obstacles, duration_s=8.0, log_dir=tmp_path, safety={"sensing_radius_m": 5.0})
-    result, em = asyncio.run(fly(cfg, tmp_path / "run"))
+    result, _em, _final = asyncio.run(fly_child(cfg, tmp_path / "run"))
     r = result.vehicles[0]
     data = read_flightlog(r.run_dir / "log.csv")
     status = [str(s) for s in data["status"]]
@@ -264,20 +270,21 @@ source = "zenoh"
 
 
 def test_sigkill_mid_flight_leaves_a_readable_log_and_the_emulator_holds(tmp_path: Path) -> None:
-    """`coneguard run` in its own process against the emulator here; SIGKILL it while it tracks."""
-    from mission.inprocess import emulated_mission
+    """`coneguard run` in its own process against the emulator in another; SIGKILL the app while it tracks."""
+    from mission.emulator_process import emulator_process
 
     obstacles = [{"name": "post", "radius_m": 0.2, "motion": "static", "p_enu_m": [0.0, 0.0]}]
     cfg = mission([vehicle("quad", "quadrotor", "px4", (0.0, 0.0))], obstacles, log_dir=tmp_path)
     out: dict[str, object] = {}
 
+    async def mode(em) -> str:
+        return (await em.status())["vehicles"]["quad"]["mode"]
+
     async def main() -> None:
-        async with emulated_mission(cfg) as em:
-            for link in em.links.values():  # the app in the subprocess brings its own link
-                await link.close()
-            ev = em.vehicle("quad")
+        async with emulator_process(cfg, work_dir=tmp_path / "sitl", open_links=False) as em:
+            ev = em.vehicle_info("quad")  # the app in the subprocess brings its own link
             toml = MISSION_TOML.format(log_dir=tmp_path / "runs", endpoint=em.zenoh_endpoint,
-                                       url=f"udpout://127.0.0.1:{ev.port}", sysid=ev.system_id)
+                                       url=f"udpout://127.0.0.1:{ev['port']}", sysid=ev["system_id"])
             path = tmp_path / "mission.toml"
             path.write_text(toml)
             log = open(tmp_path / "app.log", "wb")
@@ -294,15 +301,16 @@ def test_sigkill_mid_flight_leaves_a_readable_log_and_the_emulator_holds(tmp_pat
                     return 0 if p is None else sum(b",track," in line for line in p.read_bytes().split(b"\n"))
 
                 await until(lambda: tracked_rows() > 100, 40.0, "two seconds of tracking in the app's log", 0.05)
-                assert ev.mode_name == "OFFBOARD"
+                assert await mode(em) == "OFFBOARD"
                 proc.send_signal(signal.SIGKILL)
                 t_kill = time.monotonic()
                 await asyncio.wait_for(proc.wait(), 10.0)
                 out["rc"] = proc.returncode
-                await until(lambda: ev.mode_name == "LOITER", 5.0, "the emulator's offboard-loss failsafe")
+                _, st = await until_status(em, lambda st: st["vehicles"]["quad"]["mode"] == "LOITER", 5.0,
+                                           "the emulator's offboard-loss failsafe")
                 out["failsafe_after_s"] = time.monotonic() - t_kill
                 out["log"] = flight_csv()
-                out["failsafes"] = ev.counters["failsafes"]
+                out["failsafes"] = st["vehicles"]["quad"]["counters"].get("failsafes", 0)
             finally:
                 if proc.returncode is None:
                     proc.kill()
@@ -324,13 +332,13 @@ def test_sigkill_mid_flight_leaves_a_readable_log_and_the_emulator_holds(tmp_pat
 
 
 async def cut_the_link(em, app, name: str, after_tracking_s: float):
-    """Once ``name`` has tracked for ``after_tracking_s``, put its radio out of range; returns (runner, vehicle)."""
+    """Once ``name`` has tracked for ``after_tracking_s``, put its radio out of range (the emulator child's control
+    channel); returns the runner."""
     await track_phase(app, name)
     runner = next(r for r in app.runners if r.v.name == name)
     await until(lambda: runner.status.t_track_s > after_tracking_s, 10.0, f"{after_tracking_s} s of tracking")
-    ev = em.vehicle(name)
-    ev.set_link_down(True)
-    return runner, ev
+    await em.command("link", vehicle=name, up=False)
+    return runner
 
 
 @pytest.mark.parametrize("resume", [True, False], ids=["resume-allowed", "resume-refused"])
@@ -346,25 +354,27 @@ def test_link_outage_holds_then_resumes_only_if_allowed(tmp_path: Path, resume: 
     marks: dict[str, float] = {}
 
     async def during(em, app) -> None:
-        runner, ev = await cut_the_link(em, app, "quad", after_tracking_s=2.0)
-        t_down = time.monotonic()
-        seen = {"lost_after_s": lambda: "link_lost" in runner.fs.conditions,   # the app's watchdog
-                "vehicle_hold_after_s": lambda: ev.mode_name == "LOITER"}       # the vehicle's own failsafe
-        while len(marks) < len(seen):
-            assert time.monotonic() - t_down < 4.0, f"not within 4 s of the outage: {set(seen) - set(marks)}"
-            for name, cond in seen.items():
-                if name not in marks and cond():
-                    marks[name] = time.monotonic() - t_down
+        runner = await cut_the_link(em, app, "quad", after_tracking_s=2.0)
+        t_down = time.monotonic()  # the command's reply: the outage began at most its round trip earlier
+        quad = lambda st: st["vehicles"]["quad"]  # noqa: E731
+        while len(marks) < 2:
+            assert time.monotonic() - t_down < 4.0, f"not within 4 s of the outage: {marks}"
+            t = time.monotonic()
+            if "lost_after_s" not in marks and "link_lost" in runner.fs.conditions:  # the app's watchdog
+                marks["lost_after_s"] = t - t_down
+            st = await em.status()
+            if "vehicle_hold_after_s" not in marks and quad(st)["mode"] == "LOITER":  # the vehicle's own failsafe
+                marks["vehicle_hold_after_s"] = t - t_down
             await asyncio.sleep(0.005)
         await asyncio.sleep(max(0.0, 3.0 - (time.monotonic() - t_down)))
-        marks["rx_lost"] = ev.counters["rx_link_down"]
-        ev.set_link_down(False)
+        marks["rx_lost"] = quad(await em.status())["counters"].get("rx_link_down", 0)
+        await em.command("link", vehicle="quad", up=True)
         t_up = time.monotonic()
         if resume:
-            await until(lambda: ev.mode_name == "OFFBOARD", 5.0, "OFFBOARD entered again")
+            await until_status(em, lambda st: quad(st)["mode"] == "OFFBOARD", 5.0, "OFFBOARD entered again")
             marks["resumed_after_s"] = time.monotonic() - t_up
 
-    result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during, timeout_s=90.0))
+    result, em, final = asyncio.run(fly_child(cfg, tmp_path / "run", during=during, timeout_s=90.0))
     r = result.vehicles[0]
     # link_timeout_s = 2 s without a HEARTBEAT; they come at 1 Hz, so the last one came up to 1 s before the outage
     assert 1.0 <= marks["lost_after_s"] <= 2.0 + 0.3, marks
@@ -375,7 +385,7 @@ def test_link_outage_holds_then_resumes_only_if_allowed(tmp_path: Path, resume: 
     fs = [str(f) for f in data["failsafe"]]
     assert any(f.startswith("brake:") for f in fs) and any(f.startswith("hold:") and "link_lost" in f for f in fs)
     assert r.stats["tick_errors"] == 0 and r.stats["holds"] >= 1
-    events = [e["event"] for e in em.vehicle("quad").events]
+    events = [e["event"] for e in em.events("quad")]
     assert events.index("link_down") < events.index("failsafe") < events.index("link_up")
     if resume:
         assert r.completed, r.error
@@ -386,7 +396,7 @@ def test_link_outage_holds_then_resumes_only_if_allowed(tmp_path: Path, resume: 
     else:
         assert not r.completed and "cleared but resume_after_link_loss is false" in r.error, r.error
         assert r.stats["offboard_entries"] == 1
-    assert not em.vehicle("quad").armed and em.sim("quad").on_ground  # landed and disarmed either way
+    assert not final["vehicles"]["quad"]["armed"] and final["vehicles"]["quad"]["on_ground"]  # landed, disarmed
 
 
 def test_rover_link_outage_stops_it_and_tracking_resumes_from_where_it_is(tmp_path: Path) -> None:
@@ -398,18 +408,18 @@ def test_rover_link_outage_stops_it_and_tracking_resumes_from_where_it_is(tmp_pa
     marks: dict[str, float] = {}
 
     async def during(em, app) -> None:
-        runner, ev = await cut_the_link(em, app, "car", after_tracking_s=3.0)
+        runner = await cut_the_link(em, app, "car", after_tracking_s=3.0)
         await asyncio.sleep(4.0)
-        marks["speed_at_return"] = float(np.hypot(*em.sim("car").v_enu_mps[:2]))
-        ev.set_link_down(False)
+        marks["speed_at_return"] = float(np.hypot(*(await em.status())["vehicles"]["car"]["v_enu_mps"][:2]))
+        await em.command("link", vehicle="car", up=True)
         marks["t_up"] = runner.status.t_track_s
 
-    result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during, timeout_s=90.0))
+    result, em, _final = asyncio.run(fly_child(cfg, tmp_path / "run", during=during, timeout_s=90.0))
     r = result.vehicles[0]
     assert r.completed, r.error
     assert r.stats["offboard_entries"] == 2 and r.stats["tick_errors"] == 0
     assert marks["speed_at_return"] < 0.02, marks  # stopped by the autopilot's guided timeout, not by us
-    events = [e["event"] for e in em.vehicle("car").events]
+    events = [e["event"] for e in em.events("car")]
     assert events.index("link_down") < events.index("guided_timeout") < events.index("link_up")
     data = read_flightlog(r.run_dir / "flight.csv")
     t, err = data["t_s"], np.hypot(data["e1_x_m"], data["e1_y_m"])
