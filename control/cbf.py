@@ -48,6 +48,8 @@ from typing import Any, Iterable, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from control.jit import kernel
+
 Array = NDArray[np.float64]
 _add_reduce = np.add.reduce
 _min_reduce = np.minimum.reduce
@@ -226,96 +228,10 @@ def c3bf_constraints(p: ArrayLike, upsilon: ArrayLike, f_v: ArrayLike, h_v: Arra
     Returns (A (N,2), b (N,), h (N,)). Rows of obstacles inside the disk (h = -inf) get b = +inf so that
     nobody can mistake them for satisfiable constraints: use ``distance_hocbf_constraints`` for them.
     """
-    state = np.array([np.asarray(p, float), np.asarray(upsilon, float), np.asarray(f_v, float)])
-    rows = c3bf_rows(state, np.asarray(h_v, float), obs, robot_radius_m, gamma, d_bar, velocity_eps_mps)
-    return rows.A, np.where(rows.inside, np.inf, rows.b), np.where(rows.inside, -np.inf, rows.h)
-
-
-class C3BFRows(NamedTuple):
-    """The robust C3BF rows ``A u >= b`` and what the activation rule needs (hot path of the filter)."""
-
-    A: Array             # (N,2) L_g h
-    b: Array             # (N,) -L_f h - L_t h - gamma h + ||L_g h||_1 d_bar (finite also inside: do not use)
-    h: Array             # (N,) h_c3bf with s clamped to INSIDE_TOL_M inside the disk
-    dist_m: Array        # (N,) ||a||
-    clearance_m: Array   # (N,) ||a|| - r
-    ab: Array            # (N,) a.b = ||a|| d||a||/dt
-    phi: Array           # (N,) smoothed ||b||
-    inside: Array        # (N,) bool
-
-
-def c3bf_rows(state: Array, h_v: Array, obs: ObstacleSet, robot_radius_m: float, gamma: float, d_bar: float,
-              velocity_eps_mps: float = DEFAULT_VELOCITY_EPS_MPS) -> C3BFRows:
-    """The same rows as ``c3bf_constraints`` with as few numpy calls as possible (the filter's hot path).
-
-    ``state`` = [[p], [upsilon], [f_v]] (3,2). With Y = obs.pva - state, i.e. the rows a, b and
-    w = a_obs - f_v, one batched Gram product gives a.a, a.b, b.b, a.w, b.w, and (module docstring)
-        L_f h + L_t h = dh/da . b + dh/db . w = b.b + phi a.b / s + a.w + (s / n_eps) b.w,
-        L_g h = -(a + (s / n_eps) b) h_v.
-    Cost is a fixed number of vectorized operations, so it grows with N only through numpy's inner loops.
-    """
-    Y = obs.pva - state
-    G = Y @ Y[:, :2].transpose(0, 2, 1)     # G[:, i, j] = Y_i . Y_j for i in (a, b, w), j in (a, b)
-    aa = G[:, 0, 0]
-    ab = G[:, 1, 0]
-    bb = G[:, 1, 1]
-    r = obs.radius_m + robot_radius_m
-    s2 = aa - r * r
-    inside = s2 <= INSIDE_TOL_M**2
-    s = np.sqrt(np.maximum(s2, INSIDE_TOL_M**2))
-    eps = velocity_eps_mps
-    ne = np.sqrt(bb + eps * eps)
-    h = ab + (ne - eps) * s
-    c = s / ne
-    lflt = bb + (ne - eps) * ab / s + G[:, 2, 0] + c * G[:, 2, 1]
-    lg = (Y[:, 0] + c[:, None] * Y[:, 1]) @ -h_v
-    alg = np.abs(lg)
-    rhs = (alg[:, 0] + alg[:, 1]) * d_bar - lflt - gamma * h
-    dist = np.sqrt(aa)
-    return C3BFRows(lg, rhs, h, dist, dist - r, ab, ne - eps, inside)
-
-
-def c3bf_row_scalar(px: float, py: float, vx: float, vy: float, fx: float, fy: float,
-                    h00: float, h01: float, h10: float, h11: float,
-                    ox: float, oy: float, ovx: float, ovy: float, oax: float, oay: float, r: float,
-                    gamma: float, d_bar: float, eps: float = DEFAULT_VELOCITY_EPS_MPS
-                    ) -> tuple[float, float, float, float, float, float, bool]:
-    """One row of ``c3bf_rows`` in plain floats (the filter uses it when there are few obstacles, where it
-    is several times cheaper than numpy's per-call overhead; tests check it equals ``c3bf_rows``).
-
-    Returns (A0, A1, b, h, dist, a.b, inside) with the same meaning as C3BFRows.
-    """
-    ax, ay, bx, by = ox - px, oy - py, ovx - vx, ovy - vy
-    aa = ax * ax + ay * ay
-    s2 = aa - r * r
-    inside = s2 <= INSIDE_TOL_M * INSIDE_TOL_M
-    s = math.sqrt(INSIDE_TOL_M * INSIDE_TOL_M if inside else s2)
-    bb = bx * bx + by * by
-    ne = math.sqrt(bb + eps * eps)
-    phi = ne - eps
-    ab = ax * bx + ay * by
-    h = ab + phi * s
-    c = s / ne
-    wx, wy = oax - fx, oay - fy
-    lflt = bb + phi * ab / s + ax * wx + ay * wy + c * (bx * wx + by * wy)
-    gx, gy = ax + c * bx, ay + c * by
-    a0 = -(gx * h00 + gy * h10)
-    a1 = -(gx * h01 + gy * h11)
-    return a0, a1, (abs(a0) + abs(a1)) * d_bar - lflt - gamma * h, h, math.sqrt(aa), ab, inside
-
-
-def distance_row_scalar(px: float, py: float, vx: float, vy: float, fx: float, fy: float,
-                        h00: float, h01: float, h10: float, h11: float,
-                        ox: float, oy: float, ovx: float, ovy: float, oax: float, oay: float, r: float,
-                        k1: float, k2: float, d_bar: float) -> tuple[float, float, float]:
-    """One row of ``distance_rows`` in plain floats: (A0, A1, b)."""
-    ax, ay, bx, by = ox - px, oy - py, ovx - vx, ovy - vy
-    hd = ax * ax + ay * ay - r * r
-    drift = 2.0 * (bx * bx + by * by) + 2.0 * (ax * (oax - fx) + ay * (oay - fy))
-    a0 = -2.0 * (ax * h00 + ay * h10)
-    a1 = -2.0 * (ax * h01 + ay * h11)
-    rhs = -drift - 2.0 * (k1 + k2) * (ax * bx + ay * by) - k1 * k2 * hd + (abs(a0) + abs(a1)) * d_bar
-    return a0, a1, rhs
+    t = c3bf_terms(p, upsilon, f_v, h_v, obs, robot_radius_m, velocity_eps_mps)
+    h = np.where(t.inside, 0.0, t.h)
+    b = -t.lf - t.lt - gamma * h + np.abs(t.lg).sum(axis=1) * d_bar
+    return t.lg, np.where(t.inside, np.inf, b), t.h
 
 
 def distance_hocbf_constraints(p: ArrayLike, upsilon: ArrayLike, f_v: ArrayLike, h_v: ArrayLike, obs: ObstacleSet,
@@ -331,23 +247,84 @@ def distance_hocbf_constraints(p: ArrayLike, upsilon: ArrayLike, f_v: ArrayLike,
     such case. For the rovers a h_v != 0 whenever a != 0 and v != 0, so the row keeps control authority.
     Returns (A (N,2), b (N,), h_d (N,)).
     """
-    state = np.array([np.asarray(p, float), np.asarray(upsilon, float), np.asarray(f_v, float)])
-    return distance_rows(state, np.asarray(h_v, float), obs, robot_radius_m, k1, k2, d_bar)
-
-
-def distance_rows(state: Array, h_v: Array, obs: ObstacleSet, robot_radius_m: float, k1: float, k2: float,
-                  d_bar: float) -> tuple[Array, Array, Array]:
-    """``distance_hocbf_constraints`` from the packed state [[p], [upsilon], [f_v]] (the filter's path)."""
-    Y = obs.pva - state
-    a = Y[:, 0]
-    aa = np.einsum("ij,ij->i", a, a)
-    ab = np.einsum("ij,ij->i", a, Y[:, 1])
+    a = obs.p - np.asarray(p, float)
+    b = obs.v - np.asarray(upsilon, float)
+    w = obs.a - np.asarray(f_v, float)
     r = obs.radius_m + robot_radius_m
-    hd = aa - r * r
-    drift = 2.0 * np.einsum("ij,ij->i", Y[:, 1], Y[:, 1]) + 2.0 * np.einsum("ij,ij->i", a, Y[:, 2])
-    lg = a @ (-2.0 * h_v)
-    rhs = -drift - 2.0 * (k1 + k2) * ab - k1 * k2 * hd + np.abs(lg).sum(axis=1) * d_bar
+    hd = np.einsum("ij,ij->i", a, a) - r * r
+    drift = 2.0 * np.einsum("ij,ij->i", b, b) + 2.0 * np.einsum("ij,ij->i", a, w)
+    lg = a @ (-2.0 * np.asarray(h_v, float))
+    rhs = -drift - 2.0 * (k1 + k2) * np.einsum("ij,ij->i", a, b) - k1 * k2 * hd + np.abs(lg).sum(axis=1) * d_bar
     return lg, rhs, hd
+
+
+# --------------------------------------------------------------------------------------------------
+# The filter's obstacle rows: one compiled formula per obstacle (h of the true and the enforced disk,
+# the C3BF row and the distance recovery row), tested against c3bf_terms / distance_hocbf_constraints.
+# --------------------------------------------------------------------------------------------------
+
+#: columns of ``obstacle_rows``' output
+ROW_H_TRUE, ROW_CLEARANCE, ROW_DIST, ROW_AB, ROW_INSIDE, ROW_H, ROW_A0, ROW_A1, ROW_B, ROW_D0, ROW_D1, ROW_DB = range(12)
+N_ROW_COLS = 12
+
+
+@kernel
+def _cone_value(aa: float, ab: float, bb: float, r: float, eps: float) -> float:
+    """h of Eq. ``eqn:c3bf`` from the Gram terms a.a, a.b, b.b (smoothed ||b||); -inf inside the disk."""
+    s2 = aa - r * r
+    if s2 <= INSIDE_TOL_M * INSIDE_TOL_M:
+        return -math.inf
+    return ab + (math.sqrt(bb + eps * eps) - eps) * math.sqrt(s2)
+
+
+@kernel
+def obstacle_rows(kin: Array, pva: Array, radius_m: Array, r_true_add: float, r_enf_add: float, gamma: float,
+                  d_bar: float, eps: float, k1: float, k2: float, out: Array) -> None:
+    """Per obstacle i, out[i] = [h of the true disk, true clearance ||a|| - r_true, ||a||, a.b, inside (1.0 if
+    the robot is inside the enforced disk), h of the enforced disk (s clamped to INSIDE_TOL_M inside it),
+    the robust C3BF row A0, A1, b of Eq. ``eq:main_qp_tv`` and the distance recovery row D0, D1, db of
+    ``distance_hocbf_constraints``], both for the enforced disk r = radius + r_enf_add (the true one uses
+    radius + r_true_add). kin: the 12 terms of control.kinematics. Formulas: ``c3bf_terms`` (module doc):
+        h = a.b + phi s,  L_f h + L_t h = b.b + phi a.b / s + a.w + (s / n_eps) b.w,
+        L_g h = -(a + (s / n_eps) b) h_v,  with w = a_obs - f_v."""
+    px, py, vx, vy, fx, fy, h00, h01, h10, h11 = kin[0], kin[1], kin[2], kin[3], kin[4], kin[5], kin[6], kin[7], kin[8], kin[9]
+    tol2 = INSIDE_TOL_M * INSIDE_TOL_M
+    for i in range(pva.shape[0]):
+        ax, ay = pva[i, 0, 0] - px, pva[i, 0, 1] - py
+        bx, by = pva[i, 1, 0] - vx, pva[i, 1, 1] - vy
+        wx, wy = pva[i, 2, 0] - fx, pva[i, 2, 1] - fy
+        aa = ax * ax + ay * ay
+        ab = ax * bx + ay * by
+        bb = bx * bx + by * by
+        dist = math.sqrt(aa)
+        r_true = radius_m[i] + r_true_add
+        r = radius_m[i] + r_enf_add
+        out[i, 0] = _cone_value(aa, ab, bb, r_true, eps)
+        out[i, 1] = dist - r_true
+        out[i, 2] = dist
+        out[i, 3] = ab
+        s2 = aa - r * r
+        inside = s2 <= tol2
+        out[i, 4] = 1.0 if inside else 0.0
+        s = math.sqrt(tol2 if inside else s2)
+        ne = math.sqrt(bb + eps * eps)
+        phi = ne - eps
+        h = ab + phi * s
+        out[i, 5] = h
+        c = s / ne
+        lflt = bb + phi * ab / s + ax * wx + ay * wy + c * (bx * wx + by * wy)
+        gx, gy = ax + c * bx, ay + c * by
+        a0 = -(gx * h00 + gy * h10)
+        a1 = -(gx * h01 + gy * h11)
+        out[i, 6] = a0
+        out[i, 7] = a1
+        out[i, 8] = (abs(a0) + abs(a1)) * d_bar - lflt - gamma * h
+        d0 = -2.0 * (ax * h00 + ay * h10)
+        d1 = -2.0 * (ax * h01 + ay * h11)
+        drift = 2.0 * bb + 2.0 * (ax * wx + ay * wy)
+        out[i, 9] = d0
+        out[i, 10] = d1
+        out[i, 11] = -drift - 2.0 * (k1 + k2) * ab - k1 * k2 * s2 + (abs(d0) + abs(d1)) * d_bar
 
 
 # --------------------------------------------------------------------------------------------------
@@ -389,6 +366,39 @@ def soft_barrier_names(kind: str, v_min_mps: float, v_max_mps: float, steer_max_
     return tuple(names)
 
 
+def soft_barrier_row(name: str, kind: str, speed_floor: SpeedFloor, vx: float, vy: float, fx: float, fy: float,
+                     h00: float, h01: float, h10: float, h11: float, v: float, d3: float, v_min_mps: float,
+                     v_max_mps: float, steer_max_rad: float, gamma: float, d_bar: float
+                     ) -> tuple[float, float, float, float]:
+    """One soft row of Eq. ``eq:constraint_generic`` in plain floats: (A0, A1, b, h) meaning A u + delta >= b
+    (the formula behind ``soft_barrier_rows`` and the filter). upsilon = (vx, vy), f_v, h_v (row-major), the
+    longitudinal speed v and the steering angle d3 at the current state."""
+    lf = 0.0
+    if kind == "quadrotor":
+        if name != "v_max":
+            raise ValueError(f"quadrotor has no soft barrier {name!r}")
+        h = v_max_mps**2 - vx * vx - vy * vy
+        lf = -2.0 * (vx * fx + vy * fy)
+        a0 = -2.0 * (vx * h00 + vy * h10)
+        a1 = -2.0 * (vx * h01 + vy * h11)
+    elif name == "v_min":
+        if speed_floor == "signed":
+            h, a0, a1 = v - v_min_mps, 1.0, 0.0
+        elif speed_floor == "paper_symmetric":
+            h, a0, a1 = v * v - v_min_mps**2, 2.0 * v, 0.0
+        else:
+            raise ValueError(f"speed_floor must be 'signed' or 'paper_symmetric', got {speed_floor!r}")
+    elif name == "v_max":
+        h, a0, a1 = v_max_mps - v, -1.0, 0.0
+    elif name == "steer":
+        if kind != "ackermann":
+            raise ValueError("only the ackermann has a steering barrier")
+        h, a0, a1 = steer_max_rad**2 - d3 * d3, 0.0, -2.0 * d3
+    else:
+        raise ValueError(f"unknown soft barrier {name!r}")
+    return a0, a1, -lf - gamma * h + (abs(a0) + abs(a1)) * d_bar, h
+
+
 def soft_barrier_rows(kind: str, names: tuple[str, ...], x_native: ArrayLike, upsilon: ArrayLike,
                       f_v: ArrayLike, h_v: ArrayLike, v_min_mps: float, v_max_mps: float, steer_max_rad: float,
                       gamma: float, d_bar: float, speed_floor: SpeedFloor = "signed") -> SoftRows:
@@ -406,36 +416,11 @@ def soft_barrier_rows(kind: str, names: tuple[str, ...], x_native: ArrayLike, up
     Quadrotor: "v_max": h = v_max^2 - upsilon'upsilon, L_f = -2 upsilon.f_v, L_g = -2 upsilon' h_v.
     """
     x = np.asarray(x_native, float)
-    ups = np.asarray(upsilon, float)
-    n = len(names)
-    A = np.zeros((n, 2))
-    lf = np.zeros(n)
-    h = np.zeros(n)
-    if kind == "quadrotor":
-        for i, name in enumerate(names):
-            if name != "v_max":
-                raise ValueError(f"quadrotor has no soft barrier {name!r}")
-            h[i] = v_max_mps**2 - ups @ ups
-            lf[i] = -2.0 * ups @ np.asarray(f_v, float)
-            A[i] = -2.0 * ups @ np.asarray(h_v, float)
-    else:
-        v = float(x[3])
-        for i, name in enumerate(names):
-            if name == "v_min":
-                if speed_floor == "signed":
-                    h[i], A[i, 0] = v - v_min_mps, 1.0
-                elif speed_floor == "paper_symmetric":
-                    h[i], A[i, 0] = v * v - v_min_mps**2, 2.0 * v
-                else:
-                    raise ValueError(f"speed_floor must be 'signed' or 'paper_symmetric', got {speed_floor!r}")
-            elif name == "v_max":
-                h[i], A[i, 0] = v_max_mps - v, -1.0
-            elif name == "steer":
-                if kind != "ackermann":
-                    raise ValueError("only the ackermann has a steering barrier")
-                d3 = float(x[4])
-                h[i], A[i, 1] = steer_max_rad**2 - d3 * d3, -2.0 * d3
-            else:
-                raise ValueError(f"unknown soft barrier {name!r}")
-    b = -lf - gamma * h + np.abs(A).sum(axis=1) * d_bar
-    return SoftRows(tuple(names), A, b, h)
+    (vx, vy), (fx, fy) = np.asarray(upsilon, float).tolist(), np.asarray(f_v, float).tolist()
+    (h00, h01), (h10, h11) = np.asarray(h_v, float).tolist()
+    v = float(x[3]) if kind != "quadrotor" else math.hypot(vx, vy)
+    d3 = float(x[4]) if kind == "ackermann" else 0.0
+    rows = [soft_barrier_row(name, kind, speed_floor, vx, vy, fx, fy, h00, h01, h10, h11, v, d3, v_min_mps,
+                             v_max_mps, steer_max_rad, gamma, d_bar) for name in names]
+    A = np.array([r[:2] for r in rows], float).reshape(len(names), 2)
+    return SoftRows(tuple(names), A, np.array([r[2] for r in rows], float), np.array([r[3] for r in rows], float))

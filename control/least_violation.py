@@ -145,3 +145,35 @@ class LeastViolation:
             if val < best[0]:
                 best = (val, a0, e)
         return best[1], best[2]
+
+
+def brake_input(kind: str, x: NDArray[np.float64], upsilon: tuple[float, float], box: tuple[float, float, float, float],
+                period_s: float, stop_speed_mps: float) -> tuple[NDArray[np.float64], str]:
+    """The braking fallback: maximal braking within the box that does not reverse within one control period;
+    hold when stopped. Returns (u, "brake" | "hold").
+
+    Rovers: u1 = clip(-v / dt, U) (at most the box's deceleration, never more than stops the car in one tick,
+    so v does not cross zero, where h_v is singular; with the state limits U is this tick's box, so braking
+    ends at v_min), u2 = 0 projected into U (keep the steering angle / no turn).
+    Quadrotor: u = -k upsilon / ||upsilon|| with the largest k <= ||upsilon|| / dt that stays in the box.
+    At or below stop_speed_mps (or with a non-finite state): hold (u = 0 projected into the box)."""
+    lo0, lo1, hi0, hi1 = box
+    lo, hi = np.array([lo0, lo1]), np.array([hi0, hi1])
+    u = np.clip(np.zeros(2), lo, hi)
+    if kind == "quadrotor":
+        speed = math.hypot(upsilon[0], upsilon[1])
+        if not math.isfinite(speed) or speed <= stop_speed_mps:
+            return u, "hold"
+        dirn = -np.asarray(upsilon, float) / speed
+        k = speed / period_s
+        for i in range(2):  # largest k with k*dirn inside the box
+            if dirn[i] > 0:
+                k = min(k, hi[i] / dirn[i])
+            elif dirn[i] < 0:
+                k = min(k, lo[i] / dirn[i])
+        return np.clip(max(k, 0.0) * dirn, lo, hi), "brake"
+    v = float(x[3]) if x.shape[0] > 3 else math.nan
+    if not math.isfinite(v) or abs(v) <= stop_speed_mps:
+        return u, "hold"
+    u[0] = float(np.clip(-v / period_s, lo[0], hi[0]))
+    return u, "brake"

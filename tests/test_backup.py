@@ -157,11 +157,11 @@ def test_check_accepts_a_safe_input_and_ignores_obstacles_out_of_range():
     x = model.state_from_pose([0.0, 0.0], 0.0, 1.0, 0.0)
     lo, hi = _tick_box("ackermann", lim, x)
     far = np.array([[[30.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])
-    u, clr, override = g.check(x, np.array([0.0, 0.0]), T, lo, hi, far, np.array([0.3]))
-    assert not override and clr == math.inf  # beyond range_m: not rolled out
+    d = g.check(x, np.array([0.0, 0.0]), T, lo, hi, far, np.array([0.3]))
+    assert not d.override and d.clearance_m == math.inf  # beyond range_m: not rolled out
     side = np.array([[[1.0, 1.5], [0.0, 0.0], [0.0, 0.0]]])  # static, 1.5 m to the left of the straight path
-    u, clr, override = g.check(x, np.array([0.0, 0.0]), T, lo, hi, side, np.array([0.3]))
-    assert not override and clr >= g.params.clearance_m and np.array_equal(u, [0.0, 0.0])
+    d = g.check(x, np.array([0.0, 0.0]), T, lo, hi, side, np.array([0.3]))
+    assert not d.override and d.valid and d.clearance_m >= g.params.clearance_m and np.array_equal(d.u, [0.0, 0.0])
 
 
 def test_check_replaces_an_input_that_leaves_no_escape_and_the_backup_escapes():
@@ -177,8 +177,9 @@ def test_check_replaces_an_input_that_leaves_no_escape_and_the_backup_escapes():
     clear = np.inf
     for _ in range(150):
         lo, hi = _tick_box("ackermann", lim, x)
-        u, _, override = g.check(x, np.clip(into, lo, hi), T, lo, hi, pva, rad)
-        overrides += override
+        d = g.check(x, np.clip(into, lo, hi), T, lo, hi, pva, rad)
+        u = d.u
+        overrides += d.override
         for _ in range(20):
             x = rk4_step(model.native_dynamics, x, u, T / 20)
             x[4] = np.clip(x[4], -lim.steer_max_rad, lim.steer_max_rad)

@@ -13,13 +13,12 @@ import pytest
 from control.cbf import (
     DEFAULT_VELOCITY_EPS_MPS,
     ObstacleSet,
+    N_ROW_COLS,
     c3bf_constraints,
-    c3bf_row_scalar,
-    c3bf_rows,
     c3bf_terms,
     c3bf_value,
     distance_hocbf_constraints,
-    distance_row_scalar,
+    obstacle_rows,
     soft_barrier_names,
     soft_barrier_rows,
 )
@@ -188,32 +187,54 @@ def _random_set(rng, n, p0):
                        rng.uniform(0.05, 0.5, n))
 
 
+def _kernel_rows(model, x, obs, r_true, r_enf, gamma, d_bar, k1=2.0, k2=2.0):
+    from control.kinematics import kinematics_of
+
+    out = np.empty((len(obs), N_ROW_COLS))
+    obstacle_rows(np.array(kinematics_of(model)(x)), obs.pva, obs.radius_m, r_true, r_enf, gamma, d_bar, EPS, k1, k2,
+                  out)
+    return out
+
+
 @pytest.mark.parametrize("kind", KINDS)
-def test_vectorized_rows_scalar_rows_and_reference_terms_agree(kind):
+def test_the_filters_compiled_rows_equal_the_reference_terms(kind):
+    """control.cbf.obstacle_rows (the one formula the filter uses) against c3bf_terms / c3bf_value /
+    distance_hocbf_constraints (checked against finite differences above and below): the true disk's h and
+    clearance, and the enforced disk's C3BF row, h, inside flag and distance recovery row."""
     model = make_model(kind)
     rng = np.random.default_rng(7)
-    gamma, d_bar, R = 1.7, 0.2, 0.15
+    gamma, d_bar, R, margin, k1, k2 = 1.7, 0.2, 0.15, 0.05, 1.5, 2.5
+    inside_seen = 0
     for _ in range(30):
         x = _random_state(model, rng)
         p, ups, fv, hv = model.position(x), model.velocity(x), model.f_v(x), model.h_v(x)
         obs = _random_set(rng, int(rng.integers(1, 12)), p)
-        t = c3bf_terms(p, ups, fv, hv, obs, R)
-        rows = c3bf_rows(np.array([p, ups, fv]), hv, obs, R, gamma, d_bar)
+        if rng.random() < 0.3:  # one obstacle on top of the robot: inside the enforced disk
+            pva = obs.pva.copy()
+            pva[0, 0] = p + 0.01
+            obs = ObstacleSet.from_packed(pva, obs.radius_m)
+        out = _kernel_rows(model, x, obs, R, R + margin, gamma, d_bar, k1, k2)
+        t = c3bf_terms(p, ups, fv, hv, obs, R + margin)
         ref_b = -t.lf - t.lt - gamma * t.h + np.abs(t.lg).sum(1) * d_bar
-        out = ~t.inside
-        np.testing.assert_allclose(rows.A, t.lg, rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(rows.b[out], ref_b[out], rtol=1e-10, atol=1e-10)
-        np.testing.assert_allclose(rows.h[out], t.h[out], rtol=1e-12, atol=1e-12)
-        np.testing.assert_array_equal(rows.inside, t.inside)
-        A, b, h = c3bf_constraints(p, ups, fv, hv, obs, R, gamma, d_bar)
+        ok = ~t.inside
+        inside_seen += int(t.inside.sum())
+        np.testing.assert_array_equal(out[:, 4] != 0.0, t.inside)
+        np.testing.assert_allclose(out[:, 6:8], t.lg, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(out[ok, 8], ref_b[ok], rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(out[ok, 5], t.h[ok], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(out[:, 2], np.linalg.norm(t.a, axis=1), rtol=1e-14)
+        np.testing.assert_allclose(out[:, 3], np.einsum("ij,ij->i", t.a, t.b), rtol=1e-12, atol=1e-12)
+        h_true = c3bf_value(obs.p - p, obs.v - ups, obs.radius_m + R)
+        np.testing.assert_array_equal(np.isinf(out[:, 0]), np.isinf(h_true))
+        fin = np.isfinite(h_true)
+        np.testing.assert_allclose(out[fin, 0], h_true[fin], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(out[:, 1], np.linalg.norm(t.a, axis=1) - obs.radius_m - R, atol=1e-14)
+        Ad, bd, _ = distance_hocbf_constraints(p, ups, fv, hv, obs, R + margin, k1, k2, d_bar)
+        np.testing.assert_allclose(out[:, 9:11], Ad, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(out[:, 11], bd, rtol=1e-10, atol=1e-10)
+        A, b, h = c3bf_constraints(p, ups, fv, hv, obs, R + margin, gamma, d_bar)
         assert np.all(np.isinf(b[t.inside])) and np.all(h[t.inside] == -np.inf)
-        for i in range(len(obs)):
-            (ox, oy), (ovx, ovy), (oax, oay) = obs.pva[i].tolist()
-            got = c3bf_row_scalar(*p, *ups, *fv, *hv.ravel(), ox, oy, ovx, ovy, oax, oay,
-                                  obs.radius_m[i] + R, gamma, d_bar)
-            assert got[6] == bool(rows.inside[i])
-            np.testing.assert_allclose(got[:6], [rows.A[i, 0], rows.A[i, 1], rows.b[i], rows.h[i], rows.dist_m[i],
-                                                 rows.ab[i]], rtol=1e-10, atol=1e-10)
+    assert inside_seen > 0
 
 
 def test_robust_margin_is_exactly_what_the_worst_disturbance_takes():
@@ -266,10 +287,6 @@ def test_distance_recovery_rows_are_the_second_order_condition(kind):
         lhs = A[0] @ w - b[0]
         rhs = hdd + (k1 + k2) * hd_dot(0.0) + k1 * k2 * hd[0] - np.abs(A[0]).sum() * d_bar
         assert lhs == pytest.approx(rhs, rel=1e-5, abs=1e-5)
-        (ox, oy), (ovx, ovy), (oax, oay) = obs.pva[0].tolist()
-        s = distance_row_scalar(*model.position(x0), *model.velocity(x0), *model.f_v(x0), *model.h_v(x0).ravel(),
-                                ox, oy, ovx, ovy, oax, oay, 0.4, k1, k2, d_bar)
-        np.testing.assert_allclose(s, [A[0, 0], A[0, 1], b[0]], rtol=1e-10, atol=1e-10)
 
 
 # ---------------------------------------------------------------------------------------------- soft barriers

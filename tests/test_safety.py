@@ -313,7 +313,7 @@ def test_closed_form_certificate_never_accepts_a_wrong_active_set():
             continue
         res = f.solve(tick)  # ProxSuite (no guess yet): its active set becomes the guess
         assert res.ok and res.u == pytest.approx(u_ref, abs=1e-6)
-        right = f._guess if res.qp_called else ((), ())
+        right = f.qp.guess if res.qp_called else ((), ())
         guesses = [right]
         for _ in range(6):
             keys = [i for i in range(len(obs))] + [-1, -2, -3, -4]
@@ -321,14 +321,15 @@ def test_closed_form_certificate_never_accepts_a_wrong_active_set():
             P = tuple(j for j in range(f.n_soft) if rng.random() < 0.5)
             guesses.append((W, P))
         for g in guesses:
-            f._guess = g
-            out = f._closed_form(tick)
+            f.qp.guess = g
+            out = f.qp._closed_form(tick.rows, tick.rows.hard, tuple(u_nom), tick.box)
             rejected += out is None
             if out is not None:
                 accepted += 1
-                assert out.ok and out.iterations == 0 and out.qp_called
+                assert out.status == "solved" and out.iterations == 0 and out.qp_called
                 assert out.u == pytest.approx(u_ref, abs=1e-6), (trial, g, right)
-                np.testing.assert_array_equal(out.active_rows, res.active_rows)
+                assert out.active == {i for i in range(len(obs)) if res.active_rows[i]}
+                assert out.soft_active == res.active_rows[len(obs):].tolist()
     assert accepted >= 100 and rejected >= 300, (accepted, rejected)
 
 
@@ -339,7 +340,7 @@ def test_solver_problem_grows_past_its_initial_rows_and_qp_data_keeps_the_full_l
     rng = np.random.default_rng(31)
     f = _filter("ackermann", activation="always", recovery="c3bf", d_bar=0.1, max_obstacles=12, rho=50.0,
                 skip_qp_if_nominal_safe=False)
-    shape = (12 + f.n_soft, f.n)
+    shape = (12 + f.n_soft, 2 + f.n_soft)
     grown = False
     for n in (1, 3, 11, 2, 12, 0):
         for _ in range(3):
@@ -349,11 +350,11 @@ def test_solver_problem_grows_past_its_initial_rows_and_qp_data_keeps_the_full_l
             C, l = f.qp_data()[2], f.qp_data()[3]
             assert C.shape == shape and l.shape == (shape[0],)
             assert np.all(C[n:12] == 0.0) and np.all(l[n:12] == -np.inf)
-            grown |= f._cap > 4
+            grown |= f.qp.capacity > 4
             status, u_ref = _reference_cvxpy(f, x, res.u_nominal, obs)
             if status == "optimal":
                 assert res.ok and res.u == pytest.approx(u_ref, abs=1e-6), (n, res.status)
-    assert grown and f._cap == 12
+    assert grown and f.qp.capacity == 12
 
 
 def test_every_result_path_fills_every_field():
@@ -395,38 +396,79 @@ def test_qp_solution_equals_exhaustive_active_set_enumeration():
     assert compared >= 25
 
 
-@pytest.mark.parametrize("other_scalar_max", [0, 2])
-def test_scalar_and_vectorized_paths_build_the_same_qp(other_scalar_max):
-    """Closed-loop-like random sequences with activation and recovery: the all-floats path and the
-    vectorized one (0) or the pre-filtered one (2: floats for the few obstacles within sensing range,
-    vectorized when more) give the same QP and result."""
+def _reference_activation(mode, rec_mode, prm, prev_on, prev_rec, h, clr, dist, ab, inside):
+    """The activation rule of control.activation written out independently, per obstacle."""
+    on, rec = [], []
+    sens, sens_h = prm.sensing_radius_m, prm.sensing_radius_m + prm.hysteresis_m
+    for i in range(len(h)):
+        was_on, was_rec = prev_on.get(i, False), prev_rec.get(i, False)
+        if mode == "always":
+            o = True
+        elif mode == "distance":
+            o = clr[i] <= (sens_h if was_on else sens)
+        elif was_on:
+            o = clr[i] <= sens_h and (h[i] <= prm.h_off or ab[i] <= prm.range_rate_off_mps * dist[i])
+        else:
+            o = clr[i] <= sens and (ab[i] < 0 or h[i] <= prm.h_on)
+        o = o or inside[i]
+        r = inside[i] or (rec_mode != "c3bf" and o and h[i] < 0 and (was_rec or not was_on))
+        on.append(o)
+        rec.append(r)
+    return on, rec
+
+
+@pytest.mark.parametrize("mode,rec_mode", [("approaching", "distance"), ("distance", "distance"),
+                                           ("approaching", "c3bf")])
+def test_enforced_rows_and_activation_equal_the_reference_formulas_along_closed_loops(mode, rec_mode):
+    """Closed-loop-like random sequences with activation, hysteresis, recovery and a changing track count: the
+    rows the filter hands the QP (qp_data) are exactly control.cbf's reference rows (c3bf_constraints, or the
+    distance barrier for rows in recovery) of the obstacles the independent activation rule switches on;
+    h, clearance and min_h_active are the true disk's."""
     rng = np.random.default_rng(23)
+    recovered = 0
     for kind in KINDS:
-        fs = _filter(kind, scalar_max_obstacles=100, max_obstacles=6, sensing_radius_m=2.0)
-        fv = _filter(kind, scalar_max_obstacles=other_scalar_max, max_obstacles=6, sensing_radius_m=2.0)
-        m = fs.model
+        f = _filter(kind, max_obstacles=6, sensing_radius_m=2.0, activation=mode, recovery=rec_mode)
+        m, prm = f.model, f.params
         x = _state(m, rng)
         obs_p = m.position(x) + rng.uniform(-3, 3, (7, 2))
         obs_v = rng.uniform(-0.8, 0.8, (7, 2))
+        prev_on, prev_rec = {}, {}
         for k in range(60):
             n = 7 if k < 40 else 3  # the track count changes mid-sequence
             obs = ObstacleSet(obs_p[:n] + obs_v[:n] * 0.05 * k, obs_v[:n], np.zeros((n, 2)), np.full(n, 0.3))
             u_nom = rng.uniform(-1.5, 1.5, 2)
-            rs, rv = fs.filter(x, u_nom, obs), fv.filter(x, u_nom, obs)
-            assert rs.status == rv.status
-            np.testing.assert_array_equal(rs.active_obstacles, rv.active_obstacles)
-            np.testing.assert_array_equal(rs.recovering, rv.recovering)
-            np.testing.assert_allclose(rs.h, rv.h, rtol=1e-10, atol=1e-10)
-            assert rs.min_h_active == pytest.approx(rv.min_h_active, rel=1e-10, abs=1e-10)
-            act = rs.active_obstacles & ~rs.recovering
-            assert rs.min_h_active == (rs.h[act].min() if act.any() else np.inf)
-            np.testing.assert_allclose(rs.clearance_m, rv.clearance_m, atol=1e-12)
-            np.testing.assert_allclose(rs.u, rv.u, atol=1e-7)
-            np.testing.assert_allclose(fs.qp_data()[2], fv.qp_data()[2], atol=1e-10)
-            np.testing.assert_allclose(fs.qp_data()[3], fv.qp_data()[3], rtol=1e-10, atol=1e-10)
-            x = rk4_step(m.native_dynamics, x, rs.u, 0.05)
+            res = f.filter(x, u_nom, obs)
+            p, ups, fv, hv = m.position(x), m.velocity(x), m.f_v(x), m.h_v(x)
+            r_enf = ROBOT_R + prm.margin_m
+            t = c3bf_terms(p, ups, fv, hv, obs, r_enf)
+            h_true = c3bf_value(obs.p - p, obs.v - ups, obs.radius_m + ROBOT_R)
+            clr = np.linalg.norm(obs.p - p, axis=1) - obs.radius_m - ROBOT_R
+            on, rec = _reference_activation(mode, rec_mode, prm, prev_on, prev_rec, t.h, clr,
+                                            np.linalg.norm(t.a, axis=1), np.einsum("ij,ij->i", t.a, t.b), t.inside)
+            prev_on, prev_rec = dict(enumerate(on)), dict(enumerate(rec))
+            np.testing.assert_array_equal(res.active_obstacles, on)
+            np.testing.assert_array_equal(res.recovering, rec)
+            np.testing.assert_allclose(res.h, h_true, rtol=1e-10, atol=1e-10)
+            np.testing.assert_allclose(res.clearance_m, clr, atol=1e-12)
+            act = res.active_obstacles & ~res.recovering
+            assert res.min_h_active == (res.h[act].min() if act.any() else np.inf)
+            A, b, _ = c3bf_constraints(p, ups, fv, hv, obs, r_enf, prm.gamma, prm.d_bar)
+            Ad, bd, _ = distance_hocbf_constraints(p, ups, fv, hv, obs, r_enf, prm.recovery_k1, prm.recovery_k2,
+                                                   prm.d_bar)
+            C, l = f.qp_data()[2], f.qp_data()[3]
+            for j, i in enumerate(np.flatnonzero(on)):
+                if t.inside[i] and rec_mode == "c3bf":
+                    continue  # the cone is undefined inside: a C3BF row with s clamped, no reference to match
+                Ai, bi = (Ad[i], bd[i]) if rec[i] and rec_mode == "distance" else (A[i], b[i])
+                recovered += bool(rec[i])
+                nrm = np.linalg.norm(Ai)
+                np.testing.assert_allclose(C[j, :2], Ai / nrm, rtol=1e-9, atol=1e-10)
+                assert l[j] == pytest.approx(bi / nrm + prm.row_tighten, rel=1e-9, abs=1e-9)
+            assert np.all(C[len(np.flatnonzero(on)):prm.max_obstacles] == 0.0)
+            x = rk4_step(m.native_dynamics, x, res.u, 0.05)
             if kind != "quadrotor" and x[3] < 0.2:
                 x[3] = 0.5
+    assert recovered > 0 or rec_mode == "c3bf"
 
 
 # ---------------------------------------------------------------------------------------------- infeasibility
