@@ -1,7 +1,11 @@
 """Per-tick cost of the control step: SMC + C3BF constraint build + QP, for 1, 5, 20 and 50 obstacles.
 
     python -m bench.control_step [--json] [--kind all|quadrotor|diffdrive|ackermann] [--ticks N]
-                                 [--sizes 1,5,20,50]
+                                 [--sizes 1,5,20,50] [--load K]
+
+``--load K`` starts K CPU-bound processes (``python -c "while True: pass"``) beside the benchmark for its whole
+run and stops them at the end (by PID): the loaded measurement. Ratios are taken within the same run, so they
+survive load; absolute times do not.
 
 Scene (the same kind for every N, and for every vehicle kind): the vehicle tracks a circle at 0.8 m/s
 with the SMC (control.smc) through our SafetyFilter among N obstacles, each moving on its own circle
@@ -45,6 +49,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import subprocess
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -75,7 +80,10 @@ class Timings:
     build: list[float] = field(default_factory=list)
     qp: list[float] = field(default_factory=list)
     ours: list[float] = field(default_factory=list)
+    ours_cpu: list[float] = field(default_factory=list)
     cvx: list[float] = field(default_factory=list)
+    cvx_cpu: list[float] = field(default_factory=list)
+    smc_build_cpu: list[float] = field(default_factory=list)
     daqp: list[float] = field(default_factory=list)
     iters: list[int] = field(default_factory=list)
     rows_on: list[int] = field(default_factory=list)
@@ -208,20 +216,26 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
     tm = Timings()
     recorded: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = []
     pc = time.perf_counter
+    tc = time.thread_time
     for k in range(ticks):
         t_s = k * CONTROL_PERIOD_S
         rs = ref(t_s)
         pva = _obstacle_pva(paths, phase, t_s)
+        c0 = tc()
         t0 = pc()
         u_nom = smc(x, rs).u
         t1 = pc()
         obs = ObstacleSet.from_packed(pva, radius)
         tick = filt.build(x, u_nom, obs)
         t2 = pc()
+        c2 = tc()
         res = tick if isinstance(tick, SafetyResult) else filt.solve(tick)
         t3 = pc()
+        c3 = tc()
+        tm.ours_cpu.append(c3 - c0)
         tm.smc.append(t1 - t0)
         tm.build.append(t2 - t1)
+        tm.smc_build_cpu.append(c2 - c0)
         tm.qp.append(t3 - t2)
         tm.ours.append(t3 - t0)
         tm.iters.append(res.iterations)
@@ -241,9 +255,11 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
         H, _g, C0, _l, _u, lbox, ubox = filt.qp_data()
         cvx = _CvxpyBaseline(H, C0, lbox, ubox)
         for k, g, C, l, lb, ub, u_ours in recorded:
+            c4 = tc()
             t4 = pc()
             z = cvx.solve(g, C, l, lb, ub)
             tm.cvx.append(tm.smc[k] + tm.build[k] + (pc() - t4))
+            tm.cvx_cpu.append(tm.smc_build_cpu[k] + (tc() - c4))
             if u_ours is not None and z is not None and cvx.prob.status == "optimal":
                 tm.max_du_osqp = max(tm.max_du_osqp, float(np.abs(u_ours - z[:2]).max()))
         for k, g, C, l, lb, ub, u_ours in recorded:
@@ -271,7 +287,7 @@ def _stats(samples: list[float], skip: int) -> dict[str, float]:
 
 
 SKIP_TICKS = 50  # warm-up ticks (first cold init, cvxpy canonicalization)
-HEADER = (f"{'N':>4} {'ours':>14} {'ours/QP':>14} {'cvxpy+OSQP':>15} {'DAQP':>13} {'xOSQP':>6} {'xOSQP/QP':>8}"
+HEADER = (f"{'N':>4} {'ours':>14} {'cpu':>5} {'ours/QP':>14} {'cvxpy+OSQP':>15} {'DAQP':>13} {'xOSQP':>6} {'xcpu':>5} {'xOSQP/QP':>8}"
           f" {'DAQP/QP':>7} {'PS%':>4} {'on':>4} {'smc':>4} {'build':>5} {'qp':>5} {'it':>2} {'fb':>3}"
           f" {'dOSQP':>7} {'dDAQP':>7}")
 
@@ -295,6 +311,9 @@ def bench_kind(kind: str, sizes: list[int], ticks: int, seed: int, backup_horizo
             "ratio_daqp_qp_every_tick": dq["median_us"] / ours_qp["median_us"],
             "qp_call_fraction": tm.qp_calls / ticks,
             "rows_on_mean": float(np.mean(tm.rows_on)),
+            "ours_cpu_median_us": _stats(tm.ours_cpu, skip)["median_us"],
+            "cvxpy_osqp_cpu_median_us": _stats(tq.cvx_cpu, skip)["median_us"],
+            "ratio_cvxpy_osqp_cpu": _stats(tq.cvx_cpu, skip)["median_us"] / _stats(tm.ours_cpu, skip)["median_us"],
             "smc_median_us": _stats(tm.smc, skip)["median_us"],
             "build_median_us": _stats(tm.build, skip)["median_us"],
             "qp_median_us": _stats(tm.qp, skip)["median_us"],
@@ -305,9 +324,11 @@ def bench_kind(kind: str, sizes: list[int], ticks: int, seed: int, backup_horizo
             "max_du_vs_daqp": tq.max_du, "max_du_vs_osqp": tq.max_du_osqp,
         }
         out["sizes"][str(n)] = entry  # type: ignore[index]
-        lines.append(f"{n:>4} {ours['median_us']:5.1f} /{ours['p99_us']:7.1f} {ours_qp['median_us']:5.1f} /{ours_qp['p99_us']:7.1f}"
+        lines.append(f"{n:>4} {ours['median_us']:5.1f} /{ours['p99_us']:7.1f} {entry['ours_cpu_median_us']:5.1f}"
+                     f" {ours_qp['median_us']:5.1f} /{ours_qp['p99_us']:7.1f}"
                      f" {cvx['median_us']:6.0f} /{cvx['p99_us']:7.0f} {dq['median_us']:5.1f} /{dq['p99_us']:6.1f}"
-                     f" {entry['ratio_cvxpy_osqp']:5.1f}x {entry['ratio_cvxpy_osqp_qp_every_tick']:7.1f}x"
+                     f" {entry['ratio_cvxpy_osqp']:5.1f}x {entry['ratio_cvxpy_osqp_cpu']:4.1f}x"
+                     f" {entry['ratio_cvxpy_osqp_qp_every_tick']:7.1f}x"
                      f" {entry['ratio_daqp_qp_every_tick']:6.2f}x {100 * entry['qp_call_fraction']:3.0f}%"
                      f" {entry['rows_on_mean']:4.1f} {entry['smc_median_us']:4.1f} {entry['build_median_us']:5.1f}"
                      f" {entry['qp_median_us']:5.1f} {entry['qp_iterations_median']:2.0f} {tm.fallbacks:3d}"
@@ -333,6 +354,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backup-horizon", type=float, default=None, metavar="S",
                     help="rovers: horizon of the backup-maneuver check in s (default: the filter's, 3; 0 switches it "
                          "off to time the QP path alone)")
+    ap.add_argument("--load", type=int, default=0, metavar="K",
+                    help="start K CPU-bound processes beside the benchmark for its run (the loaded measurement)")
     args = ap.parse_args(argv)
     try:
         sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
@@ -342,11 +365,25 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--backup-horizon must be a finite number of seconds >= 0, got {args.backup_horizon}")
     if not sizes or min(sizes) < 1 or args.ticks < 100:
         ap.error("--sizes must be positive integers and --ticks >= 100")
+    if not 0 <= args.load <= 16:
+        ap.error(f"--load must be 0..16 processes, got {args.load}")
     kinds = KINDS if args.kind == "all" else (args.kind,)
-    print(f"control step: SMC + C3BF rows + QP, {args.ticks} ticks per size, median / p99 microseconds per tick\n"
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
+    try:
+        return _run(args, sizes, kinds)
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+
+
+def _run(args: argparse.Namespace, sizes: list[int], kinds: tuple[str, ...]) -> int:
+    print(f"control step: SMC + C3BF rows + QP, {args.ticks} ticks per size, median / p99 microseconds per tick"
+          f"{f', {args.load} CPU-bound processes beside it' if args.load else ''}\n"
           "ours: SafetyFilter defaults (ProxSuite skipped when the optimum is exact without it: nominal feasible, or"
           " the last active set passes KKT; PS%: ticks ProxSuite ran); ours/QP: ProxSuite every tick\n"
-          "xOSQP: cvxpy+OSQP median / ours median; DAQP/QP: DAQP median / ours/QP median; on: mean rows on;"
+          "cpu: median thread CPU time of ours per tick (us); xOSQP: cvxpy+OSQP median / ours median; xcpu: the same"
+          " ratio of thread CPU times; DAQP/QP: DAQP median / ours/QP median; on: mean rows on;"
           " dOSQP, dDAQP: max |u - u_ours|", flush=True)
     results = {}
     for kind in kinds:
@@ -354,7 +391,8 @@ def main(argv: list[str] | None = None) -> int:
         results[kind] = out
         print("\n".join([lines[0], HEADER] + lines[1:]), flush=True)
     if args.json:
-        print(json.dumps(results[kinds[0]] if len(kinds) == 1 else {"ticks": args.ticks, "kinds": results}))
+        print(json.dumps(results[kinds[0]] if len(kinds) == 1 else {"ticks": args.ticks, "load": args.load,
+                                                                    "kinds": results}))
     return 0
 
 

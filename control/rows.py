@@ -48,6 +48,7 @@ class TickRows(NamedTuple):
     min_h_active: float    # min h over rows on and not recovering
     fence_h: Array         # (n_fence,) signed distance of the robot disk to each fence wall (slot order)
     fence_clearance: float  # min of fence_h (+inf without a fence)
+    n_on: int              # obstacle rows on (before the max_obstacles cut)
 
     @property
     def hard(self) -> list[tuple[int, float, float, float]]:
@@ -117,7 +118,6 @@ class RowBuilder:
         self._distance_recovery = p.recovery == "distance"
         self.fence = fence
         self._kin_buf = np.empty(12)
-        self._out: Array = np.empty((0, N_ROW_COLS))
         self._sel: Array = np.empty((0, 4))
 
     def reset(self) -> None:
@@ -138,13 +138,12 @@ class RowBuilder:
         p = self.params
         n = obstacles.pva.shape[0]
         obstacle_list: list[tuple[int, float, float, float]] = []
-        dropped = 0
+        dropped = k = 0
         min_act = math.inf
         if n:
-            if self._out.shape[0] < n:
-                self._out = np.empty((n, N_ROW_COLS))
+            if self._sel.shape[0] < n:
                 self._sel = np.empty((n, 4))
-            out, sel = self._out[:n], self._sel
+            out, sel = np.empty((n, N_ROW_COLS)), self._sel   # out: fresh, the result keeps views of it
             kb = self._kin_buf
             kb[:] = kin
             mode, recovery, prev_on, prev_rec, sens, sens_h, h_on, h_off, rr_off = self.activation.state
@@ -155,8 +154,8 @@ class RowBuilder:
                                                  mode, recovery, prev_on, prev_rec, sens, sens_h, h_on, h_off, rr_off,
                                                  p.max_obstacles, out, on, rec, sel)
             self.activation.commit(on, rec)
-            h_true = out[:, 0].copy()
-            clearance = out[:, 1].copy()
+            h_true = out[:, 0]
+            clearance = out[:, 1]
             if k:
                 obstacle_list = [(int(i), c0, c1, b) for i, c0, c1, b in sel[:k].tolist()]
         else:
@@ -169,4 +168,4 @@ class RowBuilder:
         else:
             fence_list, fence_arr, fence_clr = [], _EMPTY, math.inf
         return TickRows(obstacle_list, fence_list, self.soft_rows(kin), h_true, clearance, on, rec, dropped, min_act,
-                        fence_arr, fence_clr)
+                        fence_arr, fence_clr, k)

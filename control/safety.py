@@ -56,6 +56,7 @@ from control.rows import FENCE_KEY, RowBuilder, TickRows
 from control.state_limits import state_input_box
 
 Array = NDArray[np.float64]
+_min_reduce = np.minimum.reduce  # ndarray.min without its Python wrapper
 Activation = Literal["always", "approaching", "distance"]
 Recovery = Literal["distance", "brake", "c3bf"]
 
@@ -387,20 +388,16 @@ class SafetyFilter:
         """Second half of ``filter``: the QP (control.qp), then for the rovers the backup-maneuver check."""
         un0, un1 = tick.u_nom.tolist()
         out = self.qp.solve(tick.rows, (un0, un1), tick.box)
-        res = self._from_outcome(tick, out) if out.u is not None else self._braking(
+        f = self._outcome_fields(tick, out) if out.u is not None else self._braking_fields(
             tick.x, tick.kin[2:4], tick.u_nom, tick.box, out.status, out.reason, tick.n_obs, tick.rows,
             out.iterations, out.outer_iterations, out.retried)
         gate = self.backup
         rows = tick.rows
-        if gate is None or not (gate.executing or rows.on.any()
-                                or rows.fence_clearance <= self.params.backup_range_m):
-            return res
+        if gate is None or not (gate.executing or rows.n_on or rows.fence_clearance <= self.params.backup_range_m):
+            return _result(**f)
         lo0, lo1, hi0, hi1 = tick.box
         obs = tick.obstacles
-        d = gate.check(tick.x, res.u, self.params.control_period_s, (lo0, lo1), (hi0, hi1), obs.pva, obs.radius_m)
-        if d.clearance_m == math.inf and d.fence_m == math.inf and not d.override:
-            return res
-        f = dict(res.__dict__)
+        d = gate.check(tick.x, f["u"], self.params.control_period_s, (lo0, lo1), (hi0, hi1), obs.pva, obs.radius_m)
         f["backup_clearance_m"], f["backup_fence_m"] = d.clearance_m, d.fence_m
         if d.override:
             cm = self.params.backup_clearance_m
@@ -408,33 +405,35 @@ class SafetyFilter:
             reason = ("backup: no maneuver keeps the " + " and the ".join(short) + " clearance" if short
                       else "backup: no escape after u*")
             f.update(u=d.u, ok=False, fallback=True, fallback_action="backup", fallback_reason=reason,
-                     status="backup" if res.status == "solved" else res.status,
+                     status="backup" if f["status"] == "solved" else f["status"],
                      correction=math.hypot(float(d.u[0]) - un0, float(d.u[1]) - un1),
                      fence_active=np.zeros(self.n_fence, bool))
             self.qp.reset_guess()
         return _result(**f)
 
     # ------------------------------------------------------------------ results
-    def _from_outcome(self, tick: Tick, out: QPOutcome) -> SafetyResult:
+    def _outcome_fields(self, tick: Tick, out: QPOutcome) -> dict:
+        """The result's fields for the QP's answer (verified, or its least-violation input)."""
         rows, n_obs, ns = tick.rows, tick.n_obs, self.n_soft
         u0, u1 = out.u
-        active = np.zeros(n_obs + ns, bool)
-        fence_active = np.zeros(self.n_fence, bool)
+        flags = [False] * (n_obs + ns)
+        fence_flags = [False] * self.n_fence
         for key in out.active:
             if key >= FENCE_KEY:
-                fence_active[key - FENCE_KEY] = True
+                fence_flags[key - FENCE_KEY] = True
             else:
-                active[key] = True
-        for j, a in enumerate(out.soft_active):
-            active[n_obs + j] = a
+                flags[key] = True
+        flags[n_obs:] = out.soft_active
+        active = np.array(flags, bool)
+        fence_active = np.array(fence_flags, bool)
         un0, un1 = tick.u_nom.tolist()
         h = rows.h
-        u = np.array([u0, u1])
+        u = np.array(out.u)
         ok = out.status == "solved"
-        return _result(
+        return dict(
             u=u, u_nominal=tick.u_nom, ok=ok, status=out.status, fallback=not ok, iterations=out.iterations,
             slack=np.array(out.slack), active_obstacles=rows.on, active_rows=active, h=h,
-            min_h=float(h.min()) if n_obs else math.inf, correction=math.hypot(u0 - un0, u1 - un1),
+            min_h=float(_min_reduce(h)) if n_obs else math.inf, correction=math.hypot(u0 - un0, u1 - un1),
             recovering=rows.rec, clearance_m=rows.clearance, soft_h=np.array([r[3] for r in rows.soft]),
             fallback_action=out.fallback_action, dropped_obstacles=rows.dropped, retried=out.retried,
             outer_iterations=out.outer_iterations, min_h_active=rows.min_h_active, qp_called=out.qp_called,
@@ -442,10 +441,14 @@ class SafetyFilter:
             fence_h=rows.fence_h, fence_clearance_m=rows.fence_clearance, fence_active=fence_active,
             backup_fence_m=math.inf)
 
-    def _braking(self, x: Array, ups, u_nom: Array, box: tuple[float, float, float, float], status: str,
-                 reason: str, n_obs: int, rows: TickRows | None = None, iters: int = 0, outer: int = 0,
-                 retried: bool = False) -> SafetyResult:
+    def _braking(self, *args) -> SafetyResult:
         """The braking fallback's result (control.least_violation.brake_input)."""
+        return _result(**self._braking_fields(*args))
+
+    def _braking_fields(self, x: Array, ups, u_nom: Array, box: tuple[float, float, float, float], status: str,
+                        reason: str, n_obs: int, rows: TickRows | None = None, iters: int = 0, outer: int = 0,
+                        retried: bool = False) -> dict:
+        """The result's fields of the braking fallback."""
         prm = self.params
         self.qp.reset_guess()
         u, action = brake_input(self.kind, x, (float(ups[0]), float(ups[1])), box, prm.control_period_s,
@@ -459,7 +462,7 @@ class SafetyFilter:
             h, clearance, on, rec = rows.h, rows.clearance, rows.on, rows.rec
             min_act, dropped, soft_h = rows.min_h_active, rows.dropped, np.array([r[3] for r in rows.soft])
             fence_h, fence_c = rows.fence_h, rows.fence_clearance
-        return _result(
+        return dict(
             u=u, u_nominal=u_nom, ok=False, status=status, fallback=True, iterations=iters,
             slack=np.zeros(self.n_soft), active_obstacles=on, active_rows=np.zeros(n_obs + self.n_soft, bool), h=h,
             min_h=float(np.min(h)) if n_obs else math.inf,
