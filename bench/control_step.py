@@ -27,7 +27,9 @@ At every tick the very same QP (H, g, C, l, box from ``SafetyFilter.qp_data``) i
   no warm start in its Python API; "dDAQP" is its largest deviation from our u).
 
 A baseline's per-tick time is SMC + build (measured for that tick in our pass) + its own solve of that
-tick's recorded QP, so the columns differ only by the solver.
+tick's recorded QP, so the columns differ only by the solver. The two loops (ours, ours/QP) and the baselines'
+replay advance side by side in blocks of 100 ticks (``run_pair``), so a load that drifts during the run hits
+both sides of every ratio alike.
 
 "ours" is the SafetyFilter with its defaults, which skip ProxSuite on ticks whose optimum is known
 exactly without it: the nominal input already feasible with zero slack (then it IS the QP's optimum),
@@ -83,7 +85,6 @@ class Timings:
     ours_cpu: list[float] = field(default_factory=list)
     cvx: list[float] = field(default_factory=list)
     cvx_cpu: list[float] = field(default_factory=list)
-    smc_build_cpu: list[float] = field(default_factory=list)
     daqp: list[float] = field(default_factory=list)
     iters: list[int] = field(default_factory=list)
     rows_on: list[int] = field(default_factory=list)
@@ -191,14 +192,10 @@ def _daqp_solve(H, g, C, l, lbox, ubox) -> tuple[np.ndarray, int]:
     return np.asarray(x), int(flag)
 
 
-def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool = True,
-             always_solve: bool = False, backup_horizon_s: float | None = None) -> Timings:
-    """Closed loop with our filter (timed), then the recorded QPs replayed through the baselines (timed).
-
-    Replaying instead of interleaving keeps cvxpy's large working set from evicting ours from the caches
-    between our timed calls (interleaved, our solve measured ~2x slower), and every solver sees exactly
-    the same QP sequence.
-    """
+def _loop(kind: str, n_obs: int, ticks: int, seed: int, record: bool, always_solve: bool,
+          backup_horizon_s: float | None, tm: Timings, recorded: list, state: dict):
+    """The closed loop with our filter, timed; a generator that pauses every BLOCK_TICKS ticks. ``record``: keep
+    each tick's QP (qp_data) for the baselines; state["filter"] is the filter."""
     model = make_model(kind)
     lim = _limits(kind)
     params = SafetyParams(gamma=1.0, rho=1e3, d_bar=0.1, max_obstacles=n_obs, activation="approaching",
@@ -213,8 +210,7 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
     x = model.state_from_pose(r0.p, math.atan2(r0.v[1], r0.v[0]), float(np.hypot(*r0.v)))
     radius = np.full(n_obs, OBSTACLE_RADIUS_M)
     rng = np.random.default_rng(seed + 2)
-    tm = Timings()
-    recorded: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = []
+    state["filter"] = filt
     pc = time.perf_counter
     tc = time.thread_time
     for k in range(ticks):
@@ -228,21 +224,19 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
         obs = ObstacleSet.from_packed(pva, radius)
         tick = filt.build(x, u_nom, obs)
         t2 = pc()
-        c2 = tc()
         res = tick if isinstance(tick, SafetyResult) else filt.solve(tick)
         t3 = pc()
         c3 = tc()
         tm.ours_cpu.append(c3 - c0)
         tm.smc.append(t1 - t0)
         tm.build.append(t2 - t1)
-        tm.smc_build_cpu.append(c2 - c0)
         tm.qp.append(t3 - t2)
         tm.ours.append(t3 - t0)
         tm.iters.append(res.iterations)
         tm.rows_on.append(int(np.count_nonzero(res.active_obstacles)))
         tm.fallbacks += int(res.fallback)
         tm.qp_calls += int(res.iterations > 0 or res.outer_iterations > 0)  # ProxSuite ran
-        if baselines and not isinstance(tick, SafetyResult):
+        if record and not isinstance(tick, SafetyResult):
             _H, g, C, l, _u, lb, ub = filt.qp_data()
             recorded.append((k, g.copy(), C.copy(), l.copy(), lb.copy(), ub.copy(), res.u.copy() if res.ok else None))
         # advance the true model one control period (ZOH), disturbance within the bound
@@ -251,24 +245,60 @@ def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool =
         if kind != "quadrotor" and x[3] < 0.02:  # a rover that the fallback stopped: restart it on the ref
             x = model.state_from_pose(rs.p, math.atan2(rs.v[1], rs.v[0]), float(np.hypot(*rs.v)))
             filt.reset()
-    if baselines:
+        if (k + 1) % BLOCK_TICKS == 0 or k == ticks - 1:
+            yield
+
+
+def _replay(filt: SafetyFilter, recorded: list, tm: Timings, cvx: "_CvxpyBaseline | None") -> "_CvxpyBaseline":
+    """The recorded QPs through cvxpy+OSQP and DAQP (timed; SMC + build of that tick added from our pass)."""
+    pc, tc = time.perf_counter, time.thread_time
+    if cvx is None:
         H, _g, C0, _l, _u, lbox, ubox = filt.qp_data()
         cvx = _CvxpyBaseline(H, C0, lbox, ubox)
-        for k, g, C, l, lb, ub, u_ours in recorded:
-            c4 = tc()
-            t4 = pc()
-            z = cvx.solve(g, C, l, lb, ub)
-            tm.cvx.append(tm.smc[k] + tm.build[k] + (pc() - t4))
-            tm.cvx_cpu.append(tm.smc_build_cpu[k] + (tc() - c4))
-            if u_ours is not None and z is not None and cvx.prob.status == "optimal":
-                tm.max_du_osqp = max(tm.max_du_osqp, float(np.abs(u_ours - z[:2]).max()))
-        for k, g, C, l, lb, ub, u_ours in recorded:
-            t5 = pc()
-            z, flag = _daqp_solve(H, g, C, l, lb, ub)
-            tm.daqp.append(tm.smc[k] + tm.build[k] + (pc() - t5))
-            if u_ours is not None and flag == 1:
-                tm.max_du = max(tm.max_du, float(np.abs(u_ours - z[:2]).max()))
+    H = filt.qp_data()[0]
+    for k, g, C, l, lb, ub, u_ours in recorded:
+        c4 = tc()
+        t4 = pc()
+        z = cvx.solve(g, C, l, lb, ub)
+        tm.cvx.append(tm.smc[k] + tm.build[k] + (pc() - t4))
+        tm.cvx_cpu.append(tm.smc[k] + tm.build[k] + (tc() - c4))
+        if u_ours is not None and z is not None and cvx.prob.status == "optimal":
+            tm.max_du_osqp = max(tm.max_du_osqp, float(np.abs(u_ours - z[:2]).max()))
+    for k, g, C, l, lb, ub, u_ours in recorded:
+        t5 = pc()
+        z, flag = _daqp_solve(H, g, C, l, lb, ub)
+        tm.daqp.append(tm.smc[k] + tm.build[k] + (pc() - t5))
+        if u_ours is not None and flag == 1:
+            tm.max_du = max(tm.max_du, float(np.abs(u_ours - z[:2]).max()))
+    return cvx
+
+
+def run_size(kind: str, n_obs: int, ticks: int, seed: int = 0, baselines: bool = True,
+             always_solve: bool = False, backup_horizon_s: float | None = None) -> Timings:
+    """One closed loop with our filter (timed), then its QPs replayed through the baselines (timed)."""
+    tm, recorded, state = Timings(), [], {}
+    for _ in _loop(kind, n_obs, ticks, seed, baselines, always_solve, backup_horizon_s, tm, recorded, state):
+        pass
+    if baselines:
+        _replay(state["filter"], recorded, tm, None)
     return tm
+
+
+def run_pair(kind: str, n_obs: int, ticks: int, seed: int = 0, backup_horizon_s: float | None = None
+             ) -> tuple[Timings, Timings]:
+    """(ours with its defaults, ours calling ProxSuite every tick + the baselines), advanced side by side in
+    blocks of BLOCK_TICKS: each block of both loops, then that block's QPs through the baselines. A load that
+    drifts during the run (other processes) then hits both sides of every ratio alike; within a block the
+    solvers do not share the caches (interleaved per tick, cvxpy's working set evicted ours: ~2x slower), and
+    every solver sees exactly the same QP sequence."""
+    tm, tq, recorded, state = Timings(), Timings(), [], {}
+    ours = _loop(kind, n_obs, ticks, seed, False, False, backup_horizon_s, tm, [], {})
+    every = _loop(kind, n_obs, ticks, seed, True, True, backup_horizon_s, tq, recorded, state)
+    cvx = None
+    for _ in zip(ours, every):
+        cvx = _replay(state["filter"], recorded, tq, cvx)
+        recorded.clear()
+    return tm, tq
 
 
 def _rk4(model, x, w, dt):
@@ -286,6 +316,7 @@ def _stats(samples: list[float], skip: int) -> dict[str, float]:
     return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99))}
 
 
+BLOCK_TICKS = 100  # ticks per block of run_pair
 SKIP_TICKS = 50  # warm-up ticks (first cold init, cvxpy canonicalization)
 HEADER = (f"{'N':>4} {'ours':>14} {'cpu':>5} {'ours/QP':>14} {'cvxpy+OSQP':>15} {'DAQP':>13} {'xOSQP':>6} {'xcpu':>5} {'xOSQP/QP':>8}"
           f" {'DAQP/QP':>7} {'PS%':>4} {'on':>4} {'smc':>4} {'build':>5} {'qp':>5} {'it':>2} {'fb':>3}"
@@ -299,8 +330,7 @@ def bench_kind(kind: str, sizes: list[int], ticks: int, seed: int, backup_horizo
     out: dict[str, object] = {"kind": kind, "ticks": ticks, "sizes": {}}
     lines = [f"{kind}: median / p99 us per tick"]
     for n in sizes:
-        tq = run_size(kind, n, ticks, seed, baselines=True, always_solve=True, backup_horizon_s=backup_horizon_s)
-        tm = run_size(kind, n, ticks, seed, baselines=False, backup_horizon_s=backup_horizon_s)
+        tm, tq = run_pair(kind, n, ticks, seed, backup_horizon_s)
         ours, ours_qp = _stats(tm.ours, skip), _stats(tq.ours, skip)
         cvx, dq = _stats(tq.cvx, skip), _stats(tq.daqp, skip)
         entry = {
@@ -383,7 +413,8 @@ def _run(args: argparse.Namespace, sizes: list[int], kinds: tuple[str, ...]) -> 
           "ours: SafetyFilter defaults (ProxSuite skipped when the optimum is exact without it: nominal feasible, or"
           " the last active set passes KKT; PS%: ticks ProxSuite ran); ours/QP: ProxSuite every tick\n"
           "cpu: median thread CPU time of ours per tick (us); xOSQP: cvxpy+OSQP median / ours median; xcpu: the same"
-          " ratio of thread CPU times; DAQP/QP: DAQP median / ours/QP median; on: mean rows on;"
+          " ratio of thread CPU times (the baseline's SMC + build counted at their wall time; thread_time itself is a"
+          " syscall of several us here, so it is read only outside the timed intervals); DAQP/QP: DAQP median / ours/QP median; on: mean rows on;"
           " dOSQP, dDAQP: max |u - u_ours|", flush=True)
     results = {}
     for kind in kinds:

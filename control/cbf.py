@@ -366,37 +366,57 @@ def soft_barrier_names(kind: str, v_min_mps: float, v_max_mps: float, steer_max_
     return tuple(names)
 
 
-def soft_barrier_row(name: str, kind: str, speed_floor: SpeedFloor, vx: float, vy: float, fx: float, fy: float,
-                     h00: float, h01: float, h10: float, h11: float, v: float, d3: float, v_min_mps: float,
-                     v_max_mps: float, steer_max_rad: float, gamma: float, d_bar: float
-                     ) -> tuple[float, float, float, float]:
-    """One soft row of Eq. ``eq:constraint_generic`` in plain floats: (A0, A1, b, h) meaning A u + delta >= b
-    (the formula behind ``soft_barrier_rows`` and the filter). upsilon = (vx, vy), f_v, h_v (row-major), the
-    longitudinal speed v and the steering angle d3 at the current state."""
-    lf = 0.0
+#: formula codes of the soft rows (``soft_code``)
+SOFT_VMIN_SIGNED, SOFT_VMIN_SYMMETRIC, SOFT_VMAX_ROVER, SOFT_STEER, SOFT_VMAX_QUAD = range(5)
+
+
+def soft_code(name: str, kind: str, speed_floor: SpeedFloor = "signed") -> int:
+    """Which formula of ``soft_rows`` a soft barrier uses; errors name the barrier."""
     if kind == "quadrotor":
         if name != "v_max":
             raise ValueError(f"quadrotor has no soft barrier {name!r}")
-        h = v_max_mps**2 - vx * vx - vy * vy
-        lf = -2.0 * (vx * fx + vy * fy)
-        a0 = -2.0 * (vx * h00 + vy * h10)
-        a1 = -2.0 * (vx * h01 + vy * h11)
-    elif name == "v_min":
-        if speed_floor == "signed":
-            h, a0, a1 = v - v_min_mps, 1.0, 0.0
-        elif speed_floor == "paper_symmetric":
-            h, a0, a1 = v * v - v_min_mps**2, 2.0 * v, 0.0
-        else:
+        return SOFT_VMAX_QUAD
+    if name == "v_min":
+        if speed_floor not in ("signed", "paper_symmetric"):
             raise ValueError(f"speed_floor must be 'signed' or 'paper_symmetric', got {speed_floor!r}")
-    elif name == "v_max":
-        h, a0, a1 = v_max_mps - v, -1.0, 0.0
-    elif name == "steer":
+        return SOFT_VMIN_SIGNED if speed_floor == "signed" else SOFT_VMIN_SYMMETRIC
+    if name == "v_max":
+        return SOFT_VMAX_ROVER
+    if name == "steer":
         if kind != "ackermann":
             raise ValueError("only the ackermann has a steering barrier")
-        h, a0, a1 = steer_max_rad**2 - d3 * d3, 0.0, -2.0 * d3
-    else:
-        raise ValueError(f"unknown soft barrier {name!r}")
-    return a0, a1, -lf - gamma * h + (abs(a0) + abs(a1)) * d_bar, h
+        return SOFT_STEER
+    raise ValueError(f"unknown soft barrier {name!r}")
+
+
+@kernel
+def soft_rows(codes: NDArray[np.int64], kin: Array, v_min_mps: float, v_max_mps: float, steer_max_rad: float,
+              gamma: float, d_bar: float, out: Array) -> None:
+    """out[i] = [A0, A1, b, h, ||(A0, A1, 1)||]: soft row i of Eq. ``eq:constraint_generic`` (A u + delta >= b,
+    formula ``codes[i]``, see ``soft_barrier_rows``) at the state whose control.kinematics terms are kin."""
+    vx, vy, fx, fy, h00, h01, h10, h11, v, d3 = kin[2], kin[3], kin[4], kin[5], kin[6], kin[7], kin[8], kin[9], kin[10], kin[11]
+    for i in range(codes.shape[0]):
+        c = codes[i]
+        lf = 0.0
+        a1 = 0.0
+        if c == SOFT_VMIN_SIGNED:
+            h, a0 = v - v_min_mps, 1.0
+        elif c == SOFT_VMIN_SYMMETRIC:
+            h, a0 = v * v - v_min_mps * v_min_mps, 2.0 * v
+        elif c == SOFT_VMAX_ROVER:
+            h, a0 = v_max_mps - v, -1.0
+        elif c == SOFT_STEER:
+            h, a0, a1 = steer_max_rad * steer_max_rad - d3 * d3, 0.0, -2.0 * d3
+        else:  # SOFT_VMAX_QUAD: v_max^2 - ||upsilon||^2
+            h = v_max_mps * v_max_mps - vx * vx - vy * vy
+            lf = -2.0 * (vx * fx + vy * fy)
+            a0 = -2.0 * (vx * h00 + vy * h10)
+            a1 = -2.0 * (vx * h01 + vy * h11)
+        out[i, 0] = a0
+        out[i, 1] = a1
+        out[i, 2] = -lf - gamma * h + (abs(a0) + abs(a1)) * d_bar
+        out[i, 3] = h
+        out[i, 4] = math.sqrt(a0 * a0 + a1 * a1 + 1.0)
 
 
 def soft_barrier_rows(kind: str, names: tuple[str, ...], x_native: ArrayLike, upsilon: ArrayLike,
@@ -420,7 +440,8 @@ def soft_barrier_rows(kind: str, names: tuple[str, ...], x_native: ArrayLike, up
     (h00, h01), (h10, h11) = np.asarray(h_v, float).tolist()
     v = float(x[3]) if kind != "quadrotor" else math.hypot(vx, vy)
     d3 = float(x[4]) if kind == "ackermann" else 0.0
-    rows = [soft_barrier_row(name, kind, speed_floor, vx, vy, fx, fy, h00, h01, h10, h11, v, d3, v_min_mps,
-                             v_max_mps, steer_max_rad, gamma, d_bar) for name in names]
-    A = np.array([r[:2] for r in rows], float).reshape(len(names), 2)
-    return SoftRows(tuple(names), A, np.array([r[2] for r in rows], float), np.array([r[3] for r in rows], float))
+    kin = np.array([0.0, 0.0, vx, vy, fx, fy, h00, h01, h10, h11, v, d3])
+    out = np.empty((len(names), 5))
+    soft_rows(np.array([soft_code(n, kind, speed_floor) for n in names], np.int64), kin, v_min_mps, v_max_mps,
+              steer_max_rad, gamma, d_bar, out)
+    return SoftRows(tuple(names), out[:, :2].copy(), out[:, 2].copy(), out[:, 3].copy())

@@ -1,5 +1,5 @@
 """What the safety filter does when the QP of Eq. ``eq:main_qp_tv`` has no solution: an exact feasibility test
-of the hard rows in the input box, and the least-violation QP.
+of the hard rows in the input box, the least-violation QP, and, when that fails too, braking (``brake_input``).
 
 Feasibility (``hard_rows_feasible``): the hard rows c_j u >= b_j (normalized, ||c_j|| = 1) and the box
 live in the plane of u = (u1, u2) (the soft rows always have a feasible slack), so the feasible set is a

@@ -5,7 +5,7 @@
   the enforced disk (obstacle + robot radius + margin_m); h and the clearance are reported for the true disk.
   Beyond max_obstacles the rows on with the smallest clearance are kept (the others counted as dropped).
 - Geofence rows (control.geofence.FenceRows): the second-order distance barrier of each wall within reach.
-- Soft rows (control.cbf.soft_barrier_row): the actuator / model-regularity barriers of Eq.
+- Soft rows (control.cbf.soft_rows): the actuator / model-regularity barriers of Eq.
   ``eq:constraint_generic`` with their slack.
 
 Hard rows are normalized (||A|| = 1) so that tolerances are in units of u; each is keyed (obstacle index >= 0,
@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from control.activation import Activation, activate
-from control.cbf import N_ROW_COLS, ObstacleSet, obstacle_rows, soft_barrier_row
+from control.cbf import N_ROW_COLS, ObstacleSet, obstacle_rows, soft_code, soft_rows
 from control.geofence import FenceRows
 from control.jit import kernel
 
@@ -118,25 +118,26 @@ class RowBuilder:
         self._distance_recovery = p.recovery == "distance"
         self.fence = fence
         self._kin_buf = np.empty(12)
+        self._soft_codes = np.array([soft_code(n, kind, p.speed_floor) for n in soft_names], np.int64)
+        self._soft_out = np.empty((len(soft_names), 5))
         self._sel: Array = np.empty((0, 4))
 
     def reset(self) -> None:
         self.activation.reset()
 
-    def soft_rows(self, kin: tuple[float, ...]) -> list[tuple[float, float, float, float, float]]:
-        """Eq. ``eq:constraint_generic``'s rows at this state, with their slack-row norm."""
+    def soft_rows(self, kb: Array) -> list[tuple[float, float, float, float, float]]:
+        """Eq. ``eq:constraint_generic``'s rows at this state (kb: the kinematics terms as an array), with their
+        slack-row norm: [(a0, a1, b, h, ||(a0, a1, 1)||)]."""
         p, lim = self.params, self.limits
-        _, _, vx, vy, fx, fy, h00, h01, h10, h11, v, d3 = kin
-        out = []
-        for name in self.soft_names:
-            a0, a1, b, h = soft_barrier_row(name, self.kind, p.speed_floor, vx, vy, fx, fy, h00, h01, h10, h11, v,
-                                            d3, lim.v_min_mps, lim.v_max_mps, lim.steer_max_rad, p.gamma_soft, p.d_bar)
-            out.append((a0, a1, b, h, math.sqrt(a0 * a0 + a1 * a1 + 1.0)))
-        return out
+        out = self._soft_out
+        soft_rows(self._soft_codes, kb, lim.v_min_mps, lim.v_max_mps, lim.steer_max_rad, p.gamma_soft, p.d_bar, out)
+        return out.tolist()
 
     def build(self, kin: tuple[float, ...], obstacles: ObstacleSet) -> TickRows:
         p = self.params
         n = obstacles.pva.shape[0]
+        kb = self._kin_buf
+        kb[:] = kin
         obstacle_list: list[tuple[int, float, float, float]] = []
         dropped = k = 0
         min_act = math.inf
@@ -144,8 +145,6 @@ class RowBuilder:
             if self._sel.shape[0] < n:
                 self._sel = np.empty((n, 4))
             out, sel = np.empty((n, N_ROW_COLS)), self._sel   # out: fresh, the result keeps views of it
-            kb = self._kin_buf
-            kb[:] = kin
             mode, recovery, prev_on, prev_rec, sens, sens_h, h_on, h_off, rr_off = self.activation.state
             on = np.empty(n, np.bool_)
             rec = np.empty(n, np.bool_)
@@ -167,5 +166,5 @@ class RowBuilder:
             fence_arr = np.array(fence_h)
         else:
             fence_list, fence_arr, fence_clr = [], _EMPTY, math.inf
-        return TickRows(obstacle_list, fence_list, self.soft_rows(kin), h_true, clearance, on, rec, dropped, min_act,
+        return TickRows(obstacle_list, fence_list, self.soft_rows(kb), h_true, clearance, on, rec, dropped, min_act,
                         fence_arr, fence_clr, k)

@@ -303,6 +303,14 @@ class SafetyFilter:
     ``limits`` gives the soft barriers (v_min, v_max, steering); omit it (or use infinite limits) for none.
     ``geofence``: keep-in region and keep-out polygons as hard rows (control.geofence); None: no fence.
     ``build`` / ``solve`` / ``qp_data`` expose the two halves and the QP data for the benchmark and tests.
+
+    Input domain (what tests/test_filter_properties.py draws from): a finite native state with the rovers inside
+    their state limits (v_min <= v <= v_max, |delta3| <= steer_max; outside them the state-limit box asks for the
+    largest correction), any finite obstacle set (also overlapping the robot), any finite nominal input. For
+    every input in it the result's u is in this tick's box U, and either ok (the verified QP solution: every hard
+    row holds to accept_tol) or flagged (fallback, fallback_action, fallback_reason); ProxSuite's iterations stay
+    within SafetyResult's bound. A non-finite state or nominal gives the braking fallback ("invalid_input");
+    a wrongly shaped one raises ValueError naming the argument.
     """
 
     def __init__(self, model, box: InputBox, params: SafetyParams | None = None, robot_radius_m: float = 0.0,
