@@ -266,6 +266,7 @@ def _rollout(P: NDArray[np.complex128], x: Array, u0: Array, man: Array, T: floa
             s1 = min(max(d30 + u02 * T, -sm), sm)
             ds = target - s1
             s_end = s1 + min(max(ds, -r * tau), r * tau)
+            st_prev, sin_d2, d2_prev = math.nan, 0.0, 0.0
             for i in range(n):
                 rt = r * t2[i]
                 if t2[i] < tau:
@@ -275,9 +276,13 @@ def _rollout(P: NDArray[np.complex128], x: Array, u0: Array, man: Array, T: floa
                     st = min(max(-s_end, -rb), rb) + s_end
                 if i == 0:
                     st = d30
-                kt = math.tan(st) * kappa
-                rate[i] = kt / math.sqrt(1.0 + kt * kt) * v[i]
-                d2[i] = math.atan(kt)
+                if st != st_prev:   # the steering angle is constant between its ramps: same values, fewer calls
+                    kt = math.tan(st) * kappa
+                    sin_d2 = kt / math.sqrt(1.0 + kt * kt)
+                    d2_prev = math.atan(kt)
+                    st_prev = st
+                rate[i] = sin_d2 * v[i]
+                d2[i] = d2_prev
             psi[0] = 0.0
             cum = 0.0
             for i in range(n - 1):
@@ -470,6 +475,15 @@ class Gatekeeper:
     def executing(self) -> bool:
         """A backup maneuver was applied at the last check (and not yet released by an accepted input)."""
         return self._plan is not None
+
+    def warm_up(self, x: Array, T: float, lo: Array, hi: Array) -> None:
+        """Run both steps of the check once (compiles or loads the kernels), then forget it (see
+        control.safety.SafetyFilter._warm_up)."""
+        pva = np.array([[[x[0] + 0.5, x[1]], [0.0, 0.0], [0.0, 0.0]], [[x[0] + 0.5, x[1] + 0.3], [0.0, 0.0], [0.0, 0.0]],
+                        [[x[0] + 0.5, x[1] - 0.3], [0.0, 0.0], [0.0, 0.0]]])
+        for _ in range(2):
+            self.check(x, np.asarray(hi, float), T, lo, hi, pva, np.full(3, 0.2))
+        self.reset()
 
     @property
     def state(self) -> tuple[int, Array | None]:

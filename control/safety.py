@@ -291,8 +291,8 @@ class Tick(NamedTuple):
     obstacles: ObstacleSet
 
 
-_EMPTY_BOOL = np.zeros(0, bool)
-_EMPTY_BOOL.setflags(write=False)
+#: configurations whose kernels this process has run (SafetyFilter._warm_up)
+_WARMED: set[tuple[str, bool, bool]] = set()
 
 
 class SafetyFilter:
@@ -353,6 +353,30 @@ class SafetyFilter:
                     self.robot_radius_m, getattr(model, "l_r_m", 0.0), getattr(model, "kappa", 0.0),
                     fence=None if self.geofence is None else self.geofence.halfplanes())
         self.reset()
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run every compiled kernel this filter uses once, here and not on the first control tick: the first
+        process on a machine compiles them (tens of seconds of CPU, cached on disk for every later process, which
+        only loads them, ~1 s). One scene per process and configuration: an obstacle ahead on a collision course
+        (rows, activation, the backup check's both steps), then the state is reset."""
+        key = (self.kind, self.backup is not None, self.geofence is not None)
+        if key in _WARMED:
+            return
+        lim = self.limits
+        v = 1.0 if not math.isfinite(lim.v_min_mps) else min(max(1.0, lim.v_min_mps), lim.v_max_mps)
+        x = self.model.state_from_pose(np.zeros(2), 0.0, v, 0.0)
+        if self.geofence is not None and self.geofence.keep_in is not None:
+            x = self.model.state_from_pose(self.geofence.keep_in.vertices_enu_m.mean(axis=0), 0.0, v, 0.0)
+        p = self.model.position(x)
+        obs = ObstacleSet(p + np.array([[0.6, 0.0], [0.6, 0.4], [0.6, -0.4], [9.0, 9.0]]),
+                          np.array([[-v, 0.0]] * 4), np.zeros((4, 2)), np.full(4, 0.2))
+        for u in ((0.0, 0.0), (self.box.upper[0], 0.0)):
+            self.filter(x, np.array(u, float), obs)
+        if self.backup is not None:
+            self.backup.warm_up(x, self.params.control_period_s, self.box.lower, self.box.upper)
+        self.reset()
+        _WARMED.add(key)
 
     def reset(self) -> None:
         """Forget activation/recovery state, the warm start and the backup plan (e.g. after a teleport)."""
