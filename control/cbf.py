@@ -51,8 +51,6 @@ from numpy.typing import ArrayLike, NDArray
 from control.jit import kernel
 
 Array = NDArray[np.float64]
-_add_reduce = np.add.reduce
-_min_reduce = np.minimum.reduce
 
 #: Smoothing of ||b|| (m/s). ||b|| is not differentiable at b = 0, and the cone term of h multiplies it.
 #: We use phi(b) = sqrt(||b||^2 + eps^2) - eps, which is C-infinity, satisfies ||b|| - eps <= phi <= ||b||,
@@ -62,6 +60,20 @@ DEFAULT_VELOCITY_EPS_MPS = 1e-3
 #: Below this value of sqrt(||a||^2 - r^2) (m) the robot is treated as on/inside the obstacle disk:
 #: the cone half-angle is undefined there (cos phi -> 0/0 in the gradient), so the row must recover.
 INSIDE_TOL_M = 1e-6
+
+
+@kernel
+def _finite_and_nonnegative(pva: Array, radius_m: Array) -> bool:
+    """Every p, v, a finite and every radius finite and >= 0 (ObstacleSet's per-tick validation)."""
+    for i in range(pva.shape[0]):
+        for j in range(3):
+            for k in range(2):
+                if not math.isfinite(pva[i, j, k]):
+                    return False
+        r = radius_m[i]
+        if not (math.isfinite(r) and r >= 0.0):
+            return False
+    return True
 
 
 @dataclass(frozen=True)
@@ -102,10 +114,8 @@ class ObstacleSet:
                 rad = np.full(n, float(rad))
             else:
                 raise ValueError(f"ObstacleSet.radius_m must have shape ({n},), got {rad.shape}")
-        # (np.add.reduce / np.minimum.reduce: the ufunc methods skip ndarray.sum's Python wrapper)
-        if n and not (math.isfinite(_add_reduce(pva, None) + _add_reduce(rad)) and _min_reduce(rad) >= 0.0):
-            # slow path only for bad input: name the field (a sum is non-finite iff some element is,
-            # barring overflow near 1e308, which is also rejected)
+        if n and not _finite_and_nonnegative(pva, rad):
+            # slow path only for bad input: name the field
             for k, nm in enumerate(("p", "v", "a")):
                 if not np.isfinite(pva[:, k]).all():
                     raise ValueError(f"ObstacleSet.{nm} contains a non-finite value")

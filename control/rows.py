@@ -49,6 +49,8 @@ class TickRows(NamedTuple):
     fence_h: Array         # (n_fence,) signed distance of the robot disk to each fence wall (slot order)
     fence_clearance: float  # min of fence_h (+inf without a fence)
     n_on: int              # obstacle rows on (before the max_obstacles cut)
+    min_h: float           # min of h (+inf without obstacles)
+    soft_h: Array          # (n_soft,) the soft barriers' h
 
     @property
     def hard(self) -> list[tuple[int, float, float, float]]:
@@ -70,11 +72,12 @@ def _obstacle_tick(kin: Array, pva: Array, radius_m: Array, r_true: float, r_enf
                    eps: float, k1: float, k2: float, mode: int, recovery: int, prev_on: NDArray[np.bool_],
                    prev_rec: NDArray[np.bool_], sens: float, sens_h: float, h_on: float, h_off: float, rr_off: float,
                    max_rows: int, out: Array, on: NDArray[np.bool_], rec: NDArray[np.bool_], sel: Array
-                   ) -> tuple[int, int, float]:
+                   ) -> tuple[int, int, float, float]:
     """The obstacle part of one tick in one compiled call: every obstacle's terms (control.cbf.obstacle_rows), the
     activation rule (control.activation.activate), and the rows on, normalized, in sel[:k] = [index, c0, c1, b]
     (the distance row for a row recovering with recovery "distance"); beyond max_rows those with the smallest
-    clearance are kept. Returns (k, dropped, min h of the true disk over rows on and not recovering)."""
+    clearance are kept. Returns (k, dropped, min h of the true disk over rows on and not recovering, min h of the
+    true disk over all obstacles)."""
     n = pva.shape[0]
     obstacle_rows(kin, pva, radius_m, r_true, r_enf, gamma, d_bar, eps, k1, k2, out)
     k = activate(mode, recovery, prev_on, prev_rec, out[:, 5], out[:, 1], out[:, 2], out[:, 3], out[:, 4] != 0.0,
@@ -86,9 +89,12 @@ def _obstacle_tick(kin: Array, pva: Array, radius_m: Array, r_true: float, r_enf
         idx = np.sort(idx[keep])
         dropped = k - max_rows
     min_act = math.inf
+    min_all = math.inf
     for i in range(n):
         if on[i] and not rec[i] and out[i, 0] < min_act:
             min_act = out[i, 0]
+        if out[i, 0] < min_all:
+            min_all = out[i, 0]
     for j in range(idx.shape[0]):
         i = idx[j]
         if rec[i] and recovery == 0:
@@ -102,7 +108,7 @@ def _obstacle_tick(kin: Array, pva: Array, radius_m: Array, r_true: float, r_enf
         sel[j, 1] = a0 / nrm
         sel[j, 2] = a1 / nrm
         sel[j, 3] = b / nrm
-    return idx.shape[0], dropped, min_act
+    return idx.shape[0], dropped, min_act, min_all
 
 
 class RowBuilder:
@@ -140,6 +146,7 @@ class RowBuilder:
         kb[:] = kin
         obstacle_list: list[tuple[int, float, float, float]] = []
         dropped = k = 0
+        min_h = math.inf
         min_act = math.inf
         if n:
             if self._sel.shape[0] < n:
@@ -148,7 +155,7 @@ class RowBuilder:
             mode, recovery, prev_on, prev_rec, sens, sens_h, h_on, h_off, rr_off = self.activation.state
             on = np.empty(n, np.bool_)
             rec = np.empty(n, np.bool_)
-            k, dropped, min_act = _obstacle_tick(kb, obstacles.pva, obstacles.radius_m, self._r_true, self._r_enf,
+            k, dropped, min_act, min_h = _obstacle_tick(kb, obstacles.pva, obstacles.radius_m, self._r_true, self._r_enf,
                                                  p.gamma, p.d_bar, p.velocity_eps_mps, p.recovery_k1, p.recovery_k2,
                                                  mode, recovery, prev_on, prev_rec, sens, sens_h, h_on, h_off, rr_off,
                                                  p.max_obstacles, out, on, rec, sel)
@@ -166,5 +173,6 @@ class RowBuilder:
             fence_arr = np.array(fence_h)
         else:
             fence_list, fence_arr, fence_clr = [], _EMPTY, math.inf
-        return TickRows(obstacle_list, fence_list, self.soft_rows(kb), h_true, clearance, on, rec, dropped, min_act,
-                        fence_arr, fence_clr, k)
+        soft = self.soft_rows(kb)
+        return TickRows(obstacle_list, fence_list, soft, h_true, clearance, on, rec, dropped, min_act,
+                        fence_arr, fence_clr, k, min_h, self._soft_out[:, 3].copy())

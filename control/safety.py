@@ -56,7 +56,6 @@ from control.rows import FENCE_KEY, RowBuilder, TickRows
 from control.state_limits import state_input_box
 
 Array = NDArray[np.float64]
-_min_reduce = np.minimum.reduce  # ndarray.min without its Python wrapper
 Activation = Literal["always", "approaching", "distance"]
 Recovery = Literal["distance", "brake", "c3bf"]
 
@@ -268,10 +267,10 @@ _RESULT_FIELDS = frozenset(f.name for f in dataclasses.fields(SafetyResult))
 _N_RESULT_FIELDS = len(_RESULT_FIELDS)
 
 
-def _result(**fields) -> SafetyResult:
-    """A SafetyResult without the frozen-dataclass __init__ (one object.__setattr__ per field costs ~5 us of a
-    ~40 us tick). The instance is a normal frozen SafetyResult for its users; every field is given (tests
-    compare the key set with the dataclass fields)."""
+def _result(fields: dict) -> SafetyResult:
+    """A SafetyResult made from its field dict without the frozen-dataclass __init__ (one object.__setattr__ per
+    field costs more than the rest of a tick's bookkeeping). The instance is a normal frozen SafetyResult for its
+    users; every field is given (tests compare the key set with the dataclass fields)."""
     if len(fields) != _N_RESULT_FIELDS:
         raise AssertionError(sorted(_RESULT_FIELDS ^ fields.keys()))
     r = object.__new__(SafetyResult)
@@ -426,7 +425,7 @@ class SafetyFilter:
         gate = self.backup
         rows = tick.rows
         if gate is None or not (gate.executing or rows.n_on or rows.fence_clearance <= self.params.backup_range_m):
-            return _result(**f)
+            return _result(f)
         lo0, lo1, hi0, hi1 = tick.box
         obs = tick.obstacles
         d = gate.check(tick.x, f["u"], self.params.control_period_s, (lo0, lo1), (hi0, hi1), obs.pva, obs.radius_m)
@@ -441,32 +440,32 @@ class SafetyFilter:
                      correction=math.hypot(float(d.u[0]) - un0, float(d.u[1]) - un1),
                      fence_active=np.zeros(self.n_fence, bool))
             self.qp.reset_guess()
-        return _result(**f)
+        return _result(f)
 
     # ------------------------------------------------------------------ results
     def _outcome_fields(self, tick: Tick, out: QPOutcome) -> dict:
         """The result's fields for the QP's answer (verified, or its least-violation input)."""
-        rows, n_obs, ns = tick.rows, tick.n_obs, self.n_soft
-        u0, u1 = out.u
-        flags = [False] * (n_obs + ns)
-        fence_flags = [False] * self.n_fence
+        rows, n_obs = tick.rows, tick.n_obs
+        active = np.zeros(n_obs + self.n_soft, bool)
+        fence_active = np.zeros(self.n_fence, bool)
         for key in out.active:
             if key >= FENCE_KEY:
-                fence_flags[key - FENCE_KEY] = True
+                fence_active[key - FENCE_KEY] = True
             else:
-                flags[key] = True
-        flags[n_obs:] = out.soft_active
-        active = np.array(flags, bool)
-        fence_active = np.array(fence_flags, bool)
+                active[key] = True
+        for j, a in enumerate(out.soft_active):
+            if a:
+                active[n_obs + j] = True
         un0, un1 = tick.u_nom.tolist()
+        u0, u1 = out.u
         h = rows.h
         u = np.array(out.u)
         ok = out.status == "solved"
         return dict(
             u=u, u_nominal=tick.u_nom, ok=ok, status=out.status, fallback=not ok, iterations=out.iterations,
             slack=np.array(out.slack), active_obstacles=rows.on, active_rows=active, h=h,
-            min_h=float(_min_reduce(h)) if n_obs else math.inf, correction=math.hypot(u0 - un0, u1 - un1),
-            recovering=rows.rec, clearance_m=rows.clearance, soft_h=np.array([r[3] for r in rows.soft]),
+            min_h=rows.min_h, correction=math.hypot(u0 - un0, u1 - un1),
+            recovering=rows.rec, clearance_m=rows.clearance, soft_h=rows.soft_h,
             fallback_action=out.fallback_action, dropped_obstacles=rows.dropped, retried=out.retried,
             outer_iterations=out.outer_iterations, min_h_active=rows.min_h_active, qp_called=out.qp_called,
             violation=out.violation, backup_clearance_m=math.inf, fallback_reason=out.reason, u_qp=u,
@@ -475,7 +474,7 @@ class SafetyFilter:
 
     def _braking(self, *args) -> SafetyResult:
         """The braking fallback's result (control.least_violation.brake_input)."""
-        return _result(**self._braking_fields(*args))
+        return _result(self._braking_fields(*args))
 
     def _braking_fields(self, x: Array, ups, u_nom: Array, box: tuple[float, float, float, float], status: str,
                         reason: str, n_obs: int, rows: TickRows | None = None, iters: int = 0, outer: int = 0,
@@ -492,7 +491,7 @@ class SafetyFilter:
             min_act, dropped, soft_h, fence_h, fence_c = math.inf, 0, np.zeros(self.n_soft), np.zeros(0), math.nan
         else:
             h, clearance, on, rec = rows.h, rows.clearance, rows.on, rows.rec
-            min_act, dropped, soft_h = rows.min_h_active, rows.dropped, np.array([r[3] for r in rows.soft])
+            min_act, dropped, soft_h = rows.min_h_active, rows.dropped, rows.soft_h
             fence_h, fence_c = rows.fence_h, rows.fence_clearance
         return dict(
             u=u, u_nominal=u_nom, ok=False, status=status, fallback=True, iterations=iters,
