@@ -11,7 +11,11 @@ only the old check's run time.
 
 Compared per call: accept or replace, the input returned (bit for bit), the committed family index and the plan
 being executed afterwards. A tick where the new check replaces an input the old one accepted would be more
-conservative and is allowed, counted and printed; any other difference fails. Measured: none of either kind.
+conservative and is allowed, counted and printed; any other difference fails. Measured on the full campaigns
+(``pytest -m campaign``): 187,120 check calls (seeds 202 / 203 / 303 / 304: 21,532 / 20,556 / 66,867 / 78,165), of
+which 9,112 replacements (3 / 882 / 6,497 / 1,730), all identical: 0 more conservative, 0 different. The predicted
+clearance the check reports differs from the old one in its last bits on ~6 % of the calls (numpy's complex
+multiply uses FMA, the compiled loop does not); no decision depends on it.
 The full campaigns (4 x 200 episodes) carry the campaign marker; the default suite runs 10 episodes of
 the two campaigns with the most replacements (seeds 203 and 303).
 """

@@ -8,6 +8,11 @@ rovers' fence-aware backup check. Real ProxSuite, real models.
   leaves the keep-in region (checked at every 1 ms physics step), and it never touches the obstacle, or the tick is
   a flagged fallback with its reason. A Monte Carlo of 200 episodes per kind of that scene carries the campaign
   marker (``pytest -m campaign tests/test_geofence.py -s`` prints the numbers); the default suite runs 5 per kind.
+  Measured (200 episodes per kind, disturbance at the bound): 0 exits; min distance of the robot disk to the fence
+  0.080 m (quad), 0.049 m (diff drive), 0.084 m (Ackermann); collisions 0 / 3 / 1, every contact step inside a
+  flagged fallback, and in each of those 4 episodes the filter without the fence avoids the obstacle only by
+  leaving the region (by 0.16, 0.17, 0.01 and 1.19 m): the case where both cannot hold. Without the fence 192 of
+  200 diff-drive and 149 of 200 Ackermann episodes leave it.
 """
 
 from __future__ import annotations
