@@ -13,7 +13,8 @@ For every tick:
 - the ProxSuite iterations stay within SafetyResult's documented bound: outer <= 3 qp_max_iter, inner <=
   (qp_max_iter_in + 1) x outer.
 
-Default suite: 25 examples per vehicle kind (~15 s of CPU); ``pytest -m campaign`` runs 1000 per kind.
+Default suite: 200 examples per vehicle kind, derandomized (~5 s); ``pytest -m campaign`` runs 5000 per kind
+(random seeds).
 """
 
 from __future__ import annotations
@@ -25,18 +26,11 @@ from hypothesis import strategies as st
 
 from control.cbf import ObstacleSet
 from control.geofence import Box, ConvexPolygon, Geofence
-from control.limits import VehicleLimits
 from control.models import make_model
 from control.safety import InputBox, SafetyFilter, SafetyParams
 from sim.physics import rk4_step
+from tests.test_safety import KINDS, LIMITS
 
-KINDS = ("quadrotor", "diffdrive", "ackermann")
-LIMITS = {
-    "quadrotor": VehicleLimits(v_min_mps=0.0, v_max_mps=2.5, accel_max_mps2=3.0),
-    "diffdrive": VehicleLimits(v_min_mps=0.1, v_max_mps=1.5, accel_max_mps2=2.0, yaw_rate_max_radps=2.5),
-    "ackermann": VehicleLimits(v_min_mps=0.25, v_max_mps=3.0, accel_max_mps2=3.0, steer_max_rad=0.4,
-                               steer_rate_max_radps=3.0),
-}
 TICKS = 4
 
 coord = st.floats(-6.0, 6.0, allow_nan=False)
@@ -106,9 +100,9 @@ def _check(kind: str, case) -> None:
             x[3] = np.clip(x[3], lim.v_min_mps, lim.v_max_mps)
 
 
-_FAST = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True,
+_FAST = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True,
                  database=None)
-_LONG = settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
+_LONG = settings(max_examples=5000, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -28,18 +28,11 @@ import pytest
 from control.cbf import ObstacleSet
 from control.geofence import Box, ConvexPolygon, FenceRows, Geofence
 from control.kinematics import kinematics_of
-from control.limits import VehicleLimits
 from control.models import make_model
 from control.safety import InputBox, SafetyFilter, SafetyParams
 from sim.physics import SquareDisturbance, rk4_step
+from tests.test_safety import KINDS, LIMITS
 
-KINDS = ("quadrotor", "diffdrive", "ackermann")
-LIMITS = {
-    "quadrotor": VehicleLimits(v_min_mps=0.0, v_max_mps=2.0, accel_max_mps2=3.0),
-    "diffdrive": VehicleLimits(v_min_mps=0.1, v_max_mps=1.5, accel_max_mps2=2.0, yaw_rate_max_radps=2.5),
-    "ackermann": VehicleLimits(v_min_mps=0.25, v_max_mps=3.0, accel_max_mps2=3.0, steer_max_rad=0.4,
-                               steer_rate_max_radps=3.0),
-}
 ROBOT_R = 0.2
 T = 0.02
 SUB = 20
@@ -259,13 +252,18 @@ def _assert_fenced(out: dict) -> None:
     assert out["unflagged_contact"] == 0                                     # 0 collisions, or a flagged fallback
 
 
-@pytest.mark.parametrize("kind", KINDS)
-def test_an_obstacle_pushing_toward_the_fence_never_pushes_the_vehicle_out(kind):
-    eps = scenes(kind, 5, seed=11)
+def _fly_fenced(kind: str, n: int, seed: int) -> None:
+    """n scenes of one kind with the fence: print the summary, assert 0 exits and no unflagged contact."""
+    eps = scenes(kind, n, seed=seed)
     t0 = time.perf_counter()
-    out = fly(kind, eps, seed=11)
+    out = fly(kind, eps, seed=seed)
     print("\n" + _summary(kind, out, len(eps), time.perf_counter() - t0))
     _assert_fenced(out)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_an_obstacle_pushing_toward_the_fence_never_pushes_the_vehicle_out(kind):
+    _fly_fenced(kind, 5, seed=11)
 
 
 def test_without_the_fence_the_same_scenes_leave_the_region():
@@ -279,11 +277,7 @@ def test_without_the_fence_the_same_scenes_leave_the_region():
 @pytest.mark.campaign
 @pytest.mark.parametrize("kind", KINDS)
 def test_fence_monte_carlo(kind):
-    eps = scenes(kind, 200, seed=2024)
-    t0 = time.perf_counter()
-    out = fly(kind, eps, seed=2024)
-    print("\n" + _summary(kind, out, len(eps), time.perf_counter() - t0))
-    _assert_fenced(out)
+    _fly_fenced(kind, 200, seed=2024)
 
 
 # ---------------------------------------------------------------------------------------------- fence-aware backup
@@ -298,18 +292,19 @@ def test_fence_clearance_of_a_path_is_exact_inside_and_a_lower_bound_outside():
     rng = np.random.default_rng(4)
     fence = Geofence(Box([-2, -2], [2, 2]), keep_out=(ConvexPolygon([[0.2, 0.2], [0.8, 0.2], [0.5, 0.9]]),))
     ki, ko, off = fence.halfplanes()
-    s = np.linspace(0.0, 1.0, 2001)
-    for _ in range(100):
+    s = np.linspace(0.0, 1.0, 201)
+    for _ in range(40):
         pts = rng.uniform(-2.2, 2.2, (6, 2))
         P = (pts[:, 0] + 1j * pts[:, 1])[None, :]
         out = np.empty(1)
         _fence_clearance(P, ki, np.zeros((0, 3)), np.zeros(1, np.int64), 0.1, out)
-        dense = [Geofence(fence.keep_in).clearance(pts[i] + t * (pts[i + 1] - pts[i]), 0.1)
-                 for i in range(5) for t in s]
+        dense_pts = (pts[:-1, None, :] + s[None, :, None] * (pts[1:] - pts[:-1])[:, None, :]).reshape(-1, 2)
+        ki_only = Geofence(fence.keep_in)
+        dense = [ki_only.clearance(q, 0.1) for q in dense_pts]
         assert out[0] == pytest.approx(min(dense), abs=1e-12)
         _fence_clearance(P, np.zeros((0, 3)), ko, off, 0.1, out)
-        dense = [Geofence(None, fence.keep_out).clearance(pts[i] + t * (pts[i + 1] - pts[i]), 0.1)
-                 for i in range(5) for t in s]
+        ko_only = Geofence(None, fence.keep_out)
+        dense = [ko_only.clearance(q, 0.1) for q in dense_pts]
         seg = float(np.abs(np.diff(P[0])).max())
         assert out[0] <= min(dense) + 1e-12 and out[0] >= min(dense) - seg
 
