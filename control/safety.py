@@ -520,3 +520,20 @@ class SafetyFilter:
             return self.box
         lo0, lo1, hi0, hi1 = self._tick_box(self._kin(np.asarray(x_native, float)))
         return InputBox(np.array([lo0, lo1]), np.array([hi0, hi1]))
+
+
+def compile_kernels() -> float:
+    """Compile (first process on a machine, ~20-30 s of CPU) or load (later, ~1 s) every compiled kernel the
+    filter can use: one warm-up per vehicle kind, with and without a geofence. For a process that must not pay it
+    later, e.g. a test session or a service before it starts its control loops. Returns the seconds it took."""
+    import time
+
+    from control.geofence import Box
+    from control.models import make_model
+
+    t0 = time.perf_counter()
+    limits = VehicleLimits(v_min_mps=0.1, v_max_mps=1.0, steer_max_rad=0.4)
+    for kind in ("quadrotor", "diffdrive", "ackermann"):
+        for fence in (None, Geofence(Box([-10.0, -10.0], [10.0, 10.0]))):
+            SafetyFilter(make_model(kind), InputBox.from_limits(limits, kind), SafetyParams(), 0.1, limits, fence)
+    return time.perf_counter() - t0

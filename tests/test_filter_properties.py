@@ -114,3 +114,19 @@ def test_filter_output_is_in_the_box_and_verified_or_flagged(kind):
 @pytest.mark.parametrize("kind", KINDS)
 def test_filter_properties_long(kind):
     given(cases(kind))(_LONG(lambda case: _check(kind, case)))()
+
+
+def test_compile_kernels_prepares_every_compiled_kernel():
+    """control.safety.compile_kernels (for a process that must not compile on its first filter) leaves every kernel
+    the filter calls from Python compiled (the others are compiled into them)."""
+    import control.backup as backup
+    import control.cbf as cbf
+    import control.rows as rows
+    from control.safety import compile_kernels
+
+    assert compile_kernels() >= 0.0
+    entry_points = {"rows._obstacle_tick": rows._obstacle_tick, "cbf.soft_rows": cbf.soft_rows,
+                    "cbf._finite_and_nonnegative": cbf._finite_and_nonnegative, "backup._first_plan": backup._first_plan,
+                    "backup._rollout": backup._rollout, "backup._segment_clearance": backup._segment_clearance,
+                    "backup._near_obstacles": backup._near_obstacles, "backup._fence_clearance": backup._fence_clearance}
+    assert [name for name, k in entry_points.items() if not k.signatures] == []
