@@ -23,6 +23,7 @@ the two campaigns with the most replacements (seeds 203 and 303).
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
 from collections import Counter
 
@@ -79,6 +80,21 @@ class ComparingCheck:
         return d
 
 
+def _tap(monkeypatch, cls) -> None:
+    """Make the Monte Carlo's closed loop build ``cls`` where it builds its SafetyFilter (the shared control step, or
+    the simulator itself)."""
+    patched = 0
+    for name in ("control.step", "mission.simulate"):
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError:
+            continue
+        if hasattr(module, "SafetyFilter"):
+            monkeypatch.setattr(module, "SafetyFilter", cls)
+            patched += 1
+    assert patched, "no module of the closed loop builds a SafetyFilter"
+
+
 def _same_plan(a, b) -> bool:
     return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
 
@@ -92,7 +108,7 @@ def _run(c, episodes_wanted: int, monkeypatch) -> Counter:
             if self.backup is not None:
                 self.backup = ComparingCheck(self.backup, stats)
 
-    monkeypatch.setattr(simulate_module, "SafetyFilter", TappedFilter)
+    _tap(monkeypatch, TappedFilter)
     cfg, veh = prepared(c)
     rng = np.random.default_rng(c.seed)
     pool = candidates(c, veh, int(1.5 * 200), rng)      # the Monte Carlo's pool, whatever the subset size
