@@ -3,7 +3,7 @@ soft actuator / model-regularity barriers (Eq. ``eq:constraint_generic``), as QP
 
 Pure numpy, ENU, SI units, vectorized over the N obstacles (no Python loop per obstacle).
 
-Relative coordinates (why they matter: hazard 1 of issue 2)
+Relative coordinates (why they matter: docs/method.md, erratum 1)
 -----------------------------------------------------------
 With a := p_obs - p and b := upsilon_obs - upsilon, the system (Eq. ``eqn: sys``) gives
 
@@ -25,7 +25,7 @@ Robust condition, one row per obstacle (Eq. ``eq:main_qp_tv``, first constraint)
 
     L_g h u >= -L_f h - L_t h - alpha(h) + ||L_g h||_1 d_bar,       alpha(h) = gamma h,
 
-the worst case of L_g h d over ||d||_inf <= d_bar (Hoelder), computed per row (hazard 2).
+the worst case of L_g h d over ||d||_inf <= d_bar (Hoelder), computed per row (docs/method.md, erratum 2).
 
 Other points where the paper is silent or inexact, and what is implemented:
 - ||b|| is not differentiable at b = 0 (robot moving with the obstacle): smoothed conservatively, see
@@ -34,7 +34,7 @@ Other points where the paper is silent or inexact, and what is implemented:
 - The soft barriers' margins Delta_i of Eq. ``eq:constraint_generic`` are left open: Delta_i =
   ||L_g h_i||_1 d_bar, the same worst case as the C3BF rows.
 - The speed floor upsilon'upsilon - v_min^2 is symmetric in v and lets a rover pass through v = 0 and
-  reverse (hazard 4): the floor is the signed v - v_min (see ``soft_barrier_rows``).
+  reverse (docs/method.md, erratum 4): the floor is the signed v - v_min (see ``soft_barrier_rows``).
 - Remark ``rem:c3bf_validity`` (L_g h != 0 for sign-definite v) does hold: dh/db = a + s b / ||b|| cannot
   vanish for r > 0 (s < ||a||), and h_v is nonsingular for v != 0.
 """
@@ -438,7 +438,7 @@ def soft_barrier_rows(kind: str, names: tuple[str, ...], x_native: ArrayLike, up
       - "v_min":  h = v - v_min,  L_g = [1, 0]. A SIGNED barrier on the longitudinal speed v. The paper's
         h = upsilon'upsilon - v_min^2 is symmetric in v: its L_g = [2v, 0] vanishes at v = 0 (no authority
         where h_v is singular) and for v < 0 it pushes v further negative, so with slack the rover can pass
-        through zero and end up reversing (hazard 4; Assumption ``ass:forward_motion`` needs v > 0, and the
+        through zero and end up reversing (docs/method.md, erratum 4; Assumption ``ass:forward_motion`` needs v > 0, and the
         Ackermann's hidden steering dynamic is unstable for v < 0). ``speed_floor="paper_symmetric"`` keeps
         the paper's version only to demonstrate that failure in tests.
       - "v_max":  h = v_max - v,  L_g = [-1, 0]  (equivalent to v_max^2 - v^2 for v > 0, but linear).

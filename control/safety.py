@@ -76,7 +76,7 @@ class SafetyParams:
       per outer iteration (``max_iter_in``). Feasible warm-started solves here take 2-4 (p99 ~ 20); ProxSuite does not detect
       infeasibility of these small QPs and runs to the cap, so the cap bounds the time of a failing tick
       (about 1 ms at 50 obstacles on this machine).
-    speed_floor: "signed" (v - v_min, correct) or "paper_symmetric" (v^2 - v_min^2, hazard 4 demo only).
+    speed_floor: "signed" (v - v_min, correct) or "paper_symmetric" (v^2 - v_min^2, erratum 4 of docs/method.md, demo only).
     control_period_s: the tick length, used by the braking fallback so it does not reverse within a tick.
     stop_speed_mps: at or below this speed the fallback holds (zero acceleration) instead of braking.
     margin_m: inflation of every obstacle disk in the rows the QP enforces (r = r_obs + r_robot + margin_m).

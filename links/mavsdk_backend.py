@@ -3,7 +3,7 @@
 Implements :class:`links.vehicle_link.VehicleLink` with the same ENU conventions as the MAVLink
 backend (conversion through :mod:`links.frames`).
 
-How it maps onto MAVSDK, and what to know (MAVLINK.md, pitfalls 2, 3, 8, 11):
+How it maps onto MAVSDK, and what to know (docs/mavlink.md, "MAVSDK 4.x"):
 
 * The *synchronous* native plugins are used (``mavsdk.plugins.*``). Blocking calls (actions,
   offboard start/stop, rate requests) run in a worker thread via ``asyncio.to_thread``.
@@ -169,7 +169,7 @@ class MavsdkVehicle:
         self._update(yaw_rate_enu_radps=frames.yaw_rate_ned_to_enu(w.yaw_rad_s))
 
     def _on_armed(self, armed: bool, _ud: Any = None) -> None:
-        # MAVSDK derives armed and flight mode from HEARTBEAT only (MAVLINK.md A.1)
+        # MAVSDK derives armed and flight mode from HEARTBEAT only (docs/mavlink.md, "HEARTBEAT")
         self._update(armed=bool(armed), t_heartbeat_mono_s=_NOW)
 
     def _on_mode(self, mode: Any, _ud: Any = None) -> None:

@@ -1,4 +1,4 @@
-"""Payload codecs of the Zenoh contract (DESIGN.md, "Zenoh contract").
+"""Payload codecs of the Zenoh contract (docs/zenoh.md).
 
 Two pose formats arrive on the mocap keys, both in the ENU world frame of the mocap (REP 103):
 

@@ -5,7 +5,7 @@ timers and their parameters, auto-disarm, RC and fence parameters) is shared wit
 :mod:`links.mavlink.autopilots`, ``Flavour.autopilot``. This module adds what only an emulator
 needs: the parameter tables with their ranges and wire encoding, AUTOPILOT_VERSION, and which
 SET_POSITION_TARGET_* type_masks and frames each firmware accepts and how it reads them
-(MAVLINK.md A.4), as pure functions. The protocol state machine (`sitl.mavlink_vehicle`) asks a
+(docs/mavlink.md, "Offboard / guided setpoints"), as pure functions. The protocol state machine (`sitl.mavlink_vehicle`) asks a
 `Flavour` and its description and never branches on firmware names itself.
 
 All setpoint quantities here are MAVLink's: local NED (x north, y east, z down), yaw clockwise
@@ -218,7 +218,7 @@ class Flavour:
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
-        # No FTP bit: the emulator NAKs FTP (MAVLINK.md A.2).
+        # No FTP bit: the emulator NAKs FTP (docs/mavlink.md, "Other clients").
         if self.encoding == "bytewise":
             return caps | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
         return caps | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
@@ -329,7 +329,7 @@ class PX4Flavour(Flavour):
 
         Multicopter: each axis may take position, velocity or acceleration independently (NaN =
         ignored), every axis needs at least one, and x/y must be controlled the same way. So
-        accel x,y + position z (DESIGN.md's altitude-held quad) is valid; FORCE is not supported.
+        accel x,y + position z (the altitude-held quadrotor) is valid; FORCE is not supported.
         Rover: position or velocity (steer to the velocity direction); no acceleration.
         PX4 keeps valid setpoints in any mode (they feed the offboard-stream check) and applies
         them only in OFFBOARD, which is the caller's business.
@@ -556,7 +556,7 @@ def make_flavour(autopilot: str, kind: str) -> Flavour:
 
 @dataclass
 class StreamDefaults:
-    """Default telemetry rates in Hz per message id (what MAVSDK saw from PX4/ArduPilot, MAVLINK.md A.1)."""
+    """Default telemetry rates in Hz per message id (what MAVSDK saw from PX4/ArduPilot, docs/mavlink.md, "Telemetry the app reads")."""
 
     rates_hz: dict[int, float] = field(default_factory=lambda: {
         mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,

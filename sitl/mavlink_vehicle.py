@@ -86,7 +86,7 @@ class VehicleSpec:
     yaw_enu_rad: float = 0.0
     params: Mapping[str, float] = field(default_factory=dict)
     sim_params: Any = None  # sitl.vehicle.SimVehicleParams; None: the physics half's defaults for `kind`
-    hb_on_change: bool = True  # extra HEARTBEAT on arm/mode change (MAVLINK.md A.2; real PX4 does not)
+    hb_on_change: bool = True  # extra HEARTBEAT on arm/mode change (docs/mavlink.md, "HEARTBEAT"; real PX4 does not)
     stream_rates_hz: Mapping[int, float] = field(default_factory=dict)  # msg id -> Hz overrides
 
     def __post_init__(self) -> None:

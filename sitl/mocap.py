@@ -1,5 +1,5 @@
 """Emulated motion capture: publishes every scripted obstacle and every emulated vehicle body over
-Zenoh at a fixed rate (DESIGN.md, "Zenoh contract").
+Zenoh at a fixed rate (docs/zenoh.md).
 
 - key ``coneguard/mocap/<body>/pose``, JSON ``{"t", "p_enu_m", "q_wxyz", "radius_m"}``
   (``fmt="cdr"``: ROS 2 ``geometry_msgs/msg/PoseStamped`` CDR on ``mocap/<body>/pose``, as

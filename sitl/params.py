@@ -1,7 +1,7 @@
 """The parameter store of an emulated autopilot and its two wire encodings.
 
 MAVLink carries every parameter value in a float32 field. The autopilots disagree on how an
-integer gets in there (MAVLINK.md A.2, AUTOPILOT_VERSION capabilities):
+integer gets in there (docs/mavlink.md, "AUTOPILOT_VERSION"):
 
 * PX4, ``PARAM_ENCODE_BYTEWISE``: the int32's four bytes are copied into the float's bytes
   (so INT32 7 travels as the denormal 9.8e-45).

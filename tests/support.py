@@ -2,7 +2,7 @@
 
 Tests never sleep to synchronise: they poll a condition (cheaply, a few ms apart) up to a timeout,
 and fail naming what did not happen. Ports are picked at run time (bind 0, read back), since test
-files run in parallel with each other and with other engineers' tests.
+files run in parallel with each other and with other test sessions.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """links.mavlink against a second MavlinkLink acting as the autopilot, over real UDP on 127.0.0.1.
 
 The peer (``PeerAutopilot``) is a deliberately small vehicle: it answers commands the way
-MAVLINK.md describes (ACK addressed to the sender, mode in HEARTBEAT), records what it receives,
+docs/mavlink.md describes (ACK addressed to the sender, mode in HEARTBEAT), records what it receives,
 and can be told to drop, deny or delay. Once ``sitl.emulator`` exists, test_links_emulator.py
 runs the same link against the real emulator.
 """
@@ -64,7 +64,7 @@ class PeerAutopilot:
 
     def _state_changed(self) -> None:
         self.link.heartbeat_spec = self._hb()
-        self.link.send_heartbeat()  # out-of-band heartbeat on change (MAVLINK.md A.2)
+        self.link.send_heartbeat()  # out-of-band heartbeat on change (docs/mavlink.md, "Parameters")
 
     def ack(self, m: Any, result: int) -> None:
         ts, tc = self.ack_target or (m.get_srcSystem(), m.get_srcComponent())
@@ -629,7 +629,7 @@ def test_serial_device_unplugged_and_replugged_is_reopened(tmp_path):
 
 
 def test_arducopter_accel_with_altitude_uses_accel_only_and_an_altitude_loop():
-    """ArduCopter GUIDED rejects mixed pos/accel groups (MAVLINK.md A.4): z comes from a PD loop."""
+    """ArduCopter GUIDED rejects mixed pos/accel groups (docs/mavlink.md, "Offboard / guided setpoints"): z comes from a PD loop."""
 
     async def main():
         gcs, peer = await gcs_and_peer(autopilot=mav.MAV_AUTOPILOT_ARDUPILOTMEGA, mav_type=mav.MAV_TYPE_QUADROTOR)

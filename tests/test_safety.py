@@ -813,7 +813,7 @@ def test_closed_loop_double_integrator_stays_safe_with_disturbance_at_the_bound(
 
 
 def test_closed_loop_needs_the_robust_margin_and_the_inflation():
-    # hazard 2: the same run with the filter unaware of the disturbance (no ||L_g h||_1 d_bar) collides
+    # docs/method.md, erratum 2: the same run with the filter unaware of the disturbance (no ||L_g h||_1 d_bar) collides
     min_h, min_clear, _ = _pursuit_run("circle", d_bar_filter=0.0)
     assert min_h < -1e-3 and min_clear < 0.0
     # the paper's barrier without inflation only guarantees no penetration: it grazes the disk

@@ -101,7 +101,7 @@ def test_delivers_at_least_95_percent_at_120hz_with_design_json():
         for body, payload in inside:
             counts[body] += 1
             obj = json.loads(payload)
-            assert set(obj) == {"t", "p_enu_m", "q_wxyz", "radius_m"}  # DESIGN.md pose JSON, nothing else
+            assert set(obj) == {"t", "p_enu_m", "q_wxyz", "radius_m"}  # docs/zenoh.md pose JSON, nothing else
             s = decode_pose_json(payload, body)
             ob = next(o for o in OBSTACLES if o.name == body)
             p, v, _ = ob.motion.state(s.t_sender_s)

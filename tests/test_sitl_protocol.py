@@ -1,4 +1,4 @@
-"""Protocol details of MAVLINK.md A.1-A.5 on the wire: identity, ACK addressing and retries,
+"""Protocol details of docs/mavlink.md on the wire: identity, ACK addressing and retries,
 message intervals, one-shot requests, telemetry frames around the configured home, small protocols.
 """
 

@@ -1,8 +1,8 @@
-"""The autopilot rules of issue 3 scope 2, checked on the wire with an independent raw MAVLink client.
+"""The autopilot rules of docs/mavlink.md, checked on the wire with an independent raw MAVLink client.
 
 PX4 refuses OFFBOARD without a setpoint stream and fails safe COM_OF_LOSS_T after it stops;
 ArduPilot's velocity targets expire after GUID_TIMEOUT while position targets persist; the
-auto-disarm timers; and each flavour's type_mask rules (MAVLINK.md A.4), both on the wire and
+auto-disarm timers; and each flavour's type_mask rules (docs/mavlink.md, "Offboard / guided setpoints"), both on the wire and
 as a table against the pure flavour functions.
 """
 
@@ -23,7 +23,7 @@ from tests.support import until
 PX4_OFFBOARD = 0x00060000
 PX4_LOITER = 0x03040000
 PX4_LAND = 0x06040000
-# type_masks (bit set = ignore): x,y acceleration + z position, as DESIGN.md's altitude-held quad
+# type_masks (bit set = ignore): x,y acceleration + z position, as the altitude-held quadrotor flies
 MASK_ACC_XY_POS_Z = 0b1101_0011_1011  # ignore x,y pos, all vel, az, yaw, yaw rate = 0xD3B
 MASK_ACC_ONLY = 0x0C3F
 MASK_VEL_ONLY = 0x0DC7
@@ -216,7 +216,7 @@ def test_masks_on_the_wire_px4_per_axis_and_arducopter_groups():
 
 
 # ------------------------------------------------------------------------------------------------
-# The mask table against the pure flavour functions (MAVLINK.md A.4)
+# The mask table against the pure flavour functions (docs/mavlink.md, "Offboard / guided setpoints")
 _ST = LocalState((1.0, 2.0, -3.0), math.pi / 2)  # facing east
 
 

@@ -235,14 +235,14 @@ class Autopilot:
     land_mode_name: str | None = None
     takeoff_mode_name: str | None = None  # None: takes off inside the offboard mode (ArduCopter)
     rtl_mode_name: str = "RTL"
-    #: unused COMMAND_LONG params: PX4 NaN, ArduPilot 0 (MAVSDK does the same, MAVLINK.md pitfall 6)
+    #: unused COMMAND_LONG params: PX4 NaN, ArduPilot 0 (MAVSDK does the same, docs/mavlink.md, "Commands")
     unused_param: float = 0.0
     #: COMMAND_ACK result of a refused command (arming, mode change)
     refused_result: int = MAV_RESULT_DENIED
     #: COMMAND_ACK.command for a SET_MODE *message*: PX4 converts it to DO_SET_MODE and acks that;
     #: ArduPilot acks the message id 11 (GCS_Common.cpp handle_set_mode)
     set_mode_ack_command: int = MAV_CMD_DO_SET_MODE
-    #: integer parameters in PARAM_VALUE's float: PX4 copies the bytes, ArduPilot casts (MAVLINK.md A.2)
+    #: integer parameters in PARAM_VALUE's float: PX4 copies the bytes, ArduPilot casts (docs/mavlink.md, "Parameters")
     param_encoding: Literal["bytewise", "c_cast"] = "c_cast"
     #: PX4 stores setpoints in any mode (and needs a stream before OFFBOARD); ArduPilot ignores them outside GUIDED
     setpoints_outside_offboard: Literal["kept", "ignored"] = "ignored"
@@ -332,7 +332,7 @@ class Autopilot:
         return f"{self.family.value} {self.vehicle_class}"
 
 
-# The encodings of the setpoint kinds (MAVSDK's masks, MAVLINK.md A.4); each firmware takes a subset.
+# The encodings of the setpoint kinds (MAVSDK's masks, docs/mavlink.md, "Offboard / guided setpoints"); each firmware takes a subset.
 _VELOCITY_POSITION_SETPOINTS = {
     "velocity": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_VEL_ONLY),
     "velocity_yaw": SetpointEncoding(masks.MAV_FRAME_LOCAL_NED, masks.MASK_VEL_YAW),
@@ -368,7 +368,7 @@ _PX4_MODES = (
 # COM_FLTMODE1..6 values (commander_params.c): the PX4 mode of each RC switch slot.
 _PX4_FLTMODE_VALUES = {0: "MANUAL", 1: "ALTCTL", 2: "POSCTL", 3: "MISSION", 4: "HOLD", 5: "RTL", 6: "ACRO",
                        7: "OFFBOARD", 8: "STABILIZED", 10: "TAKEOFF", 11: "LAND", 12: "FOLLOW_TARGET"}
-# COM_OBL_RC_ACT (PX4 v1.14+; the meaning changed across versions, MAVLINK.md pitfall 21)
+# COM_OBL_RC_ACT (PX4 v1.14+; the meaning changed across versions, docs/mavlink.md, "Entry rules and failsafes")
 _PX4_OBL_ACTIONS = {0: "POSCTL", 1: "ALTCTL", 2: "STABILIZED", 3: "RTL", 4: "LAND", 5: "HOLD"}
 # GF_ACTION (geofence_params.c): 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land
 _PX4_GF_ACTIONS: dict[int, str | None] = {0: None, 1: None, 2: "HOLD", 3: "RTL", 4: "", 5: "LAND"}
@@ -483,7 +483,7 @@ class ArduCopter(ArduPilot):
         Mode("CIRCLE", 7, "unavailable", allows_arming=False),
         Mode("LAND", 9, "land", allows_arming=False),
         Mode("POSHOLD", 16, "hold"),
-        Mode("BRAKE", 17, "hold", allows_arming=False),  # what MAVSDK 4.1.0 sends for Hold (MAVLINK.md pitfall 9)
+        Mode("BRAKE", 17, "hold", allows_arming=False),  # what MAVSDK 4.1.0 sends for Hold (docs/mavlink.md, "Mode encodings")
         Mode("GUIDED_NOGPS", 20, "unavailable"),
         Mode("SMART_RTL", 21, "rtl", allows_arming=False),
         Mode("FOLLOW", 23, "unavailable", allows_arming=False),

@@ -1,4 +1,4 @@
-"""SET_POSITION_TARGET_LOCAL_NED type_mask values, named after what they command (MAVLINK.md A.4).
+"""SET_POSITION_TARGET_LOCAL_NED type_mask values, named after what they command (docs/mavlink.md, "Offboard / guided setpoints").
 
 A set bit means "ignore this field": bits 0-2 position x/y/z, 3-5 velocity, 6-8 acceleration,
 9 force, 10 yaw, 11 yaw rate.
@@ -19,7 +19,7 @@ IGNORE_ACC = IGNORE_AX | IGNORE_AY | IGNORE_AZ
 
 #: acceleration x, y, z only (MAVSDK set_acceleration_ned; ArduCopter's accel-only branch)
 MASK_ACCEL_ONLY = IGNORE_POS | IGNORE_VEL | IGNORE_YAW | IGNORE_YAW_RATE  # 0xC3F
-#: acceleration x, y plus position z (PX4 per-axis; the altitude-held quadrotor of DESIGN.md)
+#: acceleration x, y plus position z (PX4 per-axis; the altitude-held quadrotor, docs/mavlink.md)
 MASK_ACCEL_XY_POS_Z = IGNORE_PX | IGNORE_PY | IGNORE_VEL | IGNORE_AZ | IGNORE_YAW | IGNORE_YAW_RATE  # 0xD3B
 #: velocity x, y, z plus yaw (MAVSDK set_velocity_ned)
 MASK_VEL_YAW = IGNORE_POS | IGNORE_ACC | IGNORE_YAW_RATE  # 0x9C7

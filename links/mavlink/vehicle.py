@@ -192,7 +192,7 @@ class Vehicle:
 
     @property
     def fill(self) -> float:
-        """Value for unused command params: the description's (PX4 NaN, ArduPilot 0; MAVLINK.md pitfall 6)."""
+        """Value for unused command params: the description's (PX4 NaN, ArduPilot 0; docs/mavlink.md, "Commands")."""
         if self.autopilot is not None:
             return self.autopilot.unused_param
         return math.nan if self.flavour is Flavour.PX4 else 0.0
