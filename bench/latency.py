@@ -220,7 +220,7 @@ def run_bench(duration_s: float, mocap_rate_hz: float) -> dict:
             "transport_p50_us": pct(transport, 50) * 1e6, "transport_p99_us": pct(transport, 99) * 1e6,
             "tick_work_p50_us": pct(work, 50) * 1e6, "tick_work_p99_us": pct(work, 99) * 1e6,
             "jitter_p50_us": pct(jit, 50) * 1e6, "jitter_p99_us": pct(jit, 99) * 1e6,
-            "rmse_m": r.metrics.get("rmse_m"), "skipped_deadlines": r.stats.get("skipped_deadlines"),
+            "rmse_ss_m": r.metrics.get("rmse_ss_m"), "skipped_deadlines": r.stats.get("skipped_deadlines"),
         }
     allv = {k: np.concatenate(v) if v else np.zeros(0) for k, v in pooled.items()}
     out["all"] = {

@@ -11,9 +11,12 @@ The step (paper: Section ``sec:sliding`` and the C3BF-QP ``eq:main_qp_tv``):
    SMC sees v >= max(v_min, ``min_control_speed_mps``). The filter sees the state as measured: its rows
    need h_v, not its inverse, and its speed limits must act on the true speed (a floored speed would let
    it brake a slower vehicle through v = 0);
-3. SMC: u_smc of Eq. ``eqn:control_law_simplified`` (control.smc);
-4. safety filter: u* of Eq. ``eq:main_qp_tv`` (control.safety);
-5. the tick record: one float64 vector with a fixed column layout (:attr:`ControlStep.columns`) written
+3. the reference sample: p_ref at the mission time, re-timed after an avoidance the vehicle cannot recover
+   from on its own (control.rejoin: the same in the app and in `coneguard simulate`);
+4. SMC: u_smc of Eq. ``eqn:control_law_simplified`` (control.smc);
+5. safety filter: u* of Eq. ``eq:main_qp_tv`` (control.safety), with the geofence rows when a fence is given
+   (control.geofence);
+6. the tick record: one float64 vector with a fixed column layout (:attr:`ControlStep.columns`) written
    in place, so observers (flight log, live view, publishers) read it without building a dict.
 
 Pure: no clock, no I/O. ``timer`` (e.g. ``time.perf_counter``), when given, is only read to fill the
@@ -31,8 +34,10 @@ from numpy.typing import NDArray
 
 from control.cbf import ObstacleSet
 from control.limits import VehicleLimits
+from control.geofence import Geofence
 from control.models import PlanarModel, scalar_dynamics
 from control.reference import RefSample
+from control.rejoin import Rejoin, RejoinParams
 from control.safety import InputBox, SafetyFilter, SafetyParams, SafetyResult
 from control.smc import SlidingModeController, SMCOutput, SMCParams
 
@@ -83,6 +88,10 @@ FIXED_COLUMNS: tuple[str, ...] = (
     "tel_age_s",                  # age of the measurement the step used
     "prediction_s",               # how far the state was predicted forward (min(age, max_prediction_s))
     "qp_us", "step_us",           # filter time, whole step time (NaN without a timer)
+    "t_ref_s",                    # reference time sampled: t_s + ref_offset_s (control.rejoin)
+    "ref_offset_s",               # schedule offset of the reference (< 0: behind the mission's timing)
+    "rejoin_state",               # 0 on schedule, 1 rejoining the path, 2 catching up (control.rejoin)
+    "fence_clearance_m",          # signed distance of the robot disk to the geofence (+inf: no fence)
 )
 _IX = {name: i for i, name in enumerate(FIXED_COLUMNS)}
 
@@ -119,19 +128,24 @@ class ControlStep:
             the log encodes it without a copy); None allocates one.
         timer: a seconds counter read only for the ``qp_us`` / ``step_us`` columns.
         keep_indices: state components not to predict (estimated up to now by the caller).
+        rejoin: the re-timing of the reference after an avoidance (control.rejoin); None: its defaults.
+        geofence: keep-in region / keep-out polygons as hard rows of the filter (control.geofence); None: none.
     """
 
     def __init__(self, model: PlanarModel, reference: Any, smc_params: SMCParams, safety_params: SafetyParams,
                  limits: VehicleLimits, robot_radius_m: float, obstacle_names: Sequence[str] = (), *,
                  params: StepParams | None = None, record: Array | None = None,
-                 timer: Callable[[], float] | None = None, keep_indices: Sequence[int] = ()) -> None:
+                 timer: Callable[[], float] | None = None, keep_indices: Sequence[int] = (),
+                 rejoin: RejoinParams | None = None, geofence: Geofence | None = None) -> None:
         self.model = model
         self.reference = reference
         self.limits = limits
         self.params = params or StepParams()
         self.smc = SlidingModeController(model, smc_params)
         self.box = InputBox.from_limits(limits, model.kind)
-        self.safety = SafetyFilter(model, self.box, safety_params, robot_radius_m, limits)
+        self.safety = SafetyFilter(model, self.box, safety_params, robot_radius_m, limits, geofence)
+        self.rejoin = Rejoin(model, reference, limits, rejoin)
+        self._encounter = False  # an obstacle row was on at the previous tick (the rejoin waits for the end)
         self.robot_radius_m = float(robot_radius_m)
         self.obstacle_names = tuple(obstacle_names)
         self.columns = record_columns(model.state_names, self.obstacle_names)
@@ -194,12 +208,15 @@ class ControlStep:
         x, pred = self.predict(np.asarray(x_meas, float), tel_age_s)
         xc = self.controller_state(x)
         if ref is None:
-            ref = self.reference(t_ref)
+            ref, tau = self.rejoin.sample(t_ref, x, self._encounter)
+        else:
+            tau = math.nan  # a held point, not the reference
         out = self.smc(xc, ref)
         t1 = timer() if timer is not None else math.nan
         res = self.safety.filter(x, out.u, obstacles) if self.filtered else self._unfiltered(out.u, obstacles)
         t2 = timer() if timer is not None else math.nan
-        self._write(t_ref, x, xc, ref, out, res, dt_s, tel_age_s, pred, (t2 - t1) * 1e6, (t2 - t0) * 1e6)
+        self._encounter = bool(res.active_obstacles.any()) if res.active_obstacles.size else False
+        self._write(t_ref, x, xc, ref, out, res, dt_s, tel_age_s, pred, (t2 - t1) * 1e6, (t2 - t0) * 1e6, tau)
         self.status = res.status
         return StepOutput(res.u, out, res, ref, x)
 
@@ -216,7 +233,7 @@ class ControlStep:
 
     # ------------------------------------------------------------------------------------------
     def _write(self, t_ref: float, x: Array, xc: Array, ref: RefSample, out: SMCOutput, res: SafetyResult,
-               dt_s: float, age_s: float, pred_s: float, qp_us: float, step_us: float) -> None:
+               dt_s: float, age_s: float, pred_s: float, qp_us: float, step_us: float, tau: float) -> None:
         r = self.record
         rp, rv = ref.p, ref.v
         e1 = out.e1.tolist()
@@ -237,6 +254,8 @@ class ControlStep:
                    float(slack.max()) if slack.size else 0.0,
                    1.0 if (active or res.correction > CORRECTION_TOL) else 0.0,
                    self.lambda_, self.robot_radius_m, dt_s, age_s, pred_s, qp_us, step_us)
+        rj = self.rejoin
+        r[34:38] = (tau, rj.offset_s if math.isfinite(tau) else math.nan, float(rj.state), res.fence_clearance_m)
         s0 = self._state0
         r[s0:s0 + self._n_state] = x
         m = len(self.obstacle_names)

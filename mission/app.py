@@ -46,7 +46,7 @@ from mission.tracks import ObstacleHub
 
 __all__ = ["MissionApp", "MissionResult", "MissionError", "VehicleResult", "VehicleRunner", "VehicleStatus",
            "adapter_params", "body_specs", "failsafe_params", "obstacle_rows", "open_vehicle_link", "new_run_dir",
-           "write_vehicle_outputs", "clear_tracking_error", "flight_clearance"]
+           "write_vehicle_outputs", "flight_clearance"]
 
 
 # ---------------------------------------------------------------------- links
@@ -113,7 +113,15 @@ class MissionResult:
 
     @property
     def ok(self) -> bool:
-        return bool(self.vehicles) and all(v.completed and (v.metrics.get("collisions") or 0) == 0 for v in self.vehicles)
+        """Every vehicle completed (mission.verdict)."""
+        return bool(self.vehicles) and all(v.verdict == "completed" for v in self.vehicles)
+
+    @property
+    def exit_code(self) -> int:
+        """The run's exit code from the verdicts (mission.verdict.exit_code: 0 completed, 1 failed, 3 interrupted)."""
+        from mission.verdict import exit_code
+
+        return exit_code(v.verdict for v in self.vehicles)
 
 
 class MissionApp:
@@ -147,7 +155,8 @@ class MissionApp:
         self.on_tick = on_tick
         bodies, aliases = body_specs(cfg)
         self.hub = ObstacleHub(bodies, aliases, meas_std_m=max(cfg.mocap.position_noise_std_m, HUB_MIN_MEAS_STD_M),
-                               gate=cfg.tracks.gate_params(), vertical_margin_m=cfg.tracks.vertical_margin_m)
+                               gate=cfg.tracks.gate_params(cfg.keep_in_bounds()),
+                               vertical_margin_m=cfg.tracks.vertical_margin_m)
         self.runners: list[VehicleRunner] = []
         self.feed: Any = feed
         self._own_feed = feed is None
@@ -210,8 +219,8 @@ class MissionApp:
         for r in results:
             r.metrics = write_vehicle_outputs(r, self.cfg, plots=self.plots)
         summary = {
-            "vehicles": {r.name: {"completed": r.completed, "error": r.error, "metrics": r.metrics, "stats": r.stats}
-                         for r in results},
+            "vehicles": {r.name: {"verdict": r.verdict, "verdict_reasons": r.verdict_reasons, "completed": r.completed,
+                                  "error": r.error, "metrics": r.metrics, "stats": r.stats} for r in results},
             "feed": {"counters": counters, "drops": drops, "hub": dict(self.hub.counters)},
             "gate": self.hub.status(),
         }
@@ -247,22 +256,38 @@ def new_run_dir(log_dir: str | Path) -> Path:
 
 def write_vehicle_outputs(r: VehicleResult, cfg: MissionConfig, *, plots: bool = True) -> dict[str, Any]:
     """metrics.json (mission.metrics over log.csv, the tracking phase: the keys of coneguard simulate) plus
-    the whole flight's clearance from flight.csv, and the plots (mission.plots) of one vehicle."""
+    the whole flight's clearance from flight.csv, the autopilot's takeovers and the verdict (mission.verdict, also
+    set on ``r``), and the plots (mission.plots) of one vehicle."""
     from mission.metrics import metrics_from_columns
+    from mission.verdict import decide
 
+    vcfg = cfg.vehicle(r.name)
+    params = vcfg.metrics_params()
     metrics: dict[str, Any] = {}
     track_log = r.run_dir / TRACK_LOG_NAME
-    data = None
+    problem = ""
     try:
-        data = read_flightlog(track_log)  # read once: the metrics and the clear-tracking error both use it
-        metrics = metrics_from_columns(data.columns) if data.rows else {"error": "no tracking-phase ticks were logged"}
+        data = read_flightlog(track_log)
+        metrics = metrics_from_columns(data.columns, params) if data.rows else {"steps": 0}
     except (OSError, ValueError, KeyError, IndexError) as exc:
-        metrics = {"error": f"cannot compute metrics from {track_log}: {exc}"}
-    if data is not None:
-        with contextlib.suppress(OSError, ValueError, KeyError):
-            metrics.update(clear_tracking_error(data))
+        problem = f"cannot compute metrics from {track_log}: {exc}"
+        metrics = {"error": problem}
     with contextlib.suppress(OSError, ValueError, KeyError):
         metrics.update(flight_clearance(read_flightlog(r.run_dir / FLIGHT_LOG_NAME)))
+    metrics["takeovers"] = [t.as_dict() for t in r.takeovers]
+    error = "; ".join(e for e in (r.error, problem) if e)
+    if not r.takeovers and not r.stopped and not error and not metrics.get("steps"):
+        error = "no tracking-phase ticks were logged"
+    interruptions = [t.summary + (" (handed back: tracking resumed)" if t.t_resumed_s == t.t_resumed_s else "")
+                     for t in r.takeovers]
+    if r.stats.get("holds") or r.stats.get("link_loss_holds"):  # the watchdog's HOLD (or the autopilot's, in an outage)
+        conds = sorted(k for k in r.stats.get("failsafe_counts", {}) if k in ("link_lost", "telemetry_stale"))
+        interruptions.append(f"held in the autopilot's hold mode by a watchdog ({', '.join(conds) or 'failsafe'}), "
+                             "then tracking resumed")
+    r.verdict, r.verdict_reasons = decide(metrics, max_tracking_error_m=params.max_tracking_error_m, error=error,
+                                          interruptions=interruptions, stopped=r.stopped, finished=r.finished)
+    r.completed = r.verdict == "completed"
+    metrics["verdict"], metrics["verdict_reasons"] = r.verdict, r.verdict_reasons
     metrics["completed"] = r.completed
     metrics["stats"] = r.stats
     (r.run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str, allow_nan=False) + "\n")
@@ -274,49 +299,6 @@ def write_vehicle_outputs(r: VehicleResult, cfg: MissionConfig, *, plots: bool =
         except Exception as exc:  # noqa: BLE001 - a plotting problem must not lose the metrics
             metrics["plot_error"] = f"{type(exc).__name__}: {exc}"
     return metrics
-
-
-#: "No obstacle near" (rmse_clear_m): no obstacle row on, every clearance above NEAR_M, and RECOVER_S since.
-NEAR_M = 0.5
-RECOVER_S = 3.0
-
-
-def clear_tracking_error(data: Any) -> dict[str, Any]:
-    """Tracking error with no obstacle near: from the first reach of the boundary layer |S| <= lambda on,
-    over the ticks with no obstacle row on, every measured clearance >= NEAR_M, and at least RECOVER_S
-    after the last tick that was not so (the recovery from an avoidance manoeuvre is excluded too).
-
-    ``rmse_m`` of mission.metrics excludes the barrier ticks only; both are reported.
-    """
-    t = np.asarray(data["t_s"], float)
-    if t.size == 0:
-        return {"rmse_clear_m": None, "max_error_clear_m": None, "clear_fraction": 0.0}
-    err = np.hypot(np.asarray(data["e1_x_m"], float), np.asarray(data["e1_y_m"], float))
-    S = np.maximum(np.abs(np.asarray(data["S_x"], float)), np.abs(np.asarray(data["S_y"], float)))
-    lam = float(np.asarray(data["lambda"], float)[0])
-    names = [c[len("clearance_"):-len("_m")] for c in data.columns if c.startswith("clearance_") and c.endswith("_m")
-             and c != "clearance_m"]
-    cmin = np.full(t.size, np.inf)
-    for n in names:
-        c = np.asarray(data[f"clearance_{n}_m"], float)
-        cmin = np.minimum(cmin, np.where(np.isnan(c), np.inf, c))
-    on = np.zeros(t.size, bool)
-    for n in names:
-        if f"on_{n}" in data:
-            on |= np.asarray(data[f"on_{n}"], float) > 0.5
-    near = on | (cmin < NEAR_M)  # soft-barrier corrections (speed, steering) do not make an obstacle near
-    last_near = -np.inf
-    ok = np.zeros(t.size, bool)
-    reached = False
-    for k in range(t.size):
-        reached = reached or S[k] <= lam
-        if near[k]:
-            last_near = t[k]
-        ok[k] = reached and not near[k] and t[k] - last_near >= RECOVER_S and np.isfinite(err[k])
-    if not ok.any():
-        return {"rmse_clear_m": None, "max_error_clear_m": None, "clear_fraction": 0.0}
-    return {"rmse_clear_m": float(np.sqrt(np.mean(err[ok] ** 2))), "max_error_clear_m": float(err[ok].max()),
-            "clear_fraction": float(np.count_nonzero(ok) / t.size)}
 
 
 def flight_clearance(data: Any) -> dict[str, Any]:

@@ -44,7 +44,7 @@ __all__ = [
     "TerminalControllerConfig", "ReferenceConfig", "CircleReferenceConfig", "LissajousReferenceConfig",
     "SplineReferenceConfig", "DisturbanceConfig", "ObstacleConfig", "load_config", "parse_config",
     "schema_markdown", "FailsafeConfig", "InnerLoopConfig", "ZenohConfig", "AppConfig",
-    "SigningConfig", "TracksConfig",
+    "SigningConfig", "TracksConfig", "RejoinConfig", "MetricsConfig", "GeofenceConfig", "SupervisionConfig",
 ]
 
 VEHICLE_KINDS = ("quadrotor", "ackermann", "diffdrive")
@@ -371,22 +371,30 @@ def dataclass_defaults(cls: type) -> dict[str, Any]:
 def _defaults_of() -> dict[str, dict[str, Any]]:
     from control.limits import VehicleLimits
     from control.models import Ackermann
+    from control.geofence import Geofence
     from control.obstacle_gate import GateParams
+    from control.rejoin import RejoinParams
     from control.safety import SafetyParams
     from control.smc import SMCParams
     from mission.failsafe import FailsafeParams
+    from mission.metrics import MetricsParams
+    from mission.supervision import SupervisionParams
     from mission.tracks import VERTICAL_MARGIN_M
     from mission.vehicles.base import AdapterParams
 
     return {"safety": dataclass_defaults(SafetyParams), "geometry": dataclass_defaults(Ackermann),
             "limits": dataclass_defaults(VehicleLimits), "smc": dataclass_defaults(SMCParams),
             "failsafe": dataclass_defaults(FailsafeParams), "inner": dataclass_defaults(AdapterParams),
-            "gate": dataclass_defaults(GateParams), "hub": {"vertical_margin_m": VERTICAL_MARGIN_M}}
+            "gate": dataclass_defaults(GateParams), "hub": {"vertical_margin_m": VERTICAL_MARGIN_M},
+            "rejoin": dataclass_defaults(RejoinParams), "metrics": dataclass_defaults(MetricsParams),
+            "fence": dataclass_defaults(Geofence), "supervision": dataclass_defaults(SupervisionParams)}
 
 
 _DEFAULTS = _defaults_of()
 _SAFETY, _GEOMETRY, _LIMITS = _DEFAULTS["safety"], _DEFAULTS["geometry"], _DEFAULTS["limits"]
 _SMC, _FAILSAFE, _INNER, _GATE = _DEFAULTS["smc"], _DEFAULTS["failsafe"], _DEFAULTS["inner"], _DEFAULTS["gate"]
+_REJOIN, _METRICS, _FENCE, _SUPERVISION = (_DEFAULTS["rejoin"], _DEFAULTS["metrics"], _DEFAULTS["fence"],
+                                           _DEFAULTS["supervision"])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -449,6 +457,10 @@ class SafetyConfig:
                                     doc="rovers: horizon of the backup-maneuver check (control.backup); 0 disables it")
     backup_range_m: float = param(_SAFETY['backup_range_m'], unit="m", range="[0, 1000]",
                                   doc="rovers: obstacles farther than this clearance are left out of the backup check")
+    fence_k1: float = param(_SAFETY['fence_k1'], unit="1/s", range="(0, 1000]",
+                            doc="gain k1 of the geofence walls' second-order distance barrier (control.geofence)")
+    fence_k2: float = param(_SAFETY['fence_k2'], unit="1/s", range="(0, 1000]",
+                            doc="gain k2 of the geofence walls' second-order distance barrier (control.geofence)")
 
     def _check(self) -> Iterator[tuple[str, str]]:
         if self.h_off < self.h_on:
@@ -766,6 +778,120 @@ class AppConfig:
     live_view: bool = param(True, doc="show the live terminal view (plain lines when stdout is not a terminal)")
 
 
+@section(doc="Autopilot supervision (mission.supervision): the autopilot left OFFBOARD/GUIDED or disarmed without the app asking.")
+class SupervisionConfig:
+    resume_after_takeover: bool = param(_SUPERVISION['resume_after_takeover'],
+                                        doc="resume tracking when the operator puts the vehicle back in OFFBOARD/GUIDED "
+                                            "(the app never asks for it; never after a disarm); false: the mission of "
+                                            "that vehicle ends, hands off")
+    resume_after_s: float = param(_SUPERVISION['resume_after_s'], unit="s", range="(0, 60]",
+                                  doc="resume_after_takeover: the operator's OFFBOARD/GUIDED, armed, with a fresh "
+                                      "position and the link up, must have lasted this long")
+    reason_after_s: float = param(_SUPERVISION['reason_after_s'], unit="s", range="(0, 60]",
+                                  doc="STATUSTEXTs up to this long after a takeover join its logged reason")
+
+
+@section(doc="Rejoin after an avoidance (control.rejoin): a drivable bridge to the nearest reachable path point, then the reference re-timed.")
+class RejoinConfig:
+    enabled: bool = param(_REJOIN['enabled'], doc="rovers: re-time the reference after an encounter they cannot "
+                                                  "recover from (the quadrotor never needs it)")
+    policy: str = param(_REJOIN['policy'], choices=("catch_up", "drop_behind"),
+                        doc="after the bridge: return to the mission's timing (catch_up) or keep the offset (drop_behind)")
+    trigger_m: float = param(_REJOIN['trigger_m'], unit="m", range="(0, 100]",
+                             doc="a bridge is planned when the error to the reference point exceeds this after an encounter")
+    window_s: float = param(_REJOIN['window_s'], unit="s", range="(0, 3600]",
+                            doc="how long after an encounter (or a hand-back) a bridge may be planned")
+    search_s: float = param(_REJOIN['search_s'], unit="s", range="(0, 3600]",
+                            doc="reference time searched either way for the rejoin point (half a period at most)")
+    search_points: int = param(_REJOIN['search_points'], range="[2, 10000]", doc="candidate rejoin points")
+    curvature_margin: float = param(_REJOIN['curvature_margin'], range="(0, 1]",
+                                    doc="fraction of the tightest curvature the bridge may use")
+    speed_margin: float = param(_REJOIN['speed_margin'], range="(0, 1]",
+                                doc="catch_up: the re-timed reference's speed stays within [v_min / this, this v_max]")
+    catch_up_rate: float = param(_REJOIN['catch_up_rate'], range="[0, 1)",
+                                 doc="catch_up: the reference runs at most this fraction faster or slower")
+    catch_up_gain_per_s: float = param(_REJOIN['catch_up_gain_per_s'], unit="1/s", range="(0, 100]",
+                                       doc="catch_up: rate 1 - gain x offset, clipped")
+    rate_ramp_per_s: float = param(_REJOIN['rate_ramp_per_s'], unit="1/s", range="(0, 100]",
+                                   doc="catch_up: how fast the reference's rate may change")
+
+
+@section(doc="How a run is scored (mission.metrics) and the tracking bound of its verdict (mission.verdict).")
+class MetricsConfig:
+    steady_state_after_s: float = param(_METRICS['steady_state_after_s'], unit="s", range="[0, 3600]",
+                                        doc="rmse_ss_m / max_error_ss_m: the window starts this long after reach_time_s")
+    encounter_window_s: float = param(_METRICS['encounter_window_s'], unit="s", range="[0, 3600]",
+                                      doc="rmse_quiet_m: ticks up to this long after an obstacle row was on are left out")
+    max_tracking_error_m: float = param(_METRICS['max_tracking_error_m'], unit="m", range="(0, 1000]",
+                                        doc="verdict: max_error_quiet_m above this fails the vehicle")
+
+
+@section(doc="Geofence (control.geofence): a keep-in region (a convex polygon or a box) and keep-out polygons, hard rows of the filter.")
+class GeofenceConfig:
+    keep_in_polygon_enu_m: tuple[Vec2, ...] = param((), unit="m",
+                                                    doc="keep-in region: convex polygon, vertices counter-clockwise "
+                                                        "[[x, y], ...] (none: see the box)")
+    keep_in_box_min_enu_m: Vec2 | None = param(None, unit="m", doc="keep-in region as a box: lower corner [x, y] "
+                                                                    "(e.g. the mocap volume)")
+    keep_in_box_max_enu_m: Vec2 | None = param(None, unit="m", doc="keep-in box: upper corner [x, y]")
+    keep_out_polygons_enu_m: tuple[tuple[Vec2, ...], ...] = param((), unit="m",
+                                                                  doc="convex keep-out polygons, each counter-clockwise "
+                                                                      "[[[x, y], ...], ...]")
+    margin_m: float = param(_FENCE['margin_m'], unit="m", range="[0, 10]",
+                            doc="distance the filter keeps the robot disk from every wall")
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        from control.geofence import Box, ConvexPolygon
+
+        box = (self.keep_in_box_min_enu_m, self.keep_in_box_max_enu_m)
+        if (box[0] is None) != (box[1] is None):
+            yield ("keep_in_box_max_enu_m" if box[1] is None else "keep_in_box_min_enu_m",
+                   "a keep-in box needs both keep_in_box_min_enu_m and keep_in_box_max_enu_m")
+        if box[0] is not None and self.keep_in_polygon_enu_m:
+            yield "keep_in_polygon_enu_m", "give a keep-in polygon or a keep-in box, not both"
+        if box[0] is not None and box[1] is not None:
+            for i in range(2):
+                if not box[0][i] < box[1][i]:
+                    yield f"keep_in_box_max_enu_m[{i}]", f"{box[1][i]} must be above keep_in_box_min_enu_m[{i}] = {box[0][i]}"
+            try:
+                Box(box[0], box[1])
+            except ValueError as exc:
+                yield "keep_in_box_min_enu_m", str(exc)
+        polys = [("keep_in_polygon_enu_m", self.keep_in_polygon_enu_m)] if self.keep_in_polygon_enu_m else []
+        polys += [(f"keep_out_polygons_enu_m[{i}]", q) for i, q in enumerate(self.keep_out_polygons_enu_m)]
+        for key, verts in polys:
+            if len(verts) < 3:
+                yield key, f"a polygon needs at least 3 vertices, got {len(verts)}"
+                continue
+            try:
+                ConvexPolygon(np.asarray(verts, float))
+            except ValueError as exc:
+                yield key, str(exc).replace("ConvexPolygon.vertices_enu_m: ", "")
+
+    @property
+    def empty(self) -> bool:
+        return not self.keep_in_polygon_enu_m and self.keep_in_box_min_enu_m is None and not self.keep_out_polygons_enu_m
+
+    @property
+    def keep_in_key(self) -> str:
+        """The key that holds the keep-in region (for messages)."""
+        return "keep_in_polygon_enu_m" if self.keep_in_polygon_enu_m else "keep_in_box_min_enu_m"
+
+    def make(self) -> Any:
+        """The control.geofence.Geofence of this table, or None when it has no region."""
+        if self.empty:
+            return None
+        from control.geofence import Box, ConvexPolygon, Geofence
+
+        keep_in = None
+        if self.keep_in_polygon_enu_m:
+            keep_in = ConvexPolygon(np.asarray(self.keep_in_polygon_enu_m, float))
+        elif self.keep_in_box_min_enu_m is not None and self.keep_in_box_max_enu_m is not None:
+            keep_in = Box(self.keep_in_box_min_enu_m, self.keep_in_box_max_enu_m)
+        return Geofence(keep_in, tuple(ConvexPolygon(np.asarray(q, float)) for q in self.keep_out_polygons_enu_m),
+                        self.margin_m)
+
+
 @section(doc="One vehicle.")
 class VehicleConfig:
     name: str = param(REQUIRED, doc="unique name (also its mocap body and log folder)")
@@ -796,6 +922,11 @@ class VehicleConfig:
     source_change_after_s: float | None = param(None, unit="s", range="(0, 3600]",
                                                 doc="let the link's source address change after the locked one was "
                                                     "silent this long (radios that re-enumerate); none: never")
+    rejoin: RejoinConfig = param(RejoinConfig(), doc="rejoin after an avoidance")
+    supervision: SupervisionConfig = param(SupervisionConfig(), doc="autopilot supervision")
+    metrics: MetricsConfig | None = param(None, doc="per-vehicle override of [metrics] (keys not given inherit it)")
+    geofence: GeofenceConfig | None = param(None, doc="this vehicle's geofence: replaces the mission's [geofence] "
+                                                      "as a whole (an empty table: no fence)")
 
     @property
     def body(self) -> str:
@@ -853,6 +984,28 @@ class VehicleConfig:
         if control_rate_hz is not None:
             values["control_period_s"] = 1.0 / control_rate_hz
         return _build(SafetyParams, values)
+
+    def rejoin_params(self) -> Any:
+        """``control.rejoin.RejoinParams`` of this vehicle."""
+        from control.rejoin import RejoinParams
+
+        return _build(RejoinParams, dataclasses.asdict(self.rejoin))
+
+    def metrics_params(self) -> Any:
+        """``mission.metrics.MetricsParams`` of this vehicle (its override merged with [metrics] by parse_config)."""
+        from mission.metrics import MetricsParams
+
+        return _build(MetricsParams, dataclasses.asdict(self.metrics or MetricsConfig()))
+
+    def supervision_params(self) -> Any:
+        """``mission.supervision.SupervisionParams`` of this vehicle."""
+        from mission.supervision import SupervisionParams
+
+        return _build(SupervisionParams, dataclasses.asdict(self.supervision))
+
+    def make_geofence(self) -> Any:
+        """The control.geofence.Geofence of this vehicle (its own table, else the mission's), or None."""
+        return self.geofence.make() if self.geofence is not None else None
 
     def reference_spec(self) -> dict[str, Any]:
         return self.reference.spec()
@@ -1003,6 +1156,8 @@ class MissionConfig:
     zenoh: ZenohConfig = param(ZenohConfig(), doc="Zenoh session of the mission app")
     app: AppConfig = param(AppConfig(), doc="flight sequence of the mission app")
     tracks: TracksConfig = param(TracksConfig(), doc="plausibility gate of the obstacle tracks")
+    metrics: MetricsConfig = param(MetricsConfig(), doc="how a run is scored, the verdict's tracking bound")
+    geofence: GeofenceConfig = param(GeofenceConfig(), doc="the mission's geofence (every vehicle without its own)")
     source: str = field(default="<config>", compare=False, metadata={"internal": True})
 
     def _check(self) -> Iterator[tuple[str, str]]:
@@ -1020,6 +1175,22 @@ class MissionConfig:
             if len(self.obstacles) > v.safety.max_obstacles:
                 yield (f"vehicles[{i}].safety.max_obstacles" if v.safety != self.safety else "safety.max_obstacles",
                        f"{v.safety.max_obstacles} is fewer than the {len(self.obstacles)} obstacles of the file")
+
+    def keep_in_bounds(self) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
+        """The bounding box (with the workspace's z) of every vehicle's keep-in region, None if a vehicle has none
+        (the obstacle gate's position bounds: TracksConfig.gate_params)."""
+        boxes = []
+        for v in self.vehicles:
+            fence = v.make_geofence()
+            if fence is None or fence.keep_in is None:
+                return None
+            boxes.append(fence.keep_in.vertices_enu_m)
+        if not boxes:
+            return None
+        pts = np.concatenate(boxes)
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        z0, z1 = self.tracks.workspace_min_enu_m[2], self.tracks.workspace_max_enu_m[2]
+        return (float(lo[0]), float(lo[1]), z0), (float(hi[0]), float(hi[1]), z1)
 
     def vehicle(self, name: str) -> VehicleConfig:
         for v in self.vehicles:
@@ -1043,6 +1214,8 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> MissionCo
     if unknown:
         raise ctx.error(unknown[0], f"unknown key (allowed keys: {', '.join(top_fields)})")
     safety = _convert(ctx, "safety", SafetyConfig, Spec(), data.get("safety", {}), None)
+    metrics = _convert(ctx, "metrics", MetricsConfig, Spec(), data.get("metrics", {}), None)
+    fence = _convert(ctx, "geofence", GeofenceConfig, Spec(), data.get("geofence", {}), None)
     raw_vehicles = data.get("vehicles", REQUIRED)
     if raw_vehicles is REQUIRED:
         raise ctx.error("vehicles", "required: at least one [[vehicles]] table")
@@ -1054,7 +1227,14 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> MissionCo
     for i, raw in enumerate(raw_vehicles):
         raw = dict(raw)
         override = raw.pop("safety", None)
+        m_override = raw.pop("metrics", None)
         veh = _parse_section(ctx, VehicleConfig, raw, f"vehicles[{i}]")
+        if m_override is None:
+            veh_metrics = metrics
+        elif not isinstance(m_override, dict):
+            raise ctx.error(f"vehicles[{i}].metrics", f"expected a table, got {_toml_type(m_override)}")
+        else:
+            veh_metrics = _parse_section(ctx, MetricsConfig, m_override, f"vehicles[{i}].metrics", defaults=metrics)
         if override is None:
             eff = safety
         elif not isinstance(override, dict):
@@ -1064,9 +1244,10 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> MissionCo
         dist = veh.disturbance
         if dist.d_bar is None:
             dist = dataclasses.replace(dist, d_bar=eff.d_bar)
-        vehicles.append(dataclasses.replace(veh, safety=eff, disturbance=dist))
+        vehicles.append(dataclasses.replace(veh, safety=eff, disturbance=dist, metrics=veh_metrics,
+                                            geofence=veh.geofence if veh.geofence is not None else fence))
     hints = _hints(MissionConfig)
-    kwargs: dict[str, Any] = {"safety": safety, "vehicles": tuple(vehicles)}
+    kwargs: dict[str, Any] = {"safety": safety, "vehicles": tuple(vehicles), "metrics": metrics, "geofence": fence}
     for f in dataclasses.fields(MissionConfig):
         if f.name in kwargs or f.metadata.get("internal"):
             continue

@@ -8,7 +8,7 @@ summary with the same mission in the pure closed-loop simulator (``coneguard sim
 
 Ctrl-C once: every vehicle lands / stops and disarms, and everything is still written.
 Ctrl-C twice: immediate exit (the emulator's own failsafe takes over the vehicles).
-Exit status 0 only if every vehicle completed with no collision.
+Exit status from the vehicles' verdicts (mission.verdict): 0 all completed, 1 one failed, 3 one interrupted.
 """
 
 from __future__ import annotations
@@ -28,6 +28,11 @@ from mission.runctl import cancel_and_wait, fly_until_interrupted, override_run
 
 #: Truth clearance sampling of the demo's monitor (Hz): the emulator's ground truth, not the mocap.
 TRUTH_RATE_HZ = 50.0
+#: The flight's metrics the summary keeps (mission.metrics; the same keys as `coneguard simulate`'s).
+SUMMARY_KEYS = ("rmse_ss_m", "max_error_ss_m", "rmse_quiet_m", "max_error_quiet_m", "quiet_fraction", "rmse_all_m",
+                "reach_time_s", "encounters", "min_clearance_m", "min_h", "collisions", "min_fence_clearance_m",
+                "rejoins", "qp_fallbacks", "slack_active_steps", "steps", "min_clearance_flight_m",
+                "collisions_flight", "verdict", "verdict_reasons")
 
 
 def embedded_config_text() -> str:
@@ -63,9 +68,7 @@ def shifted_obstacles(cfg: MissionConfig, dt_s: float) -> MissionConfig:
 def simulate_side_by_side(cfg: MissionConfig, offsets_s: dict[str, float],
                           out_dir: Path | None = None) -> dict[str, dict[str, Any]]:
     """The same vehicles in `coneguard simulate` (pure closed loop, no MAVLink), obstacles time-aligned to
-    the flight; written to ``out_dir/<vehicle>/`` when given, with rmse_clear_m computed the same way."""
-    from mission.app import clear_tracking_error
-    from mission.flightlog import read_flightlog
+    the flight; written to ``out_dir/<vehicle>/`` when given. The same metrics and verdict keys as the flight's."""
     from mission.simulate import run_case, write_run
 
     out: dict[str, dict[str, Any]] = {}
@@ -75,11 +78,9 @@ def simulate_side_by_side(cfg: MissionConfig, offsets_s: dict[str, float],
         try:
             result = run_case(sim_cfg, v.name)
             if out_dir is None:
-                out[v.name] = result.metrics(0)
+                out[v.name] = result.verdict(0, v.metrics_params())
                 continue
-            m = dict(write_run(out_dir / v.name, result, plots=False))
-            m.update(clear_tracking_error(read_flightlog(out_dir / v.name / "log.csv")))
-            out[v.name] = m
+            out[v.name] = dict(write_run(out_dir / v.name, result, plots=False, params=v.metrics_params()))
         except Exception as exc:  # noqa: BLE001 - the comparison is informative, never fatal
             out[v.name] = {"error": f"{type(exc).__name__}: {exc}"}
     return out
@@ -125,17 +126,15 @@ async def fly_demo(cfg: MissionConfig, *, live: bool = True, plots: bool = True,
         finally:
             await cancel_and_wait(monitor, view)
         emu_stats = em.emulator.stats()
-    summary: dict[str, Any] = {"run_dir": str(result.run_dir), "ok": result.ok, "emulator": emu_stats,
+    summary: dict[str, Any] = {"run_dir": str(result.run_dir), "ok": result.ok, "exit_code": result.exit_code,
+                               "emulator": emu_stats,
                                "feed": {"counters": result.feed_counters, "drops": result.feed_drops},
                                "track_start_emulator_time_s": offsets, "vehicles": {}}
     for r in result.vehicles:
         m = r.metrics
         summary["vehicles"][r.name] = {
-            "completed": r.completed, "error": r.error,
-            "flight": {k: m.get(k) for k in ("rmse_m", "max_error_m", "rmse_all_m", "reach_time_s", "min_clearance_m",
-                                             "min_h", "collisions", "qp_fallbacks", "slack_active_steps", "steps",
-                                             "min_clearance_flight_m", "rmse_clear_m", "max_error_clear_m",
-                                             "clear_fraction")},
+            "verdict": r.verdict, "verdict_reasons": r.verdict_reasons, "completed": r.completed, "error": r.error,
+            "flight": {k: m.get(k) for k in SUMMARY_KEYS},
             "truth_min_clearance_m": truth_min.get(r.name),
             "timing": {k: r.stats.get(k) for k in ("jitter_p50_us", "jitter_p99_us", "compute_p50_us",
                                                    "compute_p99_us", "skipped_deadlines")},
@@ -155,21 +154,22 @@ def print_summary(summary: dict[str, Any], sim: dict[str, dict[str, Any]] | None
     stream = stream or sys.stdout
     w = lambda s: print(s, file=stream)  # noqa: E731
     w("")
-    w(f"{'vehicle':<8} {'done':<5} {'rmse_clr':>8} {'(sim)':>8} {'rmse_m':>8} {'(sim)':>8} {'max_err':>8} {'(sim)':>8} "
+    w(f"{'vehicle':<8} {'verdict':<11} {'rmse_ss':>8} {'(sim)':>8} {'rmse_qt':>8} {'(sim)':>8} {'max_qt':>8} {'(sim)':>8} "
       f"{'min_clear':>9} {'(truth)':>8} {'(sim)':>8} {'coll':>4} {'fallbk':>6} {'jit p99 ms':>10} {'cpu p99 ms':>10}")
     for name, v in summary["vehicles"].items():
         f, s = v["flight"], (sim or {}).get(name, {})
         t = v["timing"]
-        w(f"{name:<8} {('yes' if v['completed'] else 'NO'):<5} {_fmt(f['rmse_clear_m']):>8} {_fmt(s.get('rmse_clear_m')):>8} "
-          f"{_fmt(f['rmse_m']):>8} {_fmt(s.get('rmse_m')):>8} "
-          f"{_fmt(f['max_error_m']):>8} {_fmt(s.get('max_error_m')):>8} {_fmt(f['min_clearance_m']):>9} "
+        w(f"{name:<8} {v.get('verdict') or '-':<11} {_fmt(f['rmse_ss_m']):>8} {_fmt(s.get('rmse_ss_m')):>8} "
+          f"{_fmt(f['rmse_quiet_m']):>8} {_fmt(s.get('rmse_quiet_m')):>8} "
+          f"{_fmt(f['max_error_quiet_m']):>8} {_fmt(s.get('max_error_quiet_m')):>8} {_fmt(f['min_clearance_m']):>9} "
           f"{_fmt(v['truth_min_clearance_m']):>8} {_fmt(s.get('min_clearance_m')):>8} {_fmt(f['collisions']):>4} "
           f"{_fmt(f['qp_fallbacks']):>6} {_fmt((t['jitter_p99_us'] or math.nan) / 1e3, 2):>10} "
           f"{_fmt((t['compute_p99_us'] or math.nan) / 1e3, 2):>10}")
-        if v["error"]:
-            w(f"  {name}: {v['error']}")
-    w("rmse_clr: tracking RMSE with no obstacle near (no obstacle row on, clearance >= 0.5 m, 3 s after);"
-      " rmse_m: mission.metrics (barrier ticks excluded); (sim): coneguard simulate, same mission; "
+        for reason in v.get("verdict_reasons") or []:
+            w(f"  {name}: {reason}")
+    w("rmse_ss: RMS tracking error from 3 s after the first reach of the boundary layer to the end, every tick; "
+      "rmse_qt / max_qt: from the first reach, every tick except those within 3 s of an obstacle row being on "
+      "(the soft speed / steering barriers never excluded); (sim): coneguard simulate, same mission; "
       "min_clear: measured (mocap + telemetry), (truth): emulator ground truth")
     w("")
     w(f"run written to {summary['run_dir']} (flight.csv/log.csv, metrics.json, xy.png/surface.png/barrier.png per "
@@ -203,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
         summary["simulate"] = sim
         Path(summary["run_dir"], "summary_demo.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     print_summary(summary, sim)
-    return 0 if summary["ok"] else 1
+    return int(summary["exit_code"])
 
 
 async def _main(cfg: MissionConfig, args: argparse.Namespace) -> dict[str, Any]:

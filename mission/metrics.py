@@ -1,70 +1,156 @@
 """The metrics of a run (``metrics.json``), shared by `coneguard simulate` and the mission app.
 
-Keys (issue 2), all per vehicle:
+Every definition, per vehicle, over its tracking ticks (log.csv; e = ||p_ref - p|| with p_ref the reference
+the controller was given, i.e. re-timed by control.rejoin after an avoidance):
 
-- ``rmse_m``, ``max_error_m``: tracking error ||p_ref - p|| after the reaching phase (from ``reach_time_s``
-  on), over the control ticks where no barrier row is active (no obstacle row switched on and the filter
-  left u_smc unchanged, ``barrier_active`` = 0). null if there is no such tick.
-- ``rmse_all_m``: the same error over every tick.
-- ``reach_time_s``: first time ||S||_inf <= lambda (the boundary layer of sat(S / lambda)); null if never.
+- ``reach_time_s``: first time ||S||_inf <= lambda (the boundary layer of sat(S / lambda)), from the first
+  tracking tick; null if never.
+- ``rmse_all_m``: RMS of e over every tick (the reaching phase and everything else included).
+- Segments: the tracking ticks in which the controller's input went out, split where they stop for more than
+  ``SEGMENT_GAP_S`` (the app's watchdog braked or held the vehicle, ticks logged with a ``brake:`` / ``hold:`` /
+  ``abort:`` failsafe label; an autopilot takeover handed back). Each segment has its own reach.
+- ``rmse_ss_m``, ``max_error_ss_m``: RMS and max of e over the steady-state window: in each segment every tick
+  from its reach + ``steady_state_after_s`` to its end; nothing else excluded (obstacle encounters included).
+  null if the window is empty (never reached, or the run ends first).
+- ``rmse_quiet_m``, ``max_error_quiet_m``: the same window leaving out only the ticks of obstacle encounters: a
+  tick is left out when an obstacle row was on (the activation rule of the safety filter, recovery rows
+  included) at that tick or at any tick up to ``encounter_window_s`` before it. The soft barriers (speed floor
+  and cap, steering) and the geofence never leave a tick out. null if no tick is left. ``quiet_fraction``: the
+  share of all ticks counted there. The verdict's tracking bound applies to ``max_error_quiet_m``.
+- ``encounters``: maximal runs of ticks with an obstacle row on, joined when less than encounter_window_s
+  apart; ``encounter_ticks``: ticks with a row on.
 - ``min_clearance_m``: min over time and obstacles of centre distance minus combined radius; null without
-  obstacles.
-- ``min_h``: min over time and obstacles of the filter's C3BF value (finite values; a robot inside a disk
-  has h = -inf and shows up in ``collisions``); null without obstacles.
-- ``collisions``: ticks whose clearance is < 0.
-- ``qp_fallbacks``: ticks where the filter returned its fallback.
-- ``slack_active_steps``: ticks where a soft-barrier slack was > 0 (above 1e-6).
-- ``qp_iterations_max``: largest ProxSuite iteration count of a tick.
-- ``steps``: number of control ticks.
+  obstacles. ``collisions``: ticks whose clearance is < 0.
+- ``min_h``: min over time and obstacles of the filter's C3BF value (finite values; a robot inside a disk has
+  h = -inf and shows up in ``collisions``); null without obstacles.
+- ``min_fence_clearance_m``: min over the ticks of the signed distance of the robot disk to the geofence (< 0:
+  outside); null without a fence. ``fence_exits``: ticks with it < 0.
+- ``rejoins``: bridges planned by control.rejoin; ``max_schedule_offset_s``: largest |reference time offset|;
+  ``final_schedule_offset_s``: the offset at the last tick (< 0: the vehicle ends behind the mission's timing).
+- ``qp_fallbacks``: ticks where the filter returned its fallback; ``slack_active_steps``: ticks where a
+  soft-barrier slack was > 0 (above 1e-6); ``qp_iterations_max``: largest ProxSuite iteration count of a tick;
+  ``steps``: number of control ticks.
 
-Every value is a plain JSON number, integer or null (no NaN/inf).
+``rmse_m`` / ``max_error_m`` (before: error after the first reach over the ticks where the filter left u_smc
+unchanged) are gone on purpose: their rule dropped every tick where any barrier changed u, the soft steering
+and speed barriers included (78-96 % of the ticks of an Ackermann run), and hid a car that never came back to
+its path. A redefinition under the same name would silently change archived numbers; a missing key fails loudly.
+
+The verdict (mission.verdict) is added by the app and `coneguard simulate`. Every value is a plain JSON
+number, integer or null (no NaN/inf).
 """
 
 from __future__ import annotations
 
 import csv
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-METRIC_KEYS = ("rmse_m", "max_error_m", "rmse_all_m", "reach_time_s", "min_clearance_m", "min_h", "collisions",
+#: A gap in the tracking ticks longer than this starts a new segment (its own reach; see the module doc).
+SEGMENT_GAP_S = 0.5
+
+METRIC_KEYS = ("reach_time_s", "rmse_all_m", "rmse_ss_m", "max_error_ss_m", "rmse_quiet_m", "max_error_quiet_m",
+               "quiet_fraction", "encounters", "encounter_ticks", "min_clearance_m", "min_h", "collisions",
+               "min_fence_clearance_m", "fence_exits", "rejoins", "max_schedule_offset_s", "final_schedule_offset_s",
                "qp_fallbacks", "slack_active_steps", "qp_iterations_max", "steps")
+
+
+@dataclass(frozen=True)
+class MetricsParams:
+    """How a run is scored (config ``[metrics]``; a vehicle may override it in ``[vehicles.metrics]``).
+
+    steady_state_after_s: the steady-state window starts this long after reach_time_s.
+    encounter_window_s: a tick up to this long after an obstacle row was on is part of that encounter.
+    max_tracking_error_m: the tracking bound of the verdict (mission.verdict): max_error_quiet_m above it fails.
+    Defaults: the steady state 3 s after reach (the linear surface's c = 1.5 1/s leaves exp(-4.5) ~ 1 % of the error
+    at reach), encounters 3 s past the last row on (the SMC's recovery after an avoidance, with control.rejoin).
+    """
+
+    steady_state_after_s: float = 3.0
+    encounter_window_s: float = 3.0
+    max_tracking_error_m: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("steady_state_after_s", "encounter_window_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"MetricsParams.{name} must be finite and >= 0, got {v!r}")
+        if not (math.isfinite(self.max_tracking_error_m) and self.max_tracking_error_m > 0):
+            raise ValueError(f"MetricsParams.max_tracking_error_m must be finite and > 0, got {self.max_tracking_error_m!r}")
 
 
 def _num(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
-def compute_metrics(*, t_s: ArrayLike, e1: ArrayLike, S: ArrayLike, lambda_: float, barrier_active: ArrayLike,
+def _rms_max(err: np.ndarray, sel: np.ndarray) -> tuple[float | None, float | None]:
+    sel = sel & np.isfinite(err)
+    if not sel.any():
+        return None, None
+    return _num(float(np.sqrt(np.mean(err[sel] ** 2)))), _num(float(err[sel].max()))
+
+
+def encounter_mask(t: np.ndarray, on: np.ndarray, window_s: float) -> tuple[np.ndarray, int]:
+    """(ticks inside an encounter: a row on now or within window_s before; the number of encounters)."""
+    T = t.size
+    inside = np.zeros(T, bool)
+    idx = np.flatnonzero(on)
+    if not idx.size:
+        return inside, 0
+    last_on = np.full(T, -np.inf)
+    last_on[idx] = t[idx]
+    last_on = np.maximum.accumulate(last_on)
+    inside = t - last_on <= window_s + 1e-9
+    gaps = np.diff(t[idx])
+    return inside, int(1 + np.count_nonzero(gaps > window_s + 1e-9))
+
+
+def compute_metrics(*, t_s: ArrayLike, e1: ArrayLike, S: ArrayLike, lambda_: float, obstacle_on: ArrayLike,
                     clearance: ArrayLike | None = None, h: ArrayLike | None = None,
                     fallback: ArrayLike | None = None, slack_active: ArrayLike | None = None,
-                    iterations: ArrayLike | None = None) -> dict[str, Any]:
-    """metrics.json from per-tick arrays: t (T,), e1 and S (T, 2), barrier_active (T,), clearance and h (T, M)
-    (NaN = obstacle absent), fallback / slack_active (T,) bool, iterations (T,) int."""
+                    iterations: ArrayLike | None = None, fence_clearance: ArrayLike | None = None,
+                    schedule_offset: ArrayLike | None = None, rejoin_state: ArrayLike | None = None,
+                    suspended: ArrayLike | None = None, params: MetricsParams | None = None) -> dict[str, Any]:
+    """metrics.json from per-tick arrays: t (T,), e1 and S (T, 2), obstacle_on (T,) (an obstacle row on),
+    clearance and h (T, M) (NaN = obstacle absent), fallback / slack_active (T,) bool, iterations (T,) int,
+    fence_clearance (T,) (+inf / NaN: no fence), schedule_offset and rejoin_state (T,) (control.rejoin),
+    suspended (T,) bool: the watchdog's brake or hold went out instead of the controller's input."""
+    prm = params or MetricsParams()
     t = np.asarray(t_s, float).reshape(-1)
     T = t.size
     e1 = np.asarray(e1, float).reshape(T, 2)
     S = np.asarray(S, float).reshape(T, 2)
-    barrier = np.asarray(barrier_active, bool).reshape(T)
+    on = np.asarray(obstacle_on, bool).reshape(T)
     err = np.linalg.norm(e1, axis=1)
-    reached = np.flatnonzero(np.max(np.abs(S), axis=1) <= lambda_)
+    in_layer = np.max(np.abs(S), axis=1) <= lambda_
+    reached = np.flatnonzero(in_layer)
     reach_k = int(reached[0]) if reached.size else None
-    if reach_k is not None:
-        sel = (np.arange(T) >= reach_k) & ~barrier & np.isfinite(err)
-    else:
-        sel = np.zeros(T, bool)
-    out: dict[str, Any] = {
-        "rmse_m": _num(float(np.sqrt(np.mean(err[sel] ** 2)))) if sel.any() else None,
-        "max_error_m": _num(float(err[sel].max())) if sel.any() else None,
-        "rmse_all_m": _num(float(np.sqrt(np.nanmean(err ** 2)))) if T else None,
-        "reach_time_s": float(t[reach_k] - t[0]) if reach_k is not None else None,
-        "min_clearance_m": None,
-        "min_h": None,
-        "collisions": 0,
-    }
+    live = ~np.asarray(suspended, bool).reshape(T) if suspended is not None else np.ones(T, bool)
+    ss = np.zeros(T, bool)
+    idx = np.flatnonzero(live)
+    # segments of live ticks (index runs), split at gaps in time
+    cuts = np.flatnonzero((np.diff(idx) > 1) | (np.diff(t[idx]) > SEGMENT_GAP_S)) + 1 if idx.size else np.zeros(0, int)
+    for seg in np.split(idx, cuts) if idx.size else []:
+        r = np.flatnonzero(in_layer[seg])
+        if r.size:
+            k = seg[int(r[0])]
+            rest = seg[seg >= k]
+            ss[rest] = t[rest] >= t[k] + prm.steady_state_after_s - 1e-9
+    inside, n_enc = encounter_mask(t, on, prm.encounter_window_s)
+    quiet = ss & ~inside
+    out: dict[str, Any] = {k: None for k in METRIC_KEYS}
+    out["reach_time_s"] = float(t[reach_k] - t[0]) if reach_k is not None else None
+    out["rmse_all_m"] = _num(float(np.sqrt(np.nanmean(err ** 2)))) if T and np.isfinite(err).any() else None
+    out["rmse_ss_m"], out["max_error_ss_m"] = _rms_max(err, ss)
+    out["rmse_quiet_m"], out["max_error_quiet_m"] = _rms_max(err, quiet)
+    out["quiet_fraction"] = float(np.count_nonzero(quiet & np.isfinite(err)) / T) if T else 0.0
+    out["encounters"], out["encounter_ticks"] = n_enc, int(np.count_nonzero(on))
+    out["collisions"] = 0
     if clearance is not None:
         c = np.asarray(clearance, float).reshape(T, -1)
         if c.size and np.isfinite(c).any():
@@ -75,6 +161,22 @@ def compute_metrics(*, t_s: ArrayLike, e1: ArrayLike, S: ArrayLike, lambda_: flo
         hv = np.asarray(h, float).reshape(T, -1)
         finite = hv[np.isfinite(hv)]
         out["min_h"] = float(finite.min()) if finite.size else None
+    out["fence_exits"] = 0
+    if fence_clearance is not None:
+        fc = np.asarray(fence_clearance, float).reshape(T)
+        fc = fc[np.isfinite(fc)]
+        if fc.size:
+            out["min_fence_clearance_m"] = float(fc.min())
+            out["fence_exits"] = int(np.count_nonzero(fc < 0.0))
+    out["rejoins"] = 0
+    if rejoin_state is not None and T:
+        st = np.nan_to_num(np.asarray(rejoin_state, float).reshape(T))
+        out["rejoins"] = int(np.count_nonzero((st[1:] == 1) & (st[:-1] != 1)) + (1 if st[0] == 1 else 0))
+    if schedule_offset is not None and T:
+        off = np.asarray(schedule_offset, float).reshape(T)
+        fin = off[np.isfinite(off)]
+        out["max_schedule_offset_s"] = float(np.abs(fin).max()) if fin.size else None
+        out["final_schedule_offset_s"] = _num(float(off[-1])) if np.isfinite(off[-1]) else None
     out["qp_fallbacks"] = int(np.count_nonzero(np.asarray(fallback, bool))) if fallback is not None else 0
     out["slack_active_steps"] = int(np.count_nonzero(np.asarray(slack_active, bool))) if slack_active is not None else 0
     it = np.asarray(iterations, np.int64) if iterations is not None else np.zeros(0, np.int64)
@@ -105,22 +207,37 @@ def obstacle_names(columns: Sequence[str]) -> list[str]:
             and c != "clearance_m"]
 
 
-def metrics_from_log(path: str | Path) -> dict[str, Any]:
+def metrics_from_log(path: str | Path, params: MetricsParams | None = None) -> dict[str, Any]:
     """metrics.json recomputed from a log.csv in the vehicle log schema (mission.flightlog.vehicle_layout:
-    t_s, e1_x_m, e1_y_m, S_x, S_y, lambda, barrier_active, clearance_<obs>_m, h_<obs>, fallback, slack_max,
-    qp_iterations)."""
-    return metrics_from_columns(read_log(path))
+    t_s, e1_x_m, e1_y_m, S_x, S_y, lambda, on_<obs>, clearance_<obs>_m, h_<obs>, fallback, slack_max,
+    qp_iterations, fence_clearance_m, ref_offset_s, rejoin_state)."""
+    return metrics_from_columns(read_log(path), params)
 
 
-def metrics_from_columns(c: Mapping[str, np.ndarray]) -> dict[str, Any]:
+def metrics_from_columns(c: Mapping[str, np.ndarray], params: MetricsParams | None = None) -> dict[str, Any]:
     """The same from a log already read (column name -> array)."""
     names = obstacle_names(list(c.keys()))
     T = c["t_s"].size
     clearance = np.stack([c[f"clearance_{n}_m"] for n in names], -1) if names else np.zeros((T, 0))
     h = np.stack([c[f"h_{n}"] for n in names], -1) if names else np.zeros((T, 0))
+    on = np.zeros(T, bool)
+    for n in names:
+        if f"on_{n}" in c:
+            on |= np.nan_to_num(np.asarray(c[f"on_{n}"], float)) > 0.5
     lam = float(c["lambda"][0]) if T else 1.0
     return compute_metrics(
         t_s=c["t_s"], e1=np.stack([c["e1_x_m"], c["e1_y_m"]], -1), S=np.stack([c["S_x"], c["S_y"]], -1),
-        lambda_=lam, barrier_active=c["barrier_active"] > 0.5, clearance=clearance if names else None,
+        lambda_=lam, obstacle_on=on, clearance=clearance if names else None,
         h=h if names else None, fallback=c["fallback"] > 0.5, slack_active=c["slack_max"] > 1e-6,
-        iterations=np.nan_to_num(c["qp_iterations"]).astype(np.int64))
+        iterations=np.nan_to_num(c["qp_iterations"]).astype(np.int64),
+        fence_clearance=c.get("fence_clearance_m"), schedule_offset=c.get("ref_offset_s"),
+        rejoin_state=c.get("rejoin_state"), suspended=watchdog_ticks(c), params=params)
+
+
+def watchdog_ticks(c: Mapping[str, np.ndarray]) -> np.ndarray | None:
+    """Ticks whose setpoint was the app's watchdog brake or hold (the ``failsafe`` text column of the app's log:
+    ``brake:...``, ``hold:...``, ``abort:...``), None for a log without that column (coneguard simulate)."""
+    fs = c.get("failsafe")
+    if fs is None:
+        return None
+    return np.array([str(x).startswith(("brake", "hold", "abort")) for x in fs], bool)

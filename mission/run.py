@@ -9,8 +9,9 @@ PoseStamped CDR from zenoh-bridge-ros2dds on ``mocap/<body>/pose``).
 
 Before anything arms the mission is checked (`coneguard check`: reference feasibility, SMC gain,
 links, rates, watchdogs); a failing check refuses to fly unless ``--no-check``.
-Ctrl-C once: land / stop and disarm every vehicle, write everything. Exit 0 only if every vehicle
-completed with no collision.
+Ctrl-C once: land / stop and disarm every vehicle, write everything. The exit code follows the vehicles'
+verdicts (mission.verdict): 0 every vehicle completed, 1 one failed, 3 one was interrupted (the autopilot took
+control, or a stop request), 2 nothing flew.
 """
 
 from __future__ import annotations
@@ -109,12 +110,12 @@ def run(args: argparse.Namespace) -> int:
         return 2
     for v in result.vehicles:
         m = v.metrics
-        print(f"{v.name}: {'completed' if v.completed else 'NOT completed'}"
-              f"{' (' + v.error + ')' if v.error else ''} rmse_m={m.get('rmse_m')} "
+        print(f"{v.name}: {v.verdict}{': ' + '; '.join(v.verdict_reasons) if v.verdict_reasons else ''} "
+              f"rmse_ss_m={m.get('rmse_ss_m')} max_error_quiet_m={m.get('max_error_quiet_m')} "
               f"min_clearance_m={m.get('min_clearance_m')} collisions={m.get('collisions')} "
               f"qp_fallbacks={m.get('qp_fallbacks')} jitter_p99_us={v.stats.get('jitter_p99_us')}")
     print(f"run written to {result.run_dir}")
-    return 0 if result.ok else 1
+    return result.exit_code
 
 
 async def _main(cfg: MissionConfig, args: argparse.Namespace) -> Any:

@@ -14,6 +14,12 @@ Per vehicle (:class:`VehicleRunner`), four tasks in one TaskGroup:
 * ``telemetry``: follows the position stream (rate, mode and armed state for the status, also while no
   tick runs).
 
+Autopilot supervision (mission.supervision): from the confirmed OFFBOARD/GUIDED on, every tick checks that the
+autopilot still follows; when it does not (a pilot's mode switch, a failsafe, its geofence, a kill switch) the
+tick sends no tracking setpoint, the takeover is logged (``events.jsonl``, meta.json, metrics.json) and that
+vehicle's mission ends hands off (no land, hold or disarm: the operator or the autopilot has it), unless
+``supervision.resume_after_takeover`` lets the operator hand it back.
+
 The clock is injected (:class:`mission.timing.Clock`); it must be the clock the link stamps its
 telemetry with (``time.monotonic`` for the real links, the loop's time for the perfect autopilot). A stop
 request (Ctrl-C) ends tracking and runs the normal land/stop/disarm path; the flight log is flushed every
@@ -39,6 +45,7 @@ from links.errors import CommandDenied, LinkError, LinkTimeout
 from links.vehicle_link import LandedState
 from mission.config import MissionConfig, VehicleConfig
 from mission.failsafe import FailsafeMonitor, FailsafeParams, FailsafeStatus
+from mission.supervision import AutopilotSupervisor, Takeover
 from mission.preflight import link_failure_message
 from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, FlightLog, vehicle_layout, write_meta
 from mission.observers import FlightLogObserver, Observer, StatePublisherObserver, StatusObserver, VehicleStatus
@@ -71,6 +78,11 @@ class VehicleResult:
     run_dir: Path
     metrics: dict[str, Any] = field(default_factory=dict)
     stats: dict[str, Any] = field(default_factory=dict)
+    takeovers: list[Takeover] = field(default_factory=list)  # the autopilot took control away (mission.supervision)
+    stopped: bool = False    # a stop request ended tracking early
+    finished: bool = False   # tracked for the whole run.duration_s
+    verdict: str = ""        # mission.verdict, set with the metrics
+    verdict_reasons: list[str] = field(default_factory=list)
 
 
 def _wait_any(*aws: Awaitable[Any]) -> Awaitable[None]:
@@ -107,6 +119,34 @@ def failsafe_params(v: VehicleConfig) -> FailsafeParams:
     f = v.failsafe
     return FailsafeParams(f.telemetry_timeout_s, f.link_timeout_s, f.track_max_age_s, f.qp_fallback_hold_s,
                           f.hold_mode_after_s, f.resume_after_link_loss)
+
+
+def supervisor_for(v: VehicleConfig) -> AutopilotSupervisor:
+    """The autopilot supervision of a vehicle, with its firmware's offboard and hold mode names."""
+    params = v.supervision_params()
+    if v.backend == "perfect":
+        return AutopilotSupervisor(params)  # sim.perfect_autopilot: OFFBOARD / HOLD
+    from links.mavlink.autopilots import autopilot_for, vehicle_class_of_kind
+
+    ap = autopilot_for(v.autopilot, vehicle_class_of_kind(v.kind))
+    return AutopilotSupervisor(params, offboard_mode=ap.offboard_mode.name, hold_mode=ap.hold_mode.name)
+
+
+def statustext_feed(link: Any, on_text: Callable[[float, str], None]) -> Callable[[], None]:
+    """Call ``on_text(t_recv_s, text)`` for every STATUSTEXT of this vehicle; returns a remover (a no-op for a
+    backend that reports none, e.g. MAVSDK here)."""
+    if hasattr(link, "add_statustext_handler"):  # sim.perfect_autopilot
+        return link.add_statustext_handler(on_text)
+    inner, sysid = getattr(link, "link", None), getattr(link, "sysid", None)
+    if inner is None or sysid is None or not hasattr(inner, "add_handler"):
+        return lambda: None
+
+    def handler(m: Any, t: float) -> None:
+        if m.get_type() == "STATUSTEXT" and m.get_srcSystem() == sysid:
+            text = m.text.decode("utf-8", "replace") if isinstance(m.text, (bytes, bytearray)) else str(m.text)
+            on_text(t, text.rstrip("\x00"))
+
+    return inner.add_handler(handler)
 
 
 def body_specs(cfg: MissionConfig) -> tuple[list[BodySpec], dict[str, str]]:
@@ -172,7 +212,9 @@ class VehicleRunner:
         n_ctrl = len(record_columns(self.model.state_names, self.rows))  # the row starts with the step's record
         self.step = ControlStep(self.model, vcfg.make_reference(), vcfg.smc_params(),
                                 vcfg.safety_params(cfg.run.control_rate_hz), vcfg.vehicle_limits(), vcfg.radius_m,
-                                self.rows, record=self.record.values[:n_ctrl], timer=time.perf_counter)
+                                self.rows, record=self.record.values[:n_ctrl], timer=time.perf_counter,
+                                rejoin=vcfg.rejoin_params(), geofence=vcfg.make_geofence())
+        self.supervisor = supervisor_for(vcfg)
         self.safety = self.step.safety
         self.monitor = FailsafeMonitor(failsafe_params(vcfg))
         self.counters: dict[str, int] = {"ticks": 0, "setpoints": 0, "tick_errors": 0, "send_errors": 0,
@@ -181,7 +223,8 @@ class VehicleRunner:
         self.tick = VehicleTick(link=link, adapter=self.adapter, step=self.step, hub=hub, rows=self.rows,
                                 monitor=self.monitor, record=self.record, robot_radius_m=vcfg.radius_m,
                                 sensing_radius_m=self.safety.params.sensing_radius_m, counters=self.counters,
-                                clock_now=self.clock.now, vertical=vertical_mode(vcfg), height_m=vcfg.height_m)
+                                clock_now=self.clock.now, vertical=vertical_mode(vcfg), height_m=vcfg.height_m,
+                                supervisor=self.supervisor)
         self.status = VehicleStatus(vcfg.name, vcfg.kind, vcfg.autopilot, duration_s=cfg.run.duration_s)
         self.plan = TickPlan()
         self.observers: list[Observer] = [StatusObserver(self.status, self.counters)]
@@ -201,6 +244,9 @@ class VehicleRunner:
         self._abort = asyncio.Event()
         self._streaming = asyncio.Event()
         self._ref_started = asyncio.Event()
+        self._takeover = asyncio.Event()  # the autopilot took control away (set by the control loop)
+        self._resumed = asyncio.Event()   # ... and the operator handed it back (resume_after_takeover)
+        self.stopped = self.finished = False
         self._mode_in_hold = False
         self._tel_times: deque[float] = deque()  # position arrivals of the last second (telemetry rate)
 
@@ -226,6 +272,7 @@ class VehicleRunner:
         self.track_log = FlightLog(self.run_dir / TRACK_LOG_NAME, cols, fsync=self.cfg.app.log_fsync)
         self.observers.insert(0, FlightLogObserver(self.log, self.track_log))
         self._write_meta()
+        unfeed = statustext_feed(self.link, self.supervisor.statustext)
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self._sequence_guarded(), name=f"{self.v.name}.sequence")
@@ -235,13 +282,15 @@ class VehicleRunner:
         except* Exception as eg:  # a bug in a task: record it, the vehicle's mission failed
             self.error = self.error or "; ".join(f"{type(e).__name__}: {e}" for e in eg.exceptions)
         finally:
+            unfeed()
             for lg in (self.log, self.track_log):
                 if lg is not None:
                     lg.close()
             self.status.done = True
             self.status.error = self.error
             self._write_meta()
-        return VehicleResult(self.v.name, self.completed, self.error, self.phase, self.run_dir, {}, self.stats())
+        return VehicleResult(self.v.name, self.completed, self.error, self.phase, self.run_dir, {}, self.stats(),
+                             list(self.supervisor.takeovers), self.stopped, self.finished)
 
     def stats(self) -> dict[str, Any]:
         j50, j99 = self.jitter.percentiles()
@@ -254,6 +303,7 @@ class VehicleRunner:
             "sample_to_setpoint_p50_us": _us(l50), "sample_to_setpoint_p99_us": _us(l99),
             "failsafe_counts": dict(self.monitor.counts),
             "completed": self.completed, "error": self.error, "phase": self.phase,
+            "takeovers": [t.as_dict() for t in self.supervisor.takeovers],
         }
 
     def _write_meta(self) -> None:
@@ -325,16 +375,41 @@ class VehicleRunner:
         # the reference clock starts at the first tracking tick's deadline (t_s = 0 there, on the tick grid)
         self._set_phase("track")
         self._streaming.set()
-        await _wait_any(self._ref_started.wait(), self.stop.wait(), self._abort.wait())
+        await _wait_any(self._ref_started.wait(), self.stop.wait(), self._abort.wait(), self._takeover.wait())
         if self._ref_started.is_set():
-            await _wait_any(self.clock.sleep_until(self.plan.t_ref0 + self.cfg.run.duration_s), self.stop.wait(),
-                            self._abort.wait())
-        finished = not self.stop.is_set() and not self._abort.is_set()
+            await self._track_until(self.plan.t_ref0 + self.cfg.run.duration_s)
+        finished = not self.stop.is_set() and not self._abort.is_set() and not self.supervisor.takeovers
+        self.stopped, self.finished = self.stop.is_set(), finished
+        if self.supervisor.taken:  # hands off: the operator or the autopilot has the vehicle
+            self._streaming.clear()
+            self._set_phase("interrupted")
+            return
         await self._safe_stop()
         if self._abort.is_set() and not self.error:
             self.error = f"aborted by failsafe: {self.fs.reason}"
+        self.finished = finished = finished and not self.supervisor.takeovers  # none during the hover / stop
         self.completed = finished and not self.error
-        self._set_phase("done" if self.completed else ("stopped" if self.stop.is_set() else "aborted"))
+        self._set_phase("done" if self.completed else "stopped" if self.stop.is_set() else
+                        "interrupted" if self.supervisor.takeovers else "aborted")
+
+    async def _track_until(self, end_s: float) -> None:
+        """Track until end_s, a stop request or a failsafe abort; a takeover ends it unless a resume is allowed,
+        then the vehicle waits (brake setpoints, phase 'interrupted') for the operator to hand it back."""
+        while True:
+            await _wait_any(self.clock.sleep_until(end_s), self.stop.wait(), self._abort.wait(), self._takeover.wait())
+            if not self._takeover.is_set() or self.stop.is_set() or self._abort.is_set() or self.clock.now() >= end_s:
+                return
+            self._set_phase("interrupted")
+            if not self.supervisor.params.resume_after_takeover:
+                return
+            await _wait_any(self.clock.sleep_until(end_s), self.stop.wait(), self._abort.wait(), self._resumed.wait())
+            if not self._resumed.is_set():
+                return
+            self._takeover.clear()
+            self._resumed.clear()
+            self.adapter.reset(self.link.telemetry())
+            self.step.rejoin.encounter(self.clock.now() - self.plan.t_ref0)  # may bridge back to the path
+            self._set_phase("track")
 
     async def _interruptible(self, aw: Awaitable[Any], timeout_s: float) -> None:
         task = asyncio.ensure_future(asyncio.wait_for(aw, timeout_s))
@@ -367,20 +442,28 @@ class VehicleRunner:
             await self._sleep(0.02)
 
     async def _enter_offboard(self) -> None:
+        if self.supervisor.taken:
+            raise MissionError("the autopilot took control away: the app does not ask for OFFBOARD/GUIDED again")
         await asyncio.wait_for(self.link.start_offboard(), ACTION_TIMEOUT_S + 1.0)
         self.counters["offboard_entries"] += 1
         self._mode_in_hold = False
+        self.supervisor.hold_requested(False)
+        self.supervisor.engage(self.clock.now())
 
     async def _safe_stop(self) -> None:
         """End of the mission or a failure: brake, land (quadrotor) / stop and hold (rovers), disarm."""
         app = self.cfg.app
         link = self.link
         tel = link.telemetry()
-        if not tel.armed:
+        if not tel.armed or self.supervisor.taken:  # disarmed, or hands off after a takeover
             self._streaming.clear()
             return
         if self.v.kind == "quadrotor":
             await self._hover_until_clear()
+            if self.supervisor.taken:
+                self._streaming.clear()
+                return
+            self.supervisor.release()  # the app itself leaves the offboard mode now
             self._set_phase("land")
             self._streaming.clear()
             with contextlib.suppress(Exception):
@@ -401,6 +484,9 @@ class VehicleRunner:
                     break
                 await self._sleep(0.02)
             self._streaming.clear()
+            if self.supervisor.taken:
+                return
+            self.supervisor.release()
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(link.hold(), ACTION_TIMEOUT_S + 1.0)
         self._set_phase("disarm")
@@ -428,7 +514,8 @@ class VehicleRunner:
         self._streaming.set()
         start = self.clock.now()
         self.tick.last_on_s = max(self.tick.last_on_s, start)
-        while self.clock.now() - start < max_s and self.fs.action == "track" and not self._second_stop():
+        while (self.clock.now() - start < max_s and self.fs.action == "track" and not self._second_stop()
+               and not self.supervisor.taken):
             if self.clock.now() - self.tick.last_on_s >= clear_s:
                 break
             await self._sleep(0.05)
@@ -466,6 +553,16 @@ class VehicleRunner:
                 continue
             if self.tick.fs.action == "abort":
                 self._abort.set()
+            sup = self.tick.sup
+            if sup.link_loss_hold and not self._mode_in_hold:
+                self._mode_in_hold = True  # the autopilot's offboard-loss failsafe held it: as if the app had asked
+                self.supervisor.hold_requested(True)
+                self.counters["link_loss_holds"] = self.counters.get("link_loss_holds", 0) + 1
+            if sup.new is not None:
+                self._on_takeover(sup.new)
+            elif sup.resume:
+                self._resumed.set()
+                self._log_event({"event": "resumed", "t_mono_s": self.clock.now()})
             self.jitter.add(tick.jitter_s)
             self.compute.add(self.tick.compute_s)
             if math.isfinite(self.tick.latency_s):
@@ -481,19 +578,35 @@ class VehicleRunner:
                 except Exception:  # noqa: BLE001
                     self.counters["observer_errors"] += 1
 
+    def _on_takeover(self, tk: Takeover) -> None:
+        """The tick saw the autopilot take control away: log it, end (or suspend) tracking."""
+        self.counters["takeovers"] = self.counters.get("takeovers", 0) + 1
+        self.status.failsafe = f"takeover: {tk.what}"
+        self._log_event({"event": "takeover", **tk.as_dict()})
+        self._takeover.set()
+
+    def _log_event(self, doc: dict[str, Any]) -> None:
+        """One JSON line in the vehicle's events.jsonl (flushed; never raises)."""
+        import json
+
+        with contextlib.suppress(OSError, TypeError, ValueError):
+            with open(self.run_dir / "events.jsonl", "a", encoding="utf-8") as fh:
+                fh.write(json.dumps(doc, default=str, allow_nan=False) + "\n")
+
     # ------------------------------------------------------------------ watchdog and telemetry
     async def _watchdog(self) -> None:
         """Slow failsafe actions, outside the tick: HOLD after a lasting loss, OFFBOARD again on resume."""
         period = self.period_s
         while not self._done.is_set():
             await self._sleep(period)
-            if self.phase != "track":
+            if self.phase != "track" or self.supervisor.taken:
                 continue
             fs = self.fs
             try:
                 if fs.action == "hold" and not self._mode_in_hold:
                     self.counters["holds"] += 1
                     self._mode_in_hold = True
+                    self.supervisor.hold_requested(True)
                     await asyncio.wait_for(self.link.hold(), ACTION_TIMEOUT_S)
                 elif fs.action in ("track", "brake") and self._mode_in_hold and not fs.latched_abort:
                     if self.link.telemetry().has_position:

@@ -41,8 +41,8 @@ from control.models import PlanarModel
 from control.step import SLACK_TOL, ControlStep, record_columns
 from links.pose_codec import PoseSample
 from mission.config import MissionConfig, MocapConfig, RunConfig, VehicleConfig, load_config
-from mission.metrics import compute_metrics
-from mission.tracks import BodySpec, ObstacleHub
+from mission.metrics import MetricsParams, compute_metrics
+from mission.tracks import PARK_DISTANCE_M, VERTICAL_MARGIN_M, BodySpec, ObstacleHub, intervals_overlap, vertical_interval
 from sim.physics import Disturbance, SinusoidDisturbance
 from sim.plant import Plant, substeps
 from sim.scripted import ObstacleMotion, motion_states
@@ -63,6 +63,11 @@ class ObstacleTruth:
     radius_m: float
     motion: ObstacleMotion
     estimator: str = "auto"    # auto | constant_velocity | circle | truth
+    height_m: float = math.inf  # vertical extent (inf: a column at every height)
+    vertical: str = "ground"    # ground: z in [0, height_m]; measured: z +- height_m / 2 (scripted z = 0)
+
+    def z_interval(self) -> tuple[float, float]:
+        return vertical_interval(self.vertical, self.height_m, 0.0)
 
 
 @dataclass(frozen=True)
@@ -104,6 +109,8 @@ class SimResult:
     obs_v: Array              # (B, T, M, 2) true obstacle velocities at the tick
     obs_est_p: Array          # (B, T, M, 2) estimated obstacle positions used by the filter
     d_max: Array              # (B, T) max over the tick's physics steps of ||d||_inf (check of the bound)
+    fence_clearance: Array | None = None   # (B, T) min over [t, t + dt) of the true distance to the fence
+    vertical_clear: NDArray[np.bool_] | None = None  # (B, M) obstacle above / below the vehicle: no row, not scored
 
     def col(self, name: str) -> Array:
         """(B, T) view of one record column."""
@@ -209,13 +216,26 @@ class SimResult:
         c = np.where(np.isnan(self.clearance), np.inf, self.clearance)
         return c.min(axis=-1)
 
-    def metrics(self, episode: int = 0) -> dict[str, Any]:
-        """metrics.json of one episode (see mission.metrics)."""
+    def metrics(self, episode: int = 0, params: MetricsParams | None = None) -> dict[str, Any]:
+        """metrics.json of one episode (see mission.metrics), scored on the truth (true position and clearance,
+        the fence distance of the true disk at every physics step)."""
         b = episode
         return compute_metrics(
             t_s=self.t, e1=self.e1_true[b], S=self.S[b], lambda_=self.lambda_,
-            barrier_active=self.barrier_active[b], clearance=self.clearance[b], h=self.h[b],
-            fallback=self.fallback[b], slack_active=self.slack_max[b] > SLACK_TOL, iterations=self.iterations[b])
+            obstacle_on=self.on[b].any(axis=-1) if self.on.shape[-1] else np.zeros(self.t.size, bool),
+            clearance=self.clearance[b], h=self.h[b],
+            fallback=self.fallback[b], slack_active=self.slack_max[b] > SLACK_TOL, iterations=self.iterations[b],
+            fence_clearance=None if self.fence_clearance is None else self.fence_clearance[b],
+            schedule_offset=self.col("ref_offset_s")[b], rejoin_state=self.col("rejoin_state")[b], params=params)
+
+    def verdict(self, episode: int = 0, params: MetricsParams | None = None) -> dict[str, Any]:
+        """metrics.json of one episode with its verdict (mission.verdict; a simulation runs to its end)."""
+        from mission.verdict import decide
+
+        prm = params or MetricsParams()
+        m = self.metrics(episode, prm)
+        m["verdict"], m["verdict_reasons"] = decide(m, max_tracking_error_m=prm.max_tracking_error_m)
+        return m
 
 
 # --------------------------------------------------------------------------------------------------
@@ -241,15 +261,23 @@ class EpisodeObstacles:
     through mission.tracks.ObstacleHub fed with mocap samples (one tracker per body, the same refits and
     query-time extrapolation), the ``estimator = "truth"`` ones from their scripted motion."""
 
-    def __init__(self, obstacles: Sequence[ObstacleTruth], meas_std_m: float) -> None:
+    def __init__(self, obstacles: Sequence[ObstacleTruth], meas_std_m: float,
+                 z_interval_m: tuple[float, float] | None = None, vertical_margin_m: float = VERTICAL_MARGIN_M) -> None:
         self.obstacles = tuple(obstacles)
         self.names = tuple(o.name for o in obstacles)
         self.radius = np.array([o.radius_m for o in obstacles], float)
         est = [o for o in obstacles if o.estimator != "truth"]
         self.truth_rows = [j for j, o in enumerate(obstacles) if o.estimator == "truth"]
-        self.hub = ObstacleHub([BodySpec(o.name, o.radius_m, o.estimator) for o in est],
-                               meas_std_m=max(meas_std_m, HUB_MIN_MEAS_STD_M)) if est else None
+        self.hub = ObstacleHub([BodySpec(o.name, o.radius_m, o.estimator, height_m=o.height_m,
+                                         vertical=o.vertical) for o in est],  # type: ignore[arg-type]
+                               meas_std_m=max(meas_std_m, HUB_MIN_MEAS_STD_M),
+                               vertical_margin_m=vertical_margin_m) if est else None
         self.est_names = tuple(o.name for o in est)
+        self.z_interval = z_interval_m
+        # the vehicle's own z interval against each body's (scripted bodies stay at z = 0): which are no rows
+        self.vertical_clear = np.array([z_interval_m is not None and
+                                        not intervals_overlap(o.z_interval(), z_interval_m, vertical_margin_m)
+                                        for o in obstacles], bool)
 
     def feed(self, j: int, t_s: float, p: Array) -> None:
         """A mocap sample of obstacle j (local receive time = its stamp: no transport in a simulation)."""
@@ -260,12 +288,16 @@ class EpisodeObstacles:
         if not self.names:
             return ObstacleSet.empty()
         if not self.truth_rows:
-            return self.hub.for_vehicle(self.names, t_s, p_self).obstacles  # type: ignore[union-attr]
+            return self.hub.for_vehicle(self.names, t_s, p_self, self.z_interval).obstacles  # type: ignore[union-attr]
         p, v, a = truth_p.copy(), truth_v.copy(), truth_a.copy()
         if self.hub is not None:
-            vo = self.hub.for_vehicle(self.est_names, t_s, p_self).obstacles
+            vo = self.hub.for_vehicle(self.est_names, t_s, p_self, self.z_interval).obstacles
             rows = [j for j in range(len(self.names)) if j not in self.truth_rows]
             p[rows], v[rows], a[rows] = vo.p, vo.v, vo.a
+        for j in self.truth_rows:  # a vertically clear truth row is parked like the hub parks its bodies
+            if self.vertical_clear[j]:
+                p[j] = np.asarray(p_self, float)[:2] + PARK_DISTANCE_M + 10.0 * j
+                v[j] = a[j] = 0.0
         return ObstacleSet(p, v, a, self.radius)
 
 
@@ -275,18 +307,41 @@ class EpisodeObstacles:
 
 def make_step(vehicle: VehicleConfig, run: RunConfig, obstacle_names: Sequence[str], *, model: PlanarModel | None = None,
               reference: Any = None, timer: Any = None, record: Array | None = None) -> ControlStep:
-    """The control step of a vehicle (the one the mission app builds for it too)."""
+    """The control step of a vehicle (the one the mission app builds for it too): its controller, filter (with
+    its geofence) and rejoin."""
     model = model if model is not None else vehicle.make_model()
     reference = reference if reference is not None else vehicle.make_reference()
     return ControlStep(model, reference, vehicle.smc_params(), vehicle.safety_params(run.control_rate_hz),
-                       vehicle.vehicle_limits(), vehicle.radius_m, obstacle_names, record=record, timer=timer)
+                       vehicle.vehicle_limits(), vehicle.radius_m, obstacle_names, record=record, timer=timer,
+                       rejoin=vehicle.rejoin_params(), geofence=vehicle.make_geofence())
+
+
+def vehicle_z_interval(vehicle: VehicleConfig) -> tuple[float, float] | None:
+    """The vehicle's own vertical interval in the simulation (the quadrotor around altitude_m, rovers from the
+    ground); None without a height (every obstacle is a row)."""
+    if vehicle.height_m is None:
+        return None
+    return vertical_interval("measured" if vehicle.kind == "quadrotor" else "ground", vehicle.height_m,
+                             vehicle.altitude_m if vehicle.kind == "quadrotor" else 0.0)
+
+
+def fence_clearance_of(fence: Any, p: Array, radius_m: float) -> Array:
+    """control.geofence.Geofence.clearance vectorized over points p (..., 2)."""
+    ki, ko, off = fence.halfplanes()
+    best = np.full(p.shape[:-1], np.inf)
+    if ki.shape[0]:
+        best = np.min(ki[:, 2] - p @ ki[:, :2].T, axis=-1)
+    for q in range(len(off) - 1):
+        e = ko[off[q]:off[q + 1]]
+        best = np.minimum(best, np.max(p @ e[:, :2].T - e[:, 2], axis=-1))
+    return best - radius_m
 
 
 def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Episode], *,
                    duration_s: float | None = None, mocap: MocapConfig | None = None,
                    disturbance: Disturbance | None = None, seed: int | None = None,
-                   model: PlanarModel | None = None, reference: Any = None, safety_filter: bool = True
-                   ) -> SimResult:
+                   model: PlanarModel | None = None, reference: Any = None, safety_filter: bool = True,
+                   vertical_margin_m: float = VERTICAL_MARGIN_M) -> SimResult:
     """Run B = len(episodes) independent closed loops of one vehicle (a pure function of its inputs).
 
     Every tick of every episode is one :class:`control.step.ControlStep` call (the mission app's step),
@@ -334,7 +389,13 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
     C = len(columns)
     records = np.full((B, T, C), np.nan)
     status = np.full((B, T), "", dtype=object)
-    views = [EpisodeObstacles(ep.obstacles, mocap.position_noise_std_m) for ep in episodes]
+    z_self = vehicle_z_interval(vehicle)
+    views = [EpisodeObstacles(ep.obstacles, mocap.position_noise_std_m, z_self, vertical_margin_m) for ep in episodes]
+    vclear = np.zeros((B, M), bool)
+    for b, view in enumerate(views):
+        vclear[b, :len(view.vertical_clear)] = view.vertical_clear
+    fence = vehicle.make_geofence()
+    fence_clr = np.full((B, T), np.nan) if fence is not None else None
 
     # ground truth on the physics grid (clearance at every physics step) and the mocap grid
     t_phys = (np.arange(T * n_sub) + 1) * sub_dt                  # end of each physics step
@@ -363,6 +424,7 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
                   steer_sat)
     u_now = np.zeros((B, 2))
     positions = np.empty((n_sub, B, 2))
+    track_positions = bool(M) or fence is not None
     for k in range(T):
         tk = float(t[k])
         x = plant.x
@@ -397,17 +459,20 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
         if M:
             p_rel = tick_p[:, k] - model.position(x)[:, None, :]
             v_rel = tick_v[:, k] - model.velocity(x)[:, None, :]
-            h_true[:, k] = np.where(np.isnan(radius), np.nan, c3bf_value(np.nan_to_num(p_rel),
+            h_true[:, k] = np.where(np.isnan(radius) | vclear, np.nan, c3bf_value(np.nan_to_num(p_rel),
                                                                          np.nan_to_num(v_rel),
                                                                          np.nan_to_num(r_comb)))
         # --- physics: n_sub RK4 steps with u held, d evaluated at each step start
-        d_max[:, k] = plant.advance(u_now, tk, n_sub, positions if M else None)
+        d_max[:, k] = plant.advance(u_now, tk, n_sub, positions if track_positions else None)
+        if fence_clr is not None:
+            p_tick = np.concatenate([model.position(out_x[:, k])[None], positions])  # (1 + n_sub, B, 2)
+            fence_clr[:, k] = fence_clearance_of(fence, p_tick, vehicle.radius_m).min(axis=0)
         if M:
             # min over the tick's physics steps and its own start instant
             gap = np.linalg.norm(truth_phys_p[:, k * n_sub:(k + 1) * n_sub] - positions.transpose(1, 0, 2)[:, :, None, :],
                                  axis=-1).min(axis=1) - r_comb
             gap0 = np.linalg.norm(tick_p[:, k] - model.position(out_x[:, k])[:, None, :], axis=-1) - r_comb
-            clearance[:, k] = np.where(np.isnan(radius), np.nan, np.minimum(gap, gap0))
+            clearance[:, k] = np.where(np.isnan(radius) | vclear, np.nan, np.minimum(gap, gap0))
 
     names = tuple(tuple(ob.name for ob in ep.obstacles) for ep in episodes)
     return SimResult(
@@ -415,7 +480,7 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
         robot_radius_m=vehicle.radius_m, lambda_=float(vehicle.controller.lambda_),
         control_rate_hz=run.control_rate_hz, columns=columns, records=records, status=status.astype(str), t=t,
         x=out_x, e1_true=e1_true, h_true=h_true, clearance=clearance, obs_p=tick_p, obs_v=tick_v,
-        obs_est_p=obs_est, d_max=d_max)
+        obs_est_p=obs_est, d_max=d_max, fence_clearance=fence_clr, vertical_clear=vclear)
 
 
 def episode_from_config(cfg: MissionConfig, vehicle: VehicleConfig, model: PlanarModel | None = None,
@@ -427,7 +492,8 @@ def episode_from_config(cfg: MissionConfig, vehicle: VehicleConfig, model: Plana
         if ob.source != "scripted":
             raise ValueError(f"{cfg.source}: obstacle {ob.name!r} has source = {ob.source!r}: `coneguard simulate` "
                              "needs scripted obstacles")
-        obstacles.append(ObstacleTruth(ob.name, ob.radius_m, ob.make_motion(), ob.estimator))
+        obstacles.append(ObstacleTruth(ob.name, ob.radius_m, ob.make_motion(), ob.estimator,
+                                       ob.height_m if ob.height_m is not None else math.inf, ob.vertical))
     return Episode(vehicle.initial_state(model, reference), tuple(obstacles))
 
 
@@ -439,7 +505,8 @@ def run_case(cfg: MissionConfig, vehicle: int | str = 0, *, duration_s: float | 
     reference = veh.make_reference()
     ep = episode_from_config(cfg, veh, model, reference)
     return simulate_batch(veh, cfg.run, [ep], duration_s=duration_s, mocap=cfg.mocap, seed=seed, model=model,
-                          reference=reference, safety_filter=safety_filter)
+                          reference=reference, safety_filter=safety_filter,
+                          vertical_margin_m=cfg.tracks.vertical_margin_m)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -484,6 +551,8 @@ def log_rows(result: SimResult, episode: int = 0) -> tuple[Any, Array, list[list
     rows[:, ix("armed")] = 1.0
     rows[:, ix("yaw_rad")] = model.heading(x) if result.kind != "quadrotor" else np.nan
     rows[:, ix("sp_ax_mps2")], rows[:, ix("sp_ay_mps2")] = result.u[b, :, 0], result.u[b, :, 1]
+    if result.fence_clearance is not None:
+        rows[:, ix("fence_clearance_m")] = result.fence_clearance[b]
     cmin = result.min_clearance[b]
     rows[:, ix("clearance_m")] = np.where(np.isfinite(cmin), cmin, np.nan)
     nearest = [""] * T
@@ -511,12 +580,13 @@ def write_log(path: Path, result: SimResult, episode: int = 0) -> None:
         fh.write(b"".join(layout.encode(rows[k], texts[k]) for k in range(rows.shape[0])))
 
 
-def write_run(out_dir: Path, result: SimResult, *, plots: bool = True, extra: dict[str, Any] | None = None
-              ) -> dict[str, Any]:
-    """Write log.csv, metrics.json and (optionally) the plots of episode 0 into out_dir; returns the metrics."""
+def write_run(out_dir: Path, result: SimResult, *, plots: bool = True, extra: dict[str, Any] | None = None,
+              params: MetricsParams | None = None) -> dict[str, Any]:
+    """Write log.csv, metrics.json (with the verdict) and (optionally) the plots of episode 0 into out_dir;
+    returns the metrics."""
     out_dir.mkdir(parents=True, exist_ok=True)
     write_log(out_dir / "log.csv", result)
-    metrics = result.metrics(0)
+    metrics = result.verdict(0, params)
     doc = dict(metrics)
     if extra:
         doc["case"] = extra
@@ -555,13 +625,16 @@ def run(args: argparse.Namespace) -> int:
         case = {"file": str(args.case), "name": cfg.name, "vehicle": veh.name, "kind": veh.kind,
                 "duration_s": float(result.t.size / cfg.run.control_rate_hz),
                 "seed": cfg.run.seed if args.seed is None else args.seed}
-        summary[veh.name] = write_run(target, result, plots=not args.no_plots, extra=case)
+        summary[veh.name] = write_run(target, result, plots=not args.no_plots, extra=case, params=veh.metrics_params())
     if len(vehicles) > 1:
         (out / "metrics.json").write_text(json.dumps({"vehicles": summary}, indent=2, allow_nan=False) + "\n")
     for name, m in summary.items():
         fmt = lambda v: "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
-        print(f"{name}: rmse_m={fmt(m['rmse_m'])} max_error_m={fmt(m['max_error_m'])} "
-              f"reach_time_s={fmt(m['reach_time_s'])} min_clearance_m={fmt(m['min_clearance_m'])} "
-              f"collisions={m['collisions']} qp_fallbacks={m['qp_fallbacks']} steps={m['steps']}")
+        print(f"{name}: {m['verdict']}{': ' + '; '.join(m['verdict_reasons']) if m['verdict_reasons'] else ''} "
+              f"rmse_ss_m={fmt(m['rmse_ss_m'])} max_error_quiet_m={fmt(m['max_error_quiet_m'])} "
+              f"rmse_all_m={fmt(m['rmse_all_m'])} reach_time_s={fmt(m['reach_time_s'])} "
+              f"min_clearance_m={fmt(m['min_clearance_m'])} collisions={m['collisions']} "
+              f"min_fence_clearance_m={fmt(m['min_fence_clearance_m'])} rejoins={m['rejoins']} "
+              f"qp_fallbacks={m['qp_fallbacks']} steps={m['steps']}")
     print(f"wrote {out}")
     return 0

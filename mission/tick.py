@@ -34,8 +34,9 @@ from links.vehicle_link import (
     Telemetry,
     VelocitySetpoint,
 )
-from mission.failsafe import FailsafeMonitor, FailsafeStatus
+from mission.failsafe import LINK_LOST, TELEMETRY_STALE, FailsafeMonitor, FailsafeStatus
 from mission.flightlog import BodyColumns, RowLayout
+from mission.supervision import AutopilotSupervisor, SupervisionStatus
 from mission.timing import Tick
 from mission.tracks import ObstacleHub, VehicleObstacles, clearance_m, vertical_interval
 
@@ -101,7 +102,7 @@ class VehicleTick:
                  monitor: FailsafeMonitor, record: TickRecord, robot_radius_m: float, sensing_radius_m: float,
                  counters: dict[str, int], clock_now: Callable[[], float],
                  timer: Callable[[], float] = time.perf_counter, vertical: str = "ground",
-                 height_m: float | None = None) -> None:
+                 height_m: float | None = None, supervisor: AutopilotSupervisor | None = None) -> None:
         self.link, self.adapter, self.step, self.hub = link, adapter, step, hub
         self.rows = tuple(rows)
         self.monitor = monitor
@@ -113,6 +114,10 @@ class VehicleTick:
         self.now = clock_now
         self.timer = timer
         self.fs = FailsafeStatus("track", frozenset(), math.nan)
+        # autopilot supervision (mission.supervision): after a takeover no tracking setpoint goes out; brake
+        # setpoints only while a resume is allowed (PX4 takes the operator's OFFBOARD only with a live stream)
+        self.supervisor = supervisor
+        self.sup = SupervisionStatus("idle")
         self.last_on_s = -math.inf  # last tick with an obstacle closing in (hover before landing)
         self.latency_s = math.nan   # newest mocap sample arrival -> its setpoint sent (tracking ticks)
         self.compute_s = math.nan
@@ -195,9 +200,18 @@ class VehicleTick:
                                            track_ages_s=track_ages, untrusted_tracks=untrusted,
                                            qp_fallback=self._last_fallback and tracking)
         texts[TEXT_FAILSAFE] = fs.label
+        hands_off = False
+        if self.supervisor is not None:
+            self.sup = sup = self.supervisor.update(now, armed=tel.armed, mode=tel.mode,
+                                                    t_heartbeat_s=tel.t_heartbeat_mono_s,
+                                                    link_lost=LINK_LOST in fs.conditions,
+                                                    position_fresh=TELEMETRY_STALE not in fs.conditions)
+            hands_off = not sup.follows
+            if hands_off:
+                texts[TEXT_FAILSAFE] = f"takeover:{tel.mode if tel.armed else 'disarmed'}"
         sp: Setpoint
         res = None
-        if plan.controlled and x is not None and vo is not None:
+        if plan.controlled and x is not None and vo is not None and not hands_off:
             step = self.step
             step.keep = self.adapter.keep_indices
             t_ref = now - plan.t_ref0  # mission time (NaN before tracking started); the hover holds hold_ref
@@ -225,14 +239,18 @@ class VehicleTick:
         rec.tracking = tracking and res is not None
         rec.filtered = res is not None
         try:
-            self.link.send_setpoint(sp)
-            self.counters["setpoints"] += 1
-            self._last_sent_s = now
+            if hands_off and not self.supervisor.params.resume_after_takeover:  # type: ignore[union-attr]
+                texts[TEXT_SP_KIND] = "none"  # hands off: nothing goes out
+            else:
+                self.link.send_setpoint(sp)
+                self.counters["setpoints"] += 1
+                self._last_sent_s = now
         except (ValueError, OSError, LinkError) as exc:
             self.counters["send_errors"] += 1
             texts[TEXT_FAILSAFE] = (fs.label + " " if fs.label else "") + f"send_error:{type(exc).__name__}"
         vals[ix["sent_s"]] = self.now()
-        self._setpoint_columns(vals, texts, sp)
+        if texts[TEXT_SP_KIND] != "none":
+            self._setpoint_columns(vals, texts, sp)
         self.compute_s = compute = self.timer() - t_start
         vals[ix["compute_us"]] = compute * 1e6
         self.latency_s = math.nan

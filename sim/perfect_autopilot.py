@@ -91,6 +91,8 @@ class PerfectAutopilot:
         self.closed = False
         self.position_stream = True  # False: the position stops updating (its stamp ages), like a stream switched off
         self._frozen: Telemetry | None = None
+        self._text_handlers: list[Callable[[float, str], None]] = []
+        self.mode_changes: list[dict[str, Any]] = []  # every mode / armed change the app did not ask for (injected)
 
     # ------------------------------------------------------------------ physics
     def _state_at(self, t: float) -> tuple[float, np.ndarray]:
@@ -247,6 +249,29 @@ class PerfectAutopilot:
 
     async def close(self) -> None:
         self.closed = True
+
+    # ------------------------------------------------------------------ fault injection (tests)
+    def add_statustext_handler(self, handler: Callable[[float, str], None]) -> Callable[[], None]:
+        """Call ``handler(t, text)`` for every STATUSTEXT this autopilot emits; returns a remover."""
+        self._text_handlers.append(handler)
+        return lambda: self._text_handlers.remove(handler) if handler in self._text_handlers else None
+
+    def statustext(self, text: str) -> None:
+        now = self.world.now()
+        for h in list(self._text_handlers):
+            h(now, text)
+
+    def inject_mode(self, mode: str, reason: str = "", *, armed: bool | None = None) -> None:
+        """The autopilot changes mode (and / or disarms) on its own, like a pilot's switch or a failsafe: seen in
+        the next telemetry, announced by a STATUSTEXT ``reason``."""
+        self._reinput()
+        self.mode, self.offboard = mode, mode == "OFFBOARD"
+        if armed is not None:
+            self.armed = armed
+        self.mode_changes.append({"t_s": self.world.now(), "mode": mode, "armed": self.armed, "reason": reason})
+        self._reinput()
+        if reason:
+            self.statustext(reason)
 
 
 class PerfectWorld:

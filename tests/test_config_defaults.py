@@ -13,7 +13,10 @@ from control.models import Ackermann
 from control.safety import SafetyParams
 from control.smc import SMCParams
 from mission import config as C
+from control.rejoin import RejoinParams
 from mission.failsafe import FailsafeParams
+from mission.metrics import MetricsParams
+from mission.supervision import SupervisionParams
 from mission.vehicles.base import AdapterParams
 
 #: (schema section, the class it converts to, that class's fields deliberately not in the schema)
@@ -25,6 +28,9 @@ PAIRS = [
     (C.TerminalControllerConfig, SMCParams, set()),
     (C.FailsafeConfig, FailsafeParams, set()),
     (C.InnerLoopConfig, AdapterParams, {"limits", "altitude_m", "period_s", "per_axis_accel"}),
+    (C.RejoinConfig, RejoinParams, set()),
+    (C.MetricsConfig, MetricsParams, set()),
+    (C.SupervisionConfig, SupervisionParams, set()),
 ]
 
 

@@ -1,9 +1,10 @@
-"""The case studies of examples/*.toml meet issue 2's numbers, at their full configured duration and seed.
+"""The case studies of examples/*.toml meet the paper-case numbers, at their full configured duration and seed.
 
-- Ackermann circle (paper parameters, d_bar = 0.2, no obstacle): rmse_m <= 0.01 and reach_time_s <= 1.5.
-- Drone circle, no obstacle: rmse_m <= 0.01. Time-scaled diff-drive Lissajous, no obstacle: rmse_m <= 0.02.
-- Every obstacle example: collisions = 0, min_clearance_m >= 0, rmse_m <= 0.02 over the barrier-free steps,
-  and the obstacle is on a genuine collision course (without the safety filter the disks overlap).
+- Ackermann circle (paper parameters, d_bar = 0.2, no obstacle): rmse_ss_m <= 0.01 and reach_time_s <= 1.5.
+- Drone circle, no obstacle: rmse_ss_m <= 0.01. Time-scaled diff-drive Lissajous, no obstacle: rmse_ss_m <= 0.02.
+- Every obstacle example: collisions = 0, min_clearance_m >= 0, rmse_quiet_m <= 0.02 (steady state, obstacle
+  encounters left out, nothing else), the verdict ``completed``, and the obstacle is on a genuine collision course
+  (without the safety filter the disks overlap).
 - The paper's own Lissajous is infeasible for its limits (`coneguard check` flags it); the others pass.
 """
 
@@ -19,9 +20,9 @@ from mission.simulate import run_case
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 NO_OBSTACLE = {
-    "ackermann_circle.toml": {"rmse_m": 0.01, "reach_time_s": 1.5},
-    "drone_circle.toml": {"rmse_m": 0.01},
-    "diffdrive_lissajous.toml": {"rmse_m": 0.02},
+    "ackermann_circle.toml": {"rmse_ss_m": 0.01, "reach_time_s": 1.5},
+    "drone_circle.toml": {"rmse_ss_m": 0.01},
+    "diffdrive_lissajous.toml": {"rmse_ss_m": 0.02},
 }
 WITH_OBSTACLE = ["ackermann_circle_obstacle.toml", "drone_circle_obstacle.toml", "diffdrive_lissajous_obstacle.toml"]
 CASE_FILES = sorted(set(NO_OBSTACLE) | set(WITH_OBSTACLE) | {"diffdrive_lissajous_paper.toml"})
@@ -39,9 +40,10 @@ def test_example_loads_and_is_a_simulation_case(name: str) -> None:
 @pytest.mark.parametrize("name", sorted(NO_OBSTACLE))
 def test_tracking_example_meets_the_numbers(name: str) -> None:
     cfg = load_config(EXAMPLES / name)
-    m = run_case(cfg).metrics()
+    m = run_case(cfg).verdict(0, cfg.vehicles[0].metrics_params())
     limits = NO_OBSTACLE[name]
-    assert m["rmse_m"] is not None and m["rmse_m"] <= limits["rmse_m"], m
+    assert m["rmse_ss_m"] is not None and m["rmse_ss_m"] <= limits["rmse_ss_m"], m
+    assert m["verdict"] == "completed", m
     if "reach_time_s" in limits:
         assert m["reach_time_s"] is not None and m["reach_time_s"] <= limits["reach_time_s"], m
     assert m["qp_fallbacks"] == 0 and m["collisions"] == 0, m
@@ -55,9 +57,10 @@ def test_obstacle_example_is_safe_and_tracking_recovers(name: str) -> None:
     unfiltered = run_case(cfg, safety_filter=False).metrics()
     assert unfiltered["collisions"] > 0 and unfiltered["min_clearance_m"] < 0.0, unfiltered  # a real conflict
     result = run_case(cfg)
-    m = result.metrics()
+    m = result.verdict(0, cfg.vehicles[0].metrics_params())
     assert m["collisions"] == 0 and m["min_clearance_m"] >= 0.0, m
-    assert m["rmse_m"] is not None and m["rmse_m"] <= 0.02, m
+    assert m["rmse_quiet_m"] is not None and m["rmse_quiet_m"] <= 0.02, m
+    assert m["verdict"] == "completed", m
     assert result.on[0].any() and result.correction[0].max() > 0.05  # the filter had to act
     # recovered: at the end of the run the robot is back on its reference
     tail = result.e1_true[0, -int(cfg.run.control_rate_hz):]

@@ -122,7 +122,9 @@ def test_infeasible_qp_falls_back_and_the_loop_keeps_its_rate(tmp_path: Path) ->
     data = read_flightlog(r.run_dir / "log.csv")
     fb = data["fallback"] > 0.5
     assert fb.any() and all(str(s).startswith("fallback") for s, f in zip(data["status"], fb) if f)
-    assert r.metrics["qp_fallbacks"] == int(fb.sum()) and r.completed and r.stats["tick_errors"] == 0
+    assert r.metrics["qp_fallbacks"] == int(fb.sum()) and r.finished and r.stats["tick_errors"] == 0
+    # the obstacle is too fast for 0.2 m/s^2: it hits, and the verdict says so (flown to the end, yet failed)
+    assert r.verdict == "failed" and any(x.startswith("collision") for x in r.verdict_reasons), r.verdict_reasons
     np.testing.assert_allclose(np.diff(data["t_mono_s"]), 0.02, atol=1e-6)  # virtual time: not one tick late
     u = np.stack([data["u_1"][fb], data["u_2"][fb]], -1)
     assert np.all(np.abs(u) <= 0.2 + 1e-6)  # what went out is inside the box: never the nominal

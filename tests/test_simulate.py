@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from mission.config import parse_config
-from mission.metrics import METRIC_KEYS, compute_metrics, metrics_from_log, read_log
+from mission.metrics import METRIC_KEYS, MetricsParams, compute_metrics, metrics_from_log, read_log
 from sim.physics import SquareDisturbance
 from sim.scripted import motion_states
 from mission.simulate import (Episode, ObstacleTruth, episode_from_config,
@@ -150,31 +150,58 @@ def test_episode_from_config_rejects_zenoh_obstacles() -> None:
 
 
 def test_compute_metrics_definitions() -> None:
-    t = np.arange(10) * 0.1
-    e1 = np.zeros((10, 2))
-    e1[:, 0] = [0.5, 0.3, 0.1, 0.04, 0.03, 0.9, 0.9, 0.02, 0.01, 0.0]
-    S = np.zeros((10, 2))
-    S[:, 1] = [1.0, 0.5, 0.2, 0.04, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-    barrier = np.zeros(10, bool)
-    barrier[5:7] = True
-    clearance = np.full((10, 2), np.nan)
-    clearance[:, 0] = [1, 1, 0.5, 0.2, -0.01, 0.1, 0.3, 1, 1, 1]
-    h = np.full((10, 2), np.nan)
-    h[:, 0] = [0.5, 0.2, 0.1, -np.inf, 0.0, 0.05, 0.2, 1, 1, 1]
-    m = compute_metrics(t_s=t, e1=e1, S=S, lambda_=0.05, barrier_active=barrier, clearance=clearance, h=h,
-                        fallback=np.eye(10, dtype=bool)[3], slack_active=np.eye(10, dtype=bool)[1] | np.eye(10, dtype=bool)[2],
-                        iterations=np.arange(10))
+    """Every window of mission.metrics on a hand-made 10 s log at 10 Hz: reach at 0.3 s, a steady-state window from
+    3.3 s, an obstacle row on at 5.0-5.1 s (the encounter lasts to 8.1 s with a 3 s window), a soft-barrier
+    correction elsewhere (which leaves nothing out), the watchdog braking at 9.0-9.4 s (a new segment)."""
+    t = np.arange(100) * 0.1
+    err = np.full(100, 0.01)
+    err[:3] = [0.5, 0.3, 0.1]
+    err[40] = 0.2           # in the steady state, no obstacle: counted by ss and quiet
+    err[50:52] = 0.9        # the encounter itself: ss only
+    err[70] = 0.6           # 2 s after the row went off: still the encounter (ss only)
+    err[85] = 0.3           # after the encounter window: quiet again
+    e1 = np.stack([err, np.zeros(100)], -1)
+    S = np.zeros((100, 2))
+    S[:3, 1] = [1.0, 0.5, 0.2]
+    S[90:95, 1] = 1.0       # braking: out of the layer (and not scored)
+    on = np.zeros(100, bool)
+    on[50:52] = True
+    suspended = np.zeros(100, bool)
+    suspended[90:95] = True
+    clearance = np.full((100, 2), np.nan)
+    clearance[:, 0] = 1.0
+    clearance[50, 0] = -0.01
+    h = np.full((100, 2), np.nan)
+    h[:, 0] = 1.0
+    h[50, 0], h[51, 0] = -np.inf, 0.0
+    fence = np.full(100, 0.4)
+    fence[20] = -0.02
+    offset = np.zeros(100)
+    offset[60:] = -0.7
+    state = np.zeros(100)
+    state[55:60] = 1
+    m = compute_metrics(t_s=t, e1=e1, S=S, lambda_=0.05, obstacle_on=on, clearance=clearance, h=h,
+                        fallback=np.eye(100, dtype=bool)[3], slack_active=np.eye(100, dtype=bool)[1] | np.eye(100, dtype=bool)[2],
+                        iterations=np.arange(100), fence_clearance=fence, schedule_offset=offset, rejoin_state=state,
+                        suspended=suspended, params=MetricsParams(steady_state_after_s=3.0, encounter_window_s=3.0))
     assert list(m) == list(METRIC_KEYS)
-    sel = np.array([0.04, 0.03, 0.02, 0.01, 0.0])  # from the reach step (k = 3) on, barrier steps 5, 6 excluded
     assert m["reach_time_s"] == pytest.approx(0.3)
-    assert m["rmse_m"] == pytest.approx(float(np.sqrt(np.mean(sel ** 2))))
-    assert m["max_error_m"] == pytest.approx(0.04)
-    assert m["rmse_all_m"] == pytest.approx(float(np.sqrt(np.mean(e1[:, 0] ** 2))))
+    assert m["rmse_all_m"] == pytest.approx(float(np.sqrt(np.mean(err ** 2))))
+    # steady state: 3.3 s .. 9.0 s (first segment) and nothing after the brake (9.5 s .. 9.9 s is < 3 s after its reach)
+    ss = (t >= 3.3 - 1e-9) & (t < 9.0 - 1e-9)
+    assert m["rmse_ss_m"] == pytest.approx(float(np.sqrt(np.mean(err[ss] ** 2)))) and m["max_error_ss_m"] == 0.9
+    quiet = ss & ~((t >= 5.0 - 1e-9) & (t <= 8.1 + 1e-9))
+    assert m["rmse_quiet_m"] == pytest.approx(float(np.sqrt(np.mean(err[quiet] ** 2))))
+    assert m["max_error_quiet_m"] == 0.3 and m["quiet_fraction"] == pytest.approx(quiet.sum() / 100)
+    assert (m["encounters"], m["encounter_ticks"]) == (1, 2)
     assert m["min_clearance_m"] == pytest.approx(-0.01) and m["collisions"] == 1
     assert m["min_h"] == 0.0  # finite values only; the -inf (inside the disk) is a collision
-    assert (m["qp_fallbacks"], m["slack_active_steps"], m["qp_iterations_max"], m["steps"]) == (1, 2, 9, 10)
-    never = compute_metrics(t_s=t, e1=e1, S=S + 1.0, lambda_=0.05, barrier_active=barrier)
-    assert never["reach_time_s"] is None and never["rmse_m"] is None and never["min_clearance_m"] is None
+    assert m["min_fence_clearance_m"] == pytest.approx(-0.02) and m["fence_exits"] == 1
+    assert (m["rejoins"], m["max_schedule_offset_s"], m["final_schedule_offset_s"]) == (1, 0.7, -0.7)
+    assert (m["qp_fallbacks"], m["slack_active_steps"], m["qp_iterations_max"], m["steps"]) == (1, 2, 99, 100)
+    never = compute_metrics(t_s=t, e1=e1, S=S + 1.0, lambda_=0.05, obstacle_on=np.zeros(100, bool))
+    assert never["reach_time_s"] is None and never["rmse_ss_m"] is None and never["rmse_quiet_m"] is None
+    assert never["min_clearance_m"] is None and never["min_fence_clearance_m"] is None
     json.dumps(never, allow_nan=False)
 
 
@@ -230,9 +257,10 @@ def test_cli_writes_log_metrics_and_plots(tmp_path: Path) -> None:
     out = tmp_path / "run"
     p = run_cli("simulate", str(case), "--out", str(out), "--duration", "2", "--seed", "9")
     assert p.returncode == 0, p.stderr
-    assert "q: rmse_m=" in p.stdout and str(out) in p.stdout
+    assert "q: completed rmse_ss_m=" in p.stdout and str(out) in p.stdout
     doc = json.loads((out / "metrics.json").read_text())
-    assert [k for k in doc if k != "case"] == list(METRIC_KEYS)
+    assert [k for k in doc if k != "case"] == [*METRIC_KEYS, "verdict", "verdict_reasons"]
+    assert doc["verdict"] == "completed" and doc["verdict_reasons"] == []
     assert doc["steps"] == 100 and doc["case"]["seed"] == 9 and doc["case"]["duration_s"] == 2.0
     # the log's columns are the contract plots and metrics read; recomputing the metrics from it agrees
     cols = read_log(out / "log.csv")
