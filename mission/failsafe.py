@@ -1,6 +1,6 @@
 """The app's watchdogs as one pure state machine: inputs are ages (seconds), the output is what to do.
 
-Conditions (DESIGN.md, "Safety behaviour"):
+Conditions (the README's "Safety behaviour" summarises them for users):
 
 * ``link_lost``: no HEARTBEAT from the vehicle for ``link_timeout_s``.
 * ``telemetry_stale``: no position for ``telemetry_timeout_s``.
