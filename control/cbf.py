@@ -3,7 +3,7 @@ soft actuator / model-regularity barriers (Eq. ``eq:constraint_generic``), as QP
 
 Pure numpy, ENU, SI units, vectorized over the N obstacles (no Python loop per obstacle).
 
-Relative coordinates (why they matter: hazard 1 of issue 2)
+Relative coordinates (why they matter: docs/method.md, erratum 1)
 -----------------------------------------------------------
 With a := p_obs - p and b := upsilon_obs - upsilon, the system (Eq. ``eqn: sys``) gives
 
@@ -25,7 +25,7 @@ Robust condition, one row per obstacle (Eq. ``eq:main_qp_tv``, first constraint)
 
     L_g h u >= -L_f h - L_t h - alpha(h) + ||L_g h||_1 d_bar,       alpha(h) = gamma h,
 
-the worst case of L_g h d over ||d||_inf <= d_bar (Hoelder), computed per row (hazard 2).
+the worst case of L_g h d over ||d||_inf <= d_bar (Hoelder), computed per row (docs/method.md, erratum 2).
 
 Other points where the paper is silent or inexact, and what is implemented:
 - ||b|| is not differentiable at b = 0 (robot moving with the obstacle): smoothed conservatively, see
@@ -34,7 +34,7 @@ Other points where the paper is silent or inexact, and what is implemented:
 - The soft barriers' margins Delta_i of Eq. ``eq:constraint_generic`` are left open: Delta_i =
   ||L_g h_i||_1 d_bar, the same worst case as the C3BF rows.
 - The speed floor upsilon'upsilon - v_min^2 is symmetric in v and lets a rover pass through v = 0 and
-  reverse (hazard 4): the floor is the signed v - v_min (see ``soft_barrier_rows``).
+  reverse (docs/method.md, erratum 4): the floor is the signed v - v_min (see ``soft_barrier_rows``).
 - Remark ``rem:c3bf_validity`` (L_g h != 0 for sign-definite v) does hold: dh/db = a + s b / ||b|| cannot
   vanish for r > 0 (s < ||a||), and h_v is nonsingular for v != 0.
 """
@@ -48,9 +48,9 @@ from typing import Any, Iterable, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from control.jit import kernel
+
 Array = NDArray[np.float64]
-_add_reduce = np.add.reduce
-_min_reduce = np.minimum.reduce
 
 #: Smoothing of ||b|| (m/s). ||b|| is not differentiable at b = 0, and the cone term of h multiplies it.
 #: We use phi(b) = sqrt(||b||^2 + eps^2) - eps, which is C-infinity, satisfies ||b|| - eps <= phi <= ||b||,
@@ -60,6 +60,20 @@ DEFAULT_VELOCITY_EPS_MPS = 1e-3
 #: Below this value of sqrt(||a||^2 - r^2) (m) the robot is treated as on/inside the obstacle disk:
 #: the cone half-angle is undefined there (cos phi -> 0/0 in the gradient), so the row must recover.
 INSIDE_TOL_M = 1e-6
+
+
+@kernel
+def _finite_and_nonnegative(pva: Array, radius_m: Array) -> bool:
+    """Every p, v, a finite and every radius finite and >= 0 (ObstacleSet's per-tick validation)."""
+    for i in range(pva.shape[0]):
+        for j in range(3):
+            for k in range(2):
+                if not math.isfinite(pva[i, j, k]):
+                    return False
+        r = radius_m[i]
+        if not (math.isfinite(r) and r >= 0.0):
+            return False
+    return True
 
 
 @dataclass(frozen=True)
@@ -100,10 +114,8 @@ class ObstacleSet:
                 rad = np.full(n, float(rad))
             else:
                 raise ValueError(f"ObstacleSet.radius_m must have shape ({n},), got {rad.shape}")
-        # (np.add.reduce / np.minimum.reduce: the ufunc methods skip ndarray.sum's Python wrapper)
-        if n and not (math.isfinite(_add_reduce(pva, None) + _add_reduce(rad)) and _min_reduce(rad) >= 0.0):
-            # slow path only for bad input: name the field (a sum is non-finite iff some element is,
-            # barring overflow near 1e308, which is also rejected)
+        if n and not _finite_and_nonnegative(pva, rad):
+            # slow path only for bad input: name the field
             for k, nm in enumerate(("p", "v", "a")):
                 if not np.isfinite(pva[:, k]).all():
                     raise ValueError(f"ObstacleSet.{nm} contains a non-finite value")
@@ -226,96 +238,10 @@ def c3bf_constraints(p: ArrayLike, upsilon: ArrayLike, f_v: ArrayLike, h_v: Arra
     Returns (A (N,2), b (N,), h (N,)). Rows of obstacles inside the disk (h = -inf) get b = +inf so that
     nobody can mistake them for satisfiable constraints: use ``distance_hocbf_constraints`` for them.
     """
-    state = np.array([np.asarray(p, float), np.asarray(upsilon, float), np.asarray(f_v, float)])
-    rows = c3bf_rows(state, np.asarray(h_v, float), obs, robot_radius_m, gamma, d_bar, velocity_eps_mps)
-    return rows.A, np.where(rows.inside, np.inf, rows.b), np.where(rows.inside, -np.inf, rows.h)
-
-
-class C3BFRows(NamedTuple):
-    """The robust C3BF rows ``A u >= b`` and what the activation rule needs (hot path of the filter)."""
-
-    A: Array             # (N,2) L_g h
-    b: Array             # (N,) -L_f h - L_t h - gamma h + ||L_g h||_1 d_bar (finite also inside: do not use)
-    h: Array             # (N,) h_c3bf with s clamped to INSIDE_TOL_M inside the disk
-    dist_m: Array        # (N,) ||a||
-    clearance_m: Array   # (N,) ||a|| - r
-    ab: Array            # (N,) a.b = ||a|| d||a||/dt
-    phi: Array           # (N,) smoothed ||b||
-    inside: Array        # (N,) bool
-
-
-def c3bf_rows(state: Array, h_v: Array, obs: ObstacleSet, robot_radius_m: float, gamma: float, d_bar: float,
-              velocity_eps_mps: float = DEFAULT_VELOCITY_EPS_MPS) -> C3BFRows:
-    """The same rows as ``c3bf_constraints`` with as few numpy calls as possible (the filter's hot path).
-
-    ``state`` = [[p], [upsilon], [f_v]] (3,2). With Y = obs.pva - state, i.e. the rows a, b and
-    w = a_obs - f_v, one batched Gram product gives a.a, a.b, b.b, a.w, b.w, and (module docstring)
-        L_f h + L_t h = dh/da . b + dh/db . w = b.b + phi a.b / s + a.w + (s / n_eps) b.w,
-        L_g h = -(a + (s / n_eps) b) h_v.
-    Cost is a fixed number of vectorized operations, so it grows with N only through numpy's inner loops.
-    """
-    Y = obs.pva - state
-    G = Y @ Y[:, :2].transpose(0, 2, 1)     # G[:, i, j] = Y_i . Y_j for i in (a, b, w), j in (a, b)
-    aa = G[:, 0, 0]
-    ab = G[:, 1, 0]
-    bb = G[:, 1, 1]
-    r = obs.radius_m + robot_radius_m
-    s2 = aa - r * r
-    inside = s2 <= INSIDE_TOL_M**2
-    s = np.sqrt(np.maximum(s2, INSIDE_TOL_M**2))
-    eps = velocity_eps_mps
-    ne = np.sqrt(bb + eps * eps)
-    h = ab + (ne - eps) * s
-    c = s / ne
-    lflt = bb + (ne - eps) * ab / s + G[:, 2, 0] + c * G[:, 2, 1]
-    lg = (Y[:, 0] + c[:, None] * Y[:, 1]) @ -h_v
-    alg = np.abs(lg)
-    rhs = (alg[:, 0] + alg[:, 1]) * d_bar - lflt - gamma * h
-    dist = np.sqrt(aa)
-    return C3BFRows(lg, rhs, h, dist, dist - r, ab, ne - eps, inside)
-
-
-def c3bf_row_scalar(px: float, py: float, vx: float, vy: float, fx: float, fy: float,
-                    h00: float, h01: float, h10: float, h11: float,
-                    ox: float, oy: float, ovx: float, ovy: float, oax: float, oay: float, r: float,
-                    gamma: float, d_bar: float, eps: float = DEFAULT_VELOCITY_EPS_MPS
-                    ) -> tuple[float, float, float, float, float, float, bool]:
-    """One row of ``c3bf_rows`` in plain floats (the filter uses it when there are few obstacles, where it
-    is several times cheaper than numpy's per-call overhead; tests check it equals ``c3bf_rows``).
-
-    Returns (A0, A1, b, h, dist, a.b, inside) with the same meaning as C3BFRows.
-    """
-    ax, ay, bx, by = ox - px, oy - py, ovx - vx, ovy - vy
-    aa = ax * ax + ay * ay
-    s2 = aa - r * r
-    inside = s2 <= INSIDE_TOL_M * INSIDE_TOL_M
-    s = math.sqrt(INSIDE_TOL_M * INSIDE_TOL_M if inside else s2)
-    bb = bx * bx + by * by
-    ne = math.sqrt(bb + eps * eps)
-    phi = ne - eps
-    ab = ax * bx + ay * by
-    h = ab + phi * s
-    c = s / ne
-    wx, wy = oax - fx, oay - fy
-    lflt = bb + phi * ab / s + ax * wx + ay * wy + c * (bx * wx + by * wy)
-    gx, gy = ax + c * bx, ay + c * by
-    a0 = -(gx * h00 + gy * h10)
-    a1 = -(gx * h01 + gy * h11)
-    return a0, a1, (abs(a0) + abs(a1)) * d_bar - lflt - gamma * h, h, math.sqrt(aa), ab, inside
-
-
-def distance_row_scalar(px: float, py: float, vx: float, vy: float, fx: float, fy: float,
-                        h00: float, h01: float, h10: float, h11: float,
-                        ox: float, oy: float, ovx: float, ovy: float, oax: float, oay: float, r: float,
-                        k1: float, k2: float, d_bar: float) -> tuple[float, float, float]:
-    """One row of ``distance_rows`` in plain floats: (A0, A1, b)."""
-    ax, ay, bx, by = ox - px, oy - py, ovx - vx, ovy - vy
-    hd = ax * ax + ay * ay - r * r
-    drift = 2.0 * (bx * bx + by * by) + 2.0 * (ax * (oax - fx) + ay * (oay - fy))
-    a0 = -2.0 * (ax * h00 + ay * h10)
-    a1 = -2.0 * (ax * h01 + ay * h11)
-    rhs = -drift - 2.0 * (k1 + k2) * (ax * bx + ay * by) - k1 * k2 * hd + (abs(a0) + abs(a1)) * d_bar
-    return a0, a1, rhs
+    t = c3bf_terms(p, upsilon, f_v, h_v, obs, robot_radius_m, velocity_eps_mps)
+    h = np.where(t.inside, 0.0, t.h)
+    b = -t.lf - t.lt - gamma * h + np.abs(t.lg).sum(axis=1) * d_bar
+    return t.lg, np.where(t.inside, np.inf, b), t.h
 
 
 def distance_hocbf_constraints(p: ArrayLike, upsilon: ArrayLike, f_v: ArrayLike, h_v: ArrayLike, obs: ObstacleSet,
@@ -331,23 +257,84 @@ def distance_hocbf_constraints(p: ArrayLike, upsilon: ArrayLike, f_v: ArrayLike,
     such case. For the rovers a h_v != 0 whenever a != 0 and v != 0, so the row keeps control authority.
     Returns (A (N,2), b (N,), h_d (N,)).
     """
-    state = np.array([np.asarray(p, float), np.asarray(upsilon, float), np.asarray(f_v, float)])
-    return distance_rows(state, np.asarray(h_v, float), obs, robot_radius_m, k1, k2, d_bar)
-
-
-def distance_rows(state: Array, h_v: Array, obs: ObstacleSet, robot_radius_m: float, k1: float, k2: float,
-                  d_bar: float) -> tuple[Array, Array, Array]:
-    """``distance_hocbf_constraints`` from the packed state [[p], [upsilon], [f_v]] (the filter's path)."""
-    Y = obs.pva - state
-    a = Y[:, 0]
-    aa = np.einsum("ij,ij->i", a, a)
-    ab = np.einsum("ij,ij->i", a, Y[:, 1])
+    a = obs.p - np.asarray(p, float)
+    b = obs.v - np.asarray(upsilon, float)
+    w = obs.a - np.asarray(f_v, float)
     r = obs.radius_m + robot_radius_m
-    hd = aa - r * r
-    drift = 2.0 * np.einsum("ij,ij->i", Y[:, 1], Y[:, 1]) + 2.0 * np.einsum("ij,ij->i", a, Y[:, 2])
-    lg = a @ (-2.0 * h_v)
-    rhs = -drift - 2.0 * (k1 + k2) * ab - k1 * k2 * hd + np.abs(lg).sum(axis=1) * d_bar
+    hd = np.einsum("ij,ij->i", a, a) - r * r
+    drift = 2.0 * np.einsum("ij,ij->i", b, b) + 2.0 * np.einsum("ij,ij->i", a, w)
+    lg = a @ (-2.0 * np.asarray(h_v, float))
+    rhs = -drift - 2.0 * (k1 + k2) * np.einsum("ij,ij->i", a, b) - k1 * k2 * hd + np.abs(lg).sum(axis=1) * d_bar
     return lg, rhs, hd
+
+
+# --------------------------------------------------------------------------------------------------
+# The filter's obstacle rows: one compiled formula per obstacle (h of the true and the enforced disk,
+# the C3BF row and the distance recovery row), tested against c3bf_terms / distance_hocbf_constraints.
+# --------------------------------------------------------------------------------------------------
+
+#: columns of ``obstacle_rows``' output
+ROW_H_TRUE, ROW_CLEARANCE, ROW_DIST, ROW_AB, ROW_INSIDE, ROW_H, ROW_A0, ROW_A1, ROW_B, ROW_D0, ROW_D1, ROW_DB = range(12)
+N_ROW_COLS = 12
+
+
+@kernel
+def _cone_value(aa: float, ab: float, bb: float, r: float, eps: float) -> float:
+    """h of Eq. ``eqn:c3bf`` from the Gram terms a.a, a.b, b.b (smoothed ||b||); -inf inside the disk."""
+    s2 = aa - r * r
+    if s2 <= INSIDE_TOL_M * INSIDE_TOL_M:
+        return -math.inf
+    return ab + (math.sqrt(bb + eps * eps) - eps) * math.sqrt(s2)
+
+
+@kernel
+def obstacle_rows(kin: Array, pva: Array, radius_m: Array, r_true_add: float, r_enf_add: float, gamma: float,
+                  d_bar: float, eps: float, k1: float, k2: float, out: Array) -> None:
+    """Per obstacle i, out[i] = [h of the true disk, true clearance ||a|| - r_true, ||a||, a.b, inside (1.0 if
+    the robot is inside the enforced disk), h of the enforced disk (s clamped to INSIDE_TOL_M inside it),
+    the robust C3BF row A0, A1, b of Eq. ``eq:main_qp_tv`` and the distance recovery row D0, D1, db of
+    ``distance_hocbf_constraints``], both for the enforced disk r = radius + r_enf_add (the true one uses
+    radius + r_true_add). kin: the 12 terms of control.kinematics. Formulas: ``c3bf_terms`` (module doc):
+        h = a.b + phi s,  L_f h + L_t h = b.b + phi a.b / s + a.w + (s / n_eps) b.w,
+        L_g h = -(a + (s / n_eps) b) h_v,  with w = a_obs - f_v."""
+    px, py, vx, vy, fx, fy, h00, h01, h10, h11 = kin[0], kin[1], kin[2], kin[3], kin[4], kin[5], kin[6], kin[7], kin[8], kin[9]
+    tol2 = INSIDE_TOL_M * INSIDE_TOL_M
+    for i in range(pva.shape[0]):
+        ax, ay = pva[i, 0, 0] - px, pva[i, 0, 1] - py
+        bx, by = pva[i, 1, 0] - vx, pva[i, 1, 1] - vy
+        wx, wy = pva[i, 2, 0] - fx, pva[i, 2, 1] - fy
+        aa = ax * ax + ay * ay
+        ab = ax * bx + ay * by
+        bb = bx * bx + by * by
+        dist = math.sqrt(aa)
+        r_true = radius_m[i] + r_true_add
+        r = radius_m[i] + r_enf_add
+        out[i, 0] = _cone_value(aa, ab, bb, r_true, eps)
+        out[i, 1] = dist - r_true
+        out[i, 2] = dist
+        out[i, 3] = ab
+        s2 = aa - r * r
+        inside = s2 <= tol2
+        out[i, 4] = 1.0 if inside else 0.0
+        s = math.sqrt(tol2 if inside else s2)
+        ne = math.sqrt(bb + eps * eps)
+        phi = ne - eps
+        h = ab + phi * s
+        out[i, 5] = h
+        c = s / ne
+        lflt = bb + phi * ab / s + ax * wx + ay * wy + c * (bx * wx + by * wy)
+        gx, gy = ax + c * bx, ay + c * by
+        a0 = -(gx * h00 + gy * h10)
+        a1 = -(gx * h01 + gy * h11)
+        out[i, 6] = a0
+        out[i, 7] = a1
+        out[i, 8] = (abs(a0) + abs(a1)) * d_bar - lflt - gamma * h
+        d0 = -2.0 * (ax * h00 + ay * h10)
+        d1 = -2.0 * (ax * h01 + ay * h11)
+        drift = 2.0 * bb + 2.0 * (ax * wx + ay * wy)
+        out[i, 9] = d0
+        out[i, 10] = d1
+        out[i, 11] = -drift - 2.0 * (k1 + k2) * ab - k1 * k2 * s2 + (abs(d0) + abs(d1)) * d_bar
 
 
 # --------------------------------------------------------------------------------------------------
@@ -389,6 +376,59 @@ def soft_barrier_names(kind: str, v_min_mps: float, v_max_mps: float, steer_max_
     return tuple(names)
 
 
+#: formula codes of the soft rows (``soft_code``)
+SOFT_VMIN_SIGNED, SOFT_VMIN_SYMMETRIC, SOFT_VMAX_ROVER, SOFT_STEER, SOFT_VMAX_QUAD = range(5)
+
+
+def soft_code(name: str, kind: str, speed_floor: SpeedFloor = "signed") -> int:
+    """Which formula of ``soft_rows`` a soft barrier uses; errors name the barrier."""
+    if kind == "quadrotor":
+        if name != "v_max":
+            raise ValueError(f"quadrotor has no soft barrier {name!r}")
+        return SOFT_VMAX_QUAD
+    if name == "v_min":
+        if speed_floor not in ("signed", "paper_symmetric"):
+            raise ValueError(f"speed_floor must be 'signed' or 'paper_symmetric', got {speed_floor!r}")
+        return SOFT_VMIN_SIGNED if speed_floor == "signed" else SOFT_VMIN_SYMMETRIC
+    if name == "v_max":
+        return SOFT_VMAX_ROVER
+    if name == "steer":
+        if kind != "ackermann":
+            raise ValueError("only the ackermann has a steering barrier")
+        return SOFT_STEER
+    raise ValueError(f"unknown soft barrier {name!r}")
+
+
+@kernel
+def soft_rows(codes: NDArray[np.int64], kin: Array, v_min_mps: float, v_max_mps: float, steer_max_rad: float,
+              gamma: float, d_bar: float, out: Array) -> None:
+    """out[i] = [A0, A1, b, h, ||(A0, A1, 1)||]: soft row i of Eq. ``eq:constraint_generic`` (A u + delta >= b,
+    formula ``codes[i]``, see ``soft_barrier_rows``) at the state whose control.kinematics terms are kin."""
+    vx, vy, fx, fy, h00, h01, h10, h11, v, d3 = kin[2], kin[3], kin[4], kin[5], kin[6], kin[7], kin[8], kin[9], kin[10], kin[11]
+    for i in range(codes.shape[0]):
+        c = codes[i]
+        lf = 0.0
+        a1 = 0.0
+        if c == SOFT_VMIN_SIGNED:
+            h, a0 = v - v_min_mps, 1.0
+        elif c == SOFT_VMIN_SYMMETRIC:
+            h, a0 = v * v - v_min_mps * v_min_mps, 2.0 * v
+        elif c == SOFT_VMAX_ROVER:
+            h, a0 = v_max_mps - v, -1.0
+        elif c == SOFT_STEER:
+            h, a0, a1 = steer_max_rad * steer_max_rad - d3 * d3, 0.0, -2.0 * d3
+        else:  # SOFT_VMAX_QUAD: v_max^2 - ||upsilon||^2
+            h = v_max_mps * v_max_mps - vx * vx - vy * vy
+            lf = -2.0 * (vx * fx + vy * fy)
+            a0 = -2.0 * (vx * h00 + vy * h10)
+            a1 = -2.0 * (vx * h01 + vy * h11)
+        out[i, 0] = a0
+        out[i, 1] = a1
+        out[i, 2] = -lf - gamma * h + (abs(a0) + abs(a1)) * d_bar
+        out[i, 3] = h
+        out[i, 4] = math.sqrt(a0 * a0 + a1 * a1 + 1.0)
+
+
 def soft_barrier_rows(kind: str, names: tuple[str, ...], x_native: ArrayLike, upsilon: ArrayLike,
                       f_v: ArrayLike, h_v: ArrayLike, v_min_mps: float, v_max_mps: float, steer_max_rad: float,
                       gamma: float, d_bar: float, speed_floor: SpeedFloor = "signed") -> SoftRows:
@@ -398,7 +438,7 @@ def soft_barrier_rows(kind: str, names: tuple[str, ...], x_native: ArrayLike, up
       - "v_min":  h = v - v_min,  L_g = [1, 0]. A SIGNED barrier on the longitudinal speed v. The paper's
         h = upsilon'upsilon - v_min^2 is symmetric in v: its L_g = [2v, 0] vanishes at v = 0 (no authority
         where h_v is singular) and for v < 0 it pushes v further negative, so with slack the rover can pass
-        through zero and end up reversing (hazard 4; Assumption ``ass:forward_motion`` needs v > 0, and the
+        through zero and end up reversing (docs/method.md, erratum 4; Assumption ``ass:forward_motion`` needs v > 0, and the
         Ackermann's hidden steering dynamic is unstable for v < 0). ``speed_floor="paper_symmetric"`` keeps
         the paper's version only to demonstrate that failure in tests.
       - "v_max":  h = v_max - v,  L_g = [-1, 0]  (equivalent to v_max^2 - v^2 for v > 0, but linear).
@@ -406,36 +446,12 @@ def soft_barrier_rows(kind: str, names: tuple[str, ...], x_native: ArrayLike, up
     Quadrotor: "v_max": h = v_max^2 - upsilon'upsilon, L_f = -2 upsilon.f_v, L_g = -2 upsilon' h_v.
     """
     x = np.asarray(x_native, float)
-    ups = np.asarray(upsilon, float)
-    n = len(names)
-    A = np.zeros((n, 2))
-    lf = np.zeros(n)
-    h = np.zeros(n)
-    if kind == "quadrotor":
-        for i, name in enumerate(names):
-            if name != "v_max":
-                raise ValueError(f"quadrotor has no soft barrier {name!r}")
-            h[i] = v_max_mps**2 - ups @ ups
-            lf[i] = -2.0 * ups @ np.asarray(f_v, float)
-            A[i] = -2.0 * ups @ np.asarray(h_v, float)
-    else:
-        v = float(x[3])
-        for i, name in enumerate(names):
-            if name == "v_min":
-                if speed_floor == "signed":
-                    h[i], A[i, 0] = v - v_min_mps, 1.0
-                elif speed_floor == "paper_symmetric":
-                    h[i], A[i, 0] = v * v - v_min_mps**2, 2.0 * v
-                else:
-                    raise ValueError(f"speed_floor must be 'signed' or 'paper_symmetric', got {speed_floor!r}")
-            elif name == "v_max":
-                h[i], A[i, 0] = v_max_mps - v, -1.0
-            elif name == "steer":
-                if kind != "ackermann":
-                    raise ValueError("only the ackermann has a steering barrier")
-                d3 = float(x[4])
-                h[i], A[i, 1] = steer_max_rad**2 - d3 * d3, -2.0 * d3
-            else:
-                raise ValueError(f"unknown soft barrier {name!r}")
-    b = -lf - gamma * h + np.abs(A).sum(axis=1) * d_bar
-    return SoftRows(tuple(names), A, b, h)
+    (vx, vy), (fx, fy) = np.asarray(upsilon, float).tolist(), np.asarray(f_v, float).tolist()
+    (h00, h01), (h10, h11) = np.asarray(h_v, float).tolist()
+    v = float(x[3]) if kind != "quadrotor" else math.hypot(vx, vy)
+    d3 = float(x[4]) if kind == "ackermann" else 0.0
+    kin = np.array([0.0, 0.0, vx, vy, fx, fy, h00, h01, h10, h11, v, d3])
+    out = np.empty((len(names), 5))
+    soft_rows(np.array([soft_code(n, kind, speed_floor) for n in names], np.int64), kin, v_min_mps, v_max_mps,
+              steer_max_rad, gamma, d_bar, out)
+    return SoftRows(tuple(names), out[:, :2].copy(), out[:, 2].copy(), out[:, 3].copy())
