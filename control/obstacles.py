@@ -414,6 +414,16 @@ class _EwLine:
         return (xm + self.x0, ym + self.y0), (vx, vy), tm + self.t0, rms
 
 
+def _check_tracker_args(radius_m: float, meas_std_m: float, model: str) -> None:
+    """The arguments every tracker of this module shares, checked once."""
+    if not radius_m >= 0:
+        raise ValueError(f"radius_m must be >= 0, got {radius_m}")
+    if not meas_std_m > 0:
+        raise ValueError(f"meas_std_m must be > 0, got {meas_std_m}")
+    if model not in ("auto", "constant_velocity", "circle"):
+        raise ValueError(f"estimator model must be auto, constant_velocity or circle, got {model!r}")
+
+
 class ObstacleTracker:
     """Track one obstacle from position samples, recursively; see the module docstring for the method.
 
@@ -433,12 +443,7 @@ class ObstacleTracker:
                  static_speed_mps: float = 0.02, max_gap_s: float = 2.0, max_path_radius_m: float = 50.0,
                  model: EstimatorChoice = "auto", init_interval_s: float = 0.5, max_window_samples: int = 2000,
                  min_static_span_s: float = 0.3) -> None:
-        if not radius_m >= 0:
-            raise ValueError(f"radius_m must be >= 0, got {radius_m}")
-        if not meas_std_m > 0:
-            raise ValueError(f"meas_std_m must be > 0, got {meas_std_m}")
-        if model not in ("auto", "constant_velocity", "circle"):
-            raise ValueError(f"estimator model must be auto, constant_velocity or circle, got {model!r}")
+        _check_tracker_args(radius_m, meas_std_m, model)
         if not (window_s > 0 and max_gap_s > 0 and init_interval_s > 0):
             raise ValueError("window_s, max_gap_s and init_interval_s must be > 0")
         self.radius_m = float(radius_m)
@@ -664,12 +669,7 @@ class WindowFitTracker:
                  static_speed_mps: float = 0.02, max_gap_s: float = 2.0, max_path_radius_m: float = 50.0,
                  model: EstimatorChoice = "auto", refit_interval_s: float = 0.05, max_window_samples: int = 2000,
                  min_static_span_s: float = 0.3) -> None:
-        if not radius_m >= 0:
-            raise ValueError(f"radius_m must be >= 0, got {radius_m}")
-        if not meas_std_m > 0:
-            raise ValueError(f"meas_std_m must be > 0, got {meas_std_m}")
-        if model not in ("auto", "constant_velocity", "circle"):
-            raise ValueError(f"estimator model must be auto, constant_velocity or circle, got {model!r}")
+        _check_tracker_args(radius_m, meas_std_m, model)
         self.radius_m = float(radius_m)
         self.meas_std_m = float(meas_std_m)
         self.window_s, self.min_arc_rad, self.min_samples = float(window_s), float(min_arc_rad), int(min_samples)
