@@ -87,11 +87,6 @@ class Activation:
         self._rec = np.zeros(0, np.bool_)
 
     @property
-    def previous(self) -> tuple[Bool, Bool]:
-        """(on, recovering) of the last update (copies)."""
-        return self._on.copy(), self._rec.copy()
-
-    @property
     def state(self) -> tuple[int, int, Bool, Bool, float, float, float, float, float]:
         """(mode, recovery, previous on, previous recovering, sensing radius, + hysteresis, h_on, h_off,
         range_rate_off): what ``activate`` takes, for callers that run it inside their own kernel."""

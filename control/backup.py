@@ -463,10 +463,6 @@ class Gatekeeper:
         self._T = math.nan
         self.reset()
 
-    @property
-    def has_fence(self) -> bool:
-        return self._fence is not None
-
     def reset(self) -> None:
         self._committed = 0           # index of the backup validated last (checked first: the cheap common case)
         self._plan: Array | None = None  # the backup being executed: [turn target, remaining turn s, accel]
@@ -489,10 +485,6 @@ class Gatekeeper:
     def state(self) -> tuple[int, Array | None]:
         """(committed family index, executing plan or None): everything the next decision depends on."""
         return self._committed, (None if self._plan is None else self._plan.copy())
-
-    def set_state(self, committed: int, plan: Array | None) -> None:
-        self._committed = int(committed)
-        self._plan = None if plan is None else np.array(plan, float).reshape(3)
 
     def _prepare(self, T: float) -> None:
         """The sample grid for control period T (cached): [0, T, T + dt, ..., >= horizon] then the tail."""
@@ -647,7 +639,6 @@ class Gatekeeper:
                    O: NDArray[np.complex128]) -> BackupDecision:
         """Steps 2 and 3 of the check: u now, then any backup; and (used if none) the backups from now, or the
         continuation of the one executing: one rollout for both (2 alone rarely succeeds once 1 failed)."""
-        p = self.params
         fam = self.family
         r = radius_m + self.robot_radius_m
         p0 = complex(float(x[0]), float(x[1]))

@@ -165,7 +165,6 @@ class FenceRows:
         """(rows [(slot, A0, A1, b)] meaning A u >= b, unnormalized, for the walls within reach; the true
         signed distance of the robot disk to each slot's wall (n_rows,); the min of those)."""
         px, py, vx, vy, fx, fy, h00, h01, h10, h11 = kin[:10]
-        k1, k2, db, off, within = self.k1, self.k2, self.d_bar, self._off, self._within
         rows = []
         dist = []
         for slot, (nx, ny, b) in enumerate(self._keep_in):

@@ -93,12 +93,6 @@ class GateParams:
             raise ValueError("GateParams: trust_window >= 1, 0 < untrusted_share <= 1, reinit_samples >= 2, "
                              "min_track_samples >= 2 and 0 < offset_gain <= 1")
 
-    def with_bounds(self, lo: Sequence[float], hi: Sequence[float]) -> "GateParams":
-        from dataclasses import replace
-
-        return replace(self, bounds_min_enu_m=tuple(float(v) for v in lo),  # type: ignore[arg-type]
-                       bounds_max_enu_m=tuple(float(v) for v in hi))  # type: ignore[arg-type]
-
 
 @dataclass(slots=True)
 class _Hypothesis:
@@ -254,11 +248,6 @@ class GatedTrack:
         self.last_reason = reason
         self._push(True)
         return reason
-
-    @property
-    def failed_in_window(self) -> int:
-        """Samples among the last ``trust_window`` that failed the gate."""
-        return self._failed
 
     @property
     def last_sample(self) -> tuple[float, float, Vec3] | None:

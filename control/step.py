@@ -271,7 +271,3 @@ class ControlStep:
             n_rec = min(np.size(res.recovering), m)
             if n_rec:
                 o[:n_rec, 2] = res.recovering[:n_rec]
-
-    def column(self, name: str) -> int:
-        """Index of a column in :attr:`record`."""
-        return self.columns.index(name)

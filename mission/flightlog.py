@@ -261,10 +261,6 @@ class BodyColumns(NamedTuple):
                    f"obs_{body}_r_m", f"clearance_{body}_m", f"age_{body}_s")
 
 
-def state_columns(state_names: Iterable[str]) -> tuple[str, ...]:
-    return tuple(f"state_{n}" for n in state_names)
-
-
 def vehicle_layout(state_names: Sequence[str], bodies: Sequence[str]) -> RowLayout:
     """The one log schema of a vehicle (flight.csv, log.csv of the app and of `coneguard simulate`).
 
