@@ -230,10 +230,13 @@ class ObstacleHub:
         return {r: self.counters.get(f"rejected_{r}", 0) for r in REASONS}
 
     def status(self) -> dict[str, object]:
-        """One summary for the live view and the run summary: drops by reason, re-initialisations, untrusted."""
+        """One summary for the live view and the run summary: drops by reason, re-initialisations, untrusted, and
+        the gate counters of every body that had a sample rejected (which body a flood or a broken marker hit)."""
         return {"accepted": self.counters.get("accepted", 0), "ignored": self.counters.get("ignored", 0),
                 "rejected": self.rejections(), "reinit": self.counters.get("reinit", 0),
-                "untrusted": [n for n, b in self._bodies.items() if b.track.untrusted]}
+                "untrusted": [n for n, b in self._bodies.items() if b.track.untrusted],
+                "bodies_with_rejections": {n: self.body_counters(n) for n, b in self._bodies.items()
+                                           if any(b.track.counters.get(r, 0) for r in REASONS)}}
 
     def age_s(self, name: str, now_s: float) -> float:
         last = self._bodies[name].track.last_sample
