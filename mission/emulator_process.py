@@ -72,7 +72,10 @@ class ControlClient:
             self.writer.write((json.dumps({"id": self._n, "cmd": cmd, **kw}) + "\n").encode())
             await self.writer.drain()
             while True:  # the reply of a request cancelled while in flight may come first: skipped
-                line = await asyncio.wait_for(self.reader.readline(), COMMAND_TIMEOUT_S)
+                # asyncio.timeout, not wait_for: Python 3.11's wait_for loses a cancellation that arrives as the
+                # line does (the caller's task then never ends: a monitor cancelled at the end of a flight)
+                async with asyncio.timeout(COMMAND_TIMEOUT_S):
+                    line = await self.reader.readline()
                 if not line:
                     raise EmulatorProcessError(f"control channel closed while waiting for {cmd!r}")
                 reply = json.loads(line)

@@ -65,6 +65,10 @@ def scheduling_priority(nice: int | None) -> Iterator[dict[str, object]]:
                 os.setpriority(os.PRIO_PROCESS, 0, before)
 
 
+#: How long cancel_and_wait lets a cancelled task take before it cancels it again (s).
+CANCEL_RETRY_S = 0.2
+
+
 async def cancel_and_wait(*tasks: asyncio.Future[object] | None) -> None:
     """Cancel background tasks and wait for them; their own failures are swallowed (they must not mask
     the result of what they ran beside)."""
@@ -72,6 +76,12 @@ async def cancel_and_wait(*tasks: asyncio.Future[object] | None) -> None:
     for t in live:
         t.cancel()
     for t in live:
+        # a task may swallow one cancellation (Python 3.11's wait_for does when its inner future completes at the
+        # same moment): cancel again until it ends, rather than wait for it forever
+        while not t.done():
+            await asyncio.wait({t}, timeout=CANCEL_RETRY_S)
+            if not t.done():
+                t.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await t
 

@@ -150,7 +150,9 @@ def test_infeasible_qp_falls_back_logs_it_and_keeps_the_loop_running(tmp_path: P
     assert fb.any(), f"the QP never fell back: {set(status)}"
     assert all(s.startswith("fallback") for s, f in zip(status, fb) if f)
     assert r.metrics["qp_fallbacks"] == int(fb.sum()) > 0
-    assert r.stats["tick_errors"] == 0 and r.completed, r.error  # no crash, the mission went on
+    # no crash, the mission went on to its end; the verdict tells the collision it could not prevent
+    assert r.stats["tick_errors"] == 0 and r.error == "" and r.phase == "done", r.error
+    assert r.verdict == "failed" and any(s.startswith("collision:") for s in r.verdict_reasons), r.verdict_reasons
     # the loop kept its rate through the fallback ticks (no tick lost)
     ticks = data["tick"]
     assert np.all(np.diff(ticks) >= 1) and abs(np.median(data["period_s"][fb]) - 0.02) < 0.003
@@ -388,7 +390,9 @@ def test_link_outage_holds_then_resumes_only_if_allowed(tmp_path: Path, resume: 
     events = [e["event"] for e in em.events("quad")]
     assert events.index("link_down") < events.index("failsafe") < events.index("link_up")
     if resume:
-        assert r.completed, r.error
+        # flown to its end, but not all of it in OFFBOARD: the verdict says so (mission.verdict)
+        assert r.error == "" and r.phase == "done" and r.verdict == "interrupted", (r.error, r.verdict)
+        assert any("then tracking resumed" in s and "link_lost" in s for s in r.verdict_reasons), r.verdict_reasons
         assert r.stats["offboard_entries"] == 2 and marks["resumed_after_s"] < 2.0, marks
         # tracking after the return: the flight log's last seconds are back on the circle
         t, err = data["t_s"], np.hypot(data["e1_x_m"], data["e1_y_m"])
@@ -416,7 +420,8 @@ def test_rover_link_outage_stops_it_and_tracking_resumes_from_where_it_is(tmp_pa
 
     result, em, _final = asyncio.run(fly_child(cfg, tmp_path / "run", during=during, timeout_s=90.0))
     r = result.vehicles[0]
-    assert r.completed, r.error
+    assert r.error == "" and r.phase == "done" and r.verdict == "interrupted", (r.error, r.verdict)
+    assert any("then tracking resumed" in s for s in r.verdict_reasons), r.verdict_reasons
     assert r.stats["offboard_entries"] == 2 and r.stats["tick_errors"] == 0
     assert marks["speed_at_return"] < 0.02, marks  # stopped by the autopilot's guided timeout, not by us
     events = [e["event"] for e in em.events("car")]
