@@ -25,7 +25,7 @@ sent_s): for the newest mocap sample the tick used,
 * ``tick jitter``: tick start - its deadline; beside it the jitter of an empty 50 Hz asyncio loop run in
   its own process at the same time (the floor the machine imposes: scheduler, other load).
 
-Targets (issue 4): p99 latency <= 3 ms (the pipeline; the sampling wait is set by the rates), p99 jitter
+Targets: p99 latency <= 3 ms (the pipeline; the sampling wait is set by the rates), p99 jitter
 <= 2 ms. The last line with ``--json`` is one JSON object.
 """
 

@@ -1,6 +1,6 @@
 """Zenoh transport: session opening, the mocap pose feed, and the app's publishers.
 
-Contract (DESIGN.md, "Zenoh contract"):
+Contract (docs/zenoh.md):
 
 * subscribe ``coneguard/mocap/*/pose`` (JSON) and, for ROS 2 mocaps behind zenoh-bridge-ros2dds,
   the bare topic names such as ``mocap/*/pose`` (CDR ``geometry_msgs/msg/PoseStamped``); both
