@@ -271,9 +271,14 @@ async def emulator_process(
         proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=fh, stderr=subprocess.STDOUT, cwd=str(wd),
                                 env=env, start_new_session=True)
     if nice is not None:
-        # before the child spawns its mocap (which inherits it); not permitted (no root / CAP_SYS_NICE): unchanged
+        # before the child spawns its mocap (which inherits it); not permitted (no root / CAP_SYS_NICE): unchanged.
+        # Its own session is its own autogroup (mission.runctl.set_autogroup_nice): that group's nice is what
+        # weighs against load in other sessions
+        from mission.runctl import set_autogroup_nice
+
         with contextlib.suppress(PermissionError, OSError):
             os.setpriority(os.PRIO_PROCESS, proc.pid, nice)
+        set_autogroup_nice(nice, proc.pid)
     control: ControlClient | None = None
     links: dict[str, Any] = {}
     try:

@@ -36,13 +36,39 @@ def override_run(cfg: MissionConfig, duration_s: float | None = None, log_dir: s
     return dataclasses.replace(cfg, run=run)
 
 
+def autogroup_nice(pid: int | str = "self") -> int | None:
+    """The nice of the Linux scheduling group (autogroup) ``pid`` belongs to; None where there is none."""
+    try:
+        text = Path(f"/proc/{pid}/autogroup").read_text(encoding="ascii")  # "/autogroup-59 nice 0"
+        return int(text.split()[-1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def set_autogroup_nice(nice: int, pid: int | str = "self") -> str:
+    """Set the nice of ``pid``'s autogroup; "" when done, else why not.
+
+    With autogroups on (Linux, ``kernel.sched_autogroup_enabled = 1``, the desktop and server default) the
+    scheduler first shares the CPU equally between sessions, then by nice inside each: a process's own nice
+    does nothing against a CPU-bound process started from another terminal or service. The group's nice
+    is what weighs across sessions (sched(7), "The autogroup feature")."""
+    path = Path(f"/proc/{pid}/autogroup")
+    if not path.exists():
+        return "no autogroup here"
+    try:
+        path.write_text(f"{int(nice)}\n", encoding="ascii")
+    except OSError as exc:
+        return f"autogroup nice kept: {exc.strerror or exc} (needs root or CAP_SYS_NICE)"
+    return ""
+
+
 @contextlib.contextmanager
 def scheduling_priority(nice: int | None) -> Iterator[dict[str, object]]:
     """Run the block at Unix nice ``nice`` (lower runs first) when this process may raise its priority, and put
     the previous one back after. Yields ``{"requested", "nice", "error"}``: what was asked, what the block ran at
     and why not (no root / CAP_SYS_NICE). Threads started inside the block inherit it (Linux nice is per thread:
     the calling thread's is changed)."""
-    info: dict[str, object] = {"requested": nice, "nice": None, "error": ""}
+    info: dict[str, object] = {"requested": nice, "nice": None, "error": "", "autogroup_nice": autogroup_nice()}
     try:
         before = os.getpriority(os.PRIO_PROCESS, 0)
     except (AttributeError, OSError):  # not a Unix
@@ -57,12 +83,24 @@ def scheduling_priority(nice: int | None) -> Iterator[dict[str, object]]:
         except OSError as exc:
             info["error"] = f"kept nice {before}: {exc.strerror or exc} (needs root or CAP_SYS_NICE)"
     info["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
+    # the session's scheduling group too, else load from other sessions shares the CPU with it at equal weight
+    # (its other processes gain the group's share; inside it they still come after this one by their nice)
+    group_before = info["autogroup_nice"]
+    group_changed = False
+    if nice is not None and isinstance(group_before, int) and nice < group_before:
+        why = set_autogroup_nice(nice)
+        group_changed = not why
+        if why:
+            info["error"] = "; ".join(filter(None, [str(info["error"]), why]))
+        info["autogroup_nice"] = autogroup_nice()
     try:
         yield info
     finally:
         if changed:
             with contextlib.suppress(OSError):
                 os.setpriority(os.PRIO_PROCESS, 0, before)
+        if group_changed and isinstance(group_before, int):
+            set_autogroup_nice(group_before)
 
 
 #: How long cancel_and_wait lets a cancelled task take before it cancels it again (s).

@@ -1,4 +1,5 @@
-"""Hostile input during a real closed-loop flight (emulator over UDP, mocap over Zenoh, all on loopback).
+"""Hostile input during a real closed-loop flight (emulator over UDP, mocap over Zenoh, all on loopback; the
+emulator in a process of its own, as deployed).
 
 * spoofed telemetry from another UDP port with the vehicle's system id: 0 frames accepted, 0 datagrams to it;
 * obstacle poses with a far-future stamp (outside, then inside the sensing radius), a finite (1e200, 0) and
@@ -26,7 +27,7 @@ pytest.importorskip("sitl.emulator")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from mission.flightlog import read_flightlog  # noqa: E402
-from tests.mission_support import TruthMonitor, fly, mission, vehicle  # noqa: E402
+from tests.mission_support import ChildTruthMonitor, fly_child, mission, vehicle  # noqa: E402
 from tests.support import free_tcp_port, until  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -44,7 +45,7 @@ async def spoof_telemetry(em, out: dict[str, int]) -> None:
     import socket
 
     link = em.links["quad"].link  # the app's MAVLink link (links.mavlink.MavlinkLink)
-    codec = mavlink.MAVLink(None, em.vehicle("quad").system_id, 1)
+    codec = mavlink.MAVLink(None, int(em.vehicle_info("quad")["system_id"]), 1)
     spoof = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     spoof.bind(("127.0.0.1", 0))
     spoof.setblocking(False)
@@ -90,6 +91,12 @@ def test_spoofed_telemetry_and_obstacle_attacks_in_one_flight(tmp_path: Path) ->
         session = await asyncio.to_thread(open_session, [app_ep], [])
         pub = PosePublisher(session, block=True)
         motion = em.cfg.obstacles[0].make_motion()
+        # the emulator child's physics time, read once (its control channel) and carried on by this clock
+        st = await em.status()
+        t_offset = st["t_s"] - time.monotonic()
+
+        def emulator_t_s() -> float:
+            return time.monotonic() + t_offset
 
         def sender_now() -> float:
             return app.feed.latest("walker").t_sender_s
@@ -104,13 +111,13 @@ def test_spoofed_telemetry_and_obstacle_attacks_in_one_flight(tmp_path: Path) ->
 
         def tracked_error() -> float:
             e = app.hub.estimate("walker", time.monotonic())
-            return float(np.linalg.norm(e.p - np.asarray(motion.state(em.emulator.t_s)[0])))
+            return float(np.linalg.norm(e.p - np.asarray(motion.state(emulator_t_s())[0])))
 
         try:
             await put_until(lambda: encode_pose_json(sender_now() + 1e6, (20.0, 20.0, 0.0)), "future_stamp")
             await asyncio.sleep(0.5)
             marks["err_after_future_outside"] = tracked_error()
-            quad = em.sim("quad").p_enu_m
+            quad = (await em.status())["vehicles"]["quad"]["p_enu_m"]
             await put_until(lambda: encode_pose_json(sender_now() + 1e6, (quad[0] + 0.3, quad[1], 0.0)), "future_stamp")
             await asyncio.sleep(0.5)
             marks["err_after_future_inside"] = tracked_error()
@@ -118,7 +125,7 @@ def test_spoofed_telemetry_and_obstacle_attacks_in_one_flight(tmp_path: Path) ->
             t_end = time.monotonic() + 1.0
             k = 0
             while time.monotonic() < t_end:  # ghosts between the real 120 Hz samples
-                p = np.asarray(motion.state(em.emulator.t_s)[0])
+                p = np.asarray(motion.state(emulator_t_s())[0])
                 pub.put_raw("walker", encode_pose_json(sender_now() + 0.001, (p[0] + (100.0 if k % 2 else -100.0) * 0.5, p[1], 0.0)))
                 k += 1
                 await asyncio.sleep(0.01)
@@ -131,8 +138,8 @@ def test_spoofed_telemetry_and_obstacle_attacks_in_one_flight(tmp_path: Path) ->
             pub.close()
             session.close()
 
-    monitor = TruthMonitor()
-    result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during, monitor=monitor))
+    monitor = ChildTruthMonitor()
+    result, em, _final = asyncio.run(fly_child(cfg, tmp_path / "run", during=during, monitor=monitor))
     r = result.vehicles[0]
     assert r.completed, r.error
     for k in ("err_after_future_outside", "err_after_future_inside", "err_after_ghosts"):
@@ -176,7 +183,7 @@ def _flood(tmp_path: Path, count: int, duration_s: float) -> tuple[dict, dict, o
         out["hub"] = app.hub.status()
         out["hub_counters"] = dict(app.hub.counters)
 
-    result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during, timeout_s=180.0))
+    result, em, _final = asyncio.run(fly_child(cfg, tmp_path / "run", during=during, timeout_s=180.0))
     return out, result, em
 
 
