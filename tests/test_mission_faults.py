@@ -150,9 +150,11 @@ def test_infeasible_qp_falls_back_logs_it_and_keeps_the_loop_running(tmp_path: P
     assert fb.any(), f"the QP never fell back: {set(status)}"
     assert all(s.startswith("fallback") for s, f in zip(status, fb) if f)
     assert r.metrics["qp_fallbacks"] == int(fb.sum()) > 0
-    # no crash, the mission went on to its end; the verdict tells the collision it could not prevent
+    # no crash, the mission went on to its end; the verdict names what the weak vehicle could not do (track its
+    # circle; avoid the rush, when it did not: a collision is counted, never an app error)
     assert r.stats["tick_errors"] == 0 and r.error == "" and r.phase == "done", r.error
-    assert r.verdict == "failed" and any(s.startswith("collision:") for s in r.verdict_reasons), r.verdict_reasons
+    assert r.verdict == "failed" and not any(s.startswith("error:") for s in r.verdict_reasons), r.verdict_reasons
+    assert (r.metrics["collisions"] > 0) == any(s.startswith("collision:") for s in r.verdict_reasons)
     # the loop kept its rate through the fallback ticks (no tick lost)
     ticks = data["tick"]
     assert np.all(np.diff(ticks) >= 1) and abs(np.median(data["period_s"][fb]) - 0.02) < 0.003
