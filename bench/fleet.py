@@ -84,7 +84,13 @@ def thread_cpu() -> dict[str, float]:
 
 def baseline_child(duration_s: float, out_path: str) -> int:
     """An empty 50 Hz deadline schedule in a process of its own: the jitter the machine imposes on any loop."""
+    from mission.config import AppConfig
     from mission.timing import MonotonicClock, TickSchedule
+
+    # at the app's priority (app.nice; their session's scheduling group is the app's, which raises it while it
+    # flies): the floor of a loop run as the app is, not of one the app's own priority pushes aside
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, AppConfig().nice)
 
     async def run() -> list[float]:
         sched = TickSchedule(MonotonicClock(), 50.0)
