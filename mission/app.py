@@ -268,7 +268,8 @@ def write_vehicle_outputs(r: VehicleResult, cfg: MissionConfig, *, plots: bool =
     problem = ""
     try:
         data = read_flightlog(track_log)
-        metrics = metrics_from_columns(data.columns, params) if data.rows else {"steps": 0}
+        seen = [t.t_detected_s for t in r.takeovers]
+        metrics = metrics_from_columns(data.columns, params, seen) if data.rows else {"steps": 0}
     except (OSError, ValueError, KeyError, IndexError) as exc:
         problem = f"cannot compute metrics from {track_log}: {exc}"
         metrics = {"error": problem}

@@ -824,6 +824,11 @@ class MetricsConfig:
                                       doc="rmse_quiet_m: ticks up to this long after an obstacle row was on are left out")
     max_tracking_error_m: float = param(_METRICS['max_tracking_error_m'], unit="m", range="(0, 1000]",
                                         doc="verdict: max_error_quiet_m above this fails the vehicle")
+    encounter_max_s: float = param(_METRICS['encounter_max_s'], unit="s", range="[0, 3600]",
+                                   doc="rmse_quiet_m: an encounter leaves out at most this long from its first tick")
+    takeover_window_s: float = param(_METRICS['takeover_window_s'], unit="s", range="[0, 3600]",
+                                     doc="rmse_quiet_m: ticks up to this long before an autopilot takeover was seen "
+                                         "are left out")
 
 
 @section(doc="Geofence (control.geofence): a keep-in region (a convex polygon or a box) and keep-out polygons, hard rows of the filter.")

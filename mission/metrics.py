@@ -14,9 +14,15 @@ the controller was given, i.e. re-timed by control.rejoin after an avoidance):
   null if the window is empty (never reached, or the run ends first).
 - ``rmse_quiet_m``, ``max_error_quiet_m``: the same window leaving out only the ticks of obstacle encounters: a
   tick is left out when an obstacle row was on (the activation rule of the safety filter, recovery rows
-  included) at that tick or at any tick up to ``encounter_window_s`` before it. The soft barriers (speed floor
-  and cap, steering) and the geofence never leave a tick out. null if no tick is left. ``quiet_fraction``: the
-  share of all ticks counted there. The verdict's tracking bound applies to ``max_error_quiet_m``.
+  included) at that tick or at any tick up to ``encounter_window_s`` before it, for at most ``encounter_max_s``
+  from the encounter's first tick (an obstacle that stays near for longer, or herds the vehicle off its path,
+  excuses nothing more: those ticks count again). The soft barriers (speed floor
+  and cap, steering) and the geofence never leave a tick out. Nor does anything else, except the
+  ``takeover_window_s`` before an autopilot takeover was seen (mission.supervision): a mode change shows only
+  in the next HEARTBEAT, and a kill switch may stop the motors seconds before it disarms, so those ticks may
+  have been flown by a vehicle that no longer followed (the takeover itself is the verdict's reason). null if
+  no tick is left. ``quiet_fraction``: the share of all ticks counted there. The verdict's tracking bound
+  applies to ``max_error_quiet_m``.
 - ``encounters``: maximal runs of ticks with an obstacle row on, joined when less than encounter_window_s
   apart; ``encounter_ticks``: ticks with a row on.
 - ``min_clearance_m``: min over time and obstacles of centre distance minus combined radius; null without
@@ -67,6 +73,8 @@ class MetricsParams:
     steady_state_after_s: the steady-state window starts this long after reach_time_s.
     encounter_window_s: a tick up to this long after an obstacle row was on is part of that encounter.
     max_tracking_error_m: the tracking bound of the verdict (mission.verdict): max_error_quiet_m above it fails.
+    takeover_window_s: ticks this long before an autopilot takeover was seen are left out of the quiet window.
+    encounter_max_s: an encounter leaves out at most this long from its first tick.
     Defaults: the steady state 3 s after reach (the linear surface's c = 1.5 1/s leaves exp(-4.5) ~ 1 % of the error
     at reach), encounters 3 s past the last row on (the SMC's recovery after an avoidance, with control.rejoin).
     """
@@ -74,9 +82,11 @@ class MetricsParams:
     steady_state_after_s: float = 3.0
     encounter_window_s: float = 3.0
     max_tracking_error_m: float = 0.5
+    takeover_window_s: float = 3.0
+    encounter_max_s: float = 10.0
 
     def __post_init__(self) -> None:
-        for name in ("steady_state_after_s", "encounter_window_s"):
+        for name in ("steady_state_after_s", "encounter_window_s", "takeover_window_s", "encounter_max_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"MetricsParams.{name} must be finite and >= 0, got {v!r}")
@@ -95,8 +105,9 @@ def _rms_max(err: np.ndarray, sel: np.ndarray) -> tuple[float | None, float | No
     return _num(float(np.sqrt(np.mean(err[sel] ** 2)))), _num(float(err[sel].max()))
 
 
-def encounter_mask(t: np.ndarray, on: np.ndarray, window_s: float) -> tuple[np.ndarray, int]:
-    """(ticks inside an encounter: a row on now or within window_s before; the number of encounters)."""
+def encounter_mask(t: np.ndarray, on: np.ndarray, window_s: float, max_s: float = math.inf) -> tuple[np.ndarray, int]:
+    """(ticks excused by an encounter: a row on now or within window_s before, at most max_s after the encounter's
+    first tick; the number of encounters: runs of such ticks)."""
     T = t.size
     inside = np.zeros(T, bool)
     idx = np.flatnonzero(on)
@@ -106,8 +117,11 @@ def encounter_mask(t: np.ndarray, on: np.ndarray, window_s: float) -> tuple[np.n
     last_on[idx] = t[idx]
     last_on = np.maximum.accumulate(last_on)
     inside = t - last_on <= window_s + 1e-9
-    gaps = np.diff(t[idx])
-    return inside, int(1 + np.count_nonzero(gaps > window_s + 1e-9))
+    starts = np.flatnonzero(inside & ~np.concatenate([[False], inside[:-1]]))
+    first = np.full(T, -np.inf)
+    first[starts] = t[starts]
+    first = np.maximum.accumulate(first)
+    return inside & (t - first <= max_s + 1e-9), int(starts.size)
 
 
 def compute_metrics(*, t_s: ArrayLike, e1: ArrayLike, S: ArrayLike, lambda_: float, obstacle_on: ArrayLike,
@@ -115,11 +129,13 @@ def compute_metrics(*, t_s: ArrayLike, e1: ArrayLike, S: ArrayLike, lambda_: flo
                     fallback: ArrayLike | None = None, slack_active: ArrayLike | None = None,
                     iterations: ArrayLike | None = None, fence_clearance: ArrayLike | None = None,
                     schedule_offset: ArrayLike | None = None, rejoin_state: ArrayLike | None = None,
-                    suspended: ArrayLike | None = None, params: MetricsParams | None = None) -> dict[str, Any]:
+                    suspended: ArrayLike | None = None, unscored: ArrayLike | None = None,
+                    params: MetricsParams | None = None) -> dict[str, Any]:
     """metrics.json from per-tick arrays: t (T,), e1 and S (T, 2), obstacle_on (T,) (an obstacle row on),
     clearance and h (T, M) (NaN = obstacle absent), fallback / slack_active (T,) bool, iterations (T,) int,
     fence_clearance (T,) (+inf / NaN: no fence), schedule_offset and rejoin_state (T,) (control.rejoin),
-    suspended (T,) bool: the watchdog's brake or hold went out instead of the controller's input."""
+    suspended (T,) bool: the watchdog's brake or hold went out instead of the controller's input; unscored (T,)
+    bool: ticks left out of the quiet window besides the encounters (before a takeover)."""
     prm = params or MetricsParams()
     t = np.asarray(t_s, float).reshape(-1)
     T = t.size
@@ -141,8 +157,10 @@ def compute_metrics(*, t_s: ArrayLike, e1: ArrayLike, S: ArrayLike, lambda_: flo
             k = seg[int(r[0])]
             rest = seg[seg >= k]
             ss[rest] = t[rest] >= t[k] + prm.steady_state_after_s - 1e-9
-    inside, n_enc = encounter_mask(t, on, prm.encounter_window_s)
+    inside, n_enc = encounter_mask(t, on, prm.encounter_window_s, prm.encounter_max_s)
     quiet = ss & ~inside
+    if unscored is not None:
+        quiet &= ~np.asarray(unscored, bool).reshape(T)
     out: dict[str, Any] = {k: None for k in METRIC_KEYS}
     out["reach_time_s"] = float(t[reach_k] - t[0]) if reach_k is not None else None
     out["rmse_all_m"] = _num(float(np.sqrt(np.nanmean(err ** 2)))) if T and np.isfinite(err).any() else None
@@ -214,8 +232,11 @@ def metrics_from_log(path: str | Path, params: MetricsParams | None = None) -> d
     return metrics_from_columns(read_log(path), params)
 
 
-def metrics_from_columns(c: Mapping[str, np.ndarray], params: MetricsParams | None = None) -> dict[str, Any]:
-    """The same from a log already read (column name -> array)."""
+def metrics_from_columns(c: Mapping[str, np.ndarray], params: MetricsParams | None = None,
+                         takeovers_mono_s: Sequence[float] = ()) -> dict[str, Any]:
+    """The same from a log already read (column name -> array); ``takeovers_mono_s``: when the app saw autopilot
+    takeovers (local monotonic clock, the log's t_mono_s)."""
+    prm = params or MetricsParams()
     names = obstacle_names(list(c.keys()))
     T = c["t_s"].size
     clearance = np.stack([c[f"clearance_{n}_m"] for n in names], -1) if names else np.zeros((T, 0))
@@ -231,7 +252,20 @@ def metrics_from_columns(c: Mapping[str, np.ndarray], params: MetricsParams | No
         h=h if names else None, fallback=c["fallback"] > 0.5, slack_active=c["slack_max"] > 1e-6,
         iterations=np.nan_to_num(c["qp_iterations"]).astype(np.int64),
         fence_clearance=c.get("fence_clearance_m"), schedule_offset=c.get("ref_offset_s"),
-        rejoin_state=c.get("rejoin_state"), suspended=watchdog_ticks(c), params=params)
+        rejoin_state=c.get("rejoin_state"), suspended=watchdog_ticks(c),
+        unscored=before_takeovers(c, takeovers_mono_s, prm.takeover_window_s), params=prm)
+
+
+def before_takeovers(c: Mapping[str, np.ndarray], takeovers_mono_s: Sequence[float], window_s: float
+                     ) -> np.ndarray | None:
+    """Ticks within window_s before a takeover was seen (by the log's t_mono_s); None without takeovers."""
+    if not takeovers_mono_s or "t_mono_s" not in c:
+        return None
+    tm = np.asarray(c["t_mono_s"], float)
+    out = np.zeros(tm.size, bool)
+    for t in takeovers_mono_s:
+        out |= (tm >= t - window_s) & (tm <= t)
+    return out
 
 
 def watchdog_ticks(c: Mapping[str, np.ndarray]) -> np.ndarray | None:
