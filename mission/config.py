@@ -1180,6 +1180,44 @@ class MissionConfig:
             if len(self.obstacles) > v.safety.max_obstacles:
                 yield (f"vehicles[{i}].safety.max_obstacles" if v.safety != self.safety else "safety.max_obstacles",
                        f"{v.safety.max_obstacles} is fewer than the {len(self.obstacles)} obstacles of the file")
+        for i, v in enumerate(self.vehicles):
+            yield from self._fence_contains(i, v)
+
+    def _fence_contains(self, i: int, v: VehicleConfig) -> Iterator[tuple[str, str]]:
+        """A vehicle's fence must hold its reference (sampled every 0.05 s over what is flown: a period at most) and
+        its initial position, each with the robot disk plus the fence's margin: the filter could not keep the
+        vehicle inside and on the path both, and a start outside has no safe input at all."""
+        g = v.geofence
+        fence = g.make() if g is not None else None
+        if fence is None:
+            return
+        own = g is not self.geofence and g != self.geofence
+        prefix = f"vehicles[{i}].geofence." if own else "geofence."
+        need = v.radius_m + fence.margin_m
+        try:
+            ref = v.make_reference()
+        except ValueError:
+            return  # the reference's own error is reported where it is checked
+        period = getattr(ref, "period_s", None)
+        horizon = min(period, self.run.duration_s) if period else self.run.duration_s
+        t = np.linspace(0.0, horizon, max(2, int(math.ceil(horizon / 0.05)) + 1))
+        p = np.asarray(ref(t).p, float).reshape(-1, 2)
+        clear = np.array([fence.clearance(q) for q in p])
+        k = int(np.argmin(clear))
+        d_in = fence.keep_in.signed_distance(p[k]) if fence.keep_in is not None else math.inf
+        key = g.keep_in_key if d_in <= clear[k] + 1e-12 else "keep_out_polygons_enu_m"  # the nearest wall's key
+        if clear[k] < need:
+            what = "does not contain" if key != "keep_out_polygons_enu_m" else "a keep-out polygon is on"
+            yield (prefix + key, f"{what} vehicle {v.name!r}'s reference: at t = {t[k]:.2f} s it is at "
+                                 f"[{p[k, 0]:.3f}, {p[k, 1]:.3f}], {clear[k]:.3f} m from the fence, less than radius_m "
+                                 f"+ margin_m = {need:.3f} m")
+            return
+        if v.initial is not None:
+            q0 = np.asarray(v.initial.p_enu_m, float)
+            c0 = fence.clearance(q0)
+            if c0 < need:
+                yield (f"vehicles[{i}].initial.p_enu_m", f"[{q0[0]:.3f}, {q0[1]:.3f}] is {c0:.3f} m from the "
+                                                         f"{prefix.rstrip('.')} fence, less than radius_m + margin_m = {need:.3f} m")
 
     def keep_in_bounds(self) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
         """The bounding box (with the workspace's z) of every vehicle's keep-in region, None if a vehicle has none
