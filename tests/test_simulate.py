@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -312,3 +313,47 @@ def test_cli_errors_name_the_problem(tmp_path: Path) -> None:
     p = run_cli("simulate", str(write_toml(tmp_path / "ok.toml", QUAD)), "--out", str(tmp_path / "o"),
                 "--duration", "-1")
     assert p.returncode == 2 and "--duration" in p.stderr
+
+
+def _height_case(heights: bool) -> dict[str, Any]:
+    """The demo's quadrotor (1.5 m circle at 0.4 rad/s, 1.5 m up, 0.3 m tall) with a 1.8 m walker crossing its
+    circle's west point and a 0.4 m ground car crossing its north point, each when the quadrotor is there."""
+    t_north, t_west = (math.pi / 2) / 0.4, math.pi / 0.4
+    doc: dict[str, Any] = {
+        "version": 1, "name": "heights",
+        "run": {"duration_s": 11.0, "control_rate_hz": 50.0, "physics_rate_hz": 1000.0, "seed": 4},
+        "safety": {"d_bar": 0.2, "sensing_radius_m": 1.5, "activation": "approaching"},
+        "vehicles": [{"name": "quad", "kind": "quadrotor", "radius_m": 0.25, "altitude_m": 1.5,
+                      "limits": {"v_max_mps": 2.0, "accel_max_mps2": 3.0},
+                      "controller": {"c": [1.5, 1.5], "K": 1.0, "lambda_": 0.05},
+                      "reference": {"type": "circle", "center_enu_m": [0.0, 0.0], "radius_m": 1.5,
+                                    "omega_radps": 0.4}}],
+        "obstacles": [
+            {"name": "walker", "radius_m": 0.2, "motion": "constant_velocity", "estimator": "truth",
+             "p0_enu_m": [-1.5 - 0.4 * t_west, 0.0], "v_enu_mps": [0.4, 0.0]},
+            {"name": "car", "radius_m": 0.25, "motion": "constant_velocity", "estimator": "truth",
+             "p0_enu_m": [0.0, 1.5 + 0.5 * t_north], "v_enu_mps": [0.0, -0.5]}],
+    }
+    if heights:
+        doc["vehicles"][0]["height_m"] = 0.3
+        doc["obstacles"][0]["height_m"] = 1.8
+        doc["obstacles"][1]["height_m"] = 0.4
+    return doc
+
+
+def test_the_quadrotor_ignores_a_ground_car_below_it_and_still_avoids_a_tall_walker() -> None:
+    res = run_case(parse_config(_height_case(True), "heights"))
+    assert res.vertical_clear is not None and res.vertical_clear[0].tolist() == [False, True]
+    on = res.on[0]
+    assert on[:, 0].any() and not on[:, 1].any()          # the walker is a row, the car below never is
+    p = res.x[0][:, :2]
+    planar = np.linalg.norm(res.obs_p[0] - p[:, None, :], axis=-1) - np.array([0.2, 0.25]) - 0.25
+    walker_min = float(np.nanmin(res.clearance[0][:, 0]))
+    print(f"\nheights: walker rows on {int(on[:, 0].sum())} ticks, min clearance {walker_min:.3f} m; the car passes "
+          f"{1.5 - 0.15 - 0.4:.2f} m below, planar overlap {-planar[:, 1].min():.3f} m, never a row")
+    assert walker_min >= 0.0
+    assert planar[:, 1].min() < 0.0                          # the car's disk really is under the quadrotor's
+    assert np.all(np.isnan(res.clearance[0][:, 1]))          # and is not scored as a collision
+    # without heights the same car is a row: the quadrotor dodges its shadow
+    flat = run_case(parse_config(_height_case(False), "flat"))
+    assert flat.on[0][:, 1].any() and float(np.nanmin(flat.clearance[0][:, 1])) >= 0.0
