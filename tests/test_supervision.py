@@ -205,3 +205,28 @@ def test_with_resume_allowed_the_operator_hands_back_and_tracking_resumes(tmp_pa
     assert quad.verdict == "interrupted"
     assert quad.verdict_reasons == [tk.summary + " (handed back: tracking resumed)"]
     assert out["world"].links["quad"].landed.value == "on_ground"  # a normal end of mission: hover, land, disarm
+
+
+def test_quiet_window_drops_the_ticks_before_a_takeover_and_caps_an_encounter() -> None:
+    """rmse_quiet_m leaves out the takeover_window_s before a takeover was seen (the vehicle may already have
+    stopped following) and at most encounter_max_s of an encounter (a long one excuses nothing more)."""
+    from mission.metrics import MetricsParams, before_takeovers, compute_metrics, encounter_mask
+
+    t = np.arange(0.0, 30.0, 0.1)
+    on = (t >= 5.0) & (t < 20.0)                     # a 15 s encounter
+    inside, n = encounter_mask(t, on, 3.0, 10.0)
+    assert n == 1 and inside[(t >= 5.0) & (t <= 14.99)].all() and not inside[(t > 15.05)].any()
+    inside_inf, _ = encounter_mask(t, on, 3.0)
+    assert inside_inf[(t > 15.05) & (t <= 22.9)].all()  # uncapped: the whole run plus the window
+    mono = t + 100.0
+    m = before_takeovers({"t_mono_s": mono}, [125.0], 3.0)
+    assert m is not None and m.sum() == np.count_nonzero((mono >= 122.0 - 1e-9) & (mono <= 125.0 + 1e-9))
+    assert before_takeovers({"t_mono_s": mono}, [], 3.0) is None
+    e1 = np.zeros((t.size, 2))
+    e1[(t >= 23.0) & (t <= 25.0), 0] = 2.0           # the vehicle drifted away just before the takeover was seen
+    S = np.zeros_like(e1)
+    common = dict(t_s=t, e1=e1, S=S, lambda_=0.05, obstacle_on=np.zeros(t.size, bool), clearance=None, h=None,
+                  params=MetricsParams(steady_state_after_s=0.0))
+    assert compute_metrics(**common)["max_error_quiet_m"] == pytest.approx(2.0)
+    late = before_takeovers({"t_mono_s": mono}, [125.1], 3.0)
+    assert compute_metrics(**common, unscored=late)["max_error_quiet_m"] == pytest.approx(0.0)
