@@ -168,8 +168,9 @@ def print_summary(summary: dict[str, Any], sim: dict[str, dict[str, Any]] | None
         for reason in v.get("verdict_reasons") or []:
             w(f"  {name}: {reason}")
     w("rmse_ss: RMS tracking error from 3 s after the first reach of the boundary layer to the end, every tick; "
-      "rmse_qt / max_qt: from the first reach, every tick except those within 3 s of an obstacle row being on "
-      "(the soft speed / steering barriers never excluded); (sim): coneguard simulate, same mission; "
+      "rmse_qt / max_qt: the same window without the ticks within 3 s of an obstacle row being on (at most 10 s "
+      "per encounter) and the 3 s before an autopilot takeover was seen (the soft speed / steering barriers and the "
+      "geofence never excluded; [metrics] sets the times); (sim): coneguard simulate, same mission; "
       "min_clear: measured (mocap + telemetry), (truth): emulator ground truth")
     w("")
     w(f"run written to {summary['run_dir']} (flight.csv/log.csv, metrics.json, xy.png/surface.png/barrier.png per "
