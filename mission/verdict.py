@@ -5,7 +5,7 @@ Verdicts (``metrics.json``: ``verdict``, ``verdict_reasons``), decided in this o
 * ``failed``: something went wrong that the mission was meant to prevent or that broke the app: a collision
   (a tick with clearance < 0 in the tracking log, or anywhere in the flight log), a tick outside the geofence,
   the tracking error above ``max_tracking_error_m`` outside obstacle encounters (``max_error_quiet_m``,
-  mission.metrics), the boundary layer never reached, an error in a phase or a tick, or a watchdog that ended
+  mission.metrics), the boundary layer never reached (unless the mission was cut short: interrupted or stopped), an error in a phase or a tick, or a watchdog that ended
   the mission (a lost link or telemetry that did not come back in time).
 * ``interrupted``: nothing failed, but the vehicle did not fly the whole mission in the commanded mode: the
   autopilot left OFFBOARD/GUIDED or disarmed without the app asking (a pilot's mode switch, a failsafe, its
@@ -48,7 +48,9 @@ def decide(metrics: Mapping[str, Any], *, max_tracking_error_m: float, error: st
     if exits:
         failed.append(f"outside the geofence: {exits} tick(s) (min distance {metrics.get('min_fence_clearance_m'):.3f} m)")
     steps = int(metrics.get("steps") or 0)
-    if steps and metrics.get("reach_time_s") is None:
+    # an interrupted vehicle may not have had the time to reach (a takeover 2 s into tracking): not a failure then
+    cut_short = bool(interruptions) or stopped or not finished
+    if steps and metrics.get("reach_time_s") is None and not cut_short:
         failed.append("never reached the sliding surface's boundary layer |S| <= lambda")
     worst = metrics.get("max_error_quiet_m")
     if isinstance(worst, (int, float)) and worst > max_tracking_error_m:

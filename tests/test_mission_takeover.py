@@ -120,7 +120,8 @@ def _check_takeover(result: Any, marks: dict[str, Any], name: str, what: str, te
 
 
 def _diagonal_flight(tmp_path: Path, cases: dict[str, tuple[str, str, str]]) -> dict[str, float]:
-    """One flight: every vehicle gets its fault (``rc`` / ``kill``) after its own tracking time; returns the delays."""
+    """One flight: every vehicle gets its fault (``rc`` / ``kill`` / ``disarm``) after its own tracking time; returns
+    the delays."""
     vehicles, params = [], {}
     for i, (name, (kind, ap, _fault)) in enumerate(cases.items()):
         vehicles.append(vehicle(name, kind, ap, (8.0 * i, 0.0)))
@@ -151,6 +152,8 @@ def _diagonal_flight(tmp_path: Path, cases: dict[str, tuple[str, str, str]]) -> 
                 action = flip
             elif fault == "rc":  # the emulator's RC injection: the switch moved and held
                 action = (lambda ev: ev.inject_rc_mode("MANUAL" if ev.autopilot.vehicle_class == "rover" else "LOITER"))
+            elif fault == "disarm":  # ArduPilot's arm/disarm switch (RCn_OPTION 153) to low
+                action = (lambda ev: ev.inject_rc_disarm())
             else:
                 action = (lambda ev: ev.inject_kill_switch())
             jobs.append(_take_over(em, app, name, after, action, marks))
@@ -166,7 +169,7 @@ def _diagonal_flight(tmp_path: Path, cases: dict[str, tuple[str, str, str]]) -> 
     for name, (kind, ap, fault) in cases.items():
         if fault == "rc":
             r = next(v for v in result.vehicles if v.name == name)
-            want = "POSCTL" if ap == "px4" and kind == "quadrotor" else "MANUAL" if kind != "quadrotor" else "LOITER"
+            want = "POSCTL" if ap == "px4" else "MANUAL" if kind != "quadrotor" else "LOITER"  # PX4: switch slot 1
             what = f"autopilot switched to {want}"
             delays[name] = _check_takeover(result, marks, name, what, "RC mode switch")
         else:
@@ -193,9 +196,11 @@ def test_rc_mode_switch_and_kill_switch_px4_and_ardupilot_quad_and_rover(tmp_pat
 
 @pytest.mark.campaign
 def test_rc_mode_switch_and_kill_switch_the_other_combinations(tmp_path: Path) -> None:
-    _diagonal_flight(tmp_path, {"quad_px4": ("quadrotor", "px4", "kill"), "car_ap": ("ackermann", "ardupilot", "kill"),
+    # ArduRover's motor emergency stop (RCn_OPTION 31) stops the motors and stays armed in GUIDED: nothing in the
+    # HEARTBEAT changes, so the rovers' disarm is the arm/disarm switch (RCn_OPTION 153)
+    _diagonal_flight(tmp_path, {"quad_px4": ("quadrotor", "px4", "kill"), "car_ap": ("ackermann", "ardupilot", "disarm"),
                                 "quad_ap": ("quadrotor", "ardupilot", "rc"), "dd_px4": ("diffdrive", "px4", "rc"),
-                                "car_px4": ("ackermann", "px4", "rc"), "dd_ap": ("diffdrive", "ardupilot", "kill")})
+                                "car_px4": ("ackermann", "px4", "rc"), "dd_ap": ("diffdrive", "ardupilot", "disarm")})
 
 
 class FenceMonitor(TruthMonitor):

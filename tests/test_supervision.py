@@ -96,6 +96,9 @@ def test_verdicts_and_exit_codes() -> None:
                     interruptions=["autopilot switched to POSCTL"])
     assert v == "failed" and why == ["collision: 3 tick(s) with clearance < 0 (min -0.020 m)"]  # failed wins
     assert decide({**ok, "reach_time_s": None}, max_tracking_error_m=0.5)[0] == "failed"
+    # taken 2 s into tracking, before the reach: interrupted, not failed (it had no time to reach)
+    assert decide({**ok, "reach_time_s": None}, max_tracking_error_m=0.5, interruptions=["autopilot disarmed"],
+                  finished=False) == ("interrupted", ["autopilot disarmed"])
     assert decide({**ok, "fence_exits": 2, "min_fence_clearance_m": -0.01}, max_tracking_error_m=0.5)[0] == "failed"
     assert decide(ok, max_tracking_error_m=0.5, error="takeoff: timeout")[1] == ["error: takeoff: timeout"]
     v, why = decide(ok, max_tracking_error_m=0.5, interruptions=["autopilot disarmed (Kill-switch engaged)"],
