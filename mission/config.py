@@ -789,6 +789,15 @@ class SupervisionConfig:
                                       "position and the link up, must have lasted this long")
     reason_after_s: float = param(_SUPERVISION['reason_after_s'], unit="s", range="(0, 60]",
                                   doc="STATUSTEXTs up to this long after a takeover join its logged reason")
+    motor_stop_texts: tuple[str, ...] = param(_SUPERVISION['motor_stop_texts'],
+                                              doc="STATUSTEXTs (case-insensitive substrings) saying the autopilot "
+                                                  "stopped the motors, armed in OFFBOARD/GUIDED (a kill switch's "
+                                                  "lockdown, a motor emergency stop): a takeover too")
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        for i, x in enumerate(self.motor_stop_texts):
+            if not x.strip():
+                yield f"motor_stop_texts[{i}]", "an empty text would match every STATUSTEXT"
 
 
 @section(doc="Rejoin after an avoidance (control.rejoin): a drivable bridge to the nearest reachable path point, then the reference re-timed.")

@@ -23,6 +23,10 @@ left them on its own) -> (only with ``resume_after_takeover``) ``engaged`` again
   hold as its own. The mode comes with the HEARTBEAT, so the tick after the HEARTBEAT that shows it sees it: within one
   HEARTBEAT period (plus a tick) of the change. Its reason is every STATUSTEXT received since the last HEARTBEAT
   that still showed the offboard mode, up to ``reason_after_s`` after the takeover was seen.
+* Also a takeover: a STATUSTEXT saying that the motors were stopped (``motor_stop_texts``: PX4's kill-switch
+  lockdown, armed and in OFFBOARD until COM_KILL_DISARM, 5 s by default; ArduPilot's motor emergency stop, after
+  which a rover stays armed in GUIDED), seen the tick after it arrives. Such a takeover never resumes: the mode
+  never changed, so a hand-back could not be told apart.
 * After a takeover the app sends no tracking setpoint to that vehicle and never asks for OFFBOARD/GUIDED.
 * Resume (``resume_after_takeover``, off by default): allowed only when the operator has put the vehicle back in
   the offboard mode by their own action (the app never requests it), it is armed, its position is fresh and the
@@ -45,17 +49,24 @@ State = Literal["idle", "engaged", "taken"]
 class SupervisionParams:
     """resume_after_takeover: allow the resume defined in the module docstring; resume_after_s: how long the
     operator's OFFBOARD/GUIDED (armed, fresh position, link up) must last before tracking resumes;
-    reason_after_s: STATUSTEXTs this long after a takeover was seen still join its reason."""
+    reason_after_s: STATUSTEXTs this long after a takeover was seen still join its reason;
+    motor_stop_texts: STATUSTEXTs (case-insensitive substrings) that say the autopilot stopped the motors while
+    staying armed and in the offboard mode (PX4's kill-switch lockdown until COM_KILL_DISARM, 5 s by default;
+    ArduPilot's motor emergency stop, which a rover never follows with a disarm): a takeover too."""
 
     resume_after_takeover: bool = False
     resume_after_s: float = 1.0
     reason_after_s: float = 1.0
+    motor_stop_texts: tuple[str, ...] = ("Kill-switch engaged", "Motor emergency stop")
 
     def __post_init__(self) -> None:
         for name in ("resume_after_s", "reason_after_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"SupervisionParams.{name} must be finite and > 0, got {v!r}")
+        for i, x in enumerate(self.motor_stop_texts):
+            if not (isinstance(x, str) and x.strip()):
+                raise ValueError(f"SupervisionParams.motor_stop_texts[{i}] must be a non-empty text, got {x!r}")
 
 
 @dataclass
@@ -70,10 +81,15 @@ class Takeover:
     previous_mode: str
     reasons: list[str] = field(default_factory=list)  # the autopilot's STATUSTEXTs around it
     t_resumed_s: float = math.nan
+    motors_stopped: bool = False  # a motor-stop STATUSTEXT, still armed in the offboard mode
 
     @property
     def what(self) -> str:
-        return "autopilot disarmed" if not self.armed else f"autopilot switched to {self.mode}"
+        if not self.armed:
+            return "autopilot disarmed"
+        if self.motors_stopped:
+            return "autopilot stopped the motors"
+        return f"autopilot switched to {self.mode}"
 
     @property
     def summary(self) -> str:
@@ -88,7 +104,7 @@ class Takeover:
         return {"what": self.what, "mode": self.mode, "armed": self.armed, "previous_mode": self.previous_mode,
                 "reasons": list(self.reasons), "summary": self.summary, "t_detected_s": t(self.t_detected_s),
                 "t_heartbeat_s": t(self.t_heartbeat_s), "t_last_ok_s": t(self.t_last_ok_s),
-                "t_resumed_s": t(self.t_resumed_s)}
+                "t_resumed_s": t(self.t_resumed_s), "motors_stopped": self.motors_stopped}
 
 
 @dataclass(frozen=True)
@@ -122,6 +138,7 @@ class AutopilotSupervisor:
         self._texts: list[tuple[float, str]] = []
         self._resume_since = math.nan
         self._lost_since_ok = False
+        self._motor_stop_s = math.nan  # receive time of a motor-stop STATUSTEXT while engaged
 
     @property
     def taken(self) -> bool:
@@ -139,6 +156,7 @@ class AutopilotSupervisor:
             self._last_ok_hb = now_s
             self._hold_requested = False
             self._lost_since_ok = False
+            self._motor_stop_s = math.nan
 
     def release(self) -> None:
         """The app itself leaves the offboard mode (land, hold at the end): stop supervising."""
@@ -152,6 +170,9 @@ class AutopilotSupervisor:
     def statustext(self, t_s: float, text: str) -> None:
         """A STATUSTEXT from the autopilot, received at t_s (local clock)."""
         self._texts.append((t_s, text))
+        low = text.lower()
+        if self.state == "engaged" and any(x.lower() in low for x in self.params.motor_stop_texts):
+            self._motor_stop_s = t_s
         last = self.last
         if last is not None and t_s <= last.t_detected_s + self.params.reason_after_s and text not in last.reasons:
             last.reasons.append(text)
@@ -168,6 +189,8 @@ class AutopilotSupervisor:
         if self.state == "engaged":
             if link_lost:
                 self._lost_since_ok = True
+            if math.isfinite(self._motor_stop_s) and armed:
+                return self._take(now_s, self._motor_stop_s, mode, armed, motors_stopped=True)
             if armed and mode == self.offboard_mode:
                 if not link_lost:  # a fresh HEARTBEAT (during an outage the telemetry shows the last one)
                     self._lost_since_ok = False
@@ -178,18 +201,28 @@ class AutopilotSupervisor:
             if armed and mode == self.hold_mode and (self._hold_requested or link_lost or self._lost_since_ok):
                 self._last_mode = mode
                 return SupervisionStatus("engaged", link_loss_hold=not self._hold_requested)
-            tk = Takeover(now_s, t_heartbeat_s, self._last_ok_hb, mode, armed, self._last_mode,
-                          [x for t, x in self._texts if t > self._last_ok_hb - 1e-6])
-            self.takeovers.append(tk)
-            self.state = "taken"
-            self._resume_since = math.nan
-            self._last_mode = mode
-            return SupervisionStatus("taken", new=tk)
+            return self._take(now_s, t_heartbeat_s, mode, armed)
+        return self._hands_off(now_s, armed=armed, mode=mode, t_heartbeat_s=t_heartbeat_s, link_lost=link_lost,
+                               position_fresh=position_fresh)
+
+    def _take(self, now_s: float, t_seen_s: float, mode: str, armed: bool, motors_stopped: bool = False
+              ) -> SupervisionStatus:
+        tk = Takeover(now_s, t_seen_s, self._last_ok_hb, mode, armed, self._last_mode,
+                      [x for t, x in self._texts if t > self._last_ok_hb - 1e-6], motors_stopped=motors_stopped)
+        self.takeovers.append(tk)
+        self.state = "taken"
+        self._resume_since = math.nan
+        self._motor_stop_s = math.nan
+        self._last_mode = mode
+        return SupervisionStatus("taken", new=tk)
+
+    def _hands_off(self, now_s: float, *, armed: bool, mode: str, t_heartbeat_s: float, link_lost: bool,
+                   position_fresh: bool) -> SupervisionStatus:
         # taken: hands off, unless the operator hands the vehicle back and a resume is allowed
         self._last_mode = mode
         last = self.last
         back = (self.params.resume_after_takeover and armed and mode == self.offboard_mode and position_fresh
-                and not link_lost and last is not None and last.armed)
+                and not link_lost and last is not None and last.armed and not last.motors_stopped)
         if not back:
             self._resume_since = math.nan
             return SupervisionStatus("taken")

@@ -2,8 +2,9 @@
 
 PX4 and ArduPilot, quadrotor and rover: a pilot's RC mode switch, held (PX4 from a second GCS link sending
 RC_CHANNELS_OVERRIDE through the firmware's RC_MAP_FLTMODE / COM_FLTMODEx; the others by the emulator's RC
-injection), a kill switch that disarms (PX4 RC_MAP_KILL_SW lockdown then COM_KILL_DISARM; ArduPilot's motor
-emergency stop, RCn_OPTION 31), and the autopilot's own geofence (PX4 GF_MAX_HOR_DIST -> GF_ACTION Hold, flown
+injection), a kill switch (PX4 RC_MAP_KILL_SW: lockdown, still armed in OFFBOARD until COM_KILL_DISARM; ArduPilot's
+motor emergency stop, RCn_OPTION 31: ArduCopter disarms later, ArduRover stays armed in GUIDED: in both cases the
+autopilot's STATUSTEXT is what tells), ArduPilot's arm/disarm switch (RCn_OPTION 153), and the autopilot's own geofence (PX4 GF_MAX_HOR_DIST -> GF_ACTION Hold, flown
 into; ArduRover FENCE_ACTION Hold, injected). The emulator's HEARTBEAT goes out at 1 Hz only (``hb_on_change`` off,
 as real PX4), so the detection bound is the real one: one HEARTBEAT period + 0.1 s after the change.
 
@@ -11,7 +12,7 @@ For each takeover: the app sees it within that bound, sends no setpoint at all a
 emulator's side), never asks for OFFBOARD/GUIDED again, logs the new mode with the autopilot's STATUSTEXT, ends
 that vehicle's mission as ``interrupted`` and the run exits 3; the other vehicles go on. The default run flies
 each fault once per firmware and kind (RC: PX4 quad, ArduRover car; kill: ArduCopter, PX4 rover; fence: PX4 quad,
-ArduRover car, with an ArduCopter that dodges an obstacle pushing it into the app's own keep-in box); the other
+ArduRover car, with an ArduCopter that dodges a walker beside the wall of the app's own keep-in box); the other
 combinations are under the ``campaign`` marker.
 """
 
@@ -79,7 +80,8 @@ async def _take_over(em: Any, app: Any, name: str, after_s: float, action: Any, 
     setpoints the emulator received after it."""
     runner = await _tracking(app, name, after_s)
     ev = em.vehicle(name)
-    n_mode, n_dis = len(ev.events.of("mode_change")), len(ev.events.of("disarmed"))
+    kinds = ("mode_change", "disarmed", "kill_switch")
+    n0 = {k: len(ev.events.of(k)) for k in kinds}
     m: dict[str, Any] = {"t_action": time.monotonic()}
     res = action(ev)
     if asyncio.iscoroutine(res):
@@ -87,7 +89,7 @@ async def _take_over(em: Any, app: Any, name: str, after_s: float, action: Any, 
     await until(lambda: runner.supervisor.taken, 8.0, f"{name}: takeover seen")
     # the detecting tick sent nothing; the one before left 20 ms earlier and has landed (one loop, loopback)
     m["received_at_detection"] = _received(ev)
-    changes = ev.events.of("mode_change")[n_mode:] + ev.events.of("disarmed")[n_dis:]
+    changes = [e for k in kinds for e in ev.events.of(k)[n0[k]:]]  # the kill switch: the motors stop there
     m["t_change"] = min(e["mono_s"] for e in changes)
     m["changes"] = changes
     m["runner"], m["ev"] = runner, ev
@@ -128,7 +130,7 @@ def _diagonal_flight(tmp_path: Path, cases: dict[str, tuple[str, str, str]]) -> 
         p: dict[str, float] = {}
         if ap == "px4":
             p.update(PX4_RC)
-            p["COM_KILL_DISARM"] = 0.5
+            p["COM_KILL_DISARM"] = 5.0  # PX4's default: the lockdown's STATUSTEXT is seen long before the disarm
         elif kind == "quadrotor":
             p["DISARM_DELAY"] = 2  # ArduCopter's emergency stop disarms DISARM_DELAY / 2 later
         params[name] = p
@@ -172,9 +174,11 @@ def _diagonal_flight(tmp_path: Path, cases: dict[str, tuple[str, str, str]]) -> 
             want = "POSCTL" if ap == "px4" else "MANUAL" if kind != "quadrotor" else "LOITER"  # PX4: switch slot 1
             what = f"autopilot switched to {want}"
             delays[name] = _check_takeover(result, marks, name, what, "RC mode switch")
-        else:
-            text = "Kill-switch" if ap == "px4" else "Throttle disarmed"
-            delays[name] = _check_takeover(result, marks, name, "autopilot disarmed", text)
+        elif fault == "disarm":
+            delays[name] = _check_takeover(result, marks, name, "autopilot disarmed", "Throttle disarmed")
+        else:  # the lockdown / emergency stop's STATUSTEXT, before any disarm (PX4 COM_KILL_DISARM, 5 s by default)
+            text = "Kill-switch" if ap == "px4" else "Motor emergency stop"
+            delays[name] = _check_takeover(result, marks, name, "autopilot stopped the motors", text)
         ev = marks[name]["ev"]
         if fault == "rc":
             assert ev.armed, name  # hands off: the app neither landed nor disarmed the pilot's vehicle
@@ -196,9 +200,9 @@ def test_rc_mode_switch_and_kill_switch_px4_and_ardupilot_quad_and_rover(tmp_pat
 
 @pytest.mark.campaign
 def test_rc_mode_switch_and_kill_switch_the_other_combinations(tmp_path: Path) -> None:
-    # ArduRover's motor emergency stop (RCn_OPTION 31) stops the motors and stays armed in GUIDED: nothing in the
-    # HEARTBEAT changes, so the rovers' disarm is the arm/disarm switch (RCn_OPTION 153)
-    _diagonal_flight(tmp_path, {"quad_px4": ("quadrotor", "px4", "kill"), "car_ap": ("ackermann", "ardupilot", "disarm"),
+    # ArduRover's motor emergency stop (RCn_OPTION 31) stays armed in GUIDED (only its STATUSTEXT tells); the
+    # differential drive's pilot uses the arm/disarm switch (RCn_OPTION 153) instead
+    _diagonal_flight(tmp_path, {"quad_px4": ("quadrotor", "px4", "kill"), "car_ap": ("ackermann", "ardupilot", "kill"),
                                 "quad_ap": ("quadrotor", "ardupilot", "rc"), "dd_px4": ("diffdrive", "px4", "rc"),
                                 "car_px4": ("ackermann", "px4", "rc"), "dd_ap": ("diffdrive", "ardupilot", "disarm")})
 

@@ -47,6 +47,24 @@ def test_a_mode_the_app_did_not_ask_for_is_a_takeover_with_the_statustexts_as_re
     assert len(sup.takeovers) == 1
 
 
+def test_a_motor_stop_statustext_armed_in_offboard_is_a_takeover_that_never_resumes() -> None:
+    """PX4's kill-switch lockdown (armed, OFFBOARD until COM_KILL_DISARM) and ArduPilot's motor emergency stop (a
+    rover stays armed in GUIDED) change nothing in the HEARTBEAT: the STATUSTEXT is what tells."""
+    sup = AutopilotSupervisor(SupervisionParams(resume_after_takeover=True), offboard_mode="GUIDED")
+    sup.statustext(0.5, "Motor emergency stop")                  # before engaging: an old text, ignored
+    sup.engage(1.0)
+    assert sup.update(1.02, armed=True, mode="GUIDED", t_heartbeat_s=1.01).follows
+    sup.statustext(1.10, "motor EMERGENCY stop")
+    st = sup.update(1.12, armed=True, mode="GUIDED", t_heartbeat_s=1.01)
+    assert st.state == "taken" and st.new is not None and st.new.what == "autopilot stopped the motors"
+    assert st.new.reasons == ["motor EMERGENCY stop"] and st.new.t_heartbeat_s == 1.10
+    json.dumps(st.new.as_dict(), allow_nan=False)
+    for k in range(200):  # still armed in GUIDED: indistinguishable from a hand-back, so never resumed
+        assert sup.update(1.2 + 0.02 * k, armed=True, mode="GUIDED", t_heartbeat_s=1.2 + 0.02 * k).state == "taken"
+    with pytest.raises(ValueError, match=r"motor_stop_texts\[1\]"):
+        SupervisionParams(motor_stop_texts=("Kill-switch engaged", " "))
+
+
 def test_the_hold_the_app_asked_for_or_a_link_loss_caused_is_not_a_takeover() -> None:
     sup = AutopilotSupervisor(offboard_mode="GUIDED", hold_mode="HOLD")
     sup.engage(0.0)
