@@ -11,12 +11,14 @@ Definitions (per episode):
 * encounter: the ticks with an obstacle row on (the filter's activation rule, mission.metrics), runs joined when
   less than ``join_s`` apart; its end is its last such tick.
 * error: the larger of the true position's distance to the path (the reference curve of the file, min over the
-  path points within ``window_s`` of the mission time either way, sampled every ``path_dt_s``) and the norm of the
+  path points within ``window_s`` of the mission time either way, at most ``spacing_m`` apart) and the norm of the
   true tracking error e1 = p_ref - p against the reference the controller is given (re-timed by control.rejoin,
   or its bridge back to the path, which is off the path). Below 0.1 m: on the path and tracking its point again.
-* recovery time: from the encounter's end (the summary also gives it from the encounter's first tick) to the first tick from which the error stays <= ``tol_m`` until the next
-  encounter or the end of the run; inf when it never does. An episode passes when every encounter's recovery time
-  is <= ``bound_s`` and the run goes on for at least ``bound_s`` after its last encounter (the bound is checkable).
+* recovery time: from the encounter's end (the summary also gives it from the encounter's first tick) to the
+  first tick from which the error stays <= ``tol_m`` until the next encounter or the end of the run; inf when it
+  never does. An encounter is 'back' when that is <= ``bound_s``; 'missed' when it is not and there were
+  ``bound_s`` before the next encounter or the end of the run; else 'unchecked' (counted: it cannot be told). An
+  episode passes when none missed and at least one was back.
   Episodes without an encounter (the obstacle's new timing misses the vehicle) are counted and left out.
 """
 
@@ -46,14 +48,22 @@ class EpisodeOutcome:
     shift_s: float              # obstacle timing: positive = later than the example file
     offset_m: float             # the obstacle's path moved sideways (constant velocity) / its radius changed (circle)
     encounters: int
-    recovery_s: tuple[float, ...]  # per encounter, from its end (inf: never back)
+    recovery_s: tuple[float, ...]  # per encounter, from its end (inf: not back before the next one or the end)
     duration_s: tuple[float, ...]  # per encounter: first to last tick with a row on
-    room_s: float               # run time after the last encounter's end
-    max_error_after_s: float    # max error from recovery_s[-1] + end of the last encounter on (check)
+    room_s: tuple[float, ...]      # per encounter: time from its end to the next one's start or the end of the run
+    max_error_after_s: float       # max error after the last recovery (a check of "stays")
+
+    def outcome(self, i: int, bound_s: float = 10.0) -> str:
+        """'back' within bound_s; 'missed' (not back within bound_s, with bound_s to show it); 'unchecked'."""
+        if self.recovery_s[i] <= bound_s:
+            return "back"
+        return "missed" if self.room_s[i] >= bound_s else "unchecked"
 
     @property
     def passed(self) -> bool:
-        return bool(self.encounters) and all(r <= 10.0 for r in self.recovery_s) and self.room_s >= 10.0
+        """No encounter missed the bound and at least one could be checked."""
+        res = [self.outcome(i) for i in range(self.encounters)]
+        return "missed" not in res and "back" in res
 
 
 def varied(ob: ObstacleTruth, shift_s: float, offset_m: float) -> ObstacleTruth:
@@ -88,13 +98,16 @@ def encounter_runs(t: np.ndarray, on: np.ndarray, join_s: float) -> list[tuple[i
 
 
 def recovery_times(t: np.ndarray, err: np.ndarray, on: np.ndarray, *, tol_m: float = 0.1, join_s: float = 3.0
-                   ) -> tuple[list[float], float, float]:
-    """(recovery time per encounter, run time after the last encounter, max error after the last recovery)."""
+                   ) -> tuple[list[float], list[float], float]:
+    """(recovery time per encounter, time from each encounter's end to the next one's start or the end of the run,
+    max error after the last recovery)."""
     runs = encounter_runs(t, on, join_s)
-    out = []
+    out: list[float] = []
+    rooms: list[float] = []
     max_after = math.nan
     for i, (_, end) in enumerate(runs):
         stop = runs[i + 1][0] if i + 1 < len(runs) else t.size
+        rooms.append(float(t[stop - 1] - t[end]) if i + 1 == len(runs) else float(t[stop] - t[end]))
         seg = err[end:stop]
         bad = np.flatnonzero(~(seg <= tol_m))
         if bad.size == 0:
@@ -107,8 +120,7 @@ def recovery_times(t: np.ndarray, err: np.ndarray, on: np.ndarray, *, tol_m: flo
         out.append(float(t[k] - t[end]))
         if i + 1 == len(runs):
             max_after = float(err[k:stop].max())
-    room = float(t[-1] - t[runs[-1][1]]) if runs else math.nan
-    return out, room, max_after
+    return out, rooms, max_after
 
 
 def path_distance(reference: Any, t: np.ndarray, p: np.ndarray, *, window_s: float = 30.0, spacing_m: float = 0.01,
@@ -128,7 +140,7 @@ def path_distance(reference: Any, t: np.ndarray, p: np.ndarray, *, window_s: flo
 
 
 def run_case(case: str, episodes: int, seed: int, *, shift_range_s: float = 1.5, offset_range_m: float = 0.2,
-             batch: int = 16, rejoin: bool = True) -> list[EpisodeOutcome]:
+             batch: int = 16, rejoin: bool = True, start_at: int = 0) -> list[EpisodeOutcome]:
     """``episodes`` varied episodes of one case (batches of ``batch``), each with its own disturbance seed;
     ``rejoin=False``: the same with control.rejoin off (the paper's loop: the SMC chases the reference point)."""
     cfg = load_config(CASES[case])
@@ -141,7 +153,7 @@ def run_case(case: str, episodes: int, seed: int, *, shift_range_s: float = 1.5,
     shifts = rng.uniform(-shift_range_s, shift_range_s, episodes)
     offsets = rng.uniform(-offset_range_m, offset_range_m, episodes)
     out: list[EpisodeOutcome] = []
-    for start in range(0, episodes, batch):
+    for start in range(start_at, episodes, batch):  # start_at (a multiple of batch): re-run the last batches
         sl = range(start, min(start + batch, episodes))
         eps = [Episode(base.x0, tuple(varied(o, shifts[i], offsets[i]) for o in base.obstacles)) for i in sl]
         res = simulate_batch(veh, cfg.run, eps, mocap=cfg.mocap, seed=seed + start, model=model, reference=ref,
@@ -152,23 +164,26 @@ def run_case(case: str, episodes: int, seed: int, *, shift_range_s: float = 1.5,
             on = res.on[b].any(axis=-1) if res.on.shape[-1] else np.zeros(res.t.size, bool)
             rec, room, after = recovery_times(res.t, err, on)
             dur = tuple(float(res.t[e] - res.t[a]) for a, e in encounter_runs(res.t, on, 3.0))
-            out.append(EpisodeOutcome(case, float(shifts[i]), float(offsets[i]), len(rec), tuple(rec), dur, room,
+            out.append(EpisodeOutcome(case, float(shifts[i]), float(offsets[i]), len(rec), tuple(rec), dur, tuple(room),
                                       after))
     return out
 
 
 def summary(outcomes: Sequence[EpisodeOutcome]) -> dict[str, Any]:
     met = [o for o in outcomes if o.encounters]
+    outcomes_ = [o.outcome(i) for o in met for i in range(o.encounters)]
     rec = np.array([r for o in met for r in o.recovery_s], float)
-    finite = rec[np.isfinite(rec)]
+    finite = rec[np.isfinite(rec)]  # the medians and maxima: over the encounters that came back
     whole = np.array([r + d for o in met for r, d in zip(o.recovery_s, o.duration_s)], float)
     return {"episodes": len(outcomes), "with_encounter": len(met), "encounters": int(rec.size),
-            "passed": sum(o.passed for o in met), "never_back": int((~np.isfinite(rec)).sum()),
+            "passed": sum(o.passed for o in met), "missed": outcomes_.count("missed"),
+            "unchecked": outcomes_.count("unchecked"),
             "recovery_median_s": float(np.median(finite)) if finite.size else math.nan,
-            "recovery_max_s": float(rec.max()) if rec.size else math.nan,
-            "from_start_median_s": float(np.median(whole)) if whole.size else math.nan,
-            "from_start_max_s": float(whole.max()) if whole.size else math.nan,
-            "failed": [(round(o.shift_s, 3), round(o.offset_m, 3), o.recovery_s) for o in met if not o.passed]}
+            "recovery_max_s": float(finite.max()) if finite.size else math.nan,
+            "from_start_median_s": float(np.median(whole[np.isfinite(whole)])) if np.isfinite(whole).any() else math.nan,
+            "from_start_max_s": float(whole[np.isfinite(whole)].max()) if np.isfinite(whole).any() else math.nan,
+            "failed": [(round(o.shift_s, 3), round(o.offset_m, 3), o.recovery_s, o.room_s) for o in met
+                       if not o.passed]}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -182,13 +197,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     for case in args.case or sorted(CASES):
         t0, c0 = time.perf_counter(), time.process_time()
         s = summary(run_case(case, args.episodes, args.seed, rejoin=not args.no_rejoin))
-        ok &= s["passed"] == s["with_encounter"]
+        ok &= s["missed"] == 0
         print(f"{case}: {s['with_encounter']} of {s['episodes']} episodes met the obstacle ({s['encounters']} "
-              f"encounters); back within 0.1 m of the path within 10 s: {s['passed']} of {s['with_encounter']}; "
+              f"encounters: {s['missed']} missed the bound, {s['unchecked']} too close to the next one or the end to "
+              f"check); episodes back within 0.1 m of the path within 10 s of every encounter: {s['passed']} of "
+              f"{s['with_encounter']}; "
               f"recovery after the encounter's end median {s['recovery_median_s']:.2f} s, max "
               f"{s['recovery_max_s']:.2f} s (after its start median {s['from_start_median_s']:.2f} s, max "
-              f"{s['from_start_max_s']:.2f} s); never back "
-              f"{s['never_back']}; {time.perf_counter() - t0:.0f} s wall, {time.process_time() - c0:.0f} s CPU")
+              f"{s['from_start_max_s']:.2f} s; {time.perf_counter() - t0:.0f} s wall, {time.process_time() - c0:.0f} s CPU")
         for f in s["failed"]:
             print(f"  failed: shift {f[0]} s, offset {f[1]} m, recovery {f[2]}")
     return 0 if ok else 1

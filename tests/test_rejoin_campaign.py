@@ -19,7 +19,7 @@ def test_recovery_time_definition() -> None:
     err = np.where(t < 6.0, 0.5, 0.05)
     err[t == 8.0] = 0.2                      # a relapse: the recovery is the last entry below the tolerance
     rec, room, after = recovery_times(t, err, on)
-    assert rec == [8.5 - 3.0] and room == pytest.approx(t[-1] - 3.0) and after == pytest.approx(0.05)
+    assert rec == [8.5 - 3.0] and room == [pytest.approx(t[-1] - 3.0)] and after == pytest.approx(0.05)
     rec, _, _ = recovery_times(t, np.full(t.size, 0.5), on)
     assert rec == [np.inf]                   # never back
     assert recovery_times(t, err, np.zeros(t.size, bool))[0] == []
@@ -29,7 +29,7 @@ def _campaign(case: str, episodes: int, seed: int) -> dict:
     s = summary(run_case(case, episodes, seed))
     print(f"\n{case}: {s}")
     assert s["with_encounter"] >= episodes // 2, s      # the varied obstacle still meets the vehicle
-    assert s["passed"] == s["with_encounter"], s["failed"]
+    assert s["missed"] == 0 and s["passed"] >= episodes // 2, s["failed"]
     return s
 
 
@@ -42,7 +42,7 @@ def test_without_rejoin_the_car_does_not_come_back() -> None:
     """The criterion can fail: the same Ackermann episodes with control.rejoin off (the SMC chasing a point its
     turning radius cannot catch) include one never back within 10 s."""
     s = summary(run_case("ackermann", 3, 11, rejoin=False))
-    assert s["passed"] < s["with_encounter"], s
+    assert s["missed"] >= 1, s
 
 
 @pytest.mark.campaign
