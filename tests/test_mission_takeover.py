@@ -126,13 +126,12 @@ def _diagonal_flight(tmp_path: Path, cases: dict[str, tuple[str, str, str]]) -> 
     the delays."""
     vehicles, params = [], {}
     for i, (name, (kind, ap, _fault)) in enumerate(cases.items()):
-        vehicles.append(vehicle(name, kind, ap, (8.0 * i, 0.0)))
+        vehicles.append(vehicle(name, kind, ap, (8.0 * i, 0.0)))  # ArduCopter keeps its DISARM_DELAY (10 s): a
+        # shorter one disarms a copter that waits on the ground for its takeoff on a loaded machine
         p: dict[str, float] = {}
         if ap == "px4":
             p.update(PX4_RC)
             p["COM_KILL_DISARM"] = 5.0  # PX4's default: the lockdown's STATUSTEXT is seen long before the disarm
-        elif kind == "quadrotor":
-            p["DISARM_DELAY"] = 2  # ArduCopter's emergency stop disarms DISARM_DELAY / 2 later
         params[name] = p
     cfg = mission(vehicles, duration_s=14.0, log_dir=tmp_path, app={"land_timeout_s": 8.0})
     marks: dict[str, Any] = {}
