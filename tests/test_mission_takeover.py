@@ -265,7 +265,10 @@ async def _time_walker(em: Any, app: Any, name: str, hit: np.ndarray, t_ref_hit_
 
 def test_autopilot_geofence_breach_is_a_takeover_and_the_app_fence_holds_while_dodging(tmp_path: Path) -> None:
     ref, fence, walker, hit = _fence_scene(16.0)
-    lane = vehicle("quad_ap", "quadrotor", "ardupilot", (16.0, 0.0), geofence=fence)
+    # the quadrotor brakes to let the walker pass and then catches up with its point at the SMC's pace (K = 1), for
+    # longer than the 3 s encounter window on a loaded machine: its tracking bound here is 1 m (measured 0.3-0.76 m)
+    lane = vehicle("quad_ap", "quadrotor", "ardupilot", (16.0, 0.0), geofence=fence,
+                   metrics={"max_tracking_error_m": 1.0})
     lane["reference"] = ref
     cfg = mission([vehicle("quad_px4", "quadrotor", "px4", (0.0, 0.0)),
                    vehicle("car_ap", "ackermann", "ardupilot", (8.0, 0.0)),
@@ -293,6 +296,7 @@ def test_autopilot_geofence_breach_is_a_takeover_and_the_app_fence_holds_while_d
     print(f"app keep-in fence on the emulator: min truth distance to the fence {min(mon.fence_truth):.3f} m "
           f"(measured {np.nanmin(data['fence_clearance_m']):.3f} m), min truth clearance to the walker "
           f"{min(mon.walker_truth):.3f} m")
+    print(f"quad_ap max_error_quiet_m {q.metrics['max_error_quiet_m']}")
     assert q.verdict == "completed", q.verdict_reasons
     assert mon.fence_truth and min(mon.fence_truth) >= 0.0, min(mon.fence_truth)
     assert min(mon.walker_truth) >= 0.0, min(mon.walker_truth)
