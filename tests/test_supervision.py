@@ -47,6 +47,24 @@ def test_a_mode_the_app_did_not_ask_for_is_a_takeover_with_the_statustexts_as_re
     assert len(sup.takeovers) == 1
 
 
+def test_a_motor_stop_statustext_armed_in_offboard_is_a_takeover_that_never_resumes() -> None:
+    """PX4's kill-switch lockdown (armed, OFFBOARD until COM_KILL_DISARM) and ArduPilot's motor emergency stop (a
+    rover stays armed in GUIDED) change nothing in the HEARTBEAT: the STATUSTEXT is what tells."""
+    sup = AutopilotSupervisor(SupervisionParams(resume_after_takeover=True), offboard_mode="GUIDED")
+    sup.statustext(0.5, "Motor emergency stop")                  # before engaging: an old text, ignored
+    sup.engage(1.0)
+    assert sup.update(1.02, armed=True, mode="GUIDED", t_heartbeat_s=1.01).follows
+    sup.statustext(1.10, "motor EMERGENCY stop")
+    st = sup.update(1.12, armed=True, mode="GUIDED", t_heartbeat_s=1.01)
+    assert st.state == "taken" and st.new is not None and st.new.what == "autopilot stopped the motors"
+    assert st.new.reasons == ["motor EMERGENCY stop"] and st.new.t_heartbeat_s == 1.10
+    json.dumps(st.new.as_dict(), allow_nan=False)
+    for k in range(200):  # still armed in GUIDED: indistinguishable from a hand-back, so never resumed
+        assert sup.update(1.2 + 0.02 * k, armed=True, mode="GUIDED", t_heartbeat_s=1.2 + 0.02 * k).state == "taken"
+    with pytest.raises(ValueError, match=r"motor_stop_texts\[1\]"):
+        SupervisionParams(motor_stop_texts=("Kill-switch engaged", " "))
+
+
 def test_the_hold_the_app_asked_for_or_a_link_loss_caused_is_not_a_takeover() -> None:
     sup = AutopilotSupervisor(offboard_mode="GUIDED", hold_mode="HOLD")
     sup.engage(0.0)
@@ -96,6 +114,9 @@ def test_verdicts_and_exit_codes() -> None:
                     interruptions=["autopilot switched to POSCTL"])
     assert v == "failed" and why == ["collision: 3 tick(s) with clearance < 0 (min -0.020 m)"]  # failed wins
     assert decide({**ok, "reach_time_s": None}, max_tracking_error_m=0.5)[0] == "failed"
+    # taken 2 s into tracking, before the reach: interrupted, not failed (it had no time to reach)
+    assert decide({**ok, "reach_time_s": None}, max_tracking_error_m=0.5, interruptions=["autopilot disarmed"],
+                  finished=False) == ("interrupted", ["autopilot disarmed"])
     assert decide({**ok, "fence_exits": 2, "min_fence_clearance_m": -0.01}, max_tracking_error_m=0.5)[0] == "failed"
     assert decide(ok, max_tracking_error_m=0.5, error="takeoff: timeout")[1] == ["error: takeoff: timeout"]
     v, why = decide(ok, max_tracking_error_m=0.5, interruptions=["autopilot disarmed (Kill-switch engaged)"],
@@ -205,3 +226,28 @@ def test_with_resume_allowed_the_operator_hands_back_and_tracking_resumes(tmp_pa
     assert quad.verdict == "interrupted"
     assert quad.verdict_reasons == [tk.summary + " (handed back: tracking resumed)"]
     assert out["world"].links["quad"].landed.value == "on_ground"  # a normal end of mission: hover, land, disarm
+
+
+def test_quiet_window_drops_the_ticks_before_a_takeover_and_caps_an_encounter() -> None:
+    """rmse_quiet_m leaves out the takeover_window_s before a takeover was seen (the vehicle may already have
+    stopped following) and at most encounter_max_s of an encounter (a long one excuses nothing more)."""
+    from mission.metrics import MetricsParams, before_takeovers, compute_metrics, encounter_mask
+
+    t = np.arange(0.0, 30.0, 0.1)
+    on = (t >= 5.0) & (t < 20.0)                     # a 15 s encounter
+    inside, n = encounter_mask(t, on, 3.0, 10.0)
+    assert n == 1 and inside[(t >= 5.0) & (t <= 14.99)].all() and not inside[(t > 15.05)].any()
+    inside_inf, _ = encounter_mask(t, on, 3.0)
+    assert inside_inf[(t > 15.05) & (t <= 22.9)].all()  # uncapped: the whole run plus the window
+    mono = t + 100.0
+    m = before_takeovers({"t_mono_s": mono}, [125.0], 3.0)
+    assert m is not None and m.sum() == np.count_nonzero((mono >= 122.0 - 1e-9) & (mono <= 125.0 + 1e-9))
+    assert before_takeovers({"t_mono_s": mono}, [], 3.0) is None
+    e1 = np.zeros((t.size, 2))
+    e1[(t >= 23.0) & (t <= 25.0), 0] = 2.0           # the vehicle drifted away just before the takeover was seen
+    S = np.zeros_like(e1)
+    common = dict(t_s=t, e1=e1, S=S, lambda_=0.05, obstacle_on=np.zeros(t.size, bool), clearance=None, h=None,
+                  params=MetricsParams(steady_state_after_s=0.0))
+    assert compute_metrics(**common)["max_error_quiet_m"] == pytest.approx(2.0)
+    late = before_takeovers({"t_mono_s": mono}, [125.1], 3.0)
+    assert compute_metrics(**common, unscored=late)["max_error_quiet_m"] == pytest.approx(0.0)
