@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.file)
     checks = check_config(cfg, rule=args.gain_rule, horizon_s=args.horizon)
     print(format_report(args.file, checks))
-    # links, rates and failsafes of the mission app (mission.preflight, added by the mission engineer)
+    # links, rates and failsafes of the mission app (mission.preflight)
     from mission.preflight import check_links, format_findings
 
     findings = check_links(cfg)

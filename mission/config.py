@@ -1,5 +1,5 @@
 """The one strict TOML schema of coneguard: case files (`coneguard simulate`), missions (`run`, `check`)
-and the embedded demo (see notes/CONFIG.md for an annotated example).
+and the embedded demo (`coneguard demo --print-config` prints it: an annotated example to start from).
 
 The schema IS the set of frozen dataclasses below. Every key is one line::
 
@@ -17,7 +17,7 @@ that one table. Rules:
   ``[[obstacles]] motion``) picks a variant class; keys of other variants are errors;
 - cross-field rules live in each class's ``_check`` method and name the key they are about.
 
-Extending (mission engineer): add a key = add one ``name: type = param(...)`` line to the right class;
+Extending: add a key = add one ``name: type = param(...)`` line to the right class;
 add a section = a new ``@section`` class plus one field ``foo: FooConfig = param(FooConfig(), doc=...)``
 in its parent. Nothing else has to change (parser, markdown and defaults follow the field).
 """

@@ -12,23 +12,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 from mission.config import MissionConfig, VehicleConfig
 
 #: The fields of a fleet vehicle table given at vehicle level (sitl.fleet); the rest go in [vehicles.sim].
 _VEHICLE_LEVEL_SIM = ("d_bar", "noise_p_std_m", "noise_v_std_mps", "seed")
-
-
-@dataclass(frozen=True)
-class FleetVehicleEntry:
-    """One emulated vehicle of the fleet file: its mission name, body (the emulator's name), id and port."""
-
-    name: str
-    body: str
-    system_id: int
-    port: int
 
 
 def assign_system_ids(vehicles: Sequence[VehicleConfig]) -> dict[str, int]:
