@@ -244,7 +244,8 @@ async def emulator_process(
         raise ValueError(f"{cfg.source}: the emulator process signs every vehicle with one key; "
                          "these vehicles have different [vehicles.signing] keys")
     key_hex = keys.pop()
-    wd = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="coneguard-sitl-"))
+    # absolute: the child runs in wd, so a relative run directory (the demo's runs/...) would resolve twice
+    wd = (Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="coneguard-sitl-"))).resolve()
     wd.mkdir(parents=True, exist_ok=True)
     sysids = assign_system_ids(chosen)
     ports = {v.name: free_loopback_port(socket.SOCK_DGRAM) for v in chosen}
@@ -255,7 +256,7 @@ async def emulator_process(
                                 vehicle_params=vehicle_params, obstacles=obstacles), encoding="utf-8")
     ready_path = wd / "ready.json"
     ready_path.unlink(missing_ok=True)
-    log_path = Path(event_log) if event_log is not None else wd / "emulator_events.jsonl"
+    log_path = Path(event_log).resolve() if event_log is not None else wd / "emulator_events.jsonl"
     out = wd / "emulator.out"
     args = [sys.executable, "-m", "sitl.cli", "--fleet", str(fleet), "--listen", "--ready-file", str(ready_path),
             "--control-port", "0", "--control-stdin", "--event-log", str(log_path),

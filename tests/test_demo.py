@@ -21,18 +21,20 @@ def summary_of(log_dir: Path) -> dict:
 
 
 def test_demo_flies_every_vehicle_without_collision_and_writes_the_run(tmp_path: Path) -> None:
-    out = subprocess.run([*DEMO, "--duration", "3", "--log-dir", str(tmp_path)], cwd=REPO, capture_output=True,
-                         text=True, timeout=180)
+    """As the README runs it: from the directory the user is in, runs/ relative to it (the emulator child works
+    in a directory of its own, so every path it is given must be absolute)."""
+    out = subprocess.run([*DEMO, "--duration", "3"], cwd=tmp_path, capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "run written to" in out.stdout
-    s = summary_of(tmp_path)
+    s = summary_of(tmp_path / "runs")
     assert s["ok"] and not s["interrupted"]
     assert set(s["vehicles"]) == {"quad", "car", "turtle"}
     for name, v in s["vehicles"].items():
         assert v["completed"], (name, v["error"])
         assert v["flight"]["collisions"] == 0 and v["flight"]["min_clearance_m"] >= 0.0, (name, v["flight"])
         assert v["truth_min_clearance_m"] >= 0.0, name
-        assert (Path(s["run_dir"]) / name / "flight.csv").is_file() and (Path(s["run_dir"]) / name / "metrics.json").is_file()
+        run_dir = tmp_path / s["run_dir"]  # as the user gave it: relative to where the demo ran
+        assert (run_dir / name / "flight.csv").is_file() and (run_dir / name / "metrics.json").is_file()
 
 
 def test_one_ctrl_c_stops_every_vehicle_and_still_writes_everything(tmp_path: Path) -> None:
