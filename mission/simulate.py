@@ -31,21 +31,21 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from control.cbf import ObstacleSet, c3bf_value
 from control.models import PlanarModel
-from control.step import SLACK_TOL, ControlStep, record_columns
+from control.step import SLACK_TOL, ControlStep, StepOutput, record_columns
 from links.pose_codec import PoseSample
 from mission.config import MissionConfig, MocapConfig, RunConfig, VehicleConfig, load_config
 from mission.metrics import compute_metrics
 from mission.tracks import BodySpec, ObstacleHub
 from sim.physics import Disturbance, SinusoidDisturbance
 from sim.plant import Plant, substeps
-from sim.scripted import ObstacleMotion, motion_states
+from sim.scripted import ObstacleMotion, Waypoints, motion_states
 
 Array = NDArray[np.float64]
 
@@ -104,6 +104,7 @@ class SimResult:
     obs_v: Array              # (B, T, M, 2) true obstacle velocities at the tick
     obs_est_p: Array          # (B, T, M, 2) estimated obstacle positions used by the filter
     d_max: Array              # (B, T) max over the tick's physics steps of ||d||_inf (check of the bound)
+    track_counters: tuple[dict[str, int], ...] = ()  # per episode: its obstacle hub's counters (gate drops etc.)
 
     def col(self, name: str) -> Array:
         """(B, T) view of one record column."""
@@ -222,12 +223,49 @@ class SimResult:
 # Obstacle truth, vectorized in time
 # --------------------------------------------------------------------------------------------------
 
+def waypoint_states(motion: Waypoints, t_s: Array) -> tuple[Array, Array, Array]:
+    """(p, v, a) of a Waypoints motion at an array of times t >= 0, each (K, 2): Waypoints.state vectorized
+    (the same arithmetic per element, so the same values; sim.scripted.motion_states calls state per time,
+    ~80 us each, which made a waypoint obstacle most of a simulation's cost on the 1 kHz truth grid)."""
+    t = np.asarray(t_s, float)
+    pts = np.asarray(motion.points_enu_m, float)
+    if motion.loop:
+        pts = np.vstack([pts, pts[:1]])
+    seg = np.diff(pts, axis=0)
+    lengths = np.linalg.norm(seg, axis=1)
+    total = float(lengths.sum())
+    zero = np.zeros((t.size, 2))
+    if total == 0.0 or motion.speed_mps == 0.0:
+        return np.broadcast_to(pts[0], (t.size, 2)).copy(), zero, zero.copy()
+    s = motion.speed_mps * t
+    s = np.mod(s, total) if motion.loop else np.minimum(s, total)
+    cum = np.concatenate([[0.0], np.cumsum(lengths)])
+    i = np.minimum(np.searchsorted(cum, s, side="right") - 1, len(lengths) - 1)
+    safe = np.where(lengths > 0, lengths, 1.0)
+    u = np.where((lengths > 0)[:, None], seg / safe[:, None], 0.0)[i]
+    p = pts[i] + u * (s - cum[i])[:, None]
+    moving = np.full(t.size, True) if motion.loop else s < total
+    v = np.where(moving[:, None], u * motion.speed_mps, 0.0)
+    return p, v, zero.copy()
+
+
+def _motion_grid(motion: ObstacleMotion, t_s: Array) -> tuple[Array, Array, Array]:
+    """(p, v, a) at an array of times: a motion's own vectorized ``states(t)`` if it has one, the vectorized
+    Waypoints for t >= 0, else sim.scripted.motion_states."""
+    states = getattr(motion, "states", None)
+    if states is not None:
+        return states(t_s)
+    if type(motion) is Waypoints and t_s.size and float(np.min(t_s)) >= 0.0:
+        return waypoint_states(motion, t_s)
+    return motion_states(motion, t_s)
+
+
 def _truth_grid(episodes: Sequence[Episode], t_s: Array, m: int) -> tuple[Array, Array, Array]:
     """True obstacle (p, v, a) on a time grid: (B, K, M, 2), NaN where an episode has fewer obstacles."""
     out = np.full((3, len(episodes), t_s.size, m, 2), np.nan)
     for b, ep in enumerate(episodes):
         for j, ob in enumerate(ep.obstacles):
-            p, v, a = motion_states(ob.motion, t_s)
+            p, v, a = _motion_grid(ob.motion, t_s)
             out[0, b, :, j], out[1, b, :, j], out[2, b, :, j] = p, v, a
     return out[0], out[1], out[2]
 
@@ -285,8 +323,9 @@ def make_step(vehicle: VehicleConfig, run: RunConfig, obstacle_names: Sequence[s
 def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Episode], *,
                    duration_s: float | None = None, mocap: MocapConfig | None = None,
                    disturbance: Disturbance | None = None, seed: int | None = None,
-                   model: PlanarModel | None = None, reference: Any = None, safety_filter: bool = True
-                   ) -> SimResult:
+                   model: PlanarModel | None = None, reference: Any = None, safety_filter: bool = True,
+                   on_step: Callable[[int, int, StepOutput], None] | None = None,
+                   mocap_history_s: float = 0.0) -> SimResult:
     """Run B = len(episodes) independent closed loops of one vehicle (a pure function of its inputs).
 
     Every tick of every episode is one :class:`control.step.ControlStep` call (the mission app's step),
@@ -296,7 +335,13 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
 
     ``disturbance`` defaults to the seeded sinusoid-plus-noise d(t) of sim.physics with the vehicle's
     ``disturbance.d_bar``; ``mocap`` (rate, noise, dropout) feeds the estimators of non-truth obstacles.
+    ``on_step(episode, tick, output)``, when given, sees every step's full output (e.g. the filter's
+    fallback_reason, which the record does not carry); it must not modify it. ``mocap_history_s`` > 0 feeds
+    the estimators the mocap samples of [-mocap_history_s, 0) before the first tick (a mocap that tracked the
+    obstacles before the episode started; their motions must be defined for t < 0); 0 starts them at t = 0.
     """
+    if not (math.isfinite(mocap_history_s) and mocap_history_s >= 0.0):
+        raise ValueError(f"mocap_history_s must be finite and >= 0, got {mocap_history_s!r}")
     if not episodes:
         raise ValueError("simulate_batch needs at least one episode")
     model = model if model is not None else vehicle.make_model()
@@ -340,8 +385,9 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
     t_phys = (np.arange(T * n_sub) + 1) * sub_dt                  # end of each physics step
     truth_phys_p = _truth_grid(episodes, t_phys, M)[0]            # (B, T*n_sub, M, 2)
     tick_p, tick_v, tick_a = _truth_grid(episodes, t, M)          # (B, T, M, 2)
-    n_mocap = int(math.floor(duration * mocap.rate_hz + 1e-9)) + 1
-    t_mocap = np.arange(n_mocap) / mocap.rate_hz
+    n_hist = int(math.floor(mocap_history_s * mocap.rate_hz + 1e-9))
+    n_mocap = int(math.floor(duration * mocap.rate_hz + 1e-9)) + 1 + n_hist
+    t_mocap = (np.arange(n_mocap) - n_hist) / mocap.rate_hz
     mocap_p = _truth_grid(episodes, t_mocap, M)[0]
     if mocap.position_noise_std_m > 0:
         mocap_p = mocap_p + rng.normal(scale=mocap.position_noise_std_m, size=mocap_p.shape)
@@ -388,6 +434,8 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
             nb = len(episodes[b].obstacles)
             obs = views[b].at(tk, xm[b, 0:2], tick_p[b, k, :nb], tick_v[b, k, :nb], tick_a[b, k, :nb])
             res = st(xm[b], tk, obs, dt_s=ctrl_dt, tel_age_s=0.0)
+            if on_step is not None:
+                on_step(b, k, res)
             st.applied(res.u)
             u_now[b] = res.u
             status[b, k] = res.safety.status
@@ -415,7 +463,8 @@ def simulate_batch(vehicle: VehicleConfig, run: RunConfig, episodes: Sequence[Ep
         robot_radius_m=vehicle.radius_m, lambda_=float(vehicle.controller.lambda_),
         control_rate_hz=run.control_rate_hz, columns=columns, records=records, status=status.astype(str), t=t,
         x=out_x, e1_true=e1_true, h_true=h_true, clearance=clearance, obs_p=tick_p, obs_v=tick_v,
-        obs_est_p=obs_est, d_max=d_max)
+        obs_est_p=obs_est, d_max=d_max,
+        track_counters=tuple(dict(v.hub.counters) if v.hub is not None else {} for v in views))
 
 
 def episode_from_config(cfg: MissionConfig, vehicle: VehicleConfig, model: PlanarModel | None = None,

@@ -27,7 +27,10 @@ Asserted:
   then the C3BF (recovery = "c3bf") or the distance barrier pulls it back, and the invariance claim starts once
   h >= 0 again).
 
-Budget: about 60 s on one core for the five batches.
+Budget: about 60 s of CPU for the five batches on a quiet machine (3.5 min on a loaded one): they carry the campaign
+marker (``pytest -m campaign``); the default suite runs the fast subset of the larger campaign of bench.campaign
+(tests/test_campaign.py: 1-3 obstacles of mixed motions, the estimator in the loop, noisy states), which covers these
+single-obstacle episodes' settings as one of its variants.
 """
 
 from __future__ import annotations
@@ -149,7 +152,7 @@ def _param(c: Campaign) -> Any:
     return pytest.param(c, id=f"{c.kind}-{c.seed}")
 
 
-@pytest.mark.slow
+@pytest.mark.campaign
 @pytest.mark.parametrize("c", [_param(c) for c in CAMPAIGNS])
 def test_monte_carlo_no_collision_and_invariance(c: Campaign) -> None:
     cfg, veh = prepared(c)
