@@ -163,7 +163,9 @@ def make_episode(seed: int, log_dir: str = "runs") -> tuple[Any, dict[str, Any]]
     sim_v = dict(vdoc, link="sim", initial={"p_enu_m": [px, py], "yaw_rad": yaw,
                                              "speed_mps": LIMITS[kind].get("v_min_mps", 0.0)})
     sim_v["disturbance"] = dict(vdoc["disturbance"], position_noise_std_m=0.0, velocity_noise_std_mps=0.0)
-    probe = parse_config(_mission_doc(seed, sim_v, [], log_dir), "emulator-campaign")
+    doc = _mission_doc(seed, sim_v, [], log_dir)
+    doc["run"]["physics_rate_hz"] = 200.0  # the emulator's physics rate (mission.inprocess default)
+    probe = parse_config(doc, "emulator-campaign")
     veh = probe.vehicles[0]
     for attempt in range(500):
         n = int(rng.integers(1, 3))
@@ -180,14 +182,18 @@ def make_episode(seed: int, log_dir: str = "runs") -> tuple[Any, dict[str, Any]]
                - d["radius_m"] - veh.radius_m < 0.5 for s, (d, _) in zip(emu_specs, obs)):
             continue
         # a collision course without the filter for every obstacle, with the tracking start shifted
-        eps = []
+        # (one episode per run: a batch of one integrates in floats, several times faster than a small batch)
+        free_rows = []
         for dt in START_SHIFTS_S:
-            eps.append(Episode(x0, tuple(ObstacleTruth(d["name"], d["radius_m"], from_spec(_shifted(s, dt)), "truth")
-                                         for s, (d, _) in zip(specs, obs))))
-        r = simulate_batch(veh, probe.run, eps, duration_s=DURATION_S, mocap=probe.mocap, seed=seed,
-                           safety_filter=False)
-        free = np.where(np.isnan(r.clearance), np.inf, r.clearance).min(axis=1)  # (shifts, M)
-        if not (free < 0.0).all():
+            ep = Episode(x0, tuple(ObstacleTruth(d["name"], d["radius_m"], from_spec(_shifted(s, dt)), "truth")
+                                   for s, (d, _) in zip(specs, obs)))
+            r = simulate_batch(veh, probe.run, [ep], duration_s=DURATION_S, mocap=probe.mocap, seed=seed,
+                               safety_filter=False)
+            free_rows.append(np.where(np.isnan(r.clearance[0]), np.inf, r.clearance[0]).min(axis=0))
+            if not (free_rows[-1] < 0.0).all():
+                break
+        free = np.array(free_rows)  # (shifts, M)
+        if len(free_rows) < len(START_SHIFTS_S) or not (free < 0.0).all():
             continue
         emu_obstacles = [{"name": d["name"], "radius_m": d["radius_m"], "estimator": d["estimator"], **s}
                          for s, (d, _) in zip(emu_specs, obs)]
