@@ -92,10 +92,12 @@ def plan(kinds: Sequence[str], episodes_per_kind: int) -> dict[str, list[tuple[s
         total = sum(v.episodes for v in vs)
         counts = [max(1, round(episodes_per_kind * v.episodes / total)) for v in vs]
         counts[-1] = max(1, episodes_per_kind - sum(counts[:-1]))
+        per_variant = [[(v.name, c, min(CHUNK, n - c * CHUNK)) for c in range(math.ceil(n / CHUNK))]
+                       for v, n in zip(vs, counts)]
+        # interleaved (round robin over the variants): a run stopped early has covered every variant
         units = []
-        for v, n in zip(vs, counts):
-            for c in range(math.ceil(n / CHUNK)):
-                units.append((v.name, c, min(CHUNK, n - c * CHUNK)))
+        for i in range(max(len(u) for u in per_variant)):
+            units.extend(u[i] for u in per_variant if i < len(u))
         out[kind] = units
     return out
 
@@ -183,9 +185,13 @@ def findings(summary: dict[str, Any]) -> list[str]:
 
 # ------------------------------------------------------------------------------------------------ run
 def run_campaign(kinds: Sequence[str] = KINDS, episodes_per_kind: int = FULL_EPISODES, workers: int = 2,
-                 progress: bool = False) -> dict[str, Any]:
-    """Run the campaign; returns {"kinds": {kind: summary}, "variants": {name: summary}, "machine": ...}."""
+                 progress: bool = False, save: str | None = None) -> dict[str, Any]:
+    """Run the campaign; returns {"kinds": {kind: summary}, "variants": {name: summary}, "machine": ...}.
+
+    ``save``: append every finished work unit (its episode scores) to this JSON-lines file as it arrives, so a
+    run that is stopped keeps what it did (``--summarize FILE`` tabulates it)."""
     units = plan(kinds, episodes_per_kind)
+    sink = open(save, "a", encoding="utf-8") if save else None
     load0 = os.getloadavg()
     pool = None
     if workers > 1:
@@ -199,11 +205,16 @@ def run_campaign(kinds: Sequence[str] = KINDS, episodes_per_kind: int = FULL_EPI
     try:
         for kind in kinds:
             w0 = time.perf_counter()
+            w0_unix = time.time()
             mapper = pool.imap_unordered(run_chunk, units[kind]) if pool is not None else map(run_chunk, units[kind])
             kind_scores: list[dict[str, Any]] = []
             kind_cpu = 0.0
             done = 0
             for res in mapper:
+                if sink is not None:
+                    sink.write(json.dumps(_finite({"kind": kind, "kind_start_unix": w0_unix, "unix": time.time(),
+                                                   **res}), allow_nan=False) + "\n")
+                    sink.flush()
                 by_variant.setdefault(res["variant"], []).extend(res["episodes"])
                 ex = variant_extra.setdefault(res["variant"], Counter())
                 ex.update({"candidates": res["drawn"], "traps": res["traps"]})
@@ -225,6 +236,13 @@ def run_campaign(kinds: Sequence[str] = KINDS, episodes_per_kind: int = FULL_EPI
         if pool is not None:
             pool.close()
             pool.join()
+        if sink is not None:
+            sink.close()
+    return summarize(by_variant, variant_extra, kinds_out, workers, load0, time.perf_counter() - t_all)
+
+
+def summarize(by_variant: dict[str, list[dict[str, Any]]], variant_extra: dict[str, Counter[str]],
+              kinds_out: dict[str, Any], workers: int, load0: Sequence[float], wall_s: float) -> dict[str, Any]:
     variants_out = {}
     for name, scores in by_variant.items():
         scores.sort(key=lambda s: s["seed"])
@@ -233,8 +251,58 @@ def run_campaign(kinds: Sequence[str] = KINDS, episodes_per_kind: int = FULL_EPI
             "candidates": int(ex["candidates"]), "traps": int(ex["traps"]), "free_cpu_s": float(ex["free_cpu_s"]), "cpu_s": float(ex["cpu_s"]),
             "description": BY_NAME[name].describe(), "invariance_asserted": BY_NAME[name].invariance_asserted})
     return {"kinds": kinds_out, "variants": dict(sorted(variants_out.items(), key=lambda kv: _order(kv[0]))),
-            "machine": {"cpus": os.cpu_count(), "workers": workers, "loadavg_start": load0,
-                        "loadavg_end": os.getloadavg(), "wall_s": time.perf_counter() - t_all}}
+            "machine": {"cpus": os.cpu_count(), "workers": workers, "loadavg_start": list(load0),
+                        "loadavg_end": list(os.getloadavg()), "wall_s": wall_s}}
+
+
+def _unfinite(o: Any, key: str = "") -> Any:
+    """Inverse of _finite for the minima a saved score carries (None was +inf: no value)."""
+    if isinstance(o, dict):
+        return {k: _unfinite(v, k) for k, v in o.items()}
+    if o is None and key.startswith("min_"):
+        return math.inf
+    return o
+
+
+def load_saved(paths: Sequence[str]) -> dict[str, Any]:
+    """The summary of the work units saved by ``run_campaign(save=...)`` in one or more JSON-lines files
+    (several runs, e.g. one process per kind; a unit saved twice counts once). A kind's wall time is the span
+    from the start of its first run to its last saved unit (summed over runs of it in different files)."""
+    seen: set[tuple[str, int]] = set()
+    by_variant: dict[str, list[dict[str, Any]]] = {}
+    variant_extra: dict[str, Counter[str]] = {}
+    by_kind: dict[str, list[dict[str, Any]]] = {}
+    kind_cpu: Counter[str] = Counter()
+    span: dict[tuple[str, str, float], float] = {}   # (file, kind, run start) -> last unit's time
+    for path in paths:
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                if not line.strip():
+                    continue
+                res = _unfinite(json.loads(line))
+                if (res["variant"], res["chunk"]) in seen:
+                    continue
+                seen.add((res["variant"], res["chunk"]))
+                by_variant.setdefault(res["variant"], []).extend(res["episodes"])
+                ex = variant_extra.setdefault(res["variant"], Counter())
+                ex.update({"candidates": res["drawn"], "traps": res["traps"]})
+                ex["free_cpu_s"] += res["free_cpu_s"]
+                ex["cpu_s"] += res["cpu_s"]
+                by_kind.setdefault(res["kind"], []).extend(res["episodes"])
+                kind_cpu[res["kind"]] += res["cpu_s"]
+                key = (path, res["kind"], res["kind_start_unix"])
+                span[key] = max(span.get(key, 0.0), res["unix"])
+    kinds_out = {}
+    for kind in (k for k in KINDS if k in by_kind):
+        kv = [v for v in VARIANTS if v.kind == kind]
+        ex = [variant_extra[v.name] for v in kv if v.name in variant_extra]
+        kinds_out[kind] = aggregate(by_kind[kind], kv, {"candidates": sum(e["candidates"] for e in ex),
+                                                        "traps": sum(e["traps"] for e in ex),
+                                                        "cpu_s": kind_cpu[kind],
+                                                        "wall_s": sum(end - k[2] for k, end in span.items()
+                                                                      if k[1] == kind)})
+    return summarize(by_variant, variant_extra, kinds_out, 0, os.getloadavg(),
+                     sum(end - k[2] for k, end in span.items()))
 
 
 def _order(name: str) -> int:
@@ -340,6 +408,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--load", type=int, default=0, metavar="N", help="run N CPU-bound processes beside the campaign")
     ap.add_argument("--replay", nargs=2, metavar=("VARIANT", "SEED"), help="run one episode again by its seed")
     ap.add_argument("--out", default=None, metavar="DIR", help="with --replay: write log.csv, metrics.json, plots")
+    ap.add_argument("--save", default=None, metavar="FILE",
+                    help="append each finished work unit's episode scores to this JSON-lines file as it arrives")
+    ap.add_argument("--summarize", nargs="+", default=None, metavar="FILE",
+                    help="print the summary of the units saved with --save in these files (no new episodes)")
     ap.add_argument("--emulator", action="store_true",
                     help="the emulator campaign instead (bench.campaign_emulator; its own options follow)")
     args, rest = ap.parse_known_args(argv)
@@ -359,13 +431,22 @@ def main(argv: list[str] | None = None) -> int:
         score = replay(name, int(seed), args.out)
         print(json.dumps(_finite(score), indent=1))
         return 1 if score["collided"] else 0
+    if args.summarize:
+        result = load_saved(args.summarize)
+        print(table(result))
+        bad = [f"{k}: {f}" for k, s in result["kinds"].items() for f in findings(s)]
+        for b in bad:
+            print("FOUND", b)
+        if args.json:
+            print(json.dumps(_finite(result), allow_nan=False))
+        return 1 if bad else 0
     n = args.episodes if args.episodes is not None else (QUICK_EPISODES if args.quick else FULL_EPISODES)
     if n < 1 or args.workers < 1:
         ap.error("--episodes and --workers must be >= 1")
     kinds = tuple(args.kind) if args.kind else KINDS
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
     try:
-        result = run_campaign(kinds, n, args.workers, progress=True)
+        result = run_campaign(kinds, n, args.workers, progress=True, save=args.save)
     finally:
         for h in hogs:
             h.kill()
