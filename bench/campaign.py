@@ -420,7 +420,9 @@ def main(argv: list[str] | None = None) -> int:
 
         passthrough = [*rest, *(["--json"] if args.json else []), *(["--quick"] if args.quick else []),
                        *(["--workers", str(args.workers)]), *(["--episodes", str(args.episodes)] if args.episodes else []),
-                       *(["--load", str(args.load)] if args.load else [])]
+                       *(["--load", str(args.load)] if args.load else []),
+                       *(["--save", args.save] if args.save else []),
+                       *(["--summarize", *args.summarize] if args.summarize else [])]
         return campaign_emulator.main(passthrough)
     if rest:
         ap.error(f"unrecognized arguments: {' '.join(rest)}")

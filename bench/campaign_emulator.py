@@ -355,29 +355,67 @@ def summarize(scores: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def run_campaign(episodes: int = FULL_EPISODES, workers: int = 2, keep_dir: str | None = None,
-                 progress: bool = False, first_seed: int = 0) -> dict[str, Any]:
+                 progress: bool = False, first_seed: int = 0, save: str | None = None) -> dict[str, Any]:
+    """Fly seeds first_seed .. first_seed + episodes - 1; ``save``: append each episode's score to this
+    JSON-lines file as it lands (a stopped run keeps what it flew; ``--summarize FILE`` tabulates it)."""
     seeds = list(range(first_seed, first_seed + episodes))
     load0 = os.getloadavg()
     w0 = time.perf_counter()
     scores: list[dict[str, Any]] = []
-    if workers > 1:
-        with multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker, maxtasksperchild=20) as pool:
-            for s in pool.imap_unordered(_worker, [(sd, keep_dir) for sd in seeds]):
-                scores.append(s)
-                if progress:
-                    _progress(scores, w0)
-    else:
-        _init_worker()
-        for sd in seeds:
-            scores.append(fly_episode(sd, keep_dir))
-            if progress:
-                _progress(scores, w0)
+    sink = open(save, "a", encoding="utf-8") if save else None
+    run_start = time.time()
+
+    def landed(s: dict[str, Any]) -> None:
+        scores.append(s)
+        if sink is not None:
+            sink.write(json.dumps(_finite({"run_start_unix": run_start, "unix": time.time(), **s}),
+                                  allow_nan=False) + "\n")
+            sink.flush()
+        if progress:
+            _progress(scores, w0)
+
+    try:
+        if workers > 1:
+            with multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker,
+                                                           maxtasksperchild=20) as pool:
+                for s in pool.imap_unordered(_worker, [(sd, keep_dir) for sd in seeds]):
+                    landed(s)
+        else:
+            _init_worker()
+            for sd in seeds:
+                landed(fly_episode(sd, keep_dir))
+    finally:
+        if sink is not None:
+            sink.close()
+    return result_of(scores, workers, load0, time.perf_counter() - w0)
+
+
+def load_saved(paths: list[str]) -> dict[str, Any]:
+    """The result of the episodes saved by ``run_campaign(save=...)`` in these files (a seed saved twice counts
+    once); the wall time is the sum over the runs of the span from a run's start to its last saved episode."""
+    by_seed: dict[int, dict[str, Any]] = {}
+    span: dict[tuple[str, float], float] = {}
+    for path in paths:
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                if line.strip():
+                    s = json.loads(line)
+                    key = (path, s.pop("run_start_unix"))
+                    span[key] = max(span.get(key, 0.0), s.pop("unix"))
+                    for k in ("truth_min_clearance_m", "app_min_clearance_m"):
+                        if k in s and s[k] is None:
+                            s[k] = math.inf
+                    by_seed.setdefault(s["seed"], s)
+    return result_of(list(by_seed.values()), 0, os.getloadavg(), sum(end - k[1] for k, end in span.items()))
+
+
+def result_of(scores: list[dict[str, Any]], workers: int, load0: Any, wall_s: float) -> dict[str, Any]:
     scores.sort(key=lambda s: s["seed"])
     by_flavour = {f"{k}/{a}": summarize([s for s in scores if (s.get("kind"), s.get("autopilot")) == (k, a)])
                   for k, a in FLAVOURS}
     return {"summary": summarize(scores), "by_flavour": by_flavour,
-            "machine": {"cpus": os.cpu_count(), "workers": workers, "loadavg_start": load0,
-                        "loadavg_end": os.getloadavg(), "wall_s": time.perf_counter() - w0},
+            "machine": {"cpus": os.cpu_count(), "workers": workers, "loadavg_start": list(load0),
+                        "loadavg_end": list(os.getloadavg()), "wall_s": wall_s},
             "episodes": [{k: v for k, v in s.items() if k != "jitter_samples_s"} for s in scores]}
 
 
@@ -458,7 +496,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep each episode's run directory under DIR")
     ap.add_argument("--seed", type=int, default=None, help="fly this one episode (in this process)")
     ap.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + episodes - 1")
+    ap.add_argument("--save", default=None, metavar="FILE",
+                    help="append each episode's score to this JSON-lines file as it lands")
+    ap.add_argument("--summarize", nargs="+", default=None, metavar="FILE",
+                    help="print the result of the episodes saved with --save in these files (no new flights)")
     args = ap.parse_args(argv)
+    if args.summarize:
+        result = load_saved(args.summarize)
+        print(table(result))
+        bad = findings(result)
+        for b in bad:
+            print("FOUND", b)
+        if args.json:
+            print(json.dumps(_finite(result), allow_nan=False))
+        return 1 if bad else 0
     if args.seed is not None:
         _init_worker()
         s = fly_episode(args.seed, args.keep)
@@ -467,7 +518,8 @@ def main(argv: list[str] | None = None) -> int:
     n = args.episodes if args.episodes is not None else (QUICK_EPISODES if args.quick else FULL_EPISODES)
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
     try:
-        result = run_campaign(n, args.workers, args.keep, progress=True, first_seed=args.first_seed)
+        result = run_campaign(n, args.workers, args.keep, progress=True, first_seed=args.first_seed,
+                              save=args.save)
     finally:
         for h in hogs:
             h.kill()

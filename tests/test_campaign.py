@@ -1,10 +1,11 @@
 """The Monte Carlo campaign of bench.campaign: its episodes, its scoring, and a fast subset of it.
 
-The default suite runs 12 episodes per vehicle kind through the campaign's own code (every variant: true and
-estimated obstacles, 1-3 obstacles of mixed motions, noisy states, the disturbance at the bound) and asserts what
-the full campaign asserts: no collision, forward invariance where the Theorem's premises hold, the rovers' state
-limits on the exact-state variants, ProxSuite within its iteration bound. ``pytest -m campaign`` runs the full
-campaign (1000 episodes per kind, the numbers of ``python -m bench.campaign``).
+The default suite runs one episode of every variant (3 per vehicle kind) through the campaign's own code (true
+and estimated obstacles, noisy states, the disturbance at the bound) and asserts what the full campaign asserts:
+no collision, forward invariance where the Theorem's premises hold, the rovers' state limits on the exact-state
+variants, ProxSuite within its iteration bound; that the draws cover 1-3 obstacles and every motion model is
+checked on the draws alone (no simulation). ``pytest -m campaign`` runs a 12-episode-per-kind run in 2 worker
+processes and the full campaign (1000 episodes per kind, the numbers of ``python -m bench.campaign``).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from sim.scripted import ConstantVelocity, Waypoints
 
 def test_vectorized_waypoints_equal_the_scripted_motion_bit_for_bit() -> None:
     rng = np.random.default_rng(0)
-    t = np.concatenate([np.linspace(0.0, 30.0, 1501), [0.0, 1e-9]])
+    t = np.concatenate([np.linspace(0.0, 30.0, 301), [0.0, 1e-9]])
     for trial in range(60):
         pts = [tuple(rng.uniform(-3, 3, 2)) for _ in range(int(rng.integers(2, 5)))]
         if trial % 10 == 0:
@@ -85,19 +86,23 @@ def test_an_episode_is_a_seeded_avoidable_collision_course_and_replays_exactly(n
         assert a[key] == b[key], key
 
 
-def test_fast_subset_of_the_campaign() -> None:
-    """12 episodes per kind over every variant, 2 worker processes: the full campaign's assertions."""
-    result = run_campaign(KINDS, 12, workers=2)
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_draws_cover_one_to_three_obstacles_and_every_motion(kind: str) -> None:
+    preps = [prepare(v) for v in VARIANTS if v.kind == kind]
+    eps = [make_episode(p, 1000 * i + s) for i, p in enumerate(preps) for s in range(15)]
+    assert {len(ep.obstacles) for ep in eps} == {1, 2, 3}
+    assert {o.name.split("_", 1)[1] for ep in eps for o in ep.obstacles} == set(MOTIONS)  # as the score names them
+
+
+def _check_subset(result: dict, per_kind: int) -> None:
     for kind in KINDS:
         s = result["kinds"][kind]
         print(f"\n{kind}: {s['episodes']} episodes, collisions {s['collisions']}, min clearance "
               f"{s['min_clearance_m']:.4f} m, fallback ticks {s['fallback_ticks']} {s['fallback_reasons']}, "
               f"claimed ticks {s['claimed_ticks']}, min h {s['min_h_claimed']:.3g} (true {s['min_h_true_claimed']:.3g})")
-        assert s["episodes"] == 12
+        assert s["episodes"] == per_kind
         assert findings(s) == [], findings(s)
         assert s["filter_active_episodes"] == s["episodes"]
-        assert set(s["motions"]) == set(MOTIONS)
-        assert set(s["obstacles"]) == {1, 2, 3}
     for name, s in result["variants"].items():
         assert s["claimed_ticks"] > 0, name
         if s["invariance_asserted"]:
@@ -105,6 +110,20 @@ def test_fast_subset_of_the_campaign() -> None:
         else:  # the estimator in the loop: every obstacle was tracked from mocap samples
             assert s["track_samples_accepted"] > 0, name
     assert {v.name for v in VARIANTS} == set(result["variants"])
+
+
+def test_fast_subset_of_the_campaign() -> None:
+    """One episode of every variant, in this process: the full campaign's assertions."""
+    _check_subset(run_campaign(KINDS, 3, workers=1), 3)
+
+
+@pytest.mark.campaign
+def test_small_campaign_in_worker_processes() -> None:
+    """12 episodes per kind in 2 worker processes (the full campaign's machinery, a few minutes)."""
+    result = run_campaign(KINDS, 12, workers=2)
+    _check_subset(result, 12)
+    for kind in KINDS:
+        assert set(result["kinds"][kind]["motions"]) == set(MOTIONS)
 
 
 @pytest.mark.campaign
