@@ -21,8 +21,10 @@ app's hub (plausibility gate, recursive estimator), in real time. Episodes are d
 
 Ground truth (the emulator's physics, not the mocap): the true clearance (centre distance minus combined radius)
 is sampled after every physics step the sampler sees (``truth_coverage`` = steps sampled / steps run), from the
-emulator's start to the mission's end; a collision is a true clearance < 0. Also per episode: whether the mission
-completed, the app's fallback ticks by filter status, the control tick's jitter (the app's own statistics and the
+emulator's start to the mission's end; a collision is a true clearance < 0. Also per episode: the mission's
+verdict and its reasons (mission.verdict; a "failed" verdict for tracking alone, the boundary layer not reached
+or the error bound exceeded outside encounters, is counted, not a finding: a short mission whose filter holds
+the car out of an obstacle's cone is safe and tracks badly), the app's fallback ticks by filter status, the control tick's jitter (the app's own statistics and the
 flight log's per-tick ``jitter_s``), skipped deadlines, the emulator's real-time factor and overruns, and the
 episode's wall and process CPU time. Each worker process (``--workers``, default 2) flies one episode at a time.
 
@@ -38,6 +40,7 @@ import json
 import math
 import multiprocessing
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -273,7 +276,8 @@ def fly_episode(seed: int, keep_dir: str | None = None, timeout_s: float = 120.0
         jit = jit[np.isfinite(jit)]
         ts = fl["track_start_s"]
         score = {
-            **desc, "completed": r.completed, "error": r.error, "phase": r.phase,
+            **desc, "completed": r.completed, "verdict": r.verdict, "verdict_reasons": list(r.verdict_reasons),
+            "error": r.error, "phase": r.phase,
             "collided": bool(fl["truth_min_m"] < 0.0), "truth_min_clearance_m": fl["truth_min_m"],
             "truth_min_clearance_tracking_m": fl["truth_min_tracking_m"],
             "truth_coverage": fl["samples"] / max(fl["steps"], 1),
@@ -317,6 +321,18 @@ def _pct(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
+def _tracking_reason(reason: str) -> bool:
+    """A verdict reason about tracking quality (mission.verdict: the boundary layer never reached, the error
+    bound exceeded outside encounters): reported, not a finding of the safety campaign (a filter that keeps the
+    car out of a far obstacle's cone for the whole short mission tracks badly and is safe)."""
+    return reason.startswith(("never reached the sliding surface", "tracking error"))
+
+
+def _reason_kind(reason: str) -> str:
+    """A verdict reason without its numbers (mission.verdict), to count episodes by reason."""
+    return re.sub(r"-?\d+(\.\d+)?", "#", reason)
+
+
 def summarize(scores: list[dict[str, Any]]) -> dict[str, Any]:
     ok = [s for s in scores if s.get("collided") is not None]
     jit = [j for s in ok for j in s.get("jitter_samples_s", [])]
@@ -327,8 +343,11 @@ def summarize(scores: list[dict[str, Any]]) -> dict[str, Any]:
     return {
         "episodes": len(scores), "flown": len(ok), "broken": [s["seed"] for s in scores if s.get("collided") is None],
         "completed": sum(1 for s in ok if s["completed"]),
-        "not_completed": [{"seed": s["seed"], "error": s["error"], "phase": s.get("phase")} for s in ok
-                          if not s["completed"]],
+        "not_completed": [{"seed": s["seed"], "error": s["error"], "phase": s.get("phase"),
+                           "verdict": s.get("verdict"), "reasons": s.get("verdict_reasons", [])}
+                          for s in ok if not s["completed"]],
+        "verdicts": dict(Counter(str(s.get("verdict")) for s in ok).most_common()),
+        "verdict_reasons": dict(Counter(_reason_kind(r) for s in ok for r in s.get("verdict_reasons", [])).most_common()),
         "collisions": sum(1 for s in ok if s["collided"]),
         "collision_seeds": [s["seed"] for s in ok if s["collided"]],
         "min_truth_clearance_m": min((s["truth_min_clearance_m"] for s in ok), default=math.inf),
@@ -453,8 +472,10 @@ def table(result: dict[str, Any]) -> str:
                  f"assumed one by <= {_f(s['track_start_error_max_s'], 2)} s (course not the verified one: "
                  f"{s['course_unverified'][:10]}); emulator real-time factor >= {_f(s['emulator_rtf_min'], 3)}, "
                  f"overruns {s['emulator_overruns']}")
+    lines.append(f"verdicts: {s['verdicts']}; reasons: {s['verdict_reasons']}")
     for ep in s["not_completed"][:10]:
-        lines.append(f"  NOT COMPLETED seed {ep['seed']}: {ep['error']} (phase {ep['phase']})")
+        lines.append(f"  NOT COMPLETED seed {ep['seed']}: {ep.get('verdict')} {ep.get('reasons')} {ep['error']} "
+                     f"(phase {ep['phase']})")
     for sd in s["collision_seeds"]:
         lines.append(f"  COLLISION seed {sd}: python -m bench.campaign_emulator --seed {sd} --keep DIR")
     lines.append(f"machine: {m['cpus']} CPUs, {m['workers']} workers, load average {m['loadavg_start'][0]:.2f} at start, "
@@ -470,8 +491,9 @@ def findings(result: dict[str, Any]) -> list[str]:
         out.append(f"collisions in seeds {s['collision_seeds']}")
     if s["broken"]:
         out.append(f"episodes that broke: {s['broken']}")
-    if s["not_completed"]:
-        out.append(f"missions not completed: {s['not_completed'][:10]}")
+    bad = [ep for ep in s["not_completed"] if not all(_tracking_reason(r) for r in ep.get("reasons") or ["?"])]
+    if bad:
+        out.append(f"missions not completed (other than tracking): {bad[:10]}")
     return out
 
 
