@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from bench.campaign import KINDS, findings, run_campaign
+from bench.campaign import KINDS, findings, load_saved, run_campaign
 from bench.campaign_scenarios import (BY_NAME, MOTIONS, VARIANTS, TimedWaypoints, collision_courses,
                                       escape_clearance, free_clearance, invariance, make_episode, prepare,
                                       run_episode)
@@ -112,9 +112,18 @@ def _check_subset(result: dict, per_kind: int) -> None:
     assert {v.name for v in VARIANTS} == set(result["variants"])
 
 
-def test_fast_subset_of_the_campaign() -> None:
-    """One episode of every variant, in this process: the full campaign's assertions."""
-    _check_subset(run_campaign(KINDS, 3, workers=1), 3)
+def test_fast_subset_of_the_campaign(tmp_path) -> None:
+    """One episode of every variant, in this process: the full campaign's assertions; the units saved as they
+    finished (``--save``) summarize (``--summarize``) to the same numbers."""
+    saved = tmp_path / "units.jsonl"
+    result = run_campaign(KINDS, 3, workers=1, save=str(saved))
+    _check_subset(result, 3)
+    again = load_saved([str(saved), str(saved)])  # a unit saved twice counts once
+    keys = ("episodes", "ticks", "collisions", "min_clearance_m", "fallback_ticks", "fallback_reasons",
+            "claimed_ticks", "min_h_claimed", "violations", "cpu_s")
+    for kind in KINDS:
+        assert {k: again["kinds"][kind][k] for k in keys} == {k: result["kinds"][kind][k] for k in keys}, kind
+    assert again["variants"].keys() == result["variants"].keys()
 
 
 @pytest.mark.campaign
