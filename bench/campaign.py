@@ -1,6 +1,7 @@
 """The safety filter's Monte Carlo at scale: >= 1000 collision-course episodes per vehicle kind.
 
-    python -m bench.campaign [--kind K ...] [--episodes N] [--workers W] [--quick] [--json] [--load N]
+    python -m bench.campaign [--kind K ...] [--episodes N] [--workers W] [--quick] [--json] [--load N] [--save F]
+    python -m bench.campaign --summarize F [F ...]     (the table of units saved with --save, e.g. one run per kind)
     python -m bench.campaign --replay VARIANT SEED [--out DIR]
     python -m bench.campaign --emulator [...]          (the emulator campaign: bench.campaign_emulator)
 
@@ -25,7 +26,9 @@ recovering, once h >= 0): min h and violations (h < -1e-6) of the filter's own h
 estimator and noisy states the Theorem's premises do not hold, so those numbers are measured, not claimed.
 Also the largest ProxSuite iteration count against its documented bound, the rovers' state limits on the true
 state, and the CPU (process time, summed over the workers) and wall time. Episodes run one at a time per
-worker process (``--workers``, default 2), in chunks of 10.
+worker process (``--workers``, default 2), in chunks of 10, the chunks interleaved over the variants; with
+``--save FILE`` every finished chunk is appended to FILE (JSON lines) at once, so a run stopped early keeps its
+episodes (every variant covered) and ``--summarize`` tabulates them.
 
 With --json the LAST line is one JSON object: {"kinds": {kind: summary}, "variants": {name: summary}, ...}.
 Exit status 1 if any collision, asserted invariance violation, state-limit violation or iteration-bound

@@ -1,7 +1,7 @@
 """The campaign on the emulator: the mission app flying real MAVLink against the emulator, real Zenoh mocap.
 
     python -m bench.campaign --emulator [--episodes N] [--workers W] [--quick] [--json] [--load N] [--keep DIR]
-    python -m bench.campaign_emulator ...            (the same)
+    python -m bench.campaign_emulator ...            (the same; --save FILE, --summarize FILE ... as bench.campaign)
 
 Each episode is one short mission (``DURATION_S`` of tracking) of one vehicle kind and autopilot flavour
 (cycling through PX4 / ArduPilot quadrotor, Ackermann car and diff drive), flown by mission.app.MissionApp over
