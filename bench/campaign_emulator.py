@@ -370,7 +370,23 @@ def summarize(scores: list[dict[str, Any]]) -> dict[str, Any]:
         "emulator_rtf_min": min((s["emulator_rtf"] for s in ok), default=None),
         "emulator_overruns": sum(s["emulator_overruns"] for s in ok),
         "cpu_s": sum(s["cpu_s"] for s in scores), "episode_wall_s": sum(s["wall_s"] for s in scores),
+        "real_time_bands": {label: _band([s for s in ok if lo <= s["emulator_rtf"] < hi])
+                            for label, lo, hi in RTF_BANDS},
     }
+
+
+#: the emulator's real-time factor splits the episodes: below about 0.9 the machine starved the emulator (its
+#: physics ran slower than the app's wall clock) and the app (skipped deadlines), so the app's timing premises
+#: did not hold; the table counts collisions and failures per band so a result is never hidden in the total
+RTF_BANDS = (("rtf >= 0.9", 0.9, math.inf), ("0.7 <= rtf < 0.9", 0.7, 0.9), ("rtf < 0.7", -math.inf, 0.7))
+
+
+def _band(ok: list[dict[str, Any]]) -> dict[str, Any]:
+    return {"episodes": len(ok), "collisions": sum(1 for s in ok if s["collided"]),
+            "collision_seeds": [s["seed"] for s in ok if s["collided"]],
+            "not_completed": sum(1 for s in ok if not s["completed"]),
+            "min_truth_clearance_m": min((s["truth_min_clearance_m"] for s in ok), default=math.inf),
+            "skipped_deadlines": sum(s["skipped_deadlines"] or 0 for s in ok)}
 
 
 def run_campaign(episodes: int = FULL_EPISODES, workers: int = 2, keep_dir: str | None = None,
@@ -473,6 +489,10 @@ def table(result: dict[str, Any]) -> str:
                  f"{s['course_unverified'][:10]}); emulator real-time factor >= {_f(s['emulator_rtf_min'], 3)}, "
                  f"overruns {s['emulator_overruns']}")
     lines.append(f"verdicts: {s['verdicts']}; reasons: {s['verdict_reasons']}")
+    for label, b in s["real_time_bands"].items():
+        lines.append(f"  emulator {label}: {b['episodes']} episodes, {b['collisions']} collisions "
+                     f"{b['collision_seeds'][:10]}, {b['not_completed']} not completed, min truth clearance "
+                     f"{_f(b['min_truth_clearance_m'])} m, skipped deadlines {b['skipped_deadlines']}")
     for ep in s["not_completed"][:10]:
         lines.append(f"  NOT COMPLETED seed {ep['seed']}: {ep.get('verdict')} {ep.get('reasons')} {ep['error']} "
                      f"(phase {ep['phase']})")
