@@ -137,7 +137,8 @@ def test_small_campaign_in_worker_processes() -> None:
 
 @pytest.mark.campaign
 def test_full_campaign_1000_episodes_per_kind() -> None:
-    """``python -m bench.campaign``: the numbers the README quotes (about 30 min on 2 cores)."""
+    """``python -m bench.campaign``: the numbers the README quotes (about 2500 s of CPU, 0.5 / 0.8 / 1.1 s per
+    episode for the quadrotor / Ackermann / diff drive: about 20 min on 2 free cores)."""
     from bench.campaign import table
 
     result = run_campaign(KINDS, 1000, workers=2)

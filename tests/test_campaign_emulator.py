@@ -2,7 +2,9 @@
 
 Default suite: the episodes are drawn from their seed alone and are verified collision courses, one per vehicle
 kind (no flight: the check runs in the pure simulator). ``pytest -m campaign``: a 4-episode smoke run, and the
-200-episode campaign (real time, 2 worker processes, about 40 min on 2 cores).
+200-episode campaign (real time, 2 worker processes: about 8 s of CPU and 19 s of wall per episode, 30-35 min
+on 2 free cores; the cores must be free: below a real-time factor of about 0.9 the emulator and the app starve and
+the campaign measures the machine, see bench.campaign_emulator.RTF_BANDS).
 """
 
 from __future__ import annotations
