@@ -127,14 +127,6 @@ class SimResult:
         return self.x.shape[0]
 
     @property
-    def p_ref(self) -> Array:
-        return self._pair("p_ref_x_m", "p_ref_y_m")[0]
-
-    @property
-    def v_ref(self) -> Array:
-        return self._pair("v_ref_x_mps", "v_ref_y_mps")[0]
-
-    @property
     def e1(self) -> Array:
         """(B, T, 2) on the measured state (what the controller used)."""
         return self._pair("e1_x_m", "e1_y_m")
@@ -203,11 +195,6 @@ class SimResult:
     def h(self) -> Array:
         """(B, T, M) the filter's C3BF value on the estimated tracks (NaN if absent)."""
         return self._obstacle_cols("h")
-
-    @property
-    def barrier_active(self) -> NDArray[np.bool_]:
-        """(B, T): an obstacle row is on, or some row changed the input (the filter was not transparent)."""
-        return self.col("barrier_active") > 0.5
 
     @property
     def min_clearance(self) -> Array:

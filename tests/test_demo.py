@@ -60,7 +60,7 @@ def test_one_ctrl_c_stops_every_vehicle_and_still_writes_everything(tmp_path: Pa
         log.close()
     text = (tmp_path / "demo.log").read_text()
     assert "stopping" in text and "run written to" in text, text[-2000:]
-    assert rc == 1, text[-2000:]  # stopped early: not every vehicle completed its mission
+    assert rc == 3, text[-2000:]  # stopped early, nothing failed: interrupted (mission.verdict.EXIT_INTERRUPTED)
     s = summary_of(tmp_path / "runs")
     assert s["interrupted"] and not s["ok"]
     for name, v in s["vehicles"].items():

@@ -153,7 +153,10 @@ def test_spoofed_telemetry_and_obstacle_attacks_in_one_flight(tmp_path: Path) ->
     t = data["t_s"]
     err = np.hypot(data["e1_x_m"], data["e1_y_m"])
     quiet = (t > 3.0) & np.isfinite(err) & ~(np.asarray(data["active_rows"], float) > 0.5)
-    assert float(np.max(err[quiet])) < 0.15  # the spoofer's 5 m offset never reached the controller
+    # the spoofer's 5 m offset never reached the controller (it would show as metres of error). The bound is the
+    # verdict's tracking bound, not the quiet flight's 0.15 m: the fake sample inside the radius may brake the
+    # vehicle for up to 25 ticks (asserted above), and the lag after such a brake reached 0.17 m on a busy machine
+    assert float(np.max(err[quiet])) < 0.5
 
 
 def _flood(tmp_path: Path, count: int, duration_s: float) -> tuple[dict, dict, object]:
