@@ -1,6 +1,6 @@
 """The safety filter's Monte Carlo at scale: >= 1000 collision-course episodes per vehicle kind.
 
-    python -m bench.campaign [--kind K ...] [--episodes N] [--workers W] [--quick] [--json] [--load N] [--save F]
+    python -m bench.campaign [--kind K ...] [--episodes N] [--workers W] [--quick] [--json] [--load N] [--save F [--resume]]
     python -m bench.campaign --summarize F [F ...]     (the table of units saved with --save, e.g. one run per kind)
     python -m bench.campaign --replay VARIANT SEED [--out DIR]
     python -m bench.campaign --emulator [...]          (the emulator campaign: bench.campaign_emulator)
@@ -188,12 +188,17 @@ def findings(summary: dict[str, Any]) -> list[str]:
 
 # ------------------------------------------------------------------------------------------------ run
 def run_campaign(kinds: Sequence[str] = KINDS, episodes_per_kind: int = FULL_EPISODES, workers: int = 2,
-                 progress: bool = False, save: str | None = None) -> dict[str, Any]:
+                 progress: bool = False, save: str | None = None, resume: bool = False) -> dict[str, Any]:
     """Run the campaign; returns {"kinds": {kind: summary}, "variants": {name: summary}, "machine": ...}.
 
     ``save``: append every finished work unit (its episode scores) to this JSON-lines file as it arrives, so a
-    run that is stopped keeps what it did (``--summarize FILE`` tabulates it)."""
+    run that is stopped keeps what it did (``--summarize FILE`` tabulates it). ``resume``: skip the units already in
+    ``save`` (a stopped run continued; the returned summary covers the new units, ``--summarize`` all of them)."""
     units = plan(kinds, episodes_per_kind)
+    if resume and save and os.path.exists(save):
+        with open(save, encoding="utf-8") as f:
+            done_units = {(r["variant"], r["chunk"]) for r in map(json.loads, filter(str.strip, f))}
+        units = {k: [u for u in us if (u[0], u[1]) not in done_units] for k, us in units.items()}
     sink = open(save, "a", encoding="utf-8") if save else None
     load0 = os.getloadavg()
     pool = None
@@ -207,6 +212,8 @@ def run_campaign(kinds: Sequence[str] = KINDS, episodes_per_kind: int = FULL_EPI
     t_all = time.perf_counter()
     try:
         for kind in kinds:
+            if not units[kind]:  # resumed: every unit of this kind is already saved
+                continue
             w0 = time.perf_counter()
             w0_unix = time.time()
             mapper = pool.imap_unordered(run_chunk, units[kind]) if pool is not None else map(run_chunk, units[kind])
@@ -413,6 +420,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, metavar="DIR", help="with --replay: write log.csv, metrics.json, plots")
     ap.add_argument("--save", default=None, metavar="FILE",
                     help="append each finished work unit's episode scores to this JSON-lines file as it arrives")
+    ap.add_argument("--resume", action="store_true",
+                    help="with --save: skip the work units already saved in FILE (continue a stopped run)")
     ap.add_argument("--summarize", nargs="+", default=None, metavar="FILE",
                     help="print the summary of the units saved with --save in these files (no new episodes)")
     ap.add_argument("--emulator", action="store_true",
@@ -451,7 +460,7 @@ def main(argv: list[str] | None = None) -> int:
     kinds = tuple(args.kind) if args.kind else KINDS
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
     try:
-        result = run_campaign(kinds, n, args.workers, progress=True, save=args.save)
+        result = run_campaign(kinds, n, args.workers, progress=True, save=args.save, resume=args.resume)
     finally:
         for h in hogs:
             h.kill()

@@ -630,6 +630,9 @@ class VehicleRunner:
                 elif fs.action in ("track", "brake") and self._mode_in_hold and not fs.latched_abort:
                     if self.link.telemetry().has_position:
                         await self._enter_offboard()
+                        # the hold left the vehicle where the autopilot stopped it, the reference moved on: a rover
+                        # that cannot turn onto it bridges back to the path (control.rejoin), as after a hand-back
+                        self.step.rejoin.encounter(self.clock.now() - self.plan.t_ref0)
             except (LinkTimeout, CommandDenied, LinkError, TimeoutError):
                 pass  # tried; the tick keeps braking and the next pass retries
 

@@ -124,6 +124,9 @@ def test_fast_subset_of_the_campaign(tmp_path) -> None:
     for kind in KINDS:
         assert {k: again["kinds"][kind][k] for k in keys} == {k: result["kinds"][kind][k] for k in keys}, kind
     assert again["variants"].keys() == result["variants"].keys()
+    size = saved.stat().st_size
+    resumed = run_campaign(KINDS, 3, workers=1, save=str(saved), resume=True)  # nothing left to do
+    assert saved.stat().st_size == size and not resumed["kinds"]
 
 
 @pytest.mark.campaign
