@@ -169,15 +169,7 @@ async def flood(emu, v, datagrams: list[bytes], settle_s: float) -> tuple[float,
         for d in datagrams[i:i + batch]:
             fuzz.send_raw(d)
         await asyncio.sleep(max(0.0, t0 + (i + batch) / RATE_PER_S - time.monotonic()))
-    # until (nearly) all were seen, or the count stops growing (what the kernel dropped will not come)
-    deadline, last, still_since = time.monotonic() + settle_s, -1, time.monotonic()
-    while v.counters["rx_datagrams"] - rx0 < 0.95 * len(datagrams) and time.monotonic() < deadline:
-        n = v.counters["rx_datagrams"]
-        if n != last:
-            last, still_since = n, time.monotonic()
-        elif time.monotonic() - still_since > 1.0:
-            break
-        await asyncio.sleep(0.05)
+    await until(lambda: v.counters["rx_datagrams"] - rx0 >= 0.95 * len(datagrams), settle_s, "the flood received")
     t1, steps1 = time.monotonic(), emu.physics_steps
     fuzz.close()
     return t0, t1, steps0, steps1, rx0
@@ -213,7 +205,7 @@ def test_fuzz_while_a_client_flies_nothing_crashes_physics_keeps_rate_commands_a
                     await asyncio.sleep(0.05)
 
             flyer = asyncio.create_task(fly())
-            t0, t1, steps0, steps1, rx0 = await flood(emu, v, datagrams, 20.0)
+            t0, t1, steps0, steps1, rx0 = await flood(emu, v, datagrams, 5.0)
             stop.set()
             await flyer
 
@@ -225,10 +217,8 @@ def test_fuzz_while_a_client_flies_nothing_crashes_physics_keeps_rate_commands_a
             assert v.counters["tick_errors"] == 0 and v.counters["handler_errors"] == 0, \
                 [e for e in v.events if e["event"] == "internal_error"][:3]
             assert v.counters["rx_handler_errors"] == 0
-            # (nearly) every datagram was seen and each kind of junk was classified. Loopback drops datagrams of a
-            # burst when the receive buffer is full; on a busy machine (CI keeps a CPU-bound process beside the
-            # suite) that reached more than 5 % of the flood, so the bound is 90 %
-            assert v.counters["rx_datagrams"] - rx0 >= 0.90 * N_DATAGRAMS, v.counters["rx_datagrams"] - rx0
+            # every datagram was seen (loopback) and each kind of junk was classified
+            assert v.counters["rx_datagrams"] - rx0 >= 0.95 * N_DATAGRAMS
             for key in FUZZ_COUNTERS:
                 assert v.counters[key] > 0, key
             assert v.counters["telemetry_errors"] == 0 and v.counters["targets_refused_by_physics"] == 0
