@@ -62,7 +62,7 @@ class BackupParams:
     tail_s: float = 3.0
     dt_s: float = 0.05
     tail_dt_s: float = 0.2
-    clearance_m: float = 0.05
+    clearance_m: float = 0.10
     durations_s: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0)
     range_m: float = 2.0
 

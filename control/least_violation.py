@@ -13,7 +13,11 @@ Least violation (``LeastViolation``): the QP with every hard row relaxed by its 
                                                                             sigma >= 0,
 
 an exact penalty (the multipliers of the hard rows are bounded by ||u - u_nom|| ~ 10 here, w = 1e3: when
-the hard problem is feasible its solution is the hard optimum). When the hard problem is infeasible it
+the hard problem is feasible its solution is the hard optimum). Each obstacle row's w is scaled by its urgency
+(``contact_urgency``: 1 + 1 s / time to contact at the current relative velocity), so when not every row can
+hold, the ones that would touch soonest are violated least. Why: with one weight for all, a quadrotor squeezed
+by three obstacles (Monte Carlo seed 120020009) spent the violation on the obstacle closing at 1.3 m/s to keep
+the cone conditions of two it was not closing on, and touched it (-0.283 m); urgency-weighted it keeps 0.07 m. When the hard problem is infeasible it
 returns the input in the box that violates the (normalized) barrier conditions least in sum, the closest
 to the nominal among those: it turns the relative velocity out of the collision cone as hard as the limits
 allow instead of braking blindly. The soft rows of Eq. ``eq:constraint_generic`` are left out: their
@@ -78,25 +82,29 @@ class LeastViolation:
         return qp
 
     def solve(self, u_nom: Sequence[float], rows: Sequence[tuple[float, float, float]], lo0: float, lo1: float,
-              hi0: float, hi1: float, proved_infeasible: bool = False
+              hi0: float, hi1: float, proved_infeasible: bool = False, scale: Sequence[float] | None = None
               ) -> tuple[bool, tuple[float, float], list[float], int, int]:
         """The least-violation input for hard rows (c0, c1, b) meaning c u >= b, in the box.
 
         ``proved_infeasible``: the rows are known to have no solution in the box (``hard_rows_feasible``);
         with a single row the QP is then solved in closed form (``_one_row``, no ProxSuite call).
+        ``scale``: per row, a factor >= 1 on the weight w (``contact_urgency``); None: w for every row.
         Returns (solved, u in the box, sigma_j >= 0 = max(0, b_j - c_j u) at that u, inner iterations,
         outer iterations)."""
         k = len(rows)
+        w_rows = np.full(k, self.weight) if scale is None else self.weight * np.maximum(np.asarray(scale, float), 1.0)
+        if w_rows.shape != (k,) or not np.isfinite(w_rows).all():
+            raise ValueError(f"LeastViolation scale must be {k} finite factors, got {scale!r}")
         if k == 0:
             u = (min(max(u_nom[0], lo0), hi0), min(max(u_nom[1], lo1), hi1))
             return True, u, [], 0, 0
         if k == 1 and proved_infeasible:
             c0, c1, b = rows[0]
-            u0, u1 = self._one_row(float(u_nom[0]), float(u_nom[1]), c0, c1, b, lo0, lo1, hi0, hi1)
+            u0, u1 = self._one_row(float(u_nom[0]), float(u_nom[1]), c0, c1, b, lo0, lo1, hi0, hi1, float(w_rows[0]))
             return True, (u0, u1), [max(0.0, b - c0 * u0 - c1 * u1)], 0, 0
         n = 2 + k
         H = np.eye(n)
-        g = np.concatenate([[-float(u_nom[0]), -float(u_nom[1])], np.full(k, self.weight)])
+        g = np.concatenate([[-float(u_nom[0]), -float(u_nom[1])], w_rows])
         C = np.zeros((k, n))
         C[:, :2] = [(c0, c1) for c0, c1, _ in rows]
         C[np.arange(k), 2 + np.arange(k)] = 1.0
@@ -115,13 +123,13 @@ class LeastViolation:
         sigma = [max(0.0, b - c0 * u0 - c1 * u1) for c0, c1, b in rows]
         return ok, (u0, u1), sigma, int(info.iter), int(info.iter_ext)
 
-    def _one_row(self, n0: float, n1: float, c0: float, c1: float, b: float, lo0: float, lo1: float, hi0: float,
-                 hi1: float) -> tuple[float, float]:
+    @staticmethod
+    def _one_row(n0: float, n1: float, c0: float, c1: float, b: float, lo0: float, lo1: float, hi0: float,
+                 hi1: float, w: float) -> tuple[float, float]:
         """One row with no solution in the box: sigma = b - c u > 0 on the whole box, so the QP is
         min_u f(u) = 1/2 ||u - n||^2 + w (b - c u) + 1/2 (b - c u)^2 over the box: a strictly convex quadratic
         with Hessian I + c c'. Its minimizer is the unconstrained one if that lies in the box, else the best
-        of the four edge minimizers (each a clipped 1-D minimizer, exact for a convex f)."""
-        w = self.weight
+        of the four edge minimizers (each a clipped 1-D minimizer, exact for a convex f); w is the row's weight."""
         q0, q1 = n0 + (w + b) * c0, n1 + (w + b) * c1          # f = 1/2 u'(I + cc')u - q'u + const
         cc = c0 * c0 + c1 * c1
         cq = (c0 * q0 + c1 * q1) / (1.0 + cc)
@@ -145,6 +153,29 @@ class LeastViolation:
             if val < best[0]:
                 best = (val, a0, e)
         return best[1], best[2]
+
+
+#: time to contact below which every row counts as touching now (s): bounds the urgency at 1 + 1 / 0.05 = 21
+CONTACT_TIME_FLOOR_S = 0.05
+#: the time to contact at which a row's urgency is 2 (s)
+CONTACT_TIME_SCALE_S = 1.0
+
+
+def contact_urgency(p_enu_m: tuple[float, float], v_enu_mps: tuple[float, float], pva: NDArray[np.float64],
+                    radius_sum_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per obstacle, the factor on the least-violation weight: 1 + CONTACT_TIME_SCALE_S / max(tau, floor), where
+    tau = clearance / closing speed is the time to contact at the current relative velocity (+inf, factor 1,
+    when the range is opening; 0 inside the disk). pva: (N, 3, 2) obstacle position, velocity, acceleration;
+    radius_sum_m: (N,) obstacle radius + robot radius (the true disk)."""
+    rel = pva[:, 0, :] - np.asarray(p_enu_m, float)
+    vrel = pva[:, 1, :] - np.asarray(v_enu_mps, float)
+    dist = np.hypot(rel[:, 0], rel[:, 1])
+    clearance = dist - radius_sum_m
+    closing = -np.einsum("ij,ij->i", rel, vrel) / np.maximum(dist, 1e-9)   # -d(range)/dt
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tau = np.where(clearance <= 0.0, 0.0, np.where(closing > 0.0, clearance / closing, np.inf))
+    tau = np.where(np.isnan(tau), np.inf, tau)
+    return 1.0 + CONTACT_TIME_SCALE_S / np.maximum(tau, CONTACT_TIME_FLOOR_S)
 
 
 def brake_input(kind: str, x: NDArray[np.float64], upsilon: tuple[float, float], box: tuple[float, float, float, float],

@@ -31,6 +31,7 @@ fails too.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -226,8 +227,11 @@ class FilterQP:
         return self._H, self._g, C, l, np.full(mo + rest, np.inf), self._lbox, self._ubox
 
     # ------------------------------------------------------------------ the solve
-    def solve(self, rows: TickRows, u_nom: tuple[float, float], box: tuple[float, float, float, float]) -> QPOutcome:
-        """The tick's answer (module doc); ``load`` must have been called with the same data."""
+    def solve(self, rows: TickRows, u_nom: tuple[float, float], box: tuple[float, float, float, float],
+              urgency: Callable[[], NDArray[np.float64]] | None = None) -> QPOutcome:
+        """The tick's answer (module doc); ``load`` must have been called with the same data. ``urgency``:
+        called only if the hard rows are infeasible, the per-obstacle factors on the least-violation weight
+        (control.least_violation.contact_urgency), indexed like the obstacle set."""
         prm = self.params
         hard = rows.hard
         lo0, lo1, hi0, hi1 = box
@@ -243,7 +247,8 @@ class FilterQP:
         tight = prm.row_tighten
         if hard and not hard_rows_feasible([(c0, c1, bn + tight) for _, c0, c1, bn in hard], lo0, lo1, hi0, hi1):
             # infeasible (exact 2-D test): ProxSuite would only run to max_iter on it and poison its warm start
-            return self._infeasible(rows, hard, u_nom, box, "fallback_infeasible", 0, 0, False, proved=True)
+            return self._infeasible(rows, hard, u_nom, box, "fallback_infeasible", 0, 0, False, proved=True,
+                                    urgency=urgency)
         tol = -prm.accept_tol
         iters = outer = 0
         retried = False
@@ -272,7 +277,7 @@ class FilterQP:
                 status = "fallback_bound_violation"
             self._needs_cold = True
         else:
-            return self._infeasible(rows, hard, u_nom, box, status, iters, outer, retried)
+            return self._infeasible(rows, hard, u_nom, box, status, iters, outer, retried, urgency=urgency)
         if prm.skip_qp_if_nominal_safe:
             self.guess = self._guess_from_duals(rows, hard, u0, u1)
         return self._solved(rows, hard, resid, u0, u1, zl[2:], iters, outer, retried)
@@ -406,15 +411,23 @@ class FilterQP:
 
     def _infeasible(self, rows: TickRows, hard: list, u_nom: tuple[float, float],
                     box: tuple[float, float, float, float], status: str, iters: int, outer: int, retried: bool,
-                    proved: bool = False) -> QPOutcome:
-        """No verified QP solution: the least-violation input, else u None (the caller brakes)."""
+                    proved: bool = False, urgency: Callable[[], NDArray[np.float64]] | None = None) -> QPOutcome:
+        """No verified QP solution: the least-violation input, else u None (the caller brakes). Obstacle rows
+        are weighted by ``urgency`` (soonest contact violated least); fence rows by the largest obstacle factor,
+        so a wall is never given up for an obstacle that is not about to be touched."""
         prm = self.params
         self.guess = NO_GUESS
         lo0, lo1, hi0, hi1 = box
         reason = self._reason(rows, box) if proved else status.removeprefix("fallback_")
         if prm.least_violation and hard:
+            scale = None
+            if urgency is not None and rows.obstacle:
+                factor = urgency()
+                top = max(float(factor[key]) for key, _, _, _ in rows.obstacle)
+                scale = [float(factor[key]) if key < FENCE_KEY else top for key, _, _, _ in hard]
             solved, (u0, u1), sigma, it, it_ext = self._lv.solve(
-                u_nom, [(c0, c1, bn) for _, c0, c1, bn in hard], lo0, lo1, hi0, hi1, proved_infeasible=proved)
+                u_nom, [(c0, c1, bn) for _, c0, c1, bn in hard], lo0, lo1, hi0, hi1, proved_infeasible=proved,
+                scale=scale)
             iters += it
             outer += it_ext
             if solved:

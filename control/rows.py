@@ -121,6 +121,7 @@ class RowBuilder:
         self.activation = Activation(p.activation, p.recovery, p.sensing_radius_m, p.hysteresis_m, p.h_on, p.h_off,
                                      p.range_rate_off_mps)
         self._r_true, self._r_enf = float(robot_radius_m), float(robot_radius_m) + p.margin_m
+        self.robot_radius_m = self._r_true   # the true disk's robot part (the enforced one adds margin_m)
         self._distance_recovery = p.recovery == "distance"
         self.fence = fence
         self._kin_buf = np.empty(12)

@@ -49,7 +49,7 @@ from control.backup import BackupParams, Gatekeeper, RoverLimits
 from control.cbf import DEFAULT_VELOCITY_EPS_MPS, ObstacleSet, SpeedFloor, soft_barrier_names
 from control.geofence import FenceRows, Geofence
 from control.kinematics import kinematics_of
-from control.least_violation import brake_input
+from control.least_violation import brake_input, contact_urgency
 from control.limits import VehicleLimits
 from control.qp import FilterQP, QPOutcome
 from control.rows import FENCE_KEY, RowBuilder, TickRows
@@ -101,8 +101,12 @@ class SafetyParams:
       (control.least_violation; violation_weight is its linear penalty w) instead of braking.
     backup_horizon_s: rovers only: horizon of the backup-maneuver check (control.backup; 0 disables it);
       backup_tail_s: straight-line continuation also checked; backup_dt_s: rollout step;
-      backup_clearance_m: the predicted true clearance every accepted plan must keep; backup_range_m:
-      obstacles beyond this true clearance are not checked (see control.backup.BackupParams.range_m).
+      backup_clearance_m: the predicted true clearance every accepted plan must keep. 0.10 m, not the disk
+      margin's 0.05: a plan is predicted from the obstacle's estimate and the measured state, and over the
+      6 s the check looks ahead their errors grow; with 5 mm mocap noise and 20 mm/s of velocity noise two
+      rovers in the Monte Carlo grazed their obstacle (-2.8 mm, -0.3 mm) through plans accepted at 0.05 m,
+      and keep >= 0.097 m at 0.10 m (bench.campaign). backup_range_m: obstacles beyond this true clearance
+      are not checked (see control.backup.BackupParams.range_m).
     fence_k1, fence_k2: gains (1/s) of the geofence walls' second-order distance barrier (control.geofence).
     Defaults equal the mission config's ([safety] section): d_bar 0.2, max_obstacles 20, sensing_radius_m 5.
     """
@@ -138,7 +142,7 @@ class SafetyParams:
     backup_horizon_s: float = 3.0
     backup_tail_s: float = 3.0
     backup_dt_s: float = 0.05
-    backup_clearance_m: float = 0.05
+    backup_clearance_m: float = 0.10
     backup_range_m: float = 2.0
     fence_k1: float = 2.0
     fence_k2: float = 2.0
@@ -418,7 +422,9 @@ class SafetyFilter:
     def solve(self, tick: Tick) -> SafetyResult:
         """Second half of ``filter``: the QP (control.qp), then for the rovers the backup-maneuver check."""
         un0, un1 = tick.u_nom.tolist()
-        out = self.qp.solve(tick.rows, (un0, un1), tick.box)
+        obs, kin = tick.obstacles, tick.kin
+        out = self.qp.solve(tick.rows, (un0, un1), tick.box, urgency=lambda: contact_urgency(
+            (kin[0], kin[1]), (kin[2], kin[3]), obs.pva, obs.radius_m + self.rows.robot_radius_m))
         f = self._outcome_fields(tick, out) if out.u is not None else self._braking_fields(
             tick.x, tick.kin[2:4], tick.u_nom, tick.box, out.status, out.reason, tick.n_obs, tick.rows,
             out.iterations, out.outer_iterations, out.retried)
@@ -427,7 +433,6 @@ class SafetyFilter:
         if gate is None or not (gate.executing or rows.n_on or rows.fence_clearance <= self.params.backup_range_m):
             return _result(f)
         lo0, lo1, hi0, hi1 = tick.box
-        obs = tick.obstacles
         d = gate.check(tick.x, f["u"], self.params.control_period_s, (lo0, lo1), (hi0, hi1), obs.pva, obs.radius_m)
         f["backup_clearance_m"], f["backup_fence_m"] = d.clearance_m, d.fence_m
         if d.override:

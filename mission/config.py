@@ -457,6 +457,9 @@ class SafetyConfig:
                                     doc="rovers: horizon of the backup-maneuver check (control.backup); 0 disables it")
     backup_range_m: float = param(_SAFETY['backup_range_m'], unit="m", range="[0, 1000]",
                                   doc="rovers: obstacles farther than this clearance are left out of the backup check")
+    backup_clearance_m: float = param(_SAFETY['backup_clearance_m'], unit="m", range="[0, 10]",
+                                      doc="rovers: predicted true clearance every plan the backup check accepts must keep "
+                                          "(covers the prediction error of estimated obstacles and of a noisy state)")
     fence_k1: float = param(_SAFETY['fence_k1'], unit="1/s", range="(0, 1000]",
                             doc="gain k1 of the geofence walls' second-order distance barrier (control.geofence)")
     fence_k2: float = param(_SAFETY['fence_k2'], unit="1/s", range="(0, 1000]",

@@ -86,6 +86,22 @@ def test_an_episode_is_a_seeded_avoidable_collision_course_and_replays_exactly(n
         assert a[key] == b[key], key
 
 
+#: the episodes the 1000-per-kind campaign found colliding before the least-violation fallback was weighted by
+#: urgency (the quadrotor, -0.283 m) and the backup check asked for 0.10 m of predicted clearance (the rovers,
+#: -2.8 mm and -0.3 mm): each must now keep clear of every obstacle.
+FORMER_COLLISIONS = (("quadrotor/truth", 120020009), ("ackermann/estimated", 220570003),
+                     ("diffdrive/estimated", 330100005))
+
+
+@pytest.mark.parametrize(("name", "seed"), FORMER_COLLISIONS)
+def test_the_campaigns_former_collisions_keep_clear(name: str, seed: int) -> None:
+    prep = prepare(BY_NAME[name])
+    ep = make_episode(prep, seed)
+    assert max(free_clearance(prep, [seed], [ep])[0][:len(ep.obstacles)]) < 0.0  # still a collision course
+    s = run_episode(prep, seed, ep)
+    assert not s["collided"] and s["min_clearance_m"] > 0.05, (s["min_clearance_m"], s["fallback_reasons"])
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_the_draws_cover_one_to_three_obstacles_and_every_motion(kind: str) -> None:
     preps = [prepare(v) for v in VARIANTS if v.kind == kind]

@@ -484,15 +484,23 @@ def _infeasible_case(kind: str):
 
 
 def _least_violation_reference(f: SafetyFilter, x, u_nom, obs):
-    """min 1/2 ||u - u_nom||^2 + w sum sigma + 1/2 sum sigma^2 s.t. c_j u + sigma_j >= b_j (rows normalized),
-    u in the tick's box, sigma >= 0: the least-violation QP of control.least_violation, by Clarabel."""
+    """min 1/2 ||u - u_nom||^2 + sum w_j sigma_j + 1/2 sum sigma^2 s.t. c_j u + sigma_j >= b_j (rows normalized),
+    u in the tick's box, sigma >= 0: the least-violation QP of control.least_violation, by Clarabel. w_j is w
+    times row j's urgency, 1 + 1 s / (time to contact at the current relative velocity), computed here from
+    the state (every row on: one row per obstacle, in order)."""
     A, b, _ = _reference_rows(f, x, obs)
     nrm = np.linalg.norm(A, axis=1)
     c, bn = A / nrm[:, None], b / nrm
     box = f.tick_box(x)
     u, sig = cp.Variable(2), cp.Variable(len(bn))
-    w = f.params.violation_weight
-    prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(u - u_nom) + w * cp.sum(sig) + 0.5 * cp.sum_squares(sig)),
+    p, ups = f.model.position(x), f.model.velocity(x)
+    rel, vrel = obs.pva[:, 0] - p, obs.pva[:, 1] - ups
+    dist = np.linalg.norm(rel, axis=1)
+    closing = -(rel * vrel).sum(axis=1) / dist
+    tau = np.where(closing > 0, (dist - obs.radius_m - ROBOT_R) / np.where(closing > 0, closing, 1.0), np.inf)
+    w = f.params.violation_weight * (1.0 + 1.0 / np.maximum(tau, 0.05))
+    assert len(set(np.round(w, 6))) == len(w)  # the two rows really are weighted differently
+    prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(u - u_nom) + w @ sig + 0.5 * cp.sum_squares(sig)),
                       [c @ u + sig >= bn, sig >= 0, u >= box.lower, u <= box.upper])
     prob.solve(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
     return np.asarray(u.value), float(np.max(np.maximum(bn - c @ u.value, 0.0)))
