@@ -79,8 +79,9 @@ def fleet_toml(cfg: MissionConfig, vehicles: Sequence[VehicleConfig], ports: Map
                mocap_format: str = "json", sim_overrides: Mapping[str, Mapping[str, Any]] | None = None,
                vehicle_params: Mapping[str, Mapping[str, float]] | None = None, mocap: bool = True,
                obstacles: bool = True) -> str:
-    """The fleet TOML (sitl.fleet) for ``vehicles`` of ``cfg``: ports and system ids by mission vehicle name,
-    the mocap listening on ``mocap_listen`` (a ``tcp/127.0.0.1:PORT`` endpoint); ``obstacles``: its mocap
+    """The fleet TOML (sitl.fleet) for ``vehicles`` of ``cfg``: ports and system ids by mission vehicle name
+    (port 0: the emulator binds any free port and reports it), the mocap listening on ``mocap_listen`` (a
+    ``tcp/127.0.0.1:PORT`` endpoint, port 0 likewise); ``obstacles``: its mocap
     publishes the scripted obstacles too (one emulator of several does)."""
     from mission.inprocess import sim_params, spawn_pose
     from sitl.vehicle import SimVehicleParams

@@ -23,7 +23,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -188,6 +187,15 @@ def _wait_ready(path: Path, proc: subprocess.Popen[bytes], out: Path, timeout_s:
                                f"{out.read_text(errors='replace')[-3000:]}")
 
 
+def _mocap_endpoint(ready: Mapping[str, Any]) -> str:
+    """The Zenoh endpoint the child's mocap listens on (its ready record: the port it bound)."""
+    mocap = ready.get("mocap") or {}
+    listen = [e for e in mocap.get("listen") or () if isinstance(e, str) and e.startswith("tcp/127.0.0.1:")]
+    if not listen or listen[0].endswith(":0"):
+        raise EmulatorProcessError(f"the emulator's ready record names no bound mocap endpoint: {mocap!r}")
+    return listen[0]
+
+
 def end_process(proc: subprocess.Popen[bytes], grace_s: float = STOP_GRACE_S) -> int | None:
     """End the child by its PID: close its stdin (it stops at EOF), SIGTERM after ``grace_s``, then SIGKILL
     of its process group (its mocap grandchild with it). Returns its exit code."""
@@ -234,7 +242,6 @@ async def emulator_process(
     ``obstacles``: its mocap publishes the scripted obstacles (False for all but one of several children);
     ``nice``: the child's scheduling priority where this process may set it (None: inherited)."""
     from mission.emulator_fleet import assign_system_ids, fleet_toml
-    from sitl.endpoint import free_loopback_port
 
     chosen = [v for v in cfg.vehicles if (v.link == "sitl" if vehicles is None else v.name in vehicles)]
     if not chosen:
@@ -248,10 +255,12 @@ async def emulator_process(
     wd = (Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="coneguard-sitl-"))).resolve()
     wd.mkdir(parents=True, exist_ok=True)
     sysids = assign_system_ids(chosen)
-    ports = {v.name: free_loopback_port(socket.SOCK_DGRAM) for v in chosen}
-    endpoint = f"tcp/127.0.0.1:{free_loopback_port(socket.SOCK_STREAM)}"
+    # port 0 everywhere: the child binds its MAVLink and Zenoh ports itself and names them in its ready record.
+    # A port picked here and bound there later could be taken in between (by another child started at the
+    # same time, or any process): "Address already in use" at scale.
+    ports = {v.name: 0 for v in chosen}
     fleet = wd / "fleet.toml"
-    fleet.write_text(fleet_toml(cfg, chosen, ports, sysids, mocap_listen=endpoint, physics_rate_hz=physics_rate_hz,
+    fleet.write_text(fleet_toml(cfg, chosen, ports, sysids, mocap_listen="tcp/127.0.0.1:0", physics_rate_hz=physics_rate_hz,
                                 mocap_format=mocap_format, sim_overrides=sim_overrides,
                                 vehicle_params=vehicle_params, obstacles=obstacles), encoding="utf-8")
     ready_path = wd / "ready.json"
@@ -285,6 +294,7 @@ async def emulator_process(
     try:
         ready = await asyncio.to_thread(_wait_ready, ready_path, proc, out, ready_timeout_s)
         control = await ControlClient.connect(ready["control"]["tcp"])
+        endpoint = _mocap_endpoint(ready)
         zcfg = dataclasses.replace(cfg.zenoh, connect=(endpoint,), mode="peer", multicast_scouting=False)
         cfg2 = dataclasses.replace(cfg, zenoh=zcfg, vehicles=tuple(
             dataclasses.replace(v, system_id=sysids[v.name]) if v.name in sysids else v for v in cfg.vehicles))

@@ -42,7 +42,7 @@ from sitl.control import ControlChannel
 from sitl.emulator import Emulator
 from sitl.mavlink_vehicle import VehicleSpec
 
-MOCAP_READY_TIMEOUT_S = 10.0
+MOCAP_READY_TIMEOUT_S = 25.0  # a mocap child spawns, imports numpy and Zenoh, opens a session: ~4 s on a busy 2-core machine, more with several emulators starting at once
 
 
 def _hex_key(text: str) -> bytes:

@@ -3,7 +3,7 @@ obstacles and the mocap, in one strict TOML file. ``examples/sitl_fleet.toml`` d
 
 ```toml
 [mocap]                         # optional; defaults: listen tcp/127.0.0.1:7447, 120 Hz, json
-listen = ["tcp/127.0.0.1:7447"]
+listen = ["tcp/127.0.0.1:7447"]  # port 0: any free port, in the emulator's ready record
 rate_hz = 120.0
 noise_std_m = 0.0
 dropout = 0.0
@@ -14,7 +14,8 @@ name = "quad"                   # mocap body name (unique)
 kind = "quadrotor"              # quadrotor | ackermann | diffdrive
 autopilot = "px4"               # px4 | ardupilot
 system_id = 1                   # unique, 1..254
-instance = 0                    # port = 14540 + instance unless port is given (unique)
+instance = 0                    # port = 14540 + instance unless port is given (unique; 0 with
+                                # --listen: any free port, bound by the emulator and in its ready record)
 p_enu_m = [0.0, 0.0, 0.0]
 yaw_enu_rad = 0.0
 d_bar = 0.0                     # matched disturbance bound
@@ -224,7 +225,9 @@ def _parse_vehicle(c: _Ctx, i: int, raw: Any) -> FleetVehicle:
         raise c.err(f"{key}.name", str(exc)) from None
     system_id = c.integer(f"{key}.system_id", c.require(key, t, "system_id"), 1, 254)  # 255: ground stations
     instance = c.integer(f"{key}.instance", t.get("instance", i), 0, 254)
-    port = c.integer(f"{key}.port", t.get("port", PX4_BASE_PORT + instance), 1024, 65535)
+    port = c.integer(f"{key}.port", t.get("port", PX4_BASE_PORT + instance), 0, 65535)
+    if 0 < port < 1024:
+        raise c.err(f"{key}.port", f"must be 0 (any free port, --listen only) or within 1024..65535, got {port}")
     p = c.vector(f"{key}.p_enu_m", t.get("p_enu_m", [0.0, 0.0, 0.0]), (2, 3))
     p3 = (p[0], p[1], p[2] if len(p) == 3 else 0.0)
     if p3[2] < 0.0:
@@ -356,6 +359,8 @@ def parse_fleet(data: Mapping[str, Any], source: str = "<fleet>") -> FleetSpec:
         seen: dict[Any, int] = {}
         for i, v in enumerate(vehicles):
             val = getattr(v, attr)
+            if attr == "port" and val == 0:
+                continue  # any free port: the emulator binds each one itself (listen mode)
             if val in seen:
                 raise c.err(f"vehicles[{i}].{what}", f"{val!r} is already used by vehicles[{seen[val]}]")
             seen[val] = i

@@ -11,7 +11,9 @@ Zenoh at a fixed rate (docs/zenoh.md).
   both seeded;
 - sessions with explicit endpoints, multicast scouting off; by default the mocap *listens* on
   ``tcp/127.0.0.1:7447``, the endpoint the app connects to by default. Non-loopback endpoints are
-  refused unless ``allow_remote``.
+  refused unless ``allow_remote``. A listen endpoint with port 0 gets a free port, bound by this
+  process (bind and retry: Zenoh does not report the port it chose for 0), and ``settings.listen``
+  names the endpoint actually bound once :meth:`MocapPublisher.open` returns.
 
 Cost on the emulator's loop (measured on the dev machine): encode + put of one JSON pose ~14 µs,
 so 10 bodies at 120 Hz take ~1.7 % of one core, in bursts of ~0.15 ms every 8.3 ms, well inside the
@@ -25,6 +27,7 @@ on its own (``await MocapPublisher(...).run(None)``: the obstacles only).
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import re
 import time
@@ -57,6 +60,43 @@ def check_loopback_endpoint(endpoint: str, what: str = "endpoint") -> str:
     if not host.startswith(_LOOPBACK_HOSTS):
         raise ValueError(f"{what} {endpoint!r} is not a loopback address; set allow_remote to publish off this host")
     return endpoint
+
+
+LISTEN_RETRIES = 20
+
+
+def _port_of(endpoint: str) -> str:
+    return endpoint.rsplit(":", 1)[-1] if "/" in endpoint else ""
+
+
+def open_listening_session(connect: Sequence[str], listen: Sequence[str]) -> tuple[Any, list[str]]:
+    """A Zenoh session listening on ``listen``, where an endpoint with port 0 means any free TCP port.
+
+    Zenoh cannot report which port it took for 0, so this process picks one (bind 0, read back,
+    release) and opens the session on it; when another process took that port in between, the open
+    fails with "address in use" and it retries with another one (up to ``LISTEN_RETRIES`` times).
+    The port is held by this process from then on: nobody else names it, so nothing can race.
+    Returns the session and the endpoints it listens on."""
+    import socket
+
+    from links.zenoh_feed import open_session
+    from sitl.endpoint import free_loopback_port
+
+    wildcard = [i for i, e in enumerate(listen) if _port_of(e) == "0"]
+    if not wildcard:
+        return open_session(list(connect), list(listen)), list(listen)
+    last: Exception | None = None
+    for _ in range(LISTEN_RETRIES):
+        chosen = list(listen)
+        for i in wildcard:
+            chosen[i] = f"{listen[i].rsplit(':', 1)[0]}:{free_loopback_port(socket.SOCK_STREAM)}"
+        try:
+            return open_session(list(connect), chosen), chosen
+        except Exception as exc:  # noqa: BLE001 - only "address in use" is retried
+            if "in use" not in str(exc).lower():
+                raise
+            last = exc
+    raise RuntimeError(f"mocap: no free port to listen on after {LISTEN_RETRIES} tries: {last}")
 
 
 @dataclass(frozen=True)
@@ -265,7 +305,9 @@ class MocapPublisher:
 
         if self._session is None:
             s = self.settings
-            self._session = await asyncio.to_thread(open_session, list(s.connect), list(s.listen))
+            self._session, listen = await asyncio.to_thread(open_listening_session, list(s.connect), list(s.listen))
+            if tuple(listen) != s.listen:
+                self.settings = dataclasses.replace(s, listen=tuple(listen))
         self._publisher = PosePublisher(self._session, fmt=self.settings.fmt, key_prefix=self.settings.key_prefix)
 
     def close(self) -> None:

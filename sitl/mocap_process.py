@@ -14,12 +14,14 @@ and feeds it the vehicles' poses through shared memory:
 
 So the poses lag the physics by at most half a mocap period plus the copy (~4 ms at 120 Hz); the
 obstacles are computed in the child from their scripted motions at the same physics time.
-``started`` is set once the child's Zenoh session is open and its first sample went out.
+``started`` is set once the child's Zenoh session is open and its first sample went out; ``settings.listen``
+then names the endpoints the child bound (a port 0 in them is the free port the child chose and holds).
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import multiprocessing as mp
 import time
@@ -95,7 +97,7 @@ def _child_main(shm_name: str, names: list[str], radii: dict[str, float], settin
         async def main() -> None:
             task = asyncio.create_task(pub.run(None))
             await pub.started.wait()
-            conn.send("started")
+            conn.send({"started": True, "listen": list(pub.settings.listen)})  # the ports it holds (port 0 chosen)
             await task
 
         asyncio.run(main())
@@ -142,7 +144,9 @@ class MocapProcess:
             if not ok:
                 raise RuntimeError(f"the mocap process did not start within {self.start_timeout_s} s "
                                    f"(exit code {self.process.exitcode})")
-            parent_conn.recv()
+            msg = parent_conn.recv()
+            if isinstance(msg, dict) and msg.get("listen"):
+                self.settings = dataclasses.replace(self.settings, listen=tuple(msg["listen"]))
             self.started.set()
             period = 0.5 / self.settings.rate_hz
             while True:

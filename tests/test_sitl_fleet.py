@@ -74,6 +74,7 @@ def test_seeds_default_to_distinct_per_vehicle(data):
         (lambda d: d["mocap"].update(dropout=1.5), "mocap.dropout"),
         (lambda d: d["mocap"].update(format="xml"), "mocap.format"),
         (lambda d: d["mocap"].update(listen=["tcp/0.0.0.0:7447"]), "mocap"),  # loopback only
+        (lambda d: d["vehicles"][0].update(port=80), "vehicles[0].port"),  # privileged; 0 = any free port
         (lambda d: d.update(vehicles=[]), "vehicles"),
     ],
 )
@@ -84,6 +85,13 @@ def test_errors_name_the_key(data, mutate, key):
         parse_fleet(bad, "fleet.toml")
     assert f"fleet.toml: {key}:" in str(exc.value)
     assert isinstance(exc.value, ValueError)
+
+
+def test_port_zero_is_any_free_port_for_every_vehicle(data):
+    d = copy.deepcopy(data)
+    for v in d["vehicles"]:
+        v["port"] = 0  # not a clash: the emulator binds each one itself (--listen) and reports it
+    assert [v.port for v in parse_fleet(d, "fleet.toml").vehicles] == [0] * len(d["vehicles"])
 
 
 def test_file_errors_name_the_file(tmp_path):

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from tests.sitl_support import RawClient, run
@@ -220,3 +221,117 @@ def test_stdin_control_answers_on_stdout_and_eof_stops_the_emulator(tmp_path):
         assert proc.wait(10.0) == 0
     finally:
         _stop(proc)
+
+
+class _PortSquatter:
+    """A hostile neighbour: binds every port a fleet file under ``root`` names as soon as the file
+    appears, before the emulator child could. A parent that picks ports and writes them for the
+    child to bind later loses them to it (the race of several fleets starting at once); a child
+    that binds its own ports (port 0) and reports them leaves it nothing to take."""
+
+    def __init__(self, root: Path) -> None:
+        import socket
+        import threading
+
+        self._socket = socket
+        self.root = root
+        self.taken: list[tuple[str, int]] = []
+        self._held: list[Any] = []
+        self._seen: set[Path] = set()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _take(self, kind: int, port: int) -> None:
+        s = self._socket.socket(self._socket.AF_INET, kind)
+        try:
+            s.bind(("127.0.0.1", port))
+            if kind == self._socket.SOCK_STREAM:
+                s.listen()
+        except OSError:
+            s.close()
+            return
+        self._held.append(s)
+        self.taken.append(("udp" if kind == self._socket.SOCK_DGRAM else "tcp", port))
+
+    def _run(self) -> None:
+        import tomllib
+
+        while not self._stop.is_set():
+            for f in self.root.glob("*/fleet.toml"):
+                if f in self._seen:
+                    continue
+                try:
+                    doc = tomllib.loads(f.read_text(encoding="utf-8"))
+                except (OSError, ValueError):
+                    continue  # being written: next round
+                self._seen.add(f)
+                for v in doc.get("vehicles", []):
+                    if int(v.get("port", 0)):
+                        self._take(self._socket.SOCK_DGRAM, int(v["port"]))
+                for e in doc.get("mocap", {}).get("listen", []):
+                    if int(e.rsplit(":", 1)[1]):
+                        self._take(self._socket.SOCK_STREAM, int(e.rsplit(":", 1)[1]))
+            time.sleep(0.001)
+
+    def __enter__(self) -> "_PortSquatter":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+        for s in self._held:
+            s.close()
+
+
+def test_fleets_started_at_once_bind_their_own_ports(tmp_path):
+    """Three emulator children started at the same moment (as ``bench.fleet`` starts one per group of
+    vehicles), beside a neighbour that grabs every port named before it is bound: each child binds
+    its MAVLink and Zenoh ports itself, reports them, and every vehicle answers on the port reported."""
+    import contextlib
+    import socket
+    import tomllib
+
+    from mission.config import parse_config
+    from mission.demo import embedded_config_path
+    from mission.emulator_process import emulator_process
+
+    raw = tomllib.loads(embedded_config_path().read_text(encoding="utf-8"))
+    vehicles = []
+    for i in range(6):
+        v = json.loads(json.dumps(raw["vehicles"][i % len(raw["vehicles"])]))
+        v["name"] = f"v{i}"
+        v["reference"]["center_enu_m"] = [4.0 * i, 0.0]
+        vehicles.append(v)
+    cfg = parse_config({"version": 1, "name": "fleets at once", "run": raw["run"], "safety": raw["safety"],
+                        "mocap": raw["mocap"], "obstacles": raw["obstacles"], "vehicles": vehicles}, "fleets at once")
+    groups = [[f"v{i}", f"v{i + 1}"] for i in (0, 2, 4)]
+
+    async def body() -> tuple[list[int], list[str], dict[str, bool]]:
+        async with contextlib.AsyncExitStack() as stack:
+            children = await asyncio.gather(*(stack.enter_async_context(emulator_process(
+                cfg, vehicles=g, obstacles=(k == 0), work_dir=tmp_path / f"sitl{k}", open_links=False, nice=None))
+                for k, g in enumerate(groups)))
+            ports = [int(v["port"]) for c in children for v in c.ready["vehicles"]]
+            endpoints = [c.zenoh_endpoint for c in children]
+            answered: dict[str, bool] = {}
+            for c in children:
+                for v in c.ready["vehicles"]:
+                    cl = await RawClient.connect(int(v["port"]))
+                    try:
+                        cl.heartbeat()
+                        hb = await cl.wait_for("HEARTBEAT", timeout_s=10.0)
+                        answered[v["name"]] = hb.get_srcSystem() == int(v["system_id"])
+                    finally:
+                        cl.close()
+            for e in endpoints:  # held by the mocap child: nobody else can bind it
+                with socket.socket() as s, pytest.raises(OSError):
+                    s.bind(("127.0.0.1", int(e.rsplit(":", 1)[1])))
+            return ports, endpoints, answered
+
+    with _PortSquatter(tmp_path) as squatter:
+        ports, endpoints, answered = run(body(), timeout_s=120.0)
+    assert squatter.taken == []  # nothing was named before it was held
+    assert len(set(ports)) == 6 and all(p > 0 for p in ports)
+    assert len(set(endpoints)) == 3
+    assert answered == {f"v{i}": True for i in range(6)}
