@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
-import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, AsyncIterator, Mapping
@@ -93,14 +92,11 @@ async def emulated_mission(
     from links.mavlink import MavlinkLink, Vehicle
     from mission.app import mavlink_options
     from sitl.emulator import Emulator, VehicleSpec
-    from sitl.endpoint import free_loopback_port
     from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings
 
     chosen = [v for v in cfg.vehicles if (v.link == "sitl" if vehicles is None else v.name in vehicles)]
     if not chosen:
         raise ValueError(f"{cfg.source}: no vehicle with link = 'sitl' to emulate")
-    port = free_loopback_port(socket.SOCK_STREAM)
-    endpoint = f"tcp/127.0.0.1:{port}"
     specs = []
     used = {v.system_id for v in chosen if v.system_id}
     next_id = 1
@@ -119,19 +115,21 @@ async def emulated_mission(
                                  sim_params=sim_params(v, cfg.run.seed + i, max(physics_rate_hz, 200.0),
                                                        (sim_overrides or {}).get(v.name))))
     m = cfg.mocap
-    settings = MocapSettings(listen=(endpoint,), rate_hz=m.rate_hz, noise_std_m=m.position_noise_std_m,
+    # port 0: the mocap binds a free port itself (a port picked here and bound later could be taken meanwhile)
+    settings = MocapSettings(listen=("tcp/127.0.0.1:0",), rate_hz=m.rate_hz, noise_std_m=m.position_noise_std_m,
                              dropout=m.dropout, fmt=mocap_format, seed=cfg.run.seed)  # type: ignore[arg-type]
     obstacles = [MocapObstacle(o.name, o.radius_m, o.make_motion()) for o in cfg.obstacles if o.source == "scripted"]
     mocap = MocapPublisher(settings, obstacles, vehicle_radii={v.body: v.radius_m for v in chosen if v.radius_m > 0})
-    # the app connects to the mocap; its own listen endpoints (if any) stay, so other publishers can reach it
-    zcfg = dataclasses.replace(cfg.zenoh, connect=(endpoint,), mode="peer", multicast_scouting=False)
     sysids = {v.name: sp.sysid for v, sp in zip(chosen, specs)}
     new_vehicles = tuple(dataclasses.replace(v, system_id=sysids[v.name]) if v.name in sysids else v
                          for v in cfg.vehicles)
-    cfg2 = dataclasses.replace(cfg, zenoh=zcfg, vehicles=new_vehicles)
     async with Emulator(specs, physics_rate_hz=physics_rate_hz, extras=[mocap, *(extras or [])],
                         event_log=event_log) as emu:
         await mocap.started.wait()
+        endpoint = mocap.settings.listen[0]  # the port it bound
+        # the app connects to the mocap; its own listen endpoints (if any) stay, so other publishers can reach it
+        zcfg = dataclasses.replace(cfg.zenoh, connect=(endpoint,), mode="peer", multicast_scouting=False)
+        cfg2 = dataclasses.replace(cfg, zenoh=zcfg, vehicles=new_vehicles)
         links: dict[str, Any] = {}
         for v, ev in zip(chosen, emu.vehicles):
             v2 = cfg2.vehicle(v.name)
