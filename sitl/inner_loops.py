@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from links.frames import wrap_pi
 
-__all__ = ["G_MPS2", "wrap_pi", "clip_norm", "horizontal_accel_limit", "velocity_to_accel", "position_to_velocity",
+__all__ = ["G_MPS2", "wrap_pi", "clip_norm", "clip_norm_xy", "horizontal_accel_limit", "velocity_to_accel", "position_to_velocity",
            "tilt_from_accel", "altitude_to_vz", "vz_to_az", "speed_loop", "heading_to_yaw_rate", "steering_servo",
            "diffdrive_wheel_limit", "diffdrive_yaw_rate_limit"]
 
@@ -38,6 +38,18 @@ def clip_norm(v: Array, max_norm: float) -> Array:
     if max_norm <= 0.0:
         return np.zeros_like(v)
     return v
+
+
+def clip_norm_xy(x: float, y: float, max_norm: float) -> tuple[float, float]:
+    """`clip_norm` of the 2-vector (x, y) on Python floats: the same operations (np.hypot, one scale
+    factor), so the same numbers, without a numpy array per call (the emulator's per-vehicle hot path)."""
+    n = float(np.hypot(x, y))
+    if n > max_norm > 0.0:
+        k = max_norm / n
+        return x * k, y * k
+    if max_norm <= 0.0:
+        return 0.0, 0.0
+    return x, y
 
 
 def horizontal_accel_limit(accel_max_mps2: float, tilt_max_rad: float) -> float:

@@ -255,7 +255,9 @@ class TelemetryStreamer:
         """Reported position and velocity in NED, converted once per tick (links.frames)."""
         r = self.reported()
         if self._ned is None:
-            self._ned = (frames.enu_to_ned(np.asarray(r.p_enu_m, float)), frames.enu_to_ned(np.asarray(r.v_enu_mps, float)))
+            # both in one conversion, as Python floats (exact): the builders do scalar arithmetic on them
+            p, v = frames.enu_to_ned(np.array([np.asarray(r.p_enu_m, float), np.asarray(r.v_enu_mps, float)])).tolist()
+            self._ned = (p, v)
         return self._ned
 
     def _rates(self) -> tuple[float, float, float]:
@@ -263,10 +265,12 @@ class TelemetryStreamer:
         attitude report (the physics reports the yaw rate only), the yaw rate from the physics.
         Computed when a message needs them, not every physics step."""
         sim = self.sim
-        rp = sim.roll_pitch_rad() if hasattr(sim, "roll_pitch_rad") else (sim.roll_rad, sim.pitch_rad)
-        roll, pitch, _ = frames.euler_flu_enu_to_frd_ned(float(rp[0]), float(rp[1]), 0.0)
         t = float(sim.t_s)
         prev = self._prev_att
+        if prev is not None and not t > prev[2]:
+            return self._rates_frd  # already computed at this physics time (several messages of one tick)
+        rp = sim.roll_pitch_rad() if hasattr(sim, "roll_pitch_rad") else (sim.roll_rad, sim.pitch_rad)
+        roll, pitch, _ = frames.euler_flu_enu_to_frd_ned(float(rp[0]), float(rp[1]), 0.0)
         if prev is not None and t > prev[2]:
             dt = t - prev[2]
             self._rates_frd = ((roll - prev[0]) / dt, (pitch - prev[1]) / dt,
@@ -343,7 +347,7 @@ class TelemetryStreamer:
 
     def _vfr_hud(self) -> Any:
         r = self.reported()
-        v = np.asarray(r.v_enu_mps, float)
+        v = np.asarray(r.v_enu_mps, float).tolist()
         gs = float(math.hypot(v[0], v[1]))
         heading = int(round(math.degrees(frames.yaw_enu_to_ned(float(r.yaw_enu_rad))) % 360.0)) % 360
         rover = self.ap.flavour.is_rover

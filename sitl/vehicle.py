@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -126,9 +126,12 @@ class SimVehicleParams:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
 
 
-@dataclass(frozen=True)
-class TelemetrySample:
-    """What the vehicle reports (truth + configured noise on position, velocity and yaw)."""
+class TelemetrySample(NamedTuple):
+    """What the vehicle reports (truth + configured noise on position, velocity and yaw).
+
+    Immutable; a named tuple rather than a frozen dataclass because the emulator builds one per
+    vehicle and telemetry tick (~100 a second per vehicle) and a frozen dataclass's ``__init__``
+    costs a few microseconds of it."""
 
     t_s: float
     p_enu_m: Array
@@ -349,10 +352,10 @@ class SimVehicle:
             return np.array([self._x[2], self._x[3], self._x[7]])
         return self._planar_velocity()
 
-    def _finish_substep(self, v_new: Array, h: float) -> None:
+    def _finish_substep(self, v_new: Array, h: float, a_new: Array | None = None) -> None:
         if self.kind != "quadrotor":
             self._v_planar = v_new
-        self._a_enu = (v_new - self._v_old) / h
+        self._a_enu = (v_new - self._v_old) / h if a_new is None else a_new
         self.t_s += h
         self.physics_steps += 1
 
@@ -372,11 +375,16 @@ class SimVehicle:
 
     # quadrotor ---------------------------------------------------------
     def _quad_inputs(self, d: Array) -> Array:
-        """W = [ax_cmd, ay_cmd, dx, dy, az_cmd, yaw_rate_cmd] from the active target."""
-        p, x, t = self.params, self._x, self._target
-        pos, vel, z, vz = x[0:2], x[2:4], float(x[6]), float(x[7])
-        a_cmd = np.zeros(2)
+        """W = [ax_cmd, ay_cmd, dx, dy, az_cmd, yaw_rate_cmd] from the active target.
+
+        The cascade of `sitl.inner_loops` (position -> velocity -> acceleration, clipped in norm) on
+        Python floats (`clip_norm_xy`): the same operations as the array functions, so the same numbers."""
+        p, t = self.params, self._target
+        pos_x, pos_y, vel_x, vel_y, _, _, z, vz, _, yaw = self._x.tolist()
+        a_lim = self._a_lim
+        ax = ay = 0.0
         r_cmd = 0.0
+        clip = il.clip_norm_xy
         if not self.armed:
             az_cmd = -il.G_MPS2  # no thrust
         else:
@@ -385,7 +393,7 @@ class SimVehicle:
             k = t.kind
             if k == "accel":
                 assert t.a_xy is not None
-                a_cmd = il.clip_norm(t.a_xy, self._a_lim)
+                ax, ay = clip(float(t.a_xy[0]), float(t.a_xy[1]), a_lim)
                 if t.az_mps2 is not None:
                     az_cmd = max(-p.az_max_mps2, min(p.az_max_mps2, t.az_mps2))
                 else:
@@ -393,18 +401,22 @@ class SimVehicle:
             elif k in ("velocity", "body_velocity"):
                 assert t.v_xyz is not None
                 v_t = t.v_xyz if k == "velocity" else self._body_to_world(t.v_xyz)
-                a_cmd = il.velocity_to_accel(il.clip_norm(v_t[:2], p.v_max_mps), vel, p.k_vel_per_s, self._a_lim)
+                vtx, vty = clip(float(v_t[0]), float(v_t[1]), p.v_max_mps)
+                kv = p.k_vel_per_s
+                ax, ay = clip(kv * (vtx - vel_x), kv * (vty - vel_y), a_lim)
                 vz_des = max(-p.vz_down_max_mps, min(p.vz_up_max_mps, float(v_t[2])))
             elif k == "hold" and not t.captured:
-                a_cmd = il.velocity_to_accel(np.zeros(2), vel, p.k_vel_per_s, self._a_lim)
+                kv = p.k_vel_per_s
+                ax, ay = clip(kv * (0.0 - vel_x), kv * (0.0 - vel_y), a_lim)
                 vz_des = il.altitude_to_vz(float(t.z_m), z, p.k_z_per_s, p.vz_up_max_mps, p.vz_down_max_mps)
-                if math.hypot(vel[0], vel[1]) < _HOLD_CAPTURE_SPEED_MPS:
+                if math.hypot(vel_x, vel_y) < _HOLD_CAPTURE_SPEED_MPS:
                     t.captured = True
-                    t.p_xyz = np.array([pos[0], pos[1], float(t.z_m)])
+                    t.p_xyz = np.array([pos_x, pos_y, float(t.z_m)])
             elif k in ("position", "hold", "takeoff", "land"):
                 assert t.p_xyz is not None
-                v_des = il.position_to_velocity(t.p_xyz[:2], pos, p.k_pos_per_s, p.v_max_mps)
-                a_cmd = il.velocity_to_accel(v_des, vel, p.k_vel_per_s, self._a_lim)
+                kp, kv = p.k_pos_per_s, p.k_vel_per_s
+                vdx, vdy = clip(kp * (float(t.p_xyz[0]) - pos_x), kp * (float(t.p_xyz[1]) - pos_y), p.v_max_mps)
+                ax, ay = clip(kv * (vdx - vel_x), kv * (vdy - vel_y), a_lim)
                 if k == "land":
                     vz_des = -p.land_descent_mps
                 else:
@@ -413,17 +425,17 @@ class SimVehicle:
             if vz_des is not None:
                 az_cmd = il.vz_to_az(vz_des, vz, p.k_vz_per_s, p.az_max_mps2)
             if t.yaw_rad is not None:
-                r_cmd = il.heading_to_yaw_rate(t.yaw_rad, float(x[9]), p.k_heading_per_s, p.yaw_rate_max_radps)
+                r_cmd = il.heading_to_yaw_rate(t.yaw_rad, yaw, p.k_heading_per_s, p.yaw_rate_max_radps)
             elif t.yaw_rate_radps is not None:
                 r_cmd = max(-p.yaw_rate_max_radps, min(p.yaw_rate_max_radps, t.yaw_rate_radps))
-        if self.on_ground:
+        if z <= 0.0 and vz <= 0.0:  # on_ground
             # on the ground: no horizontal motion, no yawing, and lift-off only with thrust above weight
-            a_cmd = np.zeros(2)
-            r_cmd = 0.0
-            d = np.zeros(2)
-        self.last_input = a_cmd
+            self.last_input = np.zeros(2)
+            self._yaw_rate = 0.0
+            return np.array([0.0, 0.0, 0.0, 0.0, az_cmd, 0.0])
+        self.last_input = np.array([ax, ay])
         self._yaw_rate = r_cmd
-        return np.array([a_cmd[0], a_cmd[1], d[0], d[1], az_cmd, r_cmd])
+        return np.array([ax, ay, d[0], d[1], az_cmd, r_cmd])
 
     def _body_to_world(self, v_flu: Array) -> Array:
         yaw = self.yaw_enu_rad
@@ -457,8 +469,9 @@ class SimVehicle:
     # rovers ------------------------------------------------------------
     def _rover_inputs(self, d: Array, h: float) -> Array:
         """Total input w = sat(u + d) of the native rover model from the active target."""
-        p, x, t = self.params, self._x, self._target
-        heading, v = float(x[2]), float(x[3])
+        p, t = self.params, self._target
+        xs = self._x.tolist()  # Python floats (exact): scalar arithmetic without numpy scalars
+        heading, v = xs[2], xs[3]
         v_des, r_des = 0.0, 0.0
         u1: float | None = None  # set directly by an acceleration target (no speed loop)
         if self.armed:
@@ -478,11 +491,11 @@ class SimVehicle:
                 r_des = t.yaw_rate_radps or 0.0
             elif k == "position":
                 assert t.p_xyz is not None
-                e = t.p_xyz[:2] - x[0:2]
-                dist = math.hypot(e[0], e[1])
+                ex, ey = float(t.p_xyz[0]) - xs[0], float(t.p_xyz[1]) - xs[1]
+                dist = math.hypot(ex, ey)
                 if dist > p.position_accept_m:
                     v_des = min(p.v_max_mps, p.k_pos_per_s * dist)
-                    r_des = il.heading_to_yaw_rate(math.atan2(e[1], e[0]), heading, p.k_heading_per_s, p.yaw_rate_max_radps)
+                    r_des = il.heading_to_yaw_rate(math.atan2(ey, ex), heading, p.k_heading_per_s, p.yaw_rate_max_radps)
             elif k == "accel":
                 assert t.a_xy is not None
                 c, s = math.cos(heading), math.sin(heading)
@@ -503,7 +516,7 @@ class SimVehicle:
             u1 = il.speed_loop(v_des, v, p.speed_tau_s, p.accel_max_mps2)
         u1 = max(-p.accel_max_mps2, min(p.accel_max_mps2, u1))
         if self.kind == "ackermann":
-            delta3 = float(x[4])
+            delta3 = xs[4]
             # steer for the speed we are about to have when (nearly) stopped: a car can steer standing
             v_steer = v if abs(v) > 0.1 or abs(v_des) < 0.1 else v_des
             target = self._ack.steer_for_yaw_rate(r_des, v_steer, p.steer_max_rad)
@@ -530,15 +543,17 @@ class SimVehicle:
 
     def _rover_limits(self) -> None:
         p, x = self.params, self._x
-        x[2] = il.wrap_pi(float(x[2]))
+        xs = x.tolist()  # Python floats (exact), written back where a limit acts
+        x[2] = il.wrap_pi(xs[2])
+        speed = xs[3]
         if self.kind == "ackermann":
-            x[4] = max(-p.steer_max_rad, min(p.steer_max_rad, float(x[4])))
-            self._yaw_rate = self._ack.yaw_rate(float(x[3]), float(x[4]))
+            x[4] = steer = max(-p.steer_max_rad, min(p.steer_max_rad, xs[4]))
+            self._yaw_rate = self._ack.yaw_rate(speed, steer)
         else:
             # the wheels cannot exceed their top speed whatever the disturbance
             lim = p.wheel_speed_max_mps
-            x[3] = max(-lim, min(lim, float(x[3])))
-        if not self.armed and abs(x[3]) < 1e-3:
+            x[3] = speed = max(-lim, min(lim, speed))
+        if not self.armed and abs(speed) < 1e-3:
             x[3] = 0.0
 
     def _planar_velocity(self) -> Array:
@@ -619,23 +634,39 @@ class SimVehicle:
 
     def reported(self) -> TelemetrySample:
         """Telemetry as the autopilot would report it: truth plus the configured Gaussian noise."""
+        # The truth read once as Python floats (``tolist`` is exact): the same values and arithmetic as the
+        # properties (p_enu_m, speed_mps, roll_pitch_rad, ...), without a numpy scalar per field.
         pr = self.params  # a zero standard deviation draws nothing: skip the call (the result is the same)
-        p = self._noise_p(self.p_enu_m) if pr.noise_p_std_m > 0.0 else self.p_enu_m
-        v = self._noise_v(self.v_enu_mps) if pr.noise_v_std_mps > 0.0 else self.v_enu_mps
-        if self.kind != "quadrotor":
+        x = self._x.tolist()
+        quad = self.kind == "quadrotor"
+        if quad:
+            p = np.array([x[0], x[1], x[6]])
+            v = np.array([x[2], x[3], x[7]])
+            yaw = x[9]
+            speed = math.cos(yaw) * x[2] + math.sin(yaw) * x[3]
+            on_ground = x[6] <= 0.0 and x[7] <= 0.0
+            roll, pitch = (0.0, 0.0) if on_ground else il.tilt_from_accel(x[4:6], yaw)
+            steer = 0.0
+        else:
+            p = np.array([x[0], x[1], 0.0])
+            v = self._v_planar.copy()
+            yaw = x[2]
+            speed = x[3]
+            on_ground = True
+            roll = pitch = 0.0
+            steer = x[4] if self.kind == "ackermann" else 0.0
+        if pr.noise_p_std_m > 0.0:
+            p = self._noise_p(p)
+        if pr.noise_v_std_mps > 0.0:
+            v = self._noise_v(v)
+        if not quad:
             p[2] = 0.0
             v[2] = 0.0
-        yaw = self.yaw_enu_rad
         if pr.noise_yaw_std_rad > 0.0:
             yaw = float(self._noise_yaw(np.array([yaw]))[0])
         yaw = il.wrap_pi(yaw)
-        roll, pitch = self.roll_pitch_rad()
-        return TelemetrySample(
-            t_s=self.t_s, p_enu_m=p, v_enu_mps=v, a_enu_mps2=self.a_enu_mps2, yaw_enu_rad=yaw,
-            yaw_rate_enu_radps=self.yaw_rate_enu_radps, roll_rad=roll, pitch_rad=pitch,
-            speed_mps=self.speed_mps, steer_rad=self.steer_rad, on_ground=self.on_ground,
-            landed_state=self.landed_state, armed=self.armed,
-        )
+        return TelemetrySample(self.t_s, p, v, self._a_enu.copy(), yaw, float(self._yaw_rate), roll, pitch,
+                               speed, steer, on_ground, self._landed, self.armed)
 
 
 def quad_dynamics(di: DoubleIntegrator, x: Array, w: Array, accel_tau_s: float | Array, az_tau_s: float | Array) -> Array:
@@ -678,17 +709,24 @@ def step_batch(vehicles: "list[SimVehicle]", dt_s: float) -> list[tuple["SimVehi
             if not ok:
                 break
             x_new = rk4_step(_group_dynamics(ok), np.stack([v._x for v in ok]), np.stack(ws), h)
-            for i, v in enumerate(ok):
-                v._post_substep(x_new[i].copy(), h)
+            # each vehicle's state becomes its row of x_new (a view: the rows are disjoint and x_new is
+            # fresh every sub-step, so no copy), which _post_substep edits in place (ground, stops)
+            for v, row in zip(ok, x_new):
+                v._post_substep(row, h)
             if key[0] == "quadrotor":
-                for v in ok:
-                    v._finish_substep(v._velocity_after(), h)
+                v_new = x_new[:, _QUAD_VEL]  # what _velocity_after reads, after the ground contact
             else:
-                vel = ok[0]._model.velocity(np.stack([v._x for v in ok]))
-                for i, v in enumerate(ok):
-                    v._finish_substep(np.array([vel[i, 0], vel[i, 1], 0.0]), h)
+                v_new = np.zeros((len(ok), 3))
+                v_new[:, :2] = ok[0]._model.velocity(x_new)
+            # a = (v_new - v_old) / h of _finish_substep, for the group at once (elementwise: the same numbers)
+            a_new = (v_new - np.stack([v._v_old for v in ok])) / h
+            for v, vn, a in zip(ok, v_new, a_new):
+                v._finish_substep(vn, h, a)
             group = ok
     return errors
+
+
+_QUAD_VEL = [2, 3, 7]  # vx, vy, vz in the quadrotor state
 
 
 def _group_dynamics(group: "list[SimVehicle]"):

@@ -65,10 +65,8 @@ class FramePacker:
 
     def frame(self, values: Sequence[Any], seq: int, sysid: int, compid: int) -> bytes:
         payload = self.payload(values)
-        n = len(payload)
-        while n > 1 and payload[n - 1] == 0:
-            n -= 1
-        body = _HEADER.pack(0xFD, n, 0, 0, seq, sysid, compid, self.msg_id & 0xFFFF, self.msg_id >> 16) + payload[:n]
+        payload = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2 trims trailing zeros, keeping one byte
+        body = _HEADER.pack(0xFD, len(payload), 0, 0, seq, sysid, compid, self.msg_id & 0xFFFF, self.msg_id >> 16) + payload
         return body + _CRC.pack(_crc(body[1:] + self.crc_extra))
 
 
