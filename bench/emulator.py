@@ -14,7 +14,9 @@ Two measurements, both in this one process:
 Both report the emulator process's CPU time per vehicle and physics step (``process_time`` over the
 window / (vehicles x steps)): unlike the rates, it does not depend on how much of a core the
 process got. ``--load K`` starts K CPU-bound processes (``while True: pass``) beside the run, as a
-busy companion computer; ``--vehicles N`` measures one fleet size instead of searching.
+busy companion computer; ``--vehicles N`` measures one fleet size instead of searching; ``--nice -10``
+measures in a session of its own at that priority, as ``mission.emulator_process`` runs the emulator
+child (and its mocap), the CPU-bound processes staying at the default priority.
 
 Speeds are wall-clock and machine dependent; the numbers are reported, never asserted.
 The last line with ``--json`` is one JSON object with every number.
@@ -457,6 +459,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-physics", action="store_true", help="skip the physics-only and mocap tables")
     ap.add_argument("--mocap-in-process", action="store_true",
                     help="publish the mocap on the emulator's loop (default: in its own process)")
+    ap.add_argument("--nice", type=int, default=None,
+                    help="run the measurement in a session of its own at this nice, as mission.emulator_process runs "
+                         "the emulator child (-10); the --load processes stay at the default priority")
+    ap.add_argument("--load-outside", type=int, default=0, help=argparse.SUPPRESS)  # internal: burners of the parent
     ap.add_argument("--receiver", type=int, default=None, help=argparse.SUPPRESS)  # internal: the child process
     ap.add_argument("--zenoh", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -467,6 +473,8 @@ def main(argv: list[str] | None = None) -> int:
 
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
     try:
+        if args.nice is not None:
+            return _run_at_priority(args, argv if argv is not None else sys.argv[1:])
         return _run(args, sim_s, window_s)
     finally:
         for h in hogs:
@@ -474,12 +482,43 @@ def main(argv: list[str] | None = None) -> int:
             h.wait()
 
 
+def _run_at_priority(args: argparse.Namespace, argv: list[str]) -> int:
+    """The measurement in a child process of its own session at ``args.nice`` (process and autogroup nice,
+    where permitted: mission.runctl), as the deployed emulator child runs; its receiver and mocap children
+    inherit it, the CPU-bound processes of ``--load`` (started here) do not."""
+    from mission.runctl import set_autogroup_nice
+
+    child_argv: list[str] = []
+    skip = False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        if a in ("--nice", "--load"):
+            skip = True
+            continue
+        if a.startswith(("--nice=", "--load=")):
+            continue
+        child_argv.append(a)
+    proc = subprocess.Popen([sys.executable, "-m", "bench.emulator", *child_argv, "--load-outside", str(args.load)],
+                            start_new_session=True)
+    why = ""
+    try:
+        os.setpriority(os.PRIO_PROCESS, proc.pid, args.nice)
+    except OSError as exc:
+        why = f"process nice kept: {exc.strerror or exc}"
+    why = why or set_autogroup_nice(args.nice, proc.pid)
+    print(f"priority: measurement at nice {args.nice} in its own session" + (f" ({why})" if why else ""), flush=True)
+    return proc.wait()
+
+
 def _run(args: argparse.Namespace, sim_s: float, window_s: float) -> int:
+    load = args.load + args.load_outside
     result: dict[str, Any] = {"cpu_count": os.cpu_count(), "python": sys.version.split()[0],
-                              "physics_rate_hz": PHYSICS_RATE_HZ, "load_processes": args.load,
-                              "loadavg_1min": os.getloadavg()[0]}
-    print(f"load: {args.load} CPU-bound processes beside the run; 1-min load average {os.getloadavg()[0]:.2f} "
-          f"on {os.cpu_count()} cores")
+                              "physics_rate_hz": PHYSICS_RATE_HZ, "load_processes": load,
+                              "loadavg_1min": os.getloadavg()[0], "nice": os.getpriority(os.PRIO_PROCESS, 0)}
+    print(f"load: {load} CPU-bound processes beside the run; 1-min load average {os.getloadavg()[0]:.2f} "
+          f"on {os.cpu_count()} cores; nice {result['nice']}")
     if not args.no_physics:
         phys = [r for b in (False, True) for r in bench_physics(("quadrotor", "ackermann", "diffdrive"),
                                                                  args.physics_vehicles, sim_s, batched=b)]
