@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 
 from control.cbf import (
+    DEFAULT_VELOCITY_EPS_MPS,
+    INSIDE_TOL_M,
     ObstacleSet,
     c3bf_constraints,
     c3bf_terms,
@@ -772,10 +774,32 @@ def test_inside_the_disk_always_recovers_and_brake_recovery_brakes():
 # ---------------------------------------------------------------------------------------------- closed loop
 
 
+def _worst_sign(p, v, po, vo, r: float) -> tuple[float, float]:
+    """sign(L_g h) of the C3BF (Eq. ``eqn:c3bf``) of one obstacle for the double integrator (h_v = I, so
+    L_g h = -dh/db, dh/db = a + s b / n_eps): control.cbf.c3bf_terms in scalars, ~20x cheaper per 1 kHz sub-step
+    (test_worst_sign_is_the_sign_of_c3bf_terms_lg checks the two agree)."""
+    ax, ay, bx, by = po[0] - p[0], po[1] - p[1], vo[0] - v[0], vo[1] - v[1]
+    s = math.sqrt(max(ax * ax + ay * ay - r * r, INSIDE_TOL_M**2))
+    k = s / math.sqrt(bx * bx + by * by + DEFAULT_VELOCITY_EPS_MPS**2)
+    gx, gy = -(ax + k * bx), -(ay + k * by)
+    return float(np.sign(gx)), float(np.sign(gy))
+
+
+def test_worst_sign_is_the_sign_of_c3bf_terms_lg():
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        p, v, po, vo = (rng.normal(0.0, 1.5, 2) for _ in range(4))
+        r = ROBOT_R + float(rng.uniform(0.05, 0.5))
+        obs = ObstacleSet(po[None], vo[None], np.zeros((1, 2)), np.array([r - ROBOT_R]))
+        tk = c3bf_terms(p, v, np.zeros(2), np.eye(2), obs, ROBOT_R)
+        assert _worst_sign(p, v, po, vo, r) == tuple(np.sign(tk.lg[0])), (p, v, po, vo, r)
+
+
 def _pursuit_run(motion: str, margin_m: float = 0.05, d_bar_filter: float = 0.2):
     """A nominal that pursues a moving obstacle, and the worst disturbance -d_bar sign(L_g h), d_bar = 0.2,
-    applied at every RK4 sub-step (1 kHz) under zero-order hold at 50 Hz. Returns (min h, min clearance,
-    active ticks)."""
+    applied at every sub-step (1 kHz) under zero-order hold at 50 Hz. Returns (min h, min clearance,
+    active ticks). The double integrator is integrated exactly over each sub-step (constant input: RK4 is exact
+    there too, p += v h + w h^2 / 2, v += w h)."""
     m = make_model("quadrotor")
     lim = VehicleLimits(v_max_mps=np.inf, accel_max_mps2=6.0)
     d_bar, dt, sub = 0.2, 0.02, 20
@@ -794,6 +818,8 @@ def _pursuit_run(motion: str, margin_m: float = 0.05, d_bar_filter: float = 0.2)
     po, vo, _ = obstacle(0.0)
     assert c3bf_value(po - x[:2], vo - x[2:], 0.3 + ROBOT_R) > 0  # starts safe
     t_s, min_h, min_clear, active = 0.0, np.inf, np.inf, 0
+    h = dt / sub
+    r = 0.3 + ROBOT_R
     for _ in range(500):
         po, vo, ao = obstacle(t_s)
         obs = ObstacleSet(po[None], vo[None], ao[None], np.array([0.3]))
@@ -802,12 +828,16 @@ def _pursuit_run(motion: str, margin_m: float = 0.05, d_bar_filter: float = 0.2)
         min_h = min(min_h, res.min_h)
         assert res.min_h_active >= res.min_h
         active += int(res.active_rows[0])
+        px, py, vx, vy = (float(c) for c in x)
+        ux, uy = float(res.u[0]), float(res.u[1])
         for k in range(sub):
-            ps, vs, as_ = obstacle(t_s + k * dt / sub)
-            tk = c3bf_terms(x[:2], x[2:], np.zeros(2), np.eye(2),
-                            ObstacleSet(ps[None], vs[None], as_[None], np.array([0.3])), ROBOT_R)
-            x = rk4_step(m.native_dynamics, x, res.u - d_bar * np.sign(tk.lg[0]), dt / sub)
-            min_clear = min(min_clear, float(np.linalg.norm(ps - x[:2]) - 0.3 - ROBOT_R))
+            ps, vs, _ = obstacle(t_s + k * dt / sub)
+            sx, sy = _worst_sign((px, py), (vx, vy), ps, vs, r)
+            wx, wy = ux - d_bar * sx, uy - d_bar * sy
+            px, py = px + vx * h + 0.5 * wx * h * h, py + vy * h + 0.5 * wy * h * h
+            vx, vy = vx + wx * h, vy + wy * h
+            min_clear = min(min_clear, math.hypot(ps[0] - px, ps[1] - py) - 0.3 - ROBOT_R)
+        x = np.array([px, py, vx, vy])
         t_s += dt
     return min_h, min_clear, active
 
