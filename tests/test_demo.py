@@ -11,6 +11,10 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.realtime  # flies on the wall clock: one at a time (tests/conftest.py)
+
 REPO = Path(__file__).resolve().parents[1]
 DEMO = [sys.executable, "-m", "mission.cli", "demo", "--no-live", "--no-plots", "--no-compare"]
 

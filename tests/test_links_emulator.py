@@ -13,6 +13,7 @@ from typing import Any, Awaitable, Callable
 import pytest
 
 emulator = pytest.importorskip("sitl.emulator")
+pytestmark = pytest.mark.realtime  # flies on the wall clock: one at a time (tests/conftest.py)
 Emulator, VehicleSpec = emulator.Emulator, emulator.VehicleSpec
 
 from links.errors import LinkTimeout  # noqa: E402

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("sitl.emulator")
+pytestmark = pytest.mark.realtime  # flies on the wall clock: one at a time (tests/conftest.py)
 
 from mission.flightlog import read_flightlog  # noqa: E402
 from tests.mission_support import ChildTruthMonitor, fly_child, mission, vehicle  # noqa: E402

@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("sitl.emulator")
+pytestmark = pytest.mark.realtime  # flies on the wall clock: one at a time (tests/conftest.py)
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 

@@ -32,6 +32,8 @@ from sitl.emulator import Emulator, EmulatedVehicle, VehicleSpec  # noqa: E402
 from sitl.flavours import ROVER_ACCEL_TEXT  # noqa: E402
 from tests.support import free_udp_port  # noqa: E402
 
+pytestmark = pytest.mark.realtime  # flies on the wall clock: one at a time (tests/conftest.py)
+
 TAKEOFF_ALT_M = 1.5
 
 
