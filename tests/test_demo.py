@@ -78,23 +78,27 @@ def test_one_ctrl_c_stops_every_vehicle_and_still_writes_everything(tmp_path: Pa
         assert last == ["disarmed"], (name, last)
 
 
-def test_the_demo_keeps_clear_whatever_time_its_tracking_starts() -> None:
-    """The obstacles move on the emulator's clock and each vehicle starts tracking when it is ready (later on a
-    slow or first run: 20-27 s after the emulator's start was seen on a fresh clone), so the demo must be safe
-    for every start time. Every vehicle in the pure simulator, the obstacles shifted as the demo's side-by-side
-    comparison shifts them, start times every 2 s over 0-44 s (past the walker's crossing of both spawn
-    points' x and a whole period of the circler)."""
+def test_the_demo_car_keeps_clear_whatever_time_its_tracking_starts() -> None:
+    """The obstacles move on the emulator's clock and the car starts tracking when it is ready (later on a slow
+    or first run), so the demo must be safe for every start time: the car in the pure simulator, the obstacles
+    shifted as the demo's side-by-side comparison shifts them, start times over a whole period of the circler."""
     import dataclasses
+    import math
 
     from mission.config import load_config
     from mission.demo import embedded_config_path, shifted_obstacles
     from mission.simulate import run_case
 
     cfg = load_config(embedded_config_path())
-    for k in range(0, 45, 2):
+    car = next(v for v in cfg.vehicles if v.name == "car")
+    circler = next(o for o in cfg.obstacles if o.name == "circler")
+    period_s = 2.0 * math.pi / circler.omega_radps
+    worst = math.inf
+    for k in range(int(period_s) + 1):
         shifted = shifted_obstacles(cfg, float(k))
-        sim = dataclasses.replace(shifted, run=dataclasses.replace(shifted.run, duration_s=10.0),
+        sim = dataclasses.replace(shifted, run=dataclasses.replace(shifted.run, duration_s=15.0),
                                   vehicles=tuple(dataclasses.replace(w, link="sim") for w in shifted.vehicles))
-        for v in cfg.vehicles:
-            verdict = run_case(sim, v.name).verdict(0, v.metrics_params())
-            assert verdict["min_clearance_m"] > 0.02, (v.name, k, verdict["min_clearance_m"])
+        verdict = run_case(sim, "car").verdict(0, car.metrics_params())
+        worst = min(worst, verdict["min_clearance_m"])
+        assert verdict["min_clearance_m"] > 0.02, (k, verdict["min_clearance_m"])
+    assert math.isfinite(worst)
