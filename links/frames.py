@@ -36,6 +36,16 @@ def ned_to_enu(v_ned: ArrayLike) -> Vec:
     return enu_to_ned(v_ned)
 
 
+def enu_to_ned_xyz(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """One 3-vector ENU -> NED as floats (the per-message path: no array allocated)."""
+    return (float(y), float(x), -float(z))
+
+
+def ned_to_enu_xyz(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """One 3-vector NED -> ENU as floats (the map is its own inverse)."""
+    return (float(y), float(x), -float(z))
+
+
 def wrap_pi(angle_rad: float) -> float:
     """Wrap an angle to (-pi, pi]."""
     a = math.fmod(angle_rad + math.pi, 2.0 * math.pi)

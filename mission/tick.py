@@ -192,8 +192,7 @@ class VehicleTick:
             vals[ix["yaw_rad"]] = tel.yaw_enu_rad
             vo = self.hub.for_vehicle(self.rows, now, x[0:2],
                                       z_interval_m=vertical_interval(self.vertical, self.height_m, tel.p_enu_m[2]))
-            self._obstacle_columns(vals, texts, vo, x[0:2])
-            track_ages, untrusted = vo.watched(x[0:2], self.robot_radius_m, self.sensing_radius_m)
+            track_ages, untrusted = self._obstacle_columns(vals, texts, vo, x[0:2])
         else:
             track_ages, untrusted = {}, ()
         self.fs = fs = self.monitor.update(now, heartbeat_age_s=hb_age, position_age_s=pos_age,
@@ -274,17 +273,24 @@ class VehicleTick:
         self.step.applied(None)
         return self.adapter.brake(tel)
 
-    def _obstacle_columns(self, vals: np.ndarray, texts: list[str], vo: VehicleObstacles, p: np.ndarray) -> None:
+    def _obstacle_columns(self, vals: np.ndarray, texts: list[str], vo: VehicleObstacles,
+                          p: np.ndarray) -> tuple[dict[str, float], tuple[str, ...]]:
         """Per body: the newest raw sample, the estimated velocity, radius, measured clearance
-        (mission.tracks.clearance_m, written out in scalars: a handful of rows costs less than numpy's calls)."""
+        (mission.tracks.clearance_m, written out in scalars: a handful of rows costs less than numpy's calls).
+        Returns what the watchdogs watch (as VehicleObstacles.watched): the track ages of the bodies seen within
+        the sensing radius, and which of those are untrusted."""
         best, best_name = math.inf, ""
         px, py = float(p[0]), float(p[1])
         rr = self.robot_radius_m
+        reach = self.sensing_radius_m
         seen = vo.seen.tolist()
         pm = vo.p_meas_enu_m.tolist()
         v = vo.obstacles.v.tolist()
         r = vo.obstacles.radius_m.tolist()
         ages = vo.age_s.tolist()
+        bad = vo.untrusted.tolist() if vo.untrusted.size else None
+        watched: dict[str, float] = {}
+        untrusted: list[str] = []
         for i, (name, cx) in enumerate(zip(vo.names, self._body_ix)):
             vals[cx[4]] = r[i]
             if seen[i]:
@@ -296,8 +302,13 @@ class VehicleTick:
                 vals[cx[6]] = ages[i]
                 if c < best:
                     best, best_name = c, name
+                if c <= reach:
+                    watched[name] = ages[i]
+                    if bad is not None and bad[i]:
+                        untrusted.append(name)
         vals[self._ix["clearance_m"]] = best if best_name else math.nan
         texts[TEXT_NEAREST] = best_name
+        return watched, tuple(untrusted)
 
     def _closing_in(self, vo: VehicleObstacles, p: np.ndarray, ups: np.ndarray) -> bool:
         """Is an obstacle inside the sensing radius getting closer (range rate below -CLOSING_MPS)?

@@ -117,7 +117,10 @@ class Vehicle:
         self.owns_link = False
         #: send MASK_ACCEL_XY_POS_Z even to non-PX4 autopilots (for autopilots that accept per-axis masks)
         self.force_per_axis_accel = False
-        self._tel = Telemetry()
+        # the telemetry fields, updated per message; the Telemetry snapshot is built when asked for (a tick reads
+        # it once per tick, several messages arrive per tick)
+        self._tel_fields: dict[str, Any] = {f: getattr(_EMPTY_TELEMETRY, f) for f in Telemetry.__slots__}  # type: ignore[attr-defined]
+        self._tel_obj: Telemetry | None = _EMPTY_TELEMETRY
         self._hb_key: tuple[int, int] = (-1, -1)
         self._streams: dict[str, float] = dict(DEFAULT_STREAMS)
 
@@ -131,10 +134,29 @@ class Vehicle:
         return v
 
     # ---- inbound -------------------------------------------------------------------------------
+    @property
+    def _tel(self) -> Telemetry:
+        tel = self._tel_obj
+        if tel is None:
+            tel = self._tel_obj = Telemetry(**self._tel_fields)
+        return tel
+
     def _on_message(self, m: Any, t: float) -> None:
         name = m.get_type()
-        tel = self._tel
-        if name == "HEARTBEAT":
+        f = self._tel_fields
+        if name == "LOCAL_POSITION_NED":
+            f["p_enu_m"] = frames.ned_to_enu_xyz(m.x, m.y, m.z)
+            f["v_enu_mps"] = frames.ned_to_enu_xyz(m.vx, m.vy, m.vz)
+            f["t_position_mono_s"] = t
+            f["time_boot_ms"] = int(m.time_boot_ms)
+            self._tel_obj = None
+        elif name == "ATTITUDE":
+            f["yaw_enu_rad"] = frames.yaw_ned_to_enu(m.yaw)
+            # body z rate ~ world yaw rate for the small tilts of these vehicles
+            f["yaw_rate_enu_radps"] = frames.yaw_rate_ned_to_enu(m.yawspeed)
+            f["t_attitude_mono_s"] = t
+            self._tel_obj = None
+        elif name == "HEARTBEAT":
             if m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
                 return  # a GCS or peripheral sharing our sysid/compid: not the autopilot
             if m.autopilot != self._hb_key[0] or m.type != self._hb_key[1]:
@@ -145,33 +167,15 @@ class Vehicle:
             self.base_mode, self.custom_mode, self.system_status = m.base_mode, m.custom_mode, m.system_status
             mode = decode_mode(m.custom_mode, self.flavour, m.type, m.base_mode)
             ap = self.autopilot
-            self._tel = _replace(
-                tel,
-                armed=bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED),
-                mode=mode,
-                offboard=ap is not None and ap.is_offboard(mode),
-                t_heartbeat_mono_s=t,
-            )
-        elif name == "LOCAL_POSITION_NED":
-            p = frames.ned_to_enu((m.x, m.y, m.z))
-            v = frames.ned_to_enu((m.vx, m.vy, m.vz))
-            self._tel = _replace(
-                tel,
-                p_enu_m=(float(p[0]), float(p[1]), float(p[2])),
-                v_enu_mps=(float(v[0]), float(v[1]), float(v[2])),
-                t_position_mono_s=t,
-                time_boot_ms=int(m.time_boot_ms),
-            )
-        elif name == "ATTITUDE":
-            self._tel = _replace(
-                tel,
-                yaw_enu_rad=frames.yaw_ned_to_enu(m.yaw),
-                # body z rate ~ world yaw rate for the small tilts of these vehicles
-                yaw_rate_enu_radps=frames.yaw_rate_ned_to_enu(m.yawspeed),
-                t_attitude_mono_s=t,
-            )
+            f["armed"] = bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+            f["mode"] = mode
+            f["offboard"] = ap is not None and ap.is_offboard(mode)
+            f["t_heartbeat_mono_s"] = t
+            self._tel_obj = None
         elif name == "EXTENDED_SYS_STATE":
-            self._tel = _replace(tel, landed_state=_LANDED.get(m.landed_state, LandedState.UNKNOWN), t_landed_mono_s=t)
+            f["landed_state"] = _LANDED.get(m.landed_state, LandedState.UNKNOWN)
+            f["t_landed_mono_s"] = t
+            self._tel_obj = None
         elif name == "GLOBAL_POSITION_INT":
             self.home_amsl_m = (m.alt - m.relative_alt) / 1000.0
         elif name == "STATUSTEXT":
@@ -444,15 +448,15 @@ class Vehicle:
             raise ValueError("a model input has no MAVLink form: it goes to the perfect autopilot only")
         enc = self._encoding(encoding_kind(sp))
         if isinstance(sp, AccelSetpoint):
-            a_ned = frames.enu_to_ned((sp.ax_enu_mps2, sp.ay_enu_mps2))
+            a_up = sp.a_up_mps2 if sp.a_up_mps2 is not None else 0.0
+            a_ned = frames.enu_to_ned_xyz(sp.ax_enu_mps2, sp.ay_enu_mps2, a_up)
             if sp.z_enu_m is not None:
                 self.send_position_target_local_ned(enc.type_mask, enc.frame, p_ned_m=(0.0, 0.0, -sp.z_enu_m),
                                                     a_ned_mps2=(a_ned[0], a_ned[1], 0.0))
             else:
-                a_up = sp.a_up_mps2 if sp.a_up_mps2 is not None else 0.0
-                self.send_position_target_local_ned(enc.type_mask, enc.frame, a_ned_mps2=(a_ned[0], a_ned[1], -a_up))
+                self.send_position_target_local_ned(enc.type_mask, enc.frame, a_ned_mps2=a_ned)
         elif isinstance(sp, VelocitySetpoint):
-            v_ned = frames.enu_to_ned((sp.vx_enu_mps, sp.vy_enu_mps, sp.vz_enu_mps))
+            v_ned = frames.enu_to_ned_xyz(sp.vx_enu_mps, sp.vy_enu_mps, sp.vz_enu_mps)
             yaw = frames.yaw_enu_to_ned(sp.yaw_enu_rad) if sp.yaw_enu_rad is not None else 0.0
             self.send_position_target_local_ned(enc.type_mask, enc.frame, v_ned_mps=v_ned, yaw_ned_rad=yaw)
         else:
@@ -515,11 +519,7 @@ def _param_name(m: Any) -> str:
     return str(pid).rstrip("\x00")
 
 
-def _replace(tel: Telemetry, **kw: Any) -> Telemetry:
-    # dataclasses.replace on a slots dataclass, without its per-call field introspection cost
-    d = {f: getattr(tel, f) for f in Telemetry.__slots__}  # type: ignore[attr-defined]
-    d.update(kw)
-    return Telemetry(**d)
+_EMPTY_TELEMETRY = Telemetry()
 
 
 async def connect_vehicle(url: str, sysid: int = 1, *, timeout_s: float = HEARTBEAT_WAIT_TIMEOUT_S, **link_kwargs: Any) -> Vehicle:
