@@ -637,11 +637,25 @@ class VehicleRunner:
                 pass  # tried; the tick keeps braking and the next pass retries
 
     async def _telemetry(self) -> None:
-        """Position stream rate, mode and armed state for the status while no tick runs (then the ticks do)."""
+        """Position stream rate, mode and armed state for the status while no tick runs (then the ticks do).
+
+        A backend that counts its position messages (``positions_received``: links.mavlink.Vehicle) is sampled
+        every TELEMETRY_POLL_S (no wake-up per message); another one is followed message by message."""
+        counted = isinstance(getattr(self.link, "positions_received", None), int)
+        last_n, last_t = -1, math.nan
         while not self._done.is_set():
             if self._streaming.is_set():
                 self._tel_times.clear()
+                last_n = -1
                 await self._sleep(TELEMETRY_POLL_S)  # StatusObserver keeps mode, armed and the rate
+                continue
+            if counted:
+                await self._sleep(TELEMETRY_POLL_S)
+                tel, n, now = self.link.telemetry(), self.link.positions_received, self.clock.now()
+                self.status.mode, self.status.armed = tel.mode, tel.armed
+                if last_n >= 0 and now > last_t:
+                    self.status.telemetry_rate_hz = (n - last_n) / (now - last_t)
+                last_n, last_t = n, now
                 continue
             try:
                 tel = await self.link.wait_telemetry(TELEMETRY_POLL_S)

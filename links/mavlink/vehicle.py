@@ -121,6 +121,7 @@ class Vehicle:
         # it once per tick, several messages arrive per tick)
         self._tel_fields: dict[str, Any] = {f: getattr(_EMPTY_TELEMETRY, f) for f in Telemetry.__slots__}  # type: ignore[attr-defined]
         self._tel_obj: Telemetry | None = _EMPTY_TELEMETRY
+        self.positions_received = 0  # LOCAL_POSITION_NED messages (the stream rate, without a wake-up per message)
         self._hb_key: tuple[int, int] = (-1, -1)
         self._streams: dict[str, float] = dict(DEFAULT_STREAMS)
 
@@ -150,6 +151,7 @@ class Vehicle:
             f["t_position_mono_s"] = t
             f["time_boot_ms"] = int(m.time_boot_ms)
             self._tel_obj = None
+            self.positions_received += 1
         elif name == "ATTITUDE":
             f["yaw_enu_rad"] = frames.yaw_ned_to_enu(m.yaw)
             # body z rate ~ world yaw rate for the small tilts of these vehicles
