@@ -171,6 +171,18 @@ def body_from_key(key: str, key_expr: str) -> str | None:
     return "/".join(parts) or None
 
 
+def expand_key(key_expr: str, bodies: Sequence[str] | None) -> list[str]:
+    """The keys to subscribe to for ``bodies`` only: ``key_expr`` with its one ``*`` segment replaced by each
+    body name (``coneguard/mocap/*/pose`` -> ``coneguard/mocap/obst1/pose``, ...); ``key_expr`` itself when
+    bodies is None, the expression has another wildcard form, or a name is not a single key segment."""
+    segs = key_expr.split("/")
+    if (bodies is None or segs.count("*") != 1 or any("*" in g and g != "*" for g in segs)
+            or any(not b or "/" in b or "*" in b or "$" in b for b in bodies)):
+        return [key_expr]
+    i = segs.index("*")
+    return ["/".join(segs[:i] + [b] + segs[i + 1:]) for b in dict.fromkeys(bodies)]
+
+
 def _undeclare(entity: Any) -> None:
     """Undeclare a subscriber or publisher; one whose session is already closed has nothing left to undo."""
     try:
@@ -229,12 +241,17 @@ class PoseFeed:
         on_sample: Callable[[PoseSample], None] | None = None,
         poll_period_s: float | None = None,
         skip_bodies: Iterable[str] = (),
+        only_bodies: Iterable[str] | None = None,
     ) -> None:
         """``poll_period_s``: drain ring channels from the loop at this period (and on :meth:`poll`) instead of
         running callbacks on Zenoh's threads (see the module docstring). ``skip_bodies`` (polled feeds): bodies
         known to be of no use here (the fleet's vehicles when nobody tracks them): counted ``skipped``, not
         decoded."""
         self._skip = frozenset(skip_bodies)
+        # polled feeds: subscribe to these bodies' keys only (a key expression whose one wildcard is a whole
+        # segment, e.g. coneguard/mocap/*/pose, is expanded per body): Zenoh filters the others (the fleet's own
+        # bodies) before any Python runs; other expressions are subscribed as given (skip_bodies applies)
+        self._only = tuple(only_bodies) if only_bodies is not None else None
         if poll_period_s is not None and not (math.isfinite(poll_period_s) and poll_period_s > 0):
             raise LinkConfigError(f"poll_period_s must be a positive number of seconds, got {poll_period_s!r}")
         self.poll_period_s = poll_period_s
@@ -270,9 +287,10 @@ class PoseFeed:
                 if self.poll_period_s is None:
                     self._subs.append(self._session.declare_subscriber(ke, self._make_callback(ke)))
                 else:
-                    sub = self._session.declare_subscriber(ke, zenoh.handlers.RingChannel(POLL_RING_CAPACITY))
-                    self._subs.append(sub)
-                    self._polled.append((ke, sub))
+                    for key in expand_key(ke, self._only):
+                        sub = self._session.declare_subscriber(key, zenoh.handlers.RingChannel(POLL_RING_CAPACITY))
+                        self._subs.append(sub)
+                        self._polled.append((ke, sub))  # the body comes from the sample's key against ke
             except zenoh.ZError as exc:
                 self.close()
                 raise LinkConfigError(f"cannot subscribe to zenoh key expression {ke!r}: {exc}") from exc

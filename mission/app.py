@@ -3,7 +3,9 @@
 Layout (one job each):
 
 * :mod:`mission.sequencer` — :class:`VehicleRunner`: one vehicle's phase sequencer (connect ... disarm,
-  failsafe actions), its control loop and watchdog;
+  failsafe actions), its control tick's bookkeeping and watchdog;
+* :mod:`mission.scheduler` — the one control loop of every vehicle: their ticks as plain calls on shared,
+  staggered group deadlines (one wake-up, one feed drain, one obstacle prediction per group);
 * :mod:`mission.tick` — the control tick (the control path: telemetry -> state -> control.step -> setpoint);
 * :mod:`mission.observers` — what reads each tick's record (flight log, live status, Zenoh state);
 * here — :class:`MissionApp` (the Zenoh obstacle feed, one runner per vehicle, metrics and plots) and
@@ -199,7 +201,9 @@ class MissionApp:
                     self.feed = await stack.enter_async_context(PoseFeed(self.session, keys,
                                                                          on_sample=self.hub.on_sample,
                                                                          poll_period_s=POLL_PERIOD_S,
-                                                                         skip_bodies=untracked))
+                                                                         skip_bodies=untracked,
+                                                                         only_bodies=self.hub.names
+                                                                         if untracked else None))
                 feed = self.feed
                 poll = getattr(feed, "poll", None)  # drain the mocap before each tick: it sees every sample in
                 n = len(cfg.vehicles)
