@@ -447,6 +447,51 @@ def test_setpoints_are_converted_to_ned_with_named_masks():
     run(main())
 
 
+def test_setpoint_frames_are_byte_for_byte_what_pymavlink_packs():
+    """The setpoint hot path (MavlinkLink.send_payload, no pymavlink object) puts on the wire exactly the frame
+    pymavlink's pack makes for the same fields and sequence number; a signed link still signs its setpoints."""
+    import random
+
+    rng = random.Random(11)
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(WAIT_S)
+
+    async def main():
+        gcs = await MavlinkLink(f"udpout://127.0.0.1:{rx.getsockname()[1]}", heartbeat=None).open()
+        async with gcs:
+            v = Vehicle(gcs, 7, 1)
+            sent = []
+            for i in range(200):
+                vals = [rng.choice((0.0, -0.0, rng.uniform(-50, 50), math.nan, 1e-30)) for _ in range(11)]
+                mask, frame = rng.randrange(0, 1 << 16), rng.choice((1, 8, 9))
+                v.send_position_target_local_ned(mask, frame, vals[0:3], vals[3:6], vals[6:9], vals[9], vals[10])
+                sent.append((mask, frame, vals))
+        return sent, gcs.sysid, gcs.compid
+
+    sent, sysid, compid = run(main())
+    ref = mav.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    for mask, frame, vals in sent:
+        got = rx.recv(300)
+        assert got[7] == mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+        t_boot = ref.decode(bytearray(got)).time_boot_ms
+        ref.seq = got[4]
+        want = mav.MAVLink_set_position_target_local_ned_message(t_boot, 7, 1, frame, mask, *vals).pack(ref)
+        assert got == want
+    rx.close()
+
+    async def signed():
+        gcs, peer = await gcs_and_peer(gcs_signing=Signing(KEY, link_id=1), signing=Signing(KEY, link_id=2))
+        async with gcs, peer:
+            v = Vehicle.on(gcs, 1)
+            await v.wait_heartbeat()
+            v.send_position_target_local_ned(MASK_ACCEL_ONLY, 1, a_ned_mps2=(0.5, -0.25, 0.0))
+            await until(lambda: len(peer.setpoints) == 1)
+            assert peer.setpoints[0].afx == 0.5 and peer.setpoints[0]._signed
+
+    run(signed())
+
+
 # ---------------------------------------------------------------------------------------------
 # several systems on one link
 

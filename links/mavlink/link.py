@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import math
+import struct
 import time
 from collections import Counter, deque
 from dataclasses import dataclass
@@ -59,6 +60,8 @@ _MSG_IDS: dict[str, int] = {cls.msgname: mid for mid, cls in mavlink2.mavlink_ma
 
 _MAGIC_V2 = mavlink2.PROTOCOL_MARKER_V2
 _MAGIC_V1 = mavlink2.PROTOCOL_MARKER_V1
+_V2_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid (24 bit)
+_CRC = struct.Struct("<H")
 #: a serial stream that yields no frame for this many bytes is garbage (a wrong baud rate): dropped
 _MAX_STREAM_BUFFER = 64 * 1024
 
@@ -427,6 +430,37 @@ class MavlinkLink:
             self._mav.signing.timestamp = max(self._mav.signing.timestamp, signing_timestamp_now())
         buf = msg.pack(self._mav)
         self._mav.seq = (self._mav.seq + 1) % 256
+        self._send_frame(buf, target_sysid)
+
+    def send_payload(self, cls: Any, payload: bytes, target_sysid: int | None = None) -> None:
+        """Send one message given as its packed payload (``cls.unpacker.pack`` of the fields in wire order):
+        the hot path of the setpoint stream, without a pymavlink message object.
+
+        The frame is byte for byte what ``cls(...).pack`` makes (MAVLink 2, trailing zeros trimmed, X.25 CRC with
+        the message's CRC extra; tests/test_links_mavlink.py compares them). A signing link, or a MAVLink 1
+        codec, takes pymavlink's path (the signature is pymavlink's to compute)."""
+        if self._signing_cfg is not None or float(mavlink2.WIRE_PROTOCOL_VERSION) != 2.0:
+            t = cls.unpacker.unpack(payload)
+            self.send(cls(*[t[o] for o in cls.orders]), target_sysid)
+            return
+        if self._closed or self._transport is None:
+            raise LinkClosed(f"link {self.url} is closed")
+        plen = len(payload)
+        while plen > 1 and payload[plen - 1] == 0:
+            plen -= 1
+        mav = self._mav
+        msgid = cls.id
+        frame = bytearray(_V2_HEADER.pack(_MAGIC_V2, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                                          msgid & 0xFFFF, msgid >> 16))
+        frame += payload[:plen]
+        crc = mavlink2.x25crc(frame[1:])
+        crc.accumulate(bytes((cls.crc_extra,)))
+        frame += _CRC.pack(crc.crc)
+        mav.seq = (mav.seq + 1) % 256
+        self._send_frame(bytes(frame), target_sysid)
+
+    def _send_frame(self, buf: bytes, target_sysid: int | None) -> None:
+        """One packed frame to ``target_sysid``'s address if known, else to every peer (as :meth:`send`)."""
         if not self._transport.needs_peer:
             self._transport.send(buf)
             self.counters["tx_messages"] += 1

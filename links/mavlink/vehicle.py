@@ -406,14 +406,16 @@ class Vehicle:
         yaw_rate_ned_radps: float = 0.0,
     ) -> None:
         """Raw SET_POSITION_TARGET_LOCAL_NED (NED, already converted). Non-blocking."""
-        msg = mavlink2.MAVLink_set_position_target_local_ned_message(
-            self.link.time_boot_ms(), self.sysid, self.compid, frame, type_mask,
+        cls = mavlink2.MAVLink_set_position_target_local_ned_message
+        payload = cls.unpacker.pack(  # wire order (cls.ordered_fieldnames): floats first, then the small ints
+            self.link.time_boot_ms(),
             float(p_ned_m[0]), float(p_ned_m[1]), float(p_ned_m[2]),
             float(v_ned_mps[0]), float(v_ned_mps[1]), float(v_ned_mps[2]),
             float(a_ned_mps2[0]), float(a_ned_mps2[1]), float(a_ned_mps2[2]),
             float(yaw_ned_rad), float(yaw_rate_ned_radps),
+            type_mask, self.sysid, self.compid, frame,
         )  # fmt: skip
-        self.link.send(msg, self.sysid)
+        self.link.send_payload(cls, payload, self.sysid)
         self.setpoints_sent += 1
         self.last_setpoint_mono_s = self.link._clock()
 
