@@ -257,12 +257,13 @@ class MissionApp:
             await self.clock.sleep_until(self.clock.now() + period)
             now = self.clock.now()
             vo = self.hub.for_vehicle(names, now, np.zeros(2))
+            obs = vo.obstacles
             for i, name in enumerate(names):
                 e = vo.estimates[i]
-                if e is None:
+                if e is None or not vo.seen[i]:
                     continue
-                with contextlib.suppress(Exception):
-                    publisher.publish_track(name, now, e.p, e.v, e.radius_m, e.a, e.model,
+                with contextlib.suppress(Exception):  # p, v, a carried to now (the estimate is at its sample)
+                    publisher.publish_track(name, now, obs.p[i], obs.v[i], e.radius_m, obs.a[i], e.model,
                                             {"age_s": float(vo.age_s[i])})
 
 

@@ -49,6 +49,8 @@ from links.pose_codec import PoseSample
 
 #: Where an unseen body is put: far beyond any sensing radius (metres from the vehicle).
 PARK_DISTANCE_M = 1.0e5
+#: for_vehicle carries a body's per-sample estimate forward at constant acceleration for at most this long (s)
+SHARED_HORIZON_S = 0.05
 #: Default gap between a vehicle's vertical interval and a body's below which the body is still a row (m).
 VERTICAL_MARGIN_M = 0.3
 
@@ -106,6 +108,10 @@ class _Body:
     samples: int = 0
     cache_t: float = math.nan
     cache_est: ObstacleEstimate | None = None
+    # the estimate at the newest sample's own time, computed once per sample for every vehicle (for_vehicle)
+    base_recv_t: float = math.nan
+    base_est: ObstacleEstimate | None = None
+    base_pva: tuple[float, float, float, float, float, float] | None = None
 
     @property
     def tracker(self) -> ObstacleTracker:
@@ -126,7 +132,7 @@ class VehicleObstacles:
     age_s: np.ndarray          # (N,) local seconds since the newest accepted sample (inf if never seen)
     seen: np.ndarray           # (N,) bool
     p_meas_enu_m: np.ndarray   # (N, 2) newest accepted raw sample (NaN if not seen), for the clearance
-    estimates: tuple[ObstacleEstimate | None, ...]
+    estimates: tuple[ObstacleEstimate | None, ...]  # each at its newest sample; ``obstacles`` carries it to now
     newest_sender_t_s: float   # newest sample time used (sender clock), for latency bookkeeping
     newest_recv_t_s: float     # its local receive time
     untrusted: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))       # (N,) bool
@@ -199,7 +205,7 @@ class ObstacleHub:
             return
         reinit = body.track.counters["reinit"]
         reason = body.track.offer(s.t_sender_s, s.t_recv_mono_s, s.p_enu_m)
-        body.cache_t = math.nan  # a new sample (or a re-initialised track) invalidates the cached estimate
+        body.cache_t = body.base_recv_t = math.nan  # a new sample (or a re-initialised track) invalidates the cache
         if body.track.counters["reinit"] != reinit:
             self.counters["reinit"] += 1
         if reason:
@@ -252,14 +258,38 @@ class ObstacleHub:
         e = None
         last = b.track.last_sample
         if b.samples and last is not None:
-            try:
-                e = b.tracker.estimate(last[0] + (now_s - last[1]))
-            except NoEstimate:
-                e = None
-            if e is not None and not math.isfinite(float(e.p[0] + e.p[1] + e.v[0] + e.v[1] + e.a[0] + e.a[1])):
-                e = None
+            e = _finite_estimate(b.tracker, last[0] + (now_s - last[1]))
         b.cache_t, b.cache_est = now_s, e
         return e
+
+    def _kinematics(self, b: _Body, now_s: float) -> tuple[tuple[float, ...] | None, ObstacleEstimate | None]:
+        """(p, v, a at ``now_s`` as six floats, the estimate at the newest sample) of one body, or (None, None).
+
+        The tracker is asked once per sample (at the sample's own time) and every vehicle's tick carries that
+        estimate to its own time with a constant acceleration: exact for the static and constant-velocity models,
+        and within (omega^3 R) dt^3 / 6 of the circle model (3e-7 m for 0.5 rad/s on a 2 m circle over 20 ms).
+        Past SHARED_HORIZON_S without a sample the tracker's own prediction is used (a circle is not a parabola
+        over a long gap)."""
+        last = b.track.last_sample
+        if not b.samples or last is None:
+            return None, None
+        if b.base_recv_t != last[1]:
+            b.base_recv_t = last[1]
+            e = b.base_est = _finite_estimate(b.tracker, last[0])
+            b.base_pva = None if e is None else (float(e.p[0]), float(e.p[1]), float(e.v[0]), float(e.v[1]),
+                                                  float(e.a[0]), float(e.a[1]))
+        base = b.base_pva
+        if base is None:
+            return None, None
+        dt = now_s - last[1]
+        if 0.0 <= dt <= SHARED_HORIZON_S:
+            px, py, vx, vy, ax, ay = base
+            h = 0.5 * dt * dt
+            return (px + vx * dt + ax * h, py + vy * dt + ay * h, vx + ax * dt, vy + ay * dt, ax, ay), b.base_est
+        e = self.estimate(b.spec.name, now_s)
+        if e is None:
+            return None, None
+        return (float(e.p[0]), float(e.p[1]), float(e.v[0]), float(e.v[1]), float(e.a[0]), float(e.a[1])), b.base_est
 
     def for_vehicle(self, names: Sequence[str], now_s: float, p_self_enu_m: np.ndarray,
                     z_interval_m: tuple[float, float] | None = None) -> VehicleObstacles:
@@ -267,42 +297,62 @@ class ObstacleHub:
 
         ``z_interval_m``: the vehicle's own vertical interval (None: every body is a row, whatever its height).
         """
+        # per body in Python lists, one array per field at the end: per-element numpy writes cost more than the
+        # whole estimate for the handful of rows a vehicle has
         n = len(names)
-        p = np.empty((n, 2))
-        v = np.zeros((n, 2))
-        a = np.zeros((n, 2))
-        r = np.empty(n)
-        age = np.full(n, math.inf)
-        seen = np.zeros(n, bool)
-        untrusted = np.zeros(n, bool)
-        vclear = np.zeros(n, bool)
-        meas = np.full((n, 2), math.nan)
+        pva: list[list[float]] = []
+        r: list[float] = []
+        age: list[float] = []
+        seen: list[bool] = []
+        untrusted: list[bool] = []
+        vclear: list[bool] = []
+        meas: list[tuple[float, float]] = []
         ests: list[ObstacleEstimate | None] = []
         newest_sender, newest_recv = -math.inf, -math.inf
-        park = np.asarray(p_self_enu_m, float)[:2] + PARK_DISTANCE_M
+        park_x = float(p_self_enu_m[0]) + PARK_DISTANCE_M
+        park_y = float(p_self_enu_m[1]) + PARK_DISTANCE_M
+        nan2 = (math.nan, math.nan)
         for i, name in enumerate(names):
             b = self._bodies[name]
-            r[i] = b.spec.radius_m
-            untrusted[i] = b.track.untrusted
-            e = self.estimate(name, now_s)
+            r.append(b.spec.radius_m)
+            untrusted.append(b.track.untrusted)
+            k, e = self._kinematics(b, now_s)
             last = b.track.last_sample
-            if e is not None and last is not None and z_interval_m is not None:
+            clear_z = False
+            if k is not None and last is not None and z_interval_m is not None:
                 if not intervals_overlap(b.spec.vertical_interval(last[2][2]), z_interval_m, self.vertical_margin_m):
-                    vclear[i] = True
-                    e = None
-            if e is None or last is None:
-                p[i] = park + 10.0 * i  # distinct parking spots: no two rows coincide
+                    clear_z, k = True, None
+            vclear.append(clear_z)
+            if k is None or last is None:
+                # distinct parking spots: no two rows coincide
+                pva.append([park_x + 10.0 * i, park_y + 10.0 * i, 0.0, 0.0, 0.0, 0.0])
+                age.append(math.inf)
+                seen.append(False)
+                meas.append(nan2)
                 ests.append(None)
                 continue
-            p[i], v[i], a[i] = e.p, e.v, e.a
-            age[i] = now_s - last[1]
-            seen[i] = True
-            meas[i] = last[2][:2]
+            pva.append(list(k))
+            age.append(now_s - last[1])
+            seen.append(True)
+            meas.append((last[2][0], last[2][1]))
             ests.append(e)
             if last[1] > newest_recv:
                 newest_recv, newest_sender = last[1], last[0]
-        return VehicleObstacles(tuple(names), ObstacleSet(p, v, a, r), age, seen, meas, tuple(ests),
-                                newest_sender, newest_recv, untrusted, vclear)
+        obstacles = ObstacleSet.from_packed(np.array(pva, float).reshape(n, 3, 2), np.array(r, float))
+        return VehicleObstacles(tuple(names), obstacles, np.array(age, float), np.array(seen, bool),
+                                np.array(meas, float).reshape(n, 2), tuple(ests), newest_sender, newest_recv,
+                                np.array(untrusted, bool), np.array(vclear, bool))
+
+
+def _finite_estimate(tracker: ObstacleTracker, t_s: float) -> ObstacleEstimate | None:
+    """The tracker's estimate at its time ``t_s``; None before a sample or when any of p, v, a is not finite."""
+    try:
+        e = tracker.estimate(t_s)
+    except NoEstimate:
+        return None
+    if not math.isfinite(float(e.p[0] + e.p[1] + e.v[0] + e.v[1] + e.a[0] + e.a[1])):
+        return None
+    return e
 
 
 def clearance_m(p_self_enu_m: np.ndarray, robot_radius_m: float, p_obs_enu_m: np.ndarray, r_obs_m: np.ndarray) -> np.ndarray:

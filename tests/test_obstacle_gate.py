@@ -196,8 +196,42 @@ def test_estimates_are_shared_per_query_time() -> None:
     t = feed(hub, 0.0, 1.0)
     e1 = hub.estimate("walker", t + 0.01)
     assert hub.estimate("walker", t + 0.01) is e1  # a second vehicle at the same tick: the cached object
-    assert hub.for_vehicle(["walker"], t + 0.01, np.zeros(2)).estimates[0] is e1
     assert hub.estimate("walker", t + 0.02) is not e1
     hub.on_sample(PoseSample("walker", t + 50.0 + 0.008, walker(t + 0.008), None, None, t + 0.008, "json"))
     assert hub.estimate("walker", t + 0.02).age_s == pytest.approx(0.012)  # a new sample invalidates it
     assert math.isinf(make_hub().age_s("walker", 0.0))
+
+
+def test_every_vehicle_shares_one_estimate_per_sample_carried_to_its_own_time() -> None:
+    """for_vehicle asks the tracker once per sample; each vehicle's tick carries that estimate to its own time
+    (constant acceleration): the same as the tracker's prediction for a walker (constant velocity) and within
+    a micrometre of it for a body on a circle; after a long gap the tracker's own prediction is used."""
+    hub = make_hub()
+    t = feed(hub, 0.0, 1.0)
+    t_last = hub._bodies["walker"].track.last_sample[1]  # local receive time of the newest sample
+    calls = []
+    tracker = hub._bodies["walker"].tracker
+    orig = tracker.estimate
+    tracker.estimate = lambda ts: calls.append(ts) or orig(ts)  # counts the tracker's work (the real one runs)
+    a = hub.for_vehicle(["walker"], t_last + 0.004, np.zeros(2))
+    b = hub.for_vehicle(["walker"], t_last + 0.013, np.ones(2))
+    assert len(calls) == 1 and a.estimates[0] is b.estimates[0]
+    for vo, dt in ((a, 0.004), (b, 0.013)):
+        want = orig(tracker.last_t_s + dt)
+        np.testing.assert_allclose(vo.obstacles.p[0], want.p, atol=1e-12)
+        np.testing.assert_allclose(vo.obstacles.v[0], want.v, atol=1e-12)
+    far = hub.for_vehicle(["walker"], t_last + 0.5, np.zeros(2))  # past the shared horizon: the tracker's own
+    np.testing.assert_allclose(far.obstacles.p[0], orig(tracker.last_t_s + 0.5).p, atol=1e-12)
+
+    circ = ObstacleHub([BodySpec("circler", 0.25, "circle")], meas_std_m=0.002)
+    w, R = 0.5, 2.0
+    on_circle = lambda s: (8.0 + R * math.cos(w * s), 2.0 + R * math.sin(w * s), 1.0)  # noqa: E731
+    feed(circ, 0.0, 8.0, body="circler", pos=on_circle)
+    last = circ._bodies["circler"].track.last_sample[1]
+    tr = circ._bodies["circler"].tracker
+    for dt in (0.0, 0.008, 0.02, 0.05):
+        got = circ.for_vehicle(["circler"], last + dt, np.zeros(2)).obstacles
+        want = tr.estimate(tr.last_t_s + dt)
+        assert want.model == "circle"
+        np.testing.assert_allclose(got.p[0], want.p, atol=1e-6)
+        np.testing.assert_allclose(got.v[0], want.v, atol=1e-4)
