@@ -94,7 +94,7 @@ async def _first_autopilot(link: Any, timeout_s: float) -> int:
         if m.get_type() == "HEARTBEAT" and m.autopilot != 8 and not fut.done():  # 8 = MAV_AUTOPILOT_INVALID (a GCS)
             fut.set_result(m.get_srcSystem())
 
-    remove = link.add_handler(handler)
+    remove = link.add_handler(handler, types=("HEARTBEAT",))
     try:
         return await asyncio.wait_for(fut, timeout_s)
     except TimeoutError:

@@ -147,7 +147,10 @@ def statustext_feed(link: Any, on_text: Callable[[float, str], None]) -> Callabl
             text = m.text.decode("utf-8", "replace") if isinstance(m.text, (bytes, bytearray)) else str(m.text)
             on_text(t, text.rstrip("\x00"))
 
-    return inner.add_handler(handler)
+    try:
+        return inner.add_handler(handler, types=("STATUSTEXT",))
+    except TypeError:  # a link whose handlers take every message
+        return inner.add_handler(handler)
 
 
 def body_specs(cfg: MissionConfig) -> tuple[list[BodySpec], dict[str, str]]:

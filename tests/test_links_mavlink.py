@@ -272,6 +272,22 @@ def test_telemetry_is_converted_to_enu_with_receive_times():
             await asyncio.sleep(0)
             peer.send_position_ned(5.0, 0.0, 0.0)
             assert (await nxt).p_enu_m == (0.0, 5.0, -0.0)
+            # nobody waits: the 50 Hz streams take the hot path (fields straight to the handle, the cached frame
+            # decoded only when asked), and a typed handler still sees its type
+            seen = []
+            remove = gcs.add_handler(lambda m, t: seen.append(m.get_type()), types=("ATTITUDE",))
+            peer.send_position_ned(-1.0, 4.0, -2.0, vx=0.125)
+            peer.link.send(mav.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+            await until(lambda: v.telemetry().p_enu_m == (4.0, -1.0, 2.0) and seen == ["ATTITUDE"])
+            assert v.telemetry().v_enu_mps == (0.0, 0.125, -0.0)
+            rec = gcs.latest(1, "LOCAL_POSITION_NED")
+            assert (rec.msg.x, rec.msg.vx, rec.msg.get_srcSystem(), rec.msg._signed) == (-1.0, 0.125, 1, False)
+            assert rec.t_recv_mono_s == v.telemetry().t_position_mono_s
+            remove()
+            t_removed = time.monotonic()
+            peer.link.send(mav.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+            await until(lambda: gcs.latest(1, "ATTITUDE").t_recv_mono_s > t_removed)
+            assert seen == ["ATTITUDE"]
 
     run(main())
 

@@ -85,6 +85,10 @@ _FLAT = frozenset(c for c in mavlink2.mavlink_map.values()
                   and b"c" not in bytes(c.native_format))
 
 
+#: the streams a vehicle handle takes field by field (Vehicle._on_fields) when nothing else waits for them
+_HOT_IDS = frozenset((mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE))
+
+
 def _fast_decode(cls: Any, frame: bytes, hdr: int, plen: int, signed: int) -> Any:
     """pymavlink's MAVLink.decode for a flat message whose CRC was already verified: the same message object
     (fields, _header, _payload, _crc, _msgbuf) at about half the cost (no second CRC, no header re-parse)."""
@@ -177,6 +181,26 @@ class Received:
 
     msg: Any
     t_recv_mono_s: float
+
+
+class _LazyReceived:
+    """A cached hot message kept as its verified frame: decoded (as _fast_decode) only if someone asks for it
+    (``latest``, ``attach``); the vehicle handle took its fields straight from the payload."""
+
+    __slots__ = ("_frame", "_cls", "_hdr", "_plen", "_signed", "_signing", "_msg", "t_recv_mono_s")
+
+    def __init__(self, cls: Any, frame: bytes, hdr: int, plen: int, signed: int, signing: bool, t: float) -> None:
+        self._cls, self._frame, self._hdr, self._plen, self._signed, self._signing = cls, frame, hdr, plen, signed, signing
+        self._msg = None
+        self.t_recv_mono_s = t
+
+    @property
+    def msg(self) -> Any:
+        if self._msg is None:
+            m = _fast_decode(self._cls, self._frame, self._hdr, self._plen, self._signed)
+            m._signed = bool(self._signed) and self._signing
+            self._msg = m
+        return self._msg
 
 
 class _Waiter:
@@ -341,6 +365,7 @@ class MavlinkLink:
         self._waiters: dict[tuple[int, str], list[_Waiter]] = {}
         self._streams: dict[tuple[int, str], list[MessageStream]] = {}
         self._handlers: list[Callable[[Any, float], None]] = []
+        self._typed_handlers: dict[str, list[Callable[[Any, float], None]]] = {}
         self._peers: dict[int, Addr] = {}
         self._all_peers: dict[Addr, float] = {}
         self._vehicles: dict[int, Any] = {}
@@ -597,12 +622,14 @@ class MavlinkLink:
             if locked is not None:
                 self._locked_rx[src_sys] = t
             return True
-        try:
-            m = _fast_decode(cls, frame, hdr, plen, signed) if cls in _FLAT else self._codec.decode(bytearray(frame))
-        except Exception:  # noqa: BLE001 - pymavlink raises MAVError (and others) on malformed payloads
-            self.counters["bad_data"] += 1
-            return True
-        m._signed = bool(signed) and self._signing_cfg is not None
+        hot = msgid in _HOT_IDS and not relock and self._hot_path(src_sys, cls.msgname)
+        if not hot:
+            try:
+                m = _fast_decode(cls, frame, hdr, plen, signed) if cls in _FLAT else self._codec.decode(bytearray(frame))
+            except Exception:  # noqa: BLE001 - pymavlink raises MAVError (and others) on malformed payloads
+                self.counters["bad_data"] += 1
+                return True
+            m._signed = bool(signed) and self._signing_cfg is not None
         if addr is not None and self.source_lock:
             if relock:
                 self._locked[src_sys] = addr
@@ -611,7 +638,10 @@ class MavlinkLink:
                 self._locked[src_sys] = addr  # the handshake: this address is the system from now on
             if src_sys in self._locked:
                 self._locked_rx[src_sys] = t
-        self._dispatch(m, addr, t)
+        if hot:
+            self._dispatch_hot(cls, frame, hdr, plen, signed, src_sys, src_comp, addr, t)
+        else:
+            self._dispatch(m, addr, t)
         return True
 
     def _check_signature(self, frame: bytes, signed: int, src_sys: int, src_comp: int) -> bool:
@@ -660,8 +690,8 @@ class MavlinkLink:
         if self._wanted_ids is not None:
             self._wanted_ids.update(message_id(nm) for nm in names)
 
-    def _dispatch(self, m: Any, addr: Addr | None, t: float) -> None:
-        src_sys, src_comp = m.get_srcSystem(), m.get_srcComponent()
+    def _note_peer(self, src_sys: int, addr: Addr | None, t: float) -> None:
+        """Count a valid message and remember where its system speaks from."""
         self.counters["rx_messages"] += 1
         if addr is not None:
             if not self.source_lock or self._locked.get(src_sys) == addr:
@@ -671,6 +701,38 @@ class MavlinkLink:
             if new_peer and self.heartbeat_spec is not None and self._transport is not None and self._transport.needs_peer:
                 # udpin: our scheduled heartbeats went nowhere until now; introduce ourselves at once
                 self.send_heartbeat()
+
+    def _hot_path(self, src_sys: int, name: str) -> bool:
+        """May this message skip its pymavlink object (nobody but the vehicle handle and the cache wants it)?"""
+        return (not self._handlers and not self._typed_handlers.get(name)
+                and not self._waiters.get((src_sys, name)) and not self._streams.get((src_sys, name)))
+
+    def _dispatch_hot(self, cls: Any, frame: bytes, hdr: int, plen: int, signed: int, src_sys: int, src_comp: int,
+                      addr: Addr | None, t: float) -> None:
+        """:meth:`_dispatch` for a hot message (_HOT_FIELDS) nobody waits for: its fields go straight from the
+        payload to the vehicle handle; the cache keeps the frame and decodes it if asked."""
+        self._note_peer(src_sys, addr, t)
+        name = cls.msgname
+        self._cache[(src_sys, src_comp, name)] = _LazyReceived(cls, frame, hdr, plen, signed,
+                                                               self._signing_cfg is not None, t)
+        veh = self._vehicles.get(src_sys)
+        if veh is None or src_comp != veh.compid:
+            return
+        size = cls.unpacker.size
+        payload = frame[hdr:hdr + plen]
+        fields = cls.unpacker.unpack(payload[:size] if plen >= size else payload + bytes(size - plen))
+        try:
+            on_fields = getattr(veh, "_on_fields", None)
+            if on_fields is not None:
+                on_fields(name, fields, t)
+            else:
+                veh._on_message(self._cache[(src_sys, src_comp, name)].msg, t)
+        except Exception:  # noqa: BLE001 - a handler bug must not stop reception
+            self.counters["handler_error"] += 1
+
+    def _dispatch(self, m: Any, addr: Addr | None, t: float) -> None:
+        src_sys, src_comp = m.get_srcSystem(), m.get_srcComponent()
+        self._note_peer(src_sys, addr, t)
         name = m.get_type()
         self._cache[(src_sys, src_comp, name)] = Received(m, t)
         veh = self._vehicles.get(src_sys)
@@ -691,7 +753,7 @@ class MavlinkLink:
         for st in self._streams.get((src_sys, name), ()):
             if self._matches(st.predicate, m):
                 st._push(m)
-        for h in list(self._handlers):
+        for h in (*self._handlers, *self._typed_handlers.get(name, ())):
             try:
                 h(m, t)
             except Exception:  # noqa: BLE001
@@ -710,10 +772,23 @@ class MavlinkLink:
             return False
 
     # ---- cache and waits -----------------------------------------------------------------------
-    def add_handler(self, handler: Callable[[Any, float], None]) -> Callable[[], None]:
-        """Call ``handler(msg, t_recv_mono_s)`` for every valid message (on the loop); returns a remover."""
-        self._handlers.append(handler)
-        return lambda: self._handlers.remove(handler) if handler in self._handlers else None
+    def add_handler(self, handler: Callable[[Any, float], None], types: Iterable[str] | None = None) -> Callable[[], None]:
+        """Call ``handler(msg, t_recv_mono_s)`` for every valid message (on the loop), or only for the message
+        ``types`` named (e.g. ``("STATUSTEXT",)``: the 50 Hz streams then skip it); returns a remover."""
+        if types is None:
+            self._handlers.append(handler)
+            return lambda: self._handlers.remove(handler) if handler in self._handlers else None
+        names = tuple(types)
+        for nm in names:
+            self.want(nm)
+            self._typed_handlers.setdefault(nm, []).append(handler)
+
+        def remove() -> None:
+            for nm in names:
+                hs = self._typed_handlers.get(nm, [])
+                if handler in hs:
+                    hs.remove(handler)
+        return remove
 
     def latest(self, sysid: int, msg_type: str, compid: int = MAV_COMP_ID_AUTOPILOT1) -> Received | None:
         """Latest message of ``msg_type`` (e.g. "ATTITUDE") from (sysid, compid) with its receive time."""

@@ -142,22 +142,38 @@ class Vehicle:
             tel = self._tel_obj = Telemetry(**self._tel_fields)
         return tel
 
+    def _on_fields(self, name: str, fields: tuple, t: float) -> None:
+        """A hot stream's payload fields in wire order (MavlinkLink's path without a pymavlink object)."""
+        if name == "LOCAL_POSITION_NED":  # time_boot_ms, x, y, z, vx, vy, vz
+            self._position(fields[1], fields[2], fields[3], fields[4], fields[5], fields[6], fields[0], t)
+        elif name == "ATTITUDE":  # time_boot_ms, roll, pitch, yaw, rollspeed, pitchspeed, yawspeed
+            self._attitude(fields[3], fields[6], t)
+
+    def _position(self, x: float, y: float, z: float, vx: float, vy: float, vz: float, time_boot_ms: int,
+                  t: float) -> None:
+        f = self._tel_fields
+        f["p_enu_m"] = frames.ned_to_enu_xyz(x, y, z)
+        f["v_enu_mps"] = frames.ned_to_enu_xyz(vx, vy, vz)
+        f["t_position_mono_s"] = t
+        f["time_boot_ms"] = int(time_boot_ms)
+        self._tel_obj = None
+        self.positions_received += 1
+
+    def _attitude(self, yaw_ned_rad: float, yawspeed_ned_radps: float, t: float) -> None:
+        f = self._tel_fields
+        f["yaw_enu_rad"] = frames.yaw_ned_to_enu(yaw_ned_rad)
+        # body z rate ~ world yaw rate for the small tilts of these vehicles
+        f["yaw_rate_enu_radps"] = frames.yaw_rate_ned_to_enu(yawspeed_ned_radps)
+        f["t_attitude_mono_s"] = t
+        self._tel_obj = None
+
     def _on_message(self, m: Any, t: float) -> None:
         name = m.get_type()
         f = self._tel_fields
         if name == "LOCAL_POSITION_NED":
-            f["p_enu_m"] = frames.ned_to_enu_xyz(m.x, m.y, m.z)
-            f["v_enu_mps"] = frames.ned_to_enu_xyz(m.vx, m.vy, m.vz)
-            f["t_position_mono_s"] = t
-            f["time_boot_ms"] = int(m.time_boot_ms)
-            self._tel_obj = None
-            self.positions_received += 1
+            self._position(m.x, m.y, m.z, m.vx, m.vy, m.vz, m.time_boot_ms, t)
         elif name == "ATTITUDE":
-            f["yaw_enu_rad"] = frames.yaw_ned_to_enu(m.yaw)
-            # body z rate ~ world yaw rate for the small tilts of these vehicles
-            f["yaw_rate_enu_radps"] = frames.yaw_rate_ned_to_enu(m.yawspeed)
-            f["t_attitude_mono_s"] = t
-            self._tel_obj = None
+            self._attitude(m.yaw, m.yawspeed, t)
         elif name == "HEARTBEAT":
             if m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
                 return  # a GCS or peripheral sharing our sysid/compid: not the autopilot
