@@ -181,6 +181,22 @@ def scenes(kind: str, n: int, seed: int) -> list[Scene]:
     return out
 
 
+def fence_clearances(points: np.ndarray, radius_m: float) -> np.ndarray:
+    """FENCE.clearance(p, radius_m) of every row of ``points`` (B, 2) in one numpy expression: FENCE is a keep-in
+    polygon only, so it is ConvexPolygon.signed_distance (the min over the edges of c - n . p) less the radius.
+    The closed loops below evaluate it at every physics step (test_fence_clearances_equal_the_fence_s checks it)."""
+    hp = FENCE.keep_in.halfplanes
+    return np.min(hp[:, 2] - (points[:, 0:1] * hp[:, 0] + points[:, 1:2] * hp[:, 1]), axis=1) - radius_m
+
+
+def test_fence_clearances_equal_the_fence_s() -> None:
+    assert FENCE.keep_in is not None and not FENCE.keep_out
+    pts = np.random.default_rng(5).uniform([-4.0, -4.5], [16.0, 3.0], (500, 2))  # inside, outside, past corners
+    ref = np.array([FENCE.clearance(q, ROBOT_R) for q in pts])
+    np.testing.assert_allclose(fence_clearances(pts, ROBOT_R), ref, rtol=0.0, atol=1e-12)
+    assert (ref < 0).any() and (ref > 0).any()
+
+
 def fly(kind: str, episodes: list[Scene], duration_s: float = 8.0, seed: int = 0, use_fence: bool = True) -> dict:
     """Batched closed loop: a speed-and-lane-keeping nominal (straight along +x at the start speed) through the
     filter with the fence, RK4 at 1 kHz, the disturbance at the bound (bang-bang), the Ackermann's steering servo
@@ -232,7 +248,7 @@ def fly(kind: str, episodes: list[Scene], duration_s: float = 8.0, seed: int = 0
             if kind == "ackermann":
                 np.clip(x[:, 4], -lim.steer_max_rad, lim.steer_max_rad, out=x[:, 4])
             p = model.position(x)
-            fence_min = np.minimum(fence_min, np.array([FENCE.clearance(pb, ROBOT_R) for pb in p]))
+            fence_min = np.minimum(fence_min, fence_clearances(p, ROBOT_R))
             c = np.linalg.norm(op + ov * (ts + T / SUB) - p, axis=1) - orad - ROBOT_R
             unflagged_contact += int(((c < 0.0) & ~fallback_now).sum())
             clear_min = np.minimum(clear_min, c)
