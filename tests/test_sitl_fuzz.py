@@ -31,6 +31,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from tests.sitl_support import RawClient, emulated, run
 from tests.support import until
 
+# the physics must keep its rate while flooded: one at a time under xdist (tests/conftest.py)
+pytestmark = pytest.mark.realtime
+
 N_DATAGRAMS = 12_000
 CAMPAIGN_DATAGRAMS = 100_000
 #: every one of these counts something in a flood (each kind of junk has its reason)

@@ -19,6 +19,9 @@ from sim.scripted import Circle, ConstantVelocity, Waypoints
 from sitl.vehicle import SimVehicle, SimVehicleParams
 from tests.support import free_tcp_port, until
 
+# rate and delivery fractions on the wall clock: one at a time under xdist (tests/conftest.py)
+pytestmark = pytest.mark.realtime
+
 OBSTACLES = (
     MocapObstacle("obst1", 0.2, Circle((2.5, 1.75), 0.8, 0.2)),
     MocapObstacle("obst2", 0.3, ConstantVelocity((6.0, -2.0), (-0.2, 0.1)), z_m=0.5),

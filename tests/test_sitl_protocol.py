@@ -17,6 +17,9 @@ from sitl.flavours import ArduRoverFlavour
 from tests.sitl_support import emulated, run
 from tests.support import free_udp_port, until
 
+# wall-clock bounds (an answer within 0.5 s): one at a time under xdist (tests/conftest.py)
+pytestmark = pytest.mark.realtime
+
 NAN = math.nan
 EARTH_R = 6378137.0
 

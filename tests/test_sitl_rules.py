@@ -20,6 +20,9 @@ from sitl.flavours import LocalState, SetpointInput, make_flavour
 from tests.sitl_support import RawClient, emulated, int32_as_float, run, set_param
 from tests.support import until
 
+# wall-clock timer bounds (failsafe and GUIDED timeouts to 0.1-0.15 s): one at a time under xdist (tests/conftest.py)
+pytestmark = pytest.mark.realtime
+
 PX4_OFFBOARD = 0x00060000
 PX4_LOITER = 0x03040000
 PX4_LAND = 0x06040000

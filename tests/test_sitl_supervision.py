@@ -13,11 +13,15 @@ import asyncio
 import math
 import time
 
+import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from links.mavlink.autopilots import px4_custom_mode
 from tests.sitl_support import RawClient, emulated, int32_as_float, run, set_param
 from tests.support import until
+
+# wall-clock bounds (a failsafe within 0.8-2.5 s): one at a time under xdist (tests/conftest.py)
+pytestmark = pytest.mark.realtime
 
 NAN = math.nan
 MASK_VEL_ONLY = 0xDC7
