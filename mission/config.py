@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import math
 import re
 import sys
@@ -152,7 +153,10 @@ def _spec(f: dataclasses.Field) -> Spec:
     return f.metadata.get("spec", Spec())
 
 
+@functools.cache
 def _hints(cls: type) -> dict[str, Any]:
+    """The resolved field types of a config section (fixed per class: computed once; get_type_hints re-parses
+    every annotation string per call). Callers only read the dict."""
     return typing.get_type_hints(cls, globalns=globals())
 
 

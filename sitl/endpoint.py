@@ -88,6 +88,8 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
         self.counters = counters
         self.on_error = on_error
         self.on_reject = on_reject
+        #: called with the address of a peer whose first valid message just arrived (the vehicle greets it)
+        self.on_new_peer: Callable[[Addr], None] | None = None
         self.clock = clock
         self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=COMPONENT_ID)
         self.mav.robust_parsing = True
@@ -215,8 +217,11 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
         if src == self.system_id and msg.get_srcComponent() == COMPONENT_ID:
             self.counters["rx_own_sysid"] += 1  # our own echo, or another vehicle with our ids
             return
+        new_peer = addr not in self.peers and addr != self.target
         self._note_peer(addr)
         self.on_message(msg, addr)
+        if new_peer and self.on_new_peer is not None:
+            self.on_new_peer(addr)
 
     def _signature_ok(self, packet: bytes) -> bool:
         assert self.signing_key is not None

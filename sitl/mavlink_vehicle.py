@@ -170,6 +170,8 @@ class EmulatedVehicle:
         self.endpoint = MavlinkEndpoint(self.system_id, self._on_message, self.counters,
                                         signing_key=spec.signing_key, on_error=self._on_internal_error,
                                         on_reject=self._on_signature_reject, clock=clock)
+        if spec.hb_on_change:
+            self.endpoint.on_new_peer = self._greet_peer
         self.geo = Geodesy(spec.home_lat_deg, spec.home_lon_deg, spec.home_alt_m)
         self.telemetry = TelemetryStreamer(self, sim, self.geo, self.endpoint.send_fields, self.counters,
                                            self._on_internal_error,
@@ -1377,6 +1379,12 @@ class EmulatedVehicle:
         the next periodic one, which is what ``--no-hb-on-change`` emulates)."""
         if self.spec.hb_on_change:
             self._send_heartbeat_now()
+
+    def _greet_peer(self, addr: Addr) -> None:
+        """A HEARTBEAT at once to a ground station heard for the first time (with ``hb_on_change``): it learns
+        the vehicle now, not at the next 1 Hz HEARTBEAT (real PX4 and ArduPilot wait for the periodic one,
+        which ``--no-hb-on-change`` emulates). The periodic schedule is unchanged."""
+        self.send(self.telemetry.heartbeat(), addr)
 
     def _send_heartbeat_now(self) -> None:
         self.send(self.telemetry.heartbeat())

@@ -4,6 +4,7 @@ message intervals, one-shot requests, telemetry frames around the configured hom
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 
@@ -242,3 +243,27 @@ def test_fast_framing_is_byte_for_byte_what_pymavlink_packs():
             cls, values = v.telemetry.fields(msg_id)
             mav.seq = seq
             assert packer_for(cls).frame(values, seq, 7, 1) == cls(*values).pack(mav), (kind, ap, cls.msgname)
+
+
+def test_a_listening_vehicle_greets_a_new_ground_station_with_a_heartbeat_at_once():
+    """A vehicle listening for its ground station answers the station's first message with a HEARTBEAT at once
+    (``hb_on_change``, the default; without it only the periodic 1 Hz one is sent, as real PX4 / ArduPilot do):
+    the app's connect does not wait up to a second per vehicle."""
+    from tests.sitl_support import RawClient
+
+    async def main():
+        port = free_udp_port()
+        async with Emulator([VehicleSpec(kind="quadrotor", autopilot="px4", link="listen", port=port)]):
+            c = await RawClient.connect(port)
+            try:
+                await asyncio.sleep(0.05)
+                since = time.monotonic()
+                c.send(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))  # a GCS says hello
+                hb = await c.wait_for("HEARTBEAT", timeout_s=2.0, since=since)
+                return hb, time.monotonic() - since
+            finally:
+                c.close()
+
+    hb, waited = run(main())
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and hb.get_srcSystem() == 1
+    assert waited < 0.25  # the greeting, not the periodic HEARTBEAT (up to 1 s away)
