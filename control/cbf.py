@@ -108,7 +108,11 @@ class ObstacleSet:
 
     def _finish(self, pva: Array, radius_m: ArrayLike) -> None:
         n = pva.shape[0]
-        rad = np.asarray(radius_m, dtype=float)
+        # contiguous float64 whatever the caller passed (a column view of a larger array is strided): the
+        # kernels were compiled for C-contiguous arrays, and another layout would compile a second version of
+        # them on first use, seconds of a stall in the middle of a flight
+        pva = np.ascontiguousarray(pva, dtype=float)
+        rad = np.ascontiguousarray(radius_m, dtype=float)
         if rad.shape != (n,):
             if rad.ndim == 0:
                 rad = np.full(n, float(rad))

@@ -130,3 +130,29 @@ def test_compile_kernels_prepares_every_compiled_kernel():
                     "backup._rollout": backup._rollout, "backup._segment_clearance": backup._segment_clearance,
                     "backup._near_obstacles": backup._near_obstacles, "backup._fence_clearance": backup._fence_clearance}
     assert [name for name, k in entry_points.items() if not k.signatures] == []
+
+
+def test_a_strided_obstacle_set_compiles_nothing_new():
+    """Obstacle arrays that are views of a larger array (a strided radius column) reach the kernels contiguous:
+    after compile_kernels no kernel gains a signature (a second compile is seconds of a stall mid-flight)."""
+    import control.backup as backup
+    import control.cbf as cbf
+    import control.rows as rows
+    from control.safety import compile_kernels
+
+    compile_kernels()
+    kernels = (rows._obstacle_tick, cbf._finite_and_nonnegative, backup._first_plan, backup._near_obstacles)
+    before = [len(k.signatures) for k in kernels]
+    arr = np.zeros((3, 8))
+    arr[:, 0] = (1.0, 2.0, 3.0)
+    arr[:, 6] = 0.2
+    obs = ObstacleSet(arr[:, 0:2], arr[:, 2:4], arr[:, 4:6], arr[:, 6])
+    assert obs.radius_m.flags.c_contiguous and obs.pva.flags.c_contiguous
+    for kind in KINDS:
+        f = SafetyFilter(make_model(kind), InputBox.from_limits(LIMITS[kind], kind), SafetyParams(), 0.1, LIMITS[kind])
+        x = np.zeros(len(f.model.state_names))
+        if kind != "quadrotor":
+            x[3] = 0.5
+        f.filter(x, np.zeros(2), obs)
+    assert [len(k.signatures) for k in kernels] == before
+
