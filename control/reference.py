@@ -352,6 +352,33 @@ class TimeScaled:
         return RefSample(r.p, r.v / T, r.a / (T * T))
 
 
+
+def hold_sample(p_enu_m: ArrayLike) -> RefSample:
+    """A held point: p_ref = p, p_ref_dot = p_ref_ddot = 0 (what the mission app's waiting phases track under the
+    filter: the vehicle's position when the phase began)."""
+    return RefSample(_vec2("p_enu_m", p_enu_m), np.zeros(2), np.zeros(2))
+
+
+class HeldUntil:
+    """A point held until ``t_start_s``, then ``ref`` from its own t = 0: p(t) = p_hold for t < t_start_s, else
+    ref(t - t_start_s). The simulator's model of a vehicle that waits at its spawn point under the filter (the
+    mission app's prestream / offboard phases) before it starts tracking; the step between the held point and
+    ref(0) is the app's too (it holds its position, then samples the reference from t = 0)."""
+
+    def __init__(self, ref: Reference, p_hold_enu_m: ArrayLike, t_start_s: float) -> None:
+        if not (math.isfinite(t_start_s) and t_start_s >= 0):
+            raise ValueError(f"t_start_s must be finite and >= 0, got {t_start_s!r}")
+        self.ref, self.t_start_s = ref, float(t_start_s)
+        self.p_hold = _vec2("p_hold_enu_m", p_hold_enu_m)
+        self.period_s = None  # the hold breaks the periodicity
+
+    def __call__(self, t_s: float | ArrayLike) -> RefSample:
+        t = np.asarray(t_s, float)
+        r = self.ref(np.maximum(t - self.t_start_s, 0.0))
+        held = (t < self.t_start_s)[..., None]
+        zero = np.zeros_like(r.v)
+        return RefSample(np.where(held, self.p_hold, r.p), np.where(held, zero, r.v), np.where(held, zero, r.a))
+
 class _UniformBSpline:
     """C^2 uniform cubic B-spline g(tau) quasi-interpolating samples on tau_j = tau0 + j h.
 

@@ -114,7 +114,7 @@ async def fly_demo(cfg: MissionConfig, *, live: bool = True, plots: bool = True,
                 t_local = 0.5 * (t0 + app.clock.now())  # the status was taken about halfway through the request
                 for r in app.runners:
                     name = r.v.name
-                    if r.phase in ("track", "prestream", "offboard", "stop", "land", "takeoff"):
+                    if r.phase in ("track", "prestream", "offboard", "hover", "stop", "land", "takeoff"):
                         c = truth_clearance_from_status(em.cfg, st, name)
                         truth_min[name] = min(truth_min.get(name, math.inf), c)
                     if name not in offsets and r.phase == "track" and math.isfinite(r.t_ref0):

@@ -44,6 +44,21 @@ STOP_GRACE_S = 5.0
 EMULATOR_NICE = -10
 
 
+def warm_control_kernels(vehicles: Any, control_rate_hz: float) -> float:
+    """Build each vehicle's control step once (control.step.ControlStep: its filter runs every compiled kernel it
+    uses, control.safety.SafetyFilter._warm_up), so that the first process on a machine compiles them (numba,
+    tens of seconds, cached on disk) before the emulator and its scripted obstacles start, not while they
+    already move: the vehicles' tracking then starts as soon after the emulator's start on a first run as on
+    any later one. Later processes load the cache (about a second). Returns the seconds it took."""
+    from control.step import ControlStep
+
+    t0 = time.perf_counter()
+    for v in vehicles:
+        ControlStep(v.make_model(), v.make_reference(), v.smc_params(), v.safety_params(control_rate_hz),
+                    v.vehicle_limits(), v.radius_m, geofence=v.make_geofence())
+    return time.perf_counter() - t0
+
+
 class EmulatorProcessError(RuntimeError):
     """The emulator child did not start, or refused a command (the message says which and why)."""
 
@@ -251,6 +266,8 @@ async def emulator_process(
         raise ValueError(f"{cfg.source}: the emulator process signs every vehicle with one key; "
                          "these vehicles have different [vehicles.signing] keys")
     key_hex = keys.pop()
+    # compile (first run) / load the control kernels before the scripted obstacles start moving (see the function)
+    await asyncio.to_thread(warm_control_kernels, chosen, cfg.run.control_rate_hz)
     # absolute: the child runs in wd, so a relative run directory (the demo's runs/...) would resolve twice
     wd = (Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="coneguard-sitl-"))).resolve()
     wd.mkdir(parents=True, exist_ok=True)

@@ -2,8 +2,9 @@
 
 Per vehicle (:class:`VehicleRunner`), four tasks in one TaskGroup:
 
-* ``sequence``: connect -> health (a streaming position) -> obstacle tracks present -> arm ->
-  (quadrotor: takeoff) -> stream setpoints -> OFFBOARD/GUIDED -> track for ``run.duration_s`` ->
+* ``sequence``: connect -> health (a streaming position) -> obstacle tracks present -> no tracked body on
+  course to the vehicle (``arm_wait``) -> arm -> (quadrotor: takeoff) -> stream setpoints (holding the
+  point under the filter) -> OFFBOARD/GUIDED -> track for ``run.duration_s`` ->
   (quadrotor: hover until no obstacle closes in) -> land (quadrotor) / stop (rovers) -> disarm; a failure
   in any phase lands / stops the vehicle.
 * ``control``: from the first streamed setpoint on, the fixed-rate tick (mission.tick) on a monotonic
@@ -40,7 +41,7 @@ from typing import Any, Awaitable, Callable
 
 import numpy as np
 
-from control.reference import RefSample
+from control.reference import RefSample, hold_sample
 from control.step import ControlStep, record_columns
 from links.errors import CommandDenied, LinkError, LinkTimeout
 from links.vehicle_link import LandedState
@@ -51,9 +52,9 @@ from mission.preflight import link_failure_message
 from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, FlightLog, vehicle_layout, write_meta
 from mission.observers import FlightLogObserver, Observer, StatePublisherObserver, StatusObserver, VehicleStatus
 from mission.runctl import cancel_and_wait
-from mission.tick import TickPlan, TickRecord, VehicleTick
+from mission.tick import TickPlan, TickRecord, VehicleTick, arming_threat
 from mission.timing import Clock, MonotonicClock, RunningStats, TickSchedule
-from mission.tracks import BodySpec, ObstacleHub
+from mission.tracks import BodySpec, ObstacleHub, vertical_interval
 from mission.vehicles import AdapterParams, make_adapter
 
 #: How long a watchdog action (HOLD, OFFBOARD) may take before it is retried.
@@ -62,6 +63,13 @@ ACTION_TIMEOUT_S = 3.0
 TELEMETRY_POLL_S = 0.5
 #: Disarm may fail while the autopilot still sees motion; retry this often.
 DISARM_ATTEMPTS = 3
+#: Before arming: no tracked body may be (or come, over the arming horizon) closer than this to the vehicle's disk.
+ARM_CLEARANCE_M = 0.5
+#: The slowest climb the arming horizon assumes for a quadrotor's takeoff (m/s).
+TAKEOFF_CLIMB_MPS = 0.5
+#: The shortest setpoint stream before OFFBOARD/GUIDED when an obstacle cuts the prestream short (PX4 takes the
+#: mode with a stream of > 2 Hz; this is 5 setpoints at 50 Hz).
+MIN_PRESTREAM_S = 0.1
 
 
 class MissionError(RuntimeError):
@@ -175,6 +183,17 @@ def obstacle_rows(cfg: MissionConfig, v: VehicleConfig) -> list[str]:
     if cfg.app.fleet_obstacles:
         rows += [w.body for w in cfg.vehicles if w.name != v.name and w.body != v.body]
     return rows
+
+
+def arming_horizon_s(kind: str, altitude_m: float, prestream_s: float) -> float:
+    """How long after the decision to arm a vehicle is in the autopilot's hands, not the filter's: the arm and
+    mode-switch acknowledgements (ACTION_TIMEOUT_S for both: each takes well under a second), the shortest
+    prestream, and a quadrotor's climb to altitude_m at TAKEOFF_CLIMB_MPS (slower than PX4's MPC_TKO_SPEED and
+    ArduPilot's WPNAV_SPEED_UP defaults)."""
+    h = ACTION_TIMEOUT_S + min(MIN_PRESTREAM_S, prestream_s)
+    if kind == "quadrotor":
+        h += altitude_m / TAKEOFF_CLIMB_MPS
+    return h
 
 
 def _us(seconds: float) -> float | None:
@@ -357,6 +376,9 @@ class VehicleRunner:
         await self._wait_tracks(app.track_wait_s)
         if self.stop.is_set():
             return
+        await self._wait_clear_to_arm()
+        if self.stop.is_set():
+            return
         self._set_phase("arm")
         await link.arm()
         if self.v.kind == "quadrotor":
@@ -365,12 +387,25 @@ class VehicleRunner:
             if self.stop.is_set():
                 await self._safe_stop()
                 return
-        self.adapter.reset(link.telemetry())
+        tel = link.telemetry()
+        self.adapter.reset(tel)
+        # from the first streamed setpoint on, the vehicle holds where it is under the filter (mission.tick,
+        # HOLD_PHASES) until its tracking starts
+        self.plan.hold_ref = hold_sample(tel.p_enu_m[:2])
+        self.tick.last_on_s = -math.inf
         if app.prestream_s > 0:
-            # PX4 refuses OFFBOARD without a live setpoint stream: brake setpoints first
+            # PX4 refuses OFFBOARD without a live setpoint stream: filtered hold setpoints first. The autopilot
+            # does not follow them before the mode switch, so an obstacle closing in cuts the prestream short
+            # (after MIN_PRESTREAM_S of stream): the switch hands the vehicle to the filter sooner.
             self._set_phase("prestream")
             self._streaming.set()
-            await self._sleep(app.prestream_s)
+            t0 = self.clock.now()
+            while self.clock.now() - t0 < app.prestream_s:
+                if self.tick.last_on_s >= t0 and self.clock.now() - t0 >= min(MIN_PRESTREAM_S, app.prestream_s):
+                    self._log_event({"event": "prestream_cut", "t_mono_s": self.clock.now(),
+                                     "streamed_s": round(self.clock.now() - t0, 3)})
+                    break
+                await self._sleep(self.period_s)
             self._set_phase("offboard")
             await self._enter_offboard()
         else:
@@ -445,6 +480,53 @@ class VehicleRunner:
                                    f"{timeout_s} s (keys {list(self.cfg.zenoh.pose_keys)}, endpoints "
                                    f"{list(self.cfg.zenoh.connect)}): not arming")
             await self._sleep(0.02)
+
+    def _arming_horizon_s(self) -> float:
+        return arming_horizon_s(self.v.kind, self.v.altitude_m, self.cfg.app.prestream_s)
+
+    def arming_threat(self) -> str:
+        """The tracked body (obstacle or other vehicle) that the vehicle, at rest where it is, must not arm
+        beside now (mission.tick.arming_threat over :meth:`_arming_horizon_s`, ARM_CLEARANCE_M); "" if none."""
+        tel = self.link.telemetry()
+        if not tel.has_position:
+            return ""
+        if self.before_tick is not None:
+            self.before_tick()  # every mocap sample arrived so far
+        p = np.array(tel.p_enu_m[:2], float)
+        if self.v.kind == "quadrotor":  # everything from the ground up to its flight altitude
+            top = self.v.altitude_m + (self.v.height_m or 0.0) / 2.0
+            z_int = (-math.inf, math.inf) if self.v.height_m is None else (0.0, top)
+        else:
+            z_int = vertical_interval(vertical_mode(self.v), self.v.height_m, tel.p_enu_m[2])
+        vo = self.hub.for_vehicle(self.rows, self.clock.now(), p, z_interval_m=z_int)
+        seen = vo.seen
+        obs = vo.obstacles
+        names = [n for n, s in zip(vo.names, seen.tolist()) if s]
+        return arming_threat(names, obs.p[seen], obs.v[seen], obs.radius_m[seen], p, self.v.radius_m,
+                             self._arming_horizon_s(), ARM_CLEARANCE_M)
+
+    async def _wait_clear_to_arm(self) -> None:
+        """Before arming: wait (phase ``arm_wait``, events ``arm_wait`` / ``arm_clear``) while a tracked body is
+        within ARM_CLEARANCE_M of the vehicle or could come within it before the filter has the vehicle
+        (:meth:`arming_threat`), as the hover before landing waits for a clear sky; at most
+        ``app.takeoff_timeout_s``, then the mission of this vehicle fails without arming."""
+        name = self.arming_threat()
+        if not name:
+            return
+        start = self.clock.now()
+        self._set_phase("arm_wait")
+        self.status.failsafe = f"arm_wait:{name}"
+        self._log_event({"event": "arm_wait", "t_mono_s": start, "body": name,
+                         "horizon_s": round(self._arming_horizon_s(), 3)})
+        while name and not self.stop.is_set():
+            if self.clock.now() - start >= self.cfg.app.takeoff_timeout_s:
+                raise MissionError(f"{name!r} stayed within {ARM_CLEARANCE_M} m of the vehicle (or on course to it) "
+                                   f"for {self.cfg.app.takeoff_timeout_s} s (app.takeoff_timeout_s): not arming")
+            await self._sleep(0.05)
+            name = self.arming_threat()
+        self.status.failsafe = ""
+        self._log_event({"event": "arm_clear", "t_mono_s": self.clock.now(),
+                         "waited_s": round(self.clock.now() - start, 3)})
 
     async def _enter_offboard(self) -> None:
         if self.supervisor.taken:

@@ -11,6 +11,20 @@ is predicted over the real age of the telemetry it used, and the rover adapters 
 input over the real time since the previous setpoint; the jitter, the skipped deadlines, that time and
 the age are all in the record. The tick fills one preallocated log row (mission.flightlog.vehicle_layout);
 the observers (flight log, live status, Zenoh state, mission.observers) read it after the setpoint left.
+
+Waiting phases (HOLD_PHASES: the stream before OFFBOARD/GUIDED, the mode switch, the hover before landing):
+every setpoint the app streams goes through the same step and filter as tracking, with the held point
+(TickPlan.hold_ref: where the vehicle was when it began to wait, zero velocity) as the reference. A
+quadrotor holds that point under the filter. A rover cannot hold a point: the Ackermann car's (and the
+differential drive's) model needs v >= v_min > 0 (ass:forward_motion; the SMC sees the speed floored there),
+so "holding" by the tracking law would mean driving off at v_min. At rest it endangers nobody, so it waits
+with brake setpoints (the autopilot keeps it stopped) while the step still runs every tick (activation and
+backup plan kept current); as soon as an obstacle inside the sensing radius closes in (range rate below
+-CLOSING_MPS) or a C3BF row is on, the filtered input goes out instead: the filter's evasion or its backup
+maneuver (control.backup) drives the rover out of the way, and it comes back to rest once nothing closes
+in. A rover that a faster obstacle corners (no escape inside its turning circle and speed range) is no more
+protectable at rest than while driving: the filter then gives its least-violation input or its braking
+fallback, as in tracking.
 """
 
 from __future__ import annotations
@@ -42,14 +56,44 @@ from mission.tracks import ObstacleHub, VehicleObstacles, vertical_interval
 
 #: An obstacle closes in when its range rate is below -CLOSING_MPS (hover before landing).
 CLOSING_MPS = 0.05
+#: The phases in which a vehicle waits at a held point (TickPlan.hold_ref) under the safety filter: the setpoint
+#: stream before OFFBOARD/GUIDED, the mode switch, the quadrotor's hover before landing. The filter sees every
+#: setpoint the app streams, not only the tracking ones: a vehicle waiting for its tracking start is protected.
+HOLD_PHASES = frozenset({"prestream", "offboard", "hover"})
 
 TEXT_STATUS, TEXT_PHASE, TEXT_SP_KIND, TEXT_MODE, TEXT_FAILSAFE, TEXT_NEAREST = range(6)
+
+
+def arming_threat(names: Sequence[str], p_obs_enu_m: Any, v_obs_enu_mps: Any, radius_obs_m: Any,
+                  p_self_enu_m: Any, robot_radius_m: float, horizon_s: float, clearance_m: float) -> str:
+    """The first body that a vehicle at rest at ``p_self_enu_m`` must not arm (or take off) beside: one whose disk
+    is within ``clearance_m`` of the vehicle's now, or comes within it in the next ``horizon_s`` on its estimated
+    constant velocity (the closest approach of the straight line over [0, horizon_s]); "" if none.
+
+    Why a prediction and not the filter: between arming and the first filtered setpoint the autopilot follows
+    (a takeoff, the mode switch) the app cannot correct, so the vehicle waits on the ground until no tracked
+    obstacle could reach it within that time. Constant velocity is enough here: the horizon is a few seconds
+    and the clearance leaves room for the curvature of a circling body over it."""
+    px, py = float(p_self_enu_m[0]), float(p_self_enu_m[1])
+    for name, (ox, oy), (vx, vy), r in zip(names, np.asarray(p_obs_enu_m, float).tolist(),
+                                           np.asarray(v_obs_enu_mps, float).tolist(),
+                                           np.asarray(radius_obs_m, float).tolist()):
+        if not math.isfinite(ox + oy + r):
+            continue
+        rx, ry = ox - px, oy - py
+        if not math.isfinite(vx + vy):
+            vx = vy = 0.0
+        w2 = vx * vx + vy * vy
+        t = min(max(-(rx * vx + ry * vy) / w2, 0.0), horizon_s) if w2 > 0.0 else 0.0
+        if math.hypot(rx + vx * t, ry + vy * t) - (r + robot_radius_m) < clearance_m:
+            return str(name)
+    return ""
 
 
 @dataclass
 class TickPlan:
     """What the sequencer asks the tick to do: the phase, and either track (t_ref0: the reference clock's
-    start), hold a point under the filter (hold_ref) or neither (brake setpoints only)."""
+    start), hold a point under the filter (hold_ref, in HOLD_PHASES) or neither (brake setpoints only)."""
 
     phase: str = "init"
     t_ref0: float = math.nan
@@ -61,7 +105,7 @@ class TickPlan:
 
     @property
     def controlled(self) -> bool:
-        return self.tracking or (self.phase == "hover" and self.hold_ref is not None)
+        return self.tracking or (self.phase in HOLD_PHASES and self.hold_ref is not None)
 
 
 class TickRecord:
@@ -114,6 +158,7 @@ class VehicleTick:
         self.now = clock_now
         self.timer = timer
         self.fs = FailsafeStatus("track", frozenset(), math.nan)
+        self._rover = step.model.kind != "quadrotor"
         # autopilot supervision (mission.supervision): after a takeover no tracking setpoint goes out; brake
         # setpoints only while a resume is allowed (PX4 takes the operator's OFFBOARD only with a live stream)
         self.supervisor = supervisor
@@ -222,11 +267,15 @@ class VehicleTick:
             # Only the braking fallback arms the QP-fallback watchdog: a least-violation input or a backup
             # maneuver is a deliberate evasion that a brake after qp_fallback_hold_s would cut short.
             self._last_fallback = res.fallback_action in ("brake", "hold")
-            if self._closing_in(vo, x[0:2], vals[3:5]):  # the step's v_x_mps, v_y_mps
+            closing = self._closing_in(vo, x[0:2], vals[3:5])  # the step's v_x_mps, v_y_mps
+            if closing:
                 self.last_on_s = now
             if res.fallback:
                 self.counters["qp_fallbacks"] += 1
-            if fs.action == "track" and np.all(np.isfinite(res.u)):
+            # A rover waiting at its held point stays at rest (brake setpoints, the autopilot holds it) until an
+            # obstacle closes in or a row is on; then the filtered input moves it (module doc: waiting phases).
+            rests = not tracking and self._rover and not closing and not bool(res.active_obstacles.any())
+            if fs.action == "track" and np.all(np.isfinite(res.u)) and not rests:
                 if self._was_braking:
                     self.adapter.reset(tel)  # resume from where the vehicle really is
                     self._was_braking = False
