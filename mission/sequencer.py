@@ -65,8 +65,6 @@ TELEMETRY_POLL_S = 0.5
 DISARM_ATTEMPTS = 3
 #: Before arming: no tracked body may be (or come, over the arming horizon) closer than this to the vehicle's disk.
 ARM_CLEARANCE_M = 0.5
-#: ... and every track it judges has at least this many samples (a velocity estimate, not one position).
-ARM_MIN_SAMPLES = 10
 #: The slowest climb the arming horizon assumes for a quadrotor's takeoff (m/s).
 TAKEOFF_CLIMB_MPS = 0.5
 #: The shortest setpoint stream before OFFBOARD/GUIDED when an obstacle cuts the prestream short (PX4 takes the
@@ -502,9 +500,6 @@ class VehicleRunner:
             z_int = vertical_interval(vertical_mode(self.v), self.v.height_m, tel.p_enu_m[2])
         vo = self.hub.for_vehicle(self.rows, self.clock.now(), p, z_interval_m=z_int)
         seen = vo.seen
-        for name, est, s in zip(vo.names, vo.estimates, seen.tolist()):
-            if s and (est is None or est.n_samples < ARM_MIN_SAMPLES):
-                return name  # too new a track to tell where it goes: wait for its velocity
         obs = vo.obstacles
         names = [n for n, s in zip(vo.names, seen.tolist()) if s]
         return arming_threat(names, obs.p[seen], obs.v[seen], obs.radius_m[seen], p, self.v.radius_m,

@@ -15,8 +15,9 @@ from mission.sequencer import ARM_CLEARANCE_M, arming_horizon_s
 from mission.tick import arming_threat
 from tests.test_mission_virtual import QUAD, fly, mission
 
-#: At rest on the ground at (1, 0) (the perfect autopilot otherwise starts it moving along its reference)
-PARKED = dict(QUAD, initial={"p_enu_m": [1.0, 0.0], "yaw_rad": 1.5708, "speed_mps": 0.0})
+#: At rest on the ground at (1, 0): the perfect autopilot otherwise starts it moving along its reference, and
+#: applies its disturbance d(t) to a disarmed vehicle too (it would drift while it waits)
+PARKED = dict(QUAD, initial={"p_enu_m": [1.0, 0.0], "yaw_rad": 1.5708, "speed_mps": 0.0}, disturbance={"d_bar": 0.0})
 
 
 def events_of(run_dir: Path) -> list[dict]:
@@ -37,8 +38,9 @@ def test_arming_threat_is_the_closest_approach_over_the_horizon() -> None:
 
 
 def test_a_quadrotor_waits_on_the_ground_until_the_obstacle_has_passed_then_arms(tmp_path: Path) -> None:
-    # the walker crosses the quadrotor's spawn point (1, 0) at t = 3 s, 0.5 m/s
-    walker = {"name": "walker", "radius_m": 0.2, "motion": "constant_velocity", "p0_enu_m": [-0.5, 0.0],
+    # the walker crosses the quadrotor's spawn point (1, 0) at t = 1.6 s, 0.5 m/s; at t = 0 it is already within
+    # the clearance (a track of one sample has no velocity yet: it is judged where it is)
+    walker = {"name": "walker", "radius_m": 0.2, "motion": "constant_velocity", "p0_enu_m": [0.2, 0.0],
               "v_enu_mps": [0.5, 0.0]}
     cfg = mission(tmp_path, [PARKED], [walker], duration_s=4.0)
     result, _world = fly(cfg, tmp_path / "run")
@@ -47,9 +49,8 @@ def test_a_quadrotor_waits_on_the_ground_until_the_obstacle_has_passed_then_arms
     ev = events_of(r.run_dir)
     assert [e["event"] for e in ev][:2] == ["arm_wait", "arm_clear"], ev
     assert ev[0]["body"] == "walker"
-    # it armed once the walker had left the clearance, moving away: 1.5 m + radii + ARM_CLEARANCE_M at 0.5 m/s
-    # (within 0.1 m: the parked quadrotor of the perfect autopilot drifts a little under its disturbance)
-    assert ev[1]["waited_s"] == pytest.approx((1.5 + 0.2 + 0.2 + ARM_CLEARANCE_M) / 0.5, abs=0.25), ev
+    # it armed once the walker had left the clearance, moving away: 0.8 m + radii + ARM_CLEARANCE_M at 0.5 m/s
+    assert ev[1]["waited_s"] == pytest.approx((0.8 + 0.2 + 0.2 + ARM_CLEARANCE_M) / 0.5, abs=0.1), ev
     phases = [str(p) for p in read_flightlog(r.run_dir)["phase"]]
     assert "track" in phases and r.metrics["collisions"] == 0
     assert arming_horizon_s("quadrotor", 1.2, 0.3) > arming_horizon_s("diffdrive", 1.2, 0.3)  # + the climb
