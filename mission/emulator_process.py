@@ -8,6 +8,10 @@ pointed at the child's mocap, and the fault-injection channel (sitl.control, JSO
 TCP) with the emulator's ground truth (``status``: positions, velocities, modes, setpoint kinds,
 counters, physics time).
 
+Before the child starts, this process compiles (first run on a machine) or loads the control kernels of the
+vehicles it will fly (:func:`warm_control_kernels`): the scripted obstacles move on the child's clock from
+its start, so a compile after it would only delay the vehicles against them.
+
 The child is ended by its PID whatever happens here: a ``stop`` command, then SIGTERM, then SIGKILL of
 its process group (the mocap grandchild is in it). Its own session keeps a terminal's Ctrl-C away
 from it (the app lands the vehicles on the first Ctrl-C: the emulator must still be there), and it

@@ -562,12 +562,21 @@ class VehicleRunner:
                     break
                 await self._sleep(0.05)
         else:
-            self._set_phase("stop")  # the control loop streams brake setpoints in this phase
+            # brake setpoints, unless an obstacle closes in: then the filter's evasion (mission.tick, HOLD_PHASES);
+            # stopped = slow, and nothing closed in since the stop began or for hover_clear_s (the autopilot's HOLD,
+            # asked for next, is blind to obstacles)
+            if tel.has_position:
+                self.plan.hold_ref = hold_sample(tel.p_enu_m[:2])
+            self._set_phase("stop")
             self._streaming.set()
-            deadline = self.clock.now() + app.land_timeout_s
+            start = self.clock.now()
+            self.tick.last_on_s = -math.inf
+            deadline = start + app.land_timeout_s
             while self.clock.now() < deadline:
                 t = link.telemetry()
-                if t.has_position and math.hypot(t.v_enu_mps[0], t.v_enu_mps[1]) < app.stop_speed_mps:
+                last_on = self.tick.last_on_s
+                if (t.has_position and math.hypot(t.v_enu_mps[0], t.v_enu_mps[1]) < app.stop_speed_mps
+                        and (last_on < start or self.clock.now() - last_on >= app.hover_clear_s)):
                     break
                 await self._sleep(0.02)
             self._streaming.clear()

@@ -12,7 +12,8 @@ input over the real time since the previous setpoint; the jitter, the skipped de
 the age are all in the record. The tick fills one preallocated log row (mission.flightlog.vehicle_layout);
 the observers (flight log, live status, Zenoh state, mission.observers) read it after the setpoint left.
 
-Waiting phases (HOLD_PHASES: the stream before OFFBOARD/GUIDED, the mode switch, the hover before landing):
+Waiting phases (HOLD_PHASES: the stream before OFFBOARD/GUIDED, the mode switch, the hover before landing,
+a rover's stop at the end):
 every setpoint the app streams goes through the same step and filter as tracking, with the held point
 (TickPlan.hold_ref: where the vehicle was when it began to wait, zero velocity) as the reference. A
 quadrotor holds that point under the filter. A rover cannot hold a point: the Ackermann car's (and the
@@ -57,9 +58,9 @@ from mission.tracks import ObstacleHub, VehicleObstacles, vertical_interval
 #: An obstacle closes in when its range rate is below -CLOSING_MPS (hover before landing).
 CLOSING_MPS = 0.05
 #: The phases in which a vehicle waits at a held point (TickPlan.hold_ref) under the safety filter: the setpoint
-#: stream before OFFBOARD/GUIDED, the mode switch, the quadrotor's hover before landing. The filter sees every
+#: stream before OFFBOARD/GUIDED, the mode switch, the quadrotor's hover before landing, a rover's stop. The filter sees every
 #: setpoint the app streams, not only the tracking ones: a vehicle waiting for its tracking start is protected.
-HOLD_PHASES = frozenset({"prestream", "offboard", "hover"})
+HOLD_PHASES = frozenset({"prestream", "offboard", "hover", "stop"})
 
 TEXT_STATUS, TEXT_PHASE, TEXT_SP_KIND, TEXT_MODE, TEXT_FAILSAFE, TEXT_NEAREST = range(6)
 

@@ -140,7 +140,8 @@ def test_infeasible_qp_falls_back_logs_it_and_keeps_the_loop_running(tmp_path: P
     # a vehicle that can barely accelerate and an obstacle rushing at it at 2 m/s: no input satisfies the row
     quad = vehicle("quad", "quadrotor", "px4", (0.0, 0.0), limits={"accel_max_mps2": 0.2, "v_max_mps": 1.0},
                    reference={"radius_m": 0.3, "omega_radps": 0.5})
-    obstacles = [{"name": "rush", "radius_m": 0.3, "motion": "constant_velocity", "p0_enu_m": [-12.0, 0.0],
+    # (far enough at first that the app arms: mission.sequencer waits on the ground for a body on course to it)
+    obstacles = [{"name": "rush", "radius_m": 0.3, "motion": "constant_velocity", "p0_enu_m": [-18.0, 0.0],
                   "v_enu_mps": [2.0, 0.0]}]
     cfg = mission([quad], obstacles, duration_s=8.0, log_dir=tmp_path, safety={"sensing_radius_m": 5.0})
     result, _em, _final = asyncio.run(fly_child(cfg, tmp_path / "run"))
