@@ -260,7 +260,8 @@ class VehicleTick:
         if plan.controlled and x is not None and vo is not None and not hands_off:
             step = self.step
             step.keep = self.adapter.keep_indices
-            t_ref = now - plan.t_ref0  # mission time (NaN before tracking started); the hover holds hold_ref
+            # mission time; NaN while the vehicle holds hold_ref (no reference time: its log rows are not tracking)
+            t_ref = now - plan.t_ref0 if tracking else math.nan
             out = step(x, t_ref, vo.obstacles, dt_s=elapsed, tel_age_s=pos_age,
                        ref=None if tracking else plan.hold_ref)
             res = out.safety
