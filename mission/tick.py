@@ -260,8 +260,7 @@ class VehicleTick:
         if plan.controlled and x is not None and vo is not None and not hands_off:
             step = self.step
             step.keep = self.adapter.keep_indices
-            # mission time; NaN while the vehicle holds hold_ref (no reference time: its log rows are not tracking)
-            t_ref = now - plan.t_ref0 if tracking else math.nan
+            t_ref = now - plan.t_ref0  # mission time (NaN before tracking started); a held phase holds hold_ref
             out = step(x, t_ref, vo.obstacles, dt_s=elapsed, tel_age_s=pos_age,
                        ref=None if tracking else plan.hold_ref)
             res = out.safety
@@ -285,6 +284,11 @@ class VehicleTick:
                 step.applied(res.u)
             else:
                 sp = self._brake(tel)
+            if rests:  # logged as the brake row it is (the step ran for the filter's state, its input is not sent)
+                a, b = self._ix_ctrl
+                vals[a:b] = np.nan
+                texts[TEXT_STATUS] = ""
+                res = None
         else:
             sp = self._brake(tel if tel.has_position else None)
         rec.tracking = tracking and res is not None
