@@ -8,6 +8,10 @@ pointed at the child's mocap, and the fault-injection channel (sitl.control, JSO
 TCP) with the emulator's ground truth (``status``: positions, velocities, modes, setpoint kinds,
 counters, physics time).
 
+Before the child starts, this process compiles (first run on a machine) or loads the control kernels of the
+vehicles it will fly (:func:`warm_control_kernels`): the scripted obstacles move on the child's clock from
+its start, so a compile after it would only delay the vehicles against them.
+
 The child is ended by its PID whatever happens here: a ``stop`` command, then SIGTERM, then SIGKILL of
 its process group (the mocap grandchild is in it). Its own session keeps a terminal's Ctrl-C away
 from it (the app lands the vehicles on the first Ctrl-C: the emulator must still be there), and it
@@ -42,6 +46,21 @@ STOP_GRACE_S = 5.0
 #: Scheduling priority (nice) of the child when the caller may raise it (root, CAP_SYS_NICE): the emulator stands
 #: for the vehicles' own computers and the physical world, which load beside the app does not slow down.
 EMULATOR_NICE = -10
+
+
+def warm_control_kernels(vehicles: Any, control_rate_hz: float) -> float:
+    """Build each vehicle's control step once (control.step.ControlStep: its filter runs every compiled kernel it
+    uses, control.safety.SafetyFilter._warm_up), so that the first process on a machine compiles them (numba,
+    tens of seconds, cached on disk) before the emulator and its scripted obstacles start, not while they
+    already move: the vehicles' tracking then starts as soon after the emulator's start on a first run as on
+    any later one. Later processes load the cache (about a second). Returns the seconds it took."""
+    from control.step import ControlStep
+
+    t0 = time.perf_counter()
+    for v in vehicles:
+        ControlStep(v.make_model(), v.make_reference(), v.smc_params(), v.safety_params(control_rate_hz),
+                    v.vehicle_limits(), v.radius_m, geofence=v.make_geofence())
+    return time.perf_counter() - t0
 
 
 class EmulatorProcessError(RuntimeError):
@@ -251,6 +270,8 @@ async def emulator_process(
         raise ValueError(f"{cfg.source}: the emulator process signs every vehicle with one key; "
                          "these vehicles have different [vehicles.signing] keys")
     key_hex = keys.pop()
+    # compile (first run) / load the control kernels before the scripted obstacles start moving (see the function)
+    await asyncio.to_thread(warm_control_kernels, chosen, cfg.run.control_rate_hz)
     # absolute: the child runs in wd, so a relative run directory (the demo's runs/...) would resolve twice
     wd = (Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="coneguard-sitl-"))).resolve()
     wd.mkdir(parents=True, exist_ok=True)
