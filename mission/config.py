@@ -779,7 +779,8 @@ class AppConfig:
                                doc="quadrotor: before LAND, hold the point under the safety filter at most this long "
                                    "(0: land at once)")
     hover_clear_s: float = param(1.0, unit="s", range="(0, 60]",
-                                 doc="quadrotor: ... until no obstacle in the sensing radius has been closing in for this long")
+                                 doc="quadrotor: ... until no obstacle in the sensing radius has been closing in for "
+                                     "this long; rovers: their final stop ends once slow and clear this long")
     fleet_obstacles: bool = param(True, doc="the other vehicles of the mission are obstacles (their mocap bodies)")
     log_fsync: bool = param(False, doc="fsync the flight log every tick (power-loss safety; costs time per tick)")
     live_view: bool = param(True, doc="show the live terminal view (plain lines when stdout is not a terminal)")

@@ -109,7 +109,7 @@ async def fly(cfg: MissionConfig, run_dir: Path, *, monitor: TruthMonitor | None
 
 #: Ground-truth sampling of the child-process emulator (Hz): its control channel's ``status``.
 TRUTH_RATE_HZ = 50.0
-TRUTH_PHASES = ("track", "offboard", "prestream", "stop", "land")
+TRUTH_PHASES = ("track", "offboard", "prestream", "hover", "stop", "land")
 
 
 class ChildTruthMonitor:
