@@ -185,6 +185,47 @@ def encode_pose_json(
     return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode("utf-8")
 
 
+_isfinite = math.isfinite
+
+
+def encode_pose_json_frame(
+    t_s: float,
+    poses: Sequence[tuple[Sequence[float], Sequence[float] | None, float | None]],
+) -> list[bytes | None]:
+    """Encode many poses of one instant, ``(p_enu_m, q_wxyz or None, radius_m or None)`` each: per pose
+    the bytes :func:`encode_pose_json` returns for ``(t_s, p, q, radius)``, or None where it would raise
+    (a non-finite value, a wrong shape), so one bad body does not cost the others.
+
+    Why: a mocap frame of 53 bodies at 120 Hz; ``json.dumps`` builds an encoder per call (~6 us a
+    pose) where the fixed layout of the contract needs one ``%`` format. Byte for byte the same:
+    ``json`` writes a finite float as ``float.__repr__`` (what ``%r`` writes) with these separators."""
+    t = float(t_s)
+    if not _isfinite(t):
+        return [None] * len(poses)
+    head = '{"t":%r,"p_enu_m":[' % t
+    out: list[bytes | None] = []
+    for p_in, q_in, r_in in poses:
+        try:
+            p = [float(c) for c in p_in]
+            q = None if q_in is None else [float(c) for c in q_in]
+            r = None if r_in is None else float(r_in)
+        except (TypeError, ValueError):
+            out.append(None)
+            continue
+        if (len(p) not in (2, 3) or (q is not None and len(q) != 4)
+                or not all(map(_isfinite, p)) or (q is not None and not all(map(_isfinite, q)))
+                or (r is not None and not _isfinite(r))):
+            out.append(None)
+            continue
+        text = head + ("%r,%r,%r]" % (p[0], p[1], p[2]) if len(p) == 3 else "%r,%r]" % (p[0], p[1]))
+        if q is not None:
+            text += ',"q_wxyz":[%r,%r,%r,%r]' % (q[0], q[1], q[2], q[3])
+        if r is not None:
+            text += ',"radius_m":%r' % r
+        out.append((text + "}").encode("ascii"))
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # ROS 2 CDR pose
 

@@ -49,6 +49,7 @@ from links.pose_codec import (
     decode_state_json,
     encode_pose_cdr,
     encode_pose_json,
+    encode_pose_json_frame,
     encode_track_json,
     encode_vehicle_state_json,
 )
@@ -547,6 +548,7 @@ class PosePublisher:
         self.key_prefix = key_prefix if key_prefix is not None else ("coneguard/mocap" if fmt == "json" else "mocap")
         congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
         self._pubs = _Publishers(session, express=True, congestion_control=congestion)
+        self._batched = _Publishers(session, express=False, congestion_control=congestion)  # put_frame only
         self.sent = 0
 
     def key_for(self, body: str) -> str:
@@ -572,8 +574,48 @@ class PosePublisher:
         self._pubs.put(self.key_for(body), payload)
         self.sent += 1
 
+    def encode(self, t_s: float, p_enu_m: Sequence[float], q_wxyz: Sequence[float] | None = None,
+               radius_m: float | None = None) -> bytes:
+        """The payload :meth:`publish` puts for this pose (JSON or CDR by ``fmt``)."""
+        if self.fmt == "json":
+            return encode_pose_json(t_s, p_enu_m, q_wxyz, radius_m)
+        return encode_pose_cdr(t_s, p_enu_m, q_wxyz)
+
+    def encode_frame(self, t_s: float, poses: Sequence[tuple[Sequence[float], Sequence[float] | None, float | None]]
+                     ) -> list[bytes | None]:
+        """The payloads of one frame, ``(p_enu_m, q_wxyz, radius_m)`` per body at ``t_s``: each what
+        :meth:`encode` returns, or None where it raises (a non-finite value)."""
+        if self.fmt == "json":
+            return encode_pose_json_frame(t_s, poses)
+        out: list[bytes | None] = []
+        for p, q, _r in poses:
+            try:
+                out.append(encode_pose_cdr(t_s, p, q))
+            except ValueError:
+                out.append(None)
+        return out
+
+    def put_frame(self, frame: Sequence[tuple[str, bytes]]) -> None:
+        """Put one mocap frame, ``(body, payload)`` per body, as one Zenoh batch: same keys, payloads and
+        congestion control as :meth:`put_raw`, but every sample except the last is queued unflushed
+        (``express=False``) and the last goes ``express``, which sends the batch at once with it.
+
+        Why: an express put takes a transmit batch of its own, and a link holds two per priority; a burst
+        of one express put per body (53 bodies every 8.3 ms) waits for the transmit thread to free one,
+        up to Zenoh's ``wait_before_drop`` (1 ms), then drops the sample (Drop) with no error to the
+        caller. Measured: 34-47 us of CPU per put and 91-94 % of the samples delivered; as one batch,
+        8-9 us per put and every sample, the last one no later than an express put would be."""
+        if not frame:
+            return
+        last = len(frame) - 1
+        for body, payload in frame[:last]:
+            self._batched.put(self.key_for(body), payload)
+        self._pubs.put(self.key_for(frame[last][0]), frame[last][1])
+        self.sent += len(frame)
+
     def close(self) -> None:
         self._pubs.close()
+        self._batched.close()
 
 
 class StatePublisher:

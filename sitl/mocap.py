@@ -159,6 +159,13 @@ class MocapBody:
     radius_m: float | None
 
 
+def check_unique_bodies(names: Sequence[str]) -> None:
+    """Every mocap body publishes on a key of its own: two bodies of one name would share it."""
+    dup = {n for n in names if names.count(n) > 1}
+    if dup:
+        raise ValueError(f"mocap body names must be unique, repeated: {sorted(dup)}")
+
+
 def quat_wxyz_from_euler_flu_enu(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float, float]:
     """Quaternion (w, x, y, z) of body FLU in ENU from ZYX Euler angles in that same frame pair.
 
@@ -169,6 +176,16 @@ def quat_wxyz_from_euler_flu_enu(roll_rad: float, pitch_rad: float, yaw_rad: flo
     cy, sy = math.cos(0.5 * yaw_rad), math.sin(0.5 * yaw_rad)
     return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
             cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+
+
+def quat_wxyz_from_euler_flu_enu_rows(rpy_rad: np.ndarray) -> np.ndarray:
+    """:func:`quat_wxyz_from_euler_flu_enu` of every row of an (n, 3) array of (roll, pitch, yaw): (n, 4)."""
+    h = 0.5 * np.asarray(rpy_rad, dtype=np.float64).reshape(-1, 3)
+    c, s_ = np.cos(h), np.sin(h)
+    cr, cp, cy = c[:, 0], c[:, 1], c[:, 2]
+    sr, sp, sy = s_[:, 0], s_[:, 1], s_[:, 2]
+    return np.stack((cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy), axis=1)
 
 
 def obstacle_body(ob: MocapObstacle, t_s: float) -> MocapBody:
@@ -207,8 +224,10 @@ class MocapPublisher:
         clock: monotonic clock for the tick schedule (and the sender time when no physics time exists).
 
     Attributes:
-        counters: ``ticks``, ``late_ticks`` (a tick more than one period late: skipped), ``samples``
-            (bodies x ticks), ``sent``, ``dropped`` (dropout), ``errors``, ``publish_us`` (time spent).
+        counters: ``ticks`` (frames published), ``late_ticks`` (a tick more than one period late: skipped),
+            ``stale_ticks`` (skipped: the sender time had not advanced since the last frame, so every sample
+            would repeat its stamp), ``samples`` (bodies x ticks), ``sent``, ``dropped`` (dropout), ``errors``,
+            ``publish_us`` (time spent).
         started: set once the session is open and the first tick went out.
     """
 
@@ -226,10 +245,7 @@ class MocapPublisher:
         self.obstacles = tuple(obstacles)
         self._vehicles = tuple(vehicles)
         self._vehicle_radii = dict(vehicle_radii or {})
-        names = [o.name for o in self.obstacles] + [v[0] for v in self._vehicles]
-        dup = {n for n in names if names.count(n) > 1}
-        if dup:
-            raise ValueError(f"mocap body names must be unique, repeated: {sorted(dup)}")
+        check_unique_bodies([o.name for o in self.obstacles] + [v[0] for v in self._vehicles])
         self._session = session
         self._own_session = session is None
         self._clock = clock
@@ -254,6 +270,11 @@ class MocapPublisher:
                     out.append(vehicle_body(name, ev.sim, self._vehicle_radii.get(name)))
         return out
 
+    def frame(self, t_s: float) -> tuple[list[str], list[tuple[Sequence[float], Sequence[float] | None, float | None]]]:
+        """The names and truth poses ``(p_enu_m, q_wxyz, radius_m)`` of every body at t_s, in :meth:`bodies` order."""
+        bodies = self.bodies(t_s)
+        return [b.name for b in bodies], [(b.p_enu_m, b.q_wxyz, b.radius_m) for b in bodies]
+
     def sender_time_s(self) -> float:
         """Physics time of the emulator (or of the first standalone vehicle), else time since start."""
         em = self._emulator
@@ -277,25 +298,39 @@ class MocapPublisher:
         t0 = time.perf_counter()
         t = self.sender_time_s() if t_s is None else t_s
         s = self.settings
-        sent = 0
-        self.counters["ticks"] += 1
-        for b in self.bodies(t):
-            self.counters["samples"] += 1
-            if s.dropout > 0.0 and self._rng.random() < s.dropout:
-                self.counters["dropped"] += 1
-                continue
-            p = b.p_enu_m
-            if s.noise_std_m > 0.0:
-                n = self._rng.normal(0.0, s.noise_std_m, 3)
-                p = (p[0] + n[0], p[1] + n[1], p[2] + n[2])
-            try:
-                self._publisher.publish(b.name, t, p, b.q_wxyz, b.radius_m)
-            except Exception:  # noqa: BLE001 - one bad body (NaN from a diverged sim) must not stop the mocap
-                self.counters["errors"] += 1
-                continue
-            sent += 1
-        self.counters["sent"] += sent
-        self.counters["publish_us"] += int((time.perf_counter() - t0) * 1e6)
+        c = self.counters
+        if t_s is None and self.last_t_s is not None and not t > self.last_t_s:
+            # the physics has not stepped since the last frame: a client's obstacle gate would drop the repeated
+            # stamp as a duplicate, so no frame (counted) rather than one no client can use
+            c["stale_ticks"] += 1
+            return 0
+        names, poses = self.frame(t)
+        n = len(names)
+        c["ticks"] += 1
+        c["samples"] += n
+        # dropout, then noise: one draw per frame for every body (the statistics of a draw per body)
+        keep = self._rng.random(n) >= s.dropout if s.dropout > 0.0 else None
+        if s.noise_std_m > 0.0:
+            noise = self._rng.normal(0.0, s.noise_std_m, (n, 3)).tolist()
+            poses = [((p[0] + e[0], p[1] + e[1], p[2] + e[2]), q, r) for (p, q, r), e in zip(poses, noise)]
+        if keep is not None:
+            c["dropped"] += n - int(np.count_nonzero(keep))
+            names = [b for b, k in zip(names, keep) if k]
+            poses = [x for x, k in zip(poses, keep) if k]
+        frame: list[tuple[str, bytes]] = []
+        for name, payload in zip(names, self._publisher.encode_frame(t, poses)):
+            if payload is None:  # a non-finite pose (a diverged sim): counted, the other bodies go out
+                c["errors"] += 1
+            else:
+                frame.append((name, payload))
+        try:
+            self._publisher.put_frame(frame)  # the frame as one batch (links.zenoh_feed.PosePublisher.put_frame)
+            sent = len(frame)
+        except Exception:  # noqa: BLE001 - a put refused (session closing): counted, the next tick tries again
+            c["errors"] += len(frame)
+            sent = 0
+        c["sent"] += sent
+        c["publish_us"] += int((time.perf_counter() - t0) * 1e6)
         self.last_t_s = t
         return sent
 
@@ -325,6 +360,9 @@ class MocapPublisher:
         prefix = self.settings.key_prefix or ("coneguard/mocap" if self.settings.fmt == "json" else "mocap")
         return f"{prefix}/{body}/pose"
 
+    def _count_late(self, missed: int) -> None:
+        self.counters["late_ticks"] += missed
+
     async def run(self, emulator: Any = None, duration_s: float | None = None) -> None:
         """Publish at ``rate_hz`` until cancelled (or for ``duration_s``). As an Emulator extra the
         emulator is passed in and its vehicles are published too."""
@@ -345,7 +383,7 @@ class MocapPublisher:
                 if now > deadline + period:
                     # the loop was blocked: skip the missed ticks rather than burst them out
                     missed = int((now - deadline) / period)
-                    self.counters["late_ticks"] += missed
+                    self._count_late(missed)
                     k += missed
                     deadline = start + k * period
                 await asyncio.sleep(max(0.0, deadline - now))

@@ -1,21 +1,27 @@
 """The emulator's mocap in a process of its own: the same publisher, off the physics loop's GIL.
 
-Publishing every body at 120 Hz costs the publishing thread ~50 µs of Python per sample (JSON
-encoding, the Zenoh put): 53 bodies take a third of a core, on the thread that also runs the
+Publishing every body at 120 Hz costs the publishing thread ~10-20 µs per sample (JSON encoding, the
+Zenoh put of a frame batch): 53 bodies take a tenth of a core or more, on the thread that also runs the
 physics and the MAVLink telemetry. `MocapProcess` is an Emulator extra (``async def run(self,
-emulator)``) that starts a child process running :class:`sitl.mocap.MocapPublisher` unchanged,
-and feeds it the vehicles' poses through shared memory:
+emulator)``) that starts a child process running :class:`sitl.mocap.MocapPublisher` (its frame read
+from shared memory), and feeds it the vehicles' poses:
 
-- the parent writes, at twice the mocap rate, the physics time and each vehicle's truth pose
-  (position, roll, pitch, yaw: what ``sitl.mocap.vehicle_body`` reads) into a float64 block,
-  guarded by a sequence counter (odd while writing), a few µs per vehicle;
-- the child reads a consistent snapshot before each tick (retrying while the counter is odd or
-  changed) and publishes the obstacles at that physics time and the vehicles at their poses.
+- the parent writes, on an absolute schedule at twice the mocap rate and whenever the physics has
+  stepped since its last write, the physics time and each vehicle's truth pose (position, roll, pitch,
+  yaw: what ``sitl.mocap.vehicle_body`` reads) into a float64 block, guarded by a sequence counter (odd
+  while writing), ~2.5 µs per vehicle;
+- the child reads a consistent snapshot at each frame (retrying while the counter is odd or changed) and
+  publishes the obstacles at that physics time and the vehicles at their poses.
 
-So the poses lag the physics by at most half a mocap period plus the copy (~4 ms at 120 Hz); the
-obstacles are computed in the child from their scripted motions at the same physics time.
-``started`` is set once the child's Zenoh session is open and its first sample went out; ``settings.listen``
-then names the endpoints the child bound (a port 0 in them is the free port the child chose and holds).
+Every frame carries a newer physics time than the one before: a client's obstacle gate drops a
+repeated stamp as a duplicate, so a frame whose snapshot has not advanced (the emulator's loop was
+late writing it, or the physics stalled) waits up to half a period for the next snapshot and is
+skipped if none comes (``stale_ticks``), never published twice. So the poses lag the physics by at most
+half a mocap period plus the copy (~4 ms at 120 Hz); the obstacles are computed in the child from their
+scripted motions at the same physics time. ``started`` is set once the child's Zenoh session is open and
+its first sample went out; ``settings.listen`` then names the endpoints the child bound (a port 0 in them
+is the free port the child chose and holds). :meth:`MocapProcess.publisher_counters` reads the child's
+own counters (frames published, late and stale ones, samples) and its CPU time while it runs.
 """
 
 from __future__ import annotations
@@ -24,41 +30,48 @@ import asyncio
 import dataclasses
 import math
 import multiprocessing as mp
+import os
 import time
 from multiprocessing import shared_memory
 from typing import Any, Sequence
 
 import numpy as np
 
-from sitl.mocap import MocapObstacle, MocapPublisher, MocapSettings, emulator_vehicle_name
+from sitl.mocap import (
+    MocapObstacle,
+    MocapPublisher,
+    MocapSettings,
+    check_unique_bodies,
+    emulator_vehicle_name,
+    obstacle_body,
+    quat_wxyz_from_euler_flu_enu_rows,
+)
 
 _FIELDS = 6  # x, y, z, roll, pitch, yaw (ENU / FLU)
 _HEADER = 2  # sequence counter, physics time
-
-
-class _PoseView:
-    """One vehicle as MocapPublisher sees it (p_enu_m, roll/pitch/yaw, t_s), from the snapshot."""
-
-    __slots__ = ("p_enu_m", "roll_rad", "pitch_rad", "yaw_enu_rad", "t_s")
-
-    def __init__(self) -> None:
-        self.p_enu_m = np.zeros(3)
-        self.roll_rad = self.pitch_rad = self.yaw_enu_rad = self.t_s = 0.0
-
-    def roll_pitch_rad(self) -> tuple[float, float]:
-        return self.roll_rad, self.pitch_rad
+# Written by the child after every frame, read by the parent (MocapProcess.publisher_counters): the publisher's
+# own account, so a bench can tell frames never published from samples lost between the two processes.
+STAT_NAMES = ("ticks", "late_ticks", "stale_ticks", "samples", "sent", "dropped", "errors", "publish_us")
+# How often a frame whose snapshot has not advanced looks again for a newer one (s).
+_FRESH_POLL_S = 0.0005
 
 
 class _SnapshotPublisher(MocapPublisher):
-    """MocapPublisher whose vehicles come from the shared-memory snapshot (refreshed per tick)."""
+    """MocapPublisher whose vehicles come from the shared-memory snapshot (read at every frame)."""
 
-    def __init__(self, block: np.ndarray, views: list[_PoseView], *args: Any, **kw: Any) -> None:
-        super().__init__(*args, **kw)
+    def __init__(self, block: np.ndarray, stats: np.ndarray, names: Sequence[str], radii: dict[str, float],
+                 settings: MocapSettings, obstacles: Sequence[MocapObstacle]) -> None:
+        super().__init__(settings, obstacles)
         self._block = block
-        self._views = views
+        self._stats = stats
+        self._names = list(names)
+        self._radii = [radii.get(n) for n in self._names]
         self._t = 0.0
+        self._p = np.zeros((len(self._names), 3))
+        self._rpy = np.zeros((len(self._names), 3))
 
-    def refresh(self) -> None:
+    def refresh(self) -> bool:
+        """Read a consistent snapshot (False: torn 100 times in a row, the previous one kept)."""
         b = self._block
         for _ in range(100):
             seq = b[0]
@@ -69,30 +82,64 @@ class _SnapshotPublisher(MocapPublisher):
             time.sleep(0)
         else:
             self.counters["torn_snapshots"] += 1
-            return
+            return False
         self._t = float(snap[1])
-        for i, v in enumerate(self._views):
-            row = snap[_HEADER + i * _FIELDS:_HEADER + (i + 1) * _FIELDS]
-            v.p_enu_m = row[0:3].copy()
-            v.roll_rad, v.pitch_rad, v.yaw_enu_rad = float(row[3]), float(row[4]), float(row[5])
-            v.t_s = self._t
+        rows = snap[_HEADER:].reshape(-1, _FIELDS)
+        self._p, self._rpy = rows[:, 0:3], rows[:, 3:6]
+        return True
+
+    def fresh_snapshot(self, wait_s: float) -> bool:
+        """Read the snapshot; True once its physics time is newer than the last frame's (waits up to wait_s)."""
+        last = self.last_t_s
+        ok = self.refresh()
+        if last is None or (ok and self._t > last):
+            return True
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            time.sleep(_FRESH_POLL_S)
+            if self._block[1] > last and self.refresh() and self._t > last:  # type: ignore[operator]
+                return True
+        return False
 
     def sender_time_s(self) -> float:
         return self._t
 
+    def frame(self, t_s: float) -> tuple[list[str], list[tuple[Any, Any, float | None]]]:
+        names = [o.name for o in self.obstacles]
+        poses: list[tuple[Any, Any, float | None]] = []
+        for o in self.obstacles:
+            b = obstacle_body(o, t_s)
+            poses.append((b.p_enu_m, b.q_wxyz, b.radius_m))
+        if self.settings.publish_vehicles and self._names:
+            q = quat_wxyz_from_euler_flu_enu_rows(self._rpy).tolist()
+            names += self._names
+            poses += zip(self._p.tolist(), q, self._radii)
+        return names, poses
+
     def publish_tick(self, t_s: float | None = None) -> int:
-        self.refresh()
-        return super().publish_tick(t_s)
+        if t_s is None:
+            self.fresh_snapshot(0.5 / self.settings.rate_hz)  # still not newer: the frame is skipped as stale
+        sent = super().publish_tick(t_s)
+        self.write_stats()
+        return sent
+
+    def write_stats(self) -> None:
+        c = self.counters
+        self._stats[:] = [c[k] for k in STAT_NAMES]
+
+    def _count_late(self, missed: int) -> None:
+        super()._count_late(missed)
+        self.write_stats()
 
 
 def _child_main(shm_name: str, names: list[str], radii: dict[str, float], settings: MocapSettings,
                 obstacles: Sequence[MocapObstacle], conn: Any) -> None:  # runs in the child process
     shm = shared_memory.SharedMemory(name=shm_name)
     try:
-        block = np.ndarray((_HEADER + _FIELDS * len(names),), np.float64, shm.buf)
-        views = [_PoseView() for _ in names]
-        pub = _SnapshotPublisher(block, views, settings, obstacles,
-                                 vehicles=[(n, v, radii.get(n)) for n, v in zip(names, views)])
+        n = _HEADER + _FIELDS * len(names)
+        block = np.ndarray((n,), np.float64, shm.buf)
+        stats = np.ndarray((len(STAT_NAMES),), np.float64, shm.buf, offset=8 * n)
+        pub = _SnapshotPublisher(block, stats, names, radii, settings, obstacles)
 
         async def main() -> None:
             task = asyncio.create_task(pub.run(None))
@@ -104,8 +151,18 @@ def _child_main(shm_name: str, names: list[str], radii: dict[str, float], settin
     except KeyboardInterrupt:
         pass
     finally:
-        del block
+        del block, stats
         shm.close()
+
+
+def _process_cpu_s(pid: int) -> float | None:
+    """CPU time (user + system, every thread) of a running process, from /proc (Linux); None elsewhere."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 class MocapProcess:
@@ -115,6 +172,8 @@ class MocapProcess:
         settings: the publisher's settings (endpoints, rate, format), as for an in-process mocap.
         started: set once the child publishes.
         counters: ``pose_writes`` (snapshots written by the parent).
+
+    :meth:`publisher_counters` reads the child publisher's own counters (``STAT_NAMES``) while it runs.
     """
 
     def __init__(self, settings: MocapSettings = MocapSettings(), obstacles: Sequence[MocapObstacle] = (), *,
@@ -126,13 +185,20 @@ class MocapProcess:
         self.started = asyncio.Event()
         self.counters: dict[str, int] = {"pose_writes": 0}
         self.process: Any = None
+        self._stats: np.ndarray | None = None
+        self._t0 = time.monotonic()
 
     async def run(self, emulator: Any) -> None:
         vehicles = list(emulator.vehicles) if (emulator is not None and self.settings.publish_vehicles) else []
         names = [emulator_vehicle_name(v) for v in vehicles]
-        shm = shared_memory.SharedMemory(create=True, size=8 * (_HEADER + _FIELDS * max(1, len(names))))
-        block = np.ndarray((_HEADER + _FIELDS * len(names),), np.float64, shm.buf)
+        check_unique_bodies([o.name for o in self.obstacles] + names)
+        n = _HEADER + _FIELDS * len(names)
+        shm = shared_memory.SharedMemory(create=True, size=8 * (n + len(STAT_NAMES)))
+        block = np.ndarray((n,), np.float64, shm.buf)
         block[:] = 0.0
+        self._stats = np.ndarray((len(STAT_NAMES),), np.float64, shm.buf, offset=8 * n)
+        self._stats[:] = 0.0
+        self._t0 = time.monotonic()
         self._write(block, vehicles, emulator)
         ctx = mp.get_context("spawn")
         parent_conn, child_conn = ctx.Pipe(duplex=False)
@@ -148,26 +214,51 @@ class MocapProcess:
             if isinstance(msg, dict) and msg.get("listen"):
                 self.settings = dataclasses.replace(self.settings, listen=tuple(msg["listen"]))
             self.started.set()
+            # absolute deadlines (a relative sleep drifts by the loop's lateness every time); a write only
+            # when the physics stepped since the last one: the child needs a newer snapshot per frame
             period = 0.5 / self.settings.rate_hz
+            next_t = time.monotonic()
+            written = getattr(emulator, "physics_steps", None)
             while True:
-                self._write(block, vehicles, emulator)
+                steps = getattr(emulator, "physics_steps", None)
+                if steps is None or steps != written:
+                    self._write(block, vehicles, emulator)
+                    written = steps
                 if not self.process.is_alive():
                     raise RuntimeError(f"the mocap process exited with {self.process.exitcode}")
-                await asyncio.sleep(period)
+                next_t += period
+                now = time.monotonic()
+                if now > next_t + period:  # the loop was blocked: carry on from now, no burst of writes
+                    next_t = now
+                await asyncio.sleep(max(0.0, next_t - now))
         finally:
             if self.process.is_alive():
                 self.process.terminate()
             await asyncio.to_thread(self.process.join, 5.0)
             if self.process.is_alive():
                 self.process.kill()
+            self._stats = None
             del block
             shm.close()
             shm.unlink()
 
+    def publisher_counters(self) -> dict[str, int]:
+        """The child publisher's counters as of its last frame (``STAT_NAMES``) and ``cpu_us``, the child
+        process's CPU time (every thread: Zenoh's too; from /proc, 10 ms resolution); empty when not running."""
+        st = self._stats
+        if st is None:
+            return {}
+        out = {k: int(v) for k, v in zip(STAT_NAMES, st.copy())}
+        cpu = _process_cpu_s(self.process.pid) if self.process is not None and self.process.pid else None
+        if cpu is not None:
+            out["cpu_us"] = int(cpu * 1e6)
+        return out
+
     def _write(self, block: np.ndarray, vehicles: list[Any], emulator: Any) -> None:
         block[0] += 1.0  # odd: a snapshot is being written
         t = getattr(emulator, "t_s", None)
-        block[1] = float(t) if isinstance(t, (int, float)) and math.isfinite(t) else 0.0
+        # no physics time (run without an emulator): seconds since start, as a standalone MocapPublisher
+        block[1] = float(t) if isinstance(t, (int, float)) and math.isfinite(t) else time.monotonic() - self._t0
         for i, ev in enumerate(vehicles):
             sim = ev.sim
             p = sim.p_enu_m
