@@ -274,21 +274,36 @@ def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in t
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         s.setblocking(False)
         socks.append(s)
-    mocap = Counter()
+    import threading
+
+    mocap: Counter[str] = Counter()
+    mocap_new: Counter[str] = Counter()
+    last_t: dict[str, float] = {}
+    lock = threading.Lock()
     counting = [False]
     session = sub = None
     if zenoh_endpoint:
-        import threading
-
         from links.zenoh_feed import open_session
 
-        lock = threading.Lock()
         session = open_session([zenoh_endpoint], [])
 
         def on_sample(sample: Any) -> None:
-            if counting[0]:
-                with lock:
-                    mocap[str(sample.key_expr).split("/")[-2]] += 1
+            # per body: every sample, and the samples with a newer stamp than the body's last one (a client's
+            # obstacle gate drops a repeated or older stamp: those count as received, not as new)
+            body = str(sample.key_expr).split("/")[-2]
+            payload = sample.payload.to_bytes()
+            try:  # the JSON contract puts "t" first: {"t":<float>,...}
+                t = float(payload[5:payload.index(b",")])
+            except ValueError:
+                t = math.nan
+            with lock:
+                newer = t > last_t.get(body, -math.inf)
+                if newer:
+                    last_t[body] = t
+                if counting[0]:
+                    mocap[body] += 1
+                    if newer:
+                        mocap_new[body] += 1
 
         sub = session.declare_subscriber("coneguard/mocap/*/pose", on_sample)
     print(json.dumps({"ports": [s.getsockname()[1] for s in socks]}), flush=True)
@@ -297,20 +312,30 @@ def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in t
         sel.register(s, selectors.EVENT_READ)
     sel.register(sys.stdin, selectors.EVENT_READ)
     counts: Counter[str] = Counter()
-    t_start = t_stop = 0.0
+    t_start = t_stop = c_start = c_stop = 0.0
     done = False
+    wait_bodies, wait_until = 0, 0.0  # "ready K": answer once samples of K bodies arrived (the route is up)
     while not done:
-        for key, _ in sel.select(1.0):
+        if wait_bodies:
+            with lock:
+                seen = len(last_t)
+            if seen >= wait_bodies or time.monotonic() > wait_until:
+                print(json.dumps({"mocap_bodies": seen}), flush=True)
+                wait_bodies = 0
+        for key, _ in sel.select(0.02 if wait_bodies else 1.0):
             if key.fileobj is sys.stdin:
                 line = sys.stdin.readline().strip()
-                if line == "start":
+                if line.startswith("ready "):
+                    wait_bodies, wait_until = max(1, int(line.split()[1])), time.monotonic() + 30.0
+                elif line == "start":
                     counts.clear()
                     mocap.clear()
+                    mocap_new.clear()
                     counting[0] = True
-                    t_start = time.monotonic()
+                    t_start, c_start = time.monotonic(), time.process_time()
                 elif line in ("stop", ""):
                     counting[0] = False
-                    t_stop = time.monotonic()
+                    t_stop, c_stop = time.monotonic(), time.process_time()
                     done = True
                 continue
             sock = key.fileobj
@@ -325,7 +350,8 @@ def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in t
     if sub is not None:
         sub.undeclare()
         session.close()
-    print(json.dumps({"window_s": t_stop - t_start, "mavlink": counts, "mocap": dict(mocap)}), flush=True)
+    print(json.dumps({"window_s": t_stop - t_start, "cpu_s": c_stop - c_start, "mavlink": counts, "mocap": dict(mocap),
+                      "mocap_new": dict(mocap_new)}), flush=True)
     return 0
 
 
@@ -366,14 +392,21 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap
                     v.sim.takeoff(2.0)
                 else:
                     v.sim.set_body_velocity_target(0.2, 0.0, 0.0, 0.3)
-            await asyncio.sleep(warmup_s)  # streams and the Zenoh route settle (a measurement window, not sync)
+            # the receiver has samples of every body: the Zenoh route is up (a connect that raced the mocap's
+            # listen is retried after 1-4 s; a window opened before would count the route's start-up as losses)
+            child.stdin.write(f"ready {len(obstacles) + n}\n".encode())
+            await child.stdin.drain()
+            seen = json.loads(await asyncio.wait_for(child.stdout.readline(), 40.0))["mocap_bodies"]
+            if seen < len(obstacles) + n:
+                raise RuntimeError(f"the receiver got samples of {seen} of {len(obstacles) + n} mocap bodies in 30 s")
+            await asyncio.sleep(warmup_s)  # streams settle (a measurement window, not sync)
             child.stdin.write(b"start\n")
             await child.stdin.drain()
-            steps0, t0, c0 = emu.physics_steps, time.monotonic(), time.process_time()
+            steps0, t0, c0, m0 = emu.physics_steps, time.monotonic(), time.process_time(), _mocap_counters(mocap)
             await asyncio.sleep(window_s)
             child.stdin.write(b"stop\n")
             await child.stdin.drain()
-            steps1, t1, c1 = emu.physics_steps, time.monotonic(), time.process_time()
+            steps1, t1, c1, m1 = emu.physics_steps, time.monotonic(), time.process_time(), _mocap_counters(mocap)
             stats = emu.stats()
         report = json.loads(await asyncio.wait_for(child.stdout.readline(), 30.0))
     finally:
@@ -394,12 +427,26 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap
             if frac < worst_fraction:
                 worst_fraction, worst_stream = frac, f"v{i}:{names[msg_id]}@{hz:g}Hz"
     bodies = [o.name for o in obstacles] + [f"v{i}" for i in range(n)]
-    mocap_min = min(report["mocap"].get(b, 0) for b in bodies) / (MOCAP_RATE_HZ * win)
+    # the verdict counts, per body, the samples a client accepts: received, with a stamp newer than the last
+    mocap_min = min(report["mocap_new"].get(b, 0) for b in bodies) / (MOCAP_RATE_HZ * win)
+    mocap_rx_min = min(report["mocap"].get(b, 0) for b in bodies) / (MOCAP_RATE_HZ * win)
+    mocap_rx_mean = sum(report["mocap"].get(b, 0) for b in bodies) / (len(bodies) * MOCAP_RATE_HZ * win)
+    pub = {k: m1.get(k, 0) - m0.get(k, 0) for k in m1}
     physics_hz = (steps1 - steps0) / (t1 - t0)
     ok = worst_fraction >= RATE_FRACTION and physics_hz >= RATE_FRACTION * PHYSICS_RATE_HZ and mocap_min >= RATE_FRACTION
     return {
         "vehicles": n, "window_s": win, "physics_rate_min_hz": physics_hz, "worst_stream": worst_stream,
         "worst_fraction": worst_fraction, "rx_msgs_per_s": total / win, "mocap_fraction_min": mocap_min,
+        "mocap_rx_fraction_min": mocap_rx_min, "mocap_rx_fraction_mean": mocap_rx_mean,
+        # the publisher's own account over the parent's window: frames it published and skipped (late), samples
+        # it handed to Zenoh, and (own process) its CPU per body-sample
+        "mocap_pub_frames_hz": pub.get("ticks", 0) / (t1 - t0),
+        "mocap_pub_late_frames": pub.get("late_ticks", 0),
+        "mocap_pub_stale_frames": pub.get("stale_ticks", 0),
+        "mocap_pub_sent_per_body_hz": pub.get("sent", 0) / (len(bodies) * (t1 - t0)),
+        "mocap_cpu_us_per_sample": (pub["cpu_us"] / max(1, pub.get("sent", 0)) if "cpu_us" in pub else float("nan")),
+        "mocap_cpu_fraction": pub.get("cpu_us", math.nan) * 1e-6 / (t1 - t0),
+        "receiver_cpu_fraction": report.get("cpu_s", math.nan) / win,
         "physics_overruns": stats["overruns"], "max_step_gap_ms": 1e3 * stats["max_step_gap_s"],
         "cpu_fraction": (c1 - c0) / (t1 - t0),
         "cpu_us_per_vehicle_step": (c1 - c0) / max(1, (steps1 - steps0) * n) * 1e6,
@@ -408,6 +455,14 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap
         "mocap_process": mocap_process,
         "ok": ok,
     }
+
+
+def _mocap_counters(mocap: Any) -> dict[str, int]:
+    """The mocap publisher's own counters: the child's (MocapProcess), or the in-loop publisher's."""
+    read = getattr(mocap, "publisher_counters", None)
+    if read is not None:
+        return read()
+    return dict(getattr(mocap, "counters", {}))
 
 
 def bench_emulator(max_n: int, window_s: float, start_n: int = 1,
@@ -570,6 +625,19 @@ def _run(args: argparse.Namespace, sim_s: float, window_s: float) -> int:
               f"{r['mocap_publish_us_per_sample']:.0f}", f"{100 * r['cpu_fraction']:.0f}",
               f"{r['cpu_us_per_vehicle_step']:.0f}", "yes" if r["ok"] else "no"] for r in rows]))
         print(f"largest fleet at >= {RATE_FRACTION:.0%} of every nominal rate: {best}")
+        print()
+        print(f"Mocap, publisher and client side ({MOCAP_RATE_HZ:.0f} Hz nominal; 'new' = a stamp newer than the body's "
+              "last, what a client's gate accepts; 'late' = frames skipped because the publisher woke a period late; "
+              "'stale' = frames skipped because the physics had not stepped since the last one)")
+        print(_table(
+            ["vehicles", "pub frames/s", "late frames", "stale frames", "pub samples/body/s", "rx % worst body", "rx % mean",
+             "new % worst body", "mocap CPU us/sample", "mocap CPU %", "receiver CPU %"],
+            [[str(r["vehicles"]), f"{r['mocap_pub_frames_hz']:.1f}", str(r["mocap_pub_late_frames"]),
+              str(r["mocap_pub_stale_frames"]),
+              f"{r['mocap_pub_sent_per_body_hz']:.1f}", f"{100 * r['mocap_rx_fraction_min']:.1f}",
+              f"{100 * r['mocap_rx_fraction_mean']:.1f}", f"{100 * r['mocap_fraction_min']:.1f}",
+              f"{r['mocap_cpu_us_per_sample']:.1f}", f"{100 * r['mocap_cpu_fraction']:.0f}",
+              f"{100 * r['receiver_cpu_fraction']:.0f}"] for r in rows]))
     if args.json:
         print(json.dumps(result, default=float))
     return 0
