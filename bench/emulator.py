@@ -444,7 +444,9 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap
         "mocap_pub_late_frames": pub.get("late_ticks", 0),
         "mocap_pub_stale_frames": pub.get("stale_ticks", 0),
         "mocap_pub_sent_per_body_hz": pub.get("sent", 0) / (len(bodies) * (t1 - t0)),
-        "mocap_cpu_us_per_sample": (pub["cpu_us"] / max(1, pub.get("sent", 0)) if "cpu_us" in pub else float("nan")),
+        # per sample the publisher handed to Zenoh; a tree that does not count them: per sample received
+        "mocap_cpu_us_per_sample": (pub["cpu_us"] / max(1, pub.get("sent") or sum(report["mocap"].values()))
+                                    if "cpu_us" in pub else float("nan")),
         "mocap_cpu_fraction": pub.get("cpu_us", math.nan) * 1e-6 / (t1 - t0),
         "receiver_cpu_fraction": report.get("cpu_s", math.nan) / win,
         "physics_overruns": stats["overruns"], "max_step_gap_ms": 1e3 * stats["max_step_gap_s"],
@@ -458,11 +460,20 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap
 
 
 def _mocap_counters(mocap: Any) -> dict[str, int]:
-    """The mocap publisher's own counters: the child's (MocapProcess), or the in-loop publisher's."""
+    """The mocap publisher's own counters: the child's (MocapProcess), or the in-loop publisher's; with a
+    child process, ``cpu_us`` its CPU time (every thread) read from /proc here, so a tree whose MocapProcess
+    reports no counters (a baseline) is measured the same way."""
     read = getattr(mocap, "publisher_counters", None)
-    if read is not None:
-        return read()
-    return dict(getattr(mocap, "counters", {}))
+    out = dict(read()) if read is not None else dict(getattr(mocap, "counters", {}))
+    proc = getattr(mocap, "process", None)
+    if proc is not None and proc.pid:
+        try:
+            with open(f"/proc/{proc.pid}/stat", "rb") as f:
+                fields = f.read().rsplit(b")", 1)[1].split()
+            out["cpu_us"] = int((int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK") * 1e6)
+        except (OSError, ValueError, IndexError):
+            pass
+    return out
 
 
 def bench_emulator(max_n: int, window_s: float, start_n: int = 1,

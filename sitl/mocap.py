@@ -15,10 +15,15 @@ Zenoh at a fixed rate (docs/zenoh.md).
   process (bind and retry: Zenoh does not report the port it chose for 0), and ``settings.listen``
   names the endpoint actually bound once :meth:`MocapPublisher.open` returns.
 
-Cost on the emulator's loop (measured on the dev machine): encode + put of one JSON pose ~14 µs,
-so 10 bodies at 120 Hz take ~1.7 % of one core, in bursts of ~0.15 ms every 8.3 ms, well inside the
-5 ms physics period. Zenoh puts use the default ``Drop`` congestion control: a slow subscriber never
-blocks the publisher. ``counters["publish_us"]`` accumulates the time spent, for the bench.
+A tick publishes one *frame*: every body's sample at one sender time, one Zenoh put per body on its
+own key, sent as one Zenoh batch (:meth:`links.zenoh_feed.PosePublisher.put_frame`): one express put
+per body overran Zenoh's two transmit batches per link and lost samples to the ``Drop`` congestion
+control at fleet scale. ``Drop`` stays: a slow subscriber never blocks the publisher. A frame whose
+sender time has not advanced since the last one (the physics did not step) is skipped and counted
+(``stale_ticks``): every sample would repeat its stamp, which a client drops as a duplicate. A tick
+woken more than a period late skips the frames it missed (``late_ticks``): the poses of their
+instants are gone, and a burst of the current one would repeat stamps. ``counters["publish_us"]``
+accumulates the time spent, for the bench (``python -m bench.emulator`` measures the cost per sample).
 
 Usable as an Emulator extra (``async def run(self, emulator)``, as ``coneguard sitl --fleet`` runs it) and
 on its own (``await MocapPublisher(...).run(None)``: the obstacles only).

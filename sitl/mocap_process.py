@@ -6,22 +6,23 @@ physics and the MAVLink telemetry. `MocapProcess` is an Emulator extra (``async 
 emulator)``) that starts a child process running :class:`sitl.mocap.MocapPublisher` (its frame read
 from shared memory), and feeds it the vehicles' poses:
 
-- the parent writes, on an absolute schedule at twice the mocap rate and whenever the physics has
-  stepped since its last write, the physics time and each vehicle's truth pose (position, roll, pitch,
-  yaw: what ``sitl.mocap.vehicle_body`` reads) into a float64 block, guarded by a sequence counter (odd
-  while writing), ~2.5 µs per vehicle;
+- the parent looks, on an absolute schedule at four times the mocap rate, whether the physics has stepped
+  since its last write, and if so writes the physics time and each vehicle's truth pose (position, roll,
+  pitch, yaw: what ``sitl.mocap.vehicle_body`` reads) into a float64 block, guarded by a sequence counter
+  (odd while writing), ~2 µs per vehicle;
 - the child reads a consistent snapshot at each frame (retrying while the counter is odd or changed) and
   publishes the obstacles at that physics time and the vehicles at their poses.
 
-Every frame carries a newer physics time than the one before: a client's obstacle gate drops a
-repeated stamp as a duplicate, so a frame whose snapshot has not advanced (the emulator's loop was
-late writing it, or the physics stalled) waits up to half a period for the next snapshot and is
-skipped if none comes (``stale_ticks``), never published twice. So the poses lag the physics by at most
-half a mocap period plus the copy (~4 ms at 120 Hz); the obstacles are computed in the child from their
-scripted motions at the same physics time. ``started`` is set once the child's Zenoh session is open and
-its first sample went out; ``settings.listen`` then names the endpoints the child bound (a port 0 in them
-is the free port the child chose and holds). :meth:`MocapProcess.publisher_counters` reads the child's
-own counters (frames published, late and stale ones, samples) and its CPU time while it runs.
+Every frame carries a newer physics time than the one before: a client's obstacle gate drops a repeated
+stamp as a duplicate. A frame whose snapshot has not advanced (the physics stepped late, or the parent's
+loop was late writing it) polls for the next snapshot for up to 0.8 of a period and goes out as soon as it
+comes; if none comes it is skipped (``stale_ticks``), never published twice. A snapshot is written at most a
+quarter of a mocap period (~2 ms at 120 Hz, plus the loop's lateness) after the physics step it holds, and
+each pose's stamp is the physics time it was true at. The obstacles are computed in the child from their scripted motions at
+the same physics time. ``started`` is set once the child's Zenoh session is open and its first sample went
+out; ``settings.listen`` then names the endpoints the child bound (a port 0 in them is the free port the
+child chose and holds). :meth:`MocapProcess.publisher_counters` reads the child's own counters (frames
+published, late and stale ones, samples) and its CPU time while it runs.
 """
 
 from __future__ import annotations
@@ -52,8 +53,13 @@ _HEADER = 2  # sequence counter, physics time
 # Written by the child after every frame, read by the parent (MocapProcess.publisher_counters): the publisher's
 # own account, so a bench can tell frames never published from samples lost between the two processes.
 STAT_NAMES = ("ticks", "late_ticks", "stale_ticks", "samples", "sent", "dropped", "errors", "publish_us")
-# How often a frame whose snapshot has not advanced looks again for a newer one (s).
+# A frame whose snapshot has not advanced looks again every _FRESH_POLL_S for a newer one, for up to this
+# share of a period: the physics steps late now and then and catches up, so a frame waits for the step rather
+# than be skipped (the sample leaves as soon as the step is written: no added latency); then it is stale.
 _FRESH_POLL_S = 0.0005
+_FRESH_WAIT_PERIODS = 0.8
+# The parent looks for a new physics step this many times per mocap period, and writes the snapshot if so.
+_WRITER_POLLS_PER_PERIOD = 4
 
 
 class _SnapshotPublisher(MocapPublisher):
@@ -117,8 +123,8 @@ class _SnapshotPublisher(MocapPublisher):
         return names, poses
 
     def publish_tick(self, t_s: float | None = None) -> int:
-        if t_s is None:
-            self.fresh_snapshot(0.5 / self.settings.rate_hz)  # still not newer: the frame is skipped as stale
+        if t_s is None:  # still not newer after most of a period: the frame is skipped as stale
+            self.fresh_snapshot(_FRESH_WAIT_PERIODS / self.settings.rate_hz)
         sent = super().publish_tick(t_s)
         self.write_stats()
         return sent
@@ -216,7 +222,7 @@ class MocapProcess:
             self.started.set()
             # absolute deadlines (a relative sleep drifts by the loop's lateness every time); a write only
             # when the physics stepped since the last one: the child needs a newer snapshot per frame
-            period = 0.5 / self.settings.rate_hz
+            period = 1.0 / (_WRITER_POLLS_PER_PERIOD * self.settings.rate_hz)
             next_t = time.monotonic()
             written = getattr(emulator, "physics_steps", None)
             while True:
@@ -259,11 +265,14 @@ class MocapProcess:
         t = getattr(emulator, "t_s", None)
         # no physics time (run without an emulator): seconds since start, as a standalone MocapPublisher
         block[1] = float(t) if isinstance(t, (int, float)) and math.isfinite(t) else time.monotonic() - self._t0
-        for i, ev in enumerate(vehicles):
+        rows: list[float] = []  # one copy into the block: a slice assignment per vehicle costs more than its reads
+        for ev in vehicles:
             sim = ev.sim
             p = sim.p_enu_m
             roll, pitch = sim.roll_pitch_rad() if hasattr(sim, "roll_pitch_rad") else (sim.roll_rad, sim.pitch_rad)
-            j = _HEADER + i * _FIELDS
-            block[j:j + _FIELDS] = (p[0], p[1], p[2], roll, pitch, sim.yaw_enu_rad)
+            rows += p.tolist()[:3] if isinstance(p, np.ndarray) else (p[0], p[1], p[2])
+            rows += (roll, pitch, sim.yaw_enu_rad)
+        if rows:
+            block[_HEADER:] = rows
         block[0] += 1.0  # even: consistent
         self.counters["pose_writes"] += 1
