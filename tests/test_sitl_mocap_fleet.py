@@ -179,7 +179,8 @@ def test_mocap_process_publishes_every_body_of_a_50_vehicle_fleet_with_a_new_sta
                 await asyncio.sleep(0.1)
                 c0 = mocap.publisher_counters()
                 t0 = max(t for _b, t in sink.snapshot())
-                await asyncio.sleep(1.5)
+                # a window of frames, not of wall time: on a starved machine the physics (and so the frames) slows
+                await until(lambda: mocap.publisher_counters()["ticks"] >= c0["ticks"] + 150, 30.0, "150 frames")
                 c1 = mocap.publisher_counters()
                 t1 = max(t for _b, t in sink.snapshot())
                 await until(lambda: max(t for _b, t in sink.snapshot()) > t1 + 0.02, 10.0, "frames past the window")
