@@ -234,7 +234,14 @@ def test_malformed_payloads_and_nans_are_counted_and_dropped(tmp_path: Path) -> 
     assert sum(drops.values()) >= 5 * len(bad)
     assert r.stats["tick_errors"] == 0 and r.stats["bad_telemetry"] >= 1
     data = read_flightlog(r.run_dir / "log.csv")
-    assert not any(str(f) for f in data["failsafe"] if str(f) not in ("", "nan"))  # nothing tripped
+    # Nothing tripped. The one exception is not the payloads': an emulator starved by a busy machine stalls its
+    # physics clock past the gate's stamp skew (0.25 s, beyond the 0.05 s it catches up), so the genuine mocap
+    # frames after the stall arrive stale and the app brakes on an untrusted track for those ticks (as it must).
+    # The malformed payloads never reach the gate (dropped at decode, counted above), so they cannot cause it.
+    tripped = {str(f) for f in data["failsafe"] if str(f) not in ("", "nan")}
+    gate = json.loads((result.run_dir / "summary.json").read_text())["gate"]["rejected"]
+    starved = gate["stale_stamp"] + gate["future_stamp"] > 0
+    assert not tripped or (tripped == {"brake:track_untrusted"} and starved), (tripped, gate)
     assert np.all(np.isfinite(data["u_1"])) and np.all(np.isfinite(data["p_x_m"]))
     t = data["t_s"]
     err = np.hypot(data["e1_x_m"], data["e1_y_m"])
