@@ -114,6 +114,7 @@ class FilterQP:
         self._qp = self._new_qp()
         self._lv = LeastViolation(prm.violation_weight, max_iter=prm.qp_max_iter, max_iter_in=prm.qp_max_iter_in)
         self._row_index: list[int] = []
+        self._pending: tuple[TickRows, tuple[float, float], tuple[float, float, float, float]] | None = None
         self.reset()
 
     @property
@@ -160,6 +161,7 @@ class FilterQP:
         self._initialized = True
 
     def _proxsuite(self, cold: bool) -> tuple[object, list[float], int, int]:
+        self._write_pending()
         qp = self._qp
         if cold or not self._initialized:
             qp.settings.initial_guess = _COLD
@@ -183,7 +185,20 @@ class FilterQP:
 
     # ------------------------------------------------------------------ this tick's data
     def load(self, rows: TickRows, u_nom: tuple[float, float], box: tuple[float, float, float, float]) -> None:
-        """Write g, the hard and soft rows and the box of this tick."""
+        """This tick's g, hard and soft rows and box. Written into ProxSuite's buffers only when something reads
+        them (a ProxSuite solve, :meth:`qp_data`): most ticks are answered without ProxSuite (the nominal is the
+        optimum, or the closed form), and a skipped write leaves the buffers as the last written tick left them,
+        which is what the next write's bookkeeping (rows to clear) starts from."""
+        self._pending = (rows, u_nom, box)
+
+    def _write_pending(self) -> None:
+        if self._pending is not None:
+            rows, u_nom, box = self._pending
+            self._pending = None
+            self._write(rows, u_nom, box)
+
+    def _write(self, rows: TickRows, u_nom: tuple[float, float], box: tuple[float, float, float, float]) -> None:
+        """Write g, the hard and soft rows and the box of this tick into the buffers."""
         tight = self.params.row_tighten
         k = len(rows.obstacle)
         self._grow(k)
@@ -219,6 +234,7 @@ class FilterQP:
         l_box <= z <= u_box. Rows: max_obstacles obstacle rows (the k on first, the others 0 z >= -inf), one
         per geofence slot, then the soft rows; hard rows are tightened by row_tighten. H, g and the boxes are
         read-only views of the buffers, C, l, u fresh arrays."""
+        self._write_pending()
         mo, cap, rest = self.max_obstacles, self._cap, self.n_fence + self.n_soft
         C = np.zeros((mo + rest, self.n))
         l = np.full(mo + rest, -np.inf)
@@ -253,6 +269,7 @@ class FilterQP:
         iters = outer = 0
         retried = False
         status = "solved"
+        self._write_pending()  # may grow the buffers (a new ProxSuite object, which needs a cold start)
         first_cold = self._needs_cold
         for attempt in range(1 if first_cold else 2):
             cold = first_cold or attempt == 1

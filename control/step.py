@@ -26,6 +26,7 @@ Pure: no clock, no I/O. ``timer`` (e.g. ``time.perf_counter``), when given, is o
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple, Sequence
 
@@ -94,6 +95,9 @@ FIXED_COLUMNS: tuple[str, ...] = (
     "fence_clearance_m",          # signed distance of the robot disk to the geofence (+inf: no fence)
 )
 _IX = {name: i for i, name in enumerate(FIXED_COLUMNS)}
+#: the fixed columns written in one call (struct.pack_into into the record's memory: a tuple of floats into a
+#: numpy slice converts element by element at several times the cost)
+_PACK_FIXED = struct.Struct(f"={len(FIXED_COLUMNS)}d")
 
 
 def record_columns(state_names: Sequence[str], obstacle_names: Sequence[str]) -> tuple[str, ...]:
@@ -152,8 +156,9 @@ class ControlStep:
         n = len(self.columns)
         if record is None:
             record = np.full(n, np.nan)
-        elif record.shape != (n,) or record.dtype != np.float64:
-            raise ValueError(f"record buffer must be float64 of shape ({n},), got {record.dtype} {record.shape}")
+        elif record.shape != (n,) or record.dtype != np.float64 or not record.flags.c_contiguous:
+            raise ValueError(f"record buffer must be contiguous float64 of shape ({n},), got {record.dtype} "
+                             f"{record.shape}{'' if record.flags.c_contiguous else ' (strided)'}")
         self.record = record
         self.status = ""
         self.timer = timer
@@ -215,8 +220,10 @@ class ControlStep:
         t1 = timer() if timer is not None else math.nan
         res = self.safety.filter(x, out.u, obstacles) if self.filtered else self._unfiltered(out.u, obstacles)
         t2 = timer() if timer is not None else math.nan
-        self._encounter = bool(res.active_obstacles.any()) if res.active_obstacles.size else False
-        self._write(t_ref, x, xc, ref, out, res, dt_s, tel_age_s, pred, (t2 - t1) * 1e6, (t2 - t0) * 1e6, tau)
+        act = res.active_obstacles
+        self._encounter = encounter = act.size > 0 and np.count_nonzero(act) > 0
+        self._write(t_ref, x, xc, ref, out, res, dt_s, tel_age_s, pred, (t2 - t1) * 1e6, (t2 - t0) * 1e6, tau,
+                    encounter)
         self.status = res.status
         return StepOutput(res.u, out, res, ref, x)
 
@@ -233,41 +240,52 @@ class ControlStep:
 
     # ------------------------------------------------------------------------------------------
     def _write(self, t_ref: float, x: Array, xc: Array, ref: RefSample, out: SMCOutput, res: SafetyResult,
-               dt_s: float, age_s: float, pred_s: float, qp_us: float, step_us: float, tau: float) -> None:
+               dt_s: float, age_s: float, pred_s: float, qp_us: float, step_us: float, tau: float,
+               encounter: bool) -> None:
         r = self.record
         rp, rv = ref.p, ref.v
-        e1 = out.e1.tolist()
-        e2 = out.e2.tolist()
-        S = out.S.tolist()
-        us = out.u.tolist()
-        uu = res.u.tolist()
-        px, py = float(rp[0]) - e1[0], float(rp[1]) - e1[1]
+        rp0, rp1 = float(rp[0]), float(rp[1])
+        rv0, rv1 = float(rv[0]), float(rv[1])
+        e10, e11 = out.e1.tolist()
+        e20, e21 = out.e2.tolist()
+        S0, S1 = out.S.tolist()
+        us0, us1 = out.u.tolist()
+        uu0, uu1 = res.u.tolist()
+        px, py = rp0 - e10, rp1 - e11
         if xc is x:  # the SMC saw the state itself: upsilon = p_ref_dot - e2
-            vx, vy = float(rv[0]) - e2[0], float(rv[1]) - e2[1]
+            vx, vy = rv0 - e20, rv1 - e21
         else:  # the speed was floored for the SMC: the state's own velocity
             vx, vy = self.model.velocity(x).tolist()
         slack = res.slack
-        active = bool(res.active_obstacles.any()) if res.active_obstacles.size else False
-        r[0:34] = (t_ref, px, py, vx, vy, rp[0], rp[1], rv[0], rv[1], e1[0], e1[1], e2[0], e2[1], S[0], S[1],
-                   us[0], us[1], uu[0], uu[1], 1.0 if res.ok else 0.0, 1.0 if res.fallback else 0.0, res.min_h,
-                   float(np.count_nonzero(res.active_rows)), float(res.iterations), res.correction,
-                   float(slack.max()) if slack.size else 0.0,
-                   1.0 if (active or res.correction > CORRECTION_TOL) else 0.0,
-                   self.lambda_, self.robot_radius_m, dt_s, age_s, pred_s, qp_us, step_us)
         rj = self.rejoin
-        r[34:38] = (tau, rj.offset_s if math.isfinite(tau) else math.nan, float(rj.state), res.fence_clearance_m)
+        timed = math.isfinite(tau)
+        _PACK_FIXED.pack_into(
+            r.data, 0, t_ref, px, py, vx, vy, rp0, rp1, rv0, rv1, e10, e11, e20, e21, S0, S1, us0, us1, uu0, uu1,
+            1.0 if res.ok else 0.0, 1.0 if res.fallback else 0.0, res.min_h,
+            float(np.count_nonzero(res.active_rows)), float(res.iterations), res.correction,
+            float(slack.max()) if slack.size else 0.0,
+            1.0 if (encounter or res.correction > CORRECTION_TOL) else 0.0,
+            self.lambda_, self.robot_radius_m, dt_s, age_s, pred_s, qp_us, step_us,
+            tau, rj.offset_s if timed else math.nan, float(rj.state), res.fence_clearance_m)
         s0 = self._state0
         r[s0:s0 + self._n_state] = x
         m = len(self.obstacle_names)
         if m:
-            o = r[self._obs0:self._obs0 + 3 * m].reshape(m, 3)
-            n_h = min(len(res.h), m)
+            o0, o1 = self._obs0, self._obs0 + 3 * m
+            h, on, rec = res.h, res.active_obstacles, res.recovering
+            if len(h) == m and len(on) == m and np.size(rec) == m:  # the usual case: one entry per row
+                r[o0:o1:3] = h
+                r[o0 + 1:o1:3] = on
+                r[o0 + 2:o1:3] = rec
+                return
+            o = r[o0:o1].reshape(m, 3)
+            n_h = min(len(h), m)
             o[:, 0] = np.nan
-            o[:n_h, 0] = res.h[:n_h]
+            o[:n_h, 0] = h[:n_h]
             o[:, 1] = 0.0
-            n_on = min(len(res.active_obstacles), m)
-            o[:n_on, 1] = res.active_obstacles[:n_on]
+            n_on = min(len(on), m)
+            o[:n_on, 1] = on[:n_on]
             o[:, 2] = 0.0
-            n_rec = min(np.size(res.recovering), m)
+            n_rec = min(np.size(rec), m)
             if n_rec:
-                o[:n_rec, 2] = res.recovering[:n_rec]
+                o[:n_rec, 2] = rec[:n_rec]
