@@ -79,7 +79,7 @@ class CircleRef:
 
     def __call__(self, t_s: float | ArrayLike) -> RefSample:
         w, r = self.omega_radps, self.radius_m
-        if np.ndim(t_s) == 0:  # per-tick path: plain floats (numpy's per-call cost would dominate)
+        if type(t_s) is float or np.ndim(t_s) == 0:  # per-tick path: plain floats (numpy's per-call cost would dominate)
             th = w * float(t_s) + self.phase_rad  # type: ignore[arg-type]
             c, s = math.cos(th), math.sin(th)
             cx, cy = float(self.center[0]), float(self.center[1])
@@ -304,7 +304,7 @@ class SplineRef:
                          np.array([d2[0] * u_dot**2 + d1[0] * u_ddot, d2[1] * u_dot**2 + d1[1] * u_ddot]))
 
     def __call__(self, t_s: float | ArrayLike) -> RefSample:
-        if np.ndim(t_s) == 0:
+        if type(t_s) is float or np.ndim(t_s) == 0:
             return self._scalar(float(t_s))  # type: ignore[arg-type]
         t = np.asarray(t_s, float)
         shape = t.shape

@@ -263,7 +263,7 @@ class ControlStep:
             r.data, 0, t_ref, px, py, vx, vy, rp0, rp1, rv0, rv1, e10, e11, e20, e21, S0, S1, us0, us1, uu0, uu1,
             1.0 if res.ok else 0.0, 1.0 if res.fallback else 0.0, res.min_h,
             float(np.count_nonzero(res.active_rows)), float(res.iterations), res.correction,
-            float(slack.max()) if slack.size else 0.0,
+            max(slack.tolist(), default=0.0),
             1.0 if (encounter or res.correction > CORRECTION_TOL) else 0.0,
             self.lambda_, self.robot_radius_m, dt_s, age_s, pred_s, qp_us, step_us,
             tau, rj.offset_s if timed else math.nan, float(rj.state), res.fence_clearance_m)

@@ -77,6 +77,10 @@ class FailsafeStatus:
         return f"{self.action}:{'+'.join(sorted(self.conditions))}" if self.conditions else self.action
 
 
+#: the verdict of a tick with nothing active (immutable: one instance serves every tick)
+_TRACKING = FailsafeStatus("track", frozenset(), math.nan)
+
+
 @dataclass
 class FailsafeMonitor:
     """Evaluates the watchdogs each tick (pure apart from its own small memory)."""
@@ -101,6 +105,12 @@ class FailsafeMonitor:
         """One tick. ``track_ages_s``: local ages of the tracks that matter (last seen inside the sensing radius);
         ``untrusted_tracks``: those of them whose samples fail the plausibility gate."""
         p = self.params
+        if (not self._since and not self._latched and not qp_fallback and not untrusted_tracks
+                and heartbeat_age_s <= p.link_timeout_s and position_age_s <= p.telemetry_timeout_s
+                and (not track_ages_s or all(age <= p.track_max_age_s for age in track_ages_s.values()))):
+            # the usual tick: nothing was or is active (the full path below would return exactly this)
+            self._fallback_since = math.nan
+            return _TRACKING
         active: set[str] = set()
         if not heartbeat_age_s <= p.link_timeout_s:  # NaN / inf count as lost
             active.add(LINK_LOST)
@@ -136,7 +146,7 @@ class FailsafeMonitor:
             return FailsafeStatus("abort", frozenset(active), math.nan, True,
                                   f"{self._latched} cleared but resume_after_link_loss is false")
         if not active:
-            return FailsafeStatus("track", frozenset(), math.nan)
+            return _TRACKING
         since = min(self._since[c] for c in active)
         action: Action = "brake"
         for c in (LINK_LOST, TELEMETRY_STALE):

@@ -275,7 +275,8 @@ class VehicleTick:
             # A rover waiting at its held point stays at rest (brake setpoints, the autopilot holds it) until an
             # obstacle closes in or a row is on; then the filtered input moves it (module doc: waiting phases).
             rests = not tracking and self._rover and not closing and not bool(res.active_obstacles.any())
-            if fs.action == "track" and np.all(np.isfinite(res.u)) and not rests:
+            u0, u1 = res.u.tolist()
+            if fs.action == "track" and math.isfinite(u0) and math.isfinite(u1) and not rests:
                 if self._was_braking:
                     self.adapter.reset(tel)  # resume from where the vehicle really is
                     self._was_braking = False
