@@ -3,9 +3,9 @@
 Layout (one job each):
 
 * :mod:`mission.sequencer` — :class:`VehicleRunner`: one vehicle's phase sequencer (connect ... disarm,
-  failsafe actions), its control tick's bookkeeping and watchdog;
-* :mod:`mission.scheduler` — the one control loop of every vehicle: their ticks as plain calls on shared,
-  staggered group deadlines (one wake-up, one feed drain, one obstacle prediction per group);
+  failsafe actions), its control loop (one deadline schedule per vehicle, the vehicles' phases staggered
+  over the period so their ticks do not compete for the loop at the same instant), its tick's bookkeeping
+  and watchdog;
 * :mod:`mission.tick` — the control tick (the control path: telemetry -> state -> control.step -> setpoint);
 * :mod:`mission.observers` — what reads each tick's record (flight log, live status, Zenoh state);
 * here — :class:`MissionApp` (the Zenoh obstacle feed, one runner per vehicle, metrics and plots) and
