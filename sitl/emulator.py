@@ -9,8 +9,14 @@ One asyncio task steps every `SimVehicle` on a monotonic deadline schedule at ``
 MAVLink input is handled in the datagram callbacks of each vehicle's endpoint, between physics
 steps, so a flood of datagrams delays the physics by at most one datagram's handling time and
 never stalls it. When the loop falls behind (a busy machine) the schedule catches up with extra
-fixed steps for at most ``max_catchup_s`` and then re-anchors, counting an overrun: physics time
-then lags wall time by the dropped amount instead of running in bursts.
+fixed steps, yielding to the datagrams and the extras between them, for at most ``max_catchup_s``
+(default 0.5 s) and then re-anchors, counting an overrun: physics time then lags wall time by the
+dropped amount. Why 0.5 s and not less: a real vehicle's time never stops, and the emulator's mocap
+stamps its samples with physics time, so every dropped interval ages them for good. On this 2-core
+machine beside two CPU-bound processes the process is starved for up to ~0.2 s at a time; with a
+0.05 s bound physics fell 0.8 s behind wall time in 20 s, past the 0.25 s stamp skew a client's
+plausibility gate allows (its mocap tracks then turn untrusted and the app brakes), with 0.5 s it
+stayed within one physics step (5 ms). Only a longer stall (a suspended process) re-anchors.
 
 ``extras`` are objects with ``async def run(self, emulator)`` (the mocap publisher, scripted
 obstacles) started in the same task group; a failure in any task cancels the rest.
@@ -59,7 +65,7 @@ class Emulator:
     def __init__(self, specs: VehicleSpec | Sequence[VehicleSpec], *, event_log: str | Path | None = None,
                  physics_rate_hz: float = 200.0, extras: Iterable[Any] = (),
                  sim_factory: SimFactory | None = None, clock: Callable[[], float] = time.monotonic,
-                 max_catchup_s: float = 0.05) -> None:
+                 max_catchup_s: float = 0.5) -> None:
         spec_list = [specs] if isinstance(specs, VehicleSpec) else list(specs)
         if not spec_list:
             raise ValueError("Emulator needs at least one VehicleSpec")
