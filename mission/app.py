@@ -309,7 +309,8 @@ def write_vehicle_outputs(r: VehicleResult, cfg: MissionConfig, *, plots: bool =
         interruptions.append(f"held in the autopilot's hold mode by a watchdog ({', '.join(conds) or 'failsafe'}), "
                              "then tracking resumed")
     r.verdict, r.verdict_reasons = decide(metrics, max_tracking_error_m=params.max_tracking_error_m, error=error,
-                                          interruptions=interruptions, stopped=r.stopped, finished=r.finished)
+                                          interruptions=interruptions, stopped=r.stopped, finished=r.finished,
+                                          max_late_tick_fraction=params.max_late_tick_fraction)
     r.completed = r.verdict == "completed"
     metrics["verdict"], metrics["verdict_reasons"] = r.verdict, r.verdict_reasons
     metrics["completed"] = r.completed

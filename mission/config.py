@@ -850,6 +850,10 @@ class MetricsConfig:
     takeover_window_s: float = param(_METRICS['takeover_window_s'], unit="s", range="[0, 3600]",
                                      doc="rmse_quiet_m: ticks up to this long before an autopilot takeover was seen "
                                          "are left out")
+    max_late_tick_fraction: float = param(_METRICS['max_late_tick_fraction'], range="[0, 1]",
+                                          doc="verdict: more tracking ticks than this fraction late (started more "
+                                              "than half a period after their deadline) or skipped fails the "
+                                              "vehicle: the control loop did not keep its rate")
 
 
 @section(doc="Geofence (control.geofence): a keep-in region (a convex polygon or a box) and keep-out polygons, hard rows of the filter.")

@@ -75,6 +75,8 @@ class MetricsParams:
     max_tracking_error_m: the tracking bound of the verdict (mission.verdict): max_error_quiet_m above it fails.
     takeover_window_s: ticks this long before an autopilot takeover was seen are left out of the quiet window.
     encounter_max_s: an encounter leaves out at most this long from its first tick.
+    max_late_tick_fraction: the timing bound of the verdict: more late or skipped tracking ticks than this
+      fraction (loop_timing: a tick is late when it starts more than half a period after its deadline) fails it.
     Defaults: the steady state 3 s after reach (the linear surface's c = 1.5 1/s leaves exp(-4.5) ~ 1 % of the error
     at reach), encounters 3 s past the last row on (the SMC's recovery after an avoidance, with control.rejoin).
     """
@@ -84,8 +86,12 @@ class MetricsParams:
     max_tracking_error_m: float = 0.5
     takeover_window_s: float = 3.0
     encounter_max_s: float = 10.0
+    max_late_tick_fraction: float = 0.05
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.max_late_tick_fraction) and 0.0 <= self.max_late_tick_fraction <= 1.0):
+            raise ValueError("MetricsParams.max_late_tick_fraction must be within [0, 1], got "
+                             f"{self.max_late_tick_fraction!r}")
         for name in ("steady_state_after_s", "encounter_window_s", "takeover_window_s", "encounter_max_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -253,7 +259,38 @@ def metrics_from_columns(c: Mapping[str, np.ndarray], params: MetricsParams | No
         iterations=np.nan_to_num(c["qp_iterations"]).astype(np.int64),
         fence_clearance=c.get("fence_clearance_m"), schedule_offset=c.get("ref_offset_s"),
         rejoin_state=c.get("rejoin_state"), suspended=watchdog_ticks(c),
-        unscored=before_takeovers(c, takeovers_mono_s, prm.takeover_window_s), params=prm)
+        unscored=before_takeovers(c, takeovers_mono_s, prm.takeover_window_s), params=prm) | loop_timing(c)
+
+
+#: A tick is late when it starts more than this many periods after its deadline (half of one: the setpoint it
+#: sends then comes closer to the next deadline than to its own).
+LATE_TICK_PERIODS = 0.5
+
+
+def loop_timing(c: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """How well the control loop kept its rate over the logged ticks (the app's log: ``jitter_s``, ``period_s``,
+    ``skipped``; {} for a log without them).
+
+    late_ticks: ticks that started more than LATE_TICK_PERIODS periods (the median measured period) after their
+    deadline; skipped_deadlines: deadlines with no tick at all (the tick before overran a whole period);
+    late_tick_fraction: (late + skipped) / (ticks + skipped). A loop that cannot keep its rate (a machine too
+    slow or too busy for its vehicles) shows here even when the tracking error stays within its bound: the
+    filter's guarantee is per tick, and a tick that comes late leaves the vehicle on the previous input longer
+    than the safety margins were sized for."""
+    j, per = c.get("jitter_s"), c.get("period_s")
+    if j is None or per is None or not np.size(j):
+        return {}
+    j = np.asarray(j, float)
+    period = float(np.nanmedian(np.asarray(per, float))) if np.isfinite(per).any() else math.nan
+    if not (math.isfinite(period) and period > 0.0):
+        return {}
+    late = int(np.count_nonzero(j > LATE_TICK_PERIODS * period))
+    sk = c.get("skipped")
+    skipped = int(np.nansum(np.asarray(sk, float))) if sk is not None else 0
+    total = j.size + skipped
+    return {"late_ticks": late, "skipped_deadlines": skipped,
+            "late_tick_fraction": (late + skipped) / total if total else 0.0,
+            "tick_jitter_p99_s": float(np.nanpercentile(j, 99)) if np.isfinite(j).any() else None}
 
 
 def before_takeovers(c: Mapping[str, np.ndarray], takeovers_mono_s: Sequence[float], window_s: float

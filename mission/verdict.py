@@ -6,7 +6,9 @@ Verdicts (``metrics.json``: ``verdict``, ``verdict_reasons``), decided in this o
   (a tick with clearance < 0 in the tracking log, or anywhere in the flight log), a tick outside the geofence,
   the tracking error above ``max_tracking_error_m`` outside obstacle encounters (``max_error_quiet_m``,
   mission.metrics), the boundary layer never reached (unless the mission was cut short: interrupted or stopped), an error in a phase or a tick, or a watchdog that ended
-  the mission (a lost link or telemetry that did not come back in time).
+  the mission (a lost link or telemetry that did not come back in time), or a control loop that did not keep
+  its rate (more than ``max_late_tick_fraction`` of the tracking ticks late or skipped: mission.metrics
+  loop_timing; the machine is too slow or too busy for its vehicles).
 * ``interrupted``: nothing failed, but the vehicle did not fly the whole mission in the commanded mode: the
   autopilot left OFFBOARD/GUIDED or disarmed without the app asking (a pilot's mode switch, a failsafe, its
   own geofence, a kill switch: ``autopilot switched to POSCTL``, ``autopilot disarmed``, with the autopilot's
@@ -31,7 +33,8 @@ EXIT_COMPLETED, EXIT_FAILED, EXIT_NOT_FLOWN, EXIT_INTERRUPTED = 0, 1, 2, 3
 
 
 def decide(metrics: Mapping[str, Any], *, max_tracking_error_m: float, error: str = "",
-           interruptions: Sequence[str] = (), stopped: bool = False, finished: bool = True) -> tuple[Verdict, list[str]]:
+           interruptions: Sequence[str] = (), stopped: bool = False, finished: bool = True,
+           max_late_tick_fraction: float = 1.0) -> tuple[Verdict, list[str]]:
     """The verdict and its reasons for one vehicle (module docstring).
 
     ``metrics``: mission.metrics keys (plus the app's ``collisions_flight`` when present); ``error``: what failed
@@ -56,6 +59,12 @@ def decide(metrics: Mapping[str, Any], *, max_tracking_error_m: float, error: st
     if isinstance(worst, (int, float)) and worst > max_tracking_error_m:
         failed.append(f"tracking error {worst:.3f} m > max_tracking_error_m = {max_tracking_error_m:g} m "
                       "outside obstacle encounters")
+    late = metrics.get("late_tick_fraction")
+    if isinstance(late, (int, float)) and late > max_late_tick_fraction:
+        failed.append(f"control loop overloaded: {late:.1%} of the tracking ticks late or skipped "
+                      f"({metrics.get('late_ticks', 0)} late by more than half a period, "
+                      f"{metrics.get('skipped_deadlines', 0)} skipped) > max_late_tick_fraction = "
+                      f"{max_late_tick_fraction:.1%}: the machine is too slow or too busy for this mission")
     if error:
         failed.append(f"error: {error}")
     if failed:
