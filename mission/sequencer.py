@@ -53,7 +53,8 @@ from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, FlightLog, vehicl
 from mission.observers import FlightLogObserver, Observer, StatePublisherObserver, StatusObserver, VehicleStatus
 from mission.runctl import cancel_and_wait
 from mission.tick import TickPlan, TickRecord, VehicleTick, arming_threat
-from mission.timing import Clock, MonotonicClock, RunningStats, TickSchedule
+from mission.tickgroup import TickGroup, member_tick
+from mission.timing import Clock, MonotonicClock, RunningStats, Tick, TickSchedule
 from mission.tracks import BodySpec, ObstacleHub, vertical_interval
 from mission.vehicles import AdapterParams, make_adapter
 
@@ -220,6 +221,7 @@ class VehicleRunner:
         state_publisher: Any = None,
         on_tick: Callable[["VehicleRunner", TickRecord], None] | None = None,
         before_tick: Callable[[], object] | None = None,
+        tick_group: TickGroup | None = None,
     ) -> None:
         self.cfg, self.v, self.link, self.hub = cfg, vcfg, link, hub
         self.before_tick = before_tick  # e.g. drain the obstacle feed, so the tick sees every sample arrived
@@ -227,6 +229,7 @@ class VehicleRunner:
         self.stop = stop or asyncio.Event()
         self.run_dir = Path(run_dir) / vcfg.name
         self.phase_s = phase_s
+        self.tick_group = tick_group  # shared deadlines with other vehicles (mission.tickgroup); None: its own
         self.period_s = 1.0 / cfg.run.control_rate_hz
         self.rows = obstacle_rows(cfg, vcfg)
         self.adapter = make_adapter(vcfg.kind, adapter_flavour(vcfg), adapter_params(vcfg, cfg.run.control_rate_hz),
@@ -624,9 +627,14 @@ class VehicleRunner:
 
     # ------------------------------------------------------------------ control loop
     async def _control_loop(self) -> None:
-        """From the first streamed setpoint on: one tick per deadline, then its observers."""
+        """From the first streamed setpoint on: one tick per deadline, then its observers. With a tick group
+        (mission.tickgroup) the group's deadlines wake this vehicle's tick, with the other members'; without,
+        its own schedule does."""
         origin = self.clock.now()  # every runner starts at the same instant: their phases stagger the ticks
         await _wait_any(self._streaming.wait(), self._done.wait())
+        if self.tick_group is not None:
+            await self._grouped_ticks()
+            return
         period = self.period_s
         k0 = max(0, math.ceil((self.clock.now() - origin - self.phase_s) / period - 1e-9))
         schedule = TickSchedule(self.clock, self.cfg.run.control_rate_hz, t0_s=origin + k0 * period,
@@ -635,52 +643,84 @@ class VehicleRunner:
             tick = await schedule.next()
             if self._done.is_set():
                 break
-            self.counters["skipped_deadlines"] += tick.skipped
-            if not self._streaming.is_set():
-                continue
-            plan = self.plan
-            if plan.phase == "track" and not self._ref_started.is_set():
-                plan.t_ref0 = tick.deadline_s  # the reference starts on the tick grid
-                self._ref_started.set()
+            self._on_tick(tick)
+
+    async def _grouped_ticks(self) -> None:
+        """Tick as a member of ``tick_group`` until done; a tick that raises ends this vehicle as a failed
+        control task would (the runner's task group records the error), never the other members."""
+        assert self.tick_group is not None
+        failed = asyncio.Event()
+        error: list[BaseException] = []
+        last_start = [math.nan]
+
+        def member(group_tick: Tick) -> None:
+            if self._done.is_set() or error:
+                return
+            tick = member_tick(group_tick, self.clock.now(), last_start[0], self.period_s)
+            last_start[0] = tick.start_s
             try:
-                if self.before_tick is not None:
-                    self.before_tick()
-                rec = self.tick.run(tick, plan)
-            except Exception as exc:  # noqa: BLE001 - the loop must keep braking whatever a tick did
-                self.counters["tick_errors"] += 1
-                self.error = self.error or f"tick error: {type(exc).__name__}: {exc}"
-                with contextlib.suppress(Exception):
-                    self.tick.brake_now()
-                continue
-            fs = self.tick.fs
-            if fs.action == "abort":
-                self._abort.set()
-            sup = self.tick.sup
-            if sup.link_loss_hold and not self._mode_in_hold:
-                self._mode_in_hold = True  # the autopilot's offboard-loss failsafe held it: as if the app had asked
-                self.supervisor.hold_requested(True)
-                self.counters["link_loss_holds"] = self.counters.get("link_loss_holds", 0) + 1
-            if sup.new is not None:
-                self._on_takeover(sup.new)
-            elif sup.resume:
-                self._resumed.set()
-                self._log_event({"event": "resumed", "t_mono_s": self.clock.now()})
-            if plan.phase == "track" and not self.supervisor.taken and self._watchdog_due(fs):
-                self._watch.set()
-            self.jitter.add(tick.jitter_s)
-            self.compute.add(self.tick.compute_s)
-            if math.isfinite(self.tick.latency_s):
-                self.latency.add(self.tick.latency_s)
-            for obs in self.observers:
-                try:
-                    obs(rec)
-                except Exception:  # noqa: BLE001 - an observer never stops the control loop
-                    self.counters["observer_errors"] += 1
-            if self.on_tick is not None:
-                try:
-                    self.on_tick(self, rec)
-                except Exception:  # noqa: BLE001
-                    self.counters["observer_errors"] += 1
+                self._on_tick(tick)
+            except Exception as exc:  # noqa: BLE001 - reported to this runner, which fails as before
+                error.append(exc)
+                failed.set()
+                raise
+
+        leave = self.tick_group.join(member)
+        try:
+            await _wait_any(self._done.wait(), failed.wait())
+            if error:
+                raise error[0]  # this runner's control task fails with the tick's error
+        finally:
+            leave()
+
+    def _on_tick(self, tick: Tick) -> None:
+        """One deadline of the control loop: the tick, then the runner's bookkeeping and the observers."""
+        self.counters["skipped_deadlines"] += tick.skipped
+        if not self._streaming.is_set():
+            return
+        plan = self.plan
+        if plan.phase == "track" and not self._ref_started.is_set():
+            plan.t_ref0 = tick.deadline_s  # the reference starts on the tick grid
+            self._ref_started.set()
+        try:
+            if self.before_tick is not None:
+                self.before_tick()
+            rec = self.tick.run(tick, plan)
+        except Exception as exc:  # noqa: BLE001 - the loop must keep braking whatever a tick did
+            self.counters["tick_errors"] += 1
+            self.error = self.error or f"tick error: {type(exc).__name__}: {exc}"
+            with contextlib.suppress(Exception):
+                self.tick.brake_now()
+            return
+        fs = self.tick.fs
+        if fs.action == "abort":
+            self._abort.set()
+        sup = self.tick.sup
+        if sup.link_loss_hold and not self._mode_in_hold:
+            self._mode_in_hold = True  # the autopilot's offboard-loss failsafe held it: as if the app had asked
+            self.supervisor.hold_requested(True)
+            self.counters["link_loss_holds"] = self.counters.get("link_loss_holds", 0) + 1
+        if sup.new is not None:
+            self._on_takeover(sup.new)
+        elif sup.resume:
+            self._resumed.set()
+            self._log_event({"event": "resumed", "t_mono_s": self.clock.now()})
+        if plan.phase == "track" and not self.supervisor.taken and self._watchdog_due(fs):
+            self._watch.set()
+        self.jitter.add(tick.jitter_s)
+        self.compute.add(self.tick.compute_s)
+        if math.isfinite(self.tick.latency_s):
+            self.latency.add(self.tick.latency_s)
+        for obs in self.observers:
+            try:
+                obs(rec)
+            except Exception:  # noqa: BLE001 - an observer never stops the control loop
+                self.counters["observer_errors"] += 1
+        if self.on_tick is not None:
+            try:
+                self.on_tick(self, rec)
+            except Exception:  # noqa: BLE001
+                self.counters["observer_errors"] += 1
 
     def _on_takeover(self, tk: Takeover) -> None:
         """The tick saw the autopilot take control away: log it, end (or suspend) tracking."""
