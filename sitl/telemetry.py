@@ -142,9 +142,18 @@ class TelemetryStreamer:
 
     # ----------------------------------------------------------------------------------- streams
     def set_stream(self, msg_id: int, interval_s: float | None) -> None:
+        """Stream ``msg_id`` every ``interval_s`` (None: off). A stream joins the phase of the streams already at
+        the same interval, as ArduPilot's deferred-message buckets do (one bucket per interval, sent together):
+        two 50 Hz streams requested milliseconds apart still leave in one datagram per period, not two."""
         now = self.clock()
-        self.streams[msg_id] = [interval_s, now]
-        self._next_due = now
+        due = now
+        if interval_s is not None:
+            for other_id, (other_interval, other_due) in self.streams.items():
+                if other_id != msg_id and other_interval is not None and abs(other_interval - interval_s) <= 1e-9:
+                    due = other_due  # type: ignore[assignment]
+                    break
+        self.streams[msg_id] = [interval_s, due]
+        self._next_due = min(self._next_due, due)
 
     def interval_s(self, msg_id: int) -> float | None:
         entry = self.streams.get(msg_id)

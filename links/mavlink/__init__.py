@@ -36,10 +36,10 @@ from links.mavlink.masks import (
 )
 from links.mavlink.modes import Flavour, decode_mode, encode_mode
 from links.mavlink.transport import LinkUrl, parse_url
-from links.mavlink.vehicle import DEFAULT_STREAMS, Vehicle, connect_vehicle
+from links.mavlink.vehicle import DEFAULT_STREAMS, UNUSED_STREAMS, Vehicle, connect_vehicle
 
 __all__ = [
-    "COMMAND_ACK_TIMEOUT_S", "COMMAND_ATTEMPTS", "DEFAULT_STREAMS", "HEARTBEAT_LOSS_S", "HEARTBEAT_PERIOD_S",
+    "COMMAND_ACK_TIMEOUT_S", "COMMAND_ATTEMPTS", "DEFAULT_STREAMS", "UNUSED_STREAMS", "HEARTBEAT_LOSS_S", "HEARTBEAT_PERIOD_S",
     "HEARTBEAT_WAIT_TIMEOUT_S", "MASK_ACCEL_ONLY", "MASK_ACCEL_XY_POS_Z", "MASK_BODY_VEL_YAWRATE", "MASK_POS_YAW",
     "MASK_VEL_ONLY", "MASK_VEL_YAW", "MAV_FRAME_BODY_NED", "MAV_FRAME_LOCAL_NED", "MESSAGE_WAIT_TIMEOUT_S",
     "ONBOARD_HEARTBEAT", "Flavour", "HeartbeatSpec", "LinkUrl", "MavlinkLink", "MessageStream", "MessageWait", "Received", "Signing",

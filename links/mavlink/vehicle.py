@@ -64,9 +64,14 @@ DEFAULT_STREAMS: Mapping[str, float] = {
     "LOCAL_POSITION_NED": 50.0,
     "ATTITUDE": 50.0,
     "EXTENDED_SYS_STATE": 5.0,
-    "SYS_STATUS": 2.0,
-    "GLOBAL_POSITION_INT": 5.0,
+    "GLOBAL_POSITION_INT": 2.0,  # home altitude for ArduPilot's NAV_TAKEOFF (one sample is enough)
 }
+#: Streams an autopilot sends by default that nothing in this handle reads: turned off (SET_MESSAGE_INTERVAL -1)
+#: after DEFAULT_STREAMS, so a datagram the link receives carries what the loop uses. PX4 and ArduPilot apply the
+#: interval per MAVLink instance/channel: other links (a GCS radio) keep their streams. On a link *shared* with
+#: a GCS (one UDP port behind a router), set ``Vehicle.unused_streams = ()``.
+UNUSED_STREAMS: tuple[str, ...] = ("ATTITUDE_QUATERNION", "ODOMETRY", "GPS_RAW_INT", "VFR_HUD", "BATTERY_STATUS",
+                                   "SYSTEM_TIME", "HOME_POSITION", "SYS_STATUS")
 
 MAV_FORCE_DISARM_MAGIC = 21196.0
 
@@ -124,6 +129,7 @@ class Vehicle:
         self.positions_received = 0  # LOCAL_POSITION_NED messages (the stream rate, without a wake-up per message)
         self._hb_key: tuple[int, int] = (-1, -1)
         self._streams: dict[str, float] = dict(DEFAULT_STREAMS)
+        self.unused_streams: tuple[str, ...] = UNUSED_STREAMS
 
     @classmethod
     def on(cls, link: MavlinkLink, sysid: int, compid: int = 1) -> "Vehicle":
@@ -248,9 +254,13 @@ class Vehicle:
         await self.wait_heartbeat(timeout_s)
 
     async def request_streams(self, rates_hz: Mapping[str, float] | None = None) -> dict[str, str]:
-        """SET_MESSAGE_INTERVAL for each stream; returns message -> "ok" or the refusal text.
+        """SET_MESSAGE_INTERVAL for each stream; returns message -> "ok", the refusal text, or "no answer".
 
-        A refusal of one stream does not stop the others (ArduPilot builds refuse some ids).
+        Without ``rates_hz``: the streams the loop needs (DEFAULT_STREAMS), then ``unused_streams`` turned off.
+        A refusal of one stream does not stop the others (ArduPilot builds refuse some ids). A needed stream
+        whose request goes unanswered raises LinkTimeout (as before); turning off an unused one is best effort:
+        refused or unanswered, the link still works, it only receives (and skips) more. The first unanswered one
+        ends the turning off (an autopilot that ignores the command would cost 2 s per message).
         """
         rates = dict(self._streams if rates_hz is None else rates_hz)
         out: dict[str, str] = {}
@@ -260,6 +270,19 @@ class Vehicle:
                 out[name] = "ok"
             except CommandDenied as exc:
                 out[name] = str(exc)
+        if rates_hz is not None:
+            return out
+        for name in self.unused_streams:
+            if name in rates:
+                continue
+            try:
+                await self.link.set_message_interval(self.sysid, name, 0.0, fill=self.fill)
+                out[name] = "ok"
+            except CommandDenied as exc:
+                out[name] = str(exc)
+            except LinkTimeout:
+                out[name] = "no answer"
+                break
         return out
 
     async def wait_ready(self, timeout_s: float = READY_TIMEOUT_S, streams: Mapping[str, float] | None = None) -> None:
