@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from pymavlink.generator import mavcrc
 
 from links.errors import CommandDenied, LinkClosed, LinkConfigError, LinkError, LinkTimeout
 from links.mavlink.transport import Addr, LinkUrl, Transport, open_transport, parse_url
@@ -87,6 +88,20 @@ _FLAT = frozenset(c for c in mavlink2.mavlink_map.values()
 
 #: the streams a vehicle handle takes field by field (Vehicle._on_fields) when nothing else waits for them
 _HOT_IDS = frozenset((mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE))
+#: per hot id: class, name, payload struct, its size, the CRC_EXTRA byte (precomputed for _hot_frame)
+_HOT = {mid: (mavlink2.mavlink_map[mid], mavlink2.mavlink_map[mid].msgname, mavlink2.mavlink_map[mid].unpacker,
+              mavlink2.mavlink_map[mid].unpacker.size, bytes((mavlink2.mavlink_map[mid].crc_extra,)))
+        for mid in _HOT_IDS}
+_HOT_BY_NAME = {v[1]: v[0] for v in _HOT.values()}
+_PAD = tuple(bytes(k) for k in range(256))  # the zero bytes MAVLink 2 trimmed off a payload
+_mcrf4xx = mavcrc.mcrf4xx  # fastcrc's compiled CRC-16/MCRF4XX when installed (pymavlink's own fast path)
+
+
+def _crc16(data: bytes | bytearray, extra: bytes) -> int:
+    """The MAVLink X.25 CRC of ``data`` then the CRC_EXTRA byte (compiled when fastcrc is there, as pymavlink)."""
+    if _mcrf4xx is not None:
+        return _mcrf4xx(extra, _mcrf4xx(data, 0xFFFF))
+    return mavlink2.x25crc(bytes(data) + extra).crc
 
 
 def _fast_decode(cls: Any, frame: bytes, hdr: int, plen: int, signed: int) -> Any:
@@ -361,7 +376,8 @@ class MavlinkLink:
                 self._mav.signing.allow_unsigned_callback = lambda _mav, _msgid: True
         self._transport: Transport | None = None
         self._t0 = clock()
-        self._cache: dict[tuple[int, int, str], Received] = {}
+        # (sysid, compid, name) -> Received, or (frame, plen, t) for a hot frame not yet asked for (see _cached)
+        self._cache: dict[tuple[int, int, str], Any] = {}
         self._waiters: dict[tuple[int, str], list[_Waiter]] = {}
         self._streams: dict[tuple[int, str], list[MessageStream]] = {}
         self._handlers: list[Callable[[Any, float], None]] = []
@@ -576,6 +592,17 @@ class MavlinkLink:
                 src_sys, src_comp, msgid = buf[i + 3], buf[i + 4], buf[i + 5]
             if n - i < total:
                 break
+            if msgid in _HOT_IDS and hdr == 10 and not signed:
+                ok = self._hot_frame(buf, i, plen, src_sys, src_comp, msgid, addr, t)
+                if ok:
+                    garbage = False
+                    i += total
+                    continue
+                if ok is None:
+                    self.counters["bad_crc"] += 1
+                    i += 1
+                    garbage = True
+                    continue
             frame = bytes(buf[i:i + total])
             ok = self._frame(frame, hdr, plen, signed, src_sys, src_comp, msgid, addr, t)
             if ok is None:
@@ -612,7 +639,7 @@ class MavlinkLink:
         wanted = self._wanted_ids is None or msgid in self._wanted_ids
         if wanted or self._signing_cfg is not None or relock or (is_heartbeat and locked is None):
             crc = frame[hdr + plen] | (frame[hdr + plen + 1] << 8)
-            if mavlink2.x25crc(frame[1:hdr + plen] + bytes((cls.crc_extra,))).crc != crc:
+            if _crc16(frame[1:hdr + plen], bytes((cls.crc_extra,))) != crc:
                 self.counters["bad_crc"] += 1
                 return None
         if self._signing_cfg is not None and not self._check_signature(frame, signed, src_sys, src_comp):
@@ -642,6 +669,56 @@ class MavlinkLink:
             self._dispatch_hot(cls, frame, hdr, plen, signed, src_sys, src_comp, addr, t)
         else:
             self._dispatch(m, addr, t)
+        return True
+
+    def _hot_frame(self, buf: bytes | bytearray, i: int, plen: int, src_sys: int, src_comp: int, msgid: int,
+                   addr: Addr | None, t: float) -> bool | None:
+        """The common case of a hot stream (an unsigned MAVLink 2 LOCAL_POSITION_NED / ATTITUDE frame at ``i``, from
+        the address its system is locked to, that nobody but the vehicle handle and the cache wants) in one call:
+        CRC, fields unpacked from the payload in place, the handle's ``_on_fields``. Returns None on a bad CRC,
+        False for anything else (the general path, :meth:`_frame`, decides: the same checks, counters and drops)."""
+        if self._signing_cfg is not None or src_sys == 0:
+            return False
+        if addr is not None:
+            if addr not in self._all_peers:
+                return False  # a new peer (udpin introduces itself): the general path
+            if self.source_lock and self._locked.get(src_sys) != addr:
+                return False  # not locked yet, or a foreign source: the general path counts it
+        wanted = self._wanted_ids
+        if wanted is not None and msgid not in wanted:
+            return False
+        cls, name, unpacker, size, extra = _HOT[msgid]
+        if plen > size:
+            return False  # longer than the message: the general path (as pymavlink)
+        key = (src_sys, name)
+        if self._handlers or self._waiters.get(key) or self._streams.get(key) or self._typed_handlers.get(name):
+            return False
+        end = i + 10 + plen
+        if _crc16(buf[i + 1:end], extra) != buf[end] | (buf[end + 1] << 8):
+            return None
+        frame = bytes(buf[i:end + 2])
+        if plen == size:
+            fields = unpacker.unpack_from(frame, 10)
+        else:  # MAVLink 2 trims trailing zero bytes
+            fields = unpacker.unpack(frame[10:end - i] + _PAD[size - plen])
+        self.counters["rx_messages"] += 1
+        if addr is not None:
+            self._peers[src_sys] = addr
+            self._all_peers[addr] = t
+            if self.source_lock:
+                self._locked_rx[src_sys] = t
+        ckey = (src_sys, src_comp, name)
+        self._cache[ckey] = (frame, plen, t)  # a verified frame, decoded only if asked for (_cached)
+        veh = self._vehicles.get(src_sys)
+        if veh is not None and src_comp == veh.compid:
+            try:
+                on_fields = getattr(veh, "_on_fields", None)
+                if on_fields is not None:
+                    on_fields(name, fields, t)
+                else:
+                    veh._on_message(self._cached(ckey).msg, t)
+            except Exception:  # noqa: BLE001 - a handler bug must not stop reception
+                self.counters["handler_error"] += 1
         return True
 
     def _check_signature(self, frame: bytes, signed: int, src_sys: int, src_comp: int) -> bool:
@@ -792,7 +869,15 @@ class MavlinkLink:
 
     def latest(self, sysid: int, msg_type: str, compid: int = MAV_COMP_ID_AUTOPILOT1) -> Received | None:
         """Latest message of ``msg_type`` (e.g. "ATTITUDE") from (sysid, compid) with its receive time."""
-        return self._cache.get((sysid, compid, msg_type))
+        return self._cached((sysid, compid, msg_type))
+
+    def _cached(self, key: tuple[int, int, str]) -> Received | None:
+        """The cache entry of ``key``; a hot frame kept raw by _hot_frame becomes its lazy record here."""
+        rec = self._cache.get(key)
+        if type(rec) is tuple:
+            frame, plen, t = rec
+            rec = self._cache[key] = _LazyReceived(_HOT_BY_NAME[key[2]], frame, 10, plen, 0, False, t)  # type: ignore[assignment]
+        return rec  # type: ignore[return-value]
 
     def systems(self) -> list[int]:
         """System ids heard on this link."""
@@ -958,8 +1043,9 @@ class MavlinkLink:
         if sysid in self._vehicles:
             raise LinkConfigError(f"{self.url}: system id {sysid} already has a vehicle handle")
         self._vehicles[sysid] = handle
-        for (s, c, _name), rec in list(self._cache.items()):
-            if s == sysid and c == compid:
+        for key in list(self._cache):
+            if key[0] == sysid and key[1] == compid:
+                rec = self._cached(key)
                 handle._on_message(rec.msg, rec.t_recv_mono_s)
 
     def attached(self, sysid: int) -> Any:

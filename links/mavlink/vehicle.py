@@ -84,6 +84,9 @@ _LANDED = {
 }
 
 
+_ned_to_enu_xyz, _yaw_ned_to_enu, _yaw_rate_ned_to_enu = frames.ned_to_enu_xyz, frames.yaw_ned_to_enu, frames.yaw_rate_ned_to_enu
+
+
 def _finite(name: str, values: Sequence[float]) -> list[float]:
     out = [float(v) for v in values]
     for i, v in enumerate(out):
@@ -149,11 +152,23 @@ class Vehicle:
         return tel
 
     def _on_fields(self, name: str, fields: tuple, t: float) -> None:
-        """A hot stream's payload fields in wire order (MavlinkLink's path without a pymavlink object)."""
-        if name == "LOCAL_POSITION_NED":  # time_boot_ms, x, y, z, vx, vy, vz
-            self._position(fields[1], fields[2], fields[3], fields[4], fields[5], fields[6], fields[0], t)
-        elif name == "ATTITUDE":  # time_boot_ms, roll, pitch, yaw, rollspeed, pitchspeed, yawspeed
-            self._attitude(fields[3], fields[6], t)
+        """A hot stream's payload fields in wire order (MavlinkLink's path without a pymavlink object): what
+        _position / _attitude do, in one call (this runs for every 50 Hz sample)."""
+        f = self._tel_fields
+        if name == "LOCAL_POSITION_NED":
+            time_boot_ms, x, y, z, vx, vy, vz = fields
+            f["p_enu_m"] = _ned_to_enu_xyz(x, y, z)
+            f["v_enu_mps"] = _ned_to_enu_xyz(vx, vy, vz)
+            f["t_position_mono_s"] = t
+            f["time_boot_ms"] = time_boot_ms
+            self.positions_received += 1
+        elif name == "ATTITUDE":
+            f["yaw_enu_rad"] = _yaw_ned_to_enu(fields[3])
+            f["yaw_rate_enu_radps"] = _yaw_rate_ned_to_enu(fields[6])  # body z rate ~ world yaw rate (small tilts)
+            f["t_attitude_mono_s"] = t
+        else:
+            return
+        self._tel_obj = None
 
     def _position(self, x: float, y: float, z: float, vx: float, vy: float, vz: float, time_boot_ms: int,
                   t: float) -> None:
