@@ -142,18 +142,11 @@ class TelemetryStreamer:
 
     # ----------------------------------------------------------------------------------- streams
     def set_stream(self, msg_id: int, interval_s: float | None) -> None:
-        """Stream ``msg_id`` every ``interval_s`` (None: off). A stream joins the phase of the streams already at
-        the same interval, as ArduPilot's deferred-message buckets do (one bucket per interval, sent together):
-        two 50 Hz streams requested milliseconds apart still leave in one datagram per period, not two."""
+        """Stream ``msg_id`` every ``interval_s`` (None: off): sent at the next tick (as PX4 sends a stream whose
+        interval was just set), then on a grid anchored at boot (at boot + k·interval, see :meth:`tick`)."""
         now = self.clock()
-        due = now
-        if interval_s is not None:
-            for other_id, (other_interval, other_due) in self.streams.items():
-                if other_id != msg_id and other_interval is not None and abs(other_interval - interval_s) <= 1e-9:
-                    due = other_due  # type: ignore[assignment]
-                    break
-        self.streams[msg_id] = [interval_s, due]
-        self._next_due = min(self._next_due, due)
+        self.streams[msg_id] = [interval_s, now]
+        self._next_due = now
 
     def interval_s(self, msg_id: int) -> float | None:
         entry = self.streams.get(msg_id)
@@ -216,8 +209,11 @@ class TelemetryStreamer:
             if interval is None:
                 continue
             if now >= due:  # type: ignore[operator]
-                due += interval  # type: ignore[operator]
-                entry[1] = due = due if due > now - interval else now + interval  # late: re-anchor, don't burst
+                # the next point of the stream's grid (boot + k·interval) after now: streams at the same interval
+                # go out together, as ArduPilot's per-interval deferred-message buckets do, and so do commensurate
+                # ones (5 Hz EXTENDED_SYS_STATE with every tenth 50 Hz LOCAL_POSITION_NED): two streams requested
+                # milliseconds apart share a datagram instead of costing the receiver two; a late tick does not burst
+                entry[1] = due = self.boot_s + (math.floor((now - self.boot_s) / interval) + 1) * interval  # type: ignore[operator]
                 f = self.fields(msg_id)
                 if f is not None:
                     batch.append(f)

@@ -94,6 +94,8 @@ _HOT = {mid: (mavlink2.mavlink_map[mid], mavlink2.mavlink_map[mid].msgname, mavl
         for mid in _HOT_IDS}
 _HOT_BY_NAME = {v[1]: v[0] for v in _HOT.values()}
 _PAD = tuple(bytes(k) for k in range(256))  # the zero bytes MAVLink 2 trimmed off a payload
+_CRC_EXTRA: dict[int, bytes] = {}  # msgid -> its CRC_EXTRA as one byte (send_payload)
+_WIRE_V2 = float(mavlink2.WIRE_PROTOCOL_VERSION) == 2.0
 _mcrf4xx = mavcrc.mcrf4xx  # fastcrc's compiled CRC-16/MCRF4XX when installed (pymavlink's own fast path)
 
 
@@ -480,25 +482,23 @@ class MavlinkLink:
         The frame is byte for byte what ``cls(...).pack`` makes (MAVLink 2, trailing zeros trimmed, X.25 CRC with
         the message's CRC extra; tests/test_links_mavlink.py compares them). A signing link, or a MAVLink 1
         codec, takes pymavlink's path (the signature is pymavlink's to compute)."""
-        if self._signing_cfg is not None or float(mavlink2.WIRE_PROTOCOL_VERSION) != 2.0:
+        if self._signing_cfg is not None or not _WIRE_V2:
             t = cls.unpacker.unpack(payload)
             self.send(cls(*[t[o] for o in cls.orders]), target_sysid)
             return
         if self._closed or self._transport is None:
             raise LinkClosed(f"link {self.url} is closed")
-        plen = len(payload)
-        while plen > 1 and payload[plen - 1] == 0:
-            plen -= 1
+        body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2 trims trailing zeros, keeping one byte
         mav = self._mav
         msgid = cls.id
-        frame = bytearray(_V2_HEADER.pack(_MAGIC_V2, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
-                                          msgid & 0xFFFF, msgid >> 16))
-        frame += payload[:plen]
-        crc = mavlink2.x25crc(frame[1:])
-        crc.accumulate(bytes((cls.crc_extra,)))
-        frame += _CRC.pack(crc.crc)
-        mav.seq = (mav.seq + 1) % 256
-        self._send_frame(bytes(frame), target_sysid)
+        frame = _V2_HEADER.pack(_MAGIC_V2, len(body), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                                msgid & 0xFFFF, msgid >> 16) + body
+        extra = _CRC_EXTRA.get(msgid)
+        if extra is None:
+            extra = _CRC_EXTRA[msgid] = bytes((cls.crc_extra,))
+        frame += _CRC.pack(_crc16(frame[1:], extra))
+        mav.seq = (mav.seq + 1) & 0xFF
+        self._send_frame(frame, target_sysid)
 
     def _send_frame(self, buf: bytes, target_sysid: int | None) -> None:
         """One packed frame to ``target_sysid``'s address if known, else to every peer (as :meth:`send`)."""

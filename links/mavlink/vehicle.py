@@ -84,6 +84,9 @@ _LANDED = {
 }
 
 
+_SPT = mavlink2.MAVLink_set_position_target_local_ned_message
+_SPT_PACK = _SPT.unpacker.pack
+_enu_to_ned_xyz = frames.enu_to_ned_xyz
 _ned_to_enu_xyz, _yaw_ned_to_enu, _yaw_rate_ned_to_enu = frames.ned_to_enu_xyz, frames.yaw_ned_to_enu, frames.yaw_rate_ned_to_enu
 
 
@@ -133,6 +136,8 @@ class Vehicle:
         self._hb_key: tuple[int, int] = (-1, -1)
         self._streams: dict[str, float] = dict(DEFAULT_STREAMS)
         self.unused_streams: tuple[str, ...] = UNUSED_STREAMS
+        # (kind, autopilot, force_per_axis_accel) -> its encoding: send_setpoint's per-tick lookup, memoised
+        self._enc_memo: dict[tuple[str, Any, bool], SetpointEncoding] = {}
 
     @classmethod
     def on(cls, link: MavlinkLink, sysid: int, compid: int = 1) -> "Vehicle":
@@ -460,18 +465,23 @@ class Vehicle:
         yaw_rate_ned_radps: float = 0.0,
     ) -> None:
         """Raw SET_POSITION_TARGET_LOCAL_NED (NED, already converted). Non-blocking."""
-        cls = mavlink2.MAVLink_set_position_target_local_ned_message
-        payload = cls.unpacker.pack(  # wire order (cls.ordered_fieldnames): floats first, then the small ints
-            self.link.time_boot_ms(),
-            float(p_ned_m[0]), float(p_ned_m[1]), float(p_ned_m[2]),
-            float(v_ned_mps[0]), float(v_ned_mps[1]), float(v_ned_mps[2]),
-            float(a_ned_mps2[0]), float(a_ned_mps2[1]), float(a_ned_mps2[2]),
-            float(yaw_ned_rad), float(yaw_rate_ned_radps),
-            type_mask, self.sysid, self.compid, frame,
-        )  # fmt: skip
-        self.link.send_payload(cls, payload, self.sysid)
+        self._send_target(type_mask, frame,
+                          float(p_ned_m[0]), float(p_ned_m[1]), float(p_ned_m[2]),
+                          float(v_ned_mps[0]), float(v_ned_mps[1]), float(v_ned_mps[2]),
+                          float(a_ned_mps2[0]), float(a_ned_mps2[1]), float(a_ned_mps2[2]),
+                          float(yaw_ned_rad), float(yaw_rate_ned_radps))
+
+    def _send_target(self, type_mask: int, frame: int, x: float, y: float, z: float, vx: float, vy: float, vz: float,
+                     afx: float, afy: float, afz: float, yaw: float, yaw_rate: float) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED from NED floats: the payload packed in wire order (floats first, then the
+        small ints) and framed by MavlinkLink.send_payload; the 50 Hz hot path (one clock read, no object)."""
+        link = self.link
+        t = link._clock()
+        payload = _SPT_PACK(int((t - link._t0) * 1000.0) & 0xFFFFFFFF, x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate,
+                            type_mask, self.sysid, self.compid, frame)
+        link.send_payload(_SPT, payload, self.sysid)
         self.setpoints_sent += 1
-        self.last_setpoint_mono_s = self.link._clock()
+        self.last_setpoint_mono_s = t
 
     def _encoding(self, kind: str) -> SetpointEncoding:
         """Frame and type_mask of a setpoint kind for this firmware (its links.mavlink.autopilots description,
@@ -502,24 +512,30 @@ class Vehicle:
         SpeedYawRateSetpoint                   body_velocity_yaw_rate    vx = speed, yaw_rate (NED)
         =====================================  ========================  ==========================
         """
-        if isinstance(sp, ModelInputSetpoint):
+        t = type(sp)
+        if t is ModelInputSetpoint or isinstance(sp, ModelInputSetpoint):
             raise ValueError("a model input has no MAVLink form: it goes to the perfect autopilot only")
-        enc = self._encoding(encoding_kind(sp))
-        if isinstance(sp, AccelSetpoint):
+        kind = encoding_kind(sp)
+        key = (kind, self.autopilot, self.force_per_axis_accel)
+        enc = self._enc_memo.get(key)
+        if enc is None:
+            enc = self._encoding(kind)  # raises for a kind the firmware refuses (not memoised)
+            self._enc_memo[key] = enc
+        if t is AccelSetpoint or isinstance(sp, AccelSetpoint):
             a_up = sp.a_up_mps2 if sp.a_up_mps2 is not None else 0.0
-            a_ned = frames.enu_to_ned_xyz(sp.ax_enu_mps2, sp.ay_enu_mps2, a_up)
+            ax, ay, az = _enu_to_ned_xyz(sp.ax_enu_mps2, sp.ay_enu_mps2, a_up)
             if sp.z_enu_m is not None:
-                self.send_position_target_local_ned(enc.type_mask, enc.frame, p_ned_m=(0.0, 0.0, -sp.z_enu_m),
-                                                    a_ned_mps2=(a_ned[0], a_ned[1], 0.0))
+                self._send_target(enc.type_mask, enc.frame, 0.0, 0.0, -float(sp.z_enu_m), 0.0, 0.0, 0.0,
+                                  ax, ay, 0.0, 0.0, 0.0)
             else:
-                self.send_position_target_local_ned(enc.type_mask, enc.frame, a_ned_mps2=a_ned)
-        elif isinstance(sp, VelocitySetpoint):
-            v_ned = frames.enu_to_ned_xyz(sp.vx_enu_mps, sp.vy_enu_mps, sp.vz_enu_mps)
-            yaw = frames.yaw_enu_to_ned(sp.yaw_enu_rad) if sp.yaw_enu_rad is not None else 0.0
-            self.send_position_target_local_ned(enc.type_mask, enc.frame, v_ned_mps=v_ned, yaw_ned_rad=yaw)
+                self._send_target(enc.type_mask, enc.frame, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, ax, ay, az, 0.0, 0.0)
+        elif t is VelocitySetpoint or isinstance(sp, VelocitySetpoint):
+            vx, vy, vz = _enu_to_ned_xyz(sp.vx_enu_mps, sp.vy_enu_mps, sp.vz_enu_mps)
+            yaw = float(frames.yaw_enu_to_ned(sp.yaw_enu_rad)) if sp.yaw_enu_rad is not None else 0.0
+            self._send_target(enc.type_mask, enc.frame, 0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0, yaw, 0.0)
         else:
-            self.send_position_target_local_ned(enc.type_mask, enc.frame, v_ned_mps=(sp.speed_mps, 0.0, 0.0),
-                                                yaw_rate_ned_radps=frames.yaw_rate_enu_to_ned(sp.yaw_rate_enu_radps))
+            self._send_target(enc.type_mask, enc.frame, 0.0, 0.0, 0.0, float(sp.speed_mps), 0.0, 0.0, 0.0, 0.0, 0.0,
+                              0.0, float(frames.yaw_rate_enu_to_ned(sp.yaw_rate_enu_radps)))
 
     # convenience forms (scripts, tests): each builds one typed setpoint
     def accel_setpoint_enu(self, a_enu_mps2: Sequence[float], z_enu_m: float | None = None) -> None:
