@@ -96,6 +96,9 @@ _HOT_BY_NAME = {v[1]: v[0] for v in _HOT.values()}
 _PAD = tuple(bytes(k) for k in range(256))  # the zero bytes MAVLink 2 trimmed off a payload
 _CRC_EXTRA: dict[int, bytes] = {}  # msgid -> its CRC_EXTRA as one byte (send_payload)
 _WIRE_V2 = float(mavlink2.WIRE_PROTOCOL_VERSION) == 2.0
+_IFLAG_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
+_IFLAG_UNKNOWN = 0xFF & ~mavlink2.MAVLINK_IFLAG_SIGNED
+_SIGNATURE_LEN = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
 _mcrf4xx = mavcrc.mcrf4xx  # fastcrc's compiled CRC-16/MCRF4XX when installed (pymavlink's own fast path)
 
 
@@ -363,6 +366,7 @@ class MavlinkLink:
         self.source_lock = source_lock
         self.source_change_after_s = source_change_after_s
         self._wanted_ids: set[int] | None = None if wanted is None else {message_id(nm) for nm in wanted}
+        self._hot_ids = self._hot_ids_now()
         self._locked: dict[int, Addr] = {}
         self._locked_rx: dict[int, float] = {}
         self._stream_ts: dict[tuple[int, int, int], int] = {}
@@ -561,6 +565,7 @@ class MavlinkLink:
         n = len(buf)
         i = 0
         garbage = False
+        hot_ids = self._hot_ids
         while i < n:
             magic = buf[i]
             if magic == _MAGIC_V2:
@@ -578,12 +583,13 @@ class MavlinkLink:
                 break
             plen = buf[i + 1]
             if hdr == 10:
-                signed = buf[i + 2] & mavlink2.MAVLINK_IFLAG_SIGNED
-                if buf[i + 2] & ~mavlink2.MAVLINK_IFLAG_SIGNED:
+                flags = buf[i + 2]
+                if flags & _IFLAG_UNKNOWN:
                     self.counters["bad_data"] += 1  # an incompatibility flag we do not know: not for us
                     i += 1
                     continue
-                total = hdr + plen + 2 + (mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN if signed else 0)
+                signed = flags & _IFLAG_SIGNED
+                total = 12 + plen + (_SIGNATURE_LEN if signed else 0)
                 src_sys, src_comp = buf[i + 5], buf[i + 6]
                 msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
             else:
@@ -592,7 +598,7 @@ class MavlinkLink:
                 src_sys, src_comp, msgid = buf[i + 3], buf[i + 4], buf[i + 5]
             if n - i < total:
                 break
-            if msgid in _HOT_IDS and hdr == 10 and not signed:
+            if msgid in hot_ids and hdr == 10 and not signed:
                 ok = self._hot_frame(buf, i, plen, src_sys, src_comp, msgid, addr, t)
                 if ok:
                     garbage = False
@@ -677,15 +683,12 @@ class MavlinkLink:
         the address its system is locked to, that nobody but the vehicle handle and the cache wants) in one call:
         CRC, fields unpacked from the payload in place, the handle's ``_on_fields``. Returns None on a bad CRC,
         False for anything else (the general path, :meth:`_frame`, decides: the same checks, counters and drops)."""
-        if self._signing_cfg is not None or src_sys == 0:
-            return False
-        if addr is not None:
+        if addr is not None:  # (msgid is in self._hot_ids: wanted, and the link does not sign)
             if addr not in self._all_peers:
                 return False  # a new peer (udpin introduces itself): the general path
             if self.source_lock and self._locked.get(src_sys) != addr:
                 return False  # not locked yet, or a foreign source: the general path counts it
-        wanted = self._wanted_ids
-        if wanted is not None and msgid not in wanted:
+        if src_sys == 0:
             return False
         cls, name, unpacker, size, extra = _HOT[msgid]
         if plen > size:
@@ -766,6 +769,14 @@ class MavlinkLink:
         """Decode these message types too (when the link was opened with ``wanted``; no-op otherwise)."""
         if self._wanted_ids is not None:
             self._wanted_ids.update(message_id(nm) for nm in names)
+            self._hot_ids = self._hot_ids_now()
+
+    def _hot_ids_now(self) -> frozenset[int]:
+        """The ids _hot_frame may take: the hot streams the link decodes, none on a signing link (signatures are
+        checked on the general path)."""
+        if self._signing_cfg is not None:
+            return frozenset()
+        return _HOT_IDS if self._wanted_ids is None else _HOT_IDS & frozenset(self._wanted_ids)
 
     def _note_peer(self, src_sys: int, addr: Addr | None, t: float) -> None:
         """Count a valid message and remember where its system speaks from."""
