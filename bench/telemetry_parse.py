@@ -10,6 +10,8 @@ vehicle handle never reads), per datagram in µs of process CPU time:
 * ``link_all``: ``MavlinkLink._on_data`` decoding everything (header peek, source lock, CRC, decode, dispatch);
 * ``link_wanted``: ``MavlinkLink(wanted=VEHICLE_MESSAGES)``: SYS_STATUS is skipped after the header peek;
 * ``link_signed``: signing on (HMAC verified before the timestamp is recorded), wanted filter on.
+* ``link_vehicle``: as the app runs it: ``wanted=VEHICLE_MESSAGES``, the source locked by a HEARTBEAT and a
+  vehicle handle attached (LOCAL_POSITION_NED / ATTITUDE take the one-call hot path into the handle).
 
 ``--load K`` starts K CPU-bound processes beside it. --json: the last line is one JSON object.
 """
@@ -27,6 +29,7 @@ from typing import Any, Callable
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from links.mavlink.link import VEHICLE_MESSAGES, MavlinkLink, Signing, signing_timestamp_now
+from links.mavlink.vehicle import Vehicle
 
 KEY = hashlib.sha256(b"bench").digest()
 
@@ -75,6 +78,11 @@ def main(argv: list[str] | None = None) -> int:
             link_s = MavlinkLink("udpin://127.0.0.1:0", wanted=VEHICLE_MESSAGES, signing=Signing(KEY.hex()))
             row["link_signed"] = cpu_per_call(lambda d: link_s._on_data(d, addr), sdata)
             assert link_s.counters.get("bad_signature", 0) == 0 and link_all.counters["rx_messages"] == args.n
+            link_v = MavlinkLink("udpin://127.0.0.1:0", wanted=VEHICLE_MESSAGES, heartbeat=None)
+            Vehicle.on(link_v, 1)
+            link_v._on_data(mav.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3).pack(mav.MAVLink(None, 1, 1)), addr)
+            row["link_vehicle"] = cpu_per_call(lambda d: link_v._on_data(d, addr), data)
+            assert link_v.counters["bad_crc"] == 0
             row["ratio_pymavlink_over_link_wanted"] = row["pymavlink"] / row["link_wanted"]
             out["messages"][name] = row
     finally:
@@ -82,10 +90,11 @@ def main(argv: list[str] | None = None) -> int:
             h.kill()
             h.wait()
     print(f"CPU per received datagram, µs ({args.n} each, {args.load} busy process(es) beside)")
-    print(f"{'message':20s} {'pymavlink':>10s} {'link_all':>10s} {'link_wanted':>12s} {'link_signed':>12s} {'ratio':>6s}")
+    print(f"{'message':20s} {'pymavlink':>10s} {'link_all':>10s} {'link_wanted':>12s} {'link_signed':>12s} "
+          f"{'link_vehicle':>13s} {'ratio':>6s}")
     for name, r in out["messages"].items():
         print(f"{name:20s} {r['pymavlink']:10.1f} {r['link_all']:10.1f} {r['link_wanted']:12.1f} {r['link_signed']:12.1f} "
-              f"{r['ratio_pymavlink_over_link_wanted']:5.1f}x")
+              f"{r['link_vehicle']:13.1f} {r['ratio_pymavlink_over_link_wanted']:5.1f}x")
     if args.json:
         print(json.dumps(out))
     return 0
