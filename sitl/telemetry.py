@@ -142,6 +142,8 @@ class TelemetryStreamer:
 
     # ----------------------------------------------------------------------------------- streams
     def set_stream(self, msg_id: int, interval_s: float | None) -> None:
+        """Stream ``msg_id`` every ``interval_s`` (None: off): sent at the next tick (as PX4 sends a stream whose
+        interval was just set), then on a grid anchored at boot (at boot + k·interval, see :meth:`tick`)."""
         now = self.clock()
         self.streams[msg_id] = [interval_s, now]
         self._next_due = now
@@ -207,8 +209,11 @@ class TelemetryStreamer:
             if interval is None:
                 continue
             if now >= due:  # type: ignore[operator]
-                due += interval  # type: ignore[operator]
-                entry[1] = due = due if due > now - interval else now + interval  # late: re-anchor, don't burst
+                # the next point of the stream's grid (boot + k·interval) after now: streams at the same interval
+                # go out together, as ArduPilot's per-interval deferred-message buckets do, and so do commensurate
+                # ones (5 Hz EXTENDED_SYS_STATE with every tenth 50 Hz LOCAL_POSITION_NED): two streams requested
+                # milliseconds apart share a datagram instead of costing the receiver two; a late tick does not burst
+                entry[1] = due = self.boot_s + (math.floor((now - self.boot_s) / interval) + 1) * interval  # type: ignore[operator]
                 f = self.fields(msg_id)
                 if f is not None:
                     batch.append(f)
