@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("mission.simulate", "run a case study in the fast closed-loop simulator (no MAVLink)"),
     "sitl": ("sitl.cli", "run the MAVLink vehicle emulator"),
     "plot": ("mission.plots", "draw the paper-style plots of a run directory"),
+    "log": ("mission.binlog", "export or check the binary flight logs (flight.bin) of a run directory"),
 }
 
 

@@ -1,14 +1,16 @@
-"""Crash-safe flight log: one CSV row per control tick, appended and flushed to the kernel every tick.
+"""The flight-log schema of a vehicle (one row per control tick), the CSV writer and the reader of both formats.
 
-Layout of a run: ``runs/<timestamp>/<vehicle>/flight.csv`` (every tick) and ``log.csv`` (the
-tracking-phase ticks: what mission.plots and mission.metrics read), both in the one vehicle log schema
-(:func:`vehicle_layout`, the schema `coneguard simulate` writes too) and both crash-safe; ``meta.json``
+Layout of a run: ``runs/<timestamp>/<vehicle>/flight.bin`` (the binary log the app writes while it flies,
+every tick, crash-safe: mission.binlog, docs/flightlog.md), and exported from it when the vehicle's run ends
+(normally, at Ctrl-C, on a failure; `coneguard log export RUN_DIR` after a crash) ``flight.csv`` (every tick)
+and ``log.csv`` (the tracking-phase ticks: what mission.plots and mission.metrics read), both in the one
+vehicle log schema (:func:`vehicle_layout`, the schema `coneguard simulate` writes too); ``meta.json``
 (the vehicle, the config, the columns), ``metrics.json`` (mission.metrics) and the plots.
 
-Crash safety: the header is written once, and every row is a single ``write`` of a complete line (the
-file is unbuffered, so it sits in the kernel's page cache: a SIGKILL of the app loses nothing that was
-written; ``fsync=True`` adds a disk sync per tick for power loss, at a cost). :func:`read_flightlog`
-ignores a final line without its newline (a write cut off by the kill) and reports it.
+:class:`FlightLog` (a CSV written a line at a time) stays for small logs: every row is a single ``write`` of
+a complete line (unbuffered, so a SIGKILL loses nothing written; ``fsync=True`` adds a disk sync per row).
+:func:`read_flightlog` reads either format; of a CSV it ignores a final line without its newline (a write
+cut off by a kill) and reports it.
 
 Rows: a :class:`RowLayout` row is a preallocated float64 buffer (the control step writes its record
 straight into it) plus a few text fields, encoded by one precompiled ``%``-format: floats with 9 significant
@@ -157,10 +159,19 @@ def _column(values: list[str]) -> np.ndarray:
 
 
 def read_flightlog(path: str | Path) -> FlightLogData:
-    """Read a flight log; a trailing partial line is dropped (``truncated_tail``), earlier rows are intact."""
+    """Read a flight log: a CSV (a trailing partial line is dropped, ``truncated_tail``; earlier rows are intact)
+    or a binary ``flight.bin`` (mission.binlog; a torn tail is dropped, ``truncated_tail``), told apart by
+    their first bytes. A directory: its ``flight.bin`` if there is one (what the app writes during the flight:
+    it is there after a crash too), else its ``flight.csv``."""
+    from mission import binlog
+
     path = Path(path)
     if path.is_dir():
-        path = path / FLIGHT_LOG_NAME
+        path = path / binlog.FLIGHT_BIN_NAME if (path / binlog.FLIGHT_BIN_NAME).is_file() else path / FLIGHT_LOG_NAME
+    with open(path, "rb") as fh:
+        binary = fh.read(len(binlog.MAGIC)) == binlog.MAGIC
+    if binary:
+        return binlog.flightlog_data(binlog.read_binlog(path))
     raw = path.read_bytes()
     truncated = bool(raw) and not raw.endswith(b"\n")
     if truncated:
@@ -215,8 +226,8 @@ class RowLayout:
         self.text = tuple(text)
         self.columns = cols
         self._index = {c: i for i, c in enumerate(self.numeric)}
-        fmts = ["%.6f" if c in CLOCK_COLUMNS else "%.9g" for c in self.numeric] + ["%s"] * len(self.text)
-        self._fmt = ",".join(fmts) + "\n"
+        self.numeric_formats = tuple("%.6f" if c in CLOCK_COLUMNS else "%.9g" for c in self.numeric)
+        self._fmt = ",".join([*self.numeric_formats, *["%s"] * len(self.text)]) + "\n"
 
     def index(self, name: str) -> int:
         """Position of a numeric column in the buffer."""

@@ -1,7 +1,8 @@
 """Observers of the tick record: what reads a tick after its setpoint left, never part of the control path.
 
-* :class:`FlightLogObserver`: the crash-safe flight log (``flight.csv`` every tick, ``log.csv`` the
-  tracking ticks): the preallocated row encoded once and written with one flushed ``write``;
+* :class:`FlightLogObserver`: the crash-safe binary flight log (``flight.bin``, mission.binlog): the
+  preallocated row copied into a batch, one ``write`` per batch (0.2 s); ``flight.csv`` (every tick) and
+  ``log.csv`` (the tracking ticks) are exported from it when the run ends;
 * :class:`StatusObserver`: the live view's :class:`VehicleStatus` (rates, error, clearance, QP state);
 * :class:`StatePublisherObserver`: the vehicle's state on Zenoh (``coneguard/vehicles/<name>/state``) at
   ``[zenoh] publish_rate_hz``.
@@ -17,7 +18,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from mission.flightlog import FlightLog
+from mission.binlog import FLAG_FILTERED, FLAG_TRACKING, BinaryFlightLog
 from mission.tick import TickRecord
 
 
@@ -51,63 +52,67 @@ Observer = Callable[[TickRecord], None]
 
 
 class FlightLogObserver:
-    """flight.csv (every tick) and log.csv (the tracking ticks, the file plots and metrics read)."""
+    """Every tick into ``flight.bin``, flagged when it is a tracking tick (the rows exported to log.csv)."""
 
-    def __init__(self, flight: FlightLog, track: FlightLog) -> None:
-        self.flight, self.track = flight, track
+    def __init__(self, log: BinaryFlightLog) -> None:
+        self.log = log
 
     def __call__(self, rec: TickRecord) -> None:
-        line = rec.encode()
-        self.flight.write_line(line)
-        if rec.tracking:
-            self.track.write_line(line)
+        self.log.append(rec.values, rec.texts, (FLAG_TRACKING if rec.tracking else 0)
+                        | (FLAG_FILTERED if rec.filtered else 0))
 
 
 class StatusObserver:
-    """Keeps a VehicleStatus up to date from the tick record."""
+    """Keeps a VehicleStatus up to date from the tick record (the row read once as a list: indexing Python
+    floats costs a fraction of indexing a numpy row)."""
 
     def __init__(self, status: VehicleStatus, counters: dict[str, int]) -> None:
         self.status = status
         self.counters = counters
         self._sp_times: deque[float] = deque()  # send times of the last second (setpoint rate)
         self._pos_times: deque[float] = deque()  # distinct telemetry position stamps the ticks saw in the last second
-        self._ix: dict[str, int] = {}
         self._lay: Any = None
+
+    def _bind(self, layout: Any) -> None:
+        self._lay = layout
+        ix = layout.index
+        self._ix = (ix("e1_x_m"), ix("e1_y_m"), ix("clearance_m"), ix("t_s"), ix("t_mono_s"), ix("armed"),
+                    ix("tel_age_s"))
+        self._on = [i for i, c in enumerate(layout.numeric) if c.startswith("on_")]
 
     def __call__(self, rec: TickRecord) -> None:
         s = self.status
         if self._lay is not rec.layout:
-            self._lay = rec.layout
-            self._ix = {c: rec.layout.index(c) for c in ("e1_x_m", "e1_y_m", "clearance_m", "t_s", "t_mono_s",
-                                                         "armed", "active_rows", "tel_age_s")}
-            self._on = [i for i, c in enumerate(rec.layout.numeric) if c.startswith("on_")]
-        v = rec.values
-        ix = self._ix
-        s.mode = rec.texts[3]
-        s.armed = v[ix["armed"]] > 0.5
-        s.failsafe = rec.texts[4]
+            self._bind(rec.layout)
+        v = rec.values.tolist()
+        i_ex, i_ey, i_clear, i_t, i_mono, i_armed, i_age = self._ix
+        texts = rec.texts
+        s.mode = texts[3]
+        s.armed = v[i_armed] > 0.5
+        s.failsafe = texts[4]
         s.ticks = self.counters["ticks"]
-        s.err_m = math.hypot(v[ix["e1_x_m"]], v[ix["e1_y_m"]])
-        s.clearance_m = float(v[ix["clearance_m"]])
-        s.nearest = rec.texts[5]
+        s.err_m = math.hypot(v[i_ex], v[i_ey])
+        s.clearance_m = v[i_clear]
+        s.nearest = texts[5]
         if rec.filtered:
-            s.qp_status = rec.texts[0]
-            s.qp_active = int(sum(1 for i in self._on if v[i] > 0.5))
+            s.qp_status = texts[0]
+            s.qp_active = sum(1 for i in self._on if v[i] > 0.5)
         s.qp_fallbacks = self.counters["qp_fallbacks"]
-        now = float(v[ix["t_mono_s"]])
-        self._sp_times.append(now)
-        while self._sp_times and now - self._sp_times[0] > 1.0:
-            self._sp_times.popleft()
-        s.setpoint_rate_hz = float(len(self._sp_times))
+        now = v[i_mono]
+        sp = self._sp_times
+        sp.append(now)
+        while now - sp[0] > 1.0:
+            sp.popleft()
+        s.setpoint_rate_hz = float(len(sp))
         # telemetry rate while ticks run: new position stamps per second (at most the tick rate)
-        t_pos = now - float(v[ix["tel_age_s"]])
+        t_pos = now - v[i_age]
         pt = self._pos_times
         if math.isfinite(t_pos) and (not pt or t_pos > pt[-1]):
             pt.append(t_pos)
         while pt and now - pt[0] > 1.0:
             pt.popleft()
         s.telemetry_rate_hz = float(len(pt))
-        s.t_track_s = float(v[ix["t_s"]])
+        s.t_track_s = v[i_t]
 
 
 class StatePublisherObserver:
@@ -118,9 +123,13 @@ class StatePublisherObserver:
         self.period_s = 1.0 / rate_hz
         self.radius_m, self.kind = radius_m, kind
         self._next = -math.inf
+        self._lay: Any = None
+        self._i_mono = -1
 
     def __call__(self, rec: TickRecord) -> None:
-        now = float(rec.values[rec.layout.index("t_mono_s")])
+        if self._lay is not rec.layout:
+            self._lay, self._i_mono = rec.layout, rec.layout.index("t_mono_s")
+        now = float(rec.values[self._i_mono])
         if now < self._next:
             return
         tel = self.link.telemetry()

@@ -49,7 +49,8 @@ from mission.config import MissionConfig, VehicleConfig
 from mission.failsafe import FailsafeMonitor, FailsafeParams, FailsafeStatus
 from mission.supervision import AutopilotSupervisor, Takeover
 from mission.preflight import link_failure_message
-from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, FlightLog, vehicle_layout, write_meta
+from mission import binlog
+from mission.flightlog import vehicle_layout, write_meta
 from mission.observers import FlightLogObserver, Observer, StatePublisherObserver, StatusObserver, VehicleStatus
 from mission.runctl import cancel_and_wait
 from mission.tick import TickPlan, TickRecord, VehicleTick, arming_threat
@@ -261,8 +262,8 @@ class VehicleRunner:
         self.compute = RunningStats()
         self.latency = RunningStats()  # newest mocap sample receive -> its setpoint sent (s)
         self.stop_now: asyncio.Event | None = None  # a second stop request: skip the hover, land now
-        self.log: FlightLog | None = None
-        self.track_log: FlightLog | None = None
+        self.log: binlog.BinaryFlightLog | None = None  # flight.bin; flight.csv and log.csv exported at the end
+        self.log_export: binlog.ExportResult | None = None
         self.error = ""
         self.completed = False
         self._done = asyncio.Event()
@@ -293,10 +294,10 @@ class VehicleRunner:
     async def run(self) -> VehicleResult:
         """Fly the mission; never raises for a vehicle failure (the result says what happened)."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        cols = self.layout.columns
-        self.log = FlightLog(self.run_dir / FLIGHT_LOG_NAME, cols, fsync=self.cfg.app.log_fsync)
-        self.track_log = FlightLog(self.run_dir / TRACK_LOG_NAME, cols, fsync=self.cfg.app.log_fsync)
-        self.observers.insert(0, FlightLogObserver(self.log, self.track_log))
+        self.log = binlog.BinaryFlightLog(self.run_dir / binlog.FLIGHT_BIN_NAME, self.layout,
+                                          rows_per_flush=max(1, round(0.2 / self.period_s)), flush_s=0.2,
+                                          fsync=self.cfg.app.log_fsync)
+        self.observers.insert(0, FlightLogObserver(self.log))
         self._write_meta()
         unfeed = statustext_feed(self.link, self.supervisor.statustext)
         try:
@@ -309,9 +310,9 @@ class VehicleRunner:
             self.error = self.error or "; ".join(f"{type(e).__name__}: {e}" for e in eg.exceptions)
         finally:
             unfeed()
-            for lg in (self.log, self.track_log):
-                if lg is not None:
-                    lg.close()
+            self.log_export, problem = binlog.finish(self.log)  # close flight.bin, export flight.csv + log.csv
+            if problem:
+                self.error = self.error or problem
             self.status.done = True
             self.status.error = self.error
             self._write_meta()

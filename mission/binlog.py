@@ -1,0 +1,522 @@
+"""The binary flight log a mission writes while it flies (``flight.bin``), its reader, and its CSV export.
+
+Why binary: formatting ~100 floats to text and two ``write`` calls per vehicle-tick cost the app ~70 µs of CPU
+per tick; copying the preallocated float64 row into a batch and coding six short strings costs a few µs, one
+``write`` per batch. The CSV files the rest of the code reads (``flight.csv`` every tick, ``log.csv`` the
+tracking ticks) are exported from this file after the run, byte for byte what the row-per-tick CSV writer
+(:meth:`mission.flightlog.RowLayout.encode`) produced. The format is specified in docs/flightlog.md.
+
+File (little-endian throughout)::
+
+    magic  b"CGFLOG1\\n"                               8 bytes
+    u32    header length H
+    H bytes of UTF-8 JSON: format, version, numeric, numeric_formats, text, record_bytes
+    chunk*                                             until the end of the file
+
+    chunk  = magic b"CGCK" | u8 kind | 3 zero bytes | u32 payload length | u32 CRC-32 of the payload | payload
+    kind S = string definitions: (u16 text column, u32 code, u32 byte length, UTF-8 bytes)*
+    kind R = rows: fixed-size records (u32 flags | u32 code per text column | padding to 8 | f64 per numeric column)
+
+A text value is stored as a code into its column's string table; code 0 is the empty string, and a new string
+gets the next code of its column, defined (kind S) in the same write as, and before, the first row using it.
+Flags: bit 0 a tracking tick (the row goes to log.csv too), bit 1 the safety filter ran.
+
+Crash safety: :class:`BinaryFlightLog` holds at most ``rows_per_flush`` rows (and never rows older than
+``flush_s``) before one ``write`` hands them to the kernel. A SIGKILL of the app loses only the rows not yet
+written (< ``flush_s``: 0.2 s by default); the OS page cache outlives the process. Power loss loses what the
+kernel had not written back, unless ``fsync=True`` (``[app] log_fsync``): then each flush is synced too, and
+a power loss also loses at most ``flush_s``. The reader (:func:`read_binlog`) walks the chunks: a final chunk
+cut short or failing its CRC (a torn write: disk full, power loss), or zero bytes after the last chunk (a
+file system's zero fill after a power loss), is dropped and counted (``torn_bytes``, ``torn_rows``); anything
+else that is not a valid chunk raises :class:`FlightLogFormatError` naming the byte offset and the field.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import struct
+import sys
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+FLIGHT_BIN_NAME = "flight.bin"
+MAGIC = b"CGFLOG1\n"
+FORMAT = "coneguard.flightlog"
+VERSION = 1
+CHUNK_MAGIC = b"CGCK"
+KIND_STRINGS, KIND_ROWS = ord("S"), ord("R")
+FLAG_TRACKING, FLAG_FILTERED = 1, 2
+
+_CHUNK = struct.Struct("<4sB3xII")  # magic, kind, payload length, crc32
+_STRING = struct.Struct("<HII")  # column, code, byte length
+_U32 = struct.Struct("<I")
+MAX_HEADER_BYTES = 1 << 20
+MAX_CHUNK_BYTES = 1 << 30
+#: Strings a column's writer table keeps before it forgets them (a string seen again then gets a new code):
+#: bounds the writer's memory whatever text an autopilot reports, at no cost to the log (codes never repeat).
+MAX_TABLE = 4096
+#: The numeric formats an export accepts from a file's header (a header is input like any other).
+_FORMAT_RE = re.compile(r"%\.\d{1,2}[fge]\Z")
+
+
+class FlightLogFormatError(ValueError):
+    """A binary flight log that is not one: ``offset`` is the byte where the problem is, ``field`` what is wrong."""
+
+    def __init__(self, path: str | Path, offset: int, field_name: str, problem: str) -> None:
+        self.path, self.offset, self.field = Path(path), offset, field_name
+        super().__init__(f"{path}: byte {offset}: {field_name}: {problem}")
+
+
+def record_dtype(n_numeric: int, n_text: int) -> np.dtype:
+    """One row record: flags, a code per text column, padding to 8 bytes, the float64 row."""
+    head = 4 + 4 * n_text
+    pad = (-head) % 8
+    fields: list[tuple[Any, ...]] = [("flags", "<u4"), ("codes", "<u4", (n_text,))]
+    if pad:
+        fields.append(("pad", "V%d" % pad))
+    fields.append(("values", "<f8", (n_numeric,)))
+    return np.dtype(fields)
+
+
+def _chunk(kind: int, payload: bytes | memoryview) -> bytes:
+    return _CHUNK.pack(CHUNK_MAGIC, kind, len(payload), zlib.crc32(payload))
+
+
+class BinaryFlightLog:
+    """Append-only writer of ``flight.bin`` for rows of a :class:`mission.flightlog.RowLayout`.
+
+    :meth:`append` copies the row into a preallocated batch; every ``rows_per_flush`` rows (or when the batch's
+    first row is ``flush_s`` old, by the ``t_mono_s`` column) one ``write`` puts the batch, preceded by the
+    definitions of the strings it introduced, into the file. :meth:`close` flushes, syncs and closes.
+    """
+
+    def __init__(self, path: str | Path, layout: Any, *, rows_per_flush: int = 10, flush_s: float = 0.2,
+                 fsync: bool = False, time_column: str = "t_mono_s") -> None:
+        self.path = Path(path)
+        self.layout = layout
+        self.numeric, self.text = tuple(layout.numeric), tuple(layout.text)
+        self.fsync = fsync
+        self.flush_s = flush_s
+        self.rows = 0  # rows handed to the kernel
+        self.lost_rows = 0  # rows of batches whose write failed
+        self.dtype = record_dtype(len(self.numeric), len(self.text))
+        self.record_bytes = self.dtype.itemsize
+        self._cap = max(1, int(rows_per_flush))
+        self._buf = np.zeros(self._cap, self.dtype)
+        self._bytes = self._buf.view(np.uint8)
+        self._vals = self._buf["values"]
+        self._codes = self._buf["codes"]
+        self._flags = self._buf["flags"]
+        self._k = 0
+        self._it = self.numeric.index(time_column) if time_column in self.numeric else -1
+        self._tables: list[dict[Any, int]] = [{"": 0} for _ in self.text]
+        self._next_code = [1] * len(self.text)
+        self._strings = bytearray()
+        header = json.dumps({
+            "format": FORMAT, "version": VERSION, "byteorder": "little",
+            "numeric": list(self.numeric), "numeric_formats": list(layout.numeric_formats),
+            "text": list(self.text), "record_bytes": self.record_bytes,
+        }, separators=(",", ":")).encode("utf-8")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0),
+                                       0o644)
+        self._write(MAGIC + _U32.pack(len(header)) + header)
+
+    # ------------------------------------------------------------------ the tick's part
+    def append(self, values: np.ndarray, texts: Sequence[Any], flags: int) -> None:
+        """One row (``values`` in layout order, ``texts`` in :attr:`text` order, ``flags`` FLAG_*)."""
+        k = self._k
+        self._vals[k] = values
+        codes = [tab.get(s) for tab, s in zip(self._tables, texts)]
+        if None in codes:
+            codes = self._define(texts)
+        self._codes[k] = codes
+        self._flags[k] = flags
+        self._k = k = k + 1
+        it = self._it
+        if k >= self._cap or (it >= 0 and values[it] - self._vals[0, it] >= self.flush_s):
+            self.flush()
+
+    def _define(self, texts: Sequence[Any]) -> list[int]:
+        codes = []
+        for j, s in enumerate(texts):
+            tab = self._tables[j]
+            c = tab.get(s)
+            if c is None:
+                if len(tab) >= MAX_TABLE:
+                    tab.clear()
+                    tab[""] = 0
+                c = self._next_code[j]
+                self._next_code[j] = c + 1
+                raw = ("" if s is None else str(s)).encode("utf-8", errors="replace")
+                self._strings += _STRING.pack(j, c, len(raw)) + raw
+                tab[s] = c
+            codes.append(c)
+        return codes
+
+    def flush(self) -> None:
+        """Hand the batch (and the strings it defined) to the kernel in one write; fsync if asked."""
+        k, strings = self._k, self._strings
+        if not k and not strings:
+            return
+        parts = []
+        if strings:
+            parts += [_chunk(KIND_STRINGS, strings), bytes(strings)]
+        if k:
+            rows = self._bytes[: k * self.record_bytes].tobytes()
+            parts += [_chunk(KIND_ROWS, rows), rows]
+        self._k = 0
+        self._strings = bytearray()
+        try:
+            self._write(b"".join(parts))
+        except OSError:
+            self.lost_rows += k
+            raise
+        self.rows += k
+        if self.fsync:
+            os.fsync(self._fd)  # type: ignore[arg-type]
+
+    def _write(self, data: bytes) -> None:
+        if self._fd is None:
+            raise ValueError(f"flight log {self.path} is closed")
+        view = memoryview(data)
+        while view:
+            n = os.write(self._fd, view)
+            view = view[n:]
+
+    def close(self) -> None:
+        """Flush, sync (a clean close is durable) and close; idempotent."""
+        if self._fd is None:
+            return
+        try:
+            self.flush()
+        finally:
+            try:
+                os.fsync(self._fd)
+            except OSError:
+                pass
+            os.close(self._fd)
+            self._fd = None
+
+    @property
+    def closed(self) -> bool:
+        return self._fd is None
+
+    def __enter__(self) -> "BinaryFlightLog":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------- reading
+
+
+@dataclass
+class BinaryLogData:
+    """A binary flight log read back: the rows as arrays, the text columns decoded."""
+
+    path: Path
+    numeric: tuple[str, ...]
+    numeric_formats: tuple[str, ...]
+    text: tuple[str, ...]
+    values: np.ndarray  # (rows, numeric) float64
+    codes: np.ndarray  # (rows, text) uint32
+    flags: np.ndarray  # (rows,) uint32
+    strings: list[list[str]]  # per text column: code -> string
+    torn_bytes: int = 0  # bytes after the last valid chunk (a torn final write), dropped
+    torn_rows: int = 0  # whole rows those bytes claimed (rows the crash cut off)
+    header: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def rows(self) -> int:
+        return int(self.values.shape[0])
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return self.numeric + self.text
+
+    @property
+    def tracking(self) -> np.ndarray:
+        return (self.flags & FLAG_TRACKING) != 0
+
+    def text_column(self, j: int) -> list[str]:
+        table = self.strings[j]
+        return [table[c] for c in self.codes[:, j].tolist()]
+
+
+def _read_header(path: Path, raw: memoryview) -> tuple[dict[str, Any], int]:
+    if len(raw) < len(MAGIC) + 4:
+        if bytes(raw) != MAGIC[: len(raw)]:
+            raise FlightLogFormatError(path, 0, "magic", f"not a coneguard binary flight log (expected {MAGIC!r})")
+        raise FlightLogFormatError(path, len(raw), "header", f"file ends after {len(raw)} bytes, inside the header")
+    if bytes(raw[:8]) != MAGIC:
+        raise FlightLogFormatError(path, 0, "magic", f"{bytes(raw[:8])!r} is not {MAGIC!r}: not a coneguard binary "
+                                   "flight log (or another version)")
+    (h,) = _U32.unpack_from(raw, 8)
+    if h > MAX_HEADER_BYTES:
+        raise FlightLogFormatError(path, 8, "header length", f"{h} bytes is more than {MAX_HEADER_BYTES}")
+    if len(raw) < 12 + h:
+        raise FlightLogFormatError(path, len(raw), "header", f"file ends inside the {h}-byte header")
+    try:
+        header = json.loads(bytes(raw[12:12 + h]).decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise FlightLogFormatError(path, 12, "header", f"not UTF-8 JSON ({exc})") from None
+
+    def bad(name: str, problem: str) -> FlightLogFormatError:
+        return FlightLogFormatError(path, 12, f"header.{name}", problem)
+
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        raise bad("format", f"expected {FORMAT!r}")
+    if header.get("version") != VERSION:
+        raise bad("version", f"{header.get('version')!r}: this reader knows version {VERSION}")
+    for name in ("numeric", "text", "numeric_formats"):
+        v = header.get(name)
+        if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
+            raise bad(name, "expected a list of strings")
+    if len(header["numeric_formats"]) != len(header["numeric"]):
+        raise bad("numeric_formats", f"{len(header['numeric_formats'])} formats for {len(header['numeric'])} columns")
+    for f in header["numeric_formats"]:
+        if not _FORMAT_RE.match(f):
+            raise bad("numeric_formats", f"{f!r} is not a %.<digits>[fge] format")
+    if len(header["text"]) > 0xFFFF:
+        raise bad("text", "more than 65535 text columns")
+    expected = record_dtype(len(header["numeric"]), len(header["text"])).itemsize
+    if header.get("record_bytes") != expected:
+        raise bad("record_bytes", f"{header.get('record_bytes')!r}, but the columns make {expected}-byte records")
+    return header, 12 + h
+
+
+def read_binlog(path: str | Path) -> BinaryLogData:
+    """Read ``flight.bin`` (a directory: the one in it). A torn tail is dropped and counted; anything else
+    malformed raises :class:`FlightLogFormatError` (offset and field in the message)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / FLIGHT_BIN_NAME
+    raw = memoryview(path.read_bytes())
+    header, off = _read_header(path, raw)
+    numeric, text = tuple(header["numeric"]), tuple(header["text"])
+    dtype = record_dtype(len(numeric), len(text))
+    rb = dtype.itemsize
+    strings: list[list[str]] = [[""] for _ in text]
+    blocks: list[np.ndarray] = []
+    end = len(raw)
+    torn_bytes = torn_rows = 0
+    while off < end:
+        rest = end - off
+        if rest < _CHUNK.size or bytes(raw[off:off + 4]) != CHUNK_MAGIC:
+            m = min(rest, 4)
+            cut_head = rest < _CHUNK.size and bytes(raw[off:off + m]) == CHUNK_MAGIC[:m]
+            if cut_head or not any(raw[off:]):  # a chunk head cut short, or zero fill after a power loss: torn
+                torn_bytes = rest
+                break
+            raise FlightLogFormatError(path, off, "chunk magic", f"{bytes(raw[off:off + 4])!r} is not {CHUNK_MAGIC!r}")
+        _, kind, n, crc = _CHUNK.unpack_from(raw, off)
+        body = off + _CHUNK.size
+        if kind not in (KIND_STRINGS, KIND_ROWS):
+            raise FlightLogFormatError(path, off + 4, "chunk kind", f"{kind} is neither 'S' nor 'R'")
+        if n > MAX_CHUNK_BYTES:
+            raise FlightLogFormatError(path, off + 8, "chunk length", f"{n} bytes is more than {MAX_CHUNK_BYTES}")
+        if kind == KIND_ROWS and n % rb:
+            raise FlightLogFormatError(path, off + 8, "chunk length", f"{n} is not a multiple of the {rb}-byte record")
+        if body + n > end:  # the final write was cut short
+            torn_bytes, torn_rows = rest, (n // rb if kind == KIND_ROWS else 0)
+            break
+        payload = raw[body:body + n]
+        if zlib.crc32(payload) != crc:
+            if body + n == end:  # the last chunk: a torn write (power loss) is dropped
+                torn_bytes, torn_rows = rest, (n // rb if kind == KIND_ROWS else 0)
+                break
+            raise FlightLogFormatError(path, off + 12, "chunk crc", f"CRC-32 mismatch over the {n}-byte payload at "
+                                       f"byte {body}")
+        if kind == KIND_STRINGS:
+            _read_strings(path, payload, body, strings)
+        else:
+            block = np.frombuffer(payload, dtype=dtype)
+            top = block["codes"].max(axis=0) if len(block) else None
+            if top is not None:
+                for j, t in enumerate(top.tolist()):
+                    if t >= len(strings[j]):
+                        row = int(np.argmax(block["codes"][:, j] >= len(strings[j])))
+                        raise FlightLogFormatError(path, body + row * rb + 4 + 4 * j, f"row code of {text[j]!r}",
+                                                   f"{t} is not defined (the column has {len(strings[j])} strings)")
+            blocks.append(block)
+        off = body + n
+    recs = np.concatenate(blocks) if blocks else np.zeros(0, dtype)
+    return BinaryLogData(path, numeric, tuple(header["numeric_formats"]), text,
+                         np.ascontiguousarray(recs["values"]).reshape(len(recs), len(numeric)),
+                         np.ascontiguousarray(recs["codes"]).reshape(len(recs), len(text)),
+                         np.ascontiguousarray(recs["flags"]), strings, torn_bytes, torn_rows, header)
+
+
+def _read_strings(path: Path, payload: memoryview, base: int, strings: list[list[str]]) -> None:
+    pos, n = 0, len(payload)
+    while pos < n:
+        if n - pos < _STRING.size:
+            raise FlightLogFormatError(path, base + pos, "string entry", "cut short inside its 10-byte head")
+        col, code, length = _STRING.unpack_from(payload, pos)
+        if col >= len(strings):
+            raise FlightLogFormatError(path, base + pos, "string column", f"{col} (the log has {len(strings)} text "
+                                       "columns)")
+        if code != len(strings[col]):
+            raise FlightLogFormatError(path, base + pos + 2, "string code", f"{code}, expected {len(strings[col])} "
+                                       "(codes are defined in order)")
+        start = pos + _STRING.size
+        if start + length > n:
+            raise FlightLogFormatError(path, base + pos + 6, "string length", f"{length} runs past the chunk")
+        try:
+            strings[col].append(bytes(payload[start:start + length]).decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            raise FlightLogFormatError(path, base + start + exc.start, "string bytes", "not UTF-8") from None
+        pos = start + length
+
+
+# ---------------------------------------------------------------------- CSV export
+
+
+def _csv_text(s: str) -> str:
+    if "," in s or '"' in s or "\n" in s or "\r" in s:
+        return '"' + s.replace('"', '""') + '"'  # CSV quoting (RFC 4180), as RowLayout.encode
+    return s
+
+
+def csv_lines(data: BinaryLogData, start: int = 0, stop: int | None = None) -> Iterator[tuple[bytes, bool]]:
+    """The CSV line of each row in [start, stop) (what RowLayout.encode wrote for it) and whether it is a
+    tracking row."""
+    fmt = ",".join([*data.numeric_formats, *["%s"] * len(data.text)]) + "\n"
+    quoted = [[_csv_text(s) for s in table] for table in data.strings]
+    stop = data.rows if stop is None else stop
+    vals = data.values[start:stop].tolist()
+    codes = data.codes[start:stop].tolist()
+    track = data.tracking[start:stop].tolist()
+    for row, cs, tr in zip(vals, codes, track):
+        yield (fmt % (*row, *[q[c] for q, c in zip(quoted, cs)])).encode("utf-8"), tr
+
+
+def csv_header(columns: Sequence[str]) -> bytes:
+    """The header line of the CSV logs (as mission.flightlog.FlightLog writes it)."""
+    return (",".join(_csv_text(str(c)) for c in columns) + "\n").encode("utf-8")
+
+
+@dataclass
+class ExportResult:
+    source: Path
+    flight_csv: Path
+    track_csv: Path | None
+    rows: int
+    track_rows: int
+    torn_bytes: int
+    torn_rows: int
+
+
+def export_csv(source: str | Path, flight_csv: str | Path | None = None, track_csv: str | Path | None = None,
+               *, batch_rows: int = 2000) -> ExportResult:
+    """``flight.bin`` -> ``flight.csv`` (every row) and ``log.csv`` (the tracking rows), next to the source unless
+    given; each written to a temporary file and renamed, so a reader never sees half an export."""
+    from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME
+
+    data = read_binlog(source)
+    out_dir = data.path.parent
+    flight = Path(flight_csv) if flight_csv is not None else out_dir / FLIGHT_LOG_NAME
+    track = Path(track_csv) if track_csv is not None else out_dir / TRACK_LOG_NAME
+    head = csv_header(data.columns)
+    tmp_f, tmp_t = flight.with_name(flight.name + ".tmp"), track.with_name(track.name + ".tmp")
+    n_track = 0
+    try:
+        with open(tmp_f, "wb") as ff, open(tmp_t, "wb") as ft:
+            ff.write(head)
+            ft.write(head)
+            for a in range(0, data.rows, batch_rows):
+                lines = list(csv_lines(data, a, min(a + batch_rows, data.rows)))
+                ff.write(b"".join(line for line, _ in lines))
+                tracked = [line for line, tr in lines if tr]
+                n_track += len(tracked)
+                ft.write(b"".join(tracked))
+        os.replace(tmp_f, flight)
+        os.replace(tmp_t, track)
+    finally:
+        for t in (tmp_f, tmp_t):
+            if t.exists():
+                t.unlink()
+    return ExportResult(data.path, flight, track, data.rows, n_track, data.torn_bytes, data.torn_rows)
+
+
+def flightlog_data(data: BinaryLogData, *, tracking_only: bool = False) -> Any:
+    """As :func:`mission.flightlog.read_flightlog` reads the exported CSV (same column types)."""
+    from mission.flightlog import FlightLogData, _column
+
+    sel = np.flatnonzero(data.tracking) if tracking_only else slice(None)
+    vals = data.values[sel]
+    cols: dict[str, np.ndarray] = {name: vals[:, i].copy() for i, name in enumerate(data.numeric)}
+    codes = data.codes[sel]
+    for j, name in enumerate(data.text):
+        table = data.strings[j]
+        cols[name] = _column([table[c] for c in codes[:, j].tolist()])
+    return FlightLogData(data.path, cols, int(vals.shape[0]), data.torn_bytes > 0)
+
+
+def finish(log: BinaryFlightLog) -> tuple[ExportResult | None, str]:
+    """End of a run (normal, Ctrl-C or failure): close the binary log and export its CSVs. Never raises: a
+    failed export is returned as a message (the binary log stays, and `coneguard log export` retries)."""
+    try:
+        log.close()
+    except OSError as exc:
+        return None, f"flight log {log.path}: {exc}"
+    try:
+        return export_csv(log.path), ""
+    except (OSError, ValueError) as exc:
+        return None, f"flight log export of {log.path}: {exc}"
+
+
+# ---------------------------------------------------------------------- `coneguard log`
+
+
+def find_logs(target: Path) -> list[Path]:
+    """``flight.bin`` files of a file path, a vehicle's run directory, or a mission's (one per ``<vehicle>/``)."""
+    if target.is_file():
+        return [target]
+    found = [target / FLIGHT_BIN_NAME] if (target / FLIGHT_BIN_NAME).is_file() else []
+    found += sorted(p for p in target.glob(f"*/{FLIGHT_BIN_NAME}") if p.is_file())
+    return found
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="log_command", required=True, metavar="ACTION")
+    exp = sub.add_parser("export", help="write flight.csv and log.csv from each flight.bin of a run directory",
+                         description="write flight.csv and log.csv from each flight.bin of a run directory (a "
+                                     "crashed run has only flight.bin)")
+    exp.add_argument("target", type=Path, help="run directory, vehicle directory or flight.bin")
+    info = sub.add_parser("info", help="check each flight.bin of a run directory: rows, columns, torn tail",
+                          description="check each flight.bin of a run directory: rows, columns, torn tail")
+    info.add_argument("target", type=Path, help="run directory, vehicle directory or flight.bin")
+
+
+def run(args: argparse.Namespace) -> int:
+    logs = find_logs(args.target)
+    if not logs:
+        print(f"coneguard log: {args.target}: no {FLIGHT_BIN_NAME} (nor <vehicle>/{FLIGHT_BIN_NAME})", file=sys.stderr)
+        return 2
+    status = 0
+    for p in logs:
+        try:
+            if args.log_command == "export":
+                r = export_csv(p)
+                what = f"{r.rows} rows -> {r.flight_csv.name}, {r.track_rows} tracking rows -> {r.track_csv.name}"
+            else:
+                d = read_binlog(p)
+                what = (f"{d.rows} rows ({int(d.tracking.sum())} tracking), {len(d.numeric)} numeric + "
+                        f"{len(d.text)} text columns, {d.values.shape[0] * d.header['record_bytes']} bytes of rows")
+                r = d  # type: ignore[assignment]
+            torn = f"; torn tail dropped: {r.torn_bytes} bytes ({r.torn_rows} whole rows)" if r.torn_bytes else ""
+            print(f"{p}: {what}{torn}")
+        except (FlightLogFormatError, OSError) as exc:
+            print(f"coneguard log {args.log_command}: error: {exc}", file=sys.stderr)
+            status = 2
+    return status
