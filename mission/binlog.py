@@ -21,13 +21,14 @@ A text value is stored as a code into its column's string table; code 0 is the e
 gets the next code of its column, defined (kind S) in the same write as, and before, the first row using it.
 Flags: bit 0 a tracking tick (the row goes to log.csv too), bit 1 the safety filter ran.
 
-Crash safety: :class:`BinaryFlightLog` holds at most ``rows_per_flush`` rows (and never rows older than
-``flush_s``) before one ``write`` hands them to the kernel. A SIGKILL of the app loses only the rows not yet
-written (< ``flush_s``: 0.2 s by default); the OS page cache outlives the process. Power loss loses what the
-kernel had not written back, unless ``fsync=True`` (``[app] log_fsync``): then each flush is synced too, and
-a power loss also loses at most ``flush_s``. The reader (:func:`read_binlog`) walks the chunks: a final chunk
-cut short or failing its CRC (a torn write: disk full, power loss), or zero bytes after the last chunk (a
-file system's zero fill after a power loss), is dropped and counted (``torn_bytes``, ``torn_rows``); anything
+Crash safety: :class:`BinaryFlightLog` holds at most ``rows_per_flush - 1`` rows (the sequencer picks 0.2 s
+of ticks: 10 at 50 Hz) before one ``write`` hands the batch to the kernel. A SIGKILL of the app loses only
+those rows (< 0.2 s of ticks, more only if the ticks themselves ran late); the OS page cache outlives the
+process. A power loss loses what the kernel had not yet written back (seconds), unless ``fsync=True``
+(``[app] log_fsync``): then each batch is synced as it is written, and a power loss too loses < 0.2 s.
+The reader (:func:`read_binlog`) walks the chunks: a final chunk cut short or failing its CRC (a torn write:
+disk full, power loss), or zero bytes after the last chunk (a file system's zero fill after a power loss),
+is dropped and counted (``torn_bytes``, ``torn_rows``); anything
 else that is not a valid chunk raises :class:`FlightLogFormatError` naming the byte offset and the field.
 """
 
@@ -92,33 +93,34 @@ def _chunk(kind: int, payload: bytes | memoryview) -> bytes:
 class BinaryFlightLog:
     """Append-only writer of ``flight.bin`` for rows of a :class:`mission.flightlog.RowLayout`.
 
-    :meth:`append` copies the row into a preallocated batch; every ``rows_per_flush`` rows (or when the batch's
-    first row is ``flush_s`` old, by the ``t_mono_s`` column) one ``write`` puts the batch, preceded by the
-    definitions of the strings it introduced, into the file. :meth:`close` flushes, syncs and closes.
+    :meth:`append` adds the record to a batch (a bytearray: the record head, then the float64 row's bytes);
+    every ``rows_per_flush`` rows one ``write`` puts the batch, preceded by the definitions of the strings it
+    introduced, into the file. :meth:`close` flushes, syncs and closes. The caller picks ``rows_per_flush``
+    for its tick rate (the sequencer: 0.2 s of ticks).
     """
 
-    def __init__(self, path: str | Path, layout: Any, *, rows_per_flush: int = 10, flush_s: float = 0.2,
-                 fsync: bool = False, time_column: str = "t_mono_s") -> None:
+    def __init__(self, path: str | Path, layout: Any, *, rows_per_flush: int = 10, fsync: bool = False) -> None:
+        if sys.byteorder != "little":
+            raise ValueError("the binary flight log stores the row buffer's bytes: little-endian machines only")
         self.path = Path(path)
         self.layout = layout
         self.numeric, self.text = tuple(layout.numeric), tuple(layout.text)
         self.fsync = fsync
-        self.flush_s = flush_s
         self.rows = 0  # rows handed to the kernel
         self.lost_rows = 0  # rows of batches whose write failed
         self.dtype = record_dtype(len(self.numeric), len(self.text))
         self.record_bytes = self.dtype.itemsize
+        head = self.record_bytes - 8 * len(self.numeric)
+        self._head_struct = struct.Struct("<%dI%dx" % (1 + len(self.text), head - 4 - 4 * len(self.text)))
         self._cap = max(1, int(rows_per_flush))
-        self._buf = np.zeros(self._cap, self.dtype)
-        self._bytes = self._buf.view(np.uint8)
-        self._vals = self._buf["values"]
-        self._codes = self._buf["codes"]
-        self._flags = self._buf["flags"]
+        self._batch = bytearray()
         self._k = 0
-        self._it = self.numeric.index(time_column) if time_column in self.numeric else -1
         self._tables: list[dict[Any, int]] = [{"": 0} for _ in self.text]
         self._next_code = [1] * len(self.text)
         self._strings = bytearray()
+        self._last_texts: list[Any] | None = None
+        self._last_flags = -1
+        self._head = b""
         header = json.dumps({
             "format": FORMAT, "version": VERSION, "byteorder": "little",
             "numeric": list(self.numeric), "numeric_formats": list(layout.numeric_formats),
@@ -131,17 +133,20 @@ class BinaryFlightLog:
 
     # ------------------------------------------------------------------ the tick's part
     def append(self, values: np.ndarray, texts: Sequence[Any], flags: int) -> None:
-        """One row (``values`` in layout order, ``texts`` in :attr:`text` order, ``flags`` FLAG_*)."""
-        k = self._k
-        self._vals[k] = values
-        codes = [tab.get(s) for tab, s in zip(self._tables, texts)]
-        if None in codes:
-            codes = self._define(texts)
-        self._codes[k] = codes
-        self._flags[k] = flags
-        self._k = k = k + 1
-        it = self._it
-        if k >= self._cap or (it >= 0 and values[it] - self._vals[0, it] >= self.flush_s):
+        """One row: ``values`` the float64 row in layout order (C-contiguous), ``texts`` in :attr:`text` order,
+        ``flags`` FLAG_*. The texts rarely change from a tick to the next: then the previous record head is
+        reused (no allocation; an unchanged list compares by identity, string by string)."""
+        if texts != self._last_texts or flags != self._last_flags:
+            codes = [tab.get(s) for tab, s in zip(self._tables, texts)]
+            if None in codes:
+                codes = self._define(texts)
+            self._head = self._head_struct.pack(flags, *codes)
+            self._last_texts, self._last_flags = list(texts), flags
+        batch = self._batch
+        batch += self._head
+        batch.extend(values)  # the buffer's bytes (little-endian float64 on every platform this runs on)
+        self._k += 1
+        if self._k >= self._cap:
             self.flush()
 
     def _define(self, texts: Sequence[Any]) -> list[int]:
@@ -163,17 +168,19 @@ class BinaryFlightLog:
 
     def flush(self) -> None:
         """Hand the batch (and the strings it defined) to the kernel in one write; fsync if asked."""
-        k, strings = self._k, self._strings
+        k, strings, batch = self._k, self._strings, self._batch
         if not k and not strings:
             return
+        self._k, self._strings, self._batch = 0, bytearray(), bytearray()
+        if len(batch) != k * self.record_bytes:  # a row of another size: never let it corrupt the file
+            self.lost_rows += k
+            raise ValueError(f"flight log {self.path}: {len(batch)} bytes for {k} rows of {self.record_bytes} "
+                             "bytes (a row of the wrong length or dtype was appended); batch dropped")
         parts = []
         if strings:
-            parts += [_chunk(KIND_STRINGS, strings), bytes(strings)]
+            parts += [_chunk(KIND_STRINGS, strings), strings]
         if k:
-            rows = self._bytes[: k * self.record_bytes].tobytes()
-            parts += [_chunk(KIND_ROWS, rows), rows]
-        self._k = 0
-        self._strings = bytearray()
+            parts += [_chunk(KIND_ROWS, batch), batch]
         try:
             self._write(b"".join(parts))
         except OSError:

@@ -18,11 +18,13 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable
 
+import numpy as np
+
 from mission.binlog import FLAG_FILTERED, FLAG_TRACKING, BinaryFlightLog
 from mission.tick import TickRecord
 
 
-@dataclass
+@dataclass(slots=True)
 class VehicleStatus:
     """What the live view shows for one vehicle (updated by the runner every tick)."""
 
@@ -63,8 +65,8 @@ class FlightLogObserver:
 
 
 class StatusObserver:
-    """Keeps a VehicleStatus up to date from the tick record (the row read once as a list: indexing Python
-    floats costs a fraction of indexing a numpy row)."""
+    """Keeps a VehicleStatus up to date from the tick record (the values it needs gathered by one fancy index
+    and read as Python floats: a tick pays two numpy calls, not one per value)."""
 
     def __init__(self, status: VehicleStatus, counters: dict[str, int]) -> None:
         self.status = status
@@ -76,43 +78,46 @@ class StatusObserver:
     def _bind(self, layout: Any) -> None:
         self._lay = layout
         ix = layout.index
-        self._ix = (ix("e1_x_m"), ix("e1_y_m"), ix("clearance_m"), ix("t_s"), ix("t_mono_s"), ix("armed"),
-                    ix("tel_age_s"))
-        self._on = [i for i, c in enumerate(layout.numeric) if c.startswith("on_")]
+        on = [i for i, c in enumerate(layout.numeric) if c.startswith("on_")]
+        self._take = np.array([ix("e1_x_m"), ix("e1_y_m"), ix("clearance_m"), ix("t_s"), ix("t_mono_s"),
+                               ix("armed"), ix("tel_age_s"), *on], dtype=np.intp)
 
     def __call__(self, rec: TickRecord) -> None:
         s = self.status
         if self._lay is not rec.layout:
             self._bind(rec.layout)
-        v = rec.values.tolist()
-        i_ex, i_ey, i_clear, i_t, i_mono, i_armed, i_age = self._ix
+        ex, ey, clear, t_s, now, armed, age, *on = rec.values[self._take].tolist()
         texts = rec.texts
         s.mode = texts[3]
-        s.armed = v[i_armed] > 0.5
+        s.armed = armed > 0.5
         s.failsafe = texts[4]
-        s.ticks = self.counters["ticks"]
-        s.err_m = math.hypot(v[i_ex], v[i_ey])
-        s.clearance_m = v[i_clear]
+        counters = self.counters
+        s.ticks = counters["ticks"]
+        s.err_m = math.hypot(ex, ey)
+        s.clearance_m = clear
         s.nearest = texts[5]
         if rec.filtered:
             s.qp_status = texts[0]
-            s.qp_active = sum(1 for i in self._on if v[i] > 0.5)
-        s.qp_fallbacks = self.counters["qp_fallbacks"]
-        now = v[i_mono]
+            n_on = 0
+            for x in on:
+                if x > 0.5:
+                    n_on += 1
+            s.qp_active = n_on
+        s.qp_fallbacks = counters["qp_fallbacks"]
         sp = self._sp_times
         sp.append(now)
         while now - sp[0] > 1.0:
             sp.popleft()
         s.setpoint_rate_hz = float(len(sp))
         # telemetry rate while ticks run: new position stamps per second (at most the tick rate)
-        t_pos = now - v[i_age]
+        t_pos = now - age
         pt = self._pos_times
         if math.isfinite(t_pos) and (not pt or t_pos > pt[-1]):
             pt.append(t_pos)
         while pt and now - pt[0] > 1.0:
             pt.popleft()
         s.telemetry_rate_hz = float(len(pt))
-        s.t_track_s = v[i_t]
+        s.t_track_s = t_s
 
 
 class StatePublisherObserver:

@@ -305,13 +305,13 @@ def test_sigkill_mid_flight_leaves_a_readable_log_and_the_emulator_holds(tmp_pat
                 sys.executable, "-m", "mission.cli", "run", str(path), "--no-live", "--no-plots",
                 cwd=str(REPO), stdout=log, stderr=subprocess.STDOUT)
             try:
-                def flight_csv() -> Path | None:
-                    found = list((tmp_path / "runs").glob("*/quad/flight.csv"))
+                def flight_bin() -> Path | None:  # the binary log the app writes while it flies (mission.binlog)
+                    found = list((tmp_path / "runs").glob("*/quad/flight.bin"))
                     return found[0] if found else None
 
                 def tracked_rows() -> int:
-                    p = flight_csv()
-                    return 0 if p is None else sum(b",track," in line for line in p.read_bytes().split(b"\n"))
+                    p = flight_bin()
+                    return 0 if p is None else int(np.count_nonzero(read_flightlog(p)["phase"] == "track"))
 
                 await until(lambda: tracked_rows() > 100, 40.0, "two seconds of tracking in the app's log", 0.05)
                 assert await mode(em) == "OFFBOARD"
@@ -322,7 +322,7 @@ def test_sigkill_mid_flight_leaves_a_readable_log_and_the_emulator_holds(tmp_pat
                 _, st = await until_status(em, lambda st: st["vehicles"]["quad"]["mode"] == "LOITER", 5.0,
                                            "the emulator's offboard-loss failsafe")
                 out["failsafe_after_s"] = time.monotonic() - t_kill
-                out["log"] = flight_csv()
+                out["log"] = flight_bin()
                 out["failsafes"] = st["vehicles"]["quad"]["counters"].get("failsafes", 0)
             finally:
                 if proc.returncode is None:
@@ -342,6 +342,15 @@ def test_sigkill_mid_flight_leaves_a_readable_log_and_the_emulator_holds(tmp_pat
     assert np.all(np.isfinite(data["t_mono_s"]))
     meta = json.loads((Path(out["log"]).parent / "meta.json").read_text())
     assert meta["vehicle"] == "quad"
+    # no export ran (killed): `coneguard log export` writes the CSVs from what survived, row for row
+    vehicle_dir = Path(out["log"]).parent
+    assert not (vehicle_dir / "flight.csv").exists()
+    p = subprocess.run([sys.executable, "-m", "mission.cli", "log", "export", str(vehicle_dir.parent)], cwd=str(REPO),
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    csv = read_flightlog(vehicle_dir / "flight.csv")
+    assert csv.rows == data.rows and csv["phase"].tolist() == data["phase"].tolist()
+    np.testing.assert_array_equal(csv["tick"], data["tick"])
 
 
 async def cut_the_link(em, app, name: str, after_tracking_s: float):
