@@ -112,9 +112,8 @@ class BinaryFlightLog:
         self.record_bytes = self.dtype.itemsize
         head = self.record_bytes - 8 * len(self.numeric)
         self._head_struct = struct.Struct("<%dI%dx" % (1 + len(self.text), head - 4 - 4 * len(self.text)))
-        self._cap = max(1, int(rows_per_flush))
+        self._flush_bytes = max(1, int(rows_per_flush)) * self.record_bytes
         self._batch = bytearray()
-        self._k = 0
         self._tables: list[dict[Any, int]] = [{"": 0} for _ in self.text]
         self._next_code = [1] * len(self.text)
         self._strings = bytearray()
@@ -145,8 +144,7 @@ class BinaryFlightLog:
         batch = self._batch
         batch += self._head
         batch.extend(values)  # the buffer's bytes (little-endian float64 on every platform this runs on)
-        self._k += 1
-        if self._k >= self._cap:
+        if len(batch) >= self._flush_bytes:
             self.flush()
 
     def _define(self, texts: Sequence[Any]) -> list[int]:
@@ -168,14 +166,15 @@ class BinaryFlightLog:
 
     def flush(self) -> None:
         """Hand the batch (and the strings it defined) to the kernel in one write; fsync if asked."""
-        k, strings, batch = self._k, self._strings, self._batch
-        if not k and not strings:
+        strings, batch = self._strings, self._batch
+        if not batch and not strings:
             return
-        self._k, self._strings, self._batch = 0, bytearray(), bytearray()
-        if len(batch) != k * self.record_bytes:  # a row of another size: never let it corrupt the file
+        self._strings, self._batch = bytearray(), bytearray()
+        k, odd = divmod(len(batch), self.record_bytes)
+        if odd:  # a row of another size: never let it corrupt the file
             self.lost_rows += k
-            raise ValueError(f"flight log {self.path}: {len(batch)} bytes for {k} rows of {self.record_bytes} "
-                             "bytes (a row of the wrong length or dtype was appended); batch dropped")
+            raise ValueError(f"flight log {self.path}: {len(batch)} bytes are not whole {self.record_bytes}-byte "
+                             "rows (a row of the wrong length or dtype was appended); batch dropped")
         parts = []
         if strings:
             parts += [_chunk(KIND_STRINGS, strings), strings]

@@ -58,10 +58,10 @@ class FlightLogObserver:
 
     def __init__(self, log: BinaryFlightLog) -> None:
         self.log = log
+        self._append = log.append
 
     def __call__(self, rec: TickRecord) -> None:
-        self.log.append(rec.values, rec.texts, (FLAG_TRACKING if rec.tracking else 0)
-                        | (FLAG_FILTERED if rec.filtered else 0))
+        self._append(rec.values, rec.texts, FLAG_TRACKING * rec.tracking + FLAG_FILTERED * rec.filtered)
 
 
 class StatusObserver:
