@@ -43,7 +43,7 @@ import sys
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Generator, Iterator, Sequence
 
 import numpy as np
 
@@ -426,6 +426,19 @@ def export_csv(source: str | Path, flight_csv: str | Path | None = None, track_c
                *, batch_rows: int = 2000) -> ExportResult:
     """``flight.bin`` -> ``flight.csv`` (every row) and ``log.csv`` (the tracking rows), next to the source unless
     given; each written to a temporary file and renamed, so a reader never sees half an export."""
+    steps = export_steps(source, flight_csv, track_csv, batch_rows=batch_rows)
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+
+
+def export_steps(source: str | Path, flight_csv: str | Path | None = None, track_csv: str | Path | None = None,
+                 *, batch_rows: int = 50) -> Generator[None, None, ExportResult]:
+    """:func:`export_csv` as a generator: it yields after every ``batch_rows`` rows (so an event loop can run
+    other vehicles' ticks between them) and returns the :class:`ExportResult`. Closing it early removes the
+    temporary files; the CSVs are then not replaced."""
     from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME
 
     data = read_binlog(source)
@@ -445,6 +458,7 @@ def export_csv(source: str | Path, flight_csv: str | Path | None = None, track_c
                 tracked = [line for line, tr in lines if tr]
                 n_track += len(tracked)
                 ft.write(b"".join(tracked))
+                yield
         os.replace(tmp_f, flight)
         os.replace(tmp_t, track)
     finally:
@@ -468,17 +482,45 @@ def flightlog_data(data: BinaryLogData, *, tracking_only: bool = False) -> Any:
     return FlightLogData(data.path, cols, int(vals.shape[0]), data.torn_bytes > 0)
 
 
-def finish(log: BinaryFlightLog) -> tuple[ExportResult | None, str]:
+def finish(log: BinaryFlightLog | None) -> tuple[ExportResult | None, str]:
     """End of a run (normal, Ctrl-C or failure): close the binary log and export its CSVs. Never raises: a
     failed export is returned as a message (the binary log stays, and `coneguard log export` retries)."""
+    if log is None:
+        return None, ""
     try:
         log.close()
-    except OSError as exc:
-        return None, f"flight log {log.path}: {exc}"
-    try:
         return export_csv(log.path), ""
     except (OSError, ValueError) as exc:
-        return None, f"flight log export of {log.path}: {exc}"
+        return None, f"flight log {log.path}: {type(exc).__name__}: {exc}"
+
+
+async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 50) -> tuple[ExportResult | None, str]:
+    """:func:`finish` for the event loop the other vehicles still fly in: the export gives the loop back every
+    ``batch_rows`` rows (~1 ms of formatting), so it never holds a tick up by more than that. Cancelled
+    meanwhile, it finishes the export at once (the CSVs are written whatever happens) and re-raises."""
+    import asyncio
+
+    if log is None:
+        return None, ""
+    try:
+        log.close()
+        steps = export_steps(log.path, batch_rows=batch_rows)
+    except (OSError, ValueError) as exc:
+        return None, f"flight log {log.path}: {type(exc).__name__}: {exc}"
+    try:
+        while True:
+            try:
+                next(steps)
+            except StopIteration as done:
+                return done.value, ""
+            try:
+                await asyncio.sleep(0)
+            except asyncio.CancelledError:
+                for _ in steps:
+                    pass
+                raise
+    except (OSError, ValueError) as exc:
+        return None, f"flight log export of {log.path}: {type(exc).__name__}: {exc}"
 
 
 # ---------------------------------------------------------------------- `coneguard log`

@@ -310,12 +310,14 @@ class VehicleRunner:
             self.error = self.error or "; ".join(f"{type(e).__name__}: {e}" for e in eg.exceptions)
         finally:
             unfeed()
-            self.log_export, problem = binlog.finish(self.log)  # close flight.bin, export flight.csv + log.csv
-            if problem:
+            problem = ""
+            try:  # close flight.bin, export flight.csv + log.csv (in slices: the other vehicles may still fly)
+                self.log_export, problem = await binlog.finish_async(self.log)
+            finally:  # cancelled meanwhile: the export finished at once, and this is still written
                 self.error = self.error or problem
-            self.status.done = True
-            self.status.error = self.error
-            self._write_meta()
+                self.status.done = True
+                self.status.error = self.error
+                self._write_meta()
         return VehicleResult(self.v.name, self.completed, self.error, self.phase, self.run_dir, {}, self.stats(),
                              list(self.supervisor.takeovers), self.stopped, self.finished)
 

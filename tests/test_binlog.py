@@ -218,3 +218,37 @@ def test_binary_log_is_readable_after_sigkill(tmp_path: Path) -> None:
     assert data.rows > 1000 and data.rows % 10 == 0  # whole batches only
     np.testing.assert_array_equal(data["tick"], np.arange(data.rows))  # no gap, no garbled row
     assert [len(s) for s in data["failsafe"][:200]] == [i % 97 for i in range(200)]
+
+
+def test_the_sliced_export_finishes_when_cancelled(tmp_path: Path) -> None:
+    """finish_async gives the loop back between slices; cancelled meanwhile, it still writes both CSVs whole."""
+    import asyncio
+
+    layout = vehicle_layout(("x", "y"), ["post"])
+    ref_flight, ref_track, out = _write_both(tmp_path, layout, _records(layout, 300))
+    log = BinaryFlightLog(out / "again.bin", layout, rows_per_flush=10)
+    for v, texts, tracking, filtered in _records(layout, 300):
+        log.append(v, texts, (binlog.FLAG_TRACKING if tracking else 0) | (binlog.FLAG_FILTERED if filtered else 0))
+    ticks = []
+
+    async def other_vehicle() -> None:
+        while True:
+            ticks.append(1)
+            await asyncio.sleep(0)
+
+    async def main() -> None:
+        other = asyncio.ensure_future(other_vehicle())
+        task = asyncio.ensure_future(binlog.finish_async(log, batch_rows=10))
+        for _ in range(5):
+            await asyncio.sleep(0)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        other.cancel()
+
+    asyncio.run(main())
+    assert len(ticks) >= 3  # the other task ran between the slices
+    assert log.closed
+    assert (out / "flight.csv").read_bytes() == ref_flight.read_bytes()
+    assert (out / "log.csv").read_bytes() == ref_track.read_bytes()
+    assert not list(out.glob("*.tmp"))
