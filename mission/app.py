@@ -30,6 +30,7 @@ import numpy as np
 
 from links.errors import LinkTimeout
 from mission.config import MissionConfig, VehicleConfig
+from mission.binlog import FLIGHT_BIN_NAME, flightlog_data, read_binlog
 from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, read_flightlog
 from mission.observers import VehicleStatus
 from mission.sequencer import (
@@ -289,15 +290,20 @@ def write_vehicle_outputs(r: VehicleResult, cfg: MissionConfig, *, plots: bool =
     metrics: dict[str, Any] = {}
     track_log = r.run_dir / TRACK_LOG_NAME
     problem = ""
+    flight: Any = None
     try:
-        data = read_flightlog(track_log)
+        # the rows of log.csv / flight.csv straight from flight.bin when there is one (full precision, and
+        # ~15x cheaper than parsing the CSV text back), else from the CSV
+        raw = read_binlog(r.run_dir / FLIGHT_BIN_NAME) if (r.run_dir / FLIGHT_BIN_NAME).is_file() else None
+        data = flightlog_data(raw, tracking_only=True) if raw is not None else read_flightlog(track_log)
+        flight = flightlog_data(raw) if raw is not None else None
         seen = [t.t_detected_s for t in r.takeovers]
         metrics = metrics_from_columns(data.columns, params, seen) if data.rows else {"steps": 0}
     except (OSError, ValueError, KeyError, IndexError) as exc:
         problem = f"cannot compute metrics from {track_log}: {exc}"
         metrics = {"error": problem}
     with contextlib.suppress(OSError, ValueError, KeyError):
-        metrics.update(flight_clearance(read_flightlog(r.run_dir / FLIGHT_LOG_NAME)))
+        metrics.update(flight_clearance(flight if flight is not None else read_flightlog(r.run_dir / FLIGHT_LOG_NAME)))
     metrics["takeovers"] = [t.as_dict() for t in r.takeovers]
     error = "; ".join(e for e in (r.error, problem) if e)
     if not r.takeovers and not r.stopped and not error and not metrics.get("steps"):

@@ -562,7 +562,7 @@ def run(args: argparse.Namespace) -> int:
                 what = (f"{d.rows} rows ({int(d.tracking.sum())} tracking), {len(d.numeric)} numeric + "
                         f"{len(d.text)} text columns, {d.values.shape[0] * d.header['record_bytes']} bytes of rows")
                 r = d  # type: ignore[assignment]
-            torn = f"; torn tail dropped: {r.torn_bytes} bytes ({r.torn_rows} whole rows)" if r.torn_bytes else ""
+            torn = f"; torn tail dropped: {r.torn_bytes} bytes ({r.torn_rows} rows cut off)" if r.torn_bytes else ""
             print(f"{p}: {what}{torn}")
         except (FlightLogFormatError, OSError) as exc:
             print(f"coneguard log {args.log_command}: error: {exc}", file=sys.stderr)
