@@ -35,6 +35,7 @@ else that is not a valid chunk raises :class:`FlightLogFormatError` naming the b
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
@@ -117,6 +118,7 @@ class BinaryFlightLog:
         self._tables: list[dict[Any, int]] = [{"": 0} for _ in self.text]
         self._next_code = [1] * len(self.text)
         self._strings = bytearray()
+        self._pending: list[tuple[int, Any, int]] = []  # strings defined since the last write (column, text, code)
         self._last_texts: list[Any] | None = None
         self._last_flags = -1
         self._head = b""
@@ -126,6 +128,7 @@ class BinaryFlightLog:
             "text": list(self.text), "record_bytes": self.record_bytes,
         }, separators=(",", ":")).encode("utf-8")
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._size = 0
         self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0),
                                        0o644)
         self._write(MAGIC + _U32.pack(len(header)) + header)
@@ -160,6 +163,7 @@ class BinaryFlightLog:
                 self._next_code[j] = c + 1
                 raw = ("" if s is None else str(s)).encode("utf-8", errors="replace")
                 self._strings += _STRING.pack(j, c, len(raw)) + raw
+                self._pending.append((j, s, c))
                 tab[s] = c
             codes.append(c)
         return codes
@@ -173,6 +177,7 @@ class BinaryFlightLog:
         k, odd = divmod(len(batch), self.record_bytes)
         if odd:  # a row of another size: never let it corrupt the file
             self.lost_rows += k
+            self._forget_pending()
             raise ValueError(f"flight log {self.path}: {len(batch)} bytes are not whole {self.record_bytes}-byte "
                              "rows (a row of the wrong length or dtype was appended); batch dropped")
         parts = []
@@ -183,11 +188,26 @@ class BinaryFlightLog:
         try:
             self._write(b"".join(parts))
         except OSError:
+            # (disk full, I/O error) cut a partly written chunk off again and forget the strings it defined:
+            # the rows after it stay readable (their strings are defined again when they recur)
             self.lost_rows += k
+            self._forget_pending()
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, self._size)  # type: ignore[arg-type]
+                os.lseek(self._fd, self._size, os.SEEK_SET)  # type: ignore[arg-type]
             raise
+        self._pending.clear()
         self.rows += k
         if self.fsync:
             os.fsync(self._fd)  # type: ignore[arg-type]
+
+    def _forget_pending(self) -> None:
+        """The strings defined since the last write never reached the file: take their codes back."""
+        for j, text, code in reversed(self._pending):
+            self._tables[j].pop(text, None)
+            self._next_code[j] = code
+        self._pending.clear()
+        self._last_texts = None
 
     def _write(self, data: bytes) -> None:
         if self._fd is None:
@@ -196,6 +216,7 @@ class BinaryFlightLog:
         while view:
             n = os.write(self._fd, view)
             view = view[n:]
+        self._size += len(data)  # whole chunks in the file
 
     def close(self) -> None:
         """Flush, sync (a clean close is durable) and close; idempotent."""

@@ -252,3 +252,32 @@ def test_the_sliced_export_finishes_when_cancelled(tmp_path: Path) -> None:
     assert (out / "flight.csv").read_bytes() == ref_flight.read_bytes()
     assert (out / "log.csv").read_bytes() == ref_track.read_bytes()
     assert not list(out.glob("*.tmp"))
+
+
+def test_a_failed_write_leaves_no_partial_chunk(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A batch whose write fails part way (a full disk) is cut off again and counted; later rows stay readable."""
+    layout = vehicle_layout(("x", "y"), ["post"])
+    log = BinaryFlightLog(tmp_path / "flight.bin", layout, rows_per_flush=4)
+    recs = list(_records(layout, 12))
+    real_write = os.write
+    calls = {"n": 0}
+
+    def flaky_write(fd: int, data) -> int:  # the second batch: half of it lands, then ENOSPC
+        calls["n"] += 1
+        if calls["n"] == 2:
+            real_write(fd, bytes(data)[: len(data) // 2])
+            raise OSError(28, "No space left on device")
+        return real_write(fd, data)
+
+    monkeypatch.setattr(binlog.os, "write", flaky_write)  # a full disk is not at hand: inject its error
+    for i, (v, texts, tracking, _) in enumerate(recs):
+        try:
+            log.append(v, texts, int(tracking))
+        except OSError:
+            assert i == 7
+    monkeypatch.undo()
+    log.close()
+    d = read_binlog(tmp_path / "flight.bin")
+    assert log.lost_rows == 4 and d.rows == 8 and d.torn_bytes == 0
+    expected = np.array([r[0] for k, r in enumerate(recs) if not 4 <= k < 8])
+    np.testing.assert_array_equal(d.values, expected)
