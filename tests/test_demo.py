@@ -11,11 +11,16 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from mission.flightlog import read_flightlog  # noqa: E402
 
 pytestmark = pytest.mark.realtime  # flies on the wall clock: one at a time (tests/conftest.py)
 
-REPO = Path(__file__).resolve().parents[1]
 DEMO = [sys.executable, "-m", "mission.cli", "demo", "--no-live", "--no-plots", "--no-compare"]
 
 
@@ -46,9 +51,9 @@ def test_one_ctrl_c_stops_every_vehicle_and_still_writes_everything(tmp_path: Pa
     proc = subprocess.Popen([*DEMO, "--duration", "60", "--log-dir", str(tmp_path / "runs")], cwd=REPO,
                             stdout=log, stderr=subprocess.STDOUT)
     try:
-        def tracking() -> bool:  # every vehicle has logged tracking ticks
-            logs = list((tmp_path / "runs").glob("*/*/log.csv"))
-            return len(logs) == 3 and all(p.stat().st_size > 20_000 for p in logs)
+        def tracking() -> bool:  # every vehicle has logged tracking ticks (flight.bin: log.csv is its export)
+            logs = list((tmp_path / "runs").glob("*/*/flight.bin"))
+            return len(logs) == 3 and all(np.count_nonzero(read_flightlog(p)["phase"] == "track") > 25 for p in logs)
 
         deadline = time.monotonic() + 60.0
         while not tracking():  # polled condition with a timeout (the demo runs in its own process)
