@@ -35,12 +35,14 @@ else that is not a valid chunk raises :class:`FlightLogFormatError` naming the b
 from __future__ import annotations
 
 import argparse
+import asyncio
 import contextlib
 import json
 import os
 import re
 import struct
 import sys
+import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +57,9 @@ VERSION = 1
 CHUNK_MAGIC = b"CGCK"
 KIND_STRINGS, KIND_ROWS = ord("S"), ord("R")
 FLAG_TRACKING, FLAG_FILTERED = 1, 2
+#: How much of the flight a crash of the app may lose: the app writes a batch every FLUSH_S of ticks. One
+#: write per 0.2 s (~7 KB into the page cache) costs ~4 us per vehicle-tick in the 10-vehicle fleet bench.
+FLUSH_S = 0.2
 
 _CHUNK = struct.Struct("<4sB3xII")  # magic, kind, payload length, crc32
 _STRING = struct.Struct("<HII")  # column, code, byte length
@@ -324,6 +329,17 @@ def _read_header(path: Path, raw: memoryview) -> tuple[dict[str, Any], int]:
 def read_binlog(path: str | Path) -> BinaryLogData:
     """Read ``flight.bin`` (a directory: the one in it). A torn tail is dropped and counted; anything else
     malformed raises :class:`FlightLogFormatError` (offset and field in the message)."""
+    steps = read_steps(path)
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+
+
+def read_steps(path: str | Path, chunks_per_step: int = 100) -> Generator[None, None, BinaryLogData]:
+    """:func:`read_binlog` as a generator that yields every ``chunks_per_step`` chunks (~1000 rows) and returns
+    the data (the file read and the final concatenation are one piece each: ~1 ms per 10 000 rows)."""
     path = Path(path)
     if path.is_dir():
         path = path / FLIGHT_BIN_NAME
@@ -376,6 +392,8 @@ def read_binlog(path: str | Path) -> BinaryLogData:
                                                    f"{t} is not defined (the column has {len(strings[j])} strings)")
             blocks.append(block)
         off = body + n
+        if len(blocks) % chunks_per_step == 0 and kind == KIND_ROWS:
+            yield
     recs = np.concatenate(blocks) if blocks else np.zeros(0, dtype)
     return BinaryLogData(path, numeric, tuple(header["numeric_formats"]), text,
                          np.ascontiguousarray(recs["values"]).reshape(len(recs), len(numeric)),
@@ -441,6 +459,8 @@ class ExportResult:
     track_rows: int
     torn_bytes: int
     torn_rows: int
+    cpu_s: float = 0.0  # this thread's CPU time for the export (read + format + write)
+    longest_slice_s: float = 0.0  # finish_async: the longest the export held the event loop at once
 
 
 def export_csv(source: str | Path, flight_csv: str | Path | None = None, track_csv: str | Path | None = None,
@@ -462,7 +482,7 @@ def export_steps(source: str | Path, flight_csv: str | Path | None = None, track
     temporary files; the CSVs are then not replaced."""
     from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME
 
-    data = read_binlog(source)
+    data = yield from read_steps(source)
     out_dir = data.path.parent
     flight = Path(flight_csv) if flight_csv is not None else out_dir / FLIGHT_LOG_NAME
     track = Path(track_csv) if track_csv is not None else out_dir / TRACK_LOG_NAME
@@ -515,12 +535,11 @@ def finish(log: BinaryFlightLog | None) -> tuple[ExportResult | None, str]:
         return None, f"flight log {log.path}: {type(exc).__name__}: {exc}"
 
 
-async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 50) -> tuple[ExportResult | None, str]:
+async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 25) -> tuple[ExportResult | None, str]:
     """:func:`finish` for the event loop the other vehicles still fly in: the export gives the loop back every
-    ``batch_rows`` rows (~1 ms of formatting), so it never holds a tick up by more than that. Cancelled
+    ``batch_rows`` rows (~0.6 ms of formatting; the first slice reads the file: ~2.5 us a row), so a tick is
+    held up by at most that (plus preemption on a loaded machine). Cancelled
     meanwhile, it finishes the export at once (the CSVs are written whatever happens) and re-raises."""
-    import asyncio
-
     if log is None:
         return None, ""
     try:
@@ -528,12 +547,20 @@ async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 50) -> 
         steps = export_steps(log.path, batch_rows=batch_rows)
     except (OSError, ValueError) as exc:
         return None, f"flight log {log.path}: {type(exc).__name__}: {exc}"
+    cpu = longest = 0.0  # summed over the slices only (the thread runs the other vehicles between them)
     try:
         while True:
+            t0, c0 = time.perf_counter(), time.thread_time()
             try:
                 next(steps)
+                finished = None
             except StopIteration as done:
-                return done.value, ""
+                finished = done.value
+            cpu += time.thread_time() - c0
+            longest = max(longest, time.perf_counter() - t0)
+            if finished is not None:
+                finished.cpu_s, finished.longest_slice_s = cpu, longest
+                return finished, ""
             try:
                 await asyncio.sleep(0)
             except asyncio.CancelledError:

@@ -295,7 +295,7 @@ class VehicleRunner:
         """Fly the mission; never raises for a vehicle failure (the result says what happened)."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.log = binlog.BinaryFlightLog(self.run_dir / binlog.FLIGHT_BIN_NAME, self.layout,
-                                          rows_per_flush=max(1, round(0.2 / self.period_s)),
+                                          rows_per_flush=max(1, round(binlog.FLUSH_S / self.period_s)),
                                           fsync=self.cfg.app.log_fsync)
         self.observers.insert(0, FlightLogObserver(self.log))
         self._write_meta()
