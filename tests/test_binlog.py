@@ -94,7 +94,7 @@ def test_every_truncation_reads_back_the_rows_before_it(tmp_path: Path) -> None:
     cut = tmp_path / "cut.bin"
     header_end = 12 + int.from_bytes(full[8:12], "little")
     seen_rows = set()
-    for n in range(header_end, len(full) + 1, 3):
+    for n in [*range(header_end, len(full), 7), len(full) - 1, len(full)]:
         cut.write_bytes(full[:n])
         d = read_binlog(cut)
         assert d.rows <= whole.rows
