@@ -782,7 +782,7 @@ class AppConfig:
                                  doc="quadrotor: ... until no obstacle in the sensing radius has been closing in for "
                                      "this long; rovers: their final stop ends once slow and clear this long")
     fleet_obstacles: bool = param(True, doc="the other vehicles of the mission are obstacles (their mocap bodies)")
-    log_fsync: bool = param(False, doc="fsync the flight log every tick (power-loss safety; costs time per tick)")
+    log_fsync: bool = param(False, doc="fsync each flight-log batch (every 0.2 s; power-loss safety; costs time per batch)")
     live_view: bool = param(True, doc="show the live terminal view (plain lines when stdout is not a terminal)")
     tick_group_size: int = param(4, range="[1, 64]",
                                  doc="vehicles whose control ticks share one wake-up per period (mission.tickgroup: "

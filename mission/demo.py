@@ -176,7 +176,7 @@ def print_summary(summary: dict[str, Any], sim: dict[str, dict[str, Any]] | None
       "geofence never excluded; [metrics] sets the times); (sim): coneguard simulate, same mission; "
       "min_clear: measured (mocap + telemetry), (truth): emulator ground truth")
     w("")
-    w(f"run written to {summary['run_dir']} (flight.csv/log.csv, metrics.json, xy.png/surface.png/barrier.png per "
+    w(f"run written to {summary['run_dir']} (flight.bin, its export flight.csv/log.csv, metrics.json, xy.png/surface.png/barrier.png per "
       "vehicle; summary.json)")
 
 
