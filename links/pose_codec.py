@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 from dataclasses import dataclass
 from functools import lru_cache
@@ -114,8 +115,57 @@ def _check_quat(q: tuple[float, ...]) -> tuple[float, float, float, float]:
     return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
 
 
-def decode_pose_json(payload: bytes | str, body: str = "") -> PoseSample:
-    """Decode the JSON pose of the Zenoh contract; raises PayloadError naming the bad field."""
+# The canonical layout encode_pose_json / encode_pose_json_frame write (no white space, this field order, every
+# number a float literal with a fraction or an exponent): matched in one pass, the numbers parsed by float()
+# straight from the bytes. Anything else, and any value a check would refuse, goes the general way below.
+_NUM = rb"(-?(?:0|[1-9][0-9]*)(?:\.[0-9]+(?:[eE][-+]?[0-9]+)?|[eE][-+]?[0-9]+))"
+_CANONICAL_POSE = re.compile(
+    rb'\{"t":' + _NUM + rb',"p_enu_m":\[' + _NUM + b"," + _NUM + rb"(?:," + _NUM + rb")?\]"
+    rb'(?:,"q_wxyz":\[' + _NUM + b"," + _NUM + b"," + _NUM + b"," + _NUM + rb"\])?"
+    rb'(?:,"radius_m":' + _NUM + rb")?\}\Z").match
+
+
+def _decode_canonical(payload: bytes, body: str, t_recv_mono_s: float) -> PoseSample | None:
+    """The pose of a payload in the canonical layout, or None (not that layout, or a value a check refuses):
+    exactly what the general decoder returns for such a payload. Why: ``json.loads`` plus the per-field checks
+    cost ~10 us a pose, the largest part of a mocap sample's cost in the app.
+
+    Equivalence: the layout is valid JSON with exactly the fields ``t``, ``p_enu_m`` (2 or 3), optional ``q_wxyz``
+    (4) and ``radius_m``; every number has a fraction or an exponent, so ``json`` would parse it with ``float()``
+    of the same digits (an integer literal such as ``-0`` or ``10**400`` goes the general way, which treats
+    integers as ``json`` does). A non-finite value (an overflowing exponent), a quaternion off the unit norm
+    band or a negative radius return None: the general decoder then raises the error naming the field."""
+    m = _CANONICAL_POSE(payload)
+    if m is None:
+        return None
+    t_s, x, y, z, qw, qx, qy, qz, r_s = m.groups()
+    t, px, py = float(t_s), float(x), float(y)
+    pz = 0.0 if z is None else float(z)
+    if not _isfinite(t + px + py + pz):  # a sum of finite floats can overflow: then the general way decides
+        return None
+    q = None
+    if qw is not None:
+        w, a, b, c = float(qw), float(qx), float(qy), float(qz)
+        n = math.sqrt(sum((w * w, a * a, b * b, c * c)))  # as _check_quat computes it, to the last bit
+        if not 0.5 < n < 2.0:  # _check_quat's band (inf and NaN fail it too): its error is the general way's
+            return None
+        q = (w / n, a / n, b / n, c / n)
+    r = None
+    if r_s is not None:
+        r = float(r_s)
+        if not (_isfinite(r) and r >= 0.0):
+            return None
+    return PoseSample(body, t, (px, py, pz), q, r, t_recv_mono_s, "json")
+
+
+def decode_pose_json(payload: bytes | str, body: str = "", t_recv_mono_s: float = 0.0) -> PoseSample:
+    """Decode the JSON pose of the Zenoh contract; raises PayloadError naming the bad field.
+
+    ``t_recv_mono_s``: the local receive time to put in the sample (the feed's; 0 when decoded offline)."""
+    if type(payload) is bytes:
+        s = _decode_canonical(payload, body, t_recv_mono_s)
+        if s is not None:
+            return s
     if isinstance(payload, (bytes, bytearray, memoryview)):
         try:
             text = bytes(payload).decode("utf-8")
@@ -125,7 +175,7 @@ def decode_pose_json(payload: bytes | str, body: str = "") -> PoseSample:
         text = payload
     try:
         # parse_constant rejects the non-standard NaN/Infinity literals Python's json would accept
-        obj = json.loads(text, parse_constant=_reject_constant)
+        obj = _POSE_DECODER.decode(text)
     except _NonFiniteLiteral as exc:
         raise PayloadError(REASON_NON_FINITE, f"JSON literal {exc.args[0]} is not allowed") from None
     except (json.JSONDecodeError, RecursionError) as exc:
@@ -148,7 +198,8 @@ def decode_pose_json(payload: bytes | str, body: str = "") -> PoseSample:
         r = _finite_scalar(obj, "radius_m")
         if r < 0.0:
             raise PayloadError(REASON_OUT_OF_RANGE, f"field 'radius_m' must be >= 0, got {r}")
-    return PoseSample(body=body, t_sender_s=t, p_enu_m=p3, q_wxyz=q, radius_m=r, fmt="json")
+    return PoseSample(body=body, t_sender_s=t, p_enu_m=p3, q_wxyz=q, radius_m=r, t_recv_mono_s=t_recv_mono_s,
+                      fmt="json")
 
 
 class _NonFiniteLiteral(ValueError):
@@ -157,6 +208,10 @@ class _NonFiniteLiteral(ValueError):
 
 def _reject_constant(name: str) -> float:
     raise _NonFiniteLiteral(name)
+
+
+# one decoder for every pose (json.loads with an argument builds a new JSONDecoder per call)
+_POSE_DECODER = json.JSONDecoder(parse_constant=_reject_constant)
 
 
 def encode_pose_json(
@@ -303,8 +358,8 @@ def decode_pose_cdr(payload: bytes, body: str = "") -> PoseSample:
     return PoseSample(body=body, t_sender_s=t, p_enu_m=p, q_wxyz=q, radius_m=None, fmt="cdr")
 
 
-def decode_pose(payload: bytes, body: str = "") -> PoseSample:
-    """Decode either format, telling them apart by the first bytes.
+def decode_pose(payload: bytes, body: str = "", t_recv_mono_s: float = 0.0) -> PoseSample:
+    """Decode either format, telling them apart by the first bytes (``t_recv_mono_s`` goes into the sample).
 
     A CDR payload starts with the encapsulation id 0x00 0x00 (big endian) or 0x00 0x01 (little
     endian); a JSON object starts with ``{`` after optional white space.
@@ -315,9 +370,11 @@ def decode_pose(payload: bytes, body: str = "") -> PoseSample:
         raise PayloadError(REASON_WRONG_SHAPE, f"payload of {len(payload)} bytes is larger than {_MAX_PAYLOAD_BYTES}")
     head = bytes(payload[:2])
     if head in (b"\x00\x00", b"\x00\x01"):
-        return decode_pose_cdr(payload, body)
+        s = decode_pose_cdr(payload, body)
+        return s if t_recv_mono_s == 0.0 else PoseSample(s.body, s.t_sender_s, s.p_enu_m, s.q_wxyz, s.radius_m,
+                                                         t_recv_mono_s, s.fmt)
     if payload[0] < 0x80:  # text: JSON (or garbage the JSON decoder will name)
-        return decode_pose_json(payload, body)
+        return decode_pose_json(payload, body, t_recv_mono_s)
     raise PayloadError(REASON_UNKNOWN_FORMAT, f"payload starts with byte 0x{payload[0]:02x}: neither JSON nor CDR")
 
 

@@ -257,6 +257,8 @@ class PoseFeed:
             raise LinkConfigError(f"poll_period_s must be a positive number of seconds, got {poll_period_s!r}")
         self.poll_period_s = poll_period_s
         self._polled: list[tuple[str, Any]] = []
+        # polled feeds: (key expression, the subscriber's try_recv, its sample key -> body cache, see _body_of)
+        self._polled_recv: list[tuple[str, Callable[[], Any], dict[str, str]]] = []
         self._poll_task: asyncio.Task[None] | None = None
         self._last_poll_s = -math.inf
         self._session = session
@@ -292,6 +294,7 @@ class PoseFeed:
                         sub = self._session.declare_subscriber(key, zenoh.handlers.RingChannel(POLL_RING_CAPACITY))
                         self._subs.append(sub)
                         self._polled.append((ke, sub))  # the body comes from the sample's key against ke
+                        self._polled_recv.append((ke, sub.try_recv, {}))
             except zenoh.ZError as exc:
                 self.close()
                 raise LinkConfigError(f"cannot subscribe to zenoh key expression {ke!r}: {exc}") from exc
@@ -308,6 +311,7 @@ class PoseFeed:
             _undeclare(sub)
         self._subs.clear()
         self._polled.clear()
+        self._polled_recv.clear()
         for futs in self._waiters.values():
             for f in futs:
                 if not f.done():
@@ -336,31 +340,69 @@ class PoseFeed:
     # -- polled: the loop thread drains Zenoh's ring channels ---------------------------------
     def poll(self) -> int:
         """Drain every sample Zenoh holds for this feed (never blocks) and deliver the newest of each body to
-        the loop side (``on_sample``, waiters); returns the number of samples taken. No-op for a callback feed."""
+        the loop side (``on_sample``, waiters); returns the number of samples taken. No-op for a callback feed.
+
+        The loop's per-sample path (what every mocap sample costs the app): the body comes from a key -> body
+        cache (no string splitting per sample), the payload is decoded once into its final PoseSample
+        (:func:`links.pose_codec.decode_pose` with the drain's receive time), and no lock is taken (only the loop
+        thread touches a polled feed); counters, drops and the keep-latest rule are those of :meth:`_ingest`."""
         if not self._polled or self._closed:
             return 0
         n = 0
         clock = self._last_poll_s = self._clock()
+        pending = self._pending
         try:
-            for ke, sub in self._polled:
+            for ke, recv, bodies in self._polled_recv:
                 while True:
-                    s = sub.try_recv()
+                    s = recv()
                     if s is None:
                         break
                     n += 1
                     try:
                         key = str(s.key_expr)
-                        if self._skip and (body_from_key(key, ke) or key) in self._skip:
+                        body = bodies.get(key)
+                        if body is None:
+                            body = self._body_of(ke, key, bodies)
+                        if body in self._skip:
                             self.counters["skipped"] += 1
                             continue
-                        self._ingest(ke, key, s.payload.to_bytes(), t_recv=clock, wake=False)
+                        self._take(body, key, s.payload.to_bytes(), clock, pending)
                     except Exception:  # noqa: BLE001 - one bad sample must not stop the drain
                         self.drops["internal_error"] += 1
         except zenoh.ZError:  # the session closed under us (shutdown): nothing more to take
             pass
-        if self._pending:
+        if pending:
             self._drain()
         return n
+
+    @staticmethod
+    def _body_of(key_expr: str, key: str, bodies: dict[str, str]) -> str:
+        """The body of a sample key (body_from_key, or the whole key), remembered in ``bodies`` (the subscriber's:
+        the same key may name another body under another expression) for the next sample: a mocap publishes a
+        few keys over and over; bounded so a flood of distinct keys cannot grow it."""
+        body = body_from_key(key, key_expr) or key
+        if len(bodies) < 4 * MAX_BODIES:
+            bodies[key] = body
+        return body
+
+    def _take(self, body: str, key: str, payload: bytes, t_recv: float, pending: dict[str, PoseSample]) -> None:
+        """Decode one polled sample into ``pending`` (the loop thread's :meth:`_ingest`: same counters and drops)."""
+        counters = self.counters
+        counters["received"] += 1
+        try:
+            if self._bodies is not None and body not in self._bodies:
+                raise PayloadError(REASON_BAD_KEY, f"body {body!r} of key {key!r} is not configured")
+            s = decode_pose(payload, body, t_recv)
+        except PayloadError as exc:
+            self.drops[exc.reason] += 1
+            return
+        if body in pending:
+            counters["superseded"] += 1
+        elif body not in self._latest and len(self._latest) + len(pending) >= MAX_BODIES:
+            self.drops["too_many_bodies"] += 1
+            return
+        counters["accepted"] += 1
+        pending[body] = s
 
     async def _poll_loop(self) -> None:
         """Drain at least every ``poll_period_s``: a wake-up only when nobody else (a tick) drained meanwhile."""
@@ -382,13 +424,12 @@ class PoseFeed:
         try:
             if self._bodies is not None and body not in self._bodies:
                 raise PayloadError(REASON_BAD_KEY, f"body {body!r} of key {key!r} is not configured")
-            s = decode_pose(payload, body)
+            s = decode_pose(payload, body, t_recv)
         except PayloadError as exc:
             with self._lock:
                 self.counters["received"] += 1
                 self.drops[exc.reason] += 1
             return
-        s = PoseSample(s.body, s.t_sender_s, s.p_enu_m, s.q_wxyz, s.radius_m, t_recv, s.fmt)
         with self._lock:
             self.counters["received"] += 1
             if body not in self._latest and body not in self._pending and len(self._latest) + len(self._pending) >= MAX_BODIES:
@@ -414,16 +455,18 @@ class PoseFeed:
             pending, self._pending = self._pending, {}
             self._wake_scheduled = False
             self.counters["delivered"] += len(pending)  # counters are written by both threads: under the lock
+        latest, waiters, on_sample = self._latest, self._waiters, self._on_sample
         for body, s in pending.items():
-            self._latest[body] = s
-            for key in (body, None):
-                futs = self._waiters.pop(key, None)
-                if futs:
-                    for f in futs:
-                        if not f.done():
-                            f.set_result(s)
-            if self._on_sample is not None:
-                self._on_sample(s)
+            latest[body] = s
+            if waiters:
+                for key in (body, None):
+                    futs = waiters.pop(key, None)
+                    if futs:
+                        for f in futs:
+                            if not f.done():
+                                f.set_result(s)
+            if on_sample is not None:
+                on_sample(s)
 
     # -- queries -----------------------------------------------------------------------------
     def latest(self, body: str) -> PoseSample | None:
