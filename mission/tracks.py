@@ -110,8 +110,7 @@ class _Body:
     cache_est: ObstacleEstimate | None = None
     # the estimate at the newest sample's own time, computed once per sample for every vehicle (for_vehicle)
     base_recv_t: float = math.nan
-    base_est: ObstacleEstimate | None = None
-    base_pva: tuple[float, float, float, float, float, float] | None = None
+    base_row: tuple | None = None  # see ObstacleHub._base
 
     @property
     def tracker(self) -> ObstacleTracker:
@@ -262,86 +261,98 @@ class ObstacleHub:
         b.cache_t, b.cache_est = now_s, e
         return e
 
-    def _kinematics(self, b: _Body, now_s: float) -> tuple[tuple[float, ...] | None, ObstacleEstimate | None]:
-        """(p, v, a at ``now_s`` as six floats, the estimate at the newest sample) of one body, or (None, None).
+    def _base(self, b: _Body) -> tuple | None:
+        """The body's per-sample row, shared by every vehicle until its next sample: (receive time, sender stamp,
+        p, v, a as six floats at that stamp, measured x, y, its vertical interval, the estimate), or None (no
+        sample, or no finite estimate).
 
         The tracker is asked once per sample (at the sample's own time) and every vehicle's tick carries that
-        estimate to its own time with a constant acceleration: exact for the static and constant-velocity models,
-        and within (omega^3 R) dt^3 / 6 of the circle model (3e-7 m for 0.5 rad/s on a 2 m circle over 20 ms).
-        Past SHARED_HORIZON_S without a sample the tracker's own prediction is used (a circle is not a parabola
-        over a long gap)."""
+        estimate to its own time with a constant acceleration (:meth:`for_vehicle`): exact for the static and
+        constant-velocity models, and within (omega^3 R) dt^3 / 6 of the circle model (3e-7 m for 0.5 rad/s on a
+        2 m circle over 20 ms). Past SHARED_HORIZON_S without a sample the tracker's own prediction is used (a
+        circle is not a parabola over a long gap)."""
         last = b.track.last_sample
         if not b.samples or last is None:
-            return None, None
+            return None
         if b.base_recv_t != last[1]:
             b.base_recv_t = last[1]
-            e = b.base_est = _finite_estimate(b.tracker, last[0])
-            b.base_pva = None if e is None else (float(e.p[0]), float(e.p[1]), float(e.v[0]), float(e.v[1]),
-                                                  float(e.a[0]), float(e.a[1]))
-        base = b.base_pva
-        if base is None:
-            return None, None
-        dt = now_s - last[1]
-        if 0.0 <= dt <= SHARED_HORIZON_S:
-            px, py, vx, vy, ax, ay = base
-            h = 0.5 * dt * dt
-            return (px + vx * dt + ax * h, py + vy * dt + ay * h, vx + ax * dt, vy + ay * dt, ax, ay), b.base_est
-        e = self.estimate(b.spec.name, now_s)
-        if e is None:
-            return None, None
-        return (float(e.p[0]), float(e.p[1]), float(e.v[0]), float(e.v[1]), float(e.a[0]), float(e.a[1])), b.base_est
+            e = _finite_estimate(b.tracker, last[0])
+            if e is None:
+                b.base_row = None
+            else:
+                p, v, a = e.p.tolist(), e.v.tolist(), e.a.tolist()
+                lo, hi = b.spec.vertical_interval(last[2][2])
+                b.base_row = (last[1], last[0], p[0], p[1], v[0], v[1], a[0], a[1], last[2][0], last[2][1], lo, hi, e)
+        return b.base_row
 
     def for_vehicle(self, names: Sequence[str], now_s: float, p_self_enu_m: np.ndarray,
                     z_interval_m: tuple[float, float] | None = None) -> VehicleObstacles:
         """The obstacles of one vehicle at local time ``now_s``, in the row order of ``names``.
 
         ``z_interval_m``: the vehicle's own vertical interval (None: every body is a row, whatever its height).
-        """
-        # per body in Python lists, one array per field at the end: per-element numpy writes cost more than the
-        # whole estimate for the handful of rows a vehicle has
+
+        Per body: a row carries the body's per-sample estimate (:meth:`_base`) to ``now_s`` at constant acceleration
+        within SHARED_HORIZON_S of its sample, else the tracker's own prediction (:meth:`estimate`); a body with no
+        estimate, or whose vertical interval does not come within ``vertical_margin_m`` of the vehicle's
+        (``vertical_clear``), is parked at a distinct spot PARK_DISTANCE_M away.
+
+        Cost: plain floats in two flat lists and two numpy arrays at the end (their slices are the fields), since
+        numpy's per-call overhead is most of the work for the handful of rows a vehicle has."""
         n = len(names)
-        pva: list[list[float]] = []
-        r: list[float] = []
-        age: list[float] = []
-        seen: list[bool] = []
-        untrusted: list[bool] = []
-        vclear: list[bool] = []
-        meas: list[tuple[float, float]] = []
-        ests: list[ObstacleEstimate | None] = []
-        newest_sender, newest_recv = -math.inf, -math.inf
-        park_x = float(p_self_enu_m[0]) + PARK_DISTANCE_M
-        park_y = float(p_self_enu_m[1]) + PARK_DISTANCE_M
-        nan2 = (math.nan, math.nan)
+        bodies = self._bodies
+        fl = [0.0] * (10 * n)  # p, v, a per row (6n) | radius (n) | age (n) | measured x, y (2n)
+        fg = [False] * (3 * n)  # seen | untrusted | vertical_clear
+        ests: list[ObstacleEstimate | None] = [None] * n
+        newest_sender = newest_recv = -math.inf
+        px0 = float(p_self_enu_m[0]) + PARK_DISTANCE_M
+        py0 = float(p_self_enu_m[1]) + PARK_DISTANCE_M
+        check_z = z_interval_m is not None
+        if check_z:
+            zlo, zhi = z_interval_m  # type: ignore[misc]
+            margin = self.vertical_margin_m
+        ir, ia, im = 6 * n, 7 * n, 8 * n
+        nan, inf, horizon = math.nan, math.inf, SHARED_HORIZON_S
         for i, name in enumerate(names):
-            b = self._bodies[name]
-            r.append(b.spec.radius_m)
-            untrusted.append(b.track.untrusted)
-            k, e = self._kinematics(b, now_s)
-            last = b.track.last_sample
-            clear_z = False
-            if k is not None and last is not None and z_interval_m is not None:
-                if not intervals_overlap(b.spec.vertical_interval(last[2][2]), z_interval_m, self.vertical_margin_m):
-                    clear_z, k = True, None
-            vclear.append(clear_z)
-            if k is None or last is None:
-                # distinct parking spots: no two rows coincide
-                pva.append([park_x + 10.0 * i, park_y + 10.0 * i, 0.0, 0.0, 0.0, 0.0])
-                age.append(math.inf)
-                seen.append(False)
-                meas.append(nan2)
-                ests.append(None)
-                continue
-            pva.append(list(k))
-            age.append(now_s - last[1])
-            seen.append(True)
-            meas.append((last[2][0], last[2][1]))
-            ests.append(e)
-            if last[1] > newest_recv:
-                newest_recv, newest_sender = last[1], last[0]
-        obstacles = ObstacleSet.from_packed(np.array(pva, float).reshape(n, 3, 2), np.array(r, float))
-        return VehicleObstacles(tuple(names), obstacles, np.array(age, float), np.array(seen, bool),
-                                np.array(meas, float).reshape(n, 2), tuple(ests), newest_sender, newest_recv,
-                                np.array(untrusted, bool), np.array(vclear, bool))
+            b = bodies[name]
+            fl[ir + i] = b.spec.radius_m
+            fg[n + i] = b.track.untrusted
+            row = self._base(b)
+            j = 6 * i
+            if row is not None:
+                recv = row[0]
+                dt = now_s - recv
+                if 0.0 <= dt <= horizon:
+                    _r, _s, px, py, vx, vy, ax, ay = row[:8]
+                    h = 0.5 * dt * dt
+                    k = (px + vx * dt + ax * h, py + vy * dt + ay * h, vx + ax * dt, vy + ay * dt, ax, ay)
+                else:  # past the horizon: the tracker's own prediction (a circle is not a parabola for long)
+                    e = self.estimate(name, now_s)
+                    k = None if e is None else (*e.p.tolist(), *e.v.tolist(), *e.a.tolist())
+                if k is not None and check_z and not (row[10] - margin <= zhi and zlo - margin <= row[11]):
+                    fg[2 * n + i] = True  # vertically clear of this vehicle: parked, not a row this tick
+                    k = None
+                if k is not None:
+                    fl[j:j + 6] = k
+                    fl[ia + i] = dt
+                    fl[im + 2 * i], fl[im + 2 * i + 1] = row[8], row[9]
+                    fg[i] = True
+                    ests[i] = row[12]
+                    if recv > newest_recv:
+                        newest_recv, newest_sender = recv, row[1]
+                    continue
+            # no estimate (or vertically clear): distinct parking spots, so no two rows coincide
+            fl[j], fl[j + 1] = px0 + 10.0 * i, py0 + 10.0 * i
+            fl[ia + i] = inf
+            fl[im + 2 * i] = fl[im + 2 * i + 1] = nan
+        f = np.array(fl, float)
+        g = np.array(fg, bool)
+        vo = object.__new__(VehicleObstacles)
+        # the fields as the dataclass's __init__ would set them (ten frozen-dataclass setattrs cost ~3 us a tick)
+        vo.__dict__.update(names=tuple(names), obstacles=ObstacleSet.from_packed(f[:ir].reshape(n, 3, 2), f[ir:ia]),
+                           age_s=f[ia:im], seen=g[:n], p_meas_enu_m=f[im:].reshape(n, 2), estimates=tuple(ests),
+                           newest_sender_t_s=newest_sender, newest_recv_t_s=newest_recv, untrusted=g[n:2 * n],
+                           vertical_clear=g[2 * n:])
+        return vo
 
 
 def _finite_estimate(tracker: ObstacleTracker, t_s: float) -> ObstacleEstimate | None:
