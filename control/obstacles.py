@@ -589,13 +589,18 @@ class ObstacleTracker:
             return  # a straight line explains the window: no circle to look for
         self._init_circle(forced, line_rms)  # a forced circle that no longer fits is replaced once a fit succeeds
 
-    def _choose_circle(self) -> bool:
-        """Circle or not, from the residuals now (entry rules were applied when the circle was initialised)."""
+    def _choose_circle(self, line: tuple[tuple[float, float], tuple[float, float], float, float] | None = None
+                       ) -> bool:
+        """Circle or not, from the residuals now (entry rules were applied when the circle was initialised).
+        ``line``: ``self._line.fit()`` when the caller has it (None: computed here, as _line_rms does)."""
         if self._circle is None or self.model_choice == "constant_velocity":
             return False
         if self.model_choice == "circle":
             return True
-        return self._circle_fits() and self._line_rms() > 1.2 * self.circle_rms_m()
+        if not self._circle_fits():
+            return False
+        line_rms = self._line_rms() if line is None else line[3]
+        return line_rms > 1.2 * self.circle_rms_m()
 
     def _init_circle(self, forced: bool, line_rms: float) -> None:
         arr = np.asarray(self._buf, float)
@@ -622,7 +627,10 @@ class ObstacleTracker:
 
     # ---- estimates -------------------------------------------------------------------------------
     def estimate(self, t_s: float) -> ObstacleEstimate:
-        """The estimate predicted to t_s. Raises NoEstimate before the first accepted sample."""
+        """The estimate predicted to t_s. Raises NoEstimate before the first accepted sample.
+
+        Asked once per mocap sample by the app (mission.tracks shares it among the vehicles), so it is built
+        without the dataclass's per-field setattrs and the line fit is computed once."""
         if not self._buf:
             raise NoEstimate("no accepted obstacle sample yet")
         t = float(t_s)
@@ -631,25 +639,40 @@ class ObstacleTracker:
         age = t - self._last_t
         n = len(self._buf)
         c = self._circle
-        if c is not None and self._choose_circle():
+        line = self._line.fit() if n >= 3 else None  # _line_rms and the static test share it
+        if c is not None and self._choose_circle(line):
             (px, py), (vx, vy), (ax, ay) = c.state(t)
             cx, cy, R, _phi, w = c.x
-            return ObstacleEstimate(np.array([px, py]), np.array([vx, vy]), np.array([ax, ay]), self.radius_m,
-                                    "circle", t, age, self.circle_rms_m(), n, np.array([cx, cy]), abs(R), w)
+            return _estimate(np.array([px, py]), np.array([vx, vy]), np.array([ax, ay]), self.radius_m,
+                             "circle", t, age, self.circle_rms_m(), n, np.array([cx, cy]), abs(R), w)
         if n == 1:
             p0 = np.array(self._buf[0][1:])
-            return ObstacleEstimate(p0, np.zeros(2), np.zeros(2), self.radius_m, "static", t, age, math.nan, n)
+            return _estimate(p0, np.zeros(2), np.zeros(2), self.radius_m, "static", t, age, math.nan, n)
         quality = math.nan
-        if n >= 3:
-            pm, v, _tm, quality = self._line.fit()
+        if line is not None:
+            pm, v, _tm, quality = line
             # a short track's line speed is noise-dominated (0.5 m/s std over 3 samples at 5 mm): do not call
             # it static before it has been watched for a while
             if self._last_t - self._first_t >= self.min_static_span_s and math.hypot(*v) < self.static_speed_mps:
-                return ObstacleEstimate(np.array(pm), np.zeros(2), np.zeros(2), self.radius_m, "static", t, age,
-                                        quality, n)
+                return _estimate(np.array(pm), np.zeros(2), np.zeros(2), self.radius_m, "static", t, age, quality, n)
         x, y, vx, vy = self.cv_prediction(t)
-        return ObstacleEstimate(np.array([x, y]), np.array([vx, vy]), np.zeros(2), self.radius_m,
-                                "constant_velocity", t, age, quality, n)
+        return _estimate(np.array([x, y]), np.array([vx, vy]), np.zeros(2), self.radius_m, "constant_velocity", t,
+                         age, quality, n)
+
+
+_new = object.__new__
+
+
+def _estimate(p: Array, v: Array, a: Array, radius_m: float, model: MotionModel, t_s: float, age_s: float,
+              quality: float, n_samples: int, center_enu_m: Array | None = None, path_radius_m: float | None = None,
+              omega_radps: float | None = None) -> ObstacleEstimate:
+    """ObstacleEstimate(...) with its fields set through __dict__ (what the frozen dataclass's __init__ sets, at
+    a third of its cost: twelve frozen setattrs are most of an estimate's price)."""
+    e = _new(ObstacleEstimate)
+    e.__dict__.update(p=p, v=v, a=a, radius_m=radius_m, model=model, t_s=t_s, age_s=age_s, quality=quality,
+                      n_samples=n_samples, center_enu_m=center_enu_m, path_radius_m=path_radius_m,
+                      omega_radps=omega_radps)
+    return e
 
 class WindowFitTracker:
     """The window-refit estimator (the speed and accuracy baseline of :class:`ObstacleTracker`): a CV Kalman
