@@ -348,11 +348,33 @@ class ObstacleHub:
         g = np.array(fg, bool)
         vo = object.__new__(VehicleObstacles)
         # the fields as the dataclass's __init__ would set them (ten frozen-dataclass setattrs cost ~3 us a tick)
-        vo.__dict__.update(names=tuple(names), obstacles=ObstacleSet.from_packed(f[:ir].reshape(n, 3, 2), f[ir:ia]),
+        vo.__dict__.update(names=tuple(names), obstacles=_obstacle_set(fl, f, n),
                            age_s=f[ia:im], seen=g[:n], p_meas_enu_m=f[im:].reshape(n, 2), estimates=tuple(ests),
                            newest_sender_t_s=newest_sender, newest_recv_t_s=newest_recv, untrusted=g[n:2 * n],
                            vertical_clear=g[2 * n:])
         return vo
+
+
+def _obstacle_set(values: list[float], packed: np.ndarray, n: int) -> ObstacleSet:
+    """``ObstacleSet.from_packed(packed[:6n].reshape(n, 3, 2), packed[6n:7n])`` for for_vehicle's flat arrays.
+
+    When every p, v, a and radius is finite (their sum is: one float sum over the list ``values`` that ``packed``
+    was built from), the set is assembled as ``from_packed`` assembles it (``pva`` a contiguous float64 view,
+    ``p``/``v``/``a`` its views, ``radius_m``), without its compiled validation call, whose dispatch is the
+    larger part of its cost at a few rows; the radii are >= 0 by construction (ObstacleTracker refuses others).
+    Anything else (a non-finite park spot from a non-finite vehicle position, or a sum that overflows) goes
+    through ``from_packed``, which raises the error naming the field or accepts the values. A test checks the
+    two are the same object."""
+    m = 7 * n
+    if not _isfinite(sum(values[:m])):
+        return ObstacleSet.from_packed(packed[:6 * n].reshape(n, 3, 2), packed[6 * n:m])
+    pva = packed[:6 * n].reshape(n, 3, 2)
+    obs = object.__new__(ObstacleSet)
+    obs.__dict__.update(pva=pva, p=pva[:, 0, :], v=pva[:, 1, :], a=pva[:, 2, :], radius_m=packed[6 * n:m])
+    return obs
+
+
+_isfinite = math.isfinite
 
 
 def _finite_estimate(tracker: ObstacleTracker, t_s: float) -> ObstacleEstimate | None:

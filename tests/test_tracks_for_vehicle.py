@@ -114,3 +114,32 @@ def test_for_vehicle_matches_its_rules_row_by_row() -> None:
 def test_for_vehicle_without_rows() -> None:
     vo = ObstacleHub([BodySpec("a", 0.2)]).for_vehicle([], 0.0, np.zeros(2))
     assert len(vo.obstacles) == 0 and vo.seen.dtype == bool and vo.untrusted.shape == (0,) and vo.age_s.shape == (0,)
+
+
+def test_obstacle_sets_built_for_a_vehicle_are_what_from_packed_builds() -> None:
+    """for_vehicle assembles its ObstacleSet without from_packed's compiled check when every value is finite:
+    it must be the very structure from_packed returns (fields, dtypes, contiguity, p/v/a views of pva), and the
+    non-finite cases must still be refused by from_packed with its error."""
+    import pytest
+
+    from mission.tracks import _obstacle_set
+
+    rng = np.random.default_rng(3)
+    for n in (0, 1, 2, 7):
+        values = list(rng.normal(size=10 * n))
+        for i in range(n):
+            values[6 * n + i] = abs(values[6 * n + i])  # radii
+        packed = np.array(values, float)
+        got = _obstacle_set(values, packed, n)
+        want = ObstacleSet.from_packed(packed[:6 * n].reshape(n, 3, 2), packed[6 * n:7 * n])
+        assert set(got.__dict__) == set(want.__dict__)
+        for k, w in want.__dict__.items():
+            g = got.__dict__[k]
+            assert g.dtype == w.dtype and g.shape == w.shape and g.flags.c_contiguous == w.flags.c_contiguous
+            assert np.array_equal(g, w)
+        for k in ("p", "v", "a"):
+            assert n == 0 or np.shares_memory(getattr(got, k), got.pva)
+    values = [0.0] * 10
+    values[3] = math.nan  # a non-finite velocity
+    with pytest.raises(ValueError, match="ObstacleSet.v"):
+        _obstacle_set(values, np.array(values), 1)
