@@ -118,7 +118,9 @@ def _check_quat(q: tuple[float, ...]) -> tuple[float, float, float, float]:
 # The canonical layout encode_pose_json / encode_pose_json_frame write (no white space, this field order, every
 # number a float literal with a fraction or an exponent): matched in one pass, the numbers parsed by float()
 # straight from the bytes. Anything else, and any value a check would refuse, goes the general way below.
-_NUM = rb"(-?(?:0|[1-9][0-9]*)(?:\.[0-9]+(?:[eE][-+]?[0-9]+)?|[eE][-+]?[0-9]+))"
+# possessive quantifiers: the grammar is unambiguous (a digit run ends where '.', 'e' or a separator starts), so the
+# matches are those of the plain pattern, without the engine keeping backtracking points
+_NUM = rb"(-?(?:0|[1-9][0-9]*+)(?:\.[0-9]++(?:[eE][-+]?+[0-9]++)?+|[eE][-+]?+[0-9]++))"
 _CANONICAL_POSE = re.compile(
     rb'\{"t":' + _NUM + rb',"p_enu_m":\[' + _NUM + b"," + _NUM + rb"(?:," + _NUM + rb")?\]"
     rb'(?:,"q_wxyz":\[' + _NUM + b"," + _NUM + b"," + _NUM + b"," + _NUM + rb"\])?"
