@@ -202,10 +202,11 @@ class ObstacleHub:
         if body is None:
             self.counters["ignored"] += 1
             return
-        reinit = body.track.counters["reinit"]
+        track_counters = body.track.counters
+        reinit = track_counters.get("reinit", 0)  # .get: a Counter's missing key costs a Python __missing__ call
         reason = body.track.offer(s.t_sender_s, s.t_recv_mono_s, s.p_enu_m)
         body.cache_t = body.base_recv_t = math.nan  # a new sample (or a re-initialised track) invalidates the cache
-        if body.track.counters["reinit"] != reinit:
+        if track_counters.get("reinit", 0) != reinit:
             self.counters["reinit"] += 1
         if reason:
             self.counters["rejected"] += 1
