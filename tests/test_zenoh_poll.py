@@ -100,3 +100,35 @@ def test_poll_period_must_be_positive(sessions) -> None:
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(LinkConfigError, match="poll_period_s"):
             PoseFeed(sub_s, DEFAULT_POSE_KEY, poll_period_s=bad)
+
+
+def test_one_key_under_two_expressions_is_two_bodies_and_malformed_polled_payloads_are_counted(sessions) -> None:
+    """The polled path remembers the body of each sample key per subscriber: the same key subscribed through a
+    wildcard and as an explicit key (an obstacle's ``key``) stays two bodies, as body_from_key names them; a
+    malformed payload is counted by reason and dropped, a canonical one and a spaced one decode alike."""
+    pub_s, sub_s = sessions
+    explicit = "coneguard/mocap/chair/pose"
+
+    async def main() -> None:
+        async with PoseFeed(sub_s, [DEFAULT_POSE_KEY, explicit], poll_period_s=0.005) as feed:
+            pj = PosePublisher(pub_s, block=True)
+            await first_sample(feed, pj, "chair")
+            deadline = time.monotonic() + WAIT_S
+            while feed.latest(explicit) is None:
+                assert time.monotonic() < deadline
+                pj.publish("chair", -1.0, (0.0, 0.0, 0.0))
+                await asyncio.sleep(0.02)
+            base = dict(feed.drops)
+            pj.put_raw("chair", b'{"t": 1.5, "p_enu_m": [1.0, 2.0, 3.0]}')  # white space: the general decoder
+            await until(lambda: feed.latest("chair").t_sender_s == 1.5, WAIT_S)
+            pj.publish("chair", 2.5, (4.0, 5.0, 6.0), (1.0, 0.0, 0.0, 0.0), 0.3)  # canonical: the one-pass decoder
+            await until(lambda: feed.latest("chair").t_sender_s == 2.5, WAIT_S)
+            for s in (feed.latest("chair"), feed.latest(explicit)):
+                assert s.p_enu_m == (4.0, 5.0, 6.0) and s.q_wxyz == (1.0, 0.0, 0.0, 0.0) and s.radius_m == 0.3
+            pj.put_raw("chair", b'{"t":3.5,"p_enu_m":[1e999,2.0,3.0]}')  # canonical layout, infinite x
+            pj.put_raw("chair", b'{"t":3.5,"p_enu_m":[1.0,2.0,3.0],"q_wxyz":[0.1,0.0,0.0,0.0]}')  # not a unit quat
+            await until(lambda: feed.drops["non_finite"] - base.get("non_finite", 0) == 2
+                        and feed.drops["out_of_range"] - base.get("out_of_range", 0) == 2, WAIT_S)
+            assert feed.latest("chair").t_sender_s == 2.5  # nothing malformed reached the loop side
+
+    asyncio.run(main())
