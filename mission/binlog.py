@@ -279,10 +279,6 @@ class BinaryLogData:
     def tracking(self) -> np.ndarray:
         return (self.flags & FLAG_TRACKING) != 0
 
-    def text_column(self, j: int) -> list[str]:
-        table = self.strings[j]
-        return [table[c] for c in self.codes[:, j].tolist()]
-
 
 def _read_header(path: Path, raw: memoryview) -> tuple[dict[str, Any], int]:
     if len(raw) < len(MAGIC) + 4:
@@ -523,20 +519,9 @@ def flightlog_data(data: BinaryLogData, *, tracking_only: bool = False) -> Any:
     return FlightLogData(data.path, cols, int(vals.shape[0]), data.torn_bytes > 0)
 
 
-def finish(log: BinaryFlightLog | None) -> tuple[ExportResult | None, str]:
-    """End of a run (normal, Ctrl-C or failure): close the binary log and export its CSVs. Never raises: a
-    failed export is returned as a message (the binary log stays, and `coneguard log export` retries)."""
-    if log is None:
-        return None, ""
-    try:
-        log.close()
-        return export_csv(log.path), ""
-    except (OSError, ValueError) as exc:
-        return None, f"flight log {log.path}: {type(exc).__name__}: {exc}"
-
-
 async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 25) -> tuple[ExportResult | None, str]:
-    """:func:`finish` for the event loop the other vehicles still fly in: the export gives the loop back every
+    """End of a run (normal, Ctrl-C or failure): close the binary log and export its CSVs, on the event loop the
+    other vehicles still fly in: the export gives the loop back every
     ``batch_rows`` rows (~0.6 ms of formatting; the first slice reads the file: ~2.5 us a row), so a tick is
     held up by at most that (plus preemption on a loaded machine). Cancelled
     meanwhile, it finishes the export at once (the CSVs are written whatever happens) and re-raises."""

@@ -54,6 +54,8 @@ class TickGroup:
         def leave() -> None:
             if member in self._members:
                 self._members.remove(member)
+            if not self._members and self._task is not None and not self._task.done():
+                self._task.cancel()  # nobody left: the task would only sleep until its next deadline
 
         return leave
 
