@@ -3,10 +3,9 @@
 Layout (one job each):
 
 * :mod:`mission.sequencer` — :class:`VehicleRunner`: one vehicle's phase sequencer (connect ... disarm,
-  failsafe actions), its control loop, its tick's bookkeeping and watchdog;
-* :mod:`mission.tickgroup` — shared deadlines: up to ``app.tick_group_size`` vehicles' ticks on one wake-up
-  per period, the groups' phases staggered over the period so they do not compete for the loop at the same
-  instant;
+  failsafe actions), its control loop (one deadline schedule per vehicle, the vehicles' phases staggered
+  over the period so their ticks do not compete for the loop at the same instant), its tick's bookkeeping
+  and watchdog;
 * :mod:`mission.tick` — the control tick (the control path: telemetry -> state -> control.step -> setpoint);
 * :mod:`mission.observers` — what reads each tick's record (flight log, live status, Zenoh state);
 * here — :class:`MissionApp` (the Zenoh obstacle feed, one runner per vehicle, metrics and plots) and
@@ -34,7 +33,6 @@ from mission.config import MissionConfig, VehicleConfig
 from mission.binlog import FLIGHT_BIN_NAME, flightlog_data, read_binlog
 from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, read_flightlog
 from mission.observers import VehicleStatus
-from mission.tickgroup import TickGroup
 from mission.sequencer import (
     MissionError,
     VehicleResult,
@@ -211,11 +209,6 @@ class MissionApp:
                 poll = getattr(feed, "poll", None)  # drain the mocap before each tick: it sees every sample in
                 n = len(cfg.vehicles)
                 period = 1.0 / cfg.run.control_rate_hz
-                size = cfg.app.tick_group_size
-                n_groups = -(-n // size)
-                origin = self.clock.now()  # the groups' grid: their phases stagger over the period
-                groups = [TickGroup(self.clock, cfg.run.control_rate_hz, t0_s=origin, phase_s=g * period / n_groups)
-                          for g in range(n_groups)] if size > 1 else []
                 for i, v in enumerate(cfg.vehicles):
                     link = self.links.get(v.name)
                     if link is None:
@@ -224,8 +217,7 @@ class MissionApp:
                     self.runners.append(VehicleRunner(cfg, v, link, self.hub, self.run_dir, clock=self.clock,
                                                       stop=self.stop, phase_s=i * period / n,
                                                       state_publisher=publisher, on_tick=self.on_tick,
-                                                      before_tick=poll,
-                                                      tick_group=groups[i % n_groups] if groups else None))
+                                                      before_tick=poll))
                 tracks_task = asyncio.ensure_future(self._publish_tracks(publisher)) if publisher else None
                 try:
                     results = list(await asyncio.gather(*(r.run() for r in self.runners)))

@@ -784,10 +784,6 @@ class AppConfig:
     fleet_obstacles: bool = param(True, doc="the other vehicles of the mission are obstacles (their mocap bodies)")
     log_fsync: bool = param(False, doc="fsync each flight-log batch (every 0.2 s; power-loss safety; costs time per batch)")
     live_view: bool = param(True, doc="show the live terminal view (plain lines when stdout is not a terminal)")
-    tick_group_size: int = param(4, range="[1, 64]",
-                                 doc="vehicles whose control ticks share one wake-up per period (mission.tickgroup: "
-                                     "less CPU per vehicle-tick; the last of a group starts its tick after the "
-                                     "others'); the groups stagger over the period; 1: a wake-up per vehicle")
     nice: int = param(-10, range="[-20, 19]",
                       doc="scheduling priority (Unix nice) of the app while it flies, so that other load on the "
                           "computer does not delay the control ticks; raising it needs root or CAP_SYS_NICE, "

@@ -54,7 +54,6 @@ from mission.flightlog import vehicle_layout, write_meta
 from mission.observers import FlightLogObserver, Observer, StatePublisherObserver, StatusObserver, VehicleStatus
 from mission.runctl import cancel_and_wait
 from mission.tick import TickPlan, TickRecord, VehicleTick, arming_threat
-from mission.tickgroup import TickGroup, member_tick
 from mission.timing import Clock, MonotonicClock, RunningStats, Tick, TickSchedule
 from mission.tracks import BodySpec, ObstacleHub, vertical_interval
 from mission.vehicles import AdapterParams, make_adapter
@@ -222,7 +221,6 @@ class VehicleRunner:
         state_publisher: Any = None,
         on_tick: Callable[["VehicleRunner", TickRecord], None] | None = None,
         before_tick: Callable[[], object] | None = None,
-        tick_group: TickGroup | None = None,
     ) -> None:
         self.cfg, self.v, self.link, self.hub = cfg, vcfg, link, hub
         self.before_tick = before_tick  # e.g. drain the obstacle feed, so the tick sees every sample arrived
@@ -230,7 +228,6 @@ class VehicleRunner:
         self.stop = stop or asyncio.Event()
         self.run_dir = Path(run_dir) / vcfg.name
         self.phase_s = phase_s
-        self.tick_group = tick_group  # shared deadlines with other vehicles (mission.tickgroup); None: its own
         self.period_s = 1.0 / cfg.run.control_rate_hz
         self.rows = obstacle_rows(cfg, vcfg)
         self.adapter = make_adapter(vcfg.kind, adapter_flavour(vcfg), adapter_params(vcfg, cfg.run.control_rate_hz),
@@ -630,14 +627,9 @@ class VehicleRunner:
 
     # ------------------------------------------------------------------ control loop
     async def _control_loop(self) -> None:
-        """From the first streamed setpoint on: one tick per deadline, then its observers. With a tick group
-        (mission.tickgroup) the group's deadlines wake this vehicle's tick, with the other members'; without,
-        its own schedule does."""
+        """From the first streamed setpoint on: one tick per deadline, then its observers."""
         origin = self.clock.now()  # every runner starts at the same instant: their phases stagger the ticks
         await _wait_any(self._streaming.wait(), self._done.wait())
-        if self.tick_group is not None:
-            await self._grouped_ticks()
-            return
         period = self.period_s
         k0 = max(0, math.ceil((self.clock.now() - origin - self.phase_s) / period - 1e-9))
         schedule = TickSchedule(self.clock, self.cfg.run.control_rate_hz, t0_s=origin + k0 * period,
@@ -647,34 +639,6 @@ class VehicleRunner:
             if self._done.is_set():
                 break
             self._on_tick(tick)
-
-    async def _grouped_ticks(self) -> None:
-        """Tick as a member of ``tick_group`` until done; a tick that raises ends this vehicle as a failed
-        control task would (the runner's task group records the error), never the other members."""
-        assert self.tick_group is not None
-        failed = asyncio.Event()
-        error: list[BaseException] = []
-        last_start = [math.nan]
-
-        def member(group_tick: Tick) -> None:
-            if self._done.is_set() or error:
-                return
-            tick = member_tick(group_tick, self.clock.now(), last_start[0], self.period_s)
-            last_start[0] = tick.start_s
-            try:
-                self._on_tick(tick)
-            except Exception as exc:  # noqa: BLE001 - reported to this runner, which fails as before
-                error.append(exc)
-                failed.set()
-                raise
-
-        leave = self.tick_group.join(member)
-        try:
-            await _wait_any(self._done.wait(), failed.wait())
-            if error:
-                raise error[0]  # this runner's control task fails with the tick's error
-        finally:
-            leave()
 
     def _on_tick(self, tick: Tick) -> None:
         """One deadline of the control loop: the tick, then the runner's bookkeeping and the observers."""
