@@ -30,8 +30,8 @@ import numpy as np
 
 from links.errors import LinkTimeout
 from mission.config import MissionConfig, VehicleConfig
-from mission.binlog import FLIGHT_BIN_NAME, flightlog_data, read_binlog
-from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, read_flightlog
+from mission.binlog import FLIGHT_BIN_NAME, read_binlog
+from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, flightlog_data, read_flightlog
 from mission.observers import VehicleStatus
 from mission.sequencer import (
     MissionError,

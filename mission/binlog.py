@@ -53,6 +53,8 @@ import numpy as np
 FLIGHT_BIN_NAME = "flight.bin"
 MAGIC = b"CGFLOG1\n"
 FORMAT = "coneguard.flightlog"
+FLIGHT_LOG_NAME = "flight.csv"  # the export: every tick of the flight (all phases)
+TRACK_LOG_NAME = "log.csv"  # the export's tracking-phase ticks: the file mission.plots / coneguard simulate read
 VERSION = 1
 CHUNK_MAGIC = b"CGCK"
 KIND_STRINGS, KIND_ROWS = ord("S"), ord("R")
@@ -476,8 +478,6 @@ def export_steps(source: str | Path, flight_csv: str | Path | None = None, track
     """:func:`export_csv` as a generator: it yields after every ``batch_rows`` rows (so an event loop can run
     other vehicles' ticks between them) and returns the :class:`ExportResult`. Closing it early removes the
     temporary files; the CSVs are then not replaced."""
-    from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME
-
     data = yield from read_steps(source)
     out_dir = data.path.parent
     flight = Path(flight_csv) if flight_csv is not None else out_dir / FLIGHT_LOG_NAME
@@ -503,20 +503,6 @@ def export_steps(source: str | Path, flight_csv: str | Path | None = None, track
             if t.exists():
                 t.unlink()
     return ExportResult(data.path, flight, track, data.rows, n_track, data.torn_bytes, data.torn_rows)
-
-
-def flightlog_data(data: BinaryLogData, *, tracking_only: bool = False) -> Any:
-    """As :func:`mission.flightlog.read_flightlog` reads the exported CSV (same column types)."""
-    from mission.flightlog import FlightLogData, _column
-
-    sel = np.flatnonzero(data.tracking) if tracking_only else slice(None)
-    vals = data.values[sel]
-    cols: dict[str, np.ndarray] = {name: vals[:, i].copy() for i, name in enumerate(data.numeric)}
-    codes = data.codes[sel]
-    for j, name in enumerate(data.text):
-        table = data.strings[j]
-        cols[name] = _column([table[c] for c in codes[:, j].tolist()])
-    return FlightLogData(data.path, cols, int(vals.shape[0]), data.torn_bytes > 0)
 
 
 async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 25) -> tuple[ExportResult | None, str]:

@@ -32,8 +32,9 @@ from typing import IO, Any, Iterable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-FLIGHT_LOG_NAME = "flight.csv"  # every tick of the flight (all phases)
-TRACK_LOG_NAME = "log.csv"  # the tracking-phase ticks: the file mission.plots / mission.metrics read
+from mission import binlog
+from mission.binlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME  # the CSV export's names (flight.bin is the log)
+
 META_NAME = "meta.json"
 
 
@@ -163,15 +164,13 @@ def read_flightlog(path: str | Path) -> FlightLogData:
     or a binary ``flight.bin`` (mission.binlog; a torn tail is dropped, ``truncated_tail``), told apart by
     their first bytes. A directory: its ``flight.bin`` if there is one (what the app writes during the flight:
     it is there after a crash too), else its ``flight.csv``."""
-    from mission import binlog
-
     path = Path(path)
     if path.is_dir():
         path = path / binlog.FLIGHT_BIN_NAME if (path / binlog.FLIGHT_BIN_NAME).is_file() else path / FLIGHT_LOG_NAME
     with open(path, "rb") as fh:
         binary = fh.read(len(binlog.MAGIC)) == binlog.MAGIC
     if binary:
-        return binlog.flightlog_data(binlog.read_binlog(path))
+        return flightlog_data(binlog.read_binlog(path))
     raw = path.read_bytes()
     truncated = bool(raw) and not raw.endswith(b"\n")
     if truncated:
@@ -320,3 +319,16 @@ TEXT_COLUMNS: tuple[str, ...] = (
     "mode", "failsafe",
     "nearest",         # body of the smallest clearance
 )
+
+
+def flightlog_data(data: binlog.BinaryLogData, *, tracking_only: bool = False) -> FlightLogData:
+    """The rows of a binary log (mission.binlog.read_binlog) as :func:`read_flightlog` reads the exported CSV
+    (same column types)."""
+    sel = np.flatnonzero(data.tracking) if tracking_only else slice(None)
+    vals = data.values[sel]
+    cols: dict[str, np.ndarray] = {name: vals[:, i].copy() for i, name in enumerate(data.numeric)}
+    codes = data.codes[sel]
+    for j, name in enumerate(data.text):
+        table = data.strings[j]
+        cols[name] = _column([table[c] for c in codes[:, j].tolist()])
+    return FlightLogData(data.path, cols, int(vals.shape[0]), data.torn_bytes > 0)
