@@ -13,7 +13,9 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.realtime  # flies on the wall clock: one at a time (tests/conftest.py)
+#: the two tests that run the demo fly on the wall clock (a realtime lane, tests/conftest.py); the sweep of ready
+#: times below is CPU-bound simulation
+realtime = pytest.mark.realtime
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = [sys.executable, "-m", "mission.cli", "demo", "--no-live", "--no-plots", "--no-compare"]
@@ -24,6 +26,7 @@ def summary_of(log_dir: Path) -> dict:
     return json.loads(path.read_text())
 
 
+@realtime
 def test_demo_flies_every_vehicle_without_collision_and_writes_the_run(tmp_path: Path) -> None:
     """As the README runs it: from the directory the user is in, runs/ relative to it (the emulator child works
     in a directory of its own, so every path it is given must be absolute)."""
@@ -41,6 +44,7 @@ def test_demo_flies_every_vehicle_without_collision_and_writes_the_run(tmp_path:
         assert (run_dir / name / "flight.csv").is_file() and (run_dir / name / "metrics.json").is_file()
 
 
+@realtime
 def test_one_ctrl_c_stops_every_vehicle_and_still_writes_everything(tmp_path: Path) -> None:
     log = open(tmp_path / "demo.log", "wb")
     proc = subprocess.Popen([*DEMO, "--duration", "60", "--log-dir", str(tmp_path / "runs")], cwd=REPO,
