@@ -2,16 +2,19 @@
 
 The safety filter's compiled kernels (numba, cached on disk) are compiled, or loaded from the cache, once
 before the first test of each process that runs tests: on a new machine that takes ~20-30 s of CPU, which must
-not land inside a timing-sensitive closed-loop test. Under pytest-xdist the controller runs no test and skips it.
+not land inside a timing-sensitive closed-loop test. Under pytest-xdist the controller does it first, before it
+starts the workers (xdist starts them in its own, last, session-start hook): the workers then only load them, not
+compile them four times at once.
 
 The default run is spread over pytest-xdist workers (``-n``/``--dist loadgroup`` in pyproject's addopts). Tests
 marked ``realtime`` (they fly or talk to the emulator on the wall clock, with timing bounds) go to REALTIME_LANES
 lanes, each an ``xdist_group``: one worker runs a lane's tests one after the other, so at most REALTIME_LANES of
 them run at once (the flights spend most of their time waiting on real time; two of them share the two cores of
 the machine the suite is sized for). A lane is whole test files, balanced by REALTIME_FILE_S. The other workers
-run the CPU-bound tests beside them, at a lower scheduling priority (nice CPU_TEST_NICE) than a CPU-bound process:
-lighter for the flights than the CPU-bound processes their timing must hold beside (the app and the emulator raise
-their own priority while they fly, ``[app] nice``). Ports: tests/support.py (a block per worker).
+run the CPU-bound tests beside them, longest files first (CPU_FILE_S). Each worker is a session (autogroup) of
+its own; a realtime test runs with its group at REALTIME_GROUP_NICE, as the app and the emulator child raise theirs
+while they fly (``[app] nice``), and a CPU-bound test at thread nice CPU_TEST_NICE. Ports: tests/support.py (a block
+per worker). ``-n 0`` runs everything in one process, in file order.
 """
 
 from __future__ import annotations
@@ -22,15 +25,9 @@ import pytest
 
 
 def pytest_sessionstart(session: pytest.Session) -> None:
-    if hasattr(session.config, "workerinput") or not _xdist_controller(session.config):
-        from control.safety import compile_kernels
+    from control.safety import compile_kernels
 
-        compile_kernels()
-
-
-def _xdist_controller(config: pytest.Config) -> bool:
-    """True in the process that only hands out tests to xdist workers."""
-    return bool(getattr(config.option, "numprocesses", None)) and not os.environ.get("PYTEST_XDIST_WORKER")
+    compile_kernels()
 
 
 #: Unix nice of an xdist worker while it runs a test that is not ``realtime`` (0 for the realtime ones).
