@@ -20,6 +20,8 @@ from mission.verdict import decide
 from sim.perfect_autopilot import PerfectWorld
 from tests.test_mission_virtual import DD, mission
 
+pytestmark = pytest.mark.realtime  # on the wall clock (tests/conftest.py)
+
 
 def test_late_and_skipped_ticks_are_counted_against_half_the_median_period() -> None:
     period = np.full(200, 0.02)

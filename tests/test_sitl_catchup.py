@@ -5,7 +5,11 @@ from __future__ import annotations
 import asyncio
 import time
 
+import pytest
+
 from sitl.emulator import Emulator, VehicleSpec
+
+pytestmark = pytest.mark.realtime  # on the wall clock (tests/conftest.py)
 
 
 async def _lag_after_stall(stall_s: float, **kw: float) -> tuple[float, int]:
