@@ -84,6 +84,8 @@ async def open_vehicle_link(v: VehicleConfig, url: str | None = None, *, system_
         sysid = await _first_autopilot(link, 10.0)
     veh = Vehicle.on(link, sysid)
     veh.owns_link = True
+    if not v.stop_unused_streams:
+        veh.unused_streams = ()  # a ground station behind the same router still needs them
     return veh
 
 

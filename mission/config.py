@@ -941,6 +941,10 @@ class VehicleConfig:
                          doc="vehicle link backend: coneguard's asyncio MAVLink, MAVSDK (PX4 quadrotors), or the "
                              "in-process perfect autopilot (u* applied to the true model; tests, dry runs)")
     system_id: int = param(0, range="[0, 255]", doc="autopilot system id on the link (0: the first autopilot heard)")
+    stop_unused_streams: bool = param(True, doc="turn off the autopilot's streams this app never reads on its link "
+                                                "(SET_MESSAGE_INTERVAL -1, best effort; PX4 and ArduPilot apply it "
+                                                "per channel, a GCS on another link keeps them); false on a link "
+                                                "shared with a ground station behind a router")
     mocap_body: str = param("", doc="own mocap body: excluded from its obstacles, an obstacle for the others "
                                     "(default: name)")
     failsafe: FailsafeConfig = param(FailsafeConfig(), doc="watchdogs")

@@ -228,3 +228,38 @@ def test_send_setpoint_frames_are_byte_for_byte_what_pymavlink_packs():
             fld["afx"], fld["afy"], fld["afz"], fld["yaw"], fld["yaw_rate"]).pack(ref)
         assert got == want, sp
     rx.close()
+
+
+def test_a_vehicle_on_a_shared_link_leaves_the_other_streams_on(tmp_path):
+    """``stop_unused_streams = false`` (a ground station behind the same router needs them): the app's vehicle link
+    still asks for its own streams, and turns nothing off."""
+    from mission.app import open_vehicle_link
+    from mission.config import parse_config
+
+    async def main():
+        async with Emulator([VehicleSpec(kind="quadrotor", autopilot="px4", link="listen", port=0)]) as emu:
+            ev = emu.vehicles[0]
+            tel = ev.telemetry
+            results = {}
+            for stop in (False, True):
+                cfg = parse_config({"version": 1, "run": {"log_dir": str(tmp_path)}, "vehicles": [
+                    {"name": "q", "kind": "quadrotor", "link": f"udpout://127.0.0.1:{ev.port}",
+                     "system_id": ev.system_id, "stop_unused_streams": stop,
+                     "reference": {"type": "circle", "center_enu_m": [0, 0], "radius_m": 1.0, "omega_radps": 0.5}}]},
+                    "shared-link")
+                v = await open_vehicle_link(cfg.vehicles[0])
+                try:
+                    await v.connect()
+                    res = await v.request_streams()
+                    results[stop] = (res, tel.interval_s(mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION),
+                                     tel.interval_s(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED))
+                finally:
+                    await v.close()
+            return results
+
+    results = run(main())
+    res, quat, lpn = results[False]
+    assert set(res) == {"LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT"}, res
+    assert quat is not None and lpn == pytest.approx(0.02)  # its own streams asked for, the others left on
+    res, quat, lpn = results[True]
+    assert quat is None and all(res[n] == "ok" for n in UNUSED_STREAMS), res  # the default turns them off
