@@ -424,9 +424,10 @@ def test_link_outage_holds_then_resumes_only_if_allowed(tmp_path: Path, resume: 
 
 
 def test_rover_link_outage_stops_it_and_tracking_resumes_from_where_it_is(tmp_path: Path) -> None:
-    """ArduRover car, radio out for 4 s: the car runs on its last GUIDED target until ArduPilot's own
-    3 s guided timeout stops it; the app resumes (allowed), drives back from ~2 m off the path and tracks
-    as before."""
+    """ArduRover car, radio out for 4 s: the car runs on its last GUIDED target (along its circle) until
+    ArduPilot's own 3 s guided timeout stops it, and stands while the reference moves on; the app resumes
+    (allowed) from where the car really is (control.rejoin bridges it back onto the moving reference) and
+    tracks as before."""
     cfg = mission([vehicle("car", "ackermann", "ardupilot", (0.0, 0.0), failsafe={"resume_after_link_loss": True})],
                   duration_s=20.0, log_dir=tmp_path)
     marks: dict[str, float] = {}
@@ -434,9 +435,11 @@ def test_rover_link_outage_stops_it_and_tracking_resumes_from_where_it_is(tmp_pa
     async def during(em, app) -> None:
         runner = await cut_the_link(em, app, "car", after_tracking_s=3.0)
         await asyncio.sleep(4.0)
-        marks["speed_at_return"] = float(np.hypot(*(await em.status())["vehicles"]["car"]["v_enu_mps"][:2]))
-        await em.command("link", vehicle="car", up=True)
+        car = (await em.status())["vehicles"]["car"]
+        marks["speed_at_return"] = float(np.hypot(*car["v_enu_mps"][:2]))
         marks["t_up"] = runner.status.t_track_s
+        marks["x_return"], marks["y_return"] = car["p_enu_m"][:2]  # the truth, not the app's stale telemetry
+        await em.command("link", vehicle="car", up=True)
 
     result, em, _final = asyncio.run(fly_child(cfg, tmp_path / "run", during=during, timeout_s=90.0))
     r = result.vehicles[0]
@@ -448,7 +451,11 @@ def test_rover_link_outage_stops_it_and_tracking_resumes_from_where_it_is(tmp_pa
     assert events.index("link_down") < events.index("guided_timeout") < events.index("link_up")
     data = read_flightlog(r.run_dir / "flight.csv")
     t, err = data["t_s"], np.hypot(data["e1_x_m"], data["e1_y_m"])
-    after = t > marks["t_up"]
-    assert float(np.nanmax(err[after])) > 1.0  # it really was far off the path when the link came back
+    # it really was behind its reference when the link came back (it stood for the last ~1 s of the outage at
+    # 0.63 m/s of reference speed): measured on the truth, since the app's own error then is against stale
+    # telemetry before the return and against the rejoin's bridge after it
+    ref = cfg.vehicles[0].make_reference()(marks["t_up"])
+    behind = math.hypot(float(ref.p[0]) - marks["x_return"], float(ref.p[1]) - marks["y_return"])
+    assert behind > 0.4, (behind, marks)
     end = t > np.nanmax(t) - 5.0
     assert float(np.nanmax(err[end])) < 0.05, float(np.nanmax(err[end]))  # and tracks as before the outage
