@@ -52,7 +52,8 @@ _FIELDS = 6  # x, y, z, roll, pitch, yaw (ENU / FLU)
 _HEADER = 2  # sequence counter, physics time
 # Written by the child after every frame, read by the parent (MocapProcess.publisher_counters): the publisher's
 # own account, so a bench can tell frames never published from samples lost between the two processes.
-STAT_NAMES = ("ticks", "late_ticks", "stale_ticks", "samples", "sent", "dropped", "errors", "publish_us")
+STAT_NAMES = ("ticks", "late_ticks", "stale_ticks", "samples", "sent", "dropped", "errors", "publish_us",
+              "last_stamp_us")  # the stamp of the last frame published (µs of physics time; -1 before the first)
 # A frame whose snapshot has not advanced looks again every _FRESH_POLL_S for a newer one, for up to this
 # share of a period: the physics steps late now and then and catches up, so a frame waits for the step rather
 # than be skipped (the sample leaves as soon as the step is written: no added latency); then it is stale.
@@ -131,7 +132,8 @@ class _SnapshotPublisher(MocapPublisher):
 
     def write_stats(self) -> None:
         c = self.counters
-        self._stats[:] = [c[k] for k in STAT_NAMES]
+        last = round(self.last_t_s * 1e6) if self.last_t_s is not None else -1
+        self._stats[:] = [c[k] for k in STAT_NAMES[:-1]] + [last]
 
     def _count_late(self, missed: int) -> None:
         super()._count_late(missed)

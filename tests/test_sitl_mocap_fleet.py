@@ -178,16 +178,17 @@ def test_mocap_process_publishes_every_body_of_a_50_vehicle_fleet_with_a_new_sta
                 await until(lambda: {b for b, _ in sink.snapshot()} >= set(bodies), 10.0, "a sample of every body")
                 await asyncio.sleep(0.1)
                 c0 = mocap.publisher_counters()
-                t0 = max(t for _b, t in sink.snapshot())
                 # a window of frames, not of wall time: on a starved machine the physics (and so the frames) slows
                 await until(lambda: mocap.publisher_counters()["ticks"] >= c0["ticks"] + 150, 30.0, "150 frames")
                 c1 = mocap.publisher_counters()
-                t1 = max(t for _b, t in sink.snapshot())
-                await until(lambda: max(t for _b, t in sink.snapshot()) > t1 + 0.02, 10.0, "frames past the window")
-                stamps = assert_whole_frames(sink.stamps_by_body(t0, t1), bodies)
-                # the counters and the stamps are read at slightly different moments: a frame either side
+                # the window is the publisher's own: the frames it published after c0's and up to c1's last stamp
+                # (a subscriber's newest stamp would lag behind on a starved machine, and shorten the window)
+                t0, t1 = c0["last_stamp_us"] * 1e-6, c1["last_stamp_us"] * 1e-6
+                await until(lambda: max(t for _b, t in sink.snapshot()) >= t1 - 1e-6, 10.0, "the window's last frame")
+                stamps = assert_whole_frames(sink.stamps_by_body(t0 + 1e-6, t1 + 1e-6), bodies)
                 published = c1["ticks"] - c0["ticks"]  # frames published (a skipped stale one is no tick)
-                assert abs(len(stamps) - published) <= 2, (len(stamps), published, c0, c1)
+                # counters and stamp are one shared-memory snapshot each; a read can tear by one frame
+                assert abs(len(stamps) - published) <= 1, (len(stamps), published, c0, c1)
                 assert c1["errors"] == 0 and c1["sent"] > c0["sent"]
                 assert mocap.process.is_alive()
             finally:
