@@ -33,13 +33,16 @@ from typing import Any, Callable, NamedTuple, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from control.cbf import ObstacleSet
-from control.limits import VehicleLimits
+from control import step_kernel as sk
+from control.cbf import N_ROW_COLS, ObstacleSet
 from control.geofence import Geofence
-from control.models import PlanarModel, scalar_dynamics
+from control.limits import VehicleLimits
+from control.models import Ackermann, DoubleIntegrator, PlanarModel, Unicycle, scalar_dynamics
+from control.qp import ACTIVE_TOL, NO_GUESS
 from control.reference import RefSample
 from control.rejoin import Rejoin, RejoinParams
-from control.safety import InputBox, SafetyFilter, SafetyParams, SafetyResult
+from control.rows import TickRows
+from control.safety import InputBox, SafetyFilter, SafetyParams, SafetyResult, Tick, _result
 from control.smc import SlidingModeController, SMCOutput, SMCParams
 
 Array = NDArray[np.float64]
@@ -172,6 +175,29 @@ class ControlStep:
         self._f = scalar_dynamics(model)
         self.lambda_ = float(smc_params.lambda_)
         self.filtered = True
+        #: the fused path (control.step_kernel) where it applies; False runs the reference path every tick
+        self.fused = True
+        self._prm = _fused_params(self)
+        self._dyn = np.empty(7)
+        if self._prm is not None:
+            self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run the fused kernels once per process and model kind (compiled on a machine's first process, cached on
+        disk for the later ones, as control.safety's), here and not on the first control tick: on a copy of this
+        step (so no state of this one is touched), a scene with the nominal optimal and one with a row on."""
+        if self._kind_code in _WARMED:
+            return
+        _WARMED.add(self._kind_code)
+        twin = ControlStep(self.model, self.reference, self.smc.params, self.safety.params, self.limits,
+                           self.robot_radius_m, self.obstacle_names, params=self.params, rejoin=self.rejoin.params)
+        v = max(1.0, self._speed_floor)
+        x = self.model.state_from_pose(np.zeros(2), 0.0, v, 0.0)
+        far = ObstacleSet(np.array([[50.0, 50.0], [60.0, 60.0]]), np.zeros((2, 2)), np.zeros((2, 2)), np.full(2, 0.2))
+        near = ObstacleSet(np.array([[0.5, 0.0], [60.0, 60.0]]), np.array([[-v, 0.0], [0.0, 0.0]]), np.zeros((2, 2)),
+                           np.full(2, 0.2))
+        for obs in (far, near):
+            twin(x, 0.0, obs, dt_s=0.02, tel_age_s=0.01)
 
     # ------------------------------------------------------------------------------------------
     def applied(self, u: Array | None) -> None:
@@ -210,19 +236,113 @@ class ControlStep:
         """One tick at reference time ``t_ref`` (``ref`` overrides the reference sample, e.g. a held point)."""
         timer = self.timer
         t0 = timer() if timer is not None else math.nan
-        x, pred = self.predict(np.asarray(x_meas, float), tel_age_s)
-        xc = self.controller_state(x)
+        prm = self._prm
+        fused = prm is not None and self.fused and self.filtered
+        if fused:
+            x = np.ascontiguousarray(x_meas, float)
+            h = min(max(tel_age_s, 0.0), self.params.max_prediction_s) if math.isfinite(tel_age_s) else 0.0
+            if h > 0.0:
+                xp = np.empty(self._n_state)
+                sk.predict_position(self._kind_code, self._kappa, x, h, xp)
+                x, pred = xp, h
+            else:
+                pred = 0.0
+        else:
+            x, pred = self.predict(np.asarray(x_meas, float), tel_age_s)
         if ref is None:
             ref, tau = self.rejoin.sample(t_ref, x, self._encounter)
         else:
             tau = math.nan  # a held point, not the reference
+        if fused:
+            gate = self.safety.backup
+            if gate is None or not gate.executing:
+                done = self._fused(x, ref, obstacles, t_ref, dt_s, tel_age_s, pred, tau, t0)
+                if done is not None:
+                    return done
+        xc = self.controller_state(x)
         out = self.smc(xc, ref)
         t1 = timer() if timer is not None else math.nan
         res = self.safety.filter(x, out.u, obstacles) if self.filtered else self._unfiltered(out.u, obstacles)
         t2 = timer() if timer is not None else math.nan
         act = res.active_obstacles
         self._encounter = encounter = act.size > 0 and np.count_nonzero(act) > 0
-        self._write(t_ref, x, xc, ref, out, res, dt_s, tel_age_s, pred, (t2 - t1) * 1e6, (t2 - t0) * 1e6, tau,
+        self._write(t_ref, x, xc is not x, ref, out, res, dt_s, tel_age_s, pred, (t2 - t1) * 1e6, (t2 - t0) * 1e6,
+                    tau, encounter)
+        self.status = res.status
+        return StepOutput(res.u, out, res, ref, x)
+
+    def _fused(self, x: Array, ref: RefSample, obstacles: ObstacleSet, t_ref: float, dt_s: float, age_s: float,
+               pred: float, tau: float, t0: float) -> StepOutput | None:
+        """The SMC and the filter through control.step_kernel.fused_tick; the QP path of control.safety on the rows
+        it built when u_smc is not the optimum. None: the input is not finite (nothing was updated; the reference
+        path's filter gives its invalid-input fallback)."""
+        timer = self.timer
+        safety = self.safety
+        rb = safety.rows
+        n = obstacles.pva.shape[0]
+        if rb._sel.shape[0] < n:
+            rb._sel = np.empty((n, 4))
+        on = np.empty(n, np.bool_)
+        rec = np.empty(n, np.bool_)
+        rows_out = np.empty((n, N_ROW_COLS))   # fresh: the result keeps views of it
+        o = np.empty(sk.N_OUT)
+        active = np.empty(n + safety.n_soft, np.bool_)
+        dyn = self._dyn
+        rj = self.rejoin
+        dyn[0], dyn[1], dyn[2], dyn[3], dyn[4], dyn[5], dyn[6] = t_ref, dt_s, age_s, pred, tau, rj.offset_s, rj.state
+        act = rb.activation
+        t1 = timer() if timer is not None else math.nan
+        f64 = np.ascontiguousarray
+        code = sk.fused_tick(self._prm, x, f64(ref.p, float), f64(ref.v, float), f64(ref.a, float), obstacles.pva, obstacles.radius_m, act._on, act._rec,
+                             rb._soft_codes, rb._soft_out, rows_out, on, rec, rb._sel, active, o, self.record, dyn,
+                             self._n_state, len(self.obstacle_names))
+        if code == sk.INVALID:
+            return None
+        act.commit(on, rec)
+        u_smc = o[0:2]
+        out = SMCOutput(u=u_smc, S=o[2:4], e1=o[4:6], e2=o[6:8])
+        if code == sk.DONE:
+            t2 = timer() if timer is not None else math.nan
+            r = self.record
+            r[32], r[33] = (t2 - t1) * 1e6, (t2 - t0) * 1e6
+            safety.qp.guess = NO_GUESS
+            u = u_smc.copy()
+            soft_out = rb._soft_out
+            h_true = rows_out[:, 0] if n else _EMPTY
+            res = _result(dict(
+                u=u, u_nominal=u_smc, ok=True, status="solved", fallback=False, iterations=0,
+                slack=np.zeros(safety.n_soft), active_obstacles=on, active_rows=active, h=h_true,
+                min_h=float(o[sk.O_MINH]), correction=0.0, recovering=rec,
+                clearance_m=rows_out[:, 1] if n else _EMPTY, soft_h=soft_out[:, 3].copy(), fallback_action="",
+                dropped_obstacles=int(o[sk.O_DROPPED]), retried=False, outer_iterations=0,
+                min_h_active=float(o[sk.O_MINACT]), qp_called=False, violation=0.0, backup_clearance_m=math.inf,
+                fallback_reason="", u_qp=u, fence_h=_EMPTY, fence_clearance_m=math.inf, fence_active=_EMPTY_BOOL,
+                backup_fence_m=math.inf))
+            self._encounter = r[26] == 1.0
+            self.status = "solved"
+            return StepOutput(u, out, res, ref, x)
+        # NEEDS_QP: the rest of control.safety's build on these rows, then its solve (closed form, ProxSuite, ...)
+        k = int(o[sk.O_K])
+        sel = rb._sel
+        obstacle_list = [(int(i), c0, c1, b) for i, c0, c1, b in sel[:k].tolist()] if k else []
+        if not n:
+            rows_out = np.empty((0, N_ROW_COLS))
+        rows = TickRows(obstacle_list, [], rb._soft_out.tolist(), rows_out[:, 0], rows_out[:, 1], on, rec,
+                        int(o[sk.O_DROPPED]), float(o[sk.O_MINACT]), _EMPTY, math.inf, k, float(o[sk.O_MINH]),
+                        rb._soft_out[:, 3].copy())
+        kin = tuple(o[sk.O_KIN:sk.O_KIN + 12].tolist())
+        box = tuple(o[sk.O_BOX:sk.O_BOX + 4].tolist())
+        un0, un1 = u_smc.tolist()
+        if safety.params.recovery == "brake" and rec.any():
+            res = safety._braking(x, kin[2:4], u_smc, box, "recovery_brake", "recovery_brake", n, rows)
+        else:
+            safety.qp.load(rows, (un0, un1), box)
+            res = safety.solve(Tick(x, kin, u_smc, n, rows, box, obstacles))  # type: ignore[arg-type]
+        t2 = timer() if timer is not None else math.nan
+        actv = res.active_obstacles
+        self._encounter = encounter = actv.size > 0 and np.count_nonzero(actv) > 0
+        floored = self._rover and x[3] < self._speed_floor
+        self._write(t_ref, x, floored, ref, out, res, dt_s, age_s, pred, (t2 - t1) * 1e6, (t2 - t0) * 1e6, tau,
                     encounter)
         self.status = res.status
         return StepOutput(res.u, out, res, ref, x)
@@ -239,7 +359,7 @@ class ControlStep:
                             correction=float(np.linalg.norm(u - u_smc)), qp_called=False)
 
     # ------------------------------------------------------------------------------------------
-    def _write(self, t_ref: float, x: Array, xc: Array, ref: RefSample, out: SMCOutput, res: SafetyResult,
+    def _write(self, t_ref: float, x: Array, floored: bool, ref: RefSample, out: SMCOutput, res: SafetyResult,
                dt_s: float, age_s: float, pred_s: float, qp_us: float, step_us: float, tau: float,
                encounter: bool) -> None:
         r = self.record
@@ -252,7 +372,7 @@ class ControlStep:
         us0, us1 = out.u.tolist()
         uu0, uu1 = res.u.tolist()
         px, py = rp0 - e10, rp1 - e11
-        if xc is x:  # the SMC saw the state itself: upsilon = p_ref_dot - e2
+        if not floored:  # the SMC saw the state itself: upsilon = p_ref_dot - e2
             vx, vy = rv0 - e20, rv1 - e21
         else:  # the speed was floored for the SMC: the state's own velocity
             vx, vy = self.model.velocity(x).tolist()
@@ -289,3 +409,51 @@ class ControlStep:
             n_rec = min(np.size(rec), m)
             if n_rec:
                 o[:n_rec, 2] = rec[:n_rec]
+
+
+_EMPTY = np.zeros(0)
+_EMPTY.setflags(write=False)
+_EMPTY_BOOL = np.zeros(0, bool)
+_EMPTY_BOOL.setflags(write=False)
+#: model kinds whose fused kernels this process has run (ControlStep._warm_up)
+_WARMED: set[int] = set()
+_KIND_CODES = {DoubleIntegrator: sk.KIND_QUAD, Unicycle: sk.KIND_UNICYCLE, Ackermann: sk.KIND_ACKERMANN}
+
+
+def _fused_params(step: ControlStep) -> Array | None:
+    """control.step_kernel's constant vector of this step, or None where the fused path does not apply: a model it
+    has no closed forms for, a geofence (its rows are built in Python), or a filter that calls the QP every tick."""
+    model, safety = step.model, step.safety
+    code = _KIND_CODES.get(type(model))
+    sp = safety.params
+    if code is None or safety.geofence is not None or not sp.skip_qp_if_nominal_safe:
+        return None
+    step._kind_code = code
+    step._kappa = float(getattr(model, "kappa", 0.0))
+    smc = step.smc
+    surf = smc.surface
+    mp = smc.params
+    lim = safety.limits
+    act = safety.rows.activation
+    mode, recovery, _, _, sens, sens_h, h_on, h_off, rr_off = act.state
+    lo0, lo1, hi0, hi1 = safety._box_act
+    prm = np.zeros(sk.N_PRM)
+    vals = {
+        sk.P_KIND: code, sk.P_KAPPA: step._kappa, sk.P_LR: float(getattr(model, "l_r_m", 1.0)),
+        sk.P_FLOOR: step._speed_floor, sk.P_ROVER: 1.0 if step._rover else 0.0,
+        sk.P_SURF: 0.0 if mp.surface == "linear" else 1.0, sk.P_C0: mp.c[0], sk.P_C1: mp.c[1], sk.P_K: mp.K,
+        sk.P_LAM: mp.lambda_, sk.P_TA: surf._a, sk.P_TB: surf._b, sk.P_TG: surf._g, sk.P_TR: surf._r,
+        sk.P_TEPS: mp.epsilon_m, sk.P_LO0: lo0, sk.P_LO1: lo1, sk.P_HI0: hi0, sk.P_HI1: hi1,
+        sk.P_VMIN: lim.v_min_mps, sk.P_VMAX: lim.v_max_mps, sk.P_STEER: lim.steer_max_rad,
+        sk.P_PERIOD: sp.control_period_s, sk.P_DBAR: sp.d_bar, sk.P_HARD: 1.0 if safety._hard_limits else 0.0,
+        sk.P_RTRUE: safety.rows._r_true, sk.P_RENF: safety.rows._r_enf, sk.P_GAMMA: sp.gamma,
+        sk.P_VEPS: sp.velocity_eps_mps, sk.P_K1: sp.recovery_k1, sk.P_K2: sp.recovery_k2, sk.P_MODE: mode,
+        sk.P_RECOVERY: recovery, sk.P_SENS: sens, sk.P_SENSH: sens_h, sk.P_HON: h_on, sk.P_HOFF: h_off,
+        sk.P_RROFF: rr_off, sk.P_MAXROWS: sp.max_obstacles, sk.P_GSOFT: sp.gamma_soft, sk.P_TIGHT: sp.row_tighten,
+        sk.P_ACTTOL: ACTIVE_TOL, sk.P_RR: step.robot_radius_m, sk.P_CHECK_ON: 1.0 if safety.backup is not None else 0.0,
+    }
+    for i, v in vals.items():
+        prm[i] = v
+    if len(FIXED_COLUMNS) != 38:  # the kernel writes the record by these positions
+        raise AssertionError("control.step_kernel.fused_tick's record layout is out of date")
+    return prm
