@@ -37,6 +37,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from control.jit import kernel
 from control.reference import RefSample
 from control.step import ControlStep
 from links.errors import LinkError
@@ -182,8 +183,10 @@ class VehicleTick:
         self._ix_state = ix(f"state_{step.model.state_names[0]}")
         self._ix_p = ix("p_x_m")
         self._body_ix = [[ix(c) for c in BodyColumns.of(b)] for b in self.rows]
+        self._body_cols = np.array(self._body_ix, np.int64).reshape(len(self.rows), 7)
         if not np.shares_memory(step.record, record.values):
             raise ValueError("the control step must write into the tick record's row (ControlStep(record=...))")
+        warm_tick_kernels()
 
     # ------------------------------------------------------------------ telemetry
     def telemetry_sample(self) -> Telemetry:
@@ -332,38 +335,29 @@ class VehicleTick:
     def _obstacle_columns(self, vals: np.ndarray, texts: list[str], vo: VehicleObstacles,
                           p: np.ndarray) -> tuple[dict[str, float], tuple[str, ...]]:
         """Per body: the newest raw sample, the estimated velocity, radius, measured clearance
-        (mission.tracks.clearance_m, written out in scalars: a handful of rows costs less than numpy's calls).
-        Returns what the watchdogs watch (as VehicleObstacles.watched): the track ages of the bodies seen within
-        the sensing radius, and which of those are untrusted."""
-        best, best_name = math.inf, ""
-        px, py = float(p[0]), float(p[1])
-        rr = self.robot_radius_m
-        reach = self.sensing_radius_m
-        seen = vo.seen.tolist()
-        pm = vo.p_meas_enu_m.tolist()
-        v = vo.obstacles.v.tolist()
-        r = vo.obstacles.radius_m.tolist()
-        ages = vo.age_s.tolist()
+        (mission.tracks.clearance_m; one compiled pass, :func:`_body_columns`). Returns what the watchdogs watch
+        (as VehicleObstacles.watched): the track ages of the bodies seen within the sensing radius, and which of
+        those are untrusted."""
+        obs = vo.obstacles
+        f64 = np.ascontiguousarray
+        n = min(len(vo.names), len(self._body_ix))
+        watch = np.empty(n, np.bool_)
+        best_i, best, n_watched = _body_columns(
+            vals, self._body_cols[:n], f64(vo.p_meas_enu_m, float), f64(obs.pva, float), f64(obs.radius_m, float),
+            np.ascontiguousarray(vo.seen, np.bool_), f64(vo.age_s, float), float(p[0]), float(p[1]),
+            float(self.robot_radius_m), float(self.sensing_radius_m), watch)
+        vals[self._ix["clearance_m"]] = best if best_i >= 0 else math.nan
+        texts[TEXT_NEAREST] = vo.names[best_i] if best_i >= 0 else ""
+        if not n_watched:
+            return {}, ()
+        names, ages = vo.names, vo.age_s.tolist()
         bad = vo.untrusted.tolist() if vo.untrusted.size else None
         watched: dict[str, float] = {}
         untrusted: list[str] = []
-        for i, (name, cx) in enumerate(zip(vo.names, self._body_ix)):
-            vals[cx[4]] = r[i]
-            if seen[i]:
-                mx, my = pm[i]
-                c = math.hypot(mx - px, my - py) - (r[i] + rr)
-                vals[cx[0]], vals[cx[1]] = mx, my
-                vals[cx[2]], vals[cx[3]] = v[i]
-                vals[cx[5]] = c
-                vals[cx[6]] = ages[i]
-                if c < best:
-                    best, best_name = c, name
-                if c <= reach:
-                    watched[name] = ages[i]
-                    if bad is not None and bad[i]:
-                        untrusted.append(name)
-        vals[self._ix["clearance_m"]] = best if best_name else math.nan
-        texts[TEXT_NEAREST] = best_name
+        for i in np.flatnonzero(watch).tolist():
+            watched[names[i]] = ages[i]
+            if bad is not None and bad[i]:
+                untrusted.append(names[i])
         return watched, tuple(untrusted)
 
     def _closing_in(self, vo: VehicleObstacles, p: np.ndarray, ups: np.ndarray) -> bool:
@@ -371,18 +365,10 @@ class VehicleTick:
 
         The hover before landing waits for this to be false: "no row on" would not do, since a C3BF row
         switches on near h = 0, and h -> 0 for any obstacle as the vehicle comes to rest."""
-        px, py = float(p[0]), float(p[1])
-        ux, uy = float(ups[0]), float(ups[1])
-        reach = self.sensing_radius_m + self.robot_radius_m
         obs = vo.obstacles
-        for (ox, oy), (vx, vy), r, seen in zip(obs.p.tolist(), obs.v.tolist(), obs.radius_m.tolist(), vo.seen.tolist()):
-            if not seen:
-                continue
-            rx, ry = ox - px, oy - py
-            d = math.hypot(rx, ry)
-            if d - r <= reach and (rx * (vx - ux) + ry * (vy - uy)) / max(d, 1e-9) < -CLOSING_MPS:
-                return True
-        return False
+        return _closing(np.ascontiguousarray(obs.pva, float), np.ascontiguousarray(obs.radius_m, float),
+                        np.ascontiguousarray(vo.seen, np.bool_), float(p[0]), float(p[1]), float(ups[0]),
+                        float(ups[1]), float(self.sensing_radius_m + self.robot_radius_m), CLOSING_MPS)
 
     def _setpoint_columns(self, vals: np.ndarray, texts: list[str], sp: Setpoint) -> None:
         i = self._ix_sp  # sp_ax, sp_ay, sp_aup, sp_z, sp_vx, sp_vy, sp_vup, sp_speed, sp_yaw_rate, sp_yaw
@@ -402,3 +388,64 @@ class VehicleTick:
         elif t is ModelInputSetpoint:
             vals[i], vals[i + 1] = sp.u1, sp.u2
         texts[TEXT_SP_KIND] = f"{SETPOINT_KIND[t]}/{sp.purpose}"
+
+
+@kernel
+def _body_columns(vals: np.ndarray, cols: np.ndarray, p_meas: np.ndarray, pva: np.ndarray, radius: np.ndarray,
+                  seen: np.ndarray, ages: np.ndarray, px: float, py: float, rr: float, reach: float,
+                  watch: np.ndarray) -> tuple[int, float, int]:
+    """VehicleTick._obstacle_columns' per-body columns (cols[i] = the record indices of BodyColumns: measured x, y,
+    velocity x, y, radius, clearance, age) for the first cols.shape[0] rows; watch[i]: seen with a measured
+    clearance <= reach. Returns (row of the smallest clearance or -1, that clearance, rows watched)."""
+    best_i = -1
+    best = math.inf
+    n_watched = 0
+    for i in range(cols.shape[0]):
+        c0 = cols[i]
+        r = radius[i]
+        vals[c0[4]] = r
+        watch[i] = False
+        if seen[i]:
+            mx, my = p_meas[i, 0], p_meas[i, 1]
+            c = math.hypot(mx - px, my - py) - (r + rr)
+            vals[c0[0]], vals[c0[1]] = mx, my
+            vals[c0[2]], vals[c0[3]] = pva[i, 1, 0], pva[i, 1, 1]
+            vals[c0[5]] = c
+            vals[c0[6]] = ages[i]
+            if c < best:
+                best, best_i = c, i
+            if c <= reach:
+                watch[i] = True
+                n_watched += 1
+    return best_i, best, n_watched
+
+
+@kernel
+def _closing(pva: np.ndarray, radius: np.ndarray, seen: np.ndarray, px: float, py: float, ux: float, uy: float,
+             reach: float, closing_mps: float) -> bool:
+    """VehicleTick._closing_in over the rows seen: within reach and a range rate below -closing_mps."""
+    for i in range(pva.shape[0]):
+        if not seen[i]:
+            continue
+        rx, ry = pva[i, 0, 0] - px, pva[i, 0, 1] - py
+        d = math.hypot(rx, ry)
+        if d - radius[i] <= reach and (rx * (pva[i, 1, 0] - ux) + ry * (pva[i, 1, 1] - uy)) / max(d, 1e-9) < -closing_mps:
+            return True
+    return False
+
+
+_warm = False
+
+
+def warm_tick_kernels() -> None:
+    """Run the tick's compiled kernels once per process (at start-up, not on the first control tick: a machine's
+    first process compiles them, later ones load numba's cache), with the argument types the tick passes."""
+    global _warm
+    if _warm:
+        return
+    pva = np.zeros((1, 3, 2))
+    one, seen = np.ones(1), np.ones(1, np.bool_)
+    _body_columns(np.zeros(7), np.arange(7, dtype=np.int64).reshape(1, 7), np.zeros((1, 2)), pva, one, seen, one,
+                  1.0, 1.0, 0.1, 5.0, np.empty(1, np.bool_))
+    _closing(pva, one, seen, 1.0, 1.0, 0.0, 0.0, 5.0, CLOSING_MPS)
+    _warm = True

@@ -28,6 +28,8 @@ matters. The age of a track is local: now minus the arrival of its newest accept
 
 Cost: the trackers are recursive (O(1) per sample), and an estimate is computed once per body per query
 time: vehicles that tick at the same ``now`` share it (:meth:`ObstacleHub.estimate` caches the last one).
+Each body's per-sample row lives in one hub-wide array, refreshed for the bodies that had a sample since the last
+query; a vehicle's rows are one compiled pass over it (:func:`_vehicle_rows`).
 
 Runs on the asyncio loop (:meth:`ObstacleHub.on_sample` is the PoseFeed's loop-side callback).
 """
@@ -43,6 +45,7 @@ from typing import Iterable, Literal, Mapping, Sequence
 import numpy as np
 
 from control.cbf import ObstacleSet
+from control.jit import kernel
 from control.obstacle_gate import REASONS, GatedTrack, GateParams
 from control.obstacles import NoEstimate, ObstacleEstimate, ObstacleTracker
 from links.pose_codec import PoseSample
@@ -190,6 +193,15 @@ class ObstacleHub:
                                          max_accel_mps2=b.max_accel_mps2 or gp.max_accel_mps2)
             tracker = ObstacleTracker(b.radius_m, meas_std_m=self.meas_std_m, **kwargs)
             self._bodies[b.name] = _Body(b, GatedTrack(tracker, gp))
+        # the per-sample rows of every body (see _base), as the compiled pass of for_vehicle reads them
+        self._index = {name: j for j, name in enumerate(self._bodies)}
+        self._rows = np.zeros((len(self._bodies), _B_COLS))
+        self._rows[:, _B_R] = [b.spec.radius_m for b in self._bodies.values()]
+        self._untrusted = np.zeros(len(self._bodies), np.bool_)
+        self._row_est: list[ObstacleEstimate | None] = [None] * len(self._bodies)
+        self._dirty: set[int] = set()
+        self._order: dict[tuple[str, ...], tuple[np.ndarray, list[int]]] = {}
+        self.for_vehicle((), 0.0, np.zeros(2), (0.0, 1.0))  # compiles / loads _vehicle_rows at start-up
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -206,6 +218,9 @@ class ObstacleHub:
         reinit = track_counters.get("reinit", 0)  # .get: a Counter's missing key costs a Python __missing__ call
         reason = body.track.offer(s.t_sender_s, s.t_recv_mono_s, s.p_enu_m)
         body.cache_t = body.base_recv_t = math.nan  # a new sample (or a re-initialised track) invalidates the cache
+        j = self._index[name]
+        self._dirty.add(j)
+        self._untrusted[j] = body.track.untrusted
         if track_counters.get("reinit", 0) != reinit:
             self.counters["reinit"] += 1
         if reason:
@@ -297,63 +312,145 @@ class ObstacleHub:
         estimate, or whose vertical interval does not come within ``vertical_margin_m`` of the vehicle's
         (``vertical_clear``), is parked at a distinct spot PARK_DISTANCE_M away.
 
-        Cost: plain floats in two flat lists and two numpy arrays at the end (their slices are the fields), since
-        numpy's per-call overhead is most of the work for the handful of rows a vehicle has."""
+        Cost: one compiled pass (:func:`_vehicle_rows`) over the hub's per-sample rows into two flat arrays whose
+        slices are the fields; Python only for the bodies that had a sample since the last query (their row) and
+        for rows past the horizon (the tracker's prediction)."""
         n = len(names)
-        bodies = self._bodies
-        fl = [0.0] * (10 * n)  # p, v, a per row (6n) | radius (n) | age (n) | measured x, y (2n)
-        fg = [False] * (3 * n)  # seen | untrusted | vertical_clear
-        ests: list[ObstacleEstimate | None] = [None] * n
-        newest_sender = newest_recv = -math.inf
-        px0 = float(p_self_enu_m[0]) + PARK_DISTANCE_M
-        py0 = float(p_self_enu_m[1]) + PARK_DISTANCE_M
+        key = names if type(names) is tuple else tuple(names)
+        order = self._order.get(key)
+        if order is None:
+            ix = [self._index[name] for name in key]  # KeyError for a body the hub does not track
+            order = self._order[key] = (np.array(ix, np.int64), ix)
+        if self._dirty:
+            self._refresh()
+        f = np.empty(10 * n)  # p, v, a per row (6n) | radius (n) | age (n) | measured x, y (2n)
+        g = np.empty(4 * n, np.bool_)  # seen | untrusted | vertical_clear | past the shared horizon
         check_z = z_interval_m is not None
-        if check_z:
-            zlo, zhi = z_interval_m  # type: ignore[misc]
-            margin = self.vertical_margin_m
-        ir, ia, im = 6 * n, 7 * n, 8 * n
-        nan, inf, horizon = math.nan, math.inf, SHARED_HORIZON_S
-        for i, name in enumerate(names):
-            b = bodies[name]
-            fl[ir + i] = b.spec.radius_m
-            fg[n + i] = b.track.untrusted
-            row = self._base(b)
-            j = 6 * i
-            if row is not None:
-                recv = row[0]
-                dt = now_s - recv
-                if 0.0 <= dt <= horizon:
-                    _r, _s, px, py, vx, vy, ax, ay = row[:8]
-                    h = 0.5 * dt * dt
-                    k = (px + vx * dt + ax * h, py + vy * dt + ay * h, vx + ax * dt, vy + ay * dt, ax, ay)
-                else:  # past the horizon: the tracker's own prediction (a circle is not a parabola for long)
-                    e = self.estimate(name, now_s)
-                    k = None if e is None else (*e.p.tolist(), *e.v.tolist(), *e.a.tolist())
-                if k is not None and check_z and not (row[10] - margin <= zhi and zlo - margin <= row[11]):
-                    fg[2 * n + i] = True  # vertically clear of this vehicle: parked, not a row this tick
-                    k = None
-                if k is not None:
-                    fl[j:j + 6] = k
-                    fl[ia + i] = dt
-                    fl[im + 2 * i], fl[im + 2 * i + 1] = row[8], row[9]
-                    fg[i] = True
-                    ests[i] = row[12]
-                    if recv > newest_recv:
-                        newest_recv, newest_sender = recv, row[1]
-                    continue
-            # no estimate (or vertically clear): distinct parking spots, so no two rows coincide
-            fl[j], fl[j + 1] = px0 + 10.0 * i, py0 + 10.0 * i
-            fl[ia + i] = inf
-            fl[im + 2 * i] = fl[im + 2 * i + 1] = nan
-        f = np.array(fl, float)
-        g = np.array(fg, bool)
+        zlo, zhi = (float(z_interval_m[0]), float(z_interval_m[1])) if check_z else (0.0, 0.0)  # type: ignore[index]
+        newest_recv, newest_sender, n_late, finite = _vehicle_rows(
+            order[0], self._rows, self._untrusted, float(now_s), float(p_self_enu_m[0]), float(p_self_enu_m[1]),
+            check_z, zlo, zhi, float(self.vertical_margin_m), SHARED_HORIZON_S, f, g)
+        if n_late:  # past the horizon: the tracker's own prediction (a circle is not a parabola for long)
+            newest_recv, newest_sender, finite = self._late_rows(key, order[1], now_s, check_z, zlo, zhi, f, g,
+                                                                 newest_recv, newest_sender)
+        seen = g[:n]
+        ests = self._row_est
         vo = object.__new__(VehicleObstacles)
         # the fields as the dataclass's __init__ would set them (ten frozen-dataclass setattrs cost ~3 us a tick)
-        vo.__dict__.update(names=tuple(names), obstacles=_obstacle_set(fl, f, n),
-                           age_s=f[ia:im], seen=g[:n], p_meas_enu_m=f[im:].reshape(n, 2), estimates=tuple(ests),
+        vo.__dict__.update(names=key, obstacles=_obstacle_set_of(finite, f, n),
+                           age_s=f[7 * n:8 * n], seen=seen, p_meas_enu_m=f[8 * n:].reshape(n, 2),
+                           estimates=tuple([ests[j] if s else None for j, s in zip(order[1], seen.tolist())]),
                            newest_sender_t_s=newest_sender, newest_recv_t_s=newest_recv, untrusted=g[n:2 * n],
-                           vertical_clear=g[2 * n:])
+                           vertical_clear=g[2 * n:3 * n])
         return vo
+
+    def _refresh(self) -> None:
+        """The per-sample rows of the bodies that had a sample since the last query (see _base)."""
+        rows, bodies = self._rows, list(self._bodies.values())
+        for j in self._dirty:
+            b = bodies[j]
+            row = self._base(b)
+            if row is None:
+                rows[j, _B_HAS] = 0.0
+                self._row_est[j] = None
+            else:
+                rows[j, _B_HAS] = 1.0
+                rows[j, _B_RECV:_B_R] = row[:12]
+                self._row_est[j] = row[12]
+        self._dirty.clear()
+
+    def _late_rows(self, names: tuple[str, ...], ix: list[int], now_s: float, check_z: bool, zlo: float, zhi: float,
+                   f: np.ndarray, g: np.ndarray, newest_recv: float, newest_sender: float) -> tuple[float, float, bool]:
+        """The rows _vehicle_rows left parked because their sample is older than SHARED_HORIZON_S (or newer than
+        now): the tracker's prediction at now_s, then the same vertical test and bookkeeping."""
+        n = len(names)
+        rows = self._rows
+        margin = self.vertical_margin_m
+        for i in np.flatnonzero(g[3 * n:]).tolist():
+            e = self.estimate(names[i], now_s)
+            if e is None:
+                continue  # no finite estimate: stays parked
+            j = ix[i]
+            if check_z and not (rows[j, _B_ZLO] - margin <= zhi and zlo - margin <= rows[j, _B_ZHI]):
+                g[2 * n + i] = True  # vertically clear of this vehicle: parked, not a row this tick
+                continue
+            recv = float(rows[j, _B_RECV])
+            f[6 * i:6 * i + 6] = (*e.p.tolist(), *e.v.tolist(), *e.a.tolist())
+            f[7 * n + i] = now_s - recv
+            f[8 * n + 2 * i], f[8 * n + 2 * i + 1] = rows[j, _B_MX], rows[j, _B_MY]
+            g[i] = True
+        # the newest sample over every row seen, in row order (ties: the first row, as the pass itself)
+        newest_recv = newest_sender = -math.inf
+        for i in np.flatnonzero(g[:n]).tolist():
+            recv = float(rows[ix[i], _B_RECV])
+            if recv > newest_recv:
+                newest_recv, newest_sender = recv, float(rows[ix[i], _B_SENDER])
+        return newest_recv, newest_sender, bool(np.isfinite(f[:7 * n]).all())
+
+
+#: columns of ObstacleHub._rows: has a row, receive time, sender stamp, p, v, a (at the stamp), measured x, y,
+#: the vertical interval, radius
+_B_HAS, _B_RECV, _B_SENDER, _B_PX, _B_MX, _B_MY, _B_ZLO, _B_ZHI, _B_R = 0, 1, 2, 3, 9, 10, 11, 12, 13
+_B_COLS = 14
+
+
+@kernel
+def _vehicle_rows(ix: np.ndarray, rows: np.ndarray, untrusted: np.ndarray, now_s: float, px_self: float,
+                  py_self: float, check_z: bool, zlo: float, zhi: float, margin: float, horizon: float,
+                  f: np.ndarray, g: np.ndarray) -> tuple[float, float, int, bool]:
+    """ObstacleHub.for_vehicle's rows (its doc) in one pass over the bodies ix: f = p, v, a per row (6n) | radius
+    (n) | age (n) | measured x, y (2n); g = seen | untrusted | vertical_clear | past the horizon (n each). A row
+    whose sample is older than ``horizon`` (or newer than now) is parked and flagged for the caller (the tracker's
+    own prediction is Python). Returns (newest receive time, its sender stamp, rows flagged, every p, v, a and
+    radius finite)."""
+    n = ix.shape[0]
+    newest_recv = newest_sender = -math.inf
+    n_late = 0
+    finite = True
+    for i in range(n):
+        j = ix[i]
+        f[6 * n + i] = rows[j, 13]
+        g[n + i] = untrusted[j]
+        g[2 * n + i] = False
+        g[3 * n + i] = False
+        seen = False
+        if rows[j, 0] != 0.0:
+            recv = rows[j, 1]
+            dt = now_s - recv
+            if 0.0 <= dt <= horizon:
+                if check_z and not (rows[j, 11] - margin <= zhi and zlo - margin <= rows[j, 12]):
+                    g[2 * n + i] = True  # vertically clear of this vehicle: parked, not a row this tick
+                else:
+                    px, py, vx, vy, ax, ay = rows[j, 3], rows[j, 4], rows[j, 5], rows[j, 6], rows[j, 7], rows[j, 8]
+                    h = 0.5 * dt * dt
+                    f[6 * i] = px + vx * dt + ax * h
+                    f[6 * i + 1] = py + vy * dt + ay * h
+                    f[6 * i + 2] = vx + ax * dt
+                    f[6 * i + 3] = vy + ay * dt
+                    f[6 * i + 4] = ax
+                    f[6 * i + 5] = ay
+                    f[7 * n + i] = dt
+                    f[8 * n + 2 * i] = rows[j, 9]
+                    f[8 * n + 2 * i + 1] = rows[j, 10]
+                    seen = True
+                    if recv > newest_recv:
+                        newest_recv, newest_sender = recv, rows[j, 2]
+            else:
+                g[3 * n + i] = True
+                n_late += 1
+        g[i] = seen
+        if not seen:  # no estimate (or vertically clear): distinct parking spots, so no two rows coincide
+            f[6 * i] = px_self + PARK_DISTANCE_M + 10.0 * i
+            f[6 * i + 1] = py_self + PARK_DISTANCE_M + 10.0 * i
+            f[6 * i + 2] = f[6 * i + 3] = f[6 * i + 4] = f[6 * i + 5] = 0.0
+            f[7 * n + i] = math.inf
+            f[8 * n + 2 * i] = f[8 * n + 2 * i + 1] = math.nan
+        for c in range(6):
+            if not math.isfinite(f[6 * i + c]):
+                finite = False
+        if not math.isfinite(f[6 * n + i]):
+            finite = False
+    return newest_recv, newest_sender, n_late, finite
 
 
 def _obstacle_set(values: list[float], packed: np.ndarray, n: int) -> ObstacleSet:
@@ -366,8 +463,13 @@ def _obstacle_set(values: list[float], packed: np.ndarray, n: int) -> ObstacleSe
     Anything else (a non-finite park spot from a non-finite vehicle position, or a sum that overflows) goes
     through ``from_packed``, which raises the error naming the field or accepts the values. A test checks the
     two are the same object."""
+    return _obstacle_set_of(_isfinite(sum(values[:7 * n])), packed, n)
+
+
+def _obstacle_set_of(finite: bool, packed: np.ndarray, n: int) -> ObstacleSet:
+    """_obstacle_set given whether every p, v, a and radius in ``packed`` is finite."""
     m = 7 * n
-    if not _isfinite(sum(values[:m])):
+    if not finite:
         return ObstacleSet.from_packed(packed[:6 * n].reshape(n, 3, 2), packed[6 * n:m])
     pva = packed[:6 * n].reshape(n, 3, 2)
     obs = object.__new__(ObstacleSet)
