@@ -1,7 +1,14 @@
 """Per-tick cost of the control step: SMC + C3BF constraint build + QP, for 1, 5, 20 and 50 obstacles.
 
     python -m bench.control_step [--json] [--kind all|quadrotor|diffdrive|ackermann] [--ticks N]
-                                 [--sizes 1,5,20,50] [--load K]
+                                 [--sizes 1,5,20,50] [--load K] [--step]
+
+``--step``: instead, the whole control.step.ControlStep tick (prediction, reference and rejoin, SMC, filter, the
+tick record) on its fused path (control.step_kernel) against its reference path (``fused = False``), both fed the
+very same inputs (the fused step's closed loop in the scene below, with 2 more obstacles parked far away as the app
+parks unseen bodies), timed in alternating blocks of 100 ticks by process CPU time; "x" = reference / fused. Columns
+"far": the ticks where no row was on, "near": the others; "kernel%": ticks the fused kernel answered itself (u_smc optimal, or the closed form of the
+last active set; the others went on to ProxSuite, or for the rovers with a row on, the backup check, in Python).
 
 ``--load K`` starts K CPU-bound processes (``python -c "while True: pass"``) beside the benchmark for its whole
 run and stops them at the end (by PID): the loaded measurement. Ratios are taken within the same run, so they
@@ -384,6 +391,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backup-horizon", type=float, default=None, metavar="S",
                     help="rovers: horizon of the backup-maneuver check in s (default: the filter's, 3; 0 switches it "
                          "off to time the QP path alone)")
+    ap.add_argument("--step", action="store_true",
+                    help="time the whole ControlStep tick, fused path against reference path (module doc)")
     ap.add_argument("--load", type=int, default=0, metavar="K",
                     help="start K CPU-bound processes beside the benchmark for its run (the loaded measurement)")
     args = ap.parse_args(argv)
@@ -400,7 +409,7 @@ def main(argv: list[str] | None = None) -> int:
     kinds = KINDS if args.kind == "all" else (args.kind,)
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
     try:
-        return _run(args, sizes, kinds)
+        return _run_step(args, sizes, kinds) if args.step else _run(args, sizes, kinds)
     finally:
         for h in hogs:
             h.kill()
@@ -424,6 +433,85 @@ def _run(args: argparse.Namespace, sizes: list[int], kinds: tuple[str, ...]) -> 
     if args.json:
         print(json.dumps(results[kinds[0]] if len(kinds) == 1 else {"ticks": args.ticks, "load": args.load,
                                                                     "kinds": results}))
+    return 0
+
+
+def step_ab(kind: str, n_obs: int, ticks: int, seed: int = 0) -> dict[str, float]:
+    """ControlStep fused vs reference on the same inputs (module doc, ``--step``): median process CPU per tick
+    (us) of each over its blocks, on far and near ticks, and the fraction of ticks the fused kernel answered."""
+    from control.step import ControlStep
+
+    model = make_model(kind)
+    lim = _limits(kind)
+    params = SafetyParams(d_bar=0.1, max_obstacles=n_obs + 2, sensing_radius_m=2.0, control_period_s=CONTROL_PERIOD_S)
+    ref, paths, phase = scene(n_obs, seed)
+    names = [f"o{i}" for i in range(n_obs + 2)]
+    steps = {}
+    for fused in (True, False):
+        steps[fused] = ControlStep(model, ref, SMCParams(K=1.0), params, lim, ROBOT_RADIUS_M, names)
+        steps[fused].fused = fused
+    r0 = ref(0.0)
+    x = model.state_from_pose(r0.p, math.atan2(r0.v[1], r0.v[0]), float(np.hypot(*r0.v)))
+    radius = np.full(n_obs + 2, OBSTACLE_RADIUS_M)
+    rng = np.random.default_rng(seed + 2)
+    inputs = []
+    for k in range(ticks):  # the fused step's closed loop, recorded
+        t_s = k * CONTROL_PERIOD_S
+        pva = np.zeros((n_obs + 2, 3, 2))
+        pva[:n_obs] = _obstacle_pva(paths, phase, t_s)
+        pva[n_obs:, 0] = x[:2] + 1e5 + 10.0 * np.arange(n_obs, n_obs + 2)[:, None]
+        obs = ObstacleSet.from_packed(pva, radius)
+        inputs.append((x.copy(), t_s, obs))
+        out = steps[True](x, t_s, obs, dt_s=CONTROL_PERIOD_S, tel_age_s=0.004)
+        steps[True].applied(out.u)
+        x = _rk4(model, x, out.u + rng.uniform(-params.d_bar, params.d_bar, 2), CONTROL_PERIOD_S)
+        if kind != "quadrotor" and x[3] < 0.02:
+            rs = ref(t_s)
+            x = model.state_from_pose(rs.p, math.atan2(rs.v[1], rs.v[0]), float(np.hypot(*rs.v)))
+    cpu: dict[tuple[bool, bool], list[float]] = {}
+    kernel_done = 0
+    for fused in (True, False):  # fresh steps for the timed replay
+        steps[fused] = ControlStep(model, ref, SMCParams(K=1.0), params, lim, ROBOT_RADIUS_M, names)
+        steps[fused].fused = fused
+    pt = time.process_time
+    for b0 in range(0, ticks, BLOCK_TICKS):
+        for fused in ((True, False) if (b0 // BLOCK_TICKS) % 2 == 0 else (False, True)):
+            st = steps[fused]
+            for k in range(b0, min(b0 + BLOCK_TICKS, ticks)):
+                x, t_s, obs = inputs[k]
+                c0 = pt()
+                out = st(x, t_s, obs, dt_s=CONTROL_PERIOD_S, tel_age_s=0.004)
+                st.applied(out.u)
+                c1 = pt()
+                near = bool(out.safety.active_obstacles.any())
+                cpu.setdefault((fused, near), []).append(c1 - c0)
+                if fused and st.kernel_answered:
+                    kernel_done += 1
+    med = {key: float(np.median(v)) * 1e6 if v else math.nan for key, v in cpu.items()}
+    res = {"fused_far_us": med.get((True, False), math.nan), "reference_far_us": med.get((False, False), math.nan),
+           "fused_near_us": med.get((True, True), math.nan), "reference_near_us": med.get((False, True), math.nan),
+           "near_fraction": len(cpu.get((True, True), [])) / ticks, "kernel_answered_fraction": kernel_done / ticks}
+    res["ratio_far"] = res["reference_far_us"] / res["fused_far_us"]
+    res["ratio_near"] = res["reference_near_us"] / res["fused_near_us"]
+    return res
+
+
+def _run_step(args: argparse.Namespace, sizes: list[int], kinds: tuple[str, ...]) -> int:
+    print(f"control step, whole tick: fused (control.step_kernel) vs reference path, same inputs, {args.ticks} ticks,"
+          f" median process CPU per tick (us){f', {args.load} CPU-bound processes beside it' if args.load else ''}",
+          flush=True)
+    print(f"{'kind':10s} {'N':>3s} {'fused far':>10s} {'ref far':>8s} {'x':>5s} {'fused near':>11s} {'ref near':>9s}"
+          f" {'x':>5s} {'near%':>6s} {'kernel%':>8s}")
+    results: dict[str, dict[str, dict[str, float]]] = {}
+    for kind in kinds:
+        for n in sizes:
+            r = step_ab(kind, n, args.ticks, args.seed)
+            results.setdefault(kind, {})[str(n)] = r
+            print(f"{kind:10s} {n:3d} {r['fused_far_us']:10.1f} {r['reference_far_us']:8.1f} {r['ratio_far']:5.2f}"
+                  f" {r['fused_near_us']:11.1f} {r['reference_near_us']:9.1f} {r['ratio_near']:5.2f}"
+                  f" {100 * r['near_fraction']:6.1f} {100 * r['kernel_answered_fraction']:8.1f}", flush=True)
+    if args.json:
+        print(json.dumps({"ticks": args.ticks, "load": args.load, "step": results}))
     return 0
 
 

@@ -38,7 +38,7 @@ from control.cbf import N_ROW_COLS, ObstacleSet
 from control.geofence import Geofence
 from control.limits import VehicleLimits
 from control.models import Ackermann, DoubleIntegrator, PlanarModel, Unicycle, scalar_dynamics
-from control.qp import ACTIVE_TOL, NO_GUESS
+from control.qp import _KKT_TOL, ACTIVE_TOL, NO_GUESS
 from control.reference import RefSample
 from control.rejoin import Rejoin, RejoinParams
 from control.rows import TickRows
@@ -179,6 +179,10 @@ class ControlStep:
         self.fused = True
         self._prm = _fused_params(self)
         self._dyn = np.empty(7)
+        #: the last tick was answered in the fused kernel (u_smc or the closed form; False: Python's QP path)
+        self.kernel_answered = False
+        self._guess_of: Any = None
+        self._guess_w = self._guess_p = np.zeros(0, np.int64)
         if self._prm is not None:
             self._warm_up()
 
@@ -293,33 +297,44 @@ class ControlStep:
         act = rb.activation
         t1 = timer() if timer is not None else math.nan
         f64 = np.ascontiguousarray
-        code = sk.fused_tick(self._prm, x, f64(ref.p, float), f64(ref.v, float), f64(ref.a, float), obstacles.pva, obstacles.radius_m, act._on, act._rec,
-                             rb._soft_codes, rb._soft_out, rows_out, on, rec, rb._sel, active, o, self.record, dyn,
-                             self._n_state, len(self.obstacle_names))
+        qp = safety.qp
+        if qp.guess is not self._guess_of:  # the QP's active-set guess as the kernel takes it (re-encoded on change)
+            W, P = qp.guess
+            self._guess_of, self._guess_w, self._guess_p = qp.guess, np.array(W, np.int64), np.array(P, np.int64)
+        slack = np.empty(safety.n_soft)
+        code = sk.fused_tick(self._prm, x, f64(ref.p, float), f64(ref.v, float), f64(ref.a, float), obstacles.pva,
+                             obstacles.radius_m, act._on, act._rec, rb._soft_codes, rb._soft_out, rows_out, on, rec,
+                             rb._sel, active, o, self.record, dyn, self._n_state, len(self.obstacle_names),
+                             self._guess_w, self._guess_p, slack)
+        self.kernel_answered = False
         if code == sk.INVALID:
             return None
         act.commit(on, rec)
         u_smc = o[0:2]
-        out = SMCOutput(u=u_smc, S=o[2:4], e1=o[4:6], e2=o[6:8])
+        out = object.__new__(SMCOutput)  # the frozen dataclass's fields without its __init__'s four setattrs
+        object.__setattr__(out, "__dict__", {"u": u_smc, "S": o[2:4], "e1": o[4:6], "e2": o[6:8]})
         if code == sk.DONE:
             t2 = timer() if timer is not None else math.nan
             r = self.record
             r[32], r[33] = (t2 - t1) * 1e6, (t2 - t0) * 1e6
-            safety.qp.guess = NO_GUESS
-            u = u_smc.copy()
+            closed = o[sk.O_CLOSED] != 0.0
+            if not closed:  # u_smc itself: no guess for the next tick (control.qp solve)
+                qp.guess = NO_GUESS
+            u = o[sk.O_U:sk.O_U + 2].copy()
             soft_out = rb._soft_out
             h_true = rows_out[:, 0] if n else _EMPTY
             res = _result(dict(
                 u=u, u_nominal=u_smc, ok=True, status="solved", fallback=False, iterations=0,
-                slack=np.zeros(safety.n_soft), active_obstacles=on, active_rows=active, h=h_true,
-                min_h=float(o[sk.O_MINH]), correction=0.0, recovering=rec,
+                slack=slack, active_obstacles=on, active_rows=active, h=h_true,
+                min_h=float(o[sk.O_MINH]), correction=float(r[24]), recovering=rec,
                 clearance_m=rows_out[:, 1] if n else _EMPTY, soft_h=soft_out[:, 3].copy(), fallback_action="",
                 dropped_obstacles=int(o[sk.O_DROPPED]), retried=False, outer_iterations=0,
-                min_h_active=float(o[sk.O_MINACT]), qp_called=False, violation=0.0, backup_clearance_m=math.inf,
+                min_h_active=float(o[sk.O_MINACT]), qp_called=closed, violation=0.0, backup_clearance_m=math.inf,
                 fallback_reason="", u_qp=u, fence_h=_EMPTY, fence_clearance_m=math.inf, fence_active=_EMPTY_BOOL,
                 backup_fence_m=math.inf))
-            self._encounter = r[26] == 1.0
+            self._encounter = bool(n) and bool(on.any())
             self.status = "solved"
+            self.kernel_answered = True
             return StepOutput(u, out, res, ref, x)
         # NEEDS_QP: the rest of control.safety's build on these rows, then its solve (closed form, ProxSuite, ...)
         k = int(o[sk.O_K])
@@ -451,6 +466,7 @@ def _fused_params(step: ControlStep) -> Array | None:
         sk.P_RECOVERY: recovery, sk.P_SENS: sens, sk.P_SENSH: sens_h, sk.P_HON: h_on, sk.P_HOFF: h_off,
         sk.P_RROFF: rr_off, sk.P_MAXROWS: sp.max_obstacles, sk.P_GSOFT: sp.gamma_soft, sk.P_TIGHT: sp.row_tighten,
         sk.P_ACTTOL: ACTIVE_TOL, sk.P_RR: step.robot_radius_m, sk.P_CHECK_ON: 1.0 if safety.backup is not None else 0.0,
+        sk.P_RHO: sp.rho, sk.P_KKT: _KKT_TOL, sk.P_CORR_TOL: CORRECTION_TOL,
     }
     for i, v in vals.items():
         prm[i] = v

@@ -50,15 +50,16 @@ P_LO0, P_LO1, P_HI0, P_HI1 = range(15, 19)               # actuator box
 P_VMIN, P_VMAX, P_STEER, P_PERIOD, P_DBAR, P_HARD = range(19, 25)
 P_RTRUE, P_RENF, P_GAMMA, P_VEPS, P_K1, P_K2 = range(25, 31)
 P_MODE, P_RECOVERY, P_SENS, P_SENSH, P_HON, P_HOFF, P_RROFF, P_MAXROWS = range(31, 39)
-P_GSOFT, P_TIGHT, P_ACTTOL, P_RR, P_CHECK_ON = range(39, 44)
-N_PRM = 44
+P_GSOFT, P_TIGHT, P_ACTTOL, P_RR, P_CHECK_ON, P_RHO, P_KKT, P_CORR_TOL = range(39, 47)
+N_PRM = 47
 
 # layout of the per-tick output vector (fused_tick's ``o``)
 O_USMC, O_S, O_E1, O_E2 = 0, 2, 4, 6                      # (2,) each
 O_KIN = 8                                                 # (12,) control.kinematics terms at x
 O_BOX = 20                                                # (4,) lo0, lo1, hi0, hi1
 O_K, O_DROPPED, O_MINACT, O_MINH, O_NACTIVE = 24, 25, 26, 27, 28
-N_OUT = 29
+O_U, O_CLOSED = 29, 31                                    # (2,) u*; 1.0: u* is the closed form's
+N_OUT = 32
 
 
 @kernel
@@ -147,11 +148,15 @@ def _surface(prm: Array, e: float) -> tuple[float, float]:
 def fused_tick(prm: Array, x: Array, ref_p: Array, ref_v: Array, ref_a: Array, pva: Array, radius_m: Array,
                prev_on: NDArray[np.bool_], prev_rec: NDArray[np.bool_], soft_codes: NDArray[np.int64],
                soft_out: Array, rows_out: Array, on: NDArray[np.bool_], rec: NDArray[np.bool_], sel: Array,
-               active: NDArray[np.bool_], o: Array, record: Array, dyn: Array, n_state: int, m_rows: int) -> int:
+               active: NDArray[np.bool_], o: Array, record: Array, dyn: Array, n_state: int, m_rows: int,
+               guess_w: NDArray[np.int64], guess_p: NDArray[np.int64], slack: Array) -> int:
     """One tick of control.step up to the QP (module doc). Writes o (N_OUT,), the rows' buffers (as control.rows
     ``RowBuilder.build``) and, when the answer is DONE, active (rows binding at u = u_smc: obstacles, then soft) and
     the record: its fixed columns but qp_us / step_us, then the state, then h / on / recovering per row.
-    ``dyn`` = [t_ref, dt_s, tel_age_s, prediction_s, tau, ref_offset_s, rejoin_state]."""
+    ``dyn`` = [t_ref, dt_s, tel_age_s, prediction_s, tau, ref_offset_s, rejoin_state]. ``guess_w`` / ``guess_p``: the
+    QP's active-set guess (control.qp FilterQP.guess: hard-row keys and box faces, soft rows with slack; more than
+    two faces: no guess); when u_smc is not the optimum and the guess certifies a KKT point (control.qp
+    ``_closed_form``), u* is that point, its slacks in ``slack``, and the answer is DONE too."""
     kind = int(prm[P_KIND])
     kappa, l_r = prm[P_KAPPA], prm[P_LR]
     # --- the SMC on the state with the rovers' speed floored (control.step controller_state, control.smc)
@@ -213,47 +218,69 @@ def fused_tick(prm: Array, x: Array, ref_p: Array, ref_v: Array, ref_a: Array, p
                 return NEEDS_QP
     if prm[P_CHECK_ON] != 0.0 and k > 0:  # the rovers' backup check runs while a row is on
         return NEEDS_QP
-    if not (lo0 <= un0 <= hi0 and lo1 <= un1 <= hi1):
-        return NEEDS_QP
     tight, act_tol = prm[P_TIGHT], prm[P_ACTTOL]
-    for j in range(k):
-        if sel[j, 1] * un0 + sel[j, 2] * un1 - sel[j, 3] < tight:
-            return NEEDS_QP
     ns = soft_codes.shape[0]
-    for j in range(ns):
-        if soft_out[j, 0] * un0 + soft_out[j, 1] * un1 - soft_out[j, 2] < 0.0:
-            return NEEDS_QP
-    # --- done: u* = u_smc. The rows binding at it (control.qp _solved), then the record (control.step _write)
+    nominal = lo0 <= un0 <= hi0 and lo1 <= un1 <= hi1
+    if nominal:
+        for j in range(k):
+            if sel[j, 1] * un0 + sel[j, 2] * un1 - sel[j, 3] < tight:
+                nominal = False
+                break
+    if nominal:
+        for j in range(ns):
+            if soft_out[j, 0] * un0 + soft_out[j, 1] * un1 - soft_out[j, 2] < 0.0:
+                nominal = False
+                break
+    if nominal:
+        u0, u1 = un0, un1
+        for j in range(ns):
+            slack[j] = 0.0
+        o[O_CLOSED] = 0.0
+    elif _closed_form(prm, sel, k, soft_out, ns, guess_w, guess_p, un0, un1, lo0, lo1, hi0, hi1, slack, o):
+        u0, u1 = o[O_U], o[O_U + 1]
+        o[O_CLOSED] = 1.0
+    else:
+        return NEEDS_QP
+    o[O_U], o[O_U + 1] = u0, u1
+    # --- done: u* = u_smc or the closed form. The rows binding at it and the slacks (control.qp _solved), then the
+    # record (control.step _write)
     for i in range(active.shape[0]):
         active[i] = False
     n_active = 0
     for j in range(k):
-        if sel[j, 1] * un0 + sel[j, 2] * un1 - sel[j, 3] <= act_tol:
+        if sel[j, 1] * u0 + sel[j, 2] * u1 - sel[j, 3] <= act_tol:
             active[int(sel[j, 0])] = True
+    slack_max = 0.0
     for j in range(ns):
-        if soft_out[j, 0] * un0 + soft_out[j, 1] * un1 - soft_out[j, 2] <= act_tol * soft_out[j, 4]:
+        a0, a1, b = soft_out[j, 0], soft_out[j, 1], soft_out[j, 2]
+        sj = max(slack[j], 0.0, b - a0 * u0 - a1 * u1) if o[O_CLOSED] != 0.0 else 0.0
+        slack[j] = sj
+        if sj > slack_max:
+            slack_max = sj
+        if a0 * u0 + a1 * u1 + sj - b <= act_tol * soft_out[j, 4]:
             active[n + j] = True
     for i in range(active.shape[0]):
         if active[i]:
             n_active += 1
     o[O_NACTIVE] = n_active
+    correction = math.hypot(u0 - un0, u1 - un1)
     rp0, rp1, rv0, rv1 = ref_p[0], ref_p[1], ref_v[0], ref_v[1]
     if floored:  # the SMC saw a floored speed: the state's own velocity
         vx, vy = _velocity(kind, x, kappa)
     else:  # upsilon = p_ref_dot - e2
         vx, vy = rv0 - e20, rv1 - e21
     tau = dyn[4]
-    r = record
-    r[0], r[1], r[2], r[3], r[4] = dyn[0], rp0 - e10, rp1 - e11, vx, vy
-    r[5], r[6], r[7], r[8] = rp0, rp1, rv0, rv1
-    r[9], r[10], r[11], r[12], r[13], r[14] = e10, e11, e20, e21, S0, S1
-    r[15], r[16], r[17], r[18] = un0, un1, un0, un1
-    r[19], r[20], r[21], r[22], r[23], r[24], r[25] = 1.0, 0.0, min_h, n_active, 0.0, 0.0, 0.0
     any_on = False
     for i in range(n):
         if on[i]:
             any_on = True
-    r[26] = 1.0 if any_on else 0.0  # barrier_active: a row on (the correction is 0)
+    r = record
+    r[0], r[1], r[2], r[3], r[4] = dyn[0], rp0 - e10, rp1 - e11, vx, vy
+    r[5], r[6], r[7], r[8] = rp0, rp1, rv0, rv1
+    r[9], r[10], r[11], r[12], r[13], r[14] = e10, e11, e20, e21, S0, S1
+    r[15], r[16], r[17], r[18] = un0, un1, u0, u1
+    r[19], r[20], r[21], r[22], r[23], r[24], r[25] = 1.0, 0.0, min_h, n_active, 0.0, correction, slack_max
+    r[26] = 1.0 if (any_on or correction > prm[P_CORR_TOL]) else 0.0  # barrier_active
     r[27], r[28], r[29], r[30], r[31] = lam, prm[P_RR], dyn[1], dyn[2], dyn[3]
     r[34] = tau
     r[35] = dyn[5] if math.isfinite(tau) else math.nan
@@ -272,3 +299,92 @@ def fused_tick(prm: Array, x: Array, ref_p: Array, ref_v: Array, ref_a: Array, p
             r[o0 + 3 * i + 1] = 0.0
             r[o0 + 3 * i + 2] = 0.0
     return DONE
+
+
+@kernel
+def _closed_form(prm: Array, sel: Array, k: int, soft_out: Array, ns: int, guess_w: NDArray[np.int64],
+                 guess_p: NDArray[np.int64], un0: float, un1: float, lo0: float, lo1: float, hi0: float, hi1: float,
+                 slack: Array, o: Array) -> bool:
+    """control.qp ``FilterQP._closed_form`` (its doc: the optimum of Eq. ``eq:main_qp_tv`` with the slacks eliminated,
+    for the guessed active set, certified by the KKT conditions): u* into o[O_U:O_U + 2], the slacks' values at it
+    into slack; False when the guess does not certify (then ProxSuite decides)."""
+    nw = guess_w.shape[0]
+    if nw > 2:
+        return False
+    rho, tight, kkt = prm[P_RHO], prm[P_TIGHT], prm[P_KKT]
+    m00 = m11 = 1.0
+    m01 = 0.0
+    q0, q1 = un0, un1
+    for jj in range(guess_p.shape[0]):
+        j = guess_p[jj]
+        if j >= ns:
+            return False
+        a0, a1, b = soft_out[j, 0], soft_out[j, 1], soft_out[j, 2]
+        m00 += rho * a0 * a0
+        m01 += rho * a0 * a1
+        m11 += rho * a1 * a1
+        q0 += rho * b * a0
+        q1 += rho * b * a1
+    cons = np.empty((2, 3))
+    for w in range(nw):
+        key = guess_w[w]
+        if key >= 0:
+            found = False
+            for j in range(k):
+                if int(sel[j, 0]) == key:
+                    cons[w, 0], cons[w, 1], cons[w, 2] = sel[j, 1], sel[j, 2], sel[j, 3] + tight
+                    found = True
+                    break
+            if not found:
+                return False  # that row is off now
+        elif key == -1:
+            cons[w, 0], cons[w, 1], cons[w, 2] = 1.0, 0.0, lo0
+        elif key == -2:
+            cons[w, 0], cons[w, 1], cons[w, 2] = -1.0, 0.0, -hi0
+        elif key == -3:
+            cons[w, 0], cons[w, 1], cons[w, 2] = 0.0, 1.0, lo1
+        else:
+            cons[w, 0], cons[w, 1], cons[w, 2] = 0.0, -1.0, -hi1
+    det = m00 * m11 - m01 * m01
+    i00, i01, i11 = m11 / det, -m01 / det, m00 / det
+    w0, w1 = i00 * q0 + i01 * q1, i01 * q0 + i11 * q1  # M^-1 q: the optimum without constraints
+    if nw == 0:
+        u0, u1 = w0, w1
+    elif nw == 1:
+        c0, c1, L = cons[0, 0], cons[0, 1], cons[0, 2]
+        v0, v1 = i00 * c0 + i01 * c1, i01 * c0 + i11 * c1  # M^-1 c
+        den = c0 * v0 + c1 * v1
+        if not den > 1e-12:
+            return False
+        lam = (L - c0 * w0 - c1 * w1) / den
+        if lam < -kkt:
+            return False
+        u0, u1 = w0 + lam * v0, w1 + lam * v1
+    else:
+        c0, c1, L0 = cons[0, 0], cons[0, 1], cons[0, 2]
+        d0, d1, L1 = cons[1, 0], cons[1, 1], cons[1, 2]
+        det2 = c0 * d1 - c1 * d0
+        if not abs(det2) > 1e-9:
+            return False
+        u0, u1 = (L0 * d1 - c1 * L1) / det2, (c0 * L1 - d0 * L0) / det2
+        r0, r1 = m00 * u0 + m01 * u1 - q0, m01 * u0 + m11 * u1 - q1  # = lam0 c + lam1 d
+        if (r0 * d1 - d0 * r1) / det2 < -kkt or (c0 * r1 - c1 * r0) / det2 < -kkt:
+            return False
+    if not (lo0 - kkt <= u0 <= hi0 + kkt and lo1 - kkt <= u1 <= hi1 + kkt):
+        return False
+    u0 = min(max(u0, lo0), hi0)
+    u1 = min(max(u1, lo1), hi1)
+    for j in range(k):
+        if sel[j, 1] * u0 + sel[j, 2] * u1 - sel[j, 3] < tight - kkt:
+            return False
+    for j in range(ns):
+        d = soft_out[j, 2] - soft_out[j, 0] * u0 - soft_out[j, 1] * u1
+        in_p = False
+        for jj in range(guess_p.shape[0]):
+            if guess_p[jj] == j:
+                in_p = True
+        if (d < -kkt) if in_p else (d > kkt):
+            return False
+        slack[j] = max(d, 0.0)
+    o[O_U], o[O_U + 1] = u0, u1
+    return True

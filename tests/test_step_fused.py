@@ -73,7 +73,7 @@ def test_fused_step_equals_reference_on_random_sequences(kind: str, variant: str
     fused, ref = _pair(kind, smc, safety)
     model = fused.model
     lim = LIMITS[kind]
-    counts = {"nominal": 0, "qp": 0}
+    counts = {"nominal": 0, "closed": 0, "qp": 0}
     for episode in range(6):
         for s in (fused, ref):
             s.safety.reset()
@@ -116,9 +116,9 @@ def test_fused_step_equals_reference_on_random_sequences(kind: str, variant: str
                     continue
                 _same(getattr(a.safety, f.name), getattr(b.safety, f.name), f"{what}: safety.{f.name}", tol)
             assert fused.status == ref.status and fused._encounter == ref._encounter, what
-            counts["nominal" if not a.safety.qp_called else "qp"] += 1
-    # both paths of the fused step ran: the nominal answered in the kernel, and the QP on the kernel's rows
-    assert counts["nominal"] > 20 and counts["qp"] > 5, counts
+            counts["nominal" if not a.safety.qp_called else "closed" if fused.kernel_answered else "qp"] += 1
+    # every path of the fused step ran: the nominal and the closed form answered in the kernel, the QP on its rows
+    assert counts["nominal"] > 20 and counts["closed"] > 0 and counts["qp"] > 5, counts
 
 
 def test_fused_step_record_columns_match_layout() -> None:
