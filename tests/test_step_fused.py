@@ -132,3 +132,26 @@ def test_fused_step_record_columns_match_layout() -> None:
         for s in (fused, ref):
             s(x, 0.0, obs, dt_s=0.02, tel_age_s=0.01)
         _same(fused.record, ref.record, f"names {names}")
+
+
+def test_the_fused_kernels_compile_nothing_new_after_the_warm_up() -> None:
+    """After compile_kernels, the inputs a step meets in flight (a held reference of plain lists, a state given as
+    a list or a strided view, an empty obstacle set) reach the kernels with the warmed argument types: no new
+    signature (a compile mid-flight is seconds of a stalled loop)."""
+    import control.step_kernel as sk
+    from control.reference import RefSample
+    from control.safety import compile_kernels
+
+    compile_kernels()
+    before = (len(sk.fused_tick.signatures), len(sk.predict_position.signatures))
+    for kind in ("quadrotor", "diffdrive", "ackermann"):
+        step, _ = _pair(kind, SMCParams(), SafetyParams(sensing_radius_m=2.0))
+        x = step.model.state_from_pose(np.array([2.0, 0.0]), 1.5, 0.8, 0.0)
+        wide = np.zeros((len(x), 2))
+        wide[:, 0] = x
+        held = RefSample([2, 0], [0, 0], [0, 0])  # type: ignore[arg-type]
+        for xs, ref, n in ((x, None, 3), (list(x), held, 3), (wide[:, 0], None, 0)):
+            obs = ObstacleSet(np.array([[2.5, 0.2], [9.0, 9.0], [5.0, 5.0]])[:n], np.zeros((n, 2)), np.zeros((n, 2)),
+                              np.full(n, 0.2))
+            step(xs, 0.1, obs, dt_s=0.02, tel_age_s=0.01, ref=ref)
+    assert (len(sk.fused_tick.signatures), len(sk.predict_position.signatures)) == before

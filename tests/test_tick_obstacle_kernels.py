@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from control.cbf import ObstacleSet
-from mission.tick import CLOSING_MPS, TEXT_NEAREST, VehicleTick
+from mission.tick import CLOSING_MPS, TEXT_NEAREST, VehicleTick, _body_columns, _closing, warm_tick_kernels
 from mission.tracks import VehicleObstacles
 
 
@@ -79,3 +79,22 @@ def test_body_columns_and_closing_match_the_python_rules() -> None:
         closing += c
         watched_any += bool(got[0])
     assert closing > 20 and watched_any > 50  # both answers occurred
+    # the start-up warm-up compiled the very signatures the tick uses: nothing compiles mid-flight
+    warm_tick_kernels()
+    assert len(_body_columns.signatures) == 1 and len(_closing.signatures) == 1
+
+
+def test_for_vehicle_compiles_nothing_new_after_the_hub_is_built() -> None:
+    """ObstacleHub's start-up query compiled the one signature every later query uses (with or without a vertical
+    interval, integer heights included): nothing compiles mid-flight."""
+    from links.pose_codec import PoseSample
+    from mission.tracks import BodySpec, ObstacleHub, _vehicle_rows
+
+    hub = ObstacleHub([BodySpec("a", 0.2, height_m=2), BodySpec("b", 0.3)])
+    before = len(_vehicle_rows.signatures)
+    for k in range(20):
+        t = 0.01 * k
+        hub.on_sample(PoseSample("a", t, (t, 0.0, 0.0), None, None, t, "json"))
+        for z in (None, (0, 1), (0.5, 1.5)):
+            hub.for_vehicle(["a", "b"], t + 0.002, np.zeros(2), z_interval_m=z)  # type: ignore[arg-type]
+    assert len(_vehicle_rows.signatures) == before == 1
