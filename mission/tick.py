@@ -222,7 +222,8 @@ class VehicleTick:
         vals.fill(np.nan)
         texts = rec.texts
         tel = self.telemetry_sample()
-        pos_age = now - tel.t_position_mono_s if tel.has_position else math.inf
+        has_pos = tel.has_position  # a property with a generator: read once a tick
+        pos_age = now - tel.t_position_mono_s if has_pos else math.inf
         hb_age = now - tel.t_heartbeat_mono_s
         elapsed = now - self._last_sent_s  # measured time since the previous setpoint
         i0, i1, i2, i3, i4 = self._ix_app
@@ -235,7 +236,7 @@ class VehicleTick:
         tracking = plan.tracking
         vo: VehicleObstacles | None = None
         x = None
-        if tel.has_position and math.isfinite(tel.v_enu_mps[0] + tel.v_enu_mps[1]):
+        if has_pos and math.isfinite(tel.v_enu_mps[0] + tel.v_enu_mps[1]):
             x = self.adapter.state(tel)
             vals[ix["alt_m"]] = tel.p_enu_m[2]
             vals[ix["yaw_rad"]] = tel.yaw_enu_rad
@@ -293,7 +294,7 @@ class VehicleTick:
                 texts[TEXT_STATUS] = ""
                 res = None
         else:
-            sp = self._brake(tel if tel.has_position else None)
+            sp = self._brake(tel if has_pos else None)
         rec.tracking = tracking and res is not None
         rec.filtered = res is not None
         try:
