@@ -199,6 +199,8 @@ class ObstacleHub:
         self._rows[:, _B_R] = [b.spec.radius_m for b in self._bodies.values()]
         self._untrusted = np.zeros(len(self._bodies), np.bool_)
         self._row_est: list[ObstacleEstimate | None] = [None] * len(self._bodies)
+        # past the horizon: [query time, has an estimate, p, v, a] of the tracker's prediction (estimate), per body
+        self._late = np.full((len(self._bodies), 8), np.nan)
         self._dirty: set[int] = set()
         self._order: dict[tuple[str, ...], tuple[np.ndarray, list[int]]] = {}
         self.for_vehicle((), 0.0, np.zeros(2), (0.0, 1.0))  # compiles / loads _vehicle_rows at start-up
@@ -221,6 +223,7 @@ class ObstacleHub:
         j = self._index[name]
         self._dirty.add(j)
         self._untrusted[j] = body.track.untrusted
+        self._late[j, 0] = math.nan
         if track_counters.get("reinit", 0) != reinit:
             self.counters["reinit"] += 1
         if reason:
@@ -327,12 +330,20 @@ class ObstacleHub:
         g = np.empty(4 * n, np.bool_)  # seen | untrusted | vertical_clear | past the shared horizon
         check_z = z_interval_m is not None
         zlo, zhi = (float(z_interval_m[0]), float(z_interval_m[1])) if check_z else (0.0, 0.0)  # type: ignore[index]
-        newest_recv, newest_sender, n_late, finite = _vehicle_rows(
-            order[0], self._rows, self._untrusted, float(now_s), float(p_self_enu_m[0]), float(p_self_enu_m[1]),
-            check_z, zlo, zhi, float(self.vertical_margin_m), SHARED_HORIZON_S, f, g)
-        if n_late:  # past the horizon: the tracker's own prediction (a circle is not a parabola for long)
-            newest_recv, newest_sender, finite = self._late_rows(key, order[1], now_s, check_z, zlo, zhi, f, g,
-                                                                 newest_recv, newest_sender)
+        args = (order[0], self._rows, self._untrusted, self._late, float(now_s), float(p_self_enu_m[0]),
+                float(p_self_enu_m[1]), check_z, zlo, zhi, float(self.vertical_margin_m), SHARED_HORIZON_S, f, g)
+        newest_recv, newest_sender, n_late, finite = _vehicle_rows(*args)
+        if n_late:  # past the horizon: the tracker's own prediction at now (a circle is not a parabola for long),
+            # computed once per body and query time (every vehicle at this now shares it), then the pass again
+            late = self._late
+            for i in np.flatnonzero(g[3 * n:]).tolist():
+                e = self.estimate(key[i], now_s)
+                j = order[1][i]
+                late[j, 0] = now_s
+                late[j, 1] = 0.0 if e is None else 1.0
+                if e is not None:
+                    late[j, 2:8] = (*e.p.tolist(), *e.v.tolist(), *e.a.tolist())
+            newest_recv, newest_sender, n_late, finite = _vehicle_rows(*args)
         seen = g[:n]
         ests = self._row_est
         vo = object.__new__(VehicleObstacles)
@@ -359,34 +370,6 @@ class ObstacleHub:
                 self._row_est[j] = row[12]
         self._dirty.clear()
 
-    def _late_rows(self, names: tuple[str, ...], ix: list[int], now_s: float, check_z: bool, zlo: float, zhi: float,
-                   f: np.ndarray, g: np.ndarray, newest_recv: float, newest_sender: float) -> tuple[float, float, bool]:
-        """The rows _vehicle_rows left parked because their sample is older than SHARED_HORIZON_S (or newer than
-        now): the tracker's prediction at now_s, then the same vertical test and bookkeeping."""
-        n = len(names)
-        rows = self._rows
-        margin = self.vertical_margin_m
-        for i in np.flatnonzero(g[3 * n:]).tolist():
-            e = self.estimate(names[i], now_s)
-            if e is None:
-                continue  # no finite estimate: stays parked
-            j = ix[i]
-            if check_z and not (rows[j, _B_ZLO] - margin <= zhi and zlo - margin <= rows[j, _B_ZHI]):
-                g[2 * n + i] = True  # vertically clear of this vehicle: parked, not a row this tick
-                continue
-            recv = float(rows[j, _B_RECV])
-            f[6 * i:6 * i + 6] = (*e.p.tolist(), *e.v.tolist(), *e.a.tolist())
-            f[7 * n + i] = now_s - recv
-            f[8 * n + 2 * i], f[8 * n + 2 * i + 1] = rows[j, _B_MX], rows[j, _B_MY]
-            g[i] = True
-        # the newest sample over every row seen, in row order (ties: the first row, as the pass itself)
-        newest_recv = newest_sender = -math.inf
-        for i in np.flatnonzero(g[:n]).tolist():
-            recv = float(rows[ix[i], _B_RECV])
-            if recv > newest_recv:
-                newest_recv, newest_sender = recv, float(rows[ix[i], _B_SENDER])
-        return newest_recv, newest_sender, bool(np.isfinite(f[:7 * n]).all())
-
 
 #: columns of ObstacleHub._rows: has a row, receive time, sender stamp, p, v, a (at the stamp), measured x, y,
 #: the vertical interval, radius
@@ -395,14 +378,15 @@ _B_COLS = 14
 
 
 @kernel
-def _vehicle_rows(ix: np.ndarray, rows: np.ndarray, untrusted: np.ndarray, now_s: float, px_self: float,
+def _vehicle_rows(ix: np.ndarray, rows: np.ndarray, untrusted: np.ndarray, late: np.ndarray, now_s: float, px_self: float,
                   py_self: float, check_z: bool, zlo: float, zhi: float, margin: float, horizon: float,
                   f: np.ndarray, g: np.ndarray) -> tuple[float, float, int, bool]:
     """ObstacleHub.for_vehicle's rows (its doc) in one pass over the bodies ix: f = p, v, a per row (6n) | radius
     (n) | age (n) | measured x, y (2n); g = seen | untrusted | vertical_clear | past the horizon (n each). A row
-    whose sample is older than ``horizon`` (or newer than now) is parked and flagged for the caller (the tracker's
-    own prediction is Python). Returns (newest receive time, its sender stamp, rows flagged, every p, v, a and
-    radius finite)."""
+    whose sample is older than ``horizon`` (or newer than now) takes the tracker's prediction at now from ``late``
+    (ObstacleHub._late); where that is not there for this now, the row is parked and flagged for the caller, who
+    computes it (Python) and runs the pass again. Returns (newest receive time, its sender stamp, rows flagged,
+    every p, v, a and radius finite)."""
     n = ix.shape[0]
     newest_recv = newest_sender = -math.inf
     n_late = 0
@@ -417,27 +401,33 @@ def _vehicle_rows(ix: np.ndarray, rows: np.ndarray, untrusted: np.ndarray, now_s
         if rows[j, 0] != 0.0:
             recv = rows[j, 1]
             dt = now_s - recv
-            if 0.0 <= dt <= horizon:
+            fresh = 0.0 <= dt <= horizon
+            known = fresh or late[j, 0] == now_s
+            if not known:
+                g[3 * n + i] = True  # the caller computes the prediction at now
+                n_late += 1
+            elif fresh or late[j, 1] != 0.0:
                 if check_z and not (rows[j, 11] - margin <= zhi and zlo - margin <= rows[j, 12]):
                     g[2 * n + i] = True  # vertically clear of this vehicle: parked, not a row this tick
                 else:
-                    px, py, vx, vy, ax, ay = rows[j, 3], rows[j, 4], rows[j, 5], rows[j, 6], rows[j, 7], rows[j, 8]
-                    h = 0.5 * dt * dt
-                    f[6 * i] = px + vx * dt + ax * h
-                    f[6 * i + 1] = py + vy * dt + ay * h
-                    f[6 * i + 2] = vx + ax * dt
-                    f[6 * i + 3] = vy + ay * dt
-                    f[6 * i + 4] = ax
-                    f[6 * i + 5] = ay
+                    if fresh:  # the per-sample estimate carried to now at constant acceleration
+                        px, py, vx, vy, ax, ay = rows[j, 3], rows[j, 4], rows[j, 5], rows[j, 6], rows[j, 7], rows[j, 8]
+                        h = 0.5 * dt * dt
+                        f[6 * i] = px + vx * dt + ax * h
+                        f[6 * i + 1] = py + vy * dt + ay * h
+                        f[6 * i + 2] = vx + ax * dt
+                        f[6 * i + 3] = vy + ay * dt
+                        f[6 * i + 4] = ax
+                        f[6 * i + 5] = ay
+                    else:  # the tracker's own prediction at now
+                        for c in range(6):
+                            f[6 * i + c] = late[j, 2 + c]
                     f[7 * n + i] = dt
                     f[8 * n + 2 * i] = rows[j, 9]
                     f[8 * n + 2 * i + 1] = rows[j, 10]
                     seen = True
                     if recv > newest_recv:
                         newest_recv, newest_sender = recv, rows[j, 2]
-            else:
-                g[3 * n + i] = True
-                n_late += 1
         g[i] = seen
         if not seen:  # no estimate (or vertically clear): distinct parking spots, so no two rows coincide
             f[6 * i] = px_self + PARK_DISTANCE_M + 10.0 * i
