@@ -529,23 +529,16 @@ class SafetyFilter:
 
 def compile_kernels() -> float:
     """Compile (first process on a machine, ~20-30 s of CPU) or load (later, ~1 s) every compiled kernel the
-    filter and the control step (control.step_kernel) can use: one warm-up per vehicle kind, with and without a
-    geofence. For a process that must not pay it
+    filter can use: one warm-up per vehicle kind, with and without a geofence. For a process that must not pay it
     later, e.g. a test session or a service before it starts its control loops. Returns the seconds it took."""
     import time
 
     from control.geofence import Box
     from control.models import make_model
 
-    from control.reference import CircleRef
-    from control.smc import SMCParams
-    from control.step import ControlStep
-
     t0 = time.perf_counter()
     limits = VehicleLimits(v_min_mps=0.1, v_max_mps=1.0, steer_max_rad=0.4)
     for kind in ("quadrotor", "diffdrive", "ackermann"):
         for fence in (None, Geofence(Box([-10.0, -10.0], [10.0, 10.0]))):
             SafetyFilter(make_model(kind), InputBox.from_limits(limits, kind), SafetyParams(), 0.1, limits, fence)
-        # the control step's fused kernels (control.step_kernel), warmed by its first instance per kind
-        ControlStep(make_model(kind), CircleRef((0.0, 0.0), 1.0, 0.5), SMCParams(), SafetyParams(), limits, 0.1)
     return time.perf_counter() - t0

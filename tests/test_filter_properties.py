@@ -122,13 +122,10 @@ def test_compile_kernels_prepares_every_compiled_kernel():
     import control.backup as backup
     import control.cbf as cbf
     import control.rows as rows
-    import control.step_kernel as step_kernel
     from control.safety import compile_kernels
 
     assert compile_kernels() >= 0.0
     entry_points = {"rows._obstacle_tick": rows._obstacle_tick, "cbf.soft_rows": cbf.soft_rows,
-                    "step_kernel.fused_tick": step_kernel.fused_tick,
-                    "step_kernel.predict_position": step_kernel.predict_position,
                     "cbf._finite_and_nonnegative": cbf._finite_and_nonnegative, "backup._first_plan": backup._first_plan,
                     "backup._rollout": backup._rollout, "backup._segment_clearance": backup._segment_clearance,
                     "backup._near_obstacles": backup._near_obstacles, "backup._fence_clearance": backup._fence_clearance}

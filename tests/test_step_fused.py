@@ -135,14 +135,15 @@ def test_fused_step_record_columns_match_layout() -> None:
 
 
 def test_the_fused_kernels_compile_nothing_new_after_the_warm_up() -> None:
-    """After compile_kernels, the inputs a step meets in flight (a held reference of plain lists, a state given as
-    a list or a strided view, an empty obstacle set) reach the kernels with the warmed argument types: no new
-    signature (a compile mid-flight is seconds of a stalled loop)."""
+    """After a step's construction (its warm-up: the first ControlStep of each kind in a process), the inputs a step
+    meets in flight (a held reference of plain lists, a state given as a list or a strided view, an empty obstacle
+    set) reach the kernels with the warmed argument types: no new signature (a compile mid-flight is seconds of a
+    stalled loop)."""
     import control.step_kernel as sk
     from control.reference import RefSample
-    from control.safety import compile_kernels
 
-    compile_kernels()
+    for kind in ("quadrotor", "diffdrive", "ackermann"):
+        _pair(kind, SMCParams(), SafetyParams())
     before = (len(sk.fused_tick.signatures), len(sk.predict_position.signatures))
     for kind in ("quadrotor", "diffdrive", "ackermann"):
         step, _ = _pair(kind, SMCParams(), SafetyParams(sensing_radius_m=2.0))
