@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from typing import Protocol, Union, runtime_checkable
+from typing import Any, Callable, Protocol, Union, runtime_checkable
 
 
 class LandedState(str, Enum):
@@ -251,3 +251,10 @@ class VehicleLink(Protocol):
     async def land(self) -> None: ...
 
     async def close(self) -> None: ...
+
+
+def tick_telemetry_reader(link: Any) -> Callable[[], Telemetry]:
+    """What a control tick calls for its telemetry: the backend's ``tick_telemetry`` when it has one (the
+    MAVLink backend drains its socket there and keeps it out of the event loop's selector while the loop
+    ticks: links.mavlink.link.MavlinkLink.tick_read), else its ``telemetry``."""
+    return getattr(link, "tick_telemetry", None) or link.telemetry

@@ -48,6 +48,7 @@ from links.vehicle_link import (
     SpeedYawRateSetpoint,
     Telemetry,
     VelocitySetpoint,
+    tick_telemetry_reader,
 )
 from mission.failsafe import LINK_LOST, TELEMETRY_STALE, FailsafeMonitor, FailsafeStatus
 from mission.flightlog import BodyColumns, RowLayout
@@ -149,6 +150,7 @@ class VehicleTick:
                  timer: Callable[[], float] = time.perf_counter, vertical: str = "ground",
                  height_m: float | None = None, supervisor: AutopilotSupervisor | None = None) -> None:
         self.link, self.adapter, self.step, self.hub = link, adapter, step, hub
+        self._read_telemetry = tick_telemetry_reader(link)  # MAVLink: the socket drained at the tick
         self.rows = tuple(rows)
         self.monitor = monitor
         self.record = record
@@ -189,7 +191,7 @@ class VehicleTick:
     def telemetry_sample(self) -> Telemetry:
         """The newest telemetry whose position and velocity are finite; a non-finite one is counted and
         dropped (the last good one ages instead, so only a lasting problem trips the watchdog)."""
-        tel: Telemetry = self.link.telemetry()
+        tel: Telemetry = self._read_telemetry()
         p, v = tel.p_enu_m, tel.v_enu_mps
         finite = math.isfinite(p[0] + p[1] + p[2] + v[0] + v[1])
         if finite or not math.isfinite(tel.t_position_mono_s):

@@ -329,7 +329,10 @@ class MavlinkLink:
         counters: ``rx_datagrams``, ``rx_messages``, ``tx_messages``, and per drop reason
             ``bad_crc``, ``bad_signature``, ``bad_prefix``, ``bad_length``, ``bad_data``,
             ``truncated``, ``unknown_msgid``, ``handler_error``, ``foreign_source``, ``source_changes``,
-            ``skipped``; with signing ``unsigned_rejected``, ``forged``, ``replayed``, ``stale_stream``.
+            ``skipped``; with signing ``unsigned_rejected``, ``forged``, ``replayed``, ``stale_stream``;
+            tick reads (:meth:`tick_read`): ``tick_read_phases`` (times the socket left the selector),
+            ``tick_read_lapses`` (times a lease ran out without a tick read and event reading came back).
+        tick_reading: True while tick reads hold the socket (out of the loop's selector).
     """
 
     def __init__(
@@ -395,12 +398,17 @@ class MavlinkLink:
         self._tasks: list[asyncio.Task[None]] = []
         self._closed = False
         self.counters: Counter[str] = Counter()
+        # tick reads (tick_read): the socket out of the loop's selector while a control loop drains it
+        self.tick_reading = False
+        self._tick_last_s: float | None = None
+        self._tick_lease_end_s = -math.inf
+        self._lease_timer: asyncio.TimerHandle | None = None
 
     # ---- lifecycle -----------------------------------------------------------------------------
     async def open(self) -> "MavlinkLink":
         if self._transport is not None:
             return self
-        self._transport = await open_transport(self.url, self._on_data)
+        self._transport = await open_transport(self.url, self._on_data, self._clock)
         if self.heartbeat_spec is not None:
             self._tasks.append(asyncio.create_task(self._heartbeat_loop(), name=f"mavlink-heartbeat {self.url}"))
         return self
@@ -410,6 +418,10 @@ class MavlinkLink:
         if self._closed:
             return
         self._closed = True
+        self.tick_reading = False
+        if self._lease_timer is not None:
+            self._lease_timer.cancel()
+            self._lease_timer = None
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:
@@ -537,8 +549,9 @@ class MavlinkLink:
             await asyncio.sleep(max(0.0, next_t - self._clock()))
 
     # ---- receive -------------------------------------------------------------------------------
-    def _on_data(self, data: bytes, addr: Addr | None) -> None:
-        """One UDP datagram (parsed alone: a malformed one cannot corrupt the next) or a serial chunk.
+    def _on_data(self, data: bytes, addr: Addr | None, t_recv: float | None = None) -> None:
+        """One UDP datagram (parsed alone: a malformed one cannot corrupt the next) or a serial chunk, with its
+        arrival time on the link's clock (``t_recv``: the transport's kernel stamp; None: now).
 
         Frames are framed here from their header (MAVLink 2: magic 0xFD, length, flags, source, msgid; MAVLink 1:
         0xFE), so that before anything is decoded: a frame of a locked system id from another address is dropped
@@ -547,7 +560,7 @@ class MavlinkLink:
         (``wanted``) is skipped after those checks without decoding (``skipped``). pymavlink decodes the rest."""
         if self._closed:
             return
-        t = self._clock()
+        t = self._clock() if t_recv is None else t_recv
         self.counters["rx_datagrams"] += 1
         if addr is None:  # serial: a byte stream, frames may span chunks
             self._rx_buf += data
@@ -859,6 +872,78 @@ class MavlinkLink:
             self.counters["handler_error"] += 1
             return False
 
+    # ---- tick reads ----------------------------------------------------------------------------
+    #: a tick-read socket goes back to the selector when no tick read it for this many of the intervals
+    #: between the last two tick reads (bounded by TICK_LEASE_MIN_S / TICK_LEASE_MAX_S; TICK_LEASE_FIRST_S
+    #: after the first read): ~2 periods of a control loop, so a stalled loop still sees heartbeats and ACKs
+    TICK_LEASE_PERIODS = 2.5
+    TICK_LEASE_MIN_S = 0.02
+    TICK_LEASE_MAX_S = 0.25
+    TICK_LEASE_FIRST_S = 0.05
+
+    def tick_read(self) -> int:
+        """A control tick's read: every datagram waiting in the socket, parsed now (the same parser, counters and
+        drops as an event-driven read, each stamped with its arrival time); then, while nothing awaits a message
+        (a command's ACK, a wait), the socket stays out of the event loop's selector until the next tick read,
+        so the telemetry arriving between ticks costs no loop wake-up. Returns the datagrams read.
+
+        Event-driven reading comes back by itself: at once when a wait or a stream is registered
+        (:meth:`expect`, :meth:`subscribe`: commands, arming, mode changes), and when no tick read the socket
+        for a lease (``TICK_LEASE_PERIODS`` tick intervals; a lease timer, re-armed only when it fires, checks).
+        Nothing is lost meanwhile: the datagrams wait in the socket's receive buffer. A transport that cannot be
+        drained (serial) stays event-driven; this is then a no-op."""
+        tr = self._transport
+        drain = getattr(tr, "drain", None)
+        if drain is None or self._closed:
+            return 0
+        n = drain()
+        loop = asyncio.get_running_loop()
+        now = loop.time()
+        last, self._tick_last_s = self._tick_last_s, now
+        if last is None:
+            lease = self.TICK_LEASE_FIRST_S
+        else:
+            lease = min(self.TICK_LEASE_MAX_S, max(self.TICK_LEASE_MIN_S, self.TICK_LEASE_PERIODS * (now - last)))
+        self._tick_lease_end_s = now + lease
+        if self._awaited():
+            self._read_events()
+            return n
+        if not self.tick_reading:
+            tr.pause_events()  # type: ignore[union-attr]
+            self.tick_reading = True
+            self.counters["tick_read_phases"] += 1
+        if self._lease_timer is None:
+            self._lease_timer = loop.call_at(self._tick_lease_end_s, self._lease_check)
+        return n
+
+    def refresh(self) -> None:
+        """While tick reads hold the socket: read what waits in it (a state query between ticks sees it all)."""
+        drain = getattr(self._transport, "drain", None)
+        if drain is not None and not self._closed:
+            drain()
+
+    def _awaited(self) -> bool:
+        return any(self._waiters.values()) or any(self._streams.values())
+
+    def _read_events(self) -> None:
+        """Back to event-driven reading (every datagram read as it arrives)."""
+        if self.tick_reading:
+            self.tick_reading = False
+            resume = getattr(self._transport, "resume_events", None)
+            if resume is not None and not self._closed:
+                resume()
+
+    def _lease_check(self) -> None:
+        self._lease_timer = None
+        if self._closed or not self.tick_reading:
+            return
+        loop = asyncio.get_running_loop()
+        if loop.time() < self._tick_lease_end_s:  # a tick read renewed the lease since: check again at its end
+            self._lease_timer = loop.call_at(self._tick_lease_end_s, self._lease_check)
+            return
+        self.counters["tick_read_lapses"] += 1  # no tick read for a lease: a stalled or ended control loop
+        self._read_events()
+
     # ---- cache and waits -----------------------------------------------------------------------
     def add_handler(self, handler: Callable[[Any, float], None], types: Iterable[str] | None = None) -> Callable[[], None]:
         """Call ``handler(msg, t_recv_mono_s)`` for every valid message (on the loop), or only for the message
@@ -880,6 +965,8 @@ class MavlinkLink:
 
     def latest(self, sysid: int, msg_type: str, compid: int = MAV_COMP_ID_AUTOPILOT1) -> Received | None:
         """Latest message of ``msg_type`` (e.g. "ATTITUDE") from (sysid, compid) with its receive time."""
+        if self.tick_reading:
+            self.refresh()
         return self._cached((sysid, compid, msg_type))
 
     def _cached(self, key: tuple[int, int, str]) -> Received | None:
@@ -902,6 +989,7 @@ class MavlinkLink:
         self.want(msg_type)
         w = _Waiter((sysid, msg_type), predicate, fut)
         self._waiters.setdefault(w.key, []).append(w)
+        self._read_events()  # someone awaits a message: it is read the moment it arrives
         return MessageWait(self, w, f"{msg_type} from sysid {sysid}")
 
     def subscribe(self, sysid: int, msg_type: str, predicate: Callable[[Any], bool] | None = None, maxlen: int = 16) -> MessageStream:
@@ -911,6 +999,7 @@ class MavlinkLink:
         self.want(msg_type)
         st = MessageStream(self, (sysid, msg_type), predicate, maxlen)
         self._streams.setdefault(st.key, []).append(st)
+        self._read_events()
         return st
 
     def _remove_waiter(self, w: _Waiter) -> None:

@@ -8,8 +8,9 @@ URLs:
   HOST needs an explicit bind address: ``udpout://10.0.0.2:14550?bind=10.0.0.1`` (or ``bind=`` kwarg).
 * ``serial:///dev/ttyACM0:57600`` (pyserial, imported only when used).
 
-Every transport delivers whole chunks to ``on_data(data, addr)``: one datagram for UDP (so a
-malformed datagram cannot corrupt the next one), whatever is available for serial.
+Every transport delivers whole chunks to ``on_data(data, addr, t_recv)``: one datagram for UDP (so a
+malformed datagram cannot corrupt the next one) with its arrival time (``None``: the receiver stamps it),
+whatever is available for serial.
 """
 
 from __future__ import annotations
@@ -17,7 +18,11 @@ from __future__ import annotations
 import asyncio
 import ipaddress
 import os
+import platform
 import socket
+import struct
+import sys
+import time
 from dataclasses import dataclass
 from typing import Any, Callable
 from urllib.parse import parse_qs, urlsplit
@@ -25,7 +30,7 @@ from urllib.parse import parse_qs, urlsplit
 from links.errors import LinkConfigError, LinkError
 
 Addr = tuple[str, int]
-OnData = Callable[[bytes, "Addr | None"], None]
+OnData = Callable[[bytes, "Addr | None", "float | None"], None]
 
 LOOPBACK = "127.0.0.1"
 DEFAULT_BAUD = 57600
@@ -145,30 +150,63 @@ class Transport:
         return False
 
 
-class _DatagramProtocol(asyncio.DatagramProtocol):
-    def __init__(self, owner: "UdpTransport") -> None:
-        self.owner = owner
+def _so_timestampns() -> int | None:
+    """SO_TIMESTAMPNS (the kernel stamps each datagram on arrival, CLOCK_REALTIME, a struct timespec) where the
+    platform has it: Python's socket module does not export it; Linux's generic value is 35 (asm-generic/socket.h:
+    x86, arm, arm64, riscv, powerpc, s390...; alpha, mips, parisc and sparc number it otherwise and fall back)."""
+    value = getattr(socket, "SO_TIMESTAMPNS", None)
+    if value is not None:
+        return int(value)
+    if sys.platform.startswith("linux") and not platform.machine().lower().startswith(("alpha", "mips", "parisc", "sparc")):
+        return 35
+    return None
 
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        self.owner.on_data(data, (addr[0], addr[1]))
 
-    def error_received(self, exc: Exception) -> None:
-        # ICMP port unreachable on loopback while the peer is not up yet: count, keep going (and say it later).
-        self.owner.errors += 1
-        self.owner.last_error = f"{type(exc).__name__}: {exc}"
+_SO_TIMESTAMPNS = _so_timestampns()
+_TIMESPEC = struct.Struct("@ll")  # the timespec of SO_TIMESTAMPNS(_OLD): time_t and long, both the native long
+#: a kernel stamp older than this (or in the future) is not trusted (a wall-clock step between the stamp and
+#: the drain): the datagram is stamped at the drain instead
+_MAX_STAMP_AGE_S = 1.0
+#: datagrams that arrive while a drain runs are stamped after its realtime sample: this much is plausible
+_MAX_STAMP_AHEAD_S = 0.1
+#: datagrams read per readable event before the loop gets control back (the rest on the next pass)
+_READ_BATCH = 64
+_RECV_SIZE = 65535  # a whole UDP datagram: never truncated (a MAVLink datagram may carry several frames)
 
 
 class UdpTransport(Transport):
-    def __init__(self, url: LinkUrl, on_data: OnData) -> None:
+    """A UDP socket read by the loop's reader callback or, on demand, by :meth:`drain` (the tick's read).
+
+    The socket is this object's own (``loop.add_reader`` and non-blocking ``recvmsg_into`` / ``sendto``, no
+    asyncio datagram transport), so reading can leave the event loop's selector (:meth:`pause_events`) while
+    a periodic reader drains it, and come back (:meth:`resume_events`). Either way every datagram goes to
+    ``on_data(data, addr, t_recv)`` with ``t_recv`` its arrival time on ``clock``: the kernel's receive
+    stamp (SO_TIMESTAMPNS, Linux) mapped onto ``clock`` with the offset ``clock() - time.time()`` sampled at
+    the read; where the platform has no such stamp (or it is implausible: a wall-clock step) the read time.
+
+    ``send`` never blocks: a datagram the kernel cannot take now (a full send buffer) is dropped and counted
+    (``tx_dropped``), as UDP may drop it on the wire (MAVLink senders repeat what matters: commands, setpoints).
+    """
+
+    def __init__(self, url: LinkUrl, on_data: OnData, clock: Callable[[], float] = time.monotonic) -> None:
         self.url = url
         self.on_data = on_data
+        self.clock = clock
         self.errors = 0
+        self.tx_dropped = 0
         self.last_error = ""
-        self._tr: asyncio.DatagramTransport | None = None
+        self.kernel_stamps = False
+        self._sock: socket.socket | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._reading = False
+        self._closed = False
+        self._buf = bytearray(_RECV_SIZE)
+        self._view = memoryview(self._buf)
+        self._ancsize = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
         self.remote: Addr | None = (url.host, url.port) if url.scheme == "udpout" else None
 
     async def open(self) -> None:
-        loop = asyncio.get_running_loop()
+        self._loop = asyncio.get_running_loop()
         family = socket.AF_INET6 if ":" in self.url.bind_host else socket.AF_INET
         sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
@@ -179,26 +217,100 @@ class UdpTransport(Transport):
         except OSError as exc:
             sock.close()
             raise LinkError(f"cannot bind UDP {self.url.bind_host}:{self.url.bind_port} for {self.url}: {exc}") from exc
-        tr, _ = await loop.create_datagram_endpoint(lambda: _DatagramProtocol(self), sock=sock)
-        self._tr = tr  # type: ignore[assignment]
+        if _SO_TIMESTAMPNS is not None and self._ancsize:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self.kernel_stamps = True
+            except OSError:
+                self.kernel_stamps = False  # documented fallback: stamped at the read
+        self._sock = sock
         name = sock.getsockname()
         self.local_addr = (name[0], name[1])
+        self.resume_events()
 
     @property
     def needs_peer(self) -> bool:
         return self.url.scheme == "udpin"
 
+    @property
+    def reading_events(self) -> bool:
+        """The socket is in the loop's selector (every datagram wakes the loop)."""
+        return self._reading
+
+    def pause_events(self) -> None:
+        """Take the socket out of the selector: only :meth:`drain` reads it until :meth:`resume_events`."""
+        if self._reading and self._loop is not None and self._sock is not None:
+            self._loop.remove_reader(self._sock.fileno())
+            self._reading = False
+
+    def resume_events(self) -> None:
+        """Put the socket (back) into the selector: the loop reads each datagram as it arrives."""
+        if not self._reading and not self._closed and self._loop is not None and self._sock is not None:
+            self._loop.add_reader(self._sock.fileno(), self._readable)
+            self._reading = True
+
+    def _readable(self) -> None:
+        self.drain(_READ_BATCH)
+
+    def drain(self, limit: int = 1024) -> int:
+        """Read every datagram waiting in the socket (at most ``limit``) without blocking, each to ``on_data``
+        with its arrival time; returns how many were read."""
+        sock = self._sock
+        if sock is None or self._closed:
+            return 0
+        n = 0
+        real0: float | None = None
+        offset = 0.0
+        view, buf, anc = self._view, self._buf, self._ancsize
+        while n < limit:
+            try:
+                size, ancdata, _flags, addr = sock.recvmsg_into((buf,), anc)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                # ICMP port unreachable on loopback while the peer is not up yet: count, keep going (and say it later).
+                self.errors += 1
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                break  # (a socket error is reported once; the next read goes on)
+            n += 1
+            t: float | None = None
+            if ancdata:
+                level, kind, data = ancdata[0]
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(data)
+                    if real0 is None:
+                        real0 = time.time()
+                        offset = self.clock() - real0  # realtime -> clock, sampled once per drain
+                    stamp = sec + nsec * 1e-9
+                    if -_MAX_STAMP_AHEAD_S <= real0 - stamp <= _MAX_STAMP_AGE_S:
+                        t = stamp + offset
+            self.on_data(bytes(view[:size]), (addr[0], addr[1]), t)
+            if self._closed:
+                break
+        return n
+
     def send(self, data: bytes, addr: Addr | None = None) -> None:
-        if self._tr is None or self._tr.is_closing():
+        sock = self._sock
+        if sock is None or self._closed:
             raise LinkError(f"link {self.url} is closed")
         dest = addr or self.remote
         if dest is None:
             return  # udpin without a known peer: nothing to send to yet
-        self._tr.sendto(data, dest)
+        try:
+            sock.sendto(data, dest)
+        except (BlockingIOError, InterruptedError):
+            self.tx_dropped += 1
+        except OSError as exc:
+            self.errors += 1
+            self.last_error = f"{type(exc).__name__}: {exc}"
 
     def close(self) -> None:
-        if self._tr is not None:
-            self._tr.close()
+        if self._closed:
+            return
+        self.pause_events()
+        self._closed = True
+        if self._sock is not None:
+            self._sock.close()
 
 
 class SerialTransport(Transport):
@@ -308,7 +420,7 @@ class SerialTransport(Transport):
         if not data:
             self._lost("read: end of file (device gone)")
             return
-        self.on_data(data, None)
+        self.on_data(data, None, None)
 
     def send(self, data: bytes, addr: Addr | None = None) -> None:
         if self._closed:
@@ -358,8 +470,9 @@ class SerialTransport(Transport):
         self._release_port()
 
 
-async def open_transport(url: LinkUrl, on_data: OnData) -> Transport:
+async def open_transport(url: LinkUrl, on_data: OnData, clock: Callable[[], float] = time.monotonic) -> Transport:
+    """An open transport for ``url``; ``clock``: what a UDP datagram's arrival time is given on."""
     t: UdpTransport | SerialTransport
-    t = SerialTransport(url, on_data) if url.scheme == "serial" else UdpTransport(url, on_data)
+    t = SerialTransport(url, on_data) if url.scheme == "serial" else UdpTransport(url, on_data, clock)
     await t.open()
     return t

@@ -151,6 +151,8 @@ class Vehicle:
     # ---- inbound -------------------------------------------------------------------------------
     @property
     def _tel(self) -> Telemetry:
+        if self.link.tick_reading:
+            self.link.refresh()  # between tick reads: what waits in the socket first
         tel = self._tel_obj
         if tel is None:
             tel = self._tel_obj = Telemetry(**self._tel_fields)
@@ -229,6 +231,16 @@ class Vehicle:
     # ---- state ---------------------------------------------------------------------------------
     def telemetry(self) -> Telemetry:
         return self._tel
+
+    def tick_telemetry(self) -> Telemetry:
+        """The control tick's telemetry: the socket drained first (:meth:`MavlinkLink.tick_read`: while the
+        control loop ticks, its telemetry is read at the tick instead of one loop wake-up per datagram); the
+        receive stamps stay each datagram's arrival time."""
+        self.link.tick_read()
+        tel = self._tel_obj
+        if tel is None:
+            tel = self._tel_obj = Telemetry(**self._tel_fields)
+        return tel
 
     @property
     def armed(self) -> bool:
