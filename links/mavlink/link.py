@@ -306,6 +306,55 @@ class MessageStream:
         self.close()
 
 
+class _LeaseWatch:
+    """One timer per event loop that checks every tick-read link's lease (MavlinkLink.tick_read): a link whose
+    lease ran out gets event-driven reading back. It fires every shortest lease of its links while any link is
+    tick-read (a lapse is seen within two leases), and is gone when none is."""
+
+    _of: dict[asyncio.AbstractEventLoop, "_LeaseWatch"] = {}
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+        self.links: set[MavlinkLink] = set()
+        self.timer: asyncio.TimerHandle | None = None
+
+    @classmethod
+    def of(cls, loop: asyncio.AbstractEventLoop) -> "_LeaseWatch":
+        w = cls._of.get(loop)
+        if w is None:
+            w = cls._of[loop] = cls(loop)
+        return w
+
+    @classmethod
+    def forget(cls, link: "MavlinkLink") -> None:
+        """A closed link: out of its loop's watch (the timer goes with the last one)."""
+        for loop, w in list(cls._of.items()):
+            w.links.discard(link)
+            if not w.links:
+                if w.timer is not None:
+                    w.timer.cancel()
+                cls._of.pop(loop, None)
+
+    def add(self, link: "MavlinkLink") -> None:
+        self.links.add(link)
+        if self.timer is None:
+            self.timer = self.loop.call_at(link._tick_lease_end_s, self._check)
+
+    def _check(self) -> None:
+        self.timer = None
+        now = self.loop.time()
+        for link in list(self.links):
+            if link.closed or not link.tick_reading:
+                self.links.discard(link)
+            elif now >= link._tick_lease_end_s:
+                self.links.discard(link)
+                link._lease_lapsed()
+        if not self.links:
+            self._of.pop(self.loop, None)
+            return
+        self.timer = self.loop.call_at(now + min(link._tick_lease_s for link in self.links), self._check)
+
+
 class MavlinkLink:
     """An asyncio MAVLink 2 endpoint (see module docstring).
 
@@ -402,7 +451,8 @@ class MavlinkLink:
         self.tick_reading = False
         self._tick_last_s: float | None = None
         self._tick_lease_end_s = -math.inf
-        self._lease_timer: asyncio.TimerHandle | None = None
+        self._tick_lease_s = self.TICK_LEASE_FIRST_S
+        self._refreshed_s = -math.inf
 
     # ---- lifecycle -----------------------------------------------------------------------------
     async def open(self) -> "MavlinkLink":
@@ -418,10 +468,9 @@ class MavlinkLink:
         if self._closed:
             return
         self._closed = True
-        self.tick_reading = False
-        if self._lease_timer is not None:
-            self._lease_timer.cancel()
-            self._lease_timer = None
+        if self.tick_reading:
+            self.tick_reading = False
+            _LeaseWatch.forget(self)
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:
@@ -875,11 +924,14 @@ class MavlinkLink:
     # ---- tick reads ----------------------------------------------------------------------------
     #: a tick-read socket goes back to the selector when no tick read it for this many of the intervals
     #: between the last two tick reads (bounded by TICK_LEASE_MIN_S / TICK_LEASE_MAX_S; TICK_LEASE_FIRST_S
-    #: after the first read): ~2 periods of a control loop, so a stalled loop still sees heartbeats and ACKs
-    TICK_LEASE_PERIODS = 2.5
+    #: after the first read), seen within two leases: 2..4 periods of a control loop, so a stalled or ended
+    #: loop still sees heartbeats, ACKs and link loss
+    TICK_LEASE_PERIODS = 2.0
     TICK_LEASE_MIN_S = 0.02
     TICK_LEASE_MAX_S = 0.25
     TICK_LEASE_FIRST_S = 0.05
+    #: a state query this soon after a read of a tick-read socket does not read it again
+    REFRESH_AFTER_S = 0.001
 
     def tick_read(self) -> int:
         """A control tick's read: every datagram waiting in the socket, parsed now (the same parser, counters and
@@ -889,7 +941,9 @@ class MavlinkLink:
 
         Event-driven reading comes back by itself: at once when a wait or a stream is registered
         (:meth:`expect`, :meth:`subscribe`: commands, arming, mode changes), and when no tick read the socket
-        for a lease (``TICK_LEASE_PERIODS`` tick intervals; a lease timer, re-armed only when it fires, checks).
+        for a lease (``TICK_LEASE_PERIODS`` tick intervals), which one timer per event loop checks for every
+        tick-read link (:class:`_LeaseWatch`; a timer per link would wake the loop more often than the
+        datagrams it saves).
         Nothing is lost meanwhile: the datagrams wait in the socket's receive buffer. A transport that cannot be
         drained (serial) stays event-driven; this is then a no-op."""
         tr = self._transport
@@ -897,30 +951,39 @@ class MavlinkLink:
         if drain is None or self._closed:
             return 0
         n = drain()
+        self._refreshed_s = self._clock()
         loop = asyncio.get_running_loop()
         now = loop.time()
         last, self._tick_last_s = self._tick_last_s, now
         if last is None:
-            lease = self.TICK_LEASE_FIRST_S
+            self._tick_lease_s = self.TICK_LEASE_FIRST_S
         else:
-            lease = min(self.TICK_LEASE_MAX_S, max(self.TICK_LEASE_MIN_S, self.TICK_LEASE_PERIODS * (now - last)))
-        self._tick_lease_end_s = now + lease
-        if self._awaited():
-            self._read_events()
+            self._tick_lease_s = min(self.TICK_LEASE_MAX_S, max(self.TICK_LEASE_MIN_S, self.TICK_LEASE_PERIODS * (now - last)))
+        self._tick_lease_end_s = now + self._tick_lease_s
+        if self.tick_reading:
+            if self._waiters or self._streams:
+                if self._awaited():
+                    self._read_events()
             return n
-        if not self.tick_reading:
-            tr.pause_events()  # type: ignore[union-attr]
-            self.tick_reading = True
-            self.counters["tick_read_phases"] += 1
-        if self._lease_timer is None:
-            self._lease_timer = loop.call_at(self._tick_lease_end_s, self._lease_check)
+        if self._awaited():
+            return n
+        tr.pause_events()  # type: ignore[union-attr]
+        self.tick_reading = True
+        self.counters["tick_read_phases"] += 1
+        _LeaseWatch.of(loop).add(self)
         return n
 
     def refresh(self) -> None:
-        """While tick reads hold the socket: read what waits in it (a state query between ticks sees it all)."""
+        """While tick reads hold the socket: read what waits in it (a state query between ticks sees it all),
+        unless it was read less than REFRESH_AFTER_S ago (the tick's own queries right after its read: each
+        read of an empty socket costs a system call and an exception)."""
         drain = getattr(self._transport, "drain", None)
-        if drain is not None and not self._closed:
+        if drain is None or self._closed:
+            return
+        now = self._clock()
+        if now - self._refreshed_s >= self.REFRESH_AFTER_S:
             drain()
+            self._refreshed_s = now
 
     def _awaited(self) -> bool:
         return any(self._waiters.values()) or any(self._streams.values())
@@ -933,15 +996,9 @@ class MavlinkLink:
             if resume is not None and not self._closed:
                 resume()
 
-    def _lease_check(self) -> None:
-        self._lease_timer = None
-        if self._closed or not self.tick_reading:
-            return
-        loop = asyncio.get_running_loop()
-        if loop.time() < self._tick_lease_end_s:  # a tick read renewed the lease since: check again at its end
-            self._lease_timer = loop.call_at(self._tick_lease_end_s, self._lease_check)
-            return
-        self.counters["tick_read_lapses"] += 1  # no tick read for a lease: a stalled or ended control loop
+    def _lease_lapsed(self) -> None:
+        """No tick read for a lease (a stalled or ended control loop): back to event-driven reading."""
+        self.counters["tick_read_lapses"] += 1
         self._read_events()
 
     # ---- cache and waits -----------------------------------------------------------------------
