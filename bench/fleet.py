@@ -2,7 +2,7 @@
 skipped deadlines, sample -> setpoint latency.
 
     python -m bench.fleet [--vehicles 1,10,25,50] [--duration 20] [--backend emulator|perfect]
-                          [--per-emulator 25] [--load 0] [--fleet-obstacles] [--json]
+                          [--per-emulator 25] [--load 0] [--fleet-obstacles] [--event-loop auto|uvloop|asyncio] [--json]
 
 Setup per N (as deployed: the autopilots and the mocap are other processes):
 
@@ -16,6 +16,8 @@ Setup per N (as deployed: the autopilots and the mocap are other processes):
 * the mission app (mission.app.MissionApp) in this process, the flight logs on disk as in a real run;
 * an idle 50 Hz asyncio loop in its own process at the same time: the jitter floor the machine imposes;
 * ``--load K``: K CPU-bound processes (``python -c "while True: pass"``) beside everything.
+* ``--event-loop``: the app's event loop (mission.eventloop; ``auto``: uvloop where installed, as ``coneguard
+  run``); the idle loop beside runs on the same kind.
 
 Measured (the app process only; every tick of every phase counts, none is dropped):
 
@@ -54,6 +56,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from mission import eventloop  # noqa: E402 - after the path fix (run as a script)
+
 TARGET_CPU_US = 300.0
 TARGET_JITTER_OVER_FLOOR_US = 2000.0
 GRID_M = 10.0
@@ -82,7 +86,12 @@ def thread_cpu() -> dict[str, float]:
     return out
 
 
-def baseline_child(duration_s: float, out_path: str) -> int:
+def loop_kind(choice: str) -> str:
+    """What ``--event-loop`` resolves to here: uvloop or asyncio."""
+    return "asyncio" if eventloop.loop_factory(choice) is None else "uvloop"
+
+
+def baseline_child(duration_s: float, out_path: str, event_loop: str = "auto") -> int:
     """An empty 50 Hz deadline schedule in a process of its own: the jitter the machine imposes on any loop."""
     from mission.config import AppConfig
     from mission.timing import MonotonicClock, TickSchedule
@@ -100,7 +109,7 @@ def baseline_child(duration_s: float, out_path: str) -> int:
             jit.append((await sched.next()).jitter_s)
         return jit
 
-    jit = np.asarray(asyncio.run(run()))
+    jit = np.asarray(eventloop.run(run(), event_loop))  # the app's loop kind: its floor
     Path(out_path).write_text(json.dumps({"jitter_p50_us": pct(jit, 50) * 1e6, "jitter_p99_us": pct(jit, 99) * 1e6,
                                           "jitter_max_us": float(jit.max()) * 1e6 if jit.size else math.nan,
                                           "ticks": int(jit.size)}))
@@ -211,10 +220,10 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
     cfg = fleet_mission(n, args.duration, work / "runs", args.backend, args.fleet_obstacles)
     base_out = work / "baseline.json"
     base = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--baseline-child", str(base_out),
-                             "--duration", str(args.duration + 120.0)], cwd=str(REPO),
+                             "--duration", str(args.duration + 120.0), "--event-loop", args.event_loop], cwd=str(REPO),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        result, allin, win, app = asyncio.run(fly(cfg, args.backend, args.per_emulator, work))
+        result, allin, win, app = eventloop.run(fly(cfg, args.backend, args.per_emulator, work), args.event_loop)
     finally:
         Path(str(base_out) + ".stop").write_text("")
         try:
@@ -278,18 +287,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--load", type=int, default=0, help="CPU-bound processes beside the bench (default 0)")
     ap.add_argument("--fleet-obstacles", action="store_true",
                     help="every vehicle is an obstacle row of every other (app.fleet_obstacles); default off")
+    ap.add_argument("--event-loop", choices=eventloop.EVENT_LOOPS, default="auto",
+                    help="the app's event loop (auto: uvloop where installed, else asyncio; mission.eventloop)")
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON line at the end")
     ap.add_argument("--baseline-child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.baseline_child:
-        return baseline_child(args.duration, args.baseline_child)
+        return baseline_child(args.duration, args.baseline_child, args.event_loop)
     sizes = [int(s) for s in args.vehicles.split(",") if s.strip()]
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
     rows = []
     try:
         print(f"bench.fleet: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}, {args.load} CPU-bound "
               f"process(es) beside, backend {args.backend}, {args.duration:g} s tracking, fleet obstacles "
-              f"{'on' if args.fleet_obstacles else 'off'}", flush=True)
+              f"{'on' if args.fleet_obstacles else 'off'}, event loop {loop_kind(args.event_loop)}", flush=True)
         for n in sizes:
             r = run_one(n, args)
             rows.append(r)

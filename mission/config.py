@@ -788,6 +788,10 @@ class AppConfig:
                       doc="scheduling priority (Unix nice) of the app while it flies, so that other load on the "
                           "computer does not delay the control ticks; raising it needs root or CAP_SYS_NICE, "
                           "without which the current one is kept (the run summary says which)")
+    event_loop: str = param("auto", choices=("auto", "uvloop", "asyncio"),
+                            doc="the asyncio event loop the app runs on (mission.eventloop): auto = uvloop where "
+                                "it is installed (less CPU per tick, tighter timer wake-ups), else the standard "
+                                "library's; asyncio forces the standard one; --event-loop overrides")
 
 
 @section(doc="Autopilot supervision (mission.supervision): the autopilot left OFFBOARD/GUIDED or disarmed without the app asking.")

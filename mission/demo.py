@@ -191,14 +191,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plain", action="store_true", help="plain status lines even on a terminal")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument("--no-compare", action="store_true", help="skip the side-by-side pure simulation")
+    parser.add_argument("--event-loop", choices=("auto", "uvloop", "asyncio"), default=None,
+                        help="override app.event_loop (auto: uvloop where installed, else the stdlib loop)")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.print_config:
         sys.stdout.write(embedded_config_text())
         return 0
+    from mission import eventloop
+
     cfg = load_demo_config(args.duration, args.log_dir, args.config)
-    summary = asyncio.run(_main(cfg, args))
+    try:
+        factory = eventloop.loop_factory(args.event_loop or cfg.app.event_loop)
+    except ValueError as exc:
+        print(f"coneguard demo: error: {exc}", file=sys.stderr)
+        return 2
+    with asyncio.Runner(loop_factory=factory) as runner:
+        summary = runner.run(_main(cfg, args))
     sim = None
     if not args.no_compare:
         print("simulating the same mission without MAVLink for comparison ...", flush=True)

@@ -90,6 +90,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-live", action="store_true", help="no live view")
     parser.add_argument("--plain", action="store_true", help="plain status lines even on a terminal")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    parser.add_argument("--event-loop", choices=("auto", "uvloop", "asyncio"), default=None,
+                        help="override app.event_loop (auto: uvloop where installed, else the stdlib loop)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -102,10 +104,17 @@ def run(args: argparse.Namespace) -> int:
                   file=sys.stderr)
             return 1
     from links.errors import LinkError
+    from mission import eventloop
     from mission.app import MissionError
 
     try:
-        result = asyncio.run(_main(cfg, args))
+        factory = eventloop.loop_factory(args.event_loop or cfg.app.event_loop)
+    except ValueError as exc:
+        print(f"coneguard run: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        with asyncio.Runner(loop_factory=factory) as runner:
+            result = runner.run(_main(cfg, args))
     except (MissionError, LinkError) as exc:  # nothing armed: a link could not be opened, a vehicle is missing
         print(f"coneguard run: error: {exc}", file=sys.stderr)
         return 2
