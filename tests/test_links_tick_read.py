@@ -72,33 +72,55 @@ def test_tick_reads_lose_nothing_and_keep_arrival_stamps():
     run(main())
 
 
+async def position_read_late(link: MavlinkLink) -> tuple[float, float, float]:
+    """A position sent to ``link`` (tick-read), read by a tick 150 ms later: (sent, stamped, read) times."""
+    link.TICK_LEASE_FIRST_S = 5.0  # the socket stays tick-read through the gap below
+    v = Vehicle.on(link, 7)
+    mav = mavlink2.MAVLink(None, srcSystem=7, srcComponent=1)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        tx.bind(("127.0.0.1", 0))
+        hb = mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
+                                                0, 0, mavlink2.MAV_STATE_STANDBY, 3).pack(mav)
+        tx.sendto(hb, link.local_addr)
+        await until(lambda: link.counters["rx_messages"] >= 1, 2.0, "the heartbeat")
+        link.tick_read()
+        assert link.tick_reading
+        await asyncio.sleep(0.05)
+        t_sent = time.monotonic()
+        tx.sendto(mavlink2.MAVLink_local_position_ned_message(1000, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3).pack(mav),
+                  link.local_addr)
+        await asyncio.sleep(0.15)
+        assert link.counters["rx_datagrams"] == 1  # not read yet: nothing wakes the loop for it
+        t_read = time.monotonic()
+        tel = v.tick_telemetry()
+        assert link.counters["rx_datagrams"] == 2
+        assert tel.p_enu_m == pytest.approx((2.0, 1.0, 3.0))
+        return t_sent, tel.t_position_mono_s, t_read
+
+
 def test_kernel_stamp_is_the_arrival_not_the_drain():
-    """A position sent, then read 150 ms later by a tick: its stamp is when it arrived (within 10 ms)."""
+    """Read 150 ms after it was sent, a position is stamped when it arrived (within 10 ms)."""
 
     async def main():
         async with MavlinkLink("udpin://127.0.0.1:0", heartbeat=None) as link:
-            link.TICK_LEASE_FIRST_S = 5.0  # the socket stays tick-read through the gap below
-            v = Vehicle.on(link, 7)
-            mav = mavlink2.MAVLink(None, srcSystem=7, srcComponent=1)
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-                tx.bind(("127.0.0.1", 0))
-                hb = mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
-                                                        0, 0, mavlink2.MAV_STATE_STANDBY, 3).pack(mav)
-                tx.sendto(hb, link.local_addr)
-                await until(lambda: link.counters["rx_messages"] >= 1, 2.0, "the heartbeat")
-                link.tick_read()
-                assert link.tick_reading
-                await asyncio.sleep(0.05)
-                t_sent = time.monotonic()
-                tx.sendto(mavlink2.MAVLink_local_position_ned_message(1000, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3).pack(mav),
-                          link.local_addr)
-                await asyncio.sleep(0.15)
-                assert link.counters["rx_datagrams"] == 1  # not read yet: nothing wakes the loop for it
-                t_read = time.monotonic()
-                tel = v.tick_telemetry()
-                assert link.counters["rx_datagrams"] == 2
-                assert tel.p_enu_m == pytest.approx((2.0, 1.0, 3.0))
-                assert t_sent <= tel.t_position_mono_s < t_sent + 0.01 < t_read
+            assert link._transport.kernel_stamps
+            t_sent, t_stamp, t_read = await position_read_late(link)
+            assert t_sent <= t_stamp < t_sent + 0.01 < t_read
+
+    run(main())
+
+
+def test_without_kernel_stamps_a_datagram_is_stamped_at_the_read(monkeypatch):
+    """The documented fallback (a platform without SO_TIMESTAMPNS): the read time, never earlier."""
+    from links.mavlink import transport
+
+    monkeypatch.setattr(transport, "_SO_TIMESTAMPNS", None)
+
+    async def main():
+        async with MavlinkLink("udpin://127.0.0.1:0", heartbeat=None) as link:
+            assert not link._transport.kernel_stamps
+            t_sent, t_stamp, t_read = await position_read_late(link)
+            assert t_sent + 0.1 < t_read <= t_stamp
 
     run(main())
 
