@@ -1,7 +1,9 @@
 """The emulated vehicle: the paper's true native models with autopilot inner loops, a matched
 disturbance and sensor noise. Everything here is ENU, SI units, radians; no MAVLink, no clock.
 
-Models (``control.models``), integrated with :func:`sim.physics.rk4_step` at ``physics_rate_hz``:
+Models (``control.models``), integrated with classic RK4 (the arithmetic of :func:`sim.physics.rk4_step`)
+at ``physics_rate_hz``, compiled over the whole fleet by :mod:`sitl.physics_kernel` (the state of each
+vehicle is a row of a `FleetArrays`):
 
 - quadrotor in altitude hold: ``DoubleIntegrator`` in xy (Eq. ``eqn: sys`` with f_v = 0, h_v = I)
   driven by the *achieved* acceleration a_act plus the matched disturbance d, where a_act follows
@@ -31,7 +33,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from control.models import Ackermann, DoubleIntegrator, Unicycle
 from sitl import inner_loops as il
-from sim.physics import GaussianNoise, MatchedDisturbance, rk4_step
+from sitl import physics_kernel as pk
+from sim.physics import GaussianNoise, MatchedDisturbance
 
 Array = NDArray[np.float64]
 VehicleKind = Literal["quadrotor", "ackermann", "diffdrive"]
@@ -46,10 +49,9 @@ _KIND_DEFAULTS: dict[str, dict[str, float]] = {
     "ackermann": {"v_max_mps": 3.0, "accel_max_mps2": 3.0, "yaw_rate_max_radps": 4.0},
     "diffdrive": {"v_max_mps": 0.26, "accel_max_mps2": 1.0, "yaw_rate_max_radps": 2.84},
 }
-_HOLD_CAPTURE_SPEED_MPS = 0.1  # "hold": brake until slower than this, then hold the position reached
-_TAKEOFF_DONE_M = 0.05  # takeoff ends (IN_AIR) within this of the target altitude
-_BRAKED_SPEED_MPS = 0.02  # a rover slower than this with a zero speed demand stands on its brakes
-_AIRBORNE_M = 0.02  # above this height a quad counts as airborne (landed-state detector)
+# thresholds of the physics (sitl.physics_kernel): "hold" brakes until slower than 0.1 m/s, then holds the
+# position reached; a takeoff ends (IN_AIR) within 0.05 m of its altitude; a rover slower than 0.02 m/s with a
+# zero speed demand stands on its brakes; above 0.02 m a quad counts as airborne (landed-state detector)
 
 
 @dataclass(frozen=True)
@@ -179,8 +181,80 @@ def _opt_scalar(name: str, value: float | None) -> float | None:
     return f
 
 
+_KIND_CODE = {"quadrotor": pk.KIND_QUAD, "ackermann": pk.KIND_ACK, "diffdrive": pk.KIND_UNI}
+_TARGET_CODE: dict[str, int] = {"idle": pk.TK_IDLE, "accel": pk.TK_ACCEL, "velocity": pk.TK_VELOCITY,
+                                "body_velocity": pk.TK_BODY_VELOCITY, "position": pk.TK_POSITION, "hold": pk.TK_HOLD,
+                                "takeoff": pk.TK_TAKEOFF, "land": pk.TK_LAND}
+_TARGET_NAME = {v: k for k, v in _TARGET_CODE.items()}
+_LANDED_CODE: dict[str, int] = {"on_ground": pk.LS_ON_GROUND, "takeoff": pk.LS_TAKEOFF, "in_air": pk.LS_IN_AIR,
+                                "landing": pk.LS_LANDING}
+_LANDED_NAME = {v: k for k, v in _LANDED_CODE.items()}
+
+
+class FleetArrays:
+    """The physics state of n vehicles, one row each (layout: `sitl.physics_kernel`).
+
+    A `SimVehicle` keeps its state in a row of one of these: its own one-row store when built, the
+    fleet's once `step_batch` steps it with others (its row is copied over and its views re-bound),
+    so the compiled sub-step runs over the whole fleet with no per-vehicle Python."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.X = np.zeros((n, pk.NX))
+        self.P = np.zeros((n, pk.NP))
+        self.T = np.full((n, pk.NT), np.nan)
+        self.S = np.zeros((n, pk.NS))
+        self.D = np.zeros((n, pk.ND))
+        self.noise_k = np.full(n, -1, dtype=np.int64)  # the disturbance's current noise period per row
+        self.members: list[SimVehicle | None] = [None] * n
+        self.rows = np.arange(n, dtype=np.int64)
+        self._plans: dict[float, list[tuple[int, float, Array]]] = {}  # dt -> (sub-steps, h, rows)
+        self._disturbed = np.zeros(0, dtype=np.int64)
+        self._dirty = True
+
+    def copy_row(self, dst: int, src: "FleetArrays", row: int) -> None:
+        for name in ("X", "P", "T", "S", "D", "noise_k"):
+            getattr(self, name)[dst] = getattr(src, name)[row]
+        self._dirty = True
+
+    def plan(self, dt_s: float, rows: Array) -> list[tuple[int, float, Array]]:
+        """The rows grouped by their number of sub-steps for dt (vehicles may run different physics rates)."""
+        n_sub = np.maximum(1, np.ceil(dt_s * self.P[rows, pk.P_SUBSTEP_RATE] - 1e-9)).astype(np.int64)
+        return [(int(n), dt_s / int(n), rows[n_sub == n]) for n in np.unique(n_sub).tolist()]
+
+    def advance(self, rows: Array, n: int, h: float) -> None:
+        """n sub-steps of length h of the given rows: the disturbance noise redrawn where its period
+        changed (from each vehicle's own generator, as `MatchedDisturbance` draws it), then the kernel."""
+        if self._dirty:
+            self._disturbed = self.rows[self.P[:, pk.P_D_BAR] > 0.0]
+            self._dirty = False
+        for _ in range(n):
+            if self._disturbed.size:
+                self._redraw_noise(rows)
+            pk.substep_rows(self.X, self.P, self.T, self.S, self.D, rows, h)
+
+    def _redraw_noise(self, rows: Array) -> None:
+        d_rows = self._disturbed if rows is self.rows else rows[self.P[rows, pk.P_D_BAR] > 0.0]
+        k = np.floor(self.S[d_rows, pk.S_T] / self.P[d_rows, pk.P_NOISE_PERIOD]).astype(np.int64)
+        changed = k != self.noise_k[d_rows]
+        if not changed.any():
+            return
+        for r, kk in zip(d_rows[changed].tolist(), k[changed].tolist()):
+            v = self.members[r]
+            assert v is not None
+            dist = v.disturbance
+            dist._noise_k = kk
+            dist._noise = dist._rng.uniform(-1.0, 1.0, size=dist.shape + (dist.dim,))
+            self.D[r, pk.D_NOISE:pk.D_NOISE + 2] = dist._noise
+            self.noise_k[r] = kk
+
+
 class SimVehicle:
-    """One emulated vehicle (see the module docstring for the models and sitl/SITL_INTERFACE for the contract)."""
+    """One emulated vehicle (see the module docstring for the models and sitl/SITL_INTERFACE for the contract).
+
+    The physics state lives in a row of a `FleetArrays` (``_x`` is a view of it) and is advanced by the
+    compiled sub-step of `sitl.physics_kernel`; targets, the landed state and the motors are read and
+    written through that row."""
 
     def __init__(self, params: SimVehicleParams, p_enu_m: ArrayLike = (0.0, 0.0, 0.0), yaw_enu_rad: float = 0.0) -> None:
         self.params = params
@@ -194,9 +268,6 @@ class SimVehicle:
             raise ValueError(f"p_enu_m z must be >= 0 (the ground is z = 0), got {p0[2]}")
         self.kind: VehicleKind = params.kind
         self.home_p_enu_m = p0.copy()
-        self.armed = False
-        self.t_s = 0.0
-        self.physics_steps = 0
         self._h_s = 1.0 / params.physics_rate_hz
         self._a_lim = il.horizontal_accel_limit(params.accel_max_mps2, params.tilt_max_rad)
         s = params.seed
@@ -204,30 +275,140 @@ class SimVehicle:
         self._noise_p = GaussianNoise(params.noise_p_std_m, seed=s + 1)
         self._noise_v = GaussianNoise(params.noise_v_std_mps, seed=s + 2)
         self._noise_yaw = GaussianNoise(params.noise_yaw_std_rad, seed=s + 3)
-        self.last_disturbance = np.zeros(2)
-        self.last_input = np.zeros(2)  # u of the model (before d): accel demand / [v_dot, delta3_dot | theta_dot]
+        self._bind(FleetArrays(1), 0)
+        self._fill_params()
+        self._store.T[0, pk.T_CAPTURED] = 0.0
         self._target = _Target()
-        self._a_enu = np.zeros(3)
-        self._yaw_rate = 0.0
         if self.kind == "quadrotor":
             self._di = DoubleIntegrator()
             # X = [px, py, vx, vy, ax_act, ay_act, z, vz, az_act, yaw]
-            self._x = np.array([p0[0], p0[1], 0.0, 0.0, 0.0, 0.0, p0[2], 0.0, 0.0, yaw0])
-            self._landed: LandedState = "on_ground" if p0[2] <= 0.0 else "in_air"
+            self._x[:] = [p0[0], p0[1], 0.0, 0.0, 0.0, 0.0, p0[2], 0.0, 0.0, yaw0]
+            self._landed = "on_ground" if p0[2] <= 0.0 else "in_air"
             if p0[2] > 0.0:
                 self._target = _Target("hold")
         elif self.kind == "ackermann":
             self._ack = Ackermann(l_f_m=params.l_f_m, l_r_m=params.l_r_m)
-            self._x = self._ack.state_from_pose(p0, yaw0, 0.0, 0.0)
+            self._x[:] = self._ack.state_from_pose(p0, yaw0, 0.0, 0.0)
             self._landed = "on_ground"
         else:
             self._uni = Unicycle()
-            self._x = self._uni.state_from_pose(p0, yaw0, 0.0)
+            self._x[:] = self._uni.state_from_pose(p0, yaw0, 0.0)
             self._landed = "on_ground"
         if self.kind != "quadrotor":
             self._model = self._ack if self.kind == "ackermann" else self._uni
-            self._v_planar = self._planar_velocity()
-        self._v_old = np.zeros(3)
+            v = self._model.velocity(self._x)
+            self._s[pk.S_V_PLANAR:pk.S_V_PLANAR + 2] = v
+
+    # ------------------------------------------------------------------ the state's row
+    def _bind(self, store: FleetArrays, row: int) -> None:
+        self._store, self._row = store, row
+        store.members[row] = self
+        nx = {"quadrotor": 10, "ackermann": 5, "diffdrive": 4}[self.kind]
+        self._x: Array = store.X[row, :nx]  # views: the kernel's writes are the vehicle's state
+        self._s: Array = store.S[row]
+        self._t: Array = store.T[row]
+
+    def _fill_params(self) -> None:
+        p, row = self.params, self._store.P[self._row]
+        ack = self.kind == "ackermann"
+        vals = {
+            pk.P_KIND: _KIND_CODE[self.kind], pk.P_SUBSTEP_RATE: p.physics_rate_hz, pk.P_L_R: p.l_r_m,
+            pk.P_KAPPA: Ackermann(l_f_m=p.l_f_m, l_r_m=p.l_r_m).kappa if ack else 0.0, pk.P_TRACK: p.track_m,
+            pk.P_V_MAX: p.v_max_mps, pk.P_A_MAX: p.accel_max_mps2, pk.P_YAW_RATE_MAX: p.yaw_rate_max_radps,
+            pk.P_A_LIM: self._a_lim, pk.P_VZ_UP: p.vz_up_max_mps, pk.P_VZ_DOWN: p.vz_down_max_mps,
+            pk.P_AZ_MAX: p.az_max_mps2, pk.P_TAKEOFF_CLIMB: p.takeoff_climb_mps, pk.P_LAND_DESCENT: p.land_descent_mps,
+            pk.P_STEER_MAX: p.steer_max_rad, pk.P_STEER_RATE_MAX: p.steer_rate_max_radps,
+            pk.P_WHEEL_MAX: p.wheel_speed_max_mps, pk.P_ACCEL_TAU: p.accel_tau_s, pk.P_AZ_TAU: p.az_tau_s,
+            pk.P_SPEED_TAU: p.speed_tau_s, pk.P_STEER_TAU: p.steer_tau_s, pk.P_K_POS: p.k_pos_per_s,
+            pk.P_K_VEL: p.k_vel_per_s, pk.P_K_Z: p.k_z_per_s, pk.P_K_VZ: p.k_vz_per_s,
+            pk.P_K_HEADING: p.k_heading_per_s, pk.P_POS_ACCEPT: p.position_accept_m,
+            pk.P_D_BAR: self.disturbance.d_bar, pk.P_NOISE_FRACTION: self.disturbance.noise_fraction,
+            pk.P_NOISE_PERIOD: self.disturbance.noise_period_s,
+        }
+        for col, value in vals.items():
+            row[col] = value
+        d = self._store.D[self._row]
+        d[pk.D_FREQ:pk.D_FREQ + 2] = self.disturbance._freq
+        d[pk.D_PHASE:pk.D_PHASE + 2] = self.disturbance._phase
+        d[pk.D_NOISE:pk.D_NOISE + 2] = self.disturbance._noise
+        self._store.noise_k[self._row] = self.disturbance._noise_k
+        self._store._dirty = True
+
+    @property
+    def armed(self) -> bool:
+        return bool(self._s[pk.S_ARMED])
+
+    @armed.setter
+    def armed(self, value: bool) -> None:
+        self._s[pk.S_ARMED] = 1.0 if value else 0.0
+
+    @property
+    def t_s(self) -> float:
+        """Physics time (s): the sum of the sub-steps taken."""
+        return float(self._s[pk.S_T])
+
+    @property
+    def physics_steps(self) -> int:
+        return int(self._s[pk.S_STEPS])
+
+    @property
+    def _landed(self) -> LandedState:
+        return _LANDED_NAME[int(self._s[pk.S_LANDED])]  # type: ignore[return-value]
+
+    @_landed.setter
+    def _landed(self, value: LandedState) -> None:
+        self._s[pk.S_LANDED] = _LANDED_CODE[value]
+
+    @property
+    def _target(self) -> _Target:
+        """The active target, decoded from its row (a copy: set a new one to change it)."""
+        t = self._t.tolist()
+
+        def opt(i: int) -> float | None:
+            return None if math.isnan(t[i]) else t[i]
+
+        def vec(i: int, n: int) -> Array | None:
+            return None if math.isnan(t[i]) else np.array(t[i:i + n])
+
+        return _Target(_TARGET_NAME[int(t[pk.T_KIND])], a_xy=vec(pk.T_A, 2), v_xyz=vec(pk.T_V, 3),  # type: ignore[arg-type]
+                       p_xyz=vec(pk.T_P, 3), z_m=opt(pk.T_Z), az_mps2=opt(pk.T_AZ), yaw_rad=opt(pk.T_YAW),
+                       yaw_rate_radps=opt(pk.T_YAW_RATE), captured=bool(t[pk.T_CAPTURED]))
+
+    @_target.setter
+    def _target(self, tg: _Target) -> None:
+        row = self._t
+        row[:] = np.nan
+        row[pk.T_KIND] = _TARGET_CODE[tg.kind]
+        row[pk.T_CAPTURED] = 1.0 if tg.captured else 0.0
+        for col, n, value in ((pk.T_A, 2, tg.a_xy), (pk.T_V, 3, tg.v_xyz), (pk.T_P, 3, tg.p_xyz)):
+            if value is not None:
+                row[col:col + n] = value
+        for col, value in ((pk.T_Z, tg.z_m), (pk.T_AZ, tg.az_mps2), (pk.T_YAW, tg.yaw_rad),
+                           (pk.T_YAW_RATE, tg.yaw_rate_radps)):
+            if value is not None:
+                row[col] = value
+
+    @property
+    def _yaw_rate(self) -> float:
+        return float(self._s[pk.S_YAW_RATE])
+
+    @property
+    def _a_enu(self) -> Array:
+        return self._s[pk.S_A:pk.S_A + 3]
+
+    @property
+    def _v_planar(self) -> Array:
+        return self._s[pk.S_V_PLANAR:pk.S_V_PLANAR + 3]
+
+    @property
+    def last_disturbance(self) -> Array:
+        """The matched disturbance d of the last sub-step (zero while a rover stands on its brakes)."""
+        return self._s[pk.S_DIST:pk.S_DIST + 2].copy()
+
+    @property
+    def last_input(self) -> Array:
+        """u of the model (before d) of the last sub-step: accel demand / [v_dot, delta3_dot | theta_dot]."""
+        return self._s[pk.S_INPUT:pk.S_INPUT + 2].copy()
 
     # ------------------------------------------------------------------ motors
     def arm(self) -> None:
@@ -318,247 +499,10 @@ class SimVehicle:
         if not dt_s > 0.0 or not math.isfinite(dt_s):
             raise ValueError(f"dt_s must be a positive finite number, got {dt_s!r}")
         n = self.substeps(dt_s)
-        h = dt_s / n
-        for _ in range(n):
-            self._substep(h)
-
-    def _substep(self, h: float) -> None:
-        w = self._pre_substep(h)
-        self._post_substep(rk4_step(self._dynamics, self._x, w, h), h)
-        self._finish_substep(self._velocity_after(), h)
-
-    # The three phases of a sub-step, so that `step_batch` can integrate many vehicles in one RK4 call
-    # with exactly the arithmetic of `_substep` (the dynamics are elementwise over the batch axis).
-    def _pre_substep(self, h: float) -> Array:
-        """Disturbance and inputs W held over the sub-step (zero-order hold); remembers v before."""
-        d = self.disturbance(self.t_s)
-        self.last_disturbance = d
-        if self.kind == "quadrotor":
-            self._v_old = np.array([self._x[2], self._x[3], self._x[7]])
-            return self._quad_inputs(d)
-        self._v_old = self._v_planar  # cached from the previous sub-step (one model.velocity call per step)
-        return self._rover_inputs(d, h)
-
-    def _post_substep(self, x_new: Array, h: float) -> None:
-        """The integrated state, then ground contact / actuator stops."""
-        self._x = x_new
-        if self.kind == "quadrotor":
-            self._quad_ground_and_state()
-        else:
-            self._rover_limits()
-
-    def _velocity_after(self) -> Array:
-        if self.kind == "quadrotor":
-            return np.array([self._x[2], self._x[3], self._x[7]])
-        return self._planar_velocity()
-
-    def _finish_substep(self, v_new: Array, h: float, a_new: Array | None = None) -> None:
-        if self.kind != "quadrotor":
-            self._v_planar = v_new
-        self._a_enu = (v_new - self._v_old) / h if a_new is None else a_new
-        self.t_s += h
-        self.physics_steps += 1
-
-    def _dynamics(self, x: Array, w: Array) -> Array:
-        if self.kind == "quadrotor":
-            return quad_dynamics(self._di, x, w, self.params.accel_tau_s, self.params.az_tau_s)
-        return self._model.native_dynamics(x, w)
-
-    def batch_key(self) -> tuple:
-        """Vehicles with equal keys share one dynamics function (kind and model geometry)."""
-        if self.kind == "ackermann":
-            return (self.kind, self._ack.l_f_m, self._ack.l_r_m)
-        return (self.kind,)
+        self._store.advance(self._store.rows[self._row:self._row + 1], n, dt_s / n)
 
     def substeps(self, dt_s: float) -> int:
         return max(1, math.ceil(dt_s / self._h_s - 1e-9))
-
-    # quadrotor ---------------------------------------------------------
-    def _quad_inputs(self, d: Array) -> Array:
-        """W = [ax_cmd, ay_cmd, dx, dy, az_cmd, yaw_rate_cmd] from the active target.
-
-        The cascade of `sitl.inner_loops` (position -> velocity -> acceleration, clipped in norm) on
-        Python floats (`clip_norm_xy`): the same operations as the array functions, so the same numbers."""
-        p, t = self.params, self._target
-        pos_x, pos_y, vel_x, vel_y, _, _, z, vz, _, yaw = self._x.tolist()
-        a_lim = self._a_lim
-        ax = ay = 0.0
-        r_cmd = 0.0
-        clip = il.clip_norm_xy
-        if not self.armed:
-            az_cmd = -il.G_MPS2  # no thrust
-        else:
-            vz_des: float | None = None
-            az_cmd = -il.G_MPS2  # idle: motors spinning below hover thrust, the quad sits on the ground
-            k = t.kind
-            if k == "accel":
-                assert t.a_xy is not None
-                ax, ay = clip(float(t.a_xy[0]), float(t.a_xy[1]), a_lim)
-                if t.az_mps2 is not None:
-                    az_cmd = max(-p.az_max_mps2, min(p.az_max_mps2, t.az_mps2))
-                else:
-                    vz_des = il.altitude_to_vz(float(t.z_m), z, p.k_z_per_s, p.vz_up_max_mps, p.vz_down_max_mps)
-            elif k in ("velocity", "body_velocity"):
-                assert t.v_xyz is not None
-                v_t = t.v_xyz if k == "velocity" else self._body_to_world(t.v_xyz)
-                vtx, vty = clip(float(v_t[0]), float(v_t[1]), p.v_max_mps)
-                kv = p.k_vel_per_s
-                ax, ay = clip(kv * (vtx - vel_x), kv * (vty - vel_y), a_lim)
-                vz_des = max(-p.vz_down_max_mps, min(p.vz_up_max_mps, float(v_t[2])))
-            elif k == "hold" and not t.captured:
-                kv = p.k_vel_per_s
-                ax, ay = clip(kv * (0.0 - vel_x), kv * (0.0 - vel_y), a_lim)
-                vz_des = il.altitude_to_vz(float(t.z_m), z, p.k_z_per_s, p.vz_up_max_mps, p.vz_down_max_mps)
-                if math.hypot(vel_x, vel_y) < _HOLD_CAPTURE_SPEED_MPS:
-                    t.captured = True
-                    t.p_xyz = np.array([pos_x, pos_y, float(t.z_m)])
-            elif k in ("position", "hold", "takeoff", "land"):
-                assert t.p_xyz is not None
-                kp, kv = p.k_pos_per_s, p.k_vel_per_s
-                vdx, vdy = clip(kp * (float(t.p_xyz[0]) - pos_x), kp * (float(t.p_xyz[1]) - pos_y), p.v_max_mps)
-                ax, ay = clip(kv * (vdx - vel_x), kv * (vdy - vel_y), a_lim)
-                if k == "land":
-                    vz_des = -p.land_descent_mps
-                else:
-                    up = p.takeoff_climb_mps if k == "takeoff" else p.vz_up_max_mps
-                    vz_des = il.altitude_to_vz(float(t.p_xyz[2]), z, p.k_z_per_s, up, p.vz_down_max_mps)
-            if vz_des is not None:
-                az_cmd = il.vz_to_az(vz_des, vz, p.k_vz_per_s, p.az_max_mps2)
-            if t.yaw_rad is not None:
-                r_cmd = il.heading_to_yaw_rate(t.yaw_rad, yaw, p.k_heading_per_s, p.yaw_rate_max_radps)
-            elif t.yaw_rate_radps is not None:
-                r_cmd = max(-p.yaw_rate_max_radps, min(p.yaw_rate_max_radps, t.yaw_rate_radps))
-        if z <= 0.0 and vz <= 0.0:  # on_ground
-            # on the ground: no horizontal motion, no yawing, and lift-off only with thrust above weight
-            self.last_input = np.zeros(2)
-            self._yaw_rate = 0.0
-            return np.array([0.0, 0.0, 0.0, 0.0, az_cmd, 0.0])
-        self.last_input = np.array([ax, ay])
-        self._yaw_rate = r_cmd
-        return np.array([ax, ay, d[0], d[1], az_cmd, r_cmd])
-
-    def _body_to_world(self, v_flu: Array) -> Array:
-        yaw = self.yaw_enu_rad
-        c, s = math.cos(yaw), math.sin(yaw)
-        return np.array([c * v_flu[0] - s * v_flu[1], s * v_flu[0] + c * v_flu[1], v_flu[2]])
-
-    def _quad_ground_and_state(self) -> None:
-        """Ground contact (z >= 0, no sinking, no sliding) and the landed-state machine."""
-        x = self._x
-        x[9] = il.wrap_pi(float(x[9]))
-        if x[6] <= 0.0:
-            # the ground pushes back: no sinking, no net downward acceleration while standing
-            x[6] = 0.0
-            x[7] = max(0.0, float(x[7]))
-            x[8] = max(0.0, float(x[8]))
-            if x[7] <= 0.0:
-                x[2:6] = 0.0  # friction: a quad standing on the ground does not slide
-            if self._landed in ("in_air", "landing"):
-                self._landed = "on_ground"
-                if self._target.kind == "land" or not self.armed:
-                    self._target = _Target("idle")
-        elif x[6] > _AIRBORNE_M and (self._landed == "on_ground"
-                                     or (self._landed == "takeoff" and self._target.kind != "takeoff")):
-            # a takeoff interrupted by another target (offboard started before the takeoff
-            # altitude): airborne is airborne, as PX4's land detector sees it
-            self._landed = "in_air"
-        if self._target.kind == "takeoff" and self._target.p_xyz is not None and x[6] >= self._target.p_xyz[2] - _TAKEOFF_DONE_M:
-            self._landed = "in_air"
-            self._target = _Target("position", p_xyz=self._target.p_xyz, yaw_rad=self._target.yaw_rad)
-
-    # rovers ------------------------------------------------------------
-    def _rover_inputs(self, d: Array, h: float) -> Array:
-        """Total input w = sat(u + d) of the native rover model from the active target."""
-        p, t = self.params, self._target
-        xs = self._x.tolist()  # Python floats (exact): scalar arithmetic without numpy scalars
-        heading, v = xs[2], xs[3]
-        v_des, r_des = 0.0, 0.0
-        u1: float | None = None  # set directly by an acceleration target (no speed loop)
-        if self.armed:
-            k = t.kind
-            if k == "velocity":
-                assert t.v_xyz is not None
-                v_des = math.hypot(t.v_xyz[0], t.v_xyz[1])
-                if t.yaw_rate_radps is not None:
-                    r_des = t.yaw_rate_radps
-                elif t.yaw_rad is not None:
-                    r_des = il.heading_to_yaw_rate(t.yaw_rad, heading, p.k_heading_per_s, p.yaw_rate_max_radps)
-                elif v_des > 1e-3:
-                    r_des = il.heading_to_yaw_rate(math.atan2(t.v_xyz[1], t.v_xyz[0]), heading, p.k_heading_per_s, p.yaw_rate_max_radps)
-            elif k == "body_velocity":
-                assert t.v_xyz is not None
-                v_des = float(t.v_xyz[0])
-                r_des = t.yaw_rate_radps or 0.0
-            elif k == "position":
-                assert t.p_xyz is not None
-                ex, ey = float(t.p_xyz[0]) - xs[0], float(t.p_xyz[1]) - xs[1]
-                dist = math.hypot(ex, ey)
-                if dist > p.position_accept_m:
-                    v_des = min(p.v_max_mps, p.k_pos_per_s * dist)
-                    r_des = il.heading_to_yaw_rate(math.atan2(ey, ex), heading, p.k_heading_per_s, p.yaw_rate_max_radps)
-            elif k == "accel":
-                assert t.a_xy is not None
-                c, s = math.cos(heading), math.sin(heading)
-                u1 = c * t.a_xy[0] + s * t.a_xy[1]
-                a_lat = -s * t.a_xy[0] + c * t.a_xy[1]
-                r_des = a_lat / v if abs(v) > 0.1 else 0.0
-            # idle / hold: stop, wheels straight
-        v_des = max(-p.v_max_mps, min(p.v_max_mps, v_des))
-        r_des = max(-p.yaw_rate_max_radps, min(p.yaw_rate_max_radps, r_des))
-        if u1 is None and v_des == 0.0 and abs(v) < _BRAKED_SPEED_MPS:
-            # stopped and told to stay stopped (disarmed, hold, idle): the brakes / static friction
-            # hold the rover, a disturbance does not creep it away
-            d = np.zeros(2)
-            self.last_disturbance = d
-        if self.kind == "diffdrive":
-            v_des, r_des = il.diffdrive_wheel_limit(v_des, r_des, p.track_m, p.wheel_speed_max_mps)
-        if u1 is None:
-            u1 = il.speed_loop(v_des, v, p.speed_tau_s, p.accel_max_mps2)
-        u1 = max(-p.accel_max_mps2, min(p.accel_max_mps2, u1))
-        if self.kind == "ackermann":
-            delta3 = xs[4]
-            # steer for the speed we are about to have when (nearly) stopped: a car can steer standing
-            v_steer = v if abs(v) > 0.1 or abs(v_des) < 0.1 else v_des
-            target = self._ack.steer_for_yaw_rate(r_des, v_steer, p.steer_max_rad)
-            if not self.armed:
-                target = delta3  # servo unpowered: steering stays where it is
-            u2 = il.steering_servo(target, delta3, p.steer_tau_s, p.steer_rate_max_radps)
-            w2 = max(-p.steer_rate_max_radps, min(p.steer_rate_max_radps, u2 + d[1]))
-            if (delta3 >= p.steer_max_rad and w2 > 0) or (delta3 <= -p.steer_max_rad and w2 < 0):
-                w2 = 0.0  # against the mechanical stop
-            self._yaw_rate = self._ack.yaw_rate(v, delta3)
-            w1 = u1 + d[0]
-        else:
-            # wheels saturate the total motion: the speed at the end of the sub-step (v_dot is held
-            # over it) must stay within the wheel limit, and the turn rate within what is left
-            u2 = r_des
-            wmax = p.wheel_speed_max_mps
-            v_end = max(-wmax, min(wmax, v + (u1 + d[0]) * h))
-            w1 = (v_end - v) / h
-            lim = il.diffdrive_yaw_rate_limit(max(abs(v), abs(v_end)), p.track_m, wmax)
-            w2 = max(-lim, min(lim, u2 + d[1]))
-            self._yaw_rate = w2
-        self.last_input = np.array([u1, u2])
-        return np.array([w1, w2])
-
-    def _rover_limits(self) -> None:
-        p, x = self.params, self._x
-        xs = x.tolist()  # Python floats (exact), written back where a limit acts
-        x[2] = il.wrap_pi(xs[2])
-        speed = xs[3]
-        if self.kind == "ackermann":
-            x[4] = steer = max(-p.steer_max_rad, min(p.steer_max_rad, xs[4]))
-            self._yaw_rate = self._ack.yaw_rate(speed, steer)
-        else:
-            # the wheels cannot exceed their top speed whatever the disturbance
-            lim = p.wheel_speed_max_mps
-            x[3] = speed = max(-lim, min(lim, speed))
-        if not self.armed and abs(speed) < 1e-3:
-            x[3] = 0.0
-
-    def _planar_velocity(self) -> Array:
-        v = self._model.velocity(self._x)
-        return np.array([v[0], v[1], 0.0])
 
     # ------------------------------------------------------------------ truth
     @property
@@ -669,70 +613,46 @@ class SimVehicle:
                                speed, steer, on_ground, self._landed, self.armed)
 
 
-def quad_dynamics(di: DoubleIntegrator, x: Array, w: Array, accel_tau_s: float | Array, az_tau_s: float | Array) -> Array:
-    """X_dot of the altitude-held quadrotor, broadcast over leading axes (a batch of vehicles):
-    DoubleIntegrator in xy driven by w = a_act + d (Eq. ``eqn: sys`` with f_v = 0, h_v = I), first-order
-    lags of the achieved accelerations (tau: scalars, or one per vehicle), a vertical double
-    integrator and the yaw rate. X = [px, py, vx, vy, ax_act, ay_act, z, vz, az_act, yaw],
-    W = [ax_cmd, ay_cmd, dx, dy, az_cmd, yaw_rate_cmd]."""
-    xy_dot = di.native_dynamics(x[..., 0:4], x[..., 4:6] + w[..., 2:4])
-    tau_a = np.asarray(accel_tau_s, float)[..., None]
-    return np.concatenate([
-        xy_dot,
-        (w[..., 0:2] - x[..., 4:6]) / tau_a,
-        np.stack([x[..., 7], x[..., 8], (w[..., 4] - x[..., 8]) / az_tau_s, w[..., 5]], -1),
-    ], -1)
-
-
 def step_batch(vehicles: "list[SimVehicle]", dt_s: float) -> list[tuple["SimVehicle", Exception]]:
-    """``v.step(dt_s)`` for every vehicle, with one vectorised RK4 call per sub-step for each group of
-    vehicles of the same kind and geometry instead of one call per vehicle. Each vehicle gets exactly
-    the arithmetic of its own ``step`` (the dynamics are elementwise over the batch axis), so the
-    states are bit for bit those of stepping them one by one. A vehicle whose input computation
-    fails does not move; the failures are returned (the caller counts them), the others go on."""
+    """``v.step(dt_s)`` for every vehicle, in one compiled call per sub-step over the whole fleet
+    (`sitl.physics_kernel.substep_rows`) instead of one call per vehicle: the vehicles' rows are gathered
+    into one `FleetArrays` on the first call (later calls with the same vehicles reuse it). Each row gets
+    exactly the arithmetic of stepping its vehicle alone (the same kernel, row by row), so the states are
+    bit for bit those of stepping them one by one. A vehicle whose step yields a non-finite state does
+    not move (its row is restored); the failures are returned (the caller counts them), the others go on."""
     if not dt_s > 0.0 or not math.isfinite(dt_s):
         raise ValueError(f"dt_s must be a positive finite number, got {dt_s!r}")
-    groups: dict[tuple, list[SimVehicle]] = {}
-    for v in vehicles:
-        groups.setdefault((v.batch_key(), v.substeps(dt_s)), []).append(v)
+    if not vehicles:
+        return []
+    store = _fleet_of(vehicles)
+    plan = store._plans.get(dt_s)
+    if plan is None:
+        plan = store._plans[dt_s] = store.plan(dt_s, store.rows)
+    before = (store.X.copy(), store.S.copy(), store.T.copy())
+    for n, h, rows in plan:
+        store.advance(store.rows if rows.size == store.n else rows, n, h)
+    finite = np.isfinite(store.X).all(axis=1) & np.isfinite(store.S).all(axis=1)
+    if finite.all():
+        return []
     errors: list[tuple[SimVehicle, Exception]] = []
-    for (key, n), group in groups.items():
-        h = dt_s / n
-        for _ in range(n):
-            ok, ws = [], []
-            for v in group:
-                try:
-                    ws.append(v._pre_substep(h))
-                    ok.append(v)
-                except Exception as exc:  # noqa: BLE001 - reported to the caller, the others move
-                    errors.append((v, exc))
-            if not ok:
-                break
-            x_new = rk4_step(_group_dynamics(ok), np.stack([v._x for v in ok]), np.stack(ws), h)
-            # each vehicle's state becomes its row of x_new (a view: the rows are disjoint and x_new is
-            # fresh every sub-step, so no copy), which _post_substep edits in place (ground, stops)
-            for v, row in zip(ok, x_new):
-                v._post_substep(row, h)
-            if key[0] == "quadrotor":
-                v_new = x_new[:, _QUAD_VEL]  # what _velocity_after reads, after the ground contact
-            else:
-                v_new = np.zeros((len(ok), 3))
-                v_new[:, :2] = ok[0]._model.velocity(x_new)
-            # a = (v_new - v_old) / h of _finish_substep, for the group at once (elementwise: the same numbers)
-            a_new = (v_new - np.stack([v._v_old for v in ok])) / h
-            for v, vn, a in zip(ok, v_new, a_new):
-                v._finish_substep(vn, h, a)
-            group = ok
+    for r in np.flatnonzero(~finite).tolist():
+        store.X[r], store.S[r], store.T[r] = before[0][r], before[1][r], before[2][r]
+        v = store.members[r]
+        assert v is not None
+        errors.append((v, FloatingPointError(f"vehicle {r}: the physics step gave a non-finite state; not moved")))
     return errors
 
 
-_QUAD_VEL = [2, 3, 7]  # vx, vy, vz in the quadrotor state
-
-
-def _group_dynamics(group: "list[SimVehicle]"):
-    v0 = group[0]
-    if v0.kind != "quadrotor":
-        return v0._model.native_dynamics
-    tau_a = np.array([v.params.accel_tau_s for v in group])
-    tau_z = np.array([v.params.az_tau_s for v in group])
-    return lambda x, w: quad_dynamics(v0._di, x, w, tau_a, tau_z)
+def _fleet_of(vehicles: "list[SimVehicle]") -> FleetArrays:
+    """The `FleetArrays` holding exactly these vehicles: the one they share, or a new one they move to."""
+    store = vehicles[0]._store
+    if store.n == len(vehicles) and all(v._store is store for v in vehicles):
+        return store
+    if len({id(v) for v in vehicles}) != len(vehicles):
+        raise ValueError("step_batch: a vehicle is listed twice")
+    fleet = FleetArrays(len(vehicles))
+    for i, v in enumerate(vehicles):
+        fleet.copy_row(i, v._store, v._row)
+        v._store.members[v._row] = None
+        v._bind(fleet, i)
+    return fleet

@@ -379,3 +379,43 @@ def test_batched_physics_is_bit_for_bit_the_per_vehicle_physics():
     for a, b in zip(alone, batched):
         assert np.array_equal(a._x, b._x), (a.kind, a._x - b._x)
         assert np.array_equal(a.a_enu_mps2, b.a_enu_mps2) and a.t_s == b.t_s and a.landed_state == b.landed_state
+
+
+def test_vehicles_moving_between_batches_keep_their_state():
+    """A vehicle's state follows it when step_batch gathers it into a fleet, when it steps alone inside
+    one and when another batch takes it over: the trajectories equal those of vehicles always stepped alone."""
+    from sitl.vehicle import step_batch
+
+    def make():
+        out = []
+        for i, kind in enumerate(("quadrotor", "ackermann", "diffdrive", "quadrotor")):
+            v = SimVehicle(SimVehicleParams(kind, d_bar=0.3, seed=10 + i), p_enu_m=(float(i), 0.0, 0.0))  # type: ignore[arg-type]
+            v.arm()
+            if kind == "quadrotor":
+                v.takeoff(1.0)
+            else:
+                v.set_body_velocity_target(0.2, 0.0, 0.0, 0.2)
+            out.append(v)
+        return out
+
+    alone, moved = make(), make()
+    for k in range(400):
+        for v in alone:
+            v.step(1 / 200)
+        if k < 100:
+            assert step_batch(moved, 1 / 200) == []
+        elif k < 200:  # inside the fleet, stepped one by one
+            for v in moved:
+                v.step(1 / 200)
+        elif k < 300:  # a new batch of a subset; the rest steps alone
+            assert step_batch(moved[1:3], 1 / 200) == []
+            moved[0].step(1 / 200)
+            moved[3].step(1 / 200)
+        else:
+            assert step_batch(moved[::-1], 1 / 200) == []
+        if k == 250:
+            for a in (alone[1], moved[1]):
+                a.set_velocity_target([0.1, 0.3])
+    for a, b in zip(alone, moved):
+        assert np.array_equal(a._x, b._x) and np.array_equal(a.last_disturbance, b.last_disturbance)
+        assert a.t_s == b.t_s and a.target_kind == b.target_kind and a.landed_state == b.landed_state
