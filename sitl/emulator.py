@@ -31,6 +31,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from sitl.events import EventSink
 from sitl.mavlink_vehicle import EmulatedVehicle, VehicleSpec
+from sitl.physics_kernel import compile_kernels
 from sitl.vehicle import SimVehicle, step_batch
 
 __all__ = ["Emulator", "VehicleSpec", "EmulatedVehicle", "default_sim_factory"]
@@ -89,6 +90,7 @@ class Emulator:
         self.clock = clock
         self.max_catchup_s = float(max_catchup_s)
         factory = sim_factory or default_sim_factory
+        compile_kernels()  # the compiled physics loaded (or, first run on a machine, compiled) before the first step
         self._sink = EventSink(self.event_log)
         self.vehicles: list[EmulatedVehicle] = [EmulatedVehicle(s, factory(s), self._sink, clock=clock)
                                                 for s in spec_list]

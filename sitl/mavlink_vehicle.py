@@ -1251,13 +1251,25 @@ class EmulatedVehicle:
     # =============================================================================================
     def tick(self, now: float) -> None:
         """After each physics step: the pilot's switches, the autopilot timers, due telemetry and the
-        parameter list. Never raises: each part's failure is counted and the others still run."""
-        for part in (self._rc_tick, self._timers, self._telemetry_tick, self._params_tick):
-            try:
-                part(now)
-            except Exception as exc:  # noqa: BLE001 - counted and logged; the vehicle goes on
-                self.counters["tick_errors"] += 1
-                self._on_internal_error(f"tick {part.__name__}", exc)
+        parameter list. Never raises: each part's failure is counted and the others still run.
+
+        Called for every vehicle after every physics step (200 Hz x the fleet), so a part with nothing to
+        do is not called: no transmitter (RC), no telemetry due before the streamer's next deadline, no
+        parameter queued."""
+        if self.rc.pwm:
+            self._tick_part(self._rc_tick, now)
+        self._tick_part(self._timers, now)
+        if now >= self.telemetry._next_due:
+            self._tick_part(self._telemetry_tick, now)
+        if self._param_queue:
+            self._tick_part(self._params_tick, now)
+
+    def _tick_part(self, part: Callable[[float], None], now: float) -> None:
+        try:
+            part(now)
+        except Exception as exc:  # noqa: BLE001 - counted and logged; the vehicle goes on
+            self.counters["tick_errors"] += 1
+            self._on_internal_error(f"tick {part.__name__}", exc)
 
     def _telemetry_tick(self, now: float) -> None:
         self.telemetry.tick(now, self.endpoint.destinations)

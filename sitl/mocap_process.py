@@ -9,7 +9,8 @@ from shared memory), and feeds it the vehicles' poses:
 - the parent looks, on an absolute schedule at four times the mocap rate, whether the physics has stepped
   since its last write, and if so writes the physics time and each vehicle's truth pose (position, roll,
   pitch, yaw: what ``sitl.mocap.vehicle_body`` reads) into a float64 block, guarded by a sequence counter
-  (odd while writing), ~2 µs per vehicle;
+  (odd while writing): for the emulator's fleet (SimVehicles stepped together) every pose in one compiled
+  call (`sitl.vehicle.fleet_poses`, ~0.1 µs per vehicle), for other physics objects ~2 µs per vehicle;
 - the child reads a consistent snapshot at each frame (retrying while the counter is odd or changed) and
   publishes the obstacles at that physics time and the vehicles at their poses.
 
@@ -47,6 +48,7 @@ from sitl.mocap import (
     obstacle_body,
     quat_wxyz_from_euler_flu_enu_rows,
 )
+from sitl.vehicle import fleet_poses
 
 _FIELDS = 6  # x, y, z, roll, pitch, yaw (ENU / FLU)
 _HEADER = 2  # sequence counter, physics time
@@ -267,6 +269,12 @@ class MocapProcess:
         t = getattr(emulator, "t_s", None)
         # no physics time (run without an emulator): seconds since start, as a standalone MocapPublisher
         block[1] = float(t) if isinstance(t, (int, float)) and math.isfinite(t) else time.monotonic() - self._t0
+        poses = fleet_poses([ev.sim for ev in vehicles])  # the emulator's fleet: every pose in one call
+        if poses is not None:
+            block[_HEADER:] = poses.ravel()
+            block[0] += 1.0  # even: consistent
+            self.counters["pose_writes"] += 1
+            return
         rows: list[float] = []  # one copy into the block: a slice assignment per vehicle costs more than its reads
         for ev in vehicles:
             sim = ev.sim

@@ -446,3 +446,45 @@ def substep_rows(X: np.ndarray, P: np.ndarray, T: np.ndarray, S: np.ndarray, D: 
         s[S_A + 2] = (v2 - s[S_V_OLD + 2]) / h
         s[S_T] = tt + h
         s[S_STEPS] += 1.0
+
+
+@kernel
+def poses_rows(X: np.ndarray, P: np.ndarray, rows: np.ndarray, out: np.ndarray) -> None:
+    """Truth pose [x, y, z, roll, pitch, yaw] (ENU, FLU) of each row into ``out`` (len(rows), 6): what
+    ``SimVehicle.p_enu_m``, ``roll_pitch_rad`` (``sitl.inner_loops.tilt_from_accel`` of the achieved
+    acceleration, zero on the ground) and ``yaw_enu_rad`` read, for a fleet in one call."""
+    for i in range(rows.size):
+        x = X[rows[i]]
+        if int(P[rows[i], P_KIND]) == KIND_QUAD:
+            yaw = x[9]
+            out[i, 0], out[i, 1], out[i, 2], out[i, 5] = x[0], x[1], x[6], yaw
+            if x[6] <= 0.0 and x[7] <= 0.0:
+                out[i, 3] = 0.0
+                out[i, 4] = 0.0
+            else:
+                c, s = math.cos(yaw), math.sin(yaw)
+                a_fwd = c * x[4] + s * x[5]
+                a_left = -s * x[4] + c * x[5]
+                out[i, 4] = math.atan2(a_fwd, G_MPS2)
+                out[i, 3] = math.atan2(-a_left, np.hypot(a_fwd, G_MPS2))
+        else:
+            out[i, 0], out[i, 1], out[i, 2], out[i, 5] = x[0], x[1], 0.0, x[2]
+            out[i, 3] = 0.0
+            out[i, 4] = 0.0
+
+
+def compile_kernels() -> None:
+    """Compile (first process on a machine, a few seconds of CPU) or load from the cache (later) the
+    kernels above, on a dummy row: for a process that must not pay it inside its physics loop (the
+    emulator before its first step, a test session before its timed tests)."""
+    X, P, T, S, D = (np.zeros((1, n)) for n in (NX, NP, NT, NS, ND))
+    T[0, :] = np.nan
+    T[0, T_KIND] = TK_IDLE
+    P[0, P_L_R], P[0, P_KAPPA], P[0, P_TRACK] = 0.15875, 0.48, 0.16
+    for col in (P_ACCEL_TAU, P_AZ_TAU, P_SPEED_TAU, P_STEER_TAU, P_NOISE_PERIOD):
+        P[0, col] = 0.1
+    rows = np.zeros(1, dtype=np.int64)
+    for kind in (KIND_QUAD, KIND_ACK, KIND_UNI):
+        P[0, P_KIND] = kind
+        substep_rows(X, P, T, S, D, rows, 0.005)
+        poses_rows(X, P, rows, np.empty((1, 6)))

@@ -124,8 +124,10 @@ class TelemetryStreamer:
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
             mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._gps_global_origin,
         }
-        self._sample: Any = None
+        self._sample: Any = None  # the reported sample of the tick being sent (None outside a tick: read afresh)
         self._ned: tuple[Any, Any] | None = None
+        self._att: tuple[float, float, float] | None = None
+        self._now: float | None = None  # the tick's clock reading, for the time fields of its messages
         self._prev_att: tuple[float, float, float] | None = None
         self._rates_frd = (0.0, 0.0, 0.0)
         self._last_error_s: dict[str, float] = {}
@@ -187,7 +189,9 @@ class TelemetryStreamer:
 
     def build(self, msg_id: int) -> Any | None:
         """One message object (REQUEST_MESSAGE and out-of-band sends); None if it cannot be built."""
+        self._sample = None  # between ticks: the state now, not a cached one
         f = self.fields(msg_id)
+        self._sample = None
         if f is None:
             return None
         try:
@@ -198,10 +202,19 @@ class TelemetryStreamer:
 
     def tick(self, now: float, destinations: Callable[[], list[Any]]) -> None:
         """After a physics step: send every due stream to ``destinations()`` (asked only when
-        something is due, once per tick)."""
-        self._sample = None
+        something is due, once per tick). The reported sample, its NED conversion and the attitude are
+        computed once for the tick's messages and dropped after it."""
         if now < self._next_due:
             return  # nothing due this tick (most ticks: ~130 messages a second over 200 ticks)
+        self._sample = None
+        self._now = now
+        try:
+            self._send_due(now, destinations)
+        finally:
+            self._sample = None
+            self._now = None
+
+    def _send_due(self, now: float, destinations: Callable[[], list[Any]]) -> None:
         batch: list[Fields] = []
         next_due = math.inf
         for msg_id, entry in self.streams.items():
@@ -245,24 +258,26 @@ class TelemetryStreamer:
 
     # ----------------------------------------------------------------------------------- state
     def time_boot_ms(self) -> int:
-        return int((self.clock() - self.boot_s) * 1000.0) & 0xFFFFFFFF
+        now = self._now if self._now is not None else self.clock()
+        return int((now - self.boot_s) * 1000.0) & 0xFFFFFFFF
 
     def time_usec(self) -> int:
-        return int((self.clock() - self.boot_s) * 1e6)
+        now = self._now if self._now is not None else self.clock()
+        return int((now - self.boot_s) * 1e6)
 
     def reported(self) -> Any:
         if self._sample is None:
             self._sample = self.sim.reported()
             self._ned = None
+            self._att = None
         return self._sample
 
     def _ned_pv(self) -> tuple[Any, Any]:
-        """Reported position and velocity in NED, converted once per tick (links.frames)."""
+        """Reported position and velocity in NED as Python floats, converted once per tick (links.frames)."""
         r = self.reported()
         if self._ned is None:
-            # both in one conversion, as Python floats (exact): the builders do scalar arithmetic on them
-            p, v = frames.enu_to_ned(np.array([np.asarray(r.p_enu_m, float), np.asarray(r.v_enu_mps, float)])).tolist()
-            self._ned = (p, v)
+            to_ned = frames.enu_to_ned_xyz
+            self._ned = (to_ned(*np.asarray(r.p_enu_m, float).tolist()), to_ned(*np.asarray(r.v_enu_mps, float).tolist()))
         return self._ned
 
     def _rates(self) -> tuple[float, float, float]:
@@ -324,7 +339,9 @@ class TelemetryStreamer:
 
     def _attitude(self) -> tuple[float, float, float]:
         r = self.reported()
-        return frames.euler_flu_enu_to_frd_ned(float(r.roll_rad), float(r.pitch_rad), float(r.yaw_enu_rad))
+        if self._att is None:
+            self._att = frames.euler_flu_enu_to_frd_ned(float(r.roll_rad), float(r.pitch_rad), float(r.yaw_enu_rad))
+        return self._att
 
     def _attitude_msg(self) -> Any:
         roll, pitch, yaw = self._attitude()

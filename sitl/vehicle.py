@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -582,6 +582,7 @@ class SimVehicle:
         # properties (p_enu_m, speed_mps, roll_pitch_rad, ...), without a numpy scalar per field.
         pr = self.params  # a zero standard deviation draws nothing: skip the call (the result is the same)
         x = self._x.tolist()
+        st = self._s.tolist()  # the row's dynamic scalars at once (one read instead of a property each)
         quad = self.kind == "quadrotor"
         if quad:
             p = np.array([x[0], x[1], x[6]])
@@ -593,7 +594,7 @@ class SimVehicle:
             steer = 0.0
         else:
             p = np.array([x[0], x[1], 0.0])
-            v = self._v_planar.copy()
+            v = np.array(st[pk.S_V_PLANAR:pk.S_V_PLANAR + 3])
             yaw = x[2]
             speed = x[3]
             on_ground = True
@@ -609,8 +610,9 @@ class SimVehicle:
         if pr.noise_yaw_std_rad > 0.0:
             yaw = float(self._noise_yaw(np.array([yaw]))[0])
         yaw = il.wrap_pi(yaw)
-        return TelemetrySample(self.t_s, p, v, self._a_enu.copy(), yaw, float(self._yaw_rate), roll, pitch,
-                               speed, steer, on_ground, self._landed, self.armed)
+        return TelemetrySample(st[pk.S_T], p, v, np.array(st[pk.S_A:pk.S_A + 3]), yaw, st[pk.S_YAW_RATE], roll, pitch,
+                               speed, steer, on_ground, _LANDED_NAME[int(st[pk.S_LANDED])],  # type: ignore[arg-type]
+                               st[pk.S_ARMED] != 0.0)
 
 
 def step_batch(vehicles: "list[SimVehicle]", dt_s: float) -> list[tuple["SimVehicle", Exception]]:
@@ -656,3 +658,18 @@ def _fleet_of(vehicles: "list[SimVehicle]") -> FleetArrays:
         v._store.members[v._row] = None
         v._bind(fleet, i)
     return fleet
+
+
+def fleet_poses(sims: "list[Any]") -> Array | None:
+    """The truth poses [x, y, z, roll, pitch, yaw] (ENU/FLU, one row per vehicle) of SimVehicles that share
+    one `FleetArrays` (``step_batch`` stepped them together), in one compiled call; None otherwise (read
+    them one by one)."""
+    if not sims or not all(isinstance(s, SimVehicle) for s in sims):
+        return None
+    store = sims[0]._store
+    if not all(s._store is store for s in sims):
+        return None
+    rows = np.array([s._row for s in sims], dtype=np.int64)
+    out = np.empty((len(sims), 6))
+    pk.poses_rows(store.X, store.P, rows, out)
+    return out

@@ -26,8 +26,10 @@ import pytest
 
 def pytest_sessionstart(session: pytest.Session) -> None:
     from control.safety import compile_kernels
+    from sitl.physics_kernel import compile_kernels as compile_emulator_kernels
 
     compile_kernels()
+    compile_emulator_kernels()
 
 
 #: Unix nice of an xdist worker while it runs a test that is not ``realtime`` (0 for the realtime ones).
