@@ -148,6 +148,7 @@ class TelemetryStreamer:
         interval was just set), then on a grid anchored at boot (at boot + k·interval, see :meth:`tick`)."""
         now = self.clock()
         self.streams[msg_id] = [interval_s, now]
+        self._active: list[tuple[int, list[Any]]] | None = None
         self._next_due = now
 
     def interval_s(self, msg_id: int) -> float | None:
@@ -215,21 +216,27 @@ class TelemetryStreamer:
             self._now = None
 
     def _send_due(self, now: float, destinations: Callable[[], list[Any]]) -> None:
+        active = self._active
+        if active is None:  # the streams that are on (rebuilt when an interval changes)
+            active = self._active = [(m, e) for m, e in self.streams.items() if e[0] is not None]
         batch: list[Fields] = []
         next_due = math.inf
-        for msg_id, entry in self.streams.items():
+        boot = self.boot_s
+        builder = self.builder
+        for msg_id, entry in active:
             interval, due = entry
-            if interval is None:
-                continue
             if now >= due:  # type: ignore[operator]
                 # the next point of the stream's grid (boot + k·interval) after now: streams at the same interval
                 # go out together, as ArduPilot's per-interval deferred-message buckets do, and so do commensurate
                 # ones (5 Hz EXTENDED_SYS_STATE with every tenth 50 Hz LOCAL_POSITION_NED): two streams requested
                 # milliseconds apart share a datagram instead of costing the receiver two; a late tick does not burst
-                entry[1] = due = self.boot_s + (math.floor((now - self.boot_s) / interval) + 1) * interval  # type: ignore[operator]
-                f = self.fields(msg_id)
-                if f is not None:
-                    batch.append(f)
+                entry[1] = due = boot + (math.floor((now - boot) / interval) + 1) * interval  # type: ignore[operator]
+                build = builder(msg_id)
+                if build is not None:
+                    try:
+                        batch.append(build())
+                    except Exception as exc:  # noqa: BLE001 - counted and logged (as fields()); the others go out
+                        self._builder_failed(msg_id, exc)
             next_due = min(next_due, due)  # type: ignore[type-var]
         self._next_due = next_due
         if batch:
@@ -284,17 +291,17 @@ class TelemetryStreamer:
         """Body rates (FRD): roll and pitch rates as the mean rate of the truth since the last
         attitude report (the physics reports the yaw rate only), the yaw rate from the physics.
         Computed when a message needs them, not every physics step."""
-        sim = self.sim
-        t = float(sim.t_s)
+        # the reported sample's attitude and yaw rate: the truth at the sample's physics time (no noise on them)
+        r = self.reported()
+        t = float(r.t_s)
         prev = self._prev_att
         if prev is not None and not t > prev[2]:
             return self._rates_frd  # already computed at this physics time (several messages of one tick)
-        rp = sim.roll_pitch_rad() if hasattr(sim, "roll_pitch_rad") else (sim.roll_rad, sim.pitch_rad)
-        roll, pitch, _ = frames.euler_flu_enu_to_frd_ned(float(rp[0]), float(rp[1]), 0.0)
+        roll, pitch, _ = self._attitude()
         if prev is not None and t > prev[2]:
             dt = t - prev[2]
             self._rates_frd = ((roll - prev[0]) / dt, (pitch - prev[1]) / dt,
-                               frames.yaw_rate_enu_to_ned(float(sim.yaw_rate_enu_radps)))
+                               frames.yaw_rate_enu_to_ned(float(r.yaw_rate_enu_radps)))
             self._prev_att = (roll, pitch, t)
         elif prev is None:
             self._prev_att = (roll, pitch, t)
@@ -400,7 +407,7 @@ class TelemetryStreamer:
         q = frames.quat_wxyz_from_euler_ned(roll, pitch, yaw)
         c, s = math.cos(yaw), math.sin(yaw)
         v_body = (c * v_ned[0] + s * v_ned[1], -s * v_ned[0] + c * v_ned[1], v_ned[2])  # yaw-only rotation
-        nan_cov = [math.nan] + [0.0] * 20
+        nan_cov = _NAN_COV
         return mavlink.MAVLink_odometry_message, (self.time_usec(), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
                                                 float(p[0]), float(p[1]), float(p[2]), list(q),
                                                 float(v_body[0]), float(v_body[1]), float(v_body[2]),
@@ -453,6 +460,7 @@ class TelemetryStreamer:
             f.capabilities(), f.sw_version_word(), 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, f.vendor_id, 0x0011, uid,)
 
 
+_NAN_COV = (math.nan,) + (0.0,) * 20  # ODOMETRY covariances: unknown (first element NaN)
 _F32_MAX = 3.4028234663852886e38
 
 
