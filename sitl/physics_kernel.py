@@ -72,11 +72,6 @@ def _wrap_pi(a: float) -> float:
 
 
 @kernel
-def _clip(v: float, lim: float) -> float:
-    return max(-lim, min(lim, v))
-
-
-@kernel
 def _clip_norm_xy(x: float, y: float, max_norm: float) -> tuple[float, float]:
     n = np.hypot(x, y)
     if n > max_norm and max_norm > 0.0:

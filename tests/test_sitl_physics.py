@@ -418,4 +418,5 @@ def test_vehicles_moving_between_batches_keep_their_state():
                 a.set_velocity_target([0.1, 0.3])
     for a, b in zip(alone, moved):
         assert np.array_equal(a._x, b._x) and np.array_equal(a.last_disturbance, b.last_disturbance)
+        assert np.array_equal(a.last_input, b.last_input) and np.abs(a.last_input).max() > 0.0
         assert a.t_s == b.t_s and a.target_kind == b.target_kind and a.landed_state == b.landed_state
