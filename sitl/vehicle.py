@@ -31,7 +31,7 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from control.models import Ackermann, DoubleIntegrator, Unicycle
+from control.models import Ackermann, Unicycle
 from sitl import inner_loops as il
 from sitl import physics_kernel as pk
 from sim.physics import GaussianNoise, MatchedDisturbance
@@ -219,7 +219,7 @@ class FleetArrays:
 
     def plan(self, dt_s: float, rows: Array) -> list[tuple[int, float, Array]]:
         """The rows grouped by their number of sub-steps for dt (vehicles may run different physics rates)."""
-        n_sub = np.maximum(1, np.ceil(dt_s * self.P[rows, pk.P_SUBSTEP_RATE] - 1e-9)).astype(np.int64)
+        n_sub = np.maximum(1, np.ceil(dt_s / self.P[rows, pk.P_SUBSTEP_S] - 1e-9)).astype(np.int64)  # as substeps()
         return [(int(n), dt_s / int(n), rows[n_sub == n]) for n in np.unique(n_sub).tolist()]
 
     def advance(self, rows: Array, n: int, h: float) -> None:
@@ -280,7 +280,6 @@ class SimVehicle:
         self._store.T[0, pk.T_CAPTURED] = 0.0
         self._target = _Target()
         if self.kind == "quadrotor":
-            self._di = DoubleIntegrator()
             # X = [px, py, vx, vy, ax_act, ay_act, z, vz, az_act, yaw]
             self._x[:] = [p0[0], p0[1], 0.0, 0.0, 0.0, 0.0, p0[2], 0.0, 0.0, yaw0]
             self._landed = "on_ground" if p0[2] <= 0.0 else "in_air"
@@ -312,7 +311,7 @@ class SimVehicle:
         p, row = self.params, self._store.P[self._row]
         ack = self.kind == "ackermann"
         vals = {
-            pk.P_KIND: _KIND_CODE[self.kind], pk.P_SUBSTEP_RATE: p.physics_rate_hz, pk.P_L_R: p.l_r_m,
+            pk.P_KIND: _KIND_CODE[self.kind], pk.P_SUBSTEP_S: self._h_s, pk.P_L_R: p.l_r_m,
             pk.P_KAPPA: Ackermann(l_f_m=p.l_f_m, l_r_m=p.l_r_m).kappa if ack else 0.0, pk.P_TRACK: p.track_m,
             pk.P_V_MAX: p.v_max_mps, pk.P_A_MAX: p.accel_max_mps2, pk.P_YAW_RATE_MAX: p.yaw_rate_max_radps,
             pk.P_A_LIM: self._a_lim, pk.P_VZ_UP: p.vz_up_max_mps, pk.P_VZ_DOWN: p.vz_down_max_mps,
