@@ -1257,19 +1257,28 @@ class EmulatedVehicle:
         do is not called: no transmitter (RC), no telemetry due before the streamer's next deadline, no
         parameter queued."""
         if self.rc.pwm:
-            self._tick_part(self._rc_tick, now)
-        self._tick_part(self._timers, now)
-        if now >= self.telemetry._next_due:
-            self._tick_part(self._telemetry_tick, now)
-        if self._param_queue:
-            self._tick_part(self._params_tick, now)
-
-    def _tick_part(self, part: Callable[[float], None], now: float) -> None:
+            try:
+                self._rc_tick(now)
+            except Exception as exc:  # noqa: BLE001 - counted and logged; the vehicle goes on
+                self._tick_failed("_rc_tick", exc)
         try:
-            part(now)
-        except Exception as exc:  # noqa: BLE001 - counted and logged; the vehicle goes on
-            self.counters["tick_errors"] += 1
-            self._on_internal_error(f"tick {part.__name__}", exc)
+            self._timers(now)
+        except Exception as exc:  # noqa: BLE001
+            self._tick_failed("_timers", exc)
+        if now >= self.telemetry._next_due:
+            try:
+                self._telemetry_tick(now)
+            except Exception as exc:  # noqa: BLE001
+                self._tick_failed("_telemetry_tick", exc)
+        if self._param_queue:
+            try:
+                self._params_tick(now)
+            except Exception as exc:  # noqa: BLE001
+                self._tick_failed("_params_tick", exc)
+
+    def _tick_failed(self, part: str, exc: Exception) -> None:
+        self.counters["tick_errors"] += 1
+        self._on_internal_error(f"tick {part}", exc)
 
     def _telemetry_tick(self, now: float) -> None:
         self.telemetry.tick(now, self.endpoint.destinations)
