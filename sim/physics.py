@@ -119,16 +119,21 @@ class GaussianNoise:
     std: float | ArrayLike
     seed: int = 0
     _rng: np.random.Generator = field(init=False, repr=False)
+    _std: Array = field(init=False, repr=False)
+    _on: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
+        # the standard deviation as an array and whether it draws at all, once (the emulator calls this for
+        # every telemetry sample of every vehicle; np.any per call was most of the call's cost)
+        self._std = np.asarray(self.std, float)
+        self._on = bool(np.any(self._std))
 
     def __call__(self, value: ArrayLike) -> Array:
         value = np.asarray(value, float)
-        std = np.asarray(self.std, float)
-        if not np.any(std):
+        if not self._on:
             return value.copy()
-        return value + self._rng.normal(size=value.shape) * std
+        return value + self._rng.normal(size=value.shape) * self._std
 
 
 class Disturbance(Protocol):
