@@ -360,9 +360,9 @@ class EmulatedVehicle:
     # state helpers
     # =============================================================================================
     def _truth_local(self) -> LocalState:
-        p_ned = frames.enu_to_ned(np.asarray(self.sim.p_enu_m, float))
-        return LocalState((float(p_ned[0]), float(p_ned[1]), float(p_ned[2])),
-                          frames.yaw_enu_to_ned(float(self.sim.yaw_enu_rad)))
+        # floats, no array math: read for every inbound setpoint (50 Hz per vehicle in offboard)
+        p_ned = frames.enu_to_ned_xyz(*np.asarray(self.sim.p_enu_m, float).tolist())
+        return LocalState(p_ned, frames.yaw_enu_to_ned(float(self.sim.yaw_enu_rad)))
 
     def _up_above_home_m(self) -> float:
         return float(self.sim.p_enu_m[2]) + self.home_ned_m[2]
