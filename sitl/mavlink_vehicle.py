@@ -360,9 +360,9 @@ class EmulatedVehicle:
     # state helpers
     # =============================================================================================
     def _truth_local(self) -> LocalState:
-        p_ned = frames.enu_to_ned(np.asarray(self.sim.p_enu_m, float))
-        return LocalState((float(p_ned[0]), float(p_ned[1]), float(p_ned[2])),
-                          frames.yaw_enu_to_ned(float(self.sim.yaw_enu_rad)))
+        # floats, no array math: read for every inbound setpoint (50 Hz per vehicle in offboard)
+        p_ned = frames.enu_to_ned_xyz(*np.asarray(self.sim.p_enu_m, float).tolist())
+        return LocalState(p_ned, frames.yaw_enu_to_ned(float(self.sim.yaw_enu_rad)))
 
     def _up_above_home_m(self) -> float:
         return float(self.sim.p_enu_m[2]) + self.home_ned_m[2]
@@ -1251,13 +1251,34 @@ class EmulatedVehicle:
     # =============================================================================================
     def tick(self, now: float) -> None:
         """After each physics step: the pilot's switches, the autopilot timers, due telemetry and the
-        parameter list. Never raises: each part's failure is counted and the others still run."""
-        for part in (self._rc_tick, self._timers, self._telemetry_tick, self._params_tick):
+        parameter list. Never raises: each part's failure is counted and the others still run.
+
+        Called for every vehicle after every physics step (200 Hz x the fleet), so a part with nothing to
+        do is not called: no transmitter (RC), no telemetry due before the streamer's next deadline, no
+        parameter queued."""
+        if self.rc.pwm:
             try:
-                part(now)
+                self._rc_tick(now)
             except Exception as exc:  # noqa: BLE001 - counted and logged; the vehicle goes on
-                self.counters["tick_errors"] += 1
-                self._on_internal_error(f"tick {part.__name__}", exc)
+                self._tick_failed("_rc_tick", exc)
+        try:
+            self._timers(now)
+        except Exception as exc:  # noqa: BLE001
+            self._tick_failed("_timers", exc)
+        if now >= self.telemetry._next_due:
+            try:
+                self._telemetry_tick(now)
+            except Exception as exc:  # noqa: BLE001
+                self._tick_failed("_telemetry_tick", exc)
+        if self._param_queue:
+            try:
+                self._params_tick(now)
+            except Exception as exc:  # noqa: BLE001
+                self._tick_failed("_params_tick", exc)
+
+    def _tick_failed(self, part: str, exc: Exception) -> None:
+        self.counters["tick_errors"] += 1
+        self._on_internal_error(f"tick {part}", exc)
 
     def _telemetry_tick(self, now: float) -> None:
         self.telemetry.tick(now, self.endpoint.destinations)

@@ -124,8 +124,10 @@ class TelemetryStreamer:
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
             mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._gps_global_origin,
         }
-        self._sample: Any = None
+        self._sample: Any = None  # the reported sample of the tick being sent (None outside a tick: read afresh)
         self._ned: tuple[Any, Any] | None = None
+        self._att: tuple[float, float, float] | None = None
+        self._now: float | None = None  # the tick's clock reading, for the time fields of its messages
         self._prev_att: tuple[float, float, float] | None = None
         self._rates_frd = (0.0, 0.0, 0.0)
         self._last_error_s: dict[str, float] = {}
@@ -146,6 +148,7 @@ class TelemetryStreamer:
         interval was just set), then on a grid anchored at boot (at boot + k·interval, see :meth:`tick`)."""
         now = self.clock()
         self.streams[msg_id] = [interval_s, now]
+        self._active: list[tuple[int, list[Any]]] | None = None
         self._next_due = now
 
     def interval_s(self, msg_id: int) -> float | None:
@@ -187,7 +190,9 @@ class TelemetryStreamer:
 
     def build(self, msg_id: int) -> Any | None:
         """One message object (REQUEST_MESSAGE and out-of-band sends); None if it cannot be built."""
+        self._sample = None  # between ticks: the state now, not a cached one
         f = self.fields(msg_id)
+        self._sample = None
         if f is None:
             return None
         try:
@@ -198,25 +203,40 @@ class TelemetryStreamer:
 
     def tick(self, now: float, destinations: Callable[[], list[Any]]) -> None:
         """After a physics step: send every due stream to ``destinations()`` (asked only when
-        something is due, once per tick)."""
-        self._sample = None
+        something is due, once per tick). The reported sample, its NED conversion and the attitude are
+        computed once for the tick's messages and dropped after it."""
         if now < self._next_due:
             return  # nothing due this tick (most ticks: ~130 messages a second over 200 ticks)
+        self._sample = None
+        self._now = now
+        try:
+            self._send_due(now, destinations)
+        finally:
+            self._sample = None
+            self._now = None
+
+    def _send_due(self, now: float, destinations: Callable[[], list[Any]]) -> None:
+        active = self._active
+        if active is None:  # the streams that are on (rebuilt when an interval changes)
+            active = self._active = [(m, e) for m, e in self.streams.items() if e[0] is not None]
         batch: list[Fields] = []
         next_due = math.inf
-        for msg_id, entry in self.streams.items():
+        boot = self.boot_s
+        builder = self.builder
+        for msg_id, entry in active:
             interval, due = entry
-            if interval is None:
-                continue
             if now >= due:  # type: ignore[operator]
                 # the next point of the stream's grid (boot + k·interval) after now: streams at the same interval
                 # go out together, as ArduPilot's per-interval deferred-message buckets do, and so do commensurate
                 # ones (5 Hz EXTENDED_SYS_STATE with every tenth 50 Hz LOCAL_POSITION_NED): two streams requested
                 # milliseconds apart share a datagram instead of costing the receiver two; a late tick does not burst
-                entry[1] = due = self.boot_s + (math.floor((now - self.boot_s) / interval) + 1) * interval  # type: ignore[operator]
-                f = self.fields(msg_id)
-                if f is not None:
-                    batch.append(f)
+                entry[1] = due = boot + (math.floor((now - boot) / interval) + 1) * interval  # type: ignore[operator]
+                build = builder(msg_id)
+                if build is not None:
+                    try:
+                        batch.append(build())
+                    except Exception as exc:  # noqa: BLE001 - counted and logged (as fields()); the others go out
+                        self._builder_failed(msg_id, exc)
             next_due = min(next_due, due)  # type: ignore[type-var]
         self._next_due = next_due
         if batch:
@@ -245,41 +265,43 @@ class TelemetryStreamer:
 
     # ----------------------------------------------------------------------------------- state
     def time_boot_ms(self) -> int:
-        return int((self.clock() - self.boot_s) * 1000.0) & 0xFFFFFFFF
+        now = self._now if self._now is not None else self.clock()
+        return int((now - self.boot_s) * 1000.0) & 0xFFFFFFFF
 
     def time_usec(self) -> int:
-        return int((self.clock() - self.boot_s) * 1e6)
+        now = self._now if self._now is not None else self.clock()
+        return int((now - self.boot_s) * 1e6)
 
     def reported(self) -> Any:
         if self._sample is None:
             self._sample = self.sim.reported()
             self._ned = None
+            self._att = None
         return self._sample
 
     def _ned_pv(self) -> tuple[Any, Any]:
-        """Reported position and velocity in NED, converted once per tick (links.frames)."""
+        """Reported position and velocity in NED as Python floats, converted once per tick (links.frames)."""
         r = self.reported()
         if self._ned is None:
-            # both in one conversion, as Python floats (exact): the builders do scalar arithmetic on them
-            p, v = frames.enu_to_ned(np.array([np.asarray(r.p_enu_m, float), np.asarray(r.v_enu_mps, float)])).tolist()
-            self._ned = (p, v)
+            to_ned = frames.enu_to_ned_xyz
+            self._ned = (to_ned(*np.asarray(r.p_enu_m, float).tolist()), to_ned(*np.asarray(r.v_enu_mps, float).tolist()))
         return self._ned
 
     def _rates(self) -> tuple[float, float, float]:
         """Body rates (FRD): roll and pitch rates as the mean rate of the truth since the last
         attitude report (the physics reports the yaw rate only), the yaw rate from the physics.
         Computed when a message needs them, not every physics step."""
-        sim = self.sim
-        t = float(sim.t_s)
+        # the reported sample's attitude and yaw rate: the truth at the sample's physics time (no noise on them)
+        r = self.reported()
+        t = float(r.t_s)
         prev = self._prev_att
         if prev is not None and not t > prev[2]:
             return self._rates_frd  # already computed at this physics time (several messages of one tick)
-        rp = sim.roll_pitch_rad() if hasattr(sim, "roll_pitch_rad") else (sim.roll_rad, sim.pitch_rad)
-        roll, pitch, _ = frames.euler_flu_enu_to_frd_ned(float(rp[0]), float(rp[1]), 0.0)
+        roll, pitch, _ = self._attitude()
         if prev is not None and t > prev[2]:
             dt = t - prev[2]
             self._rates_frd = ((roll - prev[0]) / dt, (pitch - prev[1]) / dt,
-                               frames.yaw_rate_enu_to_ned(float(sim.yaw_rate_enu_radps)))
+                               frames.yaw_rate_enu_to_ned(float(r.yaw_rate_enu_radps)))
             self._prev_att = (roll, pitch, t)
         elif prev is None:
             self._prev_att = (roll, pitch, t)
@@ -324,7 +346,9 @@ class TelemetryStreamer:
 
     def _attitude(self) -> tuple[float, float, float]:
         r = self.reported()
-        return frames.euler_flu_enu_to_frd_ned(float(r.roll_rad), float(r.pitch_rad), float(r.yaw_enu_rad))
+        if self._att is None:
+            self._att = frames.euler_flu_enu_to_frd_ned(float(r.roll_rad), float(r.pitch_rad), float(r.yaw_enu_rad))
+        return self._att
 
     def _attitude_msg(self) -> Any:
         roll, pitch, yaw = self._attitude()
@@ -383,7 +407,7 @@ class TelemetryStreamer:
         q = frames.quat_wxyz_from_euler_ned(roll, pitch, yaw)
         c, s = math.cos(yaw), math.sin(yaw)
         v_body = (c * v_ned[0] + s * v_ned[1], -s * v_ned[0] + c * v_ned[1], v_ned[2])  # yaw-only rotation
-        nan_cov = [math.nan] + [0.0] * 20
+        nan_cov = _NAN_COV
         return mavlink.MAVLink_odometry_message, (self.time_usec(), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
                                                 float(p[0]), float(p[1]), float(p[2]), list(q),
                                                 float(v_body[0]), float(v_body[1]), float(v_body[2]),
@@ -436,6 +460,7 @@ class TelemetryStreamer:
             f.capabilities(), f.sw_version_word(), 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, f.vendor_id, 0x0011, uid,)
 
 
+_NAN_COV = (math.nan,) + (0.0,) * 20  # ODOMETRY covariances: unknown (first element NaN)
 _F32_MAX = 3.4028234663852886e38
 
 
