@@ -17,6 +17,12 @@ import time
 from links.pose_codec import encode_pose_cdr, encode_pose_json
 
 KINDS = ("bad_json", "bad_cdr", "non_finite", "huge", "big_int", "future_stamp", "stale_stamp", "teleport", "far")
+#: kinds that decode and reach the app's gate: the feed keeps only the newest sample of a body until the loop polls
+#: it (a flood supersedes most of them), so the first few of each are sent alone, a poll apart, and every gate
+#: reason is exercised however busy the machine is
+GATED_KINDS = ("future_stamp", "stale_stamp", "teleport", "far")
+ALONE_FIRST = 5
+ALONE_GAP_S = 0.06
 
 
 def payload(kind: str, k: int, rng: random.Random, t_sender_s: float) -> bytes:
@@ -59,7 +65,9 @@ def main(argv: list[str]) -> int:
             kind = KINDS[k % len(KINDS)]
             pub.put_raw(body, payload(kind, k, rng, t0 + time.monotonic() - start))
             sent[kind] += 1
-            if k % 50 == 49:
+            if kind in GATED_KINDS and sent[kind] <= ALONE_FIRST:
+                time.sleep(ALONE_GAP_S)
+            elif k % 50 == 49:
                 time.sleep(0.02)  # ~2,500 payloads per second: a flood, not a stall of this process
     finally:
         pub.close()
