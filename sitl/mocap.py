@@ -74,6 +74,15 @@ def _port_of(endpoint: str) -> str:
     return endpoint.rsplit(":", 1)[-1] if "/" in endpoint else ""
 
 
+#: The mocap session's transmit queue for data-priority messages, in batches (Zenoh's default is 2). A frame is
+#: one batch (flushed by the express put of its last pose) and puts use the Drop congestion control, so with 2 a
+#: transmit thread held off the CPU for more than two frame periods (17 ms at 120 Hz: a busy 2-core machine) loses
+#: whole frames; 8 rides out 67 ms. A longer stall still drops (never blocks the physics), and a buffered frame
+#: keeps its stamp, so a client's gate judges its age as usual.
+MOCAP_TX_QUEUE_BATCHES = 8
+MOCAP_SESSION_JSON5 = {"transport/link/tx/queue/size/data": MOCAP_TX_QUEUE_BATCHES}
+
+
 def open_listening_session(connect: Sequence[str], listen: Sequence[str]) -> tuple[Any, list[str]]:
     """A Zenoh session listening on ``listen``, where an endpoint with port 0 means any free TCP port.
 
@@ -89,14 +98,14 @@ def open_listening_session(connect: Sequence[str], listen: Sequence[str]) -> tup
 
     wildcard = [i for i, e in enumerate(listen) if _port_of(e) == "0"]
     if not wildcard:
-        return open_session(list(connect), list(listen)), list(listen)
+        return open_session(list(connect), list(listen), extra_json5=MOCAP_SESSION_JSON5), list(listen)
     last: Exception | None = None
     for _ in range(LISTEN_RETRIES):
         chosen = list(listen)
         for i in wildcard:
             chosen[i] = f"{listen[i].rsplit(':', 1)[0]}:{free_loopback_port(socket.SOCK_STREAM)}"
         try:
-            return open_session(list(connect), chosen), chosen
+            return open_session(list(connect), chosen, extra_json5=MOCAP_SESSION_JSON5), chosen
         except Exception as exc:  # noqa: BLE001 - only "address in use" is retried
             if "in use" not in str(exc).lower():
                 raise
