@@ -3,13 +3,16 @@
 Per vehicle (:class:`VehicleRunner`), four tasks in one TaskGroup:
 
 * ``sequence``: connect -> health (a streaming position) -> obstacle tracks present -> no tracked body on
-  course to the vehicle (``arm_wait``) -> arm -> (quadrotor: takeoff) -> stream setpoints (holding the
+  course to the vehicle (``arm_wait``) -> the control loop keeps its rate (``loop_wait``, the arming loop check:
+  :meth:`VehicleRunner._wait_loop_keeps_rate`) -> arm -> (quadrotor: takeoff) -> stream setpoints (holding the
   point under the filter) -> OFFBOARD/GUIDED -> track for ``run.duration_s`` ->
   (quadrotor: hover until no obstacle closes in) -> land (quadrotor) / stop (rovers) -> disarm; a failure
   in any phase lands / stops the vehicle.
-* ``control``: from the first streamed setpoint on, the fixed-rate tick (mission.tick) on a monotonic
-  deadline schedule (``run.control_rate_hz``); after each tick its record goes to the observers
-  (mission.observers: flight log, live status, Zenoh state), which are never part of the control path.
+* ``control``: the fixed-rate tick (mission.tick) on a monotonic deadline schedule (``run.control_rate_hz``);
+  after each tick its record goes to the observers (mission.observers: flight log, live status, Zenoh state),
+  which are never part of the control path. From the ``tracks`` phase to the first streamed setpoint the ticks
+  are dry (TickPlan.dry: the control path runs, nothing is sent, no watchdog, no flight-log row) for the arming
+  loop check; from the first streamed setpoint on, every tick sends.
 * ``watchdog``: carries out the slow failsafe actions the tick decides (mission.failsafe): asking
   the autopilot for HOLD, re-entering OFFBOARD when the mission may resume, ending it otherwise. It
   sleeps until a tick finds such an action due (an event, not a timer: no wake-up per tick).
@@ -54,6 +57,7 @@ from mission.flightlog import vehicle_layout, write_meta
 from mission.observers import FlightLogObserver, Observer, StatePublisherObserver, StatusObserver, VehicleStatus
 from mission.runctl import cancel_and_wait
 from mission.tick import TickPlan, TickRecord, VehicleTick, arming_threat
+from mission.metrics import LATE_TICK_PERIODS
 from mission.timing import Clock, MonotonicClock, RunningStats, Tick, TickSchedule
 from mission.tracks import BodySpec, ObstacleHub, vertical_interval
 from mission.vehicles import AdapterParams, make_adapter
@@ -245,7 +249,8 @@ class VehicleRunner:
         self.monitor = FailsafeMonitor(failsafe_params(vcfg))
         self.counters: dict[str, int] = {"ticks": 0, "setpoints": 0, "tick_errors": 0, "send_errors": 0,
                                          "skipped_deadlines": 0, "holds": 0, "offboard_entries": 0,
-                                         "qp_fallbacks": 0, "bad_telemetry": 0, "observer_errors": 0}
+                                         "qp_fallbacks": 0, "bad_telemetry": 0, "observer_errors": 0,
+                                         "dry_ticks": 0}
         self.tick = VehicleTick(link=link, adapter=self.adapter, step=self.step, hub=hub, rows=self.rows,
                                 monitor=self.monitor, record=self.record, robot_radius_m=vcfg.radius_m,
                                 sensing_radius_m=self.safety.params.sensing_radius_m, counters=self.counters,
@@ -269,6 +274,10 @@ class VehicleRunner:
         self._done = asyncio.Event()
         self._abort = asyncio.Event()
         self._streaming = asyncio.Event()
+        self._ticking = asyncio.Event()  # dry ticks before the stream (the arming loop check)
+        # the last arm_loop_check_s of deadlines of the dry ticks: 1 late (more than half a period) or skipped, else 0
+        self._loop_window: deque[int] = deque(maxlen=max(1, round(cfg.app.arm_loop_check_s * cfg.run.control_rate_hz)))
+        self.loop_check: dict[str, Any] = {}  # how the arming loop check went (stats)
         self._ref_started = asyncio.Event()
         self._takeover = asyncio.Event()  # the autopilot took control away (set by the control loop)
         self._resumed = asyncio.Event()   # ... and the operator handed it back (resume_after_takeover)
@@ -297,7 +306,8 @@ class VehicleRunner:
         self.log = binlog.BinaryFlightLog(self.run_dir / binlog.FLIGHT_BIN_NAME, self.layout,
                                           rows_per_flush=max(1, round(binlog.FLUSH_S / self.period_s)),
                                           fsync=self.cfg.app.log_fsync)
-        self.observers.insert(0, FlightLogObserver(self.log))
+        self._log_observer = FlightLogObserver(self.log)
+        self.observers.insert(0, self._log_observer)
         self._write_meta()
         unfeed = statustext_feed(self.link, self.supervisor.statustext)
         try:
@@ -330,7 +340,7 @@ class VehicleRunner:
             "jitter_p50_us": _us(j50), "jitter_p99_us": _us(j99), "jitter_max_us": _us(self.jitter.max()),
             "compute_p50_us": _us(c50), "compute_p99_us": _us(c99),
             "sample_to_setpoint_p50_us": _us(l50), "sample_to_setpoint_p99_us": _us(l99),
-            "failsafe_counts": dict(self.monitor.counts),
+            "failsafe_counts": dict(self.monitor.counts), "arm_loop_check": dict(self.loop_check),
             "completed": self.completed, "error": self.error, "phase": self.phase,
             "takeovers": [t.as_dict() for t in self.supervisor.takeovers],
         }
@@ -378,11 +388,18 @@ class VehicleRunner:
             tel = await link.wait_telemetry(app.ready_timeout_s)
         if not tel.has_position:
             raise MissionError("no finite local position from the autopilot: check its estimator / streams")
+        if app.arm_loop_check_s > 0:
+            self.plan.hold_ref = hold_sample(tel.p_enu_m[:2])
+            self.plan.dry = True
+            self._ticking.set()
         self._set_phase("tracks")
         await self._wait_tracks(app.track_wait_s)
         if self.stop.is_set():
             return
         await self._wait_clear_to_arm()
+        if self.stop.is_set():
+            return
+        await self._wait_loop_keeps_rate()
         if self.stop.is_set():
             return
         self._set_phase("arm")
@@ -404,6 +421,7 @@ class VehicleRunner:
             # does not follow them before the mode switch, so an obstacle closing in cuts the prestream short
             # (after MIN_PRESTREAM_S of stream): the switch hands the vehicle to the filter sooner.
             self._set_phase("prestream")
+            self.plan.dry = False
             self._streaming.set()
             t0 = self.clock.now()
             while self.clock.now() - t0 < app.prestream_s:
@@ -420,6 +438,7 @@ class VehicleRunner:
         self.adapter.reset(link.telemetry())
         # the reference clock starts at the first tracking tick's deadline (t_s = 0 there, on the tick grid)
         self._set_phase("track")
+        self.plan.dry = False
         self._streaming.set()
         await _wait_any(self._ref_started.wait(), self.stop.wait(), self._abort.wait(), self._takeover.wait())
         if self._ref_started.is_set():
@@ -534,6 +553,55 @@ class VehicleRunner:
         self._log_event({"event": "arm_clear", "t_mono_s": self.clock.now(),
                          "waited_s": round(self.clock.now() - start, 3)})
 
+    async def _wait_loop_keeps_rate(self) -> None:
+        """The arming loop check: arm only once the control loop keeps its rate with this vehicle's whole tick
+        running (the dry ticks since the ``tracks`` phase: every part of a tick but the send and the watchdogs).
+
+        Why: a tick that comes late leaves the vehicle on its previous input longer than the filter's margins were
+        sized for, and on a machine too slow or too busy for its vehicles every tick does (the verdict counts it
+        afterwards: ``max_late_tick_fraction``). PX4 refuses to arm above a CPU load (COM_CPU_MAX); what matters
+        here is the ticks themselves, so the check counts them as the verdict does: of the last
+        ``app.arm_loop_check_s`` of deadlines, at most ``max_late_tick_fraction`` may be late (started more than
+        LATE_TICK_PERIODS of a period after the deadline) or skipped. A loop still settling (imports, the other
+        vehicles starting) is waited for, at most ``app.arm_loop_wait_s`` (phase ``loop_wait``, events
+        ``loop_wait`` / ``loop_ok``); then the mission of this vehicle fails without arming."""
+        app = self.cfg.app
+        if app.arm_loop_check_s <= 0:
+            return
+        bound = self.v.metrics_params().max_late_tick_fraction
+        window = self._loop_window
+        start = self.clock.now()
+        waiting = False
+        late = math.nan
+        while not self.stop.is_set():
+            full = len(window) == window.maxlen
+            if full:
+                late = sum(window) / len(window)
+                if late <= bound:
+                    break
+                if not waiting:
+                    waiting = True
+                    self._set_phase("loop_wait")
+                    self.status.failsafe = f"loop_wait:{late:.0%} late"
+                    self._log_event({"event": "loop_wait", "t_mono_s": self.clock.now(), "late_fraction": late})
+            if self.clock.now() - start >= app.arm_loop_wait_s:
+                n = len(self.cfg.vehicles)
+                what = (f"{late:.0%} of its last {len(window)} deadlines were late (started more than half a period "
+                        f"after them) or skipped, more than max_late_tick_fraction = {bound:.0%}" if full else
+                        f"only {len(window)} of {window.maxlen} ticks ran")
+                self.loop_check = {"ok": False, "late_fraction": late, "waited_s": round(self.clock.now() - start, 3)}
+                raise MissionError(f"the control loop did not keep {self.cfg.run.control_rate_hz:g} Hz over "
+                                   f"{app.arm_loop_check_s:g} s (app.arm_loop_check_s) within {app.arm_loop_wait_s:g} s "
+                                   f"(app.arm_loop_wait_s): {what}; the machine is too slow or too busy for this "
+                                   f"mission's {n} vehicle{'s' if n != 1 else ''}: not arming")
+            await self._sleep(self.period_s)
+        waited = self.clock.now() - start
+        self.loop_check = {"ok": not self.stop.is_set(), "late_fraction": late, "waited_s": round(waited, 3)}
+        if waiting:
+            self.status.failsafe = ""
+            self._log_event({"event": "loop_ok", "t_mono_s": self.clock.now(), "waited_s": round(waited, 3),
+                             "late_fraction": late})
+
     async def _enter_offboard(self) -> None:
         if self.supervisor.taken:
             raise MissionError("the autopilot took control away: the app does not ask for OFFBOARD/GUIDED again")
@@ -629,7 +697,7 @@ class VehicleRunner:
     async def _control_loop(self) -> None:
         """From the first streamed setpoint on: one tick per deadline, then its observers."""
         origin = self.clock.now()  # every runner starts at the same instant: their phases stagger the ticks
-        await _wait_any(self._streaming.wait(), self._done.wait())
+        await _wait_any(self._ticking.wait(), self._streaming.wait(), self._done.wait())
         period = self.period_s
         k0 = max(0, math.ceil((self.clock.now() - origin - self.phase_s) / period - 1e-9))
         schedule = TickSchedule(self.clock, self.cfg.run.control_rate_hz, t0_s=origin + k0 * period,
@@ -643,9 +711,10 @@ class VehicleRunner:
     def _on_tick(self, tick: Tick) -> None:
         """One deadline of the control loop: the tick, then the runner's bookkeeping and the observers."""
         self.counters["skipped_deadlines"] += tick.skipped
-        if not self._streaming.is_set():
-            return
         plan = self.plan
+        dry = plan.dry and not self._streaming.is_set()
+        if not (dry or self._streaming.is_set()):
+            return
         if plan.phase == "track" and not self._ref_started.is_set():
             plan.t_ref0 = tick.deadline_s  # the reference starts on the tick grid
             self._ref_started.set()
@@ -674,11 +743,17 @@ class VehicleRunner:
             self._log_event({"event": "resumed", "t_mono_s": self.clock.now()})
         if plan.phase == "track" and not self.supervisor.taken and self._watchdog_due(fs):
             self._watch.set()
+        if dry:
+            window = self._loop_window
+            window.extend((1,) * min(tick.skipped, window.maxlen or 0))
+            window.append(1 if tick.jitter_s > LATE_TICK_PERIODS * self.period_s else 0)
         self.jitter.add(tick.jitter_s)
         self.compute.add(self.tick.compute_s)
         if math.isfinite(self.tick.latency_s):
             self.latency.add(self.tick.latency_s)
         for obs in self.observers:
+            if dry and obs is self._log_observer:
+                continue  # the flight log starts with the stream (the flight's clearance is over the flight)
             try:
                 obs(rec)
             except Exception:  # noqa: BLE001 - an observer never stops the control loop

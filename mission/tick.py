@@ -64,6 +64,9 @@ CLOSING_MPS = 0.05
 #: setpoint the app streams, not only the tracking ones: a vehicle waiting for its tracking start is protected.
 HOLD_PHASES = frozenset({"prestream", "offboard", "hover", "stop"})
 
+#: the watchdogs' verdict of a dry tick (TickPlan.dry): not evaluated, nothing goes out
+DRY_STATUS = FailsafeStatus("track", frozenset(), math.nan)
+
 TEXT_STATUS, TEXT_PHASE, TEXT_SP_KIND, TEXT_MODE, TEXT_FAILSAFE, TEXT_NEAREST = range(6)
 
 
@@ -101,6 +104,9 @@ class TickPlan:
     phase: str = "init"
     t_ref0: float = math.nan
     hold_ref: RefSample | None = None
+    #: before the setpoint stream (the arming loop check, mission.sequencer): the whole control path runs on
+    #: hold_ref and nothing is sent (no setpoint goes to a vehicle the app does not fly yet)
+    dry: bool = False
 
     @property
     def tracking(self) -> bool:
@@ -108,7 +114,7 @@ class TickPlan:
 
     @property
     def controlled(self) -> bool:
-        return self.tracking or (self.phase in HOLD_PHASES and self.hold_ref is not None)
+        return self.tracking or ((self.phase in HOLD_PHASES or self.dry) and self.hold_ref is not None)
 
 
 class TickRecord:
@@ -247,9 +253,13 @@ class VehicleTick:
             track_ages, untrusted = self._obstacle_columns(vals, texts, vo, x[0:2])
         else:
             track_ages, untrusted = {}, ()
-        self.fs = fs = self.monitor.update(now, heartbeat_age_s=hb_age, position_age_s=pos_age,
-                                           track_ages_s=track_ages, untrusted_tracks=untrusted,
-                                           qp_fallback=self._last_fallback and tracking)
+        dry = plan.dry
+        if dry:  # the watchdogs act on a stream the app has not started: they start with it
+            self.fs = fs = DRY_STATUS
+        else:
+            self.fs = fs = self.monitor.update(now, heartbeat_age_s=hb_age, position_age_s=pos_age,
+                                               track_ages_s=track_ages, untrusted_tracks=untrusted,
+                                               qp_fallback=self._last_fallback and tracking)
         texts[TEXT_FAILSAFE] = fs.label
         hands_off = False
         if self.supervisor is not None:
@@ -282,7 +292,9 @@ class VehicleTick:
             # obstacle closes in or a row is on; then the filtered input moves it (module doc: waiting phases).
             rests = not tracking and self._rover and not closing and not bool(res.active_obstacles.any())
             u0, u1 = res.u.tolist()
-            if fs.action == "track" and math.isfinite(u0) and math.isfinite(u1) and not rests:
+            if dry:
+                sp = self._brake(tel)  # computed like any setpoint, never sent
+            elif fs.action == "track" and math.isfinite(u0) and math.isfinite(u1) and not rests:
                 if self._was_braking:
                     self.adapter.reset(tel)  # resume from where the vehicle really is
                     self._was_braking = False
@@ -300,8 +312,8 @@ class VehicleTick:
         rec.tracking = tracking and res is not None
         rec.filtered = res is not None
         try:
-            if hands_off and not self.supervisor.params.resume_after_takeover:  # type: ignore[union-attr]
-                texts[TEXT_SP_KIND] = "none"  # hands off: nothing goes out
+            if dry or (hands_off and not self.supervisor.params.resume_after_takeover):  # type: ignore[union-attr]
+                texts[TEXT_SP_KIND] = "none"  # before the stream, or hands off: nothing goes out
             else:
                 self.link.send_setpoint(sp)
                 self.counters["setpoints"] += 1
@@ -323,6 +335,8 @@ class VehicleTick:
                 # mocap sample arrival -> the setpoint that used it left (both on the local monotonic clock)
                 self.latency_s = (now - vo.newest_recv_t_s) + compute
         self.counters["ticks"] += 1
+        if dry:
+            self.counters["dry_ticks"] += 1
         return rec
 
     def brake_now(self) -> None:

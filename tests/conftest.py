@@ -102,7 +102,7 @@ REALTIME_FILE_S = {
     "test_links_emulator.py": 11.0, "test_sitl_mocap.py": 8.0, "test_sitl_protocol.py": 5.0,
     "test_sitl_mocap_fleet.py": 4.0, "test_sitl_fuzz.py": 4.0, "test_links_streams.py": 6.0,
     "test_loop_timing.py": 5.0, "test_sitl_catchup.py": 4.0, "test_links_tick_read.py": 5.0,
-    "test_event_loop.py": 8.0,
+    "test_event_loop.py": 8.0, "test_arm_loop_check.py": 3.0,
 }
 REALTIME_DEFAULT_S = 10.0
 

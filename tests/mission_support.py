@@ -48,7 +48,10 @@ def mission(vehicles: list[dict[str, Any]], obstacles: list[dict[str, Any]] | No
         "version": 1, "name": "test",
         "run": {"duration_s": duration_s, "control_rate_hz": 50.0, "seed": 3, "log_dir": str(log_dir)},
         "safety": {"sensing_radius_m": 1.5, "max_obstacles": 8},
-        "app": {"live_view": False, "track_wait_s": 5.0, "land_timeout_s": 15.0, "hover_max_s": 3.0},
+        # the scenarios are timed on the emulator's clock from its start: no arming loop check, which delays arming
+        # by up to its window (tests/test_arm_loop_check.py; the closed-loop flights keep it on)
+        "app": {"live_view": False, "track_wait_s": 5.0, "land_timeout_s": 15.0, "hover_max_s": 3.0,
+                "arm_loop_check_s": 0.0},
         "vehicles": vehicles, "obstacles": obstacles or [],
     }
     for k, val in top.items():

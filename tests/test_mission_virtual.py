@@ -31,7 +31,9 @@ def mission(tmp_path: Path, vehicles: list[dict], obstacles: list[dict] | None =
             **top: Any) -> Any:
     doc: dict[str, Any] = {"version": 1, "run": {"duration_s": duration_s, "seed": 3, "log_dir": str(tmp_path)},
                            "safety": {"sensing_radius_m": 1.5, "max_obstacles": 8, "d_bar": 0.2},
-                           "app": {"live_view": False, "prestream_s": 0.3, "hover_max_s": 3.0},
+                           # scenarios timed from the start of the run: no arming loop check (it would delay
+                           # arming by up to its window; tests/test_arm_loop_check.py)
+                           "app": {"live_view": False, "prestream_s": 0.3, "hover_max_s": 3.0, "arm_loop_check_s": 0.0},
                            "vehicles": vehicles, "obstacles": obstacles or []}
     for k, v in top.items():
         doc[k] = {**doc.get(k, {}), **v}

@@ -47,7 +47,10 @@ def case(kind: str, tmp_path: Path, duration_s: float = 6.0) -> Any:
                 "log_dir": str(tmp_path)},
         "safety": {"sensing_radius_m": 1.5, "d_bar": 0.1 if kind != "diffdrive" else 0.03},
         "mocap": {"rate_hz": 120.0},
-        "app": {"live_view": False, "prestream_s": 0.0, "hover_max_s": 0.0, "fleet_obstacles": False},
+        # the scenario is timed from the start of the run: no arming loop check, which would delay arming by up
+        # to its window (tests/test_arm_loop_check.py)
+        "app": {"live_view": False, "prestream_s": 0.0, "hover_max_s": 0.0, "fleet_obstacles": False,
+                "arm_loop_check_s": 0.0},
         "vehicles": [{"name": "v", "kind": kind, "link": "sim", "backend": "perfect", "radius_m": 0.15,
                       "altitude_m": 1.0, "limits": LIMITS[kind], "reference": REFS[kind],
                       "controller": {"K": 1.0} if kind != "diffdrive" else {"K": 0.3, "c": [1.0, 1.0]}}],

@@ -1,0 +1,112 @@
+"""The arming loop check (mission.sequencer.VehicleRunner._wait_loop_keeps_rate): before arming, the vehicle's whole
+control tick runs on the app's schedule without sending anything, and the vehicle arms only once its last
+``app.arm_loop_check_s`` of deadlines kept the rate as the verdict counts it (at most ``max_late_tick_fraction``
+late by more than half a period, or skipped). A machine too slow or too busy for its vehicles is refused before
+anything arms, with the numbers and the settings in the error; a loop that settles arms after waiting.
+
+The first tests are on the perfect autopilot in virtual time, the loop starved by ``VirtualTimeLoop.stall``
+(deterministic); the last one starves a real-time loop by blocking it, as a CPU-hungry neighbour would."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from mission.app import MissionApp
+from mission.flightlog import read_flightlog
+from mission.timing import LoopClock
+from sim.perfect_autopilot import PerfectWorld
+from tests.test_mission_virtual import DD, fly, mission
+
+CHECK = {"arm_loop_check_s": 0.5, "arm_loop_wait_s": 2.0}
+
+
+def events_of(run_dir: Path) -> list[dict[str, Any]]:
+    path = run_dir / "events.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
+
+
+def starve(until_s: float, block_s: float = 0.025, every_s: float = 0.03):
+    """A `during` for fly(): the loop is blocked block_s out of every every_s (virtual time) until until_s."""
+
+    async def during(app: Any, world: PerfectWorld) -> None:
+        loop = asyncio.get_running_loop()
+        while loop.time() < until_s:
+            loop.stall(block_s)  # type: ignore[attr-defined]
+            await asyncio.sleep(every_s - block_s)
+
+    return during
+
+
+def test_a_loop_that_cannot_keep_its_rate_is_refused_before_anything_arms(tmp_path: Path) -> None:
+    cfg = mission(tmp_path, [DD], duration_s=2.0, app=CHECK)
+    result, world = fly(cfg, tmp_path / "run", starve(until_s=30.0))
+    r = result.vehicles[0]
+    assert not r.completed and r.verdict == "failed"
+    assert "did not keep 50 Hz" in r.error and "app.arm_loop_check_s" in r.error and "app.arm_loop_wait_s" in r.error
+    assert "max_late_tick_fraction = 5%" in r.error and "not arming" in r.error, r.error
+    link = world.links["dd"]
+    assert not link.armed and link.setpoints_sent == 0  # nothing armed, nothing streamed
+    assert r.stats["dry_ticks"] > 0 and r.stats["setpoints"] == 0
+    assert r.stats["arm_loop_check"]["ok"] is False and r.stats["arm_loop_check"]["late_fraction"] > 0.2
+    assert [e["event"] for e in events_of(r.run_dir)] == ["loop_wait"]
+
+
+def test_a_loop_that_settles_arms_after_waiting_and_its_dry_ticks_send_nothing(tmp_path: Path) -> None:
+    cfg = mission(tmp_path, [DD], duration_s=2.0, app=CHECK)
+    result, world = fly(cfg, tmp_path / "run", starve(until_s=0.8))
+    r = result.vehicles[0]
+    assert r.completed, (r.error, r.verdict_reasons)
+    ev = events_of(r.run_dir)
+    assert [e["event"] for e in ev] == ["loop_wait", "loop_ok"]
+    assert ev[1]["waited_s"] > 0.3 and ev[1]["late_fraction"] <= 0.05
+    assert r.stats["arm_loop_check"]["ok"] is True
+    # every dry tick ran the control path and sent nothing: the setpoints are the streamed ticks', and the flight
+    # log starts with the stream
+    dry, ticks, sent = r.stats["dry_ticks"], r.stats["ticks"], r.stats["setpoints"]
+    assert dry >= 25 and sent == world.links["dd"].setpoints_sent == ticks - dry
+    flight = read_flightlog(r.run_dir / "flight.csv")
+    assert flight.rows == ticks - dry and flight["phase"][0] == "prestream"
+
+
+def test_no_check_arms_at_once(tmp_path: Path) -> None:
+    cfg = mission(tmp_path, [DD], duration_s=1.0, app={"arm_loop_check_s": 0.0})
+    result, _ = fly(cfg, tmp_path / "run", starve(until_s=0.5, block_s=0.005))
+    r = result.vehicles[0]
+    assert r.stats["dry_ticks"] == 0 and r.stats["arm_loop_check"] == {}
+    assert "loop_wait" not in [e["event"] for e in events_of(r.run_dir)]
+
+
+@pytest.mark.realtime
+def test_a_starved_real_time_loop_is_refused_before_arming(tmp_path: Path) -> None:
+    """Real time: a neighbour in the app's event loop blocks it 25 ms out of every 30; the vehicle never arms."""
+    cfg = mission(tmp_path, [DD], duration_s=2.0, app={"arm_loop_check_s": 0.5, "arm_loop_wait_s": 1.5})
+
+    async def main() -> Any:
+        clock = LoopClock()
+        world = PerfectWorld(cfg, clock)
+        app = MissionApp(cfg, links=world.links, run_dir=tmp_path / "run", clock=clock, plots=False, feed=world)
+        world.attach(app.hub.on_sample)
+        done = asyncio.Event()
+
+        async def hog() -> None:
+            while not done.is_set():
+                time.sleep(0.025)  # the loop is blocked: nothing else runs
+                await asyncio.sleep(0.005)
+
+        side = asyncio.ensure_future(hog())
+        try:
+            return await app.run(), world
+        finally:
+            done.set()
+            await side
+
+    result, world = asyncio.run(main())
+    r = result.vehicles[0]
+    assert not r.completed and "not arming" in r.error, r.error
+    assert not world.links["dd"].armed and world.links["dd"].setpoints_sent == 0
