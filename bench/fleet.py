@@ -2,7 +2,8 @@
 skipped deadlines, sample -> setpoint latency.
 
     python -m bench.fleet [--vehicles 1,10,25,50] [--duration 20] [--backend emulator|perfect]
-                          [--per-emulator 25] [--load 0] [--fleet-obstacles] [--event-loop auto|uvloop|asyncio] [--json]
+                          [--per-emulator 25] [--load 0] [--fleet-obstacles] [--event-loop auto|uvloop|asyncio]
+                          [--arm-loop-check 0] [--json]
 
 Setup per N (as deployed: the autopilots and the mocap are other processes):
 
@@ -22,7 +23,8 @@ Setup per N (as deployed: the autopilots and the mocap are other processes):
 Measured (the app process only; every tick of every phase counts, none is dropped):
 
 * CPU per vehicle-tick all-in: this process's CPU time over ``app.run()`` (connect, takeoff, every tick,
-  landing, the end-of-run metrics; every thread: the loop, Zenoh's, the executor's) / the vehicle-ticks run;
+  landing, the end-of-run metrics; every thread: the loop, Zenoh's, the executor's) / the vehicle-ticks that
+  streamed a setpoint (the arming loop check's dry ticks before the stream are not counted, their CPU is);
   and steady: the same over the window in which every vehicle was tracking;
 * per thread: CPU seconds of each thread over the tracking window (/proc/self/task), by thread name;
 * tick jitter (tick start - deadline) p50/p99/max of every tick, beside the idle loop's;
@@ -116,8 +118,11 @@ def baseline_child(duration_s: float, out_path: str, event_loop: str = "auto") -
     return 0
 
 
-def fleet_mission(n: int, duration_s: float, log_dir: Path, backend: str, fleet_obstacles: bool) -> Any:
-    """N vehicles (the demo's three kinds in turn), each on its own circle on a GRID_M grid."""
+def fleet_mission(n: int, duration_s: float, log_dir: Path, backend: str, fleet_obstacles: bool,
+                  arm_loop_check_s: float = 0.0) -> Any:
+    """N vehicles (the demo's three kinds in turn), each on its own circle on a GRID_M grid. The app's arming loop
+    check is off unless ``arm_loop_check_s`` > 0: the bench measures a loop that does not keep its rate too (the app
+    would refuse to arm there: ``--arm-loop-check 1`` shows it)."""
     from mission.config import parse_config
     from mission.demo import embedded_config_path
 
@@ -137,7 +142,7 @@ def fleet_mission(n: int, duration_s: float, log_dir: Path, backend: str, fleet_
            "run": {**raw["run"], "duration_s": duration_s, "log_dir": str(log_dir)},
            "safety": raw["safety"], "mocap": raw["mocap"],
            "app": {"live_view": False, "track_wait_s": 20.0, "fleet_obstacles": fleet_obstacles,
-                   "connect_timeout_s": 30.0, "ready_timeout_s": 30.0},
+                   "connect_timeout_s": 30.0, "ready_timeout_s": 30.0, "arm_loop_check_s": arm_loop_check_s},
            "obstacles": raw["obstacles"], "vehicles": vehicles}
     return parse_config(doc, f"bench.fleet N={n}")
 
@@ -150,7 +155,12 @@ class Sampler:
         self.window: dict[str, Any] = {}
 
     def ticks(self) -> int:
-        return sum(r.counters["ticks"] for r in self.app.runners)
+        """The ticks that streamed a setpoint (or were meant to): the arming loop check's dry ticks are not counted,
+        their CPU is (the all-in figure is the higher for it)."""
+        return sum(r.counters["ticks"] - r.counters.get("dry_ticks", 0) for r in self.app.runners)
+
+    def dry_ticks(self) -> int:
+        return sum(r.counters.get("dry_ticks", 0) for r in self.app.runners)
 
     async def run(self) -> None:
         n = len(self.app.cfg.vehicles)
@@ -211,13 +221,14 @@ async def fly(cfg: Any, backend: str, per_emulator: int, work: Path) -> tuple[An
             result = await app.run()
         finally:
             await cancel_and_wait(watch)
-        allin = {"cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - t0, "ticks": sampler.ticks()}
+        allin = {"cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - t0, "ticks": sampler.ticks(),
+                 "dry_ticks": sampler.dry_ticks()}
         return result, allin, sampler.window, app
 
 
 def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
     work = Path(tempfile.mkdtemp(prefix=f"coneguard-fleet{n}-"))
-    cfg = fleet_mission(n, args.duration, work / "runs", args.backend, args.fleet_obstacles)
+    cfg = fleet_mission(n, args.duration, work / "runs", args.backend, args.fleet_obstacles, args.arm_loop_check)
     base_out = work / "baseline.json"
     base = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--baseline-child", str(base_out),
                              "--duration", str(args.duration + 120.0), "--event-loop", args.event_loop], cwd=str(REPO),
@@ -239,6 +250,7 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
     completed = sum(1 for v in result.vehicles if v.completed)
     out: dict[str, Any] = {
         "vehicles": n, "backend": args.backend, "completed": completed, "vehicle_ticks": allin["ticks"],
+        "dry_ticks": allin["dry_ticks"],
         "cpu_per_vehicle_tick_us": allin["cpu_s"] / allin["ticks"] * 1e6 if allin["ticks"] else math.nan,
         "app_cpu_s": allin["cpu_s"], "wall_s": allin["wall_s"],
         "jitter_p50_us": pct(jit, 50) * 1e6, "jitter_p99_us": pct(jit, 99) * 1e6,
@@ -289,6 +301,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="every vehicle is an obstacle row of every other (app.fleet_obstacles); default off")
     ap.add_argument("--event-loop", choices=eventloop.EVENT_LOOPS, default="auto",
                     help="the app's event loop (auto: uvloop where installed, else asyncio; mission.eventloop)")
+    ap.add_argument("--arm-loop-check", type=float, default=0.0, metavar="S",
+                    help="the app's arming loop check window (app.arm_loop_check_s; default 0 here: off)")
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON line at the end")
     ap.add_argument("--baseline-child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
