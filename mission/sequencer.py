@@ -204,6 +204,10 @@ def arming_horizon_s(kind: str, altitude_m: float, prestream_s: float) -> float:
     return h
 
 
+def _finite(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
 def _us(seconds: float) -> float | None:
     return round(seconds * 1e6, 1) if math.isfinite(seconds) else None
 
@@ -278,6 +282,10 @@ class VehicleRunner:
         # the last arm_loop_check_s of deadlines of the dry ticks: 1 late (more than half a period) or skipped, else 0
         self._loop_window: deque[int] = deque(maxlen=max(1, round(cfg.app.arm_loop_check_s * cfg.run.control_rate_hz)))
         self.loop_check: dict[str, Any] = {}  # how the arming loop check went (stats)
+        #: the vehicles of the mission whose control loop does not tick yet (MissionApp sets it: the check's window
+        #: opens once every vehicle ticks, so the first ones do not arm on a loop the others have yet to load)
+        self.fleet_not_ticking: Callable[[], list[str]] | None = None
+        self._fleet_ticking = False
         self._ref_started = asyncio.Event()
         self._takeover = asyncio.Event()  # the autopilot took control away (set by the control loop)
         self._resumed = asyncio.Event()   # ... and the operator handed it back (resume_after_takeover)
@@ -290,6 +298,11 @@ class VehicleRunner:
     @property
     def phase(self) -> str:
         return self.plan.phase
+
+    @property
+    def ticking(self) -> bool:
+        """Its control loop ticks (dry or streaming), or it will not any more (done)."""
+        return self._ticking.is_set() or self._streaming.is_set() or self._done.is_set()
 
     @property
     def fs(self) -> FailsafeStatus:
@@ -562,7 +575,10 @@ class VehicleRunner:
         afterwards: ``max_late_tick_fraction``). PX4 refuses to arm above a CPU load (COM_CPU_MAX); what matters
         here is the ticks themselves, so the check counts them as the verdict does: of the last
         ``app.arm_loop_check_s`` of deadlines, at most ``max_late_tick_fraction`` may be late (started more than
-        LATE_TICK_PERIODS of a period after the deadline) or skipped. A loop still settling (imports, the other
+        LATE_TICK_PERIODS of a period after the deadline) or skipped; in a mission of several vehicles the window
+        opens once every one of them ticks (``fleet_not_ticking``), so that none arms on a loop the others have yet
+        to load. A dry tick is the cheaper for its missing send, watchdogs and log row: the check is a lower
+        bound of the load, the verdict the measure. A loop still settling (imports, the other
         vehicles starting) is waited for, at most ``app.arm_loop_wait_s`` (phase ``loop_wait``, events
         ``loop_wait`` / ``loop_ok``); then the mission of this vehicle fails without arming."""
         app = self.cfg.app
@@ -586,17 +602,19 @@ class VehicleRunner:
                     self._log_event({"event": "loop_wait", "t_mono_s": self.clock.now(), "late_fraction": late})
             if self.clock.now() - start >= app.arm_loop_wait_s:
                 n = len(self.cfg.vehicles)
+                waiting_for = self.fleet_not_ticking() if self.fleet_not_ticking is not None else []
                 what = (f"{late:.0%} of its last {len(window)} deadlines were late (started more than half a period "
                         f"after them) or skipped, more than max_late_tick_fraction = {bound:.0%}" if full else
-                        f"only {len(window)} of {window.maxlen} ticks ran")
-                self.loop_check = {"ok": False, "late_fraction": late, "waited_s": round(self.clock.now() - start, 3)}
+                        f"only {len(window)} of {window.maxlen} ticks ran with every vehicle ticking"
+                        + (f" (not ticking yet: {', '.join(waiting_for[:5])})" if waiting_for else ""))
+                self.loop_check = {"ok": False, "late_fraction": _finite(late), "waited_s": round(self.clock.now() - start, 3)}
                 raise MissionError(f"the control loop did not keep {self.cfg.run.control_rate_hz:g} Hz over "
                                    f"{app.arm_loop_check_s:g} s (app.arm_loop_check_s) within {app.arm_loop_wait_s:g} s "
                                    f"(app.arm_loop_wait_s): {what}; the machine is too slow or too busy for this "
                                    f"mission's {n} vehicle{'s' if n != 1 else ''}: not arming")
             await self._sleep(self.period_s)
         waited = self.clock.now() - start
-        self.loop_check = {"ok": not self.stop.is_set(), "late_fraction": late, "waited_s": round(waited, 3)}
+        self.loop_check = {"ok": not self.stop.is_set(), "late_fraction": _finite(late), "waited_s": round(waited, 3)}
         if waiting:
             self.status.failsafe = ""
             self._log_event({"event": "loop_ok", "t_mono_s": self.clock.now(), "waited_s": round(waited, 3),
@@ -745,8 +763,11 @@ class VehicleRunner:
             self._watch.set()
         if dry:
             window = self._loop_window
-            window.extend((1,) * min(tick.skipped, window.maxlen or 0))
-            window.append(1 if tick.jitter_s > LATE_TICK_PERIODS * self.period_s else 0)
+            if not self._fleet_ticking:
+                self._fleet_ticking = self.fleet_not_ticking is None or not self.fleet_not_ticking()
+            if self._fleet_ticking:
+                window.extend((1,) * min(tick.skipped, window.maxlen or 0))
+                window.append(1 if tick.jitter_s > LATE_TICK_PERIODS * self.period_s else 0)
         self.jitter.add(tick.jitter_s)
         self.compute.add(self.tick.compute_s)
         if math.isfinite(self.tick.latency_s):
