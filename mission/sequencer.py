@@ -75,6 +75,8 @@ TAKEOFF_CLIMB_MPS = 0.5
 #: The shortest setpoint stream before OFFBOARD/GUIDED when an obstacle cuts the prestream short (PX4 takes the
 #: mode with a stream of > 2 Hz; this is 5 setpoints at 50 Hz).
 MIN_PRESTREAM_S = 0.1
+#: The arming wait and the arming loop check run again after the loop check waited, this many rounds at most.
+ARM_CHECK_ROUNDS = 10
 
 
 class MissionError(RuntimeError):
@@ -409,12 +411,19 @@ class VehicleRunner:
         await self._wait_tracks(app.track_wait_s)
         if self.stop.is_set():
             return
-        await self._wait_clear_to_arm()
-        if self.stop.is_set():
-            return
-        await self._wait_loop_keeps_rate()
-        if self.stop.is_set():
-            return
+        # both before arming, and both again after a wait for the loop (a body may have come on course meanwhile)
+        for _round in range(ARM_CHECK_ROUNDS):
+            await self._wait_clear_to_arm()
+            if self.stop.is_set():
+                return
+            waited_for_loop = await self._wait_loop_keeps_rate()
+            if self.stop.is_set():
+                return
+            if not waited_for_loop:
+                break
+        else:
+            raise MissionError(f"the arming checks kept waiting on each other ({ARM_CHECK_ROUNDS} rounds of a body on "
+                               "course to the vehicle and a loop late): not arming")
         self._set_phase("arm")
         await link.arm()
         if self.v.kind == "quadrotor":
@@ -566,7 +575,7 @@ class VehicleRunner:
         self._log_event({"event": "arm_clear", "t_mono_s": self.clock.now(),
                          "waited_s": round(self.clock.now() - start, 3)})
 
-    async def _wait_loop_keeps_rate(self) -> None:
+    async def _wait_loop_keeps_rate(self) -> bool:
         """The arming loop check: arm only once the control loop keeps its rate with this vehicle's whole tick
         running (the dry ticks since the ``tracks`` phase: every part of a tick but the send and the watchdogs).
 
@@ -580,10 +589,11 @@ class VehicleRunner:
         to load. A dry tick is the cheaper for its missing send, watchdogs and log row: the check is a lower
         bound of the load, the verdict the measure. A loop still settling (imports, the other
         vehicles starting) is waited for, at most ``app.arm_loop_wait_s`` (phase ``loop_wait``, events
-        ``loop_wait`` / ``loop_ok``); then the mission of this vehicle fails without arming."""
+        ``loop_wait`` / ``loop_ok``); then the mission of this vehicle fails without arming. Returns whether it
+        waited (the window filling counts): the arming wait is then checked again."""
         app = self.cfg.app
         if app.arm_loop_check_s <= 0:
-            return
+            return False
         bound = self.v.metrics_params().max_late_tick_fraction
         window = self._loop_window
         start = self.clock.now()
@@ -619,6 +629,7 @@ class VehicleRunner:
             self.status.failsafe = ""
             self._log_event({"event": "loop_ok", "t_mono_s": self.clock.now(), "waited_s": round(waited, 3),
                              "late_fraction": late})
+        return waited > 0.0
 
     async def _enter_offboard(self) -> None:
         if self.supervisor.taken:

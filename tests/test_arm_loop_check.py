@@ -163,3 +163,17 @@ def test_a_fleet_vehicle_that_never_ticks_fails_the_others_check_by_name(tmp_pat
     r = next(v for v in run_virtual(main()).vehicles if v.name == "dd")
     assert not r.completed and "not ticking yet: dd2" in r.error and "not arming" in r.error, r.error
     assert r.stats["arm_loop_check"] == {"ok": False, "late_fraction": None, "waited_s": r.stats["arm_loop_check"]["waited_s"]}
+
+
+def test_a_body_that_comes_on_course_during_the_loop_wait_is_waited_for_before_arming(tmp_path: Path) -> None:
+    """The loop is starved for the first 3.2 s; meanwhile a walker heads for the rover (closest approach at 6 s).
+    When the loop check passes the walker is on course: the arming wait runs again and the rover arms after it."""
+    walker = {"name": "walker", "radius_m": 0.2, "motion": "constant_velocity", "p0_enu_m": [2.5, 0.0],
+              "v_enu_mps": [1.0, 0.0]}
+    cfg = mission(tmp_path, [DD], [walker], duration_s=2.0, app={**CHECK, "arm_loop_wait_s": 5.0})
+    result, world = fly(cfg, tmp_path / "run", starve(until_s=3.2))
+    r = result.vehicles[0]
+    assert r.completed, (r.error, r.verdict_reasons)
+    ev = events_of(r.run_dir)
+    assert [e["event"] for e in ev][:4] == ["loop_wait", "loop_ok", "arm_wait", "arm_clear"], ev
+    assert ev[2]["t_mono_s"] >= ev[1]["t_mono_s"] and ev[3]["waited_s"] > 1.0, ev  # armed once the walker had passed
