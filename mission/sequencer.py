@@ -597,7 +597,7 @@ class VehicleRunner:
         bound = self.v.metrics_params().max_late_tick_fraction
         window = self._loop_window
         start = self.clock.now()
-        waiting = False
+        waiting = slept = False
         late = math.nan
         while not self.stop.is_set():
             full = len(window) == window.maxlen
@@ -623,13 +623,14 @@ class VehicleRunner:
                                    f"(app.arm_loop_wait_s): {what}; the machine is too slow or too busy for this "
                                    f"mission's {n} vehicle{'s' if n != 1 else ''}: not arming")
             await self._sleep(self.period_s)
+            slept = True
         waited = self.clock.now() - start
         self.loop_check = {"ok": not self.stop.is_set(), "late_fraction": _finite(late), "waited_s": round(waited, 3)}
         if waiting:
             self.status.failsafe = ""
             self._log_event({"event": "loop_ok", "t_mono_s": self.clock.now(), "waited_s": round(waited, 3),
                              "late_fraction": late})
-        return waited > 0.0
+        return slept
 
     async def _enter_offboard(self) -> None:
         if self.supervisor.taken:
