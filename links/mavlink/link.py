@@ -382,7 +382,13 @@ class MavlinkLink:
             tick reads (:meth:`tick_read`): ``tick_read_phases`` (times the socket left the selector),
             ``tick_read_lapses`` (times a lease ran out without a tick read and event reading came back).
         tick_reading: True while tick reads hold the socket (out of the loop's selector).
+        fused_rx: UDP datagrams take the fused hot loop (:meth:`_parse_datagram`); False: the reference parser
+            alone (:meth:`_parse_frames`), for tests that compare the two.
+        fused_tx: :meth:`send_payload` frames in one step (:meth:`_send_payload_fused`); False: the reference.
     """
+
+    fused_rx = True
+    fused_tx = True
 
     def __init__(
         self,
@@ -546,7 +552,36 @@ class MavlinkLink:
 
         The frame is byte for byte what ``cls(...).pack`` makes (MAVLink 2, trailing zeros trimmed, X.25 CRC with
         the message's CRC extra; tests/test_links_mavlink.py compares them). A signing link, or a MAVLink 1
-        codec, takes pymavlink's path (the signature is pymavlink's to compute)."""
+        codec, takes pymavlink's path (the signature is pymavlink's to compute). This is
+        :meth:`_send_payload_reference` and :meth:`_send_frame` in one call (``fused_tx``; the same bytes,
+        sequence numbers, destinations and counters): the CRC chained over header and body instead of over a
+        copy of the frame without its magic byte, the common destination (the target's address) inline."""
+        tr = self._transport
+        if not self.fused_tx or self._signing_cfg is not None or not _WIRE_V2 or _mcrf4xx is None:
+            self._send_payload_reference(cls, payload, target_sysid)
+            return
+        if self._closed or tr is None:
+            raise LinkClosed(f"link {self.url} is closed")
+        body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2 trims trailing zeros, keeping one byte
+        mav = self._mav
+        msgid = cls.id
+        seq = mav.seq
+        header = _V2_HEADER.pack(_MAGIC_V2, len(body), 0, 0, seq, mav.srcSystem, mav.srcComponent, msgid & 0xFFFF,
+                                 msgid >> 16)
+        extra = _CRC_EXTRA.get(msgid)
+        if extra is None:
+            extra = _CRC_EXTRA[msgid] = bytes((cls.crc_extra,))
+        frame = header + body + _CRC.pack(_mcrf4xx(extra, _mcrf4xx(body, _mcrf4xx(header[1:], 0xFFFF))))
+        mav.seq = (seq + 1) & 0xFF
+        addr = self._peers.get(target_sysid) if target_sysid else None
+        if addr is not None and tr.needs_peer:
+            tr.send(frame, addr)
+            self.counters["tx_messages"] += 1
+        else:
+            self._send_frame(frame, target_sysid)  # udpout, every peer, or none yet: the reference
+
+    def _send_payload_reference(self, cls: Any, payload: bytes, target_sysid: int | None = None) -> None:
+        """:meth:`send_payload` step by step (``fused_tx = False``)."""
         if self._signing_cfg is not None or not _WIRE_V2:
             t = cls.unpacker.unpack(payload)
             self.send(cls(*[t[o] for o in cls.orders]), target_sysid)
@@ -619,13 +654,87 @@ class MavlinkLink:
                 self.counters["bad_data"] += 1
                 self._rx_buf.clear()
             return
-        self._parse_frames(data, addr, t, final=True)
+        if self.fused_rx:
+            self._parse_datagram(data, addr, t)
+        else:
+            self._parse_frames(data, addr, t, final=True)
 
-    def _parse_frames(self, buf: bytes | bytearray, addr: Addr | None, t: float, *, final: bool) -> int:
-        """Handle every whole frame in ``buf``; returns the bytes consumed (the rest is an incomplete frame).
-        ``final``: nothing follows (a datagram): an incomplete tail is counted ``truncated``."""
-        n = len(buf)
+    def _parse_datagram(self, data: bytes | bytearray, addr: Addr, t: float) -> None:
+        """One UDP datagram, its leading hot frames taken here in one loop: :meth:`_parse_frames` and
+        :meth:`_hot_frame` fused (the same checks, counters, cache and handle calls per frame, without two Python
+        calls and their argument passing per frame). The first frame this loop does not take whole (any other
+        message, a signed or MAVLink 1 frame, a bad CRC, a foreign source, a frame someone waits for, a short
+        tail) and everything after it go to :meth:`_parse_frames` from that offset, which decides and counts
+        exactly as for a datagram parsed from its start (``fused_rx = False``: tests compare both)."""
+        hot_ids = self._hot_ids
+        if not hot_ids or _mcrf4xx is None or addr not in self._all_peers:  # (a peer is never forgotten)
+            self._parse_frames(data, addr, t, final=True)
+            return
+        if type(data) is not bytes:
+            data = bytes(data)
+        n = len(data)
         i = 0
+        counters = self.counters
+        cache = self._cache
+        vehicles = self._vehicles
+        locked = self._locked if self.source_lock else None
+        crc = _mcrf4xx
+        seen = -1  # the system whose peer state this datagram already wrote (same addr, same t: same values)
+        while n - i >= 12:
+            if data[i] != _MAGIC_V2 or data[i + 2]:  # not MAVLink 2, or signed / unknown incompat flags
+                break
+            plen = data[i + 1]
+            end = i + 10 + plen
+            if end + 2 > n:
+                break
+            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            if msgid not in hot_ids:
+                break
+            src_sys = data[i + 5]
+            if src_sys == 0 or (locked is not None and locked.get(src_sys) != addr):
+                break
+            _cls, name, unpacker, size, extra = _HOT[msgid]
+            if plen > size:
+                break
+            if self._handlers or self._typed_handlers or self._waiters or self._streams:
+                key = (src_sys, name)
+                if self._handlers or self._waiters.get(key) or self._streams.get(key) or self._typed_handlers.get(name):
+                    break
+            if crc(extra, crc(data[i + 1:end], 0xFFFF)) != data[end] | (data[end + 1] << 8):
+                break  # _parse_frames counts it and resynchronises
+            if plen == size:
+                fields = unpacker.unpack_from(data, i + 10)
+            else:  # MAVLink 2 trims trailing zero bytes
+                fields = unpacker.unpack(data[i + 10:end] + _PAD[size - plen])
+            counters["rx_messages"] += 1
+            if src_sys != seen:
+                self._peers[src_sys] = addr
+                self._all_peers[addr] = t
+                if locked is not None:
+                    self._locked_rx[src_sys] = t
+                seen = src_sys
+            src_comp = data[i + 6]
+            ckey = (src_sys, src_comp, name)
+            cache[ckey] = (data[i:end + 2], plen, t)  # a verified frame, decoded only if asked for (_cached)
+            i = end + 2
+            veh = vehicles.get(src_sys)
+            if veh is not None and src_comp == veh.compid:
+                try:
+                    on_fields = getattr(veh, "_on_fields", None)
+                    if on_fields is not None:
+                        on_fields(name, fields, t)
+                    else:
+                        veh._on_message(self._cached(ckey).msg, t)
+                except Exception:  # noqa: BLE001 - a handler bug must not stop reception
+                    counters["handler_error"] += 1
+        if i < n:
+            self._parse_frames(data, addr, t, final=True, start=i)
+
+    def _parse_frames(self, buf: bytes | bytearray, addr: Addr | None, t: float, *, final: bool, start: int = 0) -> int:
+        """Handle every whole frame in ``buf`` from ``start``; returns the bytes consumed (the rest is an incomplete
+        frame). ``final``: nothing follows (a datagram): an incomplete tail is counted ``truncated``."""
+        n = len(buf)
+        i = start
         garbage = False
         hot_ids = self._hot_ids
         while i < n:
@@ -982,7 +1091,7 @@ class MavlinkLink:
             return
         now = self._clock()
         if now - self._refreshed_s >= self.REFRESH_AFTER_S:
-            drain()
+            drain(probe_first=True)  # between ticks the socket is mostly empty
             self._refreshed_s = now
 
     def _awaited(self) -> bool:

@@ -19,6 +19,7 @@ import asyncio
 import ipaddress
 import os
 import platform
+import select
 import socket
 import struct
 import sys
@@ -186,7 +187,15 @@ class UdpTransport(Transport):
 
     ``send`` never blocks: a datagram the kernel cannot take now (a full send buffer) is dropped and counted
     (``tx_dropped``), as UDP may drop it on the wire (MAVLink senders repeat what matters: commands, setpoints).
+
+    ``probe_reads`` (Linux): a drain asks a private epoll set with a zero timeout whether another datagram
+    waits (about a quarter of the cost of the read that would fail with BlockingIOError: one epoll_wait, no
+    exception) and stops when none does. The answer is the kernel's readiness of the same socket, so a
+    drain reads exactly what it read without it (a zero-length datagram makes the socket readable as well;
+    epoll reports a pending socket error whatever it was asked, and the read then reports it as before). False: the reference (read until it fails).
     """
+
+    probe_reads = True
 
     def __init__(self, url: LinkUrl, on_data: OnData, clock: Callable[[], float] = time.monotonic) -> None:
         self.url = url
@@ -203,6 +212,7 @@ class UdpTransport(Transport):
         self._buf = bytearray(_RECV_SIZE)
         self._view = memoryview(self._buf)
         self._ancsize = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+        self._epoll: Any = None
         self.remote: Addr | None = (url.host, url.port) if url.scheme == "udpout" else None
 
     async def open(self) -> None:
@@ -223,6 +233,10 @@ class UdpTransport(Transport):
                 self.kernel_stamps = True
             except OSError:
                 self.kernel_stamps = False  # documented fallback: stamped at the read
+        if hasattr(select, "epoll"):
+            ep = select.epoll(1)
+            ep.register(sock.fileno(), select.EPOLLIN)
+            self._epoll = ep
         self._sock = sock
         name = sock.getsockname()
         self.local_addr = (name[0], name[1])
@@ -252,11 +266,15 @@ class UdpTransport(Transport):
     def _readable(self) -> None:
         self.drain(_READ_BATCH)
 
-    def drain(self, limit: int = 1024) -> int:
+    def drain(self, limit: int = 1024, *, probe_first: bool = False) -> int:
         """Read every datagram waiting in the socket (at most ``limit``) without blocking, each to ``on_data``
-        with its arrival time; returns how many were read."""
+        with its arrival time; returns how many were read. ``probe_first``: ask the probe before the first read
+        too (a drain that expects an empty socket, e.g. a refresh between ticks)."""
         sock = self._sock
         if sock is None or self._closed:
+            return 0
+        probe = self._epoll.poll if self._epoll is not None and self.probe_reads else None
+        if probe_first and probe is not None and not probe(0):
             return 0
         n = 0
         real0: float | None = None
@@ -287,6 +305,8 @@ class UdpTransport(Transport):
             self.on_data(bytes(view[:size]), (addr[0], addr[1]), t)
             if self._closed:
                 break
+            if probe is not None and not probe(0):
+                break  # nothing else waits: the read that would fail is skipped
         return n
 
     def send(self, data: bytes, addr: Addr | None = None) -> None:
@@ -309,6 +329,8 @@ class UdpTransport(Transport):
             return
         self.pause_events()
         self._closed = True
+        if self._epoll is not None:
+            self._epoll.close()
         if self._sock is not None:
             self._sock.close()
 

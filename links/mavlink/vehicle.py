@@ -90,6 +90,29 @@ _enu_to_ned_xyz = frames.enu_to_ned_xyz
 _ned_to_enu_xyz, _yaw_ned_to_enu, _yaw_rate_ned_to_enu = frames.ned_to_enu_xyz, frames.yaw_ned_to_enu, frames.yaw_rate_ned_to_enu
 
 
+def _telemetry_builder() -> Callable[[dict[str, Any]], Telemetry]:
+    """``Telemetry(**fields)`` at half the cost (once per tick with new telemetry): the frozen dataclass's
+    ``__init__`` sets each of its slots through ``object.__setattr__`` after parsing keywords; this sets the same
+    slots through their descriptors on an instance made by ``object.__new__``, generated once for the slot list
+    (as dataclasses generates ``__init__``). Used only while Telemetry is a slots dataclass without
+    ``__post_init__`` whose fields are exactly its slots (anything else: the constructor itself);
+    tests compare both."""
+    import dataclasses
+
+    names = tuple(Telemetry.__slots__)  # type: ignore[attr-defined]
+    if (getattr(Telemetry, "__post_init__", None) is not None
+            or tuple(f.name for f in dataclasses.fields(Telemetry)) != names):
+        return lambda f: Telemetry(**f)
+    env: dict[str, Any] = {"_new": object.__new__, "_cls": Telemetry}
+    env.update({f"_s{k}": getattr(Telemetry, n).__set__ for k, n in enumerate(names)})
+    body = "".join(f"    _s{k}(o, f[{n!r}])\n" for k, n in enumerate(names))
+    exec(f"def build(f):\n    o = _new(_cls)\n{body}    return o\n", env)  # noqa: S102 - generated from the slot names only
+    return env["build"]
+
+
+_build_telemetry = _telemetry_builder()
+
+
 def _finite(name: str, values: Sequence[float]) -> list[float]:
     out = [float(v) for v in values]
     for i, v in enumerate(out):
@@ -155,7 +178,7 @@ class Vehicle:
             self.link.refresh()  # between tick reads: what waits in the socket first
         tel = self._tel_obj
         if tel is None:
-            tel = self._tel_obj = Telemetry(**self._tel_fields)
+            tel = self._tel_obj = _build_telemetry(self._tel_fields)
         return tel
 
     def _on_fields(self, name: str, fields: tuple, t: float) -> None:
@@ -239,7 +262,7 @@ class Vehicle:
         self.link.tick_read()
         tel = self._tel_obj
         if tel is None:
-            tel = self._tel_obj = Telemetry(**self._tel_fields)
+            tel = self._tel_obj = _build_telemetry(self._tel_fields)
         return tel
 
     @property
