@@ -2,14 +2,20 @@
 ticking at 50 Hz, with telemetry read per datagram (event-driven) or at the tick (MavlinkLink.tick_read), on
 the stdlib loop and on uvloop; same minute, alternating.
 
-    python -m bench.tick_read [--vehicles 10] [--duration 5] [--rounds 2] [--burst]
+    python -m bench.tick_read [--vehicles 10] [--duration 5] [--rounds 2] [--burst] [--loops asyncio,uvloop]
+
+Each configuration runs twice per round, alternating: with the fused receive and send paths (``fused``:
+MavlinkLink.fused_rx / fused_tx, the drain's readiness probe, the Telemetry snapshot builder) and with their
+reference paths (``reference``); the last lines give the ratio fused / reference of the CPU per vehicle-tick,
+median over the rounds.
 
 A sender process (not measured) plays N autopilots: per vehicle a HEARTBEAT at 1 Hz and, at 50 Hz, one datagram
 with LOCAL_POSITION_NED + ATTITUDE, each vehicle on its own phase of the period, between the ticks (independent autopilots), or all
 vehicles at the same instant with ``--burst`` (one emulator process serving the fleet, as bench.fleet's). This
 process: one MavlinkLink (udpin) per vehicle and one 50 Hz deadline-scheduled task per vehicle, staggered over
 the period as the app's, that reads the telemetry (``telemetry()`` or ``tick_telemetry()``) and sends one
-setpoint back. Measured: this process's CPU time / vehicle-ticks, and loop iterations (each select/epoll
+setpoint back. Measured: this process's CPU time / vehicle-ticks, the main thread's CPU time inside the tick's read and send
+(``read+send``, time.thread_time around the two calls) / vehicle-ticks, and loop iterations (each select/epoll
 return, counted on the stdlib loop only) / vehicle-ticks; every datagram the sender sent must have been read.
 """
 
@@ -19,6 +25,7 @@ import argparse
 import asyncio
 import os
 import selectors
+import statistics
 import subprocess
 import sys
 import time
@@ -65,8 +72,21 @@ print(sent, flush=True)
 """
 
 
+def use_paths(fused: bool) -> None:
+    """The fused receive/send paths (the default) or their references, for the links opened next."""
+    from links.mavlink import link, transport, vehicle
+    from links.vehicle_link import Telemetry
+
+    link.MavlinkLink.fused_rx = link.MavlinkLink.fused_tx = fused
+    transport.UdpTransport.probe_reads = fused
+    if not hasattr(vehicle, "_fused_builder"):
+        vehicle._fused_builder = vehicle._build_telemetry  # type: ignore[attr-defined]
+    vehicle._build_telemetry = vehicle._fused_builder if fused else (lambda f: Telemetry(**f))  # type: ignore[attr-defined]
+
+
 async def measure(n: int, duration_s: float, tick_reads: bool, burst: bool) -> dict[str, float]:
     from links.mavlink import MavlinkLink, Vehicle
+    from links.vehicle_link import VelocitySetpoint
 
     links = [await MavlinkLink("udpin://127.0.0.1:0", heartbeat=None).open() for _ in range(n)]
     ports = ",".join(str(lk.local_addr[1]) for lk in links)
@@ -80,26 +100,31 @@ async def measure(n: int, duration_s: float, tick_reads: bool, burst: bool) -> d
                 raise RuntimeError("the sender's heartbeats did not arrive")
             await asyncio.sleep(0.01)
         ticks = 0
+        work = 0.0  # this thread's CPU time inside the tick's read and send (the paths under test)
         stop = False
+        thread_time = time.thread_time
 
         async def ticker(i: int, v: Vehicle) -> None:
-            nonlocal ticks
+            nonlocal ticks, work
             loop = asyncio.get_running_loop()
             t = loop.time() + i * PERIOD_S / n
             read = v.tick_telemetry if tick_reads else v.telemetry
+            sp = VelocitySetpoint(0.0, 0.0)
             while not stop:
                 await asyncio.sleep(max(0.0, t - loop.time()))
+                w0 = thread_time()
                 read()
-                v.velocity_setpoint_enu((0.0, 0.0))
+                v.send_setpoint(sp)
+                work += thread_time() - w0
                 ticks += 1
                 t += PERIOD_S
 
         tasks = [asyncio.ensure_future(ticker(i, v)) for i, v in enumerate(vs)]
         await asyncio.sleep(0.5)  # settle
         sel = Counter0.value
-        c0, t0, k0 = time.process_time(), time.monotonic(), ticks
+        c0, t0, k0, w0 = time.process_time(), time.monotonic(), ticks, work
         await asyncio.sleep(duration_s - 1.5)
-        c1, t1, k1 = time.process_time(), time.monotonic(), ticks
+        c1, t1, k1, w1 = time.process_time(), time.monotonic(), ticks, work
         iters = Counter0.value - sel
         stop = True
         await asyncio.gather(*tasks)
@@ -110,7 +135,7 @@ async def measure(n: int, duration_s: float, tick_reads: bool, burst: bool) -> d
         got = sum(lk.counters["rx_datagrams"] for lk in links)
         bad = sum(lk.counters[k] for lk in links for k in ("bad_crc", "bad_prefix", "truncated", "bad_data"))
         vt = k1 - k0
-        return {"cpu_us": (c1 - c0) / vt * 1e6, "iters": iters / vt if iters else float("nan"), "vt": vt,
+        return {"cpu_us": (c1 - c0) / vt * 1e6, "work_us": (w1 - w0) / vt * 1e6, "iters": iters / vt if iters else float("nan"), "vt": vt,
                 "wall_s": t1 - t0, "lost": sent - got, "bad": bad}
     finally:
         if sender.poll() is None:
@@ -142,17 +167,39 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=5.0, help="per measurement (s), default 5")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--burst", action="store_true", help="every vehicle's telemetry at the same instant")
+    ap.add_argument("--loops", default="asyncio,uvloop", help="event loops, comma-separated (default both)")
+    ap.add_argument("--modes", default="events,ticks", help="events (per datagram), ticks (tick reads), or both")
     args = ap.parse_args(argv)
     _count_selects()
+    loops = [x for x in args.loops.split(",") if x]
+    modes = [{"events": False, "ticks": True}[x] for x in args.modes.split(",") if x]
     print(f"bench.tick_read: N={args.vehicles}, {args.duration:g} s per run, "
           f"{'burst' if args.burst else 'independent phases'}, load average {os.getloadavg()[0]:.2f}", flush=True)
+    cpu: dict[tuple[str, bool, bool], list[float]] = {}
+    work: dict[tuple[str, bool, bool], list[float]] = {}
     for r in range(args.rounds):
-        for loop in ("asyncio", "uvloop"):
-            for tick_reads in (False, True):
-                res = eventloop.run(measure(args.vehicles, args.duration, tick_reads, args.burst), loop)
-                print(f"round {r + 1} {loop:7s} {'tick reads' if tick_reads else 'per datagram':12s} "
-                      f"CPU/vehicle-tick {res['cpu_us']:6.1f} us  loop iterations/vehicle-tick {res['iters']:5.2f}  "
-                      f"vehicle-ticks {res['vt']}  datagrams lost {res['lost']}  malformed {res['bad']}", flush=True)
+        for loop in loops:
+            for tick_reads in modes:
+                # alternate which goes first, so a drift in the machine's load is not always charged to one side
+                for fused in ((True, False) if r % 2 == 0 else (False, True)):
+                    use_paths(fused)
+                    res = eventloop.run(measure(args.vehicles, args.duration, tick_reads, args.burst), loop)
+                    cpu.setdefault((loop, tick_reads, fused), []).append(res["cpu_us"])
+                    work.setdefault((loop, tick_reads, fused), []).append(res["work_us"])
+                    print(f"round {r + 1} {loop:7s} {'tick reads' if tick_reads else 'per datagram':12s} "
+                          f"{'fused' if fused else 'reference':9s} CPU/vehicle-tick {res['cpu_us']:6.1f} us  "
+                          f"read+send {res['work_us']:5.1f} us  "
+                          f"loop iterations/vehicle-tick {res['iters']:5.2f}  vehicle-ticks {res['vt']}  "
+                          f"datagrams lost {res['lost']}  malformed {res['bad']}", flush=True)
+    use_paths(True)
+    for loop in loops:
+        for tick_reads in modes:
+            new, ref = (statistics.median(cpu[(loop, tick_reads, f)]) for f in (True, False))
+            wn, wr = (statistics.median(work[(loop, tick_reads, f)]) for f in (True, False))
+            print(f"{loop:7s} {'tick reads' if tick_reads else 'per datagram':12s} fused/reference, median of "
+                  f"{args.rounds}: CPU per vehicle-tick {new:6.1f} / {ref:6.1f} us = {new / ref:.3f}; "
+                  f"read+send {wn:5.1f} / {wr:5.1f} us = {wn / wr:.3f} (load average now {os.getloadavg()[0]:.2f})",
+                  flush=True)
     return 0
 
 

@@ -382,9 +382,9 @@ class MavlinkLink:
             tick reads (:meth:`tick_read`): ``tick_read_phases`` (times the socket left the selector),
             ``tick_read_lapses`` (times a lease ran out without a tick read and event reading came back).
         tick_reading: True while tick reads hold the socket (out of the loop's selector).
-        fused_rx: UDP datagrams take the fused hot loop (:meth:`_parse_datagram`); False: the reference parser
+        fused_rx: UDP datagrams take the fused hot loop (:meth:`_on_datagram`); False: the reference parser
             alone (:meth:`_parse_frames`), for tests that compare the two.
-        fused_tx: :meth:`send_payload` frames in one step (:meth:`_send_payload_fused`); False: the reference.
+        fused_tx: :meth:`send_payload` frames and sends in one call; False: the reference (:meth:`_send_payload_reference`).
     """
 
     fused_rx = True
@@ -464,7 +464,8 @@ class MavlinkLink:
     async def open(self) -> "MavlinkLink":
         if self._transport is not None:
             return self
-        self._transport = await open_transport(self.url, self._on_data, self._clock)
+        on_data = self._on_datagram if self.url.scheme in ("udpin", "udpout") else self._on_data
+        self._transport = await open_transport(self.url, on_data, self._clock)
         if self.heartbeat_spec is not None:
             self._tasks.append(asyncio.create_task(self._heartbeat_loop(), name=f"mavlink-heartbeat {self.url}"))
         return self
@@ -642,6 +643,9 @@ class MavlinkLink:
         (``foreign_source``); with signing, the signature is verified *before* its timestamp is recorded (a forged
         frame with a future timestamp cannot lock the genuine stream out); a message the link does not want
         (``wanted``) is skipped after those checks without decoding (``skipped``). pymavlink decodes the rest."""
+        if addr is not None and self.fused_rx:
+            self._on_datagram(data, addr, t_recv)
+            return
         if self._closed:
             return
         t = self._clock() if t_recv is None else t_recv
@@ -654,18 +658,23 @@ class MavlinkLink:
                 self.counters["bad_data"] += 1
                 self._rx_buf.clear()
             return
-        if self.fused_rx:
-            self._parse_datagram(data, addr, t)
-        else:
-            self._parse_frames(data, addr, t, final=True)
+        self._parse_frames(data, addr, t, final=True)
 
-    def _parse_datagram(self, data: bytes | bytearray, addr: Addr, t: float) -> None:
-        """One UDP datagram, its leading hot frames taken here in one loop: :meth:`_parse_frames` and
+    def _on_datagram(self, data: bytes | bytearray, addr: Addr, t_recv: float | None = None) -> None:
+        """:meth:`_on_data` of a UDP datagram (the UDP transport's callback; ``fused_rx`` False: the reference).
+        Its leading hot frames are taken here in one loop: :meth:`_parse_frames` and
         :meth:`_hot_frame` fused (the same checks, counters, cache and handle calls per frame, without two Python
         calls and their argument passing per frame). The first frame this loop does not take whole (any other
         message, a signed or MAVLink 1 frame, a bad CRC, a foreign source, a frame someone waits for, a short
         tail) and everything after it go to :meth:`_parse_frames` from that offset, which decides and counts
         exactly as for a datagram parsed from its start (``fused_rx = False``: tests compare both)."""
+        if not self.fused_rx or addr is None:
+            self._on_data(data, addr, t_recv)
+            return
+        if self._closed:
+            return
+        t = self._clock() if t_recv is None else t_recv
+        self.counters["rx_datagrams"] += 1
         hot_ids = self._hot_ids
         if not hot_ids or _mcrf4xx is None or addr not in self._all_peers:  # (a peer is never forgotten)
             self._parse_frames(data, addr, t, final=True)
@@ -679,9 +688,12 @@ class MavlinkLink:
         vehicles = self._vehicles
         locked = self._locked if self.source_lock else None
         crc = _mcrf4xx
-        seen = -1  # the system whose peer state this datagram already wrote (same addr, same t: same values)
+        magic = _MAGIC_V2
+        # the system whose source and peer state this datagram already checked and wrote (same addr, same t: the
+        # same values; nothing this loop calls changes a lock: locks move on the general path only)
+        seen = -1
         while n - i >= 12:
-            if data[i] != _MAGIC_V2 or data[i + 2]:  # not MAVLink 2, or signed / unknown incompat flags
+            if data[i] != magic or data[i + 2]:  # not MAVLink 2, or signed / unknown incompat flags
                 break
             plen = data[i + 1]
             end = i + 10 + plen
@@ -691,7 +703,7 @@ class MavlinkLink:
             if msgid not in hot_ids:
                 break
             src_sys = data[i + 5]
-            if src_sys == 0 or (locked is not None and locked.get(src_sys) != addr):
+            if src_sys != seen and (src_sys == 0 or (locked is not None and locked.get(src_sys) != addr)):
                 break
             _cls, name, unpacker, size, extra = _HOT[msgid]
             if plen > size:
