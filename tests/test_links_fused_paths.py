@@ -131,6 +131,24 @@ def test_fused_receive_equals_the_reference_datagram_by_datagram():
         mr, mn = await wr.wait(1.0), await wn.wait(1.0)
         assert mr.to_dict() == mn.to_dict() and mn.time_boot_ms == 20
         assert state(new) == state(ref)
+        assert not ref._waiters and not new._waiters  # a served wait leaves no empty list behind
+        # handlers: typed for another message (the app's STATUSTEXT feed), then for ATTITUDE, then for everything
+        seen: dict[int, list[str]] = {id(ref): [], id(new): []}
+        for names in (("STATUSTEXT",), ("ATTITUDE",), None):
+            removers = [lk.add_handler(lambda m, t, k=id(lk): seen[k].append(m.get_type()), names) for lk in (ref, new)]
+            await feed((ref, new), a, lpn(e1, 21) + att(e1, 21)
+                       + mav.MAVLink_statustext_message(6, b"hello").pack(e1))
+            assert state(new) == state(ref) and seen[id(new)] == seen[id(ref)]
+            for rm in removers:
+                rm()
+        assert seen[id(new)] == ["STATUSTEXT", "ATTITUDE", "LOCAL_POSITION_NED", "ATTITUDE", "STATUSTEXT"]
+        with ref.subscribe(1, "LOCAL_POSITION_NED") as sr, new.subscribe(1, "LOCAL_POSITION_NED") as sn:
+            await feed((ref, new), a, lpn(e1, 22) + att(e1, 22))
+            assert (await sr.next(1.0)).to_dict() == (await sn.next(1.0)).to_dict()
+            assert state(new) == state(ref)
+        assert not new._streams
+        await feed((ref, new), a, good)
+        assert state(new) == state(ref)
         c = new.counters
         assert c["bad_crc"] >= 2 and c["truncated"] >= 2 and c["foreign_source"] == 2 and c["skipped"] == 1
         assert new.attached(1).positions_received == ref.attached(1).positions_received > 10

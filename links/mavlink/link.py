@@ -298,6 +298,8 @@ class MessageStream:
         ss = self._link._streams.get(self.key)
         if ss and self in ss:
             ss.remove(self)
+            if not ss:
+                del self._link._streams[self.key]
 
     def __enter__(self) -> "MessageStream":
         return self
@@ -689,6 +691,7 @@ class MavlinkLink:
         locked = self._locked if self.source_lock else None
         crc = _mcrf4xx
         magic = _MAGIC_V2
+        typed = self._typed_handlers
         # the system whose source and peer state this datagram already checked and wrote (same addr, same t: the
         # same values; nothing this loop calls changes a lock: locks move on the general path only)
         seen = -1
@@ -708,9 +711,12 @@ class MavlinkLink:
             _cls, name, unpacker, size, extra = _HOT[msgid]
             if plen > size:
                 break
-            if self._handlers or self._typed_handlers or self._waiters or self._streams:
+            # someone else wants it (the app keeps typed handlers of other messages; waits come and go)
+            if self._handlers or (typed and typed.get(name)):
+                break
+            if self._waiters or self._streams:
                 key = (src_sys, name)
-                if self._handlers or self._waiters.get(key) or self._streams.get(key) or self._typed_handlers.get(name):
+                if self._waiters.get(key) or self._streams.get(key):
                     break
             if crc(extra, crc(data[i + 1:end], 0xFFFF)) != data[end] | (data[end + 1] << 8):
                 break  # _parse_frames counts it and resynchronises
@@ -1021,6 +1027,8 @@ class MavlinkLink:
                 if self._matches(w.predicate, m):
                     w.future.set_result(m)
                     ws.remove(w)
+            if not ws and self._waiters.get((src_sys, name)) is ws:
+                del self._waiters[(src_sys, name)]  # no empty lists: an empty dict is the hot loop's one test
         for st in self._streams.get((src_sys, name), ()):
             if self._matches(st.predicate, m):
                 st._push(m)
@@ -1184,6 +1192,8 @@ class MavlinkLink:
         ws = self._waiters.get(w.key)
         if ws and w in ws:
             ws.remove(w)
+            if not ws:
+                del self._waiters[w.key]
 
     async def wait_message(
         self,
