@@ -117,3 +117,23 @@ def body_flu_to_frd(v_flu: ArrayLike) -> Vec:
 def body_frd_to_flu(v_frd: ArrayLike) -> Vec:
     """Body vector FRD to FLU (same map as `body_flu_to_frd`)."""
     return body_flu_to_frd(v_frd)
+
+
+# ---- the 50 Hz telemetry path: several conversions in one call (the same operations as the functions above,
+# in the same order, so the same floats; tests compare them)
+_TWO_PI = 2.0 * math.pi
+_HALF_PI = math.pi / 2.0
+
+
+def ned_to_enu_position_velocity(x: float, y: float, z: float, vx: float, vy: float, vz: float
+                                 ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """:func:`ned_to_enu_xyz` of a position and of a velocity (LOCAL_POSITION_NED), in one call."""
+    return (float(y), float(x), -float(z)), (float(vy), float(vx), -float(vz))
+
+
+def yaw_and_rate_ned_to_enu(yaw_ned_rad: float, yaw_rate_ned_radps: float) -> tuple[float, float]:
+    """(:func:`yaw_ned_to_enu`, :func:`yaw_rate_ned_to_enu`) of an ATTITUDE's yaw and yaw rate, in one call."""
+    a = math.fmod(_HALF_PI - yaw_ned_rad + math.pi, _TWO_PI)
+    if a <= 0.0:
+        a += _TWO_PI
+    return a - math.pi, -yaw_rate_ned_radps

@@ -17,6 +17,7 @@ import random
 import socket
 import struct
 
+import pytest
 from pymavlink.dialects.v10 import ardupilotmega as mav1
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
@@ -283,3 +284,26 @@ def test_telemetry_builder_equals_the_constructor():
         built, ref = _build_telemetry(f), Telemetry(**f)
         assert type(built) is Telemetry
         assert all(getattr(built, k) is getattr(ref, k) for k in Telemetry.__slots__)
+
+
+def test_combined_frame_conversions_equal_the_single_ones():
+    from links import frames
+
+    rng = random.Random(11)
+    edge = [0.0, -0.0, math.pi, -math.pi, math.pi / 2, -math.pi / 2, 2 * math.pi, 1e-300, 1e9, math.inf, -math.inf,
+            math.nan]
+    values = edge + [rng.uniform(-10.0, 10.0) for _ in range(500)]
+    for k in range(len(values)):
+        yaw, rate = values[k], values[-1 - k]
+        try:
+            want = (frames.yaw_ned_to_enu(yaw), frames.yaw_rate_ned_to_enu(rate))
+        except ValueError:  # an infinite yaw: math.fmod's domain error, in both
+            with pytest.raises(ValueError):
+                frames.yaw_and_rate_ned_to_enu(yaw, rate)
+            continue
+        got = frames.yaw_and_rate_ned_to_enu(yaw, rate)
+        assert [struct.pack("<d", g) for g in got] == [struct.pack("<d", w) for w in want], (yaw, rate)
+        six = [values[(k + j) % len(values)] for j in range(6)]
+        p, v = frames.ned_to_enu_position_velocity(*six)
+        assert struct.pack("<6d", *p, *v) == struct.pack("<6d", *frames.ned_to_enu_xyz(*six[:3]),
+                                                         *frames.ned_to_enu_xyz(*six[3:]))

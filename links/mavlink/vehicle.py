@@ -87,7 +87,7 @@ _LANDED = {
 _SPT = mavlink2.MAVLink_set_position_target_local_ned_message
 _SPT_PACK = _SPT.unpacker.pack
 _enu_to_ned_xyz = frames.enu_to_ned_xyz
-_ned_to_enu_xyz, _yaw_ned_to_enu, _yaw_rate_ned_to_enu = frames.ned_to_enu_xyz, frames.yaw_ned_to_enu, frames.yaw_rate_ned_to_enu
+_ned_to_enu_pv, _yaw_and_rate_ned_to_enu = frames.ned_to_enu_position_velocity, frames.yaw_and_rate_ned_to_enu
 
 
 def _telemetry_builder() -> Callable[[dict[str, Any]], Telemetry]:
@@ -187,14 +187,13 @@ class Vehicle:
         f = self._tel_fields
         if name == "LOCAL_POSITION_NED":
             time_boot_ms, x, y, z, vx, vy, vz = fields
-            f["p_enu_m"] = _ned_to_enu_xyz(x, y, z)
-            f["v_enu_mps"] = _ned_to_enu_xyz(vx, vy, vz)
+            f["p_enu_m"], f["v_enu_mps"] = _ned_to_enu_pv(x, y, z, vx, vy, vz)
             f["t_position_mono_s"] = t
             f["time_boot_ms"] = time_boot_ms
             self.positions_received += 1
         elif name == "ATTITUDE":
-            f["yaw_enu_rad"] = _yaw_ned_to_enu(fields[3])
-            f["yaw_rate_enu_radps"] = _yaw_rate_ned_to_enu(fields[6])  # body z rate ~ world yaw rate (small tilts)
+            # body z rate ~ world yaw rate (small tilts)
+            f["yaw_enu_rad"], f["yaw_rate_enu_radps"] = _yaw_and_rate_ned_to_enu(fields[3], fields[6])
             f["t_attitude_mono_s"] = t
         else:
             return
