@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import random
 import socket
@@ -48,6 +49,14 @@ def att(enc, k: int, yawspeed: float = 0.1) -> bytes:
     return mav.MAVLink_attitude_message(k, 0.01, 0.02, 0.5 + 0.01 * k, 0.0, 0.0, yawspeed).pack(enc)
 
 
+def ext(enc, landed: int) -> bytes:
+    return mav.MAVLink_extended_sys_state_message(0, landed).pack(enc)
+
+
+def gpi(enc, alt_mm: int = 512_300, rel_mm: int = 12_300) -> bytes:
+    return mav.MAVLink_global_position_int_message(5, 473_977_000, 85_455_000, alt_mm, rel_mm, 1, -2, 0, 9000).pack(enc)
+
+
 def flip(frame: bytes, at: int) -> bytes:
     b = bytearray(frame)
     b[at] ^= 0x5A
@@ -63,7 +72,7 @@ def state(link: MavlinkLink) -> dict:
         cache[key] = rec.msg.to_dict() if rec is not None else None
     tel = {k: val for k, val in v._tel_fields.items() if k not in _TIMES}
     return {"counters": {k: n for k, n in link.counters.items() if n},
-            "cache": cache, "tel": tel, "positions": v.positions_received,
+            "cache": cache, "tel": tel, "positions": v.positions_received, "home": v.home_amsl_m,
             "peers": dict(link._peers), "locked": dict(link._locked), "all_peers": set(link._all_peers),
             "locked_rx": set(link._locked_rx), "has_times": {k: math.isfinite(v._tel_fields[k]) for k in _TIMES}}
 
@@ -122,6 +131,8 @@ def test_fused_receive_equals_the_reference_datagram_by_datagram():
             (a, oversize + att(e1, 16)),  # longer than the message
             (a, b""),
             (a, good + b"\xfd"),  # a lone magic byte at the end
+            (a, ext(e1, 3) + lpn(e1, 17) + att(e1, 17) + gpi(e1)),  # the slower state streams in the datagram
+            (a, ext(e1, 2) + flip(gpi(e1), 14)),
         ]
         for src, dgram in cases:
             assert await feed((ref, new), src, dgram) == [1, 1]
@@ -307,3 +318,30 @@ def test_combined_frame_conversions_equal_the_single_ones():
         p, v = frames.ned_to_enu_position_velocity(*six)
         assert struct.pack("<6d", *p, *v) == struct.pack("<6d", *frames.ned_to_enu_xyz(*six[:3]),
                                                          *frames.ned_to_enu_xyz(*six[3:]))
+
+
+def test_hot_fields_give_the_vehicle_what_its_message_handler_gives():
+    """Vehicle._on_fields (the hot path) against Vehicle._on_message (the general path: an untyped handler on the
+    link makes every frame take it), for every hot stream."""
+    async def main():
+        hot, general = await pair(wanted=VEHICLE_MESSAGES)
+        general.add_handler(lambda m, t: None)
+        a = udp()
+        e1 = mav.MAVLink(None, 1, 1)
+        await feed((hot, general), a, mav.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3).pack(e1))
+        for k, dgram in enumerate((lpn(e1, 1) + att(e1, 1), ext(e1, 2) + gpi(e1), lpn(e1, 2, vz=0.0), ext(e1, 1),
+                                   ext(e1, 200), gpi(e1, alt_mm=-7, rel_mm=5), att(e1, 3, yawspeed=-2.0))):
+            await feed((hot, general), a, dgram)
+            vh, vg = hot.attached(1), general.attached(1)
+            assert {k: x for k, x in vh._tel_fields.items() if k not in _TIMES} == \
+                {k: x for k, x in vg._tel_fields.items() if k not in _TIMES}
+            assert vh.home_amsl_m == vg.home_amsl_m and vh.positions_received == vg.positions_received
+            assert vh.telemetry() == dataclasses.replace(vg.telemetry(), **{t: getattr(vh.telemetry(), t) for t in _TIMES})
+            assert [math.isfinite(vh._tel_fields[t]) for t in _TIMES] == [math.isfinite(vg._tel_fields[t]) for t in _TIMES]
+        assert vh.telemetry().landed_state == LandedState.UNKNOWN and vh.home_amsl_m == -0.012
+        assert hot.counters["rx_messages"] == general.counters["rx_messages"] == 10
+        for lk in (hot, general):
+            await lk.close()
+        a.close()
+
+    run(main())

@@ -86,8 +86,10 @@ _FLAT = frozenset(c for c in mavlink2.mavlink_map.values()
                   and b"c" not in bytes(c.native_format))
 
 
-#: the streams a vehicle handle takes field by field (Vehicle._on_fields) when nothing else waits for them
-_HOT_IDS = frozenset((mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE))
+#: the streams a vehicle handle takes field by field (Vehicle._on_fields, which takes every one of them) when
+#: nothing else waits for them: the 50 Hz pair and the slower state streams that share their datagrams
+_HOT_IDS = frozenset((mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE,
+                      mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT))
 #: per hot id: class, name, payload struct, its size, the CRC_EXTRA byte (precomputed for _hot_frame)
 _HOT = {mid: (mavlink2.mavlink_map[mid], mavlink2.mavlink_map[mid].msgname, mavlink2.mavlink_map[mid].unpacker,
               mavlink2.mavlink_map[mid].unpacker.size, bytes((mavlink2.mavlink_map[mid].crc_extra,)))

@@ -84,6 +84,11 @@ _LANDED = {
 }
 
 
+#: wire positions of the fields _on_fields reads from the slower hot streams (as _on_message reads them by name)
+_EXT_LANDED = mavlink2.MAVLink_extended_sys_state_message.ordered_fieldnames.index("landed_state")
+_GPI_ALT = mavlink2.MAVLink_global_position_int_message.ordered_fieldnames.index("alt")
+_GPI_REL_ALT = mavlink2.MAVLink_global_position_int_message.ordered_fieldnames.index("relative_alt")
+
 _SPT = mavlink2.MAVLink_set_position_target_local_ned_message
 _SPT_PACK = _SPT.unpacker.pack
 _enu_to_ned_xyz = frames.enu_to_ned_xyz
@@ -183,7 +188,8 @@ class Vehicle:
 
     def _on_fields(self, name: str, fields: tuple, t: float) -> None:
         """A hot stream's payload fields in wire order (MavlinkLink's path without a pymavlink object): what
-        _position / _attitude do, in one call (this runs for every 50 Hz sample)."""
+        _on_message does with LOCAL_POSITION_NED, ATTITUDE, EXTENDED_SYS_STATE and GLOBAL_POSITION_INT, in one
+        call (this runs for every 50 Hz sample)."""
         f = self._tel_fields
         if name == "LOCAL_POSITION_NED":
             time_boot_ms, x, y, z, vx, vy, vz = fields
@@ -195,6 +201,12 @@ class Vehicle:
             # body z rate ~ world yaw rate (small tilts)
             f["yaw_enu_rad"], f["yaw_rate_enu_radps"] = _yaw_and_rate_ned_to_enu(fields[3], fields[6])
             f["t_attitude_mono_s"] = t
+        elif name == "EXTENDED_SYS_STATE":
+            f["landed_state"] = _LANDED.get(fields[_EXT_LANDED], LandedState.UNKNOWN)
+            f["t_landed_mono_s"] = t
+        elif name == "GLOBAL_POSITION_INT":
+            self.home_amsl_m = (fields[_GPI_ALT] - fields[_GPI_REL_ALT]) / 1000.0
+            return
         else:
             return
         self._tel_obj = None
