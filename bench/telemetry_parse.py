@@ -11,7 +11,11 @@ vehicle handle never reads), per datagram in µs of process CPU time:
 * ``link_wanted``: ``MavlinkLink(wanted=VEHICLE_MESSAGES)``: SYS_STATUS is skipped after the header peek;
 * ``link_signed``: signing on (HMAC verified before the timestamp is recorded), wanted filter on.
 * ``link_vehicle``: as the app runs it: ``wanted=VEHICLE_MESSAGES``, the source locked by a HEARTBEAT and a
-  vehicle handle attached (LOCAL_POSITION_NED / ATTITUDE take the one-call hot path into the handle).
+  vehicle handle attached (LOCAL_POSITION_NED / ATTITUDE take the fused hot loop into the handle);
+* ``vehicle_ref``: the same with ``fused_rx = False`` (the reference parser, _parse_frames + _hot_frame), and
+  ``fused/ref`` the ratio link_vehicle / vehicle_ref.
+
+Rows: each message alone in a datagram, and ``LPN+ATT``: both in one datagram (as the emulator and PX4 send them).
 
 ``--load K`` starts K CPU-bound processes beside it. --json: the last line is one JSON object.
 """
@@ -43,6 +47,8 @@ def frames(signed: bool) -> dict[str, bytes]:
         "LOCAL_POSITION_NED": lambda: mav.MAVLink_local_position_ned_message(1000, 1.0, 2.0, -1.5, 0.1, 0.2, 0.0).pack(enc),
         "ATTITUDE": lambda: mav.MAVLink_attitude_message(1000, 0.01, 0.02, 1.0, 0.0, 0.0, 0.1).pack(enc),
         "SYS_STATUS": lambda: mav.MAVLink_sys_status_message(0, 0, 0, 500, 12000, -1, 90, 0, 0, 0, 0, 0, 0).pack(enc),
+        "LPN+ATT": lambda: (mav.MAVLink_local_position_ned_message(1000, 1.0, 2.0, -1.5, 0.1, 0.2, 0.0).pack(enc)
+                            + mav.MAVLink_attitude_message(1000, 0.01, 0.02, 1.0, 0.0, 0.0, 0.1).pack(enc)),
     }  # type: ignore[return-value]
 
 
@@ -77,12 +83,22 @@ def main(argv: list[str] | None = None) -> int:
             sdata = [signed[name]() for _ in range(args.n)]
             link_s = MavlinkLink("udpin://127.0.0.1:0", wanted=VEHICLE_MESSAGES, signing=Signing(KEY.hex()))
             row["link_signed"] = cpu_per_call(lambda d: link_s._on_data(d, addr), sdata)
-            assert link_s.counters.get("bad_signature", 0) == 0 and link_all.counters["rx_messages"] == args.n
-            link_v = MavlinkLink("udpin://127.0.0.1:0", wanted=VEHICLE_MESSAGES, heartbeat=None)
-            Vehicle.on(link_v, 1)
-            link_v._on_data(mav.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3).pack(mav.MAVLink(None, 1, 1)), addr)
-            row["link_vehicle"] = cpu_per_call(lambda d: link_v._on_data(d, addr), data)
-            assert link_v.counters["bad_crc"] == 0
+            assert link_s.counters.get("bad_signature", 0) == 0 and link_all.counters["rx_messages"] == args.n * (2 if "+" in name else 1)
+            lv = {}
+            for fused in (True, False):
+                link_v = lv[fused] = MavlinkLink("udpin://127.0.0.1:0", wanted=VEHICLE_MESSAGES, heartbeat=None)
+                link_v.fused_rx = fused
+                Vehicle.on(link_v, 1)
+                link_v._on_data(mav.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3).pack(mav.MAVLink(None, 1, 1)), addr)
+            # alternate in slices, best of each side: the same minutes for both
+            fused_us, ref_us = [], []
+            for k in range(0, args.n, 2000):
+                part = data[k:k + 2000]
+                fused_us.append(cpu_per_call(lambda d: lv[True]._on_datagram(d, addr), part))
+                ref_us.append(cpu_per_call(lambda d: lv[False]._on_data(d, addr), part))
+            row["link_vehicle"], row["vehicle_ref"] = min(fused_us), min(ref_us)
+            row["fused_over_ref"] = row["link_vehicle"] / row["vehicle_ref"]
+            assert lv[True].counters == lv[False].counters and lv[True].counters["bad_crc"] == 0
             row["ratio_pymavlink_over_link_wanted"] = row["pymavlink"] / row["link_wanted"]
             out["messages"][name] = row
     finally:
@@ -91,10 +107,11 @@ def main(argv: list[str] | None = None) -> int:
             h.wait()
     print(f"CPU per received datagram, µs ({args.n} each, {args.load} busy process(es) beside)")
     print(f"{'message':20s} {'pymavlink':>10s} {'link_all':>10s} {'link_wanted':>12s} {'link_signed':>12s} "
-          f"{'link_vehicle':>13s} {'ratio':>6s}")
+          f"{'link_vehicle':>13s} {'vehicle_ref':>12s} {'fused/ref':>10s} {'ratio':>6s}")
     for name, r in out["messages"].items():
         print(f"{name:20s} {r['pymavlink']:10.1f} {r['link_all']:10.1f} {r['link_wanted']:12.1f} {r['link_signed']:12.1f} "
-              f"{r['link_vehicle']:13.1f} {r['ratio_pymavlink_over_link_wanted']:5.1f}x")
+              f"{r['link_vehicle']:13.1f} {r['vehicle_ref']:12.1f} {r['fused_over_ref']:10.2f} "
+              f"{r['ratio_pymavlink_over_link_wanted']:5.1f}x")
     if args.json:
         print(json.dumps(out))
     return 0

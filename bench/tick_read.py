@@ -77,6 +77,8 @@ def use_paths(fused: bool) -> None:
     from links.mavlink import link, transport, vehicle
     from links.vehicle_link import Telemetry
 
+    if not hasattr(link.MavlinkLink, "fused_rx"):
+        return  # a tree without them (this file run against another checkout): its only paths
     link.MavlinkLink.fused_rx = link.MavlinkLink.fused_tx = fused
     transport.UdpTransport.probe_reads = fused
     if not hasattr(vehicle, "_fused_builder"):
@@ -169,6 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--burst", action="store_true", help="every vehicle's telemetry at the same instant")
     ap.add_argument("--loops", default="asyncio,uvloop", help="event loops, comma-separated (default both)")
     ap.add_argument("--modes", default="events,ticks", help="events (per datagram), ticks (tick reads), or both")
+    ap.add_argument("--paths", default="both", choices=("both", "fused", "reference"),
+                    help="fused and reference paths alternating (default), or one of them")
     args = ap.parse_args(argv)
     _count_selects()
     loops = [x for x in args.loops.split(",") if x]
@@ -181,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
         for loop in loops:
             for tick_reads in modes:
                 # alternate which goes first, so a drift in the machine's load is not always charged to one side
-                for fused in ((True, False) if r % 2 == 0 else (False, True)):
+                sides = {"both": (True, False), "fused": (True,), "reference": (False,)}[args.paths]
+                for fused in (sides if r % 2 == 0 else sides[::-1]):
                     use_paths(fused)
                     res = eventloop.run(measure(args.vehicles, args.duration, tick_reads, args.burst), loop)
                     cpu.setdefault((loop, tick_reads, fused), []).append(res["cpu_us"])
@@ -194,6 +199,12 @@ def main(argv: list[str] | None = None) -> int:
     use_paths(True)
     for loop in loops:
         for tick_reads in modes:
+            if args.paths != "both":
+                c, w = (statistics.median(x[(loop, tick_reads, args.paths == "fused")]) for x in (cpu, work))
+                print(f"{loop:7s} {'tick reads' if tick_reads else 'per datagram':12s} {args.paths}, median of "
+                      f"{args.rounds}: CPU per vehicle-tick {c:6.1f} us; read+send {w:5.1f} us "
+                      f"(load average now {os.getloadavg()[0]:.2f})", flush=True)
+                continue
             new, ref = (statistics.median(cpu[(loop, tick_reads, f)]) for f in (True, False))
             wn, wr = (statistics.median(work[(loop, tick_reads, f)]) for f in (True, False))
             print(f"{loop:7s} {'tick reads' if tick_reads else 'per datagram':12s} fused/reference, median of "

@@ -680,12 +680,14 @@ class MavlinkLink:
         t = self._clock() if t_recv is None else t_recv
         self.counters["rx_datagrams"] += 1
         hot_ids = self._hot_ids
-        if not hot_ids or _mcrf4xx is None or addr not in self._all_peers:  # (a peer is never forgotten)
+        n = len(data)
+        # the first frame not hot (a heartbeat, a command's ACK...), or a peer not heard yet: the reference at once
+        if (n < 12 or data[0] != _MAGIC_V2 or data[2] or (data[7] | (data[8] << 8) | (data[9] << 16)) not in hot_ids
+                or _mcrf4xx is None or addr not in self._all_peers):  # (a peer is never forgotten)
             self._parse_frames(data, addr, t, final=True)
             return
         if type(data) is not bytes:
             data = bytes(data)
-        n = len(data)
         i = 0
         counters = self.counters
         cache = self._cache
