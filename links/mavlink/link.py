@@ -1109,7 +1109,7 @@ class MavlinkLink:
     def refresh(self) -> None:
         """While tick reads hold the socket: read what waits in it (a state query between ticks sees it all),
         unless it was read less than REFRESH_AFTER_S ago (the tick's own queries right after its read: each
-        read of an empty socket costs a system call and an exception)."""
+        look at an empty socket costs a system call). The drain asks the socket's readiness first."""
         drain = getattr(self._transport, "drain", None)
         if drain is None or self._closed:
             return

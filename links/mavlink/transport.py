@@ -192,7 +192,8 @@ class UdpTransport(Transport):
     waits (about a quarter of the cost of the read that would fail with BlockingIOError: one epoll_wait, no
     exception) and stops when none does. The answer is the kernel's readiness of the same socket, so a
     drain reads exactly what it read without it (a zero-length datagram makes the socket readable as well;
-    epoll reports a pending socket error whatever it was asked, and the read then reports it as before). False: the reference (read until it fails).
+    epoll reports a pending socket error whatever it was asked, and the read then reports it as before).
+    False: the reference (read until the read fails).
     """
 
     probe_reads = True
@@ -232,9 +233,13 @@ class UdpTransport(Transport):
             except OSError:
                 self.kernel_stamps = False  # documented fallback: stamped at the read
         if hasattr(select, "epoll"):
-            ep = select.epoll(1)
-            ep.register(sock.fileno(), select.EPOLLIN)
-            self._epoll = ep
+            try:
+                ep = select.epoll(1)
+            except OSError:
+                pass  # (no descriptor left): drains read until the read fails, as without the probe
+            else:
+                ep.register(sock.fileno(), select.EPOLLIN)
+                self._epoll = ep
         self._sock = sock
         name = sock.getsockname()
         self.local_addr = (name[0], name[1])
