@@ -1091,7 +1091,13 @@ class MavlinkLink:
         if last is None:
             self._tick_lease_s = self.TICK_LEASE_FIRST_S
         else:
-            self._tick_lease_s = min(self.TICK_LEASE_MAX_S, max(self.TICK_LEASE_MIN_S, self.TICK_LEASE_PERIODS * (now - last)))
+            # min(MAX, max(MIN, periods * interval)) as two comparisons (the same value, no builtin calls)
+            lease = self.TICK_LEASE_PERIODS * (now - last)
+            if not lease > self.TICK_LEASE_MIN_S:
+                lease = self.TICK_LEASE_MIN_S
+            if not lease < self.TICK_LEASE_MAX_S:
+                lease = self.TICK_LEASE_MAX_S
+            self._tick_lease_s = lease
         self._tick_lease_end_s = now + self._tick_lease_s
         if self.tick_reading:
             if self._waiters or self._streams:
