@@ -86,8 +86,10 @@ _FLAT = frozenset(c for c in mavlink2.mavlink_map.values()
                   and b"c" not in bytes(c.native_format))
 
 
-#: the streams a vehicle handle takes field by field (Vehicle._on_fields) when nothing else waits for them
-_HOT_IDS = frozenset((mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE))
+#: the streams a vehicle handle takes field by field (Vehicle._on_fields, which takes every one of them) when
+#: nothing else waits for them: the 50 Hz pair and the slower state streams that share their datagrams
+_HOT_IDS = frozenset((mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE,
+                      mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT))
 #: per hot id: class, name, payload struct, its size, the CRC_EXTRA byte (precomputed for _hot_frame)
 _HOT = {mid: (mavlink2.mavlink_map[mid], mavlink2.mavlink_map[mid].msgname, mavlink2.mavlink_map[mid].unpacker,
               mavlink2.mavlink_map[mid].unpacker.size, bytes((mavlink2.mavlink_map[mid].crc_extra,)))
@@ -298,6 +300,8 @@ class MessageStream:
         ss = self._link._streams.get(self.key)
         if ss and self in ss:
             ss.remove(self)
+            if not ss:
+                del self._link._streams[self.key]
 
     def __enter__(self) -> "MessageStream":
         return self
@@ -382,7 +386,13 @@ class MavlinkLink:
             tick reads (:meth:`tick_read`): ``tick_read_phases`` (times the socket left the selector),
             ``tick_read_lapses`` (times a lease ran out without a tick read and event reading came back).
         tick_reading: True while tick reads hold the socket (out of the loop's selector).
+        fused_rx: UDP datagrams take the fused hot loop (:meth:`_on_datagram`); False: the reference parser
+            alone (:meth:`_parse_frames`), for tests that compare the two.
+        fused_tx: :meth:`send_payload` frames and sends in one call; False: the reference (:meth:`_send_payload_reference`).
     """
+
+    fused_rx = True
+    fused_tx = True
 
     def __init__(
         self,
@@ -458,7 +468,8 @@ class MavlinkLink:
     async def open(self) -> "MavlinkLink":
         if self._transport is not None:
             return self
-        self._transport = await open_transport(self.url, self._on_data, self._clock)
+        on_data = self._on_datagram if self.url.scheme in ("udpin", "udpout") else self._on_data
+        self._transport = await open_transport(self.url, on_data, self._clock)
         if self.heartbeat_spec is not None:
             self._tasks.append(asyncio.create_task(self._heartbeat_loop(), name=f"mavlink-heartbeat {self.url}"))
         return self
@@ -546,7 +557,36 @@ class MavlinkLink:
 
         The frame is byte for byte what ``cls(...).pack`` makes (MAVLink 2, trailing zeros trimmed, X.25 CRC with
         the message's CRC extra; tests/test_links_mavlink.py compares them). A signing link, or a MAVLink 1
-        codec, takes pymavlink's path (the signature is pymavlink's to compute)."""
+        codec, takes pymavlink's path (the signature is pymavlink's to compute). This is
+        :meth:`_send_payload_reference` and :meth:`_send_frame` in one call (``fused_tx``; the same bytes,
+        sequence numbers, destinations and counters): the CRC chained over header and body instead of over a
+        copy of the frame without its magic byte, the common destination (the target's address) inline."""
+        tr = self._transport
+        if not self.fused_tx or self._signing_cfg is not None or not _WIRE_V2 or _mcrf4xx is None:
+            self._send_payload_reference(cls, payload, target_sysid)
+            return
+        if self._closed or tr is None:
+            raise LinkClosed(f"link {self.url} is closed")
+        body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2 trims trailing zeros, keeping one byte
+        mav = self._mav
+        msgid = cls.id
+        seq = mav.seq
+        header = _V2_HEADER.pack(_MAGIC_V2, len(body), 0, 0, seq, mav.srcSystem, mav.srcComponent, msgid & 0xFFFF,
+                                 msgid >> 16)
+        extra = _CRC_EXTRA.get(msgid)
+        if extra is None:
+            extra = _CRC_EXTRA[msgid] = bytes((cls.crc_extra,))
+        frame = header + body + _CRC.pack(_mcrf4xx(extra, _mcrf4xx(body, _mcrf4xx(header[1:], 0xFFFF))))
+        mav.seq = (seq + 1) & 0xFF
+        addr = self._peers.get(target_sysid) if target_sysid else None
+        if addr is not None and tr.needs_peer:
+            tr.send(frame, addr)
+            self.counters["tx_messages"] += 1
+        else:
+            self._send_frame(frame, target_sysid)  # udpout, every peer, or none yet: the reference
+
+    def _send_payload_reference(self, cls: Any, payload: bytes, target_sysid: int | None = None) -> None:
+        """:meth:`send_payload` step by step (``fused_tx = False``)."""
         if self._signing_cfg is not None or not _WIRE_V2:
             t = cls.unpacker.unpack(payload)
             self.send(cls(*[t[o] for o in cls.orders]), target_sysid)
@@ -607,6 +647,9 @@ class MavlinkLink:
         (``foreign_source``); with signing, the signature is verified *before* its timestamp is recorded (a forged
         frame with a future timestamp cannot lock the genuine stream out); a message the link does not want
         (``wanted``) is skipped after those checks without decoding (``skipped``). pymavlink decodes the rest."""
+        if addr is not None and self.fused_rx:
+            self._on_datagram(data, addr, t_recv)
+            return
         if self._closed:
             return
         t = self._clock() if t_recv is None else t_recv
@@ -621,11 +664,99 @@ class MavlinkLink:
             return
         self._parse_frames(data, addr, t, final=True)
 
-    def _parse_frames(self, buf: bytes | bytearray, addr: Addr | None, t: float, *, final: bool) -> int:
-        """Handle every whole frame in ``buf``; returns the bytes consumed (the rest is an incomplete frame).
-        ``final``: nothing follows (a datagram): an incomplete tail is counted ``truncated``."""
-        n = len(buf)
+    def _on_datagram(self, data: bytes | bytearray, addr: Addr, t_recv: float | None = None) -> None:
+        """:meth:`_on_data` of a UDP datagram (the UDP transport's callback; ``fused_rx`` False: the reference).
+        Its leading hot frames are taken here in one loop: :meth:`_parse_frames` and
+        :meth:`_hot_frame` fused (the same checks, counters, cache and handle calls per frame, without two Python
+        calls and their argument passing per frame). The first frame this loop does not take whole (any other
+        message, a signed or MAVLink 1 frame, a bad CRC, a foreign source, a frame someone waits for, a short
+        tail) and everything after it go to :meth:`_parse_frames` from that offset, which decides and counts
+        exactly as for a datagram parsed from its start (``fused_rx = False``: tests compare both)."""
+        if not self.fused_rx or addr is None:
+            self._on_data(data, addr, t_recv)
+            return
+        if self._closed:
+            return
+        t = self._clock() if t_recv is None else t_recv
+        self.counters["rx_datagrams"] += 1
+        hot_ids = self._hot_ids
+        n = len(data)
+        # the first frame not hot (a heartbeat, a command's ACK...), or a peer not heard yet: the reference at once
+        if (n < 12 or data[0] != _MAGIC_V2 or data[2] or (data[7] | (data[8] << 8) | (data[9] << 16)) not in hot_ids
+                or _mcrf4xx is None or addr not in self._all_peers):  # (a peer is never forgotten)
+            self._parse_frames(data, addr, t, final=True)
+            return
+        if type(data) is not bytes:
+            data = bytes(data)
         i = 0
+        counters = self.counters
+        cache = self._cache
+        vehicles = self._vehicles
+        locked = self._locked if self.source_lock else None
+        crc = _mcrf4xx
+        magic = _MAGIC_V2
+        typed = self._typed_handlers
+        # the system whose source and peer state this datagram already checked and wrote (same addr, same t: the
+        # same values; nothing this loop calls changes a lock: locks move on the general path only)
+        seen = -1
+        while n - i >= 12:
+            if data[i] != magic or data[i + 2]:  # not MAVLink 2, or signed / unknown incompat flags
+                break
+            plen = data[i + 1]
+            end = i + 10 + plen
+            if end + 2 > n:
+                break
+            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            if msgid not in hot_ids:
+                break
+            src_sys = data[i + 5]
+            if src_sys != seen and (src_sys == 0 or (locked is not None and locked.get(src_sys) != addr)):
+                break
+            _cls, name, unpacker, size, extra = _HOT[msgid]
+            if plen > size:
+                break
+            # someone else wants it (the app keeps typed handlers of other messages; waits come and go)
+            if self._handlers or (typed and typed.get(name)):
+                break
+            if self._waiters or self._streams:
+                key = (src_sys, name)
+                if self._waiters.get(key) or self._streams.get(key):
+                    break
+            if crc(extra, crc(data[i + 1:end], 0xFFFF)) != data[end] | (data[end + 1] << 8):
+                break  # _parse_frames counts it and resynchronises
+            if plen == size:
+                fields = unpacker.unpack_from(data, i + 10)
+            else:  # MAVLink 2 trims trailing zero bytes
+                fields = unpacker.unpack(data[i + 10:end] + _PAD[size - plen])
+            counters["rx_messages"] += 1
+            if src_sys != seen:
+                self._peers[src_sys] = addr
+                self._all_peers[addr] = t
+                if locked is not None:
+                    self._locked_rx[src_sys] = t
+                seen = src_sys
+            src_comp = data[i + 6]
+            ckey = (src_sys, src_comp, name)
+            cache[ckey] = (data[i:end + 2], plen, t)  # a verified frame, decoded only if asked for (_cached)
+            i = end + 2
+            veh = vehicles.get(src_sys)
+            if veh is not None and src_comp == veh.compid:
+                try:
+                    on_fields = getattr(veh, "_on_fields", None)
+                    if on_fields is not None:
+                        on_fields(name, fields, t)
+                    else:
+                        veh._on_message(self._cached(ckey).msg, t)
+                except Exception:  # noqa: BLE001 - a handler bug must not stop reception
+                    counters["handler_error"] += 1
+        if i < n:
+            self._parse_frames(data, addr, t, final=True, start=i)
+
+    def _parse_frames(self, buf: bytes | bytearray, addr: Addr | None, t: float, *, final: bool, start: int = 0) -> int:
+        """Handle every whole frame in ``buf`` from ``start``; returns the bytes consumed (the rest is an incomplete
+        frame). ``final``: nothing follows (a datagram): an incomplete tail is counted ``truncated``."""
+        n = len(buf)
+        i = start
         garbage = False
         hot_ids = self._hot_ids
         while i < n:
@@ -900,6 +1031,8 @@ class MavlinkLink:
                 if self._matches(w.predicate, m):
                     w.future.set_result(m)
                     ws.remove(w)
+            if not ws and self._waiters.get((src_sys, name)) is ws:
+                del self._waiters[(src_sys, name)]  # no empty lists: an empty dict is the hot loop's one test
         for st in self._streams.get((src_sys, name), ()):
             if self._matches(st.predicate, m):
                 st._push(m)
@@ -958,7 +1091,13 @@ class MavlinkLink:
         if last is None:
             self._tick_lease_s = self.TICK_LEASE_FIRST_S
         else:
-            self._tick_lease_s = min(self.TICK_LEASE_MAX_S, max(self.TICK_LEASE_MIN_S, self.TICK_LEASE_PERIODS * (now - last)))
+            # min(MAX, max(MIN, periods * interval)) as two comparisons (the same value, no builtin calls)
+            lease = self.TICK_LEASE_PERIODS * (now - last)
+            if not lease > self.TICK_LEASE_MIN_S:
+                lease = self.TICK_LEASE_MIN_S
+            if not lease < self.TICK_LEASE_MAX_S:
+                lease = self.TICK_LEASE_MAX_S
+            self._tick_lease_s = lease
         self._tick_lease_end_s = now + self._tick_lease_s
         if self.tick_reading:
             if self._waiters or self._streams:
@@ -976,13 +1115,13 @@ class MavlinkLink:
     def refresh(self) -> None:
         """While tick reads hold the socket: read what waits in it (a state query between ticks sees it all),
         unless it was read less than REFRESH_AFTER_S ago (the tick's own queries right after its read: each
-        read of an empty socket costs a system call and an exception)."""
+        look at an empty socket costs a system call). The drain asks the socket's readiness first."""
         drain = getattr(self._transport, "drain", None)
         if drain is None or self._closed:
             return
         now = self._clock()
         if now - self._refreshed_s >= self.REFRESH_AFTER_S:
-            drain()
+            drain(probe_first=True)  # between ticks the socket is mostly empty
             self._refreshed_s = now
 
     def _awaited(self) -> bool:
@@ -1063,6 +1202,8 @@ class MavlinkLink:
         ws = self._waiters.get(w.key)
         if ws and w in ws:
             ws.remove(w)
+            if not ws:
+                del self._waiters[w.key]
 
     async def wait_message(
         self,

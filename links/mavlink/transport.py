@@ -19,6 +19,7 @@ import asyncio
 import ipaddress
 import os
 import platform
+import select
 import socket
 import struct
 import sys
@@ -186,7 +187,16 @@ class UdpTransport(Transport):
 
     ``send`` never blocks: a datagram the kernel cannot take now (a full send buffer) is dropped and counted
     (``tx_dropped``), as UDP may drop it on the wire (MAVLink senders repeat what matters: commands, setpoints).
+
+    ``probe_reads`` (Linux): a drain asks a private epoll set with a zero timeout whether another datagram
+    waits (about a quarter of the cost of the read that would fail with BlockingIOError: one epoll_wait, no
+    exception) and stops when none does. The answer is the kernel's readiness of the same socket, so a
+    drain reads exactly what it read without it (a zero-length datagram makes the socket readable as well;
+    epoll reports a pending socket error whatever it was asked, and the read then reports it as before).
+    False: the reference (read until the read fails).
     """
+
+    probe_reads = True
 
     def __init__(self, url: LinkUrl, on_data: OnData, clock: Callable[[], float] = time.monotonic) -> None:
         self.url = url
@@ -200,9 +210,8 @@ class UdpTransport(Transport):
         self._loop: asyncio.AbstractEventLoop | None = None
         self._reading = False
         self._closed = False
-        self._buf = bytearray(_RECV_SIZE)
-        self._view = memoryview(self._buf)
         self._ancsize = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+        self._epoll: Any = None
         self.remote: Addr | None = (url.host, url.port) if url.scheme == "udpout" else None
 
     async def open(self) -> None:
@@ -223,6 +232,14 @@ class UdpTransport(Transport):
                 self.kernel_stamps = True
             except OSError:
                 self.kernel_stamps = False  # documented fallback: stamped at the read
+        if hasattr(select, "epoll"):
+            try:
+                ep = select.epoll(1)
+            except OSError:
+                pass  # (no descriptor left): drains read until the read fails, as without the probe
+            else:
+                ep.register(sock.fileno(), select.EPOLLIN)
+                self._epoll = ep
         self._sock = sock
         name = sock.getsockname()
         self.local_addr = (name[0], name[1])
@@ -252,19 +269,24 @@ class UdpTransport(Transport):
     def _readable(self) -> None:
         self.drain(_READ_BATCH)
 
-    def drain(self, limit: int = 1024) -> int:
+    def drain(self, limit: int = 1024, *, probe_first: bool = False) -> int:
         """Read every datagram waiting in the socket (at most ``limit``) without blocking, each to ``on_data``
-        with its arrival time; returns how many were read."""
+        with its arrival time; returns how many were read. ``probe_first``: ask the probe before the first read
+        too (a drain that expects an empty socket, e.g. a refresh between ticks)."""
         sock = self._sock
         if sock is None or self._closed:
+            return 0
+        probe = self._epoll.poll if self._epoll is not None and self.probe_reads else None
+        if probe_first and probe is not None and not probe(0):
             return 0
         n = 0
         real0: float | None = None
         offset = 0.0
-        view, buf, anc = self._view, self._buf, self._ancsize
+        anc = self._ancsize
         while n < limit:
             try:
-                size, ancdata, _flags, addr = sock.recvmsg_into((buf,), anc)
+                # recvmsg, not recvmsg_into a kept buffer and a copy: CPython shrinks its buffer in place, ~1.5 us less
+                data, ancdata, _flags, addr = sock.recvmsg(_RECV_SIZE, anc)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as exc:
@@ -275,18 +297,20 @@ class UdpTransport(Transport):
             n += 1
             t: float | None = None
             if ancdata:
-                level, kind, data = ancdata[0]
-                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
-                    sec, nsec = _TIMESPEC.unpack_from(data)
+                level, kind, cdata = ancdata[0]
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(cdata) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(cdata)
                     if real0 is None:
                         real0 = time.time()
                         offset = self.clock() - real0  # realtime -> clock, sampled once per drain
                     stamp = sec + nsec * 1e-9
                     if -_MAX_STAMP_AHEAD_S <= real0 - stamp <= _MAX_STAMP_AGE_S:
                         t = stamp + offset
-            self.on_data(bytes(view[:size]), (addr[0], addr[1]), t)
+            self.on_data(data, (addr[0], addr[1]), t)
             if self._closed:
                 break
+            if probe is not None and not probe(0):
+                break  # nothing else waits: the read that would fail is skipped
         return n
 
     def send(self, data: bytes, addr: Addr | None = None) -> None:
@@ -309,6 +333,8 @@ class UdpTransport(Transport):
             return
         self.pause_events()
         self._closed = True
+        if self._epoll is not None:
+            self._epoll.close()
         if self._sock is not None:
             self._sock.close()
 

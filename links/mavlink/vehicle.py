@@ -84,10 +84,38 @@ _LANDED = {
 }
 
 
+#: wire positions of the fields _on_fields reads from the slower hot streams (as _on_message reads them by name)
+_EXT_LANDED = mavlink2.MAVLink_extended_sys_state_message.ordered_fieldnames.index("landed_state")
+_GPI_ALT = mavlink2.MAVLink_global_position_int_message.ordered_fieldnames.index("alt")
+_GPI_REL_ALT = mavlink2.MAVLink_global_position_int_message.ordered_fieldnames.index("relative_alt")
+
 _SPT = mavlink2.MAVLink_set_position_target_local_ned_message
 _SPT_PACK = _SPT.unpacker.pack
 _enu_to_ned_xyz = frames.enu_to_ned_xyz
-_ned_to_enu_xyz, _yaw_ned_to_enu, _yaw_rate_ned_to_enu = frames.ned_to_enu_xyz, frames.yaw_ned_to_enu, frames.yaw_rate_ned_to_enu
+_ned_to_enu_pv, _yaw_and_rate_ned_to_enu = frames.ned_to_enu_position_velocity, frames.yaw_and_rate_ned_to_enu
+
+
+def _telemetry_builder() -> Callable[[dict[str, Any]], Telemetry]:
+    """``Telemetry(**fields)`` at half the cost (once per tick with new telemetry): the frozen dataclass's
+    ``__init__`` sets each of its slots through ``object.__setattr__`` after parsing keywords; this sets the same
+    slots through their descriptors on an instance made by ``object.__new__``, generated once for the slot list
+    (as dataclasses generates ``__init__``). Used only while Telemetry is a slots dataclass without
+    ``__post_init__`` whose fields are exactly its slots (anything else: the constructor itself);
+    tests compare both."""
+    import dataclasses
+
+    names = tuple(Telemetry.__slots__)  # type: ignore[attr-defined]
+    if (getattr(Telemetry, "__post_init__", None) is not None
+            or tuple(f.name for f in dataclasses.fields(Telemetry)) != names):
+        return lambda f: Telemetry(**f)
+    env: dict[str, Any] = {"_new": object.__new__, "_cls": Telemetry}
+    env.update({f"_s{k}": getattr(Telemetry, n).__set__ for k, n in enumerate(names)})
+    body = "".join(f"    _s{k}(o, f[{n!r}])\n" for k, n in enumerate(names))
+    exec(f"def build(f):\n    o = _new(_cls)\n{body}    return o\n", env)  # noqa: S102 - generated from the slot names only
+    return env["build"]
+
+
+_build_telemetry = _telemetry_builder()
 
 
 def _finite(name: str, values: Sequence[float]) -> list[float]:
@@ -155,24 +183,30 @@ class Vehicle:
             self.link.refresh()  # between tick reads: what waits in the socket first
         tel = self._tel_obj
         if tel is None:
-            tel = self._tel_obj = Telemetry(**self._tel_fields)
+            tel = self._tel_obj = _build_telemetry(self._tel_fields)
         return tel
 
     def _on_fields(self, name: str, fields: tuple, t: float) -> None:
         """A hot stream's payload fields in wire order (MavlinkLink's path without a pymavlink object): what
-        _position / _attitude do, in one call (this runs for every 50 Hz sample)."""
+        _on_message does with LOCAL_POSITION_NED, ATTITUDE, EXTENDED_SYS_STATE and GLOBAL_POSITION_INT, in one
+        call (this runs for every 50 Hz sample)."""
         f = self._tel_fields
         if name == "LOCAL_POSITION_NED":
             time_boot_ms, x, y, z, vx, vy, vz = fields
-            f["p_enu_m"] = _ned_to_enu_xyz(x, y, z)
-            f["v_enu_mps"] = _ned_to_enu_xyz(vx, vy, vz)
+            f["p_enu_m"], f["v_enu_mps"] = _ned_to_enu_pv(x, y, z, vx, vy, vz)
             f["t_position_mono_s"] = t
             f["time_boot_ms"] = time_boot_ms
             self.positions_received += 1
         elif name == "ATTITUDE":
-            f["yaw_enu_rad"] = _yaw_ned_to_enu(fields[3])
-            f["yaw_rate_enu_radps"] = _yaw_rate_ned_to_enu(fields[6])  # body z rate ~ world yaw rate (small tilts)
+            # body z rate ~ world yaw rate (small tilts)
+            f["yaw_enu_rad"], f["yaw_rate_enu_radps"] = _yaw_and_rate_ned_to_enu(fields[3], fields[6])
             f["t_attitude_mono_s"] = t
+        elif name == "EXTENDED_SYS_STATE":
+            f["landed_state"] = _LANDED.get(fields[_EXT_LANDED], LandedState.UNKNOWN)
+            f["t_landed_mono_s"] = t
+        elif name == "GLOBAL_POSITION_INT":
+            self.home_amsl_m = (fields[_GPI_ALT] - fields[_GPI_REL_ALT]) / 1000.0
+            return
         else:
             return
         self._tel_obj = None
@@ -239,7 +273,7 @@ class Vehicle:
         self.link.tick_read()
         tel = self._tel_obj
         if tel is None:
-            tel = self._tel_obj = Telemetry(**self._tel_fields)
+            tel = self._tel_obj = _build_telemetry(self._tel_fields)
         return tel
 
     @property
