@@ -57,7 +57,9 @@ def test_tick_reads_lose_nothing_and_keep_arrival_stamps():
                 assert not link.tick_reading and link._transport.reading_events  # event-driven until a tick
                 assert link._transport.kernel_stamps  # Linux: SO_TIMESTAMPNS
                 ticks = await tick_for(v, 1.0)
-                assert link.counters["tick_read_phases"] == 1 and link.counters["tick_read_lapses"] == 0
+                # one phase; and one more per lease that ran out (a loop stalled past it on a loaded machine goes back
+                # to event reading, the next tick takes the socket again)
+                assert link.counters["tick_read_phases"] == 1 + link.counters["tick_read_lapses"]
                 # every datagram the emulator sent has been read (the emulator runs on this loop: its sendto
                 # returned with the datagram queued in our socket), none dropped or malformed
                 v.tick_telemetry()
