@@ -778,10 +778,11 @@ class AppConfig:
                                     doc="before arming, the control tick runs in full (nothing sent) and the vehicle "
                                         "arms only once its last arm_loop_check_s of ticks kept the rate: at most "
                                         "max_late_tick_fraction of them late (more than half a period) or skipped, "
-                                        "as the verdict counts them (0: no check)")
+                                        "as the verdict counts them; the same on the setpoint stream before the "
+                                        "switch to OFFBOARD/GUIDED (0: no check)")
     arm_loop_wait_s: float = param(10.0, unit="s", range="(0, 600]",
-                                   doc="... at most this long; a loop that never keeps its rate fails the mission "
-                                       "without arming (the machine is too slow or too busy for its vehicles)")
+                                   doc="... at most this long each; a loop that never keeps its rate fails the "
+                                       "mission without arming, or without the switch (the vehicle lands or stops)")
     stop_speed_mps: float = param(0.05, unit="m/s", range="(0, 10]", doc="rovers count as stopped below this speed")
     hover_max_s: float = param(10.0, unit="s", range="[0, 600]",
                                doc="quadrotor: before LAND, hold the point under the safety filter at most this long "

@@ -5,7 +5,7 @@ Per vehicle (:class:`VehicleRunner`), four tasks in one TaskGroup:
 * ``sequence``: connect -> health (a streaming position) -> obstacle tracks present -> no tracked body on
   course to the vehicle (``arm_wait``) -> the control loop keeps its rate (``loop_wait``, the arming loop check:
   :meth:`VehicleRunner._wait_loop_keeps_rate`) -> arm -> (quadrotor: takeoff) -> stream setpoints (holding the
-  point under the filter) -> OFFBOARD/GUIDED -> track for ``run.duration_s`` ->
+  point under the filter; with the loop check on, until the streamed ticks kept the rate too) -> OFFBOARD/GUIDED -> track for ``run.duration_s`` ->
   (quadrotor: hover until no obstacle closes in) -> land (quadrotor) / stop (rovers) -> disarm; a failure
   in any phase lands / stops the vehicle.
 * ``control``: the fixed-rate tick (mission.tick) on a monotonic deadline schedule (``run.control_rate_hz``);
@@ -442,14 +442,21 @@ class VehicleRunner:
             # PX4 refuses OFFBOARD without a live setpoint stream: filtered hold setpoints first. The autopilot
             # does not follow them before the mode switch, so an obstacle closing in cuts the prestream short
             # (after MIN_PRESTREAM_S of stream): the switch hands the vehicle to the filter sooner.
+            # With the arming loop check on, the stream also lasts until its own last arm_loop_check_s of deadlines
+            # kept the rate (the load of flight: every vehicle streaming, the autopilots flying; the check before
+            # arming saw dry ticks only): at most arm_loop_wait_s more, then no switch (_stream_keeps_rate).
             self._set_phase("prestream")
             self.plan.dry = False
+            self._loop_window.clear()  # from here on it counts the streamed ticks
             self._streaming.set()
             t0 = self.clock.now()
-            while self.clock.now() - t0 < app.prestream_s:
-                if self.tick.last_on_s >= t0 and self.clock.now() - t0 >= min(MIN_PRESTREAM_S, app.prestream_s):
+            while True:
+                streamed = self.clock.now() - t0
+                if self.tick.last_on_s >= t0 and streamed >= min(MIN_PRESTREAM_S, app.prestream_s):
                     self._log_event({"event": "prestream_cut", "t_mono_s": self.clock.now(),
-                                     "streamed_s": round(self.clock.now() - t0, 3)})
+                                     "streamed_s": round(streamed, 3)})
+                    break
+                if streamed >= app.prestream_s and self._stream_keeps_rate(streamed - app.prestream_s):
                     break
                 await self._sleep(self.period_s)
             self._set_phase("offboard")
@@ -587,7 +594,8 @@ class VehicleRunner:
         LATE_TICK_PERIODS of a period after the deadline) or skipped; in a mission of several vehicles the window
         opens once every one of them ticks (``fleet_not_ticking``), so that none arms on a loop the others have yet
         to load. A dry tick is the cheaper for its missing send, watchdogs and log row: the check is a lower
-        bound of the load, the verdict the measure. A loop still settling (imports, the other
+        bound of the load, which is why the stream before the mode switch is checked again
+        (:meth:`_stream_keeps_rate`). A loop still settling (imports, the other
         vehicles starting) is waited for, at most ``app.arm_loop_wait_s`` (phase ``loop_wait``, events
         ``loop_wait`` / ``loop_ok``); then the mission of this vehicle fails without arming. Returns whether it
         waited (the window filling counts): the arming wait is then checked again."""
@@ -631,6 +639,32 @@ class VehicleRunner:
             self._log_event({"event": "loop_ok", "t_mono_s": self.clock.now(), "waited_s": round(waited, 3),
                              "late_fraction": late})
         return slept
+
+    def _stream_keeps_rate(self, waited_s: float) -> bool:
+        """The arming loop check again before the switch to OFFBOARD/GUIDED, on the streamed ticks: True once the
+        window is full and at most max_late_tick_fraction of it late or skipped (or the check is off); raises after
+        ``app.arm_loop_wait_s`` of waiting (the app does not take control: the vehicle lands or stops, disarms).
+        An obstacle closing in cuts the prestream short before this is asked: the filter then needs the vehicle."""
+        app = self.cfg.app
+        if app.arm_loop_check_s <= 0:
+            return True
+        window = self._loop_window
+        bound = self.v.metrics_params().max_late_tick_fraction
+        full = len(window) == window.maxlen
+        late = sum(window) / len(window) if full else math.nan
+        if full and late <= bound:
+            self.loop_check["stream_late_fraction"] = late
+            return True
+        if waited_s >= app.arm_loop_wait_s:
+            self.loop_check.update(ok=False, stream_late_fraction=_finite(late))
+            raise MissionError(f"the control loop did not keep {self.cfg.run.control_rate_hz:g} Hz over "
+                               f"{app.arm_loop_check_s:g} s of the setpoint stream (app.arm_loop_check_s) within "
+                               f"{app.arm_loop_wait_s:g} s (app.arm_loop_wait_s): "
+                               + (f"{late:.0%} of its deadlines late or skipped, more than max_late_tick_fraction = "
+                                  f"{bound:.0%}" if full else f"only {len(window)} of {window.maxlen} ticks ran")
+                               + "; the machine is too slow or too busy for this mission in flight: not switching "
+                               "to the offboard mode")
+        return False
 
     async def _enter_offboard(self) -> None:
         if self.supervisor.taken:
@@ -773,7 +807,7 @@ class VehicleRunner:
             self._log_event({"event": "resumed", "t_mono_s": self.clock.now()})
         if plan.phase == "track" and not self.supervisor.taken and self._watchdog_due(fs):
             self._watch.set()
-        if dry:
+        if dry or plan.phase == "prestream":
             window = self._loop_window
             if not self._fleet_ticking:
                 self._fleet_ticking = self.fleet_not_ticking is None or not self.fleet_not_ticking()

@@ -177,3 +177,40 @@ def test_a_body_that_comes_on_course_during_the_loop_wait_is_waited_for_before_a
     ev = events_of(r.run_dir)
     assert [e["event"] for e in ev][:4] == ["loop_wait", "loop_ok", "arm_wait", "arm_clear"], ev
     assert ev[2]["t_mono_s"] >= ev[1]["t_mono_s"] and ev[3]["waited_s"] > 1.0, ev  # armed once the walker had passed
+
+
+def test_a_loop_that_falls_behind_once_streaming_gets_no_mode_switch(tmp_path: Path) -> None:
+    """The loop keeps its rate until the vehicle is armed and streaming, then is starved (the load of flight): the
+    check runs again on the streamed ticks before the switch to OFFBOARD/GUIDED, the app does not take control,
+    and the vehicle stops and disarms."""
+    cfg = mission(tmp_path, [DD], duration_s=2.0, app=CHECK)
+    seen = {"offboard": False, "starved": False}
+
+    async def during(app: Any, world: PerfectWorld) -> None:
+        loop = asyncio.get_running_loop()
+        runner = app.runners[0] if app.runners else None
+        while runner is None or runner.phase != "prestream":
+            await asyncio.sleep(0.01)
+            runner = app.runners[0] if app.runners else None
+        seen["starved"] = True
+        end = loop.time() + 5.0
+        while loop.time() < end:
+            seen["offboard"] |= world.links["dd"].offboard
+            loop.stall(0.025)  # type: ignore[attr-defined]
+            await asyncio.sleep(0.005)
+
+    result, world = fly(cfg, tmp_path / "run", during)
+    r = result.vehicles[0]
+    assert seen["starved"] and not seen["offboard"]
+    assert not r.completed and "not switching to the offboard mode" in r.error, r.error
+    assert r.stats["arm_loop_check"]["ok"] is False and not world.links["dd"].armed
+
+
+def test_the_stream_before_the_switch_lasts_a_window_of_deadlines_kept(tmp_path: Path) -> None:
+    cfg = mission(tmp_path, [DD], duration_s=2.0, app=CHECK)
+    result, _ = fly(cfg, tmp_path / "run")
+    r = result.vehicles[0]
+    assert r.completed, (r.error, r.verdict_reasons)
+    phases = list(read_flightlog(r.run_dir / "flight.csv")["phase"])
+    assert phases.count("prestream") >= 25  # 0.5 s at 50 Hz, not just app.prestream_s = 0.3 s
+    assert r.stats["arm_loop_check"]["stream_late_fraction"] == 0.0
