@@ -774,7 +774,7 @@ class AppConfig:
     land_timeout_s: float = param(30.0, unit="s", range="(0, 600]", doc="quadrotor: land; rovers: come to a stop")
     prestream_s: float = param(0.3, unit="s", range="[0, 10]",
                                doc="stream setpoints this long before asking for OFFBOARD/GUIDED (PX4 needs them)")
-    arm_loop_check_s: float = param(1.0, unit="s", range="[0, 60]",
+    arm_loop_check_s: float = param(0.5, unit="s", range="[0, 60]",
                                     doc="before arming, the control tick runs in full (nothing sent) and the vehicle "
                                         "arms only once its last arm_loop_check_s of ticks kept the rate: at most "
                                         "max_late_tick_fraction of them late (more than half a period) or skipped, "

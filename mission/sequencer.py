@@ -394,6 +394,9 @@ class VehicleRunner:
     async def _sequence(self) -> None:
         app = self.cfg.app
         link = self.link
+        if app.arm_loop_check_s > 0:  # the loop check's dry ticks from the start (the whole path once it has a position)
+            self.plan.dry = True
+            self._ticking.set()
         self._set_phase("connect")
         await asyncio.wait_for(link.connect(), app.connect_timeout_s)
         self._set_phase("health")
@@ -405,8 +408,6 @@ class VehicleRunner:
             raise MissionError("no finite local position from the autopilot: check its estimator / streams")
         if app.arm_loop_check_s > 0:
             self.plan.hold_ref = hold_sample(tel.p_enu_m[:2])
-            self.plan.dry = True
-            self._ticking.set()
         self._set_phase("tracks")
         await self._wait_tracks(app.track_wait_s)
         if self.stop.is_set():
@@ -442,12 +443,15 @@ class VehicleRunner:
             # PX4 refuses OFFBOARD without a live setpoint stream: filtered hold setpoints first. The autopilot
             # does not follow them before the mode switch, so an obstacle closing in cuts the prestream short
             # (after MIN_PRESTREAM_S of stream): the switch hands the vehicle to the filter sooner.
-            # With the arming loop check on, the stream also lasts until its own last arm_loop_check_s of deadlines
-            # kept the rate (the load of flight: every vehicle streaming, the autopilots flying; the check before
-            # arming saw dry ticks only): at most arm_loop_wait_s more, then no switch (_stream_keeps_rate).
+            # With the arming loop check on, the stream also lasts until its own deadlines (the prestream's, at most
+            # arm_loop_check_s of them) kept the rate (the load of flight: the sends, the autopilots flying; the
+            # check before arming saw dry ticks only): at most arm_loop_wait_s more, then no switch
+            # (_stream_keeps_rate).
             self._set_phase("prestream")
             self.plan.dry = False
-            self._loop_window.clear()  # from here on it counts the streamed ticks
+            # from here on the window counts the streamed ticks, over the prestream (at least one deadline)
+            self._loop_window = deque(maxlen=max(1, min(self._loop_window.maxlen or 1,
+                                                        round(app.prestream_s * self.cfg.run.control_rate_hz))))
             self._streaming.set()
             t0 = self.clock.now()
             while True:
@@ -584,7 +588,9 @@ class VehicleRunner:
 
     async def _wait_loop_keeps_rate(self) -> bool:
         """The arming loop check: arm only once the control loop keeps its rate with this vehicle's whole tick
-        running (the dry ticks since the ``tracks`` phase: every part of a tick but the send and the watchdogs).
+        running (the dry ticks since the sequence started: every part of a tick but the send and the watchdogs once the
+        vehicle has a position; before, the tick's telemetry read and brake: a coarse gate that a loop too slow or
+        too busy anyway does not pass, the stream check before the mode switch is the precise one).
 
         Why: a tick that comes late leaves the vehicle on its previous input longer than the filter's margins were
         sized for, and on a machine too slow or too busy for its vehicles every tick does (the verdict counts it
@@ -641,8 +647,9 @@ class VehicleRunner:
         return slept
 
     def _stream_keeps_rate(self, waited_s: float) -> bool:
-        """The arming loop check again before the switch to OFFBOARD/GUIDED, on the streamed ticks: True once the
-        window is full and at most max_late_tick_fraction of it late or skipped (or the check is off); raises after
+        """The arming loop check again before the switch to OFFBOARD/GUIDED, on the streamed ticks (a window of the
+        prestream's length, at most arm_loop_check_s): True once the window is full and at most
+        max_late_tick_fraction of it late or skipped (or the check is off); raises after
         ``app.arm_loop_wait_s`` of waiting (the app does not take control: the vehicle lands or stops, disarms).
         An obstacle closing in cuts the prestream short before this is asked: the filter then needs the vehicle."""
         app = self.cfg.app

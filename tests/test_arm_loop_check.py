@@ -206,11 +206,11 @@ def test_a_loop_that_falls_behind_once_streaming_gets_no_mode_switch(tmp_path: P
     assert r.stats["arm_loop_check"]["ok"] is False and not world.links["dd"].armed
 
 
-def test_the_stream_before_the_switch_lasts_a_window_of_deadlines_kept(tmp_path: Path) -> None:
+def test_the_stream_before_the_switch_is_checked_over_the_prestream(tmp_path: Path) -> None:
     cfg = mission(tmp_path, [DD], duration_s=2.0, app=CHECK)
     result, _ = fly(cfg, tmp_path / "run")
     r = result.vehicles[0]
     assert r.completed, (r.error, r.verdict_reasons)
     phases = list(read_flightlog(r.run_dir / "flight.csv")["phase"])
-    assert phases.count("prestream") >= 25  # 0.5 s at 50 Hz, not just app.prestream_s = 0.3 s
+    assert phases.count("prestream") >= 15  # app.prestream_s = 0.3 s of deadlines, each kept
     assert r.stats["arm_loop_check"]["stream_late_fraction"] == 0.0

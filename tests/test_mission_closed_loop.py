@@ -55,14 +55,17 @@ def test_every_kind_and_flavour_flies_its_mission(tmp_path: Path, flight: str) -
         pytest.importorskip("mavsdk")
     vehicles = [vehicle(name, kind, ap, (8.0 * i, 0.0), backend=backend)
                 for i, (name, kind, ap, backend) in enumerate(flavours)]
-    cfg = mission(vehicles, duration_s=10.0, log_dir=tmp_path, app={"arm_loop_check_s": 1.0})  # the app's default
+    from mission.config import AppConfig
+
+    check_s = AppConfig().arm_loop_check_s  # the app's default
+    cfg = mission(vehicles, duration_s=10.0, log_dir=tmp_path, app={"arm_loop_check_s": check_s})
     mon = ChildTruthMonitor()
     result, em, final = asyncio.run(fly_child(cfg, tmp_path / "run", monitor=mon, timeout_s=120.0))
     for name, kind, ap, _backend in flavours:
         r = next(v for v in result.vehicles if v.name == name)
         assert r.completed, f"{name}: {r.error} (phase {r.phase})"
-        # its whole tick ran for the arming loop check's second before it armed, and it kept the rate
-        assert r.stats["dry_ticks"] >= 50 and r.stats["arm_loop_check"]["ok"], (name, r.stats["arm_loop_check"])
+        # its whole tick ran for the arming loop check's window before it armed, and it kept the rate
+        assert r.stats["dry_ticks"] >= 50 * check_s and r.stats["arm_loop_check"]["ok"], (name, r.stats["arm_loop_check"])
         ev = final["vehicles"][name]
         assert ev["counters"].get("setpoints_rejected", 0) == 0, f"{name}: the emulator rejected setpoints"
         assert ev["counters"]["setpoints_accepted"] >= 450, name  # 10 s at 50 Hz (MAVSDK adds its own resends)
