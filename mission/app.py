@@ -220,8 +220,6 @@ class MissionApp:
                                                       stop=self.stop, phase_s=i * period / n,
                                                       state_publisher=publisher, on_tick=self.on_tick,
                                                       before_tick=poll))
-                for r in self.runners:
-                    r.fleet_not_ticking = self._not_ticking
                 tracks_task = asyncio.ensure_future(self._publish_tracks(publisher)) if publisher else None
                 try:
                     results = list(await asyncio.gather(*(r.run() for r in self.runners)))
@@ -253,11 +251,6 @@ class MissionApp:
         }
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str, allow_nan=False) + "\n")
         return MissionResult(self.run_dir, results, counters, drops)
-
-    def _not_ticking(self) -> list[str]:
-        """The vehicles whose control loop does not tick yet (not failed or done either): the arming loop check
-        waits for them (VehicleRunner._wait_loop_keeps_rate)."""
-        return [r.v.name for r in self.runners if not r.ticking]
 
     async def _publish_tracks(self, publisher: Any) -> None:
         """Estimated tracks on coneguard/tracks/<body> at [zenoh] publish_rate_hz."""

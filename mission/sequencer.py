@@ -284,10 +284,6 @@ class VehicleRunner:
         # the last arm_loop_check_s of deadlines of the dry ticks: 1 late (more than half a period) or skipped, else 0
         self._loop_window: deque[int] = deque(maxlen=max(1, round(cfg.app.arm_loop_check_s * cfg.run.control_rate_hz)))
         self.loop_check: dict[str, Any] = {}  # how the arming loop check went (stats)
-        #: the vehicles of the mission whose control loop does not tick yet (MissionApp sets it: the check's window
-        #: opens once every vehicle ticks, so the first ones do not arm on a loop the others have yet to load)
-        self.fleet_not_ticking: Callable[[], list[str]] | None = None
-        self._fleet_ticking = False
         self._ref_started = asyncio.Event()
         self._takeover = asyncio.Event()  # the autopilot took control away (set by the control loop)
         self._resumed = asyncio.Event()   # ... and the operator handed it back (resume_after_takeover)
@@ -300,11 +296,6 @@ class VehicleRunner:
     @property
     def phase(self) -> str:
         return self.plan.phase
-
-    @property
-    def ticking(self) -> bool:
-        """Its control loop ticks (dry or streaming), or it will not any more (done)."""
-        return self._ticking.is_set() or self._streaming.is_set() or self._done.is_set()
 
     @property
     def fs(self) -> FailsafeStatus:
@@ -597,9 +588,8 @@ class VehicleRunner:
         afterwards: ``max_late_tick_fraction``). PX4 refuses to arm above a CPU load (COM_CPU_MAX); what matters
         here is the ticks themselves, so the check counts them as the verdict does: of the last
         ``app.arm_loop_check_s`` of deadlines, at most ``max_late_tick_fraction`` may be late (started more than
-        LATE_TICK_PERIODS of a period after the deadline) or skipped; in a mission of several vehicles the window
-        opens once every one of them ticks (``fleet_not_ticking``), so that none arms on a loop the others have yet
-        to load. A dry tick is the cheaper for its missing send, watchdogs and log row: the check is a lower
+        LATE_TICK_PERIODS of a period after the deadline) or skipped; every vehicle of a mission ticks dry from the
+        start of its sequence, so each window holds the whole fleet's ticks. A dry tick is the cheaper for its missing send, watchdogs and log row: the check is a lower
         bound of the load, which is why the stream before the mode switch is checked again
         (:meth:`_stream_keeps_rate`). A loop still settling (imports, the other
         vehicles starting) is waited for, at most ``app.arm_loop_wait_s`` (phase ``loop_wait``, events
@@ -626,11 +616,9 @@ class VehicleRunner:
                     self._log_event({"event": "loop_wait", "t_mono_s": self.clock.now(), "late_fraction": late})
             if self.clock.now() - start >= app.arm_loop_wait_s:
                 n = len(self.cfg.vehicles)
-                waiting_for = self.fleet_not_ticking() if self.fleet_not_ticking is not None else []
                 what = (f"{late:.0%} of its last {len(window)} deadlines were late (started more than half a period "
                         f"after them) or skipped, more than max_late_tick_fraction = {bound:.0%}" if full else
-                        f"only {len(window)} of {window.maxlen} ticks ran with every vehicle ticking"
-                        + (f" (not ticking yet: {', '.join(waiting_for[:5])})" if waiting_for else ""))
+                        f"only {len(window)} of {window.maxlen} ticks ran")
                 self.loop_check = {"ok": False, "late_fraction": _finite(late), "waited_s": round(self.clock.now() - start, 3)}
                 raise MissionError(f"the control loop did not keep {self.cfg.run.control_rate_hz:g} Hz over "
                                    f"{app.arm_loop_check_s:g} s (app.arm_loop_check_s) within {app.arm_loop_wait_s:g} s "
@@ -816,11 +804,8 @@ class VehicleRunner:
             self._watch.set()
         if dry or plan.phase == "prestream":
             window = self._loop_window
-            if not self._fleet_ticking:
-                self._fleet_ticking = self.fleet_not_ticking is None or not self.fleet_not_ticking()
-            if self._fleet_ticking:
-                window.extend((1,) * min(tick.skipped, window.maxlen or 0))
-                window.append(1 if tick.jitter_s > LATE_TICK_PERIODS * self.period_s else 0)
+            window.extend((1,) * min(tick.skipped, window.maxlen or 0))
+            window.append(1 if tick.jitter_s > LATE_TICK_PERIODS * self.period_s else 0)
         self.jitter.add(tick.jitter_s)
         self.compute.add(self.tick.compute_s)
         if math.isfinite(self.tick.latency_s):

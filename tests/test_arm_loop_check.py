@@ -112,59 +112,6 @@ def test_a_starved_real_time_loop_is_refused_before_arming(tmp_path: Path) -> No
     assert not world.links["dd"].armed and world.links["dd"].setpoints_sent == 0
 
 
-def test_in_a_fleet_the_window_opens_once_every_vehicle_ticks(tmp_path: Path) -> None:
-    """The second vehicle's link comes up 2 s late: the first does not arm on the loop before the second's ticks load
-    it (its first streamed tick is at least a window after the second began ticking)."""
-    other = {**DD, "name": "dd2", "reference": {**DD["reference"], "center_enu_m": [-8.0, 0.0]}}
-    cfg = mission(tmp_path, [DD, other], duration_s=2.0, app={**CHECK, "arm_loop_wait_s": 5.0})
-    late_s = 2.0
-
-    async def main() -> Any:
-        clock = LoopClock()
-        world = PerfectWorld(cfg, clock)
-        link = world.links["dd2"]
-        connect = link.connect
-
-        async def late_connect() -> None:
-            await asyncio.sleep(late_s)  # virtual seconds
-            await connect()
-
-        link.connect = late_connect
-        app = MissionApp(cfg, links=world.links, run_dir=tmp_path / "run", clock=clock, plots=False, feed=world)
-        world.attach(app.hub.on_sample)
-        return await app.run()
-
-    result = run_virtual(main())
-    assert all(v.completed for v in result.vehicles), [(v.name, v.error) for v in result.vehicles]
-    first = {v.name: float(read_flightlog(v.run_dir / "flight.csv")["t_mono_s"][0]) for v in result.vehicles}
-    assert first["dd"] >= late_s + CHECK["arm_loop_check_s"] - 0.05, first
-    assert abs(first["dd"] - first["dd2"]) < 0.2, first  # both armed on the same window, not one before the other
-
-
-def test_a_fleet_vehicle_that_never_ticks_fails_the_others_check_by_name(tmp_path: Path) -> None:
-    other = {**DD, "name": "dd2", "reference": {**DD["reference"], "center_enu_m": [-8.0, 0.0]}}
-    cfg = mission(tmp_path, [DD, other], duration_s=1.0, app=CHECK)
-
-    async def main() -> Any:
-        clock = LoopClock()
-        world = PerfectWorld(cfg, clock)
-        link = world.links["dd2"]
-        connect = link.connect
-
-        async def late_connect() -> None:
-            await asyncio.sleep(2.5)  # virtual seconds: past dd's arm_loop_wait_s (2 s)
-            await connect()
-
-        link.connect = late_connect
-        app = MissionApp(cfg, links=world.links, run_dir=tmp_path / "run", clock=clock, plots=False, feed=world)
-        world.attach(app.hub.on_sample)
-        return await app.run()
-
-    r = next(v for v in run_virtual(main()).vehicles if v.name == "dd")
-    assert not r.completed and "not ticking yet: dd2" in r.error and "not arming" in r.error, r.error
-    assert r.stats["arm_loop_check"] == {"ok": False, "late_fraction": None, "waited_s": r.stats["arm_loop_check"]["waited_s"]}
-
-
 def test_a_body_that_comes_on_course_during_the_loop_wait_is_waited_for_before_arming(tmp_path: Path) -> None:
     """The loop is starved for the first 3.2 s; meanwhile a walker heads for the rover (closest approach at 6 s).
     When the loop check passes the walker is on course: the arming wait runs again and the rover arms after it."""
