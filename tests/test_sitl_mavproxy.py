@@ -1,4 +1,4 @@
-"""MAVProxy 1.8.75 smoke test against the emulator running as a `coneguard sitl` subprocess.
+"""MAVProxy (1.8.70 to 1.8.74, pinned in pyproject.toml) smoke test against the emulator running as a `coneguard sitl` subprocess.
 
 MAVProxy runs as a real ground station process (``--master udpin:127.0.0.1:PORT``): its output
 goes to a file, its commands are written to its stdin once the previous step is visible (in the
