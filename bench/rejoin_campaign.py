@@ -14,6 +14,8 @@ Definitions (per episode):
   path points within ``window_s`` of the mission time either way, at most ``spacing_m`` apart) and the norm of the
   true tracking error e1 = p_ref - p against the reference the controller is given (re-timed by control.rejoin,
   or its bridge back to the path, which is off the path). Below 0.1 m: on the path and tracking its point again.
+* bridge error: the largest ||e1|| over the ticks on a bridge (the vehicle's distance to the bridge's point): a
+  bridge the vehicle cannot drive shows here, and nowhere else (it is re-planned from wherever the vehicle is).
 * recovery time: from the encounter's end (the summary also gives it from the encounter's first tick) to the
   first tick from which the error stays <= ``tol_m`` until the next encounter or the end of the run; inf when it
   never does. An encounter is 'back' when that is <= ``bound_s``; 'missed' when it is not and there were
@@ -33,6 +35,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from control.rejoin import BRIDGING
 from mission.config import load_config
 from mission.simulate import Episode, ObstacleTruth, episode_from_config, simulate_batch
 from sim.scripted import Circle, ConstantVelocity
@@ -52,6 +55,7 @@ class EpisodeOutcome:
     duration_s: tuple[float, ...]  # per encounter: first to last tick with a row on
     room_s: tuple[float, ...]      # per encounter: time from its end to the next one's start or the end of the run
     max_error_after_s: float       # max error after the last recovery (a check of "stays")
+    max_bridge_error_m: float = 0.0  # max |e1| against the bridge while on one (0: no bridge): was it drivable?
 
     def outcome(self, i: int, bound_s: float = 10.0) -> str:
         """'back' within bound_s; 'missed' (not back within bound_s, with bound_s to show it); 'unchecked'."""
@@ -164,8 +168,10 @@ def run_case(case: str, episodes: int, seed: int, *, shift_range_s: float = 1.5,
             on = res.on[b].any(axis=-1) if res.on.shape[-1] else np.zeros(res.t.size, bool)
             rec, room, after = recovery_times(res.t, err, on)
             dur = tuple(float(res.t[e] - res.t[a]) for a, e in encounter_runs(res.t, on, 3.0))
+            bridging = res.col("rejoin_state")[b] == BRIDGING
+            bridge_err = float(np.linalg.norm(res.e1_true[b][bridging], axis=-1).max()) if bridging.any() else 0.0
             out.append(EpisodeOutcome(case, float(shifts[i]), float(offsets[i]), len(rec), tuple(rec), dur, tuple(room),
-                                      after))
+                                      after, bridge_err))
     return out
 
 
@@ -182,6 +188,7 @@ def summary(outcomes: Sequence[EpisodeOutcome]) -> dict[str, Any]:
             "recovery_max_s": float(finite.max()) if finite.size else math.nan,
             "from_start_median_s": float(np.median(whole[np.isfinite(whole)])) if np.isfinite(whole).any() else math.nan,
             "from_start_max_s": float(whole[np.isfinite(whole)].max()) if np.isfinite(whole).any() else math.nan,
+            "bridge_error_max_m": max((o.max_bridge_error_m for o in outcomes), default=0.0),
             "failed": [(round(o.shift_s, 3), round(o.offset_m, 3), o.recovery_s, o.room_s) for o in met
                        if not o.passed]}
 
@@ -204,7 +211,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{s['with_encounter']}; "
               f"recovery after the encounter's end median {s['recovery_median_s']:.2f} s, max "
               f"{s['recovery_max_s']:.2f} s (after its start median {s['from_start_median_s']:.2f} s, max "
-              f"{s['from_start_max_s']:.2f} s; {time.perf_counter() - t0:.0f} s wall, {time.process_time() - c0:.0f} s CPU")
+              f"{s['from_start_max_s']:.2f} s); farthest off a bridge {s['bridge_error_max_m']:.3f} m; "
+              f"{time.perf_counter() - t0:.0f} s wall, {time.process_time() - c0:.0f} s CPU")
         for f in s["failed"]:
             print(f"  failed: shift {f[0]} s, offset {f[1]} m, recovery {f[2]}")
     return 0 if ok else 1

@@ -433,6 +433,29 @@ def soft_rows(codes: NDArray[np.int64], kin: Array, v_min_mps: float, v_max_mps:
         out[i, 4] = math.sqrt(a0 * a0 + a1 * a1 + 1.0)
 
 
+def held_steer_rad(steer_max_rad: float, gamma_soft: float, d_bar: float, rate_radps: float = 0.0) -> float:
+    """The largest |delta3| at which the robust soft steering barrier (``soft_rows``, SOFT_STEER) still admits
+    steering further out at ``rate_radps`` (0: holding it, u2 = 0) with zero slack. The row is
+    -2 delta3 u2 >= -gamma_soft (delta3_max^2 - delta3^2) + 2 |delta3| d_bar (alpha(h) = gamma_soft h and the
+    margin ||L_g h||_1 d_bar of Eq. ``eq:constraint_generic``), so |u2| = rate needs
+    gamma_soft (delta3_max^2 - delta3^2) >= 2 |delta3| (d_bar + rate), i.e.
+
+        |delta3| <= (sqrt((d_bar + rate)^2 + gamma_soft^2 delta3_max^2) - (d_bar + rate)) / gamma_soft.
+
+    The allowed rate falls to 0 there: the filter turns the steering in more and more slowly, and a steady turn
+    beyond the rate-0 angle (0.312 rad of the F1Tenth's 0.4 at gamma_soft 2, d_bar 0.2) is held only by paying
+    slack. Turns planned for a car under this filter (control.rejoin's bridges) use an angle it can still reach
+    at a useful rate. delta3_max itself when it is infinite, or when d_bar and the rate are 0."""
+    if not math.isfinite(steer_max_rad):
+        return steer_max_rad
+    if not (gamma_soft > 0.0 and math.isfinite(gamma_soft)):
+        raise ValueError(f"gamma_soft must be finite and > 0, got {gamma_soft!r}")
+    if not (rate_radps >= 0.0 and math.isfinite(rate_radps)):
+        raise ValueError(f"rate_radps must be finite and >= 0, got {rate_radps!r}")
+    k = max(d_bar, 0.0) + rate_radps
+    return (math.sqrt(k * k + gamma_soft * gamma_soft * steer_max_rad * steer_max_rad) - k) / gamma_soft
+
+
 def soft_barrier_rows(kind: str, names: tuple[str, ...], x_native: ArrayLike, upsilon: ArrayLike,
                       f_v: ArrayLike, h_v: ArrayLike, v_min_mps: float, v_max_mps: float, steer_max_rad: float,
                       gamma: float, d_bar: float, speed_floor: SpeedFloor = "signed") -> SoftRows:

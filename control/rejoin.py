@@ -19,13 +19,18 @@ What :class:`Rejoin` does, per vehicle (the mission app and `coneguard simulate`
    shortest forward path of bounded curvature from the vehicle's pose (position, velocity direction) to q along
    the path tangent (a Dubins CSC word, control.dubins) with the turning radius 1 / (``curvature_margin`` x the
    vehicle's tightest curvature at the faster end speed: Ackermann sin(delta2_max) / l_r with delta2 =
-   atan(kappa tan steer_max); differential drive yaw_rate_max / v), flown with the speed going linearly in time
+   atan(kappa tan delta3_plan), delta3_plan the steering its robust soft barrier still lets it turn in to at
+   ``BRIDGE_TURN_IN_RATE_RADPS`` (control.cbf.held_steer_rad: 0.234 rad of 0.4 at d_bar 0.2; planned at
+   steer_max, the bridges of the demo's car asked for a turn the filter would not give, and the car ended them
+   up to 1.7 m off); differential drive yaw_rate_max / v), flown with the speed going linearly in time
    from the vehicle's speed v0 (at least v_min) to the path speed |p_ref_dot(tau)|. Such a path exists to every
    q; the chosen q is the one reached soonest (the nearest reachable point; 1 cm per second of re-timing breaks
    ties toward the schedule).
 3. Bridge: the reference is the bridge (p, its velocity, its acceleration: tangential plus v^2 kappa normal), the
    SMC tracks it from zero error; it ends on the path at q with the path's velocity, where the reference resumes
-   at tau_q: the schedule offset is tau_q minus the bridge's end time (< 0: behind the mission's timing).
+   at tau_q: the schedule offset is tau_q minus the bridge's end time (< 0: behind the mission's timing). An
+   obstacle row that comes on during the bridge ends it there (the filter takes the vehicle off it; with the
+   same offset), and step 1 plans a new one from wherever the encounter leaves the vehicle.
 4. Then ``policy``: ``"drop_behind"`` keeps the offset; ``"catch_up"`` returns it to 0 (modulo the period of a
    periodic reference): the reference runs at the rate r = 1 - clip(catch_up_gain_per_s offset, +-catch_up_rate),
    further limited so that r |p_ref_dot| stays within [v_min / speed_margin, speed_margin v_max], with r moving by
@@ -51,6 +56,14 @@ from control.reference import RefSample
 
 Array = NDArray[np.float64]
 Policy = Literal["catch_up", "drop_behind"]
+
+#: Ackermann bridges turn at the steering angle at which the filter's robust soft steering barrier still lets the
+#: steering turn in at this rate (control.cbf.held_steer_rad): 0.234 rad of the F1Tenth's 0.4 at the defaults
+#: (gamma_soft 2, d_bar 0.2), a 1.55 m radius with curvature_margin 0.9. Planned at steer_max (0.4 rad), or at
+#: the angle the car can merely hold (0.312 rad, rate 0), the barrier brings the steering there over seconds, and
+#: the demo's car ended such bridges 1.2-1.7 m off them; at 0.5 rad/s (0.18 rad, 1.8 m) the bridges are wider than
+#: the demo's 1.5 m circle and swing the car out past it.
+BRIDGE_TURN_IN_RATE_RADPS = 0.25
 
 #: Rejoin states (the ``rejoin_state`` log column).
 TRACKING, BRIDGING, CATCHING_UP = 0, 1, 2
@@ -88,11 +101,15 @@ class RejoinParams:
             raise ValueError(f"RejoinParams.search_points must be >= 2, got {self.search_points!r}")
 
 
-def max_curvature(model: Any, limits: VehicleLimits, speed_mps: float | Array) -> float | Array:
-    """The tightest path curvature (1/m) the vehicle can drive at this speed (inf for the quadrotor)."""
+def max_curvature(model: Any, limits: VehicleLimits, speed_mps: float | Array,
+                  steer_hold_rad: float | None = None) -> float | Array:
+    """The tightest path curvature (1/m) the vehicle can drive at this speed (inf for the quadrotor).
+    ``steer_hold_rad``: Ackermann, the largest steering angle to plan with under the car's safety filter
+    (control.cbf.held_steer_rad; None: steer_max)."""
     kind = model.kind
     if kind == "ackermann":
-        d2 = math.atan(model.kappa * math.tan(min(limits.steer_max_rad, 1.5)))
+        steer = limits.steer_max_rad if steer_hold_rad is None else min(limits.steer_max_rad, steer_hold_rad)
+        d2 = math.atan(model.kappa * math.tan(min(steer, 1.5)))
         return math.sin(d2) / model.l_r_m + 0.0 * np.asarray(speed_mps)
     if kind == "diffdrive":
         return limits.yaw_rate_max_radps / np.maximum(np.abs(speed_mps), max(limits.v_min_mps, 1e-6))
@@ -125,8 +142,10 @@ class Bridge:
 class Rejoin:
     """The reference of one vehicle with its rejoin logic (module docstring). One instance per control step."""
 
-    def __init__(self, model: Any, reference: Any, limits: VehicleLimits, params: RejoinParams | None = None) -> None:
+    def __init__(self, model: Any, reference: Any, limits: VehicleLimits, params: RejoinParams | None = None,
+                 steer_hold_rad: float | None = None) -> None:
         self.model, self.reference, self.limits = model, reference, limits
+        self.steer_hold_rad = steer_hold_rad  # Ackermann: the steering its bridges turn at (max_curvature)
         self.params = params or RejoinParams()
         self.active = self.params.enabled and model.kind != "quadrotor"
         self.period_s: float | None = getattr(reference, "period_s", None)
@@ -163,9 +182,9 @@ class Rejoin:
         if self.state == BRIDGING:
             b = self.bridge
             assert b is not None
-            if t_s < b.t0_s + b.duration_s:
+            if t_s < b.t0_s + b.duration_s and not encounter:
                 return b.sample(t_s), t_s + self.offset_s
-            self._end_bridge(b)
+            self._end_bridge(b)  # at its end, or void: the filter turns the vehicle off it (planned anew after)
         if self.state == CATCHING_UP:
             self._catch_up(t_s, dt)
         tau = t_s + self.offset_s
@@ -241,7 +260,7 @@ class Rejoin:
         if not ok.any():
             return None
         # one radius for every candidate: the tightest turn at the fastest end speed, with the margin
-        k = float(np.asarray(max_curvature(self.model, lim, max(v0, float(v1[ok].max())))))
+        k = float(np.asarray(max_curvature(self.model, lim, max(v0, float(v1[ok].max())), self.steer_hold_rad)))
         rho = 1.0 / (prm.curvature_margin * k)
         goals = np.stack([q[:, 0], q[:, 1], np.arctan2(vq[:, 1], vq[:, 0])], -1)
         length, word, seg = shortest_csc((float(pos[0]), float(pos[1]), heading), goals, rho)

@@ -18,6 +18,7 @@ from control.cbf import (
     c3bf_terms,
     c3bf_value,
     distance_hocbf_constraints,
+    held_steer_rad,
     obstacle_rows,
     soft_barrier_names,
     soft_barrier_rows,
@@ -382,3 +383,27 @@ def test_obstacle_set_constructors_agree():
         np.testing.assert_array_equal(o.radius_m, b.radius_m)
     assert len(a) == 3 and len(ObstacleSet.empty()) == 0 and len(ObstacleSet.from_estimates([])) == 0
     np.testing.assert_array_equal(a.v[1], [0.1, 1.0])
+
+
+@pytest.mark.parametrize("rate", [0.0, 0.25, 1.0])
+@pytest.mark.parametrize("d_bar", [0.0, 0.2])
+def test_held_steer_angle_is_where_the_steering_row_stops_admitting_that_rate(rate, d_bar):
+    """control.cbf.held_steer_rad: at that |delta3| the robust soft steering row admits turning further out at
+    `rate` with zero slack (A u >= b holds with equality), just beyond it no longer; 0.312 rad of 0.4 at rate 0."""
+    model = make_model("ackermann")
+    steer_max, gamma = 0.4, 2.0
+    names = soft_barrier_names("ackermann", 0.25, 3.0, steer_max)
+    i = names.index("steer")
+    d = held_steer_rad(steer_max, gamma, d_bar, rate)
+    assert 0.0 < d <= steer_max
+    for sign in (1.0, -1.0):
+        for delta3, admits in ((d - 1e-4, True), (d + 1e-4, False)):
+            x = model.state_from_pose(np.zeros(2), 0.3, 1.0, sign * delta3)
+            rows = soft_barrier_rows("ackermann", names, x, model.velocity(x), model.f_v(x), model.h_v(x), 0.25, 3.0,
+                                     steer_max, gamma, d_bar)
+            u = np.array([0.0, sign * rate])
+            assert bool(rows.A[i] @ u >= rows.b[i]) is admits, (sign, delta3, rows.A[i] @ u, rows.b[i])
+    if rate == 0.0:
+        assert held_steer_rad(steer_max, gamma, d_bar) == (pytest.approx(0.31231, abs=1e-5) if d_bar else steer_max)
+    with pytest.raises(ValueError, match="gamma_soft"):
+        held_steer_rad(steer_max, 0.0, d_bar)

@@ -1,7 +1,7 @@
 """Rejoin after an avoidance (control.rejoin via control.step, in `coneguard simulate`'s closed loop): on the
 Ackermann and differential-drive obstacle cases of examples/, with the obstacle's timing and path varied and a
 disturbance seed per episode, every episode is back within 0.1 m of the path (and of its re-timed reference point)
-within 10 s of the end of each encounter, with the defaults. bench.rejoin_campaign holds the definitions; the
+within 10 s of the end of each encounter, with the defaults, and within 0.1 m of its bridge while on one. bench.rejoin_campaign holds the definitions; the
 default suite runs a few episodes per case, the campaign marker 100 (``pytest -m campaign
 tests/test_rejoin_campaign.py -s`` prints the recovery times)."""
 
@@ -30,6 +30,8 @@ def _campaign(case: str, episodes: int, seed: int) -> dict:
     print(f"\n{case}: {s}")
     assert s["with_encounter"] >= episodes // 2, s      # the varied obstacle still meets the vehicle
     assert s["missed"] == 0 and s["passed"] >= episodes // 2, s["failed"]
+    # the vehicle drives its bridges: 0.8 m off one when an obstacle row came on during it and the bridge went on
+    assert s["bridge_error_max_m"] <= 0.1, s
     return s
 
 
