@@ -87,70 +87,31 @@ def test_one_ctrl_c_stops_every_vehicle_and_still_writes_everything(tmp_path: Pa
         assert last == ["disarmed"], (name, last)
 
 
-#: Times (emulator clock) at which the app is ready to arm in the sweep below: every 2 s over 0-44 s, and every
-#: 1 s over the window in which a first run's kernel compile once had the walker meet the waiting quadrotor.
-READY_TIMES_S = (*range(0, 45, 2), 25.5, 26.5, 27.5, 28.5, 29.5)
+#: Times (emulator clock) at which the app is ready to arm in the sweeps below: every 2 s over 0-44 s, every 0.25 s
+#: over 0-6 s (where this machine's demo starts: 0.9-2.1 s for the rovers, 1.7 s later for the quadrotor), and
+#: every 1 s over the window in which a first run's kernel compile once had the walker meet the waiting quadrotor.
+READY_TIMES_S = tuple(sorted({*range(0, 45, 2), *np.arange(0.25, 6.0, 0.25).round(2).tolist(),
+                              25.5, 26.5, 27.5, 28.5, 29.5}))
 
 
-def test_every_demo_vehicle_keeps_clear_whatever_time_its_tracking_starts() -> None:
+@pytest.mark.parametrize("vehicle", ["quad", "car", "turtle"])
+def test_every_demo_vehicle_keeps_clear_and_completes_whatever_time_its_tracking_starts(vehicle: str) -> None:
     """The obstacles move on the emulator's clock and a vehicle starts when the app is ready (later on a slow or
-    first run), so the demo must be safe for every start time. Per vehicle and ready time T, modelled as the app
-    runs it (mission.sequencer): it waits on the ground while a tracked obstacle could reach it before the
-    filter has it (the same arming_threat over the same horizon, on the true obstacle states); from the arm
-    time on no obstacle may touch it at its spawn point over that horizon (takeoff and mode switch: the
-    autopilot's); then it flies in the pure simulator (the demo emulator's physics rate), at rest at its spawn
-    point, the quadrotor first holding it under the filter for the prestream and the mode switch
-    (control.reference.HeldUntil), the rovers at rest (brake setpoints while nothing closes in: the arming
-    check saw to that), then tracking. Obstacles shifted as the demo's side-by-side comparison shifts them."""
-    import dataclasses
-    import math
-
-    import numpy as np
-
-    from control.reference import HeldUntil
+    first run), so the demo must be safe and hold its verdict for every start time: per ready time, the vehicle
+    flown as the app sequences it (tests/demo_support.py: the arming wait, the ground phase, the whole mission
+    in the pure simulator) touches nothing on the ground, keeps 2 cm of true clearance in flight, and completes
+    (the verdict of its metrics: the tracking bound outside encounters included, which is what the first layout of
+    the scenario failed for some start times while keeping clear at all of them)."""
     from mission.config import load_config
-    from mission.demo import embedded_config_path, shifted_obstacles
-    from mission.inprocess import spawn_pose
-    from mission.sequencer import ARM_CLEARANCE_M, TAKEOFF_CLIMB_MPS, arming_horizon_s
-    from mission.simulate import episode_from_config, simulate_batch
-    from mission.tick import arming_threat
+    from mission.demo import embedded_config_path
+    from tests.demo_support import fly_from_ready, worst_clearance
 
-    cfg = load_config(embedded_config_path())
-    motions = [(o.name, o.radius_m, o.make_motion()) for o in cfg.obstacles]
-
-    def obstacles_at(t: float) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
-        states = [m.state(t) for _, _, m in motions]
-        return ([n for n, _, _ in motions], np.array([s[0] for s in states], float),
-                np.array([s[1] for s in states], float), np.array([r for _, r, _ in motions]))
-
-    run = dataclasses.replace(cfg.run, physics_rate_hz=200.0)  # fly_demo's emulator rate
-    worst = {}
-    for v in cfg.vehicles:
-        (x, y, _), yaw = spawn_pose(v)
-        p0 = np.array([x, y])
-        model, reference = v.make_model(), v.make_reference()
-        horizon = arming_horizon_s(v.kind, v.altitude_m, cfg.app.prestream_s)
-        climb_s = v.altitude_m / TAKEOFF_CLIMB_MPS if v.kind == "quadrotor" else 0.0
-        hold_s = cfg.app.prestream_s + 0.2  # the prestream and the mode switch's acknowledgement
-        episodes, starts = [], []
-        for ready in READY_TIMES_S:
-            t_arm = float(ready)
-            while arming_threat(*obstacles_at(t_arm), p0, v.radius_m, horizon, ARM_CLEARANCE_M):
-                t_arm += 0.05
-            assert t_arm - ready <= cfg.app.takeoff_timeout_s, (v.name, ready, t_arm)  # else: not arming, no flight
-            for t in np.arange(t_arm, t_arm + horizon, 0.02):  # on the ground / climbing above the spawn point
-                _, p, _, r = obstacles_at(float(t))
-                gap = float((np.hypot(*(p - p0).T) - r - v.radius_m).min())
-                assert gap > 0.0, (v.name, ready, t_arm, float(t), gap)
-            t0 = t_arm + climb_s + (0.0 if v.kind == "quadrotor" else hold_s)  # the rovers wait at rest
-            ep = episode_from_config(shifted_obstacles(cfg, t0), v, model, reference)
-            episodes.append(dataclasses.replace(ep, x0=model.state_from_pose(p0, yaw, 0.0, 0.0)))
-            starts.append(t0)
-        ref = HeldUntil(reference, p0, hold_s) if v.kind == "quadrotor" else reference
-        res = simulate_batch(v, run, episodes, duration_s=12.0, mocap=cfg.mocap, model=model, reference=ref,
-                             vertical_margin_m=cfg.tracks.vertical_margin_m)
-        clear = np.nanmin(res.clearance, axis=(1, 2))
-        worst[v.name] = float(clear.min())
-        for ready, t0, c in zip(READY_TIMES_S, starts, clear.tolist()):
-            assert c > 0.02, (v.name, ready, t0, c)
-    assert all(math.isfinite(c) for c in worst.values()), worst
+    sweep = fly_from_ready(load_config(embedded_config_path()), vehicle, READY_TIMES_S)
+    assert sweep.touch_on_ground is None, sweep.touch_on_ground  # (ready time, time, gap)
+    clear = worst_clearance(sweep)
+    verdicts = sweep.verdicts()
+    bad = [(ready, t0, round(c, 3), v["verdict"], v["verdict_reasons"])
+           for ready, t0, c, v in zip(READY_TIMES_S, sweep.start_s, clear, verdicts)
+           if not c > 0.02 or v["verdict"] != "completed"]
+    assert not bad, bad
+    assert max(v["encounters"] for v in verdicts) >= 1  # the sweep meets the obstacles
