@@ -50,6 +50,13 @@ class StampSink:
         with self.lock:
             return list(self.samples)
 
+    def newest(self) -> dict[str, float]:
+        """The newest stamp received per body."""
+        out: dict[str, float] = {}
+        for body, t in self.snapshot():
+            out[body] = max(out.get(body, -math.inf), t)
+        return out
+
     def stamps_by_body(self, t0: float, t1: float) -> dict[str, list[float]]:
         out: dict[str, list[float]] = defaultdict(list)
         for body, t in self.snapshot():
@@ -184,7 +191,10 @@ def test_mocap_process_publishes_every_body_of_a_50_vehicle_fleet_with_a_new_sta
                 # the window is the publisher's own: the frames it published after c0's and up to c1's last stamp
                 # (a subscriber's newest stamp would lag behind on a starved machine, and shorten the window)
                 t0, t1 = c0["last_stamp_us"] * 1e-6, c1["last_stamp_us"] * 1e-6
-                await until(lambda: max(t for _b, t in sink.snapshot()) >= t1 - 1e-6, 10.0, "the window's last frame")
+                # every body's sample of the window's last frame (a frame is one put per body: its first sample
+                # can arrive while the others are still in flight, and a body then looked one frame short)
+                await until(lambda: min(sink.newest().get(b, -math.inf) for b in bodies) >= t1 - 1e-6, 10.0,
+                            "the window's last frame from every body")
                 stamps = assert_whole_frames(sink.stamps_by_body(t0 + 1e-6, t1 + 1e-6), bodies)
                 published = c1["ticks"] - c0["ticks"]  # frames published (a skipped stale one is no tick)
                 # counters and stamp are one shared-memory snapshot each; a read can tear by one frame
