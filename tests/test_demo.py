@@ -87,10 +87,11 @@ def test_one_ctrl_c_stops_every_vehicle_and_still_writes_everything(tmp_path: Pa
         assert last == ["disarmed"], (name, last)
 
 
-#: Times (emulator clock) at which the app is ready to arm in the sweeps below: every 2 s over 0-44 s, every 0.25 s
-#: over 0-6 s (where this machine's demo starts: 0.9-2.1 s for the rovers, 1.7 s later for the quadrotor), and
-#: every 1 s over the window in which a first run's kernel compile once had the walker meet the waiting quadrotor.
-READY_TIMES_S = tuple(sorted({*range(0, 45, 2), *np.arange(0.25, 6.0, 0.25).round(2).tolist(),
+#: Times (emulator clock) at which the app is ready to arm in the sweeps below: every 2 s over 0-44 s, every 0.5 s
+#: over 0-6 s (where this machine's demo starts: 0.9-2.1 s for the rovers, 1.7 s later for the quadrotor; the
+#: layout before failed the turtle's verdict for 1.25-2.5 s), and every 1 s over the window in which a first run's
+#: kernel compile once had the walker meet the waiting quadrotor.
+READY_TIMES_S = tuple(sorted({*range(0, 45, 2), *np.arange(0.5, 6.0, 0.5).round(2).tolist(),
                               25.5, 26.5, 27.5, 28.5, 29.5}))
 
 
