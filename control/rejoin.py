@@ -19,10 +19,12 @@ What :class:`Rejoin` does, per vehicle (the mission app and `coneguard simulate`
    shortest forward path of bounded curvature from the vehicle's pose (position, velocity direction) to q along
    the path tangent (a Dubins CSC word, control.dubins) with the turning radius 1 / (``curvature_margin`` x the
    vehicle's tightest curvature at the faster end speed: Ackermann sin(delta2_max) / l_r with delta2 =
-   atan(kappa tan delta3_plan), delta3_plan the steering its robust soft barrier still lets it turn in to at
-   ``BRIDGE_TURN_IN_RATE_RADPS`` (control.cbf.held_steer_rad: 0.234 rad of 0.4 at d_bar 0.2; planned at
-   steer_max, the bridges of the demo's car asked for a turn the filter would not give, and the car ended them
-   up to 1.7 m off); differential drive yaw_rate_max / v), flown with the speed going linearly in time
+   atan(kappa tan delta3_hold), delta3_hold the steering its robust soft barrier lets it hold without slack
+   (control.cbf.held_steer_rad: 0.312 rad of 0.4 at gamma_soft 2, d_bar 0.2; planned at steer_max, the bridges
+   of the demo's car asked for a turn the filter would not give, and the car ended them up to 1.7 m off; planned
+   at 0.234 rad, where the barrier still lets the steering turn in at 0.25 rad/s, the example car's wider
+   bridges took it more than 10 s back to its path in 2 of 100 campaign episodes); differential drive
+   yaw_rate_max / v), flown with the speed going linearly in time
    from the vehicle's speed v0 (at least v_min) to the path speed |p_ref_dot(tau)|. Such a path exists to every
    q; the chosen q is the one reached soonest (the nearest reachable point; 1 cm per second of re-timing breaks
    ties toward the schedule).
@@ -56,14 +58,6 @@ from control.reference import RefSample
 
 Array = NDArray[np.float64]
 Policy = Literal["catch_up", "drop_behind"]
-
-#: Ackermann bridges turn at the steering angle at which the filter's robust soft steering barrier still lets the
-#: steering turn in at this rate (control.cbf.held_steer_rad): 0.234 rad of the F1Tenth's 0.4 at the defaults
-#: (gamma_soft 2, d_bar 0.2), a 1.55 m radius with curvature_margin 0.9. Planned at steer_max (0.4 rad), or at
-#: the angle the car can merely hold (0.312 rad, rate 0), the barrier brings the steering there over seconds, and
-#: the demo's car ended such bridges 1.2-1.7 m off them; at 0.5 rad/s (0.18 rad, 1.8 m) the bridges are wider than
-#: the demo's 1.5 m circle and swing the car out past it.
-BRIDGE_TURN_IN_RATE_RADPS = 0.25
 
 #: Rejoin states (the ``rejoin_state`` log column).
 TRACKING, BRIDGING, CATCHING_UP = 0, 1, 2
@@ -104,7 +98,7 @@ class RejoinParams:
 def max_curvature(model: Any, limits: VehicleLimits, speed_mps: float | Array,
                   steer_hold_rad: float | None = None) -> float | Array:
     """The tightest path curvature (1/m) the vehicle can drive at this speed (inf for the quadrotor).
-    ``steer_hold_rad``: Ackermann, the largest steering angle to plan with under the car's safety filter
+    ``steer_hold_rad``: Ackermann, the largest steering angle the car can hold under its safety filter
     (control.cbf.held_steer_rad; None: steer_max)."""
     kind = model.kind
     if kind == "ackermann":
@@ -145,7 +139,7 @@ class Rejoin:
     def __init__(self, model: Any, reference: Any, limits: VehicleLimits, params: RejoinParams | None = None,
                  steer_hold_rad: float | None = None) -> None:
         self.model, self.reference, self.limits = model, reference, limits
-        self.steer_hold_rad = steer_hold_rad  # Ackermann: the steering its bridges turn at (max_curvature)
+        self.steer_hold_rad = steer_hold_rad  # Ackermann: the steering its filter lets it hold (max_curvature)
         self.params = params or RejoinParams()
         self.active = self.params.enabled and model.kind != "quadrotor"
         self.period_s: float | None = getattr(reference, "period_s", None)

@@ -40,7 +40,7 @@ from control.limits import VehicleLimits
 from control.models import Ackermann, DoubleIntegrator, PlanarModel, Unicycle, scalar_dynamics
 from control.qp import _KKT_TOL, ACTIVE_TOL, NO_GUESS
 from control.reference import RefSample
-from control.rejoin import BRIDGE_TURN_IN_RATE_RADPS, Rejoin, RejoinParams
+from control.rejoin import Rejoin, RejoinParams
 from control.rows import TickRows
 from control.safety import InputBox, SafetyFilter, SafetyParams, SafetyResult, Tick, _result
 from control.smc import SlidingModeController, SMCOutput, SMCParams
@@ -153,7 +153,7 @@ class ControlStep:
         self.safety = SafetyFilter(model, self.box, safety_params, robot_radius_m, limits, geofence)
         self.rejoin = Rejoin(model, reference, limits, rejoin,
                              steer_hold_rad=held_steer_rad(limits.steer_max_rad, safety_params.gamma_soft,
-                                                           safety_params.d_bar, BRIDGE_TURN_IN_RATE_RADPS))
+                                                           safety_params.d_bar))
         self._encounter = False  # an obstacle row was on at the previous tick (the rejoin waits for the end)
         self.robot_radius_m = float(robot_radius_m)
         self.obstacle_names = tuple(obstacle_names)
