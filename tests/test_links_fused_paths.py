@@ -185,7 +185,9 @@ def test_fused_receive_equals_the_reference_on_signed_links():
             # one packing, both links: the same signed bytes (a replay of them is each link's own first copy)
             assert await feed((ref, new), a, dgram) == [1, 1]
             assert state(new) == state(ref)
-        assert new.counters["unsigned_rejected"] == 2 and new.counters["rx_messages"] == 4
+        # (one fresh-clone CI run beside a CPU-bound process counted 3 here, both paths alike: the counters say why)
+        assert new.counters["unsigned_rejected"] == 2 and new.counters["rx_messages"] == 4, (
+            dict(new.counters), dict(ref.counters))
         for lk in (ref, new):
             await lk.close()
         a.close()
