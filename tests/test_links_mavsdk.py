@@ -58,6 +58,10 @@ def test_connect_arm_offboard_accel_hold_land_against_a_peer():
             assert isinstance(v, VehicleLink)
             await v.connect()
             await v.wait_ready()
+            # ready is a position and health; the landed state is its own stream (EXTENDED_SYS_STATE), which a
+            # fresh-clone CI run beside a CPU-bound process read before its first sample had arrived
+            await until(lambda: v.telemetry().landed_state is not LandedState.UNKNOWN, timeout_s=5.0,
+                        what="MAVSDK's first landed state")
             tel = v.telemetry()
             assert tel.p_enu_m == pytest.approx((2.0, 1.0, 0.0))
             assert tel.landed_state is LandedState.ON_GROUND and tel.mode == "HOLD" and not tel.armed
