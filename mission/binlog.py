@@ -21,6 +21,14 @@ A text value is stored as a code into its column's string table; code 0 is the e
 gets the next code of its column, defined (kind S) in the same write as, and before, the first row using it.
 Flags: bit 0 a tracking tick (the row goes to log.csv too), bit 1 the safety filter ran.
 
+Where the bytes are written: with ``writer="thread"`` (what the app uses) a batch goes to a queue and a thread of
+its own does the ``write`` and the ``fsync``, as a flight stack's logger does: a file system that stalls (an SD
+card or a VM disk writing back, an ``fsync`` at close: 10-60 ms measured beside the fleet bench) then never
+holds up the event loop the other vehicles' ticks run on. The thread releases the GIL in those calls. A failed
+write is reported by the next :meth:`BinaryFlightLog.flush` (or :meth:`~BinaryFlightLog.close`) as the
+``OSError`` it was; every batch queued after it is dropped and counted too (``lost_rows``) and the strings they
+defined are taken back, so the file stays a valid log of the rows before the failure and those after it.
+
 Crash safety: :class:`BinaryFlightLog` holds at most ``rows_per_flush - 1`` rows (the sequencer picks 0.2 s
 of ticks: 10 at 50 Hz) before one ``write`` hands the batch to the kernel. A SIGKILL of the app loses only
 those rows (< 0.2 s of ticks, more only if the ticks themselves ran late); the OS page cache outlives the
@@ -39,9 +47,11 @@ import asyncio
 import contextlib
 import json
 import os
+import queue
 import re
 import struct
 import sys
+import threading
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -71,6 +81,9 @@ MAX_CHUNK_BYTES = 1 << 30
 #: Strings a column's writer table keeps before it forgets them (a string seen again then gets a new code):
 #: bounds the writer's memory whatever text an autopilot reports, at no cost to the log (codes never repeat).
 MAX_TABLE = 4096
+#: Batches the background writer may hold before a new one is dropped (and counted): 200 s of a 0.2 s flush
+#: cadence, ~1.6 MB for a 100-column vehicle; a disk that stalls longer loses the rows, not the app's memory.
+MAX_QUEUED_BATCHES = 1000
 #: The numeric formats an export accepts from a file's header (a header is input like any other).
 _FORMAT_RE = re.compile(r"%\.\d{1,2}[fge]\Z")
 
@@ -104,10 +117,15 @@ class BinaryFlightLog:
     :meth:`append` adds the record to a batch (a bytearray: the record head, then the float64 row's bytes);
     every ``rows_per_flush`` rows one ``write`` puts the batch, preceded by the definitions of the strings it
     introduced, into the file. :meth:`close` flushes, syncs and closes. The caller picks ``rows_per_flush``
-    for its tick rate (the sequencer: 0.2 s of ticks).
+    for its tick rate (the sequencer: 0.2 s of ticks). ``writer``: ``"inline"`` writes in :meth:`flush` itself (a
+    failed write raises there, its batch cut off again); ``"thread"`` hands the batch to a writer thread (module
+    doc: where the bytes are written).
     """
 
-    def __init__(self, path: str | Path, layout: Any, *, rows_per_flush: int = 10, fsync: bool = False) -> None:
+    def __init__(self, path: str | Path, layout: Any, *, rows_per_flush: int = 10, fsync: bool = False,
+                 writer: str = "inline") -> None:
+        if writer not in ("inline", "thread"):
+            raise ValueError(f"writer {writer!r}: expected 'inline' or 'thread'")
         if sys.byteorder != "little":
             raise ValueError("the binary flight log stores the row buffer's bytes: little-endian machines only")
         self.path = Path(path)
@@ -139,6 +157,18 @@ class BinaryFlightLog:
         self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0),
                                        0o644)
         self._write(MAGIC + _U32.pack(len(header)) + header)
+        # the writer thread's side (writer="thread"): batches in order, each with its sequence number
+        self._thread: threading.Thread | None = None
+        self._queue: queue.SimpleQueue[tuple[int, bytes, int] | None] = queue.SimpleQueue()
+        self._seq = 0  # batches queued
+        self._queued: dict[int, tuple[int, list[tuple[int, Any, int]]]] = {}  # seq -> (rows, strings it defined)
+        self._written_seq = 0  # the last batch in the file (the writer thread's; frozen after a failure)
+        self._failure: OSError | None = None  # set by the writer thread: it drops every batch until the take-back
+        self._drop_through = 0  # the writer drops the batches up to this one (those a take-back took back)
+        if writer == "thread":
+            self._thread = threading.Thread(target=self._writer, name=f"flightlog-{self.path.parent.name}",
+                                            daemon=True)
+            self._thread.start()
 
     # ------------------------------------------------------------------ the tick's part
     def append(self, values: np.ndarray, texts: Sequence[Any], flags: int) -> None:
@@ -176,7 +206,8 @@ class BinaryFlightLog:
         return codes
 
     def flush(self) -> None:
-        """Hand the batch (and the strings it defined) to the kernel in one write; fsync if asked."""
+        """Hand the batch (and the strings it defined) to the kernel in one write (or to the writer thread); fsync
+        if asked."""
         strings, batch = self._strings, self._batch
         if not batch and not strings:
             return
@@ -192,6 +223,9 @@ class BinaryFlightLog:
             parts += [_chunk(KIND_STRINGS, strings), strings]
         if k:
             parts += [_chunk(KIND_ROWS, batch), batch]
+        if self._thread is not None:
+            self._hand_over(b"".join(parts), k)
+            return
         try:
             self._write(b"".join(parts))
         except OSError:
@@ -207,6 +241,79 @@ class BinaryFlightLog:
         self.rows += k
         if self.fsync:
             os.fsync(self._fd)  # type: ignore[arg-type]
+
+    # ------------------------------------------------------------------ the writer thread (writer="thread")
+    def _hand_over(self, data: bytes, k: int) -> None:
+        """Queue one batch for the writer thread. A failure the writer had since the last call is reported here
+        (raised, after :meth:`_take_back`; this batch is dropped with the others: its strings' codes come after
+        theirs)."""
+        if self._failure is not None:
+            self._pending_rows_lost(k)
+            raise self._take_back()
+        if len(self._queued) >= MAX_QUEUED_BATCHES:  # the disk has not kept up for minutes: drop the newest
+            self._reap()
+            if len(self._queued) >= MAX_QUEUED_BATCHES:
+                self._pending_rows_lost(k)
+                raise OSError(f"flight log {self.path}: {MAX_QUEUED_BATCHES} batches wait for the disk; the "
+                              f"newest {k} rows were dropped")
+        self._seq += 1
+        self._queued[self._seq] = (k, self._pending)
+        self._pending = []
+        self._queue.put((self._seq, data, k))
+        if len(self._queued) > 64:
+            self._reap()
+
+    def _pending_rows_lost(self, k: int) -> None:
+        self.lost_rows += k
+        self._forget_pending()
+
+    def _take_back(self) -> OSError:
+        """After a failed write: every batch not in the file (the failed one and those queued after it, which the
+        writer drops) is taken back, newest first, so the string codes go on from where the file's stop; their
+        rows are counted lost. Returns the failure."""
+        failure = self._failure
+        assert failure is not None
+        self._reap()  # what is in the file stays (the writer's count is frozen until the failure is cleared)
+        self._drop_through = self._seq  # before the failure is cleared: the writer drops all of these
+        for seq in sorted(self._queued, reverse=True):
+            k, pending = self._queued.pop(seq)
+            self.lost_rows += k
+            for j, text, code in reversed(pending):
+                self._tables[j].pop(text, None)
+                self._next_code[j] = code
+        self._last_texts = None
+        self._failure = None
+        return failure
+
+    def _reap(self) -> None:
+        """Forget the batches the writer has put into the file."""
+        done = self._written_seq
+        for seq in [q for q in self._queued if q <= done]:
+            del self._queued[seq]
+
+    def _writer(self) -> None:
+        """The writer thread: each batch in order into the file (and synced, with fsync); after a failure, every
+        batch up to the caller's take-back is dropped (:meth:`_take_back`)."""
+        q = self._queue
+        while True:
+            item = q.get()
+            if item is None:
+                return
+            seq, data, k = item
+            if self._failure is not None or seq <= self._drop_through:
+                continue
+            try:
+                self._write(data)
+                if self.fsync:
+                    os.fsync(self._fd)  # type: ignore[arg-type]
+            except OSError as exc:
+                with contextlib.suppress(OSError):  # cut a partly written chunk off again
+                    os.ftruncate(self._fd, self._size)  # type: ignore[arg-type]
+                    os.lseek(self._fd, self._size, os.SEEK_SET)  # type: ignore[arg-type]
+                self._failure = exc
+                continue
+            self.rows += k
+            self._written_seq = seq
 
     def _forget_pending(self) -> None:
         """The strings defined since the last write never reached the file: take their codes back."""
@@ -226,18 +333,34 @@ class BinaryFlightLog:
         self._size += len(data)  # whole chunks in the file
 
     def close(self) -> None:
-        """Flush, sync (a clean close is durable) and close; idempotent."""
+        """Flush, sync (a clean close is durable) and close; idempotent. With the writer thread: waits for it
+        (every queued batch written), and raises a failure it had in the last batches after closing."""
         if self._fd is None:
             return
         try:
             self.flush()
         finally:
+            late: OSError | None = None
+            if self._thread is not None:
+                self._queue.put(None)
+                self._thread.join()
+                self._thread = None
+                self._reap()
+                if self._failure is not None:
+                    late = self._take_back()
             try:
                 os.fsync(self._fd)
             except OSError:
                 pass
             os.close(self._fd)
             self._fd = None
+            if late is not None:
+                raise late
+
+    @property
+    def failed_write(self) -> OSError | None:
+        """The writer thread's failed write that the next flush (or close) will report; None if there is none."""
+        return self._failure
 
     @property
     def closed(self) -> bool:
@@ -505,19 +628,60 @@ def export_steps(source: str | Path, flight_csv: str | Path | None = None, track
     return ExportResult(data.path, flight, track, data.rows, n_track, data.torn_bytes, data.torn_rows)
 
 
+async def close_off_loop(log: BinaryFlightLog) -> None:
+    """``log.close()`` in a thread of its own: its last write, the writer thread's join and the ``fsync`` take the
+    file system's time (tens of ms on a VM disk or an SD card), and the other vehicles' ticks keep running on the
+    loop meanwhile. Cancelled, it still waits for the close (the file is whole afterwards) and re-raises."""
+    loop = asyncio.get_running_loop()
+    done = loop.create_future()
+    finished = threading.Event()
+    box: dict[str, BaseException] = {}
+
+    def wake() -> None:
+        if not done.done():
+            done.set_result(None)
+
+    def run() -> None:
+        try:
+            log.close()
+        except BaseException as exc:  # noqa: BLE001 - handed to the awaiting task
+            box["exc"] = exc
+        finally:
+            finished.set()
+            with contextlib.suppress(RuntimeError):  # the loop is gone: nobody waits
+                loop.call_soon_threadsafe(wake)
+
+    threading.Thread(target=run, name=f"flightlog-close-{log.path.parent.name}", daemon=True).start()
+    try:
+        await done
+    except asyncio.CancelledError:
+        finished.wait()
+        raise
+    if "exc" in box:
+        raise box["exc"]
+
+
 async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 25) -> tuple[ExportResult | None, str]:
-    """End of a run (normal, Ctrl-C or failure): close the binary log and export its CSVs, on the event loop the
-    other vehicles still fly in: the export gives the loop back every
+    """End of a run (normal, Ctrl-C or failure): close the binary log (off the loop: :func:`close_off_loop`) and
+    export its CSVs, on the event loop the other vehicles still fly in: the export gives the loop back every
     ``batch_rows`` rows (~0.6 ms of formatting; the first slice reads the file: ~2.5 us a row), so a tick is
     held up by at most that (plus preemption on a loaded machine). Cancelled
     meanwhile, it finishes the export at once (the CSVs are written whatever happens) and re-raises."""
     if log is None:
         return None, ""
+    closed = ""
     try:
-        log.close()
+        await close_off_loop(log)
+    except asyncio.CancelledError:  # closed all the same (close_off_loop waited for it): export at once
+        with contextlib.suppress(OSError, ValueError):
+            export_csv(log.path)
+        raise
+    except (OSError, ValueError) as exc:  # rows were lost (counted); the file holds the others: export them
+        closed = f"flight log {log.path}: {type(exc).__name__}: {exc}"
+    try:
         steps = export_steps(log.path, batch_rows=batch_rows)
     except (OSError, ValueError) as exc:
-        return None, f"flight log {log.path}: {type(exc).__name__}: {exc}"
+        return None, closed or f"flight log {log.path}: {type(exc).__name__}: {exc}"
     cpu = longest = 0.0  # summed over the slices only (the thread runs the other vehicles between them)
     try:
         while True:
@@ -531,7 +695,7 @@ async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 25) -> 
             longest = max(longest, time.perf_counter() - t0)
             if finished is not None:
                 finished.cpu_s, finished.longest_slice_s = cpu, longest
-                return finished, ""
+                return finished, closed
             try:
                 await asyncio.sleep(0)
             except asyncio.CancelledError:

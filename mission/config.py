@@ -791,7 +791,7 @@ class AppConfig:
                                  doc="quadrotor: ... until no obstacle in the sensing radius has been closing in for "
                                      "this long; rovers: their final stop ends once slow and clear this long")
     fleet_obstacles: bool = param(True, doc="the other vehicles of the mission are obstacles (their mocap bodies)")
-    log_fsync: bool = param(False, doc="fsync each flight-log batch (every 0.2 s; power-loss safety; costs time per batch)")
+    log_fsync: bool = param(False, doc="fsync each flight-log batch (every 0.2 s; power-loss safety; in the log's writer thread, not the control loop)")
     live_view: bool = param(True, doc="show the live terminal view (plain lines when stdout is not a terminal)")
     nice: int = param(-10, range="[-20, 19]",
                       doc="scheduling priority (Unix nice) of the app while it flies, so that other load on the "

@@ -311,7 +311,7 @@ class VehicleRunner:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.log = binlog.BinaryFlightLog(self.run_dir / binlog.FLIGHT_BIN_NAME, self.layout,
                                           rows_per_flush=max(1, round(binlog.FLUSH_S / self.period_s)),
-                                          fsync=self.cfg.app.log_fsync)
+                                          fsync=self.cfg.app.log_fsync, writer="thread")
         self._log_observer = FlightLogObserver(self.log)
         self.observers.insert(0, self._log_observer)
         self._write_meta()

@@ -281,3 +281,142 @@ def test_a_failed_write_leaves_no_partial_chunk(tmp_path: Path, monkeypatch: pyt
     assert log.lost_rows == 4 and d.rows == 8 and d.torn_bytes == 0
     expected = np.array([r[0] for k, r in enumerate(recs) if not 4 <= k < 8])
     np.testing.assert_array_equal(d.values, expected)
+
+
+def _flags(tracking: bool, filtered: bool) -> int:
+    return (binlog.FLAG_TRACKING if tracking else 0) | (binlog.FLAG_FILTERED if filtered else 0)
+
+
+def test_the_writer_thread_writes_the_same_file_as_the_inline_writer(tmp_path: Path) -> None:
+    """writer="thread" (the app's) puts the same chunks in the same order: the files are equal byte for byte."""
+    layout = vehicle_layout(("x", "y"), ["post"])
+    paths = {}
+    for writer in ("inline", "thread"):
+        paths[writer] = tmp_path / f"{writer}.bin"
+        with BinaryFlightLog(paths[writer], layout, rows_per_flush=7, writer=writer) as log:
+            for v, texts, tracking, filtered in _records(layout, 500):
+                log.append(v, texts, _flags(tracking, filtered))
+        assert log.rows == 500 and log.lost_rows == 0
+    assert paths["thread"].read_bytes() == paths["inline"].read_bytes()
+
+
+def test_a_stalled_disk_does_not_hold_up_the_appends(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """While the writer thread is stuck in a write (a stalled file system), the tick's appends and flushes still
+    return; once the disk moves again every row is in the file, in order."""
+    import threading
+
+    layout = vehicle_layout(("x", "y"), ["post"])
+    released = threading.Event()
+    entered = threading.Event()
+    real_write = os.write
+    main = threading.get_ident()
+
+    def stalled_write(fd: int, data) -> int:
+        if threading.get_ident() != main:  # the writer thread's writes wait for the disk
+            entered.set()
+            assert released.wait(timeout=30.0), "the test never released the disk"
+        return real_write(fd, data)
+
+    log = BinaryFlightLog(tmp_path / "flight.bin", layout, rows_per_flush=5, writer="thread")
+    monkeypatch.setattr(binlog.os, "write", stalled_write)
+    recs = list(_records(layout, 60))
+    for v, texts, tracking, filtered in recs:
+        log.append(v, texts, _flags(tracking, filtered))  # 12 batches handed over
+    assert entered.wait(timeout=30.0)
+    assert log.rows == 0  # nothing is in the file yet: the appends did not wait for it
+    released.set()
+    log.close()
+    monkeypatch.undo()
+    d = read_binlog(tmp_path / "flight.bin")
+    assert d.rows == 60 and log.rows == 60
+    np.testing.assert_array_equal(d.values, np.array([r[0] for r in recs]))
+
+
+def test_a_failed_write_in_the_writer_thread_is_reported_and_the_file_stays_valid(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The writer thread's failed write (a full disk, half a chunk written) comes back as the OSError from a later
+    flush; that batch and those queued behind it are counted lost and their strings' codes taken back, and the
+    rows before and after read back exactly, their text included."""
+    import threading
+
+    layout = vehicle_layout(("x", "y"), ["post"])
+    real_write = os.write
+    calls = {"n": 0}
+    failed = threading.Event()
+
+    def flaky_write(fd: int, data) -> int:  # the writer's third batch: half of it lands, then ENOSPC
+        calls["n"] += 1
+        if calls["n"] == 3:
+            real_write(fd, bytes(data)[: len(data) // 2])
+            failed.set()
+            raise OSError(28, "No space left on device")
+        return real_write(fd, data)
+
+    log = BinaryFlightLog(tmp_path / "flight.bin", layout, rows_per_flush=4, writer="thread")
+    monkeypatch.setattr(binlog.os, "write", flaky_write)
+    written = []
+    raised = 0
+    k = 0
+    for v, texts, tracking, filtered in _records(layout, 80):
+        texts = [*texts[:4], f"new{k}", texts[5]]  # a new string in every row: codes that must stay in order
+        k += 1
+        try:
+            log.append(v, texts, _flags(tracking, filtered))
+        except OSError as exc:
+            assert exc.errno == 28
+            raised += 1
+        written.append((v, texts))
+        if k == 12:  # the third batch is handed over: wait for the writer to fail it; the next flush reports it
+            deadline = time.monotonic() + 30.0
+            while log.failed_write is None and time.monotonic() < deadline:
+                time.sleep(0.001)
+            assert failed.is_set() and log.failed_write is not None
+    log.close()
+    monkeypatch.undo()
+    assert raised == 1
+    d = read_binlog(tmp_path / "flight.bin")
+    assert d.torn_bytes == 0 and d.rows + log.lost_rows == 80 and log.lost_rows >= 8
+    kept = {round(float(t), 6) for t in d.values[:, layout.index("t_mono_s")]}
+    expected = [(v, t) for v, t in written if round(float(v[layout.index("t_mono_s")]), 6) in kept]
+    assert len(expected) == d.rows
+    np.testing.assert_array_equal(d.values, np.array([v for v, _ in expected]))
+    col = layout.text.index("failsafe")
+    got = [d.strings[col][c] for c in d.codes[:, col].tolist()]
+    assert got == [t[col] for _, t in expected]
+    assert log.lost_rows == 8  # the failed batch and the one in hand when it was reported
+    np.testing.assert_array_equal(d.values[:8], np.array([v for v, _ in written[:8]]))  # the batches before it
+
+
+def test_closing_a_log_leaves_the_loop_running(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """finish_async closes the log (its fsync) in a thread: another vehicle's task runs while the sync is under
+    way (here the sync waits for that task, which could not run if the close held the loop)."""
+    import asyncio
+    import threading
+
+    layout = vehicle_layout(("x", "y"), ["post"])
+    log = BinaryFlightLog(tmp_path / "flight.bin", layout, rows_per_flush=10, writer="thread")
+    for v, texts, tracking, filtered in _records(layout, 50):
+        log.append(v, texts, _flags(tracking, filtered))
+    other_ran = threading.Event()
+    real_fsync = os.fsync
+    waited = {}
+
+    def slow_fsync(fd: int) -> None:
+        waited["ok"] = other_ran.wait(timeout=10.0)
+        real_fsync(fd)
+
+    monkeypatch.setattr(binlog.os, "fsync", slow_fsync)
+
+    async def other_vehicle() -> None:
+        await asyncio.sleep(0.01)
+        other_ran.set()
+
+    async def main():
+        other = asyncio.ensure_future(other_vehicle())
+        result = await binlog.finish_async(log)
+        await other
+        return result
+
+    result, problem = asyncio.run(main())
+    assert waited == {"ok": True} and problem == "" and result is not None and result.rows == 50
+    assert log.closed and (tmp_path / "flight.csv").is_file()
