@@ -33,6 +33,7 @@ from mission.config import MissionConfig, VehicleConfig
 from mission.binlog import FLIGHT_BIN_NAME, read_binlog
 from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, flightlog_data, read_flightlog
 from mission.observers import VehicleStatus
+from mission.runctl import frozen_heap
 from mission.sequencer import (
     MissionError,
     VehicleResult,
@@ -222,7 +223,8 @@ class MissionApp:
                                                       before_tick=poll))
                 tracks_task = asyncio.ensure_future(self._publish_tracks(publisher)) if publisher else None
                 try:
-                    results = list(await asyncio.gather(*(r.run() for r in self.runners)))
+                    with frozen_heap():  # no full collection walks the start-up heap mid-flight
+                        results = list(await asyncio.gather(*(r.run() for r in self.runners)))
                 finally:
                     if tracks_task is not None:
                         tracks_task.cancel()

@@ -10,8 +10,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import gc
 import os
 import signal
+import time
 from pathlib import Path
 from typing import Awaitable, Callable, Iterator, TypeVar
 
@@ -101,6 +103,25 @@ def scheduling_priority(nice: int | None) -> Iterator[dict[str, object]]:
                 os.setpriority(os.PRIO_PROCESS, 0, before)
         if group_changed and isinstance(group_before, int):
             set_autogroup_nice(group_before)
+
+
+@contextlib.contextmanager
+def frozen_heap() -> Iterator[float]:
+    """Collect once, then freeze every object alive (``gc.freeze``) for the block; yields the collection's time (s).
+
+    Why: after start-up (imports, numba's kernels, Zenoh, the links) the app holds ~140 000 objects the cyclic
+    collector tracks. Its full (generation 2) collection walks them all: 40-63 ms on the loop thread in the
+    fleet bench (N = 25), two and a half control periods that every vehicle's tick would wait for, whenever
+    enough new objects piled up to trigger one mid-flight. Frozen, they are never walked again; the young
+    generations, which the ticks' own garbage is in, are collected as before (< 1 ms each)."""
+    t0 = time.perf_counter()
+    gc.collect()
+    took = time.perf_counter() - t0
+    gc.freeze()
+    try:
+        yield took
+    finally:
+        gc.unfreeze()
 
 
 #: How long cancel_and_wait lets a cancelled task take before it cancels it again (s).

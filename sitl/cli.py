@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import signal
 import sys
@@ -192,6 +193,10 @@ async def _serve(emu: Emulator, args: argparse.Namespace | None = None) -> None:
                     stop.set()  # stdin closed: the parent is gone
             tasks.append(asyncio.create_task(stdin_then_stop()))
         record = ready_record(emu, tcp, control_stdin)
+        # the start-up heap frozen (gc.freeze): no full collection walks it again while the fleet flies (one took
+        # 40-60 ms in the app's process, mission.runctl.frozen_heap; here it would stall every vehicle's physics)
+        gc.collect()
+        gc.freeze()
         if ready_file:
             write_ready_file(ready_file, record)
         print(json.dumps(record), flush=True)

@@ -255,3 +255,20 @@ def test_cancel_and_wait_swallows_the_tasks_own_failures() -> None:
         return failed.done(), running.cancelled()
 
     assert asyncio.run(main()) == (True, True)
+
+
+def test_the_flight_runs_on_a_frozen_heap_that_a_full_collection_does_not_walk() -> None:
+    """mission.runctl.frozen_heap: inside it the objects alive at its start are frozen (a generation-2 collection
+    walks only what the block allocated), and they are handed back to the collector after it."""
+    import gc
+
+    from mission.runctl import frozen_heap
+
+    junk = [[i] for i in range(20_000)]  # alive before the block: frozen with everything else
+    assert gc.get_freeze_count() == 0
+    with frozen_heap() as took_s:
+        assert took_s >= 0.0
+        assert gc.get_freeze_count() >= len(junk)
+        assert len(gc.get_objects()) < gc.get_freeze_count()  # what a full collection walks: not the frozen heap
+    assert gc.get_freeze_count() == 0
+    del junk
