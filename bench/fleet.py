@@ -30,7 +30,9 @@ Measured (the app process only; every tick of every phase counts, none is droppe
 * tick jitter (tick start - deadline) p50/p99/max of every tick, beside the idle loop's;
 * skipped deadlines (ticks that overran a whole period), tick work (tick start -> setpoint sent) p50/p99;
 * sample -> setpoint: the newest mocap sample's arrival in this process -> the setpoint that used it left,
-  tracking ticks (it includes the wait for the tick: up to one 50 Hz period).
+  tracking ticks (it includes the wait for the tick: up to one 50 Hz period);
+* loop stalls: every time the app's event loop did not run for 10 ms, and where its thread was
+  (:class:`LoopStallSampler`): what a late tick's jitter does not say.
 
 Targets: <= 300 us CPU per vehicle-tick; jitter p99 <= floor + 2 ms with no skipped deadline. The largest
 N that holds both is reported. ``--json``: the last line is one JSON object (the summary).
@@ -86,6 +88,76 @@ def thread_cpu() -> dict[str, float]:
         key = "main (event loop)" if tid == main else name
         out[key] = out.get(key, 0.0) + (int(f[11]) + int(f[12])) / hz
     return out
+
+
+class LoopStallSampler:
+    """Where the app's event loop was whenever it had not run for ``stall_s``.
+
+    A callback on the loop every 2 ms is the heartbeat; a thread of its own reads the loop thread's stack
+    (``sys._current_frames``) every 2 ms while the heartbeat is older than ``stall_s``. Consecutive stale samples
+    are one stall; each is named by the innermost frame of this repository's code on the stack when it was
+    first seen (or the innermost frame at all). A stall the sampler sees while the loop thread sits in a system
+    call may be the process waiting for a CPU, not the call itself (another process ran), which the floor's
+    loop in its own process then shows too."""
+
+    def __init__(self, stall_s: float = 0.010, period_s: float = 0.002) -> None:
+        self.stall_s, self.period_s = stall_s, period_s
+        self.stalls: list[tuple[float, str, float]] = []  # (longest staleness seen, where, when it began)
+        self._beat = 0.0
+        self._running = False
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        import threading
+
+        self._loop_thread = threading.get_ident()
+        self._running = True
+        self._beat = time.monotonic()
+
+        def beat() -> None:
+            self._beat = time.monotonic()
+            if self._running:
+                loop.call_later(self.period_s, beat)
+
+        beat()
+        threading.Thread(target=self._sample, name="stall-sampler", daemon=True).start()
+
+    def stop(self) -> None:
+        self._running = False
+
+    def _sample(self) -> None:
+        import traceback
+
+        repo = str(REPO)
+        current: list[Any] | None = None
+        while self._running:
+            time.sleep(self.period_s)
+            stale = time.monotonic() - self._beat
+            if stale < self.stall_s:
+                current = None
+                continue
+            if current is None:
+                frame = sys._current_frames().get(self._loop_thread)
+                stack = traceback.extract_stack(frame) if frame is not None else []
+                ours = [f for f in stack if f.filename.startswith(repo) and "/bench/" not in f.filename
+                        and "site-packages" not in f.filename]
+                f = (ours or stack or [None])[-1]
+                where = f"{Path(f.filename).relative_to(repo) if f.filename.startswith(repo) else Path(f.filename).name}" \
+                        f":{f.lineno} {f.name}" if f is not None else "?"
+                current = [stale, where]
+                self.stalls.append((stale, where, time.monotonic()))
+            else:
+                current[0] = stale
+                self.stalls[-1] = (stale, current[1], self.stalls[-1][2])
+
+    def summary(self, t0: float = -math.inf, t1: float = math.inf) -> dict[str, Any]:
+        """The stalls that began within [t0, t1] (local monotonic time)."""
+        by: dict[str, list[float]] = {}
+        inside = [(s, w) for s, w, t in self.stalls if t0 <= t <= t1]
+        for s, where in inside:
+            by.setdefault(where, []).append(s)
+        top = sorted(by.items(), key=lambda kv: -max(kv[1]))[:5]
+        return {"stalls": len(inside), "stall_max_ms": max((s for s, _ in inside), default=0.0) * 1e3,
+                "stall_where": [{"where": w, "n": len(v), "max_ms": round(max(v) * 1e3, 1)} for w, v in top]}
 
 
 def loop_kind(choice: str) -> str:
@@ -216,13 +288,17 @@ async def fly(cfg: Any, backend: str, per_emulator: int, work: Path) -> tuple[An
             world.attach(app.hub.on_sample)
         sampler = Sampler(app)
         watch = asyncio.ensure_future(sampler.run())
+        stalls = LoopStallSampler()
         cpu0, t0 = time.process_time(), time.monotonic()
         try:
+            stalls.start(asyncio.get_running_loop())
             result = await app.run()
         finally:
+            stalls.stop()
             await cancel_and_wait(watch)
         allin = {"cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - t0, "ticks": sampler.ticks(),
-                 "dry_ticks": sampler.dry_ticks()}
+                 "dry_ticks": sampler.dry_ticks(), "stalls": stalls.summary(),
+                 "stalls_tracking": stalls.summary(sampler.window.get("t0", math.inf), sampler.window.get("t1", -math.inf))}
         return result, allin, sampler.window, app
 
 
@@ -260,6 +336,7 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
         "tick_work_p50_us": pct(work_s, 50) * 1e6, "tick_work_p99_us": pct(work_s, 99) * 1e6,
         "sample_to_setpoint_p50_us": pct(lat, 50) * 1e6, "sample_to_setpoint_p99_us": pct(lat, 99) * 1e6,
         "errors": sorted({v.error for v in result.vehicles if v.error})[:3],
+        "loop_stalls": allin["stalls"], "loop_stalls_tracking": allin["stalls_tracking"],
     }
     if "cpu1" in win:
         dt = win["ticks1"] - win["ticks0"]
@@ -286,6 +363,12 @@ def print_row(r: dict[str, Any]) -> None:
     if th:
         print("       per thread (us per vehicle-tick, tracking window): "
               + ", ".join(f"{k} {v:.0f}" for k, v in list(th.items())[:6]), flush=True)
+    for label, key in (("the whole run", "loop_stalls"), ("while all tracked", "loop_stalls_tracking")):
+        st = r.get(key) or {}
+        if st.get("stalls"):
+            print(f"       loop stalls > 10 ms, {label}: {st['stalls']}, longest {st['stall_max_ms']:.0f} ms; where "
+                  "(longest first): " + "; ".join(f"{w['where']} x{w['n']} (max {w['max_ms']:.0f} ms)"
+                                                 for w in st["stall_where"][:3]), flush=True)
     if r["errors"]:
         print(f"       errors: {r['errors']}", flush=True)
 

@@ -629,36 +629,12 @@ def export_steps(source: str | Path, flight_csv: str | Path | None = None, track
 
 
 async def close_off_loop(log: BinaryFlightLog) -> None:
-    """``log.close()`` in a thread of its own: its last write, the writer thread's join and the ``fsync`` take the
-    file system's time (tens of ms on a VM disk or an SD card), and the other vehicles' ticks keep running on the
-    loop meanwhile. Cancelled, it still waits for the close (the file is whole afterwards) and re-raises."""
-    loop = asyncio.get_running_loop()
-    done = loop.create_future()
-    finished = threading.Event()
-    box: dict[str, BaseException] = {}
+    """``log.close()`` in a thread of its own (mission.runctl.run_off_loop): its last write, the writer thread's
+    join and the ``fsync`` take the file system's time (tens of ms on a VM disk or an SD card), and the other
+    vehicles' ticks keep running on the loop meanwhile. Cancelled, it still waits for the close."""
+    from mission.runctl import run_off_loop
 
-    def wake() -> None:
-        if not done.done():
-            done.set_result(None)
-
-    def run() -> None:
-        try:
-            log.close()
-        except BaseException as exc:  # noqa: BLE001 - handed to the awaiting task
-            box["exc"] = exc
-        finally:
-            finished.set()
-            with contextlib.suppress(RuntimeError):  # the loop is gone: nobody waits
-                loop.call_soon_threadsafe(wake)
-
-    threading.Thread(target=run, name=f"flightlog-close-{log.path.parent.name}", daemon=True).start()
-    try:
-        await done
-    except asyncio.CancelledError:
-        finished.wait()
-        raise
-    if "exc" in box:
-        raise box["exc"]
+    await run_off_loop(log.close, name=f"flightlog-close-{log.path.parent.name}")
 
 
 async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 25) -> tuple[ExportResult | None, str]:

@@ -13,6 +13,7 @@ import dataclasses
 import gc
 import os
 import signal
+import threading
 import time
 from pathlib import Path
 from typing import Awaitable, Callable, Iterator, TypeVar
@@ -122,6 +123,41 @@ def frozen_heap() -> Iterator[float]:
         yield took
     finally:
         gc.unfreeze()
+
+
+async def run_off_loop(fn: Callable[[], T], *, name: str = "off-loop") -> T:
+    """``fn()`` in a thread of its own, awaited: for file-system calls (``fsync``, a rename, a file written at
+    the end of a vehicle's run) that may block for tens of ms, while other vehicles still tick on this loop.
+    Unlike ``asyncio.to_thread``, a cancellation waits for ``fn`` to finish (its file is whole afterwards)
+    before it is re-raised. ``fn``'s exception is raised here."""
+    loop = asyncio.get_running_loop()
+    done = loop.create_future()
+    finished = threading.Event()
+    box: dict[str, object] = {}
+
+    def wake() -> None:
+        if not done.done():
+            done.set_result(None)
+
+    def run() -> None:
+        try:
+            box["result"] = fn()
+        except BaseException as exc:  # noqa: BLE001 - handed to the awaiting task
+            box["exc"] = exc
+        finally:
+            finished.set()
+            with contextlib.suppress(RuntimeError):  # the loop is gone: nobody waits
+                loop.call_soon_threadsafe(wake)
+
+    threading.Thread(target=run, name=name, daemon=True).start()
+    try:
+        await done
+    except asyncio.CancelledError:
+        finished.wait()
+        raise
+    if "exc" in box:
+        raise box["exc"]  # type: ignore[misc]
+    return box["result"]  # type: ignore[return-value]
 
 
 #: How long cancel_and_wait lets a cancelled task take before it cancels it again (s).

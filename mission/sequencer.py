@@ -55,7 +55,7 @@ from mission.preflight import link_failure_message
 from mission import binlog
 from mission.flightlog import vehicle_layout, write_meta
 from mission.observers import FlightLogObserver, Observer, StatePublisherObserver, StatusObserver, VehicleStatus
-from mission.runctl import cancel_and_wait
+from mission.runctl import cancel_and_wait, run_off_loop
 from mission.tick import TickPlan, TickRecord, VehicleTick, arming_threat
 from mission.metrics import LATE_TICK_PERIODS
 from mission.timing import Clock, MonotonicClock, RunningStats, Tick, TickSchedule
@@ -333,7 +333,8 @@ class VehicleRunner:
                 self.error = self.error or problem
                 self.status.done = True
                 self.status.error = self.error
-                self._write_meta()
+                meta = self._meta()  # built here, written off the loop (a rename can wait on the disk)
+                await run_off_loop(lambda: write_meta(self.run_dir, meta), name=f"meta-{self.v.name}")
         return VehicleResult(self.v.name, self.completed, self.error, self.phase, self.run_dir, {}, self.stats(),
                              list(self.supervisor.takeovers), self.stopped, self.finished)
 
@@ -352,13 +353,16 @@ class VehicleRunner:
         }
 
     def _write_meta(self) -> None:
-        write_meta(self.run_dir, {
+        write_meta(self.run_dir, self._meta())
+
+    def _meta(self) -> dict[str, Any]:
+        return {
             "vehicle": self.v.name, "kind": self.v.kind, "autopilot": self.v.autopilot, "backend": self.v.backend,
             "link": self.v.link, "config": self.cfg.source, "control_rate_hz": self.cfg.run.control_rate_hz,
             "duration_s": self.cfg.run.duration_s, "obstacle_rows": self.rows, "radius_m": self.v.radius_m,
             "state_names": list(self.model.state_names), "frame": "ENU (x east, y north), SI units, radians",
             "columns": list(self.layout.columns), "stats": self.stats(),
-        })
+        }
 
     def _set_phase(self, phase: str) -> None:
         self.plan.phase = phase

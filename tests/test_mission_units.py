@@ -272,3 +272,43 @@ def test_the_flight_runs_on_a_frozen_heap_that_a_full_collection_does_not_walk()
         assert len(gc.get_objects()) < gc.get_freeze_count()  # what a full collection walks: not the frozen heap
     assert gc.get_freeze_count() == 0
     del junk
+
+
+def test_run_off_loop_keeps_the_loop_running_and_a_cancel_waits_for_the_call() -> None:
+    """mission.runctl.run_off_loop: the loop runs other tasks while the call blocks; its result and its exception
+    come back; cancelled, the awaiting task re-raises only once the call has finished."""
+    import asyncio
+    import threading
+
+    from mission.runctl import run_off_loop
+
+    gate = threading.Event()
+    state = {"finished": False}
+
+    def blocking() -> int:
+        assert gate.wait(timeout=10.0), "the loop never ran the other task"
+        state["finished"] = True
+        return 7
+
+    def failing() -> None:
+        raise OSError(5, "I/O error")
+
+    async def main() -> None:
+        async def other() -> None:
+            await asyncio.sleep(0.01)
+            gate.set()
+
+        assert await asyncio.gather(run_off_loop(blocking), other()) == [7, None]
+        with pytest.raises(OSError, match="I/O error"):
+            await run_off_loop(failing)
+        gate.clear()
+        state["finished"] = False
+        task = asyncio.ensure_future(run_off_loop(blocking))
+        await asyncio.sleep(0.01)
+        task.cancel()
+        threading.Timer(0.05, gate.set).start()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert state["finished"]  # the cancel came back only after the call was done
+
+    asyncio.run(main())
