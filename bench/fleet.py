@@ -3,7 +3,7 @@ skipped deadlines, sample -> setpoint latency.
 
     python -m bench.fleet [--vehicles 1,10,25,50] [--duration 20] [--backend emulator|perfect]
                           [--per-emulator 25] [--load 0] [--fleet-obstacles] [--event-loop auto|uvloop|asyncio]
-                          [--arm-loop-check 0] [--json]
+                          [--arm-loop-check 0] [--stalls] [--json]
 
 Setup per N (as deployed: the autopilots and the mocap are other processes):
 
@@ -31,8 +31,10 @@ Measured (the app process only; every tick of every phase counts, none is droppe
 * skipped deadlines (ticks that overran a whole period), tick work (tick start -> setpoint sent) p50/p99;
 * sample -> setpoint: the newest mocap sample's arrival in this process -> the setpoint that used it left,
   tracking ticks (it includes the wait for the tick: up to one 50 Hz period);
-* loop stalls: every time the app's event loop did not run for 10 ms, and where its thread was
-  (:class:`LoopStallSampler`): what a late tick's jitter does not say.
+* ``--stalls``: every time the app's event loop did not run for 10 ms, and where its thread was
+  (:class:`LoopStallSampler`): what a late tick's jitter does not say. Off by default: its thread takes the
+  GIL every 2 ms, and in same-minute pairs at N = 25 the runs with it skipped more deadlines (36-47 against
+  0-14): it finds where stalls come from, the runs without it measure them.
 
 Targets: <= 300 us CPU per vehicle-tick; jitter p99 <= floor + 2 ms with no skipped deadline. The largest
 N that holds both is reported. ``--json``: the last line is one JSON object (the summary).
@@ -125,8 +127,6 @@ class LoopStallSampler:
         self._running = False
 
     def _sample(self) -> None:
-        import traceback
-
         repo = str(REPO)
         current: list[Any] | None = None
         while self._running:
@@ -135,16 +135,21 @@ class LoopStallSampler:
             if stale < self.stall_s:
                 current = None
                 continue
-            if current is None:
+            if current is None:  # a new stall: where is the loop thread (frames walked by hand: no source lines
+                # read, the GIL held for microseconds; traceback.extract_stack's line cache made stalls of its own)
                 frame = sys._current_frames().get(self._loop_thread)
-                stack = traceback.extract_stack(frame) if frame is not None else []
-                ours = [f for f in stack if f.filename.startswith(repo) and "/bench/" not in f.filename
-                        and "site-packages" not in f.filename]
-                f = (ours or stack or [None])[-1]
-                where = f"{Path(f.filename).relative_to(repo) if f.filename.startswith(repo) else Path(f.filename).name}" \
-                        f":{f.lineno} {f.name}" if f is not None else "?"
-                current = [stale, where]
-                self.stalls.append((stale, where, time.monotonic()))
+                where, first = "", ""
+                while frame is not None:
+                    code = frame.f_code
+                    name = code.co_filename
+                    if not first:
+                        first = f"{Path(name).name}:{frame.f_lineno} {code.co_name}"
+                    if name.startswith(repo) and "site-packages" not in name and "/bench/" not in name:
+                        where = f"{name[len(repo) + 1:]}:{frame.f_lineno} {code.co_name}"
+                        break
+                    frame = frame.f_back
+                current = [stale, where or first or "?"]
+                self.stalls.append((stale, current[1], time.monotonic()))
             else:
                 current[0] = stale
                 self.stalls[-1] = (stale, current[1], self.stalls[-1][2])
@@ -248,7 +253,8 @@ class Sampler:
             await asyncio.sleep(0.05)
 
 
-async def fly(cfg: Any, backend: str, per_emulator: int, work: Path) -> tuple[Any, dict[str, Any], dict[str, Any], Any]:
+async def fly(cfg: Any, backend: str, per_emulator: int, work: Path,
+              stall_sampler: bool = False) -> tuple[Any, dict[str, Any], dict[str, Any], Any]:
     """Fly cfg; returns (result, all-in numbers, tracking-window numbers, the app)."""
     from mission.app import MissionApp
     from mission.runctl import cancel_and_wait
@@ -291,7 +297,8 @@ async def fly(cfg: Any, backend: str, per_emulator: int, work: Path) -> tuple[An
         stalls = LoopStallSampler()
         cpu0, t0 = time.process_time(), time.monotonic()
         try:
-            stalls.start(asyncio.get_running_loop())
+            if stall_sampler:
+                stalls.start(asyncio.get_running_loop())
             result = await app.run()
         finally:
             stalls.stop()
@@ -310,7 +317,8 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
                              "--duration", str(args.duration + 120.0), "--event-loop", args.event_loop], cwd=str(REPO),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        result, allin, win, app = eventloop.run(fly(cfg, args.backend, args.per_emulator, work), args.event_loop)
+        result, allin, win, app = eventloop.run(fly(cfg, args.backend, args.per_emulator, work, args.stalls),
+                                                  args.event_loop)
     finally:
         Path(str(base_out) + ".stop").write_text("")
         try:
@@ -386,6 +394,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="the app's event loop (auto: uvloop where installed, else asyncio; mission.eventloop)")
     ap.add_argument("--arm-loop-check", type=float, default=0.0, metavar="S",
                     help="the app's arming loop check window (app.arm_loop_check_s; default 0 here: off)")
+    ap.add_argument("--stalls", action="store_true",
+                    help="sample where the app's loop was whenever it did not run for 10 ms (LoopStallSampler; its "
+                         "thread takes the GIL every 2 ms, which itself delays the loop on a loaded machine: a "
+                         "diagnosis, not a measurement)")
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON line at the end")
     ap.add_argument("--baseline-child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
