@@ -173,8 +173,10 @@ def test_cli_exports_a_run_directory(tmp_path: Path) -> None:
     assert p.returncode == 2 and "no flight.bin" in p.stderr
 
 
-def test_binary_log_is_readable_after_sigkill(tmp_path: Path) -> None:
-    """A writer killed with SIGKILL mid-stream: every flushed row readable, in order, at most a batch lost."""
+@pytest.mark.parametrize("writer", ["inline", "thread"])
+def test_binary_log_is_readable_after_sigkill(tmp_path: Path, writer: str) -> None:
+    """A writer killed with SIGKILL mid-stream: every flushed row readable, in order, at most a batch lost (with
+    the writer thread: what it had written; a chunk it was writing is a torn tail, dropped)."""
     p = tmp_path / "flight.bin"
     child = textwrap.dedent(
         f"""
@@ -184,7 +186,8 @@ def test_binary_log_is_readable_after_sigkill(tmp_path: Path) -> None:
         from mission.binlog import BinaryFlightLog
         from mission.flightlog import vehicle_layout
         lay = vehicle_layout(("x", "y"), ["post"])
-        log = BinaryFlightLog({str(p)!r}, lay, rows_per_flush=10)
+        import time
+        log = BinaryFlightLog({str(p)!r}, lay, rows_per_flush=10, writer={writer!r})
         v = lay.buffer()
         i = 0
         while True:
@@ -192,6 +195,8 @@ def test_binary_log_is_readable_after_sigkill(tmp_path: Path) -> None:
             v[lay.index("t_mono_s")] = i * 1e-6  # never the time bound: batches of 10
             log.append(v, ["solved", "track", "accel/track", "OFFBOARD", "x" * (i % 97), ""], 1)
             i += 1
+            if {writer!r} == "thread" and i % 10 == 0:
+                time.sleep(0)  # the GIL to the writer thread once a batch (the app's ticks wait between rows)
         """
     )
     proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
