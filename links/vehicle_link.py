@@ -242,6 +242,9 @@ class VehicleLink(Protocol):
     def telemetry(self) -> Telemetry:
         """The latest snapshot (never blocks)."""
 
+    # optional: ``link_counters() -> dict[str, int]``, the wire's counters (received, sent, dropped per reason);
+    # the MAVLink backend has it (the mission's stats report it as ``link``), MAVSDK's parsing is mavsdk_server's
+
     async def wait_telemetry(self, timeout_s: float = ...) -> Telemetry:
         """Wait for the next position update and return the snapshot."""
 

@@ -350,7 +350,19 @@ class VehicleRunner:
             "failsafe_counts": dict(self.monitor.counts), "arm_loop_check": dict(self.loop_check),
             "completed": self.completed, "error": self.error, "phase": self.phase,
             "takeovers": [t.as_dict() for t in self.supervisor.takeovers],
+            "link": self._link_counters(),
         }
+
+    def _link_counters(self) -> dict[str, int]:
+        """The link's own counters (received, sent, dropped per reason: a bad CRC, a forged or replayed frame, a
+        foreign source, a send the kernel refused), where the backend keeps them; {} otherwise."""
+        counters = getattr(self.link, "link_counters", None)
+        if counters is None:
+            return {}
+        try:
+            return {k: int(v) for k, v in counters().items()}
+        except Exception:  # noqa: BLE001 - statistics must never fail a run
+            return {}
 
     def _write_meta(self) -> None:
         write_meta(self.run_dir, self._meta())

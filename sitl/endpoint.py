@@ -297,6 +297,12 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
             return
         self._sendto(self.pack(msg), dests)
 
+    def send_raw(self, buf: bytes) -> None:
+        """Bytes as they are (a corrupt frame, noise on the wire) to the target and every live peer: fault
+        injection."""
+        if self.transport is not None and self.destinations():
+            self._sendto(bytes(buf), self.destinations())
+
     def _sendto(self, buf: bytes, dests: list[Addr], packets: int = 1) -> None:
         assert self.transport is not None
         if self.link_down:

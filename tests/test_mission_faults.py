@@ -224,6 +224,15 @@ def test_malformed_payloads_and_nans_are_counted_and_dropped(tmp_path: Path) -> 
             ev.send(mavlink.MAVLink_local_position_ned_message(0, math.nan, math.nan, math.nan, 0.0, 0.0, 0.0))
             await asyncio.sleep(0.005)  # pacing of the glitch stream, not synchronisation: the loop waits on the counter
         marks["err"] = runner.status.err_m
+        # corrupt MAVLink from the autopilot's own socket (a position frame with a byte of its payload flipped)
+        bad_crc0 = runner.link.link_counters().get("bad_crc", 0)
+        frame = bytearray(ev.endpoint.pack(mavlink.MAVLink_local_position_ned_message(0, 1.0, 2.0, -1.0, 0.0, 0.0, 0.0)))
+        frame[12] ^= 0x5A
+        deadline = asyncio.get_running_loop().time() + 3.0
+        while runner.link.link_counters().get("bad_crc", 0) - bad_crc0 < 3:
+            assert asyncio.get_running_loop().time() < deadline, runner.link.link_counters()
+            ev.endpoint.send_raw(bytes(frame))
+            await asyncio.sleep(0.005)
 
     result, em = asyncio.run(fly(cfg, tmp_path / "run", during=during, mocap_format="cdr"))
     r = result.vehicles[0]
@@ -233,6 +242,10 @@ def test_malformed_payloads_and_nans_are_counted_and_dropped(tmp_path: Path) -> 
         assert drops.get(reason, 0) >= 5, (reason, drops)
     assert sum(drops.values()) >= 5 * len(bad)
     assert r.stats["tick_errors"] == 0 and r.stats["bad_telemetry"] >= 1
+    link = r.stats["link"]  # the wire's own counters, in the run's stats (meta.json, metrics.json)
+    assert link.get("bad_crc", 0) >= 3 and link["rx_messages"] > 0 and link["tx_messages"] >= r.stats["setpoints"], link
+    meta = json.loads((r.run_dir / "meta.json").read_text())
+    assert meta["stats"]["link"]["bad_crc"] == link["bad_crc"]
     data = read_flightlog(r.run_dir / "log.csv")
     # Nothing tripped. The one exception is not the payloads': an emulator starved by a busy machine stalls its
     # physics clock past the gate's stamp skew (0.25 s, beyond the 0.05 s it catches up), so the genuine mocap

@@ -518,6 +518,15 @@ class MavlinkLink:
     def closed(self) -> bool:
         return self._closed
 
+    def counters_snapshot(self) -> dict[str, int]:
+        """A copy of :attr:`counters` with the socket's own: ``tx_dropped`` (frames the kernel refused, EAGAIN:
+        counted in ``tx_messages`` too, which counts the frames handed to the socket) and ``socket_errors``."""
+        out = dict(self.counters)
+        tr = self._transport
+        out["tx_dropped"] = int(getattr(tr, "tx_dropped", 0))
+        out["socket_errors"] = int(getattr(tr, "errors", 0))
+        return out
+
     def silence_report(self) -> str:
         """Why nothing may have been heard, for a connect timeout: the URL, what was received, the socket's last
         error (an ICMP 'connection refused' means nothing listens at a udpout's HOST:PORT)."""

@@ -276,6 +276,10 @@ class Vehicle:
             tel = self._tel_obj = _build_telemetry(self._tel_fields)
         return tel
 
+    def link_counters(self) -> dict[str, int]:
+        """The link's receive and send counters (MavlinkLink.counters_snapshot): what was dropped and why."""
+        return self.link.counters_snapshot()
+
     @property
     def armed(self) -> bool:
         return self._tel.armed
