@@ -25,7 +25,9 @@ Measured (the app process only; every tick of every phase counts, none is droppe
 * CPU per vehicle-tick all-in: this process's CPU time over ``app.run()`` (connect, takeoff, every tick,
   landing, the end-of-run metrics; every thread: the loop, Zenoh's, the executor's) / the vehicle-ticks that
   streamed a setpoint (the arming loop check's dry ticks before the stream are not counted, their CPU is);
-  and steady: the same over the window in which every vehicle was tracking;
+  and steady: the same over the window in which every vehicle was tracking; the all-in CPU is also split into
+  before the first tick, while any vehicle ticked (takeoffs, landings and the telemetry of vehicles not yet or
+  no longer ticking included) and after the last tick (the flight logs' export, the metrics);
 * per thread: CPU seconds of each thread over the tracking window (/proc/self/task), by thread name;
 * tick jitter (tick start - deadline) p50/p99/max of every tick, beside the idle loop's;
 * skipped deadlines (ticks that overran a whole period), tick work (tick start -> setpoint sent) p50/p99;
@@ -250,6 +252,11 @@ class Sampler:
             elif not tracking and "cpu0" in self.window and "cpu1" not in self.window:
                 self.window.update(cpu1=time.process_time(), ticks1=self.ticks(), t1=time.monotonic(),
                                    threads1=thread_cpu())
+            ticks = self.ticks() + self.dry_ticks()
+            if ticks and "cpu_first_tick" not in self.window:  # the split of the all-in CPU (to 50 ms)
+                self.window["cpu_first_tick"] = time.process_time()
+            if ticks != self.window.get("last_ticks", 0):
+                self.window.update(last_ticks=ticks, cpu_last_tick=time.process_time())
             await asyncio.sleep(0.05)
 
 
@@ -303,7 +310,8 @@ async def fly(cfg: Any, backend: str, per_emulator: int, work: Path,
         finally:
             stalls.stop()
             await cancel_and_wait(watch)
-        allin = {"cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - t0, "ticks": sampler.ticks(),
+        allin = {"cpu_s": time.process_time() - cpu0, "cpu0": cpu0, "wall_s": time.monotonic() - t0,
+                 "ticks": sampler.ticks(),
                  "dry_ticks": sampler.dry_ticks(), "stalls": stalls.summary(),
                  "stalls_tracking": stalls.summary(sampler.window.get("t0", math.inf), sampler.window.get("t1", -math.inf))}
         return result, allin, sampler.window, app
@@ -346,6 +354,11 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
         "errors": sorted({v.error for v in result.vehicles if v.error})[:3],
         "loop_stalls": allin["stalls"], "loop_stalls_tracking": allin["stalls_tracking"],
     }
+    if "cpu_first_tick" in win:  # where the all-in CPU went: before the first tick, while any ticked, after
+        out["cpu_split_s"] = {"before_first_tick": win["cpu_first_tick"] - allin["cpu0"],
+                              "ticking": win["cpu_last_tick"] - win["cpu_first_tick"],
+                              "after_last_tick": allin["cpu0"] + allin["cpu_s"] - win["cpu_last_tick"],
+                              "tracking_window": win.get("cpu1", math.nan) - win.get("cpu0", math.nan)}
     if "cpu1" in win:
         dt = win["ticks1"] - win["ticks0"]
         out["steady_cpu_per_vehicle_tick_us"] = (win["cpu1"] - win["cpu0"]) / dt * 1e6 if dt else math.nan
@@ -367,6 +380,11 @@ def print_row(r: dict[str, Any]) -> None:
           f"tick work p50/p99 {r['tick_work_p50_us']:5.0f}/{r['tick_work_p99_us']:6.0f} us | sample->setpoint "
           f"p50/p99 {r['sample_to_setpoint_p50_us']:6.0f}/{r['sample_to_setpoint_p99_us']:6.0f} us | "
           f"{'HOLDS' if r['holds'] else 'misses'}", flush=True)
+    sp = r.get("cpu_split_s")
+    if sp:
+        print(f"       all-in CPU split (s): before the first tick {sp['before_first_tick']:.2f}, while ticking "
+              f"{sp['ticking']:.2f} (of which every vehicle tracking {sp['tracking_window']:.2f}), after the last "
+              f"tick {sp['after_last_tick']:.2f}", flush=True)
     th = r.get("threads_cpu_per_vehicle_tick_us")
     if th:
         print("       per thread (us per vehicle-tick, tracking window): "
