@@ -185,12 +185,47 @@ def test_fused_receive_equals_the_reference_on_signed_links():
             # one packing, both links: the same signed bytes (a replay of them is each link's own first copy)
             assert await feed((ref, new), a, dgram) == [1, 1]
             assert state(new) == state(ref)
-        # (one fresh-clone CI run beside a CPU-bound process counted 3 here, both paths alike: the counters say why)
+        # (one CI run counted 3 here on both paths: most likely the flipped frame's signature bytes (random: the
+        # timestamp, the hash) held a start byte whose length ran past the datagram, and the parser dropped the
+        # ATT behind it; now it looks on, see
+        # test_a_corrupt_frame_with_a_false_start_byte_does_not_take_the_frames_behind_it)
         assert new.counters["unsigned_rejected"] == 2 and new.counters["rx_messages"] == 4, (
             dict(new.counters), dict(ref.counters))
         for lk in (ref, new):
             await lk.close()
         a.close()
+
+    run(main())
+
+
+def test_a_corrupt_frame_with_a_false_start_byte_does_not_take_the_frames_behind_it():
+    """A corrupt frame whose bytes hold a MAVLink start byte and a length running past the datagram's end (what a
+    signature's random bytes did in one CI run: 3 messages of 4): the whole frames after it are still received,
+    on both paths; the corrupt one counts bad_crc, the false candidate truncated."""
+    async def main():
+        for signing in (None, Signing(KEY.hex())):
+            ref, new = await pair(wanted=VEHICLE_MESSAGES, signing=signing)
+            a = udp()
+            enc = mav.MAVLink(None, 1, 1)
+            if signing is not None:
+                enc.signing.secret_key, enc.signing.sign_outgoing = KEY, True
+                enc.signing.timestamp = signing_timestamp_now()
+            await feed((ref, new), a, mav.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3).pack(enc))
+            for k, false_start in enumerate((b"\xfd\xff\x00", b"\xfe\xff")):  # MAVLink 2's (no flags), 1's
+                bad = bytearray(lpn(enc, 2 * k + 1))
+                bad[14] ^= 0x5A  # the CRC fails
+                bad[-8:-8 + len(false_start)] = false_start  # a start byte and a 255-byte length: past the end
+                before = {lk: dict(lk.counters) for lk in (ref, new)}
+                assert await feed((ref, new), a, bytes(bad) + att(enc, k) + lpn(enc, 2 * k + 2)) == [1, 1]
+                for lk in (ref, new):
+                    got = {c: lk.counters.get(c, 0) - before[lk].get(c, 0) for c in ("rx_messages", "bad_crc",
+                                                                                      "truncated")}
+                    assert got["rx_messages"] == 2 and got["bad_crc"] >= 1 and got["truncated"] == 1, (
+                        false_start, got, dict(lk.counters))
+                assert state(new) == state(ref)
+            for lk in (ref, new):
+                await lk.close()
+            a.close()
 
     run(main())
 

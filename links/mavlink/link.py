@@ -767,6 +767,7 @@ class MavlinkLink:
         n = len(buf)
         i = start
         garbage = False
+        cut = False  # a candidate ran past the datagram's end (counted truncated once)
         hot_ids = self._hot_ids
         while i < n:
             magic = buf[i]
@@ -799,7 +800,20 @@ class MavlinkLink:
                 total = hdr + plen + 2
                 src_sys, src_comp, msgid = buf[i + 3], buf[i + 4], buf[i + 5]
             if n - i < total:
-                break
+                if not final:
+                    break  # a stream: the rest of the frame is still to come
+                # A datagram holds whole frames: a candidate that runs past its end is a cut frame, or a false
+                # magic (a byte of a corrupt frame, a corrupt length) with whole frames after it: look on for them
+                # (before, the rest of the datagram was dropped: a corrupt frame could take the good ones behind it).
+                if not cut:
+                    self.counters["truncated"] += 1
+                    cut = True
+                j = _next_magic(buf, i + 1)
+                if j < 0:
+                    return n
+                i = j
+                garbage = True
+                continue
             if msgid in hot_ids and hdr == 10 and not signed:
                 ok = self._hot_frame(buf, i, plen, src_sys, src_comp, msgid, addr, t)
                 if ok:
@@ -820,7 +834,8 @@ class MavlinkLink:
             garbage = False
             i += total
         if final and i < n:
-            self.counters["truncated"] += 1
+            if not cut:
+                self.counters["truncated"] += 1
             return n
         return i
 
