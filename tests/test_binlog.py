@@ -296,13 +296,14 @@ def test_the_writer_thread_writes_the_same_file_as_the_inline_writer(tmp_path: P
     """writer="thread" (the app's) puts the same chunks in the same order: the files are equal byte for byte."""
     layout = vehicle_layout(("x", "y"), ["post"])
     paths = {}
-    for writer in ("inline", "thread"):
-        paths[writer] = tmp_path / f"{writer}.bin"
-        with BinaryFlightLog(paths[writer], layout, rows_per_flush=7, writer=writer) as log:
+    for writer, fsync in (("inline", False), ("thread", False), ("thread", True)):  # fsync: [app] log_fsync
+        paths[writer, fsync] = tmp_path / f"{writer}-{fsync}.bin"
+        with BinaryFlightLog(paths[writer, fsync], layout, rows_per_flush=7, writer=writer, fsync=fsync) as log:
             for v, texts, tracking, filtered in _records(layout, 500):
                 log.append(v, texts, _flags(tracking, filtered))
         assert log.rows == 500 and log.lost_rows == 0
-    assert paths["thread"].read_bytes() == paths["inline"].read_bytes()
+    inline = paths["inline", False].read_bytes()
+    assert paths["thread", False].read_bytes() == inline and paths["thread", True].read_bytes() == inline
 
 
 def test_a_stalled_disk_does_not_hold_up_the_appends(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
