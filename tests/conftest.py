@@ -96,7 +96,7 @@ REALTIME_LANES = 2
 #: Seconds the realtime tests of a file take on the quiet 2-core machine (measured with --durations): only to
 #: balance the lanes; a stale or missing entry (REALTIME_DEFAULT_S) costs wall time, never correctness.
 REALTIME_FILE_S = {
-    "test_mission_faults.py": 110.0, "test_mission_closed_loop.py": 58.0, "test_mission_inputs.py": 30.0,
+    "test_mission_faults.py": 114.0, "test_mission_closed_loop.py": 58.0, "test_mission_inputs.py": 30.0,
     "test_mission_takeover.py": 27.0, "test_sitl_mavsdk.py": 23.0, "test_demo.py": 22.0,
     "test_mission_waiting.py": 16.0, "test_sitl_rules.py": 16.0, "test_sitl_supervision.py": 14.0,
     "test_links_emulator.py": 11.0, "test_sitl_mocap.py": 8.0, "test_sitl_protocol.py": 5.0,

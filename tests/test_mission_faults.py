@@ -137,13 +137,17 @@ def test_obstacle_mocap_stop_makes_the_track_stale_and_the_vehicle_brake(tmp_pat
 
 
 def test_infeasible_qp_falls_back_logs_it_and_keeps_the_loop_running(tmp_path: Path) -> None:
-    # a vehicle that can barely accelerate and an obstacle rushing at it at 2 m/s: no input satisfies the row
+    # a vehicle that can barely accelerate and a 1 m obstacle rushing at it at 2 m/s: no input satisfies the row.
+    # (With a 0.3 m obstacle that held only for some phases of the vehicle's circle when the rush arrived: in the
+    # simulator 18-95 fallback ticks over start phases a second apart, and flights that started tracking 0.6 s
+    # later dodged it. At 1 m: 87-127 ticks at every phase.)
     quad = vehicle("quad", "quadrotor", "px4", (0.0, 0.0), limits={"accel_max_mps2": 0.2, "v_max_mps": 1.0},
                    reference={"radius_m": 0.3, "omega_radps": 0.5})
-    # (far enough at first that the app arms: mission.sequencer waits on the ground for a body on course to it)
-    obstacles = [{"name": "rush", "radius_m": 0.3, "motion": "constant_velocity", "p0_enu_m": [-18.0, 0.0],
+    # far enough at first that the app arms (mission.sequencer waits on the ground for a body on course to it)
+    # even if its start is 8 s late, and the tracking (12 s) still covers the encounter (about 12-14 s in)
+    obstacles = [{"name": "rush", "radius_m": 1.0, "motion": "constant_velocity", "p0_enu_m": [-30.0, 0.0],
                   "v_enu_mps": [2.0, 0.0]}]
-    cfg = mission([quad], obstacles, duration_s=8.0, log_dir=tmp_path, safety={"sensing_radius_m": 5.0})
+    cfg = mission([quad], obstacles, duration_s=12.0, log_dir=tmp_path, safety={"sensing_radius_m": 5.0})
     result, _em, _final = asyncio.run(fly_child(cfg, tmp_path / "run"))
     r = result.vehicles[0]
     data = read_flightlog(r.run_dir / "log.csv")
