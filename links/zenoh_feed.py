@@ -15,9 +15,10 @@ Threading. :class:`PoseFeed` has two ways in:
 
 * ``poll_period_s`` set (what the mission app uses): no Python runs on Zenoh's threads. Each subscriber
   has a ring channel (``zenoh.handlers.RingChannel``: Zenoh's receive thread never blocks, the oldest
-  sample goes when it is full) that the asyncio loop drains without blocking, every ``poll_period_s`` and
-  whenever :meth:`PoseFeed.poll` is called (the app calls it just before each control tick, so a tick
-  sees every sample that has arrived). A sample's receive time is the drain's, at most ``poll_period_s``
+  sample goes when it is full) that the asyncio loop drains without blocking whenever :meth:`PoseFeed.poll`
+  is called (the app calls it just before each control tick, so a tick sees every sample that has arrived),
+  and at least every ``poll_period_s`` (a loop timer that fires only when nobody polled for that long:
+  ``counters["fallback_drains"]``). A sample's receive time is the drain's, at most ``poll_period_s``
   after its arrival. This removes a thread handoff per sample (the callback thread waiting for the GIL
   held by the loop, then waking the loop through its self-pipe), which cost more than the decoding.
 * ``poll_period_s=None``: Zenoh calls subscriber callbacks on its own threads; the feed decodes there
@@ -259,7 +260,9 @@ class PoseFeed:
         self._polled: list[tuple[str, Any]] = []
         # polled feeds: (key expression, the subscriber's try_recv, its sample key -> body cache, see _body_of)
         self._polled_recv: list[tuple[str, Callable[[], Any], dict[str, str]]] = []
-        self._poll_task: asyncio.Task[None] | None = None
+        # polled feeds: the fallback drain (a loop timer, :meth:`_rearm`) and when it was last pushed back
+        self._poll_timer: asyncio.TimerHandle | None = None
+        self._armed_s = -math.inf
         self._last_poll_s = -math.inf
         self._session = session
         self.key_exprs: tuple[str, ...] = (key_exprs,) if isinstance(key_exprs, str) else tuple(key_exprs)
@@ -299,14 +302,14 @@ class PoseFeed:
                 self.close()
                 raise LinkConfigError(f"cannot subscribe to zenoh key expression {ke!r}: {exc}") from exc
         if self._polled:
-            self._poll_task = self._loop.create_task(self._poll_loop(), name="zenoh-pose-poll")
+            self._rearm(self._clock())
 
     def close(self) -> None:
         """Undeclare the subscribers and fail pending waits with LinkClosed. Idempotent."""
         self._closed = True
-        if self._poll_task is not None:
-            self._poll_task.cancel()
-            self._poll_task = None
+        if self._poll_timer is not None:
+            self._poll_timer.cancel()
+            self._poll_timer = None
         for sub in self._subs:
             _undeclare(sub)
         self._subs.clear()
@@ -350,6 +353,8 @@ class PoseFeed:
             return 0
         n = 0
         clock = self._last_poll_s = self._clock()
+        if clock - self._armed_s >= 0.5 * self.poll_period_s:  # type: ignore[operator]
+            self._rearm(clock)
         pending = self._pending
         try:
             for ke, recv, bodies in self._polled_recv:
@@ -404,14 +409,24 @@ class PoseFeed:
         counters["accepted"] += 1
         pending[body] = s
 
-    async def _poll_loop(self) -> None:
-        """Drain at least every ``poll_period_s``: a wake-up only when nobody else (a tick) drained meanwhile."""
-        period = self.poll_period_s
-        assert period is not None
-        while not self._closed:
-            await asyncio.sleep(max(0.0, self._last_poll_s + period - self._clock()))
-            if self._clock() - self._last_poll_s >= period * 0.999:
-                self.poll()
+    def _rearm(self, now_s: float) -> None:
+        """(Re)start the fallback drain ``poll_period_s`` from now: it fires only when nobody (a tick) drained
+        for that long. :meth:`poll` pushes it back at most every half period, so while ticks drain at least
+        that often it never fires: no wake-up of the loop of its own (a timer that woke every period to find the
+        feed already drained cost a loop wake-up, ~20-30 us of CPU, 200-400 times a second). Two drains are
+        still never more than ``poll_period_s`` apart: the timer runs out ``poll_period_s`` after the last push,
+        and no push comes after the last drain."""
+        if self._poll_timer is not None:
+            self._poll_timer.cancel()
+        self._armed_s = now_s
+        if not self._closed and self._loop is not None:
+            self._poll_timer = self._loop.call_later(self.poll_period_s, self._fallback_poll)  # type: ignore[arg-type]
+
+    def _fallback_poll(self) -> None:
+        self.counters["fallback_drains"] += 1
+        self._poll_timer = None
+        self._armed_s = -math.inf  # re-armed by this poll whatever it finds
+        self.poll()
 
     def _ingest(self, key_expr: str, key: str, payload: bytes, *, t_recv: float | None = None,
                 wake: bool = True) -> None:

@@ -132,3 +132,46 @@ def test_one_key_under_two_expressions_is_two_bodies_and_malformed_polled_payloa
             assert feed.latest("chair").t_sender_s == 2.5  # nothing malformed reached the loop side
 
     asyncio.run(main())
+
+
+def test_the_fallback_drain_wakes_the_loop_only_when_nobody_polled_for_a_period(sessions) -> None:
+    """Virtual time (mission.timing.VirtualTimeLoop, the feed on the loop's clock): while a tick polls every 2 ms
+    the 5 ms fallback never fires (no wake-up of its own); left alone, it drains every 5 ms, and a sample
+    published meanwhile is delivered without anyone calling poll()."""
+    from mission.timing import VirtualTimeLoop
+
+    pub_s, sub_s = sessions
+    loop = VirtualTimeLoop(start_s=100.0)
+    period = 0.005
+
+    async def main() -> None:
+        drains: list[float] = []
+        async with PoseFeed(sub_s, DEFAULT_POSE_KEY, poll_period_s=period, clock=loop.time) as feed:
+            real_poll = feed.poll
+
+            def counted_poll() -> int:
+                drains.append(loop.time())
+                return real_poll()
+
+            feed.poll = counted_poll  # type: ignore[method-assign]  # the fallback calls self.poll
+            for _ in range(500):  # 1 s of a 500 Hz tick
+                feed.poll()
+                await asyncio.sleep(0.002)
+            assert feed.counters["fallback_drains"] == 0
+            t_alone = loop.time()
+            drains.clear()
+            await asyncio.sleep(0.1)
+            fired = feed.counters["fallback_drains"]
+            assert 18 <= fired <= 21, fired  # every 5 ms (the first within 5 ms of the last poll)
+            gaps = [b - a for a, b in zip([t_alone, *drains], drains)]
+            assert max(gaps) <= period + 1e-9, gaps
+            pj = PosePublisher(pub_s, block=True)
+            deadline = time.monotonic() + WAIT_S
+            while feed.latest("alone") is None:  # nobody calls poll(): the fallback delivers
+                assert time.monotonic() < deadline, "the fallback drain never delivered"
+                pj.publish("alone", 1.0, (1.0, 0.0, 0.0))
+                await asyncio.sleep(0.005)
+                time.sleep(0.005)  # virtual time jumps: give Zenoh's threads real time to route
+
+    loop.run_until_complete(main())
+    loop.close()
