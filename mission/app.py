@@ -4,7 +4,7 @@ Layout (one job each):
 
 * :mod:`mission.sequencer` — :class:`VehicleRunner`: one vehicle's phase sequencer (connect ... disarm,
   failsafe actions), its control loop (one deadline schedule per vehicle, the vehicles' phases staggered
-  over the period, at most one instant per 2 ms: mission.timing.tick_phases), its tick's bookkeeping
+  over the period so their ticks do not compete for the loop at the same instant), its tick's bookkeeping
   and watchdog;
 * :mod:`mission.tick` — the control tick (the control path: telemetry -> state -> control.step -> setpoint);
 * :mod:`mission.observers` — what reads each tick's record (flight log, live status, Zenoh state);
@@ -45,7 +45,7 @@ from mission.sequencer import (
 )
 from mission.simulate import HUB_MIN_MEAS_STD_M  # the same hub as coneguard simulate's
 from mission.tick import TickRecord
-from mission.timing import Clock, MonotonicClock, tick_phases
+from mission.timing import Clock, MonotonicClock
 from mission.tracks import ObstacleHub
 
 __all__ = ["MissionApp", "MissionResult", "MissionError", "VehicleResult", "VehicleRunner", "VehicleStatus",
@@ -210,14 +210,15 @@ class MissionApp:
                                                                          if untracked else None))
                 feed = self.feed
                 poll = getattr(feed, "poll", None)  # drain the mocap before each tick: it sees every sample in
-                phases = tick_phases(len(cfg.vehicles), cfg.run.control_rate_hz)  # shared instants past 10
+                n = len(cfg.vehicles)
+                period = 1.0 / cfg.run.control_rate_hz
                 for i, v in enumerate(cfg.vehicles):
                     link = self.links.get(v.name)
                     if link is None:
                         link = await open_vehicle_link(v)
                         self.links[v.name] = link
                     self.runners.append(VehicleRunner(cfg, v, link, self.hub, self.run_dir, clock=self.clock,
-                                                      stop=self.stop, phase_s=phases[i],
+                                                      stop=self.stop, phase_s=i * period / n,
                                                       state_publisher=publisher, on_tick=self.on_tick,
                                                       before_tick=poll))
                 tracks_task = asyncio.ensure_future(self._publish_tracks(publisher)) if publisher else None

@@ -177,29 +177,6 @@ class Tick:
     skipped: int  # deadlines missed just before this tick
 
 
-#: The shortest spacing of two tick instants of one process (:func:`tick_phases`).
-TICK_SLOT_S = 0.002
-
-
-def tick_phases(n: int, rate_hz: float, slot_s: float = TICK_SLOT_S) -> list[float]:
-    """The tick phase of each of ``n`` vehicles flown by one process at ``rate_hz``: ``min(n, period // slot_s)``
-    instants spread evenly over the period, dealt round-robin (vehicle i at instant i mod slots).
-
-    Why shared instants: every distinct tick instant is one wake-up of the event loop (its timer, an
-    ``epoll_wait`` that returns, a context switch back): 20-30 us of CPU each on a 2-core VM, as much as a
-    tenth of a whole vehicle tick. Vehicles whose deadlines coincide are served by one wake-up, back to back
-    (a tick is ~0.3 ms, so a 2 ms slot holds several without running into the next instant). Up to
-    ``period / slot_s`` vehicles (10 at 50 Hz) each still get an instant of their own, as evenly staggered as
-    before; beyond that, ticks share. The later ticks of an instant start after the earlier ones' work: their
-    jitter shows it, and their state prediction and input integration use the real times anyway
-    (mission.tick)."""
-    if n <= 0:
-        return []
-    period = 1.0 / rate_hz
-    slots = max(1, min(n, int(period / slot_s + 1e-9)))
-    return [(i % slots) * period / slots for i in range(n)]
-
-
 class TickSchedule:
     """Fixed-rate deadlines t0 + k / rate_hz on an injected clock.
 

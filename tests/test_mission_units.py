@@ -312,17 +312,3 @@ def test_run_off_loop_keeps_the_loop_running_and_a_cancel_waits_for_the_call() -
         assert state["finished"]  # the cancel came back only after the call was done
 
     asyncio.run(main())
-
-
-def test_tick_phases_stagger_up_to_one_instant_per_slot_then_share() -> None:
-    from mission.timing import TICK_SLOT_S, tick_phases
-
-    assert tick_phases(0, 50.0) == []
-    assert tick_phases(3, 50.0) == pytest.approx([0.0, 0.02 / 3, 0.04 / 3])  # the demo: as evenly as before
-    ten = tick_phases(10, 50.0)
-    assert len(set(ten)) == 10 and min(b - a for a, b in zip(sorted(ten), sorted(ten)[1:])) >= TICK_SLOT_S - 1e-12
-    fifty = tick_phases(50, 50.0)
-    assert len(set(fifty)) == 10  # 20 ms / 2 ms: 5 vehicles an instant, dealt round-robin
-    assert all(fifty.count(p) == 5 for p in set(fifty)) and fifty[:10] == ten
-    assert all(0.0 <= p < 0.02 for p in fifty)
-    assert len(set(tick_phases(50, 10.0))) == 50  # 100 ms: an instant each
