@@ -33,6 +33,9 @@ Measured (the app process only; every tick of every phase counts, none is droppe
 * skipped deadlines (ticks that overran a whole period), tick work (tick start -> setpoint sent) p50/p99;
 * sample -> setpoint: the newest mocap sample's arrival in this process -> the setpoint that used it left,
   tracking ticks (it includes the wait for the tick: up to one 50 Hz period);
+* machine speed: the idle loop beside also times a fixed piece of interpreter-bound work once a tick
+  (:func:`reference_work`, thread CPU, p50); the app's CPU per vehicle-tick is also given in its units
+  (``cpu_per_vehicle_tick_ref``). On a shared VM the speed drifts by more than most changes: compare those;
 * ``--stalls``: every time the app's event loop did not run for 10 ms, and where its thread was
   (:class:`LoopStallSampler`): what a late tick's jitter does not say. Off by default: its thread takes the
   GIL every 2 ms, and in same-minute pairs at N = 25 the runs with it skipped more deadlines (36-47 against
@@ -172,8 +175,27 @@ def loop_kind(choice: str) -> str:
     return "asyncio" if eventloop.loop_factory(choice) is None else "uvloop"
 
 
+def reference_work() -> float:
+    """A fixed piece of interpreter-bound work (float arithmetic, a dict and a list, builtin calls: what a Python
+    tick is made of; ~50 us on this 2-core VM); returns a value so nothing is skipped.
+
+    The idle loop beside the app runs it once a tick and times it (thread CPU): the machine's speed over the very
+    minutes of the measurement. A shared VM's speed drifts by more than the differences a change makes (the
+    same tree gave 341-538 us per vehicle-tick within ten minutes); the app's CPU per vehicle-tick divided by this
+    (``cpu_per_vehicle_tick_ref``) is what compares across runs and machines."""
+    acc: dict[int, float] = {}
+    xs: list[float] = []
+    s = 0.0
+    for i in range(100):
+        s = s * 0.999 + i * 1e-3
+        acc[i & 7] = acc.get(i & 7, 0.0) + math.hypot(s, i)
+        xs.append(s)
+    return s + sum(acc.values()) + max(xs)
+
+
 def baseline_child(duration_s: float, out_path: str, event_loop: str = "auto") -> int:
-    """An empty 50 Hz deadline schedule in a process of its own: the jitter the machine imposes on any loop."""
+    """An empty 50 Hz deadline schedule in a process of its own: the jitter the machine imposes on any loop, and
+    the CPU time of :func:`reference_work` run once a tick after the jitter is taken (the machine's speed)."""
     from mission.config import AppConfig
     from mission.timing import MonotonicClock, TickSchedule
 
@@ -182,18 +204,25 @@ def baseline_child(duration_s: float, out_path: str, event_loop: str = "auto") -
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, AppConfig().nice)
 
+    ref: list[float] = []
+
     async def run() -> list[float]:
         sched = TickSchedule(MonotonicClock(), 50.0)
         jit = []
         t_end = time.monotonic() + duration_s
+        clock = time.thread_time
         while time.monotonic() < t_end and not Path(out_path + ".stop").exists():
             jit.append((await sched.next()).jitter_s)
+            c0 = clock()
+            reference_work()
+            ref.append(clock() - c0)
         return jit
 
     jit = np.asarray(eventloop.run(run(), event_loop))  # the app's loop kind: its floor
+    ref_s = np.asarray(ref[50:] or ref)  # the first second out (imports settling, the app's start-up beside)
     Path(out_path).write_text(json.dumps({"jitter_p50_us": pct(jit, 50) * 1e6, "jitter_p99_us": pct(jit, 99) * 1e6,
                                           "jitter_max_us": float(jit.max()) * 1e6 if jit.size else math.nan,
-                                          "ticks": int(jit.size)}))
+                                          "ticks": int(jit.size), "ref_work_p50_us": pct(ref_s, 50) * 1e6}))
     return 0
 
 
@@ -348,6 +377,7 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
         "jitter_p50_us": pct(jit, 50) * 1e6, "jitter_p99_us": pct(jit, 99) * 1e6,
         "jitter_max_us": float(jit.max()) * 1e6 if jit.size else math.nan,
         "floor_p50_us": floor.get("jitter_p50_us", math.nan), "floor_p99_us": floor.get("jitter_p99_us", math.nan),
+        "ref_work_p50_us": floor.get("ref_work_p50_us", math.nan),
         "skipped_deadlines": skipped,
         "tick_work_p50_us": pct(work_s, 50) * 1e6, "tick_work_p99_us": pct(work_s, 99) * 1e6,
         "sample_to_setpoint_p50_us": pct(lat, 50) * 1e6, "sample_to_setpoint_p99_us": pct(lat, 99) * 1e6,
@@ -366,6 +396,10 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
         th = {k: win["threads1"].get(k, 0.0) - win["threads0"].get(k, 0.0) for k in win["threads1"]}
         out["threads_cpu_per_vehicle_tick_us"] = {k: v / dt * 1e6 for k, v in sorted(th.items(), key=lambda kv: -kv[1])
                                                   if v > 0} if dt else {}
+    ref_us = out["ref_work_p50_us"]
+    out["cpu_per_vehicle_tick_ref"] = out["cpu_per_vehicle_tick_us"] / ref_us if ref_us > 0 else math.nan
+    out["steady_cpu_per_vehicle_tick_ref"] = (out.get("steady_cpu_per_vehicle_tick_us", math.nan) / ref_us
+                                              if ref_us > 0 else math.nan)
     out["holds"] = bool(out["cpu_per_vehicle_tick_us"] <= TARGET_CPU_US and skipped == 0
                         and out["jitter_p99_us"] <= out["floor_p99_us"] + TARGET_JITTER_OVER_FLOOR_US)
     return out
@@ -385,6 +419,10 @@ def print_row(r: dict[str, Any]) -> None:
         print(f"       all-in CPU split (s): before the first tick {sp['before_first_tick']:.2f}, while ticking "
               f"{sp['ticking']:.2f} (of which every vehicle tracking {sp['tracking_window']:.2f}), after the last "
               f"tick {sp['after_last_tick']:.2f}", flush=True)
+    if math.isfinite(r.get("ref_work_p50_us", math.nan)):
+        print(f"       machine speed: the reference work took {r['ref_work_p50_us']:.1f} us (p50, beside); CPU per "
+              f"vehicle-tick in its units: all-in {r['cpu_per_vehicle_tick_ref']:.1f}, steady "
+              f"{r['steady_cpu_per_vehicle_tick_ref']:.1f}", flush=True)
     th = r.get("threads_cpu_per_vehicle_tick_us")
     if th:
         print("       per thread (us per vehicle-tick, tracking window): "
