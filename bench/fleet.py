@@ -29,6 +29,8 @@ Measured (the app process only; every tick of every phase counts, none is droppe
   before the first tick, while any vehicle ticked (takeoffs, landings and the telemetry of vehicles not yet or
   no longer ticking included) and after the last tick (the flight logs' export, the metrics);
 * per thread: CPU seconds of each thread over the tracking window (/proc/self/task), by thread name;
+* cores busy over the tracking window: the app's, and its child processes' by role (emulators, their mocap
+  processes, the idle loop, the load): whether the machine itself was full;
 * tick jitter (tick start - deadline) p50/p99/max of every tick, beside the idle loop's;
 * skipped deadlines (ticks that overran a whole period), tick work (tick start -> setpoint sent) p50/p99;
 * sample -> setpoint: the newest mocap sample's arrival in this process -> the setpoint that used it left,
@@ -94,6 +96,43 @@ def thread_cpu() -> dict[str, float]:
         f = stat[stat.rindex(")") + 2:].split()
         key = "main (event loop)" if tid == main else name
         out[key] = out.get(key, 0.0) + (int(f[11]) + int(f[12])) / hz
+    return out
+
+
+#: what a process beside the app is, by its command line (process_tree_cpu)
+_ROLES = (("sitl.cli", "emulator"), ("multiprocessing.spawn", "mocap"), ("--baseline-child", "idle loop"),
+          ("while True", "load"))
+
+
+def process_tree_cpu() -> dict[str, float]:
+    """CPU seconds of every live descendant of this process, summed by role (the emulator children, their mocap
+    processes, the idle loop, the CPU-bound load; /proc/*/stat and cmdline): with the app's own, where the
+    machine's cores went."""
+    hz = os.sysconf("SC_CLK_TCK")
+    procs: dict[int, tuple[int, float]] = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{d}/stat").read_text()
+        except OSError:
+            continue
+        f = stat[stat.rindex(")") + 2:].split()
+        procs[int(d)] = (int(f[1]), (int(f[11]) + int(f[12])) / hz)
+    me = os.getpid()
+    out: dict[str, float] = {}
+    for pid, (_ppid, cpu) in procs.items():
+        q, depth = pid, 0
+        while q in procs and q != me and depth < 16:
+            q, depth = procs[q][0], depth + 1
+        if q != me or pid == me:
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        role = next((r for key, r in _ROLES if key in cmd), "other")
+        out[role] = out.get(role, 0.0) + cpu
     return out
 
 
@@ -277,10 +316,10 @@ class Sampler:
             tracking = len(runners) == n and all(r.phase == "track" for r in runners)
             if tracking and "cpu0" not in self.window:
                 self.window.update(cpu0=time.process_time(), ticks0=self.ticks(), t0=time.monotonic(),
-                                   threads0=thread_cpu())
+                                   threads0=thread_cpu(), tree0=process_tree_cpu())
             elif not tracking and "cpu0" in self.window and "cpu1" not in self.window:
                 self.window.update(cpu1=time.process_time(), ticks1=self.ticks(), t1=time.monotonic(),
-                                   threads1=thread_cpu())
+                                   threads1=thread_cpu(), tree1=process_tree_cpu())
             ticks = self.ticks() + self.dry_ticks()
             if ticks and "cpu_first_tick" not in self.window:  # the split of the all-in CPU (to 50 ms)
                 self.window["cpu_first_tick"] = time.process_time()
@@ -393,6 +432,12 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
         dt = win["ticks1"] - win["ticks0"]
         out["steady_cpu_per_vehicle_tick_us"] = (win["cpu1"] - win["cpu0"]) / dt * 1e6 if dt else math.nan
         out["steady_window_s"] = win["t1"] - win["t0"]
+        span = win["t1"] - win["t0"]
+        if span > 0:  # cores busy over the window: the app's and its children's, by role
+            cores = {"app": (win["cpu1"] - win["cpu0"]) / span}
+            for k in sorted(win["tree1"]):
+                cores[k] = (win["tree1"][k] - win["tree0"].get(k, 0.0)) / span
+            out["cores_busy_tracking"] = cores
         th = {k: win["threads1"].get(k, 0.0) - win["threads0"].get(k, 0.0) for k in win["threads1"]}
         out["threads_cpu_per_vehicle_tick_us"] = {k: v / dt * 1e6 for k, v in sorted(th.items(), key=lambda kv: -kv[1])
                                                   if v > 0} if dt else {}
@@ -423,6 +468,10 @@ def print_row(r: dict[str, Any]) -> None:
         print(f"       machine speed: the reference work took {r['ref_work_p50_us']:.1f} us (p50, beside); CPU per "
               f"vehicle-tick in its units: all-in {r['cpu_per_vehicle_tick_ref']:.1f}, steady "
               f"{r['steady_cpu_per_vehicle_tick_ref']:.1f}", flush=True)
+    cores = r.get("cores_busy_tracking")
+    if cores:
+        print(f"       cores busy while all tracked (of {os.cpu_count()}): "
+              + ", ".join(f"{k} {v:.2f}" for k, v in cores.items()) + f"; in all {sum(cores.values()):.2f}", flush=True)
     th = r.get("threads_cpu_per_vehicle_tick_us")
     if th:
         print("       per thread (us per vehicle-tick, tracking window): "
