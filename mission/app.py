@@ -30,7 +30,7 @@ import numpy as np
 
 from links.errors import LinkTimeout
 from mission.config import MissionConfig, VehicleConfig
-from mission.binlog import FLIGHT_BIN_NAME, read_binlog
+from mission.binlog import FLIGHT_BIN_NAME, export_logs, read_binlog
 from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, flightlog_data, read_flightlog
 from mission.observers import VehicleStatus
 from mission.runctl import frozen_heap
@@ -242,6 +242,7 @@ class MissionApp:
             if self._own_session and self.session is not None:
                 with contextlib.suppress(Exception):
                     self.session.close()
+            self._export_flight_logs(results)  # normal end, Ctrl-C or failure: the CSVs are written
         for r in results:
             r.metrics = write_vehicle_outputs(r, self.cfg, plots=self.plots)
         summary = {
@@ -253,6 +254,26 @@ class MissionApp:
         }
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str, allow_nan=False) + "\n")
         return MissionResult(self.run_dir, results, counters, drops)
+
+    def _export_flight_logs(self, results: list[VehicleResult]) -> None:
+        """flight.csv and log.csv of every vehicle from its flight.bin, once no vehicle flies any more.
+
+        Why at the end and not as each vehicle finishes: the export formats every row (~45 us a row here), and
+        in a fleet the first vehicles to land would do it while the others still fly, on their event loop: in
+        the fleet bench (N = 25) the ticks after the first vehicle finished ran 17.7 ms late at p99, against 3 ms
+        while every vehicle tracked. flight.bin is the flight's record from the first tick on (`coneguard log
+        export` turns it into the CSVs at any time); a problem here is the vehicle's error."""
+        logs = {r.v.name: r.log.path for r in self.runners if r.log is not None}
+        done = export_logs(list(logs.values()))
+        by_name = {r.name: r for r in results}
+        for runner in self.runners:
+            path = logs.get(runner.v.name)
+            if path is None:
+                continue
+            runner.log_export, problem = done[path]
+            res = by_name.get(runner.v.name)
+            if problem and res is not None:
+                res.error = "; ".join(e for e in (res.error, problem) if e)
 
     async def _publish_tracks(self, publisher: Any) -> None:
         """Estimated tracks on coneguard/tracks/<body> at [zenoh] publish_rate_hz."""

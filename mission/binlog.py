@@ -637,9 +637,12 @@ async def close_off_loop(log: BinaryFlightLog) -> None:
     await run_off_loop(log.close, name=f"flightlog-close-{log.path.parent.name}")
 
 
-async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 25) -> tuple[ExportResult | None, str]:
-    """End of a run (normal, Ctrl-C or failure): close the binary log (off the loop: :func:`close_off_loop`) and
-    export its CSVs, on the event loop the other vehicles still fly in: the export gives the loop back every
+async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 25,
+                       export: bool = True) -> tuple[ExportResult | None, str]:
+    """End of a run (normal, Ctrl-C or failure): close the binary log (off the loop: :func:`close_off_loop`) and,
+    with ``export``, export its CSVs (``export=False``: close only; what the mission app's runners do, the app
+    exports every vehicle's CSVs once none flies: :func:`export_logs`). The export runs on the event loop and
+    gives it back every
     ``batch_rows`` rows (~0.6 ms of formatting; the first slice reads the file: ~2.5 us a row), so a tick is
     held up by at most that (plus preemption on a loaded machine). Cancelled
     meanwhile, it finishes the export at once (the CSVs are written whatever happens) and re-raises."""
@@ -654,6 +657,8 @@ async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 25) -> 
         raise
     except (OSError, ValueError) as exc:  # rows were lost (counted); the file holds the others: export them
         closed = f"flight log {log.path}: {type(exc).__name__}: {exc}"
+    if not export:
+        return None, closed
     try:
         steps = export_steps(log.path, batch_rows=batch_rows)
     except (OSError, ValueError) as exc:
@@ -680,6 +685,19 @@ async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 25) -> 
                 raise
     except (OSError, ValueError) as exc:
         return None, f"flight log export of {log.path}: {type(exc).__name__}: {exc}"
+
+
+def export_logs(paths: Sequence[Path]) -> dict[Path, tuple[ExportResult | None, str]]:
+    """:func:`export_csv` of each ``flight.bin`` (the mission app's, at the end of a mission: once no vehicle flies,
+    so no tick waits for the formatting, ~45 us a row); per path the result and "" or the problem (the file
+    could not be read or written: the run's other files are still written)."""
+    out: dict[Path, tuple[ExportResult | None, str]] = {}
+    for path in paths:
+        try:
+            out[path] = (export_csv(path), "")
+        except (OSError, ValueError) as exc:
+            out[path] = (None, f"flight log export of {path}: {type(exc).__name__}: {exc}")
+    return out
 
 
 # ---------------------------------------------------------------------- `coneguard log`

@@ -273,7 +273,8 @@ class VehicleRunner:
         self.compute = RunningStats()
         self.latency = RunningStats()  # newest mocap sample receive -> its setpoint sent (s)
         self.stop_now: asyncio.Event | None = None  # a second stop request: skip the hover, land now
-        self.log: binlog.BinaryFlightLog | None = None  # flight.bin; flight.csv and log.csv exported at the end
+        # flight.bin; flight.csv and log.csv are exported from it by the app once no vehicle flies (MissionApp)
+        self.log: binlog.BinaryFlightLog | None = None
         self.log_export: binlog.ExportResult | None = None
         self.error = ""
         self.completed = False
@@ -327,9 +328,9 @@ class VehicleRunner:
         finally:
             unfeed()
             problem = ""
-            try:  # close flight.bin, export flight.csv + log.csv (in slices: the other vehicles may still fly)
-                self.log_export, problem = await binlog.finish_async(self.log)
-            finally:  # cancelled meanwhile: the export finished at once, and this is still written
+            try:  # close flight.bin (its CSVs wait for the end of the mission: the other vehicles may still fly)
+                _, problem = await binlog.finish_async(self.log, export=False)
+            finally:  # cancelled meanwhile: the close finished all the same, and this is still written
                 self.error = self.error or problem
                 self.status.done = True
                 self.status.error = self.error

@@ -130,3 +130,63 @@ def test_infeasible_qp_falls_back_and_the_loop_keeps_its_rate(tmp_path: Path) ->
     np.testing.assert_allclose(np.diff(data["t_mono_s"]), 0.02, atol=1e-6)  # virtual time: not one tick late
     u = np.stack([data["u_1"][fb], data["u_2"][fb]], -1)
     assert np.all(np.abs(u) <= 0.2 + 1e-6)  # what went out is inside the box: never the nominal
+
+
+def test_the_csvs_wait_for_the_last_vehicle_and_are_written_then(tmp_path: Path) -> None:
+    """A vehicle that finishes first has its flight.bin closed at once, but no CSV export runs while the other
+    still flies (the formatting would hold the flying vehicle's ticks up); at the end both vehicles' CSVs are
+    there, row for row the binary log."""
+    from mission.binlog import read_binlog
+
+    cfg = mission(tmp_path, [QUAD, DD], duration_s=6.0)
+    seen: dict[str, Any] = {}
+
+    async def during(app: Any, world: PerfectWorld) -> None:
+        await until(lambda: len(app.runners) == 2, 20.0)
+        quad, dd = app.runners
+        await until(lambda: quad.status.done or dd.status.done, 60.0)
+        first, other = (quad, dd) if quad.status.done else (dd, quad)
+        seen.update(first=first.v.name, other_flying=not other.status.done,
+                    bin_closed=(first.run_dir / "flight.bin").is_file(),
+                    csv_while_flying=(first.run_dir / "flight.csv").exists() or (first.run_dir / "log.csv").exists())
+        await until(lambda: other.status.done, 60.0)  # the last one's ticks ran with no export beside them
+
+    result, _world = fly(cfg, tmp_path / "run", during)
+    assert seen["other_flying"] and seen["bin_closed"], seen  # the scenario: one finished while the other flew
+    assert not seen["csv_while_flying"], seen
+    for r in result.vehicles:
+        assert r.error == "", (r.name, r.error)
+        raw = read_binlog(r.run_dir / "flight.bin")
+        flight = read_flightlog(r.run_dir / "flight.csv")
+        track = read_flightlog(r.run_dir / "log.csv")
+        assert len(flight["t_mono_s"]) == raw.rows > 100
+        assert len(track["t_mono_s"]) == int(raw.tracking.sum()) > 50
+
+
+def test_a_cancelled_mission_still_writes_every_vehicle_s_csvs(tmp_path: Path) -> None:
+    """Ctrl-C (the app's task cancelled) mid-flight: the runners close their logs and the app exports them all the
+    same, before the cancellation goes on."""
+    cfg = mission(tmp_path, [QUAD, DD], duration_s=30.0)
+    run_dir = tmp_path / "run"
+
+    async def main() -> None:
+        clock = LoopClock()
+        world = PerfectWorld(cfg, clock)
+        app = MissionApp(cfg, links=world.links, run_dir=run_dir, clock=clock, plots=False, feed=world)
+        world.attach(app.hub.on_sample)
+        task = asyncio.ensure_future(app.run())
+        await until(lambda: len(app.runners) == 2 and all(r.phase == "track" and r.status.t_track_s > 1.0
+                                                          for r in app.runners), 30.0)
+        task.cancel()
+        try:
+            await task
+        except asyncio.CancelledError:
+            pass
+        else:
+            raise AssertionError("the mission was not cancelled")
+
+    run_virtual(main())
+    for name in ("quad", "dd"):
+        flight = read_flightlog(run_dir / name / "flight.csv")
+        track = read_flightlog(run_dir / name / "log.csv")
+        assert len(flight["t_mono_s"]) > len(track["t_mono_s"]) > 40, name
