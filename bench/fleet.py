@@ -31,7 +31,9 @@ Measured (the app process only; every tick of every phase counts, none is droppe
 * per thread: CPU seconds of each thread over the tracking window (/proc/self/task), by thread name;
 * cores busy over the tracking window: the app's, and its child processes' by role (emulators, their mocap
   processes, the idle loop, the load): whether the machine itself was full;
-* tick jitter (tick start - deadline) p50/p99/max of every tick, beside the idle loop's;
+* tick jitter (tick start - deadline) p50/p99/max of every tick, beside the idle loop's; and by span of the
+  fleet's flight (from the flight logs): before every vehicle tracked, while all tracked, after the first
+  stopped tracking;
 * skipped deadlines (ticks that overran a whole period), tick work (tick start -> setpoint sent) p50/p99;
 * sample -> setpoint: the newest mocap sample's arrival in this process -> the setpoint that used it left,
   tracking ticks (it includes the wait for the tick: up to one 50 Hz period);
@@ -55,6 +57,7 @@ import contextlib
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -385,6 +388,36 @@ async def fly(cfg: Any, backend: str, per_emulator: int, work: Path,
         return result, allin, sampler.window, app
 
 
+def jitter_by_fleet_phase(run_dir: Path) -> dict[str, dict[str, float]]:
+    """Tick jitter p50/p99/max and the ticks over 10 ms late, from every vehicle's flight.bin, in three spans of
+    the fleet's flight: before every vehicle tracked (takeoffs), while every vehicle tracked, and after the first
+    one stopped tracking (landings, and what the first to finish do while the others still fly)."""
+    from mission.binlog import read_binlog
+
+    logs = []
+    for path in sorted(run_dir.glob("*/flight.bin")):
+        d = read_binlog(path)
+        cols = list(d.numeric)
+        k = d.text.index("phase")
+        track_code = [i for i, t in enumerate(d.strings[k]) if t == "track"]
+        tracking = np.isin(d.codes[:, k], track_code)
+        t = d.values[:, cols.index("t_mono_s")]
+        logs.append((t, d.values[:, cols.index("jitter_s")], tracking))
+    if not logs or not all(tr.any() for _, _, tr in logs):
+        return {}
+    w0 = max(float(t[tr].min()) for t, _, tr in logs)
+    w1 = min(float(t[tr].max()) for t, _, tr in logs)
+    spans = {"before all tracked": lambda t: t < w0, "all tracking": lambda t: (t >= w0) & (t <= w1),
+             "after the first finished": lambda t: t > w1}
+    out: dict[str, dict[str, float]] = {}
+    for name, sel in spans.items():
+        j = np.concatenate([jit[sel(t) & np.isfinite(jit)] for t, jit, _ in logs])
+        if j.size:
+            out[name] = {"ticks": int(j.size), "p50_us": pct(j, 50) * 1e6, "p99_us": pct(j, 99) * 1e6,
+                         "max_us": float(j.max()) * 1e6, "late_10ms": int((j > 0.010).sum())}
+    return out
+
+
 def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
     work = Path(tempfile.mkdtemp(prefix=f"coneguard-fleet{n}-"))
     cfg = fleet_mission(n, args.duration, work / "runs", args.backend, args.fleet_obstacles, args.arm_loop_check)
@@ -403,6 +436,9 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
             base.kill()
             base.wait(timeout=5.0)
     floor = json.loads(base_out.read_text()) if base_out.exists() else {}
+    by_phase = jitter_by_fleet_phase(work / "run")
+    if not args.keep:  # the flight logs of 50 vehicles are ~100 MB
+        shutil.rmtree(work, ignore_errors=True)
     jit = np.concatenate([r.jitter.values() for r in app.runners]) if app.runners else np.zeros(0)
     work_s = np.concatenate([r.compute.values() for r in app.runners]) if app.runners else np.zeros(0)
     lat = np.concatenate([r.latency.values() for r in app.runners]) if app.runners else np.zeros(0)
@@ -422,6 +458,7 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
         "sample_to_setpoint_p50_us": pct(lat, 50) * 1e6, "sample_to_setpoint_p99_us": pct(lat, 99) * 1e6,
         "errors": sorted({v.error for v in result.vehicles if v.error})[:3],
         "loop_stalls": allin["stalls"], "loop_stalls_tracking": allin["stalls_tracking"],
+        "jitter_by_fleet_phase": by_phase,
     }
     if "cpu_first_tick" in win:  # where the all-in CPU went: before the first tick, while any ticked, after
         out["cpu_split_s"] = {"before_first_tick": win["cpu_first_tick"] - allin["cpu0"],
@@ -468,6 +505,11 @@ def print_row(r: dict[str, Any]) -> None:
         print(f"       machine speed: the reference work took {r['ref_work_p50_us']:.1f} us (p50, beside); CPU per "
               f"vehicle-tick in its units: all-in {r['cpu_per_vehicle_tick_ref']:.1f}, steady "
               f"{r['steady_cpu_per_vehicle_tick_ref']:.1f}", flush=True)
+    spans = r.get("jitter_by_fleet_phase")
+    if spans:
+        print("       jitter p50/p99/max us (ticks > 10 ms late) by span: " + "; ".join(
+            f"{k} {v['p50_us']:.0f}/{v['p99_us']:.0f}/{v['max_us']:.0f} ({v['late_10ms']} of {v['ticks']})"
+            for k, v in spans.items()), flush=True)
     cores = r.get("cores_busy_tracking")
     if cores:
         print(f"       cores busy while all tracked (of {os.cpu_count()}): "
@@ -504,6 +546,8 @@ def main(argv: list[str] | None = None) -> int:
                          "thread takes the GIL every 2 ms, which itself delays the loop on a loaded machine: a "
                          "diagnosis, not a measurement)")
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON line at the end")
+    ap.add_argument("--keep", action="store_true", help="keep each run's work directory (flight logs, emulator "
+                                                         "output) under the temporary directory; default: removed")
     ap.add_argument("--baseline-child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.baseline_child:
