@@ -160,7 +160,9 @@ def test_infeasible_qp_falls_back_logs_it_and_keeps_the_loop_running(tmp_path: P
     # circle; avoid the rush, when it did not: a collision is counted, never an app error)
     assert r.stats["tick_errors"] == 0 and r.error == "" and r.phase == "done", r.error
     assert r.verdict == "failed" and not any(s.startswith("error:") for s in r.verdict_reasons), r.verdict_reasons
-    assert (r.metrics["collisions"] > 0) == any(s.startswith("collision:") for s in r.verdict_reasons)
+    # (the verdict counts a collision anywhere in the flight: a late start can put the rush after the tracking)
+    collided = max(r.metrics["collisions"], r.metrics.get("collisions_flight") or 0) > 0
+    assert collided == any(s.startswith("collision:") for s in r.verdict_reasons), (r.metrics, r.verdict_reasons)
     # the loop kept its rate through the fallback ticks (no tick lost)
     ticks = data["tick"]
     assert np.all(np.diff(ticks) >= 1) and abs(np.median(data["period_s"][fb]) - 0.02) < 0.003
