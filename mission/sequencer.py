@@ -395,6 +395,11 @@ class VehicleRunner:
             with contextlib.suppress(Exception):
                 await self._safe_stop()
         finally:
+            # the status's last word is the autopilot's state now (landed and disarmed, or not), not that of the
+            # last tick or telemetry poll before the safe stop: nothing updates it once this vehicle is done
+            with contextlib.suppress(Exception):
+                tel = self.link.telemetry()
+                self.status.mode, self.status.armed = tel.mode, tel.armed
             self._done.set()
             self._watch.set()
 

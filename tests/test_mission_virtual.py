@@ -190,3 +190,25 @@ def test_a_cancelled_mission_still_writes_every_vehicle_s_csvs(tmp_path: Path) -
         flight = read_flightlog(run_dir / name / "flight.csv")
         track = read_flightlog(run_dir / name / "log.csv")
         assert len(flight["t_mono_s"]) > len(track["t_mono_s"]) > 40, name
+
+
+def test_the_status_of_a_finished_vehicle_shows_its_final_armed_state_and_mode(tmp_path: Path) -> None:
+    """The live view's status of a vehicle whose mission ended says what its autopilot says then: the quadrotor
+    landed and disarmed, the rover disarmed at its stop; not the armed state of the last tick before the disarm
+    (the status is not updated once the vehicle's tasks end)."""
+    cfg = mission(tmp_path, [QUAD, DD], duration_s=4.0)
+    final: dict[str, Any] = {}
+
+    async def during(app: Any, world: PerfectWorld) -> None:
+        await until(lambda: len(app.runners) == 2, 20.0)
+        await until(lambda: all(r.status.done for r in app.runners), 60.0)
+        for r in app.runners:
+            tel = r.link.telemetry()
+            final[r.v.name] = (r.status.armed, r.status.mode, tel.armed, tel.mode, r.status.phase)
+
+    result, _world = fly(cfg, tmp_path / "run", during)
+    assert [r.error for r in result.vehicles] == ["", ""]
+    for name, (shown_armed, shown_mode, armed, mode, phase) in final.items():
+        assert phase == "done", (name, phase)
+        assert not armed, (name, "the scenario: the mission ends disarmed")
+        assert (shown_armed, shown_mode) == (armed, mode), (name, final[name])
