@@ -482,8 +482,9 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
     out["cpu_per_vehicle_tick_ref"] = out["cpu_per_vehicle_tick_us"] / ref_us if ref_us > 0 else math.nan
     out["steady_cpu_per_vehicle_tick_ref"] = (out.get("steady_cpu_per_vehicle_tick_us", math.nan) / ref_us
                                               if ref_us > 0 else math.nan)
-    out["holds"] = bool(out["cpu_per_vehicle_tick_us"] <= TARGET_CPU_US and skipped == 0
-                        and out["jitter_p99_us"] <= out["floor_p99_us"] + TARGET_JITTER_OVER_FLOOR_US)
+    out["cpu_holds"] = bool(out["cpu_per_vehicle_tick_us"] <= TARGET_CPU_US)
+    out["timing_holds"] = bool(skipped == 0 and out["jitter_p99_us"] <= out["floor_p99_us"] + TARGET_JITTER_OVER_FLOOR_US)
+    out["holds"] = out["cpu_holds"] and out["timing_holds"]
     return out
 
 
@@ -568,13 +569,21 @@ def main(argv: list[str] | None = None) -> int:
             h.kill()
             h.wait()
     held = [r["vehicles"] for r in rows if r["holds"]]
+    # each half on its own too: "None" for both together must not hide that one of them holds (or which)
+    timing_held = [r["vehicles"] for r in rows if r["timing_holds"]]
+    cpu_held = [r["vehicles"] for r in rows if r["cpu_holds"]]
     summary = {"bench": "fleet", "cpus": os.cpu_count(), "load": args.load, "backend": args.backend,
                "duration_s": args.duration, "fleet_obstacles": args.fleet_obstacles, "rows": rows,
                "largest_n_that_holds": max(held) if held else None,
+               "largest_n_timing_holds": max(timing_held) if timing_held else None,
+               "largest_n_cpu_holds": max(cpu_held) if cpu_held else None,
                "targets": {"cpu_per_vehicle_tick_us": TARGET_CPU_US,
                            "jitter_p99_over_floor_us": TARGET_JITTER_OVER_FLOOR_US, "skipped_deadlines": 0}}
     print(f"largest N that holds (<= {TARGET_CPU_US:g} us CPU per vehicle-tick all-in, jitter p99 <= floor + "
           f"{TARGET_JITTER_OVER_FLOOR_US / 1e3:g} ms, no skipped deadline): {summary['largest_n_that_holds']}")
+    print(f"  each half alone: timing (jitter and no skipped deadline) holds up to N = "
+          f"{summary['largest_n_timing_holds']}; CPU holds up to N = {summary['largest_n_cpu_holds']} "
+          f"(of the sizes run: {', '.join(str(r['vehicles']) for r in rows)})")
     if args.json:
         print(json.dumps(summary, default=float))
     return 0
