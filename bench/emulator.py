@@ -312,6 +312,8 @@ def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in t
         sel.register(s, selectors.EVENT_READ)
     sel.register(sys.stdin, selectors.EVENT_READ)
     counts: Counter[str] = Counter()
+    first: dict[str, float] = {}  # per stream: arrival of its first and last message in the window
+    last: dict[str, float] = {}
     t_start = t_stop = c_start = c_stop = 0.0
     done = False
     wait_bodies, wait_until = 0, 0.0  # "ready K": answer once samples of K bodies arrived (the route is up)
@@ -329,6 +331,8 @@ def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in t
                     wait_bodies, wait_until = max(1, int(line.split()[1])), time.monotonic() + 30.0
                 elif line == "start":
                     counts.clear()
+                    first.clear()
+                    last.clear()
                     mocap.clear()
                     mocap_new.clear()
                     counting[0] = True
@@ -345,14 +349,34 @@ def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in t
                 except BlockingIOError:
                     break
                 if counting[0]:
+                    t_rx = time.monotonic()
                     for sysid, msgid in _mavlink_packets(data):
-                        counts[f"{sysid}:{msgid}"] += 1
+                        key = f"{sysid}:{msgid}"
+                        counts[key] += 1
+                        first.setdefault(key, t_rx)
+                        last[key] = t_rx
     if sub is not None:
         sub.undeclare()
         session.close()
-    print(json.dumps({"window_s": t_stop - t_start, "cpu_s": c_stop - c_start, "mavlink": counts, "mocap": dict(mocap),
+    print(json.dumps({"window_s": t_stop - t_start, "cpu_s": c_stop - c_start, "mavlink": counts,
+                      "first_s": {k: t - t_start for k, t in first.items()},
+                      "last_s": {k: t - t_start for k, t in last.items()}, "mocap": dict(mocap),
                       "mocap_new": dict(mocap_new)}), flush=True)
     return 0
+
+
+def stream_fraction(count: int, first_s: float | None, last_s: float | None, hz: float, window_s: float) -> float:
+    """A stream's rate as a fraction of ``hz`` over a window: (count - 1) / (last - first), the rate between its
+    first and last message, when those lie within 1.5 periods of the window's edges (it ran through the whole
+    window); else count / (hz * window). Why not the count alone: a periodic stream delivers floor or ceil of
+    hz * window messages depending on where the window's edges fall between two messages, so a 4 Hz stream
+    at exactly its rate counts 19 in a 5.02 s window (94.6 %) as often as 20 or 21; at the 95 % verdict that
+    failed a fleet whose every stream kept its rate."""
+    period = 1.0 / hz
+    if (count >= 2 and first_s is not None and last_s is not None and last_s > first_s
+            and first_s <= 1.5 * period and window_s - last_s <= 1.5 * period):
+        return (count - 1) / (last_s - first_s) / hz
+    return count / (hz * window_s)
 
 
 async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap_process: bool = True) -> dict[str, Any]:
@@ -419,11 +443,13 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap
     worst_fraction, worst_stream, total = math.inf, "-", 0
     for i in range(n):
         for msg_id, hz in nominal.items():
-            got = report["mavlink"].get(f"{i + 1}:{msg_id}", 0)
+            key = f"{i + 1}:{msg_id}"
+            got = report["mavlink"].get(key, 0)
             total += got
             if hz * win < 20:  # fewer than 20 expected messages: too coarse for a 95 % verdict
                 continue
-            frac = got / (hz * win)
+            frac = stream_fraction(got, report.get("first_s", {}).get(key), report.get("last_s", {}).get(key),
+                                   hz, win)
             if frac < worst_fraction:
                 worst_fraction, worst_stream = frac, f"v{i}:{names[msg_id]}@{hz:g}Hz"
     bodies = [o.name for o in obstacles] + [f"v{i}" for i in range(n)]
