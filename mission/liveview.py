@@ -49,6 +49,7 @@ def plain_line(s: VehicleStatus) -> str:
             f"err={_f(s.err_m)}m clear={_f(s.clearance_m, '{:.2f}')}m{('(' + s.nearest + ')') if s.nearest else ''} "
             f"qp={qp_text(s)} sp={s.setpoint_rate_hz:.0f}Hz tel={s.telemetry_rate_hz:.0f}Hz "
             f"progress={progress(s) * 100:.0f}%" + (f" FAILSAFE {s.failsafe}" if s.failsafe else "")
+            + (" LOOP LATE" if s.loop_late else "")
             + (f" ERROR {s.error}" if s.error else ""))
 
 
@@ -90,6 +91,8 @@ def rich_table(statuses: Sequence[VehicleStatus], title: str = "coneguard",
         if math.isfinite(s.clearance_m) and s.clearance_m < 0:
             clear = f"[bold red]{clear}[/]"
         fs = f"[bold yellow]{s.failsafe}[/]" if s.failsafe else ""
+        if s.loop_late:
+            fs = (fs + " " if fs else "") + "[bold red]loop late[/]"
         if s.error:
             fs = f"[bold red]{s.error[:40]}[/]"
         qp = qp_text(s)

@@ -48,6 +48,8 @@ class VehicleStatus:
     ticks: int = 0
     error: str = ""
     done: bool = False
+    #: the control loop is overloaded now (mission.sequencer VehicleRunner._watch_loop)
+    loop_late: bool = False
 
 
 Observer = Callable[[TickRecord], None]

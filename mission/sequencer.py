@@ -58,6 +58,9 @@ from mission.observers import FlightLogObserver, Observer, StatePublisherObserve
 from mission.runctl import cancel_and_wait, run_off_loop
 from mission.tick import TickPlan, TickRecord, VehicleTick, arming_threat
 from mission.metrics import LATE_TICK_PERIODS
+
+#: the in-flight loop watch's window (VehicleRunner._watch_loop): one second of deadlines
+LOOP_WATCH_S = 1.0
 from mission.timing import Clock, MonotonicClock, RunningStats, Tick, TickSchedule
 from mission.tracks import BodySpec, ObstacleHub, vertical_interval
 from mission.vehicles import AdapterParams, make_adapter
@@ -256,7 +259,7 @@ class VehicleRunner:
         self.counters: dict[str, int] = {"ticks": 0, "setpoints": 0, "tick_errors": 0, "send_errors": 0,
                                          "skipped_deadlines": 0, "holds": 0, "offboard_entries": 0,
                                          "qp_fallbacks": 0, "bad_telemetry": 0, "observer_errors": 0,
-                                         "dry_ticks": 0}
+                                         "dry_ticks": 0, "loop_overloads": 0}
         self.tick = VehicleTick(link=link, adapter=self.adapter, step=self.step, hub=hub, rows=self.rows,
                                 monitor=self.monitor, record=self.record, robot_radius_m=vcfg.radius_m,
                                 sensing_radius_m=self.safety.params.sensing_radius_m, counters=self.counters,
@@ -284,6 +287,11 @@ class VehicleRunner:
         self._ticking = asyncio.Event()  # dry ticks before the stream (the arming loop check)
         # the last arm_loop_check_s of deadlines of the dry ticks: 1 late (more than half a period) or skipped, else 0
         self._loop_window: deque[int] = deque(maxlen=max(1, round(cfg.app.arm_loop_check_s * cfg.run.control_rate_hz)))
+        # the in-flight loop watch (_watch_loop): the last LOOP_WATCH_S of streamed deadlines, 1 = late or skipped
+        self._flight_window: deque[int] = deque(maxlen=max(1, round(LOOP_WATCH_S * cfg.run.control_rate_hz)))
+        self._flight_late = 0
+        self._overloaded_since = math.nan
+        self._late_bound = self.v.metrics_params().max_late_tick_fraction
         self.loop_check: dict[str, Any] = {}  # how the arming loop check went (stats)
         self._ref_started = asyncio.Event()
         self._takeover = asyncio.Event()  # the autopilot took control away (set by the control loop)
@@ -824,6 +832,8 @@ class VehicleRunner:
             self._log_event({"event": "resumed", "t_mono_s": self.clock.now()})
         if plan.phase == "track" and not self.supervisor.taken and self._watchdog_due(fs):
             self._watch.set()
+        if not dry:
+            self._watch_loop(tick)
         if dry or plan.phase == "prestream":
             window = self._loop_window
             window.extend((1,) * min(tick.skipped, window.maxlen or 0))
@@ -844,6 +854,46 @@ class VehicleRunner:
                 self.on_tick(self, rec)
             except Exception:  # noqa: BLE001
                 self.counters["observer_errors"] += 1
+
+    def _watch_loop(self, tick: Tick) -> None:
+        """The in-flight loop watch, on the streamed ticks: when more than ``max_late_tick_fraction`` of the last
+        LOOP_WATCH_S of deadlines were late (started more than LATE_TICK_PERIODS of a period after them) or skipped,
+        an overload episode begins (event ``loop_overloaded``, counter ``loop_overloads``, the live view's
+        ``loop_late``); it ends when the share is back to half the bound (event ``loop_recovered``).
+
+        It changes nothing in the control, by decision: each tick already acts for its real timing (the reference
+        at its real start, the state predicted over the telemetry's real age, the rovers' integration over the
+        real time since the previous setpoint), and a brake is no safer among moving obstacles (a stopped
+        vehicle cannot get out of the way; the filter's input can). A loop that stops sending altogether meets
+        the autopilot's own offboard-loss failsafe (PX4 COM_OF_LOSS_T, ArduPilot's guided timeout). What the
+        watch adds is that the operator knows while it happens, not only from the verdict afterwards (which
+        fails the mission over ``max_late_tick_fraction`` of the tracking ticks: mission.verdict)."""
+        w = self._flight_window
+        n = w.maxlen or 1
+        flags = (1,) * min(tick.skipped, n) + (1 if tick.jitter_s > LATE_TICK_PERIODS * self.period_s else 0,)
+        for flag in flags:
+            if len(w) == n:
+                self._flight_late -= w[0]
+            w.append(flag)
+            self._flight_late += flag
+        if len(w) < n:
+            return
+        late = self._flight_late / n
+        overloaded = self._overloaded_since == self._overloaded_since  # not NaN
+        if not overloaded and late > self._late_bound:
+            now = self.clock.now()
+            self._overloaded_since = now
+            self.counters["loop_overloads"] += 1
+            self.status.loop_late = True
+            self._log_event({"event": "loop_overloaded", "t_mono_s": now, "phase": self.plan.phase,
+                             "late_fraction": round(late, 3), "window_s": LOOP_WATCH_S,
+                             "max_late_tick_fraction": self._late_bound})
+        elif overloaded and late <= 0.5 * self._late_bound:
+            now = self.clock.now()
+            self._log_event({"event": "loop_recovered", "t_mono_s": now, "phase": self.plan.phase,
+                             "late_fraction": round(late, 3), "lasted_s": round(now - self._overloaded_since, 3)})
+            self._overloaded_since = math.nan
+            self.status.loop_late = False
 
     def _on_takeover(self, tk: Takeover) -> None:
         """The tick saw the autopilot take control away: log it, end (or suspend) tracking."""

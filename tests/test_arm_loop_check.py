@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from mission.app import MissionApp
@@ -161,3 +162,62 @@ def test_the_stream_before_the_switch_is_checked_over_the_prestream(tmp_path: Pa
     phases = list(read_flightlog(r.run_dir / "flight.csv")["phase"])
     assert phases.count("prestream") >= 15  # app.prestream_s = 0.3 s of deadlines, each kept
     assert r.stats["arm_loop_check"]["stream_late_fraction"] == 0.0
+
+
+def starve_while_tracking(block_for_s: float, block_s: float = 0.025, every_s: float = 0.03):
+    """A `during` for fly(): once the vehicle tracks, the loop is blocked block_s out of every every_s (virtual
+    time) for block_for_s, then left alone."""
+
+    async def during(app: Any, world: PerfectWorld) -> None:
+        loop = asyncio.get_running_loop()
+        async with asyncio.timeout(60.0):
+            while not (app.runners and app.runners[0].status.phase == "track"):
+                await asyncio.sleep(0.01)
+        await asyncio.sleep(1.0)
+        end = loop.time() + block_for_s
+        while loop.time() < end:
+            loop.stall(block_s)  # type: ignore[attr-defined]
+            await asyncio.sleep(every_s - block_s)
+
+    return during
+
+
+def test_an_overloaded_loop_in_flight_is_reported_while_it_lasts_and_the_vehicle_keeps_flying(tmp_path: Path) -> None:
+    """The in-flight loop watch: a loop starved for 1.5 s while the rover tracks is an overload episode (event,
+    counter, live status) that ends when the loop keeps its rate again; the setpoints kept going meanwhile (the
+    watch changes nothing in the control) and the verdict counts the late ticks as before."""
+    cfg = mission(tmp_path, [DD], duration_s=6.0)
+    shown: list[bool] = []
+
+    async def during(app: Any, world: PerfectWorld) -> None:
+        starving = asyncio.ensure_future(starve_while_tracking(1.5)(app, world))
+        while not starving.done():
+            if app.runners:
+                shown.append(app.runners[0].status.loop_late)
+            await asyncio.sleep(0.05)
+        await starving
+
+    result, world = fly(cfg, tmp_path / "run", during)
+    r = result.vehicles[0]
+    events = [e for e in events_of(r.run_dir) if e["event"] in ("loop_overloaded", "loop_recovered")]
+    assert [e["event"] for e in events] == ["loop_overloaded", "loop_recovered"], events
+    assert all(e["phase"] == "track" for e in events), events
+    assert events[0]["late_fraction"] > 0.05 and events[1]["late_fraction"] <= 0.025, events
+    assert 1.0 <= events[1]["t_mono_s"] - events[0]["t_mono_s"] <= 3.0, events
+    assert r.stats["loop_overloads"] == 1 and True in shown
+    # the rover flew on: ticks and setpoints all through the episode, and the verdict as the metrics count it
+    log = read_flightlog(r.run_dir / "flight.csv")
+    t = np.asarray(log["t_mono_s"])
+    during_episode = (t > events[0]["t_mono_s"]) & (t < events[1]["t_mono_s"])
+    kinds = set(np.asarray(log["sp_kind"])[during_episode].tolist())
+    assert during_episode.sum() > 20 and kinds == {"model_input/track"}, kinds
+    assert r.verdict == "failed" and any("control loop overloaded" in why for why in r.verdict_reasons), r.verdict_reasons
+
+
+def test_a_loop_that_keeps_its_rate_reports_no_overload(tmp_path: Path) -> None:
+    cfg = mission(tmp_path, [DD], duration_s=3.0)
+    result, _world = fly(cfg, tmp_path / "run")
+    r = result.vehicles[0]
+    assert r.completed, r.verdict_reasons
+    assert r.stats["loop_overloads"] == 0
+    assert not [e for e in events_of(r.run_dir) if e["event"].startswith("loop_")]
