@@ -35,7 +35,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import math
+import os
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -290,6 +292,8 @@ class VehicleRunner:
         # the in-flight loop watch (_watch_loop): the last LOOP_WATCH_S of streamed deadlines, 1 = late or skipped
         self._flight_window: deque[int] = deque(maxlen=max(1, round(LOOP_WATCH_S * cfg.run.control_rate_hz)))
         self._flight_late = 0
+        self._events_fd: int | None = None  # events.jsonl, open from the first event on (_log_event)
+        self._events_closed = False
         self._overloaded_since = math.nan
         self._late_bound = self.v.metrics_params().max_late_tick_fraction
         self.loop_check: dict[str, Any] = {}  # how the arming loop check went (stats)
@@ -335,6 +339,7 @@ class VehicleRunner:
             self.error = self.error or "; ".join(f"{type(e).__name__}: {e}" for e in eg.exceptions)
         finally:
             unfeed()
+            self._close_events()
             problem = ""
             try:  # close flight.bin (its CSVs wait for the end of the mission: the other vehicles may still fly)
                 _, problem = await binlog.finish_async(self.log, export=False)
@@ -903,12 +908,29 @@ class VehicleRunner:
         self._takeover.set()
 
     def _log_event(self, doc: dict[str, Any]) -> None:
-        """One JSON line in the vehicle's events.jsonl (flushed; never raises)."""
-        import json
+        """One JSON line appended to the vehicle's events.jsonl; never raises.
 
+        One ``write`` to a descriptor opened (O_APPEND) at the first event and closed at the end of :meth:`run`:
+        the line is in the kernel when this returns (nothing is buffered here for a crash to lose), and an event
+        costs the loop no open and close (an open waited up to 17 ms on a disk busy with the flight logs of 50
+        vehicles, with the loop already behind: the loop watch's events come exactly then)."""
         with contextlib.suppress(OSError, TypeError, ValueError):
-            with open(self.run_dir / "events.jsonl", "a", encoding="utf-8") as fh:
-                fh.write(json.dumps(doc, default=str, allow_nan=False) + "\n")
+            line = (json.dumps(doc, default=str, allow_nan=False) + "\n").encode("utf-8")
+            if self._events_closed:  # after the run (nothing should log then): open, append, close
+                with open(self.run_dir / "events.jsonl", "ab") as fh:
+                    fh.write(line)
+                return
+            if self._events_fd is None:
+                self._events_fd = os.open(self.run_dir / "events.jsonl",
+                                          os.O_WRONLY | os.O_CREAT | os.O_APPEND | getattr(os, "O_CLOEXEC", 0), 0o644)
+            os.write(self._events_fd, line)
+
+    def _close_events(self) -> None:
+        self._events_closed = True
+        fd, self._events_fd = self._events_fd, None
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(fd)
 
     # ------------------------------------------------------------------ watchdog and telemetry
     def _watchdog_due(self, fs: FailsafeStatus) -> bool:
