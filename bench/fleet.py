@@ -331,12 +331,43 @@ class Sampler:
             await asyncio.sleep(0.05)
 
 
-async def fly(cfg: Any, backend: str, per_emulator: int, work: Path,
-              stall_sampler: bool = False) -> tuple[Any, dict[str, Any], dict[str, Any], Any]:
-    """Fly cfg; returns (result, all-in numbers, tracking-window numbers, the app)."""
+#: the CPUs this process may run on at start (what --pin splits, and what the idle loop keeps)
+ALL_CPUS: set[int] = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else set()
+
+
+def pin_threads(pid: int, cpus: set[int], *, descendants: bool = False) -> int:
+    """Every thread of process ``pid`` (and, with ``descendants``, of its children, their children...) onto
+    ``cpus`` (Linux sched_setaffinity per thread: a process's existing threads keep their own mask, threads
+    created later inherit their creator's). Returns the threads pinned; a thread gone meanwhile is skipped."""
+    n = 0
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return 0
+    kids: list[int] = []
+    for tid in tids:
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(int(tid), cpus)
+            n += 1
+        if descendants:
+            with contextlib.suppress(OSError, ValueError):
+                kids += [int(c) for c in Path(f"/proc/{pid}/task/{tid}/children").read_text().split()]
+    for kid in kids:
+        n += pin_threads(kid, cpus, descendants=True)
+    return n
+
+
+async def fly(cfg: Any, backend: str, per_emulator: int, work: Path, stall_sampler: bool = False,
+              pin: bool = False) -> tuple[Any, dict[str, Any], dict[str, Any], Any]:
+    """Fly cfg; returns (result, all-in numbers, tracking-window numbers, the app). ``pin``: the app on the first
+    CPU, the emulators and the mocap on the last (``--pin``)."""
     from mission.app import MissionApp
     from mission.runctl import cancel_and_wait
 
+    cpus = sorted(ALL_CPUS)
+    pin = pin and len(cpus) >= 2
+    if pin:  # before any thread of the app exists (the Zenoh session's, the flight logs' writers inherit it)
+        pin_threads(os.getpid(), {cpus[0]})
     async with contextlib.AsyncExitStack() as stack:
         links: dict[str, Any] = {}
         world = None
@@ -352,6 +383,8 @@ async def fly(cfg: Any, backend: str, per_emulator: int, work: Path,
             for em in children:
                 links.update(em.links)
                 endpoints.append(em.zenoh_endpoint)
+                if pin:  # the emulator, its mocap child and every thread of theirs
+                    pin_threads(em.process.pid, {cpus[-1]}, descendants=True)
             import dataclasses
 
             sysids = {}
@@ -384,7 +417,9 @@ async def fly(cfg: Any, backend: str, per_emulator: int, work: Path,
         allin = {"cpu_s": time.process_time() - cpu0, "cpu0": cpu0, "wall_s": time.monotonic() - t0,
                  "ticks": sampler.ticks(),
                  "dry_ticks": sampler.dry_ticks(), "stalls": stalls.summary(),
-                 "stalls_tracking": stalls.summary(sampler.window.get("t0", math.inf), sampler.window.get("t1", -math.inf))}
+                 "stalls_tracking": stalls.summary(sampler.window.get("t0", math.inf), sampler.window.get("t1", -math.inf)),
+                 # from the end of the all-tracking window on (landings, stops; the CSV export at the very end too)
+                 "stalls_after": stalls.summary(sampler.window.get("t1", math.inf), math.inf)}
         return result, allin, sampler.window, app
 
 
@@ -425,8 +460,10 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
     base = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--baseline-child", str(base_out),
                              "--duration", str(args.duration + 120.0), "--event-loop", args.event_loop], cwd=str(REPO),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if hasattr(os, "sched_getaffinity"):  # the floor's loop free on every CPU (a --pin run before left us on one)
+        pin_threads(base.pid, ALL_CPUS)
     try:
-        result, allin, win, app = eventloop.run(fly(cfg, args.backend, args.per_emulator, work, args.stalls),
+        result, allin, win, app = eventloop.run(fly(cfg, args.backend, args.per_emulator, work, args.stalls, args.pin),
                                                   args.event_loop)
     finally:
         Path(str(base_out) + ".stop").write_text("")
@@ -458,6 +495,7 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
         "sample_to_setpoint_p50_us": pct(lat, 50) * 1e6, "sample_to_setpoint_p99_us": pct(lat, 99) * 1e6,
         "errors": sorted({v.error for v in result.vehicles if v.error})[:3],
         "loop_stalls": allin["stalls"], "loop_stalls_tracking": allin["stalls_tracking"],
+        "loop_stalls_after": allin["stalls_after"],
         "jitter_by_fleet_phase": by_phase,
     }
     if "cpu_first_tick" in win:  # where the all-in CPU went: before the first tick, while any ticked, after
@@ -519,12 +557,13 @@ def print_row(r: dict[str, Any]) -> None:
     if th:
         print("       per thread (us per vehicle-tick, tracking window): "
               + ", ".join(f"{k} {v:.0f}" for k, v in list(th.items())[:6]), flush=True)
-    for label, key in (("the whole run", "loop_stalls"), ("while all tracked", "loop_stalls_tracking")):
+    for label, key in (("the whole run", "loop_stalls"), ("while all tracked", "loop_stalls_tracking"),
+                       ("after the first finished", "loop_stalls_after")):
         st = r.get(key) or {}
         if st.get("stalls"):
             print(f"       loop stalls > 10 ms, {label}: {st['stalls']}, longest {st['stall_max_ms']:.0f} ms; where "
                   "(longest first): " + "; ".join(f"{w['where']} x{w['n']} (max {w['max_ms']:.0f} ms)"
-                                                 for w in st["stall_where"][:3]), flush=True)
+                                                 for w in st["stall_where"][:5]), flush=True)
     if r["errors"]:
         print(f"       errors: {r['errors']}", flush=True)
 
@@ -549,6 +588,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON line at the end")
     ap.add_argument("--keep", action="store_true", help="keep each run's work directory (flight logs, emulator "
                                                          "output) under the temporary directory; default: removed")
+    ap.add_argument("--pin", action="store_true",
+                    help="the app's process on the first CPU, the emulators and the mocap on the last (Linux; the "
+                         "idle loop is left free): the layout as deployed, where the autopilots and the mocap are "
+                         "other computers, and a companion computer gives its control process a core of its own "
+                         "(taskset, systemd CPUAffinity=); default off")
     ap.add_argument("--baseline-child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.baseline_child:
@@ -559,7 +603,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         print(f"bench.fleet: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}, {args.load} CPU-bound "
               f"process(es) beside, backend {args.backend}, {args.duration:g} s tracking, fleet obstacles "
-              f"{'on' if args.fleet_obstacles else 'off'}, event loop {loop_kind(args.event_loop)}", flush=True)
+              f"{'on' if args.fleet_obstacles else 'off'}, event loop {loop_kind(args.event_loop)}"
+              + (f", pinned: app on CPU {min(ALL_CPUS)}, emulators and mocap on CPU {max(ALL_CPUS)}"
+                 if args.pin and len(ALL_CPUS) >= 2 else ""), flush=True)
         for n in sizes:
             r = run_one(n, args)
             rows.append(r)
@@ -574,6 +620,7 @@ def main(argv: list[str] | None = None) -> int:
     cpu_held = [r["vehicles"] for r in rows if r["cpu_holds"]]
     summary = {"bench": "fleet", "cpus": os.cpu_count(), "load": args.load, "backend": args.backend,
                "duration_s": args.duration, "fleet_obstacles": args.fleet_obstacles, "rows": rows,
+               "pinned": bool(args.pin and len(ALL_CPUS) >= 2),
                "largest_n_that_holds": max(held) if held else None,
                "largest_n_timing_holds": max(timing_held) if timing_held else None,
                "largest_n_cpu_holds": max(cpu_held) if cpu_held else None,
