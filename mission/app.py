@@ -33,7 +33,7 @@ from mission.config import MissionConfig, VehicleConfig
 from mission.binlog import FLIGHT_BIN_NAME, export_logs, read_binlog
 from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, flightlog_data, read_flightlog
 from mission.observers import VehicleStatus
-from mission.runctl import frozen_heap
+from mission.runctl import frozen_heap, start_off_loop_workers
 from mission.sequencer import (
     MissionError,
     VehicleResult,
@@ -223,6 +223,7 @@ class MissionApp:
                                                       before_tick=poll))
                 tracks_task = asyncio.ensure_future(self._publish_tracks(publisher)) if publisher else None
                 try:
+                    start_off_loop_workers()  # now, not as the first vehicles end (a thread's start holds the loop)
                     with frozen_heap():  # no full collection walks the start-up heap mid-flight
                         results = list(await asyncio.gather(*(r.run() for r in self.runners)))
                 finally:

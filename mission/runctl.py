@@ -8,6 +8,7 @@ KeyboardInterrupt. Nothing here prints: the CLI passes what to say.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import dataclasses
 import gc
@@ -125,39 +126,59 @@ def frozen_heap() -> Iterator[float]:
         gc.unfreeze()
 
 
+#: Worker threads of :func:`run_off_loop` (started once, by :func:`start_off_loop_workers` or the first call): a
+#: vehicle's end writes two files (its flight log's close, meta.json) and a fleet's vehicles end together.
+OFF_LOOP_WORKERS = 4
+_pool: concurrent.futures.ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def start_off_loop_workers() -> None:
+    """Start every :func:`run_off_loop` worker now (at start-up): a thread's start holds its caller until the new
+    thread has run, which on a busy machine is milliseconds (the new thread must be scheduled and take the GIL),
+    and a thread started per call did that on the event loop once per file at the end of each vehicle's run: in
+    the 50-vehicle fleet bench the ticks of the vehicles still flying came up to ~30 ms late then."""
+    global _pool
+    with _pool_lock:
+        if _pool is not None:
+            return
+        pool = concurrent.futures.ThreadPoolExecutor(max_workers=OFF_LOOP_WORKERS, thread_name_prefix="off-loop")
+        # a pool starts a worker per submit while none is idle: OFF_LOOP_WORKERS calls that wait for each other
+        gate = threading.Barrier(OFF_LOOP_WORKERS)
+        for f in [pool.submit(gate.wait, 5.0) for _ in range(OFF_LOOP_WORKERS)]:
+            with contextlib.suppress(threading.BrokenBarrierError):
+                f.result()
+        _pool = pool
+
+
 async def run_off_loop(fn: Callable[[], T], *, name: str = "off-loop") -> T:
-    """``fn()`` in a thread of its own, awaited: for file-system calls (``fsync``, a rename, a file written at
-    the end of a vehicle's run) that may block for tens of ms, while other vehicles still tick on this loop.
-    Unlike ``asyncio.to_thread``, a cancellation waits for ``fn`` to finish (its file is whole afterwards)
-    before it is re-raised. ``fn``'s exception is raised here."""
+    """``fn()`` in one of the off-loop worker threads, awaited: for file-system calls (``fsync``, a rename, a file
+    written at the end of a vehicle's run) that may block for tens of ms, while other vehicles still tick on this
+    loop. No thread is started here (:func:`start_off_loop_workers`). Unlike ``asyncio.to_thread``, a
+    cancellation waits for ``fn`` to finish (its file is whole afterwards) before it is re-raised, and ``fn``
+    runs even when the cancellation comes before a worker took it. ``fn``'s exception is raised here.
+    ``name`` says what the call is (for a reader of a traceback)."""
+    start_off_loop_workers()
+    assert _pool is not None
     loop = asyncio.get_running_loop()
     done = loop.create_future()
-    finished = threading.Event()
-    box: dict[str, object] = {}
 
     def wake() -> None:
         if not done.done():
             done.set_result(None)
 
-    def run() -> None:
-        try:
-            box["result"] = fn()
-        except BaseException as exc:  # noqa: BLE001 - handed to the awaiting task
-            box["exc"] = exc
-        finally:
-            finished.set()
-            with contextlib.suppress(RuntimeError):  # the loop is gone: nobody waits
-                loop.call_soon_threadsafe(wake)
+    def finished(_cf: concurrent.futures.Future[T]) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop is gone: nobody waits
+            loop.call_soon_threadsafe(wake)
 
-    threading.Thread(target=run, name=name, daemon=True).start()
+    cf = _pool.submit(fn)
+    cf.add_done_callback(finished)
     try:
         await done
     except asyncio.CancelledError:
-        finished.wait()
+        concurrent.futures.wait([cf])
         raise
-    if "exc" in box:
-        raise box["exc"]  # type: ignore[misc]
-    return box["result"]  # type: ignore[return-value]
+    return cf.result()
 
 
 #: How long cancel_and_wait lets a cancelled task take before it cancels it again (s).

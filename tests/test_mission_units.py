@@ -312,3 +312,28 @@ def test_run_off_loop_keeps_the_loop_running_and_a_cancel_waits_for_the_call() -
         assert state["finished"]  # the cancel came back only after the call was done
 
     asyncio.run(main())
+
+
+def test_run_off_loop_starts_no_thread_per_call() -> None:
+    """The off-loop calls run on workers started once (mission.runctl.start_off_loop_workers): a thread's start
+    holds the loop until the thread ran, so none is started per call; calls at once still run side by side."""
+    import asyncio
+    import threading
+
+    from mission.runctl import OFF_LOOP_WORKERS, run_off_loop, start_off_loop_workers
+
+    start_off_loop_workers()
+    workers = [t for t in threading.enumerate() if t.name.startswith("off-loop")]
+    assert len(workers) == OFF_LOOP_WORKERS
+    before = {t.ident for t in threading.enumerate()}
+    barrier = threading.Barrier(OFF_LOOP_WORKERS)
+
+    async def main() -> list[str]:
+        # OFF_LOOP_WORKERS calls that can only finish together: they run at the same time, each on a worker
+        return await asyncio.gather(*(run_off_loop(lambda: (barrier.wait(5.0), threading.current_thread().name)[1])
+                                      for _ in range(OFF_LOOP_WORKERS)))
+
+    names = asyncio.run(main())
+    names += asyncio.run(main())
+    assert all(n.startswith("off-loop") for n in names) and len(set(names)) == OFF_LOOP_WORKERS
+    assert {t.ident for t in threading.enumerate()} == before
