@@ -156,14 +156,19 @@ async def run_off_loop(fn: Callable[[], T], *, name: str = "off-loop") -> T:
     written at the end of a vehicle's run) that may block for tens of ms, while other vehicles still tick on this
     loop. No thread is started here (:func:`start_off_loop_workers`). Unlike ``asyncio.to_thread``, a
     cancellation waits for ``fn`` to finish (its file is whole afterwards) before it is re-raised, and ``fn``
-    runs even when the cancellation comes before a worker took it. ``fn``'s exception is raised here.
+    runs even when the cancellation comes before a worker took it. ``fn``'s exception is raised here. On a
+    virtual-time loop (mission.timing.VirtualTimeLoop) the call takes no virtual time (``hold_time``).
     ``name`` says what the call is (for a reader of a traceback)."""
     start_off_loop_workers()
     assert _pool is not None
     loop = asyncio.get_running_loop()
     done = loop.create_future()
+    hold = getattr(loop, "hold_time", None)  # a virtual-time loop (mission.timing): the call takes no virtual time
+    release = hold() if hold is not None else None
 
     def wake() -> None:
+        if release is not None:
+            release()
         if not done.done():
             done.set_result(None)
 
@@ -178,6 +183,9 @@ async def run_off_loop(fn: Callable[[], T], *, name: str = "off-loop") -> T:
     except asyncio.CancelledError:
         concurrent.futures.wait([cf])
         raise
+    finally:
+        if release is not None:
+            release()
     return cf.result()
 
 

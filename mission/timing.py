@@ -23,7 +23,7 @@ import asyncio
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
@@ -96,6 +96,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         self._real_select = self._selector.select
         self._selector.select = self._select  # type: ignore[method-assign]
         self.jumps = 0
+        self._holds = 0  # real work in progress outside the loop (hold_time)
 
     def time(self) -> float:
         return self._vnow
@@ -105,12 +106,29 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         every timer due meanwhile fires late (for tests of late and skipped ticks)."""
         self._vnow += float(dt_s)
 
+    def hold_time(self) -> Callable[[], None]:
+        """Real work outside the loop has begun (mission.runctl.run_off_loop: a file closed by a worker thread):
+        until the returned release is called (on the loop's thread), an idle loop waits for real I/O instead of
+        moving its clock on, so the work takes no virtual time. Without it, virtual time would run through
+        seconds of the other vehicles' flight while the worker needs real milliseconds, and what happened first
+        would depend on the machine's load. The release may be called more than once."""
+        self._holds += 1
+        released = False
+
+        def release() -> None:
+            nonlocal released
+            if not released:
+                released = True
+                self._holds -= 1
+
+        return release
+
     def _select(self, timeout: float | None = None) -> list:
         events = self._real_select(0)
         if events or timeout == 0:
             return events
-        if timeout is None:  # nothing scheduled at all: only I/O or another thread can wake us
-            return self._real_select(None)
+        if timeout is None or self._holds:  # nothing scheduled at all, or real work pending: only I/O or another
+            return self._real_select(None)  # thread (its call_soon_threadsafe) can wake us
         timers = self._scheduled  # asyncio's timer heap, earliest first
         if timers:
             when = timers[0]._when

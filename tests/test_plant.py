@@ -81,3 +81,35 @@ def test_virtual_time_jumps_to_exact_deadlines_and_every_timer_is_virtual() -> N
     assert starts == [k * 0.02 for k in range(250)]  # bit for bit the times coneguard simulate uses
     assert end == pytest.approx(4.98 + 30.0) and jumps >= 250
     assert not math.isnan(end)
+
+
+def test_virtual_time_waits_for_real_work_off_the_loop() -> None:
+    """An off-loop call (mission.runctl.run_off_loop: a file closed by a worker thread) takes no virtual time: the
+    loop waits for it instead of running its clock through the timers meanwhile, whatever the machine's load (a
+    fleet test's first finished vehicle would otherwise see the others' whole flight pass while its log closed)."""
+    import time
+
+    from mission.runctl import run_off_loop
+
+    async def main() -> tuple[float, list[float], float]:
+        loop = asyncio.get_running_loop()
+        ticks: list[float] = []
+
+        async def ticker() -> None:  # a vehicle flying beside it: a timer every 20 ms of virtual time
+            while True:
+                await asyncio.sleep(0.02)
+                ticks.append(loop.time())
+
+        t = asyncio.ensure_future(ticker())
+        await asyncio.sleep(0.05)
+        t0 = loop.time()
+        await run_off_loop(lambda: time.sleep(0.2))  # 0.2 s of real time
+        t1 = loop.time()
+        n = len(ticks)
+        await asyncio.sleep(1.0)
+        t.cancel()
+        return t1 - t0, ticks[:n], float(len(ticks) - n)
+
+    during, before, after = run_virtual(main())
+    assert during == 0.0  # the clock stood still while the worker ran
+    assert before == pytest.approx([0.02, 0.04]) and after == pytest.approx(50, abs=1)  # and went on after it
