@@ -212,6 +212,17 @@ class LoopStallSampler:
                 "stall_where": [{"where": w, "n": len(v), "max_ms": round(max(v) * 1e3, 1)} for w, v in top]}
 
 
+def early_starts(jitter_s: np.ndarray, prefix: str = "") -> dict[str, float]:
+    """The ticks that started before their deadline (negative jitter): their share and the earliest, in us.
+    uvloop's timers are libuv's, in whole milliseconds from a time cached at the start of each loop iteration,
+    so a tick can wake up to ~1.5 ms early (asyncio's own loop does not); the jitter is signed, so these pull
+    its p50 down and leave its p99 alone. Shown so that a p50 under the floor's is read for what it is."""
+    j = jitter_s[np.isfinite(jitter_s)]
+    if not j.size:
+        return {f"{prefix}early_fraction": math.nan, f"{prefix}earliest_us": math.nan}
+    return {f"{prefix}early_fraction": float((j < 0).mean()), f"{prefix}earliest_us": float(min(0.0, j.min())) * 1e6}
+
+
 def loop_kind(choice: str) -> str:
     """What ``--event-loop`` resolves to here: uvloop or asyncio."""
     return "asyncio" if eventloop.loop_factory(choice) is None else "uvloop"
@@ -264,7 +275,8 @@ def baseline_child(duration_s: float, out_path: str, event_loop: str = "auto") -
     ref_s = np.asarray(ref[50:] or ref)  # the first second out (imports settling, the app's start-up beside)
     Path(out_path).write_text(json.dumps({"jitter_p50_us": pct(jit, 50) * 1e6, "jitter_p99_us": pct(jit, 99) * 1e6,
                                           "jitter_max_us": float(jit.max()) * 1e6 if jit.size else math.nan,
-                                          "ticks": int(jit.size), "ref_work_p50_us": pct(ref_s, 50) * 1e6}))
+                                          "ticks": int(jit.size), "ref_work_p50_us": pct(ref_s, 50) * 1e6,
+                                          **early_starts(jit, "floor_")}))
     return 0
 
 
@@ -487,7 +499,9 @@ def run_one(n: int, args: argparse.Namespace) -> dict[str, Any]:
         "cpu_per_vehicle_tick_us": allin["cpu_s"] / allin["ticks"] * 1e6 if allin["ticks"] else math.nan,
         "app_cpu_s": allin["cpu_s"], "wall_s": allin["wall_s"],
         "jitter_p50_us": pct(jit, 50) * 1e6, "jitter_p99_us": pct(jit, 99) * 1e6,
-        "jitter_max_us": float(jit.max()) * 1e6 if jit.size else math.nan,
+        "jitter_max_us": float(jit.max()) * 1e6 if jit.size else math.nan, **early_starts(jit),
+        "floor_early_fraction": floor.get("floor_early_fraction", math.nan),
+        "floor_earliest_us": floor.get("floor_earliest_us", math.nan),
         "floor_p50_us": floor.get("jitter_p50_us", math.nan), "floor_p99_us": floor.get("jitter_p99_us", math.nan),
         "ref_work_p50_us": floor.get("ref_work_p50_us", math.nan),
         "skipped_deadlines": skipped,
@@ -535,6 +549,10 @@ def print_row(r: dict[str, Any]) -> None:
           f"tick work p50/p99 {r['tick_work_p50_us']:5.0f}/{r['tick_work_p99_us']:6.0f} us | sample->setpoint "
           f"p50/p99 {r['sample_to_setpoint_p50_us']:6.0f}/{r['sample_to_setpoint_p99_us']:6.0f} us | "
           f"{'HOLDS' if r['holds'] else 'misses'}", flush=True)
+    if r.get("early_fraction", 0) > 0 or r.get("floor_early_fraction", 0) > 0:
+        print(f"       ticks started before their deadline (signed jitter): {r['early_fraction']:.0%}, up to "
+              f"{-r['earliest_us']:.0f} us early (floor: {r['floor_early_fraction']:.0%}, up to "
+              f"{-r['floor_earliest_us']:.0f} us)", flush=True)
     sp = r.get("cpu_split_s")
     if sp:
         print(f"       all-in CPU split (s): before the first tick {sp['before_first_tick']:.2f}, while ticking "
