@@ -60,6 +60,8 @@ from typing import Any, Generator, Iterator, Sequence
 
 import numpy as np
 
+from mission.csvformat import RowFormatter
+
 FLIGHT_BIN_NAME = "flight.bin"
 MAGIC = b"CGFLOG1\n"
 FORMAT = "coneguard.flightlog"
@@ -555,7 +557,7 @@ def _csv_text(s: str) -> str:
 
 def csv_lines(data: BinaryLogData, start: int = 0, stop: int | None = None) -> Iterator[tuple[bytes, bool]]:
     """The CSV line of each row in [start, stop) (what RowLayout.encode wrote for it) and whether it is a
-    tracking row."""
+    tracking row: one ``%`` per row, the reference the compiled export (:func:`csv_block`) is tested against."""
     fmt = ",".join([*data.numeric_formats, *["%s"] * len(data.text)]) + "\n"
     quoted = [[_csv_text(s) for s in table] for table in data.strings]
     stop = data.rows if stop is None else stop
@@ -564,6 +566,26 @@ def csv_lines(data: BinaryLogData, start: int = 0, stop: int | None = None) -> I
     track = data.tracking[start:stop].tolist()
     for row, cs, tr in zip(vals, codes, track):
         yield (fmt % (*row, *[q[c] for q, c in zip(quoted, cs)])).encode("utf-8"), tr
+
+
+def row_formatter(data: BinaryLogData) -> RowFormatter:
+    """The compiled formatter of this log's rows (mission.csvformat), its text tables CSV-quoted."""
+    return RowFormatter(data.numeric_formats, [[_csv_text(s).encode("utf-8") for s in t] for t in data.strings])
+
+
+def csv_block(data: BinaryLogData, formatter: RowFormatter, start: int, stop: int) -> tuple[bytes, bytes]:
+    """The CSV text of the rows in [start, stop): all of them (flight.csv) and the tracking ones (log.csv),
+    byte for byte what :func:`csv_lines` gives."""
+    text, ends = formatter.lines(data.values[start:stop], data.codes[start:stop])
+    tracking = data.tracking[start:stop]
+    if tracking.all():
+        return text, text
+    starts = np.concatenate(([0], ends[:-1]))
+    # contiguous runs of tracking rows, each one slice of the text
+    edges = np.flatnonzero(np.diff(np.concatenate(([False], tracking, [False])).astype(np.int8)))
+    view = memoryview(text)
+    tracked = b"".join(view[starts[a]:ends[b - 1]] for a, b in zip(edges[0::2].tolist(), edges[1::2].tolist()))
+    return text, tracked
 
 
 def csv_header(columns: Sequence[str]) -> bytes:
@@ -607,17 +629,16 @@ def export_steps(source: str | Path, flight_csv: str | Path | None = None, track
     track = Path(track_csv) if track_csv is not None else out_dir / TRACK_LOG_NAME
     head = csv_header(data.columns)
     tmp_f, tmp_t = flight.with_name(flight.name + ".tmp"), track.with_name(track.name + ".tmp")
-    n_track = 0
+    n_track = int(np.count_nonzero(data.tracking))
+    formatter = row_formatter(data)
     try:
         with open(tmp_f, "wb") as ff, open(tmp_t, "wb") as ft:
             ff.write(head)
             ft.write(head)
             for a in range(0, data.rows, batch_rows):
-                lines = list(csv_lines(data, a, min(a + batch_rows, data.rows)))
-                ff.write(b"".join(line for line, _ in lines))
-                tracked = [line for line, tr in lines if tr]
-                n_track += len(tracked)
-                ft.write(b"".join(tracked))
+                every, tracked = csv_block(data, formatter, a, min(a + batch_rows, data.rows))
+                ff.write(every)
+                ft.write(tracked)
                 yield
         os.replace(tmp_f, flight)
         os.replace(tmp_t, track)
@@ -643,8 +664,8 @@ async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 25,
     with ``export``, export its CSVs (``export=False``: close only; what the mission app's runners do, the app
     exports every vehicle's CSVs once none flies: :func:`export_logs`). The export runs on the event loop and
     gives it back every
-    ``batch_rows`` rows (~0.6 ms of formatting; the first slice reads the file: ~2.5 us a row), so a tick is
-    held up by at most that (plus preemption on a loaded machine). Cancelled
+    ``batch_rows`` rows (~0.2 ms of formatting, mission.csvformat; the first slice reads the file: ~2.5 us a
+    row), so a tick is held up by at most that (plus preemption on a loaded machine). Cancelled
     meanwhile, it finishes the export at once (the CSVs are written whatever happens) and re-raises."""
     if log is None:
         return None, ""
@@ -689,7 +710,7 @@ async def finish_async(log: BinaryFlightLog | None, *, batch_rows: int = 25,
 
 def export_logs(paths: Sequence[Path]) -> dict[Path, tuple[ExportResult | None, str]]:
     """:func:`export_csv` of each ``flight.bin`` (the mission app's, at the end of a mission: once no vehicle flies,
-    so no tick waits for the formatting, ~45 us a row); per path the result and "" or the problem (the file
+    so no tick waits for the formatting: mission.csvformat, ~6-8 us a row of ~90 columns); per path the result and "" or the problem (the file
     could not be read or written: the run's other files are still written)."""
     out: dict[Path, tuple[ExportResult | None, str]] = {}
     for path in paths:
