@@ -6,12 +6,14 @@ Why compiled: the export of ``flight.bin`` into ``flight.csv`` and ``log.csv`` f
 the app's whole CPU time; the kernel does the same rows in a few microseconds each.
 
 Exactness. ``%`` rounds the exact binary value of each double to P digits (round half to even). The kernel
-scales by an exactly representable power of ten (10^0 ... 10^22), which rounds once: the scaled value is
-within 2^-53 of its true value, relatively. When its fraction is farther than that bound from one half, the
-rounding direction is certain and the kernel's digits are ``%``'s. A value further than 10^22 from the scale
-it is printed at is scaled in steps of 10^22, one rounding each, and the bound grows with their number. The
-other values (a tie, or too close to one to tell) are marked *hard*, formatted
-by ``%`` itself, and copied in. The tests compare the two over millions of values built to sit on the edges.
+scales by an exactly representable power of ten (10^0 ... 10^22), which rounds once: the scaled value y is
+within half an ulp of the true one, and y's distance from the rounding half is a whole number of ulps, so
+the rounding direction is y's unless y sits exactly on the half; then the sign of y's rounding error (an
+error-free product, Dekker's) decides, and an exact tie goes to the even digit, as ``%`` does. A value further
+than 10^22 from the scale it is printed at is scaled in steps of 10^22, one rounding each: then its direction
+is taken only when y is farther from the half than their bound. The rest (too close to tell after several
+roundings, more than 15 significant digits, a %f integer of 2^52 or more) are marked *hard*, formatted by
+``%`` itself, and copied in. The tests compare the two over millions of values built to sit on the edges.
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ KIND_G, KIND_F, KIND_E = 0, 1, 2
 _KINDS = {"g": KIND_G, "f": KIND_F, "e": KIND_E}
 _SPEC_RE = re.compile(r"%\.(\d+)([fge])\Z")
 _POW10 = np.array([10.0 ** k for k in range(23)])  # exact in float64 up to 10^22
-#: bound on the relative error of one rounding in the scaling (2^-53), with a factor of 4 to spare
+#: bound on the relative error of one rounding in the scaling (2^-53), with a factor of 4 to spare (used
+#: after several roundings)
 _REL_ERR = 4.0 * 2.0 ** -53
 _MAX_P_DIGITS = 15  # P significant digits stay below 2^53 (and the bound above stays below 0.5)
 
@@ -63,6 +66,57 @@ def _scaled(a: float, k: int) -> tuple[float, int]:
 
 
 @kernel
+def _split(x: float) -> tuple[float, float]:
+    """Veltkamp's split of x into two halves of 26 bits (x = hi + lo exactly)."""
+    c = 134217729.0 * x  # 2^27 + 1
+    hi = c - (c - x)
+    return hi, x - hi
+
+
+@kernel
+def _product_error(a: float, b: float, p: float) -> float:
+    """a b - p exactly, for p = fl(a b) (Dekker's two-product, without a fused multiply-add)."""
+    ah, al = _split(a)
+    bh, bl = _split(b)
+    return ((ah * bh - p) + ah * bl + al * bh) + al * bl
+
+
+@kernel
+def _excess(a: float, k: int, y: float) -> float:
+    """A number with the sign of (a 10^k, exactly) - y, for y = fl(a 10^k) and |k| <= 22."""
+    if k >= 0:
+        return _product_error(a, _POW10[k], y)
+    b = _POW10[-k]
+    p = y * b
+    return (a - p) - _product_error(y, b, p)  # a - y b, exact (the remainder of a rounded quotient is a float)
+
+
+@kernel
+def _round_scaled(a: float, k: int) -> tuple[int, bool]:
+    """a 10^k (a > 0) rounded to an integer as ``%`` rounds it (the exact value, ties to even); ok False when
+    the rounding direction cannot be certain, or the integer is 2^52 or more.
+
+    One rounding (|k| <= 22): y = fl(a 10^k) is within half an ulp of the exact value, and r - 1/2 (r: y's
+    fraction) is a whole number of ulps (y < 2^52), so the exact value is on r's side of the half unless r is
+    exactly 1/2; then the sign of y's rounding error decides, and an exact tie goes to the even integer. Several
+    roundings: certain only when r is farther from the half than their bound."""
+    y, n = _scaled(a, k)
+    if not y < 2.0 ** 52:
+        return 0, False
+    f = math.floor(y)
+    r = y - f
+    m = int(f)
+    if n == 1:
+        if r != 0.5:
+            return m + (1 if r > 0.5 else 0), True
+        e = _excess(a, k, y)
+        return m + (1 if e > 0.0 or (e == 0.0 and m % 2 == 1) else 0), True
+    if abs(r - 0.5) <= y * n * _REL_ERR:
+        return 0, False
+    return m + (1 if r > 0.5 else 0), True
+
+
+@kernel
 def _digits(a: float, p: int) -> tuple[int, int, bool]:
     """a > 0 finite rounded to p significant digits: (m, x, ok) with 10^(p-1) <= m < 10^p and a ~ m 10^(x-p+1);
     ok False when the rounding direction cannot be certain."""
@@ -72,12 +126,9 @@ def _digits(a: float, p: int) -> tuple[int, int, bool]:
     hi = lo * 10
     x = int(math.floor(math.log10(a)))
     for _ in range(3):  # log10 may be one off next to a power of ten, and rounding up may carry into one
-        y, n = _scaled(a, p - 1 - x)
-        f = math.floor(y)
-        r = y - f
-        if abs(r - 0.5) <= y * n * _REL_ERR:
+        m, ok = _round_scaled(a, p - 1 - x)
+        if not ok:
             return 0, 0, False
-        m = int(f) + (1 if r > 0.5 else 0)
         if m >= hi:
             x += 1
         elif m < lo:
@@ -90,16 +141,7 @@ def _digits(a: float, p: int) -> tuple[int, int, bool]:
 @kernel
 def _fixed(a: float, p: int) -> tuple[int, bool]:
     """a >= 0 finite times 10^p, rounded to an integer as ``%.<p>f`` rounds it; ok False when uncertain."""
-    if p > 22:
-        return 0, False
-    y = a * _POW10[p]
-    if not y < 2.0 ** 52:
-        return 0, False
-    f = math.floor(y)
-    r = y - f
-    if abs(r - 0.5) <= y * _REL_ERR:
-        return 0, False
-    return int(f) + (1 if r > 0.5 else 0), True
+    return _round_scaled(a, p)
 
 
 @kernel

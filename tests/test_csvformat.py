@@ -72,12 +72,11 @@ def test_hard_values_in_the_middle_of_a_block_and_at_its_edges() -> None:
     """Rows with a hard value at the start, the end and across the hard-table block's edge: the same bytes,
     and each row's end where its line ends."""
     rows = 3 * HARD_BLOCK_ROWS + 5
-    values = np.tile(np.array([[0.125, 15850.25, -3.0]]), (rows, 1))
+    values = np.tile(np.array([[0.125, 0.0, -3.0]]), (rows, 1))
     for i in (0, HARD_BLOCK_ROWS - 1, HARD_BLOCK_ROWS, 2 * HARD_BLOCK_ROWS + 3, rows - 1):
-        values[i, 0] = 0.5e-7 * 3  # %.9g: 1.5e-07 is no tie, but 2.5 is: 2.5 at the 9th digit
-        values[i, 1] = 0.0000005  # %.6f: a tie at the 6th decimal, as close as a double gets
-        values[i, 2] = 1e300
-    formats = ["%.9g", "%.6f", "%.9g"]
+        values[i, 1] = 0.1  # %.17g: more digits than the kernel's bound, always left to %
+        values[i, 2] = 1e300 / 3
+    formats = ["%.9g", "%.17g", "%.9g"]
     fm = RowFormatter(formats, [])
     codes = np.zeros((rows, 0), np.int64)
     text, ends = fm.lines(values, codes)
@@ -85,6 +84,19 @@ def test_hard_values_in_the_middle_of_a_block_and_at_its_edges() -> None:
     lines = text.split(b"\n")[:-1]
     assert np.array_equal(ends, np.cumsum([len(x) + 1 for x in lines]))
     assert hard_mask(values, fm.kinds, fm.precs)[:, 1].sum() == 5
+
+
+def test_exact_ties_go_to_the_even_digit_and_near_ties_to_their_side() -> None:
+    """Doubles that are exactly halfway at the printed digit (0.125 at %.2f, 2.5 at %.0f, 1.5e-300 scaled in
+    several steps) and their neighbours one ulp away: the kernel decides them itself, as % does."""
+    ties = np.array([0.125, 0.375, 2.5, 3.5, 0.5, 1.5, 1234.5, 2.0 ** -20, 1e22 + 2 ** 21, 0.0000005, 15850.1325905])
+    values = np.stack([np.nextafter(ties, -np.inf), ties, np.nextafter(ties, np.inf)]).reshape(-1, 1)
+    for fmt in ("%.2f", "%.0f", "%.6f", "%.7f", "%.3g", "%.9g", "%.1e"):
+        fm = RowFormatter([fmt], [])
+        text, _ = fm.lines(values, np.zeros((len(values), 0), np.int64))
+        assert text == _reference(values, np.zeros((len(values), 0), np.int64), [fmt], []), fmt
+        if fmt in ("%.2f", "%.0f", "%.6f"):  # one rounding: decided, unless the integer reaches 2^52 (1e22)
+            assert np.array_equal(hard_mask(values, fm.kinds, fm.precs)[:, 0], values[:, 0] > 1e20), fmt
 
 
 def test_a_format_outside_the_grammar_is_refused_by_column() -> None:
