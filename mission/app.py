@@ -30,7 +30,7 @@ import numpy as np
 
 from links.errors import LinkTimeout
 from mission.config import MissionConfig, VehicleConfig
-from mission.binlog import FLIGHT_BIN_NAME, export_logs, read_binlog
+from mission.binlog import FLIGHT_BIN_NAME, BinaryLogData, export_logs, read_binlog
 from mission.flightlog import FLIGHT_LOG_NAME, TRACK_LOG_NAME, flightlog_data, read_flightlog
 from mission.observers import VehicleStatus
 from mission.runctl import frozen_heap, start_off_loop_workers
@@ -244,8 +244,13 @@ class MissionApp:
                 with contextlib.suppress(Exception):
                     self.session.close()
             self._export_flight_logs(results)  # normal end, Ctrl-C or failure: the CSVs are written
+        exported = {runner.v.name: runner.log_export for runner in self.runners}
         for r in results:
-            r.metrics = write_vehicle_outputs(r, self.cfg, plots=self.plots)
+            export = exported.get(r.name)
+            raw = export.data if export is not None else None
+            if export is not None:
+                export.data = None  # read once: for the CSVs and for these metrics, then let go
+            r.metrics = write_vehicle_outputs(r, self.cfg, plots=self.plots, raw=raw)
         summary = {
             "vehicles": {r.name: {"verdict": r.verdict, "verdict_reasons": r.verdict_reasons, "completed": r.completed,
                                   "error": r.error, "metrics": r.metrics, "stats": r.stats} for r in results},
@@ -259,11 +264,12 @@ class MissionApp:
     def _export_flight_logs(self, results: list[VehicleResult]) -> None:
         """flight.csv and log.csv of every vehicle from its flight.bin, once no vehicle flies any more.
 
-        Why at the end and not as each vehicle finishes: the export formats every row (~45 us a row here), and
-        in a fleet the first vehicles to land would do it while the others still fly, on their event loop: in
-        the fleet bench (N = 25) the ticks after the first vehicle finished ran 17.7 ms late at p99, against 3 ms
-        while every vehicle tracked. flight.bin is the flight's record from the first tick on (`coneguard log
-        export` turns it into the CSVs at any time); a problem here is the vehicle's error."""
+        Why at the end and not as each vehicle finishes: the export formats every row (~45 us a row in Python
+        when this was measured, ~6-8 us with mission.csvformat now), and in a fleet the first vehicles to land
+        would do it while the others still fly, on their event loop: in the fleet bench (N = 25) the ticks after
+        the first vehicle finished ran 17.7 ms late at p99, against 3 ms while every vehicle tracked. flight.bin
+        is the flight's record from the first tick on (`coneguard log export` turns it into the CSVs at any
+        time); a problem here is the vehicle's error."""
         logs = {r.v.name: r.log.path for r in self.runners if r.log is not None}
         done = export_logs(list(logs.values()))
         by_name = {r.name: r for r in results}
@@ -304,10 +310,12 @@ def new_run_dir(log_dir: str | Path) -> Path:
     return path
 
 
-def write_vehicle_outputs(r: VehicleResult, cfg: MissionConfig, *, plots: bool = True) -> dict[str, Any]:
+def write_vehicle_outputs(r: VehicleResult, cfg: MissionConfig, *, plots: bool = True,
+                          raw: BinaryLogData | None = None) -> dict[str, Any]:
     """metrics.json (mission.metrics over log.csv, the tracking phase: the keys of coneguard simulate) plus
     the whole flight's clearance from flight.csv, the autopilot's takeovers and the verdict (mission.verdict, also
-    set on ``r``), and the plots (mission.plots) of one vehicle."""
+    set on ``r``), and the plots (mission.plots) of one vehicle. ``raw``: the vehicle's flight.bin as the CSV
+    export read it (else it is read here)."""
     from mission.metrics import metrics_from_columns
     from mission.verdict import decide
 
@@ -320,7 +328,8 @@ def write_vehicle_outputs(r: VehicleResult, cfg: MissionConfig, *, plots: bool =
     try:
         # the rows of log.csv / flight.csv straight from flight.bin when there is one (full precision, and
         # ~15x cheaper than parsing the CSV text back), else from the CSV
-        raw = read_binlog(r.run_dir / FLIGHT_BIN_NAME) if (r.run_dir / FLIGHT_BIN_NAME).is_file() else None
+        if raw is None and (r.run_dir / FLIGHT_BIN_NAME).is_file():
+            raw = read_binlog(r.run_dir / FLIGHT_BIN_NAME)
         data = flightlog_data(raw, tracking_only=True) if raw is not None else read_flightlog(track_log)
         flight = flightlog_data(raw) if raw is not None else None
         seen = [t.t_detected_s for t in r.takeovers]

@@ -604,6 +604,9 @@ class ExportResult:
     torn_rows: int
     cpu_s: float = 0.0  # this thread's CPU time for the export (read + format + write)
     longest_slice_s: float = 0.0  # finish_async: the longest the export held the event loop at once
+    #: the rows the export read (the mission app computes the metrics from them, instead of reading the file
+    #: a second time, then drops them)
+    data: BinaryLogData | None = field(default=None, repr=False)
 
 
 def export_csv(source: str | Path, flight_csv: str | Path | None = None, track_csv: str | Path | None = None,
@@ -646,7 +649,7 @@ def export_steps(source: str | Path, flight_csv: str | Path | None = None, track
         for t in (tmp_f, tmp_t):
             if t.exists():
                 t.unlink()
-    return ExportResult(data.path, flight, track, data.rows, n_track, data.torn_bytes, data.torn_rows)
+    return ExportResult(data.path, flight, track, data.rows, n_track, data.torn_bytes, data.torn_rows, data=data)
 
 
 async def close_off_loop(log: BinaryFlightLog) -> None:
