@@ -473,6 +473,8 @@ def read_steps(path: str | Path, chunks_per_step: int = 100) -> Generator[None, 
     rb = dtype.itemsize
     strings: list[list[str]] = [[""] for _ in text]
     blocks: list[np.ndarray] = []
+    block_at: list[int] = []  # each row block's offset in the file
+    defined: list[list[int]] = []  # per row block, the strings each text column had defined before it
     end = len(raw)
     torn_bytes = torn_rows = 0
     while off < end:
@@ -505,23 +507,36 @@ def read_steps(path: str | Path, chunks_per_step: int = 100) -> Generator[None, 
         if kind == KIND_STRINGS:
             _read_strings(path, payload, body, strings)
         else:
-            block = np.frombuffer(payload, dtype=dtype)
-            top = block["codes"].max(axis=0) if len(block) else None
-            if top is not None:
-                for j, t in enumerate(top.tolist()):
-                    if t >= len(strings[j]):
-                        row = int(np.argmax(block["codes"][:, j] >= len(strings[j])))
-                        raise FlightLogFormatError(path, body + row * rb + 4 + 4 * j, f"row code of {text[j]!r}",
-                                                   f"{t} is not defined (the column has {len(strings[j])} strings)")
-            blocks.append(block)
+            blocks.append(np.frombuffer(payload, dtype=dtype))
+            block_at.append(body)
+            defined.append([len(t) for t in strings])  # the codes this block may use: those defined before it
         off = body + n
         if len(blocks) % chunks_per_step == 0 and kind == KIND_ROWS:
             yield
     recs = np.concatenate(blocks) if blocks else np.zeros(0, dtype)
+    codes = np.ascontiguousarray(recs["codes"]).reshape(len(recs), len(text))
+    _check_codes(path, codes, blocks, block_at, defined, text, rb)
     return BinaryLogData(path, numeric, tuple(header["numeric_formats"]), text,
-                         np.ascontiguousarray(recs["values"]).reshape(len(recs), len(numeric)),
-                         np.ascontiguousarray(recs["codes"]).reshape(len(recs), len(text)),
+                         np.ascontiguousarray(recs["values"]).reshape(len(recs), len(numeric)), codes,
                          np.ascontiguousarray(recs["flags"]), strings, torn_bytes, torn_rows, header)
+
+
+def _check_codes(path: Path, codes: np.ndarray, blocks: list[np.ndarray], block_at: list[int],
+                 defined: list[list[int]], text: tuple[str, ...], rb: int) -> None:
+    """Every row's text codes were defined before its chunk (one comparison over all rows; the first that is
+    not is refused by its byte offset)."""
+    if not codes.size:
+        return
+    sizes = [len(b) for b in blocks]
+    limit = np.repeat(np.asarray(defined, np.int64).reshape(len(blocks), len(text)), sizes, axis=0)
+    bad = codes >= limit
+    if not bad.any():
+        return
+    row, j = (int(k) for k in np.argwhere(bad)[0])
+    starts = np.cumsum([0] + sizes)
+    b = int(np.searchsorted(starts, row, side="right")) - 1
+    raise FlightLogFormatError(path, block_at[b] + (row - int(starts[b])) * rb + 4 + 4 * j, f"row code of {text[j]!r}",
+                               f"{int(codes[row, j])} is not defined (the column has {int(limit[row, j])} strings)")
 
 
 def _read_strings(path: Path, payload: memoryview, base: int, strings: list[list[str]]) -> None:

@@ -18,6 +18,7 @@ roundings, more than 15 significant digits, a %f integer of 2^52 or more) are ma
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from collections.abc import Sequence
@@ -39,6 +40,12 @@ _MAX_P_DIGITS = 15  # P significant digits stay below 2^53 (and the bound above 
 
 def parse_formats(formats: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """Per column, the kind (KIND_G / KIND_F / KIND_E) and precision of a ``%.<P>[gfe]`` format."""
+    kinds, precs = _parse_formats(tuple(formats))
+    return kinds.copy(), precs.copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _parse_formats(formats: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:  # every vehicle's log has the same
     kinds = np.empty(len(formats), np.int64)
     precs = np.empty(len(formats), np.int64)
     for j, f in enumerate(formats):

@@ -116,7 +116,7 @@ def test_every_truncation_reads_back_the_rows_before_it(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("where, field", [
     ("magic", "magic"), ("json", "header"), ("chunk_magic", "chunk magic"), ("crc", "chunk crc"),
-    ("kind", "chunk kind"), ("length", "chunk length"), ("code", "row code"),
+    ("kind", "chunk kind"), ("length", "chunk length"), ("code", "row code"), ("code_later", "row code"),
 ])
 def test_malformed_logs_are_refused_naming_the_byte_and_field(tmp_path: Path, where: str, field: str) -> None:
     layout = vehicle_layout(("x", "y"), ["post"])
@@ -139,17 +139,23 @@ def test_malformed_logs_are_refused_naming_the_byte_and_field(tmp_path: Path, wh
         raw[second + 4] = ord("Q")
     elif where == "length":
         raw[second + 8:second + 12] = (rb * 3 + 1).to_bytes(4, "little")
-    elif where == "code":  # a row code no string defines, with a CRC that matches (a writer bug, not a torn write)
+    elif where in ("code", "code_later"):
+        # a row code no string defines (or one defined only in a later chunk), with a CRC that matches (a writer
+        # bug, not a torn write): text column 4 of the chunk's first row
         import zlib
 
         n = int.from_bytes(raw[second + 8:second + 12], "little")
-        raw[second + 16 + 4:second + 16 + 8] = (10_000).to_bytes(4, "little")
+        code = 10_000 if where == "code" else len(read_binlog(out / "flight.bin").strings[4]) - 1
+        at = second + 16 + 4 + 4 * 4
+        raw[at:at + 4] = code.to_bytes(4, "little")
         raw[second + 12:second + 16] = zlib.crc32(bytes(raw[second + 16:second + 16 + n])).to_bytes(4, "little")
     bad = tmp_path / "bad.bin"
     bad.write_bytes(bytes(raw))
     with pytest.raises(FlightLogFormatError, match=rf"byte \d+: {field}") as info:
         read_binlog(bad)
     assert info.value.offset >= 0
+    if where.startswith("code"):
+        assert info.value.offset == second + 16 + 4 + 4 * 4, info.value
     # the CLI says the same in one line, exit 2, no traceback
     p = subprocess.run([sys.executable, "-m", "mission.cli", "log", "export", str(bad)], cwd=REPO,
                        capture_output=True, text=True, timeout=60)
