@@ -349,8 +349,13 @@ class VehicleRunner:
                 self.status.error = self.error
                 meta = self._meta()  # built here, written off the loop (a rename can wait on the disk)
                 await run_off_loop(lambda: write_meta(self.run_dir, meta), name=f"meta-{self.v.name}")
-        return VehicleResult(self.v.name, self.completed, self.error, self.phase, self.run_dir, {}, self.stats(),
-                             list(self.supervisor.takeovers), self.stopped, self.finished)
+        result = VehicleResult(self.v.name, self.completed, self.error, self.phase, self.run_dir, {}, self.stats(),
+                               list(self.supervisor.takeovers), self.stopped, self.finished)
+        park = getattr(self.link, "park", None)  # MAVLink: its telemetry is no longer read (the others still fly)
+        if park is not None:
+            with contextlib.suppress(Exception):
+                park()
+        return result
 
     def stats(self) -> dict[str, Any]:
         j50, j99 = self.jitter.percentiles()

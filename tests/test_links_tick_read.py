@@ -183,3 +183,33 @@ def test_a_command_reads_its_ack_at_once_and_a_stopped_loop_gets_events_back():
                 assert link.counters["rx_datagrams"] >= n + 10
 
     run(main())
+
+
+def test_a_parked_link_reads_nothing_keeps_its_heartbeat_and_a_wait_reads_again():
+    """A finished vehicle's link (MavlinkLink.park): once every vehicle handle on it is parked, no datagram is
+    read while the emulator keeps streaming, our heartbeat still reaches the autopilot, and a wait puts the
+    socket back into the selector and reads the backlog."""
+
+    async def main():
+        async with Emulator([VehicleSpec(kind="quadrotor", autopilot="px4", link="listen", port=0)]) as emu:
+            ev = emu.vehicles[0]
+            async with MavlinkLink(f"udpout://127.0.0.1:{ev.port}") as link:
+                v = Vehicle.on(link, ev.system_id)
+                other = Vehicle.on(link, 99)  # a second vehicle behind the same link, still flying
+                await v.connect()
+                await v.wait_ready()
+                await tick_for(v, 0.2)
+                assert v.park() is False and not link.parked  # the other one still reads
+                assert other.park() is True and link.parked and not link._transport.reading_events
+                assert not link.tick_reading
+                rx, tx, hb = link.counters["rx_datagrams"], ev.counters["tx_datagrams"], ev.counters["gcs_heartbeats"]
+                await asyncio.sleep(2.5)  # longer than any tick lease: nothing gives reading back
+                assert link.counters["rx_datagrams"] == rx  # nothing read, nothing parsed
+                assert ev.counters["tx_datagrams"] - tx > 50  # while the autopilot streams
+                assert ev.counters["gcs_heartbeats"] - hb >= 2  # and hears our 1 Hz heartbeat
+                wait = link.expect(ev.system_id, "HEARTBEAT")  # a wait: read again, the backlog first
+                assert not link.parked and link._transport.reading_events
+                await wait.wait(3.0)
+                assert link.counters["rx_datagrams"] - rx > 50
+
+    run(main())

@@ -453,6 +453,8 @@ class MavlinkLink:
         self._peers: dict[int, Addr] = {}
         self._all_peers: dict[Addr, float] = {}
         self._vehicles: dict[int, Any] = {}
+        self._parked_sysids: set[int] = set()  # vehicles done with this link (park)
+        self.parked = False  # the socket is not read at all (park)
         self._cmd_locks: dict[tuple[int, int], asyncio.Lock] = {}
         self._tasks: list[asyncio.Task[None]] = []
         self._closed = False
@@ -1107,6 +1109,9 @@ class MavlinkLink:
         drain = getattr(tr, "drain", None)
         if drain is None or self._closed:
             return 0
+        if self.parked:  # a tick reads again: the vehicle is back
+            self.parked = False
+            self._parked_sysids.clear()
         n = drain()
         self._refreshed_s = self._clock()
         loop = asyncio.get_running_loop()
@@ -1148,13 +1153,37 @@ class MavlinkLink:
             drain(probe_first=True)  # between ticks the socket is mostly empty
             self._refreshed_s = now
 
+    def park(self, sysid: int) -> bool:
+        """Vehicle ``sysid`` is done with this link (its mission ended). Once every vehicle handle on the link
+        is, the socket is no longer read: out of the event loop's selector, no tick reads, no lease. Our
+        heartbeat goes on (an autopilot's GCS-loss failsafe still sees the companion), and so can sending.
+
+        Why: nothing in the app looks at a finished vehicle's telemetry, and read event-driven each datagram
+        cost a loop wake-up and a parse. At the end of a 25-vehicle fleet (the first vehicles done, the last
+        ones still landing) that was ~6000 datagrams and 0.4 s of the loop's CPU, while vehicles still flew.
+        What arrives meanwhile waits in the socket's buffer (the kernel drops what overflows it) and is neither
+        parsed nor counted. A wait (:meth:`expect`, :meth:`subscribe`) or a tick read reads again, the backlog
+        first (each datagram with its arrival time). Returns whether the socket is parked now."""
+        self._parked_sysids.add(sysid)
+        pause = getattr(self._transport, "pause_events", None)
+        if self._closed or self.parked or pause is None or self._awaited() or not set(self._vehicles) <= self._parked_sysids:
+            return self.parked  # another vehicle still uses the link, or a wait does; a serial link stays read
+        if self.tick_reading:
+            self.tick_reading = False
+            _LeaseWatch.forget(self)
+        pause()
+        self.parked = True
+        self.counters["parked"] += 1
+        return True
+
     def _awaited(self) -> bool:
         return any(self._waiters.values()) or any(self._streams.values())
 
     def _read_events(self) -> None:
         """Back to event-driven reading (every datagram read as it arrives)."""
-        if self.tick_reading:
-            self.tick_reading = False
+        if self.tick_reading or self.parked:
+            self.tick_reading = self.parked = False
+            self._parked_sysids.clear()
             resume = getattr(self._transport, "resume_events", None)
             if resume is not None and not self._closed:
                 resume()

@@ -630,6 +630,12 @@ class Vehicle:
     async def send_body_velocity_setpoint(self, forward_mps: float, yaw_rate_enu_radps: float) -> None:
         self.body_velocity_setpoint(forward_mps, yaw_rate_enu_radps)
 
+    def park(self) -> bool:
+        """This vehicle's mission is over: the link stops reading its socket once no other vehicle on it reads
+        (MavlinkLink.park: our heartbeat goes on; a later wait or tick read reads again). Returns whether the
+        socket is parked."""
+        return self.link.park(self.sysid)
+
     async def close(self) -> None:
         """Close the link if this handle owns it (``connect_vehicle``); otherwise nothing."""
         if self.owns_link:
