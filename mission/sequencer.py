@@ -49,7 +49,7 @@ import numpy as np
 from control.reference import RefSample, hold_sample
 from control.step import ControlStep, record_columns
 from links.errors import CommandDenied, LinkError, LinkTimeout
-from links.vehicle_link import LandedState
+from links.vehicle_link import LandedState, tick_telemetry_reader
 from mission.config import MissionConfig, VehicleConfig
 from mission.failsafe import FailsafeMonitor, FailsafeParams, FailsafeStatus
 from mission.supervision import AutopilotSupervisor, Takeover
@@ -729,8 +729,12 @@ class VehicleRunner:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(link.land(), ACTION_TIMEOUT_S + 1.0)
             deadline = self.clock.now() + app.land_timeout_s
+            # read at each look (a tick read: the socket stays out of the selector between them), not on every
+            # datagram: no control tick runs while the autopilot lands, and event-driven reading of its 50 Hz
+            # streams woke the loop ~100 times a second per landing quadrotor while the rest of the fleet flew
+            poll = tick_telemetry_reader(link)
             while self.clock.now() < deadline:
-                t = link.telemetry()
+                t = poll()
                 if not t.armed or (t.landed_state is LandedState.ON_GROUND and t.p_enu_m[2] < 0.1):
                     break
                 await self._sleep(0.05)
