@@ -1,6 +1,6 @@
 """Emulator capacity benchmark (``python -m bench.emulator [--json] [--quick]``).
 
-Two measurements, both in this one process:
+Three measurements, all in this one process:
 
 1. **Physics alone**: SimVehicle stepping at 200 Hz (RK4 of the true native models, inner loops,
    matched disturbance, d_bar > 0) without any I/O; reports the real-time factor (simulated seconds
@@ -10,8 +10,12 @@ Two measurements, both in this one process:
    120 Hz over Zenoh; a real UDP client on 127.0.0.1 per vehicle (answering the PX4-SITL style
    "vehicle sends to 14540 + i" scheme) counts received messages per id and second. N grows until a
    vehicle falls under 95 % of a nominal rate or the physics under 95 % of 200 steps/s.
+3. **Setpoint handling**: what one SET_POSITION_TARGET_LOCAL_NED costs the emulator, per vehicle kind and
+   firmware with the app's type_masks: pymavlink's decode of the frame (the baseline of the same run) and the
+   vehicle's handling (target check, the firmware's acceptance rules, frame and ENU conversion, the physics
+   target), CPU per setpoint. A fleet of N vehicles at 50 Hz pays this 50 N times a second.
 
-Both report the emulator process's CPU time per vehicle and physics step (``process_time`` over the
+The first two report the emulator process's CPU time per vehicle and physics step (``process_time`` over the
 window / (vehicles x steps)): unlike the rates, it does not depend on how much of a core the
 process got. ``--load K`` starts K CPU-bound processes (``while True: pass``) beside the run, as a
 busy companion computer; ``--vehicles N`` measures one fleet size instead of searching; ``--nice -10``
@@ -180,6 +184,65 @@ def bench_cpu_virtual(n: int, steps: int) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- mocap publishing cost
+
+
+#: the app's setpoints per vehicle kind and firmware (links.mavlink.masks): frame, type_mask and NED fields
+#: (x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate) as mission.vehicles sends them
+SETPOINT_CASES = (
+    ("quadrotor", "px4", 1, 0xD3B, (0.0, 0.0, -1.5, 0.0, 0.0, 0.0, 0.3, -0.2, 0.0, 0.0, 0.0)),  # accel xy + z
+    ("quadrotor", "ardupilot", 1, 0xC3F, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3, -0.2, 0.0, 0.0, 0.0)),  # accel
+    ("ackermann", "px4", 1, 0xDC7, (0.0, 0.0, 0.0, 0.5, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)),  # velocity
+    ("ackermann", "ardupilot", 8, 0x5C7, (0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1)),  # speed + yaw rate
+    ("diffdrive", "px4", 1, 0xDC7, (0.0, 0.0, 0.0, 0.5, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)),
+    ("diffdrive", "ardupilot", 8, 0x5C7, (0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1)),
+)
+
+
+def bench_setpoints(n: int, rounds: int = 5) -> list[dict[str, Any]]:
+    """CPU per SET_POSITION_TARGET_LOCAL_NED in the emulator, per vehicle kind and firmware, with the app's
+    masks: ``decode`` (pymavlink's MAVLink.decode of the frame, what sitl.endpoint runs first; the baseline
+    of the same run) and ``handle`` (EmulatedVehicle._on_message: target check, the firmware's acceptance
+    rules, the frame and ENU conversion, the physics target). The vehicle is armed and in its offboard mode,
+    so every setpoint is accepted and applied (checked). Best of ``rounds`` blocks of ``n``, process CPU time."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from sitl.emulator import VehicleSpec, default_sim_factory
+    from sitl.events import EventSink
+    from sitl.mavlink_vehicle import EmulatedVehicle
+
+    def best_us(fn: Any) -> float:
+        best = math.inf
+        for _ in range(rounds):
+            t0 = time.process_time()
+            for _ in range(n):
+                fn()
+            best = min(best, time.process_time() - t0)
+        return best / n * 1e6
+
+    rows = []
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    for kind, ap, frame, mask, f in SETPOINT_CASES:
+        spec = VehicleSpec(kind=kind, autopilot=ap, system_id=7)  # type: ignore[arg-type]
+        v = EmulatedVehicle(spec, default_sim_factory(spec), EventSink(None))
+        v.sim.arm()
+        v.sim.step(0.05)
+        v.set_mode(v.autopilot.offboard_mode, "bench")
+        packet = bytes(mavlink.MAVLink_set_position_target_local_ned_message(
+            0, 7, 1, frame, mask, *f).pack(gcs))
+        rx = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+        msg = rx.decode(bytearray(packet))
+        addr = ("127.0.0.1", 14550)
+        for _ in range(200):  # warm: the first calls of a path build its caches
+            rx.decode(bytearray(packet))
+            v._on_message(msg, addr)
+        decode_us = best_us(lambda: rx.decode(bytearray(packet)))
+        before = v.counters["setpoints_accepted"]
+        handle_us = best_us(lambda: v._on_message(msg, addr))
+        accepted = v.counters["setpoints_accepted"] - before
+        rows.append({"kind": kind, "autopilot": ap, "type_mask": f"0x{mask:03X}", "frame": frame,
+                     "decode_us": decode_us, "handle_us": handle_us, "handle_per_decode": handle_us / decode_us,
+                     "accepted": accepted, "sent": n * rounds, "target": v.sim.target_kind})
+    return rows
 
 
 def bench_mocap(n_bodies: int, ticks: int) -> dict[str, Any]:
@@ -629,6 +692,17 @@ def _run(args: argparse.Namespace, sim_s: float, window_s: float) -> int:
         print(_table(["bodies", "us/sample", "worst tick us", "share of one core at 120 Hz"],
                      [[str(moc["bodies"]), f"{moc['us_per_sample']:.1f}", str(moc["worst_tick_us"]),
                        f"{100 * moc['core_fraction_at_120hz']:.2f} %"]]))
+        print()
+
+        sps = bench_setpoints(500 if args.quick else 3000)
+        result["setpoints"] = sps
+        print("Setpoint handling (SET_POSITION_TARGET_LOCAL_NED with the app's masks, accepted and applied; "
+              "CPU us per setpoint, best of 5)")
+        print(_table(["kind", "autopilot", "frame", "type_mask", "decode (pymavlink)", "handle", "handle / decode",
+                      "accepted"],
+                     [[r["kind"], r["autopilot"], str(r["frame"]), r["type_mask"], f"{r['decode_us']:.1f}",
+                       f"{r['handle_us']:.1f}", f"{r['handle_per_decode']:.2f}", f"{r['accepted']}/{r['sent']}"]
+                      for r in sps]))
         print()
 
     virt = [bench_cpu_virtual(n, 300 if args.quick else 1000) for n in (10, 50)]

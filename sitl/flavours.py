@@ -132,12 +132,14 @@ def without_ignored_fields(sp: SetpointInput) -> SetpointInput:
     out of every later computation (frame rotation, ENU conversion, the stored target).
     """
     m = sp.type_mask
-    groups = []
-    for g, vec in enumerate((sp.pos, sp.vel, sp.acc)):
-        groups.append(tuple(0.0 if m & (1 << (3 * g + i)) else float(v) for i, v in enumerate(vec)))
+    (px, py, pz), (vx, vy, vz), (ax, ay, az) = sp.pos, sp.vel, sp.acc
+    # bit 3 g + i ignores component i of group g (pos, vel, acc); unrolled: this runs for every setpoint
+    pos = (0.0 if m & 0x001 else float(px), 0.0 if m & 0x002 else float(py), 0.0 if m & 0x004 else float(pz))
+    vel = (0.0 if m & 0x008 else float(vx), 0.0 if m & 0x010 else float(vy), 0.0 if m & 0x020 else float(vz))
+    acc = (0.0 if m & 0x040 else float(ax), 0.0 if m & 0x080 else float(ay), 0.0 if m & 0x100 else float(az))
     yaw = 0.0 if m & YAW_BIT else float(sp.yaw)
     rate = 0.0 if m & YAW_RATE_BIT else float(sp.yaw_rate)
-    return SetpointInput(sp.frame, m, groups[0], groups[1], groups[2], yaw, rate)  # type: ignore[arg-type]
+    return SetpointInput(sp.frame, m, pos, vel, acc, yaw, rate)
 
 
 def resolve_frame(sp: SetpointInput, st: LocalState) -> tuple[tuple[float, float, float], tuple[float, float, float],
@@ -341,22 +343,25 @@ class PX4Flavour(Flavour):
         if m & FORCE_BIT and (m & ACC_BITS) != ACC_BITS:
             return Decision(reason="force setpoints (FORCE_SET bit) are not supported by PX4")
         pos, vel, acc, yaw = resolve_frame(sp, st)
-        use = {k: [not m & (bit << (3 * g)) for bit in (1, 2, 4)] for g, k in enumerate(("pos", "vel", "acc"))}
-        vals = {"pos": pos, "vel": vel, "acc": acc}
-        for k in use:  # a non-finite value counts as "not set" (PX4 propagates NaN)
-            use[k] = [u and math.isfinite(vals[k][i]) for i, u in enumerate(use[k])]
-        yaw_v = None if (m & YAW_BIT or not math.isfinite(yaw)) else yaw
-        rate_v = None if (m & YAW_RATE_BIT or not math.isfinite(sp.yaw_rate)) else sp.yaw_rate
+        # per group (pos, vel, acc) and axis: set (its ignore bit clear) and finite (PX4 propagates NaN: a
+        # non-finite value counts as "not set"); explicit, not a dict of lists: this runs for every setpoint
+        isf = math.isfinite
+        use = {"pos": [not m & 0x001 and isf(pos[0]), not m & 0x002 and isf(pos[1]), not m & 0x004 and isf(pos[2])],
+               "vel": [not m & 0x008 and isf(vel[0]), not m & 0x010 and isf(vel[1]), not m & 0x020 and isf(vel[2])],
+               "acc": [not m & 0x040 and isf(acc[0]), not m & 0x080 and isf(acc[1]), not m & 0x100 and isf(acc[2])]}
+        yaw_v = None if (m & YAW_BIT or not isf(yaw)) else yaw
+        rate_v = None if (m & YAW_RATE_BIT or not isf(sp.yaw_rate)) else sp.yaw_rate
         if self.is_rover:
             return self._rover(sp, use, pos, vel, yaw_v, rate_v)
-        for i, axis in enumerate("xyz"):
-            if not (use["pos"][i] or use["vel"][i] or use["acc"][i]):
-                return Decision(reason=f"axis {axis} has no position, velocity or acceleration setpoint")
-        for k in use:
-            if use[k][0] != use[k][1]:
+        up, uv, ua = use["pos"], use["vel"], use["acc"]
+        for i in range(3):
+            if not (up[i] or uv[i] or ua[i]):
+                return Decision(reason=f"axis {'xyz'[i]} has no position, velocity or acceleration setpoint")
+        for k, u in use.items():
+            if u[0] != u[1]:
                 return Decision(reason=f"x and y {k} setpoints must come in pairs")
-        xy = "pos" if use["pos"][0] else ("vel" if use["vel"][0] else "acc")
-        z = "pos" if use["pos"][2] else ("vel" if use["vel"][2] else "acc")
+        xy = "pos" if up[0] else ("vel" if uv[0] else "acc")
+        z = "pos" if up[2] else ("vel" if uv[2] else "acc")
         if xy == "pos" and z == "pos":  # velocity/acceleration are feed-forward here
             return Decision(Target("position", pos_ned_m=pos, yaw_ned_rad=yaw_v))
         if xy == "vel" and z == "vel":

@@ -861,20 +861,20 @@ class EmulatedVehicle:
         sim = self.sim
         yaw_enu = None if t.yaw_ned_rad is None else frames.yaw_ned_to_enu(t.yaw_ned_rad)
         rate_enu = None if t.yaw_rate_ned_radps is None else frames.yaw_rate_ned_to_enu(t.yaw_rate_ned_radps)
+        # the vectors as float tuples (links.frames' per-message conversions: no arrays for each setpoint)
         if t.kind == "position":
-            p_enu = frames.ned_to_enu(t.pos_ned_m)
+            px, py, pz = frames.ned_to_enu_xyz(*t.pos_ned_m)
             if self.flavour.is_rover:
-                p_enu[2] = float(sim.p_enu_m[2])
-            sim.set_position_target(p_enu, yaw_enu)
+                pz = float(sim.p_enu_m[2])
+            sim.set_position_target((px, py, pz), yaw_enu)
         elif t.kind == "velocity":
-            sim.set_velocity_target(frames.ned_to_enu(t.vel_ned_mps), yaw_enu, rate_enu)
+            sim.set_velocity_target(frames.ned_to_enu_xyz(*t.vel_ned_mps), yaw_enu, rate_enu)
         elif t.kind == "accel":
-            a_enu = frames.ned_to_enu(t.acc_ned_mps2)
+            ax, ay, az = frames.ned_to_enu_xyz(*t.acc_ned_mps2)
             if t.z_ned_m is not None:
-                sim.set_accel_target(a_enu[:2], z_enu_m=-t.z_ned_m)
+                sim.set_accel_target((ax, ay), z_enu_m=-t.z_ned_m)
             else:
-                az = float(a_enu[2]) if math.isfinite(float(a_enu[2])) else None
-                sim.set_accel_target(a_enu[:2], az_enu_mps2=az)
+                sim.set_accel_target((ax, ay), az_enu_mps2=az if math.isfinite(az) else None)
         elif t.kind == "body_velocity":
             f, l, u = frames.body_frd_to_flu(t.body_frd_mps)
             sim.set_body_velocity_target(float(f), float(l), float(u), rate_enu)

@@ -164,6 +164,13 @@ class _Target:
 
 
 def _vec(name: str, value: ArrayLike, sizes: tuple[int, ...]) -> Array:
+    if type(value) is tuple and len(value) in sizes:  # the setpoint path's floats: no numpy reduction per call
+        try:
+            finite = all(map(math.isfinite, value))
+        except TypeError:
+            finite = False  # not plain numbers: the general check below says what is wrong
+        if finite:
+            return np.array(value, dtype=float)
     a = np.asarray(value, dtype=float).reshape(-1)
     if a.size not in sizes:
         raise ValueError(f"{name} must have {' or '.join(map(str, sizes))} components, got {a.size}")
@@ -375,17 +382,18 @@ class SimVehicle:
 
     @_target.setter
     def _target(self, tg: _Target) -> None:
-        row = self._t
-        row[:] = np.nan
-        row[pk.T_KIND] = _TARGET_CODE[tg.kind]
-        row[pk.T_CAPTURED] = 1.0 if tg.captured else 0.0
+        # the row built as a list and written in one assignment (one numpy call per setpoint, not one per field)
+        vals = [math.nan] * len(self._t)
+        vals[pk.T_KIND] = _TARGET_CODE[tg.kind]
+        vals[pk.T_CAPTURED] = 1.0 if tg.captured else 0.0
         for col, n, value in ((pk.T_A, 2, tg.a_xy), (pk.T_V, 3, tg.v_xyz), (pk.T_P, 3, tg.p_xyz)):
             if value is not None:
-                row[col:col + n] = value
+                vals[col:col + n] = value  # (a wrong length changes the list's: the row assignment refuses it)
         for col, value in ((pk.T_Z, tg.z_m), (pk.T_AZ, tg.az_mps2), (pk.T_YAW, tg.yaw_rad),
                            (pk.T_YAW_RATE, tg.yaw_rate_radps)):
             if value is not None:
-                row[col] = value
+                vals[col] = value
+        self._t[:] = vals
 
     @property
     def _yaw_rate(self) -> float:

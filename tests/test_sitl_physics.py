@@ -420,3 +420,43 @@ def test_vehicles_moving_between_batches_keep_their_state():
         assert np.array_equal(a._x, b._x) and np.array_equal(a.last_disturbance, b.last_disturbance)
         assert np.array_equal(a.last_input, b.last_input) and np.abs(a.last_input).max() > 0.0
         assert a.t_s == b.t_s and a.target_kind == b.target_kind and a.landed_state == b.landed_state
+
+
+@pytest.mark.parametrize("kind", ["quadrotor", "ackermann"])
+def test_setpoint_vectors_as_float_tuples_set_the_same_target_and_refuse_the_same_values(kind):
+    """The emulator hands each setpoint's vectors to the physics as float tuples (the per-message path, no
+    arrays); the target row they set, and what they refuse (non-finite, wrong size, not numbers) with which
+    message, are those of the same vectors given as arrays or lists."""
+    calls = [
+        ("set_accel_target", ((0.3, -0.2),), {"z_enu_m": 1.5}),
+        ("set_accel_target", ((0.3, -0.2, 0.1),), {"az_enu_mps2": 0.5}),
+        ("set_velocity_target", ((0.5, 0.2, -0.1),), {"yaw_enu_rad": 0.3}),
+        ("set_velocity_target", ((0.5, 0.2),), {"yaw_rate_enu_radps": 0.1}),
+        ("set_position_target", ((1.0, 2.0, 1.5),), {"yaw_enu_rad": -0.4}),
+        ("set_position_target", ((1.0, 2.0),), {}),
+    ]
+    for name, (vec,), kw in calls:
+        rows = []
+        for form in (tuple, list, np.array):
+            v = SimVehicle(SimVehicleParams(kind))
+            getattr(v, name)(form(vec), **kw)
+            rows.append(v._t.copy())
+        for row in rows[1:]:
+            np.testing.assert_array_equal(row, rows[0], err_msg=f"{name}{vec}")
+        for bad in ((math.nan,) + vec[1:], vec[:-1] + (math.inf,), vec + (0.0, 0.0), ("x",) + vec[1:]):
+            messages = []
+            for form in (tuple, list):
+                v = SimVehicle(SimVehicleParams(kind))
+                before = v._t.copy()
+                with pytest.raises(ValueError) as err:
+                    getattr(v, name)(form(bad), **kw)
+                np.testing.assert_array_equal(v._t, before)  # a refused target leaves the old one
+                messages.append(str(err.value))
+            assert messages[0] == messages[1], (name, bad, messages)
+    v = SimVehicle(SimVehicleParams(kind))
+    v.set_body_velocity_target(0.4, 0.0, 0.0, 0.2)
+    w = SimVehicle(SimVehicleParams(kind))
+    w.set_body_velocity_target(np.float64(0.4), 0.0, 0.0, np.float64(0.2))
+    np.testing.assert_array_equal(v._t, w._t)
+    with pytest.raises(ValueError, match="forward/left/up must be finite"):
+        v.set_body_velocity_target(math.nan, 0.0, 0.0, 0.2)
