@@ -9,7 +9,9 @@ Three measurements, all in this one process:
    200 Hz, every telemetry stream at its nominal rate, plus the mocap publishing every body at
    120 Hz over Zenoh; a real UDP client on 127.0.0.1 per vehicle (answering the PX4-SITL style
    "vehicle sends to 14540 + i" scheme) counts received messages per id and second. N grows until a
-   vehicle falls under 95 % of a nominal rate or the physics under 95 % of 200 steps/s.
+   vehicle falls under 95 % of a nominal rate or the physics under 95 % of 200 steps/s. ``--setpoints 50``:
+   the vehicles fly in their offboard mode and the client streams each one the app's setpoints at 50 Hz
+   (staggered over the period as the app's ticks): the emulator's load when an app flies the fleet.
 3. **Setpoint handling**: what one SET_POSITION_TARGET_LOCAL_NED costs the emulator, per vehicle kind and
    firmware with the app's type_masks: pymavlink's decode of the frame (the baseline of the same run) and the
    vehicle's handling (target check, the firmware's acceptance rules, frame and ENU conversion, the physics
@@ -327,7 +329,51 @@ def _mavlink_packets(data: bytes):
             return
 
 
-def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in the child process
+class SetpointStream:
+    """The receiver's setpoint stream (``--setpoints HZ``): per vehicle, SET_POSITION_TARGET_LOCAL_NED at ``hz``
+    with the app's mask for its kind and firmware (SETPOINT_CASES; vehicle i is the kind and firmware
+    bench_emulator_n gives it), each vehicle on its own phase of the period as the app staggers its ticks, to the
+    address its telemetry comes from. Quadrotors hold 1.5 m with zero acceleration, rovers drive a slow circle."""
+
+    def __init__(self, n: int, hz: float) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+        self.mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        self.cls = mavlink.MAVLink_set_position_target_local_ned_message
+        cases = {(k, a): (frame, mask, f) for k, a, frame, mask, f in SETPOINT_CASES}
+        kinds = ("quadrotor", "ackermann", "diffdrive")
+        self.case = [cases[(kinds[i % 3], ("px4", "ardupilot")[(i // 3) % 2])] for i in range(n)]
+        self.period = 1.0 / hz
+        t0 = time.monotonic()
+        self.due = [t0 + self.period * i / n for i in range(n)]
+        self.t0 = t0
+        self.sent = 0
+
+    def next_due(self) -> float:
+        return min(self.due)
+
+    def send_due(self, socks: list[socket.socket], peers: list[Any]) -> None:
+        now = time.monotonic()
+        for i, due in enumerate(self.due):
+            if now < due or peers[i] is None:
+                continue
+            self.due[i] = due + self.period if now - due < self.period else now + self.period
+            frame, mask, f = self.case[i]
+            x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate = f
+            if mask == 0xDC7:  # a velocity: turn it slowly (a circle, not a straight line out of any fence)
+                w = 0.2 * (now - self.t0)
+                vx, vy = 0.5 * math.cos(w), 0.5 * math.sin(w)
+            elif mask in (0xD3B, 0xC3F):
+                afx = afy = 0.0
+            msg = self.cls(0, i + 1, 1, frame, mask, x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate)
+            try:
+                socks[i].sendto(msg.pack(self.mav), peers[i])
+                self.sent += 1
+            except OSError:
+                pass
+
+
+def receiver_main(n_ports: int, zenoh_endpoint: str | None, setpoint_hz: float = 0.0) -> int:  # the child process
     import selectors
 
     socks = []
@@ -374,6 +420,9 @@ def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in t
     for s in socks:
         sel.register(s, selectors.EVENT_READ)
     sel.register(sys.stdin, selectors.EVENT_READ)
+    stream = SetpointStream(n_ports, setpoint_hz) if setpoint_hz > 0 else None
+    peers: list[Any] = [None] * n_ports  # the vehicle's address, from its telemetry
+    index = {s.fileno(): i for i, s in enumerate(socks)}
     counts: Counter[str] = Counter()
     first: dict[str, float] = {}  # per stream: arrival of its first and last message in the window
     last: dict[str, float] = {}
@@ -387,7 +436,11 @@ def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in t
             if seen >= wait_bodies or time.monotonic() > wait_until:
                 print(json.dumps({"mocap_bodies": seen}), flush=True)
                 wait_bodies = 0
-        for key, _ in sel.select(0.02 if wait_bodies else 1.0):
+        timeout = 0.02 if wait_bodies else 1.0
+        if stream is not None:
+            stream.send_due(socks, peers)
+            timeout = min(timeout, max(0.0, stream.next_due() - time.monotonic()))
+        for key, _ in sel.select(timeout):
             if key.fileobj is sys.stdin:
                 line = sys.stdin.readline().strip()
                 if line.startswith("ready "):
@@ -399,6 +452,8 @@ def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in t
                     mocap.clear()
                     mocap_new.clear()
                     counting[0] = True
+                    if stream is not None:
+                        stream.sent = 0
                     t_start, c_start = time.monotonic(), time.process_time()
                 elif line in ("stop", ""):
                     counting[0] = False
@@ -408,9 +463,10 @@ def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in t
             sock = key.fileobj
             while True:
                 try:
-                    data = sock.recv(65536)  # type: ignore[union-attr]
+                    data, addr = sock.recvfrom(65536)  # type: ignore[union-attr]
                 except BlockingIOError:
                     break
+                peers[index[sock.fileno()]] = addr  # type: ignore[union-attr]
                 if counting[0]:
                     t_rx = time.monotonic()
                     for sysid, msgid in _mavlink_packets(data):
@@ -421,7 +477,9 @@ def receiver_main(n_ports: int, zenoh_endpoint: str | None) -> int:  # runs in t
     if sub is not None:
         sub.undeclare()
         session.close()
+    sent = stream.sent if stream is not None else 0  # (the last sends after "stop": at most one period's)
     print(json.dumps({"window_s": t_stop - t_start, "cpu_s": c_stop - c_start, "mavlink": counts,
+                      "setpoints_sent": sent,
                       "first_s": {k: t - t_start for k, t in first.items()},
                       "last_s": {k: t - t_start for k, t in last.items()}, "mocap": dict(mocap),
                       "mocap_new": dict(mocap_new)}), flush=True)
@@ -442,9 +500,12 @@ def stream_fraction(count: int, first_s: float | None, last_s: float | None, hz:
     return count / (hz * window_s)
 
 
-async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap_process: bool = True) -> dict[str, Any]:
+async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap_process: bool = True,
+                           setpoint_hz: float = 0.0) -> dict[str, Any]:
     """N vehicles (kinds and flavours mixed) in one Emulator + the mocap (in its own process, as
-    ``coneguard sitl --mocap-process`` runs it, or on the physics loop); rates at the child's clients."""
+    ``coneguard sitl --mocap-process`` runs it, or on the physics loop); rates at the child's clients.
+    ``setpoint_hz`` > 0: the vehicles fly in their offboard mode (OFFBOARD / GUIDED) and the child streams
+    each one the app's setpoints at that rate (SetpointStream), as an app flying the fleet does."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     from sitl.emulator import Emulator, VehicleSpec
@@ -463,7 +524,7 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap
         mocap = MocapPublisher(settings, obstacles)
         await mocap.open()  # listening before the child connects
     child = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "bench.emulator", "--receiver", str(n), "--zenoh", zep,
+        sys.executable, "-m", "bench.emulator", "--receiver", str(n), "--zenoh", zep, "--setpoints", str(setpoint_hz),
         stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
     try:
         assert child.stdout is not None and child.stdin is not None
@@ -479,6 +540,8 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap
                     v.sim.takeoff(2.0)
                 else:
                     v.sim.set_body_velocity_target(0.2, 0.0, 0.0, 0.3)
+                if setpoint_hz > 0:
+                    v.set_mode(v.autopilot.offboard_mode, "bench")  # the setpoints then drive the physics
             # the receiver has samples of every body: the Zenoh route is up (a connect that raced the mocap's
             # listen is retried after 1-4 s; a window opened before would count the route's start-up as losses)
             child.stdin.write(f"ready {len(obstacles) + n}\n".encode())
@@ -489,12 +552,14 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap
             await asyncio.sleep(warmup_s)  # streams settle (a measurement window, not sync)
             child.stdin.write(b"start\n")
             await child.stdin.drain()
+            accepted0 = sum(v.counters["setpoints_accepted"] for v in emu.vehicles)
             steps0, t0, c0, m0 = emu.physics_steps, time.monotonic(), time.process_time(), _mocap_counters(mocap)
             await asyncio.sleep(window_s)
             child.stdin.write(b"stop\n")
             await child.stdin.drain()
             steps1, t1, c1, m1 = emu.physics_steps, time.monotonic(), time.process_time(), _mocap_counters(mocap)
             stats = emu.stats()
+            accepted = sum(v.counters["setpoints_accepted"] for v in emu.vehicles) - accepted0
         report = json.loads(await asyncio.wait_for(child.stdout.readline(), 30.0))
     finally:
         if child.returncode is None:
@@ -540,6 +605,8 @@ async def bench_emulator_n(n: int, window_s: float, warmup_s: float = 1.0, mocap
         "receiver_cpu_fraction": report.get("cpu_s", math.nan) / win,
         "physics_overruns": stats["overruns"], "max_step_gap_ms": 1e3 * stats["max_step_gap_s"],
         "cpu_fraction": (c1 - c0) / (t1 - t0),
+        "setpoint_hz": setpoint_hz, "setpoints_sent_per_s": report.get("setpoints_sent", 0) / win,
+        "setpoints_accepted_per_s": accepted / (t1 - t0),
         "cpu_us_per_vehicle_step": (c1 - c0) / max(1, (steps1 - steps0) * n) * 1e6,
         "mocap_publish_us_per_sample": (mocap.counters["publish_us"] / max(1, mocap.counters["sent"])
                                         if not mocap_process else float("nan")),
@@ -565,14 +632,14 @@ def _mocap_counters(mocap: Any) -> dict[str, int]:
     return out
 
 
-def bench_emulator(max_n: int, window_s: float, start_n: int = 1,
-                   mocap_process: bool = True) -> tuple[list[dict[str, Any]], int | None]:
+def bench_emulator(max_n: int, window_s: float, start_n: int = 1, mocap_process: bool = True,
+                   setpoint_hz: float = 0.0) -> tuple[list[dict[str, Any]], int | None]:
     """Grow N (1, 2, 4, ...) until a rate falls under 95 % of nominal, then bisect; returns rows and the largest passing N."""
     rows: list[dict[str, Any]] = []
     best: int | None = None
     n = start_n
     while n <= max_n:
-        row = asyncio.run(bench_emulator_n(n, window_s, mocap_process=mocap_process))
+        row = asyncio.run(bench_emulator_n(n, window_s, mocap_process=mocap_process, setpoint_hz=setpoint_hz))
         rows.append(row)
         if not row["ok"]:
             break
@@ -582,7 +649,7 @@ def bench_emulator(max_n: int, window_s: float, start_n: int = 1,
         lo, hi = best, rows[-1]["vehicles"]
         while hi - lo > 1:
             mid = (lo + hi) // 2
-            row = asyncio.run(bench_emulator_n(mid, window_s, mocap_process=mocap_process))
+            row = asyncio.run(bench_emulator_n(mid, window_s, mocap_process=mocap_process, setpoint_hz=setpoint_hz))
             rows.append(row)
             if row["ok"]:
                 lo = best = mid
@@ -618,11 +685,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="run the measurement in a session of its own at this nice, as mission.emulator_process runs "
                          "the emulator child (-10); the --load processes stay at the default priority")
     ap.add_argument("--load-outside", type=int, default=0, help=argparse.SUPPRESS)  # internal: burners of the parent
+    ap.add_argument("--setpoints", type=float, default=0.0, metavar="HZ",
+                    help="full emulator: fly the vehicles in their offboard mode with the app's setpoints at HZ "
+                         "(e.g. 50, the app's control rate) from the client process; 0 (default): telemetry only")
     ap.add_argument("--receiver", type=int, default=None, help=argparse.SUPPRESS)  # internal: the child process
     ap.add_argument("--zenoh", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.receiver is not None:
-        return receiver_main(args.receiver, args.zenoh)
+        return receiver_main(args.receiver, args.zenoh, args.setpoints)
     sim_s = 2.0 if args.quick else 10.0
     window_s = 2.0 if args.quick else 5.0
 
@@ -720,19 +790,25 @@ def _run(args: argparse.Namespace, sim_s: float, window_s: float) -> int:
         result["emulator"] = None
     else:
         if args.vehicles is not None:
-            row = asyncio.run(bench_emulator_n(args.vehicles, window_s, mocap_process=not args.mocap_in_process))
+            row = asyncio.run(bench_emulator_n(args.vehicles, window_s, mocap_process=not args.mocap_in_process,
+                                               setpoint_hz=args.setpoints))
             rows, best = [row], (args.vehicles if row["ok"] else None)
         else:
-            rows, best = bench_emulator(args.max_vehicles, window_s, mocap_process=not args.mocap_in_process)
+            rows, best = bench_emulator(args.max_vehicles, window_s, mocap_process=not args.mocap_in_process,
+                                        setpoint_hz=args.setpoints)
         result["emulator"] = {"rows": rows, "max_vehicles_at_95pct": best, "window_s": window_s}
         where = "on the physics loop" if args.mocap_in_process else "in its own process"
-        print(f"Full emulator (physics {PHYSICS_RATE_HZ:.0f} Hz, full telemetry, mocap {MOCAP_RATE_HZ:.0f} Hz {where}; "
-              f"window {window_s:.0f} s; ok = every stream >= {RATE_FRACTION:.0%} of nominal)")
+        flying = (f"offboard, the app's setpoints at {args.setpoints:g} Hz per vehicle" if args.setpoints > 0
+                  else "no setpoints")
+        print(f"Full emulator (physics {PHYSICS_RATE_HZ:.0f} Hz, full telemetry, mocap {MOCAP_RATE_HZ:.0f} Hz {where}, "
+              f"{flying}; window {window_s:.0f} s; ok = every stream >= {RATE_FRACTION:.0%} of nominal)")
         print(_table(
             ["vehicles", "physics steps/s", "max step gap ms", "worst stream", "worst % nominal", "rx msgs/s",
-             "mocap % (worst body)", "mocap us/sample", "CPU %", "CPU us/vehicle-step", "ok"],
+             "setpoints/s in", "accepted/s", "mocap % (worst body)", "mocap us/sample", "CPU %", "CPU us/vehicle-step",
+             "ok"],
             [[str(r["vehicles"]), f"{r['physics_rate_min_hz']:.1f}", f"{r['max_step_gap_ms']:.1f}", r["worst_stream"],
-              f"{100 * r['worst_fraction']:.1f}", f"{r['rx_msgs_per_s']:.0f}", f"{100 * r['mocap_fraction_min']:.1f}",
+              f"{100 * r['worst_fraction']:.1f}", f"{r['rx_msgs_per_s']:.0f}", f"{r['setpoints_sent_per_s']:.0f}",
+              f"{r['setpoints_accepted_per_s']:.0f}", f"{100 * r['mocap_fraction_min']:.1f}",
               f"{r['mocap_publish_us_per_sample']:.0f}", f"{100 * r['cpu_fraction']:.0f}",
               f"{r['cpu_us_per_vehicle_step']:.0f}", "yes" if r["ok"] else "no"] for r in rows]))
         print(f"largest fleet at >= {RATE_FRACTION:.0%} of every nominal rate: {best}")
