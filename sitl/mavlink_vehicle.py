@@ -361,7 +361,8 @@ class EmulatedVehicle:
     # =============================================================================================
     def _truth_local(self) -> LocalState:
         # floats, no array math: read for every inbound setpoint (50 Hz per vehicle in offboard)
-        p_ned = frames.enu_to_ned_xyz(*np.asarray(self.sim.p_enu_m, float).tolist())
+        xyz = getattr(self.sim, "p_enu_xyz", None)  # (a physics object of a custom factory may lack it)
+        p_ned = frames.enu_to_ned_xyz(*(xyz() if xyz is not None else np.asarray(self.sim.p_enu_m, float).tolist()))
         return LocalState(p_ned, frames.yaw_enu_to_ned(float(self.sim.yaw_enu_rad)))
 
     def _up_above_home_m(self) -> float:

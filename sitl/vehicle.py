@@ -388,7 +388,9 @@ class SimVehicle:
         vals[pk.T_CAPTURED] = 1.0 if tg.captured else 0.0
         for col, n, value in ((pk.T_A, 2, tg.a_xy), (pk.T_V, 3, tg.v_xyz), (pk.T_P, 3, tg.p_xyz)):
             if value is not None:
-                vals[col:col + n] = value  # (a wrong length changes the list's: the row assignment refuses it)
+                # floats, not numpy scalars (the row's assignment converts them faster); a wrong length changes the
+                # list's, and the row's assignment refuses it
+                vals[col:col + n] = value.tolist() if type(value) is np.ndarray else value
         for col, value in ((pk.T_Z, tg.z_m), (pk.T_AZ, tg.az_mps2), (pk.T_YAW, tg.yaw_rad),
                            (pk.T_YAW_RATE, tg.yaw_rate_radps)):
             if value is not None:
@@ -517,6 +519,11 @@ class SimVehicle:
         if self.kind == "quadrotor":
             return np.array([self._x[0], self._x[1], self._x[6]])
         return np.array([self._x[0], self._x[1], 0.0])
+
+    def p_enu_xyz(self) -> tuple[float, float, float]:
+        """:attr:`p_enu_m` as three floats (the per-setpoint path: no array)."""
+        x = self._x.tolist()
+        return (x[0], x[1], x[6]) if self.kind == "quadrotor" else (x[0], x[1], 0.0)
 
     @property
     def v_enu_mps(self) -> Array:

@@ -460,3 +460,17 @@ def test_setpoint_vectors_as_float_tuples_set_the_same_target_and_refuse_the_sam
     np.testing.assert_array_equal(v._t, w._t)
     with pytest.raises(ValueError, match="forward/left/up must be finite"):
         v.set_body_velocity_target(math.nan, 0.0, 0.0, 0.2)
+
+
+@pytest.mark.parametrize("kind", ["quadrotor", "ackermann", "diffdrive"])
+def test_position_as_floats_is_the_truth_position(kind):
+    """SimVehicle.p_enu_xyz (the per-setpoint path's floats) is p_enu_m, component for component, in flight."""
+    v = SimVehicle(SimVehicleParams(kind), p_enu_m=(1.25, -0.5, 0.0))
+    v.arm()
+    if kind == "quadrotor":
+        v.takeoff(1.5)
+    else:
+        v.set_body_velocity_target(0.4, 0.0, 0.0, 0.3)
+    run(v, 1.0)
+    assert v.p_enu_xyz() == tuple(v.p_enu_m.tolist())
+    assert all(type(c) is float for c in v.p_enu_xyz())
